@@ -2,13 +2,16 @@
 
 Each garment mesh is the OUTER surface of its cloth, faces oriented outwards.  An outer layer clears
 an inner surface by its own thickness tau when, for each of its vertices v whose closest point p on
-the inner surface lies inside that surface (not past its hem),
+the inner surface lies inside that surface (not on its hem),
 
-    d(v) = (v - p) . n(p) >= tau,
+    d(v) = sign((v - p) . n(p)) |v - p| >= tau,
 
-with n(p) the inner surface's outward normal at p.  Eq. 7 pushes every offending vertex out along
-that normal:  v' = v + k d n  with d = tau - d(v) the shortfall and k >= 1 a safety factor
-(``k`` here), repeated until no vertex is short (a vertex may be pushed into another surface).
+the signed distance to the surface, with n(p) its outward normal at p.  Eq. 7 pushes every
+offending vertex out:  v' = v + k d n  with d = tau - d(v) the shortfall, k >= 1 a safety factor
+(``k`` here) and n the unit gradient of the signed distance, sign(d(v)) (v - p) / |v - p|: the face
+normal over a face's interior, and the bisector in a crease such as an armpit, where pushing along
+either face's normal would push the vertex into the other face.  Repeated over all inner surfaces
+until no vertex is short, since a push out of one surface may push a vertex into another.
 """
 
 from __future__ import annotations
@@ -17,10 +20,12 @@ import dataclasses
 
 import numpy as np
 import open3d as o3d
+import scipy.spatial
 
-# A closest point past the inner surface's hem (on its boundary) makes v - p oblique to n(p).  Below
-# this |cos| the vertex is not over the surface and is not tested.
-_OVER_SURFACE_COS = 0.95
+# A closest point within this distance of the inner surface's boundary is on its hem: the vertex is
+# past the hem, not over the surface, and is not tested.  Metres.
+_HEM_TOLERANCE = 0.0015
+_MAX_STEP = 0.02  # metres per push-out pass
 
 
 @dataclasses.dataclass
@@ -64,26 +69,46 @@ class Surface:
         mesh.vertex.positions = o3d.core.Tensor(self.vertices)
         mesh.triangle.indices = o3d.core.Tensor(self.faces)
         self._scene.add_triangles(mesh)
+        self._hem = None if closed else _boundary_samples(self.vertices, self.faces, _HEM_TOLERANCE / 2)
 
     def clearance(self, points: np.ndarray) -> Clearance:
-        """Signed distance of ``points`` (N, 3) along the normal at their closest surface point."""
+        """Signed distance of ``points`` (N, 3) to the surface and its unit gradient."""
         pts = np.asarray(points, dtype=np.float32)
         ans = self._scene.compute_closest_points(o3d.core.Tensor(pts))
         p = ans["points"].numpy().astype(np.float64)
         n = ans["primitive_normals"].numpy().astype(np.float64)
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
         diff = pts.astype(np.float64) - p
-        d = np.einsum("ij,ij->i", diff, n)
+        length = np.linalg.norm(diff, axis=1)
         if self.closed:
             # Watertight: the sign from the normal at the closest point is unreliable at edges and
-            # vertices; use the inside test and the exact distance instead.
-            inside = self._scene.compute_occupancy(o3d.core.Tensor(pts)).numpy() > 0.5
-            dist = np.linalg.norm(diff, axis=1)
-            d = np.where(inside, -dist, dist)
-            return Clearance(d, n)
-        length = np.linalg.norm(diff, axis=1)
-        over = (length < 1e-6) | (np.abs(d) >= _OVER_SURFACE_COS * length)
-        return Clearance(np.where(over, d, np.nan), n)
+            # vertices; the inside test is exact.
+            outside = self._scene.compute_occupancy(o3d.core.Tensor(pts)).numpy() < 0.5
+        else:
+            outside = np.einsum("ij,ij->i", diff, n) >= 0
+        sign = np.where(outside, 1.0, -1.0)
+        d = sign * length
+        far = length > 1e-7
+        grad = n.copy()
+        grad[far] = sign[far, None] * diff[far] / length[far, None]
+        if self._hem is not None:
+            on_hem = self._hem.query(p, distance_upper_bound=_HEM_TOLERANCE)[0] < _HEM_TOLERANCE
+            d = np.where(on_hem, np.nan, d)
+        return Clearance(d, grad)
+
+
+def _boundary_samples(vertices: np.ndarray, faces: np.ndarray, spacing: float) -> scipy.spatial.cKDTree | None:
+    """KD-tree of points every ``spacing`` metres along the mesh's boundary edges (None if closed)."""
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    uniq, count = np.unique(e, axis=0, return_counts=True)
+    b = uniq[count == 1]
+    if len(b) == 0:
+        return None
+    a, c = vertices[b[:, 0]].astype(np.float64), vertices[b[:, 1]].astype(np.float64)
+    n = np.maximum(1, np.ceil(np.linalg.norm(c - a, axis=1) / spacing).astype(int))
+    t = np.concatenate([np.arange(k + 1) / k for k in n])
+    idx = np.repeat(np.arange(len(b)), n + 1)
+    return scipy.spatial.cKDTree(a[idx] + t[:, None] * (c[idx] - a[idx]))
 
 
 def push_out(
@@ -91,7 +116,7 @@ def push_out(
     inner: list[Surface],
     thickness: float,
     k: float = 1.2,
-    max_iterations: int = 20,
+    max_iterations: int = 50,
 ) -> tuple[np.ndarray, int]:
     """Eq. 7: push vertices out of every inner surface until each clears it by ``thickness``.
 
@@ -119,7 +144,9 @@ def push_out(
                 any_short = True
                 moved |= short
                 d = thickness - c.distance[short]  # shortfall
-                v[short] += (k * d + 1e-4)[:, None] * c.normal[short]
+                # Bounded per pass: a vertex deep on the wrong side of a fold moves gradually.
+                step = np.minimum(k * d + 1e-4, _MAX_STEP)
+                v[short] += step[:, None] * c.normal[short]
         if not any_short:
             break
     return v, int(moved.sum())

@@ -352,6 +352,31 @@ def _free_part(
     return np.stack([xz[..., 0], y, xz[..., 1]], axis=-1)
 
 
+def bridge_creases(vertices: np.ndarray, faces: np.ndarray, iterations: int = 15) -> np.ndarray:
+    """Let cloth span concave creases (armpits, crotch, small of the back) instead of following them.
+
+    Umbrella smoothing that only ever moves a vertex outwards: where the mean of its neighbours lies
+    outside the surface (a concave spot) the vertex moves to it; convex places and hems stay put.
+    A tensioned cloth does the same, and it keeps nested offsets from folding into each other.
+    (N, 3) -> (N, 3).
+    """
+    v = np.array(vertices, dtype=np.float64)
+    mesh = trimesh.Trimesh(v, faces, process=False)
+    edges = mesh.edges_unique
+    N = len(v)
+    A = scipy.sparse.coo_matrix((np.ones(2 * len(edges)), (np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])), shape=(N, N)).tocsr()
+    deg = np.asarray(A.sum(1)).ravel()
+    hem = np.zeros(N, dtype=bool)
+    hem[np.unique(np.concatenate(_boundary_loops(faces)))] = True
+    for _ in range(iterations):
+        normals = trimesh.Trimesh(v, faces, process=False).vertex_normals
+        delta = (A @ v) / np.maximum(deg, 1)[:, None] - v
+        outward = np.einsum("ij,ij->i", delta, normals)
+        move = (outward > 0) & ~hem
+        v[move] += delta[move]
+    return v
+
+
 def _grid_faces(R: int, C: int, offset: int) -> np.ndarray:
     i, j = np.meshgrid(np.arange(R - 1), np.arange(C), indexing="ij")
     a = offset + i * C + j
@@ -426,6 +451,7 @@ def make_garment(
         # The free part stands off the legs; the next layer stacks over its radius, roughly.
         height[under] = np.maximum(height[under], base[under] + g.thickness + g.looseness)
 
+    verts = bridge_creases(verts, faces)
     # Eq. 7: whatever still sits inside the body or a lower layer is pushed out.
     inner = [Surface(body.vertices, body.faces, closed=True)] + [Surface(b.vertices, b.faces) for b in below]
     verts, _ = push_out(verts, inner, g.thickness)

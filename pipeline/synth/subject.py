@@ -154,7 +154,7 @@ def make_subject(
     rest, betas = resolve_body(model, body, rng)
     rest_joints = model.mvc @ rest  # Eq. 1 on this body
 
-    spread = rng.uniform(-0.08, 0.20)  # radians: arms from close to the sides to wider than rest
+    spread = rng.uniform(0.0, 0.22)  # radians wider than the rest A-pose; closer arms pinch the armpits
     lean = rng.normal(0.0, 0.03)
     twist = rng.normal(0.0, 0.03)
     skin = SKIN_TONES[rng.integers(len(SKIN_TONES))]
