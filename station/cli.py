@@ -52,6 +52,16 @@ def synth(
 
 
 @app.command()
+def demo(
+    out_dir: Annotated[Path, typer.Option(help="Where the demo writes its files.")] = Path("out/demo"),
+    seed: Annotated[int, typer.Option(help="Seed of the virtual subject.")] = 1,
+) -> None:
+    """The main job, end to end on virtual devices: for now, build a virtual subject wearing a t-shirt, trousers and a coat and show where its files went."""
+    synth(out_dir / "subject", seed=seed, layers="tshirt,trousers,coat", body="random", preview=True)
+    typer.echo(f"\nOpen {out_dir / 'subject' / 'preview.png'} to see the subject, scan by scan.")
+
+
+@app.command()
 def bench(
     name: Annotated[str, typer.Argument(help="Benchmark to run: body-model.")],
 ) -> None:

@@ -3,10 +3,11 @@ interpenetration.
 
 A garment has up to two parts (paper Sec. 7.1 makes the same split for skirts):
 
-- a *fitted* part, the body's own triangles over the garment's region, each vertex pushed out along a
-  smoothed body normal:  x = v + h(v) n(v), with h(v) = (outer surface height of the layers
-  already worn at v) + tau (this garment's thickness) + gap(v) (its looseness, less where cloth rests
-  on up-facing surfaces such as the shoulders, with a low-frequency fold pattern);
+- a *fitted* part, the body's own triangles over the garment's region, each vertex placed over the
+  outermost surface already worn there (the body, or a lower layer):  x = s(v) + (tau + gap(v)) n_s(v),
+  with s(v) that surface's point for body vertex v, n_s(v) its smoothed normal, tau this garment's
+  thickness and gap(v) its looseness (less where cloth rests on up-facing surfaces such as the
+  shoulders, with a low-frequency fold pattern); creases are then bridged as a tensioned cloth would;
 - a *free* part for skirts, dresses and coats: a flared surface hung from the fitted part's bottom
   hem, one column per hem vertex, that clears the legs and every lower layer at each height
   instead of following the legs.
@@ -24,6 +25,7 @@ import dataclasses
 import numpy as np
 import scipy.ndimage
 import scipy.sparse
+import scipy.spatial
 import trimesh
 
 from pipeline.body.model import BodyModel
@@ -207,8 +209,6 @@ class Garment:
         vertices: (N, 3) outer cloth surface.  faces: (M, 3) outward.
         free: (N,) bool, True on the free (flared) part, False on the part that follows the body.
         covers: (V,) bool over body vertices: which body points the garment covers.
-        height: (V,) float, outer surface height over each covered body vertex (0 elsewhere), used
-            to stack the next layer.
         color: (3,) float RGB in [0, 1].
     """
 
@@ -217,8 +217,24 @@ class Garment:
     faces: np.ndarray
     free: np.ndarray
     covers: np.ndarray
-    height: np.ndarray
     color: np.ndarray
+
+
+@dataclasses.dataclass
+class OuterSurface:
+    """The outermost surface worn over each body vertex: the body itself, or the last garment there.
+
+    Attributes:
+        position: (V, 3) point of that surface for each body vertex.
+        normal: (V, 3) its smoothed outward unit normal.
+    """
+
+    position: np.ndarray
+    normal: np.ndarray
+
+    @classmethod
+    def of_body(cls, body: "BodyFrame") -> "OuterSurface":
+        return cls(body.vertices.copy(), body.normals.copy())
 
 
 def _region(g: GarmentType, b: BodyFrame) -> np.ndarray:
@@ -352,7 +368,7 @@ def _free_part(
     return np.stack([xz[..., 0], y, xz[..., 1]], axis=-1)
 
 
-def bridge_creases(vertices: np.ndarray, faces: np.ndarray, iterations: int = 15) -> np.ndarray:
+def bridge_creases(vertices: np.ndarray, faces: np.ndarray, iterations: int = 40) -> np.ndarray:
     """Let cloth span concave creases (armpits, crotch, small of the back) instead of following them.
 
     Umbrella smoothing that only ever moves a vertex outwards: where the mean of its neighbours lies
@@ -377,6 +393,26 @@ def bridge_creases(vertices: np.ndarray, faces: np.ndarray, iterations: int = 15
     return v
 
 
+def _relax_stragglers(vertices, faces, inner: list[Surface], thickness: float, rounds: int = 6) -> np.ndarray:
+    """Vertices that push-out could not free (caught where several layers meet in an armpit) move to
+    the mean of their neighbours, which did clear, and are pushed out again."""
+    v = vertices
+    mesh = trimesh.Trimesh(v, faces, process=False)
+    neighbours = mesh.vertex_neighbors
+    for _ in range(rounds):
+        bad = np.zeros(len(v), dtype=bool)
+        for surface in inner:
+            c = surface.clearance(v)
+            bad |= c.covered & (c.distance < thickness - 1e-4)
+        if not bad.any():
+            break
+        v = v.copy()
+        for i in np.flatnonzero(bad):
+            v[i] = v[neighbours[i]].mean(0)
+        v, _ = push_out(v, inner, thickness, max_iterations=20)
+    return v
+
+
 def _grid_faces(R: int, C: int, offset: int) -> np.ndarray:
     i, j = np.meshgrid(np.arange(R - 1), np.arange(C), indexing="ij")
     a = offset + i * C + j
@@ -390,27 +426,25 @@ def make_garment(
     g: GarmentType,
     body: BodyFrame,
     below: list[Garment],
+    outer: OuterSurface,
     rng: np.random.Generator,
     color: np.ndarray,
-) -> Garment:
-    """Build garment ``g`` over ``body`` and the garments ``below`` it (innermost first)."""
+) -> tuple[Garment, OuterSurface]:
+    """Build garment ``g`` over ``body`` and the garments ``below`` it (innermost first).
+
+    ``outer`` is the outermost surface before this garment; the one after it is returned too.
+    """
     V = len(body.vertices)
     sel = _region(g, body)
     ids, faces = _submesh(body.faces, sel)
     if len(ids) == 0:
         raise ValueError(f"{g.name}: its region is empty on this body")
-    base = np.zeros(V)
-    for lower in below:
-        base = np.maximum(base, lower.height)
-    n = body.normals[ids]
+    n = outer.normal[ids]
     fold = _fold_pattern(body.vertices[ids], rng)
     # Cloth rests on up-facing surfaces (shoulders, the top of the buttocks): less air there.
     rest = 1.0 - 0.75 * np.clip(n[:, 1], 0.0, 1.0)
     gap = g.looseness * rest * (0.6 + 0.8 * fold)
-    h = base[ids] + g.thickness + gap
-    verts = body.vertices[ids] + h[:, None] * n
-    height = np.zeros(V)
-    height[ids] = h
+    verts = outer.position[ids] + (g.thickness + gap)[:, None] * n
     covers = np.zeros(V, dtype=bool)
     covers[ids] = True
     free = np.zeros(len(verts), dtype=bool)
@@ -428,7 +462,7 @@ def make_garment(
         y_end = body.y_hip - g.free_to * body.leg_length
         covered_parts = np.isin(body.parts, ["pelvis", "thigh_l", "thigh_r", "shin_l", "shin_r", "torso_lower"])
         obstacles_mask = covered_parts & (body.vertices[:, 1] > y_end - 0.05)
-        obstacles = [body.vertices[obstacles_mask] + (base[obstacles_mask])[:, None] * body.normals[obstacles_mask]]
+        obstacles = [outer.position[obstacles_mask]]
         for lower in below:
             obstacles.append(lower.vertices[lower.vertices[:, 1] > y_end - 0.05])
         rings = _free_part(hem_xyz, y_end, g.flare, body.axis_xz, np.concatenate(obstacles), g.thickness + 0.004, rng)
@@ -448,11 +482,24 @@ def make_garment(
         under = covered_parts & (body.vertices[:, 1] >= y_end) & (body.vertices[:, 1] <= hem_xyz[:, 1].max())
         under &= ~covers
         covers |= under
-        # The free part stands off the legs; the next layer stacks over its radius, roughly.
-        height[under] = np.maximum(height[under], base[under] + g.thickness + g.looseness)
 
     verts = bridge_creases(verts, faces)
     # Eq. 7: whatever still sits inside the body or a lower layer is pushed out.
     inner = [Surface(body.vertices, body.faces, closed=True)] + [Surface(b.vertices, b.faces) for b in below]
     verts, _ = push_out(verts, inner, g.thickness)
-    return Garment(type=g, vertices=verts, faces=faces.astype(np.int32), free=free, covers=covers, height=height, color=color)
+    verts = _relax_stragglers(verts, faces, inner, g.thickness)
+
+    # The next layer goes over this one: its fitted part, and for body points under the free part
+    # the nearest free-part vertex.
+    position, normal = outer.position.copy(), outer.normal.copy()
+    garment_normals = smooth_normals(verts, faces, iterations=4)
+    position[ids], normal[ids] = verts[: len(ids)], garment_normals[: len(ids)]
+    if free.any():
+        hanging = covers.copy()
+        hanging[ids] = False
+        if hanging.any():
+            nearest = scipy.spatial.cKDTree(verts[free]).query(body.vertices[hanging])[1]
+            position[hanging] = verts[free][nearest]
+            normal[hanging] = garment_normals[free][nearest]
+    garment = Garment(type=g, vertices=verts, faces=faces.astype(np.int32), free=free, covers=covers, color=color)
+    return garment, OuterSurface(position, normal)

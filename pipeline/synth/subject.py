@@ -31,7 +31,7 @@ import numpy as np
 import trimesh
 
 from pipeline.body.model import BodyModel, load_heldout
-from pipeline.synth.garments import Garment, GarmentType, body_frame, check_order, make_garment
+from pipeline.synth.garments import Garment, GarmentType, OuterSurface, body_frame, check_order, make_garment
 
 SKIN_TONES = np.array([[0.96, 0.80, 0.69], [0.89, 0.68, 0.55], [0.78, 0.57, 0.44], [0.55, 0.38, 0.26], [0.36, 0.24, 0.17]])
 PALETTE = np.array(
@@ -93,10 +93,16 @@ def _world_axis_pose(model: BodyModel, joint: str, axis: np.ndarray, angle: floa
     return model.rest_rotations[j].T @ (np.asarray(axis, dtype=np.float64) * angle)
 
 
-def _natural_pose(model: BodyModel, rng: np.random.Generator, spread: float, lean: float, twist: float) -> np.ndarray:
-    """A-pose with the arms spread by ``spread`` (rad, + = away from the body) and a slight lean."""
+def _natural_pose(model: BodyModel, rng: np.random.Generator, spread: float, lean: float, twist: float, stance: float) -> np.ndarray:
+    """A-pose with the arms spread by ``spread`` (rad, + = away from the body), the legs apart by
+    ``stance`` (rad per leg, as a booth asks: feet apart, thighs not touching) and a slight lean."""
     pose = np.zeros((model.n_joints, 3))
     z = np.array([0.0, 0.0, 1.0])
+    pose[model.joint_index("thigh_l")] = _world_axis_pose(model, "thigh_l", z, stance)
+    pose[model.joint_index("thigh_r")] = _world_axis_pose(model, "thigh_r", -z, stance)
+    # Keep the feet flat: tilt the shins back by the same angle.
+    pose[model.joint_index("calf_l")] = _world_axis_pose(model, "calf_l", -z, stance)
+    pose[model.joint_index("calf_r")] = _world_axis_pose(model, "calf_r", z, stance)
     # Left arm is on +X: raising it away from the body is a rotation about +Z; the right about -Z.
     pose[model.joint_index("upperarm_l")] = _world_axis_pose(model, "upperarm_l", z, spread + rng.normal(0, 0.01))
     pose[model.joint_index("upperarm_r")] = _world_axis_pose(model, "upperarm_r", -z, spread + rng.normal(0, 0.01))
@@ -154,7 +160,8 @@ def make_subject(
     rest, betas = resolve_body(model, body, rng)
     rest_joints = model.mvc @ rest  # Eq. 1 on this body
 
-    spread = rng.uniform(0.0, 0.22)  # radians wider than the rest A-pose; closer arms pinch the armpits
+    spread = rng.uniform(0.05, 0.25)  # radians wider than the rest A-pose; closer arms pinch the armpits
+    stance = rng.uniform(0.04, 0.09)
     lean = rng.normal(0.0, 0.03)
     twist = rng.normal(0.0, 0.03)
     skin = SKIN_TONES[rng.integers(len(SKIN_TONES))]
@@ -164,7 +171,9 @@ def make_subject(
     scans = []
     for k in range(len(types) + 1):
         # Small changes between scans: posture and breathing.
-        pose = _natural_pose(model, rng, spread + rng.normal(0, 0.015), lean + rng.normal(0, 0.005), twist + rng.normal(0, 0.005))
+        pose = _natural_pose(
+            model, rng, spread + rng.normal(0, 0.015), lean + rng.normal(0, 0.005), twist + rng.normal(0, 0.005), stance
+        )
         breathing = float(rng.uniform(-0.004, 0.004))
         G = model.joint_transforms(pose, rest_joints)
         verts = model.skin(rest, model.skinning_matrices(G, rest_joints))
@@ -172,10 +181,12 @@ def make_subject(
         joints = G[:, :3, 3]
         frame = body_frame(model, verts, joints)
         worn: list[Garment] = []
+        outer = OuterSurface.of_body(frame)
         for i, g in enumerate(types[:k]):
             # Same per-garment seed in every scan, so a garment keeps its folds between scans.
             grng = np.random.default_rng([garment_seed, i])
-            worn.append(make_garment(g, frame, worn, grng, colors[i]))
+            garment, outer = make_garment(g, frame, worn, outer, grng, colors[i])
+            worn.append(garment)
         scans.append(ScanTruth(layer=k, body=verts, joints=joints, pose=pose, breathing=breathing, garments=worn))
     return VirtualSubject(
         seed=seed,

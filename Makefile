@@ -1,0 +1,15 @@
+# The two commands a new user needs; both set everything up themselves (tools/bootstrap.sh).
+.PHONY: demo test setup lock
+
+demo: setup
+	.venv/bin/station demo
+
+test: setup
+	.venv/bin/python -m pytest -q
+
+setup:
+	@tools/bootstrap.sh
+
+# Refresh requirements.lock from the current .venv after changing dependencies in pyproject.toml.
+lock:
+	.venv/bin/python -m pip freeze --exclude-editable | grep -v '^layerscan' > requirements.lock
