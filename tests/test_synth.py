@@ -160,6 +160,7 @@ def test_scans_differ_by_breathing_and_posture(model):
         (["coat", "coat"], "cannot go over a coat"),
         (["skirt", "trousers"], "cannot go over a skirt"),
         (["dress", "shorts"], "cannot go over a dress"),
+        (["trousers", "shorts"], "only one pair"),
     ],
 )
 def test_impossible_stacks_are_refused(stack, message):

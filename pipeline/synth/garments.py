@@ -103,6 +103,10 @@ def check_order(names: list[str]) -> list[GarmentType]:
                 raise ValueError(f"a {g.name} cannot go over a {below.name}: the {below.name} is an outer layer, put it last")
             if g.name in _FITTED_LEGS and below.name in _FLARED:
                 raise ValueError(f"{g.name} cannot go over a {below.name}: its legs would have to pass inside the flared {below.name}")
+            if g.name in _FITTED_LEGS and below.name in _FITTED_LEGS:
+                # Two fitted leg layers meet in the crotch within millimetres; the generator cannot
+                # keep them apart there, so it does not offer it.
+                raise ValueError(f"{g.name} over {below.name}: only one pair of shorts or trousers per subject")
         types.append(g)
     return types
 

@@ -1,0 +1,439 @@
+"""The virtual RGBD camera: renders a virtual subject standing on the turntable, as an OAK-D would see it.
+
+The booth: the platter (radius 0.40 m, its top at y = 0), the floor 0.10 m below, a wall behind;
+the camera on a tripod in front of the subject (+Z), looking at the middle of the capture volume.
+The subject (and a ChArUco board, for calibration) turn with the platter by the angle the turntable
+is really at; the room does not.
+
+Rendering is Open3D ray casting: one scene for what turns, one for the room, nearest hit wins.
+The stereo noise model (:class:`StereoNoise`) is an OAK-D's: depth from disparity with Gaussian
+disparity noise quantised to sub-pixel steps, so the depth error grows with the square of the
+depth; no depth at grazing angles, outside the working range and at random dropouts; flying pixels
+(depth between foreground and background) at silhouette edges; uint16 millimetre quantisation.
+
+Frames follow an exact exposure timeline: frame k is exposed at t0 + k / (fps * time_scale) host
+seconds, and the platter angle is sampled at that moment by a background thread.  Rendering (the
+sensor read-out, here) happens when the frame is read, so a slow consumer makes frames arrive late
+but never changes what they show or when they were taken.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import queue
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+
+from drivers.camera.base import Camera, CameraError, Intrinsics, RGBDFrame
+
+PLATTER_RADIUS = 0.40
+PLATTER_HEIGHT = 0.10
+WALL_DISTANCE = 1.6  # metres behind the turntable axis
+
+# OAK-D colour camera, 640x400 output: about 69 degrees across the long side.
+OAKD_LONG_SIDE_FOV_DEG = 69.0
+
+
+@dataclasses.dataclass(frozen=True)
+class StereoNoise:
+    """Stereo depth error model.
+
+    Attributes:
+        disparity_sigma_px: standard deviation of the disparity error, pixels.
+        baseline_m: stereo baseline, metres (OAK-D: 0.075).
+        subpixel_bits: disparity quantisation, 2**-bits pixels (OAK-D sub-pixel mode: 3).
+        grazing_deg: no depth where the surface is seen more obliquely than this.
+        min_range_m, max_range_m: working range; no depth outside it.
+        flying_prob: chance that a pixel on a depth edge gets a depth between the two sides.
+        edge_jump_m: depth step between neighbours that counts as an edge.
+        dropout: share of pixels randomly without depth.
+        color_sigma: colour noise, 0-255 units.
+    """
+
+    disparity_sigma_px: float = 0.05
+    baseline_m: float = 0.075
+    subpixel_bits: int = 3
+    grazing_deg: float = 78.0
+    min_range_m: float = 0.35
+    max_range_m: float = 4.0
+    flying_prob: float = 0.5
+    edge_jump_m: float = 0.05
+    dropout: float = 0.003
+    color_sigma: float = 2.0
+
+
+@dataclasses.dataclass
+class CharucoTarget:
+    """A printed ChArUco board standing upright on the platter (turns with it).
+
+    Attributes:
+        squares: (columns, rows).  square_m, marker_m: square and marker sizes, metres.
+        dictionary: OpenCV ArUco dictionary name.
+        centre: (3,) board centre in the platter frame at angle 0, metres.
+        yaw_deg: rotation of the board about the vertical axis at angle 0 (0 = facing +Z).
+    """
+
+    squares: tuple[int, int] = (7, 5)
+    square_m: float = 0.06
+    marker_m: float = 0.045
+    dictionary: str = "DICT_5X5_100"
+    centre: tuple[float, float, float] = (0.05, 0.45, 0.10)
+    yaw_deg: float = 0.0
+
+    def board(self):
+        import cv2
+
+        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
+        return cv2.aruco.CharucoBoard(self.squares, self.square_m, self.marker_m, d)
+
+    @property
+    def size_m(self) -> tuple[float, float]:
+        return self.squares[0] * self.square_m, self.squares[1] * self.square_m
+
+    def board_to_platter(self) -> np.ndarray:
+        """(4, 4) transform from OpenCV board coordinates (origin at the top-left corner of the
+        printed board, x right, y down the board, z into it) to the platter frame at angle 0."""
+        w, h = self.size_m
+        yaw = np.radians(self.yaw_deg)
+        right = np.array([np.cos(yaw), 0.0, -np.sin(yaw)])
+        down = np.array([0.0, -1.0, 0.0])
+        into = np.cross(right, down)  # points away from the viewer (-Z at yaw 0)
+        T = np.eye(4)
+        T[:3, :3] = np.stack([right, down, into], axis=1)
+        T[:3, 3] = np.asarray(self.centre) - right * w / 2 - down * h / 2
+        return T
+
+
+def rotation_y(angle_deg: float) -> np.ndarray:
+    """(3, 3) rotation by ``angle_deg`` about +Y (the turntable axis), right-handed."""
+    a = np.radians(angle_deg)
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(4, 4) camera-to-world pose of an OpenCV camera (x right, y down, z forward) at ``eye``."""
+    fwd = np.asarray(target, float) - np.asarray(eye, float)
+    fwd /= np.linalg.norm(fwd)
+    right = np.cross(fwd, [0.0, 1.0, 0.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(fwd, right)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([right, down, fwd], axis=1)
+    T[:3, 3] = eye
+    return T
+
+
+def _tmesh(vertices, faces) -> o3d.t.geometry.TriangleMesh:
+    m = o3d.t.geometry.TriangleMesh()
+    m.vertex.positions = o3d.core.Tensor(np.asarray(vertices, dtype=np.float32))
+    m.triangle.indices = o3d.core.Tensor(np.asarray(faces, dtype=np.uint32))
+    return m
+
+
+def _room_meshes() -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    import trimesh
+
+    floor = trimesh.creation.box((8.0, 0.02, 8.0))
+    floor.apply_translation([0, -PLATTER_HEIGHT - 0.01, 0])
+    wall = trimesh.creation.box((8.0, 4.0, 0.02))
+    wall.apply_translation([0, 1.5, -WALL_DISTANCE])
+    platter = trimesh.creation.cylinder(radius=PLATTER_RADIUS, height=PLATTER_HEIGHT, sections=96)
+    platter.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+    platter.apply_translation([0, -PLATTER_HEIGHT / 2, 0])
+    return [
+        (floor.vertices, floor.faces, np.array([0.45, 0.45, 0.47])),
+        (wall.vertices, wall.faces, np.array([0.82, 0.82, 0.80])),
+        (platter.vertices, platter.faces, np.array([0.12, 0.12, 0.13])),
+    ]
+
+
+@dataclasses.dataclass
+class _View:
+    d_world: np.ndarray  # (H, W, 3) float32 ray directions with z_cam = 1, turntable frame
+    d_unit: np.ndarray  # (H, W, 3) float32 unit directions
+    z_room: np.ndarray  # (H, W) depth of the room, inf where nothing
+    cos_room: np.ndarray  # (H, W) |cos| between ray and room surface
+    color_room: np.ndarray  # (H, W, 3) float32 shaded room colour, 0-255
+
+
+class VirtualScene:
+    """What the virtual camera sees: the room, and what stands on the platter.
+
+    Args:
+        meshes: (vertices (V, 3), faces (F, 3), rgb (3,) in [0, 1]) standing on the platter, in the
+            platter frame at angle 0 (the subject's body and garments).
+        board: an optional ChArUco board on the platter.
+    """
+
+    def __init__(self, meshes: list[tuple[np.ndarray, np.ndarray, np.ndarray]], board: CharucoTarget | None = None):
+        self._turning = o3d.t.geometry.RaycastingScene()
+        self._room = o3d.t.geometry.RaycastingScene()
+        colors = []
+        for v, f, c in meshes:
+            self._turning.add_triangles(_tmesh(v, f))
+            colors.append(np.asarray(c, dtype=np.float64))
+        self.board = board
+        self._board_id = None
+        if board is not None:
+            w, h = board.size_m
+            corners = np.array([[0, 0, 0, 1], [w, 0, 0, 1], [w, h, 0, 1], [0, h, 0, 1]], dtype=float)
+            quad = (board.board_to_platter() @ corners.T).T[:, :3]
+            self._board_id = self._turning.add_triangles(_tmesh(quad, [[0, 2, 1], [0, 3, 2]]))
+            colors.append(np.ones(3))
+            px = 100  # texture pixels per square
+            img = board.board().generateImage((board.squares[0] * px, board.squares[1] * px), marginSize=0)
+            self._board_texture = img.astype(np.float64) / 255.0
+            self._board_px_per_m = px / board.square_m
+        self._turning_colors = np.array(colors) if colors else np.zeros((1, 3))
+        room = _room_meshes()
+        for v, f, _ in room:
+            self._room.add_triangles(_tmesh(v, f))
+        self._room_colors = np.array([c for _, _, c in room], dtype=np.float32)
+        self._turning_colors = self._turning_colors.astype(np.float32)
+        self._view_cache = None
+
+    @classmethod
+    def from_subject(cls, subject_dir: str | Path, layer: int, board: CharucoTarget | None = None) -> VirtualScene:
+        """The scene of scan ``layer`` of a virtual subject folder (``station synth``)."""
+        from pipeline.synth.subject import read_scan
+
+        scan = read_scan(subject_dir, layer)
+        meshes = []
+        for m in scan.meshes:
+            rgb = np.asarray(m.visual.vertex_colors[0, :3], dtype=np.float64) / 255.0 if len(m.vertices) else np.ones(3)
+            meshes.append((np.asarray(m.vertices), np.asarray(m.faces), rgb))
+        return cls(meshes, board)
+
+    def render(
+        self,
+        intrinsics: Intrinsics,
+        camera_to_world: np.ndarray,
+        platter_angle_deg: float,
+        noise: StereoNoise | None = None,
+        rng: np.random.Generator | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Render one frame.
+
+        Args:
+            intrinsics: pinhole intrinsics.
+            camera_to_world: (4, 4) OpenCV camera pose in the turntable frame.
+            platter_angle_deg: the platter's rotation about +Y, degrees.
+            noise: the stereo noise model; None renders exact depth (float precision, then mm).
+        Returns:
+            depth (H, W) uint16 mm along the optical axis, colour (H, W, 3) uint8 RGB.
+        """
+        rng = rng or np.random.default_rng()
+        K = intrinsics
+        view = self._view(K, camera_to_world)
+        eye = camera_to_world[:3, 3]
+        # What turns: cast in the platter frame (rotate the rays back instead of the meshes).
+        Rp = rotation_y(platter_angle_deg)
+        d_p = view.d_world @ Rp.astype(np.float32)  # row vectors: (Rp^T d^T)^T
+        o_p = (Rp.T @ eye).astype(np.float32)
+        rays_p = np.concatenate([np.broadcast_to(o_p, d_p.shape), d_p], axis=-1).astype(np.float32)
+        hit_t = self._turning.cast_rays(o3d.core.Tensor(rays_p))
+        t_t = hit_t["t_hit"].numpy()
+        turning = t_t < view.z_room
+        z = np.where(turning, t_t, view.z_room)  # the direction has z_cam = 1: t is the depth
+        hit = np.isfinite(z)
+
+        color = view.color_room.copy()
+        cos = view.cos_room.copy()
+        if turning.any():
+            n = hit_t["primitive_normals"].numpy()[turning] @ Rp.T.astype(np.float32)
+            gid = hit_t["geometry_ids"].numpy()[turning]
+            albedo = self._turning_colors[np.minimum(gid, len(self._turning_colors) - 1)]
+            if self._board_id is not None:
+                on_board = gid == self._board_id
+                if on_board.any():
+                    p = o_p + d_p[turning][on_board] * t_t[turning][on_board][:, None]
+                    local = (np.linalg.inv(self.board.board_to_platter()) @ np.c_[p, np.ones(len(p))].T).T
+                    tex = self._board_texture
+                    iu = np.clip((local[:, 0] * self._board_px_per_m).astype(int), 0, tex.shape[1] - 1)
+                    iv = np.clip((local[:, 1] * self._board_px_per_m).astype(int), 0, tex.shape[0] - 1)
+                    albedo[on_board] = tex[iv, iu][:, None] * 0.9 + 0.05
+            c = np.abs(np.einsum("ij,ij->i", n, view.d_unit[turning]))
+            cos[turning] = c
+            color[turning] = albedo * (0.35 + 0.65 * c)[:, None] * 255.0  # a light at the camera plus ambient
+        if noise is not None:
+            color += np.float32(noise.color_sigma) * rng.standard_normal(color.shape, dtype=np.float32)
+        color = np.clip(np.round(color), 0, 255).astype(np.uint8)
+
+        depth = np.where(hit, z, 0.0).astype(np.float32)
+        if noise is not None:
+            depth = self._stereo(depth, cos, K, noise, rng)
+        depth_mm = np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)
+        return depth_mm, color
+
+    def _view(self, K: Intrinsics, camera_to_world: np.ndarray) -> "_View":
+        """Per-camera constants: ray directions and the room as seen (the room never moves)."""
+        key = (K, camera_to_world.tobytes())
+        if self._view_cache is not None and self._view_cache[0] == key:
+            return self._view_cache[1]
+        u, v = np.meshgrid(np.arange(K.width, dtype=np.float32), np.arange(K.height, dtype=np.float32))
+        d_cam = np.stack([(u - float(K.cx)) / float(K.fx), (v - float(K.cy)) / float(K.fy), np.ones_like(u)], axis=-1)  # z = 1
+        R, eye = camera_to_world[:3, :3].astype(np.float32), camera_to_world[:3, 3].astype(np.float32)
+        d_world = d_cam @ R.T
+        d_unit = d_world / np.linalg.norm(d_world, axis=-1, keepdims=True)
+        rays = np.concatenate([np.broadcast_to(eye, d_world.shape), d_world], axis=-1).astype(np.float32)
+        hit = self._room.cast_rays(o3d.core.Tensor(rays))
+        z = hit["t_hit"].numpy()
+        seen = np.isfinite(z)
+        gid = np.where(seen, hit["geometry_ids"].numpy(), 0)
+        cos = np.abs(np.einsum("hwc,hwc->hw", hit["primitive_normals"].numpy(), d_unit))
+        color = self._room_colors[np.minimum(gid, len(self._room_colors) - 1)] * (0.35 + 0.65 * cos)[..., None] * 255.0
+        color[~seen] = 0.0
+        view = _View(d_world=d_world, d_unit=d_unit, z_room=z, cos_room=cos.astype(np.float32), color_room=color.astype(np.float32))
+        self._view_cache = (key, view)
+        return view
+
+    @staticmethod
+    def _stereo(z: np.ndarray, cos: np.ndarray, K: Intrinsics, noise: StereoNoise, rng: np.random.Generator) -> np.ndarray:
+        """Apply the stereo error model to exact depth ``z`` (H, W) float32 metres (0 = none)."""
+        f32 = np.float32
+        valid = z > 0
+        fb = f32(K.fx * noise.baseline_m)
+        disp = fb / np.where(valid, z, f32(1.0))
+        disp += f32(noise.disparity_sigma_px) * rng.standard_normal(z.shape, dtype=f32)
+        step = f32(2.0**-noise.subpixel_bits)
+        disp = np.round(disp / step) * step
+        out = np.where(valid & (disp > 0), fb / np.maximum(disp, step), f32(0.0))
+        # Flying pixels: on a depth edge (to the right or below), some pixels take a depth between
+        # the two sides, as block matching does across a silhouette.
+        nb = z.copy()
+        right = np.abs(z[:, 1:] - z[:, :-1]) > noise.edge_jump_m
+        nb[:, :-1] = np.where(right, z[:, 1:], nb[:, :-1])
+        down = np.abs(z[1:, :] - z[:-1, :]) > noise.edge_jump_m
+        nb[:-1, :] = np.where(down, z[1:, :], nb[:-1, :])
+        edge = valid & (nb > 0) & (nb != z)
+        u = rng.random(z.shape, dtype=f32)
+        fly = edge & (u < noise.flying_prob)
+        mix = f32(0.2) + f32(0.6) * u / f32(max(noise.flying_prob, 1e-6))  # reuse u: in [0.2, 0.8] where it flies
+        out = np.where(fly, z * (1 - mix) + nb * mix, out)
+        # No depth when seen too obliquely, out of range, or at random.
+        bad = cos < np.cos(np.radians(noise.grazing_deg))
+        bad |= (out < noise.min_range_m) | (out > noise.max_range_m)
+        bad |= rng.random(z.shape, dtype=f32) < noise.dropout
+        return np.where(bad, f32(0.0), out)
+
+
+def default_rig(mount: str = "portrait") -> tuple[Intrinsics, np.ndarray]:
+    """OAK-D-like intrinsics (640x400) and a tripod pose that sees the whole capture volume.
+
+    ``mount``: ``portrait`` (long side vertical, 1.7 m away) or ``landscape`` (2.6 m away).
+    Returns the intrinsics and the (4, 4) camera-to-turntable pose.
+    """
+    f = 320.0 / np.tan(np.radians(OAKD_LONG_SIDE_FOV_DEG) / 2)  # pixels, the same lens either way
+    if mount == "portrait":
+        K = Intrinsics(400, 640, f, f, 199.5, 319.5)
+        distance = 1.7
+    elif mount == "landscape":
+        K = Intrinsics(640, 400, f, f, 319.5, 199.5)
+        distance = 2.6
+    else:
+        raise ValueError(f"mount must be 'portrait' or 'landscape', got {mount!r}")
+    pose = look_at(np.array([0.0, 1.0, distance]), np.array([0.0, 0.92, 0.0]))
+    return K, pose
+
+
+class VirtualCamera(Camera):
+    """A camera that renders a :class:`VirtualScene` at the platter angle of each exposure.
+
+    Args:
+        scene: what it sees.
+        platter_angle: zero-argument callable giving the platter's angle now, degrees (the
+            simulated turntable's true position, or a real turntable driver's live angle).
+        fps: frames per simulated second.
+        time_scale: simulated seconds per host second (the simulated turntable's factor).
+        mount: ``portrait`` or ``landscape`` (see :func:`default_rig`).
+        noise: stereo noise model; None for exact depth.
+        seed: noise seed.
+        max_backlog: frames exposed but not yet read before the camera reports an overrun.
+    """
+
+    def __init__(
+        self,
+        scene: VirtualScene,
+        platter_angle: Callable[[], float],
+        fps: float = 30.0,
+        time_scale: float = 1.0,
+        mount: str = "portrait",
+        noise: StereoNoise | None = StereoNoise(),
+        seed: int = 0,
+        max_backlog: int = 4000,
+    ):
+        if fps <= 0 or time_scale <= 0:
+            raise ValueError("fps and time_scale must be > 0")
+        self.scene = scene
+        self.platter_angle = platter_angle
+        self.fps = fps
+        self.time_scale = time_scale
+        self.noise = noise
+        self._K, self._pose = default_rig(mount)
+        self._rng = np.random.default_rng(seed)
+        self._exposures: queue.Queue = queue.Queue(maxsize=max_backlog)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._overrun = False
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        return self._K
+
+    @property
+    def extrinsics(self) -> np.ndarray:
+        return self._pose.copy()
+
+    def open(self) -> None:
+        if self._thread is not None:
+            return
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._expose, name="virtual-camera", daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        self._thread = None
+
+    def _expose(self) -> None:
+        period = 1.0 / (self.fps * self.time_scale)
+        t0 = time.monotonic()
+        k = 0
+        while not self._stop.is_set():
+            t_k = t0 + k * period
+            delay = t_k - time.monotonic()
+            if delay > 0:
+                self._stop.wait(delay)
+                if self._stop.is_set():
+                    return
+            try:
+                angle = float(self.platter_angle())
+            except Exception:  # the turntable went away: the camera keeps its timeline
+                angle = float("nan")
+            try:
+                self._exposures.put_nowait((k, t_k, angle))
+            except queue.Full:
+                self._overrun = True
+            k += 1
+
+    def read(self, timeout: float = 2.0) -> RGBDFrame:
+        if self._thread is None:
+            raise CameraError("virtual camera is not open; call open() or use it as a context manager")
+        if self._overrun:
+            raise CameraError("virtual camera overrun: frames were exposed faster than they were read for too long")
+        try:
+            k, t_k, angle = self._exposures.get(timeout=timeout)
+        except queue.Empty:
+            raise TimeoutError(f"no frame from the virtual camera within {timeout} s") from None
+        if not np.isfinite(angle):
+            angle = 0.0
+        depth, color = self.scene.render(self._K, self._pose, angle, self.noise, self._rng)
+        return RGBDFrame(index=k, t_host=t_k, depth=depth, color=color, truth={"platter_angle_deg": angle})
