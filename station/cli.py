@@ -74,6 +74,65 @@ def bench(
         _fail(e.args[0])
 
 
+@app.command()
+def capture(
+    camera: Annotated[str, typer.Option(help="virtual:SUBJECT_DIR[:LAYER] (LAYER = garments worn, 0 = naked) or oakd[:DEVICE_ID].")],
+    turntable: Annotated[str, typer.Option(help="simulated (firmware on a pseudo-terminal) or the controller's serial PORT.")],
+    out: Annotated[Path, typer.Option(help="Rotation folder to write (must not exist).")],
+    time_scale: Annotated[float, typer.Option(help="Turntable seconds per host second (simulated turntable only).")] = 1.0,
+    seconds: Annotated[float, typer.Option(help="Duration of the revolution on the turntable's clock.")] = 30.0,
+    fps: Annotated[float, typer.Option(help="Camera frames per second (turntable clock).")] = 30.0,
+) -> None:
+    """Record one rotation: turn the platter once while streaming RGBD frames; write it to OUT atomically."""
+    from drivers.camera.base import CameraError
+    from drivers.turntable import TurntableError
+    from station.capture import CaptureError, CaptureSettings, capture_rotation
+    from station.rig import open_camera, open_turntable
+
+    if time_scale <= 0 or seconds <= 0 or fps <= 0:
+        _fail("--time-scale, --seconds and --fps must be > 0")
+    if turntable != "simulated" and time_scale != 1.0:
+        _fail("--time-scale only applies to the simulated turntable")
+    settings = CaptureSettings(seconds=seconds, time_scale=time_scale)
+    try:
+        with open_turntable(turntable, time_scale) as (tt, sim):
+            cam = open_camera(camera, tt, sim, time_scale=time_scale, fps=fps)
+            with cam, typer.progressbar(length=1000, label="capturing", show_eta=False) as bar:
+                state = {"done": 0}
+
+                def progress(p: dict) -> None:
+                    step = int(p["fraction"] * 1000) - state["done"]
+                    if step > 0:
+                        bar.update(step)
+                        state["done"] += step
+                    bar.label = f"turning {p['angle_deg']:6.1f} deg, {p['frames']} frames"
+
+                manifest = capture_rotation(cam, tt, out, settings, progress=progress, metadata={"camera": camera, "turntable_port": turntable})
+    except (CaptureError, CameraError, TurntableError, ValueError, FileExistsError, FileNotFoundError) as e:
+        _fail(str(e), code=1)
+    st = manifest["stats"]
+    typer.echo(f"rotation written to {out}: {st['frames']} frames over {st['angle_span_deg']:.1f} deg in {st['duration_s']:.1f} s ({st['frames_per_second']:.1f} frames/s), {st['dropped_frames']} dropped")
+    for w in manifest["warnings"]:
+        typer.secho(f"warning: {w}", fg=typer.colors.YELLOW, err=True)
+
+
+@app.command()
+def devices() -> None:
+    """List attached cameras and turntable serial ports, and what is missing with the fix."""
+    from drivers.discovery import discover
+
+    findings = discover()
+    for f in findings:
+        typer.echo(f.line())
+    try:
+        from drivers.camera.oakd import available_devices
+
+        for d in available_devices():
+            typer.echo(f"depthai  camera    {d['name']} id {d['device_id']} ({d['state']}, {d['protocol']})")
+    except Exception as e:  # depthai not usable here: the USB listing above still stands
+        typer.echo(f"depthai unavailable: {e}")
+
+
 @app.command("turntable-sim")
 def turntable_sim(
     link: Annotated[Path, typer.Option(help="Stable symlink to create for the simulated serial port.")],

@@ -12,7 +12,7 @@ depth; no depth at grazing angles, outside the working range and at random dropo
 (depth between foreground and background) at silhouette edges; uint16 millimetre quantisation.
 
 Frames follow an exact exposure timeline: frame k is exposed at t0 + k / (fps * time_scale) host
-seconds, and the platter angle is sampled at that moment by a background thread.  Rendering (the
+seconds, and a background thread asks the turntable where the platter was at that moment.  Rendering (the
 sensor read-out, here) happens when the frame is read, so a slow consumer makes frames arrive late
 but never changes what they show or when they were taken.
 """
@@ -30,6 +30,7 @@ import numpy as np
 import open3d as o3d
 
 from drivers.camera.base import Camera, CameraError, Intrinsics, RGBDFrame
+from pipeline.calibration import BoardSpec
 
 PLATTER_RADIUS = 0.40
 PLATTER_HEIGHT = 0.10
@@ -72,32 +73,34 @@ class CharucoTarget:
     """A printed ChArUco board standing upright on the platter (turns with it).
 
     Attributes:
-        squares: (columns, rows).  square_m, marker_m: square and marker sizes, metres.
-        dictionary: OpenCV ArUco dictionary name.
-        centre: (3,) board centre in the platter frame at angle 0, metres.
+        spec: the board (squares, sizes, dictionary).
+        offset: (x, z) of the board's bottom-edge centre on the platter at angle 0, metres.
         yaw_deg: rotation of the board about the vertical axis at angle 0 (0 = facing +Z).
     """
 
-    squares: tuple[int, int] = (7, 5)
-    square_m: float = 0.06
-    marker_m: float = 0.045
-    dictionary: str = "DICT_5X5_100"
-    centre: tuple[float, float, float] = (0.05, 0.45, 0.10)
+    spec: BoardSpec = dataclasses.field(default_factory=BoardSpec)
+    offset: tuple[float, float] = (0.0, 0.15)
     yaw_deg: float = 0.0
 
     def board(self):
-        import cv2
+        return self.spec.board()
 
-        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
-        return cv2.aruco.CharucoBoard(self.squares, self.square_m, self.marker_m, d)
+    @property
+    def squares(self) -> tuple[int, int]:
+        return tuple(self.spec.squares)
+
+    @property
+    def square_m(self) -> float:
+        return self.spec.square_m
 
     @property
     def size_m(self) -> tuple[float, float]:
-        return self.squares[0] * self.square_m, self.squares[1] * self.square_m
+        return self.spec.squares[0] * self.spec.square_m, self.spec.squares[1] * self.spec.square_m
 
     def board_to_platter(self) -> np.ndarray:
         """(4, 4) transform from OpenCV board coordinates (origin at the top-left corner of the
-        printed board, x right, y down the board, z into it) to the platter frame at angle 0."""
+        printed board, x right, y down the board, z into it) to the platter frame at angle 0.
+        The board's bottom edge stands on the platter top (y = 0)."""
         w, h = self.size_m
         yaw = np.radians(self.yaw_deg)
         right = np.array([np.cos(yaw), 0.0, -np.sin(yaw)])
@@ -105,7 +108,8 @@ class CharucoTarget:
         into = np.cross(right, down)  # points away from the viewer (-Z at yaw 0)
         T = np.eye(4)
         T[:3, :3] = np.stack([right, down, into], axis=1)
-        T[:3, 3] = np.asarray(self.centre) - right * w / 2 - down * h / 2
+        bottom_centre = np.array([self.offset[0], 0.0, self.offset[1]])
+        T[:3, 3] = bottom_centre - right * w / 2 - down * h
         return T
 
 
@@ -217,6 +221,7 @@ class VirtualScene:
         platter_angle_deg: float,
         noise: StereoNoise | None = None,
         rng: np.random.Generator | None = None,
+        supersample: int = 1,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Render one frame.
 
@@ -225,10 +230,23 @@ class VirtualScene:
             camera_to_world: (4, 4) OpenCV camera pose in the turntable frame.
             platter_angle_deg: the platter's rotation about +Y, degrees.
             noise: the stereo noise model; None renders exact depth (float precision, then mm).
+            supersample: colour rays per pixel along each side (the colour is their mean, as a
+                sensor integrates over its pixel; point sampling biases sub-pixel corner detection
+                by up to half a pixel).  Depth keeps one ray per pixel.
         Returns:
             depth (H, W) uint16 mm along the optical axis, colour (H, W, 3) uint8 RGB.
         """
         rng = rng or np.random.default_rng()
+        if supersample > 1:
+            s = int(supersample)
+            K = intrinsics
+            fine = Intrinsics(K.width * s, K.height * s, K.fx * s, K.fy * s, (K.cx + 0.5) * s - 0.5, (K.cy + 0.5) * s - 0.5)
+            _, color_fine = self.render(fine, camera_to_world, platter_angle_deg, None, rng)
+            depth, color = self.render(K, camera_to_world, platter_angle_deg, noise, rng)
+            color = color_fine.reshape(K.height, s, K.width, s, 3).mean(axis=(1, 3))
+            if noise is not None:
+                color = color + rng.normal(0.0, noise.color_sigma, color.shape)
+            return depth, np.clip(np.round(color), 0, 255).astype(np.uint8)
         K = intrinsics
         view = self._view(K, camera_to_world)
         eye = camera_to_world[:3, 3]
@@ -347,8 +365,8 @@ class VirtualCamera(Camera):
 
     Args:
         scene: what it sees.
-        platter_angle: zero-argument callable giving the platter's angle now, degrees (the
-            simulated turntable's true position, or a real turntable driver's live angle).
+        platter_angle: callable giving the platter's angle (degrees) at a host monotonic time
+            (the simulated turntable's true position, or a real turntable driver's live angle).
         fps: frames per simulated second.
         time_scale: simulated seconds per host second (the simulated turntable's factor).
         mount: ``portrait`` or ``landscape`` (see :func:`default_rig`).
@@ -360,13 +378,13 @@ class VirtualCamera(Camera):
     def __init__(
         self,
         scene: VirtualScene,
-        platter_angle: Callable[[], float],
+        platter_angle: Callable[[float], float],
         fps: float = 30.0,
         time_scale: float = 1.0,
         mount: str = "portrait",
         noise: StereoNoise | None = StereoNoise(),
         seed: int = 0,
-        max_backlog: int = 4000,
+        max_backlog: int = 200_000,
     ):
         if fps <= 0 or time_scale <= 0:
             raise ValueError("fps and time_scale must be > 0")
@@ -415,7 +433,7 @@ class VirtualCamera(Camera):
                 if self._stop.is_set():
                     return
             try:
-                angle = float(self.platter_angle())
+                angle = float(self.platter_angle(t_k))
             except Exception:  # the turntable went away: the camera keeps its timeline
                 angle = float("nan")
             try:

@@ -114,6 +114,13 @@ class SimulatedTurntable:
         with self._lock:
             return self.firmware.position(self.sim_time())
 
+    def position_at(self, t_host: float) -> float:
+        """The true platter angle (deg) at host monotonic time ``t_host``: exact within the move in
+        progress (its profile is analytic), so a virtual camera can ask for the angle at each
+        exposure even when it gets round to it late."""
+        with self._lock:
+            return self.firmware.position((t_host - self._t0) * self.time_scale)
+
     def state(self) -> str:
         """The firmware state now, as a status report would print it."""
         with self._lock:

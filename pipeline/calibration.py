@@ -1,0 +1,246 @@
+"""Turntable axis calibration from ChArUco board poses at several platter angles.
+
+A board stands on the platter; the platter turns it to a few angles and the camera sees it at each.
+Each view gives the board's pose in the camera frame, (R_i, t_i) (OpenCV ``solvePnP`` on the
+detected ChArUco corners).  Between two views the board has turned about the axis only, so
+
+    R_ij = R_j R_i^T  is a rotation about the axis direction w (camera frame), and
+    (I - R_ij) c = t_j - R_ij t_i  for any point c on the axis.
+
+w is the unit eigenvector of R_ij for eigenvalue 1 (averaged over all pairs, signs aligned with the
+platter's direction of turn), and c the least-squares solution of the stacked equations (rank 2:
+the component along w is fixed by taking the axis point level with the board's bottom edge, which
+stands on the platter top, so c is the platter centre).
+
+Units: metres, degrees in reports.  Frames: OpenCV camera frame (x right, y down, z forward).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class BoardSpec:
+    """A printed ChArUco board: (columns, rows) squares, square and marker sizes (metres), dictionary."""
+
+    squares: tuple[int, int] = (5, 4)
+    square_m: float = 0.10
+    marker_m: float = 0.075
+    dictionary: str = "DICT_4X4_50"
+
+    def board(self):
+        import cv2
+
+        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
+        return cv2.aruco.CharucoBoard(tuple(self.squares), self.square_m, self.marker_m, d)
+
+
+@dataclasses.dataclass
+class BoardPose:
+    """The board seen in one image: board-to-camera rotation (3, 3), translation (3,) metres, and the
+    reprojection RMS (pixels) of the ``corners`` ChArUco corners used."""
+
+    rotation: np.ndarray
+    translation: np.ndarray
+    rms_px: float
+    corners: int
+
+
+@dataclasses.dataclass
+class AxisCalibration:
+    """The turntable axis in the camera frame.
+
+    Attributes:
+        direction: (3,) unit axis, pointing up out of the platter (camera frame).
+        centre: (3,) platter centre on its top surface (camera frame), metres.
+        residual_mm: RMS of the circle equations over all view pairs, millimetres.
+        views: number of board views used.
+        angles_deg: platter angles of the views, relative to the first.
+    """
+
+    direction: np.ndarray
+    centre: np.ndarray
+    residual_mm: float
+    views: int
+    angles_deg: list[float]
+
+    def camera_to_turntable(self) -> np.ndarray:
+        """(4, 4) transform from the camera frame to the turntable frame (origin at the platter
+        centre, +Y up the axis, +Z towards the camera)."""
+        y = self.direction / np.linalg.norm(self.direction)
+        to_cam = -self.centre  # from the centre towards the camera (at the camera origin)
+        z = to_cam - (to_cam @ y) * y
+        z /= np.linalg.norm(z)
+        x = np.cross(y, z)
+        R = np.stack([x, y, z])  # rows: turntable axes in camera coordinates
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = -R @ self.centre
+        return T
+
+    def to_dict(self) -> dict:
+        return {
+            "direction": self.direction.tolist(),
+            "centre_m": self.centre.tolist(),
+            "residual_mm": self.residual_mm,
+            "views": self.views,
+            "angles_deg": self.angles_deg,
+            "camera_to_turntable": self.camera_to_turntable().tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> AxisCalibration:
+        return cls(np.asarray(d["direction"], float), np.asarray(d["centre_m"], float), float(d["residual_mm"]), int(d["views"]), list(d["angles_deg"]))
+
+
+def detect_board(image: np.ndarray, camera_matrix: np.ndarray, spec: BoardSpec, min_corners: int = 6) -> BoardPose | None:
+    """Find the board in an image and estimate its pose.
+
+    Args:
+        image: (H, W, 3) uint8 RGB or (H, W) uint8 grey.
+        camera_matrix: (3, 3) intrinsics K (no distortion: rectified images).
+        min_corners: fewer detected ChArUco corners than this and the view is rejected.
+    Returns:
+        The pose, or None when the board is not found well enough.
+    """
+    import cv2
+
+    grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    board = spec.board()
+    corners, ids, _, _ = cv2.aruco.CharucoDetector(board).detectBoard(grey)
+    if corners is None or ids is None or len(corners) < min_corners:
+        return None
+    obj = board.getChessboardCorners()[ids.ravel()].astype(np.float64)
+    img = corners.reshape(-1, 2).astype(np.float64)
+    ok, rvec, tvec = cv2.solvePnP(obj, img, camera_matrix, None, flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok:
+        return None
+    proj, _ = cv2.projectPoints(obj, rvec, tvec, camera_matrix, None)
+    rms = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img) ** 2, axis=1))))
+    R, _ = cv2.Rodrigues(rvec)
+    return BoardPose(R, tvec.ravel(), rms, len(corners))
+
+
+def refine_with_depth(pose: BoardPose, depth_mm: np.ndarray, camera_matrix: np.ndarray, spec: BoardSpec) -> BoardPose:
+    """Correct a board pose's tilt and distance with the depth image.
+
+    PnP on a board seen from 1.5 m is weakest in its tilt and along the viewing direction; the
+    thousands of depth pixels on the board fix exactly those.  A plane n . x = d is fitted (least
+    squares, 3-sigma outliers dropped) to the depth points inside the board, inset by one square so
+    silhouette (flying) pixels stay out; the pose is tilted by the smallest rotation taking its
+    normal onto the plane's, about the board centre, and moved along the normal onto the plane.
+    The in-plane position and rotation stay PnP's: the corners fix those well.
+
+    Args:
+        pose: from :func:`detect_board`.
+        depth_mm: (H, W) uint16 depth aligned to the image the pose came from, millimetres.
+    Returns:
+        The refined pose.  The input pose when too few depth pixels fall
+        on the board.
+    """
+    import cv2
+
+    cols, rows = spec.squares
+    sq = spec.square_m
+    inset = np.array([[sq, sq, 0], [(cols - 1) * sq, sq, 0], [(cols - 1) * sq, (rows - 1) * sq, 0], [sq, (rows - 1) * sq, 0]])
+    rvec, _ = cv2.Rodrigues(pose.rotation)
+    poly, _ = cv2.projectPoints(inset, rvec, pose.translation, camera_matrix, None)
+    mask = np.zeros(depth_mm.shape, np.uint8)
+    cv2.fillConvexPoly(mask, np.round(poly.reshape(-1, 2)).astype(np.int32), 1)
+    v, u = np.nonzero((mask > 0) & (depth_mm > 0))
+    if len(u) < 200:
+        return pose
+    z = depth_mm[v, u].astype(np.float64) / 1000.0
+    K = camera_matrix
+    pts = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1)
+    n = pose.rotation[:, 2]  # board z axis in the camera frame: the plane normal
+    keep = np.ones(len(pts), dtype=bool)
+    for _ in range(3):
+        c = pts[keep].mean(0)
+        _, _, vt = np.linalg.svd(pts[keep] - c, full_matrices=False)
+        n_fit = vt[2] * np.sign(vt[2] @ n)
+        r = (pts - c) @ n_fit
+        sigma = max(np.std(r[keep]), 1e-4)
+        keep = np.abs(r) < 3 * sigma
+    d = float(c @ n_fit)
+    # Tilt the board onto the fitted normal (the smallest rotation taking n to n_fit) about its
+    # centre, then move it along the normal onto the plane.
+    axis = np.cross(n, n_fit)
+    sin, cos = np.linalg.norm(axis), float(n @ n_fit)
+    if sin > 1e-12:
+        k = axis / sin
+        Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+        tilt = np.eye(3) + sin * Kx + (1 - cos) * (Kx @ Kx)
+    else:
+        tilt = np.eye(3)
+    centre_board = np.array([cols * sq / 2, rows * sq / 2, 0.0])
+    centre_cam = pose.rotation @ centre_board + pose.translation
+    R = tilt @ pose.rotation
+    centre_cam = centre_cam + (d - n_fit @ centre_cam) * n_fit
+    t = centre_cam - R @ centre_board
+    return BoardPose(R, t, pose.rms_px, pose.corners)
+
+
+def _rotation_axis(R: np.ndarray) -> tuple[np.ndarray, float]:
+    """Unit axis and angle (radians, >= 0) of a rotation matrix."""
+    angle = float(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)))
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    n = np.linalg.norm(w)
+    if n < 1e-9:
+        return np.zeros(3), 0.0
+    return w / n, angle
+
+
+def axis_from_poses(poses: list[BoardPose], spec: BoardSpec, min_angle_deg: float = 5.0) -> AxisCalibration:
+    """Recover the turntable axis from board poses at several platter angles (see module doc).
+
+    Raises:
+        ValueError: fewer than 3 views, or the views do not span enough rotation to tell the axis.
+    """
+    if len(poses) < 3:
+        raise ValueError(f"need the board at 3 or more platter angles, got {len(poses)} usable views")
+    axes, weights, rows, rhs = [], [], [], []
+    for i in range(len(poses)):
+        for j in range(i + 1, len(poses)):
+            Rij = poses[j].rotation @ poses[i].rotation.T
+            w, angle = _rotation_axis(Rij)
+            if np.degrees(angle) < min_angle_deg:
+                continue
+            axes.append(w)
+            weights.append(np.sin(angle / 2))  # small relative turns give noisy axes
+            rows.append(np.eye(3) - Rij)
+            rhs.append(poses[j].translation - Rij @ poses[i].translation)
+    if len(axes) < 2:
+        raise ValueError(f"the views span too little rotation (need pairs more than {min_angle_deg} degrees apart)")
+    axes = np.array(axes)
+    # Align signs (a pair turned the other way gives -w), then average.
+    ref = axes[np.argmax(weights)]
+    axes *= np.sign(axes @ ref)[:, None]
+    w = (axes * np.array(weights)[:, None]).sum(0)
+    w /= np.linalg.norm(w)
+    # The axis points up out of the platter: the board's "up" (-y of the board, which is printed
+    # upright) has a positive component along it.
+    board_up = -poses[0].rotation[:, 1]
+    if board_up @ w < 0:
+        w = -w
+    A = np.concatenate(rows)
+    b = np.concatenate(rhs)
+    # Least squares with the along-axis component pinned: c = c_perp + s w, fix s afterwards.
+    P = np.eye(3) - np.outer(w, w)
+    c_perp, *_ = np.linalg.lstsq(A @ P, b, rcond=None)
+    c_perp = P @ c_perp
+    residual = float(np.sqrt(np.mean((A @ c_perp - b) ** 2)) * 1000)
+    # Level with the board's bottom edge (board y = rows * square, in board coordinates).
+    bottom = np.array([0.0, spec.squares[1] * spec.square_m, 0.0])
+    bottoms = np.array([p.rotation @ bottom + p.translation for p in poses])
+    s = float(np.mean((bottoms - c_perp) @ w))
+    centre = c_perp + s * w
+    # Platter angles of the views relative to the first, signed about w.
+    angles = []
+    for p in poses:
+        ax, ang = _rotation_axis(p.rotation @ poses[0].rotation.T)
+        angles.append(float(np.degrees(ang) * (1 if ax @ w >= 0 else -1)))
+    return AxisCalibration(direction=w, centre=centre, residual_mm=residual, views=len(poses), angles_deg=angles)

@@ -1,0 +1,280 @@
+"""Capture one rotation: turn the platter once while streaming RGBD frames, and write a Rotation.
+
+A Rotation on disk (written to a temporary folder beside its destination and renamed into place
+only when complete, so a crash or a failed rotation never leaves a half-written one)::
+
+    ROTATION_DIR/manifest.json      intrinsics, extrinsics, axis, per-frame time and angle, stats
+    ROTATION_DIR/depth/000123.png   uint16 PNG, millimetres along the optical axis, 0 = no depth
+    ROTATION_DIR/color/000123.jpg   RGB colour, aligned to the depth pixel for pixel
+
+Per frame the manifest gives the camera's frame index, its host time stamp ``t`` (seconds since
+the platter started, on the turntable's clock: host seconds times the time scale) and the platter
+angle ``angle_deg`` interpolated at that instant from the controller's status reports (degrees
+turned since the start, increasing).  A virtual camera also records ``truth_angle_deg``, where the
+platter really was, for tests.
+
+A capture fails (raises :class:`CaptureError`, writes nothing) when the turntable does not complete
+its turn (stall, alarm, disconnect), and warns in the manifest about dropped frames and gaps in
+angular coverage.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import os
+import shutil
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from drivers.camera.base import Camera, CameraError, RGBDFrame
+from drivers.turntable import Turntable, TurntableError
+from drivers.turntable.grbl import SETTING_ACCELERATION
+from drivers.turntable.motion import Trapezoid
+
+ROTATION_KIND = "layerscan.rotation"
+
+
+class CaptureError(RuntimeError):
+    """The rotation could not be captured; nothing was written.  The message says why."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CaptureSettings:
+    """How one rotation is captured.
+
+    Attributes:
+        degrees: how far to turn, degrees (one revolution by default).
+        seconds: how long the turn takes on the turntable's clock, seconds (ramps included).
+        time_scale: the turntable's simulated seconds per host second (1 for real hardware).
+        jpeg_quality: colour JPEG quality, 1-100.
+        max_angle_gap_deg: a gap between consecutive frames' angles larger than this is reported.
+        frame_timeout: host seconds to wait for a frame before the camera counts as lost.
+    """
+
+    degrees: float = 360.0
+    seconds: float = 30.0
+    time_scale: float = 1.0
+    jpeg_quality: int = 92
+    max_angle_gap_deg: float = 2.0
+    frame_timeout: float = 5.0
+
+
+ProgressCallback = Callable[[dict], None]
+
+
+def _write_frame(tmp: Path, n: int, frame: RGBDFrame, quality: int) -> tuple[str, str]:
+    depth_rel = f"depth/{n:06d}.png"
+    color_rel = f"color/{n:06d}.jpg"
+    if frame.depth.dtype != np.uint16 or frame.depth.ndim != 2:
+        raise CaptureError(f"camera gave depth {frame.depth.dtype} {frame.depth.shape}; expected (H, W) uint16 mm")
+    if not cv2.imwrite(str(tmp / depth_rel), frame.depth, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
+        raise CaptureError(f"could not write {depth_rel}")
+    bgr = cv2.cvtColor(frame.color, cv2.COLOR_RGB2BGR)
+    if not cv2.imwrite(str(tmp / color_rel), bgr, [cv2.IMWRITE_JPEG_QUALITY, quality]):
+        raise CaptureError(f"could not write {color_rel}")
+    return depth_rel, color_rel
+
+
+def frame_angles(t: np.ndarray, t_samples: np.ndarray, a_samples: np.ndarray, profile: Trapezoid | None) -> np.ndarray:
+    """Platter angle at each frame time from the controller's status reports.
+
+    Status reports come a few times a second; between them the platter follows the commanded
+    trapezoidal profile (ramp up at the controller's acceleration, cruise, ramp down), which a
+    straight line between reports misses by up to a degree on the ramps.  So:
+    the motion's start t_m is found from the reports (t_i - profile.time_at(a_i), median over the
+    reports in motion), and the angle is the profile there plus the reports' residuals, linearly
+    interpolated:  a(t) = P(t - t_m) + interp(t; t_i, a_i - P(t_i - t_m)).  Exact when the platter
+    follows its profile; no worse than linear interpolation when it does not.
+
+    Args:
+        t: (N,) frame times, seconds on the turntable clock since the start.
+        t_samples, a_samples: (S,) report times (same clock) and angles (degrees turned).
+        profile: the commanded profile (degrees, seconds), or None for plain interpolation.
+    Returns:
+        (N,) degrees.
+    """
+    if profile is None:
+        return np.interp(t, t_samples, a_samples)
+    moving = (a_samples > 1e-3) & (a_samples < profile.distance - 1e-3)
+    if not moving.any():
+        return np.interp(t, t_samples, a_samples)
+    t_m = float(np.median([ts - profile.time_at(a) for ts, a in zip(t_samples[moving], a_samples[moving])]))
+    model = np.vectorize(lambda x: profile.position(x - t_m))
+    residual = a_samples - model(t_samples)
+    return model(t) + np.interp(t, t_samples, residual)
+
+
+def capture_rotation(
+    camera: Camera,
+    turntable: Turntable,
+    out_dir: str | Path,
+    settings: CaptureSettings = CaptureSettings(),
+    progress: ProgressCallback | None = None,
+    axis: dict | None = None,
+    metadata: dict | None = None,
+) -> dict:
+    """Turn the platter once and record every frame; write the Rotation atomically to ``out_dir``.
+
+    Args:
+        camera: an open camera.
+        turntable: a connected, unlocked turntable.
+        out_dir: the Rotation folder to create (must not exist).
+        progress: called with {"angle_deg", "fraction", "frames", "phase"} as the capture goes.
+        axis: the stored turntable-axis calibration, recorded in the manifest.
+        metadata: extra fields for the manifest (camera and turntable descriptions, subject).
+    Returns:
+        The manifest.
+    Raises:
+        CaptureError: the turntable did not complete the turn, or the camera was lost.
+        FileExistsError: ``out_dir`` exists.
+    """
+    out_dir = Path(out_dir)
+    if out_dir.exists():
+        raise FileExistsError(f"{out_dir} exists; a Rotation is written once, never over another")
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.partial.", dir=out_dir.parent))
+    (tmp / "depth").mkdir()
+    (tmp / "color").mkdir()
+    frames: list[tuple[RGBDFrame, str, str]] = []
+    report = progress or (lambda _: None)
+    angle_now = {"deg": 0.0, "fraction": 0.0}
+
+    def on_turn(angle_deg: float, fraction: float) -> None:
+        angle_now["deg"], angle_now["fraction"] = angle_deg, fraction
+
+    try:
+        # Frames exposed before the turn starts are not part of it.
+        t_wall_start = time.monotonic()
+        job = turntable.start_rotation(settings.degrees, settings.seconds, progress=on_turn)
+        record = None
+        turn_error: TurntableError | None = None
+        done = threading.Event()
+
+        def watch() -> None:
+            nonlocal record, turn_error
+            try:
+                record = job.wait()
+            except TurntableError as e:
+                turn_error = e
+            done.set()
+
+        threading.Thread(target=watch, name="capture-turn", daemon=True).start()
+        last_report = 0.0
+        while True:
+            if done.is_set():
+                if turn_error is not None:
+                    break
+                # The turn is over; take the frames exposed up to its end (a virtual camera may
+                # still be rendering them).
+                if record is not None and record.t_end is not None and frames and frames[-1][0].t_host >= record.t_end:
+                    break
+            try:
+                frame = camera.read(timeout=settings.frame_timeout)
+            except TimeoutError as e:
+                raise CaptureError(f"camera lost during the rotation: {e}") from e
+            except CameraError as e:
+                raise CaptureError(f"camera failed during the rotation: {e}") from e
+            if frame.t_host < t_wall_start:
+                continue
+            paths = _write_frame(tmp, len(frames), frame, settings.jpeg_quality)
+            frames.append((frame, *paths))
+            now = time.monotonic()
+            if now - last_report > 0.2:
+                report({"phase": "turning", "angle_deg": angle_now["deg"], "fraction": angle_now["fraction"], "frames": len(frames)})
+                last_report = now
+        if turn_error is not None:
+            failed = getattr(turn_error, "rotation", None)
+            where = f" after {failed.end_angle_deg - failed.start_angle_deg:.1f} of {settings.degrees:.0f} degrees" if failed and failed.end_angle_deg is not None else ""
+            raise CaptureError(f"the turntable did not complete the rotation{where}: {turn_error}") from turn_error
+        assert record is not None and record.complete
+
+        # The platter was at rest at the start angle when the job began: that is a sample too.
+        samples = np.array([(record.t_start, record.start_angle_deg)] + [(s.t, s.angle_deg) for s in record.samples if s.t > record.t_start], dtype=np.float64)
+        if len(samples) < 2:
+            raise CaptureError("the turntable sent too few status reports to know the angle of each frame")
+        t_start = record.t_start
+        kept = [(f, d, c) for f, d, c in frames if samples[0, 0] <= f.t_host <= samples[-1, 0]]
+        if not kept:
+            raise CaptureError("no frame fell within the rotation")
+        # Frames outside the span of status reports have no known angle; they are dropped above.
+        direction = 1.0 if settings.degrees > 0 else -1.0
+        t_turn = (np.array([f.t_host for f, _, _ in kept]) - t_start) * settings.time_scale
+        accel = turntable.settings.get(SETTING_ACCELERATION)
+        angles = frame_angles(
+            t_turn,
+            (samples[:, 0] - t_start) * settings.time_scale,
+            direction * (samples[:, 1] - record.start_angle_deg),
+            Trapezoid(abs(record.commanded_deg), cruise=record.feed_deg_per_min / 60.0, accel=accel) if accel else None,
+        )
+        indices = np.array([f.index for f, _, _ in kept])
+        dropped = int(np.sum(np.maximum(np.diff(indices) - 1, 0)))
+        gaps = np.diff(angles)
+        big_gaps = [(float(angles[i]), float(g)) for i, g in enumerate(gaps) if g > settings.max_angle_gap_deg]
+        span = float(angles[-1] - angles[0])
+        duration = float(t_turn[-1] - t_turn[0]) if len(t_turn) > 1 else 0.0
+        warnings = []
+        if dropped:
+            warnings.append(f"{dropped} frames dropped by the camera")
+        if big_gaps:
+            warnings.append(f"{len(big_gaps)} gaps over {settings.max_angle_gap_deg} degrees between frames, largest {max(g for _, g in big_gaps):.1f} at {big_gaps[0][0]:.1f} degrees")
+        if span < abs(settings.degrees) - 2 * settings.max_angle_gap_deg:
+            warnings.append(f"frames cover only {span:.1f} of {abs(settings.degrees):.0f} degrees")
+
+        K = camera.intrinsics
+        ext = camera.extrinsics
+        manifest = {
+            "kind": ROTATION_KIND,
+            "version": 1,
+            "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "units": {"depth": "uint16 millimetres along the optical axis, 0 = none", "t": "seconds on the turntable clock since the start", "angle": "degrees turned since the start"},
+            "intrinsics": K.to_dict(),
+            "camera_to_turntable": None if ext is None else ext.tolist(),
+            "axis": axis,
+            "turntable": {
+                "commanded_deg": record.commanded_deg,
+                "seconds": record.seconds,
+                "feed_deg_per_min": record.feed_deg_per_min,
+                "start_angle_deg": record.start_angle_deg,
+                "end_angle_deg": record.end_angle_deg,
+                "time_scale": settings.time_scale,
+                "status_samples": [[round((t - t_start) * settings.time_scale, 4), round(a, 4)] for t, a in samples],
+            },
+            "stats": {
+                "frames": len(kept),
+                "dropped_frames": dropped,
+                "angle_span_deg": round(span, 3),
+                "duration_s": round(duration, 3),
+                "frames_per_second": round((len(kept) - 1) / duration, 2) if duration > 0 else 0.0,
+                "max_angle_gap_deg": round(float(gaps.max()), 3) if len(gaps) else None,
+            },
+            "warnings": warnings,
+            "frames": [
+                {"index": int(f.index), "t": round(float(t), 5), "angle_deg": round(float(a), 4), "depth": d, "color": c}
+                | ({"truth_angle_deg": round(direction * (f.truth["platter_angle_deg"] - record.start_angle_deg), 4)} if f.truth and "platter_angle_deg" in f.truth else {})
+                for (f, d, c), t, a in zip(kept, t_turn, angles)
+            ],
+            **(metadata or {}),
+        }
+        # Frames outside the turn were written too; remove their files.
+        kept_ids = {id(f) for f, _, _ in kept}
+        for f, d, c in frames:
+            if id(f) not in kept_ids:
+                (tmp / d).unlink(missing_ok=True)
+                (tmp / c).unlink(missing_ok=True)
+        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
+        os.replace(tmp, out_dir)
+        report({"phase": "written", "angle_deg": span, "fraction": 1.0, "frames": len(kept), "path": str(out_dir)})
+        return manifest
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
