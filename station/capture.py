@@ -109,7 +109,8 @@ def frame_angles(t: np.ndarray, t_samples: np.ndarray, a_samples: np.ndarray, pr
     t_m = float(np.median([ts - profile.time_at(a) for ts, a in zip(t_samples[moving], a_samples[moving])]))
     model = np.vectorize(lambda x: profile.position(x - t_m))
     residual = a_samples - model(t_samples)
-    return model(t) + np.interp(t, t_samples, residual)
+    a = np.clip(model(t) + np.interp(t, t_samples, residual), 0.0, profile.distance)
+    return np.maximum.accumulate(a)  # a one-way turn never goes back
 
 
 def capture_rotation(
