@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Optional
 
+import numpy as np
 import typer
 
 app = typer.Typer(
@@ -114,6 +115,30 @@ def capture(
     typer.echo(f"rotation written to {out}: {st['frames']} frames over {st['angle_span_deg']:.1f} deg in {st['duration_s']:.1f} s ({st['frames_per_second']:.1f} frames/s), {st['dropped_frames']} dropped")
     for w in manifest["warnings"]:
         typer.secho(f"warning: {w}", fg=typer.colors.YELLOW, err=True)
+
+
+@app.command()
+def calibrate(
+    camera: Annotated[str, typer.Option(help="oakd[:DEVICE_ID], or virtual:board (a virtual ChArUco board on the platter).")],
+    turntable: Annotated[str, typer.Option(help="simulated or the controller's serial PORT.")],
+    out: Annotated[Path, typer.Option(help="Where to store the calibration (JSON).")] = Path("data/calibration/axis.json"),
+    time_scale: Annotated[float, typer.Option(help="Turntable seconds per host second (simulated turntable only).")] = 1.0,
+) -> None:
+    """Turntable-axis calibration: stand the ChArUco board (5x4 squares of 10 cm, DICT_4X4_50) on the platter; the station turns it and recovers the axis."""
+    from drivers.camera.base import CameraError
+    from drivers.turntable import TurntableError
+    from station.calibrate import CalibrationError, calibrate_axis, save_calibration
+    from station.rig import open_camera, open_turntable
+
+    try:
+        with open_turntable(turntable, time_scale) as (tt, sim):
+            with open_camera(camera, tt, sim, time_scale=time_scale) as cam:
+                cal = calibrate_axis(cam, tt, progress=typer.echo)
+                doc = save_calibration(cal, out, {"camera": camera, "turntable_port": turntable})
+    except (CalibrationError, CameraError, TurntableError, ValueError) as e:
+        _fail(str(e), code=1)
+    typer.echo(f"axis (camera frame): direction {np.round(cal.direction, 4).tolist()}, platter centre {np.round(cal.centre * 1000, 1).tolist()} mm")
+    typer.echo(f"{cal.views} views, fit residual {cal.residual_mm:.2f} mm; stored in {out} ({doc['created']})")
 
 
 @app.command()

@@ -1,4 +1,5 @@
-"""The booth's devices from their specs: ``--camera virtual:SUBJECT_DIR[:LAYER] | oakd[:DEVICE_ID]``
+"""The booth's devices from their specs: ``--camera virtual:SUBJECT_DIR[:LAYER] | virtual:board |
+oakd[:DEVICE_ID]``
 and ``--turntable simulated | PORT``.  The virtual camera sees the platter where the (simulated or
 real) turntable really is.
 """
@@ -15,8 +16,11 @@ from drivers.turntable import Turntable
 
 
 def parse_camera_spec(spec: str) -> tuple[str, str | None, int]:
-    """('virtual', SUBJECT_DIR, LAYER) or ('oakd', DEVICE_ID or None, 0); ValueError on anything else."""
+    """('virtual', SUBJECT_DIR, LAYER), ('virtual-board', None, 0) for the calibration board alone,
+    or ('oakd', DEVICE_ID or None, 0); ValueError on anything else."""
     kind, _, rest = spec.partition(":")
+    if spec == "virtual:board":
+        return "virtual-board", None, 0
     if kind == "virtual":
         if not rest:
             raise ValueError("--camera virtual needs a subject: virtual:SUBJECT_DIR[:LAYER] (make one with `station synth`)")
@@ -59,10 +63,10 @@ def open_camera(spec: str, turntable: Turntable, simulator=None, time_scale: flo
     """A camera for ``spec`` (not yet opened).  A virtual camera follows the simulator's true platter
     angle when there is one, else the driver's latest reported angle."""
     kind, arg, layer = parse_camera_spec(spec)
-    if kind == "virtual":
-        from drivers.camera.virtual import VirtualCamera, VirtualScene
+    if kind in ("virtual", "virtual-board"):
+        from drivers.camera.virtual import CharucoTarget, VirtualCamera, VirtualScene
 
-        scene = VirtualScene.from_subject(arg, layer)
+        scene = VirtualScene([], board=CharucoTarget()) if kind == "virtual-board" else VirtualScene.from_subject(arg, layer)
         if simulator is not None:
             angle = simulator.position_at
         else:
@@ -72,7 +76,8 @@ def open_camera(spec: str, turntable: Turntable, simulator=None, time_scale: flo
                 except ValueError:  # after the last status report: the latest angle
                     a = turntable.angle_deg
                     return 0.0 if a is None else a
-        return VirtualCamera(scene, angle, fps=fps, time_scale=time_scale, seed=seed)
+        # The board needs anti-aliased colour for sub-pixel corners.
+        return VirtualCamera(scene, angle, fps=fps, time_scale=time_scale, seed=seed, supersample=3 if kind == "virtual-board" else 1)
     from drivers.camera.oakd import OakD
 
     return OakD(device_id=arg, fps=fps)

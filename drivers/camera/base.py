@@ -123,6 +123,19 @@ class Camera(abc.ABC):
             CameraDisconnected: the device went away.
         """
 
+    def read_after(self, t: float, timeout: float = 5.0) -> RGBDFrame:
+        """The first frame exposed after host time ``t``, skipping older ones (e.g. to see the
+        platter after it stopped)."""
+        import time
+
+        deadline = time.monotonic() + timeout
+        while True:
+            frame = self.read(timeout=max(0.01, deadline - time.monotonic()))
+            if frame.t_host > t:
+                return frame
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no frame exposed after t={t:.3f} within {timeout} s")
+
     def frames(self, timeout: float = 2.0) -> Iterator[RGBDFrame]:
         while True:
             yield self.read(timeout)

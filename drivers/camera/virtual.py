@@ -373,6 +373,8 @@ class VirtualCamera(Camera):
         noise: stereo noise model; None for exact depth.
         seed: noise seed.
         max_backlog: frames exposed but not yet read before the camera reports an overrun.
+        supersample: colour rays per pixel side (see :meth:`VirtualScene.render`); 3 for
+            calibration, where sub-pixel corners matter.
     """
 
     def __init__(
@@ -385,6 +387,7 @@ class VirtualCamera(Camera):
         noise: StereoNoise | None = StereoNoise(),
         seed: int = 0,
         max_backlog: int = 200_000,
+        supersample: int = 1,
     ):
         if fps <= 0 or time_scale <= 0:
             raise ValueError("fps and time_scale must be > 0")
@@ -393,6 +396,7 @@ class VirtualCamera(Camera):
         self.fps = fps
         self.time_scale = time_scale
         self.noise = noise
+        self.supersample = supersample
         self._K, self._pose = default_rig(mount)
         self._rng = np.random.default_rng(seed)
         self._exposures: queue.Queue = queue.Queue(maxsize=max_backlog)
@@ -442,6 +446,17 @@ class VirtualCamera(Camera):
                 self._overrun = True
             k += 1
 
+    def read_after(self, t: float, timeout: float = 5.0) -> RGBDFrame:
+        # Skip older exposures without rendering them.
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                k, t_k, angle = self._exposures.get(timeout=max(0.01, deadline - time.monotonic()))
+            except queue.Empty:
+                raise TimeoutError(f"no frame exposed after t={t:.3f} within {timeout} s") from None
+            if t_k > t:
+                return self._render(k, t_k, angle)
+
     def read(self, timeout: float = 2.0) -> RGBDFrame:
         if self._thread is None:
             raise CameraError("virtual camera is not open; call open() or use it as a context manager")
@@ -451,7 +466,10 @@ class VirtualCamera(Camera):
             k, t_k, angle = self._exposures.get(timeout=timeout)
         except queue.Empty:
             raise TimeoutError(f"no frame from the virtual camera within {timeout} s") from None
+        return self._render(k, t_k, angle)
+
+    def _render(self, k: int, t_k: float, angle: float) -> RGBDFrame:
         if not np.isfinite(angle):
             angle = 0.0
-        depth, color = self.scene.render(self._K, self._pose, angle, self.noise, self._rng)
+        depth, color = self.scene.render(self._K, self._pose, angle, self.noise, self._rng, supersample=self.supersample)
         return RGBDFrame(index=k, t_host=t_k, depth=depth, color=color, truth={"platter_angle_deg": angle})

@@ -1,0 +1,106 @@
+"""Turntable-axis calibration at the booth: the operator stands the ChArUco board on the platter,
+the station turns it through a fan of angles, finds the board in a frame at each, and recovers the
+axis (:mod:`pipeline.calibration`).  The result is stored as JSON with its date.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from drivers.camera.base import Camera
+from drivers.turntable import Turntable
+from drivers.turntable.grbl import SETTING_ACCELERATION, SETTING_MAX_RATE
+from drivers.turntable.motion import min_duration
+from pipeline.calibration import AxisCalibration, BoardSpec, axis_from_poses, detect_board, refine_with_depth
+
+
+class CalibrationError(RuntimeError):
+    """Calibration failed; the message says what to fix (board placement, lighting, turntable)."""
+
+
+def _turn(turntable: Turntable, degrees: float, seconds: float) -> None:
+    """Turn by ``degrees`` in ``seconds``, or as fast as the controller's ramps allow."""
+    accel = turntable.settings.get(SETTING_ACCELERATION) or 30.0
+    max_rate = (turntable.settings.get(SETTING_MAX_RATE) or 3600.0) / 60.0
+    turntable.rotate(degrees, max(seconds, 1.2 * min_duration(abs(degrees), accel, max_rate)))
+
+
+def calibrate_axis(
+    camera: Camera,
+    turntable: Turntable,
+    spec: BoardSpec = BoardSpec(),
+    angles_deg: tuple[float, ...] = tuple(range(-60, 61, 10)),
+    seconds_per_step: float = 1.5,
+    progress: Callable[[str], None] | None = None,
+) -> AxisCalibration:
+    """Turn the board through ``angles_deg`` (relative to where it stands now), detect it at each,
+    recover the axis, and turn the platter back.
+
+    Raises:
+        CalibrationError: the board was found in fewer than 3 views, or the views disagree.
+    """
+    say = progress or (lambda _: None)
+    poses, seen = [], []
+    current = 0.0
+    K = camera.intrinsics.matrix
+    try:
+        for target in angles_deg:
+            if target != current:
+                _turn(turntable, target - current, seconds_per_step)
+                current = target
+            try:
+                frame = camera.read_after(time.monotonic())
+            except TimeoutError as e:
+                raise CalibrationError(f"the camera gave no fresh frame: {e}") from e
+            pose = detect_board(frame.color, K, spec)
+            if pose is None:
+                say(f"{target:+6.1f} deg: board not found")
+                continue
+            pose = refine_with_depth(pose, frame.depth, K, spec)
+            poses.append(pose)
+            seen.append(target)
+            say(f"{target:+6.1f} deg: {pose.corners} corners, reprojection {pose.rms_px:.2f} px")
+    finally:
+        if current != 0.0:
+            _turn(turntable, -current, seconds_per_step)
+    if len(poses) < 3:
+        raise CalibrationError(
+            f"the board was found at only {len(poses)} of {len(angles_deg)} angles; stand it upright near the platter centre "
+            f"facing the camera, well lit, fully in view"
+        )
+    try:
+        cal = axis_from_poses(poses, spec)
+    except ValueError as e:
+        raise CalibrationError(str(e)) from e
+    # The recovered relative angles must agree with what the turntable was told.
+    told = np.array(seen) - seen[0]
+    if np.abs(np.array(cal.angles_deg) - told).max() > 2.0:
+        raise CalibrationError(f"the board's turns ({np.round(cal.angles_deg, 1).tolist()}) disagree with the turntable's ({told.tolist()}); is the board loose?")
+    return cal
+
+
+def save_calibration(cal: AxisCalibration, path: str | Path, extra: dict | None = None) -> dict:
+    """Write the calibration atomically as JSON, with the time it was made."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    doc = {"kind": "layerscan.axis_calibration", "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"), **cal.to_dict(), **(extra or {})}
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    with os.fdopen(fd, "w") as f:
+        json.dump(doc, f, indent=1)
+    os.replace(tmp, path)
+    return doc
+
+
+def load_calibration(path: str | Path) -> tuple[AxisCalibration, dict]:
+    doc = json.loads(Path(path).read_text())
+    if doc.get("kind") != "layerscan.axis_calibration":
+        raise ValueError(f"{path} is not an axis calibration")
+    return AxisCalibration.from_dict(doc), doc
