@@ -56,10 +56,27 @@ def synth(
 def demo(
     out_dir: Annotated[Path, typer.Option(help="Where the demo writes its files.")] = Path("out/demo"),
     seed: Annotated[int, typer.Option(help="Seed of the virtual subject.")] = 1,
+    layers: Annotated[str, typer.Option(help="Garments of the virtual subject, innermost first.")] = "tshirt,trousers,coat",
+    time_scale: Annotated[float, typer.Option(help="Turntable seconds per host second.")] = 10.0,
+    fps: Annotated[float, typer.Option(help="Camera frames per turntable second.")] = 10.0,
 ) -> None:
-    """The main job, end to end on virtual devices: for now, build a virtual subject wearing a t-shirt, trousers and a coat and show where its files went."""
-    synth(out_dir / "subject", seed=seed, layers="tshirt,trousers,coat", body="random", preview=True)
-    typer.echo(f"\nOpen {out_dir / 'subject' / 'preview.png'} to see the subject, scan by scan.")
+    """The main job on virtual devices: build a virtual subject, then scan it naked and after each garment (one rotation per layer); show where everything went."""
+    import shutil
+
+    subject = out_dir / "subject"
+    synth(subject, seed=seed, layers=layers, body="random", preview=True)
+    n_layers = len([x for x in layers.split(",") if x.strip()])
+    scans = out_dir / "rotations"
+    if scans.exists():
+        shutil.rmtree(scans)
+    for layer in range(n_layers + 1):
+        what = "naked" if layer == 0 else f"wearing {layer} garment(s)"
+        typer.echo(f"\nscan {layer} ({what}): one rotation of the simulated turntable, virtual camera")
+        capture(
+            camera=f"virtual:{subject}:{layer}", turntable="simulated", out=scans / f"layer_{layer}",
+            time_scale=time_scale, seconds=30.0, fps=fps,
+        )  # fmt: skip
+    typer.echo(f"\nOpen {subject / 'preview.png'} to see the subject; its rotations are in {scans}.")
 
 
 @app.command()
