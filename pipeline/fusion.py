@@ -1,0 +1,427 @@
+"""Fusion: one rotation of RGBD frames becomes a Scan, a clean triangle mesh of the subject in the
+turntable frame (the paper fuses with KinectFusion, then decimates, denoises and smooths).
+
+Poses.  The subject turns with the platter, the camera stands still.  With T_tc the camera pose in
+the turntable frame (from the axis calibration) and R_y(theta) the platter's rotation by theta
+about its axis (+Y), a subject point p appears in the camera at
+
+    p_cam = E(theta) p,      E(theta) = T_tc^-1 R_y(theta)          (subject -> camera, "extrinsic")
+
+theta starts as the motor angle and is refined by ICP constrained to that rotation: one degree of
+freedom, delta, in point-to-plane form against the model ray-cast from the TSDF at the predicted
+pose (projective association, KinectFusion's frame-to-model tracking):
+
+    min_delta  sum_i ((R_y(-delta) p_i - q_i) . n_i)^2 + lambda delta^2
+    r_i = (p_i - q_i) . n_i,   J_i = -(y x p_i) . n_i,   delta = -sum(J_i r_i) / (sum(J_i^2) + lambda)
+
+with p_i the frame's points in the subject frame, q_i, n_i the model's vertex and normal at the same
+pixel, and lambda the motor prior.  Free 6-DoF ICP slides on a turning body; the motor angle
+as a prior and the single degree of freedom keep it on the axis.
+
+Loop closure: when the platter has come round, the last frames are registered against a model of
+the first frames alone (a second, coarse TSDF of the first ``anchor_deg`` degrees); their angle
+correction is the drift, which is spread linearly over the rotation and, when larger than
+``redo_drift_deg``, the volume is integrated again with the corrected angles.
+
+Integration: TSDF fusion into Open3D's ``VoxelBlockGrid`` (the legacy scalable volume integrates
+nothing in open3d 0.20), depth and colour, only of the subject: each depth pixel whose point falls
+outside a cylinder above the platter (the platter itself, the floor, the walls) is dropped first.
+
+Mesh: marching cubes, the largest connected piece, holes filled, Taubin smoothing, quadric
+decimation to a target size, consistent outward normals.
+
+Units: metres and degrees; depth images uint16 millimetres.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+import open3d as o3d
+import open3d.core as o3c
+
+
+@dataclasses.dataclass(frozen=True)
+class FusionSettings:
+    """Fusion parameters (chosen for 1-2 mm accuracy at 1.5-2 m and real-time speed on 2 cores).
+
+    Attributes:
+        voxel_size: TSDF voxel edge, metres.
+        trunc_voxels: truncation distance in voxels (the TSDF band is +-trunc_voxels * voxel_size).
+        block_resolution, block_count: VoxelBlockGrid block size (voxels per edge) and capacity.
+        depth_max: depth beyond this is ignored, metres.
+        crop_radius: radius of the capture cylinder about the axis, metres.
+        crop_floor: points lower than this above the platter top are dropped (the platter), metres.
+        crop_top: points higher than this are dropped, metres.
+        frame_step: integrate every n-th frame.
+        icp_every: refine the angle on every n-th integrated frame (the others keep the latest
+            correction); 0 = trust the motor angles.
+        icp_scale: ICP works on every n-th pixel in each direction.
+        icp_points: points per ICP frame.  icp_max_distance: correspondence gate, metres.
+        icp_iterations: Gauss-Newton steps.  icp_prior_deg: standard deviation of the motor angle's
+            error, degrees (the lambda above is (sum J^2 scale) / this^2).
+        anchor_deg: the first this-many degrees also build the loop-closure model.
+        redo_drift_deg: re-integrate with the corrected angles when the drift is larger.
+        weight_threshold: minimum TSDF weight for a surface to be extracted.
+        target_vertices: decimate the mesh to about this many vertices (0 = keep).
+        taubin_iterations: smoothing passes.
+        hole_size: largest hole to close (VTK's measure: the radius of its bounding sphere), metres.
+    """
+
+    voxel_size: float = 0.004
+    trunc_voxels: float = 4.0
+    block_resolution: int = 8
+    block_count: int = 30000
+    depth_max: float = 2.6
+    crop_radius: float = 0.75
+    crop_floor: float = 0.008
+    crop_top: float = 2.3
+    frame_step: int = 2
+    icp_every: int = 0
+    icp_scale: int = 2
+    icp_points: int = 4000
+    icp_max_distance: float = 0.02
+    icp_iterations: int = 4
+    icp_prior_deg: float = 0.1
+    anchor_deg: float = 40.0
+    redo_drift_deg: float = 0.25
+    weight_threshold: float = 2.0
+    target_vertices: int = 60000
+    taubin_iterations: int = 10
+    hole_size: float = 0.08
+
+
+@dataclasses.dataclass
+class Scan:
+    """A fused scan in the turntable frame.
+
+    Attributes:
+        vertices: (V, 3) float64 metres.  faces: (F, 3) int32, outward.  normals: (V, 3).
+        colors: (V, 3) uint8 RGB.
+        meta: voxel size, frames used, angle corrections, ICP residuals, drift, timings, warnings.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    normals: np.ndarray
+    colors: np.ndarray
+    meta: dict
+
+
+def rotation_y(angle_deg: float) -> np.ndarray:
+    """(4, 4) rotation by ``angle_deg`` about +Y."""
+    a = np.radians(angle_deg)
+    c, s = np.cos(a), np.sin(a)
+    T = np.eye(4)
+    T[:3, :3] = [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]
+    return T
+
+
+class Fusion:
+    """Streaming fusion of one rotation: :meth:`add` frames as they arrive, then :meth:`finish`.
+
+    Args:
+        K: (3, 3) intrinsics of the depth (and aligned colour) images.
+        width, height: image size, pixels.
+        camera_to_turntable: (4, 4) camera pose T_tc in the turntable frame.
+        settings: :class:`FusionSettings`.
+    """
+
+    def __init__(self, K: np.ndarray, width: int, height: int, camera_to_turntable: np.ndarray, settings: FusionSettings = FusionSettings()):
+        self.s = settings
+        self.K = np.asarray(K, dtype=np.float64)
+        self.width, self.height = int(width), int(height)
+        self.T_tc = np.asarray(camera_to_turntable, dtype=np.float64)
+        self.T_ct = np.linalg.inv(self.T_tc)
+        self._K_t = o3c.Tensor(self.K, o3c.float64)
+        self._vbg = self._grid(settings.voxel_size)
+        self._anchor = self._grid(settings.voxel_size * 2)
+        u, v = np.meshgrid(np.arange(self.width), np.arange(self.height))
+        self._rays = np.stack([(u - self.K[0, 2]) / self.K[0, 0], (v - self.K[1, 2]) / self.K[1, 1], np.ones(u.shape)], axis=-1)
+        self._frames: list[dict] = []  # kept for loop closure and re-integration
+        self._n_seen = 0
+        self._n_integrated = 0
+        self._corrections: list[tuple[float, float]] = []  # (motor angle, ICP delta), degrees
+        self._outside = 0.0
+        self._t_integrate = 0.0
+        self._rng = np.random.default_rng(0)
+
+    def _grid(self, voxel: float):
+        return o3d.t.geometry.VoxelBlockGrid(
+            attr_names=("tsdf", "weight", "color"),
+            attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+            attr_channels=((1), (1), (3)),
+            voxel_size=voxel,
+            block_resolution=self.s.block_resolution,
+            block_count=self.s.block_count,
+            device=o3c.Device("CPU:0"),
+        )
+
+    # ---- per frame --------------------------------------------------------------------------
+    def extrinsic(self, angle_deg: float) -> np.ndarray:
+        """E(theta) = T_tc^-1 R_y(theta): subject (turntable at angle 0) to camera."""
+        return self.T_ct @ rotation_y(angle_deg)
+
+    def _crop(self, depth_mm: np.ndarray, angle_deg: float) -> tuple[np.ndarray, np.ndarray]:
+        """Depth with everything outside the capture cylinder removed; the subject-frame points."""
+        z = depth_mm.astype(np.float64) / 1000.0
+        pc = self._rays * z[..., None]
+        E_inv = np.linalg.inv(self.extrinsic(angle_deg))
+        ps = pc @ E_inv[:3, :3].T + E_inv[:3, 3]
+        r = np.hypot(ps[..., 0], ps[..., 2])
+        keep = (z > 0) & (z < self.s.depth_max) & (r < self.s.crop_radius) & (ps[..., 1] > self.s.crop_floor) & (ps[..., 1] < self.s.crop_top)
+        # A subject partly outside the crop leaves a dense cut just inside the cylinder wall (flying
+        # pixels, sparse, do not): the share of kept points in the last 3 cm is reported.
+        if keep.any():
+            rim = keep & (r > self.s.crop_radius - 0.03)
+            if rim.any():
+                # Only surface pixels count (their 4 neighbours agree within 1 cm), not flying ones.
+                pad = np.pad(z, 1, mode="edge")
+                jump = np.max(np.abs(np.stack([pad[:-2, 1:-1], pad[2:, 1:-1], pad[1:-1, :-2], pad[1:-1, 2:]]) - z), axis=0)
+                rim &= jump < 0.01
+                self._outside = max(self._outside, float(rim.sum()) / float(keep.sum()))
+        return np.where(keep, depth_mm, 0).astype(np.uint16), ps[keep]
+
+    def _integrate(self, vbg, depth_mm: np.ndarray, color: np.ndarray | None, angle_deg: float) -> None:
+        E = o3c.Tensor(self.extrinsic(angle_deg), o3c.float64)
+        depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth_mm)))
+        rgb = color if color is not None else np.full((self.height, self.width, 3), 128, np.uint8)
+        col = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb)))
+        blocks = vbg.compute_unique_block_coordinates(depth, self._K_t, E, 1000.0, self.s.depth_max, self.s.trunc_voxels)
+        vbg.integrate(blocks, depth, col, self._K_t, self._K_t, E, 1000.0, self.s.depth_max, self.s.trunc_voxels)
+
+    def _model(self, vbg, angle_deg: float, depth_mm: np.ndarray, scale: int = 2) -> tuple[np.ndarray, np.ndarray] | None:
+        """Vertex and normal maps (subject frame; zero where nothing was hit) ray-cast from the TSDF
+        at ``angle_deg``, at 1/``scale`` resolution."""
+        if vbg.hashmap().size() == 0:
+            return None
+        # Cast only through the blocks this frame's depth touches (the whole hash map's key buffer
+        # holds unused slots too, and casting through those hangs open3d 0.20).
+        E = o3c.Tensor(self.extrinsic(angle_deg), o3c.float64)
+        depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth_mm)))
+        blocks = vbg.compute_unique_block_coordinates(depth, self._K_t, E, 1000.0, self.s.depth_max, self.s.trunc_voxels)
+        K = self.K.copy()
+        K[:2] /= scale
+        w, h = self.width // scale, self.height // scale
+        r = vbg.ray_cast(
+            block_coords=blocks,
+            intrinsic=o3c.Tensor(K, o3c.float64),
+            extrinsic=E,
+            width=w, height=h, render_attributes=["vertex", "normal"],
+            depth_scale=1000.0, depth_min=0.2, depth_max=self.s.depth_max, weight_threshold=1.0,
+        )  # fmt: skip
+        # Open3D ray-casts into the camera frame: take vertices and normals to the subject frame.
+        E_inv = np.linalg.inv(self.extrinsic(angle_deg))
+        V = r["vertex"].numpy().astype(np.float64)
+        N = r["normal"].numpy().astype(np.float64)
+        hit = np.abs(V).sum(-1) > 0
+        V = np.where(hit[..., None], V @ E_inv[:3, :3].T + E_inv[:3, 3], 0.0)
+        N = N @ E_inv[:3, :3].T
+        return V, N
+
+    def _register(self, vbg, depth_mm: np.ndarray, angle_deg: float, prior_deg: float = 0.0, scale: int = 2) -> tuple[float, float, int]:
+        """1-DoF point-to-plane ICP about the axis (module doc), from ``angle_deg``.
+
+        ``prior_deg`` is how far ``angle_deg`` already is from the motor angle: the prior pulls the
+        total correction (prior + delta) towards zero, so small biases cannot accumulate.
+        Returns (delta deg, RMS m, pairs).
+        """
+        model = self._model(vbg, angle_deg, depth_mm, scale)
+        if model is None:
+            return 0.0, float("nan"), 0
+        V, N = model
+        full = depth_mm.astype(np.float64) / 1000.0
+        # Silhouette pixels (flying pixels, mixed depths) bias the fit: keep pixels whose 4
+        # neighbours agree within 1 cm.
+        pad = np.pad(full, 1, mode="edge")
+        smooth = np.max(np.abs(np.stack([pad[:-2, 1:-1], pad[2:, 1:-1], pad[1:-1, :-2], pad[1:-1, 2:]]) - full), axis=0) < 0.01
+        d = np.where(smooth, full, 0.0)[::scale, ::scale][: V.shape[0], : V.shape[1]]
+        rays = self._rays[::scale, ::scale][: V.shape[0], : V.shape[1]]
+        valid = (d > 0) & np.isfinite(V).all(-1) & (np.abs(V).sum(-1) > 0) & (np.linalg.norm(N, axis=-1) > 0.5)
+        idx = np.flatnonzero(valid)
+        if len(idx) < 100:
+            return 0.0, float("nan"), 0
+        if len(idx) > self.s.icp_points:
+            idx = self._rng.choice(idx, self.s.icp_points, replace=False)
+        pc = (rays.reshape(-1, 3)[idx]) * d.reshape(-1)[idx, None]
+        q = V.reshape(-1, 3)[idx].astype(np.float64)
+        n = N.reshape(-1, 3)[idx].astype(np.float64)
+        y = np.array([0.0, 1.0, 0.0])
+        delta = 0.0
+        rms, pairs = float("nan"), 0
+        for _ in range(self.s.icp_iterations):
+            E_inv = np.linalg.inv(self.extrinsic(angle_deg + delta))
+            p = pc @ E_inv[:3, :3].T + E_inv[:3, 3]
+            r = np.einsum("ij,ij->i", p - q, n)
+            ok = np.abs(r) < self.s.icp_max_distance
+            if ok.sum() < 50:
+                break
+            # p(theta + delta') = R_y(-delta') p(theta + delta): dp/d(delta') = -(y x p)
+            J = -np.einsum("ij,ij->i", np.cross(y, p[ok]), n[ok])
+            # Prior: the motor angle is good to icp_prior_deg; the data term's own precision is
+            # about rms^2 / sum(J^2), so lambda = rms^2 / sigma^2 in the same units.
+            rms_now = float(np.sqrt(np.mean(r[ok] ** 2)))
+            lam = rms_now**2 / np.radians(self.s.icp_prior_deg) ** 2
+            step = -(np.sum(J * r[ok]) + lam * np.radians(prior_deg + delta)) / (np.sum(J**2) + lam)
+            delta += np.degrees(step)
+            rms, pairs = float(np.sqrt(np.mean(r[ok] ** 2))), int(ok.sum())
+            if abs(np.degrees(step)) < 1e-3:
+                break
+        return float(delta), rms, pairs
+
+    def add(self, depth_mm: np.ndarray, color: np.ndarray | None, angle_deg: float) -> dict:
+        """Integrate one frame (or skip it, by ``frame_step``).
+
+        Args:
+            depth_mm: (H, W) uint16 millimetres.  color: (H, W, 3) uint8 RGB or None.
+            angle_deg: the motor's platter angle since the start, degrees.
+        Returns:
+            {"integrated", "angle_deg" (refined), "icp_rms_m", "icp_pairs"}.
+        """
+        if depth_mm.shape != (self.height, self.width) or depth_mm.dtype != np.uint16:
+            raise ValueError(f"depth must be ({self.height}, {self.width}) uint16 mm, got {depth_mm.shape} {depth_mm.dtype}")
+        if color is not None and color.shape != (self.height, self.width, 3):
+            raise ValueError(f"colour must be ({self.height}, {self.width}, 3), got {color.shape}")
+        n = self._n_seen
+        self._n_seen += 1
+        if n % self.s.frame_step:
+            return {"integrated": False, "angle_deg": angle_deg}
+        t0 = time.perf_counter()
+        cropped, _ = self._crop(depth_mm, angle_deg)
+        # Tracking: refine on some frames, carry the latest correction to the others.
+        correction = self._corrections[-1][1] if self._corrections else 0.0
+        rms, pairs = float("nan"), 0
+        if self.s.icp_every and self._n_integrated >= 4 and (self._n_integrated % self.s.icp_every == 0):
+            delta, rms, pairs = self._register(self._vbg, cropped, angle_deg + correction, prior_deg=correction, scale=self.s.icp_scale)
+            correction += delta
+            self._corrections.append((angle_deg, correction))
+        theta = angle_deg + correction
+        self._integrate(self._vbg, cropped, color, theta)
+        if angle_deg <= self.s.anchor_deg:
+            self._integrate(self._anchor, cropped, None, theta)
+        self._frames.append({"depth": cropped, "color": color, "motor": angle_deg, "angle": theta, "rms": rms})
+        self._n_integrated += 1
+        self._t_integrate += time.perf_counter() - t0
+        return {"integrated": True, "angle_deg": theta, "icp_rms_m": rms, "icp_pairs": pairs}
+
+    # ---- end of the rotation ----------------------------------------------------------------
+    def loop_drift(self) -> float | None:
+        """Angle correction (degrees) that registers the closing frames (the last 20 degrees of a
+        full turn) onto the model of the first frames; None when the rotation is not closed."""
+        if not self._frames or self._frames[-1]["motor"] < 360.0 - 1e-3 - 20.0 or self._frames[-1]["motor"] < 340.0:
+            return None
+        closing = [f for f in self._frames if f["motor"] >= 360.0 - self.s.anchor_deg * 0.5 + 0.0]
+        closing = closing[-6:]
+        deltas = []
+        for f in closing:
+            # At theta >= 340 the subject shows the side the first frames saw at theta - 360.
+            delta, rms, pairs = self._register(self._anchor, f["depth"], f["angle"] - 360.0, prior_deg=0.0, scale=2)
+            if pairs > 200:
+                deltas.append(delta)
+        return float(np.median(deltas)) if deltas else None
+
+    def finish(self, progress=None) -> Scan:
+        """Close the loop, extract and clean the mesh."""
+        if self._n_integrated < 3:
+            raise ValueError(f"only {self._n_integrated} frames integrated; nothing to fuse")
+        t0 = time.perf_counter()
+        warnings = []
+        drift = self.loop_drift()
+        redone = False
+        if drift is not None and abs(drift) > self.s.redo_drift_deg:
+            # Spread the correction linearly over the turn and integrate again.
+            self._vbg = self._grid(self.s.voxel_size)
+            for f in self._frames:
+                f["angle"] += drift * f["motor"] / 360.0
+                self._integrate(self._vbg, f["depth"], f["color"], f["angle"])
+            redone = True
+        if drift is None:
+            warnings.append("the rotation does not close (less than 340 degrees): no loop-closure check")
+        if self._outside > 0.005:
+            warnings.append(f"the subject reaches the edge of the {self.s.crop_radius:.2f} m capture cylinder ({self._outside:.1%} of a view's points at its wall): parts may be cut off; centre them on the platter")
+        mesh = self._vbg.extract_triangle_mesh(weight_threshold=self.s.weight_threshold).to_legacy()
+        if len(mesh.triangles) == 0:
+            raise ValueError("the fused volume holds no surface: is the subject inside the capture cylinder and in range?")
+        V, F, N, C = clean_mesh(mesh, self.s)
+        angles = np.array([f["angle"] - f["motor"] for f in self._frames])
+        meta = {
+            "voxel_size_m": self.s.voxel_size,
+            "trunc_m": self.s.voxel_size * self.s.trunc_voxels,
+            "frames_seen": self._n_seen,
+            "frames_integrated": self._n_integrated,
+            "frame_step": self.s.frame_step,
+            "angle_correction_deg": {"mean": float(angles.mean()), "max_abs": float(np.abs(angles).max())},
+            "icp_rms_mm": float(np.nanmedian([f["rms"] for f in self._frames]) * 1000) if any(np.isfinite(f["rms"]) for f in self._frames) else None,
+            "loop_drift_deg": drift,
+            "reintegrated": redone,
+            "integrate_seconds": round(self._t_integrate, 3),
+            "finish_seconds": round(time.perf_counter() - t0, 3),
+            "vertices": int(len(V)),
+            "faces": int(len(F)),
+            "warnings": warnings,
+        }
+        return Scan(V, F, N, C, meta)
+
+
+def clean_mesh(mesh: o3d.geometry.TriangleMesh, s: FusionSettings):
+    """Decimated, largest piece, holes filled, Taubin smoothing, outward normals.
+
+    Decimation first (vertex clustering at 1.5 voxels, then quadric decimation to the target if
+    still above it), so every later step works on the small mesh: quadric decimation of the full
+    marching-cubes mesh alone takes seconds here.
+    Returns vertices (V, 3) float64, faces (F, 3) int32, normals (V, 3), colours (V, 3) uint8.
+    """
+    if s.target_vertices and len(mesh.vertices) > s.target_vertices:
+        mesh = mesh.simplify_vertex_clustering(voxel_size=1.5 * s.voxel_size)
+        if len(mesh.vertices) > 1.2 * s.target_vertices:
+            mesh = mesh.simplify_quadric_decimation(target_number_of_triangles=2 * s.target_vertices)
+    mesh.remove_duplicated_vertices()
+    mesh.remove_degenerate_triangles()
+    mesh.remove_non_manifold_edges()
+    # Decimation can throw a vertex far away where its quadric is degenerate: drop any vertex
+    # outside the capture cylinder, with its triangles.
+    V = np.asarray(mesh.vertices)
+    stray = ~np.isfinite(V).all(1) | (np.hypot(V[:, 0], V[:, 2]) > s.crop_radius + 0.05) | (V[:, 1] < -0.05) | (V[:, 1] > s.crop_top + 0.05)
+    if stray.any():
+        mesh.remove_vertices_by_mask(stray)
+    clusters, counts, _ = mesh.cluster_connected_triangles()
+    clusters = np.asarray(clusters)
+    if len(counts):
+        mesh.remove_triangles_by_mask(clusters != int(np.argmax(counts)))
+        mesh.remove_unreferenced_vertices()
+    # Holes (the top of the head, armpits) closed where they are small.
+    try:
+        mesh = o3d.t.geometry.TriangleMesh.from_legacy(mesh).fill_holes(hole_size=s.hole_size).to_legacy()
+    except RuntimeError:
+        pass  # fill_holes needs VTK; without it the mesh stays open where it was unseen
+    if s.taubin_iterations:
+        colors = np.asarray(mesh.vertex_colors).copy()
+        mesh = mesh.filter_smooth_taubin(number_of_iterations=s.taubin_iterations)
+        if len(colors) == len(mesh.vertices):
+            mesh.vertex_colors = o3d.utility.Vector3dVector(colors)
+    V = np.asarray(mesh.vertices)
+    stray = ~np.isfinite(V).all(1) | (np.hypot(V[:, 0], V[:, 2]) > s.crop_radius + 0.05) | (V[:, 1] < -0.05) | (V[:, 1] > s.crop_top + 0.05)
+    if stray.any():  # hole filling can add such vertices too
+        mesh.remove_vertices_by_mask(stray)
+    mesh.remove_unreferenced_vertices()
+    mesh.orient_triangles()
+    mesh.compute_vertex_normals()
+    V = np.asarray(mesh.vertices)
+    F = np.asarray(mesh.triangles).astype(np.int32)
+    # Outward: the signed volume is positive for outward faces.
+    tri = V[F]
+    volume = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0
+    if volume < 0:
+        F = F[:, [0, 2, 1]]
+        mesh.triangles = o3d.utility.Vector3iVector(F)
+        mesh.compute_vertex_normals()
+    N = np.asarray(mesh.vertex_normals)
+    C = np.asarray(mesh.vertex_colors)
+    if len(C) == len(V):
+        # The TSDF's colour channel averages the uint8 images as they came: 0-255.
+        C = np.clip(np.round(C if np.median(C) > 1.5 else C * 255), 0, 255).astype(np.uint8)
+    else:
+        C = np.full((len(V), 3), 128, np.uint8)
+    return V, F, N, C
