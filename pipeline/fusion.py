@@ -27,8 +27,9 @@ Integration: TSDF fusion into Open3D's ``VoxelBlockGrid`` (the legacy scalable v
 nothing in open3d 0.20), depth and colour, only of the subject: each depth pixel whose point falls
 outside a cylinder above the platter (the platter itself, the floor, the walls) is dropped first.
 
-Mesh: marching cubes, the largest connected piece, holes filled, Taubin smoothing, quadric
-decimation to a target size, consistent outward normals.
+Mesh: marching cubes, decimation to a target size, the large connected pieces (a dressed subject
+has several: the head and the legs below a coat are not joined to the coat), holes filled, Taubin
+smoothing, consistent outward normals.
 
 Units: metres and degrees; depth images uint16 millimetres.
 """
@@ -41,6 +42,9 @@ import time
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
+
+# open3d's VoxelBlockGrid logs every buffer reallocation at INFO/WARNING level.
+o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,6 +72,7 @@ class FusionSettings:
         target_vertices: decimate the mesh to about this many vertices (0 = keep).
         taubin_iterations: smoothing passes.
         hole_size: largest hole to close (VTK's measure: the radius of its bounding sphere), metres.
+        min_piece: connected pieces with fewer than this share of the triangles are dropped.
     """
 
     voxel_size: float = 0.004
@@ -86,11 +91,12 @@ class FusionSettings:
     icp_iterations: int = 4
     icp_prior_deg: float = 0.1
     anchor_deg: float = 40.0
-    redo_drift_deg: float = 0.25
+    redo_drift_deg: float = 0.5
     weight_threshold: float = 2.0
     target_vertices: int = 60000
     taubin_iterations: int = 10
     hole_size: float = 0.08
+    min_piece: float = 0.01
 
 
 @dataclasses.dataclass
@@ -339,7 +345,7 @@ class Fusion:
             redone = True
         if drift is None:
             warnings.append("the rotation does not close (less than 340 degrees): no loop-closure check")
-        if self._outside > 0.005:
+        if self._outside > 0.03:
             warnings.append(f"the subject reaches the edge of the {self.s.crop_radius:.2f} m capture cylinder ({self._outside:.1%} of a view's points at its wall): parts may be cut off; centre them on the platter")
         mesh = self._vbg.extract_triangle_mesh(weight_threshold=self.s.weight_threshold).to_legacy()
         if len(mesh.triangles) == 0:
@@ -366,7 +372,7 @@ class Fusion:
 
 
 def clean_mesh(mesh: o3d.geometry.TriangleMesh, s: FusionSettings):
-    """Decimated, largest piece, holes filled, Taubin smoothing, outward normals.
+    """Decimated, large pieces only, holes filled, Taubin smoothing, outward normals.
 
     Decimation first (vertex clustering at 1.5 voxels, then quadric decimation to the target if
     still above it), so every later step works on the small mesh: quadric decimation of the full
@@ -386,10 +392,13 @@ def clean_mesh(mesh: o3d.geometry.TriangleMesh, s: FusionSettings):
     stray = ~np.isfinite(V).all(1) | (np.hypot(V[:, 0], V[:, 2]) > s.crop_radius + 0.05) | (V[:, 1] < -0.05) | (V[:, 1] > s.crop_top + 0.05)
     if stray.any():
         mesh.remove_vertices_by_mask(stray)
+    # Floaters out: keep the large pieces.  Not only the largest: over a coat, the head and the
+    # legs below its hem are pieces of their own (the gap under the cloth is never seen).
     clusters, counts, _ = mesh.cluster_connected_triangles()
-    clusters = np.asarray(clusters)
+    clusters, counts = np.asarray(clusters), np.asarray(counts)
     if len(counts):
-        mesh.remove_triangles_by_mask(clusters != int(np.argmax(counts)))
+        big = np.flatnonzero(counts >= s.min_piece * counts.sum())
+        mesh.remove_triangles_by_mask(~np.isin(clusters, big))
         mesh.remove_unreferenced_vertices()
     # Holes (the top of the head, armpits) closed where they are small.
     try:
@@ -425,3 +434,41 @@ def clean_mesh(mesh: o3d.geometry.TriangleMesh, s: FusionSettings):
     else:
         C = np.full((len(V), 3), 128, np.uint8)
     return V, F, N, C
+
+
+def fuse_rotation(rotation, settings: FusionSettings = FusionSettings(), progress=None) -> Scan:
+    """Fuse a :class:`pipeline.rotation.Rotation` (frames read one at a time).
+
+    ``progress(done, total)`` is called as frames go in.
+    """
+    fusion = Fusion(rotation.K, rotation.width, rotation.height, rotation.camera_to_turntable, settings)
+    n = len(rotation)
+    for i, f in enumerate(rotation.frames()):
+        fusion.add(f.depth, f.color, f.angle_deg)
+        if progress:
+            progress(i + 1, n)
+    return fusion.finish()
+
+
+def write_scan(scan: Scan, path, extra: dict | None = None) -> dict:
+    """Write the Scan as PLY (vertices, faces, normals, colours) plus ``<name>.json`` metadata,
+    each to a temporary file renamed into place.  Returns the metadata written."""
+    import json
+    import os
+    from pathlib import Path
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(scan.vertices), o3d.utility.Vector3iVector(scan.faces))
+    mesh.vertex_normals = o3d.utility.Vector3dVector(scan.normals)
+    mesh.vertex_colors = o3d.utility.Vector3dVector(scan.colors.astype(np.float64) / 255.0)
+    tmp = path.with_name(f".{path.name}.partial.ply")
+    if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False):
+        raise OSError(f"could not write {path}")
+    meta = {"kind": "layerscan.scan", "units": "metres, turntable frame (+Y up the axis)", **scan.meta, **(extra or {})}
+    tmp_json = path.with_suffix(".json.partial")
+    tmp_json.write_text(json.dumps(meta, indent=1) + "\n")
+    os.replace(tmp, path)
+    os.replace(tmp_json, path.with_suffix(".json"))
+    return meta
+

@@ -80,7 +80,83 @@ def body_model(repeats: int = 50) -> dict:
     }
 
 
-BENCHMARKS = {"body-model": body_model}
+def fusion(seconds: float = 30.0, fps: float = 30.0, time_scale: float = 10.0) -> dict:
+    """A full rotation through capture (virtual camera, simulated turntable, time-scaled) and
+    fusion, naked and wearing three layers; accuracy against the virtual subject's ground truth."""
+    import tempfile
+    from pathlib import Path
+
+    from pipeline.fusion import Fusion, FusionSettings
+    from pipeline.rotation import read_rotation
+    from pipeline.scan_accuracy import scan_accuracy, visible_samples
+    from pipeline.synth.subject import make_subject, read_scan, write_subject
+    from station.capture import CaptureSettings, capture_rotation
+    from station.rig import open_camera, open_turntable
+
+    results = {}
+    with tempfile.TemporaryDirectory(prefix="layerscan-bench-") as tmp:
+        subject = Path(tmp) / "subject"
+        write_subject(make_subject(1, ["tshirt", "trousers", "coat"]), subject, preview=False)
+        for layer, name in ((0, "naked"), (3, "three_layers")):
+            rot_dir = Path(tmp) / f"rotation_{layer}"
+            print(f"{name}: capturing a {seconds:.0f} s rotation at {fps:.0f} frames/s (time scale {time_scale})", flush=True)
+            with open_turntable("simulated", time_scale) as (tt, sim):
+                with open_camera(f"virtual:{subject}:{layer}", tt, sim, time_scale=time_scale, fps=fps) as cam:
+                    capture_rotation(cam, tt, rot_dir, CaptureSettings(seconds=seconds, time_scale=time_scale))
+            rotation = read_rotation(rot_dir)
+            frames = list(rotation.frames())  # read first: the timing is fusion's, not the disk's
+            fu = Fusion(rotation.K, rotation.width, rotation.height, rotation.camera_to_turntable, FusionSettings())
+            per_frame = []
+            for f in frames:
+                t = time.perf_counter()
+                fu.add(f.depth, f.color, f.angle_deg)
+                per_frame.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            scan = fu.finish()
+            ready = time.perf_counter() - t
+            truth_scan = read_scan(subject, layer)
+            truth = [(np.asarray(m.vertices), np.asarray(m.faces)) for m in truth_scan.meshes]
+            vis = visible_samples(truth, rotation.K, rotation.width, rotation.height, rotation.camera_to_turntable, np.arange(0, 360, 10))
+            acc = scan_accuracy(scan.vertices, scan.faces, truth, vis)
+            fusion_s = float(sum(per_frame))
+            results[name] = {
+                **acc,
+                "drift_deg": None if scan.meta["loop_drift_deg"] is None else round(abs(scan.meta["loop_drift_deg"]), 4),
+                "frames": len(frames),
+                "frames_integrated": scan.meta["frames_integrated"],
+                "fusion_seconds": round(fusion_s, 3),
+                "median_ms_per_frame": round(statistics.median(per_frame) * 1000, 2),
+                "mesh_ready_seconds": round(ready, 3),
+                "vertices": scan.meta["vertices"],
+            }
+            print(f"{name}: {json.dumps(results[name])}", flush=True)
+    worst = {
+        "mean_error_mm": max(r["mean_error_mm"] for r in results.values()),
+        "p95_error_mm": max(r["p95_error_mm"] for r in results.values()),
+        "completeness": min(r["completeness"] for r in results.values()),
+        "drift_deg": max((r["drift_deg"] or 0.0) for r in results.values()),
+        "fusion_seconds": max(r["fusion_seconds"] for r in results.values()),
+        "mesh_ready_seconds": max(r["mesh_ready_seconds"] for r in results.values()),
+    }
+    out = {
+        "bench": "fusion",
+        **worst,
+        "rotation_seconds": seconds,
+        "realtime_ratio": round(worst["fusion_seconds"] / seconds, 3),
+        "subjects": results,
+    }
+    out["targets_met"] = {
+        "mean_error_mm<=2": out["mean_error_mm"] <= 2.0,
+        "p95_error_mm<=5": out["p95_error_mm"] <= 5.0,
+        "completeness>=0.98": out["completeness"] >= 0.98,
+        "drift_deg<=0.5": out["drift_deg"] <= 0.5,
+        "realtime_ratio<=1": out["realtime_ratio"] <= 1.0,
+        "mesh_ready_seconds<=5": out["mesh_ready_seconds"] <= 5.0,
+    }
+    return out
+
+
+BENCHMARKS = {"body-model": body_model, "fusion": fusion}
 
 
 def run(name: str) -> dict:

@@ -81,7 +81,7 @@ def demo(
 
 @app.command()
 def bench(
-    name: Annotated[str, typer.Argument(help="Benchmark to run: body-model.")],
+    name: Annotated[str, typer.Argument(help="Benchmark to run: body-model, fusion.")],
 ) -> None:
     """Run a benchmark; its last output line is one JSON object of figures."""
     from station import bench as benchmarks
@@ -156,6 +156,47 @@ def calibrate(
         _fail(str(e), code=1)
     typer.echo(f"axis (camera frame): direction {np.round(cal.direction, 4).tolist()}, platter centre {np.round(cal.centre * 1000, 1).tolist()} mm")
     typer.echo(f"{cal.views} views, fit residual {cal.residual_mm:.2f} mm; stored in {out} ({doc['created']})")
+
+
+@app.command()
+def fuse(
+    rotation_dir: Annotated[Path, typer.Argument(help="A Rotation (station capture) or a plain folder: intrinsics.json + angles.csv + depth/*.png (see README).")],
+    out: Annotated[Path, typer.Option(help="Scan PLY to write; its metadata goes beside it as .json.")],
+    axis: Annotated[Optional[Path], typer.Option(help="Axis calibration JSON (station calibrate) to use instead of the rotation's camera pose.")] = None,
+    voxel_size: Annotated[float, typer.Option(help="TSDF voxel size, metres.")] = 0.004,
+    frame_step: Annotated[int, typer.Option(help="Integrate every n-th frame.")] = 2,
+    icp_every: Annotated[int, typer.Option(help="Refine the motor angle by axis-constrained ICP on every n-th integrated frame (0 = off).")] = 0,
+    target_vertices: Annotated[int, typer.Option(help="Decimate the mesh to about this many vertices.")] = 60000,
+) -> None:
+    """Fuse one rotation into a clean, coloured Scan mesh (PLY + JSON metadata)."""
+    import dataclasses as _dc
+
+    from pipeline.fusion import FusionSettings, fuse_rotation, write_scan
+    from pipeline.rotation import RotationError, read_rotation
+
+    T = None
+    if axis is not None:
+        from station.calibrate import load_calibration
+
+        try:
+            cal, _ = load_calibration(axis)
+        except (OSError, ValueError, KeyError) as e:
+            _fail(f"{axis}: {e}")
+        T = np.linalg.inv(cal.camera_to_turntable())
+    if voxel_size <= 0 or frame_step < 1 or icp_every < 0:
+        _fail("--voxel-size must be > 0, --frame-step >= 1, --icp-every >= 0")
+    settings = _dc.replace(FusionSettings(), voxel_size=voxel_size, frame_step=frame_step, icp_every=icp_every, target_vertices=target_vertices)
+    try:
+        rotation = read_rotation(rotation_dir, camera_to_turntable=T)
+        with typer.progressbar(length=len(rotation), label="fusing", show_eta=False) as bar:
+            scan = fuse_rotation(rotation, settings, progress=lambda i, n: bar.update(1))
+        meta = write_scan(scan, out, {"rotation": str(rotation_dir)})
+    except (RotationError, ValueError, OSError) as e:
+        _fail(str(e), code=1)
+    drift = meta["loop_drift_deg"]
+    typer.echo(f"scan written to {out} ({meta['vertices']} vertices, {meta['frames_integrated']} frames fused, loop drift {'n/a' if drift is None else f'{drift:.3f} deg'})")
+    for w in meta["warnings"]:
+        typer.secho(f"warning: {w}", fg=typer.colors.YELLOW, err=True)
 
 
 @app.command()

@@ -47,7 +47,7 @@ class StereoNoise:
     Attributes:
         disparity_sigma_px: standard deviation of the disparity error, pixels.
         baseline_m: stereo baseline, metres (OAK-D: 0.075).
-        subpixel_bits: disparity quantisation, 2**-bits pixels (OAK-D sub-pixel mode: 3).
+        subpixel_bits: disparity quantisation, 2**-bits pixels (OAK-D sub-pixel modes: 3, 4, 5).
         grazing_deg: no depth where the surface is seen more obliquely than this.
         min_range_m, max_range_m: working range; no depth outside it.
         flying_prob: chance that a pixel on a depth edge gets a depth between the two sides.
@@ -58,7 +58,7 @@ class StereoNoise:
 
     disparity_sigma_px: float = 0.05
     baseline_m: float = 0.075
-    subpixel_bits: int = 3
+    subpixel_bits: int = 5
     grazing_deg: float = 78.0
     min_range_m: float = 0.35
     max_range_m: float = 4.0

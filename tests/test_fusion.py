@@ -1,0 +1,161 @@
+"""Fusion of a rotation into a Scan, against the virtual subject's ground truth.
+
+The rotations here are rendered straight from the virtual camera model into the plain folder
+format (intrinsics.json + angles.csv + depth PNGs, as another tool would write it), with the motor
+angle off by a realistic 0.05 degree noise; `station capture` itself is tested in test_capture.
+"""
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from drivers.camera.virtual import StereoNoise, VirtualScene, default_rig
+from pipeline.fusion import FusionSettings, fuse_rotation
+from pipeline.rotation import RotationError, read_rotation
+from pipeline.scan_accuracy import scan_accuracy, visible_samples
+from pipeline.synth.subject import make_subject, read_scan, write_subject
+
+FRAMES = 360  # one per degree
+
+
+def _render_plain_rotation(subject_dir: Path, layer: int, out: Path, frames: int = FRAMES, seed: int = 0) -> None:
+    K, pose = default_rig("portrait")
+    scene = VirtualScene.from_subject(subject_dir, layer)
+    rng = np.random.default_rng(seed)
+    (out / "depth").mkdir(parents=True)
+    (out / "color").mkdir()
+    rows = []
+    for i, a in enumerate(np.linspace(0.0, 360.0, frames, endpoint=False)):
+        depth, color = scene.render(K, pose, a, StereoNoise(), rng)
+        cv2.imwrite(str(out / "depth" / f"{i:05d}.png"), depth)
+        cv2.imwrite(str(out / "color" / f"{i:05d}.jpg"), color[:, :, ::-1])
+        rows.append(f"depth/{i:05d}.png,{a + rng.normal(0, 0.05):.4f}")
+    (out / "angles.csv").write_text("# file,angle_deg\n" + "\n".join(rows) + "\n")
+    (out / "intrinsics.json").write_text(json.dumps({**K.to_dict(), "camera_to_turntable": pose.tolist()}))
+
+
+@pytest.fixture(scope="module")
+def subject(tmp_path_factory):
+    d = tmp_path_factory.mktemp("fusion") / "subject"
+    write_subject(make_subject(1, ["tshirt", "trousers", "coat"]), d, preview=False)
+    return d
+
+
+@pytest.fixture(scope="module")
+def naked_rotation(subject, tmp_path_factory):
+    out = tmp_path_factory.mktemp("rot") / "naked"
+    _render_plain_rotation(subject, 0, out)
+    return out
+
+
+def _accuracy(scan, subject, layer, rotation):
+    truth = [(np.asarray(m.vertices), np.asarray(m.faces)) for m in read_scan(subject, layer).meshes]
+    vis = visible_samples(truth, rotation.K, rotation.width, rotation.height, rotation.camera_to_turntable, np.arange(0, 360, 15))
+    return scan_accuracy(scan.vertices, scan.faces, truth, vis)
+
+
+def test_station_fuse_naked_subject_meets_the_accuracy(subject, naked_rotation, tmp_path):
+    """`station fuse` on a plain folder: mean distance to the true surface <= 2 mm, 95th
+    percentile <= 5 mm, most of the visible surface covered, the loop closes."""
+    out = tmp_path / "scan.ply"
+    r = subprocess.run([sys.executable, "-m", "station.cli", "fuse", str(naked_rotation), "--out", str(out), "--frame-step", "1"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    meta = json.loads(out.with_suffix(".json").read_text())
+    assert meta["frames_integrated"] == FRAMES and abs(meta["loop_drift_deg"]) <= 0.5
+    import trimesh
+
+    mesh = trimesh.load(out, process=False)
+    from pipeline.fusion import Scan
+
+    scan = Scan(np.asarray(mesh.vertices), np.asarray(mesh.faces), np.zeros((len(mesh.vertices), 3)), np.zeros((len(mesh.vertices), 3), np.uint8), meta)
+    acc = _accuracy(scan, subject, 0, read_rotation(naked_rotation))
+    print(acc)
+    assert acc["mean_error_mm"] <= 2.0
+    assert acc["p95_error_mm"] <= 5.0
+    assert acc["completeness"] >= 0.95  # the 98% target is reported by `station bench fusion`
+    # colour came through: skin, not grey
+    assert np.asarray(mesh.visual.vertex_colors)[:, :3].std() > 5
+
+
+def test_three_layers_meet_the_accuracy(subject, tmp_path):
+    """The subject wearing a t-shirt, trousers and a coat: the scan follows the outer surface."""
+    out = tmp_path / "dressed"
+    _render_plain_rotation(subject, 3, out, seed=1)
+    rotation = read_rotation(out)
+    scan = fuse_rotation(rotation, FusionSettings(frame_step=1))
+    acc = _accuracy(scan, subject, 3, rotation)
+    print(acc)
+    assert acc["mean_error_mm"] <= 2.0 and acc["p95_error_mm"] <= 5.0 and acc["completeness"] >= 0.95
+    assert scan.colors[:, 2].mean() != scan.colors[:, 0].mean()  # garment colours, not a grey default
+
+
+def _copy_rotation(src: Path, dst: Path, keep=lambda i, row: True, edit=lambda i, row: row) -> Path:
+    dst.mkdir()
+    shutil.copy(src / "intrinsics.json", dst)
+    (dst / "depth").symlink_to(src / "depth")
+    (dst / "color").symlink_to(src / "color")
+    rows = [r for r in (src / "angles.csv").read_text().splitlines() if r and not r.startswith("#")]
+    kept = [edit(i, r) for i, r in enumerate(rows) if keep(i, r)]
+    (dst / "angles.csv").write_text("\n".join(kept) + "\n")
+    return dst
+
+
+def test_dropped_frames_and_a_pause_still_fuse(subject, naked_rotation, tmp_path):
+    """A rotation with a third of its frames dropped, and one whose platter paused for 30 frames
+    (the same view repeated, as a stall that recovered would give), both fuse accurately."""
+    dropped = _copy_rotation(naked_rotation, tmp_path / "dropped", keep=lambda i, r: i % 3 != 1)
+    rows = [r for r in (naked_rotation / "angles.csv").read_text().splitlines() if r and not r.startswith("#")]
+    paused = _copy_rotation(naked_rotation, tmp_path / "paused")
+    pause = [f"{rows[100].split(',')[0]},{rows[100].split(',')[1]}"] * 30
+    (paused / "angles.csv").write_text("\n".join(rows[:100] + pause + rows[100:]) + "\n")
+    for folder in (dropped, paused):
+        rotation = read_rotation(folder)
+        scan = fuse_rotation(rotation, FusionSettings(frame_step=2))
+        acc = _accuracy(scan, subject, 0, rotation)
+        assert acc["mean_error_mm"] <= 2.0 and acc["p95_error_mm"] <= 5.0, (folder.name, acc)
+
+
+def test_corrupt_or_empty_depth_is_refused_and_nothing_is_written(naked_rotation, tmp_path):
+    """An empty depth file and a corrupt one: `station fuse` names the file and writes no scan."""
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    shutil.copy(naked_rotation / "intrinsics.json", bad)
+    shutil.copy(naked_rotation / "angles.csv", bad)
+    shutil.copytree(naked_rotation / "depth", bad / "depth")
+    (bad / "depth" / "00040.png").write_bytes(b"")
+    out = tmp_path / "scan.ply"
+    r = subprocess.run([sys.executable, "-m", "station.cli", "fuse", str(bad), "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 1 and "00040.png" in r.stderr and "empty" in r.stderr
+    assert not out.exists() and not list(tmp_path.glob(".scan*"))
+    (bad / "depth" / "00040.png").write_bytes(b"\x89PNG\r\n\x1a\nnot really")
+    r = subprocess.run([sys.executable, "-m", "station.cli", "fuse", str(bad), "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 1 and "not a readable image" in r.stderr
+    assert not out.exists()
+
+
+def test_malformed_rotation_folders_are_refused(naked_rotation, tmp_path):
+    with pytest.raises(RotationError, match="neither a Rotation"):
+        read_rotation(tmp_path)
+    back = _copy_rotation(naked_rotation, tmp_path / "back", edit=lambda i, r: r if i != 50 else r.split(",")[0] + ",3.0")
+    with pytest.raises(RotationError, match="must increase"):
+        read_rotation(back)
+    nopose = _copy_rotation(naked_rotation, tmp_path / "nopose")
+    intr = json.loads((nopose / "intrinsics.json").read_text())
+    del intr["camera_to_turntable"]
+    (nopose / "intrinsics.json").write_text(json.dumps(intr))
+    with pytest.raises(RotationError, match="station calibrate"):
+        read_rotation(nopose)
+
+
+def test_subject_partly_outside_the_crop_is_warned(naked_rotation):
+    """A capture cylinder narrower than the subject's arm span: fused, with a warning."""
+    rotation = read_rotation(naked_rotation)
+    scan = fuse_rotation(rotation, FusionSettings(frame_step=4, crop_radius=0.35))
+    assert any("capture cylinder" in w for w in scan.meta["warnings"])
+    assert np.hypot(scan.vertices[:, 0], scan.vertices[:, 2]).max() < 0.35 + 0.05
