@@ -345,7 +345,7 @@ class Fusion:
             redone = True
         if drift is None:
             warnings.append("the rotation does not close (less than 340 degrees): no loop-closure check")
-        if self._outside > 0.03:
+        if self._outside > 0.005:
             warnings.append(f"the subject reaches the edge of the {self.s.crop_radius:.2f} m capture cylinder ({self._outside:.1%} of a view's points at its wall): parts may be cut off; centre them on the platter")
         mesh = self._vbg.extract_triangle_mesh(weight_threshold=self.s.weight_threshold).to_legacy()
         if len(mesh.triangles) == 0:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import os
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -162,9 +163,10 @@ def read_rotation(root: str | Path, camera_to_turntable: np.ndarray | None = Non
                 name, angle = row[0].strip(), float(row[1])
             except (IndexError, ValueError):
                 raise RotationError(f"{apath}:{n}: expected FILE,ANGLE_DEG, got {','.join(row)!r}") from None
-            dpath = (root / name).resolve()
-            if not dpath.is_relative_to(root.resolve()):
+            rel = Path(os.path.normpath(name))
+            if rel.is_absolute() or rel.parts[:1] == ("..",):
                 raise RotationError(f"{apath}:{n}: {name} is outside the folder")
+            dpath = root / rel
             cpath = None
             for ext in (".png", ".jpg", ".jpeg"):
                 cand = root / "color" / (Path(name).stem + ext)
