@@ -63,6 +63,7 @@ class FusionSettings:
         icp_every: refine the angle on every n-th integrated frame (the others keep the latest
             correction); 0 = trust the motor angles.
         icp_scale: ICP works on every n-th pixel in each direction.
+        icp_min_facing: ICP uses model points whose normal faces the camera at least this much (cos).
         icp_points: points per ICP frame.  icp_max_distance: correspondence gate, metres.
         icp_iterations: Gauss-Newton steps.  icp_prior_deg: standard deviation of the motor angle's
             error, degrees (the lambda above is (sum J^2 scale) / this^2).
@@ -86,6 +87,7 @@ class FusionSettings:
     frame_step: int = 2
     icp_every: int = 0
     icp_scale: int = 2
+    icp_min_facing: float = 0.7
     icp_points: int = 4000
     icp_max_distance: float = 0.02
     icp_iterations: int = 4
@@ -246,6 +248,12 @@ class Fusion:
         d = np.where(smooth, full, 0.0)[::scale, ::scale][: V.shape[0], : V.shape[1]]
         rays = self._rays[::scale, ::scale][: V.shape[0], : V.shape[1]]
         valid = (d > 0) & np.isfinite(V).all(-1) & (np.abs(V).sum(-1) > 0) & (np.linalg.norm(N, axis=-1) > 0.5)
+        # Only surfaces facing the camera: the model's oblique parts (a turning subject's leading
+        # edge, seen by few frames and all from one side) are biased along the turn.
+        E_inv = np.linalg.inv(self.extrinsic(angle_deg))
+        ray_s = rays @ E_inv[:3, :3].T
+        ray_s /= np.linalg.norm(ray_s, axis=-1, keepdims=True)
+        valid &= np.abs(np.einsum("hwc,hwc->hw", N, ray_s)) > self.s.icp_min_facing
         idx = np.flatnonzero(valid)
         if len(idx) < 100:
             return 0.0, float("nan"), 0
@@ -314,12 +322,14 @@ class Fusion:
 
     # ---- end of the rotation ----------------------------------------------------------------
     def loop_drift(self) -> float | None:
-        """Angle correction (degrees) that registers the closing frames (the last 20 degrees of a
-        full turn) onto the model of the first frames; None when the rotation is not closed."""
-        if not self._frames or self._frames[-1]["motor"] < 360.0 - 1e-3 - 20.0 or self._frames[-1]["motor"] < 340.0:
+        """Angle correction (degrees) that registers the closing frames (the last six, within the
+        last 20 degrees of a full turn) onto the model of the first ``anchor_deg`` degrees; None
+        when the rotation does not come round to 340 degrees.  It is measured with the same 1-DoF
+        registration as the tracking, so it includes that registration's own bias (about 0.2
+        degree on the virtual booth)."""
+        if not self._frames or self._frames[-1]["motor"] < 340.0:
             return None
-        closing = [f for f in self._frames if f["motor"] >= 360.0 - self.s.anchor_deg * 0.5 + 0.0]
-        closing = closing[-6:]
+        closing = [f for f in self._frames if f["motor"] >= 340.0][-6:]
         deltas = []
         for f in closing:
             # At theta >= 340 the subject shows the side the first frames saw at theta - 360.
@@ -328,7 +338,7 @@ class Fusion:
                 deltas.append(delta)
         return float(np.median(deltas)) if deltas else None
 
-    def finish(self, progress=None) -> Scan:
+    def finish(self) -> Scan:
         """Close the loop, extract and clean the mesh."""
         if self._n_integrated < 3:
             raise ValueError(f"only {self._n_integrated} frames integrated; nothing to fuse")

@@ -195,7 +195,8 @@ def capture_rotation(
             failed = getattr(turn_error, "rotation", None)
             where = f" after {failed.end_angle_deg - failed.start_angle_deg:.1f} of {settings.degrees:.0f} degrees" if failed and failed.end_angle_deg is not None else ""
             raise CaptureError(f"the turntable did not complete the rotation{where}: {turn_error}") from turn_error
-        assert record is not None and record.complete
+        if record is None or not record.complete:
+            raise CaptureError("the turntable did not report the rotation complete")
 
         # The platter was at rest at the start angle when the job began: that is a sample too.
         samples = np.array([(record.t_start, record.start_angle_deg)] + [(s.t, s.angle_deg) for s in record.samples if s.t > record.t_start], dtype=np.float64)
