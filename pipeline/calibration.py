@@ -47,6 +47,7 @@ class BoardPose:
     translation: np.ndarray
     rms_px: float
     corners: int
+    plane: tuple[np.ndarray, float] | None = None  # (unit normal n, offset d): n . x = d, from depth
 
 
 @dataclasses.dataclass
@@ -181,7 +182,7 @@ def refine_with_depth(pose: BoardPose, depth_mm: np.ndarray, camera_matrix: np.n
     R = tilt @ pose.rotation
     centre_cam = centre_cam + (d - n_fit @ centre_cam) * n_fit
     t = centre_cam - R @ centre_board
-    return BoardPose(R, t, pose.rms_px, pose.corners)
+    return BoardPose(R, t, pose.rms_px, pose.corners, plane=(n_fit, d))
 
 
 def _rotation_axis(R: np.ndarray) -> tuple[np.ndarray, float]:
@@ -226,6 +227,9 @@ def axis_from_poses(poses: list[BoardPose], spec: BoardSpec, min_angle_deg: floa
     board_up = -poses[0].rotation[:, 1]
     if board_up @ w < 0:
         w = -w
+    if all(p.plane is not None for p in poses):
+        w, c_perp, residual = _axis_from_planes(poses, w)
+        return _finish(poses, spec, w, c_perp, residual)
     A = np.concatenate(rows)
     b = np.concatenate(rhs)
     # Least squares with the along-axis component pinned: c = c_perp + s w, fix s afterwards.
@@ -233,6 +237,39 @@ def axis_from_poses(poses: list[BoardPose], spec: BoardSpec, min_angle_deg: floa
     c_perp, *_ = np.linalg.lstsq(A @ P, b, rcond=None)
     c_perp = P @ c_perp
     residual = float(np.sqrt(np.mean((A @ c_perp - b) ** 2)) * 1000)
+    return _finish(poses, spec, w, c_perp, residual)
+
+
+def _axis_from_planes(poses: list[BoardPose], w_guess: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Axis from the board planes the depth images give (thousands of points each, so far
+    steadier than the corners' PnP translation).
+
+    The board turns about the axis, so its plane normals n_i all lie in the plane normal to the
+    axis: w is the direction least present in the differences n_i - n_j.  The board is rigid on the
+    platter, so its plane keeps one signed distance rho from the axis:  n_i . c - d_i = -rho for
+    every view, linear in (c, rho); c is taken normal to w here (its height is set later).
+    Returns (w, c_perp, RMS of the plane equations in mm).
+    """
+    normals = np.array([p.plane[0] for p in poses])
+    offsets = np.array([p.plane[1] for p in poses])
+    diffs = (normals[:, None, :] - normals[None, :, :]).reshape(-1, 3)
+    _, _, vt = np.linalg.svd(diffs, full_matrices=False)
+    w_planes = vt[-1] * np.sign(vt[-1] @ w_guess)
+    # The relative rotations (corners and planes together) and the plane normals alone err
+    # differently; their mean is steadier than either on the virtual booth.
+    w = w_planes + w_guess
+    w /= np.linalg.norm(w)
+    # Unknowns (c, rho); one more row pins c . w = 0.
+    A = np.c_[normals, np.ones(len(poses))]
+    A = np.r_[A, np.r_[w, 0.0][None, :]]
+    b = np.r_[offsets, 0.0]
+    sol, *_ = np.linalg.lstsq(A, b, rcond=None)
+    c_perp = sol[:3] - (sol[:3] @ w) * w
+    residual = float(np.sqrt(np.mean((A[:-1] @ sol - b[:-1]) ** 2)) * 1000)
+    return w, c_perp, residual
+
+
+def _finish(poses: list[BoardPose], spec: BoardSpec, w: np.ndarray, c_perp: np.ndarray, residual: float) -> AxisCalibration:
     # Level with the board's bottom edge (board y = rows * square, in board coordinates).
     bottom = np.array([0.0, spec.squares[1] * spec.square_m, 0.0])
     bottoms = np.array([p.rotation @ bottom + p.translation for p in poses])

@@ -66,7 +66,8 @@ class FusionSettings:
         icp_min_facing: ICP uses model points whose normal faces the camera at least this much (cos).
         icp_points: points per ICP frame.  icp_max_distance: correspondence gate, metres.
         icp_iterations: Gauss-Newton steps.  icp_prior_deg: standard deviation of the motor angle's
-            error, degrees (the lambda above is (sum J^2 scale) / this^2).
+            error, degrees.  icp_precision_deg: how far one registration is trusted, degrees; the
+            refined angle weighs the two (lambda above).
         anchor_deg: the first this-many degrees also build the loop-closure model.
         redo_drift_deg: re-integrate with the corrected angles when the drift is larger.
         weight_threshold: minimum TSDF weight for a surface to be extracted.
@@ -92,6 +93,7 @@ class FusionSettings:
     icp_max_distance: float = 0.02
     icp_iterations: int = 4
     icp_prior_deg: float = 0.1
+    icp_precision_deg: float = 0.1
     anchor_deg: float = 40.0
     redo_drift_deg: float = 0.5
     weight_threshold: float = 2.0
@@ -274,10 +276,10 @@ class Fusion:
                 break
             # p(theta + delta') = R_y(-delta') p(theta + delta): dp/d(delta') = -(y x p)
             J = -np.einsum("ij,ij->i", np.cross(y, p[ok]), n[ok])
-            # Prior: the motor angle is good to icp_prior_deg; the data term's own precision is
-            # about rms^2 / sum(J^2), so lambda = rms^2 / sigma^2 in the same units.
-            rms_now = float(np.sqrt(np.mean(r[ok] ** 2)))
-            lam = rms_now**2 / np.radians(self.s.icp_prior_deg) ** 2
+            # Prior: the motor angle is good to icp_prior_deg.  The registration's errors are not
+            # independent per point (a biased model biases them all), so its precision is taken
+            # as icp_precision_deg, not rms / sqrt(sum J^2):  lambda = sum(J^2) (s_icp / s_motor)^2.
+            lam = float(np.sum(J**2)) * (self.s.icp_precision_deg / self.s.icp_prior_deg) ** 2
             step = -(np.sum(J * r[ok]) + lam * np.radians(prior_deg + delta)) / (np.sum(J**2) + lam)
             delta += np.degrees(step)
             rms, pairs = float(np.sqrt(np.mean(r[ok] ** 2))), int(ok.sum())

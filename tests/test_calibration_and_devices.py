@@ -15,7 +15,7 @@ from drivers.turntable import SimulatedTurntable, Turntable
 from pipeline.calibration import AxisCalibration, BoardSpec, axis_from_poses
 from station.calibrate import CalibrationError, calibrate_axis, load_calibration, save_calibration
 
-# Measured on this rig (see the README): direction 0.02-0.16 degrees, centre 0.8-2.8 mm depending
+# Measured on this rig (see the README): direction 0.01-0.18 degrees, centre 0.7-2.5 mm depending
 # on the noise draw; the targets of 0.1 degree and 1 mm are not met every time yet.
 AXIS_DIRECTION_DEG = 0.25
 AXIS_CENTRE_MM = 3.5
