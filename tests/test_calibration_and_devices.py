@@ -2,7 +2,6 @@
 without hardware; device discovery."""
 
 import json
-import os
 import subprocess
 import sys
 
@@ -170,4 +169,3 @@ def test_station_calibrate_cli(tmp_path):
     doc = json.loads(out.read_text())
     assert doc["kind"] == "layerscan.axis_calibration" and doc["views"] >= 9
     assert "stored in" in r.stdout
-    _ = os

@@ -3,7 +3,6 @@
 import json
 import subprocess
 import sys
-import threading
 
 import cv2
 import numpy as np
@@ -169,4 +168,3 @@ def test_virtual_camera_timeline_is_exact_when_read_late(subject_dir):
     for f in frames:
         assert abs(f.truth["platter_angle_deg"] - 10.0 * f.t_host) < 1e-9
     assert [f.index for f in frames] == list(range(12))
-    _ = threading  # the exposure thread is stopped by the context manager

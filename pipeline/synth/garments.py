@@ -333,7 +333,6 @@ def _free_part(
     Returns:
         (R, C, 3) ring vertices; ring 0 is the hem loop itself.
     """
-    C = len(hem_xyz)
     y0 = hem_xyz[:, 1]
     drop = max(float(y0.mean() - y_end), ring_spacing)
     R = max(2, int(np.ceil(drop / ring_spacing)) + 1)
