@@ -60,15 +60,16 @@ def demo(
     time_scale: Annotated[float, typer.Option(help="Turntable seconds per host second.")] = 10.0,
     fps: Annotated[float, typer.Option(help="Camera frames per turntable second.")] = 10.0,
 ) -> None:
-    """The main job on virtual devices: build a virtual subject, then scan it naked and after each garment (one rotation per layer); show where everything went."""
+    """The main job on virtual devices: build a virtual subject, then scan it naked and after each garment (one rotation per layer, fused into a mesh); show where everything went."""
     import shutil
 
     subject = out_dir / "subject"
     synth(subject, seed=seed, layers=layers, body="random", preview=True)
     n_layers = len([x for x in layers.split(",") if x.strip()])
     scans = out_dir / "rotations"
-    if scans.exists():
-        shutil.rmtree(scans)
+    for old in (scans, out_dir / "scans"):
+        if old.exists():
+            shutil.rmtree(old)
     for layer in range(n_layers + 1):
         what = "naked" if layer == 0 else f"wearing {layer} garment(s)"
         typer.echo(f"\nscan {layer} ({what}): one rotation of the simulated turntable, virtual camera")
@@ -76,7 +77,11 @@ def demo(
             camera=f"virtual:{subject}:{layer}", turntable="simulated", out=scans / f"layer_{layer}",
             time_scale=time_scale, seconds=30.0, fps=fps,
         )  # fmt: skip
-    typer.echo(f"\nOpen {subject / 'preview.png'} to see the subject; its rotations are in {scans}.")
+        fuse(
+            rotation_dir=scans / f"layer_{layer}", out=out_dir / "scans" / f"layer_{layer}.ply", axis=None,
+            voxel_size=0.004, frame_step=max(1, round(fps / 15)), icp_every=0, target_vertices=60000,
+        )  # fmt: skip
+    typer.echo(f"\nOpen {subject / 'preview.png'} to see the subject; its rotations are in {scans}, the fused scans in {out_dir / 'scans'}.")
 
 
 @app.command()
