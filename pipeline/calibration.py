@@ -21,6 +21,8 @@ import dataclasses
 
 import numpy as np
 
+from pipeline.body.model import rodrigues
+
 
 @dataclasses.dataclass(frozen=True)
 class BoardSpec:
@@ -170,13 +172,8 @@ def refine_with_depth(pose: BoardPose, depth_mm: np.ndarray, camera_matrix: np.n
     # Tilt the board onto the fitted normal (the smallest rotation taking n to n_fit) about its
     # centre, then move it along the normal onto the plane.
     axis = np.cross(n, n_fit)
-    sin, cos = np.linalg.norm(axis), float(n @ n_fit)
-    if sin > 1e-12:
-        k = axis / sin
-        Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-        tilt = np.eye(3) + sin * Kx + (1 - cos) * (Kx @ Kx)
-    else:
-        tilt = np.eye(3)
+    sin = np.linalg.norm(axis)
+    tilt = rodrigues(axis / sin * np.arctan2(sin, float(n @ n_fit))) if sin > 1e-12 else np.eye(3)
     centre_board = np.array([cols * sq / 2, rows * sq / 2, 0.0])
     centre_cam = pose.rotation @ centre_board + pose.translation
     R = tilt @ pose.rotation

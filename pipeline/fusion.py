@@ -43,6 +43,8 @@ import numpy as np
 import open3d as o3d
 import open3d.core as o3c
 
+from pipeline.rotation import platter_rotation
+
 # open3d's VoxelBlockGrid logs every buffer reallocation at INFO/WARNING level.
 o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
 
@@ -120,15 +122,6 @@ class Scan:
     meta: dict
 
 
-def rotation_y(angle_deg: float) -> np.ndarray:
-    """(4, 4) rotation by ``angle_deg`` about +Y."""
-    a = np.radians(angle_deg)
-    c, s = np.cos(a), np.sin(a)
-    T = np.eye(4)
-    T[:3, :3] = [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]
-    return T
-
-
 class Fusion:
     """Streaming fusion of one rotation: :meth:`add` frames as they arrive, then :meth:`finish`.
 
@@ -172,7 +165,9 @@ class Fusion:
     # ---- per frame --------------------------------------------------------------------------
     def extrinsic(self, angle_deg: float) -> np.ndarray:
         """E(theta) = T_tc^-1 R_y(theta): subject (turntable at angle 0) to camera."""
-        return self.T_ct @ rotation_y(angle_deg)
+        R = np.eye(4)
+        R[:3, :3] = platter_rotation(angle_deg)
+        return self.T_ct @ R
 
     def _crop(self, depth_mm: np.ndarray, angle_deg: float) -> tuple[np.ndarray, np.ndarray]:
         """Depth with everything outside the capture cylinder removed; the subject-frame points."""
@@ -187,10 +182,7 @@ class Fusion:
         if keep.any():
             rim = keep & (r > self.s.crop_radius - 0.03)
             if rim.any():
-                # Only surface pixels count (their 4 neighbours agree within 1 cm), not flying ones.
-                pad = np.pad(z, 1, mode="edge")
-                jump = np.max(np.abs(np.stack([pad[:-2, 1:-1], pad[2:, 1:-1], pad[1:-1, :-2], pad[1:-1, 2:]]) - z), axis=0)
-                rim &= jump < 0.01
+                rim &= ~depth_edges(z)  # surface pixels only, not flying ones
                 self._outside = max(self._outside, float(rim.sum()) / float(keep.sum()))
         return np.where(keep, depth_mm, 0).astype(np.uint16), ps[keep]
 
@@ -243,11 +235,8 @@ class Fusion:
             return 0.0, float("nan"), 0
         V, N = model
         full = depth_mm.astype(np.float64) / 1000.0
-        # Silhouette pixels (flying pixels, mixed depths) bias the fit: keep pixels whose 4
-        # neighbours agree within 1 cm.
-        pad = np.pad(full, 1, mode="edge")
-        smooth = np.max(np.abs(np.stack([pad[:-2, 1:-1], pad[2:, 1:-1], pad[1:-1, :-2], pad[1:-1, 2:]]) - full), axis=0) < 0.01
-        d = np.where(smooth, full, 0.0)[::scale, ::scale][: V.shape[0], : V.shape[1]]
+        # Silhouette pixels (flying pixels, mixed depths) bias the fit.
+        d = np.where(depth_edges(full), 0.0, full)[::scale, ::scale][: V.shape[0], : V.shape[1]]
         rays = self._rays[::scale, ::scale][: V.shape[0], : V.shape[1]]
         valid = (d > 0) & np.isfinite(V).all(-1) & (np.abs(V).sum(-1) > 0) & (np.linalg.norm(N, axis=-1) > 0.5)
         # Only surfaces facing the camera: the model's oblique parts (a turning subject's leading
@@ -383,6 +372,23 @@ class Fusion:
         return Scan(V, F, N, C, meta)
 
 
+def depth_edges(z: np.ndarray, jump: float = 0.01) -> np.ndarray:
+    """(H, W) bool: pixels whose depth differs from a 4-neighbour's by more than ``jump`` (the
+    same units as ``z``): silhouettes, where flying pixels live."""
+    pad = np.pad(z, 1, mode="edge")
+    neighbours = np.stack([pad[:-2, 1:-1], pad[2:, 1:-1], pad[1:-1, :-2], pad[1:-1, 2:]])
+    return np.max(np.abs(neighbours - z), axis=0) >= jump
+
+
+def _drop_strays(mesh: o3d.geometry.TriangleMesh, s: FusionSettings) -> None:
+    """Remove vertices (and their triangles) that are not finite or lie outside the capture
+    cylinder: decimation and hole filling can each throw one far away."""
+    V = np.asarray(mesh.vertices)
+    stray = ~np.isfinite(V).all(1) | (np.hypot(V[:, 0], V[:, 2]) > s.crop_radius + 0.05) | (V[:, 1] < -0.05) | (V[:, 1] > s.crop_top + 0.05)
+    if stray.any():
+        mesh.remove_vertices_by_mask(stray)
+
+
 def clean_mesh(mesh: o3d.geometry.TriangleMesh, s: FusionSettings):
     """Decimated, large pieces only, holes filled, Taubin smoothing, outward normals.
 
@@ -398,12 +404,7 @@ def clean_mesh(mesh: o3d.geometry.TriangleMesh, s: FusionSettings):
     mesh.remove_duplicated_vertices()
     mesh.remove_degenerate_triangles()
     mesh.remove_non_manifold_edges()
-    # Decimation can throw a vertex far away where its quadric is degenerate: drop any vertex
-    # outside the capture cylinder, with its triangles.
-    V = np.asarray(mesh.vertices)
-    stray = ~np.isfinite(V).all(1) | (np.hypot(V[:, 0], V[:, 2]) > s.crop_radius + 0.05) | (V[:, 1] < -0.05) | (V[:, 1] > s.crop_top + 0.05)
-    if stray.any():
-        mesh.remove_vertices_by_mask(stray)
+    _drop_strays(mesh, s)
     # Floaters out: keep the large pieces.  Not only the largest: over a coat, the head and the
     # legs below its hem are pieces of their own (the gap under the cloth is never seen).
     clusters, counts, _ = mesh.cluster_connected_triangles()
@@ -422,10 +423,7 @@ def clean_mesh(mesh: o3d.geometry.TriangleMesh, s: FusionSettings):
         mesh = mesh.filter_smooth_taubin(number_of_iterations=s.taubin_iterations)
         if len(colors) == len(mesh.vertices):
             mesh.vertex_colors = o3d.utility.Vector3dVector(colors)
-    V = np.asarray(mesh.vertices)
-    stray = ~np.isfinite(V).all(1) | (np.hypot(V[:, 0], V[:, 2]) > s.crop_radius + 0.05) | (V[:, 1] < -0.05) | (V[:, 1] > s.crop_top + 0.05)
-    if stray.any():  # hole filling can add such vertices too
-        mesh.remove_vertices_by_mask(stray)
+    _drop_strays(mesh, s)
     mesh.remove_unreferenced_vertices()
     mesh.orient_triangles()
     mesh.compute_vertex_normals()

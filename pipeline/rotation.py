@@ -26,6 +26,13 @@ import cv2
 import numpy as np
 
 
+def platter_rotation(angle_deg: float) -> np.ndarray:
+    """(3, 3) R_y(theta): the platter turned by ``angle_deg`` about +Y (its axis), right-handed."""
+    a = np.radians(angle_deg)
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
 class RotationError(ValueError):
     """A rotation folder that cannot be read; the message names the file and what is wrong."""
 

@@ -13,6 +13,8 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
+from pipeline.rotation import platter_rotation
+
 
 def _scene(meshes: list[tuple[np.ndarray, np.ndarray]]) -> o3d.t.geometry.RaycastingScene:
     scene = o3d.t.geometry.RaycastingScene()
@@ -52,8 +54,7 @@ def visible_samples(
     d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(u.shape)], axis=-1).reshape(-1, 3)
     out = []
     for a in angles_deg:
-        r = np.radians(-a)
-        Ry = np.array([[np.cos(r), 0, np.sin(r)], [0, 1, 0], [-np.sin(r), 0, np.cos(r)]])
+        Ry = platter_rotation(-a)
         R = Ry @ camera_to_turntable[:3, :3]
         o = Ry @ camera_to_turntable[:3, 3]
         d = d_cam @ R.T

@@ -21,6 +21,11 @@ app = typer.Typer(
 )
 
 
+def _warn(warnings: list[str]) -> None:
+    for w in warnings:
+        typer.secho(f"warning: {w}", fg=typer.colors.YELLOW, err=True)
+
+
 def _fail(message: str, code: int = 2) -> None:
     typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
     raise typer.Exit(code)
@@ -135,8 +140,7 @@ def capture(
         _fail(str(e), code=1)
     st = manifest["stats"]
     typer.echo(f"rotation written to {out}: {st['frames']} frames over {st['angle_span_deg']:.1f} deg in {st['duration_s']:.1f} s ({st['frames_per_second']:.1f} frames/s), {st['dropped_frames']} dropped")
-    for w in manifest["warnings"]:
-        typer.secho(f"warning: {w}", fg=typer.colors.YELLOW, err=True)
+    _warn(manifest["warnings"])
 
 
 @app.command()
@@ -200,8 +204,7 @@ def fuse(
         _fail(str(e), code=1)
     drift = meta["loop_drift_deg"]
     typer.echo(f"scan written to {out} ({meta['vertices']} vertices, {meta['frames_integrated']} frames fused, loop drift {'n/a' if drift is None else f'{drift:.3f} deg'})")
-    for w in meta["warnings"]:
-        typer.secho(f"warning: {w}", fg=typer.colors.YELLOW, err=True)
+    _warn(meta["warnings"])
 
 
 @app.command()

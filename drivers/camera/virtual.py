@@ -31,6 +31,7 @@ import open3d as o3d
 
 from drivers.camera.base import Camera, CameraError, Intrinsics, RGBDFrame
 from pipeline.calibration import BoardSpec
+from pipeline.rotation import platter_rotation
 
 PLATTER_RADIUS = 0.40
 PLATTER_HEIGHT = 0.10
@@ -111,13 +112,6 @@ class CharucoTarget:
         bottom_centre = np.array([self.offset[0], 0.0, self.offset[1]])
         T[:3, 3] = bottom_centre - right * w / 2 - down * h
         return T
-
-
-def rotation_y(angle_deg: float) -> np.ndarray:
-    """(3, 3) rotation by ``angle_deg`` about +Y (the turntable axis), right-handed."""
-    a = np.radians(angle_deg)
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
 def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -251,7 +245,7 @@ class VirtualScene:
         view = self._view(K, camera_to_world)
         eye = camera_to_world[:3, 3]
         # What turns: cast in the platter frame (rotate the rays back instead of the meshes).
-        Rp = rotation_y(platter_angle_deg)
+        Rp = platter_rotation(platter_angle_deg)
         d_p = view.d_world @ Rp.astype(np.float32)  # row vectors: (Rp^T d^T)^T
         o_p = (Rp.T @ eye).astype(np.float32)
         rays_p = np.concatenate([np.broadcast_to(o_p, d_p.shape), d_p], axis=-1).astype(np.float32)

@@ -80,10 +80,12 @@ POSITION_LOST_ALARMS: frozenset[int] = frozenset({1, 3, 6, 7, 8, 9, 10})
 
 
 def error_code(code: int) -> Code:
-    """The :class:`Code` for ``error:<code>``; an unlisted number gets a placeholder name."""
+    """The :class:`Code` for ``error:<code>``; a number GRBL 1.1 does not define (a newer or
+    patched firmware) is named "Unknown error N" rather than refused."""
     return ERRORS.get(code, Code(f"Unknown error {code}", f"Unknown GRBL error code {code}."))
 
 
 def alarm_code(code: int) -> Code:
-    """The :class:`Code` for ``ALARM:<code>``; an unlisted number gets a placeholder name."""
+    """The :class:`Code` for ``ALARM:<code>``; a number GRBL 1.1 does not define is named
+    "Unknown alarm N" rather than refused."""
     return ALARMS.get(code, Code(f"Unknown alarm {code}", f"Unknown GRBL alarm code {code}."))

@@ -148,14 +148,18 @@ def _segment_param(points, a, b):
     return ((points - a) @ ab) / max(float(ab @ ab), 1e-12)
 
 
+def _adjacency(mesh: trimesh.Trimesh) -> scipy.sparse.csr_matrix:
+    """(V, V) symmetric 0/1 vertex adjacency of a mesh's edges."""
+    e = mesh.edges_unique
+    n = len(mesh.vertices)
+    return scipy.sparse.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)).tocsr()
+
+
 def smooth_normals(vertices: np.ndarray, faces: np.ndarray, iterations: int = 8) -> np.ndarray:
     """(V, 3) vertex normals averaged over neighbours ``iterations`` times, unit length."""
     mesh = trimesh.Trimesh(vertices, faces, process=False)
     n = np.array(mesh.vertex_normals, dtype=np.float64)
-    edges = mesh.edges_unique
-    V = len(vertices)
-    A = scipy.sparse.coo_matrix((np.ones(2 * len(edges)), (np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])), shape=(V, V)).tocsr()
-    A = A + scipy.sparse.identity(V, format="csr")
+    A = _adjacency(mesh) + scipy.sparse.identity(len(vertices), format="csr")
     for _ in range(iterations):
         n = A @ n
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
@@ -168,19 +172,18 @@ def body_frame(model: BodyModel, vertices: np.ndarray, joints: np.ndarray) -> Bo
     parts = np.array(model.part_names)[model.part_labels]
     arm_t = np.full(len(vertices), np.nan)
     leg_t = np.full(len(vertices), np.nan)
+    def limb(out, root, mid, end, upper, lower):
+        """Position along a two-bone limb, 0 at ``root`` to 1 at ``end``, by arc length."""
+        a, b, c = J[root], J[mid], J[end]
+        l1, l2 = np.linalg.norm(b - a), np.linalg.norm(c - b)
+        up = parts == upper
+        lo = np.isin(parts, lower)
+        out[up] = np.clip(_segment_param(vertices[up], a, b), 0, 1) * l1 / (l1 + l2)
+        out[lo] = (l1 + _segment_param(vertices[lo], b, c) * l2) / (l1 + l2)
+
     for side in "lr":
-        sh, el, wr = J[f"upperarm_{side}"], J[f"lowerarm_{side}"], J[f"hand_{side}"]
-        l1, l2 = np.linalg.norm(el - sh), np.linalg.norm(wr - el)
-        up = parts == f"upperarm_{side}"
-        fo = (parts == f"forearm_{side}") | (parts == f"hand_{side}")
-        arm_t[up] = np.clip(_segment_param(vertices[up], sh, el), 0, 1) * l1 / (l1 + l2)
-        arm_t[fo] = (l1 + _segment_param(vertices[fo], el, wr) * l2) / (l1 + l2)
-        hip, kn, an = J[f"thigh_{side}"], J[f"calf_{side}"], J[f"foot_{side}"]
-        l1, l2 = np.linalg.norm(kn - hip), np.linalg.norm(an - kn)
-        th = parts == f"thigh_{side}"
-        sn = (parts == f"shin_{side}") | (parts == f"foot_{side}")
-        leg_t[th] = np.clip(_segment_param(vertices[th], hip, kn), 0, 1) * l1 / (l1 + l2)
-        leg_t[sn] = (l1 + _segment_param(vertices[sn], kn, an) * l2) / (l1 + l2)
+        limb(arm_t, f"upperarm_{side}", f"lowerarm_{side}", f"hand_{side}", f"upperarm_{side}", [f"forearm_{side}", f"hand_{side}"])
+        limb(leg_t, f"thigh_{side}", f"calf_{side}", f"foot_{side}", f"thigh_{side}", [f"shin_{side}", f"foot_{side}"])
     y_hip = float((J["thigh_l"][1] + J["thigh_r"][1]) / 2)
     leg_length = float(np.mean([np.linalg.norm(J[f"thigh_{s}"] - J[f"calf_{s}"]) + np.linalg.norm(J[f"calf_{s}"] - J[f"foot_{s}"]) for s in "lr"]))
     # Crotch: the highest point between the legs (|x| small) below the hip joints.
@@ -380,10 +383,8 @@ def bridge_creases(vertices: np.ndarray, faces: np.ndarray, iterations: int = 40
     (N, 3) -> (N, 3).
     """
     v = np.array(vertices, dtype=np.float64)
-    mesh = trimesh.Trimesh(v, faces, process=False)
-    edges = mesh.edges_unique
     N = len(v)
-    A = scipy.sparse.coo_matrix((np.ones(2 * len(edges)), (np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])), shape=(N, N)).tocsr()
+    A = _adjacency(trimesh.Trimesh(v, faces, process=False))
     deg = np.asarray(A.sum(1)).ravel()
     hem = np.zeros(N, dtype=bool)
     hem[np.unique(np.concatenate(_boundary_loops(faces)))] = True
