@@ -97,11 +97,17 @@ class Surface:
         return Clearance(d, grad)
 
 
+def boundary_edges(faces: np.ndarray) -> np.ndarray:
+    """(B, 2) the edges used by one triangle only, in the direction their triangle runs them
+    (so a boundary loop can be followed edge to edge)."""
+    directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    _, inv, count = np.unique(np.sort(directed, axis=1), axis=0, return_inverse=True, return_counts=True)
+    return directed[count[inv.ravel()] == 1]
+
+
 def _boundary_samples(vertices: np.ndarray, faces: np.ndarray, spacing: float) -> scipy.spatial.cKDTree | None:
     """KD-tree of points every ``spacing`` metres along the mesh's boundary edges (None if closed)."""
-    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    uniq, count = np.unique(e, axis=0, return_counts=True)
-    b = uniq[count == 1]
+    b = boundary_edges(faces)
     if len(b) == 0:
         return None
     a, c = vertices[b[:, 0]].astype(np.float64), vertices[b[:, 1]].astype(np.float64)

@@ -29,7 +29,7 @@ import scipy.spatial
 import trimesh
 
 from pipeline.body.model import BodyModel
-from pipeline.layering import Surface, push_out
+from pipeline.layering import Surface, boundary_edges, push_out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -295,11 +295,7 @@ def _fold_pattern(points: np.ndarray, rng: np.random.Generator, n: int = 6) -> n
 
 def _boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
     """Ordered vertex loops of a mesh's boundary edges."""
-    e = np.sort(np.r_[faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]], axis=1)
-    directed = np.r_[faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]
-    uniq, inv, cnt = np.unique(e, axis=0, return_inverse=True, return_counts=True)
-    bnd = directed[cnt[inv.ravel()] == 1]
-    nxt = {int(a): int(b) for a, b in bnd}
+    nxt = {int(a): int(b) for a, b in boundary_edges(faces)}
     loops, seen = [], set()
     for start in nxt:
         if start in seen:
