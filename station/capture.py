@@ -33,6 +33,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import scipy.ndimage
 
 from drivers.camera.base import Camera, CameraError, RGBDFrame
 from drivers.turntable import Turntable, TurntableError
@@ -91,7 +92,7 @@ def frame_angles(t: np.ndarray, t_samples: np.ndarray, a_samples: np.ndarray, pr
     straight line between reports misses by up to a degree on the ramps.  So:
     the motion's start t_m is found from the reports (t_i - profile.time_at(a_i), median over the
     reports in motion), and the angle is the profile there plus the reports' residuals, linearly
-    interpolated:  a(t) = P(t - t_m) + interp(t; t_i, a_i - P(t_i - t_m)).  Exact when the platter
+    interpolated after a running median over five reports:  a(t) = P(t - t_m) + interp(t; t_i, r_i).  Exact when the platter
     follows its profile; no worse than linear interpolation when it does not.
 
     Args:
@@ -109,6 +110,10 @@ def frame_angles(t: np.ndarray, t_samples: np.ndarray, a_samples: np.ndarray, pr
     t_m = float(np.median([ts - profile.time_at(a) for ts, a in zip(t_samples[moving], a_samples[moving])]))
     model = np.vectorize(lambda x: profile.position(x - t_m))
     residual = a_samples - model(t_samples)
+    # A report read late (a busy host) carries a late time stamp: one residual jumps.  A running
+    # median over five reports keeps the profile's slow departures and drops such jumps.
+    if len(residual) >= 5:
+        residual = scipy.ndimage.median_filter(residual, size=5, mode="nearest")
     a = np.clip(model(t) + np.interp(t, t_samples, residual), 0.0, profile.distance)
     return np.maximum.accumulate(a)  # a one-way turn never goes back
 
