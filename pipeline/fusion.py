@@ -40,6 +40,7 @@ import dataclasses
 import time
 
 import numpy as np
+import scipy.spatial
 import open3d as o3d
 import open3d.core as o3c
 
@@ -397,6 +398,13 @@ def clean_mesh(mesh: o3d.geometry.TriangleMesh, s: FusionSettings):
     marching-cubes mesh alone takes seconds here.
     Returns vertices (V, 3) float64, faces (F, 3) int32, normals (V, 3), colours (V, 3) uint8.
     """
+    # Outward reference normals from the TSDF gradient (marching cubes on the raw volume): the
+    # later steps can leave the winding inconsistent where the surface is non-manifold, and
+    # Open3D's orient_triangles then flips whole regions (legs, head) inward.
+    if not mesh.has_vertex_normals():
+        mesh.compute_vertex_normals()
+    ref_points = np.asarray(mesh.vertices).copy()
+    ref_normals = np.asarray(mesh.vertex_normals).copy()
     if s.target_vertices and len(mesh.vertices) > s.target_vertices:
         mesh = mesh.simplify_vertex_clustering(voxel_size=1.5 * s.voxel_size)
         if len(mesh.vertices) > 1.2 * s.target_vertices:
@@ -425,17 +433,18 @@ def clean_mesh(mesh: o3d.geometry.TriangleMesh, s: FusionSettings):
             mesh.vertex_colors = o3d.utility.Vector3dVector(colors)
     _drop_strays(mesh, s)
     mesh.remove_unreferenced_vertices()
-    mesh.orient_triangles()
-    mesh.compute_vertex_normals()
     V = np.asarray(mesh.vertices)
     F = np.asarray(mesh.triangles).astype(np.int32)
-    # Outward: the signed volume is positive for outward faces.
+    # Outward, face by face: each face turns to agree with the TSDF normals where it lies.
+    _, nearest = scipy.spatial.cKDTree(ref_points).query(V)
     tri = V[F]
-    volume = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0
-    if volume < 0:
-        F = F[:, [0, 2, 1]]
+    face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    ref = ref_normals[nearest][F].sum(1)
+    inward = np.einsum("ij,ij->i", face_n, ref) < 0
+    if inward.any():
+        F[inward] = F[inward][:, [0, 2, 1]]
         mesh.triangles = o3d.utility.Vector3iVector(F)
-        mesh.compute_vertex_normals()
+    mesh.compute_vertex_normals()
     N = np.asarray(mesh.vertex_normals)
     C = np.asarray(mesh.vertex_colors)
     if len(C) == len(V):

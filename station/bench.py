@@ -156,7 +156,145 @@ def fusion(seconds: float = 30.0, fps: float = 30.0, time_scale: float = 10.0) -
     return out
 
 
-BENCHMARKS = {"body-model": body_model, "fusion": fusion}
+def _posed_distance_mm(model, rigged, fit_pose, true_rest, true_pose, true_T) -> float:
+    """Mean distance (mm) from the rigged scan posed by a known change of pose to the true body posed the same way."""
+    import open3d as o3d
+
+    from pipeline.body.rig import compose_pose
+
+    change = [("lowerarm_l", (0.0, 0.0, 60.0)), ("upperarm_r", (30.0, 0.0, 0.0)), ("thigh_l", (-25.0, 0.0, 0.0)), ("spine_02", (10.0, 0.0, 0.0))]
+    p_fit, p_true = fit_pose, true_pose
+    for joint, xyz in change:
+        p_fit = compose_pose(model, p_fit, joint, xyz)
+        p_true = compose_pose(model, p_true, joint, xyz)
+    posed_scan = rigged.posed(model, p_fit)
+    J = model.mvc @ true_rest
+    G = model.joint_transforms(p_true, J)
+    tv = model.skin(true_rest, model.skinning_matrices(G, J), true_T)
+    scene = o3d.t.geometry.RaycastingScene()
+    mesh = o3d.t.geometry.TriangleMesh()
+    mesh.vertex.positions = o3d.core.Tensor(tv.astype(np.float32))
+    mesh.triangle.indices = o3d.core.Tensor(model.faces.astype(np.uint32))
+    scene.add_triangles(mesh)
+    d = scene.compute_distance(o3d.core.Tensor(posed_scan.astype(np.float32))).numpy()
+    return float(d.mean() * 1000)
+
+
+def evaluate_fit(model, fit, true_vertices, true_joints, true_rest, true_betas=None) -> dict:
+    """A fit against the truth: vertex and joint errors (mm), measurements on the rest shape, shape coefficients."""
+    from pipeline.body.fit import ALL_JOINTS
+    from pipeline.body.measure import measure
+
+    ve = np.linalg.norm(fit.vertices - true_vertices, axis=1) * 1000
+    je = np.linalg.norm(fit.joints - true_joints, axis=1) * 1000
+    body = [model.joint_index(n) for n in ALL_JOINTS]
+    m_fit = measure(model.shape(fit.betas), model.joints(fit.betas), model).to_dict()
+    m_true = measure(true_rest, model.mvc @ true_rest, model).to_dict()
+    girths = [k for k in m_fit if k.endswith("girth_mm")]
+    lengths = [k for k in m_fit if k in ("stature_mm", "shoulder_width_mm", "arm_length_mm", "inside_leg_mm")]
+    out = {
+        "vertex_error_mm": float(ve.mean()),
+        "vertex_p95_mm": float(np.percentile(ve, 95)),
+        "joint_error_mm": float(je.mean()),
+        "body_joint_error_mm": float(je[body].mean()),
+        "girth_error_mm": float(np.mean([abs(m_fit[k] - m_true[k]) for k in girths])),
+        "length_error_mm": float(np.mean([abs(m_fit[k] - m_true[k]) for k in lengths])),
+        "measurement_errors_mm": {k: round(m_fit[k] - m_true[k], 1) for k in girths + lengths},
+        "scan_to_model_mean_mm": fit.residuals["scan_to_model_mean_mm"],
+        "fit_seconds": fit.seconds,
+    }
+    if true_betas is not None:
+        b = np.asarray(true_betas)
+        out["beta_rms_error"] = float(np.sqrt(np.mean((fit.betas - b) ** 2)))
+        out["beta_correlation"] = float(np.corrcoef(fit.betas, b)[0, 1])
+    return out
+
+
+def fit(subjects: int = 10) -> dict:
+    """Fit and rig over virtual subjects: fused through the real path (capture + fusion), and the raw
+    true meshes for comparison; plus scans from other tools (T-pose, lean, held-out anny bodies)."""
+    import tempfile
+    from pathlib import Path
+
+    import trimesh
+
+    from pipeline.body.fit import fit_body
+    from pipeline.body.model import BodyModel
+    from pipeline.body.rig import rig_scan
+    from pipeline.synth.raw_scan import make_raw_scan
+    from pipeline.synth.subject import make_subject, write_subject
+    from station.virtual_scan import capture_and_fuse
+
+    model = BodyModel.load()
+    fused, raw, rig_s, posed = [], [], [], []
+    with tempfile.TemporaryDirectory(prefix="layerscan-bench-fit-") as tmp:
+        for seed in range(1, subjects + 1):
+            subj = make_subject(seed, [], body="random", model=model)
+            sdir = Path(tmp) / f"subject_{seed}"
+            write_subject(subj, sdir, preview=False)
+            truth = subj.scans[0]
+            t = time.perf_counter()
+            scan = capture_and_fuse(sdir, 0, Path(tmp) / f"rotation_{seed}")
+            scan_s = time.perf_counter() - t
+            f = fit_body(scan.vertices, scan.normals, model)
+            e = evaluate_fit(model, f, truth.body, truth.joints, subj.rest_vertices, subj.betas)
+            t = time.perf_counter()
+            rigged = rig_scan(scan.vertices, scan.faces, f, model, scan.colors)
+            rig_s.append(time.perf_counter() - t)
+            posed.append(_posed_distance_mm(model, rigged, f.pose, subj.rest_vertices, truth.pose, None))
+            fused.append(e)
+            mesh = trimesh.Trimesh(truth.body, model.faces, process=False)
+            fr = fit_body(mesh.vertices, mesh.vertex_normals, model)
+            raw.append(evaluate_fit(model, fr, truth.body, truth.joints, subj.rest_vertices, subj.betas))
+            print(f"subject {seed}: scanned in {scan_s:.0f} s; fused: vertex {e['vertex_error_mm']:.2f} mm, joints {e['joint_error_mm']:.2f} mm, "
+                  f"girths {e['girth_error_mm']:.1f} mm, lengths {e['length_error_mm']:.1f} mm, fit {e['fit_seconds']:.1f} s, rig {rig_s[-1]:.1f} s, "
+                  f"posed {posed[-1]:.2f} mm; raw: vertex {raw[-1]['vertex_error_mm']:.2f} mm, joints {raw[-1]['joint_error_mm']:.2f} mm", flush=True)  # fmt: skip
+    others = {}
+    for name, kw in {
+        "t_pose": dict(seed=101, arm_raise=0.8),
+        "lean_twist_arms_up": dict(seed=102, arm_raise=0.45, lean=0.08, twist=0.1),
+        "arms_close_noisy": dict(seed=103, arm_raise=-0.1, noise=0.004),
+        "heldout_extreme_build": dict(seed=104, body="heldout:9"),
+        "heldout_t_pose": dict(seed=105, body="heldout:7", arm_raise=0.8),
+    }.items():
+        r = make_raw_scan(model=model, **kw)
+        try:
+            f = fit_body(r.points, r.normals, model)
+            others[name] = {k: round(v, 2) if isinstance(v, float) else v for k, v in evaluate_fit(model, f, r.body, r.joints, r.rest, r.betas).items()}
+        except ValueError as ex:
+            others[name] = {"failed": str(ex)}
+        print(f"{name}: {json.dumps(others[name])}", flush=True)
+
+    def mean(rows, k):
+        return round(float(np.mean([r[k] for r in rows])), 3)
+
+    out = {
+        "bench": "fit",
+        "subjects": subjects,
+        "vertex_error_mm": mean(fused, "vertex_error_mm"),
+        "joint_error_mm": mean(fused, "joint_error_mm"),
+        "body_joint_error_mm": mean(fused, "body_joint_error_mm"),
+        "girth_error_mm": mean(fused, "girth_error_mm"),
+        "length_error_mm": mean(fused, "length_error_mm"),
+        "beta_rms_error": mean(fused, "beta_rms_error"),
+        "beta_correlation": mean(fused, "beta_correlation"),
+        "fit_seconds": round(statistics.median(r["fit_seconds"] for r in fused), 3),
+        "rig_seconds": round(statistics.median(rig_s), 3),
+        "posed_vertex_distance_mm": round(float(np.mean(posed)), 3),
+        "raw": {k: mean(raw, k) for k in ("vertex_error_mm", "joint_error_mm", "girth_error_mm", "length_error_mm", "beta_rms_error", "fit_seconds")},
+        "other_tools": others,
+    }
+    out["targets_met"] = {
+        "vertex_error_mm<=6": out["vertex_error_mm"] <= 6.0,
+        "joint_error_mm<=15": out["joint_error_mm"] <= 15.0,
+        "girth_error_mm<=10": out["girth_error_mm"] <= 10.0,
+        "length_error_mm<=5": out["length_error_mm"] <= 5.0,
+        "fit_seconds<=10": out["fit_seconds"] <= 10.0,
+    }
+    return out
+
+
+BENCHMARKS = {"body-model": body_model, "fusion": fusion, "fit": fit}
 
 
 def run(name: str) -> dict:

@@ -91,7 +91,7 @@ def demo(
 
 @app.command()
 def bench(
-    name: Annotated[str, typer.Argument(help="Benchmark to run: body-model, fusion.")],
+    name: Annotated[str, typer.Argument(help="Benchmark to run: body-model, fusion, fit.")],
 ) -> None:
     """Run a benchmark; its last output line is one JSON object of figures."""
     from station import bench as benchmarks
@@ -208,6 +208,78 @@ def fuse(
 
 
 @app.command()
+def fit(
+    scan: Annotated[Path, typer.Argument(help="The naked scan: a mesh or point cloud (PLY, OBJ, STL...), metres, +Y up (millimetres/centimetres and Z-up are detected and converted with a warning).")],
+    out: Annotated[Path, typer.Option(help="Body folder to write: rigged.glb, rigged.npz, fitted.ply, fit.json.")],
+) -> None:
+    """Fit the body model to a naked scan (shape and joint angles, Eq. 4), rig the scan with it, measure the body."""
+    from pipeline.body.fit import FitError
+    from station.body import fit_scan_file
+
+    names = {"1a": "choosing the start", "1": "shape + major joints", "2": "all joints"}
+    last = {"stage": None}
+
+    def progress(p: dict) -> None:
+        if p["stage"] != last["stage"]:
+            last["stage"] = p["stage"]
+            typer.echo(f"  stage {p['stage']}: {names.get(p['stage'], p['stage'])}", err=True)
+
+    try:
+        doc = fit_scan_file(scan, out, progress=progress)
+    except (FitError, FileExistsError, OSError) as e:
+        _fail(str(e), code=1)
+    r = doc["residuals"]
+    typer.echo(
+        f"fitted in {doc['fit_seconds']:.1f} s, rigged in {doc['rig_seconds']:.1f} s: scan to body {r['scan_to_model_mean_mm']:.1f} mm mean "
+        f"({r['scan_to_model_p95_mm']:.1f} mm p95), {100 * r['model_matched']:.0f}% of the body matched"
+    )
+    m = doc["measurements"]
+    typer.echo("measurements: " + ", ".join(f"{k.removesuffix('_mm')} {v:.0f} mm" for k, v in m.items() if k.endswith("_mm")))
+    typer.echo(f"body written to {out}: rigged.glb, rigged.npz, fitted.ply, fit.json")
+    _warn(doc["warnings"])
+
+
+@app.command()
+def pose(
+    body_dir: Annotated[Path, typer.Argument(help="A body folder written by `station fit`.")],
+    joint: Annotated[list[str], typer.Option(help="Joint to turn (repeat with --angles for several), e.g. lowerarm_l, thigh_r, spine_02.")],
+    angles: Annotated[list[str], typer.Option(help="X,Y,Z degrees about the joint's bone axes (Y runs along the bone), one per --joint, added to the scanned pose.")],
+    out: Annotated[Path, typer.Option(help="Posed mesh to write (PLY/OBJ/GLB by extension).")] = Path("posed.ply"),
+) -> None:
+    """Pose the rigged scan (joint angles on top of the scanned pose) and write the posed mesh."""
+    import trimesh
+
+    from pipeline.body.model import BodyModel
+    from pipeline.body.rig import compose_pose
+    from station.body import load_body_dir
+
+    if len(joint) != len(angles):
+        _fail(f"give one --angles per --joint ({len(joint)} joints, {len(angles)} angle triples)")
+    try:
+        rigged, _ = load_body_dir(body_dir)
+    except (OSError, ValueError) as e:
+        _fail(str(e), code=1)
+    model = BodyModel.load()
+    p = rigged.pose
+    for name, a in zip(joint, angles):
+        try:
+            xyz = [float(x) for x in a.split(",")]
+        except ValueError:
+            xyz = []
+        if len(xyz) != 3:
+            _fail(f"--angles {a!r}: expected X,Y,Z in degrees, e.g. 0,0,45")
+        try:
+            p = compose_pose(model, p, name, xyz)
+        except KeyError as e:
+            _fail(e.args[0])
+    v = rigged.posed(model, p)
+    moved = np.linalg.norm(v - rigged.vertices, axis=1)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    trimesh.Trimesh(v, rigged.faces, vertex_colors=rigged.colors, process=False).export(out)
+    typer.echo(f"posed mesh written to {out}: {int((moved > 0.005).sum())} of {len(v)} vertices moved more than 5 mm (at most {moved.max() * 1000:.0f} mm)")
+
+
+@app.command()
 def devices() -> None:
     """List attached cameras and turntable serial ports, and what is missing with the fix."""
     from drivers.discovery import discover
@@ -235,6 +307,11 @@ def turntable_sim(
     if time_scale <= 0:
         _fail("--time-scale must be > 0")
     run_simulator(str(link), time_scale)
+
+
+from station.mocap_cmd import mocap  # noqa: E402  (a command module of its own)
+
+app.command(name="mocap")(mocap)
 
 
 def main(argv: Optional[list[str]] = None) -> None:
