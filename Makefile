@@ -5,6 +5,7 @@ demo: setup
 	.venv/bin/station demo
 
 test: setup
+	@tools/bootstrap.sh --test
 	.venv/bin/python -m pytest -q
 
 setup:

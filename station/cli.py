@@ -72,7 +72,7 @@ def demo(
     synth(subject, seed=seed, layers=layers, body="random", preview=True)
     n_layers = len([x for x in layers.split(",") if x.strip()])
     scans = out_dir / "rotations"
-    for old in (scans, out_dir / "scans"):
+    for old in (scans, out_dir / "scans", out_dir / "body"):
         if old.exists():
             shutil.rmtree(old)
     for layer in range(n_layers + 1):
@@ -86,7 +86,13 @@ def demo(
             rotation_dir=scans / f"layer_{layer}", out=out_dir / "scans" / f"layer_{layer}.ply", axis=None,
             voxel_size=0.004, frame_step=max(1, round(fps / 15)), icp_every=0, target_vertices=60000,
         )  # fmt: skip
-    typer.echo(f"\nOpen {subject / 'preview.png'} to see the subject; its rotations are in {scans}, the fused scans in {out_dir / 'scans'}.")
+        if layer == 0:
+            typer.echo("\nfitting the body model to the naked scan and rigging it")
+            fit(out_dir / "scans" / "layer_0.ply", out=out_dir / "body")
+    typer.echo(
+        f"\nOpen {subject / 'preview.png'} to see the subject; its rotations are in {scans}, the fused scans in {out_dir / 'scans'}, "
+        f"the rigged body in {out_dir / 'body'} (rigged.glb opens in Blender or any glTF viewer)."
+    )
 
 
 @app.command()

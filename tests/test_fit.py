@@ -187,6 +187,24 @@ def test_a_box_is_not_a_person(model):
         fit_body(pts, box.face_normals[face], model)
 
 
+def _check_glb_in_tools(path, n_vertices, n_joints):
+    """The Khronos validator finds no errors; Blender imports one armature with every bone, bound to the mesh."""
+    sys.path.insert(0, str(__import__("pathlib").Path(__file__).parents[1] / "tools"))
+    import gltf_check
+
+    try:
+        report = gltf_check.validate(path)
+    except gltf_check.ToolMissingError as e:
+        pytest.skip(f"glTF validator unavailable: {e}")
+    assert report["issues"]["numErrors"] == 0, report["issues"]["messages"][:5]
+    try:
+        b = gltf_check.blender_import(path)
+    except gltf_check.ToolMissingError as e:
+        pytest.skip(f"Blender unavailable: {e}")
+    assert b["armatures"] == 1 and b["bones"] == n_joints and b["vertices"] == n_vertices, b
+    assert b["armature_modifier"] and b["vertex_groups_are_joints"], b
+
+
 def _run(*args):
     return subprocess.run([sys.executable, "-m", "station.cli", *args], capture_output=True, text=True, timeout=600)
 
@@ -209,6 +227,7 @@ def test_cli_fit_and_pose_write_a_body_folder(model, fused, tmp_path):
     assert len(rigged.vertices) == len(fused["scan"].vertices)
     glb = trimesh.load(body / "rigged.glb")
     assert sum(len(g.vertices) for g in glb.geometry.values()) == len(rigged.vertices)
+    _check_glb_in_tools(body / "rigged.glb", len(rigged.vertices), model.n_joints)
     posed = tmp_path / "posed.ply"
     r = _run("pose", str(body), "--joint", "lowerarm_l", "--angles", "0,0,60", "--out", str(posed))
     assert r.returncode == 0, r.stderr

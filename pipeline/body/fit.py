@@ -568,9 +568,11 @@ def fit_body(
     # Stage 0: placement from the extent: floor, centre, facing; shape from the stature.
     centre_xz = np.median(pts[:, [0, 2]], axis=0)
     starts = []
+    model_centre = np.median(model.shape(betas0), axis=0)  # the Root (origin) is not under the body's middle
     for yaw in _facing_candidates(pts):
         Rg = Rotation.from_rotvec([0.0, yaw, 0.0]).as_matrix()
-        t = np.array([centre_xz[0], floor, centre_xz[1]])
+        c = Rg @ model_centre
+        t = np.array([centre_xz[0] - c[0], floor, centre_xz[1] - c[2]])
         for elev in s.arm_elevations:
             starts.append((yaw, elev, (betas0.copy(), _arm_raise_pose(model, elev), Rg, t)))
     # Stage 1a: from every start, a short placement + shape + major-joint fit; keep the best.

@@ -52,6 +52,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.body.model import rodrigues
+
 # glTF enums
 _FLOAT = 5126
 _UNSIGNED_BYTE = 5121
@@ -70,19 +72,6 @@ _ROTATION_TOL = 1e-4
 
 
 # ---- small rotation helpers ---------------------------------------------------------------------
-def _rodrigues(axis_angle: np.ndarray) -> np.ndarray:
-    """(..., 3) axis-angle, radians -> (..., 3, 3) rotation matrices."""
-    aa = np.asarray(axis_angle, dtype=np.float64)
-    theta = np.linalg.norm(aa, axis=-1, keepdims=True)
-    k = aa / np.where(theta < 1e-12, 1.0, theta)
-    kx, ky, kz = k[..., 0], k[..., 1], k[..., 2]
-    zero = np.zeros_like(kx)
-    K = np.stack([zero, -kz, ky, kz, zero, -kx, -ky, kx, zero], axis=-1).reshape(aa.shape[:-1] + (3, 3))
-    s = np.sin(theta)[..., None]
-    c = np.cos(theta)[..., None]
-    return np.eye(3) + s * K + (1.0 - c) * (K @ K)
-
-
 def quat_from_matrix(R: np.ndarray) -> np.ndarray:
     """Unit quaternions (x, y, z, w) of rotation matrices, w >= 0.
 
@@ -162,7 +151,7 @@ def pose_to_local_quaternions(parents: np.ndarray, joint_rotations: np.ndarray, 
     L = rest_local_rotations(parents, joint_rotations)
     if pose.shape[-2:] != L.shape[:1] + (3,):
         raise ValueError(f"pose must be (..., {L.shape[0]}, 3) axis-angle, got {pose.shape}")
-    return quat_from_matrix(L @ _rodrigues(pose))
+    return quat_from_matrix(L @ rodrigues(pose))
 
 
 # ---- input checks -------------------------------------------------------------------------------

@@ -30,6 +30,7 @@ import scipy.sparse.linalg
 from scipy.spatial.transform import Rotation
 
 from pipeline.body.fit import FitResult
+from pipeline.body.gltf import vertex_normals
 from pipeline.body.model import BodyModel, skin_vertices
 
 MAX_INFLUENCES = 8
@@ -117,14 +118,6 @@ def _edges(faces: np.ndarray) -> np.ndarray:
     return np.unique(e, axis=0)
 
 
-def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    n = np.zeros_like(v)
-    for c in range(3):
-        np.add.at(n, f[:, c], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-
-
 def transfer_weights(
     scan_vertices: np.ndarray,
     scan_faces: np.ndarray,
@@ -165,7 +158,7 @@ def transfer_weights(
     mv = model_vertices[corners]
     tn = np.cross(mv[:, 1] - mv[:, 0], mv[:, 2] - mv[:, 0])
     tn /= np.maximum(np.linalg.norm(tn, axis=1, keepdims=True), 1e-12)
-    sn = _vertex_normals(scan_vertices, scan_faces)
+    sn = vertex_normals(scan_vertices, scan_faces)
     amb = (d > max_distance) | (np.einsum("nc,nc->n", tn, sn) < min_cos)
     E = _edges(scan_faces)
     jump = 0.5 * np.abs(W[E[:, 0]] - W[E[:, 1]]).sum(1) > max_jump
