@@ -202,6 +202,7 @@ def evaluate_fit(model, fit, true_vertices, true_joints, true_rest, true_betas=N
         "measurement_errors_mm": {k: round(m_fit[k] - m_true[k], 1) for k in girths + lengths},
         "scan_to_model_mean_mm": fit.residuals["scan_to_model_mean_mm"],
         "fit_seconds": fit.seconds,
+        "fit_cpu_seconds": fit.cpu_seconds,
     }
     if true_betas is not None:
         b = np.asarray(true_betas)
@@ -247,7 +248,7 @@ def fit(subjects: int = 10) -> dict:
             fr = fit_body(mesh.vertices, mesh.vertex_normals, model)
             raw.append(evaluate_fit(model, fr, truth.body, truth.joints, subj.rest_vertices, subj.betas))
             print(f"subject {seed}: scanned in {scan_s:.0f} s; fused: vertex {e['vertex_error_mm']:.2f} mm, joints {e['joint_error_mm']:.2f} mm, "
-                  f"girths {e['girth_error_mm']:.1f} mm, lengths {e['length_error_mm']:.1f} mm, fit {e['fit_seconds']:.1f} s, rig {rig_s[-1]:.1f} s, "
+                  f"girths {e['girth_error_mm']:.1f} mm, lengths {e['length_error_mm']:.1f} mm, fit {e['fit_seconds']:.1f} s ({e['fit_cpu_seconds']:.1f} s CPU), rig {rig_s[-1]:.1f} s, "
                   f"posed {posed[-1]:.2f} mm; raw: vertex {raw[-1]['vertex_error_mm']:.2f} mm, joints {raw[-1]['joint_error_mm']:.2f} mm", flush=True)  # fmt: skip
     others = {}
     for name, kw in {
@@ -279,6 +280,8 @@ def fit(subjects: int = 10) -> dict:
         "beta_rms_error": mean(fused, "beta_rms_error"),
         "beta_correlation": mean(fused, "beta_correlation"),
         "fit_seconds": round(statistics.median(r["fit_seconds"] for r in fused), 3),
+        "fit_cpu_seconds": round(statistics.median(r["fit_cpu_seconds"] for r in fused), 3),
+        "load_average": round(__import__("os").getloadavg()[0], 2),
         "rig_seconds": round(statistics.median(rig_s), 3),
         "posed_vertex_distance_mm": round(float(np.mean(posed)), 3),
         "raw": {k: mean(raw, k) for k in ("vertex_error_mm", "joint_error_mm", "girth_error_mm", "length_error_mm", "beta_rms_error", "fit_seconds")},
@@ -294,7 +297,13 @@ def fit(subjects: int = 10) -> dict:
     return out
 
 
-BENCHMARKS = {"body-model": body_model, "fusion": fusion, "fit": fit}
+def _api() -> dict:
+    from station.service.bench import api
+
+    return api()
+
+
+BENCHMARKS = {"body-model": body_model, "fusion": fusion, "fit": fit, "api": _api}
 
 
 def run(name: str) -> dict:

@@ -315,9 +315,12 @@ def turntable_sim(
     run_simulator(str(link), time_scale)
 
 
-from station.mocap_cmd import mocap  # noqa: E402  (a command module of its own)
+# Command modules of their own.
+from station.mocap_cmd import mocap  # noqa: E402
+from station.service_cmd import register as register_service  # noqa: E402
 
 app.command(name="mocap")(mocap)
+register_service(app)  # serve, worker, config, db-upgrade, token create|list|revoke
 
 
 def main(argv: Optional[list[str]] = None) -> None:

@@ -1,0 +1,165 @@
+"""Health, system status, tokens, webhooks, the audit log."""
+
+from __future__ import annotations
+
+import datetime as dt
+import secrets
+from typing import Annotated
+
+import sqlalchemy as sa
+from fastapi import APIRouter, HTTPException, Query
+from fastapi.responses import JSONResponse
+
+from station.service.api.deps import Admin, IdPath, PageDep, StationDep, Viewer, WebhookManager, not_found, paginate
+from station.service.api.schemas import TokenCreate, WebhookCreate
+from station.service.auth import create_token, revoke
+from station.service.db import current_revision, head_revision, utcnow
+from station.service.models import ApiToken, AuditEntry, Job, WebhookDelivery, Webhook, WorkerRecord
+from station.service.webhooks import delivery_dict, validate_url, webhook_dict
+
+router = APIRouter()
+
+
+def _alive(w: WorkerRecord, now: dt.datetime, window: float) -> bool:
+    return w.state == "running" and (now - w.last_seen_at).total_seconds() < window
+
+
+@router.get("/health", summary="Liveness and readiness (no token needed)", tags=["system"])
+def health(st: StationDep):
+    checks = {}
+    ok = True
+    try:
+        st.db.ping()
+        rev = current_revision(st.db)
+        checks["database"] = "ok" if rev == head_revision() else f"schema at {rev}, code needs {head_revision()}"
+        ok = ok and rev == head_revision()
+    except Exception as e:
+        checks["database"] = f"unreachable: {type(e).__name__}"
+        ok = False
+    try:
+        st.queue.ping()
+        checks["queue"] = "ok"
+    except Exception as e:
+        checks["queue"] = f"unreachable: {type(e).__name__}"
+        ok = False
+    if ok:
+        with st.db.read() as db:
+            now = utcnow()
+            live = [w for w in db.scalars(sa.select(WorkerRecord).where(WorkerRecord.kind == "worker", WorkerRecord.state == "running")) if _alive(w, now, 10.0)]
+        checks["workers"] = len(live)
+    body = {"status": "ok" if ok else "degraded", "checks": checks, "devices": st.settings.devices}
+    return JSONResponse(body, status_code=200 if ok else 503)
+
+
+@router.get("/system", summary="Settings (secrets masked), workers, queue depth, job counts", tags=["system"])
+def system(st: StationDep, caller: Viewer) -> dict:
+    now = utcnow()
+    with st.db.read() as db:
+        workers = [{"id": w.id, "kind": w.kind, "host": w.host, "pid": w.pid, "state": w.state, "alive": _alive(w, now, 10.0),
+                    "started_at": w.started_at.isoformat(), "last_seen_at": w.last_seen_at.isoformat(), "current_job_id": w.current_job_id}
+                   for w in db.scalars(sa.select(WorkerRecord).order_by(WorkerRecord.started_at.desc()).limit(50))]  # fmt: skip
+        counts = dict(db.execute(sa.select(Job.state, sa.func.count()).group_by(Job.state)).all())
+    try:
+        queue = {"pending": st.queue.pending(), "scheduled": st.queue.scheduled()}
+    except Exception as e:
+        queue = {"error": f"{type(e).__name__}: {e}"}
+    sup = st.supervisor
+    return {
+        "daemon": {"id": st.id, "started_at": st.started_at.isoformat(), "recovered_scans": st.recovered},
+        "embedded_worker": None if sup is None else {"pid": sup.pid, "restarts": sup.restarts},
+        "workers": workers, "queue": queue, "jobs": counts,
+        "settings": st.settings.public_dict() if caller.role == "admin" else None,
+    }  # fmt: skip
+
+
+# --- tokens ---------------------------------------------------------------------------------------
+
+
+def token_dict(t: ApiToken) -> dict:
+    return {"id": t.id, "name": t.name, "role": t.role, "prefix": t.prefix, "created_by": t.created_by, "created_at": t.created_at.isoformat(),
+            "expires_at": t.expires_at.isoformat() if t.expires_at else None, "last_used_at": t.last_used_at.isoformat() if t.last_used_at else None,
+            "revoked_at": t.revoked_at.isoformat() if t.revoked_at else None}  # fmt: skip
+
+
+@router.post("/tokens", status_code=201, summary="Create a token (the secret is shown only in this answer)", tags=["tokens"])
+def new_token(body: TokenCreate, st: StationDep, caller: Admin) -> dict:
+    with st.db.write() as db:
+        row, token = create_token(db, body.name, body.role, dt.timedelta(days=body.expires_in_days) if body.expires_in_days else None, created_by=caller.actor)
+        return {**token_dict(row), "token": token}
+
+
+@router.get("/tokens", summary="Tokens (without secrets)", tags=["tokens"])
+def list_tokens(st: StationDep, caller: Admin, p: PageDep) -> dict:
+    with st.db.read() as db:
+        return paginate(db, sa.select(ApiToken), ApiToken.id, p, token_dict)
+
+
+@router.delete("/tokens/{token_id}", summary="Revoke a token", tags=["tokens"])
+def revoke_token(token_id: IdPath, st: StationDep, caller: Admin) -> dict:
+    with st.db.write() as db:
+        try:
+            return token_dict(revoke(db, token_id))
+        except LookupError:
+            raise not_found(f"token {token_id}") from None
+
+
+# --- webhooks -------------------------------------------------------------------------------------
+
+
+@router.post("/webhooks", status_code=201, summary="Subscribe a URL to events (the secret is shown only in this answer)", tags=["webhooks"])
+def new_webhook(body: WebhookCreate, st: StationDep, caller: WebhookManager) -> dict:
+    try:
+        url = validate_url(body.url)
+    except Exception as e:
+        raise HTTPException(422, str(e) if isinstance(e, ValueError) else f"invalid URL: {e}") from None
+    secret = body.secret or secrets.token_hex(24)
+    from station.service import events
+
+    with st.db.write() as db:
+        w = Webhook(url=url, secret=secret, event_types=body.event_types, created_by=caller.actor, last_event_id=events.last_id(db))
+        db.add(w)
+        db.flush()
+        return {**webhook_dict(w), "secret": secret}
+
+
+@router.get("/webhooks", summary="Webhooks", tags=["webhooks"])
+def list_webhooks(st: StationDep, caller: WebhookManager, p: PageDep) -> dict:
+    with st.db.read() as db:
+        return paginate(db, sa.select(Webhook), Webhook.id, p, webhook_dict)
+
+
+@router.delete("/webhooks/{webhook_id}", summary="Disable a webhook (its deliveries stay on record)", tags=["webhooks"])
+def delete_webhook(webhook_id: IdPath, st: StationDep, caller: WebhookManager) -> dict:
+    with st.db.write() as db:
+        w = db.get(Webhook, webhook_id)
+        if w is None:
+            raise not_found(f"webhook {webhook_id}")
+        w.active = False
+        return webhook_dict(w)
+
+
+@router.get("/webhooks/{webhook_id}/deliveries", summary="Deliveries of a webhook, newest first", tags=["webhooks"])
+def deliveries(webhook_id: IdPath, st: StationDep, caller: WebhookManager, p: PageDep, state: Annotated[str | None, Query(pattern="^(pending|delivered|failed)$")] = None) -> dict:
+    with st.db.read() as db:
+        if db.get(Webhook, webhook_id) is None:
+            raise not_found(f"webhook {webhook_id}")
+        q = sa.select(WebhookDelivery).where(WebhookDelivery.webhook_id == webhook_id)
+        if state:
+            q = q.where(WebhookDelivery.state == state)
+        return paginate(db, q, WebhookDelivery.id, p, delivery_dict)
+
+
+# --- audit ----------------------------------------------------------------------------------------
+
+
+def audit_dict(a: AuditEntry) -> dict:
+    return {"id": a.id, "at": a.at.isoformat(), "token_id": a.token_id, "actor": a.actor, "action": a.action, "target": a.target, "status": a.status, "client": a.client, "detail": a.detail}
+
+
+@router.get("/audit", summary="The audit log, newest first", tags=["audit"])
+def audit(st: StationDep, caller: Admin, p: PageDep, actor: Annotated[str | None, Query(max_length=120)] = None) -> dict:
+    with st.db.read() as db:
+        q = sa.select(AuditEntry)
+        if actor:
+            q = q.where(AuditEntry.actor.startswith(actor))
+        return paginate(db, q, AuditEntry.id, p, audit_dict)

@@ -1,0 +1,490 @@
+"""The booth's devices, owned by the daemon: one capture (or calibration) at a time.
+
+The camera and turntable come from their specs in the settings (:mod:`station.rig`):
+``camera = "virtual"`` renders a virtual subject that the daemon builds once under
+``DATA_DIR/virtual_subject`` (seed and garments from the settings; the scan of layer K shows it
+wearing its first K garments), ``virtual:SUBJECT_DIR`` another one, ``oakd[:ID]`` the OAK-D;
+``turntable = "simulated"`` runs the GRBL firmware on a pseudo-terminal, else it is the serial
+port.  The turntable stays connected between captures and is reconnected after an error; the
+camera is opened for each capture.
+
+A capture is a scan (``capturing``) and a ``capture`` job (``running``, owned by this daemon):
+
+1. the rotation is recorded into a staging folder (:func:`station.capture.capture_rotation`, with
+   the active axis calibration recorded in it), progress going to the job and to
+   ``capture.progress`` events;
+2. it is stored as a ``rotation`` artifact, the scan becomes ``processing`` and the stages are
+   planned (:func:`station.service.jobs.plan_session`) and sent to the workers;
+3. on any failure (stall, alarm, cable pulled, camera lost, an operator's abort) the scan and the
+   job fail with the reason and nothing is stored.
+
+If the daemon dies mid-capture, :func:`recover` (run at the next start) fails the scan and its
+job with the reason and removes the partial files.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import logging
+import shutil
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import sqlalchemy as sa
+
+from station.service import events
+from station.service.db import Database, utcnow
+from station.service.jobs import fail_scan, job_dict, plan_session, record_artifact, scan_dict
+from station.service.models import Calibration, Job, Scan, SubjectSession
+from station.service.settings import ServiceSettings
+from station.service.storage import ArtifactStore
+
+log = logging.getLogger("layerscan.booth")
+
+
+class BoothBusy(RuntimeError):
+    """Another capture or calibration is running (HTTP 409)."""
+
+
+class BoothUnavailable(RuntimeError):
+    """This process has no devices, or they cannot be used (HTTP 503)."""
+
+
+class CaptureRefused(ValueError):
+    """The capture request cannot be served as asked (HTTP 409/422; the message says why)."""
+
+    def __init__(self, message: str, status: int = 409):
+        super().__init__(message)
+        self.status = status
+
+
+def recover(db: Database, store: ArtifactStore, daemon_id: str) -> list[int]:
+    """After a restart: fail the captures (and calibrations) the previous daemon left running.
+
+    Returns the ids of the scans failed.  Only the daemon holding the data directory's lock calls
+    this, so every running capture job found is stale.
+    """
+    failed = []
+    with db.write() as s:
+        for job in s.scalars(sa.select(Job).where(Job.kind.in_(("capture", "calibrate")), Job.state.in_(("queued", "running")))):
+            owner = job.lease_owner or "an earlier daemon"
+            when = job.updated_at.isoformat(timespec="seconds") if job.updated_at else "?"
+            reason = f"interrupted: the station daemon ({owner}) stopped during the {job.kind} (last update {when}); nothing was stored, {'capture the layer again' if job.kind == 'capture' else 'run the calibration again'}"
+            job.state, job.error, job.finished_at, job.lease_owner, job.lease_expires_at = "failed", reason, utcnow(), None, None
+            job.message = "failed (interrupted)"
+            events.publish(s, "job.failed", job_dict(job), job.session_id if job.kind == "capture" else None)
+            if job.scan_id is not None:
+                fail_scan(s, job.scan_id, reason)
+                failed.append(job.scan_id)
+        for scan in s.scalars(sa.select(Scan).where(Scan.state == "capturing")):
+            fail_scan(s, scan.id, "interrupted: the station daemon stopped during the capture; capture the layer again")
+            failed.append(scan.id)
+    store.clean_staging(prefix="capture-")
+    store.clean_staging(prefix="calibrate-")
+    return failed
+
+
+def _layers_of_subject(subject_dir: Path) -> int:
+    m = json.loads((subject_dir / "manifest.json").read_text())
+    return len(m["scans"]) - 1
+
+
+class Booth:
+    """The devices and the one capture that may run on them."""
+
+    def __init__(self, settings: ServiceSettings, db: Database, store: ArtifactStore, enqueue, owner: str):
+        self.s = settings
+        self.db = db
+        self.store = store
+        self.enqueue = enqueue
+        self.owner = owner
+        self._busy = threading.Lock()
+        self._current: dict[str, Any] | None = None
+        self._tt_stack: contextlib.ExitStack | None = None
+        self._tt = None
+        self._sim = None
+        self._tt_lock = threading.Lock()
+        self._last_error: str | None = None
+        self._abort: str | None = None
+        self._subject_ready = threading.Event()
+        self._subject_error: str | None = None
+        self._threads: list[threading.Thread] = []
+        self._closed = False
+
+    # --- devices ------------------------------------------------------------------------------
+
+    @property
+    def virtual(self) -> bool:
+        return self.s.camera == "virtual" or self.s.camera.startswith("virtual:")
+
+    @property
+    def subject_dir(self) -> Path | None:
+        if self.s.camera == "virtual":
+            return self.s.virtual_subject_dir
+        if self.s.camera.startswith("virtual:"):
+            return Path(self.s.camera.split(":", 1)[1])
+        return None
+
+    def prepare(self) -> None:
+        """Build the virtual subject in the background if it is missing (a few seconds)."""
+        if not self.s.devices:
+            return
+        d = self.subject_dir
+        if d is None or (d / "manifest.json").exists():
+            if d is not None or not self.virtual:
+                self._subject_ready.set()
+            return
+        if self.s.camera != "virtual":
+            self._subject_error = f"{d} is not a virtual subject (make one with `station synth {d}`)"
+            self._subject_ready.set()
+            return
+
+        def build() -> None:
+            try:
+                from pipeline.synth.subject import make_subject, write_subject
+
+                names = [x.strip() for x in self.s.virtual_subject_layers.split(",") if x.strip()]
+                log.info("building the virtual subject (seed %s, %s) in %s", self.s.virtual_subject_seed, names or "naked", d)
+                write_subject(make_subject(self.s.virtual_subject_seed, names), d, preview=False)
+            except Exception as e:
+                self._subject_error = f"could not build the virtual subject: {e}"
+                log.exception("virtual subject")
+            finally:
+                self._subject_ready.set()
+
+        # Not joined at close: write_subject renames a finished folder into place, or leaves nothing.
+        threading.Thread(target=build, name="virtual-subject", daemon=True).start()
+
+    def _turntable(self):
+        """(driver, simulator or None), connected and unlocked; reconnects after an error."""
+        from station.rig import open_turntable
+
+        with self._tt_lock:
+            if self._tt is not None and not self._tt.connected:
+                self._drop_turntable()
+            if self._tt is None:
+                stack = contextlib.ExitStack()
+                try:
+                    self._tt, self._sim = stack.enter_context(open_turntable(self.s.turntable, self.s.time_scale))
+                except BaseException:
+                    stack.close()
+                    raise
+                self._tt_stack = stack
+            else:
+                self._tt.unlock()
+            return self._tt, self._sim
+
+    def _drop_turntable(self) -> None:
+        stack, self._tt_stack, self._tt, self._sim = self._tt_stack, None, None, None
+        if stack is not None:
+            try:
+                stack.close()
+            except Exception:
+                log.exception("closing the turntable")
+
+    def status(self) -> dict[str, Any]:
+        tt = self._tt
+        cur = dict(self._current) if self._current else None
+        return {
+            "owns_devices": self.s.devices,
+            "busy": cur is not None,
+            "current": cur,
+            "camera": {"spec": self.s.camera, "virtual": self.virtual, "subject_dir": str(self.subject_dir) if self.subject_dir else None,
+                       "subject_ready": self._subject_ready.is_set() and self._subject_error is None, "subject_error": self._subject_error,
+                       "layers_available": self._layers_available()},
+            "turntable": {"spec": self.s.turntable, "connected": bool(tt and tt.connected), "state": tt.state if tt else None,
+                          "angle_deg": tt.angle_deg if tt else None, "firmware": getattr(getattr(tt, "build_info", None), "version", None) if tt else None},
+            "time_scale": self.s.time_scale, "fps": self.s.fps, "capture_seconds": self.s.capture_seconds,
+            "last_error": self._last_error,
+        }  # fmt: skip
+
+    def _layers_available(self) -> int | None:
+        d = self.subject_dir
+        if d is None or not (d / "manifest.json").exists():
+            return None
+        try:
+            return _layers_of_subject(d)
+        except (OSError, ValueError, KeyError):
+            return None
+
+    # --- captures -----------------------------------------------------------------------------
+
+    def start_capture(self, session_id: int, layer: int, garment: str | None, seconds: float | None, actor: str) -> tuple[dict, dict]:
+        """Create the scan and its capture job and start turning; returns (scan, job) as dicts.
+
+        Raises:
+            BoothUnavailable, BoothBusy, CaptureRefused, LookupError (no such session).
+        """
+        if not self.s.devices or self._closed:
+            raise BoothUnavailable("this station process does not own the booth devices")
+        if layer < 0:
+            raise CaptureRefused("layer must be >= 0 (0 = naked)", 422)
+        seconds = float(seconds or self.s.capture_seconds)
+        if not 1.0 <= seconds <= 600.0:
+            raise CaptureRefused("seconds must be between 1 and 600", 422)
+        if self.virtual and self._subject_ready.is_set() and self._subject_error:
+            raise BoothUnavailable(self._subject_error)
+        avail = self._layers_available()
+        if avail is not None and layer > avail:
+            raise CaptureRefused(f"the virtual subject wears {avail} garment(s): layers 0..{avail} can be captured", 422)
+        if not self._busy.acquire(blocking=False):
+            cur = self._current or {}
+            raise BoothBusy(f"a {cur.get('kind', 'capture')} is running (job {cur.get('job_id')}, {100 * cur.get('fraction', 0):.0f}%); wait for it or abort it")
+        try:
+            with self.db.write() as db:
+                sess = db.get(SubjectSession, session_id)
+                if sess is None:
+                    raise LookupError(f"no session {session_id}")
+                if sess.state != "open":
+                    raise CaptureRefused(f"session {session_id} is {sess.state}: reopen it to capture")
+                top = db.scalar(sa.select(sa.func.max(Scan.layer)).where(Scan.session_id == session_id, Scan.state != "failed"))
+                highest = -1 if top is None else top
+                if layer > highest + 1:
+                    raise CaptureRefused(f"capture layer {highest + 1} first: layers are scanned in order (0 = naked, then one more garment each time)")
+                if garment is None and 1 <= layer <= len(sess.garments):
+                    garment = sess.garments[layer - 1]
+                version = (db.scalar(sa.select(sa.func.max(Scan.version)).where(Scan.session_id == session_id, Scan.layer == layer)) or 0) + 1
+                scan = Scan(session_id=session_id, layer=layer, version=version, garment=garment, source="capture", state="capturing",
+                            capture={"camera": self.s.camera, "turntable": self.s.turntable, "seconds": seconds, "time_scale": self.s.time_scale, "fps": self.s.fps, "by": actor})  # fmt: skip
+                db.add(scan)
+                db.flush()
+                job = Job(kind="capture", session_id=session_id, scan_id=scan.id, layer=layer, state="running", inputs={},
+                          inputs_key=hashlib.sha256(f"capture:{scan.id}".encode()).hexdigest(), params={"seconds": seconds},
+                          attempts=1, max_attempts=1, lease_owner=self.owner, started_at=utcnow(), message="starting the turntable")  # fmt: skip
+                db.add(job)
+                db.flush()
+                events.publish(db, "scan.capturing", scan_dict(scan), session_id)
+                events.publish(db, "job.running", job_dict(job), session_id)
+                out = (scan_dict(scan), job_dict(job))
+                self._current = {"kind": "capture", "scan_id": scan.id, "job_id": job.id, "session_id": session_id, "layer": layer,
+                                 "started_at": utcnow().isoformat(), "fraction": 0.0, "angle_deg": 0.0, "frames": 0, "phase": "starting"}  # fmt: skip
+        except BaseException:
+            self._current = None
+            self._busy.release()
+            raise
+        self._abort = None
+        t = threading.Thread(target=self._capture, args=(out[0], out[1], seconds), name=f"capture-{out[0]['id']}", daemon=True)
+        t.start()
+        self._threads = [x for x in self._threads if x.is_alive()] + [t]
+        return out
+
+    def _camera_spec(self, layer: int) -> str:
+        if self.virtual:
+            return f"virtual:{self.subject_dir}:{layer}"
+        return self.s.camera
+
+    def _active_calibration(self) -> dict | None:
+        with self.db.read() as db:
+            cal = db.scalar(sa.select(Calibration).where(Calibration.active.is_(True)).order_by(Calibration.id.desc()).limit(1))
+            return None if cal is None else dict(cal.doc)
+
+    def _progress_writer(self, job_id: int, session_id: int | None, scan_id: int | None, event_type: str):
+        last = {"t": 0.0}
+
+        def write(p: dict) -> None:
+            cur = self._current
+            if cur is not None:
+                cur.update(fraction=float(p.get("fraction", 0.0)), angle_deg=float(p.get("angle_deg", 0.0)), frames=int(p.get("frames", 0)), phase=p.get("phase", ""))
+            now = time.monotonic()
+            if now - last["t"] < 0.5 and p.get("phase") != "written":
+                return
+            last["t"] = now
+            msg = f"{p.get('phase', 'turning')} {p.get('angle_deg', 0.0):.1f} deg, {p.get('frames', 0)} frames"
+            try:
+                with self.db.write() as db:
+                    db.execute(sa.update(Job).where(Job.id == job_id).values(progress=float(p.get("fraction", 0.0)), message=msg))
+                    events.publish(db, event_type, {"job_id": job_id, "scan_id": scan_id, "angle_deg": round(float(p.get("angle_deg", 0.0)), 2),
+                                                    "fraction": round(float(p.get("fraction", 0.0)), 4), "frames": int(p.get("frames", 0))}, session_id)  # fmt: skip
+            except Exception:
+                log.exception("recording capture progress")
+
+        return write
+
+    def _wait_subject(self) -> None:
+        if self.virtual and not self._subject_ready.wait(timeout=300):
+            raise BoothUnavailable("the virtual subject is still being built")
+        if self._subject_error:
+            raise BoothUnavailable(self._subject_error)
+
+    def _capture(self, scan: dict, job: dict, seconds: float) -> None:
+        from drivers.camera.base import CameraError
+        from drivers.turntable import TurntableError
+        from station.capture import CaptureError, CaptureSettings, capture_rotation
+        from station.rig import open_camera
+
+        scan_id, job_id, session_id, layer = scan["id"], job["id"], scan["session_id"], scan["layer"]
+        staging = None
+        try:
+            self._wait_subject()
+            tt, sim = self._turntable()
+            cam = open_camera(self._camera_spec(layer), tt, sim, time_scale=self.s.time_scale, fps=self.s.fps)
+            staging = self.store.staging(f"capture-scan{scan_id}")
+            axis = self._active_calibration()
+            meta = {"camera": self._camera_spec(layer) if not self.virtual else f"virtual (layer {layer})", "turntable_port": self.s.turntable,
+                    "session_id": session_id, "layer": layer, "garment": scan["garment"], "scan_id": scan_id}  # fmt: skip
+            with cam:
+                manifest = capture_rotation(cam, tt, staging / "rotation", CaptureSettings(seconds=seconds, time_scale=self.s.time_scale),
+                                            progress=self._progress_writer(job_id, session_id, scan_id, "capture.progress"), axis=axis, metadata=meta)  # fmt: skip
+            stored = self.store.ingest(staging / "rotation", "rotation")
+            with self.db.write() as db:
+                j = db.get(Job, job_id)
+                sc = db.get(Scan, scan_id)
+                art, _ = record_artifact(db, session_id=session_id, scan_id=scan_id, layer=layer, kind="rotation", stored=stored, inputs_key=j.inputs_key,
+                                         meta={"stats": manifest["stats"], "warnings": manifest["warnings"], "source": "capture"}, job_id=job_id)  # fmt: skip
+                j.state, j.progress, j.finished_at, j.artifact_id, j.lease_owner = "succeeded", 1.0, utcnow(), art.id, None
+                j.message = f"{manifest['stats']['frames']} frames over {manifest['stats']['angle_span_deg']:.1f} deg"
+                events.publish(db, "job.succeeded", job_dict(j), session_id)
+                sc.state = "processing"
+                sc.capture = {**sc.capture, "stats": manifest["stats"], "warnings": manifest["warnings"]}
+                events.publish(db, "scan.processing", scan_dict(sc), session_id)
+                follow = plan_session(db, self.s, session_id)
+            self._last_error = None
+            for jid in follow:
+                self.enqueue(jid)
+        except Exception as e:
+            expected = (CaptureError, CameraError, TurntableError, BoothUnavailable, OSError, ValueError)
+            reason = self._abort or (str(e) if isinstance(e, expected) else f"{type(e).__name__}: {e}")
+            if not isinstance(e, expected):
+                log.exception("capture of scan %s", scan_id)
+            else:
+                log.warning("capture of scan %s failed: %s", scan_id, reason)
+            self._last_error = reason
+            if isinstance(e, TurntableError):
+                with self._tt_lock:
+                    self._drop_turntable()
+            self._fail(job_id, reason, session_id, scan_id)
+        finally:
+            if staging is not None:
+                shutil.rmtree(staging, ignore_errors=True)
+            self._current = None
+            self._busy.release()
+
+    def _fail(self, job_id: int, reason: str, session_id: int | None, scan_id: int | None) -> None:
+        try:
+            with self.db.write() as db:
+                j = db.get(Job, job_id)
+                j.state, j.error, j.finished_at, j.lease_owner, j.message = "failed", reason, utcnow(), None, "failed"
+                events.publish(db, "job.failed", job_dict(j), session_id)
+                fail_scan(db, scan_id, reason)
+                events.publish(db, "device.error", {"device": "booth", "message": reason}, session_id)
+        except Exception:
+            log.exception("recording the failure of job %s", job_id)
+
+    def abort(self, actor: str) -> dict:
+        """Stop the platter now (the controller's soft reset); the running capture fails with the reason."""
+        cur = self._current
+        if cur is None:
+            raise CaptureRefused("nothing is running")
+        self._abort = f"aborted by {actor}"
+        tt = self._tt
+        if tt is not None and tt.connected:
+            tt.stop()
+        return cur
+
+    # --- calibration --------------------------------------------------------------------------
+
+    def start_calibration(self, actor: str) -> dict:
+        """Run the axis calibration on the devices (the board stands on the platter); returns the job."""
+        if not self.s.devices or self._closed:
+            raise BoothUnavailable("this station process does not own the booth devices")
+        if not self._busy.acquire(blocking=False):
+            cur = self._current or {}
+            raise BoothBusy(f"a {cur.get('kind', 'capture')} is running (job {cur.get('job_id')}); wait for it or abort it")
+        try:
+            with self.db.write() as db:
+                job = Job(kind="calibrate", session_id=None, layer=0, state="running", inputs={}, inputs_key=hashlib.sha256(f"calibrate:{time.time()}".encode()).hexdigest(),
+                          params={}, attempts=1, max_attempts=1, lease_owner=self.owner, started_at=utcnow(), message="turning the board")  # fmt: skip
+                db.add(job)
+                db.flush()
+                out = job_dict(job)
+            self._current = {"kind": "calibrate", "job_id": out["id"], "started_at": utcnow().isoformat(), "fraction": 0.0}
+        except BaseException:
+            self._current = None
+            self._busy.release()
+            raise
+        self._abort = None
+        t = threading.Thread(target=self._calibrate, args=(out["id"], actor), name="calibrate", daemon=True)
+        t.start()
+        self._threads.append(t)
+        return out
+
+    def _calibrate(self, job_id: int, actor: str) -> None:
+        from drivers.camera.base import CameraError
+        from drivers.turntable import TurntableError
+        from station.calibrate import CalibrationError, calibrate_axis
+        from station.rig import open_camera
+
+        steps = {"n": 0}
+        try:
+            tt, sim = self._turntable()
+            spec = self.s.calibration_camera or ("virtual:board" if self.virtual else self.s.camera)
+            with open_camera(spec, tt, sim, time_scale=self.s.time_scale, fps=self.s.fps) as cam:
+
+                def say(line: str) -> None:
+                    steps["n"] += 1
+                    with self.db.write() as db:
+                        db.execute(sa.update(Job).where(Job.id == job_id).values(progress=min(steps["n"] / 13.0, 0.99), message=line))
+
+                cal = calibrate_axis(cam, tt, progress=say)
+            doc = {"kind": "layerscan.axis_calibration", "created": utcnow().isoformat(timespec="seconds"), **cal.to_dict(), "camera": spec, "turntable_port": self.s.turntable}
+            with self.db.write() as db:
+                row = activate_calibration(db, doc, "run", actor)
+                j = db.get(Job, job_id)
+                j.state, j.progress, j.finished_at, j.lease_owner = "succeeded", 1.0, utcnow(), None
+                j.message = f"calibration {row.id}: {cal.views} views, residual {cal.residual_mm:.2f} mm"
+                j.params = {"calibration_id": row.id}
+                events.publish(db, "job.succeeded", job_dict(j), None)
+        except Exception as e:
+            reason = self._abort or str(e)
+            if not isinstance(e, (CalibrationError, CameraError, TurntableError, OSError, ValueError)):
+                log.exception("calibration")
+            if isinstance(e, TurntableError):
+                with self._tt_lock:
+                    self._drop_turntable()
+            self._fail(job_id, reason, None, None)
+        finally:
+            self._current = None
+            self._busy.release()
+
+    def close(self) -> None:
+        self._closed = True
+        if self._current is not None:
+            try:
+                self.abort("the daemon shutting down")
+            except Exception:
+                pass
+        for t in self._threads:
+            t.join(timeout=10)
+        with self._tt_lock:
+            self._drop_turntable()
+
+
+def calibration_dict(c: Calibration) -> dict[str, Any]:
+    return {"id": c.id, "created_at": c.created_at.isoformat(), "source": c.source, "residual_mm": c.residual_mm, "views": c.views, "active": c.active, "created_by": c.created_by, "doc": c.doc}
+
+
+def activate_calibration(db, doc: dict, source: str, actor: str) -> Calibration:
+    """Validate a calibration document, store it and make it the active one."""
+    from pipeline.calibration import AxisCalibration
+
+    if doc.get("kind") != "layerscan.axis_calibration":
+        raise ValueError("not an axis calibration: expected kind = layerscan.axis_calibration (as `station calibrate` writes)")
+    try:
+        cal = AxisCalibration.from_dict(doc)
+        T = cal.camera_to_turntable()
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"malformed axis calibration: missing or invalid {e}") from None
+    import numpy as np
+
+    if not np.all(np.isfinite(T)) or not np.isfinite(cal.residual_mm):
+        raise ValueError("malformed axis calibration: values must be finite")
+    db.execute(sa.update(Calibration).where(Calibration.active.is_(True)).values(active=False))
+    row = Calibration(source=source, residual_mm=float(cal.residual_mm), views=int(cal.views), doc=doc, active=True, created_by=actor)
+    db.add(row)
+    db.flush()
+    events.publish(db, "calibration.created", calibration_dict(row), None)
+    return row

@@ -1,0 +1,402 @@
+"""The job lifecycle, kept in the database so that it survives any crash.
+
+Huey only carries "run job N" messages (:mod:`station.service.queue`); what a job is, whether it
+runs, and what it made are rows here:
+
+- **planning** (:func:`plan_session`): for every current scan of a session and every stage that
+  applies to its layer, compute the inputs key; if no artifact carries that key and no job with it
+  is queued or running, create a ``queued`` job.  The caller enqueues the returned job ids *after*
+  its transaction committed.
+- **claiming** (:func:`claim`): one conditional ``UPDATE`` moves a job from ``queued`` (whose
+  ``run_after`` has come) or from ``running`` with an expired lease to ``running`` under this
+  worker's name, counting the attempt.  Two workers given the same message: one wins, the other
+  does nothing.  A duplicate message for a finished job does nothing.
+- **the lease**: while a job runs its worker renews ``lease_expires_at`` every third of
+  ``job_lease_seconds``.  A worker that is killed stops renewing; :func:`reap` (run by every
+  worker every few seconds) puts such jobs back to ``queued`` (or fails them when their attempts
+  are used up) and re-sends their message; it also re-sends queued jobs whose message may have
+  been lost (enqueued long ago and never claimed).
+- **results** (:func:`record_artifact`): an artifact is stored under its content hash and its row
+  is unique per (session, layer, kind, inputs key): re-running a job with the same inputs finds
+  the artifact and reuses it (the job is marked ``reused``), a race between two runs inserts one.
+- **failure**: :class:`station.service.stages.StageInputError` fails the job at once; any other
+  error retries after ``job_retry_delay * 2**(attempt-1)`` seconds until ``job_max_attempts``.
+  A job failed for good fails its scan, with the reason.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as dt
+import logging
+import shutil
+import threading
+import time
+import traceback
+from typing import Any
+
+import sqlalchemy as sa
+from sqlalchemy.orm import Session
+
+from station.service import events
+from station.service.db import Database, utcnow
+from station.service.models import JOB_FINAL, Artifact, Job, Scan
+from station.service.settings import ServiceSettings
+from station.service.stages import STAGES, PlanContext, StageAborted, StageInputError, StageRun, inputs_key, stage
+from station.service.storage import ArtifactStore, Stored
+
+log = logging.getLogger("layerscan.jobs")
+ACTIVE = ("queued", "running")
+
+
+# --- serialisation for the API and events -------------------------------------------------------
+
+
+def job_dict(j: Job) -> dict[str, Any]:
+    return {
+        "id": j.id, "kind": j.kind, "session_id": j.session_id, "scan_id": j.scan_id, "layer": j.layer, "state": j.state,
+        "progress": round(j.progress, 4), "message": j.message, "error": j.error, "attempts": j.attempts,
+        "max_attempts": j.max_attempts, "inputs": j.inputs, "inputs_key": j.inputs_key, "params": j.params,
+        "artifact_id": j.artifact_id, "reused": j.reused, "worker": j.lease_owner,
+        "created_at": _iso(j.created_at), "started_at": _iso(j.started_at), "finished_at": _iso(j.finished_at),
+        "run_after": _iso(j.run_after),
+    }  # fmt: skip
+
+
+def artifact_dict(a: Artifact) -> dict[str, Any]:
+    return {
+        "id": a.id, "session_id": a.session_id, "scan_id": a.scan_id, "layer": a.layer, "kind": a.kind, "version": a.version,
+        "content_hash": a.content_hash, "inputs_key": a.inputs_key, "size_bytes": a.size_bytes, "file_count": a.file_count,
+        "meta": a.meta, "job_id": a.job_id, "created_at": _iso(a.created_at),
+    }  # fmt: skip
+
+
+def scan_dict(s: Scan) -> dict[str, Any]:
+    return {
+        "id": s.id, "session_id": s.session_id, "layer": s.layer, "version": s.version, "garment": s.garment, "source": s.source,
+        "state": s.state, "failure_reason": s.failure_reason, "capture": s.capture,
+        "created_at": _iso(s.created_at), "updated_at": _iso(s.updated_at),
+    }  # fmt: skip
+
+
+def _iso(t: dt.datetime | None) -> str | None:
+    return None if t is None else t.isoformat()
+
+
+# --- artifacts ------------------------------------------------------------------------------------
+
+
+def record_artifact(db: Session, *, session_id: int, scan_id: int | None, layer: int, kind: str, stored: Stored,
+                    inputs_key: str, meta: dict, job_id: int | None) -> tuple[Artifact, bool]:  # fmt: skip
+    """The artifact row for a stored folder: (row, created).  An existing row with the same inputs
+    key is returned as it is (created False): same inputs, same version."""
+    q = sa.select(Artifact).where(Artifact.session_id == session_id, Artifact.layer == layer, Artifact.kind == kind, Artifact.inputs_key == inputs_key)
+    existing = db.scalar(q)
+    if existing is not None:
+        return existing, False
+    for _ in range(5):
+        version = (db.scalar(sa.select(sa.func.max(Artifact.version)).where(Artifact.session_id == session_id, Artifact.layer == layer, Artifact.kind == kind)) or 0) + 1
+        try:
+            with db.begin_nested():
+                a = Artifact(session_id=session_id, scan_id=scan_id, layer=layer, kind=kind, version=version, content_hash=stored.content_hash,
+                             inputs_key=inputs_key, path=stored.path, size_bytes=stored.size_bytes, file_count=stored.file_count, meta=meta, job_id=job_id)  # fmt: skip
+                db.add(a)
+                db.flush()
+        except sa.exc.IntegrityError:
+            existing = db.scalar(q)
+            if existing is not None:
+                return existing, False
+            continue  # another version number was taken meanwhile
+        events.publish(db, "artifact.created", artifact_dict(a), session_id)
+        return a, True
+    raise RuntimeError("could not allocate an artifact version (too much contention)")
+
+
+# --- planning -------------------------------------------------------------------------------------
+
+
+def plan_session(db: Session, settings: ServiceSettings, session_id: int, force_scan_id: int | None = None) -> list[int]:
+    """Create the jobs that can run now for a session; returns their ids (enqueue after commit).
+
+    ``force_scan_id``: also create jobs for that scan's stages whose artifact already exists (a
+    re-run: each such job finds its artifact and completes as ``reused``).
+    Scans whose stages have all produced their artifacts become ``ready``.
+    """
+    new: list[int] = []
+    scans = db.scalars(sa.select(Scan).where(Scan.session_id == session_id, Scan.state.in_(("processing", "ready"))).order_by(Scan.layer, Scan.version)).all()
+    for scan in scans:
+        ctx = PlanContext(db, scan, settings)
+        complete = True
+        for st in STAGES:
+            if not st.applies(scan.layer):
+                continue
+            inputs = st.inputs(ctx)
+            if inputs is None:
+                complete = False
+                continue
+            params = st.params(settings)
+            key = inputs_key(st, inputs, params)
+            done = db.scalar(sa.select(Artifact.id).where(Artifact.session_id == session_id, Artifact.layer == scan.layer, Artifact.kind == st.produces, Artifact.inputs_key == key))
+            if done is not None and force_scan_id != scan.id:
+                continue
+            complete = complete and done is not None
+            active = db.scalar(sa.select(Job.id).where(Job.kind == st.name, Job.scan_id == scan.id, Job.inputs_key == key, Job.state.in_(ACTIVE)))
+            if active is not None:
+                complete = False
+                continue
+            job = Job(kind=st.name, session_id=session_id, scan_id=scan.id, layer=scan.layer, state="queued", inputs={k: a.id for k, a in inputs.items()},
+                      inputs_key=key, params=params, max_attempts=settings.job_max_attempts, message="waiting for a worker", enqueued_at=utcnow())  # fmt: skip
+            db.add(job)
+            db.flush()
+            events.publish(db, "job.queued", job_dict(job), session_id)
+            new.append(job.id)
+            complete = False
+        if complete and scan.state != "ready":
+            scan.state = "ready"
+            events.publish(db, "scan.ready", scan_dict(scan), session_id)
+        elif not complete and scan.state == "ready":
+            scan.state = "processing"
+            events.publish(db, "scan.processing", scan_dict(scan), session_id)
+    return new
+
+
+# --- claiming, the lease, finishing ------------------------------------------------------------
+
+
+def claim(db: Session, job_id: int, owner: str, lease_seconds: float) -> Job | None:
+    """Take the job for ``owner`` if it may run now; None if another has it, it is finished, or its
+    retry is not due yet."""
+    now = utcnow()
+    res = db.execute(
+        sa.update(Job)
+        .where(Job.id == job_id, Job.kind != "capture",
+               sa.or_(sa.and_(Job.state == "queued", sa.or_(Job.run_after.is_(None), Job.run_after <= now)),
+                      sa.and_(Job.state == "running", Job.lease_expires_at < now)))
+        .values(state="running", attempts=Job.attempts + 1, lease_owner=owner, lease_expires_at=now + dt.timedelta(seconds=lease_seconds),
+                started_at=sa.func.coalesce(Job.started_at, now), message="running", error=None)
+        .execution_options(synchronize_session=False)
+    )  # fmt: skip
+    if res.rowcount != 1:
+        return None
+    job = db.get(Job, job_id, populate_existing=True)
+    events.publish(db, "job.running", job_dict(job), job.session_id)
+    return job
+
+
+def renew(db: Session, job_id: int, owner: str, lease_seconds: float, progress: float | None = None, message: str | None = None) -> bool:
+    """Extend the lease (and record progress); False if the job is no longer ours (cancelled, taken over)."""
+    values: dict[str, Any] = {"lease_expires_at": utcnow() + dt.timedelta(seconds=lease_seconds)}
+    if progress is not None:
+        values["progress"] = progress
+    if message is not None:
+        values["message"] = message
+    res = db.execute(sa.update(Job).where(Job.id == job_id, Job.lease_owner == owner, Job.state == "running").values(**values).execution_options(synchronize_session=False))
+    return res.rowcount == 1
+
+
+def succeed(db: Session, job: Job, artifact: Artifact, reused: bool) -> None:
+    job.state, job.progress, job.finished_at = "succeeded", 1.0, utcnow()
+    job.artifact_id, job.reused, job.lease_owner, job.lease_expires_at = artifact.id, reused, None, None
+    job.message = f"{'reused' if reused else 'made'} {artifact.kind} v{artifact.version}"
+    events.publish(db, "job.succeeded", job_dict(job), job.session_id)
+
+
+def fail_scan(db: Session, scan_id: int | None, reason: str) -> None:
+    if scan_id is None:
+        return
+    scan = db.get(Scan, scan_id)
+    if scan is not None and scan.state != "failed":
+        scan.state, scan.failure_reason = "failed", reason
+        events.publish(db, "scan.failed", scan_dict(scan), scan.session_id)
+
+
+def fail_or_retry(db: Session, job: Job, error: str, permanent: bool, settings: ServiceSettings) -> float | None:
+    """Record a failed attempt; returns the delay before the retry, or None if the job failed for good."""
+    job.lease_owner, job.lease_expires_at = None, None
+    if permanent or job.attempts >= job.max_attempts:
+        job.state, job.error, job.finished_at = "failed", error, utcnow()
+        why = "cannot work on these inputs" if permanent else f"gave up after {job.attempts} attempts"
+        job.message = f"failed ({why})"
+        events.publish(db, "job.failed", job_dict(job), job.session_id)
+        fail_scan(db, job.scan_id, f"{job.kind} failed ({why}): {error}")
+        return None
+    delay = settings.job_retry_delay * 2 ** max(job.attempts - 1, 0)
+    job.state, job.error = "queued", error
+    job.run_after = utcnow() + dt.timedelta(seconds=delay)
+    job.enqueued_at = utcnow()
+    job.message = f"attempt {job.attempts} of {job.max_attempts} failed; retrying in {delay:.0f} s"
+    events.publish(db, "job.retrying", job_dict(job), job.session_id)
+    return delay
+
+
+def cancel(db: Session, job: Job, who: str) -> None:
+    if job.state in JOB_FINAL:
+        raise ValueError(f"job {job.id} is {job.state} already")
+    if job.kind == "capture":
+        raise ValueError("a capture is stopped with POST /api/v1/devices/abort")
+    job.state, job.finished_at, job.lease_owner, job.lease_expires_at = "cancelled", utcnow(), None, None
+    job.message = f"cancelled by {who}"
+    events.publish(db, "job.cancelled", job_dict(job), job.session_id)
+    fail_scan(db, job.scan_id, f"{job.kind} cancelled by {who}; reprocess the scan to run it again")
+
+
+def reap(db: Session, stale_enqueue_seconds: float) -> list[int]:
+    """Jobs to (re)send: running jobs whose lease expired (their worker died) go back to queued or
+    fail when out of attempts; queued jobs not claimed long after being sent are sent again."""
+    now = utcnow()
+    out = []
+    for job in db.scalars(sa.select(Job).where(Job.state == "running", Job.kind != "capture", Job.lease_expires_at < now).with_for_update(skip_locked=True)):
+        previous = job.lease_owner
+        job.lease_owner, job.lease_expires_at = None, None
+        reason = f"worker {previous} stopped renewing its lease while running attempt {job.attempts}"
+        if job.attempts >= job.max_attempts:
+            job.state, job.error, job.finished_at = "failed", reason, now
+            job.message = f"failed (gave up after {job.attempts} attempts)"
+            events.publish(db, "job.failed", job_dict(job), job.session_id)
+            fail_scan(db, job.scan_id, f"{job.kind} failed (gave up after {job.attempts} attempts): {reason}")
+            continue
+        job.state, job.run_after, job.enqueued_at, job.message = "queued", None, now, f"requeued: {reason}"
+        events.publish(db, "job.requeued", job_dict(job), job.session_id)
+        out.append(job.id)
+    stale = now - dt.timedelta(seconds=stale_enqueue_seconds)
+    for job in db.scalars(sa.select(Job).where(Job.state == "queued", Job.kind != "capture", sa.or_(Job.enqueued_at.is_(None), Job.enqueued_at < stale),
+                                               sa.or_(Job.run_after.is_(None), Job.run_after < stale))):  # fmt: skip
+        job.enqueued_at = now
+        out.append(job.id)
+    return out
+
+
+# --- running one job ------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class JobContext:
+    """What a worker needs to run jobs."""
+
+    settings: ServiceSettings
+    db: Database
+    store: ArtifactStore
+    owner: str
+    enqueue: Any  # callable(job_id, delay=0.0)
+    current: set = dataclasses.field(default_factory=set)
+
+
+def execute(ctx: JobContext, job_id: int) -> str:
+    """Claim and run one job to its end; returns what happened (for logs)."""
+    s = ctx.settings
+    with ctx.db.write() as db:
+        kind = db.scalar(sa.select(Job.kind).where(Job.id == job_id))
+        try:
+            st = stage(kind) if kind is not None else None
+        except KeyError:
+            # A newer station planned a stage this worker does not have: leave the job queued for a
+            # worker that does (the reaper re-sends it).
+            log.warning("job %s is a %r job, which this worker does not know; upgrade the worker", job_id, kind)
+            return "unknown stage"
+        job = claim(db, job_id, ctx.owner, s.job_lease_seconds)
+        if job is None:
+            return "not claimed"
+        inputs = {name: db.get(Artifact, aid) for name, aid in job.inputs.items()}
+        session_id, scan_id, layer, key, params = job.session_id, job.scan_id, job.layer, job.inputs_key, dict(job.params)
+        existing = db.scalar(sa.select(Artifact).where(Artifact.session_id == session_id, Artifact.layer == layer, Artifact.kind == st.produces, Artifact.inputs_key == key))
+        if existing is not None:
+            succeed(db, job, existing, reused=True)
+            follow = plan_session(db, s, session_id)
+            existing_reused = True
+        else:
+            existing_reused = False
+    if existing_reused:
+        for j in follow:
+            ctx.enqueue(j)
+        return "reused"
+    if any(a is None for a in inputs.values()):
+        with ctx.db.write() as db:
+            job = db.get(Job, job_id)
+            fail_or_retry(db, job, "an input artifact no longer exists", True, s)
+        return "failed"
+
+    ctx.current.add(job_id)
+    ctx.store.clean_staging(prefix=f"job{job_id}-")
+    out = ctx.store.staging(f"job{job_id}-a")
+    lost = threading.Event()
+    stop = threading.Event()
+    state = {"progress": 0.0, "message": "running", "last": 0.0}
+    lock = threading.Lock()
+
+    def heartbeat() -> None:
+        while not stop.wait(s.job_lease_seconds / 3.0):
+            try:
+                with ctx.db.write() as db:
+                    with lock:
+                        p, m = state["progress"], state["message"]
+                    if not renew(db, job_id, ctx.owner, s.job_lease_seconds, p, m):
+                        lost.set()
+                        return
+            except Exception:  # the database is briefly away: try again next beat
+                log.exception("lease renewal of job %s failed", job_id)
+
+    def progress(fraction: float, message: str) -> None:
+        if lost.is_set():
+            raise StageAborted("the job was cancelled or taken over by another worker")
+        with lock:
+            state["progress"], state["message"] = float(min(max(fraction, 0.0), 1.0)), message
+        now = time.monotonic()
+        if now - state["last"] >= 0.5:
+            state["last"] = now
+            with ctx.db.write() as db:
+                if not renew(db, job_id, ctx.owner, s.job_lease_seconds, state["progress"], message):
+                    lost.set()
+                    raise StageAborted("the job was cancelled or taken over by another worker")
+                events.publish(db, "job.progress", {"job_id": job_id, "kind": st.name, "scan_id": scan_id, "progress": round(state["progress"], 4), "message": message}, session_id)
+
+    beat = threading.Thread(target=heartbeat, name=f"lease-{job_id}", daemon=True)
+    beat.start()
+    try:
+        run = StageRun(
+            inputs={n: ctx.store.folder(a.path) for n, a in inputs.items()},
+            artifacts={n: {"id": a.id, "kind": a.kind, "layer": a.layer, "version": a.version, "content_hash": a.content_hash} for n, a in inputs.items()},
+            params=params, out=out, session_id=session_id, layer=layer, progress=progress,
+        )  # fmt: skip
+        summary = st.run(run)
+        if lost.is_set():
+            raise StageAborted("the job was cancelled or taken over by another worker")
+        stored = ctx.store.ingest(out, st.produces)
+    except StageAborted as e:
+        shutil.rmtree(out, ignore_errors=True)
+        log.info("job %s aborted: %s", job_id, e)
+        return "aborted"
+    except Exception as e:
+        shutil.rmtree(out, ignore_errors=True)
+        permanent = isinstance(e, StageInputError)
+        err = str(e) if permanent else f"{type(e).__name__}: {e}"
+        log.warning("job %s (%s) attempt failed: %s%s", job_id, st.name, err, "" if permanent else "\n" + traceback.format_exc())
+        with ctx.db.write() as db:
+            job = db.get(Job, job_id)
+            if job is None or job.state != "running" or job.lease_owner != ctx.owner:
+                return "aborted"
+            delay = fail_or_retry(db, job, err, permanent, s)
+        if delay is not None:
+            ctx.enqueue(job_id, delay=delay)
+            return "retrying"
+        return "failed"
+    finally:
+        stop.set()
+        beat.join(timeout=5)
+        ctx.current.discard(job_id)
+
+    with ctx.db.write() as db:
+        job = db.get(Job, job_id)
+        if job is None or job.state == "cancelled":  # cancelled (or its session deleted) after its last progress report
+            referenced = db.scalar(sa.select(Artifact.id).where(Artifact.path == stored.path).limit(1))
+            log.info("job %s was cancelled while finishing; its result is not kept", job_id)
+            if referenced is None:
+                shutil.rmtree(ctx.store.folder(stored.path), ignore_errors=True)
+            return "aborted"
+        art, created = record_artifact(db, session_id=session_id, scan_id=scan_id, layer=layer, kind=st.produces, stored=stored,
+                                       inputs_key=key, meta=summary, job_id=job_id)  # fmt: skip
+        if job.state == "running" and job.lease_owner == ctx.owner:
+            succeed(db, job, art, reused=not created)
+        follow = plan_session(db, s, session_id)
+    for j in follow:
+        ctx.enqueue(j)
+    return "succeeded"

@@ -1,0 +1,421 @@
+"""The station service end to end: a real `station serve` (uvicorn on a loopback port, a real
+SQLite file, the Huey SQLite queue, its embedded worker process, the virtual camera and the
+simulated turntable on a pseudo-terminal), driven only through HTTP."""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import http.server
+import io
+import json
+import threading
+import zipfile
+
+import httpx
+import numpy as np
+import pytest
+
+from station.service.harness import FAST, StationProcess, admin_token, wait_for
+
+UPLOAD_LIMIT = 40 * 1024 * 1024
+
+
+class _Receiver(http.server.BaseHTTPRequestHandler):
+    received: list = []
+
+    def do_POST(self):
+        body = self.rfile.read(int(self.headers["content-length"]))
+        self.received.append((dict(self.headers), body))
+        self.send_response(204)
+        self.end_headers()
+
+    def log_message(self, *a):
+        pass
+
+
+@pytest.fixture(scope="module")
+def receiver():
+    _Receiver.received = []
+    srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _Receiver)
+    t = threading.Thread(target=srv.serve_forever, daemon=True)
+    t.start()
+    yield srv, _Receiver.received
+    srv.shutdown()
+
+
+@pytest.fixture(scope="module")
+def station(tmp_path_factory):
+    d = tmp_path_factory.mktemp("station")
+    settings = {**FAST, "data_dir": d / "data", "max_upload_bytes": UPLOAD_LIMIT}
+    token = admin_token(settings)
+    st = StationProcess(settings, d / "station.log").start()
+    yield st, token
+    code = st.stop()
+    log = st.log()
+    assert code == 0, log[-3000:]
+    assert "Traceback" not in log, log[-5000:]
+
+
+@pytest.fixture(scope="module")
+def api(station):
+    st, token = station
+    with st.client(token) as c:
+        yield c
+
+
+def _role_token(api, role: str) -> str:
+    r = api.post("/tokens", json={"name": f"a {role}", "role": role})
+    assert r.status_code == 201, r.text
+    return r.json()["token"]
+
+
+def _wait_scan(api, scan_id: int, timeout: float = 300.0) -> dict:
+    def done():
+        s = api.get(f"/scans/{scan_id}").json()
+        return s if s["state"] in ("ready", "failed") else None
+
+    return wait_for(done, timeout, f"scan {scan_id} to finish")
+
+
+def test_tokens_roles_and_the_audit_log(station, api):
+    """No token, a malformed, an unknown or a revoked token: 401 with WWW-Authenticate; every role
+    reads; only operators (and admins) run sessions, only asset systems (and admins) manage
+    webhooks, only admins manage tokens (403 otherwise, naming the roles); refusals are audited."""
+    st, _ = station
+    with httpx.Client(base_url=st.base, timeout=10) as anon:
+        r = anon.get("/sessions")
+        assert r.status_code == 401 and r.headers["www-authenticate"].startswith("Bearer") and "missing bearer token" in r.json()["detail"]
+        assert anon.get("/sessions", headers={"Authorization": "Bearer nonsense"}).status_code == 401
+        assert anon.get("/sessions", headers={"Authorization": "Bearer lsk_AAAAAAAA_" + "B" * 32}).json()["detail"] == "unknown token"
+        assert anon.get("/health").status_code == 200  # the only open route
+        assert anon.delete("/sessions/1").status_code == 401
+    asset, reviewer, operator = _role_token(api, "asset"), _role_token(api, "reviewer"), _role_token(api, "operator")
+    hook = {"url": "http://127.0.0.1:9/none", "event_types": ["scan.ready"]}
+    with st.client(asset) as a, st.client(reviewer) as rv, st.client(operator) as o:
+        for c in (a, rv, o):
+            assert c.get("/sessions").status_code == 200 and c.get("/jobs").status_code == 200
+        r = a.post("/sessions", json={"name": "x"})
+        assert r.status_code == 403 and r.json()["detail"] == "this needs the operator or admin role; token 'a asset' has asset"
+        assert rv.post("/sessions", json={"name": "x"}).status_code == 403
+        assert o.post("/webhooks", json=hook).status_code == 403
+        w = a.post("/webhooks", json=hook)
+        assert w.status_code == 201, w.text
+        assert a.delete(f"/webhooks/{w.json()['id']}").status_code == 200
+        assert o.post("/tokens", json={"name": "y", "role": "admin"}).status_code == 403
+        assert o.get("/audit").status_code == 403
+        assert o.post("/sessions", json={"name": "by an operator"}).status_code == 201
+        ids = [t["id"] for t in api.get("/tokens").json()["items"] if t["name"] == "a asset"]
+        assert api.delete(f"/tokens/{ids[0]}").status_code == 200
+        r = a.get("/sessions")
+        assert r.status_code == 401 and "revoked" in r.json()["detail"]
+    audit = api.get("/audit", params={"limit": 100}).json()["items"]
+    refused = {(a["action"], a["target"], a["status"]) for a in audit}
+    assert ("POST", "/api/v1/sessions", 403) in refused
+    assert ("GET", "/api/v1/sessions", 401) in refused
+    assert ("DELETE", "/api/v1/sessions/1", 401) in refused
+    assert any(a["action"] == "DELETE" and a["status"] == 200 and a["actor"].startswith("test (token") for a in audit)
+
+
+def test_a_session_through_the_api(station, api, receiver, tmp_path):
+    """Create a session, capture it naked and in one garment through the booth, follow the events
+    live, and download the fused meshes (whole and by range) and the rotation; re-running a scan
+    gives the same artifact version; webhooks receive the events, signed."""
+    st, _ = station
+    srv, received = receiver
+    r = api.post("/webhooks", json={"url": f"http://127.0.0.1:{srv.server_address[1]}/hook", "event_types": ["scan."]})
+    assert r.status_code == 201, r.text
+    hook_secret = r.json()["secret"]
+
+    s = api.post("/sessions", json={"name": "subject 1", "garments": ["tshirt"]})
+    assert s.status_code == 201, s.text
+    sid = s.json()["id"]
+    assert api.post("/sessions", json={"name": "bad", "garments": ["cape"]}).status_code == 422
+
+    # Follow the session's events while it is captured.
+    seen: list[dict] = []
+    after = api.get("/events/log", params={"limit": 1}).json()["items"]
+    start = after[0]["id"] if after else 0
+
+    def follow():
+        with httpx.Client(base_url=st.base, timeout=None) as c:
+            with c.stream("GET", "/events", params={"session_id": sid, "after": start, "max_seconds": 240, "access_token": api.headers["authorization"].split()[1]}) as resp:
+                for line in resp.iter_lines():
+                    if line.startswith("data: "):
+                        ev = json.loads(line[6:])
+                        seen.append(ev)
+                        if ev["type"] == "scan.ready" and ev["data"]["layer"] == 1:
+                            return
+
+    follower = threading.Thread(target=follow, daemon=True)
+    follower.start()
+
+    # Layers come in order, and one capture at a time.
+    r = api.post(f"/sessions/{sid}/captures", json={"layer": 1})
+    assert r.status_code == 409 and "capture layer 0 first" in r.json()["detail"]
+    r = api.post(f"/sessions/{sid}/captures", json={"layer": 0})
+    assert r.status_code == 202, r.text
+    scan0 = r.json()["scan"]
+    assert scan0["state"] == "capturing" and scan0["version"] == 1
+    busy = api.post(f"/sessions/{sid}/captures", json={"layer": 0})
+    assert busy.status_code == 409 and "is running" in busy.json()["detail"]
+    dev = api.get("/devices").json()
+    assert dev["busy"] and dev["current"]["scan_id"] == scan0["id"]
+
+    scan0 = _wait_scan(api, scan0["id"])
+    assert scan0["state"] == "ready", scan0
+    r = api.post(f"/sessions/{sid}/captures", json={"layer": 1})
+    assert r.status_code == 202, r.text
+    scan1 = _wait_scan(api, r.json()["scan"]["id"])
+    assert scan1["state"] == "ready" and scan1["garment"] == "tshirt", scan1
+    follower.join(timeout=30)
+
+    # The events came live, in order, with the capture's progress.
+    types = [e["type"] for e in seen]
+    assert types.index("scan.capturing") < types.index("scan.processing") < types.index("scan.ready")
+    for scan_id in (scan0["id"], scan1["id"]):
+        progress = [e["data"]["fraction"] for e in seen if e["type"] == "capture.progress" and e["data"]["scan_id"] == scan_id]
+        assert progress and progress == sorted(progress) and progress[-1] == 1.0
+    assert any(e["type"] == "job.progress" and e["data"]["kind"] == "fuse" for e in seen)
+    assert [e["id"] for e in seen] == sorted(e["id"] for e in seen)
+
+    # The session shows both layers with their rotation and scan.
+    detail = api.get(f"/sessions/{sid}").json()
+    assert [l["layer"] for l in detail["layers"]] == [0, 1]
+    for layer in detail["layers"]:
+        # The naked layer is also fitted and rigged; garment layers are fused (extraction to come).
+        want = {"rotation", "scan", "body"} if layer["layer"] == 0 else {"rotation", "scan"}
+        assert layer["state"] == "ready" and set(layer["artifacts"]) == want, layer
+    body = detail["layers"][0]["artifacts"]["body"]
+    assert body["meta"]["residuals"]["scan_to_model_mean_mm"] < 5.0, body["meta"]
+    fit_doc = api.get(f"/artifacts/{body['id']}/files/fit.json").json()
+    assert len(fit_doc["betas"]) == 15 and 1.4 < fit_doc["measurements"]["stature_mm"] / 1000 < 2.1
+    glb = api.get(f"/artifacts/{body['id']}/files/rigged.glb")
+    assert glb.status_code == 200 and glb.content[:4] == b"glTF"
+    mesh = detail["layers"][1]["artifacts"]["scan"]
+    rotation = detail["layers"][1]["artifacts"]["rotation"]
+    assert rotation["meta"]["stats"]["angle_span_deg"] > 355
+
+    # Download the mesh: whole, then by ranges.
+    r = api.get(f"/artifacts/{mesh['id']}/files/scan.ply")
+    assert r.status_code == 200 and r.headers["accept-ranges"] == "bytes"
+    ply = r.content
+    import trimesh
+
+    m = trimesh.load(io.BytesIO(ply), file_type="ply", process=False)
+    assert len(m.vertices) == mesh["meta"]["vertices"] and len(m.vertices) > 3000
+    assert 1.2 < np.ptp(m.vertices[:, 1]) < 2.2  # a standing person, metres, +Y up
+    r = api.get(f"/artifacts/{mesh['id']}/files/scan.ply", headers={"Range": "bytes=100-199"})
+    assert r.status_code == 206 and r.content == ply[100:200] and r.headers["content-range"] == f"bytes 100-199/{len(ply)}"
+    r = api.get(f"/artifacts/{mesh['id']}/files/scan.ply", headers={"Range": "bytes=-64"})
+    assert r.status_code == 206 and r.content == ply[-64:]
+    assert api.get(f"/artifacts/{mesh['id']}/files/scan.ply", headers={"Range": f"bytes={len(ply) + 10}-"}).status_code == 416
+    meta = api.get(f"/artifacts/{mesh['id']}/files/scan.json").json()
+    assert meta["kind"] == "layerscan.scan" and meta["rotation"]["id"] == rotation["id"]
+    by_addr = api.get(f"/sessions/{sid}/layers/1/artifacts/scan/latest").json()
+    assert by_addr["id"] == mesh["id"] and {f["path"] for f in by_addr["files"]} == {"scan.ply", "scan.json"}
+    assert api.get(f"/artifacts/by-hash/{mesh['content_hash']}").json()["items"][0]["id"] == mesh["id"]
+
+    # The whole rotation as a zip, readable by the fusion's reader.
+    r = api.get(f"/artifacts/{rotation['id']}/archive")
+    assert r.status_code == 200 and r.headers["content-type"] == "application/zip"
+    z = zipfile.ZipFile(io.BytesIO(r.content))
+    assert "manifest.json" in z.namelist() and len(z.namelist()) == rotation["file_count"]
+    (tmp_path / "rotation.zip").write_bytes(r.content)
+
+    # Re-running the scan: the same inputs give the same artifact, not a duplicate.
+    before = api.get("/artifacts", params={"session_id": sid, "kind": "scan"}).json()["items"]
+    r = api.post(f"/scans/{scan1['id']}/reprocess")
+    assert r.status_code == 202 and len(r.json()["jobs"]) == 1
+    job = wait_for(lambda: (j := api.get(f"/jobs/{r.json()['jobs'][0]['id']}").json())["state"] == "succeeded" and j, 60, "the re-run")
+    assert job["reused"] and job["artifact_id"] == mesh["id"]
+    after = api.get("/artifacts", params={"session_id": sid, "kind": "scan"}).json()["items"]
+    assert [a["id"] for a in after] == [a["id"] for a in before]
+
+    # Uploading the same rotation again as a new version of layer 1 reuses the fused scan too.
+    r = api.post(f"/sessions/{sid}/rotations", params={"layer": 1}, content=(tmp_path / "rotation.zip").read_bytes(), headers={"content-type": "application/zip"})
+    assert r.status_code == 201, r.text
+    up = r.json()
+    assert up["scan"]["version"] == 2 and up["artifact"]["content_hash"] == rotation["content_hash"] and up["jobs"] == []
+    again = api.get(f"/scans/{up['scan']['id']}").json()
+    assert again["state"] == "ready" and again["artifacts"]["scan"]["id"] == mesh["id"]
+
+    # A job cancelled while it is queued or running makes nothing, and its scan says so.
+    other = api.post("/sessions", json={"name": "cancelled"}).json()["id"]
+    r = api.post(f"/sessions/{other}/rotations", params={"layer": 0}, content=(tmp_path / "rotation.zip").read_bytes())
+    assert r.status_code == 201 and len(r.json()["jobs"]) == 1, r.text
+    fuse_id = r.json()["jobs"][0]["id"]
+    assert api.post(f"/jobs/{fuse_id}/cancel").json()["state"] == "cancelled"
+    assert api.post(f"/jobs/{fuse_id}/cancel").status_code == 409
+    s_other = api.get(f"/scans/{r.json()['scan']['id']}").json()
+    assert s_other["state"] == "failed" and s_other["failure_reason"].startswith("fuse cancelled by test")
+    outcome = wait_for(lambda: next((w for w in ("aborted", "not claimed") if f"job {fuse_id}: {w}" in st.log()), None), 60, "the worker to let go of the job")
+    assert outcome in ("aborted", "not claimed")
+    assert api.get("/artifacts", params={"session_id": other, "kind": "scan"}).json()["items"] == []
+    assert api.get(f"/jobs/{fuse_id}").json()["state"] == "cancelled"
+
+    # Deleting that subject removes its rows; the rotation's folder is shared with this session's
+    # identical rotation, so it stays, and this session's files still download.
+    gone = api.delete(f"/sessions/{other}")
+    assert gone.status_code == 200 and gone.json()["folders_kept_shared"] == 1 and gone.json()["folders_removed"] == 0, gone.text
+    assert api.get(f"/sessions/{other}").status_code == 404 and api.get(f"/jobs/{fuse_id}").status_code == 404
+    assert api.get("/events/log", params={"session_id": other}).json()["items"] == []
+    assert api.get(f"/artifacts/{rotation['id']}/files/manifest.json").status_code == 200
+    downloads = api.get("/audit", params={"limit": 500}).json()["items"]
+    assert any(a["action"] == "GET" and a["target"] == f"/api/v1/artifacts/{mesh['id']}/files/scan.ply" and a["status"] == 200 for a in downloads)
+
+    # Pagination walks every job once.
+    ids, cursor = [], None
+    while True:
+        page = api.get("/jobs", params={"session_id": sid, "limit": 2, **({"cursor": cursor} if cursor else {})}).json()
+        ids += [j["id"] for j in page["items"]]
+        cursor = page["next_cursor"]
+        if cursor is None:
+            break
+    all_ids = [j["id"] for j in api.get("/jobs", params={"session_id": sid, "limit": 500}).json()["items"]]
+    assert ids == all_ids and len(ids) == len(set(ids)) >= 5
+
+    # The webhook got the scan events, each signed with its secret.
+    def got_ready():
+        return [json.loads(b) for h, b in received if json.loads(b)["type"] == "scan.ready"]
+
+    wait_for(lambda: len(got_ready()) >= 2, 30, "webhook deliveries")
+    for headers, body in received:
+        h = {k.lower(): v for k, v in headers.items()}
+        assert h["x-layerscan-signature"] == "sha256=" + hmac.new(hook_secret.encode(), body, hashlib.sha256).hexdigest()
+        assert json.loads(body)["type"].startswith("scan.")
+
+
+def test_uploads_are_limited_and_checked(station, api, tmp_path):
+    """Over the size limit: 413, by Content-Length or while streaming; archives that would write
+    outside, hold links, or are not rotations: 422 naming the problem; a rotation whose depth is
+    corrupt fails its fusion for good (no retries), and the scan says why."""
+    sid = api.post("/sessions", json={"name": "uploads"}).json()["id"]
+    url = f"/sessions/{sid}/rotations"
+    r = api.post(url, params={"layer": 0}, content=b"x" * (UPLOAD_LIMIT + 1))
+    assert r.status_code == 413 and "at most" in r.json()["detail"]
+
+    def chunks():
+        for _ in range(UPLOAD_LIMIT // (1 << 20) + 2):
+            yield b"\0" * (1 << 20)
+
+    r = api.post(url, params={"layer": 0}, content=chunks())  # chunked: no Content-Length
+    assert r.status_code == 413
+
+    def zip_of(members: dict[str, bytes], symlink: str | None = None) -> bytes:
+        buf = io.BytesIO()
+        with zipfile.ZipFile(buf, "w") as z:
+            for name, data in members.items():
+                z.writestr(name, data)
+            if symlink:
+                info = zipfile.ZipInfo(symlink)
+                info.external_attr = (0o120777 << 16)
+                z.writestr(info, "/etc/passwd")
+        return buf.getvalue()
+
+    r = api.post(url, params={"layer": 0}, content=zip_of({"../../evil.txt": b"x"}))
+    assert r.status_code == 422 and "unsafe archive member" in r.json()["detail"]
+    r = api.post(url, params={"layer": 0}, content=zip_of({"/abs/evil.txt": b"x"}))
+    assert r.status_code == 422
+    r = api.post(url, params={"layer": 0}, content=zip_of({"a.txt": b"x"}, symlink="link"))
+    assert r.status_code == 422 and "no links" in r.json()["detail"]
+    r = api.post(url, params={"layer": 0}, content=b"not an archive at all")
+    assert r.status_code == 422 and "neither a zip nor a tar" in r.json()["detail"]
+    r = api.post(url, params={"layer": 0}, content=zip_of({"notes.txt": b"hello"}))
+    assert r.status_code == 422 and "not a readable rotation" in r.json()["detail"]
+    assert api.post(url, params={"layer": 3}, content=zip_of({"a": b"b"})).status_code == 409
+
+    # A plain-folder rotation whose depth images are corrupt: accepted, then the fusion fails for good.
+    intr = {"width": 64, "height": 48, "fx": 50, "fy": 50, "cx": 32, "cy": 24, "camera_to_turntable": np.eye(4).tolist()}
+    members = {"rot/intrinsics.json": json.dumps(intr).encode(), "rot/angles.csv": "".join(f"depth/{i:03d}.png,{i * 10}\n" for i in range(12)).encode()}
+    members |= {f"rot/depth/{i:03d}.png": b"this is not a png" for i in range(12)}
+    r = api.post(url, params={"layer": 0}, content=zip_of(members))
+    assert r.status_code == 201, r.text
+    job_id = r.json()["jobs"][0]["id"]
+    job = wait_for(lambda: (j := api.get(f"/jobs/{job_id}").json())["state"] in ("failed", "succeeded") and j, 60, "the fusion of a corrupt rotation")
+    assert job["state"] == "failed" and job["attempts"] == 1 and "cannot work on these inputs" in job["message"]
+    scan = api.get(f"/scans/{r.json()['scan']['id']}").json()
+    assert scan["state"] == "failed" and "depth" in scan["failure_reason"] and "rotation" in scan["failure_reason"]
+    assert api.post(f"/jobs/{job_id}/cancel").status_code == 409  # failed already
+    r2 = api.post(f"/jobs/{job_id}/retry")  # an operator insists: fresh attempts, same verdict
+    assert r2.status_code == 202 and r2.json()["state"] == "queued" and r2.json()["attempts"] == 0
+    again = wait_for(lambda: (j := api.get(f"/jobs/{job_id}").json())["state"] == "failed" and j["attempts"] == 1 and j, 60, "the retried job")
+    assert "cannot work on these inputs" in again["message"] and api.get(f"/scans/{scan['id']}").json()["state"] == "failed"
+    # nothing of it escaped into the store or beside it
+    assert not list((station[0].settings["data_dir"]).glob("**/evil.txt"))
+
+    # Deleting the subject removes its rotation from the disk.
+    rot = api.get("/artifacts", params={"session_id": sid, "kind": "rotation"}).json()["items"][0]
+    folder = station[0].settings["data_dir"] / "artifacts" / "rotation" / rot["content_hash"][:2] / rot["content_hash"]
+    assert folder.is_dir()
+    r = api.delete(f"/sessions/{sid}")
+    assert r.status_code == 200 and r.json() == {"deleted": sid, "artifacts": 1, "folders_removed": 1, "folders_kept_shared": 0}
+    assert not folder.exists() and api.get(f"/artifacts/{rot['id']}").status_code == 404
+    assert api.delete(f"/sessions/{sid}").status_code == 404
+
+
+def test_paths_from_requests_never_leave_the_artifact(station, api):
+    """Traversal in every spelling is refused (400) or not found (404); never a file outside."""
+    st, token = station
+    sid = api.post("/sessions", json={"name": "paths"}).json()["id"]
+    intr = {"width": 8, "height": 8, "fx": 5, "fy": 5, "cx": 4, "cy": 4, "camera_to_turntable": np.eye(4).tolist()}
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as z:
+        z.writestr("intrinsics.json", json.dumps(intr))
+        z.writestr("angles.csv", "".join(f"depth/{i:03d}.png,{i * 30}\n" for i in range(12)))
+        for i in range(12):
+            z.writestr(f"depth/{i:03d}.png", b"not a png")
+    r = api.post(f"/sessions/{sid}/rotations", params={"layer": 0}, content=buf.getvalue())
+    assert r.status_code == 201, r.text
+    aid = r.json()["artifact"]["id"]
+    first = api.get(f"/artifacts/{aid}").json()["files"][0]["path"]
+    import http.client
+    import urllib.parse
+
+    port = urllib.parse.urlsplit(st.base).port
+    attempts = [
+        "../../station.db", "..%2F..%2Fstation.db", "%2e%2e/%2e%2e/station.db", "..%5C..%5Cstation.db", "%2Fetc%2Fpasswd",
+        "scan.ply%00.json", ".hidden", "a/../../scan.ply", "....//....//station.db", "../../../../../../etc/passwd",
+        "..%252F..%252Fstation.db", "%c0%ae%c0%ae/station.db",
+    ]
+    for name in attempts:
+        conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+        conn.request("GET", f"/api/v1/artifacts/{aid}/files/{name}", headers={"Authorization": f"Bearer {token}"})  # sent as written
+        r = conn.getresponse()
+        body = r.read()
+        conn.close()
+        assert r.status in (400, 404), (name, r.status, body[:200])
+        assert b"SQLite format" not in body and b"root:" not in body
+    assert api.get(f"/artifacts/{aid}/files/{first}").status_code == 200
+
+
+def test_calibration_upload_and_validation(api):
+    doc = {"kind": "layerscan.axis_calibration", "direction": [0.0, -1.0, 0.0], "centre_m": [0.0, 0.3, 1.7], "residual_mm": 0.7, "views": 13,
+           "angles_deg": [float(a) for a in range(0, 130, 10)]}  # fmt: skip
+    r = api.post("/calibrations", json=doc)
+    assert r.status_code == 201, r.text
+    cur = api.get("/calibrations/current").json()
+    assert cur["id"] == r.json()["id"] and cur["active"] and cur["doc"]["residual_mm"] == 0.7
+    assert api.post("/calibrations", json={**doc, "kind": "something else"}).status_code == 422
+    assert api.post("/calibrations", json={**doc, "views": 1}).status_code == 422
+
+
+def test_calibration_run_on_the_booth(api):
+    """The virtual ChArUco board on the simulated platter: the axis comes out within a degree of
+    the virtual rig's and becomes the active calibration."""
+    r = api.post("/calibrations/run")
+    assert r.status_code == 202, r.text
+    jid = r.json()["job"]["id"]
+    assert api.post("/calibrations/run").status_code == 409  # the booth is busy
+    job = wait_for(lambda: (j := api.get(f"/jobs/{jid}").json())["state"] in ("succeeded", "failed") and j, 120, "the calibration")
+    assert job["state"] == "succeeded", job
+    cur = api.get("/calibrations/current").json()
+    assert cur["id"] == job["params"]["calibration_id"] and cur["source"] == "run" and cur["views"] >= 10
+    import numpy as np
+
+    from drivers.camera.virtual import default_rig
+
+    _, pose = default_rig()
+    truth = pose[:3, :3].T @ np.array([0.0, 1.0, 0.0])  # the turntable axis in the camera frame
+    d = np.asarray(cur["doc"]["direction"], dtype=float)
+    assert np.degrees(np.arccos(np.clip(d @ truth / np.linalg.norm(d), -1, 1))) < 0.5
