@@ -133,7 +133,9 @@ class FitResult:
             share of scan points within 1 and 2 cm, the share of model vertices matched.
         stages: one record per stage (iterations, cost, seconds, chosen start).
         warnings: what was converted or looked suspicious.
-        seconds: total fitting time.
+        seconds: total fitting time (wall clock).
+        cpu_seconds: the CPU time this process spent on it (all threads): on a shared, busy machine
+            a truer figure of the work than the wall clock.
     """
 
     betas: np.ndarray
@@ -145,6 +147,7 @@ class FitResult:
     stages: list[dict]
     warnings: list[str]
     seconds: float
+    cpu_seconds: float = 0.0
 
 
 # ---- input checks and the coarse placement ---------------------------------------------------
@@ -480,7 +483,7 @@ def fit_body(
     Raises:
         FitError: too few points, or residuals too large for a person (the message gives them).
     """
-    t0 = time.perf_counter()
+    t0 = (time.perf_counter(), time.process_time())
     model = model or BodyModel.load()
     s = settings
     pts = np.asarray(points, dtype=np.float64)
@@ -608,7 +611,7 @@ def _finish(state, model, pts, nrm, s, stages, warnings, t0) -> FitResult:
     T[:3, :3], T[:3, 3] = Rg, t
     verts, joints = model.posed(betas, pose, T)
     residuals = fit_residuals(verts, model.faces, pts, nrm, s)
-    elapsed = time.perf_counter() - t0
+    elapsed = time.perf_counter() - t0[0]
     if residuals["scan_to_model_p90_mm"] > s.max_residual_p90_mm or residuals["scan_within_20mm"] < s.min_inliers:
         raise FitError(
             "the body model does not fit this scan: "
@@ -620,7 +623,7 @@ def _finish(state, model, pts, nrm, s, stages, warnings, t0) -> FitResult:
         warnings.append(f"shape coefficients up to {np.abs(betas).max():.1f} sigma: an unusual body, or a scan that is not a naked person")
     return FitResult(
         betas=betas, pose=pose, global_transform=T, vertices=verts, joints=joints,
-        residuals=residuals, stages=stages, warnings=warnings, seconds=elapsed,
+        residuals=residuals, stages=stages, warnings=warnings, seconds=elapsed, cpu_seconds=time.process_time() - t0[1],
     )  # fmt: skip
 
 
