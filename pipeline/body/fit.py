@@ -539,16 +539,19 @@ def fit_body(
             Hp += Jp.T @ Jp
             gp += Jp.T @ rp
 
-            def total(st):
-                e = prob.evaluate(*st)
-                q1, q2 = prob.residuals(e["vw"], prob.vertex_normals(e["vw"]), pairs)
-                rp2, _ = prob.pose_prior_rows(st, joints, e, s.pose_prior)
+            def total(st, e=None, q=None, rp2=None):
+                """E(state) with this iteration's pairs and sigma (reusing what is already computed)."""
+                if q is None:
+                    e = prob.evaluate(*st)
+                    q = prob.residuals(e["vw"], prob.vertex_normals(e["vw"]), pairs)
+                    rp2, _ = prob.pose_prior_rows(st, joints, e, s.pose_prior)
+                q1, q2 = q
                 return (
                     a1 * _gm_cost(q1, sigma) + a2 * float(np.sum(prob.confidence[mi] * q2**2 * sigma**2 / (q2**2 + sigma**2)))
                     + s.shape_prior * float(st[0] @ st[0]) + float(rp2 @ rp2)
                 )  # fmt: skip
 
-            cost = total(state)
+            cost = total(state, ev, (r1, r2), rp)
             for _ in range(6):
                 A = H + Hp + lam * np.diag(np.diag(H + Hp) + 1e-9)
                 delta = -np.linalg.solve(A, g + gp)
