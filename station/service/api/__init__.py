@@ -19,6 +19,8 @@ Conventions:
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import logging
 import re
 
@@ -105,6 +107,12 @@ def create_app(station, manage: bool = False) -> FastAPI:
     for r in (admin.router, sessions.router, jobs_artifacts.router, booth_events.router):
         api.include_router(r)
     app.include_router(api)
+    # The built front end (web/build.sh), mounted last so the API routes win.
+    web_dist = Path(__file__).resolve().parents[3] / "web" / "dist"
+    if web_dist.is_dir():
+        from fastapi.staticfiles import StaticFiles
+
+        app.mount("/", StaticFiles(directory=web_dist, html=True), name="web")
     app.add_middleware(AuditMiddleware, station=station)
     if station.settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=station.settings.cors_origins, allow_methods=["*"], allow_headers=["*"], expose_headers=["Content-Range", "ETag"])
