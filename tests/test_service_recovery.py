@@ -59,7 +59,10 @@ def test_a_worker_killed_mid_job_is_replaced_and_the_job_completes(settings, tmp
             assert any(e["data"]["id"] == job["id"] and "stopped renewing its lease" in e["data"]["message"] for e in requeued)
             arts = api.get("/artifacts", params={"session_id": sid, "kind": "scan"}).json()["items"]
             assert len(arts) == 1 and arts[0]["job_id"] == job["id"]
-            assert api.get(f"/scans/{scan['id']}").json()["state"] == "ready"
+            # the naked layer is fitted after it is fused; the scan is ready when both stages are done
+            ready = wait_for(lambda: (s := api.get(f"/scans/{scan['id']}").json())["state"] in ("ready", "failed") and s, 300,
+                             "the scan to be fitted after its fusion")
+            assert ready["state"] == "ready", ready
             assert api.get(f"/artifacts/{arts[0]['id']}/files/scan.ply").status_code == 200
         staging = settings["data_dir"] / "artifacts" / ".staging"
         assert not [p.name for p in staging.iterdir() if p.name.startswith(f"job{job['id']}-")]
