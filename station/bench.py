@@ -303,7 +303,13 @@ def _api() -> dict:
     return api()
 
 
-BENCHMARKS = {"body-model": body_model, "fusion": fusion, "fit": fit, "api": _api}
+def _animate() -> dict:
+    from station.bench_animate import animate
+
+    return animate()
+
+
+BENCHMARKS = {"body-model": body_model, "fusion": fusion, "fit": fit, "api": _api, "animate": _animate}
 
 
 def run(name: str) -> dict:

@@ -316,10 +316,14 @@ def turntable_sim(
 
 
 # Command modules of their own.
+from station.animate_cmd import animate, character, export  # noqa: E402
 from station.mocap_cmd import mocap  # noqa: E402
 from station.service_cmd import register as register_service  # noqa: E402
 
 app.command(name="mocap")(mocap)
+app.command(name="animate")(animate)
+app.command(name="export")(export)
+app.command(name="character")(character)
 register_service(app)  # serve, worker, config, db-upgrade, token create|list|revoke
 
 

@@ -1,0 +1,770 @@
+"""Animate a dressed character from a motion and bake the result: the Animation artifact.
+
+Per frame f (at the simulation rate, ``SimSettings.fps``; the motion is resampled to it):
+
+1. skinning matrices A_j(f) (``pipeline.animation.character.skinning_matrices``) move the body and
+   every layer by linear blend skinning with their own weights (Eq. 3; the layers' weights from
+   ``pipeline.animation.garment_weights``): Mesh_LBS;
+2. ``lbs`` mode stops there.  ``physics`` and ``blend`` step the cloth simulation
+   (``pipeline.animation.cloth``) one frame while the body moves from frame f-1 to f: Mesh_physical;
+3. ``blend`` mixes the two with Eq. 8 and the physics weights of Eq. 9 (``paper``) or the smooth
+   per-vertex weights (``smooth``) (``pipeline.animation.blend``), pushes the result out of the
+   body and the lower layers once more (blending two meshes can cross the body where skinning
+   does), and restarts the simulation from it.
+
+Before the clip, a warm-up (not part of the output) carries the character from its scanned pose
+to the clip's first pose with an ease-in-out over ``warmup`` seconds and holds it for ``settle``
+seconds, so the cloth starts from its scanned rest shape and arrives at frame 0 at rest.
+
+Measured per frame (:class:`QualityMeter`, open3d, independent of the simulator's contacts): the
+share of garment vertices inside the body (occupancy of the closed body) or behind a lower layer
+(signed distance < 0, not counting closest points on that layer's hem); edge strain |l - l_0| / l_0 over
+every edge against the rest (scanned) lengths; for a coat, how far its shoulder region hangs
+below where skinning would carry it (the shoulder drop).
+
+ANIM_DIR (written by :func:`save_animation`, atomically)::
+
+    ANIM_DIR/animation.json   kind "layerscan.animation", version 1, fps, frames, mode, weighting,
+                              character, clip, joint_names, layers (index, type, vertices,
+                              triangles, colour), metrics, timings, settings, files
+    ANIM_DIR/animation.npz    parents (J,), bind_transforms (J, 4, 4) and joint_transforms
+                              (F, J, 4, 4): world bone frames (columns = bone axes, translation =
+                              joint centre) at the bind pose and per frame; body_vertices (V, 3)
+                              bind pose, body_faces, body_skin_indices, body_skin_weights,
+                              body_color (3,); per layer I (1-based): layer_I_faces (M, 3),
+                              layer_I_positions (F, N, 3) float32, layer_I_physics_weight (N,)
+    ANIM_DIR/animation.glb    the glTF 2.0 export (``pipeline.animation.export_gltf``), for a
+                              browser: skinned body with its skeletal animation, garments as
+                              morph-target point caches
+
+World frame: metres, +Y up, +Z front, feet on y = 0 at the start (the body model's frame with the
+motion's root translation).  A body vertex b at the bind pose moves to
+sum_k w_k M_{j_k}(f) B_{j_k}^-1 b with M = joint_transforms[f], B = bind_transforms.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+from pipeline.animation.blend import blend, physics_weights
+from pipeline.animation.character import (
+    Character,
+    skinning_matrices,
+    world_joint_transforms,
+)
+from pipeline.animation.cloth import ClothSim, LayerSpec, SimSettings, cloth_params
+from pipeline.animation.garment_weights import edges_of, garment_weights
+from pipeline.body.model import BodyModel, skin_vertices
+
+MODES = ("blend", "lbs", "physics")
+WEIGHTINGS = ("smooth", "paper")
+FORMAT_KIND = "layerscan.animation"
+FORMAT_VERSION = 1
+
+
+# ---- motion at the simulation rate --------------------------------------------------------------
+def _quat(aa: np.ndarray) -> np.ndarray:
+    """(..., 3) axis-angle -> (..., 4) quaternions xyzw."""
+    th = np.linalg.norm(aa, axis=-1, keepdims=True)
+    k = aa / np.where(th < 1e-12, 1.0, th)
+    return np.concatenate([k * np.sin(th / 2), np.cos(th / 2)], axis=-1)
+
+
+def _axis_angle(q: np.ndarray) -> np.ndarray:
+    """(..., 4) unit quaternions xyzw -> (..., 3) axis-angle (angle in [0, pi])."""
+    q = np.where(q[..., 3:4] < 0, -q, q)
+    s = np.linalg.norm(q[..., :3], axis=-1, keepdims=True)
+    angle = 2.0 * np.arctan2(s, q[..., 3:4])
+    return q[..., :3] * np.where(s < 1e-12, 2.0, angle / np.where(s < 1e-12, 1.0, s))
+
+
+def interpolate_poses(p0: np.ndarray, p1: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Per-joint normalised quaternion interpolation from pose p0 (J, 3) to p1 (J, 3) at t (T,): (T, J, 3)."""
+    q0, q1 = _quat(np.asarray(p0, dtype=np.float64)), _quat(np.asarray(p1, dtype=np.float64))
+    q1 = np.where((q0 * q1).sum(-1, keepdims=True) < 0, -q1, q1)
+    t = np.asarray(t, dtype=np.float64)[:, None, None]
+    q = (1 - t) * q0[None] + t * q1[None]
+    return _axis_angle(q / np.linalg.norm(q, axis=-1, keepdims=True))
+
+
+def resample_motion(poses: np.ndarray, root: np.ndarray, fps_in: float, fps_out: float, seconds: float | None = None):
+    """A motion (F, J, 3) poses and (F, 3) root path at ``fps_in`` resampled to ``fps_out``.
+
+    Returns:
+        poses (F', J, 3), root (F', 3), with F' = floor(duration fps_out) + 1 frames (duration cut
+        to ``seconds`` when given).
+    """
+    F = len(poses)
+    duration = (F - 1) / fps_in
+    if seconds is not None:
+        duration = min(duration, float(seconds))
+    n = int(np.floor(duration * fps_out + 1e-9)) + 1
+    src = np.arange(n) / fps_out * fps_in
+    i0 = np.clip(np.floor(src).astype(int), 0, F - 1)
+    i1 = np.clip(i0 + 1, 0, F - 1)
+    a = src - i0
+    q0, q1 = _quat(poses[i0]), _quat(poses[i1])
+    q1 = np.where((q0 * q1).sum(-1, keepdims=True) < 0, -q1, q1)
+    q = (1 - a)[:, None, None] * q0 + a[:, None, None] * q1
+    out = _axis_angle(q / np.linalg.norm(q, axis=-1, keepdims=True))
+    r = (1 - a)[:, None] * root[i0] + a[:, None] * root[i1]
+    return out, r
+
+
+def warmup_sequence(pose_from: np.ndarray, pose_to: np.ndarray, root_to: np.ndarray, fps: float, warmup: float, settle: float):
+    """Poses (W, J, 3) and root path (W, 3) from the scanned pose (root at 0) to the first clip pose
+    with a smoothstep ease over ``warmup`` seconds, then held for ``settle`` seconds."""
+    nw, ns = round(warmup * fps), round(settle * fps)
+    t = np.r_[(np.arange(1, nw + 1) / max(nw, 1)), np.ones(ns)] if nw + ns else np.zeros(0)
+    s = t * t * (3 - 2 * t)
+    return interpolate_poses(pose_from, pose_to, s), s[:, None] * np.asarray(root_to, dtype=np.float64)[None]
+
+
+# ---- arms clear of the dressed torso ------------------------------------------------------------
+def _world_rotate(model: BodyModel, poses: np.ndarray, G: np.ndarray, j: int, Q: np.ndarray) -> np.ndarray:
+    """Local axis-angle (F, 3) of joint j after turning it by world rotations Q (F, 3, 3) about itself."""
+    from scipy.spatial.transform import Rotation
+
+    O = model.rest_rotations[j]
+    Wp = G[:, model.parents[j], :3, :3]
+    Rj = O @ Rotation.from_rotvec(poses[:, j]).as_matrix() @ O.T
+    Rn = np.swapaxes(Wp, -1, -2) @ Q @ Wp @ Rj
+    return Rotation.from_matrix(O.T @ Rn @ O).as_rotvec()
+
+
+def clear_arms(model: BodyModel, betas: np.ndarray, poses: np.ndarray, clearance: float, iterations: int = 3, max_angle: float = 0.4):
+    """Raise each arm just enough that it clears the torso, hips and thighs by ``clearance``.
+
+    Motion capture is retargeted by joint angles: on a body broader than the performer's (or one
+    wearing a coat) arms that hung free sink into the chest and the hips, and no cloth can be
+    between them.  Per frame and arm, with u_i the arm vertices (from half way down the upper arm:
+    forearm, hand) and d_i their distance to the nearest torso, pelvis or thigh vertex (away from
+    the armpit, which the upper arm always touches), the upper
+    arm turns about its shoulder joint s by
+
+        theta = max_i (clearance - d_i) / |u_i - s|,    axis = (u* - s) x (u* - t*) normalised,
+
+    (u* the worst vertex, t* its nearest torso vertex: the turn moves u* straight away from the
+    torso), repeated ``iterations`` times, at most ``max_angle`` in all.
+
+    Args:
+        poses: (F, J, 3) axis-angle.  clearance: metres.
+    Returns:
+        (F, J, 3) adjusted poses and (F,) the total angle turned per frame (radians, the larger arm).
+    """
+    import scipy.spatial
+    from scipy.spatial.transform import Rotation
+
+    poses = np.array(poses, dtype=np.float64, copy=True)
+    F = len(poses)
+    parts = np.array(model.part_names)[model.part_labels]
+    rest = model.shape(betas)
+    J = model.joints(betas)
+    body_sel = np.isin(parts, ["torso_upper", "torso_lower", "pelvis", "thigh_l", "thigh_r"])
+    turned = np.zeros(F)
+    chest = model.joint_index("spine_03")
+    for side, side_sign in (("l", 1.0), ("r", -1.0)):
+        j = model.joint_index(f"upperarm_{side}")
+        elbow = model.joint_index(f"lowerarm_{side}")
+        reach = np.linalg.norm(J[elbow] - J[j])
+        # The arm from half way down the upper arm, against the body away from the armpit.
+        arm_sel = np.isin(parts, [f"upperarm_{side}", f"forearm_{side}", f"hand_{side}"]) & (np.linalg.norm(rest - J[j], axis=1) > 0.5 * reach)
+        sel = np.flatnonzero(arm_sel | (body_sel & (np.linalg.norm(rest - J[j], axis=1) > 0.6 * reach)))
+        is_arm = arm_sel[sel]
+        total = np.zeros(F)
+        for _ in range(iterations):
+            G = model.joint_transforms(poses, J)
+            A = model.skinning_matrices(G, J)
+            V = skin_vertices(rest[sel], model.skin_indices[sel], model.skin_weights[sel], A)  # (F, S, 3)
+            Q = np.broadcast_to(np.eye(3), (F, 3, 3)).copy()
+            for f in range(F):
+                arm, torso = V[f][is_arm], V[f][~is_arm]
+                d, _ = scipy.spatial.cKDTree(torso).query(arm)
+                s = G[f, j, :3, 3]
+                lever = np.linalg.norm(arm - s, axis=1)
+                need = (clearance - d) / np.maximum(lever, 1e-3)
+                w = int(np.argmax(need))
+                ang = min(float(need[w]), max_angle - total[f])
+                if ang <= 1e-4:
+                    continue
+                axis = np.cross(arm[w] - s, side_sign * (G[f, chest, :3, :3] @ np.array([1.0, 0.0, 0.0])))
+                n = np.linalg.norm(axis)
+                if n < 1e-9:
+                    continue
+                Q[f] = Rotation.from_rotvec(axis / n * ang).as_matrix()
+                total[f] += ang
+            if not np.any(total > 0):
+                break
+            poses[:, j] = _world_rotate(model, poses, G, j, Q)
+        turned = np.maximum(turned, total)
+    return poses, turned
+
+
+ARM_AIR_GAP = 0.02  # metres of air the arm keeps from the dressed chest beyond the cloth itself
+
+
+def layer_clearance(character: Character, model: BodyModel, indices: list[np.ndarray], weights: list[np.ndarray]) -> float:
+    """How far the arm must stay from the chest: the thicknesses of every layer over the chest and
+    of every sleeve over the arm (cloth does not compress) plus ``ARM_AIR_GAP`` (the air gaps a
+    kinematic arm cannot squeeze out of the cloth between them), metres; 5 mm with no layers."""
+    if not character.layers:
+        return 0.005
+    names = character.body.joint_names
+    chest_ids = [names.index(n) for n in ("spine_02", "spine_03") if n in names]
+    arm_ids = [i for i, n in enumerate(names) if n.startswith(("upperarm", "lowerarm"))]
+    total = ARM_AIR_GAP
+    for layer, idx, w in zip(character.layers, indices, weights):
+        dom = np.take_along_axis(idx, np.argmax(w, axis=1)[:, None], 1)[:, 0]
+        fitted = ~layer.free
+        total += layer.thickness * (int((np.isin(dom, chest_ids) & fitted).sum() > 20) + int((np.isin(dom, arm_ids) & fitted).sum() > 20))
+    return total
+
+
+# ---- skinning (Warp) ----------------------------------------------------------------------------
+@wp.kernel
+def _skin(rest: wp.array(dtype=wp.vec3), idx: wp.array2d(dtype=int), w: wp.array2d(dtype=float), A: wp.array(dtype=wp.mat44), out: wp.array(dtype=wp.vec3)):
+    i = wp.tid()
+    p = rest[i]
+    acc = wp.vec3()
+    for k in range(idx.shape[1]):
+        wk = w[i, k]
+        if wk > 0.0:
+            acc = acc + wk * wp.transform_point(A[idx[i, k]], p)
+    out[i] = acc
+
+
+class Skinner:
+    """Linear blend skinning (Eq. 3) of fixed rest points in a Warp kernel:
+    v'_i = sum_k w_ik A_{idx_ik} [v_i; 1].
+
+    Args:
+        rest: (N, 3) rest points.  indices: (N, I) int joints.  weights: (N, I) float, rows sum to 1.
+    """
+
+    def __init__(self, rest: np.ndarray, indices: np.ndarray, weights: np.ndarray, device=None):
+        self.device = wp.get_device(device)
+        self.n = len(rest)
+        self.rest = wp.array(np.asarray(rest, np.float32), dtype=wp.vec3, device=self.device)
+        self.idx = wp.array(np.asarray(indices, np.int32), dtype=int, device=self.device)
+        self.w = wp.array(np.asarray(weights, np.float32), dtype=float, device=self.device)
+        self.out = wp.zeros(self.n, dtype=wp.vec3, device=self.device)
+        self.A = None
+
+    def __call__(self, A: np.ndarray) -> np.ndarray:
+        """A: (J, 3, 4) skinning matrices -> (N, 3) float64 skinned points."""
+        M = np.zeros((len(A), 4, 4), np.float32)
+        M[:, :3, :] = A
+        M[:, 3, 3] = 1.0
+        if self.A is None or self.A.shape[0] != len(M):
+            self.A = wp.array(M, dtype=wp.mat44, device=self.device)
+        else:
+            self.A.assign(M)
+        wp.launch(_skin, self.n, inputs=[self.rest, self.idx, self.w, self.A, self.out], device=self.device)
+        return self.out.numpy().astype(np.float64)
+
+
+# ---- quality measures (Warp) --------------------------------------------------------------------
+BURIED_PROBE = 0.003  # metres
+PINCH_SEAM = 0.08  # metres: body points this close at rest are one surface (a joint), not a pinch
+
+
+def limb_groups(joint_names, skin_indices: np.ndarray, skin_weights: np.ndarray) -> np.ndarray:
+    """(V,) int limb of each body vertex by its strongest joint: 0 torso and head, 1 left arm,
+    2 right arm, 3 left leg, 4 right leg."""
+    def group(name: str) -> int:
+        side = name.endswith("_l")
+        if name.startswith(("upperarm", "lowerarm", "hand", "index", "middle", "ring", "pinky", "thumb")):
+            return 1 if side else 2
+        if name.startswith(("thigh", "calf", "foot", "ball")):
+            return 3 if side else 4
+        return 0
+
+    table = np.array([group(n) for n in joint_names])
+    dom = np.take_along_axis(np.asarray(skin_indices), np.argmax(skin_weights, axis=1)[:, None], 1)[:, 0]
+    return table[dom]
+
+
+class QualityMeter:
+    """Penetration and edge strain of posed layers against a posed body, per frame.
+
+    Penetration uses :class:`pipeline.layering.Surface` (open3d ray casting, independent of the
+    simulator's Warp contacts): a garment vertex penetrates the body when the watertight body's
+    occupancy test puts it inside and the body surface it is closest to is an outer surface.  A
+    skinned body posed by motion capture sinks into itself where limbs meet (an upper arm into the
+    side of the chest, a forearm into the hip): cloth caught there is inside the body whatever the
+    simulation does, and the surface it is closest to is itself inside the body (the point 3 mm out
+    from it along the way out is still inside); such vertices are reported apart (``inside_raw``
+    counts them too).  A vertex is behind a lower layer when its signed distance along that layer's
+    surface gradient is below zero where it is over that layer (its closest point not on the
+    layer's hem) and within ``max_dist``.
+
+    Args:
+        layers: [(rest vertices (N, 3), faces (M, 3))] innermost first (rest lengths for the strain).
+        max_dist: a vertex farther than this behind a lower layer is not counted against it (metres).
+    """
+
+    def __init__(self, body_faces: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray]], max_dist: float = 0.05,
+                 body_rest: np.ndarray | None = None, limbs: np.ndarray | None = None, thickness: list[float] | None = None):  # fmt: skip
+        self.body_faces = np.asarray(body_faces)
+        self.body_rest = None if body_rest is None else np.asarray(body_rest, dtype=np.float64)
+        self.limbs = limbs
+        self.stack = np.cumsum(thickness) if thickness is not None else np.zeros(len(layers))
+        self.faces = [np.asarray(f) for _, f in layers]
+        self.max_dist = max_dist
+        self.sizes = [len(v) for v, _ in layers]
+        self.starts = np.r_[0, np.cumsum(self.sizes)].astype(int)
+        self.edges = [edges_of(f) for _, f in layers]
+        self.rest = [np.linalg.norm(np.asarray(v)[e[:, 0]] - np.asarray(v)[e[:, 1]], axis=1) for (v, _), e in zip(layers, self.edges)]
+
+    def measure(self, body: np.ndarray, layers: list[np.ndarray]) -> dict:
+        """Figures for one frame: body (V, 3), layers [(N_i, 3)].
+
+        Returns:
+            dict with ``in_body`` (N,) bool, ``inside_raw`` (N,) bool (including cloth caught where
+            the body overlaps itself), ``behind_layer`` (N,) bool (all layers concatenated),
+            ``strain`` [per layer (E_i,) float64 edge strains |l - l_0| / l_0].
+        """
+        from pipeline.layering import Surface
+
+        n = int(self.starts[-1])
+        out = {"in_body": np.zeros(n, bool), "inside_raw": np.zeros(n, bool), "behind_layer": np.zeros(n, bool), "strain": []}
+        if n == 0:
+            return out
+        X = np.concatenate(layers)
+        S = Surface(body, self.body_faces, closed=True)
+        c = S.clearance(X)
+        inside = c.distance < 0
+        out["inside_raw"] = inside
+        # The closest body point of an inside vertex, 3 mm out along the way out: itself inside the
+        # body where that surface is buried in another part of the body (an arm sunk into the torso).
+        idx = np.flatnonzero(inside)
+        probe = X[idx] - c.distance[idx, None] * c.normal[idx] + BURIED_PROBE * c.normal[idx]
+        pinched = np.zeros(n, bool)
+        if len(idx):
+            pinched[idx] = S.clearance(probe).distance < 0
+            if self.body_rest is not None and self.limbs is not None:
+                import scipy.spatial
+
+                layer_of = np.searchsorted(self.starts, idx, side="right") - 1
+                reach = 2.0 * self.stack[layer_of] + 0.002
+                tree = scipy.spatial.cKDTree(body)
+                _, near = tree.query(X[idx] - c.distance[idx, None] * c.normal[idx])
+                for m, (b, r) in enumerate(zip(near, reach)):
+                    if pinched[idx[m]]:
+                        continue
+                    other = np.asarray(tree.query_ball_point(body[b], r), dtype=np.int64)
+                    if len(other):
+                        other = other[(self.limbs[other] != self.limbs[b]) & (np.linalg.norm(self.body_rest[other] - self.body_rest[b], axis=1) > PINCH_SEAM)]
+                        pinched[idx[m]] = len(other) > 0
+        out["in_body"] = inside & ~pinched
+        for k in range(len(layers) - 1):
+            first = int(self.starts[k + 1])
+            c = Surface(layers[k], self.faces[k]).clearance(X[first:])
+            out["behind_layer"][first:] |= c.covered & (c.distance < 0) & (c.distance > -self.max_dist)
+        for L, e, r in zip(layers, self.edges, self.rest):
+            out["strain"].append(np.abs(np.linalg.norm(L[e[:, 0]] - L[e[:, 1]], axis=1) - r) / np.maximum(r, 1e-9))
+        return out
+
+
+def shoulder_region(character: Character, model: BodyModel, layer: int, weights_indices: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """(N,) bool: the top of the shoulders of a layer: vertices whose strongest skin weight is a
+    clavicle or upper arm and that lie above the upper-arm joints (rest placement)."""
+    names = character.body.joint_names
+    ids = [names.index(n) for n in ("clavicle_l", "clavicle_r", "upperarm_l", "upperarm_r") if n in names]
+    dominant = np.take_along_axis(weights_indices, np.argmax(weights, axis=1)[:, None], 1)[:, 0]
+    y_arm = min(character.body.joint_positions[names.index(n), 1] for n in ("upperarm_l", "upperarm_r") if n in names)
+    v = character.layers[layer].vertices
+    return np.isin(dominant, ids) & (v[:, 1] > y_arm)
+
+
+# ---- the artifact -------------------------------------------------------------------------------
+@dataclasses.dataclass
+class AnimatedLayer:
+    """One garment layer's point cache: ``positions`` (F, N, 3) float32, ``faces`` (M, 3),
+    ``physics_weight`` (N,) the w_p used (0 in lbs mode, 1 in physics mode)."""
+
+    type: str
+    faces: np.ndarray
+    positions: np.ndarray
+    color: np.ndarray
+    physics_weight: np.ndarray
+
+
+@dataclasses.dataclass
+class Animation:
+    """A baked animation (see the module docstring for the frame conventions).
+
+    Attributes:
+        fps: frames per second.  mode: blend, lbs or physics.  weighting: smooth or paper (blend).
+        joint_names: J.  parents: (J,).
+        bind_transforms: (J, 4, 4) world bone frames at the bind pose.
+        joint_transforms: (F, J, 4, 4) world bone frames per frame.
+        body_vertices: (V, 3) bind-pose body.  body_faces: (F, 3).  body_skin_indices,
+        body_skin_weights: (V, I).  body_color: (3,) sRGB.
+        layers: garment point caches, innermost first.
+        info: character, clip, settings, metrics, timings (JSON-ready).
+    """
+
+    fps: float
+    mode: str
+    weighting: str
+    joint_names: tuple[str, ...]
+    parents: np.ndarray
+    bind_transforms: np.ndarray
+    joint_transforms: np.ndarray
+    body_vertices: np.ndarray
+    body_faces: np.ndarray
+    body_skin_indices: np.ndarray
+    body_skin_weights: np.ndarray
+    body_color: np.ndarray
+    layers: list[AnimatedLayer]
+    info: dict
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.joint_transforms.shape[0])
+
+    def skinning(self, frame: int) -> np.ndarray:
+        """(J, 3, 4) M_j(f) B_j^-1 for frame ``frame``."""
+        return (self.joint_transforms[frame] @ np.linalg.inv(self.bind_transforms))[:, :3, :]
+
+    def body_positions(self, frame: int) -> np.ndarray:
+        """(V, 3) the skinned body at frame ``frame``."""
+        return skin_vertices(self.body_vertices, self.body_skin_indices, self.body_skin_weights, self.skinning(frame))
+
+
+def save_animation(anim: Animation, out_dir: str | Path, gltf: bool = True) -> Path:
+    """Write ANIM_DIR (see the module docstring) atomically; with ``gltf`` also animation.glb."""
+    out_dir = Path(out_dir)
+    if out_dir.exists() and any(out_dir.iterdir()) and not (out_dir / "animation.json").exists():
+        raise FileExistsError(f"{out_dir} exists, is not empty and is not an animation folder; refusing to overwrite it")
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    try:
+        arrays = {
+            "parents": anim.parents, "bind_transforms": anim.bind_transforms, "joint_transforms": anim.joint_transforms,
+            "body_vertices": anim.body_vertices, "body_faces": anim.body_faces, "body_skin_indices": anim.body_skin_indices,
+            "body_skin_weights": anim.body_skin_weights, "body_color": anim.body_color,
+        }  # fmt: skip
+        for i, L in enumerate(anim.layers, start=1):
+            arrays[f"layer_{i}_faces"] = L.faces
+            arrays[f"layer_{i}_positions"] = L.positions.astype(np.float32)
+            arrays[f"layer_{i}_physics_weight"] = L.physics_weight
+        np.savez(tmp / "animation.npz", **arrays)
+        files = {"arrays": "animation.npz"}
+        if gltf:
+            from pipeline.animation.export_gltf import write_gltf
+
+            write_gltf(anim, tmp / "animation.glb")
+            files["gltf"] = "animation.glb"
+        meta = {
+            "kind": FORMAT_KIND, "version": FORMAT_VERSION, "fps": anim.fps, "frames": anim.n_frames, "mode": anim.mode,
+            "weighting": anim.weighting, "joint_names": list(anim.joint_names), "units": "metres", "axes": "+Y up, +Z front",
+            "layers": [{"index": i, "type": L.type, "vertices": int(L.positions.shape[1]), "triangles": len(L.faces),
+                        "color": [float(c) for c in L.color]} for i, L in enumerate(anim.layers, start=1)],
+            "files": files, **anim.info,
+        }  # fmt: skip
+        (tmp / "animation.json").write_text(json.dumps(meta, indent=1) + "\n")
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        os.replace(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out_dir
+
+
+def load_animation(path: str | Path) -> Animation:
+    """Read an ANIM_DIR written by :func:`save_animation`."""
+    root = Path(path)
+    meta_path = root / "animation.json"
+    if not meta_path.exists():
+        raise FileNotFoundError(f"{root} is not an animation folder (no animation.json); make one with `station animate`")
+    meta = json.loads(meta_path.read_text())
+    if meta.get("kind") != FORMAT_KIND or meta.get("version") != FORMAT_VERSION:
+        raise ValueError(f"{meta_path}: not a version {FORMAT_VERSION} {FORMAT_KIND} (kind {meta.get('kind')!r}, version {meta.get('version')!r})")
+    with np.load(root / meta["files"]["arrays"]) as z:
+        layers = [
+            AnimatedLayer(type=str(e["type"]), faces=z[f"layer_{e['index']}_faces"], positions=z[f"layer_{e['index']}_positions"],
+                          color=np.asarray(e["color"]), physics_weight=z[f"layer_{e['index']}_physics_weight"])
+            for e in meta["layers"]
+        ]  # fmt: skip
+        info = {k: v for k, v in meta.items() if k not in ("kind", "version", "fps", "frames", "mode", "weighting", "joint_names", "layers", "files", "units", "axes")}
+        return Animation(
+            fps=float(meta["fps"]), mode=meta["mode"], weighting=meta["weighting"], joint_names=tuple(meta["joint_names"]),
+            parents=z["parents"], bind_transforms=z["bind_transforms"], joint_transforms=z["joint_transforms"],
+            body_vertices=z["body_vertices"], body_faces=z["body_faces"], body_skin_indices=z["body_skin_indices"],
+            body_skin_weights=z["body_skin_weights"], body_color=z["body_color"], layers=layers, info=info,
+        )  # fmt: skip
+
+
+# ---- the driver ---------------------------------------------------------------------------------
+@dataclasses.dataclass
+class Rig:
+    """Everything about a character that does not change per frame: weights, sim, meters."""
+
+    character: Character
+    model: BodyModel
+    layer_weights: list  # GarmentWeights per layer
+    physics_weight: list  # (N_i,) per layer
+    specs: list
+
+
+def prepare(character: Character, model: BodyModel, weighting: str = "smooth", smooth_skin: bool = True) -> Rig:
+    """Skin weights and physics weights of every layer, and the cloth parameters."""
+    if weighting not in WEIGHTINGS:
+        raise ValueError(f"unknown weighting {weighting!r}: use {' or '.join(WEIGHTINGS)}")
+    b = character.body
+    lw, pw, specs = [], [], []
+    for layer in character.layers:
+        gw = garment_weights(layer.vertices, layer.faces, b.vertices, b.faces, b.skin_indices, b.skin_weights, model.n_joints, smooth=smooth_skin)
+        lw.append(gw)
+        pw.append(physics_weights(weighting, layer.type, layer.free, gw.distance, layer.faces, layer.vertices))
+        params = cloth_params(layer.type, layer.cloth)
+        specs.append(LayerSpec(vertices=layer.vertices, faces=layer.faces, thickness=layer.thickness, params=params))
+    return Rig(character=character, model=model, layer_weights=lw, physics_weight=pw, specs=specs)
+
+
+def animate(
+    character: Character,
+    poses: np.ndarray,
+    root_translation: np.ndarray,
+    mode: str = "blend",
+    weighting: str = "smooth",
+    settings: SimSettings | None = None,
+    model: BodyModel | None = None,
+    warmup: float = 1.0,
+    settle: float = 0.5,
+    measure: bool = True,
+    device: str | None = None,
+    rig: Rig | None = None,
+    info: dict | None = None,
+    progress=None,
+    cleanup: tuple = (2, 2, True),
+    clear_arms_by: str | float | None = "layers",
+) -> Animation:
+    """Animate a character (see the module docstring).
+
+    Args:
+        character: the dressed character.
+        poses: (F, J, 3) body-model poses at ``settings.fps`` (:func:`resample_motion`).
+        root_translation: (F, 3) metres.
+        mode: ``blend`` (Eq. 8), ``lbs`` (skinning only) or ``physics`` (simulation only).
+        weighting: ``smooth`` (per vertex) or ``paper`` (Eq. 9) physics weights, for ``blend``.
+        settings: time stepping.  warmup, settle: seconds before the clip (physics and blend).
+        measure: compute the per-frame quality figures (penetration, strain, shoulder drop).
+        rig: a :func:`prepare` result to reuse (weights are then not recomputed).
+        progress: optional callable(frame, n_frames).
+        cleanup: (passes, relax sweeps, re-detect contacts) of the clean-up after blending
+            (:meth:`pipeline.animation.cloth.ClothSim.project`).
+        clear_arms_by: raise the arms clear of the torso (:func:`clear_arms`) by the layers' own
+            offsets (``"layers"``, :func:`layer_clearance`), by a distance in metres, or not (None).
+    Returns:
+        the :class:`Animation`, with ``info["metrics"]`` and ``info["timings"]``.
+    """
+    if mode not in MODES:
+        raise ValueError(f"unknown mode {mode!r}: use {', '.join(MODES)}")
+    settings = settings or SimSettings()
+    model = model or BodyModel.load()
+    poses = np.asarray(poses, dtype=np.float64)
+    root_translation = np.asarray(root_translation, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (model.n_joints, 3) or len(poses) == 0:
+        raise ValueError(f"poses must be (F >= 1, {model.n_joints}, 3), got {poses.shape}")
+    if root_translation.shape != (len(poses), 3):
+        raise ValueError(f"root_translation must be ({len(poses)}, 3), got {root_translation.shape}")
+    t_prep = time.perf_counter()
+    rig = rig or prepare(character, model, weighting)
+    arm_turn = np.zeros(len(poses))
+    arm_gap = 0.0
+    if clear_arms_by is not None:
+        gap = layer_clearance(character, model, [g.indices for g in rig.layer_weights], [g.weights for g in rig.layer_weights]) if clear_arms_by == "layers" else float(clear_arms_by)
+        poses, arm_turn = clear_arms(model, character.body.betas, poses, gap)
+        arm_gap = gap
+    prep_s = time.perf_counter() - t_prep
+    b = character.body
+    F = len(poses)
+    layers = character.layers
+    simulate = mode != "lbs" and len(layers) > 0
+    if simulate:
+        wp_, wr = warmup_sequence(b.pose, poses[0], root_translation[0], settings.fps, warmup, settle)
+        all_poses, all_root = np.concatenate([wp_, poses]), np.concatenate([wr, root_translation])
+    else:
+        all_poses, all_root = poses, root_translation
+    W = len(all_poses) - F
+    A = skinning_matrices(model, character, all_poses, all_root)  # (W + F, J, 3, 4)
+    w_p = [np.ones(len(L.vertices)) if mode == "physics" else (np.zeros(len(L.vertices)) if mode == "lbs" else pw) for L, pw in zip(layers, rig.physics_weight)]
+    w_all = np.concatenate(w_p) if layers else np.zeros(0)
+    starts = np.r_[0, np.cumsum([len(L.vertices) for L in layers])].astype(int)
+
+    wp.init()
+    body_skin = Skinner(b.vertices, b.skin_indices, b.skin_weights, device)
+    layer_skin = None
+    if layers:
+        I = max(gw.indices.shape[1] for gw in rig.layer_weights)
+        pad = [(np.pad(gw.indices, ((0, 0), (0, I - gw.indices.shape[1]))), np.pad(gw.weights, ((0, 0), (0, I - gw.weights.shape[1])))) for gw in rig.layer_weights]
+        layer_skin = Skinner(np.concatenate([L.vertices for L in layers]), np.concatenate([p[0] for p in pad]), np.concatenate([p[1] for p in pad]), device)
+
+    def lbs_layers(f: int) -> np.ndarray:
+        return layer_skin(A[f]) if layers else np.zeros((0, 3))
+
+    def body_at(f: int) -> np.ndarray:
+        return body_skin(A[f])
+
+    T0inv = character.to_model_frame()
+
+    def to_world(v: np.ndarray) -> np.ndarray:
+        return v @ T0inv[:3, :3].T + T0inv[:3, 3]
+
+    sim = None
+    if simulate:
+        # The scanned rest shape, at the scanned pose, in the world frame: where the warm-up starts.
+        body0 = to_world(b.vertices)
+        sim = ClothSim(rig.specs, b.faces, body0, settings, device=device)
+        sim.set_state(to_world(np.concatenate([L.vertices for L in layers])))
+        sim.set_targets(to_world(np.concatenate([L.vertices for L in layers])))
+        sim.set_body(body0)
+    meter = None
+    if measure and layers:
+        meter = QualityMeter(b.faces, [(L.vertices, L.faces) for L in layers], body_rest=to_world(b.vertices),
+                             limbs=limb_groups(b.joint_names, b.skin_indices, b.skin_weights), thickness=[L.thickness for L in layers])  # fmt: skip
+
+    out = np.zeros((F, starts[-1], 3), np.float32)
+    frame_ms, lbs_ms, cpu_ms = [], [], []
+    x_lbs_prev = to_world(np.concatenate([L.vertices for L in layers])) if simulate else None
+    per_frame = {"penetrating_fraction": [], "in_body_fraction": [], "inside_raw_fraction": [], "behind_layer_fraction": [], "strain_mean": [], "strain_max": [], "layers": [[] for _ in layers]}
+    coat = [k for k, L in enumerate(layers) if L.type == "coat"]
+    shoulder = {k: shoulder_region(character, model, k, rig.layer_weights[k].indices, rig.layer_weights[k].weights) for k in coat}
+    drops = {k: [] for k in coat}
+    two_part = [k for k, L in enumerate(layers) if L.free.any() and (~L.free).any()]
+    seam_edges = {}
+    for k in two_part:
+        e = edges_of(layers[k].faces)
+        seam_edges[k] = np.flatnonzero(layers[k].free[e[:, 0]] != layers[k].free[e[:, 1]])
+    seam = {k: [] for k in two_part}
+
+    for f in range(W + F):
+        t0 = time.perf_counter()
+        c0 = time.process_time()
+        body_f = body_at(f)
+        x_lbs = lbs_layers(f)
+        t_lbs = time.perf_counter() - t0
+        if sim is None:
+            x = x_lbs
+        else:
+            # In blend mode the clean-up of the last frame searched the contacts where the cloth
+            # and the body now are (wider, no look-ahead): the step starts from those.
+            sim.step(body_f, x_lbs, detect_first=not (mode == "blend" and cleanup[2] and f > 0))
+            x_phys = sim.positions()
+            if mode == "physics":
+                x = x_phys
+            else:
+                v = w_all[:, None] * sim.velocities() + (1 - w_all[:, None]) * (x_lbs - x_lbs_prev) * settings.fps
+                x = sim.project(blend(x_phys, x_lbs, w_all), passes=cleanup[0], relax=cleanup[1], detect=cleanup[2])
+                sim.set_state(x, v)
+        x_lbs_prev = x_lbs
+        dt = time.perf_counter() - t0
+        dc = time.process_time() - c0
+        if f < W:
+            continue
+        i = f - W
+        out[i] = x
+        frame_ms.append(dt * 1000)
+        cpu_ms.append(dc * 1000)
+        lbs_ms.append(t_lbs * 1000)
+        if meter is not None:
+            q = meter.measure(body_f, [x[starts[k]:starts[k + 1]] for k in range(len(layers))])
+            pen = q["in_body"] | q["behind_layer"]
+            per_frame["penetrating_fraction"].append(float(pen.mean()))
+            per_frame["in_body_fraction"].append(float(q["in_body"].mean()))
+            per_frame["inside_raw_fraction"].append(float(q["inside_raw"].mean()))
+            per_frame["behind_layer_fraction"].append(float(q["behind_layer"].mean()))
+            allstrain = np.concatenate(q["strain"])
+            per_frame["strain_mean"].append(float(allstrain.mean()))
+            per_frame["strain_max"].append(float(allstrain.max()))
+            for k in range(len(layers)):
+                s = q["strain"][k]
+                per_frame["layers"][k].append((float(s.mean()), float(s.max()), float(pen[starts[k]:starts[k + 1]].mean())))
+            for k in coat:
+                sl = slice(starts[k], starts[k + 1])
+                drops[k].append(float(np.mean(x_lbs[sl][shoulder[k], 1] - x[sl][shoulder[k], 1])) if shoulder[k].any() else 0.0)
+            for k in two_part:
+                se = q["strain"][k][seam_edges[k]]
+                seam[k].append(float(se.max()) if len(se) else 0.0)
+        if progress is not None:
+            progress(i + 1, F)
+
+    anim_layers = [
+        AnimatedLayer(type=L.type, faces=L.faces.astype(np.int32), positions=out[:, starts[k]:starts[k + 1]], color=L.color, physics_weight=w_p[k])
+        for k, L in enumerate(layers)
+    ]  # fmt: skip
+    body_bind = to_world(b.vertices)
+    J = model.joints(b.betas)
+    G0 = model.joint_transforms(b.pose, J)
+    bind = G0.copy()
+    bind[:, :3, :3] = G0[:, :3, :3] @ model.rest_rotations
+    metrics = {}
+    if meter is not None:
+        metrics = {
+            "penetrating_fraction_max": max(per_frame["penetrating_fraction"]),
+            "penetrating_fraction_mean": float(np.mean(per_frame["penetrating_fraction"])),
+            "in_body_fraction_max": max(per_frame["in_body_fraction"]),
+            "inside_body_raw_fraction_max": max(per_frame["inside_raw_fraction"]),
+            "behind_layer_fraction_max": max(per_frame["behind_layer_fraction"]),
+            "edge_strain_mean": float(np.mean(per_frame["strain_mean"])),
+            "edge_strain_max": max(per_frame["strain_max"]),
+            "layers": [
+                {"index": k + 1, "type": L.type, "edge_strain_mean": float(np.mean([r[0] for r in per_frame["layers"][k]])),
+                 "edge_strain_max": float(max(r[1] for r in per_frame["layers"][k])),
+                 "penetrating_fraction_max": float(max(r[2] for r in per_frame["layers"][k]))}
+                for k, L in enumerate(layers)
+            ],
+            "per_frame": {k: per_frame[k] for k in ("penetrating_fraction", "strain_mean", "strain_max")},
+        }  # fmt: skip
+        for k in coat:
+            metrics["layers"][k].update({"shoulder_drop_max_m": float(max(drops[k])), "shoulder_drop_mean_m": float(np.mean(drops[k])),
+                                         "shoulder_drop_last_m": float(drops[k][-1]), "shoulder_vertices": int(shoulder[k].sum())})  # fmt: skip
+        for k in two_part:
+            metrics["layers"][k].update({"seam_strain_max": float(max(seam[k])), "seam_strain_mean": float(np.mean(seam[k]))})
+    timings = {
+        "ms_per_frame_median": statistics.median(frame_ms), "lbs_ms_per_frame_median": statistics.median(lbs_ms),
+        "cpu_ms_per_frame_median": statistics.median(cpu_ms),
+        "prepare_s": prep_s, "warmup_frames": W, "cloth_vertices": int(starts[-1]),
+        "arm_raise_max_deg": float(np.degrees(arm_turn.max())) if len(arm_turn) else 0.0,
+        "arm_raise_mean_deg": float(np.degrees(arm_turn.mean())) if len(arm_turn) else 0.0, "arm_clearance_m": arm_gap,
+    }  # fmt: skip
+    anim_info = dict(info or {})
+    anim_info.update({"character": character.name, "metrics": metrics, "timings": timings,
+                      "settings": {**dataclasses.asdict(settings), "warmup_s": warmup, "settle_s": settle}})  # fmt: skip
+    return Animation(
+        fps=settings.fps, mode=mode, weighting=weighting if mode == "blend" else "-", joint_names=tuple(b.joint_names),
+        parents=np.asarray(b.parents, dtype=np.int64), bind_transforms=bind,
+        joint_transforms=world_joint_transforms(model, character, poses, root_translation),
+        body_vertices=body_bind, body_faces=b.faces.astype(np.int32), body_skin_indices=b.skin_indices.astype(np.int32),
+        body_skin_weights=b.skin_weights.astype(np.float64), body_color=np.asarray(b.colors, dtype=np.float64).mean(0) / 255.0,
+        layers=anim_layers, info=anim_info,
+    )  # fmt: skip
+
+
+def animate_clip(character: Character, clip_path, mode: str = "blend", weighting: str = "smooth", settings: SimSettings | None = None,
+                 model: BodyModel | None = None, seconds: float | None = None, mapping=None, **kwargs) -> Animation:  # fmt: skip
+    """Read a BVH clip, retarget it to the character's body (``pipeline.mocap``), resample it to
+    ``settings.fps`` (first ``seconds`` only when given) and :func:`animate`."""
+    from pipeline.mocap import read_bvh, retarget
+
+    settings = settings or SimSettings()
+    model = model or BodyModel.load()
+    clip = read_bvh(clip_path)
+    motion = retarget(clip, model, betas=character.body.betas, mapping=mapping)
+    poses, root = resample_motion(motion.poses, motion.root_translation, motion.fps, settings.fps, seconds)
+    info = {"clip": str(clip_path), "clip_fps": motion.fps, "clip_frames": motion.n_frames, "retarget_warnings": list(motion.report.warnings)}
+    return animate(character, poses, root, mode=mode, weighting=weighting, settings=settings, model=model, info=info, **kwargs)

@@ -1,0 +1,698 @@
+"""Cloth simulation of every garment layer in Warp kernels (CPU here, CUDA where present, same code).
+
+Method: extended position-based dynamics (XPBD, Macklin et al. 2016) with small substeps, over one
+particle system holding every layer (innermost first).  Per frame of 1/fps seconds, S substeps of
+h = 1 / (fps S):
+
+1. predict:  v <- (v + g h) max(0, 1 - k_d h),   x_prev <- x,   x <- x + h v        (gravity g,
+   damping k_d per layer);
+2. stretch and bending, n iterations of Gauss-Seidel over distance constraints
+       C(x_a, x_b) = |x_a - x_b| - l_0,
+       dlambda = (-C - alpha~ lambda) / (w_a + w_b + alpha~),  alpha~ = alpha / h^2,
+       x_a += w_a dlambda n,  x_b -= w_b dlambda n,  n = (x_a - x_b) / |x_a - x_b|,
+   with w = 1/m the inverse masses (m = density x one third of the adjacent triangle areas) and
+   alpha the compliance (m/N): stretch constraints on every edge (alpha_s), bending constraints
+   between the two vertices opposite each interior edge (alpha_b, softer);
+3. collisions, inner layers first, each vertex against the moving body and against every lower
+   layer: with the contact point p on the closest triangle and that triangle's current normal n,
+       d = (x - p) . n;   if d < tau:  x <- x + (tau - d) n
+   (tau the layer's thickness: the clearance it keeps, as in Eq. 7), then Coulomb friction on the
+   displacement relative to the surface, dt = tangential part of (x - x_prev) - (p - p_prev):
+       |dt| <= mu (tau - d):  x <- x - dt  (sticks)   else  x <- x - mu (tau - d) dt / |dt|;
+4. v <- (x - x_prev) / h, clamped to ``max_speed``.
+
+The body moves linearly from its frame f-1 to its frame f pose over the substeps.  Contacts (the
+closest triangle on the body and on each lower layer within tau + ``contact_margin``, BVH queries
+on ``wp.Mesh``) are found every ``detect_every`` substeps, for where each particle will be at the
+end of that interval if it moved as skinning moves it (the frame's targets) against where the body
+(and each lower layer) will be then, so a limb swinging into a skirt is found before it arrives;
+in between, the same triangles give the contact planes at their current positions.  A closest
+point on a lower layer's hem is no contact (the vertex is past that garment's edge, not over it).
+
+Driven particles: inverse mass 0, moved along their skinned path (``LayerSpec.pinned``, and the
+``waistband`` of trousers, shorts and skirts: a belt or an elastic band is what holds them on the
+hips, where gravity gives friction no normal force to work with).
+
+Clean-up (:meth:`ClothSim.project`, used after blending with skinning): constraint sweeps and
+frictionless collisions on given positions, with contacts searched there (wider) and a second body
+contact on the other side of a crease (an arm beside the chest), since one contact plane alone
+pushes cloth caught in a crease out of one side into the other.
+
+Gauss-Seidel in parallel: the constraints are graph-coloured (no two in a colour share a vertex),
+sorted by colour, and solved one colour per launch on CUDA.  Warp runs a CPU launch's threads one
+after another in index order, so on the CPU the whole sorted list goes in one launch: the same
+updates in the same order as colour by colour, with one launch instead of one per colour.
+(``colour_launches=True`` forces the per-colour path anywhere; the tests compare both.)
+
+Units: metres, seconds, kilograms; +Y up.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import warp as wp
+
+GRAVITY = (0.0, -9.81, 0.0)
+CREASE_PROBE = 0.02  # metres
+
+
+@dataclasses.dataclass(frozen=True)
+class ClothParams:
+    """Cloth parameters of one layer (a preset per garment type, see :data:`PRESETS`).
+
+    Attributes:
+        density: areal density, kg/m^2.
+        stretch_compliance: XPBD compliance alpha_s of the edge constraints, m/N (0 = inextensible).
+        bend_compliance: alpha_b of the bending constraints, m/N.
+        damping: k_d, velocity damping, 1/s.
+        friction: mu, Coulomb coefficient against the body and lower layers.
+        waistband: width (metres) of a waistband held on the body: the vertices that close to the
+            garment's top hem move with the body (skinned, kinematic in the simulation), as a belt
+            or an elastic band holds trousers and skirts up on the near-vertical hips, where
+            friction alone has no normal force to work with.  0 = none (everything simulated).
+        thickness: tau override, metres (None: the layer's own).
+    """
+
+    density: float = 0.20
+    stretch_compliance: float = 1e-6
+    bend_compliance: float = 0.5
+    damping: float = 1.0
+    friction: float = 0.5
+    waistband: float = 0.0
+    thickness: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("density", "stretch_compliance", "bend_compliance", "damping", "friction", "waistband"):
+            val = getattr(self, name)
+            if not (np.isfinite(val) and val >= 0):
+                raise ValueError(f"cloth parameter {name} must be finite and >= 0, got {val}")
+        if self.density <= 0:
+            raise ValueError(f"cloth density must be > 0 kg/m^2, got {self.density}")
+        if self.waistband > 0.2:
+            raise ValueError(f"waistband is a width in metres (at most 0.2), got {self.waistband}")
+        if self.thickness is not None and not (0 <= self.thickness < 0.05):
+            raise ValueError(f"cloth thickness must be in [0, 0.05) m, got {self.thickness}")
+
+
+PRESETS: dict[str, ClothParams] = {
+    "tshirt": ClothParams(density=0.15, bend_compliance=2.0, damping=1.0, friction=0.5),
+    "longsleeve": ClothParams(density=0.18, bend_compliance=2.0, damping=1.0, friction=0.5),
+    "shorts": ClothParams(density=0.30, bend_compliance=0.5, damping=1.0, friction=0.6, waistband=0.03),
+    "trousers": ClothParams(density=0.30, bend_compliance=0.5, damping=1.0, friction=0.6, waistband=0.03),
+    "skirt": ClothParams(density=0.20, bend_compliance=1.0, damping=0.8, friction=0.5, waistband=0.03),
+    "dress": ClothParams(density=0.18, bend_compliance=1.5, damping=0.8, friction=0.4),
+    "coat": ClothParams(density=0.45, bend_compliance=0.1, damping=1.5, friction=0.5),
+    "other": ClothParams(),
+}
+
+
+def cloth_params(garment_type: str, overrides: dict | None = None) -> ClothParams:
+    """The preset of a garment type (``other`` for unknown types) with ``overrides`` applied.
+
+    Raises:
+        ValueError: an unknown parameter name or a bad value.
+    """
+    base = PRESETS.get(garment_type, PRESETS["other"])
+    overrides = dict(overrides or {})
+    known = {f.name for f in dataclasses.fields(ClothParams)}
+    unknown = sorted(set(overrides) - known)
+    if unknown:
+        raise ValueError(f"unknown cloth parameter(s) {unknown}; known: {', '.join(sorted(known))}")
+    return dataclasses.replace(base, **{k: (None if v is None else float(v)) for k, v in overrides.items()})
+
+
+@dataclasses.dataclass(frozen=True)
+class SimSettings:
+    """Time stepping and collision settings shared by all layers.
+
+    Attributes:
+        fps: frames per second of the animation (one :meth:`ClothSim.step` per frame).
+        substeps: S per frame.  iterations: constraint sweeps per substep.
+        contact_margin: contacts are looked for within tau + this, metres.
+        detect_every: substeps between contact searches.
+        max_speed: particle speed clamp, m/s.
+        gravity: (3,) m/s^2.
+        colour_launches: one launch per constraint colour even on the CPU.
+    """
+
+    fps: float = 30.0
+    substeps: int = 10
+    iterations: int = 2
+    contact_margin: float = 0.02
+    detect_every: int = 10
+    max_speed: float = 12.0
+    gravity: tuple = GRAVITY
+    colour_launches: bool = False
+
+    def __post_init__(self) -> None:
+        if not (self.fps > 0 and self.substeps >= 1 and self.iterations >= 1 and self.detect_every >= 1):
+            raise ValueError(f"bad simulation settings: {self}")
+
+
+# ---- kernels ------------------------------------------------------------------------------------
+@wp.kernel
+def _predict(x: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), x_prev: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=float),
+             damping: wp.array(dtype=float), gravity: wp.vec3, h: float):  # fmt: skip
+    i = wp.tid()
+    x_prev[i] = x[i]
+    if inv_mass[i] == 0.0:
+        return
+    vi = (v[i] + gravity * h) * wp.max(0.0, 1.0 - damping[i] * h)
+    v[i] = vi
+    x[i] = x[i] + vi * h
+
+
+@wp.kernel
+def _solve_distance(x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=float), pairs: wp.array(dtype=wp.vec2i), rest: wp.array(dtype=float),
+                    compliance: wp.array(dtype=float), lam: wp.array(dtype=float), inv_h2: float, offset: int):  # fmt: skip
+    k = wp.tid() + offset
+    a = pairs[k][0]
+    b = pairs[k][1]
+    wa = inv_mass[a]
+    wb = inv_mass[b]
+    d = x[a] - x[b]
+    length = wp.length(d)
+    if wa + wb == 0.0 or length < 1.0e-9:
+        return
+    at = compliance[k] * inv_h2
+    dl = (rest[k] - length - at * lam[k]) / (wa + wb + at)
+    lam[k] = lam[k] + dl
+    n = d / length
+    x[a] = x[a] + (wa * dl) * n
+    x[b] = x[b] - (wb * dl) * n
+
+
+@wp.kernel
+def _lerp_points(a: wp.array(dtype=wp.vec3), b: wp.array(dtype=wp.vec3), t: float, out: wp.array(dtype=wp.vec3)):
+    i = wp.tid()
+    out[i] = a[i] * (1.0 - t) + b[i] * t
+
+
+@wp.kernel
+def _drive_pinned(x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=float), a: wp.array(dtype=wp.vec3), b: wp.array(dtype=wp.vec3), t: float):
+    i = wp.tid()
+    if inv_mass[i] == 0.0:
+        x[i] = a[i] * (1.0 - t) + b[i] * t
+
+
+@wp.kernel
+def _copy_range(src: wp.array(dtype=wp.vec3), start: int, dst: wp.array(dtype=wp.vec3)):
+    i = wp.tid()
+    dst[i] = src[start + i]
+
+
+@wp.kernel
+def _lookahead(x: wp.array(dtype=wp.vec3), a: wp.array(dtype=wp.vec3), b: wp.array(dtype=wp.vec3), s: float, out: wp.array(dtype=wp.vec3)):
+    i = wp.tid()
+    out[i] = x[i] + (b[i] - a[i]) * s
+
+
+@wp.kernel
+def _detect_body(mesh: wp.uint64, x: wp.array(dtype=wp.vec3), radius: wp.array(dtype=float), margin: float,
+                 face: wp.array(dtype=int), bary: wp.array(dtype=wp.vec3)):  # fmt: skip
+    i = wp.tid()
+    q = wp.mesh_query_point_no_sign(mesh, x[i], radius[i] + margin)
+    if q.result:
+        face[i] = q.face
+        bary[i] = wp.vec3(q.u, q.v, 1.0 - q.u - q.v)
+    else:
+        face[i] = -1
+
+
+@wp.kernel
+def _detect_crease(mesh: wp.uint64, x: wp.array(dtype=wp.vec3), radius: wp.array(dtype=float), probe: float, first_face: wp.array(dtype=int),
+                   first_bary: wp.array(dtype=wp.vec3), face: wp.array(dtype=int), bary: wp.array(dtype=wp.vec3)):  # fmt: skip
+    """The other side of a crease: the body triangle closest to a probe ``probe`` metres out from the
+    particle's first contact along that contact's normal (an arm beside the chest, the other thigh),
+    when it faces back towards the particle."""
+    i = wp.tid()
+    face[i] = -1
+    f0 = first_face[i]
+    if f0 < 0:
+        return
+    n0 = wp.mesh_eval_face_normal(mesh, f0)
+    p0 = wp.mesh_eval_position(mesh, f0, first_bary[i][0], first_bary[i][1])
+    xi = x[i]
+    side = wp.sign(wp.dot(xi - p0, n0))
+    if side == 0.0:
+        side = 1.0
+    q = wp.mesh_query_point_no_sign(mesh, xi + (side * probe) * n0, probe + radius[i])
+    if not q.result or q.face == f0:
+        return
+    n1 = wp.mesh_eval_face_normal(mesh, q.face)
+    if wp.dot(n1, n0) > -0.2:
+        return
+    face[i] = q.face
+    bary[i] = wp.vec3(q.u, q.v, 1.0 - q.u - q.v)
+
+
+@wp.kernel
+def _detect_layer(mesh: wp.uint64, face_offset: int, hem: wp.array(dtype=int), points: wp.array(dtype=wp.vec3), indices: wp.array(dtype=int),
+                  x: wp.array(dtype=wp.vec3), first: int, radius: wp.array(dtype=float), margin: float, slot: int, slots: int,
+                  face: wp.array(dtype=int), bary: wp.array(dtype=wp.vec3)):  # fmt: skip
+    """Closest triangle of one lower layer for particles first + tid (one contact slot each)."""
+    i = wp.tid() + first
+    s = i * slots + slot
+    face[s] = -1
+    q = wp.mesh_query_point_no_sign(mesh, x[i], radius[i] + margin)
+    if not q.result:
+        return
+    # A closest point on a hem edge: the particle is past that garment's edge, not over it.
+    w0 = q.u
+    w1 = q.v
+    w2 = 1.0 - q.u - q.v
+    m = hem[q.face]
+    eps = 1.0e-3
+    if ((m & 1) != 0 and w2 < eps) or ((m & 2) != 0 and w0 < eps) or ((m & 4) != 0 and w1 < eps):
+        return
+    p0 = points[indices[3 * q.face + 0]]
+    p1 = points[indices[3 * q.face + 1]]
+    p2 = points[indices[3 * q.face + 2]]
+    n = wp.cross(p1 - p0, p2 - p0)
+    nl = wp.length(n)
+    if nl < 1.0e-12:
+        return
+    n = n / nl
+    p = p0 * w0 + p1 * w1 + p2 * w2
+    dv = x[i] - p
+    dl = wp.length(dv)
+    # Only where the particle is over the triangle (along its normal), not off to a side.
+    if dl > 1.0e-3 and wp.abs(wp.dot(dv, n)) < 0.5 * dl:
+        return
+    face[s] = q.face + face_offset
+    bary[s] = wp.vec3(w0, w1, w2)
+
+
+@wp.func
+def _contact(xi: wp.vec3, xp: wp.vec3, p0: wp.vec3, p1: wp.vec3, p2: wp.vec3, q0: wp.vec3, q1: wp.vec3, q2: wp.vec3,
+             bc: wp.vec3, r: float, mu: float, max_depth: float):  # fmt: skip
+    """Push xi out of the plane of triangle (p0, p1, p2) to clearance r, with friction against the
+    triangle's motion since (q0, q1, q2); xp is xi at the start of the substep."""
+    n = wp.cross(p1 - p0, p2 - p0)
+    nl = wp.length(n)
+    if nl < 1.0e-12:
+        return xi
+    n = n / nl
+    p = p0 * bc[0] + p1 * bc[1] + p2 * bc[2]
+    d = wp.dot(xi - p, n)
+    if d >= r or d < -max_depth:
+        return xi
+    pen = r - d
+    out = xi + pen * n
+    pq = q0 * bc[0] + q1 * bc[1] + q2 * bc[2]
+    rel = (out - xp) - (p - pq)
+    t = rel - wp.dot(rel, n) * n
+    tl = wp.length(t)
+    lim = mu * pen
+    if tl <= lim:
+        out = out - t
+    else:
+        out = out - t * (lim / tl)
+    return out
+
+
+@wp.kernel
+def _collide_body(x: wp.array(dtype=wp.vec3), x_prev: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=float),
+                  body_a: wp.array(dtype=wp.vec3), body_b: wp.array(dtype=wp.vec3), t0: float, t1: float, body_faces: wp.array(dtype=int),
+                  face: wp.array(dtype=int), bary: wp.array(dtype=wp.vec3), radius: wp.array(dtype=float), friction: wp.array(dtype=float),
+                  max_depth: float):  # fmt: skip
+    i = wp.tid()
+    f = face[i]
+    if f < 0 or inv_mass[i] == 0.0:
+        return
+    i0 = body_faces[3 * f + 0]
+    i1 = body_faces[3 * f + 1]
+    i2 = body_faces[3 * f + 2]
+    p0 = body_a[i0] * (1.0 - t1) + body_b[i0] * t1
+    p1 = body_a[i1] * (1.0 - t1) + body_b[i1] * t1
+    p2 = body_a[i2] * (1.0 - t1) + body_b[i2] * t1
+    q0 = body_a[i0] * (1.0 - t0) + body_b[i0] * t0
+    q1 = body_a[i1] * (1.0 - t0) + body_b[i1] * t0
+    q2 = body_a[i2] * (1.0 - t0) + body_b[i2] * t0
+    x[i] = _contact(x[i], x_prev[i], p0, p1, p2, q0, q1, q2, bary[i], radius[i], friction[i], max_depth)
+
+
+@wp.kernel
+def _collide_layers(x: wp.array(dtype=wp.vec3), x_prev: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=float), faces: wp.array(dtype=int),
+                    face: wp.array(dtype=int), bary: wp.array(dtype=wp.vec3), slots: int, radius: wp.array(dtype=float),
+                    friction: wp.array(dtype=float), max_depth: float):  # fmt: skip
+    i = wp.tid()
+    if inv_mass[i] == 0.0:
+        return
+    xi = x[i]
+    for s in range(slots):
+        f = face[i * slots + s]
+        if f >= 0:
+            a = faces[3 * f + 0]
+            b = faces[3 * f + 1]
+            c = faces[3 * f + 2]
+            xi = _contact(xi, x_prev[i], x[a], x[b], x[c], x_prev[a], x_prev[b], x_prev[c], bary[i * slots + s], radius[i], friction[i], max_depth)
+    x[i] = xi
+
+
+@wp.kernel
+def _update_velocity(x: wp.array(dtype=wp.vec3), x_prev: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), inv_h: float, max_speed: float):
+    i = wp.tid()
+    vi = (x[i] - x_prev[i]) * inv_h
+    s = wp.length(vi)
+    if s > max_speed:
+        vi = vi * (max_speed / s)
+    v[i] = vi
+
+
+# ---- the static model ---------------------------------------------------------------------------
+def _vertex_areas(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    out = np.zeros(len(v))
+    for c in range(3):
+        np.add.at(out, f[:, c], area / 3.0)
+    return out
+
+
+def _edges_and_bends(f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unique edges (E, 2), bending pairs (B, 2) (the two vertices opposite each interior edge) and
+    the per-face hem mask (bit 0: edge v0-v1 is on the boundary, bit 1: v1-v2, bit 2: v2-v0)."""
+    half = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])  # (3F, 2), edge k of face i at row k*F + i
+    opp = np.concatenate([f[:, 2], f[:, 0], f[:, 1]])
+    key = np.sort(half, axis=1)
+    uniq, inv, count = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    order = np.argsort(inv, kind="stable")
+    first = np.searchsorted(inv[order], np.arange(len(uniq)))
+    interior = np.flatnonzero(count == 2)
+    a = opp[order[first[interior]]]
+    b = opp[order[first[interior] + 1]]
+    bends = np.stack([a, b], 1)
+    bends = bends[a != b]
+    on_hem = (count[inv] == 1).reshape(3, -1)  # (3, F)
+    hem = (on_hem[0] * 1 + on_hem[1] * 2 + on_hem[2] * 4).astype(np.int32)
+    return uniq, bends, hem
+
+
+def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
+    """Vertex loops (each (L,) int) of a mesh's boundary edges."""
+    from pipeline.layering import boundary_edges
+
+    nxt = {int(a): int(b) for a, b in boundary_edges(np.asarray(faces))}
+    loops, seen = [], set()
+    for start in nxt:
+        if start in seen:
+            continue
+        loop, v = [], start
+        while v not in seen and v in nxt:
+            seen.add(v)
+            loop.append(v)
+            v = nxt[v]
+        if len(loop) >= 3:
+            loops.append(np.array(loop))
+    return loops
+
+
+def waistband(vertices: np.ndarray, faces: np.ndarray, width: float) -> np.ndarray:
+    """(N,) bool: vertices within ``width`` metres of the garment's top hem (its highest boundary loop)."""
+    loops = boundary_loops(faces)
+    band = np.zeros(len(vertices), bool)
+    if not loops:
+        return band
+    top = max(loops, key=lambda lp: vertices[lp, 1].mean())
+    import scipy.spatial
+
+    d, _ = scipy.spatial.cKDTree(vertices[top]).query(vertices)
+    band[d <= width] = True
+    return band
+
+
+def colour_constraints(pairs: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Greedy graph colouring: (C,) int colour per constraint, no two constraints of a colour
+    sharing a vertex."""
+    used = [0] * n_vertices  # bitmask of colours at each vertex
+    colours = np.empty(len(pairs), dtype=np.int64)
+    for k, (a, b) in enumerate(pairs.tolist()):
+        m = used[a] | used[b]
+        c = (~m & (m + 1)).bit_length() - 1  # lowest clear bit
+        colours[k] = c
+        bit = 1 << c
+        used[a] |= bit
+        used[b] |= bit
+    return colours
+
+
+@dataclasses.dataclass
+class LayerSpec:
+    """What the simulator needs of one layer: rest mesh (N, 3), (M, 3), thickness, parameters, and
+    optionally (N,) bool vertices that are driven (kinematic) rather than simulated."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    thickness: float
+    params: ClothParams
+    pinned: np.ndarray | None = None
+
+
+class ClothSim:
+    """The garment layers of one character as one particle system (see the module docstring).
+
+    Args:
+        layers: innermost first.  Their rest vertices give the rest lengths and masses.
+        body_faces: (F, 3) triangles of the body (the collider), outward.
+        body_vertices: (V, 3) the body where the simulation starts.
+        settings: :class:`SimSettings`.
+        device: Warp device (default: CUDA if present, else the CPU).
+    """
+
+    def __init__(self, layers: list[LayerSpec], body_faces: np.ndarray, body_vertices: np.ndarray,
+                 settings: SimSettings = SimSettings(), device: str | None = None):  # fmt: skip
+        if not layers:
+            raise ValueError("ClothSim needs at least one layer")
+        wp.init()
+        self.device = wp.get_device(device)
+        self.settings = settings
+        dev = self.device
+        self.n_layers = len(layers)
+        sizes = [len(L.vertices) for L in layers]
+        self.starts = np.r_[0, np.cumsum(sizes)].astype(np.int64)
+        self.n = int(self.starts[-1])
+        X = np.concatenate([np.asarray(L.vertices, dtype=np.float64) for L in layers])
+        pairs, rest, comp, faces, hems, face_offsets = [], [], [], [], [], [0]
+        inv_mass = np.empty(self.n)
+        radius = np.empty(self.n)
+        friction = np.empty(self.n)
+        damping = np.empty(self.n)
+        for k, L in enumerate(layers):
+            f = np.asarray(L.faces, dtype=np.int64)
+            v = np.asarray(L.vertices, dtype=np.float64)
+            s0, s1 = self.starts[k], self.starts[k + 1]
+            area = _vertex_areas(v, f)
+            mass = L.params.density * np.maximum(area, 1e-6)
+            inv_mass[s0:s1] = 1.0 / mass
+            radius[s0:s1] = L.thickness if L.params.thickness is None else L.params.thickness
+            friction[s0:s1] = L.params.friction
+            damping[s0:s1] = L.params.damping
+            e, b, hem = _edges_and_bends(f)
+            pinned = waistband(v, f, L.params.waistband) if L.params.waistband > 0 else np.zeros(len(v), bool)
+            if L.pinned is not None:
+                pinned |= np.asarray(L.pinned, dtype=bool)
+            inv_mass[s0:s1][pinned] = 0.0
+            for p, a in ((e, L.params.stretch_compliance), (b, L.params.bend_compliance)):
+                pairs.append(p + s0)
+                rest.append(np.linalg.norm(v[p[:, 0]] - v[p[:, 1]], axis=1))
+                comp.append(np.full(len(p), a))
+            faces.append(f + s0)
+            hems.append(hem)
+            face_offsets.append(face_offsets[-1] + len(f))
+        pairs = np.concatenate(pairs)
+        rest = np.concatenate(rest)
+        comp = np.concatenate(comp)
+        colours = colour_constraints(pairs, self.n)
+        order = np.argsort(colours, kind="stable")
+        pairs, rest, comp, colours = pairs[order], rest[order], comp[order], colours[order]
+        bounds = np.r_[0, np.cumsum(np.bincount(colours))]
+        self.colour_ranges = [(int(bounds[c]), int(bounds[c + 1] - bounds[c])) for c in range(len(bounds) - 1)]
+        self.n_constraints = len(pairs)
+        self.rest_lengths = rest
+        self.pairs = pairs
+        self.layer_faces = [np.asarray(L.faces, dtype=np.int64) for L in layers]
+
+        vec3 = wp.vec3
+        self.x = wp.array(X.astype(np.float32), dtype=vec3, device=dev)
+        self.v = wp.zeros(self.n, dtype=vec3, device=dev)
+        self.x_prev = wp.array(X.astype(np.float32), dtype=vec3, device=dev)
+        self.inv_mass = wp.array(inv_mass.astype(np.float32), dtype=float, device=dev)
+        self.pinned = inv_mass == 0.0
+        self.target_a = wp.array(X.astype(np.float32), dtype=vec3, device=dev)
+        self.target_b = wp.array(X.astype(np.float32), dtype=vec3, device=dev)
+        self.radius = wp.array(radius.astype(np.float32), dtype=float, device=dev)
+        self.friction = wp.array(friction.astype(np.float32), dtype=float, device=dev)
+        self.no_friction = wp.zeros(self.n, dtype=float, device=dev)
+        self.damping = wp.array(damping.astype(np.float32), dtype=float, device=dev)
+        self.pairs_wp = wp.array(pairs.astype(np.int32), dtype=wp.vec2i, device=dev)
+        self.rest_wp = wp.array(rest.astype(np.float32), dtype=float, device=dev)
+        self.comp_wp = wp.array(comp.astype(np.float32), dtype=float, device=dev)
+        self.lam = wp.zeros(len(pairs), dtype=float, device=dev)
+        self.faces_wp = wp.array(np.concatenate(faces).astype(np.int32).ravel(), dtype=int, device=dev)
+
+        # body collider
+        bf = np.asarray(body_faces, dtype=np.int32)
+        bv = np.asarray(body_vertices, dtype=np.float32)
+        self.body_faces_wp = wp.array(bf.ravel(), dtype=int, device=dev)
+        self.body_a = wp.array(bv, dtype=vec3, device=dev)
+        self.body_b = wp.array(bv, dtype=vec3, device=dev)
+        self.body_points = wp.array(bv, dtype=vec3, device=dev)
+        self.body_mesh = wp.Mesh(points=self.body_points, indices=self.body_faces_wp)
+        self.body_face = wp.full(self.n, -1, dtype=int, device=dev)
+        self.body_bary = wp.zeros(self.n, dtype=vec3, device=dev)
+        self.crease_face = wp.full(self.n, -1, dtype=int, device=dev)
+        self.crease_bary = wp.zeros(self.n, dtype=vec3, device=dev)
+        self.x_query = wp.zeros(self.n, dtype=vec3, device=dev)
+
+        # lower-layer colliders: one mesh per layer (all but the outermost) over a copy of its points
+        self.slots = max(1, self.n_layers - 1)
+        self.layer_meshes, self.layer_points, self.layer_hems, self.layer_local_faces = [], [], [], []
+        for k in range(self.n_layers - 1):
+            pts = wp.array(X[self.starts[k]:self.starts[k + 1]].astype(np.float32), dtype=vec3, device=dev)
+            idx = wp.array(self.layer_faces[k].astype(np.int32).ravel(), dtype=int, device=dev)
+            self.layer_points.append(pts)
+            self.layer_local_faces.append(idx)
+            self.layer_meshes.append(wp.Mesh(points=pts, indices=idx))
+            self.layer_hems.append(wp.array(hems[k], dtype=int, device=dev))
+        self.face_offsets = face_offsets
+        self.layer_face = wp.full(self.n * self.slots, -1, dtype=int, device=dev)
+        self.layer_bary = wp.zeros(self.n * self.slots, dtype=vec3, device=dev)
+        self.max_depth = 0.05
+
+    # ---- state ------------------------------------------------------------------------------
+    def positions(self) -> np.ndarray:
+        """(N, 3) float64 current particle positions, all layers (innermost first)."""
+        return self.x.numpy().astype(np.float64)
+
+    def velocities(self) -> np.ndarray:
+        return self.v.numpy().astype(np.float64)
+
+    def layer_slice(self, k: int) -> slice:
+        return slice(int(self.starts[k]), int(self.starts[k + 1]))
+
+    def set_state(self, x: np.ndarray, v: np.ndarray | None = None) -> None:
+        """Overwrite positions (N, 3) and velocities (N, 3) (zero when None)."""
+        x = np.asarray(x, dtype=np.float32)
+        if x.shape != (self.n, 3) or not np.all(np.isfinite(x)):
+            raise ValueError(f"state must be finite ({self.n}, 3), got {x.shape}")
+        self.x.assign(x)
+        self.v.assign(np.zeros_like(x) if v is None else np.asarray(v, dtype=np.float32))
+
+    def set_targets(self, targets: np.ndarray) -> None:
+        """Where the driven (pinned) particles are now, (N, 3) (only their rows matter)."""
+        t = np.asarray(targets, dtype=np.float32)
+        self.target_a.assign(t)
+        self.target_b.assign(t)
+
+    def set_body(self, body_vertices: np.ndarray) -> None:
+        """Place the body (V, 3) without moving it through the substeps (start of a sequence)."""
+        bv = np.asarray(body_vertices, dtype=np.float32)
+        self.body_a.assign(bv)
+        self.body_b.assign(bv)
+
+    # ---- one frame ----------------------------------------------------------------------------
+    def _detect(self, t: float, lookahead: float, margin: float | None = None) -> None:
+        """Contacts for the coming interval: each particle moved on by ``lookahead`` (a fraction of
+        the frame) of its skinned motion over the frame (targets), against the body at time t of the
+        frame (0..1) and the lower layers moved on the same way, so that colliders approaching within
+        the interval are found.  (The simulated velocity would do too, were it not for the spikes a
+        collision push leaves in it.)"""
+        s = self.settings
+        margin = s.contact_margin if margin is None else margin
+        wp.launch(_lookahead, self.n, inputs=[self.x, self.target_a, self.target_b, lookahead, self.x_query], device=self.device)
+        wp.launch(_lerp_points, len(self.body_points), inputs=[self.body_a, self.body_b, t, self.body_points], device=self.device)
+        self.body_mesh.refit()
+        wp.launch(_detect_body, self.n, inputs=[self.body_mesh.id, self.x_query, self.radius, margin, self.body_face, self.body_bary], device=self.device)
+        for k, mesh in enumerate(self.layer_meshes):
+            wp.launch(_copy_range, len(self.layer_points[k]), inputs=[self.x_query, int(self.starts[k]), self.layer_points[k]], device=self.device)
+            mesh.refit()
+        # slot l of particle i: its contact on layer l (particles of layers above l only)
+        self.layer_face.fill_(-1)
+        for l, mesh in enumerate(self.layer_meshes):
+            first = int(self.starts[l + 1])
+            count = self.n - first
+            wp.launch(_detect_layer, count, inputs=[mesh.id, self.face_offsets[l], self.layer_hems[l], self.layer_points[l], self.layer_local_faces[l],
+                                                    self.x_query, first, self.radius, margin, l, self.slots, self.layer_face, self.layer_bary],
+                      device=self.device)  # fmt: skip
+
+    def _solve_constraints(self, inv_h2: float) -> None:
+        args = [self.x, self.inv_mass, self.pairs_wp, self.rest_wp, self.comp_wp, self.lam, inv_h2]
+        if self.device.is_cpu and not self.settings.colour_launches:
+            wp.launch(_solve_distance, self.n_constraints, inputs=args + [0], device=self.device)
+        else:
+            for start, count in self.colour_ranges:
+                wp.launch(_solve_distance, count, inputs=args + [start], device=self.device)
+
+    def _collide(self, t0: float, t1: float, friction=None, creases: bool = False) -> None:
+        mu = self.friction if friction is None else friction
+        contacts = [(self.body_face, self.body_bary)] + ([(self.crease_face, self.crease_bary)] if creases else [])
+        for face, bary in contacts:
+            wp.launch(_collide_body, self.n, inputs=[self.x, self.x_prev, self.inv_mass, self.body_a, self.body_b, t0, t1, self.body_faces_wp,
+                                                     face, bary, self.radius, mu, self.max_depth], device=self.device)  # fmt: skip
+        if self.layer_meshes:
+            wp.launch(_collide_layers, self.n, inputs=[self.x, self.x_prev, self.inv_mass, self.faces_wp, self.layer_face, self.layer_bary,
+                                                       self.slots, self.radius, mu, self.max_depth], device=self.device)  # fmt: skip
+
+    def step(self, body_next: np.ndarray, targets_next: np.ndarray | None = None, detect_first: bool = True) -> None:
+        """Advance one frame (1/fps s) while the body moves from its last pose to ``body_next`` (V, 3).
+
+        ``targets_next`` (N, 3): where skinning puts every particle at the end of the frame; the
+        driven (pinned) particles move there linearly from their last targets, and contact search
+        looks ahead along this motion.  None: nothing driven, no look-ahead.  ``detect_first``
+        False keeps the contacts of the last :meth:`project` for the first interval (they were
+        found where the particles and the body are now)."""
+        s = self.settings
+        self.body_a.assign(self.body_b)
+        self.body_b.assign(np.asarray(body_next, dtype=np.float32))
+        if targets_next is not None:
+            self.target_a.assign(self.target_b)
+            self.target_b.assign(np.asarray(targets_next, dtype=np.float32))
+        else:
+            self.target_a.assign(self.target_b)
+        drive = targets_next is not None and self.pinned.any()
+        h = 1.0 / (s.fps * s.substeps)
+        g = wp.vec3(*[float(c) for c in s.gravity])
+        for k in range(s.substeps):
+            t0, t1 = k / s.substeps, (k + 1) / s.substeps
+            if k % s.detect_every == 0 and (k > 0 or detect_first):
+                t_next = min(1.0, (k + s.detect_every) / s.substeps)
+                self._detect(t_next, t_next - t0)
+            wp.launch(_predict, self.n, inputs=[self.x, self.v, self.x_prev, self.inv_mass, self.damping, g, h], device=self.device)
+            if drive:
+                wp.launch(_drive_pinned, self.n, inputs=[self.x, self.inv_mass, self.target_a, self.target_b, t1], device=self.device)
+            self.lam.zero_()
+            for _ in range(s.iterations):
+                self._solve_constraints(1.0 / (h * h))
+            self._collide(t0, t1)
+            wp.launch(_update_velocity, self.n, inputs=[self.x, self.x_prev, self.v, 1.0 / h, s.max_speed], device=self.device)
+
+    def project(self, x: np.ndarray, passes: int = 2, relax: int = 2, detect: bool = True, creases: bool = True) -> np.ndarray:
+        """Clean-up of given positions (N, 3): ``passes`` times, ``relax`` constraint sweeps (stretch
+        and bending back towards the rest lengths) then collisions with the body (at its current
+        pose) and every lower layer, inner layers first, without friction.  Driven particles stay.
+
+        Used on the blended mesh (Eq. 8): a blend of two meshes can cross the body where skinning
+        does, and skinning squeezes and stretches cloth at bending joints.  ``detect`` searches the
+        contacts again at ``x`` (else those of the last :meth:`step` are used), and with ``creases``
+        a second body contact on the other side of a crease (:func:`_detect_crease`): between an
+        arm and the chest one plane alone pushes the cloth out of one into the other.
+        Returns (N, 3) float64.
+        """
+        self.x.assign(np.asarray(x, dtype=np.float32))
+        if detect:
+            # Blending can leave a vertex deep inside a limb: look farther than in a step.
+            self._detect(1.0, 0.0, margin=self.max_depth)
+            if creases:
+                wp.launch(_detect_crease, self.n, inputs=[self.body_mesh.id, self.x, self.radius, CREASE_PROBE, self.body_face, self.body_bary,
+                                                          self.crease_face, self.crease_bary], device=self.device)  # fmt: skip
+        h = 1.0 / (self.settings.fps * self.settings.substeps)
+        for _ in range(passes):
+            wp.copy(self.x_prev, self.x)
+            for _ in range(relax):
+                self.lam.zero_()
+                self._solve_constraints(1.0 / (h * h))
+            self._collide(1.0, 1.0, self.no_friction, creases=creases and detect)
+        return self.positions()

@@ -1,0 +1,198 @@
+"""``station bench animate``: the five-layer character through a 10-second clip, and Blender's cloth
+on one garment with the same motion as the peer.
+
+Registered in ``station/bench.py`` as ``BENCHMARKS["animate"] = animate`` (this module's
+:func:`animate` returns the figures; ``bench.run`` prints them as the last line).
+
+Figures (wall-clock medians per frame over the clip, warm-up excluded; ``cpu_*`` the process CPU
+time, which other work on a shared machine disturbs less):
+
+- ``ms_per_frame``: blend mode, all layers (skinning, simulation, Eq. 8, clean-up);
+  ``lbs_ms_per_frame``, ``physics_ms_per_frame``: the other two modes;
+- ``penetrating_fraction_max``, ``edge_strain_mean``: the blend's quality (``pipeline.animation.bake``);
+- ``blender_ms_per_frame``: Debian's Blender cloth (``blender -b``) simulating one garment (the
+  coat) over the animated body (glTF import, Collision modifier) for the first ``peer_frames``
+  frames of the same motion, quality = our substeps; ``same_garment_ms_per_frame``: this
+  project's physics for that garment alone with the same body motion, in the same run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+MOCAP = Path(__file__).resolve().parents[2] / "shared" / "data" / "mocap"
+LAYERS = ["tshirt", "longsleeve", "trousers", "skirt", "coat"]
+
+_BLENDER_CLOTH = r'''
+import bpy, sys, json, time
+import numpy as np
+if "bool" not in np.__dict__:
+    np.bool = bool  # Debian's Blender 3.4 glTF importer still says np.bool
+args = sys.argv[sys.argv.index("--") + 1:]
+glb, garment, frames, quality, fps = args[0], args[1], int(args[2]), int(args[3]), int(args[4])
+bpy.ops.wm.read_factory_settings(use_empty=True)
+scene = bpy.context.scene
+scene.render.fps = fps
+bpy.ops.import_scene.gltf(filepath=glb)
+body = next(o for o in scene.objects if o.type == "MESH")
+body.modifiers.new("Collision", "COLLISION")
+z = np.load(garment)
+v = z["vertices"]
+mesh = bpy.data.meshes.new("garment")
+mesh.from_pydata([(x, -zz, y) for x, y, zz in v.tolist()], [], z["faces"].tolist())  # +Y up -> Blender's +Z up
+obj = bpy.data.objects.new("garment", mesh)
+scene.collection.objects.link(obj)
+cloth = obj.modifiers.new("Cloth", "CLOTH")
+cloth.settings.quality = quality
+cloth.settings.mass = float(z["vertex_mass"])
+cloth.collision_settings.use_self_collision = False
+cloth.point_cache.frame_start = 1
+cloth.point_cache.frame_end = frames
+scene.frame_start, scene.frame_end = 1, frames
+scene.frame_set(1)
+times = []
+for f in range(2, frames + 1):
+    t = time.perf_counter()
+    scene.frame_set(f)
+    bpy.context.evaluated_depsgraph_get()
+    times.append(time.perf_counter() - t)
+ev = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
+low = min(p.co.z for p in ev.to_mesh().vertices)
+print("\nBLENDER " + json.dumps({"ms": [1000 * t for t in times], "version": bpy.app.version_string, "lowest_z": low}))
+'''
+
+
+def _blender_peer(anim, layer: int, sim_settings, frames: int) -> dict:
+    """Blender cloth on ``anim``'s layer ``layer`` (its frame-0 shape) over the animated body."""
+    import copy
+
+    from pipeline.animation.export_gltf import write_gltf
+
+    blender = shutil.which("blender")
+    if blender is None:
+        return {"blender_skipped": "blender is not installed (apt-get install -y blender python3-numpy)"}
+    body_only = copy.copy(anim)
+    body_only.layers = []
+    body_only.joint_transforms = anim.joint_transforms[:frames]
+    L = anim.layers[layer]
+    v = L.positions[0].astype(np.float64)
+    f = L.faces
+    area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum()
+    from pipeline.animation.cloth import cloth_params
+
+    mass = cloth_params(L.type).density * area / len(v)
+    with tempfile.TemporaryDirectory(prefix="layerscan-bench-blender-") as tmp:
+        tmp = Path(tmp)
+        write_gltf(body_only, tmp / "body.glb", normals=False)
+        np.savez(tmp / "garment.npz", vertices=v, faces=f, vertex_mass=mass)
+        (tmp / "cloth.py").write_text(_BLENDER_CLOTH)
+        env = {k: val for k, val in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME", "VIRTUAL_ENV")}
+        cmd = [blender, "-b", "--factory-startup", "--python-exit-code", "1", "--python", str(tmp / "cloth.py"), "--",
+               str(tmp / "body.glb"), str(tmp / "garment.npz"), str(frames), str(sim_settings.substeps), str(round(sim_settings.fps))]  # fmt: skip
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=3600, env=env, check=False)
+    line = next((ln for ln in reversed(proc.stdout.splitlines()) if ln.startswith("BLENDER ")), None)
+    if line is None:
+        tail = "\n".join((proc.stdout + proc.stderr).strip().splitlines()[-10:])
+        return {"blender_error": f"blender exited {proc.returncode}: {tail}"}
+    res = json.loads(line[len("BLENDER "):])
+    return {"blender_ms_per_frame": statistics.median(res["ms"]), "blender_version": res["version"], "blender_quality": sim_settings.substeps}
+
+
+def _same_garment_ms(anim, character, rig, layer: int, settings, frames: int, model) -> float:
+    """This project's physics for one layer alone over the same body motion: median ms per frame
+    (body skinning for the collider included, as Blender deforms its body too)."""
+    from pipeline.animation.bake import Skinner
+    from pipeline.animation.cloth import ClothSim
+
+    b = character.body
+    J = np.linalg.inv(anim.bind_transforms)
+    skin = Skinner(anim.body_vertices, anim.body_skin_indices, anim.body_skin_weights)
+    sim = ClothSim([rig.specs[layer]], b.faces, anim.body_positions(0), settings)
+    sim.set_state(anim.layers[layer].positions[0])
+    sim.set_body(anim.body_positions(0))
+    times = []
+    for f in range(1, frames):
+        t = time.perf_counter()
+        body = skin((anim.joint_transforms[f] @ J)[:, :3, :])
+        sim.step(body)
+        sim.positions()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times) * 1000.0
+
+
+def animate(clip: str = "cmu_01_01.bvh", seconds: float = 10.0, peer_frames: int = 16, seed: int = 1) -> dict:
+    """Run the benchmark (see the module docstring) and return its figures."""
+    from pipeline.animation import SimSettings, character_from_subject
+    from pipeline.animation.bake import animate as run
+    from pipeline.animation.bake import prepare, resample_motion
+    from pipeline.body.model import BodyModel
+    from pipeline.mocap import read_bvh, retarget
+    from pipeline.synth.subject import make_subject
+
+    model = BodyModel.load()
+    t0 = time.perf_counter()
+    character = character_from_subject(make_subject(seed, LAYERS, model=model), model)
+    print(f"character: {', '.join(f'{L.type} ({len(L.vertices)})' for L in character.layers)} in {time.perf_counter() - t0:.1f} s", flush=True)
+    settings = SimSettings()
+    motion = retarget(read_bvh(MOCAP / clip), model, betas=character.body.betas)
+    poses, root = resample_motion(motion.poses, motion.root_translation, motion.fps, settings.fps, seconds)
+    print(f"clip {clip}: {len(poses)} frames at {settings.fps:g} fps ({seconds:g} s)", flush=True)
+    rig = prepare(character, model, "smooth")
+    out: dict = {"bench": "animate", "clip": clip, "frames": len(poses), "layers": LAYERS,
+                 "cloth_vertices": int(sum(len(L.vertices) for L in character.layers)), "load_average_1min": os.getloadavg()[0]}  # fmt: skip
+    runs = {}
+    for mode in ("blend", "lbs", "physics"):
+        t = time.perf_counter()
+        runs[mode] = a = run(character, poses, root, mode=mode, settings=settings, model=model, rig=rig)
+        tm, m = a.info["timings"], a.info["metrics"]
+        print(f"{mode}: {tm['ms_per_frame_median']:.1f} ms/frame (cpu {tm['cpu_ms_per_frame_median']:.1f}), penetrating <= {100 * m['penetrating_fraction_max']:.2f}%, "
+              f"strain mean {100 * m['edge_strain_mean']:.2f}% ({time.perf_counter() - t:.0f} s)", flush=True)  # fmt: skip
+    blend, lbs, phys = runs["blend"], runs["lbs"], runs["physics"]
+
+    def layer(a, kind):
+        return next(L for L in a.info["metrics"]["layers"] if L["type"] == kind)
+
+    out.update({
+        "ms_per_frame": blend.info["timings"]["ms_per_frame_median"],
+        "cpu_ms_per_frame": blend.info["timings"]["cpu_ms_per_frame_median"],
+        "lbs_ms_per_frame": lbs.info["timings"]["ms_per_frame_median"],
+        "physics_ms_per_frame": phys.info["timings"]["ms_per_frame_median"],
+        "physics_cpu_ms_per_frame": phys.info["timings"]["cpu_ms_per_frame_median"],
+        "penetrating_fraction_max": blend.info["metrics"]["penetrating_fraction_max"],
+        "inside_body_raw_fraction_max": blend.info["metrics"]["inside_body_raw_fraction_max"],
+        "edge_strain_mean": blend.info["metrics"]["edge_strain_mean"],
+        "lbs_penetrating_fraction_max": lbs.info["metrics"]["penetrating_fraction_max"],
+        "physics_penetrating_fraction_max": phys.info["metrics"]["penetrating_fraction_max"],
+        "physics_edge_strain_mean": phys.info["metrics"]["edge_strain_mean"],
+        "coat_shoulder_drop_physics_m": layer(phys, "coat")["shoulder_drop_max_m"],
+        "coat_shoulder_drop_blend_m": layer(blend, "coat")["shoulder_drop_max_m"],
+        "skirt_edge_strain_max_lbs": layer(lbs, "skirt")["edge_strain_max"],
+        "skirt_edge_strain_max_blend": layer(blend, "skirt")["edge_strain_max"],
+        "arm_raise_max_deg": blend.info["timings"]["arm_raise_max_deg"],
+    })  # fmt: skip
+
+    coat = [L.type for L in character.layers].index("coat")
+    frames = min(peer_frames, lbs.n_frames)
+    print(f"peer: Blender cloth on the coat ({len(character.layers[coat].vertices)} vertices), {frames} frames ...", flush=True)
+    peer = _blender_peer(lbs, coat, settings, frames)
+    out.update(peer)
+    out["same_garment_ms_per_frame"] = _same_garment_ms(lbs, character, rig, coat, settings, frames, model)
+    if "blender_ms_per_frame" in out:
+        out["blender_ratio"] = out["blender_ms_per_frame"] / out["same_garment_ms_per_frame"]
+        print(f"Blender {out['blender_ms_per_frame']:.0f} ms/frame, ours {out['same_garment_ms_per_frame']:.1f} ms/frame on the same garment: {out['blender_ratio']:.1f}x", flush=True)
+    out["targets"] = {
+        "ms_per_frame<=100": out["ms_per_frame"] <= 100.0,
+        "blender_ratio>=20": out.get("blender_ratio", 0.0) >= 20.0,
+        "penetrating_fraction_max<=0.005": out["penetrating_fraction_max"] <= 0.005,
+        "edge_strain_mean<0.05": out["edge_strain_mean"] < 0.05,
+    }
+    return out
