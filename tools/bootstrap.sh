@@ -26,12 +26,16 @@ ldconfig -p | grep -q 'libusb-1.0.so.0' || need+=(libusb-1.0-0)
 ldconfig -p | grep -q 'libgomp.so.1' || need+=(libgomp1)
 if [ "${#need[@]}" -gt 0 ]; then apt_install "${need[@]}"; fi
 
-# The test tools: node for the Khronos glTF validator, Blender (headless) to check exported files
-# open in a DCC.  Only with --test (make test); the main job needs neither.
+# Node and npm build the browser front end (web/dist, which the station serves).
+if ! command -v npm >/dev/null || ! command -v node >/dev/null; then apt_install nodejs npm; fi
+web/build.sh
+
+# The test tools: the Khronos glTF validator (on node), Blender (headless) to check exported files
+# open in a DCC, Chromium for the browser tests.  Only with --test (make test); the main job needs none.
 if [ "${1:-}" = "--test" ]; then
     tneed=()
-    command -v node >/dev/null || tneed+=(nodejs npm)
     command -v blender >/dev/null || tneed+=(blender)
+    [ -x /usr/bin/chromium ] || tneed+=(chromium)
     dpkg -s python3-numpy >/dev/null 2>&1 || tneed+=(python3-numpy)  # Debian's blender imports glTF with it but does not depend on it
     if [ "${#tneed[@]}" -gt 0 ]; then apt_install "${tneed[@]}"; fi
     if [ ! -f tools/gltf-validator/node_modules/gltf-validator/package.json ]; then
