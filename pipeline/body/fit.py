@@ -50,6 +50,7 @@ import numpy as np
 import scipy.sparse
 import scipy.spatial
 from scipy.spatial.transform import Rotation
+from threadpoolctl import threadpool_limits
 
 from pipeline.body.model import BodyModel, rodrigues
 
@@ -483,6 +484,14 @@ def fit_body(
     Raises:
         FitError: too few points, or residuals too large for a person (the message gives them).
     """
+    # The normal equations here are small ((5000, 87) Jacobians): BLAS threads only spin and wait
+    # on them, which cost 2.6x the CPU time of one thread (10.6 s against 4.0 s on a raw scan) and
+    # take a core from the rest of the station.
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _fit_body(points, normals, model, settings, progress, init)
+
+
+def _fit_body(points, normals, model, settings, progress, init) -> FitResult:
     t0 = (time.perf_counter(), time.process_time())
     model = model or BodyModel.load()
     s = settings
