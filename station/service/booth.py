@@ -114,6 +114,9 @@ class Booth:
         self._subject_error: str | None = None
         self._threads: list[threading.Thread] = []
         self._closed = False
+        # The running capture's staging folder and camera model, for the live previews.
+        self._preview: dict[str, Any] | None = None
+        self._preview_mesh: tuple[str, bytes] | None = None
 
     # --- devices ------------------------------------------------------------------------------
 
@@ -289,6 +292,9 @@ class Booth:
             cur = self._current
             if cur is not None:
                 cur.update(fraction=float(p.get("fraction", 0.0)), angle_deg=float(p.get("angle_deg", 0.0)), frames=int(p.get("frames", 0)), phase=p.get("phase", ""))
+            pv = self._preview
+            if pv is not None and pv.get("start_angle") is None and int(p.get("frames", 0)) > 0:
+                pv["start_angle"] = float(p.get("angle_deg", 0.0))
             now = time.monotonic()
             if now - last["t"] < 0.5 and p.get("phase") != "written":
                 return
@@ -324,6 +330,7 @@ class Booth:
             cam = open_camera(self._camera_spec(layer), tt, sim, time_scale=self.s.time_scale, fps=self.s.fps)
             staging = self.store.staging(f"capture-scan{scan_id}")
             axis = self._active_calibration()
+            self._preview = {"staging": staging, "intrinsics": cam.intrinsics, "camera_to_turntable": _camera_pose(cam, axis), "start_angle": None}
             meta = {"camera": self._camera_spec(layer) if not self.virtual else f"virtual (layer {layer})", "turntable_port": self.s.turntable,
                     "session_id": session_id, "layer": layer, "garment": scan["garment"], "scan_id": scan_id}  # fmt: skip
             with cam:
@@ -358,6 +365,7 @@ class Booth:
                     self._drop_turntable()
             self._fail(job_id, reason, session_id, scan_id)
         finally:
+            self._preview, self._preview_mesh = None, None
             if staging is not None:
                 shutil.rmtree(staging, ignore_errors=True)
             self._current = None
@@ -384,6 +392,86 @@ class Booth:
         if tt is not None and tt.connected:
             tt.stop()
         return cur
+
+    # --- live previews of the running capture ---------------------------------------------------
+
+    def _latest_depth(self) -> tuple[str, Any] | None:
+        """(name, (H, W) uint16 mm) of the newest complete depth frame of the running capture."""
+        import cv2
+
+        pv = self._preview
+        if pv is None:
+            return None
+        try:
+            names = sorted(pv["staging"].glob(".rotation.partial.*/depth/*.png"), key=lambda f: f.name)
+        except OSError:
+            return None
+        for f in reversed(names[-3:]):  # the newest may still be being written
+            try:
+                depth = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+            except cv2.error:
+                depth = None
+            if depth is not None and depth.dtype.name == "uint16" and depth.ndim == 2:
+                return f.name, depth
+        return None
+
+    def preview_depth(self) -> bytes | None:
+        """The newest depth frame of the running capture as an 8-bit PNG (near bright, none black), or None."""
+        import cv2
+        import numpy as np
+
+        got = self._latest_depth()
+        if got is None:
+            return None
+        _, depth = got
+        valid = depth > 0
+        img = np.zeros(depth.shape, np.uint8)
+        if valid.any():
+            lo, hi = np.percentile(depth[valid], [1, 99])
+            img[valid] = np.clip(255 - (depth[valid].astype(np.float64) - lo) / max(hi - lo, 1.0) * 205, 50, 255).astype(np.uint8)
+        ok, buf = cv2.imencode(".png", img)
+        return bytes(buf) if ok else None
+
+    def preview_mesh(self) -> tuple[str, bytes] | None:
+        """(tag, binary PLY): the newest depth frame as a surface in the subject's frame (the
+        fusion runs after the capture, so this is the latest partial view), or None."""
+        import numpy as np
+        import trimesh
+
+        from pipeline.rotation import platter_rotation
+
+        pv = self._preview
+        got = self._latest_depth()
+        if pv is None or got is None or pv.get("camera_to_turntable") is None:
+            return None
+        name, depth = got
+        cached = self._preview_mesh
+        if cached is not None and cached[0] == name:
+            return cached
+        K, T = pv["intrinsics"], np.asarray(pv["camera_to_turntable"], dtype=np.float64)
+        step = 4
+        z = depth[::step, ::step].astype(np.float64) / 1000.0
+        v, u = np.mgrid[0 : depth.shape[0] : step, 0 : depth.shape[1] : step].astype(np.float64)
+        pc = np.stack([(u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z], axis=-1)
+        angle = float((self._current or {}).get("angle_deg", 0.0)) - float(pv.get("start_angle") or 0.0)
+        R = platter_rotation(angle)
+        pt = pc @ T[:3, :3].T + T[:3, 3]
+        ps = pt @ R  # R^T applied to row vectors: back to the subject's frame (platter at angle 0)
+        r = np.hypot(ps[..., 0], ps[..., 2])
+        keep = (z > 0) & (r < 0.6) & (ps[..., 1] > 0.01) & (ps[..., 1] < 2.4)
+        idx = -np.ones(z.shape, np.int64)
+        idx[keep] = np.arange(int(keep.sum()))
+        a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
+        za, zb, zc, zd = z[:-1, :-1], z[:-1, 1:], z[1:, :-1], z[1:, 1:]
+        flat = (np.maximum.reduce([za, zb, zc, zd]) - np.minimum.reduce([za, zb, zc, zd])) < 0.03
+        cell = (a >= 0) & (b >= 0) & (c >= 0) & (d >= 0) & flat
+        faces = np.concatenate([np.stack([a[cell], c[cell], b[cell]], 1), np.stack([b[cell], c[cell], d[cell]], 1)])
+        if not len(faces):
+            return None
+        data = trimesh.Trimesh(ps[keep], faces, process=False).export(file_type="ply")
+        out = (name, bytes(data))
+        self._preview_mesh = out
+        return out
 
     # --- calibration --------------------------------------------------------------------------
 
@@ -461,6 +549,23 @@ class Booth:
             t.join(timeout=10)
         with self._tt_lock:
             self._drop_turntable()
+
+
+def _camera_pose(cam, axis: dict | None):
+    """The camera's pose in the turntable frame: the virtual camera knows it; else the axis calibration's."""
+    import numpy as np
+
+    ext = getattr(cam, "extrinsics", None)
+    if ext is not None:
+        return np.asarray(ext, dtype=np.float64)
+    if isinstance(axis, dict):
+        try:
+            from pipeline.calibration import AxisCalibration
+
+            return np.linalg.inv(AxisCalibration.from_dict(axis).camera_to_turntable())  # as the fuse stage reads it
+        except (KeyError, TypeError, ValueError):
+            return None
+    return None
 
 
 def calibration_dict(c: Calibration) -> dict[str, Any]:

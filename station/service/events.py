@@ -8,7 +8,10 @@ exists exactly when its change was committed.
 Types (``data`` fields in brackets):
 
 - ``session.created`` / ``session.updated`` [session]
-- ``scan.capturing`` / ``scan.processing`` / ``scan.ready`` / ``scan.failed`` [scan]
+- ``scan.capturing`` / ``scan.processing`` / ``scan.ready`` / ``scan.in_review`` / ``scan.approved`` /
+  ``scan.failed`` [scan]
+- ``segmentation.submitted`` [layer, scan_id, base_version, job_id, correction_artifact_id, by]
+- ``character.ready`` [artifact]: the DressedCharacter of a session was made (every planned layer approved)
 - ``capture.progress`` [scan_id, job_id, angle_deg, fraction, frames]
 - ``job.queued`` / ``job.running`` / ``job.progress`` / ``job.retrying`` / ``job.requeued`` /
   ``job.succeeded`` / ``job.failed`` / ``job.cancelled`` [job]

@@ -21,7 +21,13 @@ runs, and what it made are rows here:
   the artifact and reuses it (the job is marked ``reused``), a race between two runs inserts one.
 - **failure**: :class:`station.service.stages.StageInputError` fails the job at once; any other
   error retries after ``job_retry_delay * 2**(attempt-1)`` seconds until ``job_max_attempts``.
-  A job failed for good fails its scan, with the reason.
+  A job failed for good fails its scan, with the reason (not a correction's or the character's:
+  the layer stays as it was).
+- **review** (garment layers): a scan whose stages are done is ``in_review`` until a reviewer
+  approves one garment version; an approved scan whose inputs change (the layer below was
+  scanned or approved again) goes back to ``processing``.  Once every planned layer is approved,
+  :func:`plan_session` plans the ``dress`` job (the DressedCharacter; ``character.ready`` fires
+  when it is made).
 """
 
 from __future__ import annotations
@@ -40,9 +46,9 @@ from sqlalchemy.orm import Session
 
 from station.service import events
 from station.service.db import Database, utcnow
-from station.service.models import JOB_FINAL, Artifact, Job, Scan
+from station.service.models import JOB_FINAL, SCAN_LIVE, Artifact, Job, Scan, SubjectSession
 from station.service.settings import ServiceSettings
-from station.service.stages import STAGES, PlanContext, StageAborted, StageInputError, StageRun, inputs_key, stage
+from station.service.stages import DRESS, STAGES, PlanContext, StageAborted, StageInputError, StageRun, inputs_key, stage
 from station.service.storage import ArtifactStore, Stored
 
 log = logging.getLogger("layerscan.jobs")
@@ -75,6 +81,7 @@ def scan_dict(s: Scan) -> dict[str, Any]:
     return {
         "id": s.id, "session_id": s.session_id, "layer": s.layer, "version": s.version, "garment": s.garment, "source": s.source,
         "state": s.state, "failure_reason": s.failure_reason, "capture": s.capture,
+        "approved_artifact_id": s.approved_artifact_id, "approved_by": s.approved_by, "approved_at": _iso(s.approved_at),
         "created_at": _iso(s.created_at), "updated_at": _iso(s.updated_at),
     }  # fmt: skip
 
@@ -123,23 +130,25 @@ def plan_session(db: Session, settings: ServiceSettings, session_id: int, force_
     Scans whose stages have all produced their artifacts become ``ready``.
     """
     new: list[int] = []
-    scans = db.scalars(sa.select(Scan).where(Scan.session_id == session_id, Scan.state.in_(("processing", "ready"))).order_by(Scan.layer, Scan.version)).all()
+    scans = db.scalars(sa.select(Scan).where(Scan.session_id == session_id, Scan.state.in_(SCAN_LIVE)).order_by(Scan.layer, Scan.version)).all()
     for scan in scans:
         ctx = PlanContext(db, scan, settings)
         complete = True
+        missing = False  # a stage has no artifact for its current inputs (not merely re-run)
         for st in STAGES:
             if not st.applies(scan.layer):
                 continue
             inputs = st.inputs(ctx)
             if inputs is None:
-                complete = False
+                complete, missing = False, True
                 continue
-            params = st.params(settings)
+            params = st.params_for(settings, scan)
             key = inputs_key(st, inputs, params)
             done = db.scalar(sa.select(Artifact.id).where(Artifact.session_id == session_id, Artifact.layer == scan.layer, Artifact.kind == st.produces, Artifact.inputs_key == key))
             if done is not None and force_scan_id != scan.id:
                 continue
             complete = complete and done is not None
+            missing = missing or done is None
             active = db.scalar(sa.select(Job.id).where(Job.kind == st.name, Job.scan_id == scan.id, Job.inputs_key == key, Job.state.in_(ACTIVE)))
             if active is not None:
                 complete = False
@@ -151,13 +160,66 @@ def plan_session(db: Session, settings: ServiceSettings, session_id: int, force_
             events.publish(db, "job.queued", job_dict(job), session_id)
             new.append(job.id)
             complete = False
-        if complete and scan.state != "ready":
-            scan.state = "ready"
-            events.publish(db, "scan.ready", scan_dict(scan), session_id)
-        elif not complete and scan.state == "ready":
-            scan.state = "processing"
-            events.publish(db, "scan.processing", scan_dict(scan), session_id)
+        _settle(db, scan, complete, missing)
+    new += _plan_dress(db, settings, session_id)
     return new
+
+
+def _settle(db: Session, scan: Scan, complete: bool, missing: bool) -> None:
+    """A scan's state after planning: ``ready`` (layer 0) or ``in_review`` (a garment layer) when
+    its stages are done, ``processing`` while they run; an approval stands until the garment's
+    inputs change."""
+    done_state = "ready" if scan.layer == 0 else "in_review"
+    if scan.state == "approved":
+        if not missing:
+            return
+        scan.approved_artifact_id, scan.approved_by, scan.approved_at = None, None, None
+        scan.state = "processing"
+        events.publish(db, "scan.processing", {**scan_dict(scan), "reason": "the garment's inputs changed (a layer below was scanned or approved again): review it again"}, scan.session_id)
+        return
+    if complete and scan.state != done_state:
+        scan.state = done_state
+        events.publish(db, f"scan.{done_state}", scan_dict(scan), scan.session_id)
+    elif not complete and scan.state in ("ready", "in_review"):
+        scan.state = "processing"
+        events.publish(db, "scan.processing", scan_dict(scan), scan.session_id)
+
+
+def planned_layers(db: Session, session_id: int) -> int:
+    """The top layer of a session: its planned garments, or a higher layer scanned beyond the plan."""
+    sess = db.get(SubjectSession, session_id)
+    top = db.scalar(sa.select(sa.func.max(Scan.layer)).where(Scan.session_id == session_id, Scan.state.in_(SCAN_LIVE)))
+    return max(len(sess.garments) if sess is not None else 0, top or 0)
+
+
+def dress_inputs(db: Session, settings: ServiceSettings, session_id: int) -> tuple[dict[str, Artifact] | None, int]:
+    """(the dress stage's inputs, or None while a layer is not approved; the top layer)."""
+    n = planned_layers(db, session_id)
+    scan0 = db.scalar(sa.select(Scan).where(Scan.session_id == session_id, Scan.layer == 0, Scan.state.in_(SCAN_LIVE)).order_by(Scan.version.desc()).limit(1))
+    if n < 1 or scan0 is None:
+        return None, n
+    ctx = PlanContext(db, scan0, settings)
+    return ctx.need(body=ctx.artifact("body"), **{f"garment_{k}": ctx.approved_garment(k) for k in range(1, n + 1)}), n
+
+
+def _plan_dress(db: Session, settings: ServiceSettings, session_id: int) -> list[int]:
+    """The ``dress`` job once every planned layer is approved (none if its character exists, or
+    its job is queued, running, or failed for good on these inputs: retry that one)."""
+    inputs, n = dress_inputs(db, settings, session_id)
+    if inputs is None:
+        return []
+    params = DRESS.params(settings)
+    key = inputs_key(DRESS, inputs, params)
+    if db.scalar(sa.select(Artifact.id).where(Artifact.session_id == session_id, Artifact.layer == n, Artifact.kind == DRESS.produces, Artifact.inputs_key == key)) is not None:
+        return []
+    if db.scalar(sa.select(Job.id).where(Job.kind == DRESS.name, Job.session_id == session_id, Job.inputs_key == key, Job.state.in_((*ACTIVE, "failed")))) is not None:
+        return []
+    job = Job(kind=DRESS.name, session_id=session_id, scan_id=None, layer=n, state="queued", inputs={k: a.id for k, a in inputs.items()},
+              inputs_key=key, params=params, max_attempts=settings.job_max_attempts, message="waiting for a worker", enqueued_at=utcnow())  # fmt: skip
+    db.add(job)
+    db.flush()
+    events.publish(db, "job.queued", job_dict(job), session_id)
+    return [job.id]
 
 
 # --- claiming, the lease, finishing ------------------------------------------------------------
@@ -201,6 +263,15 @@ def succeed(db: Session, job: Job, artifact: Artifact, reused: bool) -> None:
     events.publish(db, "job.succeeded", job_dict(job), job.session_id)
 
 
+def _fail_scan_of(db: Session, job: Job, reason: str) -> None:
+    try:
+        fails = stage(job.kind).fails_scan
+    except KeyError:
+        fails = True
+    if fails:
+        fail_scan(db, job.scan_id, reason)
+
+
 def fail_scan(db: Session, scan_id: int | None, reason: str) -> None:
     if scan_id is None:
         return
@@ -218,7 +289,7 @@ def fail_or_retry(db: Session, job: Job, error: str, permanent: bool, settings: 
         why = "cannot work on these inputs" if permanent else f"gave up after {job.attempts} attempts"
         job.message = f"failed ({why})"
         events.publish(db, "job.failed", job_dict(job), job.session_id)
-        fail_scan(db, job.scan_id, f"{job.kind} failed ({why}): {error}")
+        _fail_scan_of(db, job, f"{job.kind} failed ({why}): {error}")
         return None
     delay = settings.job_retry_delay * 2 ** max(job.attempts - 1, 0)
     job.state, job.error = "queued", error
@@ -237,7 +308,7 @@ def cancel(db: Session, job: Job, who: str) -> None:
     job.state, job.finished_at, job.lease_owner, job.lease_expires_at = "cancelled", utcnow(), None, None
     job.message = f"cancelled by {who}"
     events.publish(db, "job.cancelled", job_dict(job), job.session_id)
-    fail_scan(db, job.scan_id, f"{job.kind} cancelled by {who}; reprocess the scan to run it again")
+    _fail_scan_of(db, job, f"{job.kind} cancelled by {who}; reprocess the scan to run it again")
 
 
 def reap(db: Session, stale_enqueue_seconds: float) -> list[int]:
@@ -253,7 +324,7 @@ def reap(db: Session, stale_enqueue_seconds: float) -> list[int]:
             job.state, job.error, job.finished_at = "failed", reason, now
             job.message = f"failed (gave up after {job.attempts} attempts)"
             events.publish(db, "job.failed", job_dict(job), job.session_id)
-            fail_scan(db, job.scan_id, f"{job.kind} failed (gave up after {job.attempts} attempts): {reason}")
+            _fail_scan_of(db, job, f"{job.kind} failed (gave up after {job.attempts} attempts): {reason}")
             continue
         job.state, job.run_after, job.enqueued_at, job.message = "queued", None, now, f"requeued: {reason}"
         events.publish(db, "job.requeued", job_dict(job), job.session_id)
@@ -396,6 +467,8 @@ def execute(ctx: JobContext, job_id: int) -> str:
                                        inputs_key=key, meta=summary, job_id=job_id)  # fmt: skip
         if job.state == "running" and job.lease_owner == ctx.owner:
             succeed(db, job, art, reused=not created)
+        if created and st.announce:
+            events.publish(db, st.announce, artifact_dict(art), session_id)
         follow = plan_session(db, s, session_id)
     for j in follow:
         ctx.enqueue(j)

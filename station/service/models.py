@@ -7,9 +7,14 @@ State machines (the strings stored in ``state``):
 
 - SubjectSession: ``open`` -> ``closed`` (a closed session takes no new captures or uploads).
 - Scan (one capture or upload of one layer; a layer captured again gets the next ``version``):
-  ``capturing`` -> ``processing`` -> ``ready``, or ``failed`` with ``failure_reason`` from any
-  state.  ``processing``: the Rotation is stored and the stages that apply to the layer run;
-  ``ready``: all of them have produced their artifact.
+  ``capturing`` -> ``processing`` -> ``ready`` (layer 0), or ``failed`` with ``failure_reason``
+  from any state.  ``processing``: the Rotation is stored and the stages that apply to the layer
+  run (or wait for their inputs: a garment layer waits for the approved layer below it);
+  ``ready``: all of them have produced their artifact.  A garment layer (``layer >= 1``) goes
+  ``processing`` -> ``in_review`` (its garment is extracted and waits for a reviewer, who may
+  paint corrections: each makes a new garment version) -> ``approved`` (one garment version,
+  ``approved_artifact_id``, is the layer's from now on; the next layer's extraction, and once
+  every planned layer is approved the dressed character, follow).
 - Job: ``queued`` -> ``running`` -> ``succeeded``; ``running`` -> ``queued`` again for a retry or
   after its worker stopped renewing the lease; ``failed`` (attempts used up, or an input that
   cannot work) and ``cancelled`` are final.  ``capture`` jobs are run by the daemon itself, the
@@ -30,7 +35,8 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 from station.service.db import UTCDateTime, utcnow
 
 SESSION_STATES = ("open", "closed")
-SCAN_STATES = ("capturing", "processing", "ready", "failed")
+SCAN_STATES = ("capturing", "processing", "ready", "in_review", "approved", "failed")
+SCAN_LIVE = ("processing", "ready", "in_review", "approved")  # a current scan of its layer
 JOB_STATES = ("queued", "running", "succeeded", "failed", "cancelled")
 JOB_FINAL = ("succeeded", "failed", "cancelled")
 ROLES = ("asset", "reviewer", "operator", "admin")
@@ -81,6 +87,10 @@ class Scan(Base):
     state: Mapped[str] = mapped_column(sa.String(16), index=True)
     failure_reason: Mapped[str | None] = mapped_column(sa.Text)
     capture: Mapped[dict[str, Any]] = mapped_column(default=dict)  # devices, seconds, stats, warnings
+    # The garment version a reviewer approved (no foreign key: scans and artifacts refer to each other).
+    approved_artifact_id: Mapped[int | None]
+    approved_by: Mapped[str | None] = mapped_column(sa.String(120))
+    approved_at: Mapped[dt.datetime | None]
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     updated_at: Mapped[dt.datetime] = mapped_column(default=utcnow, onupdate=utcnow)
 

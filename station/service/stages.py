@@ -9,7 +9,8 @@ A stage is a function from input artifacts to one output artifact (a folder of f
   ``rotation``; later the body ``fit`` made from layer 0, the garments of the layers below), or
   ``None`` while one of them does not exist yet -- the stage waits, and is planned again whenever
   an artifact of the session is made;
-- ``params(settings)``: the settings that change its result (voxel size, ...);
+- ``params(settings)``: the settings that change its result (voxel size, ...); ``scan_params(scan)``
+  adds what the scan itself says (the garment type a layer was captured with);
 - ``run(run)``: does the work in ``run.out`` (a staging folder) and returns a small summary dict
   stored with the artifact.  Raise :class:`StageInputError` for inputs that can never work (no
   retry); anything else is retried up to ``job_max_attempts``.
@@ -18,6 +19,15 @@ Idempotency: a job's ``inputs_key`` is the SHA-256 of (stage name, stage version
 content hash, params).  An artifact records the key it was made from, unique per (session, layer,
 kind, key): the same inputs give the same artifact version, never a duplicate, however often the
 job runs, is retried or is re-run.
+
+Beside :data:`STAGES` (planned for every scan), :data:`ON_DEMAND` holds the stages that are
+planned elsewhere: ``correct`` (a reviewer's painted labels re-extract a garment: a new
+``garment`` version, planned by ``POST .../segmentation``) and ``dress`` (the DressedCharacter,
+planned by :func:`station.service.jobs.plan_session` once every planned layer is approved).
+
+The garment of a layer *below* the one being extracted is the version a reviewer approved
+(:meth:`PlanContext.approved_garment`): a garment layer waits for the approval of the layer
+under it, and a correction approved there re-plans the layers above.
 
 Adding the next stages is one function and one entry each, e.g.::
 
@@ -49,7 +59,7 @@ from typing import Any
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
-from station.service.models import Artifact, Scan
+from station.service.models import SCAN_LIVE, Artifact, Scan
 from station.service.settings import ServiceSettings
 
 
@@ -94,6 +104,16 @@ class Stage:
     run: Callable[[StageRun], dict[str, Any]]
     version: int = 1
     description: str = ""
+    announce: str = ""  # an event type published (with the artifact) when the stage makes a new artifact
+    scan_params: Callable[[Scan], dict[str, Any]] | None = None  # parameters from the scan itself (the garment type)
+    fails_scan: bool = True  # a job failed for good fails its scan (not so for a correction or the character)
+
+    def params_for(self, settings: ServiceSettings, scan: Scan) -> dict[str, Any]:
+        """The parameters the stage runs with on ``scan`` (part of its inputs key)."""
+        out = dict(self.params(settings))
+        if self.scan_params is not None:
+            out |= self.scan_params(scan)
+        return out
 
 
 class PlanContext:
@@ -116,7 +136,7 @@ class PlanContext:
         if layer == self.scan.layer:
             return self.scan
         return self.db.scalar(
-            sa.select(Scan).where(Scan.session_id == self.session_id, Scan.layer == layer, Scan.state.in_(("processing", "ready")))
+            sa.select(Scan).where(Scan.session_id == self.session_id, Scan.layer == layer, Scan.state.in_(SCAN_LIVE))
             .order_by(Scan.version.desc()).limit(1)
         )  # fmt: skip
 
@@ -132,8 +152,33 @@ class PlanContext:
         inputs = producer.inputs(ctx)
         if inputs is None:
             return None
-        key = inputs_key(producer, inputs, producer.params(self.settings))
+        key = inputs_key(producer, inputs, producer.params_for(self.settings, scan))
         return self.db.scalar(sa.select(Artifact).where(Artifact.session_id == scan.session_id, Artifact.layer == scan.layer, Artifact.kind == kind, Artifact.inputs_key == key))
+
+    def approved_garment(self, layer: int) -> Artifact | None:
+        """The garment version a reviewer approved for the current scan of ``layer``, or None."""
+        scan = self.current_scan(layer)
+        if scan is None or scan.state != "approved" or scan.approved_artifact_id is None:
+            return None
+        a = self.db.get(Artifact, scan.approved_artifact_id)
+        return a if a is not None and a.kind == "garment" else None
+
+    def current_garment(self, layer: int | None = None) -> Artifact | None:
+        """The garment under review for the current scan of ``layer``: the approved version if
+        there is one, else the newest of the extracted one and the corrections made from it."""
+        layer = self.layer if layer is None else layer
+        approved = self.approved_garment(layer)
+        if approved is not None:
+            return approved
+        root = self.artifact("garment", layer=layer)
+        if root is None:
+            return None
+        rows = self.db.scalars(sa.select(Artifact).where(Artifact.session_id == self.session_id, Artifact.layer == layer, Artifact.kind == "garment",
+                                                         Artifact.version > root.version).order_by(Artifact.version.desc()))  # fmt: skip
+        for a in rows:
+            if (a.meta or {}).get("root_artifact_id") == root.id:
+                return a
+        return root
 
     def all(self) -> dict[str, Artifact]:
         """kind -> artifact, for the rotation and every stage that applies to this scan's layer (those that exist)."""
@@ -255,6 +300,122 @@ def _run_fit(run: StageRun) -> dict[str, Any]:
     }
 
 
+# --- extract: a garment layer's scan becomes a GarmentLayer (layer >= 1) -----------------------
+
+
+def _extract_inputs(ctx: PlanContext) -> dict[str, Artifact] | None:
+    below = {f"garment_{k}": ctx.approved_garment(k) for k in range(1, ctx.layer)}
+    return ctx.need(scan=ctx.artifact("scan"), body=ctx.artifact("body", layer=0), **below)
+
+
+def _garment_type(run: StageRun) -> str:
+    return str(run.params.get("garment") or "")
+
+
+def _flatten(folder: Path, out: Path) -> None:
+    """Move a written folder's files into the artifact folder (the artifact is its files, flat)."""
+    import shutil
+
+    for f in folder.iterdir():
+        shutil.move(str(f), out / f.name)
+    folder.rmdir()
+
+
+def _paint(run: StageRun, layer_dir: Path) -> dict[str, Any]:
+    """The quad paint mesh the review shows, beside the layer's files (``paint.npz``, ``paint.ply``)."""
+    from station.garments import paint_mesh_files
+
+    run.progress(0.85, "quad remesh for the review")
+    doc = paint_mesh_files(layer_dir, run.out / "paint.npz", target_vertices=int(run.params.get("paint_vertices", 8000)))
+    return {k: doc[k] for k in ("vertices", "quads", "garment_vertices")}
+
+
+_LAYER_FILES = {"mesh": "garment.ply", "layer_doc": "layer.json", "labels": "labels.npy", "layer": "layer.npz", "scan": "scan.npz",
+                "preview": "preview.png", "paint": "paint.npz", "paint_mesh": "paint.ply"}  # fmt: skip
+
+
+def _layer_summary(doc: dict, paint: dict) -> dict[str, Any]:
+    return {
+        "garment": doc.get("type"), "index": doc.get("index"), "layer_version": doc.get("version"), "confidence": doc.get("confidence"),
+        "garment_vertices": doc.get("garment_vertices"), "free_vertices": doc.get("free_vertices"), "warnings": doc.get("warnings", []),
+        "paint": paint, "files": dict(_LAYER_FILES),
+    }  # fmt: skip
+
+
+def _extraction_errors():
+    from pipeline.garments.align import AlignError
+    from pipeline.garments.segment import NoNewGarment
+
+    return (AlignError, NoNewGarment, FileNotFoundError, ValueError)
+
+
+def _run_extract(run: StageRun) -> dict[str, Any]:
+    """station.garments.extract_garment_files on this scan, the layer-0 body and the approved
+    layers below; writes the layer folder (``layer.json``, ``garment.ply``, ``labels.npy``,
+    ``layer.npz``, ``scan.npz``, ``preview.png``) and the review's quad mesh (``paint.npz``)."""
+    from station.garments import extract_garment_files
+
+    garment = _garment_type(run)
+    if not garment:
+        raise StageInputError(f"layer {run.layer} has no garment type: set it in the session's plan (PATCH the session's garments) and reprocess the scan")
+    under = [run.inputs[f"garment_{k}"] for k in range(1, run.layer)]
+    run.progress(0.0, f"aligning the body and cutting the {garment} from layer {run.layer}")
+    layer_dir = run.out / "layer"
+    try:
+        doc = extract_garment_files(run.inputs["body"], run.inputs["scan"] / "scan.ply", garment, under, layer_dir)
+        paint = _paint(run, layer_dir)
+    except _extraction_errors() as e:
+        raise StageInputError(f"{type(e).__name__}: {e}".replace(str(run.out), "the layer")) from None
+    _flatten(layer_dir, run.out)
+    return _layer_summary(doc, paint)
+
+
+def _run_correct(run: StageRun) -> dict[str, Any]:
+    """station.garments.apply_correction_files: the reviewer's labels (painted on the base
+    version's quad mesh) re-extract the garment into a new layer folder; the base is untouched."""
+    import numpy as np
+
+    from station.garments import apply_correction_files
+
+    base = run.inputs["garment"]
+    painted = np.load(run.inputs["correction"] / "painted.npy")
+    run.progress(0.0, f"re-extracting with {int(painted.sum())} of {len(painted)} paint vertices marked garment")
+    layer_dir = run.out / "layer"
+    try:
+        doc = apply_correction_files(run.inputs["body"], base, base / "paint.npz", painted, layer_dir)
+        paint = _paint(run, layer_dir)
+    except _extraction_errors() as e:
+        raise StageInputError(f"{type(e).__name__}: {e}".replace(str(run.out), "the layer")) from None
+    _flatten(layer_dir, run.out)
+    out = _layer_summary(doc, paint)
+    out |= {"root_artifact_id": run.params["root_artifact_id"], "corrected_from": run.artifacts["garment"]["id"],
+            "correction": doc.get("correction", {}), "correction_artifact_id": run.artifacts["correction"]["id"]}  # fmt: skip
+    return out
+
+
+def _run_dress(run: StageRun) -> dict[str, Any]:
+    """station.garments.dress_files: the rigged body and the approved layers stacked (Eq. 7);
+    writes ``character.json``, ``character.npz``, ``body.ply``, ``layer_I_TYPE.ply``, ``preview.png``."""
+    from station.garments import dress_files
+
+    layers = sorted((k for k in run.inputs if k.startswith("garment_")), key=lambda k: int(k.split("_")[1]))
+    run.progress(0.0, f"stacking {len(layers)} layer(s) on the body")
+    out = run.out / "character"
+    try:
+        doc = dress_files(run.inputs["body"], [run.inputs[k] for k in layers], out)
+    except (FileNotFoundError, ValueError) as e:
+        raise StageInputError(f"{type(e).__name__}: {e}".replace(str(run.out), "the character")) from None
+    _flatten(out, run.out)
+    files = {"character": "character.npz", "doc": "character.json", "mesh": "body.ply", "preview": "preview.png"}
+    files |= {f"layer_{d['index']}": f"layer_{d['index']}_{d['type']}.ply" for d in doc["inputs"]["layers"]}
+    return {"layers": [{"index": d["index"], "type": d["type"], "artifact_id": run.artifacts[f"garment_{d['index']}"]["id"]} for d in doc["inputs"]["layers"]],
+            "penetrating_vertices": doc.get("penetrating_vertices"), "files": files}  # fmt: skip
+
+
+def _extract_params(s: ServiceSettings) -> dict[str, Any]:
+    return {"paint_vertices": 8000}
+
+
 STAGES: list[Stage] = [
     Stage(
         "fuse",
@@ -274,11 +435,46 @@ STAGES: list[Stage] = [
         run=_run_fit,
         description="Fit the body model to the naked scan (Eq. 4), rig the scan, measure the body (pipeline.body.fit, rig, measure).",
     ),
+    Stage(
+        "extract",
+        produces="garment",
+        applies=lambda layer: layer >= 1,
+        inputs=_extract_inputs,
+        params=_extract_params,
+        scan_params=lambda scan: {"garment": scan.garment},
+        run=_run_extract,
+        description="Align the body to the garment layer's scan (Eq. 5-6), segment the new garment, skin it; its quad mesh for the review (station.garments).",
+    ),
 ]
+
+CORRECT = Stage(
+    "correct",
+    produces="garment",
+    applies=lambda layer: layer >= 1,
+    inputs=lambda ctx: None,  # planned by the review route, not by the planner
+    params=lambda s: {},
+    run=_run_correct,
+    fails_scan=False,
+    description="Re-extract a garment from a reviewer's painted labels: a new garment version (station.garments.apply_correction_files).",
+)
+
+DRESS = Stage(
+    "dress",
+    produces="character",
+    applies=lambda layer: False,  # planned per session by station.service.jobs.plan_session
+    inputs=lambda ctx: None,
+    params=lambda s: {},
+    run=_run_dress,
+    fails_scan=False,
+    description="Stack the approved garment layers on the rigged body (Eq. 7): the DressedCharacter (station.garments.dress_files).",
+    announce="character.ready",
+)
+
+ON_DEMAND: list[Stage] = [CORRECT, DRESS]
 
 
 def stage(name: str) -> Stage:
-    for s in STAGES:
+    for s in (*STAGES, *ON_DEMAND):
         if s.name == name:
             return s
-    raise KeyError(f"no stage {name!r}; stages: {', '.join(s.name for s in STAGES)}")
+    raise KeyError(f"no stage {name!r}; stages: {', '.join(s.name for s in (*STAGES, *ON_DEMAND))}")

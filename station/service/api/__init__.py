@@ -4,7 +4,8 @@
 Conventions:
 
 - Authentication: ``Authorization: Bearer lsk_...`` on every route but ``/api/v1/health``; roles
-  viewer < operator < admin (:mod:`station.service.auth`).  401 for a missing or bad token, 403
+  asset, reviewer, operator, admin (:mod:`station.service.auth`); ``GET /api/v1/me`` says whose
+  token it is.  401 for a missing or bad token, 403
   for a missing role.
 - Errors: ``{"detail": "what went wrong and what to do"}`` with 400 (malformed), 401, 403, 404,
   409 (the state forbids it: the booth is busy, the session is closed, a lower layer is missing),
@@ -84,7 +85,7 @@ def create_app(station, manage: bool = False) -> FastAPI:
     """
     import contextlib
 
-    from station.service.api import admin, booth_events, jobs_artifacts, sessions
+    from station.service.api import admin, booth_events, jobs_artifacts, review, sessions
 
     @contextlib.asynccontextmanager
     async def lifespan(app):
@@ -104,7 +105,7 @@ def create_app(station, manage: bool = False) -> FastAPI:
     )  # fmt: skip
     app.state.station = station
     api = APIRouter(prefix=PREFIX)
-    for r in (admin.router, sessions.router, jobs_artifacts.router, booth_events.router):
+    for r in (admin.router, sessions.router, jobs_artifacts.router, review.router, booth_events.router):
         api.include_router(r)
     app.include_router(api)
     # The built front end (web/build.sh), mounted last so the API routes win.

@@ -11,7 +11,7 @@ from fastapi import APIRouter, HTTPException, Query
 from fastapi.responses import JSONResponse
 
 from station.service.api.deps import Admin, IdPath, PageDep, StationDep, Viewer, WebhookManager, not_found, paginate
-from station.service.api.schemas import TokenCreate, WebhookCreate
+from station.service.api.schemas import MeOut, TokenCreate, WebhookCreate
 from station.service.auth import create_token, revoke
 from station.service.db import current_revision, head_revision, utcnow
 from station.service.models import ApiToken, AuditEntry, Job, WebhookDelivery, Webhook, WorkerRecord
@@ -49,6 +49,13 @@ def health(st: StationDep):
         checks["workers"] = len(live)
     body = {"status": "ok" if ok else "degraded", "checks": checks, "devices": st.settings.devices}
     return JSONResponse(body, status_code=200 if ok else 503)
+
+
+@router.get("/me", response_model=MeOut, summary="Whose token this is: its name, role and what the role may do", tags=["system"])
+def me(caller: Viewer) -> dict:
+    from station.service.auth import PERMISSIONS
+
+    return {"token_id": caller.token_id, "name": caller.name, "role": caller.role, "permissions": [p for p, roles in PERMISSIONS.items() if caller.role in roles]}
 
 
 @router.get("/system", summary="Settings (secrets masked), workers, queue depth, job counts", tags=["system"])

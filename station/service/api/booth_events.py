@@ -9,7 +9,7 @@ from typing import Annotated
 import sqlalchemy as sa
 from fastapi import APIRouter, Header, HTTPException, Query, Request
 from fastapi.concurrency import run_in_threadpool
-from fastapi.responses import StreamingResponse
+from fastapi.responses import Response, StreamingResponse
 
 from station.service import events
 from station.service.api.deps import MAX_ID, Operator, PageDep, StationDep, Viewer, ViewerOrQuery, not_found, paginate
@@ -23,6 +23,27 @@ router = APIRouter()
 @router.get("/devices", summary="The booth's camera and turntable, and what runs on them", tags=["devices"])
 def devices(st: StationDep, caller: Viewer) -> dict:
     return st.booth.status()
+
+
+@router.get("/devices/preview/depth", summary="The newest depth frame of the running capture, as a PNG (near is bright, no depth black)", tags=["devices"],
+            response_class=Response, responses={200: {"content": {"image/png": {}}}, 404: {"description": "No capture is running, or no frame yet"}})  # fmt: skip
+def preview_depth(st: StationDep, caller: Viewer) -> Response:
+    png = st.booth.preview_depth()
+    if png is None:
+        raise not_found("depth frame: no capture is running, or its first frame is not written yet")
+    return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
+
+
+@router.get("/devices/preview/mesh", summary="The running capture's latest partial surface (the newest depth frame in the subject's frame), as binary PLY", tags=["devices"],
+            response_class=Response, responses={200: {"content": {"application/octet-stream": {}}}, 404: {"description": "No capture is running, or no frame yet"}})  # fmt: skip
+def preview_mesh(st: StationDep, caller: Viewer) -> Response:
+    """The fusion runs after the capture (a job), so while the platter turns this is the surface
+    of the newest depth frame; the ETag changes with each new frame."""
+    got = st.booth.preview_mesh()
+    if got is None:
+        raise not_found("partial mesh: no capture is running, or its first frame is not written yet")
+    tag, data = got
+    return Response(data, media_type="application/octet-stream", headers={"ETag": f'"{tag}"', "Cache-Control": "no-store"})
 
 
 @router.post("/devices/abort", summary="Stop the platter now; the running capture or calibration fails", tags=["devices"])

@@ -92,6 +92,7 @@ def _check(caller: Caller, permission: str) -> Caller:
 
 Viewer = Annotated[Caller, Depends(require("read"))]
 ViewerOrQuery = Annotated[Caller, Depends(require("read", allow_query_token=True))]
+Reviewer = Annotated[Caller, Depends(require("review"))]
 Operator = Annotated[Caller, Depends(require("operate"))]
 WebhookManager = Annotated[Caller, Depends(require("webhooks"))]
 Admin = Annotated[Caller, Depends(require("admin"))]

@@ -27,8 +27,18 @@ def session_dict(s: SubjectSession) -> dict[str, Any]:
 
 
 def scan_artifacts(db, settings, scan: Scan) -> dict[str, dict]:
-    """kind -> artifact of a scan: its rotation and what each stage made from it (current parameters)."""
-    return {k: artifact_dict(a) for k, a in PlanContext(db, scan, settings).all().items()}
+    """kind -> artifact of a scan: its rotation and what each stage made from it (current parameters).
+
+    For a garment layer, ``garment`` is the version under review (the approved one, else the
+    newest correction of the extracted one), and ``segmentation`` names the same artifact: what
+    ``GET .../layers/{layer}/segmentation`` shows."""
+    ctx = PlanContext(db, scan, settings)
+    out = {k: artifact_dict(a) for k, a in ctx.all().items()}
+    if scan.layer >= 1:
+        g = ctx.current_garment()
+        if g is not None:
+            out["garment"] = out["segmentation"] = artifact_dict(g)
+    return out
 
 
 def layers_summary(db, settings, session_id: int) -> list[dict[str, Any]]:
@@ -77,7 +87,8 @@ def list_sessions(st: StationDep, caller: Viewer, p: PageDep, state: Annotated[s
 def get_session(session_id: IdPath, st: StationDep, caller: Viewer) -> dict:
     with st.db.read() as db:
         s = _session(db, session_id)
-        return {**session_dict(s), "layers": layers_summary(db, st.settings, session_id)}
+        character = db.scalar(sa.select(Artifact).where(Artifact.session_id == session_id, Artifact.kind == "character").order_by(Artifact.id.desc()).limit(1))
+        return {**session_dict(s), "layers": layers_summary(db, st.settings, session_id), "character": artifact_dict(character) if character else None}
 
 
 @router.patch("/sessions/{session_id}", summary="Rename, annotate, plan garments, close or reopen a session")
