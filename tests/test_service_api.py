@@ -73,7 +73,7 @@ def _role_token(api, role: str) -> str:
 def _wait_scan(api, scan_id: int, timeout: float = 300.0) -> dict:
     def done():
         s = api.get(f"/scans/{scan_id}").json()
-        return s if s["state"] in ("ready", "failed") else None
+        return s if s["state"] in ("ready", "in_review", "failed") else None
 
     return wait_for(done, timeout, f"scan {scan_id} to finish")
 
@@ -144,7 +144,7 @@ def test_a_session_through_the_api(station, api, receiver, tmp_path):
                     if line.startswith("data: "):
                         ev = json.loads(line[6:])
                         seen.append(ev)
-                        if ev["type"] == "scan.ready" and ev["data"]["layer"] == 1:
+                        if ev["type"] == "scan.in_review" and ev["data"]["layer"] == 1:
                             return
 
     follower = threading.Thread(target=follow, daemon=True)
@@ -167,12 +167,13 @@ def test_a_session_through_the_api(station, api, receiver, tmp_path):
     r = api.post(f"/sessions/{sid}/captures", json={"layer": 1})
     assert r.status_code == 202, r.text
     scan1 = _wait_scan(api, r.json()["scan"]["id"])
-    assert scan1["state"] == "ready" and scan1["garment"] == "tshirt", scan1
+    # A garment layer is extracted, then waits for its review (tests/test_service_review.py).
+    assert scan1["state"] == "in_review" and scan1["garment"] == "tshirt", scan1
     follower.join(timeout=30)
 
     # The events came live, in order, with the capture's progress.
     types = [e["type"] for e in seen]
-    assert types.index("scan.capturing") < types.index("scan.processing") < types.index("scan.ready")
+    assert types.index("scan.capturing") < types.index("scan.processing") < types.index("scan.ready") < types.index("scan.in_review")
     for scan_id in (scan0["id"], scan1["id"]):
         progress = [e["data"]["fraction"] for e in seen if e["type"] == "capture.progress" and e["data"]["scan_id"] == scan_id]
         assert progress and progress == sorted(progress) and progress[-1] == 1.0
@@ -183,9 +184,9 @@ def test_a_session_through_the_api(station, api, receiver, tmp_path):
     detail = api.get(f"/sessions/{sid}").json()
     assert [l["layer"] for l in detail["layers"]] == [0, 1]
     for layer in detail["layers"]:
-        # The naked layer is also fitted and rigged; garment layers are fused (extraction to come).
-        want = {"rotation", "scan", "body"} if layer["layer"] == 0 else {"rotation", "scan"}
-        assert layer["state"] == "ready" and set(layer["artifacts"]) == want, layer
+        # The naked layer is also fitted and rigged; a garment layer's garment is extracted (and is what the review shows).
+        want = {"rotation", "scan", "body"} if layer["layer"] == 0 else {"rotation", "scan", "garment", "segmentation"}
+        assert layer["state"] == ("ready" if layer["layer"] == 0 else "in_review") and set(layer["artifacts"]) == want, layer
     body = detail["layers"][0]["artifacts"]["body"]
     assert body["meta"]["residuals"]["scan_to_model_mean_mm"] < 5.0, body["meta"]
     fit_doc = api.get(f"/artifacts/{body['id']}/files/fit.json").json()
@@ -226,9 +227,11 @@ def test_a_session_through_the_api(station, api, receiver, tmp_path):
     # Re-running the scan: the same inputs give the same artifact, not a duplicate.
     before = api.get("/artifacts", params={"session_id": sid, "kind": "scan"}).json()["items"]
     r = api.post(f"/scans/{scan1['id']}/reprocess")
-    assert r.status_code == 202 and len(r.json()["jobs"]) == 1
-    job = wait_for(lambda: (j := api.get(f"/jobs/{r.json()['jobs'][0]['id']}").json())["state"] == "succeeded" and j, 60, "the re-run")
-    assert job["reused"] and job["artifact_id"] == mesh["id"]
+    assert r.status_code == 202 and sorted(j["kind"] for j in r.json()["jobs"]) == ["extract", "fuse"], r.text
+    garment = detail["layers"][1]["artifacts"]["garment"]
+    for planned in r.json()["jobs"]:
+        job = wait_for(lambda: (j := api.get(f"/jobs/{planned['id']}").json())["state"] == "succeeded" and j, 60, "the re-run")
+        assert job["reused"] and job["artifact_id"] == (mesh["id"] if job["kind"] == "fuse" else garment["id"])
     after = api.get("/artifacts", params={"session_id": sid, "kind": "scan"}).json()["items"]
     assert [a["id"] for a in after] == [a["id"] for a in before]
 
@@ -238,7 +241,7 @@ def test_a_session_through_the_api(station, api, receiver, tmp_path):
     up = r.json()
     assert up["scan"]["version"] == 2 and up["artifact"]["content_hash"] == rotation["content_hash"] and up["jobs"] == []
     again = api.get(f"/scans/{up['scan']['id']}").json()
-    assert again["state"] == "ready" and again["artifacts"]["scan"]["id"] == mesh["id"]
+    assert again["state"] == "in_review" and again["artifacts"]["scan"]["id"] == mesh["id"]
 
     # A job cancelled while it is queued or running makes nothing, and its scan says so.
     other = api.post("/sessions", json={"name": "cancelled"}).json()["id"]
@@ -277,7 +280,7 @@ def test_a_session_through_the_api(station, api, receiver, tmp_path):
 
     # The webhook got the scan events, each signed with its secret.
     def got_ready():
-        return [json.loads(b) for h, b in received if json.loads(b)["type"] == "scan.ready"]
+        return [json.loads(b) for h, b in received if json.loads(b)["type"] in ("scan.ready", "scan.in_review")]
 
     wait_for(lambda: len(got_ready()) >= 2, 30, "webhook deliveries")
     for headers, body in received:

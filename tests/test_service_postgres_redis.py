@@ -61,8 +61,8 @@ def test_a_session_on_postgres_and_redis_with_separate_workers(scaled, tmp_path)
             assert j["state"] == "succeeded" and j["attempts"] == 2 and j["worker"] is None
 
             scan1 = api.post(f"/sessions/{sid}/captures", json={"layer": 1}).json()["scan"]
-            s1 = wait_for(lambda: (s := api.get(f"/scans/{scan1['id']}").json())["state"] in ("ready", "failed") and s, 150, "layer 1")
-            assert s1["state"] == "ready" and s1["garment"] == "tshirt", s1
+            s1 = wait_for(lambda: (s := api.get(f"/scans/{scan1['id']}").json())["state"] in ("in_review", "failed") and s, 150, "layer 1")
+            assert s1["state"] == "in_review" and s1["garment"] == "tshirt", s1
             for s in (s0, s1):
                 mesh = s["artifacts"]["scan"]
                 r = api.get(f"/artifacts/{mesh['id']}/files/scan.ply")

@@ -330,6 +330,28 @@ def _paint(run: StageRun, layer_dir: Path) -> dict[str, Any]:
     return {k: doc[k] for k in ("vertices", "quads", "garment_vertices")}
 
 
+def _repaint(base_paint: Path, layer_dir: Path, out: Path) -> dict[str, Any]:
+    """The base version's paint mesh with the corrected layer's labels (as ``paint_mesh`` labels
+    it: each paint vertex takes its nearest scan vertex's): the same vertices and quads in every
+    version, so the reviewer's brush strokes keep their meaning."""
+    import numpy as np
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    from pipeline.garments.remesh import PaintMesh
+    from station.garments import load_layer_dir
+
+    base = PaintMesh.load(base_paint)
+    _, scan, _ = load_layer_dir(layer_dir)
+    labels = np.load(layer_dir / "labels.npy").astype(np.int8)
+    _, nearest = cKDTree(np.asarray(scan.vertices)).query(base.vertices)
+    paint = PaintMesh(base.vertices, base.faces, base.quads, labels[nearest])
+    paint.save(out / "paint.npz")
+    colors = np.where(paint.labels[:, None] > 0, [242, 89, 26], [199, 199, 199]).astype(np.uint8)
+    trimesh.Trimesh(paint.vertices, paint.faces, vertex_colors=colors, process=False).export(out / "paint.ply")
+    return {"vertices": int(len(paint.vertices)), "quads": int(len(paint.quads)), "garment_vertices": int(paint.labels.sum())}
+
+
 _LAYER_FILES = {"mesh": "garment.ply", "layer_doc": "layer.json", "labels": "labels.npy", "layer": "layer.npz", "scan": "scan.npz",
                 "preview": "preview.png", "paint": "paint.npz", "paint_mesh": "paint.ply"}  # fmt: skip
 
@@ -383,7 +405,7 @@ def _run_correct(run: StageRun) -> dict[str, Any]:
     layer_dir = run.out / "layer"
     try:
         doc = apply_correction_files(run.inputs["body"], base, base / "paint.npz", painted, layer_dir)
-        paint = _paint(run, layer_dir)
+        paint = _repaint(base / "paint.npz", layer_dir, run.out)
     except _extraction_errors() as e:
         raise StageInputError(f"{type(e).__name__}: {e}".replace(str(run.out), "the layer")) from None
     _flatten(layer_dir, run.out)
