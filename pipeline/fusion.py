@@ -433,7 +433,9 @@ def clean_mesh(mesh: o3d.geometry.TriangleMesh, s: FusionSettings):
             mesh.vertex_colors = o3d.utility.Vector3dVector(colors)
     _drop_strays(mesh, s)
     mesh.remove_unreferenced_vertices()
-    V = np.asarray(mesh.vertices)
+    # Copies, not views: np.asarray of an Open3D vector shares its memory, which is freed with
+    # ``mesh`` when this function returns (a scan whose vertices turned to zeros past some index).
+    V = np.array(mesh.vertices, dtype=np.float64, copy=True)
     F = np.asarray(mesh.triangles).astype(np.int32)
     # Outward, face by face: each face turns to agree with the TSDF normals where it lies.
     _, nearest = scipy.spatial.cKDTree(ref_points).query(V)
@@ -445,8 +447,8 @@ def clean_mesh(mesh: o3d.geometry.TriangleMesh, s: FusionSettings):
         F[inward] = F[inward][:, [0, 2, 1]]
         mesh.triangles = o3d.utility.Vector3iVector(F)
     mesh.compute_vertex_normals()
-    N = np.asarray(mesh.vertex_normals)
-    C = np.asarray(mesh.vertex_colors)
+    N = np.array(mesh.vertex_normals, dtype=np.float64, copy=True)
+    C = np.array(mesh.vertex_colors, dtype=np.float64, copy=True)
     if len(C) == len(V):
         # The TSDF's colour channel averages the uint8 images as they came: 0-255.
         C = np.clip(np.round(C if np.median(C) > 1.5 else C * 255), 0, 255).astype(np.uint8)
