@@ -82,4 +82,4 @@ def test_a_session_on_postgres_and_redis_with_separate_workers(scaled, tmp_path)
     import psycopg
 
     with psycopg.connect(scaled["database_url"]) as c:
-        assert c.execute("SELECT count(*) FROM scans WHERE state = 'ready'").fetchone()[0] == 2
+        assert c.execute("SELECT state FROM scans ORDER BY layer").fetchall() == [("ready",), ("in_review",)]
