@@ -132,7 +132,7 @@ def test_roles_on_the_review_routes(station, api, tokens):
     seg = f"/sessions/{sid}/layers/1/segmentation"
     with httpx.Client(base_url=st.base, timeout=30) as anon:
         for method, path, body in (("GET", seg, None), ("POST", seg, {"base_version": 1, "labels": [0]}), ("POST", seg + "/approve", {"version": 1}),
-                                   ("GET", f"/sessions/{sid}/layers/1/clearance", None), ("GET", "/me", None), ("GET", "/devices/preview/depth", None),
+                                   ("GET", f"/sessions/{sid}/layers/1/clearance", None), ("GET", f"/sessions/{sid}/layers/0/fit/residual", None), ("GET", "/me", None), ("GET", "/devices/preview/depth", None),
                                    ("GET", "/devices/preview/mesh", None), ("GET", f"/sessions/{sid}/character", None)):  # fmt: skip
             r = anon.request(method, path, json=body)
             assert r.status_code == 401 and r.headers["www-authenticate"].startswith("Bearer"), (method, path, r.status_code)
@@ -200,14 +200,18 @@ def test_review_a_correction_makes_a_new_version(station, tokens):
         STATE["v2"] = v2
 
 
-def test_clearance_map(api):
-    """Per vertex of the garment (current version), the signed distance to the body below, mm."""
+def test_clearance_and_fit_residual_maps(api):
+    """Per vertex of the garment (current version), the signed distance to the body below, mm;
+    per vertex of the fitted body, the distance to the naked scan."""
     sid = STATE["sid"]
     c = api.get(f"/sessions/{sid}/layers/1/clearance").json()
     assert c["below"] == "body" and c["unit"] == "mm" and c["version"] == 2
     assert len(c["values"]) == len(c["vertices"]) > 100 and np.asarray(c["faces"]).max() < len(c["vertices"])
     assert -20 < np.median(c["values"]) < 60, c["summary"]  # a t-shirt lies on the body, within centimetres
     assert api.get(f"/sessions/{sid}/layers/0/clearance").status_code == 404
+    r = api.get(f"/sessions/{sid}/layers/0/fit/residual").json()
+    assert r["unit"] == "mm" and len(r["values"]) == len(r["vertices"]) > 1000 and 0 <= r["summary"]["median_mm"] < 15, r["summary"]
+    assert api.get(f"/sessions/{sid}/layers/1/fit/residual").status_code == 404
     assert api.get(f"/sessions/{sid}/layers/5/clearance").status_code == 404
 
 

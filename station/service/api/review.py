@@ -275,6 +275,37 @@ def _clearance(st, garment: Artifact, below: Artifact, what: str) -> dict:
                         "thickness_mm": float(g.thickness * 1000)}}  # fmt: skip
 
 
+@router.get("/sessions/{session_id}/layers/{layer}/fit/residual", response_model=ScalarMeshOut,
+            summary="The fit residual of the naked layer: distance from each vertex of the fitted body to the scan, mm")  # fmt: skip
+def fit_residual(session_id: IdPath, layer: LayerPath, st: StationDep, caller: Viewer) -> dict:
+    """Large where the scan has no surface (hands outside the capture cylinder, the soles)."""
+    with st.db.read() as db:
+        if db.get(SubjectSession, session_id) is None:
+            raise not_found(f"session {session_id}")
+        if layer != 0:
+            raise not_found(f"fit in layer {layer}: the body is fitted to the naked scan (layer 0)")
+        scan = db.scalar(sa.select(Scan).where(Scan.session_id == session_id, Scan.layer == 0, Scan.state.in_(SCAN_LIVE)).order_by(Scan.version.desc()).limit(1))
+        if scan is None:
+            raise not_found(f"scan of layer 0 in session {session_id}")
+        ctx = PlanContext(db, scan, st.settings)
+        body, mesh = ctx.artifact("body"), ctx.artifact("scan")
+        if body is None or mesh is None:
+            raise HTTPException(409, f"layer 0 is {scan.state}: the body is not fitted yet")
+    out = _CLEARANCE.get(("residual", body.id, mesh.id), lambda: _residual(st, body, mesh))
+    return {**out, "layer": 0, "version": body.version, "body_artifact_id": body.id, "scan_artifact_id": mesh.id}
+
+
+def _residual(st, body: Artifact, mesh: Artifact) -> dict:
+    import trimesh
+
+    b = trimesh.load(_file(st, body, "fitted.ply"), process=False)
+    s = trimesh.load(_file(st, mesh, "scan.ply"), process=False)
+    _, d, _ = trimesh.proximity.closest_point(s, b.vertices)
+    d = np.asarray(d) * 1000.0
+    return {"vertices": np.round(np.asarray(b.vertices), 5).tolist(), "faces": np.asarray(b.faces).astype(int).tolist(), "values": np.round(d, 3).tolist(),
+            "unit": "mm", "summary": {"median_mm": float(np.median(d)), "p95_mm": float(np.percentile(d, 95)), "within_10mm": float((d < 10).mean())}}  # fmt: skip
+
+
 @router.get("/sessions/{session_id}/character", response_model=ArtifactOut, tags=["artifacts"],
             summary="The session's DressedCharacter (the rigged body with every approved layer), with its files")  # fmt: skip
 def character(session_id: IdPath, st: StationDep, caller: Viewer) -> dict:

@@ -216,6 +216,8 @@ class ScalarMeshOut(BaseModel):
     unit: str
     summary: dict[str, float]
     layer: int
-    below: str = Field(description="What the distance is measured to: body, or layer K.")
-    garment_artifact_id: int
-    version: int
+    version: int = Field(description="The version of the artifact the values are on.")
+    below: str | None = Field(None, description="Clearance: what the distance is measured to (body, or layer K).")
+    garment_artifact_id: int | None = Field(None, description="Clearance: the garment version the values are on.")
+    body_artifact_id: int | None = Field(None, description="Fit residual: the body the values are on.")
+    scan_artifact_id: int | None = Field(None, description="Fit residual: the scan the distance is measured to.")
