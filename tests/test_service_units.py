@@ -306,3 +306,101 @@ def test_the_same_inputs_record_one_artifact_version(db, job, tmp_path):
     assert a1.id == a2.id and (a1.version, a3.version) == (1, 2)
     with db.read() as s:
         assert s.scalar(sa.select(sa.func.count()).select_from(Artifact)) == 2
+
+
+# --- planning the garment layers: review, approval, the dressed character -------------------------
+
+
+def _complete_jobs(db, settings, session_id: int) -> list[str]:
+    """Plan the session and "run" every job it plans (a made-up artifact per job), until none is left; the kinds run."""
+    import hashlib
+
+    from station.service.jobs import plan_session
+    from station.service.stages import stage
+    from station.service.storage import Stored
+
+    ran = []
+    with db.write() as s:
+        pending = plan_session(s, settings, session_id)
+    while pending:
+        with db.write() as s:
+            for jid in pending:
+                j = s.get(Job, jid)
+                h = hashlib.sha256(f"{j.kind}:{j.inputs_key}".encode()).hexdigest()
+                art, _ = record_artifact(s, session_id=session_id, scan_id=j.scan_id, layer=j.layer, kind=stage(j.kind).produces,
+                                         stored=Stored(f"x/{h}", h, 1, 1), inputs_key=j.inputs_key, meta={}, job_id=j.id)  # fmt: skip
+                j.state, j.artifact_id = "succeeded", art.id
+                ran.append(j.kind)
+            pending = plan_session(s, settings, session_id)
+    return ran
+
+
+def _approve(db, settings, scan_id: int) -> None:
+    from station.service.stages import PlanContext
+
+    with db.write() as s:
+        scan = s.get(Scan, scan_id)
+        scan.state, scan.approved_artifact_id = "approved", PlanContext(s, scan, settings).current_garment().id
+
+
+def test_garment_layers_wait_for_the_approved_layer_below_and_the_character_for_all(db, tmp_path):
+    """Layer 1 is extracted and waits in review; layer 2 waits for layer 1's approval; once both
+    are approved the dress job is planned once; a new scan of layer 1 sends layer 2 back (its
+    approval no longer stands) and no character is made until both are approved again."""
+    import hashlib
+
+    from station.service.storage import Stored
+    from station.service.stages import PlanContext
+
+    settings = load_settings(data_dir=tmp_path)
+    with db.write() as s:
+        sess = SubjectSession(name="layers", garments=["tshirt", "skirt"])
+        s.add(sess)
+        s.flush()
+        sid = sess.id
+        ids = []
+        for layer, garment in ((0, None), (1, "tshirt"), (2, "skirt")):
+            scan = Scan(session_id=sid, layer=layer, version=1, garment=garment, source="upload", state="processing")
+            s.add(scan)
+            s.flush()
+            h = hashlib.sha256(f"rotation {layer}".encode()).hexdigest()
+            record_artifact(s, session_id=sid, scan_id=scan.id, layer=layer, kind="rotation", stored=Stored(f"r/{h}", h, 1, 1), inputs_key=h, meta={}, job_id=None)
+            ids.append(scan.id)
+
+    def states():
+        with db.read() as s:
+            return [s.get(Scan, i).state for i in ids]
+
+    assert sorted(_complete_jobs(db, settings, sid)) == ["extract", "fit", "fuse", "fuse", "fuse"]
+    assert states() == ["ready", "in_review", "processing"]  # layer 2 waits for layer 1's approval
+    _approve(db, settings, ids[1])
+    assert _complete_jobs(db, settings, sid) == ["extract"]
+    assert states() == ["ready", "approved", "in_review"]
+    with db.read() as s:
+        j = s.scalars(sa.select(Job).where(Job.kind == "extract", Job.layer == 2)).one()
+        assert j.inputs["garment_1"] == s.get(Scan, ids[1]).approved_artifact_id and j.params == {"paint_vertices": 8000, "garment": "skirt"}
+    _approve(db, settings, ids[2])
+    assert _complete_jobs(db, settings, sid) == ["dress"]
+    assert _complete_jobs(db, settings, sid) == []  # made once
+    with db.read() as s:
+        ch = s.scalars(sa.select(Artifact).where(Artifact.kind == "character")).one()
+        assert ch.layer == 2 and ch.scan_id is None
+
+    # Layer 1 scanned again: layer 2's approval no longer stands.
+    with db.write() as s:
+        scan = Scan(session_id=sid, layer=1, version=2, garment="tshirt", source="upload", state="processing")
+        s.add(scan)
+        s.flush()
+        h = hashlib.sha256(b"rotation 1 again").hexdigest()
+        record_artifact(s, session_id=sid, scan_id=scan.id, layer=1, kind="rotation", stored=Stored(f"r/{h}", h, 1, 1), inputs_key=h, meta={}, job_id=None)
+        again = scan.id
+    assert sorted(_complete_jobs(db, settings, sid)) == ["extract", "fuse"]
+    with db.read() as s:
+        assert s.get(Scan, again).state == "in_review" and s.get(Scan, ids[2]).state == "processing" and s.get(Scan, ids[2]).approved_artifact_id is None
+    _approve(db, settings, again)
+    assert _complete_jobs(db, settings, sid) == ["extract"]
+    _approve(db, settings, ids[2])
+    assert _complete_jobs(db, settings, sid) == ["dress"]
+    with db.read() as s:
+        assert s.scalar(sa.select(sa.func.count()).select_from(Artifact).where(Artifact.kind == "character")) == 2
+        assert PlanContext(s, s.get(Scan, ids[2]), settings).approved_garment(1).scan_id == again
