@@ -50,6 +50,8 @@ class BoardPose:
     rms_px: float
     corners: int
     plane: tuple[np.ndarray, float] | None = None  # (unit normal n, offset d): n . x = d, from depth
+    object_points: np.ndarray | None = None  # (C, 3) the detected corners on the board, metres
+    image_points: np.ndarray | None = None  # (C, 2) ... where they were found in the image, pixels
 
 
 @dataclasses.dataclass
@@ -124,7 +126,7 @@ def detect_board(image: np.ndarray, camera_matrix: np.ndarray, spec: BoardSpec, 
     proj, _ = cv2.projectPoints(obj, rvec, tvec, camera_matrix, None)
     rms = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img) ** 2, axis=1))))
     R, _ = cv2.Rodrigues(rvec)
-    return BoardPose(R, tvec.ravel(), rms, len(corners))
+    return BoardPose(R, tvec.ravel(), rms, len(corners), object_points=obj, image_points=img)
 
 
 def refine_with_depth(pose: BoardPose, depth_mm: np.ndarray, camera_matrix: np.ndarray, spec: BoardSpec) -> BoardPose:
@@ -179,7 +181,7 @@ def refine_with_depth(pose: BoardPose, depth_mm: np.ndarray, camera_matrix: np.n
     R = tilt @ pose.rotation
     centre_cam = centre_cam + (d - n_fit @ centre_cam) * n_fit
     t = centre_cam - R @ centre_board
-    return BoardPose(R, t, pose.rms_px, pose.corners, plane=(n_fit, d))
+    return BoardPose(R, t, pose.rms_px, pose.corners, plane=(n_fit, d), object_points=pose.object_points, image_points=pose.image_points)
 
 
 def _rotation_axis(R: np.ndarray) -> tuple[np.ndarray, float]:
@@ -278,3 +280,105 @@ def _finish(poses: list[BoardPose], spec: BoardSpec, w: np.ndarray, c_perp: np.n
         ax, ang = _rotation_axis(p.rotation @ poses[0].rotation.T)
         angles.append(float(np.degrees(ang) * (1 if ax @ w >= 0 else -1)))
     return AxisCalibration(direction=w, centre=centre, residual_mm=residual, views=len(poses), angles_deg=angles)
+
+
+def refine_axis(
+    poses: list[BoardPose],
+    platter_deg: list[float],
+    camera_matrix: np.ndarray,
+    spec: BoardSpec,
+    initial: AxisCalibration,
+    pixel_sigma: float = 0.3,
+    depth_sigma_m: float = 0.001,
+) -> AxisCalibration:
+    """All views at once: the axis, the board on the platter, and the platter angles the turntable
+    reports, fitted to every detected corner (and each view's depth plane) together.
+
+    The pairwise estimate (:func:`axis_from_poses`) takes each view's PnP pose as given and
+    averages what pairs of them imply; each pose's own error (PnP is weakest in tilt and depth)
+    goes straight into the axis.  Here the views share one model: with the axis (w, c) in the
+    camera frame, the board's pose at the first view (R_0, t_0), and the platter angle phi_i of
+    view i relative to the first (from the motor, signed about w),
+
+        R_i = Rot(w, phi_i) R_0,      t_i = c + Rot(w, phi_i) (t_0 - c)
+
+    and the parameters minimise (``scipy.optimize.least_squares``)
+
+        sum_i sum_k |pi(K (R_i X_k + t_i)) - u_ik|^2 / sigma_px^2
+      + sum_i sum_q (n_i . (R_i Q_q + t_i) - d_i)^2 / sigma_d^2
+
+    with X_k the board corners seen in view i at pixels u_ik (``object_points``,
+    ``image_points``), (n_i, d_i) the plane fitted to the depth on the board (when there is one)
+    and Q_q the board's four inset corners.  Ten unknowns: w (2, tangent to the initial axis),
+    c (2, normal to it: its height along the axis is fixed by the board's bottom edge, as in
+    :func:`axis_from_poses`), R_0 (3), t_0 (3).
+
+    Args:
+        poses: board views with ``object_points`` and ``image_points`` (from :func:`detect_board`).
+        platter_deg: (V,) the turntable's angle at each view, degrees (any zero).
+        camera_matrix: (3, 3) K.
+        initial: the pairwise estimate to start from.
+        pixel_sigma, depth_sigma_m: the corner and depth-plane noise, which weigh the two terms.
+    Returns:
+        The refined calibration; ``residual_mm`` is the RMS distance of the corners' rays from
+        the model's corners at their depth, millimetres.
+    """
+    from scipy.optimize import least_squares
+
+    if len(poses) != len(platter_deg):
+        raise ValueError(f"{len(poses)} views but {len(platter_deg)} platter angles")
+    if any(p.object_points is None or p.image_points is None for p in poses):
+        raise ValueError("every view needs its detected corners (object_points, image_points)")
+    K = np.asarray(camera_matrix, float)
+    w0 = initial.direction / np.linalg.norm(initial.direction)
+    # The turntable's angles turn the board about +w or -w depending on the motor's direction
+    # of positive rotation; the pairwise estimate's own angles tell which.
+    told = np.asarray(platter_deg, float) - platter_deg[0]
+    sign = 1.0 if float(np.dot(told, initial.angles_deg)) >= 0 else -1.0
+    phi = np.radians(sign * told)
+    e1 = np.cross(w0, [1.0, 0.0, 0.0] if abs(w0[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(w0, e1)
+    c0 = initial.centre - (initial.centre @ w0) * w0
+    R00, t00 = poses[0].rotation, poses[0].translation
+    cols, rows = spec.squares
+    sq = spec.square_m
+    inset = np.array([[sq, sq, 0], [(cols - 1) * sq, sq, 0], [(cols - 1) * sq, (rows - 1) * sq, 0], [sq, (rows - 1) * sq, 0]])
+
+    def unpack(x):
+        w = w0 + x[0] * e1 + x[1] * e2
+        w /= np.linalg.norm(w)
+        c = c0 + x[2] * e1 + x[3] * e2
+        R0 = rodrigues(x[4:7]) @ R00
+        t0 = t00 + x[7:10]
+        return w, c, R0, t0
+
+    def view(i, w, c, R0, t0):
+        Ri = rodrigues(w * phi[i])
+        return Ri @ R0, c + Ri @ (t0 - c)
+
+    def residuals(x):
+        w, c, R0, t0 = unpack(x)
+        out = []
+        for i, p in enumerate(poses):
+            R, t = view(i, w, c, R0, t0)
+            P = p.object_points @ R.T + t
+            uv = P[:, :2] / P[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+            out.append(((uv - p.image_points) / pixel_sigma).ravel())
+            if p.plane is not None:
+                n, d = p.plane
+                out.append(((inset @ R.T + t) @ n - d) / depth_sigma_m)
+        return np.concatenate(out)
+
+    sol = least_squares(residuals, np.zeros(10), method="lm", x_scale=np.full(10, 1e-3))
+    # w stays on the initial axis' side (it moves by a tangent step), so "up out of the platter" holds.
+    w, c, R0, t0 = unpack(sol.x)
+    refined = []
+    ray_err = []
+    for i, p in enumerate(poses):
+        R, t = view(i, w, c, R0, t0)
+        refined.append(BoardPose(R, t, p.rms_px, p.corners, p.plane, p.object_points, p.image_points))
+        P = p.object_points @ R.T + t
+        uv = P[:, :2] / P[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+        ray_err.append(np.linalg.norm(uv - p.image_points, axis=1) * P[:, 2] / K[0, 0])
+    return _finish(refined, spec, w, c - (c @ w) * w, float(np.sqrt(np.mean(np.concatenate(ray_err) ** 2)) * 1000))

@@ -19,7 +19,7 @@ from drivers.camera.base import Camera
 from drivers.turntable import Turntable
 from drivers.turntable.grbl import SETTING_ACCELERATION, SETTING_MAX_RATE
 from drivers.turntable.motion import min_duration
-from pipeline.calibration import AxisCalibration, BoardSpec, axis_from_poses, detect_board, refine_with_depth
+from pipeline.calibration import AxisCalibration, BoardSpec, axis_from_poses, detect_board, refine_axis, refine_with_depth
 
 
 class CalibrationError(RuntimeError):
@@ -77,14 +77,16 @@ def calibrate_axis(
             f"facing the camera, well lit, fully in view"
         )
     try:
-        cal = axis_from_poses(poses, spec)
+        pairwise = axis_from_poses(poses, spec)
     except ValueError as e:
         raise CalibrationError(str(e)) from e
-    # The recovered relative angles must agree with what the turntable was told.
+    # The board's own turns must agree with what the turntable was told before the two are fitted
+    # together: a loose board, or a platter that slipped, would bend the joint fit.
     told = np.array(seen) - seen[0]
-    if np.abs(np.array(cal.angles_deg) - told).max() > 2.0:
-        raise CalibrationError(f"the board's turns ({np.round(cal.angles_deg, 1).tolist()}) disagree with the turntable's ({told.tolist()}); is the board loose?")
-    return cal
+    if np.abs(np.abs(np.array(pairwise.angles_deg)) - np.abs(told)).max() > 2.0:
+        raise CalibrationError(f"the board's turns ({np.round(pairwise.angles_deg, 1).tolist()}) disagree with the turntable's ({told.tolist()}); is the board loose?")
+    # The turntable stands at each target when the frame is taken (rotate() returns at Idle).
+    return refine_axis(poses, seen, K, spec, pairwise)
 
 
 def save_calibration(cal: AxisCalibration, path: str | Path, extra: dict | None = None) -> dict:

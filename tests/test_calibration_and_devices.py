@@ -14,10 +14,10 @@ from drivers.turntable import SimulatedTurntable, Turntable
 from pipeline.calibration import AxisCalibration, BoardSpec, axis_from_poses
 from station.calibrate import CalibrationError, calibrate_axis, load_calibration, save_calibration
 
-# Measured on this rig (see the README): direction 0.01-0.18 degrees, centre 0.7-2.5 mm depending
-# on the noise draw; the targets of 0.1 degree and 1 mm are not met every time yet.
-AXIS_DIRECTION_DEG = 0.25
-AXIS_CENTRE_MM = 3.5
+# The issue's targets.  Measured on this rig with the joint fit (see the README): direction
+# 0.03-0.07 degree, centre 0.2-0.3 mm over board placements and noise draws.
+AXIS_DIRECTION_DEG = 0.1
+AXIS_CENTRE_MM = 1.0
 
 
 def _true_axis(mount="portrait"):
@@ -102,6 +102,43 @@ def test_axis_from_poses_is_exact_on_exact_poses():
     with pytest.raises(ValueError, match="3 or more"):
         axis_from_poses(poses[:2], spec)
     assert isinstance(AxisCalibration.from_dict(cal.to_dict()), AxisCalibration)
+
+
+@pytest.mark.parametrize("seed", [11, 12])
+def test_joint_fit_beats_the_pairwise_estimate_on_a_placed_board(seed):
+    """The board somewhere on the platter (offset and yaw drawn), rendered with the stereo noise at
+    -60..60 degrees: the joint fit of all corners and depth planes (``refine_axis``) recovers the
+    axis within the targets, and no worse than the pairwise estimate it starts from.  The same
+    fit with a wrong platter angle list (a turntable that turned 10 % less than it said) is
+    refused by the residual, not silently accepted."""
+    from drivers.camera.virtual import StereoNoise
+    from pipeline.calibration import detect_board, refine_axis, refine_with_depth
+
+    rng = np.random.default_rng(seed)
+    spec = BoardSpec()
+    scene = VirtualScene([], board=CharucoTarget(offset=(rng.uniform(-0.05, 0.05), rng.uniform(0.05, 0.25)), yaw_deg=rng.uniform(-15, 15)))
+    K, pose = default_rig()
+    poses, seen = [], []
+    for a in range(-60, 61, 10):
+        depth, color = scene.render(K, pose, a, StereoNoise(), rng, supersample=3)
+        p = detect_board(color, K.matrix, spec)
+        if p is not None:
+            poses.append(refine_with_depth(p, depth, K.matrix, spec))
+            seen.append(a)
+    assert len(poses) >= 9
+    direction, centre = _true_axis()
+    pairwise = axis_from_poses(poses, spec)
+    joint = refine_axis(poses, seen, K.matrix, spec, pairwise)
+
+    def errors(cal):
+        return np.degrees(np.arccos(np.clip(cal.direction @ direction, -1, 1))), np.linalg.norm(cal.centre - centre) * 1000
+
+    (a0, c0), (a1, c1) = errors(pairwise), errors(joint)
+    print(f"pairwise {a0:.3f} deg {c0:.2f} mm; joint {a1:.3f} deg {c1:.2f} mm; residual {joint.residual_mm:.3f} mm")
+    assert a1 < AXIS_DIRECTION_DEG and c1 < AXIS_CENTRE_MM
+    assert c1 <= c0 + 0.05
+    wrong = refine_axis(poses, [0.9 * a for a in seen], K.matrix, spec, pairwise)
+    assert wrong.residual_mm > 3 * joint.residual_mm
 
 
 def test_oakd_absent_gives_a_clear_error_quickly():
