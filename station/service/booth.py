@@ -117,6 +117,7 @@ class Booth:
         # The running capture's staging folder and camera model, for the live previews.
         self._preview: dict[str, Any] | None = None
         self._preview_mesh: tuple[str, bytes] | None = None
+        self._preview_lock = threading.Lock()
 
     # --- devices ------------------------------------------------------------------------------
 
@@ -433,45 +434,40 @@ class Booth:
         return bytes(buf) if ok else None
 
     def preview_mesh(self) -> tuple[str, bytes] | None:
-        """(tag, binary PLY): the newest depth frame as a surface in the subject's frame (the
-        fusion runs after the capture, so this is the latest partial view), or None."""
+        """(tag, binary PLY): the running capture's growing partial surface in the subject's frame,
+        or None.  The fusion runs after the capture (a job), so this is a union of depth-frame
+        surfaces: one kept every 30 degrees of the turn, and the newest frame's."""
         import numpy as np
         import trimesh
-
-        from pipeline.rotation import platter_rotation
 
         pv = self._preview
         got = self._latest_depth()
         if pv is None or got is None or pv.get("camera_to_turntable") is None:
             return None
         name, depth = got
-        cached = self._preview_mesh
-        if cached is not None and cached[0] == name:
-            return cached
-        K, T = pv["intrinsics"], np.asarray(pv["camera_to_turntable"], dtype=np.float64)
-        step = 4
-        z = depth[::step, ::step].astype(np.float64) / 1000.0
-        v, u = np.mgrid[0 : depth.shape[0] : step, 0 : depth.shape[1] : step].astype(np.float64)
-        pc = np.stack([(u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z], axis=-1)
-        angle = float((self._current or {}).get("angle_deg", 0.0)) - float(pv.get("start_angle") or 0.0)
-        R = platter_rotation(angle)
-        pt = pc @ T[:3, :3].T + T[:3, 3]
-        ps = pt @ R  # R^T applied to row vectors: back to the subject's frame (platter at angle 0)
-        r = np.hypot(ps[..., 0], ps[..., 2])
-        keep = (z > 0) & (r < 0.6) & (ps[..., 1] > 0.01) & (ps[..., 1] < 2.4)
-        idx = -np.ones(z.shape, np.int64)
-        idx[keep] = np.arange(int(keep.sum()))
-        a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
-        za, zb, zc, zd = z[:-1, :-1], z[:-1, 1:], z[1:, :-1], z[1:, 1:]
-        flat = (np.maximum.reduce([za, zb, zc, zd]) - np.minimum.reduce([za, zb, zc, zd])) < 0.03
-        cell = (a >= 0) & (b >= 0) & (c >= 0) & (d >= 0) & flat
-        faces = np.concatenate([np.stack([a[cell], c[cell], b[cell]], 1), np.stack([b[cell], c[cell], d[cell]], 1)])
-        if not len(faces):
-            return None
-        data = trimesh.Trimesh(ps[keep], faces, process=False).export(file_type="ply")
-        out = (name, bytes(data))
-        self._preview_mesh = out
-        return out
+        with self._preview_lock:
+            cached = self._preview_mesh
+            if cached is not None and cached[0] == name:
+                return cached
+            angle = float((self._current or {}).get("angle_deg", 0.0)) - float(pv.get("start_angle") or 0.0)
+            kept = pv.setdefault("pieces", [])
+            if all(abs(((angle - a) + 180.0) % 360.0 - 180.0) >= 30.0 for a, _ in kept):
+                piece = _frame_surface(depth, pv["intrinsics"], pv["camera_to_turntable"], angle, step=8)
+                if piece is not None:
+                    kept.append((angle, piece))
+            current = _frame_surface(depth, pv["intrinsics"], pv["camera_to_turntable"], angle, step=4)
+            parts = [p for _, p in kept] + ([current] if current is not None else [])
+            if not parts:
+                return None
+            V, F, n = [], [], 0
+            for v, f in parts:
+                V.append(v)
+                F.append(f + n)
+                n += len(v)
+            data = trimesh.Trimesh(np.concatenate(V), np.concatenate(F), process=False).export(file_type="ply")
+            out = (f"{name}-{len(kept)}", bytes(data))
+            self._preview_mesh = out
+            return out
 
     # --- calibration --------------------------------------------------------------------------
 
@@ -549,6 +545,32 @@ class Booth:
             t.join(timeout=10)
         with self._tt_lock:
             self._drop_turntable()
+
+
+def _frame_surface(depth, K, camera_to_turntable, angle_deg: float, step: int):
+    """(V, 3) vertices and (F, 3) faces of one depth frame's surface in the subject's frame (the
+    platter turned back by ``angle_deg``), inside the capture cylinder; None if nothing is in it."""
+    import numpy as np
+
+    from pipeline.rotation import platter_rotation
+
+    T = np.asarray(camera_to_turntable, dtype=np.float64)
+    z = depth[::step, ::step].astype(np.float64) / 1000.0
+    v, u = np.mgrid[0 : depth.shape[0] : step, 0 : depth.shape[1] : step].astype(np.float64)
+    pc = np.stack([(u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z], axis=-1)
+    # subject = R_y(theta)^T (T_tc p_camera), as the fusion's extrinsic E(theta) = T_tc^-1 R_y(theta) has it
+    ps = (pc @ T[:3, :3].T + T[:3, 3]) @ platter_rotation(angle_deg)
+    r = np.hypot(ps[..., 0], ps[..., 2])
+    keep = (z > 0) & (r < 0.6) & (ps[..., 1] > 0.01) & (ps[..., 1] < 2.4)
+    idx = -np.ones(z.shape, np.int64)
+    idx[keep] = np.arange(int(keep.sum()))
+    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
+    zs = np.stack([z[:-1, :-1], z[:-1, 1:], z[1:, :-1], z[1:, 1:]])
+    cell = (a >= 0) & (b >= 0) & (c >= 0) & (d >= 0) & (zs.max(axis=0) - zs.min(axis=0) < 0.03)  # no faces across depth edges
+    faces = np.concatenate([np.stack([a[cell], c[cell], b[cell]], 1), np.stack([b[cell], c[cell], d[cell]], 1)])
+    if not len(faces):
+        return None
+    return ps[keep], faces
 
 
 def _camera_pose(cam, axis: dict | None):

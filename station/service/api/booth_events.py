@@ -34,11 +34,12 @@ def preview_depth(st: StationDep, caller: Viewer) -> Response:
     return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
 
 
-@router.get("/devices/preview/mesh", summary="The running capture's latest partial surface (the newest depth frame in the subject's frame), as binary PLY", tags=["devices"],
+@router.get("/devices/preview/mesh", summary="The running capture's growing partial surface (depth-frame surfaces in the subject's frame), as binary PLY", tags=["devices"],
             response_class=Response, responses={200: {"content": {"application/octet-stream": {}}}, 404: {"description": "No capture is running, or no frame yet"}})  # fmt: skip
 def preview_mesh(st: StationDep, caller: Viewer) -> Response:
-    """The fusion runs after the capture (a job), so while the platter turns this is the surface
-    of the newest depth frame; the ETag changes with each new frame."""
+    """The fusion runs after the capture (a job), so while the platter turns this is the union of
+    the surfaces of one depth frame every 30 degrees and the newest one; the ETag changes with
+    each new frame."""
     got = st.booth.preview_mesh()
     if got is None:
         raise not_found("partial mesh: no capture is running, or its first frame is not written yet")

@@ -42,16 +42,21 @@ def scan_artifacts(db, settings, scan: Scan) -> dict[str, dict]:
 
 
 def layers_summary(db, settings, session_id: int) -> list[dict[str, Any]]:
-    """Per layer: the current scan (newest not failed, else newest), its artifacts, all versions."""
+    """Per layer: the current scan (newest not failed, else newest), its artifacts, all versions,
+    and (a garment layer in processing) the layers below whose approval it waits for."""
     scans = list(db.scalars(sa.select(Scan).where(Scan.session_id == session_id).order_by(Scan.layer, Scan.version)))
     out = []
     for layer in sorted({s.layer for s in scans}):
         mine = [s for s in scans if s.layer == layer]
         live = [s for s in mine if s.state != "failed"]
         cur = (live or mine)[-1]
+        waiting: list[int] = []
+        if layer >= 1 and cur.state == "processing":  # a garment layer is extracted once the layers below it are approved
+            ctx = PlanContext(db, cur, settings)
+            waiting = [k for k in range(1, layer) if ctx.approved_garment(k) is None]
         out.append({
             "layer": layer, "garment": cur.garment, "state": cur.state, "scan": scan_dict(cur), "versions": [s.version for s in mine],
-            "artifacts": scan_artifacts(db, settings, cur),
+            "artifacts": scan_artifacts(db, settings, cur), "waiting_for_approval": waiting,
         })  # fmt: skip
     return out
 
