@@ -127,7 +127,8 @@ def plan_session(db: Session, settings: ServiceSettings, session_id: int, force_
 
     ``force_scan_id``: also create jobs for that scan's stages whose artifact already exists (a
     re-run: each such job finds its artifact and completes as ``reused``).
-    Scans whose stages have all produced their artifacts become ``ready``.
+    Scans whose stages have all produced their artifacts become ``ready`` (layer 0) or
+    ``in_review`` (a garment layer; see :func:`_settle`); then the ``dress`` job, when due.
     """
     new: list[int] = []
     scans = db.scalars(sa.select(Scan).where(Scan.session_id == session_id, Scan.state.in_(SCAN_LIVE)).order_by(Scan.layer, Scan.version)).all()

@@ -365,9 +365,11 @@ def _layer_summary(doc: dict, paint: dict) -> dict[str, Any]:
 
 
 def _extraction_errors():
-    from pipeline.garments.align import AlignError
-    from pipeline.garments.segment import NoNewGarment
-
+    try:
+        from pipeline.garments.align import AlignError
+        from pipeline.garments.segment import NoNewGarment
+    except ImportError as e:
+        raise StageInputError(f"garment extraction is not available in this installation ({e}): update the station") from None
     return (AlignError, NoNewGarment, FileNotFoundError, ValueError)
 
 
@@ -375,6 +377,7 @@ def _run_extract(run: StageRun) -> dict[str, Any]:
     """station.garments.extract_garment_files on this scan, the layer-0 body and the approved
     layers below; writes the layer folder (``layer.json``, ``garment.ply``, ``labels.npy``,
     ``layer.npz``, ``scan.npz``, ``preview.png``) and the review's quad mesh (``paint.npz``)."""
+    errors = _extraction_errors()
     from station.garments import extract_garment_files
 
     garment = _garment_type(run)
@@ -386,7 +389,7 @@ def _run_extract(run: StageRun) -> dict[str, Any]:
     try:
         doc = extract_garment_files(run.inputs["body"], run.inputs["scan"] / "scan.ply", garment, under, layer_dir)
         paint = _paint(run, layer_dir)
-    except _extraction_errors() as e:
+    except errors as e:
         raise StageInputError(f"{type(e).__name__}: {e}".replace(str(run.out), "the layer")) from None
     _flatten(layer_dir, run.out)
     return _layer_summary(doc, paint)
@@ -397,6 +400,7 @@ def _run_correct(run: StageRun) -> dict[str, Any]:
     version's quad mesh) re-extract the garment into a new layer folder; the base is untouched."""
     import numpy as np
 
+    errors = _extraction_errors()
     from station.garments import apply_correction_files
 
     base = run.inputs["garment"]
@@ -406,7 +410,7 @@ def _run_correct(run: StageRun) -> dict[str, Any]:
     try:
         doc = apply_correction_files(run.inputs["body"], base, base / "paint.npz", painted, layer_dir)
         paint = _repaint(base / "paint.npz", layer_dir, run.out)
-    except _extraction_errors() as e:
+    except errors as e:
         raise StageInputError(f"{type(e).__name__}: {e}".replace(str(run.out), "the layer")) from None
     _flatten(layer_dir, run.out)
     out = _layer_summary(doc, paint)
