@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import warp as wp
 from typer.testing import CliRunner
 
 from pipeline.animation import (
@@ -223,6 +224,37 @@ def test_cloth_friction_holds_or_slides_on_a_slope(angle, mu, sticks):
     assert (moved < 0.005) if sticks else (moved > 0.1), moved
 
 
+def test_a_lower_layer_turning_over_does_not_throw_the_layer_above_through_it():
+    """A particle found 3 cm in front of a lower layer is not pushed 3.5 cm through it when that
+    layer's triangles turn round before the next contact search (the skirt's waist exploding over
+    a crumpled t-shirt hem in the bench: edges stretched 10x)."""
+    box, P, F, _ = _box_and_cloth(0.0)
+    box.apply_translation([0.0, -1.0, 0.0])  # the body, far below
+    lower, upper = P.copy(), P + np.array([0.0, 0.03, 0.0])
+    spec = lambda V: LayerSpec(V, F, 0.005, ClothParams(friction=0.0))  # noqa: E731
+    sim = ClothSim([spec(lower), spec(upper)], box.faces, box.vertices, SimSettings())
+    X = np.concatenate([lower, upper])
+    sim.set_state(X)
+    sim._detect(1.0, 0.0, margin=sim.max_depth)
+    over = np.flatnonzero(sim.layer_face.numpy().reshape(sim.n, sim.slots)[len(P):, 0] >= 0) + len(P)  # not over the hem
+    assert len(over) > 0.5 * len(P)
+    turned = X.copy()
+    turned[: len(P), 0] *= -1.0  # the lower layer mirrored in its plane: the same sheet, facing down
+    sim.x.assign(turned.astype(np.float32))
+    wp.copy(sim.x_prev, sim.x)
+    sim._collide(1.0, 1.0, sim.no_friction)
+    y = sim.positions()
+    assert np.abs(y[over] - turned[over]).max() < 1e-6
+    # Found behind it, a particle is pushed out, as deep as it was found.
+    behind = X.copy()
+    behind[len(P):, 1] = P[:, 1] - 0.02
+    sim.set_state(behind)
+    sim._detect(1.0, 0.0, margin=sim.max_depth)
+    sim._collide(1.0, 1.0, sim.no_friction)
+    over = np.flatnonzero(sim.layer_face.numpy().reshape(sim.n, sim.slots)[len(P):, 0] >= 0) + len(P)
+    assert len(over) > 0.5 * len(P) and np.allclose(sim.positions()[over, 1], P[0, 1] + 0.005, atol=1e-4)
+
+
 def test_colour_launches_equal_the_single_cpu_launch():
     """On the CPU the sorted constraints in one launch are the colour-by-colour Gauss-Seidel."""
     box, P, F, _ = _box_and_cloth(10.0)
@@ -349,6 +381,23 @@ def test_quality_meter_agrees_with_trimesh(walk, character):
     inside = trimesh.Trimesh(body, a.body_faces, process=False).contains(X)
     assert inside.sum() > 20  # skinning alone does put cloth inside the body
     assert (inside == q["inside_raw"]).mean() > 0.999
+
+
+def test_quality_meter_on_a_body_that_overlaps_itself():
+    """Two overlapping boxes as one closed mesh, as a skinned arm sunk into the chest: a point in
+    both is inside (ray parity alone says outside); a point in one box in front of the other's
+    buried face is caught where the body overlaps itself (inside, not penetrating); a point deep in
+    one box is penetrating."""
+    import trimesh
+
+    a, b = trimesh.creation.box((0.2, 0.2, 0.2)), trimesh.creation.box((0.2, 0.2, 0.2))
+    b.apply_translation([0.15, 0.0, 0.0])
+    body = np.concatenate([a.vertices, b.vertices])
+    faces = np.concatenate([a.faces, b.faces + len(a.vertices)])
+    pts = np.array([[0.07, 0.0, 0.0], [0.02, 0.0, 0.0], [-0.05, 0.0, 0.0]])  # in both; in a before b's face; deep in a
+    q = QualityMeter(faces, [(pts, np.array([[0, 1, 2]]))]).measure(body, [pts])
+    assert q["inside_raw"].tolist() == [True, True, True]
+    assert q["in_body"].tolist() == [False, False, True]
 
 
 def test_resample_motion_keeps_source_frames():

@@ -303,7 +303,7 @@ class QualityMeter:
     skinned body posed by motion capture sinks into itself where limbs meet (an upper arm into the
     side of the chest, a forearm into the hip): cloth caught there is inside the body whatever the
     simulation does, and the surface it is closest to is itself inside the body (the point 3 mm out
-    from it along the way out is still inside); such vertices are reported apart (``inside_raw``
+    from it along its outward face normal is still inside); such vertices are reported apart (``inside_raw``
     counts them too).  A vertex is behind a lower layer when its signed distance along that layer's
     surface gradient is below zero where it is over that layer (its closest point not on the
     layer's hem) and within ``max_dist``.
@@ -343,12 +343,27 @@ class QualityMeter:
         X = np.concatenate(layers)
         S = Surface(body, self.body_faces, closed=True)
         c = S.clearance(X)
-        inside = c.distance < 0
+        import open3d as o3d
+
+        closest = S._scene.compute_closest_points(o3d.core.Tensor(X.astype(np.float32)))
+        foot = closest["points"].numpy().astype(np.float64)
+        face_n = closest["primitive_normals"].numpy().astype(np.float64)
+        face_n /= np.maximum(np.linalg.norm(face_n, axis=1, keepdims=True), 1e-12)
+        # Inside: the occupancy test (ray parity), or well behind the closest triangle's face.  A
+        # skinned body overlaps itself (an upper arm sunk into the chest); parity counts a point in
+        # both parts as outside, the face test does not.
+        gap = X - foot
+        gap_len = np.linalg.norm(gap, axis=1)
+        inside = (c.distance < 0) | ((np.einsum("ij,ij->i", gap, face_n) < -0.5 * gap_len) & (gap_len > 1e-3))
         out["inside_raw"] = inside
-        # The closest body point of an inside vertex, 3 mm out along the way out: itself inside the
-        # body where that surface is buried in another part of the body (an arm sunk into the torso).
+        # The closest body point of an inside vertex, 3 mm out along that surface's own outward
+        # (face) normal: itself inside the body where that surface is buried in another part of the
+        # body (an arm sunk into the torso).  Not along the direction from the vertex to its closest
+        # point: for a vertex inside the torso in front of a buried arm surface that direction runs
+        # into the arm, where parity calls the probe outside, and such cloth was counted as
+        # penetrating the body rather than caught where the body overlaps itself.
         idx = np.flatnonzero(inside)
-        probe = X[idx] - c.distance[idx, None] * c.normal[idx] + BURIED_PROBE * c.normal[idx]
+        probe = foot[idx] + BURIED_PROBE * face_n[idx]
         pinched = np.zeros(n, bool)
         if len(idx):
             pinched[idx] = S.clearance(probe).distance < 0

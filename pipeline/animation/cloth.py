@@ -56,6 +56,7 @@ import warp as wp
 
 GRAVITY = (0.0, -9.81, 0.0)
 CREASE_PROBE = 0.02  # metres
+SIDE_SLACK = 0.01  # metres: how far past a lower layer's plane a particle found in front of it may get before the next search
 
 
 @dataclasses.dataclass(frozen=True)
@@ -251,8 +252,13 @@ def _detect_crease(mesh: wp.uint64, x: wp.array(dtype=wp.vec3), radius: wp.array
 @wp.kernel
 def _detect_layer(mesh: wp.uint64, face_offset: int, hem: wp.array(dtype=int), points: wp.array(dtype=wp.vec3), indices: wp.array(dtype=int),
                   x: wp.array(dtype=wp.vec3), first: int, radius: wp.array(dtype=float), margin: float, slot: int, slots: int,
-                  face: wp.array(dtype=int), bary: wp.array(dtype=wp.vec3)):  # fmt: skip
-    """Closest triangle of one lower layer for particles first + tid (one contact slot each)."""
+                  slack: float, max_depth: float, face: wp.array(dtype=int), bary: wp.array(dtype=wp.vec3), depth: wp.array(dtype=float)):  # fmt: skip
+    """Closest triangle of one lower layer for particles first + tid (one contact slot each), and
+    how deep behind its plane the particle may be found and still be pushed out (``depth``): as
+    deep as it is now (when it is behind) plus ``slack``.  A particle found in front of a lower
+    layer can only cross it by what it moves before the next search, so a contact plane that
+    later claims it is far behind (the lower triangle folded over or turned round meanwhile) is
+    no contact, not a reason to throw the particle through the layer."""
     i = wp.tid() + first
     s = i * slots + slot
     face[s] = -1
@@ -283,6 +289,7 @@ def _detect_layer(mesh: wp.uint64, face_offset: int, hem: wp.array(dtype=int), p
         return
     face[s] = q.face + face_offset
     bary[s] = wp.vec3(w0, w1, w2)
+    depth[s] = wp.min(wp.max(0.0, -wp.dot(dv, n)) + slack, max_depth)
 
 
 @wp.func
@@ -337,7 +344,7 @@ def _collide_body(x: wp.array(dtype=wp.vec3), x_prev: wp.array(dtype=wp.vec3), i
 @wp.kernel
 def _collide_layers(x: wp.array(dtype=wp.vec3), x_prev: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=float), faces: wp.array(dtype=int),
                     face: wp.array(dtype=int), bary: wp.array(dtype=wp.vec3), slots: int, radius: wp.array(dtype=float),
-                    friction: wp.array(dtype=float), max_depth: float):  # fmt: skip
+                    friction: wp.array(dtype=float), depth: wp.array(dtype=float)):  # fmt: skip
     i = wp.tid()
     if inv_mass[i] == 0.0:
         return
@@ -348,7 +355,7 @@ def _collide_layers(x: wp.array(dtype=wp.vec3), x_prev: wp.array(dtype=wp.vec3),
             a = faces[3 * f + 0]
             b = faces[3 * f + 1]
             c = faces[3 * f + 2]
-            xi = _contact(xi, x_prev[i], x[a], x[b], x[c], x_prev[a], x_prev[b], x_prev[c], bary[i * slots + s], radius[i], friction[i], max_depth)
+            xi = _contact(xi, x_prev[i], x[a], x[b], x[c], x_prev[a], x_prev[b], x_prev[c], bary[i * slots + s], radius[i], friction[i], depth[i * slots + s])
     x[i] = xi
 
 
@@ -560,6 +567,7 @@ class ClothSim:
         self.face_offsets = face_offsets
         self.layer_face = wp.full(self.n * self.slots, -1, dtype=int, device=dev)
         self.layer_bary = wp.zeros(self.n * self.slots, dtype=vec3, device=dev)
+        self.layer_depth = wp.zeros(self.n * self.slots, dtype=float, device=dev)
         self.max_depth = 0.05
 
     # ---- state ------------------------------------------------------------------------------
@@ -615,7 +623,8 @@ class ClothSim:
             first = int(self.starts[l + 1])
             count = self.n - first
             wp.launch(_detect_layer, count, inputs=[mesh.id, self.face_offsets[l], self.layer_hems[l], self.layer_points[l], self.layer_local_faces[l],
-                                                    self.x_query, first, self.radius, margin, l, self.slots, self.layer_face, self.layer_bary],
+                                                    self.x_query, first, self.radius, margin, l, self.slots, SIDE_SLACK, self.max_depth,
+                                                    self.layer_face, self.layer_bary, self.layer_depth],
                       device=self.device)  # fmt: skip
 
     def _solve_constraints(self, inv_h2: float) -> None:
@@ -634,7 +643,7 @@ class ClothSim:
                                                      face, bary, self.radius, mu, self.max_depth], device=self.device)  # fmt: skip
         if self.layer_meshes:
             wp.launch(_collide_layers, self.n, inputs=[self.x, self.x_prev, self.inv_mass, self.faces_wp, self.layer_face, self.layer_bary,
-                                                       self.slots, self.radius, mu, self.max_depth], device=self.device)  # fmt: skip
+                                                       self.slots, self.radius, mu, self.layer_depth], device=self.device)  # fmt: skip
 
     def step(self, body_next: np.ndarray, targets_next: np.ndarray | None = None, detect_first: bool = True) -> None:
         """Advance one frame (1/fps s) while the body moves from its last pose to ``body_next`` (V, 3).
@@ -669,7 +678,7 @@ class ClothSim:
             self._collide(t0, t1)
             wp.launch(_update_velocity, self.n, inputs=[self.x, self.x_prev, self.v, 1.0 / h, s.max_speed], device=self.device)
 
-    def project(self, x: np.ndarray, passes: int = 2, relax: int = 2, detect: bool = True, creases: bool = True) -> np.ndarray:
+    def project(self, x: np.ndarray, passes: int = 2, relax: int = 2, detect: bool = True, creases: bool = True, redetect: bool = False) -> np.ndarray:
         """Clean-up of given positions (N, 3): ``passes`` times, ``relax`` constraint sweeps (stretch
         and bending back towards the rest lengths) then collisions with the body (at its current
         pose) and every lower layer, inner layers first, without friction.  Driven particles stay.
@@ -678,18 +687,21 @@ class ClothSim:
         does, and skinning squeezes and stretches cloth at bending joints.  ``detect`` searches the
         contacts again at ``x`` (else those of the last :meth:`step` are used), and with ``creases``
         a second body contact on the other side of a crease (:func:`_detect_crease`): between an
-        arm and the chest one plane alone pushes the cloth out of one into the other.
+        arm and the chest one plane alone pushes the cloth out of one into the other.  With
+        ``redetect`` the contacts are searched again before every pass, where the previous pass left
+        the cloth and the lower layers (a contact plane found at the blended positions goes stale
+        as the lower layer under it is pushed out in turn).
         Returns (N, 3) float64.
         """
         self.x.assign(np.asarray(x, dtype=np.float32))
-        if detect:
-            # Blending can leave a vertex deep inside a limb: look farther than in a step.
-            self._detect(1.0, 0.0, margin=self.max_depth)
-            if creases:
-                wp.launch(_detect_crease, self.n, inputs=[self.body_mesh.id, self.x, self.radius, CREASE_PROBE, self.body_face, self.body_bary,
-                                                          self.crease_face, self.crease_bary], device=self.device)  # fmt: skip
         h = 1.0 / (self.settings.fps * self.settings.substeps)
-        for _ in range(passes):
+        for k in range(passes):
+            if detect and (k == 0 or redetect):
+                # Blending can leave a vertex deep inside a limb: look farther than in a step.
+                self._detect(1.0, 0.0, margin=self.max_depth)
+                if creases:
+                    wp.launch(_detect_crease, self.n, inputs=[self.body_mesh.id, self.x, self.radius, CREASE_PROBE, self.body_face, self.body_bary,
+                                                              self.crease_face, self.crease_bary], device=self.device)  # fmt: skip
             wp.copy(self.x_prev, self.x)
             for _ in range(relax):
                 self.lam.zero_()
