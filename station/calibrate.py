@@ -37,7 +37,7 @@ def calibrate_axis(
     camera: Camera,
     turntable: Turntable,
     spec: BoardSpec = BoardSpec(),
-    angles_deg: tuple[float, ...] = tuple(range(-60, 61, 10)),
+    angles_deg: tuple[float, ...] = tuple(range(-60, 61, 5)),
     seconds_per_step: float = 1.5,
     progress: Callable[[str], None] | None = None,
 ) -> AxisCalibration:
