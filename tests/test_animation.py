@@ -352,9 +352,10 @@ def test_physics_drops_the_coat_lbs_stretches_the_skirt_blend_avoids_both(walk):
     assert _layer(lbs, "coat")["shoulder_drop_max_m"] == 0.0
     m = bl.info["metrics"]
     assert m["edge_strain_mean"] < 0.05
-    assert m["penetrating_fraction_max"] < 0.01  # measured 0.5%; the target is 0.5%
+    assert m["penetrating_fraction_max"] <= 0.005  # the target; measured 0.29% on these two seconds
     assert lbs.info["metrics"]["penetrating_fraction_max"] > 5 * m["penetrating_fraction_max"]
     assert skirt_lbs > 0.1 and seam_lbs > 0.05 and seam_blend < 10 * seam_lbs
+    assert skirt_blend < 1.0  # no exploding edge (measured 0.57; 3.5 on the bench's 10 s, was 9.9 before the lower-layer contact fix)
 
 
 @pytest.mark.parametrize("key, start", [("mixamo", 1.0), ("cmu", 4.0)])
@@ -365,7 +366,7 @@ def test_blend_on_the_other_clips(character, model, rig, motions, key, start):
     print(f"\n{key} {start}-{start + 1} s: penetrating <= {100 * m['penetrating_fraction_max']:.2f}%, strain mean {100 * m['edge_strain_mean']:.2f}%, "
           f"coat shoulder drop {1000 * _layer(a, 'coat')['shoulder_drop_max_m']:.1f} mm")  # fmt: skip
     assert m["edge_strain_mean"] < 0.06
-    assert m["penetrating_fraction_max"] < 0.05  # measured 2-3% on these clips: cloth caught where the arms press on the chest
+    assert m["penetrating_fraction_max"] < 0.03  # measured 0.8% (mixamo) and 1.5% (cmu): sleeves and the coat at the upper arms; the target (0.5%) is not met
     assert _layer(a, "coat")["shoulder_drop_max_m"] < 0.01
 
 
