@@ -382,10 +382,21 @@ def depth_edges(z: np.ndarray, jump: float = 0.01) -> np.ndarray:
 
 
 def _drop_strays(mesh: o3d.geometry.TriangleMesh, s: FusionSettings) -> None:
-    """Remove vertices (and their triangles) that are not finite or lie outside the capture
-    cylinder: decimation and hole filling can each throw one far away."""
+    """Remove vertices (and their triangles) that are not finite, lie outside the capture
+    cylinder, or are spikes (most of their edges longer than 10 voxels, where marching cubes and
+    decimation make edges of about one): decimation and hole filling can each throw one far
+    away, also to a place inside the cylinder (seen: a few vertices together at the platter
+    centre, wired to the body a metre above)."""
     V = np.asarray(mesh.vertices)
     stray = ~np.isfinite(V).all(1) | (np.hypot(V[:, 0], V[:, 2]) > s.crop_radius + 0.05) | (V[:, 1] < -0.05) | (V[:, 1] > s.crop_top + 0.05)
+    F = np.asarray(mesh.triangles)
+    if len(F):
+        e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+        long = np.linalg.norm(V[e[:, 0]] - V[e[:, 1]], axis=1) > 10 * s.voxel_size
+        n_edges = np.bincount(e.ravel(), minlength=len(V))
+        n_long = np.bincount(e[long].ravel(), minlength=len(V))
+        stray |= 2 * n_long > n_edges
+    del V, F
     if stray.any():
         mesh.remove_vertices_by_mask(stray)
 

@@ -100,8 +100,13 @@ class Surface:
 def boundary_edges(faces: np.ndarray) -> np.ndarray:
     """(B, 2) the edges used by one triangle only, in the direction their triangle runs them
     (so a boundary loop can be followed edge to edge)."""
-    directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    _, inv, count = np.unique(np.sort(directed, axis=1), axis=0, return_inverse=True, return_counts=True)
+    directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).astype(np.int64)
+    if len(directed) == 0:
+        return directed.reshape(0, 2)
+    # One int64 key per undirected edge: np.unique on these is many times faster than
+    # np.unique(axis=0) on the sorted pairs (seconds on a 120k-triangle scan).
+    lo, hi = np.minimum(directed[:, 0], directed[:, 1]), np.maximum(directed[:, 0], directed[:, 1])
+    _, inv, count = np.unique(lo * (int(hi.max()) + 1) + hi, return_inverse=True, return_counts=True)
     return directed[count[inv.ravel()] == 1]
 
 
