@@ -309,7 +309,13 @@ def _animate() -> dict:
     return animate()
 
 
-BENCHMARKS = {"body-model": body_model, "fusion": fusion, "fit": fit, "api": _api, "animate": _animate}
+def _garments() -> dict:
+    from station.bench_garments import garments
+
+    return garments()
+
+
+BENCHMARKS = {"body-model": body_model, "fusion": fusion, "fit": fit, "garments": _garments, "api": _api, "animate": _animate}
 
 
 def run(name: str) -> dict:

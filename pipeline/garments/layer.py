@@ -1,0 +1,163 @@
+"""Layering extracted garments on the character (Hu et al. 2017, Sec. 6.3 Eq. 7, and Sec. 7.1).
+
+Each garment is cut from its own scan, in the pose the person stood in for that scan.  It is
+skinned with weights from the body model aligned to that scan (closest triangle, harmonic fill
+where that is ambiguous: ``pipeline.body.rig.transfer_weights``) and re-posed to the character's
+rest placement, the naked scan's (``character.py``).  There, small differences between the scans
+(breathing, a slightly different posture that skinning does not undo exactly) leave parts of a
+garment inside the body or inside a lower layer.  Eq. 7 pushes each such vertex out,
+
+    v' = v + k d n,    d = tau - d(v)
+
+along the unit gradient n of the signed distance d(v) to the surface it is inside (the body or a
+lower layer), until it clears that surface by the layer's thickness tau, k >= 1 a safety factor
+(:func:`pipeline.layering.push_out`); every other vertex keeps its place, so the garment keeps its
+scanned shape.  Layers are stacked innermost first, each pushed out of the body and all layers
+already stacked.  "Inside" is judged near each surface only (:class:`GuardedSurface`).
+
+Free part (paper Sec. 7.1): a skirt, dress or coat is split into the upper part, which stays near
+the body and follows it by skinning, and the lower part that hangs free (cloth simulation drives
+it in the animation): the vertices below the hip joints whose nearest body point is on the pelvis,
+the legs or the lower torso (not an arm: a coat's cuffs hang as low as its hem).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.body.model import BodyModel
+from pipeline.body.rig import RiggedBody
+from pipeline.garments.character import DressedCharacter, GarmentLayer
+from pipeline.layering import Surface, push_out
+
+FREE_PARTS = ("pelvis", "thigh_l", "thigh_r", "shin_l", "shin_r", "foot_l", "foot_r", "torso_lower")
+
+
+class GuardedSurface(Surface):
+    """A :class:`pipeline.layering.Surface` whose signed distance is trusted only near it.
+
+    The sign of d(v) comes from the normal at the closest point, which is right near the surface
+    and can be wrong far from it (a coat's hem behind the knees finds its closest body point on
+    the inside of a thigh, facing the other leg).  Points farther than ``band`` are not over the
+    surface (NaN, as past its hem).  With ``rays`` (for a nearly closed surface: the scanned body)
+    a point is inside only when the ray parity agrees (majority of 5 directions; the closest-point
+    sign alone flips at sharp convex edges); otherwise its distance counts as outside.
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, band: float = 0.04, rays: bool = False):
+        super().__init__(vertices, faces)
+        self.band = band
+        self.rays = rays
+
+    def clearance(self, points: np.ndarray):
+        import open3d.core as o3c
+
+        c = super().clearance(points)
+        d = c.distance.copy()
+        d[np.abs(np.nan_to_num(d, nan=0.0)) > self.band] = np.nan
+        if self.rays:
+            neg = np.flatnonzero(np.nan_to_num(d, nan=1.0) < 0)
+            if len(neg):
+                occ = self._scene.compute_occupancy(o3c.Tensor(np.asarray(points, dtype=np.float32)[neg]), nsamples=5).numpy()
+                d[neg[occ < 0.5]] *= -1.0
+        c.distance = d
+        return c
+
+
+def split_free(model: BodyModel, rest_vertices: np.ndarray, body_model_vertices: np.ndarray, body_joints: np.ndarray, margin: float = 0.02) -> np.ndarray:
+    """(N,) bool, the free lower part of a skirt, dress or coat in the rest placement.
+
+    Args:
+        rest_vertices: (N, 3) the garment in the rest placement.
+        body_model_vertices: (V, 3) the body model in the rest placement (model topology).
+        body_joints: (J, 3) its joint positions.
+        margin: the free part starts this far above the hip joints, metres.
+    """
+    import scipy.spatial
+
+    y_hip = 0.5 * (body_joints[model.joint_index("thigh_l"), 1] + body_joints[model.joint_index("thigh_r"), 1])
+    _, nearest = scipy.spatial.cKDTree(body_model_vertices).query(rest_vertices, workers=2)
+    near_legs = np.isin(np.asarray(model.part_names)[model.part_labels[nearest]], FREE_PARTS)
+    return (rest_vertices[:, 1] < y_hip + margin) & near_legs
+
+
+def penetrations(vertices: np.ndarray, inner: list[Surface], thickness: float = 0.0) -> dict:
+    """How many of ``vertices`` (N, 3) lie inside any inner surface, and how many clear it by less than ``thickness``."""
+    inside = np.zeros(len(vertices), dtype=bool)
+    short = np.zeros(len(vertices), dtype=bool)
+    worst = np.inf
+    for s in inner:
+        c = s.clearance(vertices)
+        ok = c.covered
+        inside |= ok & (np.nan_to_num(c.distance, nan=1.0) < 0)
+        short |= ok & (np.nan_to_num(c.distance, nan=1.0) < thickness - 1e-4)
+        if ok.any():
+            worst = min(worst, float(np.nanmin(c.distance)))
+    return {"inside": int(inside.sum()), "short_of_thickness": int(short.sum()), "min_clearance_mm": None if not np.isfinite(worst) else round(worst * 1000, 3)}
+
+
+def _relax(vertices: np.ndarray, faces: np.ndarray, inner: list[Surface], thickness: float, rounds: int = 6) -> np.ndarray:
+    """Vertices Eq. 7 could not free (caught between two surfaces, in an armpit or a fold) move to the
+    mean of their neighbours, which did clear, and are pushed out again."""
+    import trimesh
+
+    v = vertices
+    neighbours = trimesh.Trimesh(v, faces, process=False).vertex_neighbors
+    for _ in range(rounds):
+        bad = np.zeros(len(v), dtype=bool)
+        for s in inner:
+            c = s.clearance(v)
+            bad |= c.covered & (np.nan_to_num(c.distance, nan=1.0) < thickness - 1e-4)
+        if not bad.any():
+            break
+        v = v.copy()
+        for i in np.flatnonzero(bad):
+            if len(neighbours[i]):
+                v[i] = v[neighbours[i]].mean(0)
+        v, _ = push_out(v, inner, thickness, max_iterations=20)
+    return v
+
+
+def stack_layers(body: RiggedBody, layers: list[GarmentLayer], k: float = 1.2) -> tuple[DressedCharacter, list[dict]]:
+    """Stack garment layers on the rigged body with Eq. 7, innermost first.
+
+    Args:
+        body: the rigged naked scan (the rest placement).
+        layers: garment layers in the rest placement, innermost first (``index`` 1, 2, ...).
+        k: Eq. 7's safety factor.
+    Returns:
+        The :class:`DressedCharacter` and per layer: vertices moved, and the penetration figures
+        before and after (against the body and every lower layer).
+    Raises:
+        ValueError: layers out of order.
+    """
+    idx = [g.index for g in layers]
+    if idx != sorted(idx) or len(set(idx)) != len(idx):
+        raise ValueError(f"layers must be given innermost first with distinct indices, got {idx}")
+    inner: list[Surface] = [GuardedSurface(body.vertices, body.faces, rays=True)]
+    layered, report = [], []
+    for g in layers:
+        before = penetrations(g.vertices, inner, g.thickness)
+        # Only vertices near an inner surface can be short of it, and only they move: Eq. 7 on those.
+        near = np.zeros(len(g.vertices), dtype=bool)
+        for surface in inner:
+            c = surface.clearance(g.vertices)
+            near |= c.covered & (np.nan_to_num(c.distance, nan=1.0) < g.thickness + 0.005)
+        v = np.array(g.vertices, dtype=np.float64, copy=True)
+        moved = 0
+        if near.any():
+            pushed, moved = push_out(v[near], inner, g.thickness, k=k)
+            v[near] = pushed
+            v = _relax(v, g.faces, inner, g.thickness)
+        after = penetrations(v, inner, g.thickness)
+        report.append({"index": g.index, "type": g.type, "moved": int(moved), "before": before, "after": after,
+                       "max_push_mm": round(float(np.linalg.norm(v - g.vertices, axis=1).max() * 1000), 2)})  # fmt: skip
+        layered.append(v)
+        inner.append(GuardedSurface(v, g.faces))
+    character = DressedCharacter(
+        body_vertices=body.vertices, body_faces=body.faces, body_colors=body.colors, body_skin_indices=body.skin_indices,
+        body_skin_weights=body.skin_weights, joint_names=tuple(body.joint_names), parents=body.parents,
+        joint_positions=body.joint_positions, joint_rotations=body.joint_rotations, betas=body.betas, pose=body.pose,
+        global_transform=body.global_transform, layers=list(layers), layered_vertices=layered,
+    )  # fmt: skip
+    return character, report

@@ -1,0 +1,308 @@
+"""Garment layers and the dressed character from files: ``station extract`` and ``station dress``.
+
+``LAYER_DIR`` (written to a hidden temporary folder beside it and renamed into place when complete)::
+
+    LAYER_DIR/layer.json     kind, version, index, type, confidence and the other types' scores,
+                             warnings, the aligned body pose (axis-angle per joint, placement),
+                             figures of each stage, inputs (scan SHA-256, body, layers under it)
+    LAYER_DIR/garment.ply    the garment as cut from the scan, in the scan's frame, scan colours
+    LAYER_DIR/labels.npy     (N,) int8 per scan vertex: 1 = this garment, 0 = not
+    LAYER_DIR/layer.npz      the GarmentLayer (rest placement, skin weights, free part)
+    LAYER_DIR/scan.npz       scan k skinned at its placement: the surface the next layer aligns
+    LAYER_DIR/preview.png    front, side, back of the scan with the garment highlighted
+
+``CHARACTER_DIR``::
+
+    CHARACTER_DIR/character.json   kind, the layers, Eq. 7 figures per layer (moved, penetrations)
+    CHARACTER_DIR/character.npz    the DressedCharacter
+    CHARACTER_DIR/body.ply         the rigged body, rest placement
+    CHARACTER_DIR/layer_I_TYPE.ply each layer after layering, rest placement
+    CHARACTER_DIR/preview.png      front, side, back of the dressed character
+
+A painted correction (``apply_correction_files``) writes a new LAYER_DIR with ``version`` one
+higher and the painted labels beside it; the layer it corrects is left as it was.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from pipeline.body.model import BodyModel
+from pipeline.garments.character import GarmentLayer, SkinnedSurface
+from pipeline.garments.extract import Extraction, ExtractSettings, ScanMesh, body_surface, extract_garment, reextract
+from pipeline.garments.layer import stack_layers
+from pipeline.garments.remesh import PaintMesh, labels_from_paint, paint_mesh
+from pipeline.garments.segment import Segmentation
+from station.body import load_body_dir, read_scan_file
+
+LAYER_KIND = "layerscan.garment_layer"
+CHARACTER_KIND = "layerscan.dressed_character"
+_HIGHLIGHT = np.array([0.95, 0.35, 0.1])
+_REST = np.array([0.78, 0.78, 0.78])
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def write_dir_atomically(out_dir: Path, marker: str, kind: str, write: Callable[[Path], None]) -> None:
+    """Write a folder through ``write(tmp)`` into a hidden temporary folder and rename it into place.
+
+    An existing ``out_dir`` is replaced only when it is empty or holds ``marker`` of the same ``kind``.
+    """
+    out_dir = Path(out_dir)
+    if out_dir.exists() and any(out_dir.iterdir()):
+        doc = out_dir / marker
+        same = False
+        if doc.exists():
+            try:
+                same = json.loads(doc.read_text()).get("kind") == kind
+            except (json.JSONDecodeError, OSError):
+                same = False
+        if not same:
+            raise FileExistsError(f"{out_dir} exists, is not empty and is not a {kind} folder; refusing to overwrite it")
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    try:
+        write(tmp)
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        os.replace(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def read_scan_mesh(path: str | Path) -> ScanMesh:
+    """A fused scan (PLY with faces and colours) as a :class:`ScanMesh`; normals from the faces.
+
+    Raises:
+        ValueError: the file is not a triangle mesh (the message names it).
+    """
+    points, faces, _, colors = read_scan_file(path)
+    if faces is None or len(faces) == 0:
+        raise ValueError(f"{path} is a point cloud: garment extraction needs the fused scan mesh (faces)")
+    mesh = trimesh.Trimesh(points, faces, process=False)
+    colors = np.full((len(points), 3), 180, np.uint8) if colors is None else colors
+    return ScanMesh(np.asarray(points, dtype=np.float64), np.asarray(faces, dtype=np.int64), np.asarray(mesh.vertex_normals), colors)
+
+
+def load_layer_dir(layer_dir: str | Path) -> tuple[GarmentLayer, SkinnedSurface, dict]:
+    """The GarmentLayer, its skinned scan and layer.json of a layer folder."""
+    layer_dir = Path(layer_dir)
+    doc_path = layer_dir / "layer.json"
+    if not doc_path.exists():
+        raise FileNotFoundError(f"{layer_dir} is not a garment layer folder (no layer.json); make one with `station extract`")
+    doc = json.loads(doc_path.read_text())
+    if doc.get("kind") != LAYER_KIND:
+        raise ValueError(f"{doc_path} is not a Layerscan garment layer (kind {doc.get('kind')!r})")
+    with np.load(layer_dir / "scan.npz") as z:
+        scan = SkinnedSurface.from_arrays(z)
+    return GarmentLayer.load(layer_dir / "layer.npz"), scan, doc
+
+
+def render_views(meshes: list[tuple[np.ndarray, np.ndarray, np.ndarray]], path: Path, title: str = "") -> None:
+    """Front, side and back of ``meshes`` (vertices, faces, rgb) side by side as a PNG."""
+    from PIL import Image, ImageDraw
+
+    from pipeline.synth.preview import render_meshes
+
+    tiles = [render_meshes(meshes, v) for v in ("front", "side", "back")]
+    img = Image.fromarray(np.concatenate(tiles, axis=1))
+    if title:
+        canvas = Image.new("RGB", (img.width, img.height + 18), (255, 255, 255))
+        canvas.paste(img, (0, 18))
+        ImageDraw.Draw(canvas).text((6, 3), title, fill=(20, 20, 20))
+        img = canvas
+    img.save(path)
+
+
+def _under_layers(under: list[Path]) -> list[tuple[GarmentLayer, SkinnedSurface, dict]]:
+    layers = [load_layer_dir(d) for d in under]
+    layers.sort(key=lambda t: t[0].index)
+    idx = [t[0].index for t in layers]
+    if idx != list(range(1, len(layers) + 1)):
+        raise ValueError(f"the layers under the new garment must be layers 1..{len(layers)}, one each; got layer indices {idx}")
+    return layers
+
+
+def extract_garment_files(
+    body_dir: str | Path,
+    scan_path: str | Path,
+    garment: str,
+    under: list[str | Path],
+    out_dir: str | Path,
+    model: BodyModel | None = None,
+    settings: ExtractSettings = ExtractSettings(),
+    return_extraction: bool = False,
+) -> dict | tuple[dict, Extraction]:
+    """Extract the garment of scan k into LAYER_DIR; returns layer.json (and the Extraction when asked).
+
+    Args:
+        body_dir: BODY_DIR of the naked scan (``station fit``).
+        scan_path: scan k, the fused mesh (PLY).
+        garment: its type.  under: LAYER_DIR of every layer below (1..k-1, any order).
+    Raises:
+        pipeline.garments.align.AlignError: a scan of a different person.
+        pipeline.garments.segment.NoNewGarment: nothing new was put on.
+        ValueError, FileNotFoundError, FileExistsError: bad inputs or output folder.
+    """
+    body_dir, scan_path, out_dir = Path(body_dir), Path(scan_path), Path(out_dir)
+    model = model or BodyModel.load()
+    rigged, body_doc = load_body_dir(body_dir)
+    lower = _under_layers([Path(u) for u in under])
+    previous = lower[-1][1] if lower else body_surface(rigged)
+    index = len(lower) + 1
+    scan = read_scan_mesh(scan_path)
+    ex = extract_garment(model, rigged, previous, scan, garment, index, settings)
+    layer = ex.layer
+    seg = ex.segmentation
+    doc = {
+        "kind": LAYER_KIND,
+        "version": layer.version,
+        "index": layer.index,
+        "type": layer.type,
+        "thickness_m": layer.thickness,
+        "confidence": round(layer.confidence, 4),
+        "type_scores": seg.type_scores,
+        "warnings": ex.warnings,
+        "inputs": {
+            "scan": {"path": str(scan_path), "sha256": _sha256(scan_path), "vertices": int(len(scan.vertices))},
+            "body": {"path": str(body_dir), "scan_sha256": body_doc.get("input", {}).get("sha256")},
+            "under": [{"path": str(u), "index": d["index"], "type": d["type"], "version": d["version"]} for u, (_, _, d) in zip(under, lower)],
+        },
+        "pose_axis_angle": {n: np.round(layer.pose[j], 6).tolist() for j, n in enumerate(model.joint_names)},
+        "global_transform": np.round(layer.transform, 6).tolist(),
+        "alignment": ex.alignment.figures,
+        "segmentation": seg.figures,
+        "extraction": ex.figures,
+        "garment_vertices": int(len(layer.vertices)),
+        "free_vertices": int(layer.free.sum()),
+        "files": {"garment": "garment.ply", "labels": "labels.npy", "layer": "layer.npz", "scan": "scan.npz", "preview": "preview.png"},
+    }
+    write_layer_dir(out_dir, ex.layer, ex.segmentation, ex.scan_surface, doc)
+    return (doc, ex) if return_extraction else doc
+
+
+def write_layer_dir(out_dir: Path, layer: GarmentLayer, seg: Segmentation, scan: SkinnedSurface, doc: dict, extra: dict[str, np.ndarray] | None = None) -> None:
+    """Write LAYER_DIR (see the module docstring); ``extra`` arrays are saved as NAME.npy beside the rest."""
+
+    def write(tmp: Path) -> None:
+        layer.save(tmp / "layer.npz")
+        np.savez_compressed(tmp / "scan.npz", **scan.arrays())
+        trimesh.Trimesh(layer.scanned_vertices, layer.faces, vertex_colors=layer.colors, process=False).export(tmp / "garment.ply")
+        np.save(tmp / "labels.npy", seg.labels.astype(np.int8))
+        for name, arr in (extra or {}).items():
+            np.save(tmp / f"{name}.npy", arr)
+        F = np.asarray(scan.faces)
+        render_views(
+            [(scan.vertices, F[~seg.face_labels], _REST), (layer.scanned_vertices, layer.faces, _HIGHLIGHT)],
+            tmp / "preview.png",
+            f"layer {layer.index}: {layer.type} (confidence {layer.confidence:.2f}, version {layer.version})",
+        )
+        (tmp / "layer.json").write_text(json.dumps(doc, indent=1) + "\n")
+
+    write_dir_atomically(out_dir, "layer.json", LAYER_KIND, write)
+
+
+def paint_mesh_files(layer_dir: str | Path, out_path: str | Path, target_vertices: int = 8000) -> dict:
+    """The quad paint mesh of a layer's scan with its labels, for the painting tool: ``out_path`` (.npz)
+    and a PLY beside it (garment faces coloured).  The layer folder is not touched."""
+    layer, scan, doc = load_layer_dir(layer_dir)
+    labels = np.load(Path(layer_dir) / "labels.npy").astype(bool)
+    paint = paint_mesh(scan.vertices, scan.faces, labels, target_vertices)
+    out_path = Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_path.with_name(f".{out_path.name}.partial.npz")
+    paint.save(tmp)
+    os.replace(tmp, out_path)
+    colors = np.where(paint.labels[:, None] > 0, np.round(_HIGHLIGHT * 255), np.round(_REST * 255)).astype(np.uint8)
+    trimesh.Trimesh(paint.vertices, paint.faces, vertex_colors=colors, process=False).export(out_path.with_suffix(".ply"))
+    return {"vertices": int(len(paint.vertices)), "triangles": int(len(paint.faces)), "quads": int(len(paint.quads)),
+            "garment_vertices": int(paint.labels.sum()), "layer": str(layer_dir), "layer_version": doc["version"]}  # fmt: skip
+
+
+def apply_correction_files(body_dir: str | Path, layer_dir: str | Path, paint_path: str | Path, painted: np.ndarray, out_dir: str | Path,
+                           model: BodyModel | None = None) -> dict:  # fmt: skip
+    """Apply labels painted on the paint mesh and re-extract: a new LAYER_DIR, version + 1.
+
+    Args:
+        body_dir: the body folder.  layer_dir: the layer being corrected (left as it is).
+        paint_path: the paint mesh (``paint_mesh_files``).  painted: (Q,) 0/1 per paint vertex.
+        out_dir: the corrected layer's folder (must not be ``layer_dir``).
+    Returns:
+        The new layer.json.
+    """
+    layer_dir, out_dir = Path(layer_dir), Path(out_dir)
+    if out_dir.resolve() == layer_dir.resolve():
+        raise FileExistsError(f"a correction is a new version: write it to a new folder, not over {layer_dir}")
+    model = model or BodyModel.load()
+    rigged, _ = load_body_dir(body_dir)
+    old, scan, doc = load_layer_dir(layer_dir)
+    paint = PaintMesh.load(paint_path)
+    labels = labels_from_paint(paint, painted, scan.vertices)
+    layer, seg = reextract(model, rigged, scan, labels, old.type, old.index, old.version + 1)
+    before = np.load(layer_dir / "labels.npy").astype(bool)
+    new_doc = dict(doc)
+    new_doc |= {
+        "version": layer.version,
+        "confidence": 1.0,
+        "warnings": [],
+        "corrected_from": {"path": str(layer_dir), "version": doc["version"], "layer_sha256": _sha256(layer_dir / "layer.npz")},
+        "correction": {"painted_vertices": int(len(painted)), "scan_vertices_changed": int((labels != before).sum()),
+                       "garment_vertices_before": int(before.sum()), "garment_vertices_after": int(labels.sum())},  # fmt: skip
+        "segmentation": seg.figures,
+        "garment_vertices": int(len(layer.vertices)),
+        "free_vertices": int(layer.free.sum()),
+    }
+    new_doc["files"] = dict(doc["files"]) | {"painted": "painted.npy"}
+    write_layer_dir(out_dir, layer, seg, scan, new_doc, extra={"painted": np.asarray(painted, dtype=np.int8)})
+    return new_doc
+
+
+def dress_files(body_dir: str | Path, layer_dirs: list[str | Path], out_dir: str | Path) -> dict:
+    """Stack the layers on the rigged body (Eq. 7) into CHARACTER_DIR; returns character.json.
+
+    Raises:
+        ValueError, FileNotFoundError: a folder that is not a body or layer, layers missing or repeated.
+    """
+    body_dir, out_dir = Path(body_dir), Path(out_dir)
+    rigged, _ = load_body_dir(body_dir)
+    loaded = _under_layers([Path(d) for d in layer_dirs])
+    character, report = stack_layers(rigged, [t[0] for t in loaded])
+    doc = {
+        "kind": CHARACTER_KIND,
+        "version": 1,
+        "units": "metres, the naked scan's frame and pose (+Y up)",
+        **character.summary(),
+        "layering": report,
+        "penetrating_vertices": int(sum(r["after"]["inside"] for r in report)),
+        "inputs": {"body": str(body_dir), "layers": [{"path": str(p), "index": d["index"], "type": d["type"], "version": d["version"]}
+                                                      for p, (_, _, d) in zip(layer_dirs, loaded)]},  # fmt: skip
+    }
+
+    def write(tmp: Path) -> None:
+        character.save(tmp / "character.npz")
+        trimesh.Trimesh(rigged.vertices, rigged.faces, vertex_colors=rigged.colors, process=False).export(tmp / "body.ply")
+        meshes = [(rigged.vertices, rigged.faces, _REST)]
+        for g, v in zip(character.layers, character.layered_vertices):
+            trimesh.Trimesh(v, g.faces, vertex_colors=g.colors, process=False).export(tmp / f"layer_{g.index}_{g.type}.ply")
+            meshes.append((v, g.faces, np.median(g.colors, axis=0) / 255.0))
+        render_views(meshes, tmp / "preview.png", "dressed: " + " + ".join(g.type for g in character.layers))
+        (tmp / "character.json").write_text(json.dumps(doc, indent=1) + "\n")
+
+    write_dir_atomically(out_dir, "character.json", CHARACTER_KIND, write)
+    return doc
