@@ -58,44 +58,6 @@ def synth(
 
 
 @app.command()
-def demo(
-    out_dir: Annotated[Path, typer.Option(help="Where the demo writes its files.")] = Path("out/demo"),
-    seed: Annotated[int, typer.Option(help="Seed of the virtual subject.")] = 1,
-    layers: Annotated[str, typer.Option(help="Garments of the virtual subject, innermost first.")] = "tshirt,trousers,coat",
-    time_scale: Annotated[float, typer.Option(help="Turntable seconds per host second.")] = 10.0,
-    fps: Annotated[float, typer.Option(help="Camera frames per turntable second.")] = 10.0,
-) -> None:
-    """The main job on virtual devices: build a virtual subject, then scan it naked and after each garment (one rotation per layer, fused into a mesh); show where everything went."""
-    import shutil
-
-    subject = out_dir / "subject"
-    synth(subject, seed=seed, layers=layers, body="random", preview=True)
-    n_layers = len([x for x in layers.split(",") if x.strip()])
-    scans = out_dir / "rotations"
-    for old in (scans, out_dir / "scans", out_dir / "body"):
-        if old.exists():
-            shutil.rmtree(old)
-    for layer in range(n_layers + 1):
-        what = "naked" if layer == 0 else f"wearing {layer} garment(s)"
-        typer.echo(f"\nscan {layer} ({what}): one rotation of the simulated turntable, virtual camera")
-        capture(
-            camera=f"virtual:{subject}:{layer}", turntable="simulated", out=scans / f"layer_{layer}",
-            time_scale=time_scale, seconds=30.0, fps=fps,
-        )  # fmt: skip
-        fuse(
-            rotation_dir=scans / f"layer_{layer}", out=out_dir / "scans" / f"layer_{layer}.ply", axis=None,
-            voxel_size=0.004, frame_step=max(1, round(fps / 15)), icp_every=0, target_vertices=60000,
-        )  # fmt: skip
-        if layer == 0:
-            typer.echo("\nfitting the body model to the naked scan and rigging it")
-            fit(out_dir / "scans" / "layer_0.ply", out=out_dir / "body")
-    typer.echo(
-        f"\nOpen {subject / 'preview.png'} to see the subject; its rotations are in {scans}, the fused scans in {out_dir / 'scans'}, "
-        f"the rigged body in {out_dir / 'body'} (rigged.glb opens in Blender or any glTF viewer)."
-    )
-
-
-@app.command()
 def bench(
     name: Annotated[str, typer.Argument(help="Benchmark to run: body-model, fusion, fit, garments, api, animate.")],
 ) -> None:
@@ -317,12 +279,14 @@ def turntable_sim(
 
 # Command modules of their own.
 from station.animate_cmd import animate, character, export  # noqa: E402
+from station.demo_cmd import demo  # noqa: E402
 from station.garments_cmd import dress, extract  # noqa: E402
 from station.mocap_cmd import mocap  # noqa: E402
 from station.service_cmd import register as register_service  # noqa: E402
 
 app.command(name="extract")(extract)
 app.command(name="dress")(dress)
+app.command(name="demo")(demo)
 app.command(name="mocap")(mocap)
 app.command(name="animate")(animate)
 app.command(name="export")(export)
