@@ -128,7 +128,7 @@ def demo(
             t0 = time.monotonic()
             got = run_demo(api, names, say)
             ch = got["character"]
-            say(f"\ndressed character: artifact {ch['id']} ({', '.join(f['name'] for f in ch.get('files', []))}) in {time.monotonic() - t0:.0f} s")
+            say(f"\ndressed character: artifact {ch['id']} ({', '.join(f['path'] for f in ch.get('files', []))}) in {time.monotonic() - t0:.0f} s")
             say(f"\nweb UI: {origin}/#/session/{got['session_id']}   (sign in with the token in {out_dir / 'token.txt'})")
             say(f"REST API: {st.base} (OpenAPI at {origin}/docs), token: {token}")
         if serve:
