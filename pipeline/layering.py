@@ -146,37 +146,40 @@ def push_out(
         raise ValueError(f"k must be >= 1, got {k}")
     v = np.array(vertices, dtype=np.float64)
     moved = np.zeros(len(v), dtype=bool)
+    # Only a vertex that moved in the last pass can be short now (the surfaces do not move): each
+    # pass queries those alone, the first pass all.
+    check = np.arange(len(v))
     for it in range(max_iterations):
+        if len(check) == 0:
+            break
         # First passes push out of one surface at a time.  Later passes let all surfaces see the
         # same v and add their pushes: between two walls (a cleft, an armpit) one-at-a-time
         # bounces a vertex from wall to wall, while the sum cancels across the gap and moves it out.
+        moved_now = np.zeros(len(v), dtype=bool)
         if it < max_iterations // 2:
-            any_short = False
             for surface in inner:
-                c = surface.clearance(v)
+                c = surface.clearance(v[check])
                 short = c.covered & (c.distance < thickness)
                 if short.any():
-                    any_short = True
-                    moved |= short
+                    ids = check[short]
+                    moved_now[ids] = True
                     step = np.minimum(k * (thickness - c.distance[short]) + 1e-4, _MAX_STEP)
-                    v[short] += step[:, None] * c.normal[short]
-            if not any_short:
-                break
-            continue
-        push = np.zeros_like(v)
-        for surface in inner:
-            c = surface.clearance(v)
-            short = c.covered & (c.distance < thickness)
-            if short.any():
-                d = thickness - c.distance[short]  # shortfall
-                push[short] += (k * d + 1e-4)[:, None] * c.normal[short]
-        length = np.linalg.norm(push, axis=1)
-        active = length > 0
-        if not active.any():
-            break
-        moved |= active
-        # Bounded per pass: a vertex deep on the wrong side of a fold moves gradually.
-        v[active] += push[active] * (np.minimum(length[active], _MAX_STEP) / length[active])[:, None]
+                    v[ids] += step[:, None] * c.normal[short]
+        else:
+            push = np.zeros((len(check), 3))
+            for surface in inner:
+                c = surface.clearance(v[check])
+                short = c.covered & (c.distance < thickness)
+                if short.any():
+                    d = thickness - c.distance[short]  # shortfall
+                    push[short] += (k * d + 1e-4)[:, None] * c.normal[short]
+            length = np.linalg.norm(push, axis=1)
+            active = length > 0
+            # Bounded per pass: a vertex deep on the wrong side of a fold moves gradually.
+            v[check[active]] += push[active] * (np.minimum(length[active], _MAX_STEP) / length[active])[:, None]
+            moved_now[check[active]] = True
+        moved |= moved_now
+        check = np.flatnonzero(moved_now)
     return v, int(moved.sum())
 
 

@@ -84,8 +84,8 @@ class AlignSettings:
         seed: the vertex samples.
     """
 
-    data_points: int = 5000
-    inside_points: int = 8000
+    data_points: int = 3000
+    inside_points: int = 5000
     rigid_iterations: int = 4
     iterations: int = 12
     sigmas: tuple[float, ...] = (0.02, 0.012, 0.008, 0.005, 0.004)

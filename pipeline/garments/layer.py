@@ -13,7 +13,10 @@ along the unit gradient n of the signed distance d(v) to the surface it is insid
 lower layer), until it clears that surface by the layer's thickness tau, k >= 1 a safety factor
 (:func:`pipeline.layering.push_out`); every other vertex keeps its place, so the garment keeps its
 scanned shape.  Layers are stacked innermost first, each pushed out of the body and all layers
-already stacked.  "Inside" is judged near each surface only (:class:`GuardedSurface`).
+already stacked.  "Inside" is judged near each surface only (:class:`GuardedSurface`).  Where two
+inner surfaces leave a gap narrower than tau (a sleeve against the hip), no v' clears both by tau;
+such a vertex is pushed by the same rule to clear each by a fraction of tau instead (outside both,
+counted as short of the thickness, not as inside).
 
 Free part (paper Sec. 7.1): a skirt, dress or coat is split into the upper part, which stays near
 the body and follows it by skinning, and the lower part that hangs free (cloth simulation drives
@@ -30,6 +33,7 @@ from pipeline.body.rig import RiggedBody
 from pipeline.garments.character import DressedCharacter, GarmentLayer
 from pipeline.layering import Surface, push_out
 
+_GAP_CLEARANCE = 0.0003  # metres: what a vertex caught in a gap narrower than its thickness keeps from each side
 FREE_PARTS = ("pelvis", "thigh_l", "thigh_r", "shin_l", "shin_r", "foot_l", "foot_r", "torso_lower")
 
 
@@ -111,10 +115,24 @@ def _relax(vertices: np.ndarray, faces: np.ndarray, inner: list[Surface], thickn
         if not bad.any():
             break
         v = v.copy()
-        for i in np.flatnonzero(bad):
+        ids = np.flatnonzero(bad)
+        for i in ids:
             if len(neighbours[i]):
                 v[i] = v[neighbours[i]].mean(0)
-        v, _ = push_out(v, inner, thickness, max_iterations=20)
+        v[ids], _ = push_out(v[ids], inner, thickness, max_iterations=20)  # the others clear already
+    # Where the gap between two inner surfaces is narrower than the thickness (a sleeve against the
+    # hip), no place clears both by tau: such a vertex is pushed to clear them by a fraction of it,
+    # just outside both (reported as short of the thickness, not inside).
+    for _ in range(rounds):
+        inside = np.zeros(len(v), dtype=bool)
+        for s in inner:
+            c = s.clearance(v)
+            inside |= c.covered & (np.nan_to_num(c.distance, nan=1.0) < 0)
+        if not inside.any():
+            break
+        ids = np.flatnonzero(inside)
+        v = v.copy()
+        v[ids], _ = push_out(v[ids], inner, min(thickness, _GAP_CLEARANCE), max_iterations=20)
     return v
 
 
