@@ -86,10 +86,10 @@ def _wait_job(api, job_id: int, timeout: float = 180.0) -> dict:
 
 def test_capture_a_garment_layer_into_review(station, api, receiver):
     """Layer 0 is fitted (ready); layer 1 is extracted and waits for review (in_review); the
-    depth preview and the partial mesh answer while the platter turns, 404 otherwise."""
+    depth preview and the partial mesh answer while the platter turns, 204 (nothing to show) otherwise."""
     srv, _ = receiver
     assert api.post("/webhooks", json={"url": f"http://127.0.0.1:{srv.server_address[1]}/hook", "event_types": ["character.", "scan.approved"]}).status_code == 201
-    assert api.get("/devices/preview/depth").status_code == 404
+    assert api.get("/devices/preview/depth").status_code == 204
     sid = api.post("/sessions", json={"name": "review subject", "garments": ["tshirt"]}).json()["id"]
     STATE["sid"] = sid
     r = api.post(f"/sessions/{sid}/captures", json={"layer": 0})
@@ -121,7 +121,7 @@ def test_capture_a_garment_layer_into_review(station, api, receiver):
     assert garment["version"] == 1 and garment["meta"]["garment"] == "tshirt" and garment["meta"]["files"]["mesh"] == "garment.ply"
     assert layers[1]["artifacts"]["segmentation"]["id"] == garment["id"]
     STATE["garment_v1"] = garment
-    assert api.get("/devices/preview/mesh").status_code == 404  # nothing is turning now
+    assert api.get("/devices/preview/mesh").status_code == 204  # nothing is turning now
 
 
 def test_roles_on_the_review_routes(station, api, tokens):

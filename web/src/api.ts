@@ -511,13 +511,15 @@ export class Api {
   }
 
   // live previews (proposed routes)
-  async depthPreview(signal?: AbortSignal): Promise<Blob> {
+  /** The newest depth frame of the running capture; null while there is none (204). */
+  async depthPreview(signal?: AbortSignal): Promise<Blob | null> {
     const res = await this.request<Response>("GET", "/devices/preview/depth", { raw: true, signal });
-    return res.blob();
+    return res.status === 204 ? null : res.blob();
   }
-  async meshPreview(signal?: AbortSignal): Promise<{ data: ArrayBuffer; etag: string | null }> {
+  /** The running capture's growing surface; null while there is none (204). */
+  async meshPreview(signal?: AbortSignal): Promise<{ data: ArrayBuffer; etag: string | null } | null> {
     const res = await this.request<Response>("GET", "/devices/preview/mesh", { raw: true, signal });
-    return { data: await res.arrayBuffer(), etag: res.headers.get("ETag") };
+    return res.status === 204 ? null : { data: await res.arrayBuffer(), etag: res.headers.get("ETag") };
   }
 
   /** Follow the live events; see {@link EventStream}. */

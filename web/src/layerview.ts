@@ -124,6 +124,11 @@ export class LayerView {
     this.viewer?.set(id, label, mesh, true);
   }
 
+  /** Drop such a mesh (the capture ended: its fused scan replaces it). */
+  removeExtra(id: string) {
+    this.viewer?.remove(id);
+  }
+
   private layout() {
     if (!this.viewer) return;
     for (const e of this.viewer.list()) {

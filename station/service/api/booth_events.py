@@ -26,23 +26,25 @@ def devices(st: StationDep, caller: Viewer) -> dict:
 
 
 @router.get("/devices/preview/depth", summary="The newest depth frame of the running capture, as a PNG (near is bright, no depth black)", tags=["devices"],
-            response_class=Response, responses={200: {"content": {"image/png": {}}}, 404: {"description": "No capture is running, or no frame yet"}})  # fmt: skip
+            response_class=Response, responses={200: {"content": {"image/png": {}}}, 204: {"description": "Nothing to show: no capture is running, or no frame yet"}})  # fmt: skip
 def preview_depth(st: StationDep, caller: Viewer) -> Response:
+    # 204 rather than 404: "nothing yet" is the normal state between captures and before the first
+    # frame, which a client polling the preview should not have to treat (or log) as an error.
     png = st.booth.preview_depth()
     if png is None:
-        raise not_found("depth frame: no capture is running, or its first frame is not written yet")
+        return Response(status_code=204, headers={"Cache-Control": "no-store"})
     return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
 
 
 @router.get("/devices/preview/mesh", summary="The running capture's growing partial surface (depth-frame surfaces in the subject's frame), as binary PLY", tags=["devices"],
-            response_class=Response, responses={200: {"content": {"application/octet-stream": {}}}, 404: {"description": "No capture is running, or no frame yet"}})  # fmt: skip
+            response_class=Response, responses={200: {"content": {"application/octet-stream": {}}}, 204: {"description": "Nothing to show: no capture is running, or no frame yet"}})  # fmt: skip
 def preview_mesh(st: StationDep, caller: Viewer) -> Response:
     """The fusion runs after the capture (a job), so while the platter turns this is the union of
     the surfaces of one depth frame every 30 degrees and the newest one; the ETag changes with
     each new frame."""
     got = st.booth.preview_mesh()
     if got is None:
-        raise not_found("partial mesh: no capture is running, or its first frame is not written yet")
+        return Response(status_code=204, headers={"Cache-Control": "no-store"})
     tag, data = got
     return Response(data, media_type="application/octet-stream", headers={"ETag": f'"{tag}"', "Cache-Control": "no-store"})
 

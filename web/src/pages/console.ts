@@ -389,16 +389,24 @@ export async function consolePage(app: App, root: HTMLElement, params: string[])
   let previewBusy = false;
   let lastMeshTag: string | null = null;
   async function pollPreview() {
+    if (!previewBusy && lastMeshTag !== null && devices?.current?.kind !== "capture") {
+      // The capture is over; the growing mesh gives way to the fused scan when its job is done.
+      layerView?.removeExtra("live");
+      lastMeshTag = null;
+      depthImg.hidden = true;
+    }
     if (previewBusy || !devices?.busy || devices.current?.kind !== "capture" || missingPreview.length) return;
     previewBusy = true;
     try {
       const blob = await api.depthPreview();
-      const old = depthImg.src;
-      depthImg.src = URL.createObjectURL(blob);
-      depthImg.hidden = false;
-      if (old.startsWith("blob:")) URL.revokeObjectURL(old);
+      if (blob) {
+        const old = depthImg.src;
+        depthImg.src = URL.createObjectURL(blob);
+        depthImg.hidden = false;
+        if (old.startsWith("blob:")) URL.revokeObjectURL(old);
+      }
       const m = await api.meshPreview();
-      if (m.etag !== lastMeshTag && m.data.byteLength) {
+      if (m && m.etag !== lastMeshTag && m.data.byteLength) {
         lastMeshTag = m.etag;
         layerView?.setExtra("live", "Growing fused mesh (live)", plyMesh(m.data, { color: 0x7fd1b9 }));
       }
