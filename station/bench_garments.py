@@ -13,7 +13,12 @@ Figures (the issue's):
 - ``icp_outside_max_mm``: the largest distance a body vertex lies outside the new scan after the
   articulated ICP (Eq. 5-6), with ``..._before_projection`` for the ICP's own result;
 - ``seconds_per_layer``: extraction of one layer (alignment, segmentation, skinning, rest pose),
-  median; layering is timed separately (``dress_seconds``).
+  median wall clock (``cpu_seconds_per_layer`` the process CPU time beside it: the machine is
+  shared); layering is timed separately (``dress_seconds``).
+
+Every subject is fused from its own rotations (about a minute per scan here), so the whole bench
+takes a quarter of an hour; ``LAYERSCAN_BENCH_GARMENT_SEEDS=4 station bench garments`` runs only
+the five-layer subject.
 """
 
 from __future__ import annotations
