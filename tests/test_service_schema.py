@@ -72,6 +72,10 @@ def test_no_route_fails_on_generated_input(live):
             binary = case.path.endswith("/files/{name}") or case.path.endswith("/archive")
             if response.status_code in (200, 201, 202) and binary:
                 return
+            if response.status_code == 204:  # no body, so no content type (the previews between captures)
+                if str(response.status_code) not in case.operation.definition.raw["responses"]:
+                    problems.append(f"{where}: an undocumented 204")
+                return
             ctype = (response.headers.get("content-type") or [""])[0]  # schemathesis: name -> list of values
             if not ctype.startswith("application/json"):
                 problems.append(f"{where}: content-type {ctype}")

@@ -11,7 +11,8 @@ from fastapi import APIRouter, HTTPException, Query
 from fastapi.responses import JSONResponse
 
 from station.service.api.deps import Admin, IdPath, PageDep, StationDep, Viewer, WebhookManager, not_found, paginate
-from station.service.api.schemas import MeOut, TokenCreate, WebhookCreate
+from station.service.api.schemas import (AuditOut, DeliveryOut, HealthOut, MeOut, Page, SystemOut, TokenCreate, TokenCreated, TokenOut, WebhookCreate,
+                                         WebhookCreated, WebhookOut)  # fmt: skip
 from station.service.auth import create_token, revoke
 from station.service.db import current_revision, head_revision, utcnow
 from station.service.models import ApiToken, AuditEntry, Job, WebhookDelivery, Webhook, WorkerRecord
@@ -24,7 +25,8 @@ def _alive(w: WorkerRecord, now: dt.datetime, window: float) -> bool:
     return w.state == "running" and (now - w.last_seen_at).total_seconds() < window
 
 
-@router.get("/health", summary="Liveness and readiness (no token needed)", tags=["system"])
+@router.get("/health", response_model=HealthOut, summary="Liveness and readiness (no token needed)", tags=["system"],
+            responses={503: {"model": HealthOut, "description": "Degraded: the database or the queue is away, or the schema is behind"}})  # fmt: skip
 def health(st: StationDep):
     checks = {}
     ok = True
@@ -58,7 +60,7 @@ def me(caller: Viewer) -> dict:
     return {"token_id": caller.token_id, "name": caller.name, "role": caller.role, "permissions": [p for p, roles in PERMISSIONS.items() if caller.role in roles]}
 
 
-@router.get("/system", summary="Settings (secrets masked), workers, queue depth, job counts", tags=["system"])
+@router.get("/system", response_model=SystemOut, response_model_exclude_unset=True, summary="Settings (secrets masked), workers, queue depth, job counts", tags=["system"])
 def system(st: StationDep, caller: Viewer) -> dict:
     now = utcnow()
     with st.db.read() as db:
@@ -88,20 +90,20 @@ def token_dict(t: ApiToken) -> dict:
             "revoked_at": t.revoked_at.isoformat() if t.revoked_at else None}  # fmt: skip
 
 
-@router.post("/tokens", status_code=201, summary="Create a token (the secret is shown only in this answer)", tags=["tokens"])
+@router.post("/tokens", status_code=201, response_model=TokenCreated, response_model_exclude_unset=True, summary="Create a token (the secret is shown only in this answer)", tags=["tokens"])
 def new_token(body: TokenCreate, st: StationDep, caller: Admin) -> dict:
     with st.db.write() as db:
         row, token = create_token(db, body.name, body.role, dt.timedelta(days=body.expires_in_days) if body.expires_in_days else None, created_by=caller.actor)
         return {**token_dict(row), "token": token}
 
 
-@router.get("/tokens", summary="Tokens (without secrets)", tags=["tokens"])
+@router.get("/tokens", response_model=Page[TokenOut], response_model_exclude_unset=True, summary="Tokens (without secrets)", tags=["tokens"])
 def list_tokens(st: StationDep, caller: Admin, p: PageDep) -> dict:
     with st.db.read() as db:
         return paginate(db, sa.select(ApiToken), ApiToken.id, p, token_dict)
 
 
-@router.delete("/tokens/{token_id}", summary="Revoke a token", tags=["tokens"])
+@router.delete("/tokens/{token_id}", response_model=TokenOut, response_model_exclude_unset=True, summary="Revoke a token", tags=["tokens"])
 def revoke_token(token_id: IdPath, st: StationDep, caller: Admin) -> dict:
     with st.db.write() as db:
         try:
@@ -113,7 +115,7 @@ def revoke_token(token_id: IdPath, st: StationDep, caller: Admin) -> dict:
 # --- webhooks -------------------------------------------------------------------------------------
 
 
-@router.post("/webhooks", status_code=201, summary="Subscribe a URL to events (the secret is shown only in this answer)", tags=["webhooks"])
+@router.post("/webhooks", status_code=201, response_model=WebhookCreated, response_model_exclude_unset=True, summary="Subscribe a URL to events (the secret is shown only in this answer)", tags=["webhooks"])
 def new_webhook(body: WebhookCreate, st: StationDep, caller: WebhookManager) -> dict:
     try:
         url = validate_url(body.url)
@@ -129,13 +131,13 @@ def new_webhook(body: WebhookCreate, st: StationDep, caller: WebhookManager) -> 
         return {**webhook_dict(w), "secret": secret}
 
 
-@router.get("/webhooks", summary="Webhooks", tags=["webhooks"])
+@router.get("/webhooks", response_model=Page[WebhookOut], response_model_exclude_unset=True, summary="Webhooks", tags=["webhooks"])
 def list_webhooks(st: StationDep, caller: WebhookManager, p: PageDep) -> dict:
     with st.db.read() as db:
         return paginate(db, sa.select(Webhook), Webhook.id, p, webhook_dict)
 
 
-@router.delete("/webhooks/{webhook_id}", summary="Disable a webhook (its deliveries stay on record)", tags=["webhooks"])
+@router.delete("/webhooks/{webhook_id}", response_model=WebhookOut, response_model_exclude_unset=True, summary="Disable a webhook (its deliveries stay on record)", tags=["webhooks"])
 def delete_webhook(webhook_id: IdPath, st: StationDep, caller: WebhookManager) -> dict:
     with st.db.write() as db:
         w = db.get(Webhook, webhook_id)
@@ -145,7 +147,7 @@ def delete_webhook(webhook_id: IdPath, st: StationDep, caller: WebhookManager) -
         return webhook_dict(w)
 
 
-@router.get("/webhooks/{webhook_id}/deliveries", summary="Deliveries of a webhook, newest first", tags=["webhooks"])
+@router.get("/webhooks/{webhook_id}/deliveries", response_model=Page[DeliveryOut], response_model_exclude_unset=True, summary="Deliveries of a webhook, newest first", tags=["webhooks"])
 def deliveries(webhook_id: IdPath, st: StationDep, caller: WebhookManager, p: PageDep, state: Annotated[str | None, Query(pattern="^(pending|delivered|failed)$")] = None) -> dict:
     with st.db.read() as db:
         if db.get(Webhook, webhook_id) is None:
@@ -163,7 +165,7 @@ def audit_dict(a: AuditEntry) -> dict:
     return {"id": a.id, "at": a.at.isoformat(), "token_id": a.token_id, "actor": a.actor, "action": a.action, "target": a.target, "status": a.status, "client": a.client, "detail": a.detail}
 
 
-@router.get("/audit", summary="The audit log, newest first", tags=["audit"])
+@router.get("/audit", response_model=Page[AuditOut], response_model_exclude_unset=True, summary="The audit log, newest first", tags=["audit"])
 def audit(st: StationDep, caller: Admin, p: PageDep, actor: Annotated[str | None, Query(max_length=120)] = None) -> dict:
     with st.db.read() as db:
         q = sa.select(AuditEntry)

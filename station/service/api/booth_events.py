@@ -13,20 +13,20 @@ from fastapi.responses import Response, StreamingResponse
 
 from station.service import events
 from station.service.api.deps import MAX_ID, Operator, PageDep, StationDep, Viewer, ViewerOrQuery, not_found, paginate
-from station.service.api.schemas import CalibrationUpload
+from station.service.api.schemas import Aborted, CalibrationOut, CalibrationStarted, CalibrationUpload, DevicesOut, EventOut, EVENT_STREAM, Page, binary_content
 from station.service.booth import BoothBusy, BoothUnavailable, CaptureRefused, activate_calibration, calibration_dict
 from station.service.models import Calibration, Event
 
 router = APIRouter()
 
 
-@router.get("/devices", summary="The booth's camera and turntable, and what runs on them", tags=["devices"])
+@router.get("/devices", response_model=DevicesOut, response_model_exclude_unset=True, summary="The booth's camera and turntable, and what runs on them", tags=["devices"])
 def devices(st: StationDep, caller: Viewer) -> dict:
     return st.booth.status()
 
 
 @router.get("/devices/preview/depth", summary="The newest depth frame of the running capture, as a PNG (near is bright, no depth black)", tags=["devices"],
-            response_class=Response, responses={200: {"content": {"image/png": {}}}, 204: {"description": "Nothing to show: no capture is running, or no frame yet"}})  # fmt: skip
+            response_class=Response, responses={200: {"content": binary_content("image/png")}, 204: {"description": "Nothing to show: no capture is running, or no frame yet"}})  # fmt: skip
 def preview_depth(st: StationDep, caller: Viewer) -> Response:
     # 204 rather than 404: "nothing yet" is the normal state between captures and before the first
     # frame, which a client polling the preview should not have to treat (or log) as an error.
@@ -37,7 +37,7 @@ def preview_depth(st: StationDep, caller: Viewer) -> Response:
 
 
 @router.get("/devices/preview/mesh", summary="The running capture's growing partial surface (depth-frame surfaces in the subject's frame), as binary PLY", tags=["devices"],
-            response_class=Response, responses={200: {"content": {"application/octet-stream": {}}}, 204: {"description": "Nothing to show: no capture is running, or no frame yet"}})  # fmt: skip
+            response_class=Response, responses={200: {"content": binary_content("application/octet-stream"), "description": "Binary PLY"}, 204: {"description": "Nothing to show: no capture is running, or no frame yet"}})  # fmt: skip
 def preview_mesh(st: StationDep, caller: Viewer) -> Response:
     """The fusion runs after the capture (a job), so while the platter turns this is the union of
     the surfaces of one depth frame every 30 degrees and the newest one; the ETag changes with
@@ -49,7 +49,7 @@ def preview_mesh(st: StationDep, caller: Viewer) -> Response:
     return Response(data, media_type="application/octet-stream", headers={"ETag": f'"{tag}"', "Cache-Control": "no-store"})
 
 
-@router.post("/devices/abort", summary="Stop the platter now; the running capture or calibration fails", tags=["devices"])
+@router.post("/devices/abort", response_model=Aborted, response_model_exclude_unset=True, summary="Stop the platter now; the running capture or calibration fails", tags=["devices"])
 def abort(st: StationDep, caller: Operator) -> dict:
     try:
         return {"aborted": st.booth.abort(caller.actor)}
@@ -57,13 +57,13 @@ def abort(st: StationDep, caller: Operator) -> dict:
         raise HTTPException(409, str(e)) from None
 
 
-@router.get("/calibrations", summary="Axis calibrations, newest first", tags=["calibration"])
+@router.get("/calibrations", response_model=Page[CalibrationOut], response_model_exclude_unset=True, summary="Axis calibrations, newest first", tags=["calibration"])
 def list_calibrations(st: StationDep, caller: Viewer, p: PageDep) -> dict:
     with st.db.read() as db:
         return paginate(db, sa.select(Calibration), Calibration.id, p, calibration_dict)
 
 
-@router.get("/calibrations/current", summary="The active axis calibration", tags=["calibration"])
+@router.get("/calibrations/current", response_model=CalibrationOut, response_model_exclude_unset=True, summary="The active axis calibration", tags=["calibration"])
 def current_calibration(st: StationDep, caller: Viewer) -> dict:
     with st.db.read() as db:
         c = db.scalar(sa.select(Calibration).where(Calibration.active.is_(True)).order_by(Calibration.id.desc()).limit(1))
@@ -72,7 +72,7 @@ def current_calibration(st: StationDep, caller: Viewer) -> dict:
         return calibration_dict(c)
 
 
-@router.post("/calibrations", status_code=201, summary="Upload a calibration (station calibrate's JSON) and make it active", tags=["calibration"])
+@router.post("/calibrations", status_code=201, response_model=CalibrationOut, response_model_exclude_unset=True, summary="Upload a calibration (station calibrate's JSON) and make it active", tags=["calibration"])
 def upload_calibration(body: CalibrationUpload, st: StationDep, caller: Operator) -> dict:
     with st.db.write() as db:
         try:
@@ -81,7 +81,7 @@ def upload_calibration(body: CalibrationUpload, st: StationDep, caller: Operator
             raise HTTPException(422, str(e)) from None
 
 
-@router.post("/calibrations/run", status_code=202, summary="Calibrate the turntable axis with the ChArUco board on the platter", tags=["calibration"])
+@router.post("/calibrations/run", status_code=202, response_model=CalibrationStarted, response_model_exclude_unset=True, summary="Calibrate the turntable axis with the ChArUco board on the platter", tags=["calibration"])
 def run_calibration(st: StationDep, caller: Operator) -> dict:
     try:
         return {"job": st.booth.start_calibration(caller.actor)}
@@ -91,7 +91,7 @@ def run_calibration(st: StationDep, caller: Operator) -> dict:
         raise HTTPException(503, str(e)) from None
 
 
-@router.get("/events/log", summary="Events as JSON, newest first", tags=["events"])
+@router.get("/events/log", response_model=Page[EventOut], response_model_exclude_unset=True, summary="Events as JSON, newest first", tags=["events"])
 def event_log(st: StationDep, caller: Viewer, p: PageDep, session_id: Annotated[int | None, Query(ge=0, le=MAX_ID)] = None,
               type: Annotated[str | None, Query(max_length=64, description="A type prefix: job., scan.ready, ...")] = None) -> dict:  # fmt: skip
     with st.db.read() as db:
@@ -104,7 +104,7 @@ def event_log(st: StationDep, caller: Viewer, p: PageDep, session_id: Annotated[
 
 
 @router.get("/events", summary="Server-sent events: everything that happens, live (resume with Last-Event-ID)", tags=["events"],
-            response_class=StreamingResponse, responses={200: {"content": {"text/event-stream": {}}}})  # fmt: skip
+            response_class=StreamingResponse, responses={200: {"content": EVENT_STREAM}})  # fmt: skip
 async def event_stream(request: Request, st: StationDep, caller: ViewerOrQuery,
                        session_id: Annotated[int | None, Query(ge=0, le=MAX_ID)] = None,
                        types: Annotated[str | None, Query(max_length=500, description="Comma-separated type prefixes.")] = None,

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Any, Generic, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -57,7 +57,6 @@ class SessionOut(BaseModel):
     state: str
     created_at: str
     updated_at: str
-    layers: list[dict[str, Any]] | None = None
 
 
 class CaptureCreate(_In):
@@ -90,8 +89,13 @@ class CalibrationUpload(BaseModel):
     angles_deg: list[float]
 
 
-class Page(BaseModel):
-    items: list[dict[str, Any]]
+T = TypeVar("T")
+
+
+class Page(BaseModel, Generic[T]):
+    """A list, newest first: pass ``next_cursor`` as ``cursor`` for the next page (None: the last)."""
+
+    items: list[T]
     next_cursor: int | None
 
 
@@ -221,3 +225,247 @@ class ScalarMeshOut(BaseModel):
     garment_artifact_id: int | None = Field(None, description="Clearance: the garment version the values are on.")
     body_artifact_id: int | None = Field(None, description="Fit residual: the body the values are on.")
     scan_artifact_id: int | None = Field(None, description="Fit residual: the scan the distance is measured to.")
+
+
+# --- typed resources of the other routes -----------------------------------------------------------
+# Each mirrors the dict the route builds (station.service.jobs.*_dict, booth.py, webhooks.py, ...).
+# Routes whose dicts leave optional keys out answer with response_model_exclude_unset, so a key
+# absent today stays absent.
+
+
+class FileOut(BaseModel):
+    path: str = Field(description="The file's path inside the artifact (GET .../files/{path}).")
+    size: int
+    media_type: str
+
+
+class ArtifactDetail(ArtifactOut):
+    """An artifact with its files; ``missing`` (true) when the store lost them."""
+
+    files: list[FileOut]
+    missing: bool | None = None
+
+
+class SessionDeleted(BaseModel):
+    deleted: int = Field(description="The session id.")
+    artifacts: int = Field(description="Artifact rows deleted.")
+    folders_removed: int
+    folders_kept_shared: int = Field(description="Folders another session's identical artifact still uses.")
+
+
+class LayerSummary(BaseModel):
+    layer: int
+    garment: str | None
+    state: str
+    scan: ScanOut = Field(description="The current scan of the layer: the newest not failed, else the newest.")
+    versions: list[int] = Field(description="Every scan version of the layer.")
+    artifacts: dict[str, ArtifactOut] = Field(description="kind -> artifact of the current scan; garment and segmentation name the version under review.")
+    waiting_for_approval: list[int] = Field(description="Garment layers below whose approval this layer's extraction waits for.")
+
+
+class SessionDetail(SessionOut):
+    layers: list[LayerSummary]
+    character: ArtifactOut | None = Field(description="The newest DressedCharacter, once made.")
+
+
+class CaptureStarted(BaseModel):
+    scan: ScanOut
+    job: JobOut = Field(description="The capture job (follow it, or the capture.progress events).")
+
+
+class RotationUploaded(BaseModel):
+    scan: ScanOut
+    artifact: ArtifactOut = Field(description="The stored rotation.")
+    jobs: list[JobOut] = Field(description="The processing the upload queued.")
+
+
+class ScanDetail(ScanOut):
+    jobs: list[JobOut]
+    artifacts: dict[str, ArtifactOut] = Field(description="kind -> artifact: the rotation and what each stage made from it.")
+
+
+class ScanReprocessed(BaseModel):
+    scan: ScanOut
+    jobs: list[JobOut]
+
+
+class HealthOut(BaseModel):
+    status: Literal["ok", "degraded"]
+    checks: dict[str, str | int] = Field(description="database, queue: ok or what is wrong; workers: how many are alive (when the rest is ok).")
+    devices: bool
+
+
+class DaemonOut(BaseModel):
+    id: str
+    started_at: str
+    recovered_scans: list[int] = Field(description="Scans failed at start: captures the previous daemon left running.")
+
+
+class EmbeddedWorkerOut(BaseModel):
+    pid: int | None
+    restarts: int
+
+
+class WorkerOut(BaseModel):
+    id: str
+    kind: str
+    host: str
+    pid: int
+    state: str
+    alive: bool
+    started_at: str
+    last_seen_at: str
+    current_job_id: int | None
+
+
+class QueueOut(BaseModel):
+    """pending and scheduled tasks, or the error reaching the queue."""
+
+    pending: int | None = None
+    scheduled: int | None = None
+    error: str | None = None
+
+
+class SystemOut(BaseModel):
+    daemon: DaemonOut
+    embedded_worker: EmbeddedWorkerOut | None
+    workers: list[WorkerOut]
+    queue: QueueOut
+    jobs: dict[str, int] = Field(description="Job state -> count.")
+    settings: dict[str, Any] | None = Field(description="The effective settings, secrets masked (admin only; None for other roles).")
+
+
+class TokenOut(BaseModel):
+    id: int
+    name: str
+    role: str
+    prefix: str
+    created_by: str
+    created_at: str
+    expires_at: str | None
+    last_used_at: str | None
+    revoked_at: str | None
+
+
+class TokenCreated(TokenOut):
+    token: str = Field(description="The secret: shown only in this answer.")
+
+
+class WebhookOut(BaseModel):
+    id: int
+    url: str
+    event_types: list[str]
+    active: bool
+    last_event_id: int
+    created_by: str
+    created_at: str
+
+
+class WebhookCreated(WebhookOut):
+    secret: str = Field(description="The HMAC key: shown only in this answer.")
+
+
+class DeliveryOut(BaseModel):
+    id: int
+    webhook_id: int
+    event_id: int
+    state: str
+    attempts: int
+    last_status: int | None
+    last_error: str | None
+    next_attempt_at: str | None
+    delivered_at: str | None
+
+
+class AuditOut(BaseModel):
+    id: int
+    at: str
+    token_id: int | None
+    actor: str
+    action: str
+    target: str
+    status: int
+    client: str
+    detail: dict[str, Any]
+
+
+class BoothRun(BaseModel):
+    """What runs on the booth: a capture (scan, session, layer, angle, frames, phase) or a calibration."""
+
+    kind: str = Field(description="capture or calibrate.")
+    job_id: int
+    started_at: str
+    fraction: float
+    scan_id: int | None = None
+    session_id: int | None = None
+    layer: int | None = None
+    angle_deg: float | None = None
+    frames: int | None = None
+    phase: str | None = None
+
+
+class CameraStatus(BaseModel):
+    spec: str
+    virtual: bool
+    subject_dir: str | None
+    subject_ready: bool
+    subject_error: str | None
+    layers_available: int | None
+
+
+class TurntableStatus(BaseModel):
+    spec: str
+    connected: bool
+    state: str | None
+    angle_deg: float | None
+    firmware: str | None
+
+
+class DevicesOut(BaseModel):
+    owns_devices: bool
+    busy: bool
+    current: BoothRun | None
+    camera: CameraStatus
+    turntable: TurntableStatus
+    time_scale: float
+    fps: float
+    capture_seconds: float
+    last_error: str | None
+
+
+class Aborted(BaseModel):
+    aborted: BoothRun = Field(description="What was running (it fails with the reason).")
+
+
+class CalibrationOut(BaseModel):
+    id: int
+    created_at: str
+    source: str
+    residual_mm: float
+    views: int
+    active: bool
+    created_by: str
+    doc: dict[str, Any] = Field(description="The calibration document (kind layerscan.axis_calibration: direction, centre_m, residual_mm, views, angles_deg, ...).")
+
+
+class CalibrationStarted(BaseModel):
+    job: JobOut
+
+
+class EventOut(BaseModel):
+    id: int
+    type: str
+    at: str
+    session_id: int | None
+    data: dict[str, Any] = Field(description="What the event type carries (station.service.events).")
+
+
+# --- non-JSON answers -----------------------------------------------------------------------------
+
+
+def binary_content(*media_types: str) -> dict[str, Any]:
+    """The ``content`` of an OpenAPI response whose body is a file of one of ``media_types``."""
+    return {m: {"schema": {"type": "string", "format": "binary"}} for m in media_types}
+
+
+EVENT_STREAM = {"text/event-stream": {"schema": {"type": "string", "description": "Server-sent events: `id:` the event id, `event:` its type, `data:` the event as JSON (EventOut)."}}}

@@ -12,7 +12,8 @@ from fastapi.concurrency import run_in_threadpool
 
 from station.service import events
 from station.service.api.deps import MAX_ID, IdPath, Operator, PageDep, StationDep, Viewer, not_found, paginate
-from station.service.api.schemas import CaptureCreate, SessionCreate, SessionUpdate
+from station.service.api.schemas import (CaptureCreate, CaptureStarted, Page, RotationUploaded, ScanDetail, ScanOut, ScanReprocessed, SessionCreate,
+                                         SessionDeleted, SessionDetail, SessionOut, SessionUpdate)  # fmt: skip
 from station.service.booth import BoothBusy, BoothUnavailable, CaptureRefused
 from station.service.jobs import artifact_dict, job_dict, plan_session, record_artifact, scan_dict
 from station.service.models import Artifact, Job, Scan, SubjectSession
@@ -68,7 +69,7 @@ def _session(db, session_id: int) -> SubjectSession:
     return s
 
 
-@router.post("/sessions", status_code=201, summary="Create a subject session")
+@router.post("/sessions", status_code=201, response_model=SessionOut, response_model_exclude_unset=True, summary="Create a subject session")
 def create_session(body: SessionCreate, st: StationDep, caller: Operator) -> dict:
     with st.db.write() as db:
         s = SubjectSession(name=body.name, subject_ref=body.subject_ref, notes=body.notes, garments=body.garments)
@@ -79,7 +80,7 @@ def create_session(body: SessionCreate, st: StationDep, caller: Operator) -> dic
     return out
 
 
-@router.get("/sessions", summary="List sessions, newest first")
+@router.get("/sessions", response_model=Page[SessionOut], response_model_exclude_unset=True, summary="List sessions, newest first")
 def list_sessions(st: StationDep, caller: Viewer, p: PageDep, state: Annotated[str | None, Query(pattern="^(open|closed)$")] = None) -> dict:
     with st.db.read() as db:
         q = sa.select(SubjectSession)
@@ -88,7 +89,7 @@ def list_sessions(st: StationDep, caller: Viewer, p: PageDep, state: Annotated[s
         return paginate(db, q, SubjectSession.id, p, session_dict)
 
 
-@router.get("/sessions/{session_id}", summary="A session with its layers, scans and artifacts")
+@router.get("/sessions/{session_id}", response_model=SessionDetail, response_model_exclude_unset=True, summary="A session with its layers, scans and artifacts")
 def get_session(session_id: IdPath, st: StationDep, caller: Viewer) -> dict:
     with st.db.read() as db:
         s = _session(db, session_id)
@@ -96,7 +97,7 @@ def get_session(session_id: IdPath, st: StationDep, caller: Viewer) -> dict:
         return {**session_dict(s), "layers": layers_summary(db, st.settings, session_id), "character": artifact_dict(character) if character else None}
 
 
-@router.patch("/sessions/{session_id}", summary="Rename, annotate, plan garments, close or reopen a session")
+@router.patch("/sessions/{session_id}", response_model=SessionOut, response_model_exclude_unset=True, summary="Rename, annotate, plan garments, close or reopen a session")
 def update_session(session_id: IdPath, body: SessionUpdate, st: StationDep, caller: Operator) -> dict:
     with st.db.write() as db:
         s = _session(db, session_id)
@@ -110,7 +111,7 @@ def update_session(session_id: IdPath, body: SessionUpdate, st: StationDep, call
     return out
 
 
-@router.delete("/sessions/{session_id}", summary="Delete a subject: the session, its scans, jobs, events, and every artifact file only it used")
+@router.delete("/sessions/{session_id}", response_model=SessionDeleted, response_model_exclude_unset=True, summary="Delete a subject: the session, its scans, jobs, events, and every artifact file only it used")
 def delete_session(session_id: IdPath, st: StationDep, caller: Operator) -> dict:
     """Scans of people are personal data.  Running jobs are cancelled first (their workers discard
     what they were making); a capture running for the session must be aborted first (409).  The
@@ -144,7 +145,7 @@ def delete_session(session_id: IdPath, st: StationDep, caller: Operator) -> dict
     return {"deleted": session_id, "artifacts": n_artifacts, "folders_removed": removed, "folders_kept_shared": len(paths & still_used)}
 
 
-@router.post("/sessions/{session_id}/captures", status_code=202, summary="Capture a layer on the booth (one rotation); processing follows")
+@router.post("/sessions/{session_id}/captures", status_code=202, response_model=CaptureStarted, response_model_exclude_unset=True, summary="Capture a layer on the booth (one rotation); processing follows")
 def start_capture(session_id: IdPath, body: CaptureCreate, st: StationDep, caller: Operator) -> dict:
     try:
         scan, job = st.booth.start_capture(session_id, body.layer, body.garment, body.seconds, caller.actor)
@@ -162,6 +163,8 @@ def start_capture(session_id: IdPath, body: CaptureCreate, st: StationDep, calle
 @router.post(
     "/sessions/{session_id}/rotations",
     status_code=201,
+    response_model=RotationUploaded,
+    response_model_exclude_unset=True,
     summary="Upload a rotation (zip or tar of a station capture folder or a plain folder) as a new scan of a layer",
     openapi_extra={"requestBody": {"required": True, "content": {"application/zip": {"schema": {"type": "string", "format": "binary"}},
                                                                  "application/x-tar": {"schema": {"type": "string", "format": "binary"}}}}},
@@ -252,7 +255,7 @@ def _ingest_upload(st, session_id: IdPath, layer: int, garment: str | None, stag
     return out
 
 
-@router.get("/sessions/{session_id}/scans", summary="Scans of a session, newest first")
+@router.get("/sessions/{session_id}/scans", response_model=Page[ScanOut], response_model_exclude_unset=True, summary="Scans of a session, newest first")
 def list_scans(session_id: IdPath, st: StationDep, caller: Viewer, p: PageDep, layer: Annotated[int | None, Query(ge=0, le=MAX_ID)] = None) -> dict:
     with st.db.read() as db:
         _session(db, session_id)
@@ -262,7 +265,7 @@ def list_scans(session_id: IdPath, st: StationDep, caller: Viewer, p: PageDep, l
         return paginate(db, q, Scan.id, p, scan_dict)
 
 
-@router.get("/scans/{scan_id}", summary="A scan with its jobs and artifacts", tags=["scans"])
+@router.get("/scans/{scan_id}", response_model=ScanDetail, response_model_exclude_unset=True, summary="A scan with its jobs and artifacts", tags=["scans"])
 def get_scan(scan_id: IdPath, st: StationDep, caller: Viewer) -> dict:
     with st.db.read() as db:
         s = db.get(Scan, scan_id)
@@ -272,7 +275,7 @@ def get_scan(scan_id: IdPath, st: StationDep, caller: Viewer) -> dict:
         return {**scan_dict(s), "jobs": [job_dict(j) for j in jobs], "artifacts": scan_artifacts(db, st.settings, s)}
 
 
-@router.post("/scans/{scan_id}/reprocess", status_code=202, summary="Run the scan's stages again (same inputs give the same artifact versions)", tags=["scans"])
+@router.post("/scans/{scan_id}/reprocess", status_code=202, response_model=ScanReprocessed, response_model_exclude_unset=True, summary="Run the scan's stages again (same inputs give the same artifact versions)", tags=["scans"])
 def reprocess_scan(scan_id: IdPath, st: StationDep, caller: Operator) -> dict:
     with st.db.write() as db:
         s = db.get(Scan, scan_id)
