@@ -268,7 +268,10 @@ def align_to_scan(
         """Closest points p and gradients n on the scan for the sampled vertices, and which data pairs count."""
         v = art.vertices(H)
         c = scan.clearance(v)
-        d, n = np.nan_to_num(c.distance, nan=np.inf), c.normal
+        d = np.nan_to_num(c.distance, nan=np.inf)
+        # No closest point (NaN normal) for a vertex off the scan: a zero plane keeps its rows out
+        # of the normal equations (0 weight times NaN would still be NaN).
+        n = np.where(np.isfinite(d)[:, None] & np.isfinite(c.normal), c.normal, 0.0)
         p = v - np.where(np.isfinite(d), d, 0.0)[:, None] * n
         dd = d[:nd]
         # Data pairs: near, over the scan, facing the same way (the previous surface's normals as
@@ -304,6 +307,11 @@ def align_to_scan(
         wi = lam_in * (ri > 0)
         w = np.concatenate([wd, wi])
         r = np.concatenate([rd, ri])
+        # A degenerate scan triangle or a vertex with no closest point must not poison the normal
+        # equations (0 * NaN is NaN): such rows drop out.
+        bad = ~(np.isfinite(rows).all(axis=1) & np.isfinite(r))
+        if bad.any():
+            rows, r, w = np.where(bad[:, None], 0.0, rows), np.where(bad, 0.0, r), np.where(bad, 0.0, w)
         A = (rows * w[:, None]).T @ rows
         g = (rows * w[:, None]).T @ r
         rp, Jp = art.prior_rows(pose, pose0, H, T, s.pose_prior)
@@ -321,7 +329,10 @@ def align_to_scan(
         current = cost(rd, ri, gate, sigma) + float(rp @ rp)
         accepted = False
         for _ in range(5):
-            step = np.linalg.lstsq(A + lam * np.diag(np.diag(A) + 1e-12), -g, rcond=None)[0]
+            try:
+                step = np.linalg.lstsq(A + lam * np.diag(np.diag(A) + 1e-12), -g, rcond=None)[0]
+            except np.linalg.LinAlgError:
+                break
             if not np.all(np.isfinite(step)):
                 break
             delta = np.zeros(6 + 3 * len(joints))
