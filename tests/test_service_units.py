@@ -404,3 +404,36 @@ def test_garment_layers_wait_for_the_approved_layer_below_and_the_character_for_
     with db.read() as s:
         assert s.scalar(sa.select(sa.func.count()).select_from(Artifact).where(Artifact.kind == "character")) == 2
         assert PlanContext(s, s.get(Scan, ids[2]), settings).approved_garment(1).scan_id == again
+
+
+# --- webhooks --------------------------------------------------------------------------------------
+
+
+def test_a_delivery_removed_while_it_is_sent_is_skipped(db, tmp_path):
+    """Deleting a subject takes its events' deliveries with it (cascade); one that goes while its
+    POST is in flight must not crash the dispatcher (it did: 'NoneType' has no 'attempts'), and
+    the other deliveries are still recorded."""
+    import httpx
+
+    from station.service.models import Event, Webhook, WebhookDelivery
+    from station.service.webhooks import Dispatcher
+
+    with db.write() as s:
+        s.add(Webhook(url="http://127.0.0.1:9/hook", secret="k" * 32))
+        s.add_all([Event(type="scan.ready", data={"n": 1}), Event(type="scan.ready", data={"n": 2})])
+    d = Dispatcher(load_settings(data_dir=tmp_path), db)
+    posted = []
+
+    def post(request):
+        posted.append(request)
+        if len(posted) == 1:  # the subject is deleted while the first POST is on the wire
+            with db.write() as s:
+                s.execute(sa.delete(WebhookDelivery).where(WebhookDelivery.id == int(request.headers["x-layerscan-delivery"])))
+        return httpx.Response(204)
+
+    d._client = httpx.Client(transport=httpx.MockTransport(post))
+    assert d.fan_out() == 2
+    assert d.send_due() == 2
+    with db.read() as s:
+        left = list(s.scalars(sa.select(WebhookDelivery)))
+    assert len(posted) == 2 and [(x.state, x.attempts) for x in left] == [("delivered", 1)]

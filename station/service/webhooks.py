@@ -130,6 +130,8 @@ class Dispatcher:
                     error = f"{type(e).__name__}: {e}"
             with self.db.write() as db:
                 d = db.get(WebhookDelivery, did)
+                if d is None:  # removed while it was being sent (its subject or webhook was deleted)
+                    continue
                 d.attempts += 1
                 d.last_status, d.last_error = status, error
                 if error is None:
