@@ -188,7 +188,7 @@ export interface Health {
 }
 
 /**
- * Segmentation review of one garment layer (proposed route
+ * Segmentation review of one garment layer (route
  * `GET /sessions/{session_id}/layers/{layer}/segmentation`): the scan's quad remesh and the
  * automatic labels.  Vertices may come nested (`[[x, y, z], ...]`) or flat (`[x, y, z, ...]`);
  * quads likewise (a triangle repeats its last index: `[a, b, c, c]`).
@@ -214,7 +214,7 @@ export interface SegmentationSubmit {
   labels: number[];
 }
 
-/** A per-vertex scalar on a mesh (proposed routes for the fit residual and the layer clearance). */
+/** A per-vertex scalar on a mesh (the fit residual and the layer clearance). */
 export interface ScalarMesh {
   vertices: number[][] | number[];
   faces: number[][] | number[];
@@ -491,7 +491,7 @@ export class Api {
     return this.get("/events/log", query);
   }
 
-  // segmentation review (proposed routes)
+  // segmentation review
   segmentation(sessionId: number, layer: number): Promise<Segmentation> {
     return this.get(`/sessions/${sessionId}/layers/${layer}/segmentation`);
   }
@@ -502,7 +502,7 @@ export class Api {
     return this.post(`/sessions/${sessionId}/layers/${layer}/segmentation/approve`, { version });
   }
 
-  // plots (proposed routes)
+  // plots
   fitResidual(sessionId: number): Promise<ScalarMesh> {
     return this.get(`/sessions/${sessionId}/layers/0/fit/residual`);
   }
@@ -510,7 +510,7 @@ export class Api {
     return this.get(`/sessions/${sessionId}/layers/${layer}/clearance`);
   }
 
-  // live previews (proposed routes)
+  // live previews
   /** The newest depth frame of the running capture; null while there is none (204). */
   async depthPreview(signal?: AbortSignal): Promise<Blob | null> {
     const res = await this.request<Response>("GET", "/devices/preview/depth", { raw: true, signal });
