@@ -1,6 +1,6 @@
 # One booth PC: the daemon owns the devices, keeps its metadata in SQLite and its queue in Huey's
 # SQLite storage under /data, and runs its own worker.  Virtual devices by default; for the real
-# booth set LAYERSCAN_CAMERA=oakd and LAYERSCAN_TURNTABLE=/dev/ttyACM0 and pass the devices through
+# booth set LAYERSCAN_CAMERA=oakd and LAYERSCAN_TURNTABLE=/dev/layerscan-turntable and pass the devices through
 # (see the commented lines).
 #
 #   docker compose -f docker/compose.booth.yml up -d
@@ -26,9 +26,9 @@ services:
       - station-data:/data
     stop_grace_period: 40s
     restart: unless-stopped
-    # For the real devices:
+    # For the real devices (after the host's udev rules in the README, "docker/"):
     # devices:
-    #   - /dev/ttyACM0:/dev/ttyACM0
+    #   - /dev/layerscan-turntable:/dev/layerscan-turntable
     #   - /dev/bus/usb:/dev/bus/usb
     # device_cgroup_rules:
     #   - "c 189:* rmw"
