@@ -6,7 +6,7 @@ demo: setup
 
 test: setup
 	@tools/bootstrap.sh --test
-	.venv/bin/python -m pytest -q
+	.venv/bin/python -m pytest -q --durations=25
 
 setup:
 	@tools/bootstrap.sh
