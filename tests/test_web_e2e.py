@@ -325,13 +325,35 @@ def test_abort_a_capture_shows_what_to_do(page, api):
     shot(page, "06-console-aborted")
 
 
-def test_live_depth_preview_and_growing_mesh(page, openapi):
+@pytest.fixture(scope="module")
+def poller(station, api):
+    """A client with a token of its own for the tests' polling, so that its audit entries do not
+    crowd the browser's out of the audit page (test_browse_... filters by the browser's actor)."""
+    st, _ = station
+    token = api.post("/tokens", json={"name": "e2e poller", "role": "operator"}).json()["token"]
+    with st.client(token) as c:
+        yield c
+
+
+def _layer_settled(poller, layer: int) -> dict | None:
+    """The layer's newest scan once it waits for review and none of the session's jobs runs."""
+    sid = RESULTS["session_id"]
+    newest = poller.get(f"/sessions/{sid}/scans", params={"layer": layer}).json()["items"][0]
+    busy = [j for j in poller.get("/jobs", params={"session_id": sid}).json()["items"] if j["state"] in ("queued", "running")]
+    return newest if newest["state"] == "in_review" and not busy else None
+
+
+def test_live_depth_preview_and_growing_mesh(page, poller, openapi):
     """During a capture the console shows the live depth image and the growing fused mesh."""
     _need(openapi, "GET /devices/preview/depth", "GET /devices/preview/mesh")
+    before = poller.get(f"/sessions/{RESULTS['session_id']}/scans", params={"layer": 1}).json()["items"][0]["id"]
     page.get_by_test_id("rescan-1").click()
     page.get_by_test_id("depth-preview").wait_for(state="visible", timeout=60_000)
     wait_js(page, "document.querySelector('.layers-3d').dataset.visible.includes('live')", 60, "the growing mesh")
-    page.get_by_test_id("layer-plan").locator("tr[data-layer='1'][data-state='in_review']").wait_for(timeout=180_000)
+    # The re-scan is a new version of layer 1: wait for *its* extraction (the row of the layer plan
+    # may still show the earlier version's state for a moment), so the review sees the newest garment.
+    wait_for(lambda: (s := _layer_settled(poller, 1)) and s["id"] != before and s, 240, "the re-scanned layer 1 to wait for review", interval=1.0)
+    page.get_by_test_id("layer-plan").locator("tr[data-layer='1'][data-state='in_review']").wait_for(timeout=60_000)
 
 
 def test_shortcuts_dialog(page):
@@ -347,12 +369,13 @@ def test_shortcuts_dialog(page):
     dlg.wait_for(state="hidden")
 
 
-def test_segmentation_review(page, api, openapi):
+def test_segmentation_review(page, api, poller, openapi):
     """Open the review of layer 1, paint a region of the garment as "not garment" (undo, redo),
     submit: the station re-extracts and the new labels and garment show; approve."""
     _need(openapi, "GET /sessions/{session_id}/layers/{layer}/segmentation", "POST /sessions/{session_id}/layers/{layer}/segmentation",
           "POST /sessions/{session_id}/layers/{layer}/segmentation/approve")  # fmt: skip
     sid = RESULTS["session_id"]
+    wait_for(lambda: _layer_settled(poller, 1), 240, "layer 1 to wait for review with no job running", interval=1.0)
     page.goto(page.url.split("#")[0] + f"#/review/{sid}/1")
     page.get_by_test_id("review-viewer").locator("canvas").wait_for()
     root = page.locator("main")
@@ -455,6 +478,8 @@ def test_browse_sessions_subjects_audit_events(page):
     page.get_by_test_id("subject-list").get_by_text("E2E-1 (e2e subject)").wait_for()
     shot(page, "16-browse-subjects")
     page.get_by_role("tab", name="Audit log").click()
+    page.locator("#audit-actor").fill("test (")  # the browser's token (admin_token's name), not the tests' poller
+    page.get_by_role("button", name="Filter").click()
     audit = page.get_by_test_id("audit-table")
     audit.get_by_role("cell", name="/api/v1/sessions", exact=True).first.wait_for()
     assert audit.locator("tr", has_text="/captures").count() >= 2
