@@ -73,7 +73,7 @@ def run_demo(api: httpx.Client, garments: list[str], say, timeout: float = 900.0
         r = api.post(f"/sessions/{sid}/captures", json={"layer": layer})
         if r.status_code != 202:
             raise DemoError(f"capturing layer {layer} was refused: {r.status_code} {r.json().get('detail', r.text)}")
-        scan = _wait(api, r.json()["scan"]["id"], say, max(60.0, deadline - time.monotonic()))
+        _wait(api, r.json()["scan"]["id"], say, max(60.0, deadline - time.monotonic()))
         if layer == 0:
             body = api.get(f"/sessions/{sid}").json()["layers"][0]["artifacts"]["body"]
             m = api.get(f"/artifacts/{body['id']}/files/fit.json").json().get("measurements", {})
@@ -85,7 +85,6 @@ def run_demo(api: httpx.Client, garments: list[str], say, timeout: float = 900.0
         r = api.post(f"/sessions/{sid}/layers/{layer}/segmentation/approve", json={"version": seg["version"]})
         if r.status_code != 200:
             raise DemoError(f"approving layer {layer} failed: {r.status_code} {r.json().get('detail', r.text)}")
-        del scan
     say("\nbuilding the dressed character")
     while (r := api.get(f"/sessions/{sid}/character")).status_code == 404:
         failed = [j for j in api.get("/jobs", params={"session_id": sid, "kind": "dress"}).json()["items"] if j["state"] == "failed"]
