@@ -15,7 +15,7 @@ from pipeline.calibration import AxisCalibration, BoardSpec, axis_from_poses
 from station.calibrate import CalibrationError, calibrate_axis, load_calibration, save_calibration
 
 # The targets.  Measured on this rig with the joint fit (see the README): direction
-# 0.03-0.07 degree, centre 0.2-0.3 mm over board placements and noise draws.
+# 0.015-0.07 degree, centre 0.13-0.37 mm over 12 board placements and noise draws.
 AXIS_DIRECTION_DEG = 0.1
 AXIS_CENTRE_MM = 1.0
 
