@@ -16,9 +16,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import shutil
-import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -30,6 +27,7 @@ from pipeline.body.fit import FitError, FitSettings, fit_body, prepare_scan
 from pipeline.body.gltf import write_skinned_glb
 from pipeline.body.model import BodyModel
 from pipeline.body.rig import RiggedBody, rig_scan
+from pipeline.folders import staged_folder
 
 BODY_KIND = "layerscan.body"
 
@@ -141,11 +139,7 @@ def fit_scan_file(
 def write_body_dir(out_dir: Path, rigged: RiggedBody, fitted_vertices: np.ndarray, fitted_faces: np.ndarray, doc: dict) -> None:
     """Write BODY_DIR atomically (see the module docstring)."""
     out_dir = Path(out_dir)
-    if out_dir.exists() and any(out_dir.iterdir()) and not (out_dir / "fit.json").exists():
-        raise FileExistsError(f"{out_dir} exists, is not empty and is not a body folder; refusing to overwrite it")
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
-    try:
+    with staged_folder(out_dir, "fit.json", "body") as tmp:
         rigged.save(tmp / "rigged.npz")
         write_skinned_glb(
             tmp / "rigged.glb", vertices=rigged.vertices, faces=rigged.faces, joint_names=rigged.joint_names,
@@ -154,12 +148,6 @@ def write_body_dir(out_dir: Path, rigged: RiggedBody, fitted_vertices: np.ndarra
         )  # fmt: skip
         trimesh.Trimesh(fitted_vertices, fitted_faces, process=False).export(tmp / "fitted.ply")
         (tmp / "fit.json").write_text(json.dumps(doc, indent=1) + "\n")
-        if out_dir.exists():
-            shutil.rmtree(out_dir)
-        os.replace(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 def load_body_dir(body_dir: str | Path) -> tuple[RiggedBody, dict]:

@@ -28,14 +28,13 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import trimesh
 
+from pipeline.folders import staged_folder
 from pipeline.body.model import BodyModel
 from pipeline.garments.character import GarmentLayer, SkinnedSurface
 from pipeline.garments.extract import Extraction, ExtractSettings, ScanMesh, body_surface, extract_garment, reextract
@@ -59,31 +58,10 @@ def _sha256(path: Path) -> str:
 
 
 def write_dir_atomically(out_dir: Path, marker: str, kind: str, write: Callable[[Path], None]) -> None:
-    """Write a folder through ``write(tmp)`` into a hidden temporary folder and rename it into place.
-
-    An existing ``out_dir`` is replaced only when it is empty or holds ``marker`` of the same ``kind``.
-    """
-    out_dir = Path(out_dir)
-    if out_dir.exists() and any(out_dir.iterdir()):
-        doc = out_dir / marker
-        same = False
-        if doc.exists():
-            try:
-                same = json.loads(doc.read_text()).get("kind") == kind
-            except (json.JSONDecodeError, OSError):
-                same = False
-        if not same:
-            raise FileExistsError(f"{out_dir} exists, is not empty and is not a {kind} folder; refusing to overwrite it")
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
-    try:
+    """Write a folder through ``write(tmp)`` (:func:`pipeline.folders.staged_folder`); an existing
+    ``out_dir`` is replaced only when it is empty or holds ``marker`` of the same ``kind``."""
+    with staged_folder(out_dir, marker, kind, kind=kind) as tmp:
         write(tmp)
-        if out_dir.exists():
-            shutil.rmtree(out_dir)
-        os.replace(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 def read_scan_mesh(path: str | Path) -> ScanMesh:

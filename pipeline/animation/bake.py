@@ -46,10 +46,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import shutil
 import statistics
-import tempfile
 import time
 from pathlib import Path
 
@@ -65,6 +62,7 @@ from pipeline.animation.character import (
 from pipeline.animation.cloth import ClothSim, LayerSpec, SimSettings, cloth_params
 from pipeline.animation.garment_weights import edges_of, garment_weights
 from pipeline.body.model import BodyModel, skin_vertices
+from pipeline.folders import staged_folder
 
 MODES = ("blend", "lbs", "physics")
 WEIGHTINGS = ("smooth", "paper")
@@ -461,11 +459,7 @@ class Animation:
 def save_animation(anim: Animation, out_dir: str | Path, gltf: bool = True) -> Path:
     """Write ANIM_DIR (see the module docstring) atomically; with ``gltf`` also animation.glb."""
     out_dir = Path(out_dir)
-    if out_dir.exists() and any(out_dir.iterdir()) and not (out_dir / "animation.json").exists():
-        raise FileExistsError(f"{out_dir} exists, is not empty and is not an animation folder; refusing to overwrite it")
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
-    try:
+    with staged_folder(out_dir, "animation.json", "animation") as tmp:
         arrays = {
             "parents": anim.parents, "bind_transforms": anim.bind_transforms, "joint_transforms": anim.joint_transforms,
             "body_vertices": anim.body_vertices, "body_faces": anim.body_faces, "body_skin_indices": anim.body_skin_indices,
@@ -490,12 +484,6 @@ def save_animation(anim: Animation, out_dir: str | Path, gltf: bool = True) -> P
             "files": files, **anim.info,
         }  # fmt: skip
         (tmp / "animation.json").write_text(json.dumps(meta, indent=1) + "\n")
-        if out_dir.exists():
-            shutil.rmtree(out_dir)
-        os.replace(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out_dir
 
 

@@ -52,15 +52,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from pipeline.body.model import BodyModel
 from pipeline.body.rig import RiggedBody
+from pipeline.folders import staged_folder
 
 FORMAT_KIND = "layerscan.character"
 FORMAT_VERSION = 1
@@ -211,11 +209,7 @@ def save_character(character: Character, out_dir: str | Path) -> Path:
     import trimesh
 
     out_dir = Path(out_dir)
-    if out_dir.exists() and any(out_dir.iterdir()) and not (out_dir / "character.json").exists():
-        raise FileExistsError(f"{out_dir} exists, is not empty and is not a character folder; refusing to overwrite it")
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
-    try:
+    with staged_folder(out_dir, "character.json", "character") as tmp:
         character.body.save(tmp / "body.npz")
         entries = []
         for i, layer in enumerate(character.layers, start=1):
@@ -228,12 +222,6 @@ def save_character(character: Character, out_dir: str | Path) -> Path:
         meta = {"kind": FORMAT_KIND, "version": FORMAT_VERSION, "name": character.name, "units": "metres",
                 "axes": "+Y up, +Z front", "body": "body.npz", "layers": entries}  # fmt: skip
         (tmp / "character.json").write_text(json.dumps(meta, indent=1) + "\n")
-        if out_dir.exists():
-            shutil.rmtree(out_dir)
-        os.replace(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out_dir
 
 

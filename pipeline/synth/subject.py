@@ -22,9 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +29,7 @@ import trimesh
 
 from pipeline.body.model import BodyModel, load_heldout
 from pipeline.synth.garments import Garment, GarmentType, OuterSurface, body_frame, check_order, make_garment
+from pipeline.folders import staged_folder
 
 SKIN_TONES = np.array([[0.96, 0.80, 0.69], [0.89, 0.68, 0.55], [0.78, 0.57, 0.44], [0.55, 0.38, 0.26], [0.36, 0.24, 0.17]])
 PALETTE = np.array(
@@ -209,12 +207,7 @@ def _write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray, color: np.nd
 def write_subject(subject: VirtualSubject, out_dir: str | Path, preview: bool = True) -> dict:
     """Write the subject atomically (a temporary folder renamed into place); returns the manifest."""
     out_dir = Path(out_dir)
-    if out_dir.exists() and any(out_dir.iterdir()):
-        if not (out_dir / "manifest.json").exists():
-            raise FileExistsError(f"{out_dir} exists, is not empty and is not a subject folder; refusing to overwrite it")
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
-    try:
+    with staged_folder(out_dir, "manifest.json", "subject") as tmp:
         V = len(subject.rest_vertices)
         scans = []
         for s in subject.scans:
@@ -261,12 +254,6 @@ def write_subject(subject: VirtualSubject, out_dir: str | Path, preview: bool = 
             render_preview(subject, tmp / "preview.png")
             manifest["preview"] = "preview.png"
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
-        if out_dir.exists():
-            shutil.rmtree(out_dir)
-        os.replace(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return manifest
 
 

@@ -1,0 +1,44 @@
+"""Artifact folders written atomically: everything goes into a hidden temporary folder beside the
+target, which is renamed into place only when all of it is written, so a reader never sees half a
+folder and a failure leaves the previous one as it was."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
+
+@contextlib.contextmanager
+def staged_folder(out_dir: str | Path, marker: str, what: str, kind: str | None = None) -> Iterator[Path]:
+    """Yield an empty temporary folder; on a normal exit it replaces ``out_dir``.
+
+    An existing, non-empty ``out_dir`` is replaced only when it holds ``marker`` (and, with
+    ``kind``, that JSON file's "kind" is ``kind``): anything else raises FileExistsError naming
+    ``what`` the folder should have been.  On an exception the temporary folder is removed.
+    """
+    out_dir = Path(out_dir)
+    if out_dir.exists() and any(out_dir.iterdir()):
+        doc = out_dir / marker
+        same = doc.exists()
+        if same and kind is not None:
+            try:
+                same = json.loads(doc.read_text()).get("kind") == kind
+            except (json.JSONDecodeError, OSError):
+                same = False
+        if not same:
+            raise FileExistsError(f"{out_dir} exists, is not empty and is not a {what} folder; refusing to overwrite it")
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    try:
+        yield tmp
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        os.replace(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
