@@ -110,6 +110,23 @@ def boundary_edges(faces: np.ndarray) -> np.ndarray:
     return directed[count[inv.ravel()] == 1]
 
 
+def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
+    """Ordered vertex loops (each (L,) int, L >= 3) of a mesh's boundary edges: hems and holes."""
+    nxt = {int(a): int(b) for a, b in boundary_edges(np.asarray(faces))}
+    loops, seen = [], set()
+    for start in nxt:
+        if start in seen:
+            continue
+        loop, v = [], start
+        while v not in seen and v in nxt:
+            seen.add(v)
+            loop.append(v)
+            v = nxt[v]
+        if len(loop) >= 3:
+            loops.append(np.array(loop))
+    return loops
+
+
 def _boundary_samples(vertices: np.ndarray, faces: np.ndarray, spacing: float) -> scipy.spatial.cKDTree | None:
     """KD-tree of points every ``spacing`` metres along the mesh's boundary edges (None if closed)."""
     b = boundary_edges(faces)

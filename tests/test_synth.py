@@ -14,7 +14,8 @@ import trimesh
 from PIL import Image
 
 from pipeline.body.model import BodyModel
-from pipeline.synth.garments import CATALOGUE, _boundary_loops, check_order
+from pipeline.layering import boundary_loops
+from pipeline.synth.garments import CATALOGUE, check_order
 from pipeline.synth.subject import make_subject, read_scan, write_subject
 
 STACKS = [
@@ -104,7 +105,7 @@ def test_garments_are_open_meshes_with_their_hems(model):
         mesh = trimesh.Trimesh(g.vertices, g.faces, process=False)
         assert not mesh.is_watertight
         assert len(trimesh.graph.connected_components(mesh.face_adjacency)) == 1
-        big_loops = [lp for lp in _boundary_loops(g.faces) if len(lp) >= 8]
+        big_loops = [lp for lp in boundary_loops(g.faces) if len(lp) >= 8]
         assert len(big_loops) == expected[g.type.name], g.type.name
 
 

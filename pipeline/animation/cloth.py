@@ -54,6 +54,8 @@ import dataclasses
 import numpy as np
 import warp as wp
 
+from pipeline.layering import boundary_loops
+
 GRAVITY = (0.0, -9.81, 0.0)
 CREASE_PROBE = 0.02  # metres
 SIDE_SLACK = 0.01  # metres: how far past a lower layer's plane a particle found in front of it may get before the next search
@@ -396,25 +398,6 @@ def _edges_and_bends(f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     on_hem = (count[inv] == 1).reshape(3, -1)  # (3, F)
     hem = (on_hem[0] * 1 + on_hem[1] * 2 + on_hem[2] * 4).astype(np.int32)
     return uniq, bends, hem
-
-
-def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
-    """Vertex loops (each (L,) int) of a mesh's boundary edges."""
-    from pipeline.layering import boundary_edges
-
-    nxt = {int(a): int(b) for a, b in boundary_edges(np.asarray(faces))}
-    loops, seen = [], set()
-    for start in nxt:
-        if start in seen:
-            continue
-        loop, v = [], start
-        while v not in seen and v in nxt:
-            seen.add(v)
-            loop.append(v)
-            v = nxt[v]
-        if len(loop) >= 3:
-            loops.append(np.array(loop))
-    return loops
 
 
 def waistband(vertices: np.ndarray, faces: np.ndarray, width: float) -> np.ndarray:

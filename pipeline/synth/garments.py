@@ -29,7 +29,7 @@ import scipy.spatial
 import trimesh
 
 from pipeline.body.model import BodyModel
-from pipeline.layering import Surface, boundary_edges, push_out
+from pipeline.layering import Surface, boundary_loops, push_out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -293,23 +293,6 @@ def _fold_pattern(points: np.ndarray, rng: np.random.Generator, n: int = 6) -> n
     return (s - s.min()) / max(s.max() - s.min(), 1e-9)
 
 
-def _boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
-    """Ordered vertex loops of a mesh's boundary edges."""
-    nxt = {int(a): int(b) for a, b in boundary_edges(faces)}
-    loops, seen = [], set()
-    for start in nxt:
-        if start in seen:
-            continue
-        loop, v = [], start
-        while v not in seen and v in nxt:
-            seen.add(v)
-            loop.append(v)
-            v = nxt[v]
-        if len(loop) >= 3:
-            loops.append(np.array(loop))
-    return loops
-
-
 def _free_part(
     hem_xyz: np.ndarray,
     y_end: float,
@@ -383,7 +366,7 @@ def bridge_creases(vertices: np.ndarray, faces: np.ndarray, iterations: int = 40
     A = _adjacency(trimesh.Trimesh(v, faces, process=False))
     deg = np.asarray(A.sum(1)).ravel()
     hem = np.zeros(N, dtype=bool)
-    hem[np.unique(np.concatenate(_boundary_loops(faces)))] = True
+    hem[np.unique(np.concatenate(boundary_loops(faces)))] = True
     for _ in range(iterations):
         normals = trimesh.Trimesh(v, faces, process=False).vertex_normals
         delta = (A @ v) / np.maximum(deg, 1)[:, None] - v
@@ -450,7 +433,7 @@ def make_garment(
     free = np.zeros(len(verts), dtype=bool)
 
     if g.has_free_part:
-        loops = _boundary_loops(faces)
+        loops = boundary_loops(faces)
         # The bottom hem: the loop around the body axis (not a cuff or the neckline) lowest down.
         def score(loop):
             c = verts[loop].mean(0)
