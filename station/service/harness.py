@@ -156,6 +156,53 @@ def admin_token(settings: dict[str, Any], role: str = "admin", name: str = "test
     return token
 
 
+def virtual_character(settings: dict[str, Any], name: str = "animation subject", layers: tuple[str, ...] = ("tshirt",), seed: int = 3) -> dict[str, int]:
+    """A session whose DressedCharacter is a virtual subject's exact garments (what ``station
+    character`` writes), put straight into the station's database and artifact store (migrating
+    first) the way the dress job records its result: for tests of what follows the character (the
+    animation) without scanning, fitting, extracting and approving every layer first.
+
+    Returns:
+        {"session_id", "artifact_id"} of the new session and its ``character`` artifact.
+    """
+    import hashlib
+    import shutil
+
+    from pipeline.animation import character_from_subject, save_character
+    from pipeline.synth.subject import make_subject
+    from station.service.db import Database, migrate
+    from station.service.jobs import record_artifact
+    from station.service.models import SubjectSession
+    from station.service.settings import load_settings
+    from station.service.storage import ArtifactStore
+
+    s = load_settings(**{k: v for k, v in settings.items() if k in ("data_dir", "database_url")})
+    character = character_from_subject(make_subject(seed, list(layers)))
+    store = ArtifactStore(s.artifacts_dir)
+    staging = store.staging("virtual-character")
+    try:
+        save_character(character, staging / "character")
+        stored = store.ingest(staging / "character", "character")
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    db = Database(s.resolved_database_url)
+    try:
+        migrate(db)
+        with db.write() as session:
+            sess = SubjectSession(name=name, subject_ref=None, notes=f"virtual subject {seed}: the character is its exact garments", garments=list(layers))
+            session.add(sess)
+            session.flush()
+            files = {"doc": "character.json", "body": "body.npz"} | {f"layer_{i}": f"layer_{i}_{t}.ply" for i, t in enumerate(layers, start=1)}
+            art, _ = record_artifact(session, session_id=sess.id, scan_id=None, layer=len(layers), kind="character", stored=stored,
+                                     inputs_key=hashlib.sha256(f"virtual-character:{stored.content_hash}".encode()).hexdigest(),
+                                     meta={"source": f"virtual subject {seed}", "layers": [{"index": i, "type": t} for i, t in enumerate(layers, start=1)], "files": files},
+                                     job_id=None)  # fmt: skip
+            out = {"session_id": sess.id, "artifact_id": art.id}
+    finally:
+        db.dispose()
+    return out
+
+
 def wait_for(fn, timeout: float, what: str, interval: float = 0.2):
     """Call ``fn`` until it returns something truthy; AssertionError naming ``what`` on time-out."""
     deadline = time.monotonic() + timeout

@@ -15,6 +15,9 @@ The embedded defaults put everything under ``data_dir``::
     data_dir/virtual_subject/  the virtual subject, when ``camera = "virtual"``
     data_dir/station.lock      held by the running daemon
 
+Motion clips for the animation preview come from ``mocap_dir`` (default: ``../shared/data/mocap``
+beside the checkout, where the project's real clips are); operators may also upload a BVH.
+
 Scaled out: ``database_url = "postgresql://user@host/db"`` (psycopg 3) and ``queue_url =
 "redis://host:6379/0"``, with ``data_dir`` on storage every worker shares.
 """
@@ -69,6 +72,11 @@ class ServiceSettings(BaseSettings):
     fusion_icp_every: int = Field(0, ge=0, description="Axis-constrained ICP on every n-th integrated frame (0 = motor angles).")
     fusion_target_vertices: int = Field(60000, ge=0, description="Decimate scans to about this many vertices (0 = keep).")
 
+    # Animation (the animate stage and the clip library).
+    mocap_dir: Path = Field(default_factory=lambda: default_mocap_dir(), description="Folder of BVH clips offered for animation (its *.bvh files).")
+    max_clip_bytes: int = Field(64 * 1024**2, gt=0, description="Largest accepted BVH upload, bytes.")
+    animation_max_seconds: float = Field(10.0, gt=0, le=600, description="Longest stretch of a clip an animation job bakes (a request without seconds gets this much).")
+
     # Jobs.
     embedded_worker: bool = Field(True, description="The daemon starts and supervises one worker process itself.")
     worker_threads: int = Field(1, ge=1, le=64, description="Jobs one worker process runs at once.")
@@ -82,7 +90,7 @@ class ServiceSettings(BaseSettings):
 
     log_level: str = Field("info", description="debug, info, warning or error.")
 
-    @field_validator("data_dir")
+    @field_validator("data_dir", "mocap_dir")
     @classmethod
     def _absolute(cls, v: Path) -> Path:
         return Path(os.path.abspath(os.path.expanduser(v)))
@@ -164,6 +172,11 @@ class ServiceSettings(BaseSettings):
                 raise ValueError(f"{CONFIG_ENV}={path}: no such file")
             sources.append(TomlConfigSettingsSource(settings_cls, toml_file=Path(path)))
         return tuple(sources)
+
+
+def default_mocap_dir() -> Path:
+    """``shared/data/mocap`` beside the checkout (the project's real clips: ``<project>/../shared``)."""
+    return Path(__file__).resolve().parents[3] / "shared" / "data" / "mocap"
 
 
 def mask_url(url: str) -> str:

@@ -22,8 +22,10 @@ job runs, is retried or is re-run.
 
 Beside :data:`STAGES` (planned for every scan), :data:`ON_DEMAND` holds the stages that are
 planned elsewhere: ``correct`` (a reviewer's painted labels re-extract a garment: a new
-``garment`` version, planned by ``POST .../segmentation``) and ``dress`` (the DressedCharacter,
-planned by :func:`station.service.jobs.plan_session` once every planned layer is approved).
+``garment`` version, planned by ``POST .../segmentation``), ``dress`` (the DressedCharacter,
+planned by :func:`station.service.jobs.plan_session` once every planned layer is approved) and
+``animate`` (the DressedCharacter driven by a motion clip in one or more modes, planned by
+``POST /sessions/{id}/animations``).
 
 The garment of a layer *below* the one being extracted is the version a reviewer approved
 (:meth:`PlanContext.approved_garment`): a garment layer waits for the approval of the layer
@@ -438,6 +440,87 @@ def _run_dress(run: StageRun) -> dict[str, Any]:
             "penetrating_vertices": doc.get("penetrating_vertices"), "files": files}  # fmt: skip
 
 
+ANIMATION_MODES = ("lbs", "physics", "blend")  # the order the bakes run and the preview shows them
+
+
+def load_stage_character(folder: Path):
+    """The :class:`pipeline.animation.Character` in a ``character`` artifact's folder.
+
+    The dress stage writes ``character.npz`` (a DressedCharacter, read by its keys) beside a
+    ``character.json`` of kind layerscan.dressed_character; a folder written by ``station
+    character`` (pipeline.animation.save_character) holds ``character.json`` of kind
+    layerscan.character with ``body.npz`` and the layer meshes.  Either is read.
+
+    Raises:
+        FileNotFoundError, ValueError: neither, or a malformed one.
+    """
+    from pipeline.animation import load_character
+
+    npz = folder / "character.npz"
+    return load_character(npz if npz.is_file() else folder)
+
+
+def _run_animate(run: StageRun) -> dict[str, Any]:
+    """pipeline.animation on the session's DressedCharacter and a motion clip: the clip is read
+    and retargeted once, the garment and physics weights computed once, then one bake per mode
+    (``lbs``, ``physics``, ``blend``: Eq. 8 with the ``weights`` physics weights), each written as
+    an Animation folder ``MODE/`` (``animation.json``, ``animation.npz``, ``animation.glb``, what
+    ``station export`` reads and a browser plays).
+
+    Params: ``modes`` (a subset of :data:`ANIMATION_MODES`, in that order), ``seconds`` (the
+    stretch of the clip from its start, seconds), ``weights`` (smooth or paper), ``fps``
+    (animation and simulation rate), ``clip_name`` (for messages).
+    """
+    from pipeline.animation import SimSettings, save_animation
+    from pipeline.animation.bake import animate, prepare, resample_motion
+    from pipeline.body.model import BodyModel
+    from pipeline.mocap import read_bvh, retarget
+
+    modes = [m for m in ANIMATION_MODES if m in run.params["modes"]]
+    name = str(run.params.get("clip_name") or "the clip")
+    run.progress(0.0, "reading the dressed character and the clip")
+    try:
+        character = load_stage_character(run.inputs["character"])
+    except (FileNotFoundError, ValueError) as e:
+        raise StageInputError(f"the dressed character cannot be read: {e}".replace(str(run.inputs["character"]), "character")) from None
+    character.name = f"session_{run.session_id}"
+    model = BodyModel.load()
+    clip_path = run.inputs["clip"] / "clip.bvh"
+    try:
+        clip = read_bvh(clip_path)
+        motion = retarget(clip, model, betas=character.body.betas)
+    except ValueError as e:  # BVHError, RetargetError and the unit and axis checks
+        raise StageInputError(str(e).replace(str(clip_path), name)) from None
+    settings = SimSettings(fps=float(run.params["fps"]))
+    poses, root = resample_motion(motion.poses, motion.root_translation, motion.fps, settings.fps, run.params["seconds"])
+    run.progress(0.03, f"skin and physics weights for {len(character.layers)} layer(s)")
+    rig = prepare(character, model, run.params["weights"])
+    info = {"clip": name, "clip_fps": motion.fps, "clip_frames": motion.n_frames, "retarget_warnings": list(motion.report.warnings)}
+    per_mode: dict[str, Any] = {}
+    n = len(poses)
+    for k, mode in enumerate(modes):
+
+        def on_frame(i: int, total: int, k: int = k, mode: str = mode) -> None:
+            run.progress(0.05 + 0.93 * (k + i / total) / len(modes), f"{mode}: frame {i} of {total}")
+
+        run.progress(0.05 + 0.93 * k / len(modes), f"{mode}: {'warming the cloth up' if mode != 'lbs' and character.layers else 'skinning'} ({n} frames to bake)")
+        anim = animate(character, poses, root, mode=mode, weighting=run.params["weights"], settings=settings, model=model, rig=rig, info=info, progress=on_frame)
+        save_animation(anim, run.out / mode, gltf=True)
+        m, t = anim.info.get("metrics", {}), anim.info["timings"]
+        per_mode[mode] = {
+            "files": {"glb": f"{mode}/animation.glb", "doc": f"{mode}/animation.json", "data": f"{mode}/animation.npz"},
+            "ms_per_frame": round(t["ms_per_frame_median"], 2),
+            **{key: m[key] for key in ("penetrating_fraction_max", "in_body_fraction_max", "behind_layer_fraction_max", "edge_strain_mean", "edge_strain_max") if key in m},
+        }  # fmt: skip
+    return {
+        "clip": name, "clip_artifact_id": run.artifacts["clip"]["id"], "character_artifact_id": run.artifacts["character"]["id"],
+        "modes": modes, "weights": run.params["weights"], "fps": settings.fps, "frames": n, "seconds": (n - 1) / settings.fps,
+        "layers": [{"index": i, "type": L.type, "vertices": int(len(L.vertices))} for i, L in enumerate(character.layers, start=1)],
+        "body_vertices": int(len(character.body.vertices)), "per_mode": per_mode, "warnings": list(motion.report.warnings),
+        "files": {mode: per_mode[mode]["files"]["glb"] for mode in modes},
+    }  # fmt: skip
+
+
 def _extract_params(s: ServiceSettings) -> dict[str, Any]:
     return {"paint_vertices": 8000}
 
@@ -496,7 +579,19 @@ DRESS = Stage(
     announce="character.ready",
 )
 
-ON_DEMAND: list[Stage] = [CORRECT, DRESS]
+ANIMATE = Stage(
+    "animate",
+    produces="animation",
+    applies=lambda layer: False,  # planned by POST /sessions/{id}/animations
+    inputs=lambda ctx: None,
+    params=lambda s: {},
+    run=_run_animate,
+    fails_scan=False,
+    description="Drive the DressedCharacter with a motion clip: skinning, cloth simulation and their blend (Eq. 8-9), one Animation and glTF per mode (pipeline.animation).",
+    announce="animation.ready",
+)
+
+ON_DEMAND: list[Stage] = [CORRECT, DRESS, ANIMATE]
 
 
 def stage(name: str) -> Stage:

@@ -85,7 +85,7 @@ def create_app(station, manage: bool = False) -> FastAPI:
     """
     import contextlib
 
-    from station.service.api import admin, booth_events, jobs_artifacts, review, sessions
+    from station.service.api import admin, animation, booth_events, jobs_artifacts, review, sessions
 
     @contextlib.asynccontextmanager
     async def lifespan(app):
@@ -105,7 +105,7 @@ def create_app(station, manage: bool = False) -> FastAPI:
     )  # fmt: skip
     app.state.station = station
     api = APIRouter(prefix=PREFIX)
-    for r in (admin.router, sessions.router, jobs_artifacts.router, review.router, booth_events.router):
+    for r in (admin.router, sessions.router, jobs_artifacts.router, review.router, animation.router, booth_events.router):
         api.include_router(r)
     app.include_router(api)
     # The built front end (web/build.sh), mounted last so the API routes win.

@@ -306,22 +306,31 @@ def _residual(st, body: Artifact, mesh: Artifact) -> dict:
             "unit": "mm", "summary": {"median_mm": float(np.median(d)), "p95_mm": float(np.percentile(d, 95)), "within_10mm": float((d < 10).mean())}}  # fmt: skip
 
 
+def newest_character(db, session_id: int) -> Artifact | None:
+    """The session's newest DressedCharacter artifact, or None."""
+    return db.scalar(sa.select(Artifact).where(Artifact.session_id == session_id, Artifact.kind == "character").order_by(Artifact.id.desc()).limit(1))
+
+
+def no_character_reason(db, session_id: int) -> str:
+    """Why a session has no DressedCharacter yet, as what to do: the layers still to approve."""
+    todo = []
+    n = planned_layers(db, session_id)
+    for k in range(1, n + 1):
+        s = db.scalar(sa.select(Scan).where(Scan.session_id == session_id, Scan.layer == k, Scan.state.in_(SCAN_LIVE)).order_by(Scan.version.desc()).limit(1))
+        if s is None or s.state != "approved":
+            todo.append(k)
+    return f"approve layer(s) {', '.join(map(str, todo))} first" if todo else ("plan and scan a garment layer first" if n < 1 else "it is being made")
+
+
 @router.get("/sessions/{session_id}/character", response_model=ArtifactOut, tags=["artifacts"],
             summary="The session's DressedCharacter (the rigged body with every approved layer), with its files")  # fmt: skip
 def character(session_id: IdPath, st: StationDep, caller: Viewer) -> dict:
     with st.db.read() as db:
         if db.get(SubjectSession, session_id) is None:
             raise not_found(f"session {session_id}")
-        a = db.scalar(sa.select(Artifact).where(Artifact.session_id == session_id, Artifact.kind == "character").order_by(Artifact.id.desc()).limit(1))
+        a = newest_character(db, session_id)
         if a is None:
-            todo = []
-            n = planned_layers(db, session_id)
-            for k in range(1, n + 1):
-                s = db.scalar(sa.select(Scan).where(Scan.session_id == session_id, Scan.layer == k, Scan.state.in_(SCAN_LIVE)).order_by(Scan.version.desc()).limit(1))
-                if s is None or s.state != "approved":
-                    todo.append(k)
-            why = f"approve layer(s) {', '.join(map(str, todo))} first" if todo else ("plan and scan a garment layer first" if n < 1 else "it is being made")
-            raise not_found(f"dressed character for session {session_id} yet: {why}")
+            raise not_found(f"dressed character for session {session_id} yet: {no_character_reason(db, session_id)}")
         d = artifact_dict(a)
     try:
         d["files"] = st.store.files(a.path)

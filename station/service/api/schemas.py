@@ -6,6 +6,8 @@ from typing import Any, Generic, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from station.service.clips import CLIP_ID_PATTERN
+
 
 class _In(BaseModel):
     model_config = ConfigDict(extra="forbid")
@@ -458,6 +460,44 @@ class EventOut(BaseModel):
     at: str
     session_id: int | None
     data: dict[str, Any] = Field(description="What the event type carries (station.service.events).")
+
+
+class ClipOut(BaseModel):
+    """A motion clip the animation can use: one of the station's library (``mocap_dir``) or one
+    uploaded to the session."""
+
+    id: str = Field(description="What POST .../animations names: the library file name, or upload:<artifact id>.")
+    name: str
+    source: Literal["library", "upload"]
+    artifact_id: int | None = Field(description="The clip artifact (uploads; a library clip gets one once it is animated).")
+    frames: int | None
+    fps: float | None
+    duration_s: float | None = Field(description="Time of the last frame, seconds.")
+    joints: int | None
+    warnings: list[str] = Field(description="What the parser recovered from (a frame count that does not match the rows, ...).")
+    error: str | None = Field(description="Why the clip cannot be used (a library file the parser refuses); None when it can.")
+
+
+class AnimationCreate(_In):
+    clip: str = Field(min_length=1, max_length=140, pattern=CLIP_ID_PATTERN, description="A clip id from GET .../clips: a library file name or upload:<artifact id>.")
+    modes: list[Literal["lbs", "physics", "blend"]] = Field(default_factory=lambda: ["lbs", "physics", "blend"], min_length=1, max_length=3,
+                                                            description="lbs (skinning only), physics (cloth simulation only), blend (Eq. 8); one bake and glTF each.")  # fmt: skip
+    seconds: float | None = Field(None, gt=0, le=600, description="Only the first SECONDS of the clip (default, and at most: the station's animation_max_seconds).")
+    weights: Literal["smooth", "paper"] = Field("smooth", description="Physics weights of the blend: smooth (per vertex) or paper (Eq. 9, per garment part).")
+
+    @field_validator("modes")
+    @classmethod
+    def _unique(cls, v: list[str]) -> list[str]:
+        if len(set(v)) != len(v):
+            raise ValueError("each mode at most once")
+        return v
+
+
+class AnimationStarted(BaseModel):
+    job: JobOut = Field(description="The animate job (follow it; its artifact is the animation, kind animation, one MODE/animation.glb per mode).")
+    clip: ClipOut
+    character: ArtifactOut = Field(description="The DressedCharacter animated (the session's newest).")
+    params: dict[str, Any] = Field(description="What the bake runs with: modes, seconds, weights, fps.")
 
 
 # --- non-JSON answers -----------------------------------------------------------------------------
