@@ -277,23 +277,31 @@ class Fusion:
                 break
         return float(delta), rms, pairs
 
-    def add(self, depth_mm: np.ndarray, color: np.ndarray | None, angle_deg: float) -> dict:
+    def wants_next(self) -> bool:
+        """Whether the next frame given to :meth:`add` will be integrated (``frame_step``)."""
+        return self._n_seen % self.s.frame_step == 0
+
+    def add(self, depth_mm: np.ndarray | None, color: np.ndarray | None, angle_deg: float) -> dict:
         """Integrate one frame (or skip it, by ``frame_step``).
 
         Args:
-            depth_mm: (H, W) uint16 millimetres.  color: (H, W, 3) uint8 RGB or None.
+            depth_mm: (H, W) uint16 millimetres; may be None for a frame that ``frame_step`` skips
+                (:meth:`wants_next` False), so a caller reading frames from files need not read it.
+            color: (H, W, 3) uint8 RGB or None.
             angle_deg: the motor's platter angle since the start, degrees.
         Returns:
             {"integrated", "angle_deg" (refined), "icp_rms_m", "icp_pairs"}.
         """
-        if depth_mm.shape != (self.height, self.width) or depth_mm.dtype != np.uint16:
-            raise ValueError(f"depth must be ({self.height}, {self.width}) uint16 mm, got {depth_mm.shape} {depth_mm.dtype}")
+        n = self._n_seen
+        if n % self.s.frame_step:
+            self._n_seen += 1
+            return {"integrated": False, "angle_deg": angle_deg}
+        if depth_mm is None or depth_mm.shape != (self.height, self.width) or depth_mm.dtype != np.uint16:
+            got = "none" if depth_mm is None else f"{depth_mm.shape} {depth_mm.dtype}"
+            raise ValueError(f"depth must be ({self.height}, {self.width}) uint16 mm, got {got}")
         if color is not None and color.shape != (self.height, self.width, 3):
             raise ValueError(f"colour must be ({self.height}, {self.width}, 3), got {color.shape}")
-        n = self._n_seen
         self._n_seen += 1
-        if n % self.s.frame_step:
-            return {"integrated": False, "angle_deg": angle_deg}
         t0 = time.perf_counter()
         cropped, _ = self._crop(depth_mm, angle_deg)
         # Tracking: refine on some frames, carry the latest correction to the others.
@@ -307,10 +315,56 @@ class Fusion:
         self._integrate(self._vbg, cropped, color, theta)
         if angle_deg <= self.s.anchor_deg:
             self._integrate(self._anchor, cropped, None, theta)
-        self._frames.append({"depth": cropped, "color": color, "motor": angle_deg, "angle": theta, "rms": rms})
+        self._frames.append({"seen": n, "depth": cropped, "color": color, "motor": angle_deg, "angle": theta, "rms": rms})
         self._n_integrated += 1
         self._t_integrate += time.perf_counter() - t0
         return {"integrated": True, "angle_deg": theta, "icp_rms_m": rms, "icp_pairs": pairs}
+
+    def reangle(self, motor_deg: np.ndarray, tolerance_deg: float = 0.02) -> float:
+        """Replace the motor angles of the frames added so far (all of them, in the order given to
+        :meth:`add`) with final ones, e.g. a live capture's provisional angles with the angles the
+        finished turn gives; the volume is integrated again when any integrated frame moves by
+        more than ``tolerance_deg`` (0.02 degree is 0.2 mm at 0.5 m from the axis, a twentieth of
+        a voxel).  Frame-to-model corrections (ICP) are kept on top of the new angles.
+
+        Args:
+            motor_deg: (frames seen,) degrees.
+        Returns:
+            The largest change of an integrated frame's angle, degrees.
+        """
+        motor_deg = np.asarray(motor_deg, dtype=np.float64)
+        if len(motor_deg) != self._n_seen:
+            raise ValueError(f"{len(motor_deg)} angles for {self._n_seen} frames")
+        moved = 0.0
+        for f in self._frames:
+            change = float(motor_deg[f["seen"]]) - f["motor"]
+            moved = max(moved, abs(change))
+            f["motor"] += change
+            f["angle"] += change
+        if moved > tolerance_deg:
+            t0 = time.perf_counter()
+            self._vbg = self._grid(self.s.voxel_size)
+            self._anchor = self._grid(self.s.voxel_size * 2)
+            for f in self._frames:
+                self._integrate(self._vbg, f["depth"], f["color"], f["angle"])
+                if f["motor"] <= self.s.anchor_deg:
+                    self._integrate(self._anchor, f["depth"], None, f["angle"])
+            self._t_integrate += time.perf_counter() - t0
+        return moved
+
+    def preview(self, cell: float = 0.012) -> tuple[np.ndarray, np.ndarray]:
+        """The surface fused so far, coarse (vertex clustering at ``cell`` metres), for a live view.
+
+        Returns:
+            vertices (V, 3) float32 metres in the subject frame, faces (F, 3) int32.
+        """
+        if self._n_integrated == 0:
+            return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32)
+        mesh = self._vbg.extract_triangle_mesh(weight_threshold=self.s.weight_threshold).to_legacy()
+        if len(mesh.triangles):
+            mesh = mesh.simplify_vertex_clustering(voxel_size=cell)
+            mesh.remove_degenerate_triangles()
+        return np.array(mesh.vertices, dtype=np.float32), np.array(mesh.triangles, dtype=np.int32)
 
     # ---- end of the rotation ----------------------------------------------------------------
     def loop_drift(self) -> float | None:

@@ -74,9 +74,10 @@ class Rotation:
     def frames(self, step: int = 1) -> Iterator[RotationFrame]:
         """Frames in order (every ``step``-th), loaded and validated one at a time."""
         for index, angle, dpath, cpath, truth in self.entries[::step]:
-            yield RotationFrame(index, angle, self._depth(dpath), self._color(cpath), truth)
+            yield RotationFrame(index, angle, self.read_depth(dpath), self.read_color(cpath), truth)
 
-    def _depth(self, path: Path) -> np.ndarray:
+    def read_depth(self, path: Path) -> np.ndarray:
+        """(H, W) uint16 mm from a depth PNG, checked against the intrinsics; RotationError names the file."""
         if not path.exists():
             raise RotationError(f"{path}: depth image missing")
         if path.stat().st_size == 0:
@@ -90,7 +91,8 @@ class Rotation:
             raise RotationError(f"{path}: depth is {d.shape[1]}x{d.shape[0]}, the intrinsics say {self.width}x{self.height}")
         return d
 
-    def _color(self, path: Path | None) -> np.ndarray | None:
+    def read_color(self, path: Path | None) -> np.ndarray | None:
+        """(H, W, 3) uint8 RGB from a colour image (None for None), checked against the depth's size."""
         if path is None:
             return None
         c = cv2.imread(str(path), cv2.IMREAD_COLOR)

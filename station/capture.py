@@ -37,6 +37,7 @@ import scipy.ndimage
 
 from drivers.camera.base import Camera, CameraError, RGBDFrame
 from drivers.turntable import Turntable, TurntableError
+from drivers.turntable.driver import RotationJob, RotationRecord
 from drivers.turntable.grbl import SETTING_ACCELERATION
 from drivers.turntable.motion import Trapezoid
 
@@ -118,6 +119,63 @@ def frame_angles(t: np.ndarray, t_samples: np.ndarray, a_samples: np.ndarray, pr
     return np.maximum.accumulate(a)  # a one-way turn never goes back
 
 
+def _record_samples(record: RotationRecord) -> np.ndarray:
+    """(S, 2) host time (s), MPos angle (deg) of a rotation's status reports, the start first (the
+    platter was at rest at the start angle when the job began: that is a sample too)."""
+    return np.array([(record.t_start, record.start_angle_deg)] + [(s.t, s.angle_deg) for s in record.samples if s.t > record.t_start], dtype=np.float64)
+
+
+def turn_angles(record: RotationRecord, t_host: np.ndarray, time_scale: float, accel: float | None) -> np.ndarray:
+    """Degrees turned since the start at host times ``t_host`` (s), from a rotation's status
+    reports and its commanded profile (:func:`frame_angles`).  ``record`` may be a snapshot of a
+    turn still running (:meth:`RotationJob.snapshot`): the angles of frames with a few reports after
+    them are then the ones the finished turn will give, to within the reports' noise.
+
+    Returns:
+        (N,) degrees, increasing.
+    """
+    samples = _record_samples(record)
+    direction = 1.0 if record.commanded_deg > 0 else -1.0
+    return frame_angles(
+        (np.asarray(t_host, dtype=np.float64) - record.t_start) * time_scale,
+        (samples[:, 0] - record.t_start) * time_scale,
+        direction * (samples[:, 1] - record.start_angle_deg),
+        Trapezoid(abs(record.commanded_deg), cruise=record.feed_deg_per_min / 60.0, accel=accel) if accel else None,
+    )
+
+
+class LiveAngles:
+    """Provisional angles of the frames of a turn in progress, for a consumer (live fusion) that
+    works while the platter turns.  A frame's angle is given once ``settle`` status reports
+    have come after it (the running median in :func:`frame_angles` spans five reports)."""
+
+    def __init__(self, job: RotationJob, time_scale: float, accel: float | None, settle: int = 3):
+        self._job, self._scale, self._accel, self._settle = job, time_scale, accel, settle
+
+    @property
+    def t_start(self) -> float:
+        """Host time (s) of the turn's start: frames before it are not part of the rotation."""
+        return self._job.snapshot().t_start
+
+    def at(self, t_host: np.ndarray) -> np.ndarray:
+        """(N,) degrees at host times ``t_host``; NaN where the reports do not yet settle it."""
+        record = self._job.snapshot()
+        t_host = np.asarray(t_host, dtype=np.float64)
+        out = np.full(t_host.shape, np.nan)
+        samples = _record_samples(record)
+        if len(samples) < 2 + self._settle and not self._job.done():
+            return out
+        # Once the turn is over its reports are all in: every frame up to the last is settled.
+        settle = 0 if self._job.done() else self._settle
+        known = (t_host >= samples[0, 0]) & (t_host <= samples[-1 - settle, 0])
+        if known.any():
+            out[known] = turn_angles(record, t_host[known], self._scale, self._accel)
+        return out
+
+
+FrameCallback = Callable[[RGBDFrame, tuple[Path, Path], LiveAngles], None]
+
+
 def capture_rotation(
     camera: Camera,
     turntable: Turntable,
@@ -126,6 +184,8 @@ def capture_rotation(
     progress: ProgressCallback | None = None,
     axis: dict | None = None,
     metadata: dict | None = None,
+    on_frame: FrameCallback | None = None,
+    stop: Callable[[], str | None] | None = None,
 ) -> dict:
     """Turn the platter once and record every frame; write the Rotation atomically to ``out_dir``.
 
@@ -136,6 +196,13 @@ def capture_rotation(
         progress: called with {"angle_deg", "fraction", "frames", "phase"} as the capture goes.
         axis: the stored turntable-axis calibration, recorded in the manifest.
         metadata: extra fields for the manifest (camera and turntable descriptions, subject).
+        on_frame: called with each frame as it is recorded, the paths of its depth and colour
+            files (in the partial folder, renamed when the Rotation is complete) and the turn's
+            :class:`LiveAngles` (live fusion); it must return quickly, the camera does not wait.
+        stop: polled between frames; a reason it returns ends the capture (CaptureError with that
+            reason), also after the platter has stopped while late frames are still read.
+            The manifest's angles are the final ones; a frame the manifest does not keep (outside
+            the status reports' span) never gets a provisional angle either.
     Returns:
         The manifest.
     Raises:
@@ -173,8 +240,13 @@ def capture_rotation(
             done.set()
 
         threading.Thread(target=watch, name="capture-turn", daemon=True).start()
+        accel = turntable.settings.get(SETTING_ACCELERATION)
+        live = LiveAngles(job, settings.time_scale, accel)
         last_report = 0.0
         while True:
+            why = stop() if stop is not None else None
+            if why:
+                raise CaptureError(why)
             if done.is_set():
                 if turn_error is not None:
                     break
@@ -192,6 +264,8 @@ def capture_rotation(
                 continue
             paths = _write_frame(tmp, len(frames), frame, settings.jpeg_quality)
             frames.append((frame, *paths))
+            if on_frame is not None:
+                on_frame(frame, (tmp / paths[0], tmp / paths[1]), live)
             now = time.monotonic()
             if now - last_report > 0.2:
                 report({"phase": "turning", "angle_deg": angle_now["deg"], "fraction": angle_now["fraction"], "frames": len(frames)})
@@ -203,8 +277,7 @@ def capture_rotation(
         if record is None or not record.complete:
             raise CaptureError("the turntable did not report the rotation complete")
 
-        # The platter was at rest at the start angle when the job began: that is a sample too.
-        samples = np.array([(record.t_start, record.start_angle_deg)] + [(s.t, s.angle_deg) for s in record.samples if s.t > record.t_start], dtype=np.float64)
+        samples = _record_samples(record)
         if len(samples) < 2:
             raise CaptureError("the turntable sent too few status reports to know the angle of each frame")
         t_start = record.t_start
@@ -214,13 +287,7 @@ def capture_rotation(
         # Frames outside the span of status reports have no known angle; they are dropped above.
         direction = 1.0 if settings.degrees > 0 else -1.0
         t_turn = (np.array([f.t_host for f, _, _ in kept]) - t_start) * settings.time_scale
-        accel = turntable.settings.get(SETTING_ACCELERATION)
-        angles = frame_angles(
-            t_turn,
-            (samples[:, 0] - t_start) * settings.time_scale,
-            direction * (samples[:, 1] - record.start_angle_deg),
-            Trapezoid(abs(record.commanded_deg), cruise=record.feed_deg_per_min / 60.0, accel=accel) if accel else None,
-        )
+        angles = turn_angles(record, np.array([f.t_host for f, _, _ in kept]), settings.time_scale, accel)
         indices = np.array([f.index for f, _, _ in kept])
         dropped = int(np.sum(np.maximum(np.diff(indices) - 1, 0)))
         gaps = np.diff(angles)

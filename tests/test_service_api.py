@@ -178,6 +178,14 @@ def test_a_session_through_the_api(station, api, receiver, tmp_path):
         progress = [e["data"]["fraction"] for e in seen if e["type"] == "capture.progress" and e["data"]["scan_id"] == scan_id]
         assert progress and progress == sorted(progress) and progress[-1] == 1.0
     assert any(e["type"] == "job.progress" and e["data"]["kind"] == "fuse" for e in seen)
+    # The booth fused each rotation while capturing it (station.live_fusion): the fuse job is the
+    # booth's, and the Scan says how many frames went in during the turn.
+    for scan_id in (scan0["id"], scan1["id"]):
+        (fuse,) = api.get("/jobs", params={"scan_id": scan_id, "kind": "fuse"}).json()["items"]
+        assert fuse["state"] == "succeeded" and "fused live" in fuse["message"], fuse
+        scan_art = api.get(f"/artifacts/{fuse['artifact_id']}").json()
+        live = scan_art["meta"]["live"]
+        assert live["frames_fused_during_turn"] > 0 and live["provisional_angle_error_max_deg"] < 0.02, live
     assert [e["id"] for e in seen] == sorted(e["id"] for e in seen)
 
     # The session shows both layers with their rotation and scan.

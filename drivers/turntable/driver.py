@@ -146,6 +146,11 @@ class RotationJob:
         """How much of the commanded angle the platter has turned so far, in [0, 1]."""
         return min(1.0, max(0.0, self._best / abs(self.degrees)))
 
+    def snapshot(self) -> RotationRecord:
+        """The record so far (``complete`` False): the status reports received up to now, for
+        consumers that work on the frames while the platter still turns."""
+        return self._record(False, None)
+
     def wait(self, timeout: float | None = None) -> RotationRecord:
         """Block until the rotation ends; return its record (``complete`` is True).
 
@@ -170,12 +175,13 @@ class RotationJob:
     # -- called by the turntable's reader thread, under its lock
 
     def _record(self, complete: bool, failure: str | None) -> RotationRecord:
-        last = self._samples[-1] if self._samples else None
+        samples = tuple(self._samples)  # one copy: the reader thread may append meanwhile
+        last = samples[-1] if samples else None
         return RotationRecord(
             commanded_deg=self.degrees, seconds=self.seconds,
             feed_deg_per_min=self.feed_deg_per_min, start_angle_deg=self.start_angle_deg,
             end_angle_deg=last.angle_deg if last else None, t_start=self._t_start,
-            t_end=last.t if last else None, samples=tuple(self._samples), complete=complete,
+            t_end=last.t if last else None, samples=samples, complete=complete,
             failure=failure,
         )
 

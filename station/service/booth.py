@@ -38,7 +38,7 @@ import sqlalchemy as sa
 
 from station.service import events
 from station.service.db import Database, utcnow
-from station.service.jobs import fail_scan, job_dict, plan_session, record_artifact, scan_dict
+from station.service.jobs import artifact_dict, fail_scan, job_dict, plan_session, record_artifact, scan_dict
 from station.service.models import Calibration, Job, Scan, SubjectSession
 from station.service.settings import ServiceSettings
 from station.service.storage import ArtifactStore
@@ -325,18 +325,25 @@ class Booth:
 
         scan_id, job_id, session_id, layer = scan["id"], job["id"], scan["session_id"], scan["layer"]
         staging = None
+        live = None
+        fuse_job = None
         try:
             self._wait_subject()
             tt, sim = self._turntable()
             cam = open_camera(self._camera_spec(layer), tt, sim, time_scale=self.s.time_scale, fps=self.s.fps)
             staging = self.store.staging(f"capture-scan{scan_id}")
             axis = self._active_calibration()
-            self._preview = {"staging": staging, "intrinsics": cam.intrinsics, "camera_to_turntable": _camera_pose(cam, axis), "start_angle": None}
+            pose = _camera_pose(cam, axis)
+            live = self._start_live_fusion(staging, cam, pose)
+            self._preview = {"staging": staging, "intrinsics": cam.intrinsics, "camera_to_turntable": pose, "start_angle": None, "live": live}
+            if live is not None and self._current is not None:
+                self._current["live_fusion_pid"] = live.pid
             meta = {"camera": self._camera_spec(layer) if not self.virtual else f"virtual (layer {layer})", "turntable_port": self.s.turntable,
                     "session_id": session_id, "layer": layer, "garment": scan["garment"], "scan_id": scan_id}  # fmt: skip
             with cam:
                 manifest = capture_rotation(cam, tt, staging / "rotation", CaptureSettings(seconds=seconds, time_scale=self.s.time_scale),
-                                            progress=self._progress_writer(job_id, session_id, scan_id, "capture.progress"), axis=axis, metadata=meta)  # fmt: skip
+                                            progress=self._progress_writer(job_id, session_id, scan_id, "capture.progress"), axis=axis, metadata=meta,
+                                            on_frame=None if live is None else live.on_frame, stop=lambda: self._abort)  # fmt: skip
             stored = self.store.ingest(staging / "rotation", "rotation")
             with self.db.write() as db:
                 j = db.get(Job, job_id)
@@ -350,9 +357,13 @@ class Booth:
                 sc.capture = {**sc.capture, "stats": manifest["stats"], "warnings": manifest["warnings"]}
                 events.publish(db, "scan.processing", scan_dict(sc), session_id)
                 follow = plan_session(db, self.s, session_id)
+                if live is not None:
+                    fuse_job = self._take_fuse_job(db, follow, scan_id)
+                    rotation = {"id": art.id, "kind": art.kind, "layer": art.layer, "version": art.version, "content_hash": art.content_hash}
             self._last_error = None
             for jid in follow:
-                self.enqueue(jid)
+                if jid != fuse_job:
+                    self.enqueue(jid)
         except Exception as e:
             expected = (CaptureError, CameraError, TurntableError, BoothUnavailable, OSError, ValueError)
             reason = self._abort or (str(e) if isinstance(e, expected) else f"{type(e).__name__}: {e}")
@@ -367,10 +378,111 @@ class Booth:
             self._fail(job_id, reason, session_id, scan_id)
         finally:
             self._preview, self._preview_mesh = None, None
-            if staging is not None:
-                shutil.rmtree(staging, ignore_errors=True)
             self._current = None
             self._busy.release()
+        # The devices are free again; the Scan of the rotation just stored is a few seconds away.
+        try:
+            if live is not None and fuse_job is None:
+                live.close()
+            if fuse_job is not None:
+                self._finish_live_fusion(live, manifest, staging, fuse_job, rotation, session_id, scan_id)
+        finally:
+            if staging is not None:
+                shutil.rmtree(staging, ignore_errors=True)
+
+    # --- live fusion (station.live_fusion): the fuse job done beside the capture ------------------
+
+    def _start_live_fusion(self, staging: Path, cam, pose):
+        """A :class:`station.live_fusion.LiveFusion` for this capture, or None (off in the
+        settings, no camera pose, or it could not start: the fuse job then runs on a worker)."""
+        if not self.s.fusion_live or pose is None:
+            return None
+        import dataclasses
+
+        from pipeline.fusion import FusionSettings
+        from station.live_fusion import LiveFusion
+        from station.service.stages import fuse_params
+
+        try:
+            K = cam.intrinsics
+            return LiveFusion(staging / "live-spool", K.matrix, K.width, K.height, pose, dataclasses.replace(FusionSettings(), **fuse_params(self.s)))
+        except Exception:
+            log.exception("live fusion could not start; the fuse job will run after the capture")
+            return None
+
+    def _take_fuse_job(self, db, planned: list[int], scan_id: int) -> int | None:
+        """Claim the scan's planned fuse job for the booth (it is done from the live fusion, not
+        sent to a worker); its lease is renewed while the Scan is finished, so if this daemon dies
+        meanwhile the reaper hands the job to a worker, which fuses the stored Rotation."""
+        from station.service.jobs import claim
+
+        for jid in planned:
+            j = db.get(Job, jid)
+            if j is not None and j.kind == "fuse" and j.scan_id == scan_id:
+                return jid if claim(db, jid, self.owner, self.s.job_lease_seconds) is not None else None
+        return None
+
+    def _finish_live_fusion(self, live, manifest: dict, staging: Path, job_id: int, rotation: dict, session_id: int, scan_id: int) -> None:
+        """Write the Scan from the live fusion and record it as the fuse job's artifact; on any
+        failure hand the job to a worker instead (it fuses the stored Rotation from disk)."""
+        from station.live_fusion import LiveFusionError
+        from station.service.jobs import renew, succeed
+        from station.service.stages import FUSE, fuse_summary
+
+        t0 = time.monotonic()
+        msg = f"fused {live.frames_sent} frames during the turn; finishing the mesh"
+        stop = threading.Event()
+
+        def heartbeat() -> None:
+            # The lease says the booth is still on the job: while it holds, no worker takes it.
+            while not stop.wait(self.s.job_lease_seconds / 3.0):
+                try:
+                    with self.db.write() as db:
+                        renew(db, job_id, self.owner, self.s.job_lease_seconds, 0.9, msg)
+                except Exception:
+                    log.exception("renewing the lease of fuse job %s", job_id)
+
+        beat = threading.Thread(target=heartbeat, name=f"lease-{job_id}", daemon=True)
+        try:
+            with self.db.write() as db:
+                renew(db, job_id, self.owner, self.s.job_lease_seconds, 0.9, msg)
+                events.publish(db, "job.progress", {"job_id": job_id, "kind": "fuse", "scan_id": scan_id, "progress": 0.9, "message": msg}, session_id)
+            beat.start()
+            out = staging / "scan"
+            try:
+                meta, faces = live.finish(manifest, out / "scan.ply", {"rotation": rotation}, timeout=max(120.0, 4 * self.s.job_lease_seconds))
+            finally:
+                stop.set()
+            stored = self.store.ingest(out, FUSE.produces)
+            with self.db.write() as db:
+                job = db.get(Job, job_id)
+                if job is None or job.state != "running" or job.lease_owner != self.owner:
+                    log.info("the fuse job %s was cancelled or taken over while the live fusion finished; its Scan is not kept", job_id)
+                    return
+                art, created = record_artifact(db, session_id=session_id, scan_id=scan_id, layer=job.layer, kind=FUSE.produces, stored=stored,
+                                               inputs_key=job.inputs_key, meta=fuse_summary(meta, faces), job_id=job_id)  # fmt: skip
+                succeed(db, job, art, reused=not created)
+                job.message += f" (fused live; ready {time.monotonic() - t0:.1f} s after the turn)"
+                if created and FUSE.announce:
+                    events.publish(db, FUSE.announce, artifact_dict(art), session_id)
+                follow = plan_session(db, self.s, session_id)
+            for jid in follow:
+                self.enqueue(jid)
+        except Exception as e:
+            if not isinstance(e, (LiveFusionError, ValueError, OSError)):
+                log.exception("live fusion of scan %s", scan_id)
+            else:
+                log.warning("live fusion of scan %s failed (%s); a worker fuses the rotation instead", scan_id, e)
+            live.close()
+            with self.db.write() as db:
+                job = db.get(Job, job_id)
+                if job is None or job.state != "running" or job.lease_owner != self.owner:
+                    return
+                job.state, job.lease_owner, job.lease_expires_at, job.enqueued_at = "queued", None, None, utcnow()
+                job.attempts = max(job.attempts - 1, 0)  # the live attempt does not count against the worker's
+                job.message = f"live fusion failed ({e}); waiting for a worker"
+                events.publish(db, "job.requeued", job_dict(job), session_id)
+            self.enqueue(job_id)
 
     def _fail(self, job_id: int, reason: str, session_id: int | None, scan_id: int | None) -> None:
         try:
@@ -435,12 +547,23 @@ class Booth:
 
     def preview_mesh(self) -> tuple[str, bytes] | None:
         """(tag, binary PLY): the running capture's growing partial surface in the subject's frame,
-        or None.  The fusion runs after the capture (a job), so this is a union of depth-frame
-        surfaces: one kept every 30 degrees of the turn, and the newest frame's."""
+        or None.  With live fusion it is the surface fused so far (coarse); before its first
+        preview, or without live fusion, a union of depth-frame surfaces: one kept every 30
+        degrees of the turn, and the newest frame's."""
         import numpy as np
         import trimesh
 
         pv = self._preview
+        live = None if pv is None else pv.get("live")
+        fused = None if live is None else live.preview()
+        if fused is not None and len(fused[2]):
+            n, V, F = fused
+            with self._preview_lock:
+                cached = self._preview_mesh
+                if cached is None or cached[0] != f"fused-{n}":
+                    cached = (f"fused-{n}", bytes(trimesh.Trimesh(V, F, process=False).export(file_type="ply")))
+                    self._preview_mesh = cached
+                return cached
         got = self._latest_depth()
         if pv is None or got is None or pv.get("camera_to_turntable") is None:
             return None

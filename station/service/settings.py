@@ -71,6 +71,7 @@ class ServiceSettings(BaseSettings):
     fusion_frame_step: int = Field(2, ge=1, description="Integrate every n-th frame.")
     fusion_icp_every: int = Field(0, ge=0, description="Axis-constrained ICP on every n-th integrated frame (0 = motor angles).")
     fusion_target_vertices: int = Field(60000, ge=0, description="Decimate scans to about this many vertices (0 = keep).")
+    fusion_live: bool = Field(True, description="Fuse the frames while the rotation is captured (a fusion process beside the daemon); the Scan is then ready seconds after the turn, and a fused preview shows during it. Off: the fuse job runs on a worker after the capture.")
 
     # Animation (the animate stage and the clip library).
     mocap_dir: Path = Field(default_factory=lambda: default_mocap_dir(), description="Folder of BVH clips offered for animation (its *.bvh files).")

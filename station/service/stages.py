@@ -207,7 +207,8 @@ def inputs_key(stage: Stage, inputs: dict[str, Artifact], params: dict[str, Any]
 # --- fuse: a Rotation becomes a Scan mesh -------------------------------------------------------
 
 
-def _fuse_params(s: ServiceSettings) -> dict[str, Any]:
+def fuse_params(s: ServiceSettings) -> dict[str, Any]:
+    """The fusion settings the fuse stage runs with (part of its inputs key; the booth's live fusion uses the same)."""
     return {"voxel_size": s.fusion_voxel_size, "frame_step": s.fusion_frame_step, "icp_every": s.fusion_icp_every, "target_vertices": s.fusion_target_vertices}
 
 
@@ -256,12 +257,19 @@ def _run_fuse(run: StageRun) -> dict[str, Any]:
         raise StageInputError(str(e).replace(str(folder), "rotation")) from None
     run.progress(0.95, "writing the mesh")
     meta = write_scan(scan, run.out / "scan.ply", {"rotation": run.artifacts["rotation"]})
+    return fuse_summary(meta, int(len(scan.faces)))
+
+
+def fuse_summary(meta: dict[str, Any], faces: int) -> dict[str, Any]:
+    """The scan artifact's summary from the metadata ``write_scan`` wrote (the fuse job, or the
+    booth's live fusion, which also says how much it fused during the turn)."""
     return {
         "vertices": meta["vertices"],
-        "faces": int(len(scan.faces)),
+        "faces": faces,
         "frames_integrated": meta["frames_integrated"],
         "loop_drift_deg": meta["loop_drift_deg"],
         "warnings": meta["warnings"],
+        **({"live": meta["live"]} if "live" in meta else {}),
         "files": {"mesh": "scan.ply", "meta": "scan.json"},
     }
 
@@ -525,16 +533,19 @@ def _extract_params(s: ServiceSettings) -> dict[str, Any]:
     return {"paint_vertices": 8000}
 
 
+FUSE = Stage(
+    "fuse",
+    produces="scan",
+    applies=lambda layer: True,
+    inputs=lambda ctx: ctx.need(rotation=ctx.artifact("rotation")),
+    params=fuse_params,
+    run=_run_fuse,
+    description="TSDF fusion of the rotation into a clean, coloured mesh in the turntable frame (pipeline.fusion); "
+    "done by the booth's live fusion during the capture when that is on, else by a worker.",
+)
+
 STAGES: list[Stage] = [
-    Stage(
-        "fuse",
-        produces="scan",
-        applies=lambda layer: True,
-        inputs=lambda ctx: ctx.need(rotation=ctx.artifact("rotation")),
-        params=_fuse_params,
-        run=_run_fuse,
-        description="TSDF fusion of the rotation into a clean, coloured mesh in the turntable frame (pipeline.fusion).",
-    ),
+    FUSE,
     Stage(
         "fit",
         produces="body",

@@ -404,6 +404,7 @@ class BoothRun(BaseModel):
     angle_deg: float | None = None
     frames: int | None = None
     phase: str | None = None
+    live_fusion_pid: int | None = Field(None, description="The process fusing this capture's frames as they come (station.live_fusion), when live fusion is on.")
 
 
 class CameraStatus(BaseModel):

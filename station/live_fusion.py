@@ -1,0 +1,288 @@
+"""Live fusion: integrate a rotation's frames while it is being captured, so the Scan is ready a few
+seconds after the platter stops, and the surface fused so far can be shown during the turn.
+
+:class:`LiveFusion` is the ``on_frame`` consumer of :func:`station.capture.capture_rotation`.  For
+each frame the capture has written, it hard-links the frame's depth PNG and colour JPEG into a
+spool folder; once the turntable's status reports settle the frame's angle
+(:class:`station.capture.LiveAngles`), it sends the frame to a fusion process, which reads the
+files and integrates them in order (:class:`pipeline.fusion.Fusion`).  When the Rotation is
+written, :meth:`LiveFusion.finish` sends the manifest's final angles: the process integrates the
+frames still waiting, re-integrates only if the provisional angles were off by more than
+``Fusion.reangle``'s tolerance, extracts the mesh and writes the Scan.  It reads the very files the
+Rotation holds, so the Scan is the one ``station fuse`` would make from the Rotation afterwards.
+
+A process, not a thread: Open3D holds the interpreter lock while it integrates (tens of
+milliseconds per frame), which would stall the capture loop, the turntable's reader and the web
+service in the same process.  The camera never waits for the fusion: frames queue when it falls
+behind (a time-scaled virtual booth), and :meth:`finish` works off the queue first.
+
+Units: metres, degrees, host seconds.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import logging
+import multiprocessing
+import os
+import queue
+import shutil
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.fusion import FusionSettings
+
+log = logging.getLogger(__name__)
+
+
+class LiveFusionError(RuntimeError):
+    """The live fusion failed or does not match the written rotation; fuse it from disk instead."""
+
+
+def _fusion_process(K, width, height, T, settings: dict, inbox, outbox, preview_every: float, parent: int) -> None:
+    """The fusion process: ("frame", depth path, colour path, angle) messages in order, then
+    ("finish", final angles, scan path, extra metadata) or ("close",)."""
+    from pipeline.fusion import Fusion, write_scan
+    from pipeline.rotation import Rotation
+
+    try:
+        fusion = Fusion(K, width, height, T, FusionSettings(**settings))
+        files = Rotation(Path("."), np.asarray(K), width, height, np.asarray(T), [], {})
+        last_preview = time.monotonic()
+
+        def add(depth_path: str, color_path: str | None, angle: float) -> None:
+            if fusion.wants_next():
+                depth, color = files.read_depth(Path(depth_path)), files.read_color(Path(color_path) if color_path else None)
+            else:
+                depth = color = None
+            fusion.add(depth, color, angle)
+            for p in (depth_path, color_path):
+                if p:
+                    Path(p).unlink(missing_ok=True)
+
+        while True:
+            try:
+                msg = inbox.get(timeout=1.0)
+            except queue.Empty:
+                msg = ("idle",)
+            if os.getppid() != parent:
+                # The daemon died (SIGKILL leaves no chance to say so): nothing to fuse for.  Exit
+                # at once: a normal exit would wait for the outbox's feeder thread, which waits
+                # for a reader that is gone.
+                os._exit(0)
+            if msg[0] == "frame":
+                add(*msg[1:])
+                if preview_every and time.monotonic() - last_preview >= preview_every:
+                    V, F = fusion.preview()
+                    outbox.put(("preview", fusion._n_seen, V, F))
+                    last_preview = time.monotonic()
+            elif msg[0] == "finish":
+                _, angles, pending, scan_path, extra = msg
+                t0 = time.perf_counter()
+                n_live = fusion._n_seen
+                moved = fusion.reangle(np.asarray(angles[:n_live])) if n_live else 0.0
+                for (depth_path, color_path), a in zip(pending, angles[n_live:]):
+                    add(depth_path, color_path, float(a))
+                scan = fusion.finish()
+                scan.meta["live"] = {"frames_fused_during_turn": n_live, "frames_fused_after": len(angles) - n_live,
+                                     "provisional_angle_error_max_deg": round(moved, 5), "reintegrated_for_angles": bool(moved > 0.02),
+                                     "finish_after_turn_seconds": round(time.perf_counter() - t0, 3)}  # fmt: skip
+                meta = write_scan(scan, scan_path, extra)
+                outbox.put(("done", meta, int(len(scan.faces))))
+                return
+            elif msg[0] == "close":
+                return
+    except BaseException as e:  # reported to the parent
+        outbox.put(("error", f"{type(e).__name__}: {e}"))
+
+
+class LiveFusion:
+    """Streaming fusion, in its own process, of the rotation being captured.
+
+    Args:
+        spool: a folder (created; removed by :meth:`finish`/:meth:`close`) for the frame links,
+            on the same file system as the capture.
+        K: (3, 3) intrinsics; width, height: image size, pixels.
+        camera_to_turntable: (4, 4) camera pose in the turntable frame.
+        settings: the fusion settings (the fuse stage's, so the Scans agree).
+        preview_every: host seconds between two live previews of the fused surface (0 = none).
+    """
+
+    def __init__(self, spool: Path, K: np.ndarray, width: int, height: int, camera_to_turntable: np.ndarray,
+                 settings: FusionSettings = FusionSettings(), preview_every: float = 1.5):  # fmt: skip
+        self.spool = Path(spool)
+        self.spool.mkdir(parents=True, exist_ok=False)
+        ctx = multiprocessing.get_context("spawn")  # the daemon has threads: fork would copy held locks
+        self._inbox, self._outbox = ctx.Queue(), ctx.Queue()
+        self._proc = ctx.Process(target=_fusion_process, name="layerscan-live-fusion", daemon=True,
+                                 args=(np.asarray(K, float), int(width), int(height), np.asarray(camera_to_turntable, float),
+                                       dataclasses.asdict(settings), self._inbox, self._outbox, preview_every, os.getpid()))  # fmt: skip
+        self._proc.start()
+        self._waiting: collections.deque = collections.deque()  # (t_host, depth link, colour link) without a settled angle
+        self._sent_t: list[float] = []  # host times of the frames sent, in order
+        self._live = None
+        self._n = 0
+        self._lock = threading.Lock()
+        self._preview: tuple[int, np.ndarray, np.ndarray] | None = None
+        self._error: str | None = None
+        self._result: tuple[dict, int] | None = None
+        self._rx_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._feeder = threading.Thread(target=self._feed, name="live-fusion-feed", daemon=True)
+        self._feeder.start()
+
+    # --- the capture's side -----------------------------------------------------------------
+
+    def on_frame(self, frame, files: tuple[Path, Path | None], live) -> None:
+        """``capture_rotation``'s ``on_frame``: link the frame's files into the spool (returns at once)."""
+        self._live = live
+        links = []
+        for src in files:
+            if src is None:
+                links.append(None)
+                continue
+            dst = self.spool / f"{self._n:06d}{Path(src).suffix}"
+            try:
+                os.link(src, dst)
+            except OSError:  # another file system, or one without hard links
+                shutil.copyfile(src, dst)
+            links.append(str(dst))
+        self._n += 1
+        with self._lock:
+            self._waiting.append((frame.t_host, *links))
+
+    @property
+    def frames_sent(self) -> int:
+        """Frames handed to the fusion process so far."""
+        return len(self._sent_t)
+
+    @property
+    def pid(self) -> int | None:
+        """The fusion process's id."""
+        return self._proc.pid
+
+    def preview(self) -> tuple[int, np.ndarray, np.ndarray] | None:
+        """(frames fused, vertices (V, 3) float32 metres, faces (F, 3) int32) of the newest live
+        preview of the fused surface, or None before the first."""
+        self._receive(0.0)
+        return self._preview
+
+    def _receive(self, timeout: float) -> None:
+        """Take the fusion process's messages (the API's preview requests and :meth:`finish` both
+        read them, hence the lock): previews are kept, the result and errors recorded."""
+        with self._rx_lock:
+            while True:
+                try:
+                    msg = self._outbox.get(timeout=timeout) if timeout else self._outbox.get_nowait()
+                except (queue.Empty, OSError, ValueError):
+                    return
+                timeout = 0.0
+                if msg[0] == "preview":
+                    self._preview = (msg[1], msg[2], msg[3])
+                elif msg[0] == "error":
+                    self._error = msg[1]
+                elif msg[0] == "done":
+                    self._result = (msg[1], msg[2])
+
+    # --- sending settled frames -------------------------------------------------------------
+
+    def _feed(self) -> None:
+        while not self._stop.wait(0.05):
+            live = self._live
+            if live is None:
+                continue
+            try:
+                self._send_settled(live)
+            except Exception as e:
+                log.exception("live fusion feed")
+                self._error = f"{type(e).__name__}: {e}"
+                return
+
+    def _send_settled(self, live) -> None:
+        with self._lock:
+            t0 = live.t_start
+            while self._waiting and self._waiting[0][0] < t0:
+                self._unlink(self._waiting.popleft())  # exposed before the turn began: not part of the rotation
+            if not self._waiting:
+                return
+            angles = live.at(np.array([w[0] for w in self._waiting]))
+            for a in angles:
+                if not np.isfinite(a):
+                    break  # in order: the rest wait for more status reports
+                t, depth, color = self._waiting.popleft()
+                self._inbox.put(("frame", depth, color, float(a)))
+                self._sent_t.append(t)
+
+    @staticmethod
+    def _unlink(entry) -> None:
+        for p in entry[1:]:
+            if p:
+                Path(p).unlink(missing_ok=True)
+
+    # --- the end ----------------------------------------------------------------------------
+
+    def finish(self, manifest: dict, scan_path: Path, extra: dict | None = None, timeout: float = 300.0) -> tuple[dict, int]:
+        """Write the Scan of the written rotation from the frames fused live and the manifest's
+        final angles; returns (the Scan's metadata as :func:`pipeline.fusion.write_scan` wrote
+        it, faces).
+
+        Raises:
+            LiveFusionError: the live fusion failed, or its frames are not the manifest's.
+        """
+        self._stop.set()
+        self._feeder.join()
+        try:
+            live = self._live
+            if live is None:
+                raise LiveFusionError("no frame reached the live fusion")
+            self._receive(0.0)
+            if self._error:
+                raise LiveFusionError(f"live fusion failed: {self._error}")
+            start = live.t_start
+            scale = float(manifest.get("turntable", {}).get("time_scale", 1.0))
+            final = manifest["frames"]
+            # The manifest keeps the frames from the turn's start to its last status report, in
+            # order: the ones sent first, then some of those still waiting (later ones have no angle).
+            pending = [w for w in self._waiting if w[0] >= start]
+            n_sent = len(self._sent_t)
+            if not n_sent <= len(final) <= n_sent + len(pending):
+                raise LiveFusionError(f"the rotation keeps {len(final)} frames, the live fusion had {n_sent} + {len(pending)} waiting")
+            pending = pending[: len(final) - n_sent]
+            t_live = (np.array(self._sent_t + [w[0] for w in pending]) - start) * scale
+            if len(final) and np.max(np.abs(t_live - np.array([f["t"] for f in final]))) > 1e-3:
+                raise LiveFusionError("the live fusion's frames are not the rotation's (time stamps differ)")
+            self._inbox.put(("finish", [float(f["angle_deg"]) for f in final], [(d, c) for _, d, c in pending], str(scan_path), extra or {}))
+            deadline = time.monotonic() + timeout
+            while self._result is None:
+                self._receive(0.5)
+                if self._error:
+                    raise LiveFusionError(f"live fusion failed: {self._error}")
+                if self._result is None and not self._proc.is_alive():
+                    self._receive(0.0)
+                    if self._result is None:
+                        raise LiveFusionError(f"the live fusion process ended (exit code {self._proc.exitcode})")
+                if time.monotonic() > deadline:
+                    raise LiveFusionError(f"the live fusion did not finish within {timeout:.0f} s")
+            return self._result
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        """Stop the process and remove the spool (also after :meth:`finish`)."""
+        self._stop.set()
+        if self._feeder.is_alive() and threading.current_thread() is not self._feeder:
+            self._feeder.join(timeout=5)
+        if self._proc.is_alive():
+            try:
+                self._inbox.put(("close",))
+            except (OSError, ValueError):
+                pass
+            self._proc.join(timeout=5)
+            if self._proc.is_alive():
+                self._proc.kill()
+                self._proc.join(timeout=5)
+        shutil.rmtree(self.spool, ignore_errors=True)
