@@ -85,3 +85,18 @@ def test_lists_are_pages_of_typed_items(spec):
             props = s.get("properties") or {}
             if "items" in props and "next_cursor" in props:
                 assert _typed(spec, "application/json", props["items"].get("items")), f"{where}: untyped page items"
+
+
+def test_refusals_are_typed(spec):
+    """Every operation but health documents its refusals (401, 403, 404, 409, ...) with the one
+    error body, ``{"detail": str}``; health needs no token, so it documents no 401."""
+    error = spec["components"]["schemas"]["ErrorOut"]
+    assert error["properties"]["detail"]["type"] == "string" and error["required"] == ["detail"]
+    for where, op in _operations(spec):
+        if where.endswith("/health"):
+            assert "401" not in op["responses"], where
+            continue
+        for code in ("401", "403", "404", "409"):
+            r = op["responses"].get(code)
+            assert r is not None, f"{where}: {code} not documented"
+            assert r["content"]["application/json"]["schema"] == {"$ref": "#/components/schemas/ErrorOut"}, f"{where} {code}"

@@ -30,6 +30,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from starlette.concurrency import run_in_threadpool
 
 from station.service.models import AuditEntry
+from station.service.api.schemas import ERROR_RESPONSES
 
 log = logging.getLogger("layerscan.api")
 PREFIX = "/api/v1"
@@ -105,8 +106,9 @@ def create_app(station, manage: bool = False) -> FastAPI:
     )  # fmt: skip
     app.state.station = station
     api = APIRouter(prefix=PREFIX)
+    api.include_router(admin.public)
     for r in (admin.router, sessions.router, jobs_artifacts.router, review.router, animation.router, booth_events.router):
-        api.include_router(r)
+        api.include_router(r, responses=ERROR_RESPONSES)
     app.include_router(api)
     # The built front end (web/build.sh), mounted last so the API routes win.
     web_dist = Path(__file__).resolve().parents[3] / "web" / "dist"

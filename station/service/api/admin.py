@@ -19,13 +19,14 @@ from station.service.models import ApiToken, AuditEntry, Job, WebhookDelivery, W
 from station.service.webhooks import delivery_dict, validate_url, webhook_dict
 
 router = APIRouter()
+public = APIRouter()  # the one route without a token
 
 
 def _alive(w: WorkerRecord, now: dt.datetime, window: float) -> bool:
     return w.state == "running" and (now - w.last_seen_at).total_seconds() < window
 
 
-@router.get("/health", response_model=HealthOut, summary="Liveness and readiness (no token needed)", tags=["system"],
+@public.get("/health", response_model=HealthOut, summary="Liveness and readiness (no token needed)", tags=["system"],
             responses={503: {"model": HealthOut, "description": "Degraded: the database or the queue is away, or the schema is behind"}})  # fmt: skip
 def health(st: StationDep):
     checks = {}

@@ -291,6 +291,23 @@ class ScanReprocessed(BaseModel):
     jobs: list[JobOut]
 
 
+class ErrorOut(BaseModel):
+    """Every refused request answers with this body (a malformed one with FastAPI's list of
+    validation errors, HTTP 422)."""
+
+    detail: str = Field(description="What is wrong and, where there is one, what to do about it.")
+
+
+ERROR_RESPONSES: dict[int | str, dict] = {
+    400: {"model": ErrorOut, "description": "A malformed request: a bad path, cursor or range"},
+    401: {"model": ErrorOut, "description": "No token, or not a valid one"},
+    403: {"model": ErrorOut, "description": "The token's role may not do this"},
+    404: {"model": ErrorOut, "description": "No such resource (or not visible to this token)"},
+    409: {"model": ErrorOut, "description": "Not now: the resource's state does not allow it (the detail says why)"},
+    413: {"model": ErrorOut, "description": "An upload larger than the station accepts"},
+}
+
+
 class HealthOut(BaseModel):
     status: Literal["ok", "degraded"]
     checks: dict[str, str | int] = Field(description="database, queue: ok or what is wrong; workers: how many are alive (when the rest is ok).")
