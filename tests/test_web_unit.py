@@ -1,6 +1,7 @@
 """The front end's own logic, unit-tested with Vitest (web/test/*.test.ts): label painting with
 undo and redo, the brush and the hem on the quad mesh, the API client's errors and its event
-stream parser, colour maps, shortcut matching, fault advice."""
+stream parser, colour maps, shortcut matching, fault advice, the animation preview's shared clock
+(time, frames and the scrub slider) and its layer names."""
 
 from __future__ import annotations
 

@@ -30,6 +30,8 @@ export interface Session {
   created_at: string;
   updated_at: string;
   layers?: LayerSummary[] | null;
+  /** The newest DressedCharacter (`GET /sessions/{id}` only), null until every layer is approved. */
+  character?: Artifact | null;
 }
 
 export interface SessionCreate {
@@ -224,6 +226,39 @@ export interface ScalarMesh {
   [k: string]: unknown;
 }
 
+/** A motion clip on offer for the animation (`GET /sessions/{id}/clips`). */
+export interface Clip {
+  /** What `POST .../animations` names: the library file name, or `upload:<artifact id>`. */
+  id: string;
+  name: string;
+  source: "library" | "upload" | string;
+  artifact_id: number | null;
+  frames: number | null;
+  fps: number | null;
+  /** Time of the last frame, seconds. */
+  duration_s: number | null;
+  joints: number | null;
+  warnings: string[];
+  /** Why the clip cannot be used; null when it can. */
+  error: string | null;
+}
+
+export type AnimationMode = "lbs" | "physics" | "blend";
+
+export interface AnimationCreate {
+  clip: string;
+  modes?: AnimationMode[];
+  seconds?: number | null;
+  weights?: "smooth" | "paper";
+}
+
+export interface AnimationStarted {
+  job: Job;
+  clip: Clip;
+  character: Artifact;
+  params: { modes: AnimationMode[]; seconds: number; weights: string; fps: number; clip_name: string };
+}
+
 // --- errors -----------------------------------------------------------------------------------------
 
 /** An answer other than 2xx, or no answer: `status` 0 means the station could not be reached. */
@@ -306,6 +341,10 @@ export const ROUTES = {
   meshPreview: "GET /devices/preview/mesh",
   deleteSession: "DELETE /sessions/{session_id}",
   me: "GET /me",
+  clips: "GET /sessions/{session_id}/clips",
+  uploadClip: "POST /sessions/{session_id}/clips",
+  startAnimation: "POST /sessions/{session_id}/animations",
+  animations: "GET /sessions/{session_id}/animations",
 } as const;
 
 // --- the client -------------------------------------------------------------------------------------
@@ -322,6 +361,9 @@ type Query = Record<string, string | number | boolean | null | undefined>;
 interface RequestOptions {
   query?: Query;
   body?: unknown;
+  /** A raw request body (an uploaded file), sent as it is with `contentType`. */
+  data?: Blob | ArrayBuffer;
+  contentType?: string;
   signal?: AbortSignal;
   /** Return the raw Response (files). */
   raw?: boolean;
@@ -352,7 +394,10 @@ export class Api {
     const headers: Record<string, string> = { Accept: "application/json" };
     if (this.token) headers.Authorization = `Bearer ${this.token}`;
     let body: BodyInit | undefined;
-    if (opts.body !== undefined) {
+    if (opts.data !== undefined) {
+      headers["Content-Type"] = opts.contentType ?? "application/octet-stream";
+      body = opts.data;
+    } else if (opts.body !== undefined) {
       headers["Content-Type"] = "application/json";
       body = JSON.stringify(opts.body);
     }
@@ -508,6 +553,21 @@ export class Api {
   }
   clearance(sessionId: number, layer: number): Promise<ScalarMesh> {
     return this.get(`/sessions/${sessionId}/layers/${layer}/clearance`);
+  }
+
+  // animation
+  clips(sessionId: number): Promise<Page<Clip>> {
+    return this.get(`/sessions/${sessionId}/clips`);
+  }
+  /** Upload a BVH file as a clip of the session (refused with the parser's message, 422). */
+  uploadClip(sessionId: number, name: string, data: Blob | ArrayBuffer): Promise<Clip> {
+    return this.request("POST", `/sessions/${sessionId}/clips`, { data, query: { name } });
+  }
+  startAnimation(sessionId: number, body: AnimationCreate): Promise<AnimationStarted> {
+    return this.post(`/sessions/${sessionId}/animations`, body);
+  }
+  animations(sessionId: number, query: { limit?: number; cursor?: number | null } = {}): Promise<Page<Artifact>> {
+    return this.get(`/sessions/${sessionId}/animations`, query);
   }
 
   // live previews

@@ -3,7 +3,7 @@
  * stream the pages share, the keyboard shortcuts.
  *
  * Routes: `#/` console, `#/session/ID` console with a session open, `#/review/SESSION/LAYER`,
- * `#/plots/SESSION`, `#/calibration`, `#/browse/TAB`, `#/login`.
+ * `#/plots/SESSION`, `#/animation/SESSION`, `#/calibration`, `#/browse/TAB`, `#/login`.
  *
  * The station is this page's origin (the station serves the built files); `?station=URL` points
  * the page at another one (it must allow this origin in its `cors_origins` setting).
@@ -18,6 +18,7 @@ import { reviewPage } from "./pages/review";
 import { plotsPage } from "./pages/plots";
 import { calibrationPage } from "./pages/calibration";
 import { browsePage } from "./pages/browse";
+import { animationPage } from "./pages/animation";
 
 const KEY_TOKEN = "layerscan.token";
 const KEY_STATION = "layerscan.station";
@@ -113,6 +114,7 @@ const PAGES: { pattern: RegExp; page: PageFn; nav: string }[] = [
   { pattern: /^\/session\/(\d+)$/, page: consolePage, nav: "console" },
   { pattern: /^\/review(?:\/(\d+)(?:\/(\d+))?)?$/, page: reviewPage, nav: "review" },
   { pattern: /^\/plots(?:\/(\d+))?$/, page: plotsPage, nav: "plots" },
+  { pattern: /^\/animation(?:\/(\d+))?$/, page: animationPage, nav: "animation" },
   { pattern: /^\/calibration$/, page: calibrationPage, nav: "calibration" },
   { pattern: /^\/browse(?:\/(\w+))?$/, page: browsePage, nav: "browse" },
 ];
@@ -123,6 +125,7 @@ const NAV = [
   { id: "plots", text: "Plots", href: "/plots", keys: "Alt+3" },
   { id: "calibration", text: "Calibration", href: "/calibration", keys: "Alt+4" },
   { id: "browse", text: "Sessions & audit", href: "/browse", keys: "Alt+5" },
+  { id: "animation", text: "Animation", href: "/animation", keys: "Alt+6" },
 ];
 
 let app: App;

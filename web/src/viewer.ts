@@ -200,6 +200,11 @@ export class Viewer {
   frame() {
     const box = new THREE.Box3();
     for (const e of this.entries.values()) if (e.visible) box.expandByObject(e.object);
+    this.frameBox(box);
+  }
+
+  /** Point the camera at a box (world coordinates, metres), from the direction it looks now. */
+  frameBox(box: THREE.Box3) {
     if (box.isEmpty()) box.set(new THREE.Vector3(-0.4, 0, -0.4), new THREE.Vector3(0.4, 1.8, 0.4));
     const centre = box.getCenter(new THREE.Vector3());
     const size = box.getSize(new THREE.Vector3());

@@ -243,6 +243,7 @@ export async function consolePage(app: App, root: HTMLElement, params: string[])
         s.subject_ref ? h("span", { class: "muted" }, `subject ${s.subject_ref}`) : null,
         h("span", { class: "spacer" }),
         h("a", { href: `#/plots/${s.id}`, class: "button-link" }, "Plots"),
+        h("a", { href: `#/animation/${s.id}`, class: "button-link", "data-testid": "animation-link", title: s.character ? "Animate the dressed character" : "The dressed character is made once every layer is approved" }, "Animation"),
         toggle),
     );
     // The layer plan: 0 naked, then each planned garment, then any layer scanned beyond the plan.

@@ -1,0 +1,117 @@
+/**
+ * One baked animation in a three.js view: the glTF the station's animate job writes per mode
+ * (`pipeline/animation/export_gltf.py`: the body a skinned mesh with its skeletal animation, each
+ * garment layer a mesh whose morph targets are the per-frame point cache, one animation clip
+ * driving both) on a {@link Viewer}, posed at whatever time the page's shared clock says.
+ *
+ * The clip is not left to play on its own: the page sets every view to the same time each frame
+ * (`setTime`), so views that render at different speeds still show the same frame.  Layers are
+ * found by their node names (`body`, `layer_K_TYPE`) and shown or hidden one by one.
+ *
+ * Units and axes are the bake's: metres, +Y up, +Z the character's front, feet on y = 0 at the
+ * start; the clip's root motion moves the character over the floor, so the camera frames the
+ * body's whole path (its poses at the start, middle and end), not only the first pose, and not
+ * the cloth: a simulation that goes wrong (cloth falling off, a loose bit dropping away) must not
+ * take the camera with it.
+ */
+
+import * as THREE from "three";
+import { GLTFLoader } from "three/examples/jsm/loaders/GLTFLoader.js";
+import { type AnimLayer, layerOfNode } from "./clock";
+import { Viewer } from "./viewer";
+
+export class AnimatedView {
+  readonly layers = new Map<string, { layer: AnimLayer; object: THREE.Object3D }>();
+  /** Seconds: the time of the clip's last keyframe. */
+  readonly duration: number;
+  private readonly mixer: THREE.AnimationMixer;
+  private readonly action: THREE.AnimationAction;
+  private readonly grid: THREE.GridHelper;
+
+  private constructor(readonly viewer: Viewer, readonly root: THREE.Object3D, clip: THREE.AnimationClip) {
+    this.mixer = new THREE.AnimationMixer(root);
+    this.action = this.mixer.clipAction(clip);
+    // Played once and clamped: setting the time to the clip's end shows the last frame (a
+    // repeating action would wrap round to the first).
+    this.action.setLoop(THREE.LoopOnce, 1);
+    this.action.clampWhenFinished = true;
+    this.action.play();
+    this.duration = clip.duration;
+    root.traverse((o) => {
+      // The skinned body and the morphing cloth leave their rest bounds as they move: bounds
+      // computed once would cull them in the wrong place.
+      if ((o as THREE.Mesh).isMesh) o.frustumCulled = false;
+      const l = layerOfNode(o.name);
+      if (l && !this.layers.has(l.id)) this.layers.set(l.id, { layer: l, object: o });
+    });
+    this.grid = new THREE.GridHelper(8, 32, 0x6a7489, 0x394155);
+    viewer.scene.add(this.grid);
+    viewer.set("animation", "animated character", root);
+  }
+
+  /** Parse a GLB (ArrayBuffer) and put it in a new view inside `container`. */
+  static async load(container: HTMLElement, label: string, data: ArrayBuffer): Promise<AnimatedView> {
+    const gltf = await new GLTFLoader().parseAsync(data, "");
+    const clip = gltf.animations[0];
+    if (!clip) throw new Error(`${label}: the glTF holds no animation`);
+    const viewer = new Viewer(container, { label, platter: false });
+    viewer.camera.position.set(1.4, 1.3, 3.4); // three-quarter view from the character's front left
+    const view = new AnimatedView(viewer, gltf.scene, clip);
+    view.viewer.frameBox(view.motionBox());
+    return view;
+  }
+
+  /** Pose everything at clip time `t` (seconds, clamped to the clip). */
+  setTime(t: number): void {
+    const clamped = Math.min(Math.max(Number.isFinite(t) ? t : 0, 0), this.duration);
+    // A once-played action pauses itself at its end; it is posed, not played, so undo that.
+    this.action.enabled = true;
+    this.action.paused = false;
+    this.action.time = clamped;
+    this.mixer.update(0);
+  }
+
+  get time(): number {
+    return this.action.time;
+  }
+
+  /** The layers, body first then each garment innermost first. */
+  layerList(): AnimLayer[] {
+    return [...this.layers.values()].map((v) => v.layer).sort((a, b) => a.index - b.index);
+  }
+
+  setVisible(id: string, visible: boolean): void {
+    const l = this.layers.get(id);
+    if (!l) return;
+    l.object.visible = visible;
+    this.viewer.requestRender();
+  }
+
+  /** The box (world, metres) the body fills over the clip: its poses at the start, the middle
+   * and the end, plus 10 cm for the cloth over it (the whole scene when there is no body). */
+  motionBox(): THREE.Box3 {
+    const box = new THREE.Box3();
+    const target = this.layers.get("body")?.object ?? this.root;
+    const keep = this.action.time;
+    for (const f of [0, 0.5, 1]) {
+      this.setTime(f * this.duration);
+      this.root.updateMatrixWorld(true);
+      box.expandByObject(target, true);
+    }
+    this.setTime(keep);
+    return box.isEmpty() ? box : box.expandByScalar(0.1);
+  }
+
+  render(): void {
+    this.viewer.render();
+  }
+
+  dispose(): void {
+    this.mixer.stopAllAction();
+    this.mixer.uncacheRoot(this.root);
+    this.viewer.scene.remove(this.grid);
+    this.grid.geometry.dispose();
+    (this.grid.material as THREE.Material).dispose();
+    this.viewer.dispose();
+  }
+}
