@@ -16,6 +16,7 @@ import json
 import struct
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from station.service.harness import FAST, StationProcess, admin_token, virtual_character, wait_for
@@ -34,7 +35,7 @@ def station(tmp_path_factory):
     # No devices: nothing here captures, and the virtual camera's subject need not be built.
     settings = {**FAST, "data_dir": d / "data", "devices": False, "job_lease_seconds": 30.0, "max_clip_bytes": CLIP_LIMIT, "mocap_dir": MOCAP}
     token = admin_token(settings)
-    STATE.update(virtual_character(settings, name="dressed subject", layers=("tshirt",)))
+    STATE.update(virtual_character(settings, name="dressed subject", layers=("tshirt",)), data_dir=d / "data")
     st = StationProcess(settings, d / "station.log").start()
     yield st, token
     code = st.stop()
@@ -203,3 +204,31 @@ def test_same_inputs_same_artifact(api):
     b = api.get(f"/artifacts/{j['artifact_id']}").json()
     assert b["version"] == a["version"] + 1 and b["meta"]["modes"] == ["lbs"] and b["meta"]["frames"] == 16
     assert [x["id"] for x in api.get(f"/sessions/{sid}/animations").json()["items"]] == [b["id"], a["id"]]
+
+
+def test_the_stage_reads_both_character_folders(station, tmp_path):
+    """The dress job's folder (``character.npz``, a DressedCharacter read by its keys, beside a
+    ``character.json`` of kind layerscan.dressed_character) and ``station character``'s
+    (``character.json`` of kind layerscan.character, ``body.npz``, the layer meshes)."""
+    from station.service.stages import load_stage_character
+
+    folder = next((STATE["data_dir"] / "artifacts" / "character").glob("*/*"))
+    ch = load_stage_character(folder)
+    b = ch.body
+    arrays = {"body_vertices": b.vertices, "body_faces": b.faces, "body_colors": b.colors, "body_skin_indices": b.skin_indices,
+              "body_skin_weights": b.skin_weights, "joint_names": np.array(b.joint_names), "parents": b.parents,
+              "joint_positions": b.joint_positions, "joint_rotations": b.joint_rotations, "betas": b.betas, "pose": b.pose,
+              "global_transform": b.global_transform, "n_layers": np.asarray(len(ch.layers))}  # fmt: skip
+    for i, L in enumerate(ch.layers, start=1):
+        arrays.update({f"layer_{i}_type": np.asarray(L.type), f"layer_{i}_vertices": L.vertices - 0.01, f"layer_{i}_layered_vertices": L.vertices,
+                       f"layer_{i}_faces": L.faces, f"layer_{i}_thickness": np.asarray(L.thickness), f"layer_{i}_free": L.free})  # fmt: skip
+    dressed = tmp_path / "dressed"
+    dressed.mkdir()
+    np.savez(dressed / "character.npz", **arrays)
+    (dressed / "character.json").write_text(json.dumps({"kind": "layerscan.dressed_character", "version": 1}))
+    back = load_stage_character(dressed)
+    assert [L.type for L in back.layers] == ["tshirt"]
+    np.testing.assert_allclose(back.layers[0].vertices, ch.layers[0].vertices)  # the layered vertices
+    np.testing.assert_allclose(back.body.vertices, b.vertices)
+    with pytest.raises(FileNotFoundError):
+        load_stage_character(tmp_path)
