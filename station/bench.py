@@ -7,6 +7,7 @@ ratio means something on a noisy machine.  Benchmarks never fail on a missed tar
 from __future__ import annotations
 
 import json
+import os
 import statistics
 import time
 
@@ -81,16 +82,27 @@ def body_model(repeats: int = 50) -> dict:
 
 
 def fusion(seconds: float = 30.0, fps: float = 30.0, time_scale: float = 10.0) -> dict:
-    """A full rotation through capture (virtual camera, simulated turntable, time-scaled) and
-    fusion, naked and wearing three layers; accuracy against the virtual subject's ground truth."""
+    """A full rotation through capture (virtual camera, simulated turntable, time-scaled) with the
+    live fusion the station uses (``station.live_fusion``: frames fused as they are recorded),
+    naked and wearing three layers; accuracy against the virtual subject's ground truth.
+
+    ``fusion_seconds``: the fusion process's time reading and integrating the frames;
+    ``mesh_ready_seconds``: from the capture's end (last frame written) to the Scan written.
+    The virtual camera renders each frame when it is read, so on this booth the frames arrive at
+    the renderer's pace, not the camera's: the live fusion keeps up when it needs less time per
+    frame than the camera's 1/30 s, which ``realtime_ratio`` = fusion_seconds / rotation_seconds
+    states."""
     import tempfile
     from pathlib import Path
 
-    from pipeline.fusion import Fusion, FusionSettings
+    import trimesh
+
+    from pipeline.fusion import FusionSettings
     from pipeline.rotation import read_rotation
     from pipeline.scan_accuracy import scan_accuracy, visible_samples
     from pipeline.synth.subject import make_subject, read_scan, write_subject
     from station.capture import CaptureSettings, capture_rotation
+    from station.live_fusion import LiveFusion
     from station.rig import open_camera, open_turntable
 
     results = {}
@@ -99,35 +111,36 @@ def fusion(seconds: float = 30.0, fps: float = 30.0, time_scale: float = 10.0) -
         write_subject(make_subject(1, ["tshirt", "trousers", "coat"]), subject, preview=False)
         for layer, name in ((0, "naked"), (3, "three_layers")):
             rot_dir = Path(tmp) / f"rotation_{layer}"
-            print(f"{name}: capturing a {seconds:.0f} s rotation at {fps:.0f} frames/s (time scale {time_scale})", flush=True)
+            print(f"{name}: capturing a {seconds:.0f} s rotation at {fps:.0f} frames/s (time scale {time_scale}), fusing it live", flush=True)
             with open_turntable("simulated", time_scale) as (tt, sim):
                 with open_camera(f"virtual:{subject}:{layer}", tt, sim, time_scale=time_scale, fps=fps) as cam:
-                    capture_rotation(cam, tt, rot_dir, CaptureSettings(seconds=seconds, time_scale=time_scale))
-            rotation = read_rotation(rot_dir)
-            frames = list(rotation.frames())  # read first: the timing is fusion's, not the disk's
-            fu = Fusion(rotation.K, rotation.width, rotation.height, rotation.camera_to_turntable, FusionSettings())
-            per_frame = []
-            for f in frames:
-                t = time.perf_counter()
-                fu.add(f.depth, f.color, f.angle_deg)
-                per_frame.append(time.perf_counter() - t)
+                    K = cam.intrinsics
+                    live = LiveFusion(Path(tmp) / f"spool_{layer}", K.matrix, K.width, K.height, cam.extrinsics, FusionSettings())
+                    t = time.perf_counter()
+                    manifest = capture_rotation(cam, tt, rot_dir, CaptureSettings(seconds=seconds, time_scale=time_scale), on_frame=live.on_frame)
+                    capture_s = time.perf_counter() - t
             t = time.perf_counter()
-            scan = fu.finish()
+            meta, _ = live.finish(manifest, Path(tmp) / f"scan_{layer}.ply")
             ready = time.perf_counter() - t
+            mesh = trimesh.load(Path(tmp) / f"scan_{layer}.ply", process=False)
+            rotation = read_rotation(rot_dir)
             truth_scan = read_scan(subject, layer)
             truth = [(np.asarray(m.vertices), np.asarray(m.faces)) for m in truth_scan.meshes]
             vis = visible_samples(truth, rotation.K, rotation.width, rotation.height, rotation.camera_to_turntable, np.arange(0, 360, 10))
-            acc = scan_accuracy(scan.vertices, scan.faces, truth, vis)
-            fusion_s = float(sum(per_frame))
+            acc = scan_accuracy(np.asarray(mesh.vertices), np.asarray(mesh.faces), truth, vis)
+            fusion_s = float(meta["live"]["frame_seconds"])
             results[name] = {
                 **acc,
-                "drift_deg": None if scan.meta["loop_drift_deg"] is None else round(abs(scan.meta["loop_drift_deg"]), 4),
-                "frames": len(frames),
-                "frames_integrated": scan.meta["frames_integrated"],
+                "drift_deg": None if meta["loop_drift_deg"] is None else round(abs(meta["loop_drift_deg"]), 4),
+                "frames": len(manifest["frames"]),
+                "frames_integrated": meta["frames_integrated"],
+                "frames_fused_during_capture": meta["live"]["frames_fused_during_turn"],
+                "capture_seconds": round(capture_s, 3),
                 "fusion_seconds": round(fusion_s, 3),
-                "median_ms_per_frame": round(statistics.median(per_frame) * 1000, 2),
+                "fusion_cpu_seconds": meta["live"]["frame_cpu_seconds"],  # less disturbed by other work on the machine
+                "ms_per_frame": round(1000 * fusion_s / max(len(manifest["frames"]), 1), 2),
                 "mesh_ready_seconds": round(ready, 3),
-                "vertices": scan.meta["vertices"],
+                "vertices": meta["vertices"],
             }
             print(f"{name}: {json.dumps(results[name])}", flush=True)
     worst = {
@@ -136,6 +149,7 @@ def fusion(seconds: float = 30.0, fps: float = 30.0, time_scale: float = 10.0) -
         "completeness": min(r["completeness"] for r in results.values()),
         "drift_deg": max((r["drift_deg"] or 0.0) for r in results.values()),
         "fusion_seconds": max(r["fusion_seconds"] for r in results.values()),
+        "fusion_cpu_seconds": max(r["fusion_cpu_seconds"] for r in results.values()),
         "mesh_ready_seconds": max(r["mesh_ready_seconds"] for r in results.values()),
     }
     out = {
@@ -143,6 +157,8 @@ def fusion(seconds: float = 30.0, fps: float = 30.0, time_scale: float = 10.0) -
         **worst,
         "rotation_seconds": seconds,
         "realtime_ratio": round(worst["fusion_seconds"] / seconds, 3),
+        "realtime_ratio_cpu": round(worst["fusion_cpu_seconds"] / seconds, 3),
+        "load_average": round(os.getloadavg()[0], 2),
         "subjects": results,
     }
     out["targets_met"] = {

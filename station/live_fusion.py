@@ -54,7 +54,10 @@ def _fusion_process(K, width, height, T, settings: dict, inbox, outbox, preview_
         files = Rotation(Path("."), np.asarray(K), width, height, np.asarray(T), [], {})
         last_preview = time.monotonic()
 
+        busy = [0.0, 0.0]  # wall and CPU seconds spent reading and integrating frames
+
         def add(depth_path: str, color_path: str | None, angle: float) -> None:
+            t0, c0 = time.perf_counter(), time.process_time()
             if fusion.wants_next():
                 depth, color = files.read_depth(Path(depth_path)), files.read_color(Path(color_path) if color_path else None)
             else:
@@ -63,6 +66,8 @@ def _fusion_process(K, width, height, T, settings: dict, inbox, outbox, preview_
             for p in (depth_path, color_path):
                 if p:
                     Path(p).unlink(missing_ok=True)
+            busy[0] += time.perf_counter() - t0
+            busy[1] += time.process_time() - c0
 
         while True:
             try:
@@ -90,7 +95,7 @@ def _fusion_process(K, width, height, T, settings: dict, inbox, outbox, preview_
                 scan = fusion.finish()
                 scan.meta["live"] = {"frames_fused_during_turn": n_live, "frames_fused_after": len(angles) - n_live,
                                      "provisional_angle_error_max_deg": round(moved, 5), "reintegrated_for_angles": bool(moved > 0.02),
-                                     "finish_after_turn_seconds": round(time.perf_counter() - t0, 3)}  # fmt: skip
+                                     "finish_after_turn_seconds": round(time.perf_counter() - t0, 3), "frame_seconds": round(busy[0], 3), "frame_cpu_seconds": round(busy[1], 3)}  # fmt: skip
                 meta = write_scan(scan, scan_path, extra)
                 outbox.put(("done", meta, int(len(scan.faces))))
                 return

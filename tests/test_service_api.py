@@ -174,6 +174,10 @@ def test_a_session_through_the_api(station, api, receiver, tmp_path):
     # The events came live, in order, with the capture's progress.
     types = [e["type"] for e in seen]
     assert types.index("scan.capturing") < types.index("scan.processing") < types.index("scan.ready") < types.index("scan.in_review")
+    # ... and each scan's steps while it was processing.
+    for scan, last in ((scan0, "fitted"), (scan1, "extracted")):
+        steps = [e["type"] for e in seen if e["type"] in ("scan.captured", "scan.fused", "scan.fitted", "scan.extracted") and e["data"]["id"] == scan["id"]]
+        assert steps == ["scan.captured", "scan.fused", f"scan.{last}"] and scan["step"] == last, (steps, scan)
     for scan_id in (scan0["id"], scan1["id"]):
         progress = [e["data"]["fraction"] for e in seen if e["type"] == "capture.progress" and e["data"]["scan_id"] == scan_id]
         assert progress and progress == sorted(progress) and progress[-1] == 1.0

@@ -46,7 +46,7 @@ from sqlalchemy.orm import Session
 
 from station.service import events
 from station.service.db import Database, utcnow
-from station.service.models import JOB_FINAL, SCAN_LIVE, Artifact, Job, Scan, SubjectSession
+from station.service.models import JOB_FINAL, SCAN_LIVE, SCAN_STEPS, Artifact, Job, Scan, SubjectSession
 from station.service.settings import ServiceSettings
 from station.service.stages import DRESS, STAGES, PlanContext, StageAborted, StageInputError, StageRun, inputs_key, stage
 from station.service.storage import ArtifactStore, Stored
@@ -80,7 +80,7 @@ def artifact_dict(a: Artifact) -> dict[str, Any]:
 def scan_dict(s: Scan) -> dict[str, Any]:
     return {
         "id": s.id, "session_id": s.session_id, "layer": s.layer, "version": s.version, "garment": s.garment, "source": s.source,
-        "state": s.state, "failure_reason": s.failure_reason, "capture": s.capture,
+        "state": s.state, "step": s.step, "failure_reason": s.failure_reason, "capture": s.capture,
         "approved_artifact_id": s.approved_artifact_id, "approved_by": s.approved_by, "approved_at": _iso(s.approved_at),
         "created_at": _iso(s.created_at), "updated_at": _iso(s.updated_at),
     }  # fmt: skip
@@ -115,6 +115,11 @@ def record_artifact(db: Session, *, session_id: int, scan_id: int | None, layer:
                 return existing, False
             continue  # another version number was taken meanwhile
         events.publish(db, "artifact.created", artifact_dict(a), session_id)
+        step = SCAN_STEPS.get(kind)
+        scan = db.get(Scan, scan_id) if step and scan_id is not None else None
+        if scan is not None and scan.step != step:
+            scan.step = step
+            events.publish(db, f"scan.{step}", scan_dict(scan), session_id)
         return a, True
     raise RuntimeError("could not allocate an artifact version (too much contention)")
 

@@ -37,6 +37,8 @@ from station.service.db import UTCDateTime, utcnow
 SESSION_STATES = ("open", "closed")
 SCAN_STATES = ("capturing", "processing", "ready", "in_review", "approved", "failed")
 SCAN_LIVE = ("processing", "ready", "in_review", "approved")  # a current scan of its layer
+# What each artifact kind made for a scan means for it: its steps, in order, while it is processing.
+SCAN_STEPS = {"rotation": "captured", "scan": "fused", "body": "fitted", "garment": "extracted"}
 JOB_STATES = ("queued", "running", "succeeded", "failed", "cancelled")
 JOB_FINAL = ("succeeded", "failed", "cancelled")
 ROLES = ("asset", "reviewer", "operator", "admin")
@@ -85,6 +87,8 @@ class Scan(Base):
     garment: Mapped[str | None] = mapped_column(sa.String(64))
     source: Mapped[str] = mapped_column(sa.String(16))  # capture | upload
     state: Mapped[str] = mapped_column(sa.String(16), index=True)
+    # The last processing step done (SCAN_STEPS), so a client sees a processing scan move through them.
+    step: Mapped[str | None] = mapped_column(sa.String(16))
     failure_reason: Mapped[str | None] = mapped_column(sa.Text)
     capture: Mapped[dict[str, Any]] = mapped_column(default=dict)  # devices, seconds, stats, warnings
     # The garment version a reviewer approved (no foreign key: scans and artifacts refer to each other).

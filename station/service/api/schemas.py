@@ -153,7 +153,8 @@ class ScanOut(BaseModel):
     version: int
     garment: str | None
     source: str
-    state: str
+    state: str = Field(description="capturing, processing, ready (layer 0), in_review, approved (garment layers) or failed (failure_reason says why).")
+    step: str | None = Field(None, description="The last processing step done: captured, fused, then fitted (layer 0) or extracted (garment layers).")
     failure_reason: str | None
     capture: dict[str, Any]
     approved_artifact_id: int | None
