@@ -159,3 +159,77 @@ def test_subject_partly_outside_the_crop_is_warned(naked_rotation):
     scan = fuse_rotation(rotation, FusionSettings(frame_step=4, crop_radius=0.35))
     assert any("capture cylinder" in w for w in scan.meta["warnings"])
     assert np.hypot(scan.vertices[:, 0], scan.vertices[:, 2]).max() < 0.35 + 0.05
+
+
+def test_reangle_reintegrates_with_the_final_angles(naked_rotation):
+    """Frames added with angles 1 degree off, then given their true angles: the Scan is the one
+    fused with the true angles from the start (and a change under the tolerance integrates nothing again)."""
+    from pipeline.fusion import Fusion
+
+    rotation = read_rotation(naked_rotation)
+    s = FusionSettings(voxel_size=0.006, frame_step=3, target_vertices=15000)
+    frames = list(rotation.frames())
+    true = np.array([f.angle_deg for f in frames])
+    right, wrong = (Fusion(rotation.K, rotation.width, rotation.height, rotation.camera_to_turntable, s) for _ in range(2))
+    for f in frames:
+        right.add(f.depth, f.color, f.angle_deg)
+        wrong.add(f.depth, f.color, f.angle_deg + 1.0)
+    assert wrong.reangle(true) == pytest.approx(1.0)
+    assert wrong.reangle(true + 0.01) == pytest.approx(0.01)  # under 0.02 degree: kept as integrated
+    a, b = right.finish(), wrong.finish()
+    assert abs(len(a.vertices) - len(b.vertices)) <= 0.01 * len(a.vertices)
+    import scipy.spatial
+
+    d = scipy.spatial.cKDTree(a.vertices).query(b.vertices)[0]
+    assert np.mean(d) < 2e-4, np.mean(d)  # metres
+    with pytest.raises(ValueError, match="angles for"):
+        right.reangle(true[:-1])
+
+
+def test_live_fusion_during_a_capture_gives_the_scan_of_the_stored_rotation(subject, tmp_path):
+    """Capture through the simulated turntable and virtual camera with the live fusion attached:
+    frames are fused while the platter turns, the provisional angles agree with the manifest's,
+    and the Scan matches fusing the stored Rotation afterwards; the spool is gone and the
+    fusion process has ended."""
+    import scipy.spatial
+    import trimesh
+
+    from station.capture import CaptureSettings, capture_rotation
+    from station.live_fusion import LiveFusion
+    from station.rig import open_camera, open_turntable
+
+    s = FusionSettings(voxel_size=0.006, frame_step=1, target_vertices=15000)
+    with open_turntable("simulated", 20.0) as (tt, sim):
+        with open_camera(f"virtual:{subject}:0", tt, sim, time_scale=20.0, fps=5.0) as cam:
+            K = cam.intrinsics
+            live = LiveFusion(tmp_path / "spool", K.matrix, K.width, K.height, cam.extrinsics, s, preview_every=0.5)
+            manifest = capture_rotation(cam, tt, tmp_path / "rotation", CaptureSettings(seconds=12.0, time_scale=20.0), on_frame=live.on_frame)
+    preview = live.preview()
+    meta, faces = live.finish(manifest, tmp_path / "scan.ply", {"note": "live"})
+    assert not (tmp_path / "spool").exists() and not live._proc.is_alive()
+    assert meta["note"] == "live" and meta["frames_seen"] == len(manifest["frames"])
+    assert meta["live"]["frames_fused_during_turn"] > 0 and meta["live"]["provisional_angle_error_max_deg"] < 0.02, meta["live"]
+    assert preview is None or (len(preview[1]) > 0 and preview[2].max() < len(preview[1]))
+    offline = fuse_rotation(read_rotation(tmp_path / "rotation"), s)
+    scan = trimesh.load(tmp_path / "scan.ply", process=False)
+    assert abs(len(scan.vertices) - len(offline.vertices)) <= 0.01 * len(offline.vertices) and faces == len(scan.faces)
+    d = scipy.spatial.cKDTree(offline.vertices).query(np.asarray(scan.vertices))[0]
+    assert np.mean(d) < 1e-4, np.mean(d)  # metres: the same frames, the same angles
+
+
+def test_live_fusion_refuses_frames_that_are_not_the_rotations(subject, tmp_path):
+    """A manifest whose frames the live fusion did not see (another capture's) is refused, not fused."""
+    from station.capture import CaptureSettings, capture_rotation
+    from station.live_fusion import LiveFusion, LiveFusionError
+    from station.rig import open_camera, open_turntable
+
+    s = FusionSettings(voxel_size=0.008, frame_step=1, target_vertices=5000)
+    with open_turntable("simulated", 20.0) as (tt, sim):
+        with open_camera(f"virtual:{subject}:0", tt, sim, time_scale=20.0, fps=5.0) as cam:
+            K = cam.intrinsics
+            live = LiveFusion(tmp_path / "spool", K.matrix, K.width, K.height, cam.extrinsics, s, preview_every=0)
+            manifest = capture_rotation(cam, tt, tmp_path / "rotation", CaptureSettings(seconds=10.0, time_scale=20.0), on_frame=live.on_frame)
+    shifted = {**manifest, "frames": [{**f, "t": f["t"] + 0.5} for f in manifest["frames"]]}
+    with pytest.raises(LiveFusionError, match="not the rotation's"):
+        live.finish(shifted, tmp_path / "scan.ply")
+    assert not (tmp_path / "scan.ply").exists() and not (tmp_path / "spool").exists()
