@@ -50,7 +50,9 @@ export interface Scan {
   version: number;
   garment: string | null;
   source: string;
-  state: "capturing" | "processing" | "ready" | "failed" | string;
+  state: "capturing" | "processing" | "ready" | "in_review" | "approved" | "failed" | string;
+  /** The last processing step done: captured, fused, then fitted (layer 0) or extracted. */
+  step?: "captured" | "fused" | "fitted" | "extracted" | string | null;
   failure_reason: string | null;
   capture: Record<string, unknown>;
   created_at: string | null;

@@ -265,7 +265,9 @@ export async function consolePage(app: App, root: HTMLElement, params: string[])
       tbody.append(h("tr", { "data-layer": k, "data-state": l?.state ?? "planned" },
         h("th", { scope: "row" }, String(k)),
         h("td", {}, garmentName(garment)),
-        h("td", {}, l ? stateBadge(l.state) : h("span", { class: "muted" }, "not scanned"), l?.scan.failure_reason ? h("div", { class: "fault small" }, l.scan.failure_reason) : null),
+        h("td", {}, l ? stateBadge(l.state) : h("span", { class: "muted" }, "not scanned"),
+          l?.state === "processing" && l.scan.step ? h("span", { class: "muted small", "data-testid": `step-${k}` }, ` ${l.scan.step}`) : null,
+          l?.scan.failure_reason ? h("div", { class: "fault small" }, l.scan.failure_reason) : null),
         h("td", { class: "small" }, l ? `v${l.scan.version}${l.versions.length > 1 ? ` of ${l.versions.length}` : ""}${scanArt ? `, ${scanArt.meta?.vertices ?? "?"} vertices` : ""}` : ""),
         h("td", {}, actions)));
     }
