@@ -193,7 +193,7 @@ def capture_rotation(
         camera: an open camera.
         turntable: a connected, unlocked turntable.
         out_dir: the Rotation folder to create (must not exist).
-        progress: called with {"angle_deg", "fraction", "frames", "phase"} as the capture goes.
+        progress: called with {"angle_deg" (turned so far), "fraction", "frames", "phase"} as the capture goes.
         axis: the stored turntable-axis calibration, recorded in the manifest.
         metadata: extra fields for the manifest (camera and turntable descriptions, subject).
         on_frame: called with each frame as it is recorded, the paths of its depth and colour
@@ -221,7 +221,9 @@ def capture_rotation(
     angle_now = {"deg": 0.0, "fraction": 0.0}
 
     def on_turn(angle_deg: float, fraction: float) -> None:
-        angle_now["deg"], angle_now["fraction"] = angle_deg, fraction
+        # Reported as degrees turned in this rotation (the controller's position counts on
+        # over every turn since it was homed).
+        angle_now["deg"], angle_now["fraction"] = fraction * abs(settings.degrees), fraction
 
     try:
         # Frames exposed before the turn starts are not part of it.
