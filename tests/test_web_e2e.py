@@ -413,6 +413,36 @@ def test_segmentation_review(page, api, poller, openapi):
     shot(page, "11-review-approved")
 
 
+def test_animate_the_scanned_character(page, poller, openapi):
+    """The approval above made the dressed character from the scans: 1 s of a library clip in the
+    three modes from the animation page (the full preview is tested on a virtual subject in
+    test_web_animation_e2e.py); every view draws the scanned body, and scrubbing changes them all."""
+    _need(openapi, "GET /sessions/{session_id}/clips", "POST /sessions/{session_id}/animations", "GET /sessions/{session_id}/animations")
+    sid = RESULTS["session_id"]
+    wait_for(lambda: poller.get(f"/sessions/{sid}/character").status_code == 200, 240, "the dressed character", interval=1.0)
+    clips = [c["id"] for c in poller.get(f"/sessions/{sid}/clips").json()["items"] if not c["error"]]
+    if "games105_walk60.bvh" not in clips:
+        pytest.skip("the shared motion clips are not in the station's mocap_dir")
+    page.goto(page.url.split("#")[0] + f"#/session/{sid}")
+    page.get_by_test_id("animation-link").click()
+    wait_js(page, "!document.querySelector('[data-testid=animate]')?.disabled", 60, "the animate button (the page sees the character and the clips)")
+    page.get_by_test_id("anim-clip").select_option("games105_walk60.bvh")
+    page.get_by_test_id("anim-seconds").fill("1")
+    t0 = time.monotonic()
+    page.get_by_test_id("animate").click()
+    page.locator("main[data-state=ready]").wait_for(timeout=300_000)
+    RESULTS["animation_seconds"] = round(time.monotonic() - t0, 1)
+    views = page.evaluate("window.layerscan.hooks.animationViews()")
+    assert [v["mode"] for v in views] == ["lbs", "physics", "blend"] and all(v["drawn"] > 0.02 for v in views), views
+    canvases = "[...document.querySelectorAll('.anim-view canvas')].map((c) => c.toDataURL())"
+    before = page.evaluate(canvases)
+    page.get_by_test_id("scrub").fill("25")
+    assert page.locator("main").get_attribute("data-frame") == "25"
+    assert all(a != b for a, b in zip(before, page.evaluate(canvases)))
+    assert_accessible(page)
+    shot(page, "11b-animation-scanned")
+
+
 def test_plot_fusion_drift(page):
     """The plots page draws the fusion drift over the rotation of both layers (from scan.json)."""
     sid = RESULTS["session_id"]

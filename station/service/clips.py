@@ -33,8 +33,9 @@ import sqlalchemy as sa
 
 CLIP_FILE = "clip.bvh"
 UPLOAD_PREFIX = "upload:"
-# A library clip's file name (no folders, no hidden files) or upload:<artifact id>.
-CLIP_ID_PATTERN = r"^(upload:[0-9]{1,10}|[A-Za-z0-9][A-Za-z0-9._ -]{0,126}\.[bB][vV][hH])$"
+# A library clip's file name (no folders, no hidden files) or upload:<artifact id> (9 digits at most:
+# ids are 32-bit integers on PostgreSQL).
+CLIP_ID_PATTERN = r"^(upload:[0-9]{1,9}|[A-Za-z0-9][A-Za-z0-9._ -]{0,126}\.[bB][vV][hH])$"
 _CLIP_ID = re.compile(CLIP_ID_PATTERN)
 NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._ -]{0,126}$"
 
