@@ -511,7 +511,8 @@ def test_browse_sessions_subjects_audit_events(page):
     page.locator("#audit-actor").fill("test (")  # the browser's token (admin_token's name), not the tests' poller
     page.get_by_role("button", name="Filter").click()
     audit = page.get_by_test_id("audit-table")
-    audit.get_by_role("cell", name="/api/v1/sessions", exact=True).first.wait_for()
+    # The page shows the newest entries: the session's creation may be far down by now, its reads are not.
+    audit.get_by_role("cell", name=f"/api/v1/sessions/{RESULTS['session_id']}", exact=True).first.wait_for()
     assert audit.locator("tr", has_text="/captures").count() >= 2
     shot(page, "17-browse-audit")
     page.get_by_role("tab", name="Events").click()
