@@ -186,6 +186,21 @@ def test_reangle_reintegrates_with_the_final_angles(naked_rotation):
         right.reangle(true[:-1])
 
 
+def _capture_fused_live(subject: Path, tmp_path: Path, settings: FusionSettings, seconds: float, preview_every: float):
+    """A rotation of the naked subject captured through the simulated turntable (time scale 20)
+    and the virtual camera (5 frames/s) with a LiveFusion attached; returns (live, manifest)."""
+    from station.capture import CaptureSettings, capture_rotation
+    from station.live_fusion import LiveFusion
+    from station.rig import open_camera, open_turntable
+
+    with open_turntable("simulated", 20.0) as (tt, sim):
+        with open_camera(f"virtual:{subject}:0", tt, sim, time_scale=20.0, fps=5.0) as cam:
+            K = cam.intrinsics
+            live = LiveFusion(tmp_path / "spool", K.matrix, K.width, K.height, cam.extrinsics, settings, preview_every=preview_every)
+            manifest = capture_rotation(cam, tt, tmp_path / "rotation", CaptureSettings(seconds=seconds, time_scale=20.0), on_frame=live.on_frame)
+    return live, manifest
+
+
 def test_live_fusion_during_a_capture_gives_the_scan_of_the_stored_rotation(subject, tmp_path):
     """Capture through the simulated turntable and virtual camera with the live fusion attached:
     frames are fused while the platter turns, the provisional angles agree with the manifest's,
@@ -194,16 +209,8 @@ def test_live_fusion_during_a_capture_gives_the_scan_of_the_stored_rotation(subj
     import scipy.spatial
     import trimesh
 
-    from station.capture import CaptureSettings, capture_rotation
-    from station.live_fusion import LiveFusion
-    from station.rig import open_camera, open_turntable
-
     s = FusionSettings(voxel_size=0.006, frame_step=1, target_vertices=15000)
-    with open_turntable("simulated", 20.0) as (tt, sim):
-        with open_camera(f"virtual:{subject}:0", tt, sim, time_scale=20.0, fps=5.0) as cam:
-            K = cam.intrinsics
-            live = LiveFusion(tmp_path / "spool", K.matrix, K.width, K.height, cam.extrinsics, s, preview_every=0.5)
-            manifest = capture_rotation(cam, tt, tmp_path / "rotation", CaptureSettings(seconds=12.0, time_scale=20.0), on_frame=live.on_frame)
+    live, manifest = _capture_fused_live(subject, tmp_path, s, seconds=12.0, preview_every=0.5)
     preview = live.preview()
     meta, faces = live.finish(manifest, tmp_path / "scan.ply", {"note": "live"})
     assert not (tmp_path / "spool").exists() and not live._proc.is_alive()
@@ -219,16 +226,9 @@ def test_live_fusion_during_a_capture_gives_the_scan_of_the_stored_rotation(subj
 
 def test_live_fusion_refuses_frames_that_are_not_the_rotations(subject, tmp_path):
     """A manifest whose frames the live fusion did not see (another capture's) is refused, not fused."""
-    from station.capture import CaptureSettings, capture_rotation
-    from station.live_fusion import LiveFusion, LiveFusionError
-    from station.rig import open_camera, open_turntable
+    from station.live_fusion import LiveFusionError
 
-    s = FusionSettings(voxel_size=0.008, frame_step=1, target_vertices=5000)
-    with open_turntable("simulated", 20.0) as (tt, sim):
-        with open_camera(f"virtual:{subject}:0", tt, sim, time_scale=20.0, fps=5.0) as cam:
-            K = cam.intrinsics
-            live = LiveFusion(tmp_path / "spool", K.matrix, K.width, K.height, cam.extrinsics, s, preview_every=0)
-            manifest = capture_rotation(cam, tt, tmp_path / "rotation", CaptureSettings(seconds=10.0, time_scale=20.0), on_frame=live.on_frame)
+    live, manifest = _capture_fused_live(subject, tmp_path, FusionSettings(voxel_size=0.008, frame_step=1, target_vertices=5000), seconds=10.0, preview_every=0)
     shifted = {**manifest, "frames": [{**f, "t": f["t"] + 0.5} for f in manifest["frames"]]}
     with pytest.raises(LiveFusionError, match="not the rotation's"):
         live.finish(shifted, tmp_path / "scan.ply")
