@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from station.service.harness import FAST, StationProcess, admin_token, virtual_character, wait_for
+from station.service.harness import FAST, serve_for_tests, virtual_character, wait_for
 
 MOCAP = Path(__file__).resolve().parents[2] / "shared" / "data" / "mocap"
 WALK = MOCAP / "games105_walk60.bvh"
@@ -34,14 +34,8 @@ def station(tmp_path_factory):
     d = tmp_path_factory.mktemp("animation-station")
     # No devices: nothing here captures, and the virtual camera's subject need not be built.
     settings = {**FAST, "data_dir": d / "data", "devices": False, "job_lease_seconds": 30.0, "max_clip_bytes": CLIP_LIMIT, "mocap_dir": MOCAP}
-    token = admin_token(settings)
     STATE.update(virtual_character(settings, name="dressed subject", layers=("tshirt",)), data_dir=d / "data")
-    st = StationProcess(settings, d / "station.log").start()
-    yield st, token
-    code = st.stop()
-    log = st.log()
-    assert code == 0, log[-3000:]
-    assert "Traceback" not in log, log[-5000:]
+    yield from serve_for_tests(settings, d)
 
 
 @pytest.fixture(scope="module")

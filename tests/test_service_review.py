@@ -20,7 +20,7 @@ import httpx
 import numpy as np
 import pytest
 
-from station.service.harness import FAST, StationProcess, admin_token, wait_for
+from station.service.harness import FAST, serve_for_tests, wait_for
 
 STATE: dict = {}
 
@@ -50,13 +50,7 @@ def receiver():
 def station(tmp_path_factory):
     d = tmp_path_factory.mktemp("review-station")
     settings = {**FAST, "data_dir": d / "data", "job_lease_seconds": 20.0}
-    token = admin_token(settings)
-    st = StationProcess(settings, d / "station.log").start()
-    yield st, token
-    code = st.stop()
-    log = st.log()
-    assert code == 0, log[-3000:]
-    assert "Traceback" not in log, log[-5000:]
+    yield from serve_for_tests(settings, d)
 
 
 @pytest.fixture(scope="module")

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from station.service.harness import FAST, StationProcess, admin_token, virtual_character, wait_for
+from station.service.harness import FAST, serve_for_tests, virtual_character, wait_for
 from test_web_e2e import SHOTS, assert_accessible, browser_page, dist, page, pytestmark, shot, wait_js  # noqa: F401  (fixtures and the skips)
 
 WALK = Path(__file__).resolve().parents[2] / "shared" / "data" / "mocap" / "games105_walk60.bvh"  # a real clip, beside the checkout
@@ -35,14 +35,8 @@ def station(tmp_path_factory, dist):
         pytest.skip(f"the shared motion clips are not at {WALK.parent}")
     d = tmp_path_factory.mktemp("web-animation-station")
     settings = {**FAST, "data_dir": d / "data", "devices": False, "job_lease_seconds": 30.0}
-    token = admin_token(settings)
     STATE.update(virtual_character(settings, name="dressed for the preview", layers=("tshirt", "skirt")))
-    st = StationProcess(settings, d / "station.log").start()
-    yield st, token
-    code = st.stop()
-    log = st.log()
-    assert code == 0, log[-3000:]
-    assert "Traceback" not in log, log[-5000:]
+    yield from serve_for_tests(settings, d)
 
 
 def test_animation_preview(page, station):

@@ -27,7 +27,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from station.service.harness import FAST, StationProcess, admin_token, free_port, wait_for
+from station.service.harness import FAST, admin_token, free_port, serve_for_tests, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 WEB = ROOT / "web"
@@ -89,13 +89,7 @@ def station(tmp_path_factory, static_server):
         "job_lease_seconds": 30.0,
         "cors_origins": json.dumps([static_server]),
     }
-    token = admin_token(settings)
-    st = StationProcess(settings, d / "station.log").start()
-    yield st, token
-    code = st.stop()
-    log = st.log()
-    assert code == 0, log[-3000:]
-    assert "Traceback" not in log, log[-5000:]
+    yield from serve_for_tests(settings, d)
 
 
 @pytest.fixture(scope="module")

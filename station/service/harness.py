@@ -156,6 +156,19 @@ def admin_token(settings: dict[str, Any], role: str = "admin", name: str = "test
     return token
 
 
+def serve_for_tests(settings: dict[str, Any], folder: Path):
+    """A pytest fixture's body: a station on ``settings`` (its log in ``folder``) and an admin
+    token; yields (station, token), then stops it and checks it stopped cleanly, with no
+    traceback in its log."""
+    token = admin_token(settings)
+    st = StationProcess(settings, Path(folder) / "station.log").start()
+    yield st, token
+    code = st.stop()
+    log = st.log()
+    assert code == 0, log[-3000:]
+    assert "Traceback" not in log, log[-5000:]
+
+
 def virtual_character(settings: dict[str, Any], name: str = "animation subject", layers: tuple[str, ...] = ("tshirt",), seed: int = 3) -> dict[str, int]:
     """A session whose DressedCharacter is a virtual subject's exact garments (what ``station
     character`` writes), put straight into the station's database and artifact store (migrating
