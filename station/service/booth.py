@@ -39,7 +39,7 @@ import sqlalchemy as sa
 from station.service import events
 from station.service.db import Database, utcnow
 from station.service.jobs import artifact_dict, fail_scan, job_dict, plan_session, record_artifact, scan_dict
-from station.service.models import Calibration, Job, Scan, SubjectSession
+from station.service.models import Artifact, Calibration, Job, Scan, SubjectSession
 from station.service.settings import ServiceSettings
 from station.service.storage import ArtifactStore
 
@@ -458,6 +458,8 @@ class Booth:
                 job = db.get(Job, job_id)
                 if job is None or job.state != "running" or job.lease_owner != self.owner:
                     log.info("the fuse job %s was cancelled or taken over while the live fusion finished; its Scan is not kept", job_id)
+                    if db.scalar(sa.select(Artifact.id).where(Artifact.path == stored.path).limit(1)) is None:
+                        shutil.rmtree(self.store.folder(stored.path), ignore_errors=True)
                     return
                 art, created = record_artifact(db, session_id=session_id, scan_id=scan_id, layer=job.layer, kind=FUSE.produces, stored=stored,
                                                inputs_key=job.inputs_key, meta=fuse_summary(meta, faces), job_id=job_id)  # fmt: skip
