@@ -129,6 +129,9 @@ def fusion(seconds: float = 30.0, fps: float = 30.0, time_scale: float = 10.0) -
             vis = visible_samples(truth, rotation.K, rotation.width, rotation.height, rotation.camera_to_turntable, np.arange(0, 360, 10))
             acc = scan_accuracy(np.asarray(mesh.vertices), np.asarray(mesh.faces), truth, vis)
             fusion_s = float(meta["live"]["frame_seconds"])
+            # The frames' angles (from the turntable's time-stamped reports) against where the
+            # virtual platter really was: a busy host stamps reports late, which shows here first.
+            angle_err = np.abs(np.array([f["angle_deg"] - f["truth_angle_deg"] for f in manifest["frames"]]))
             results[name] = {
                 **acc,
                 "drift_deg": None if meta["loop_drift_deg"] is None else round(abs(meta["loop_drift_deg"]), 4),
@@ -141,6 +144,8 @@ def fusion(seconds: float = 30.0, fps: float = 30.0, time_scale: float = 10.0) -
                 "ms_per_frame": round(1000 * fusion_s / max(len(manifest["frames"]), 1), 2),
                 "mesh_ready_seconds": round(ready, 3),
                 "vertices": meta["vertices"],
+                "frame_angle_error_deg": {"mean": round(float(angle_err.mean()), 4), "max": round(float(angle_err.max()), 4)},
+                "live": meta["live"],
             }
             print(f"{name}: {json.dumps(results[name])}", flush=True)
     worst = {
