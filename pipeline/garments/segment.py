@@ -11,8 +11,14 @@ with, for vertex i, the log-odds of "garment" L_i = P_i + D_i + C_i (symbols -> 
 - P_i, the template prior (``templates.py``): ``prior_logodds`` per OUT / BAND / CORE;
 - D_i, how far the new scan stands out from the previous layer: with o_i the signed distance of
   scan vertex i to the previous surface posed inside scan k (``offset``, positive outside),
-  D_i = clip((o_i - o_0) / s_o, -D_max, D_max): a garment stands out by its thickness plus air,
-  the previous layer re-scanned lies on itself within the scan noise;
+  D_i = clip((o_i - b_i - o_0) / s_o, -D_max, D_max): a garment stands out by its thickness plus
+  air, the previous layer re-scanned lies on itself up to the drift b_i.  The drift is what the
+  articulated ICP cannot undo between two scans: breathing swells the chest and belly by
+  millimetres, a slightly different posture bends the torso (a t-shirt stood 3-7 mm off itself
+  above new trousers' waistband on one bench subject, enough to be taken for the trousers).  It
+  is measured where the new garment cannot be (the template's OUT, where the scan re-scans the
+  previous layer; vertices standing out more than ``drift_outlier`` are left out as something new)
+  and carried smoothly over the rest (:func:`offset_drift`);
 - C_i, colour change: with c_i the scan colour (CIE Lab), c'_i the previous layer's colour at the
   same place and c_g the new garment's colour (the median over vertices the template and the offset
   agree on), C_i = clip((|c_i - c'_i| - |c_i - c_g|) / s_c, -C_max, C_max), |.| the colour
@@ -79,6 +85,9 @@ class SegmentSettings:
         min_hem_length: boundary loops of the cut garment shorter than this are pinholes, capped, metres.
         max_hole_area: a loop whose outside on the scan is a patch smaller than this is a hole, capped, m^2.
         hem_smoothing: smoothing passes of the indicator before the level-set cut.
+        drift_smoothness, drift_reach, drift_max, drift_outlier: the drift b (:func:`offset_drift`):
+            lambda_b, how far (metres) it carries from where it is measured, its bound and the
+            offset (metres) above which a vertex is no measurement of it.
     """
 
     prior_logodds: tuple[float, float, float] = (-5.0, 0.0, 1.5)
@@ -99,6 +108,10 @@ class SegmentSettings:
     min_hem_length: float = 0.1
     max_hole_area: float = 0.01
     hem_smoothing: int = 3
+    drift_smoothness: float = 10.0
+    drift_reach: float = 0.2
+    drift_max: float = 0.006
+    drift_outlier: float = 0.012
 
 
 @dataclasses.dataclass
@@ -141,6 +154,7 @@ class Segmentation:
         garment: the :class:`GarmentCut`.
         hems: ordered vertex loops (into ``garment.vertices``) of the garment's boundary, longest first.
         offset: (N,) o_i, metres (NaN where the previous surface has no point under it).
+        drift: (N,) b_i, metres (:func:`offset_drift`; zeros for a painted labelling).
         logodds: (N,) L_i before the cut; evidence: (N,) D_i + C_i.
         confidence: score of the given type (see the module docstring).
         type_scores: score of every type.
@@ -152,6 +166,7 @@ class Segmentation:
     garment: GarmentCut
     hems: list[np.ndarray]
     offset: np.ndarray
+    drift: np.ndarray
     logodds: np.ndarray
     evidence: np.ndarray
     confidence: float
@@ -322,8 +337,31 @@ def hem_loops(faces: np.ndarray) -> list[np.ndarray]:
     return loops
 
 
+def cap_loop(vertices: np.ndarray, loop: np.ndarray) -> np.ndarray:
+    """(L - 2, 3) triangles closing a boundary loop, by ear clipping with the shortest diagonal first.
+
+    The loop runs its edges as their faces do; the cap runs them the other way.  A fan from one
+    vertex over a loop that is not flat (a hole in an armpit) makes long slivers folded over each
+    other, faces pointing into the body, so that a layer stacked over them is "inside" there (a
+    long-sleeve vertex over a t-shirt's shoulder on the bench); cutting off, each time, the corner
+    whose closing edge is shortest keeps the cap's triangles short and following the rim.
+    """
+    P = np.asarray(vertices, dtype=np.float64)
+    ring = [int(x) for x in loop]
+    tris = []
+    while len(ring) > 3:
+        r = np.asarray(ring)
+        diag = np.linalg.norm(P[np.roll(r, 1)] - P[np.roll(r, -1)], axis=1)
+        i = int(np.argmin(diag))
+        a, b, c = ring[i - 1], ring[i], ring[(i + 1) % len(ring)]
+        tris.append((c, b, a))
+        del ring[i]
+    tris.append((ring[2], ring[1], ring[0]))
+    return np.asarray(tris, dtype=np.int64)
+
+
 def cap_holes(vertices: np.ndarray, faces: np.ndarray, max_perimeter: float) -> tuple[np.ndarray, np.ndarray]:
-    """Close each boundary loop shorter than ``max_perimeter`` round with a fan from its first vertex.
+    """Close each boundary loop shorter than ``max_perimeter`` round (:func:`cap_loop`).
 
     A fused scan has small holes where no camera looked (armpits, under the chin); capped, they
     take the label of what surrounds them instead of breaking a hem.  No vertex is added (a
@@ -336,8 +374,7 @@ def cap_holes(vertices: np.ndarray, faces: np.ndarray, max_perimeter: float) -> 
         p = V[loop]
         if len(loop) < 3 or np.linalg.norm(p - np.roll(p, -1, axis=0), axis=1).sum() > max_perimeter:
             continue
-        # The loop runs its edges as their faces do; the cap runs them the other way.
-        caps.append(np.c_[np.full(len(loop) - 2, loop[0]), loop[2:], loop[1:-1]])
+        caps.append(cap_loop(V, loop))
     if not caps:
         return V, F
     return V, np.concatenate([F, *caps])
@@ -387,6 +424,40 @@ def graph_cut(cost_fg: np.ndarray, cost_bg: np.ndarray, edges: np.ndarray, weigh
     fg = np.zeros(N + 2, dtype=bool)
     fg[reach] = True
     return fg[:N]
+
+
+def offset_drift(
+    offset: np.ndarray, measured: np.ndarray, vertices: np.ndarray, edges: np.ndarray, settings: SegmentSettings = SegmentSettings()
+) -> np.ndarray:
+    """(N,) b, how far the re-scanned previous layer stands off its aligned copy, metres.
+
+    Measured at the vertices in ``measured`` (where the new garment cannot be) whose offset is
+    finite and at most ``drift_outlier`` in size, and carried smoothly over the scan: b minimises
+
+        sum_measured (b_i - o_i)^2 + lambda_b sum_edges (b_i - b_j)^2 + mu sum_i b_i^2,
+
+    mu = lambda_b (mean edge length / ``drift_reach``)^2, so b follows the measured drift (smoothed
+    over a few edges), fades out over about ``drift_reach`` away from where it was measured and is
+    0 where nothing was; clipped to +-``drift_max`` (as are the measurements).
+
+    Args:
+        offset: (N,) o_i (NaN where unknown).  measured: (N,) bool.  vertices: (N, 3).  edges: (E, 2).
+    """
+    import scipy.sparse.linalg
+
+    s = settings
+    n = len(offset)
+    o = np.asarray(offset, dtype=np.float64)
+    use = np.asarray(measured, dtype=bool) & np.isfinite(o) & (np.abs(np.nan_to_num(o)) <= s.drift_outlier)
+    if not use.any():
+        return np.zeros(n)
+    A = scipy.sparse.coo_matrix((np.ones(2 * len(edges)), (np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])), shape=(n, n)).tocsr()
+    L = scipy.sparse.diags(np.asarray(A.sum(1)).ravel()) - A
+    mean_edge = float(np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1).mean())
+    mu = s.drift_smoothness * (mean_edge / s.drift_reach) ** 2
+    M = scipy.sparse.diags(use.astype(np.float64) + mu) + s.drift_smoothness * L
+    rhs = np.where(use, np.clip(np.nan_to_num(o), -s.drift_max, s.drift_max), 0.0)
+    return np.clip(scipy.sparse.linalg.spsolve(M.tocsc(), rhs), -s.drift_max, s.drift_max)
 
 
 def offsets(scan_vertices: np.ndarray, previous: Surface) -> np.ndarray:
@@ -451,20 +522,22 @@ def segment_garment(
     tv = np.asarray(template_values)
     all_templates = {k: np.asarray(v) for k, v in (all_templates or {}).items()}
     area = vertex_areas(V, F)
+    E = edges_of(F)
     o = offsets(V, previous)
-    D = np.clip((np.nan_to_num(o, nan=s.offset_zero) - s.offset_zero) / s.offset_scale, -s.offset_max, s.offset_max)
+    drift = offset_drift(o, tv == OUT, V, E, s)
+    o_rel = o - drift  # how far the scan stands out from the previous layer as re-scanned
+    D = np.clip((np.nan_to_num(o_rel, nan=s.offset_zero) - s.offset_zero) / s.offset_scale, -s.offset_max, s.offset_max)
     lab = srgb_to_lab(colors)
     lab_prev = srgb_to_lab(previous_colors_at)
     d_prev = _colour_distance(lab, lab_prev, s.lightness_weight)
-    E = edges_of(F)
     # Colour is evidence only where both scans' colours are sound: a fused scan whose colours came
     # out as noise (neighbouring vertices far apart in colour everywhere) gives none.
     noise = max(float(np.median(_colour_distance(lab[E[:, 0]], lab[E[:, 1]], s.lightness_weight))),
                 float(np.median(_colour_distance(lab_prev[E[:, 0]], lab_prev[E[:, 1]], s.lightness_weight))))  # fmt: skip
     colour_ok = noise < s.max_colour_noise
-    seed = (tv == CORE) & (np.nan_to_num(o, nan=0.0) > s.seed_offset)
+    seed = (tv == CORE) & (np.nan_to_num(o_rel, nan=0.0) > s.seed_offset)
     if seed.sum() < 50:
-        seed = (tv != OUT) & (np.nan_to_num(o, nan=0.0) > s.seed_offset)
+        seed = (tv != OUT) & (np.nan_to_num(o_rel, nan=0.0) > s.seed_offset)
     if colour_ok and seed.sum() >= 50:
         c_g = np.median(lab[seed], axis=0)
         d_g = _colour_distance(lab, c_g, s.lightness_weight)
@@ -498,9 +571,10 @@ def segment_garment(
         "colour_evidence": bool(c_g is not None),
         "colour_noise": round(noise, 2),
         "cut_changed_vertices_vs_template": int((inside != (tv[:n0] == CORE)).sum()),
+        "offset_drift_mm": {"median": round(float(np.median(drift) * 1000), 2), "max_abs": round(float(np.abs(drift).max() * 1000), 2)},
     }
     return Segmentation(
-        labels=inside, face_labels=face_labels, garment=cut, hems=hems, offset=o[:n0], logodds=L[:n0],
+        labels=inside, face_labels=face_labels, garment=cut, hems=hems, offset=o[:n0], drift=drift[:n0], logodds=L[:n0],
         evidence=evidence[:n0], confidence=scores[garment], type_scores=scores, figures=fig,
     )  # fmt: skip
 
@@ -522,7 +596,7 @@ def cut_garment(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, set
     fg = np.asarray(labels, dtype=bool)
     inside, face_labels, cut, hems, fig = _cut(V, F, edges_of(F), n0, f0, src, fg, vertex_areas(V, F), s)
     nan = np.full(n0, np.nan)
-    return Segmentation(labels=inside, face_labels=face_labels, garment=cut, hems=hems, offset=nan, logodds=nan, evidence=nan,
+    return Segmentation(labels=inside, face_labels=face_labels, garment=cut, hems=hems, offset=nan, drift=np.zeros(n0), logodds=nan, evidence=nan,
                         confidence=1.0, type_scores={}, figures=fig)  # fmt: skip
 
 
@@ -534,8 +608,12 @@ def _cut(V, F, E, n0, f0, src, fg, area, s):
     # no openings: capped.  Cap centres carry the attributes of their nearest vertex.
     gf, pinches = _unpinch(cut.faces.astype(np.int64), len(cut.vertices))
     _, gf = cap_holes(cut.vertices, gf, s.min_hem_length)
-    # A loop whose outside on the scan is only a small patch (the garment surrounds it: a hole the
-    # scan has in an armpit, cut open by the un-pinching) is no opening either: capped.
+    # A loop whose outside on the scan is only a small patch (the garment surrounds it) is no
+    # opening either: capped.  Nor is a loop with no outside at all, one that runs along scan
+    # vertices inside the garment instead of crossing the level set: a hole the scan has in an
+    # armpit or the crotch, or one the un-pinching opened there; capped when it is shorter round
+    # than the scan holes capped before the cut (longer: where the scan itself ends, e.g. at a
+    # coat's hem, which is an opening).
     k, comp = _components(len(V), E, f <= 0.5)
     comp_area = np.bincount(comp[comp >= 0], weights=area[comp >= 0], minlength=max(k, 1))
     holes = []
@@ -543,8 +621,13 @@ def _cut(V, F, E, n0, f0, src, fg, area, s):
         a, b = cut.source_a[loop], cut.source_b[loop]
         outside = np.where(f[a] <= 0.5, a, b)
         c = np.unique(comp[outside][comp[outside] >= 0])
-        if len(c) and comp_area[c].sum() < s.max_hole_area:
-            holes.append(np.c_[np.full(len(loop) - 2, loop[0]), loop[2:], loop[1:-1]])
+        if len(c):
+            hole = comp_area[c].sum() < s.max_hole_area
+        else:
+            p = cut.vertices[loop]
+            hole = float(np.linalg.norm(p - np.roll(p, -1, axis=0), axis=1).sum()) < s.max_hole_perimeter
+        if hole:
+            holes.append(cap_loop(cut.vertices, loop))
     if holes:
         gf = np.concatenate([gf, *holes])
     cut = GarmentCut(cut.vertices, gf.astype(np.int32), src[cut.source_a], src[cut.source_b], cut.t)
