@@ -132,6 +132,168 @@ def test_level_set_cut_gives_one_simple_hem_per_opening():
     assert np.all(fi[np.setdiff1d(np.arange(len(fi)), on_level)] > 0.5 - 1e-9)
 
 
+def _tube(radius, n_theta=96, n_z=160, z0=-0.5, z1=0.5):
+    """An open tube along Y, radius(theta, y) in metres, outward faces: (V, 3), (F, 3)."""
+    th = np.linspace(0, 2 * np.pi, n_theta, endpoint=False)
+    T, Y = np.meshgrid(th, np.linspace(z0, z1, n_z))
+    R = radius(T, Y)
+    V = np.c_[(R * np.cos(T)).ravel(), Y.ravel(), (R * np.sin(T)).ravel()]
+    i = np.arange(n_z - 1)[:, None] * n_theta + np.arange(n_theta)[None]
+    j = np.arange(n_z - 1)[:, None] * n_theta + (np.arange(n_theta)[None] + 1) % n_theta
+    a, b, c, d = i.ravel(), j.ravel(), (i + n_theta).ravel(), (j + n_theta).ravel()
+    return V, np.r_[np.c_[a, c, b], np.c_[b, c, d]]
+
+
+def test_breathing_under_the_new_garment_is_not_taken_for_it():
+    """The previous layer re-scanned swollen by 5 mm (breathing) right up to the new garment's hem,
+    where the template may go either way: the drift measured where the garment cannot be is taken
+    off the offset, and the cut stops at the hem.  On offsets alone (drift off) the swollen band is
+    taken for the garment (the cause of bench subject 1's trousers at IoU 0.936)."""
+    from pipeline.garments.segment import SegmentSettings, segment_garment, vertex_areas
+    from pipeline.layering import Surface
+
+    r0 = 0.15
+    previous = Surface(*_tube(lambda T, Y: np.full_like(Y, r0)))
+    swell = lambda Y: 0.005 * np.clip((Y + 0.2) / 0.08, 0, 1)  # noqa: E731
+    hem = lambda Y: 0.010 / (1 + np.exp((Y + 0.1) / 0.004))  # noqa: E731  the garment below y = -0.1 stands out 10 mm
+    V, F = _tube(lambda T, Y: r0 + swell(Y) + hem(Y), z0=-0.45, z1=0.45)
+    y = V[:, 1]
+    tv = np.where(y > -0.04, OUT, np.where(y > -0.16, BAND, CORE))
+    grey = np.full((len(V), 3), 128, np.uint8)
+    area = vertex_areas(V, F)
+    true = y < -0.1
+
+    def iou(settings):
+        lab = segment_garment(V, F, grey, tv, previous, grey, "trousers", settings=settings).labels
+        return float(area[lab & true].sum() / area[lab | true].sum())
+
+    assert iou(SegmentSettings()) >= 0.95
+    assert iou(SegmentSettings(drift_max=0.0)) < 0.9
+
+
+def test_offset_drift_is_measured_where_the_garment_cannot_be():
+    from pipeline.garments.segment import SegmentSettings, edges_of, offset_drift
+
+    V, F = _tube(lambda T, Y: np.full_like(Y, 0.15), n_z=200, z0=-1.0, z1=1.0)
+    y = V[:, 1]
+    rng = np.random.default_rng(1)
+    o = 0.004 + rng.normal(0, 0.0005, len(V))  # the re-scan stands 4 mm off, with noise
+    o[y < 0] = 0.015  # a garment: where it is measured it is no drift
+    measured = y > 0.3
+    o[measured & (np.abs(y - 0.6) < 0.03)] = 0.02  # something new in the measured part: left out
+    o[::97] = np.nan
+    s = SegmentSettings()
+    b = offset_drift(o, measured, V, edges_of(F), s)
+    assert np.abs(np.median(b[measured & (y > 0.4)]) - 0.004) < 0.0005
+    assert np.abs(b[np.abs(y - 0.6) < 0.03] - 0.004).max() < 0.001
+    assert np.abs(b[y < -0.6]).max() < 0.0005  # far from any measurement: none
+    assert np.abs(b).max() <= s.drift_max
+    assert not offset_drift(o, np.zeros(len(V), bool), V, edges_of(F), s).any()
+
+
+def test_a_scan_hole_with_turned_rim_faces_is_no_hem():
+    """A scan hole whose rim faces are turned against their neighbours (seen in a fused scan's
+    crotch): the cut's un-pinching opens it along scan vertices inside the garment; such a loop
+    (no level-set crossing on it, short) is a hole, capped, not a third hem of a band."""
+    from pipeline.garments.segment import cut_garment
+
+    n_theta = 96
+    V, F = _tube(lambda T, Y: np.full_like(Y, 0.15), n_theta=n_theta)
+    v0 = 80 * n_theta + 10  # a vertex in the middle of the tube
+    around = np.flatnonzero((F == v0).any(1))
+    keep = np.ones(len(F), bool)
+    keep[around] = False
+    rim = np.flatnonzero(keep & (np.isin(F, np.unique(F[around])).sum(1) >= 2))
+    F = F.copy()
+    F[rim[:2]] = F[rim[:2]][:, ::-1]
+    seg = cut_garment(V, F[keep], np.abs(V[:, 1]) < 0.2)
+    assert len(seg.hems) == 2 and simple_loops(seg.hems), seg.figures
+    assert seg.figures["holes_capped"] >= 1
+    np.testing.assert_allclose(seg.figures["hem_lengths_m"], 2 * np.pi * 0.15, rtol=0.01)
+
+
+def test_hole_caps_follow_the_rim():
+    from pipeline.garments.segment import cap_loop
+
+    # A saddle-shaped hole rim 0.1 m across: a fan from one corner spans it with 44 slivers
+    # longer than 5 cm; the ear clipping keeps most triangles short, along the rim.
+    t = np.linspace(0, 2 * np.pi, 60, endpoint=False)
+    rim = np.c_[0.05 * np.cos(t), 0.02 * np.cos(2 * t), 0.05 * np.sin(t)]
+    caps = cap_loop(rim, np.arange(60))
+    assert caps.shape == (58, 3) and len(np.unique(np.sort(caps, axis=1), axis=0)) == 58
+    longest = np.linalg.norm(rim[caps] - rim[np.roll(caps, 1, axis=1)], axis=2).max(1)
+    assert (longest > 0.05).sum() < 12
+    # the cap runs the rim the other way: together with a strip along the rim, no edge is used twice the same way
+    d = np.concatenate([caps[:, [0, 1]], caps[:, [1, 2]], caps[:, [2, 0]], np.c_[np.arange(60), (np.arange(60) + 1) % 60]])
+    assert len(np.unique(d, axis=0)) == len(d)
+
+
+def test_a_point_outside_by_the_rays_is_pushed_out_not_in():
+    """Body surface: where the ray parity overrules the closest face (a face turned inwards), the
+    gradient turns too, so Eq. 7 pushes a point just outside away from the body, not into it."""
+    import open3d as o3d
+
+    from pipeline.garments.layer import GuardedSurface
+    from pipeline.layering import push_out
+
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.1)
+    V, F = np.asarray(sphere.vertices), np.asarray(sphere.faces).copy()
+    out = sphere.face_normals[100]
+    F[100] = F[100][::-1]
+    p = (V[F[100]].mean(0) + 0.0005 * out)[None]
+    body = GuardedSurface(V, F, rays=True)
+    c = body.clearance(p)
+    assert c.distance[0] > 0 and c.normal[0] @ out > 0.9
+    q, _ = push_out(p, [body], 0.002)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
+    assert scene.compute_occupancy(o3d.core.Tensor(q.astype(np.float32)), nsamples=5).numpy()[0] == 0
+    assert body.clearance(q).distance[0] >= 0.002
+
+
+def test_the_side_of_a_folded_lower_layer_is_its_winding_not_one_face():
+    """A sheet with one vertex dragged over its neighbours, so two faces lie turned over: above
+    them the closest face says "inside"; the layer's side (and Eq. 7's direction) is up."""
+    from pipeline.garments.layer import GuardedSurface
+    from pipeline.layering import Surface
+
+    x, y = np.meshgrid(np.linspace(-0.05, 0.05, 21), np.linspace(-0.05, 0.05, 21))
+    V = np.c_[x.ravel(), y.ravel(), np.zeros(x.size)]
+    i = (np.arange(20)[:, None] * 21 + np.arange(20)[None]).ravel()
+    F = np.r_[np.c_[i, i + 1, i + 22], np.c_[i, i + 22, i + 21]]
+    V[220, 0] += 0.01
+    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    assert (n[:, 2] < 0).sum() == 2
+    above, below = V[220] + [-0.004, 0.001, 0.002], V[220] + [-0.004, 0.001, -0.002]
+    assert Surface(V, F).clearance(above[None]).distance[0] < 0  # one face alone: inside
+    c = GuardedSurface(V, F).clearance(np.array([above, below]))
+    np.testing.assert_allclose(c.distance, [0.002, -0.002], atol=1e-6)
+    assert c.normal[0, 2] > 0.99 and c.normal[1, 2] > 0.99  # both ways out point up
+
+
+def test_a_vertex_caught_in_a_crumpled_lower_layer_escapes_it():
+    """A lower layer folded over itself three times (sheets facing up, down, up): a vertex between
+    the upper two is inside by the closest sheet; it leaves past all of them along its outward normal."""
+    from pipeline.garments.layer import GuardedSurface, _escape, penetrations
+
+    def sheet(z, up):
+        x, y = np.meshgrid(np.linspace(-0.05, 0.05, 21), np.linspace(-0.05, 0.05, 21))
+        V = np.c_[x.ravel(), y.ravel(), np.full(x.size, z)]
+        i = (np.arange(20)[:, None] * 21 + np.arange(20)[None]).ravel()
+        F = np.r_[np.c_[i, i + 1, i + 22], np.c_[i, i + 22, i + 21]]
+        return V, (F if up else F[:, ::-1])
+
+    parts = [sheet(0.0, True), sheet(0.002, False), sheet(0.004, True)]
+    V = np.concatenate([p[0] for p in parts])
+    F = np.concatenate([p[1] + 441 * k for k, p in enumerate(parts)])
+    lower = GuardedSurface(V, F)
+    p = np.array([[0.0012, 0.0013, 0.0031]])  # behind the top sheet, in front of the middle one
+    assert penetrations(p, [lower])["inside"] == 1
+    q = _escape(p, np.array([[0.0, 0.0, 1.0]]), [lower], 0.002)
+    assert penetrations(q, [lower])["inside"] == 0
+    assert q[0, 2] >= 0.004 + 0.002 - 1e-6 and np.allclose(q[0, :2], p[0, :2])
+
+
 def test_templates_cover_what_each_type_covers(model):
     """Each type's template on landmark vertices: what it must, may and cannot cover."""
     J = model.joints()

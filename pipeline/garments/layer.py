@@ -45,27 +45,148 @@ class GuardedSurface(Surface):
     the inside of a thigh, facing the other leg).  Points farther than ``band`` are not over the
     surface (NaN, as past its hem).  With ``rays`` (for a nearly closed surface: the scanned body)
     a point is inside only when the ray parity agrees (majority of 5 directions; the closest-point
-    sign alone flips at sharp convex edges); otherwise its distance counts as outside.
+    sign alone flips at sharp convex edges); otherwise its distance counts as outside, and its
+    gradient turns with the sign (away from the surface, the way out for a point outside: left
+    as it was, Eq. 7 would push a point just outside by the ray test, short of the thickness,
+    into the body).
+
+    The side of a point comes from the pseudo-normal where its closest point lies (see
+    :meth:`clearance`), and where the surface folds over itself there, from the local winding
+    number (:meth:`local_winding`).  A garment cut from a fused scan has such folds (slivers of
+    hole caps, crumples in an armpit); by one face's normal a point outside a fold can be
+    "inside", and Eq. 7 then pushes it the wrong way.
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, band: float = 0.04, rays: bool = False):
         super().__init__(vertices, faces)
         self.band = band
         self.rays = rays
+        self._vertex_normal, self._edge_normal, self._vertex_folded, self._edge_folded, self._face_folded = _pseudo_normals(self.vertices, self.faces)
+        self._winding_tree = None
 
     def clearance(self, points: np.ndarray):
         import open3d.core as o3c
 
         c = super().clearance(points)
         d = c.distance.copy()
+        grad = c.normal.copy()
+        # The side from the pseudo-normal of where the closest point lies (Baerentzen and Aanaes
+        # 2005): the face's normal inside a face, the sum of the two faces' normals on an edge,
+        # the angle-weighted normal at a vertex.  One face's normal at an edge or a vertex gives
+        # the wrong side wherever that face is a sliver folded over (a hole's cap, a fused scan's
+        # fold): a coat vertex 18 mm outside a t-shirt's shoulder blade counted "inside" it so.
+        pts = np.asarray(points, dtype=np.float32)
+        ans = self._scene.compute_closest_points(o3c.Tensor(pts))
+        fid = ans["primitive_ids"].numpy().astype(np.int64)
+        uv = ans["primitive_uvs"].numpy().astype(np.float64)
+        bary = np.c_[1.0 - uv.sum(1), uv]  # weights of the face's corners 0, 1, 2
+        eps = 1e-4
+        zero = bary < eps
+        n_zero = zero.sum(1)
+        normal = ans["primitive_normals"].numpy().astype(np.float64)
+        at_vertex = n_zero >= 2
+        if at_vertex.any():
+            corner = np.argmax(bary[at_vertex], axis=1)
+            normal[at_vertex] = self._vertex_normal[self.faces[fid[at_vertex], corner].astype(np.int64)]
+        on_edge = n_zero == 1
+        if on_edge.any():
+            # the edge opposite the zero weight: corners (k+1, k+2) of the face, edge slot (k+1) % 3
+            k = np.argmax(zero[on_edge], axis=1)
+            normal[on_edge] = self._edge_normal[fid[on_edge], (k + 1) % 3]
+        diff = pts.astype(np.float64) - ans["points"].numpy().astype(np.float64)
+        length = np.linalg.norm(diff, axis=1)
+        far = length > 1e-7
+        side = np.where(np.einsum("ij,ij->i", diff, normal) >= 0, 1.0, -1.0)
+        # Where the faces at that vertex or edge themselves face opposite ways (the surface is
+        # folded over there), no normal tells the side: the local winding number of the faces
+        # around decides (the sheets of a fold cancel in it).
+        folded = self._face_folded[fid].copy()
+        if at_vertex.any():
+            folded[np.flatnonzero(at_vertex)] |= self._vertex_folded[self.faces[fid[at_vertex], corner].astype(np.int64)]
+        if on_edge.any():
+            folded[np.flatnonzero(on_edge)] |= self._edge_folded[fid[on_edge], (k + 1) % 3]
+        folded &= far & (length <= self.band)
+        if folded.any():
+            side[folded] = np.where(self.local_winding(pts[folded]) > 0, -1.0, 1.0)
+        turn = far & (side != np.sign(np.nan_to_num(d, nan=0.0))) & np.isfinite(d) & (d != 0)
+        d[turn] *= -1.0
+        grad[turn] *= -1.0
         d[np.abs(np.nan_to_num(d, nan=0.0)) > self.band] = np.nan
         if self.rays:
             neg = np.flatnonzero(np.nan_to_num(d, nan=1.0) < 0)
             if len(neg):
                 occ = self._scene.compute_occupancy(o3c.Tensor(np.asarray(points, dtype=np.float32)[neg]), nsamples=5).numpy()
-                d[neg[occ < 0.5]] *= -1.0
+                flip = neg[occ < 0.5]
+                d[flip] *= -1.0
+                grad[flip] *= -1.0
         c.distance = d
+        c.normal = grad
         return c
+
+    def local_winding(self, points: np.ndarray, faces: int = 32) -> np.ndarray:
+        """(N,) winding number of the ``faces`` faces nearest to each point (about +1/2 just
+        behind a surface, -1/2 just in front of it)."""
+        import scipy.spatial
+
+        tri = self.vertices.astype(np.float64)[self.faces.astype(np.int64)]
+        if self._winding_tree is None:
+            self._winding_tree = scipy.spatial.cKDTree(tri.mean(1))
+        p = np.asarray(points, dtype=np.float64)
+        _, nn = self._winding_tree.query(p, k=min(faces, len(tri)))
+        t = tri[nn.reshape(len(p), -1)] - p[:, None, None, :]
+        a, b, c = t[..., 0, :], t[..., 1, :], t[..., 2, :]
+        la, lb, lc = (np.linalg.norm(x, axis=-1) for x in (a, b, c))
+        num = np.einsum("nki,nki->nk", a, np.cross(b, c))
+        den = la * lb * lc + np.einsum("nki,nki->nk", a, b) * lc + np.einsum("nki,nki->nk", a, c) * lb + np.einsum("nki,nki->nk", b, c) * la
+        return (2.0 * np.arctan2(num, den)).sum(1) / (4.0 * np.pi)  # solid angles (Van Oosterom and Strackee)
+
+    def hits(self, origins: np.ndarray, directions: np.ndarray, reach: float) -> list[np.ndarray]:
+        """Per ray (origin, unit direction), the distances (ascending) at which it crosses the surface within ``reach``."""
+        import open3d.core as o3c
+
+        rays = o3c.Tensor(np.c_[origins, directions].astype(np.float32))
+        ans = self._scene.list_intersections(rays)
+        splits, t = ans["ray_splits"].numpy(), ans["t_hit"].numpy()
+        out = []
+        for i in range(len(origins)):
+            ti = np.sort(t[splits[i] : splits[i + 1]])
+            out.append(ti[(ti > 0) & (ti <= reach)])
+        return out
+
+
+def _pseudo_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Angle-weighted vertex normals (V, 3); per face edge (F, 3, 3) the sum of the unit normals of
+    the faces on that edge (edge slot j runs from corner j to corner j + 1); (V,), (F, 3) and (F,)
+    bool: a face at that vertex or on that edge faces against the sum, the face against the faces
+    across its edges (the surface folds there)."""
+    V = np.asarray(vertices, dtype=np.float64)
+    F = np.asarray(faces, dtype=np.int64)
+    t = V[F]
+    n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
+    vn = np.zeros_like(V)
+    for j in range(3):
+        a = t[:, (j + 1) % 3] - t[:, j]
+        b = t[:, (j + 2) % 3] - t[:, j]
+        cos = np.einsum("ij,ij->i", a, b) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-20)
+        np.add.at(vn, F[:, j], np.arccos(np.clip(cos, -1.0, 1.0))[:, None] * n)
+    vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-20)
+    e = np.stack([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]], axis=1).reshape(-1, 2)
+    lo, hi = e.min(1), e.max(1)
+    key = lo * (int(F.max(initial=0)) + 1) + hi
+    _, inv = np.unique(key, return_inverse=True)
+    inv = inv.ravel()
+    en = np.zeros((inv.max() + 1, 3))
+    np.add.at(en, inv, np.repeat(n, 3, axis=0))
+    # folded: a face on the edge (at the vertex) faces against the others
+    n_rep = np.repeat(n, 3, axis=0)
+    edge_min = np.full(inv.max() + 1, np.inf)
+    np.minimum.at(edge_min, inv, np.einsum("ij,ij->i", n_rep, en[inv]) / np.maximum(np.linalg.norm(en[inv], axis=1), 1e-20))
+    vertex_min = np.full(len(V), np.inf)
+    np.minimum.at(vertex_min, F.ravel(), np.einsum("ij,ij->i", n_rep, vn[F.ravel()]))
+    per_face = en[inv].reshape(len(F), 3, 3)
+    neighbours = per_face.sum(1) - 3.0 * n  # the normals of the faces across its three edges
+    return vn, per_face, vertex_min < 0, (edge_min[inv] < 0).reshape(len(F), 3), np.einsum("ij,ij->i", n, neighbours) < 0
 
 
 def split_free(model: BodyModel, rest_vertices: np.ndarray, body_model_vertices: np.ndarray, body_joints: np.ndarray, margin: float = 0.02) -> np.ndarray:
@@ -87,17 +208,62 @@ def split_free(model: BodyModel, rest_vertices: np.ndarray, body_model_vertices:
 
 def penetrations(vertices: np.ndarray, inner: list[Surface], thickness: float = 0.0) -> dict:
     """How many of ``vertices`` (N, 3) lie inside any inner surface, and how many clear it by less than ``thickness``."""
-    inside = np.zeros(len(vertices), dtype=bool)
+    inside = _inside(vertices, inner)
     short = np.zeros(len(vertices), dtype=bool)
     worst = np.inf
     for s in inner:
         c = s.clearance(vertices)
         ok = c.covered
-        inside |= ok & (np.nan_to_num(c.distance, nan=1.0) < 0)
         short |= ok & (np.nan_to_num(c.distance, nan=1.0) < thickness - 1e-4)
         if ok.any():
             worst = min(worst, float(np.nanmin(c.distance)))
     return {"inside": int(inside.sum()), "short_of_thickness": int(short.sum()), "min_clearance_mm": None if not np.isfinite(worst) else round(worst * 1000, 3)}
+
+
+def _inside(vertices: np.ndarray, inner: list[Surface]) -> np.ndarray:
+    """(N,) bool: inside any inner surface."""
+    inside = np.zeros(len(vertices), dtype=bool)
+    for s in inner:
+        c = s.clearance(vertices)
+        inside |= c.covered & (np.nan_to_num(c.distance, nan=1.0) < 0)
+    return inside
+
+
+def _escape(vertices: np.ndarray, outward: np.ndarray, inner: list[GuardedSurface], thickness: float) -> np.ndarray:
+    """Vertices still inside after Eq. 7 and the relaxation, moved out through everything in front of them.
+
+    Where a lower layer is crumpled (an armpit, where Eq. 7 pushed it out through a bridge the
+    scan made between the arm and the torso), its sheets face every way: the closest one can face
+    inwards, so pushing a vertex out of it takes it behind the next, and the vertex stays "inside"
+    (one coat vertex on the bench so).  Such a vertex goes along a ray, its garment's outward
+    normal before layering or the gradient of the surface it is inside, past the last crossing
+    of any inner surface within that surface's band, plus the thickness; the first ray whose end
+    is inside nothing is taken.  A vertex no ray frees stays (and is counted).
+    """
+    v = np.array(vertices, dtype=np.float64, copy=True)
+    ids = np.flatnonzero(_inside(v, inner))
+    for i in ids:
+        p = v[i : i + 1]
+        directions = [outward[i]]
+        for s in inner:
+            c = s.clearance(p)
+            if c.covered[0] and c.distance[0] < 0:
+                directions.append(c.normal[0])
+        for u in directions:
+            n = float(np.linalg.norm(u))
+            if not np.isfinite(n) or n < 1e-9:
+                continue
+            u = u / n
+            last = 0.0
+            for s in inner:
+                t = s.hits(p, u[None], s.band)[0]
+                if len(t):
+                    last = max(last, float(t[-1]))
+            q = p + (last + thickness) * u
+            if not _inside(q, inner)[0]:
+                v[i] = q[0]
+                break
+    return v
 
 
 def _relax(vertices: np.ndarray, faces: np.ndarray, inner: list[Surface], thickness: float, rounds: int = 6) -> np.ndarray:
@@ -136,6 +302,12 @@ def _relax(vertices: np.ndarray, faces: np.ndarray, inner: list[Surface], thickn
     return v
 
 
+def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    import trimesh
+
+    return np.asarray(trimesh.Trimesh(vertices, faces, process=False).vertex_normals, dtype=np.float64)
+
+
 def stack_layers(body: RiggedBody, layers: list[GarmentLayer], k: float = 1.2) -> tuple[DressedCharacter, list[dict]]:
     """Stack garment layers on the rigged body with Eq. 7, innermost first.
 
@@ -152,7 +324,7 @@ def stack_layers(body: RiggedBody, layers: list[GarmentLayer], k: float = 1.2) -
     idx = [g.index for g in layers]
     if idx != sorted(idx) or len(set(idx)) != len(idx):
         raise ValueError(f"layers must be given innermost first with distinct indices, got {idx}")
-    inner: list[Surface] = [GuardedSurface(body.vertices, body.faces, rays=True)]
+    inner: list[GuardedSurface] = [GuardedSurface(body.vertices, body.faces, rays=True)]
     layered, report = [], []
     for g in layers:
         before = penetrations(g.vertices, inner, g.thickness)
@@ -167,6 +339,7 @@ def stack_layers(body: RiggedBody, layers: list[GarmentLayer], k: float = 1.2) -
             pushed, moved = push_out(v[near], inner, g.thickness, k=k)
             v[near] = pushed
             v = _relax(v, g.faces, inner, g.thickness)
+            v = _escape(v, _vertex_normals(g.vertices, g.faces), inner, g.thickness)
         after = penetrations(v, inner, g.thickness)
         report.append({"index": g.index, "type": g.type, "moved": int(moved), "before": before, "after": after,
                        "max_push_mm": round(float(np.linalg.norm(v - g.vertices, axis=1).max() * 1000), 2)})  # fmt: skip
