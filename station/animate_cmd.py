@@ -54,7 +54,7 @@ def animate(
     substeps: Annotated[int, typer.Option(help="Simulation substeps per frame.")] = 10,
     iterations: Annotated[int, typer.Option(help="Constraint sweeps per substep.")] = 2,
     cloth: Annotated[list[str] | None, typer.Option(help="Override a cloth parameter: LAYER.param=value, LAYER a garment type or a 1-based layer index (repeatable), e.g. coat.friction=0.3.")] = None,
-    arm_clearance: Annotated[str | None, typer.Option(help="Raise the arms clear of the dressed torso: 'layers' (by the cloth's thickness plus 2 cm), a distance in metres, or 'none'.")] = "layers",
+    arm_clearance: Annotated[str | None, typer.Option(help="Raise the arms clear of the dressed torso: 'layers' (by how far the dressed chest and the dressed arm stand off the body), a distance in metres, or 'none'.")] = "layers",
     mapping: Annotated[Path | None, typer.Option(help='Joint mapping JSON {"source_joint": "body_joint" or null} for the clip.')] = None,
     gltf: Annotated[bool, typer.Option(help="Also write ANIM_DIR/animation.glb (what a browser fetches).")] = True,
     json_output: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of text.")] = False,

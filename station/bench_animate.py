@@ -1,18 +1,28 @@
-"""``station bench animate``: the five-layer character through a 10-second clip, and Blender's cloth
-on one garment with the same motion as the peer.
+"""``station bench animate``: the five-layer character through each of the three shared clips, and
+Blender's cloth on one garment with the same motion as the peer.
 
 Registered in ``station/bench.py`` as ``BENCHMARKS["animate"] = animate`` (this module's
 :func:`animate` returns the figures; ``bench.run`` prints them as the last line).
 
-Figures (wall-clock medians per frame over the clip, warm-up excluded; ``cpu_*`` the process CPU
-time, which other work on a shared machine disturbs less):
+Clips: the first ``seconds`` (10) of each of ``cmu_01_01.bvh`` (10 s of its 23), ``games105_walk60.bvh``
+(all of its 3 s) and ``games105_mixamo_motion.bvh`` (all of its 4.2 s) in ``../shared/data/mocap/``;
+``LAYERSCAN_BENCH_ANIMATE_CLIPS=cmu,walk`` (names ``cmu``, ``walk``, ``mixamo``) runs only those.
+
+Figures, per clip under ``clips`` and over all the clips run at the top level (the slowest clip's
+median, the worst clip's quality), wall-clock medians per frame over the clip, warm-up excluded
+(``cpu_*`` the process CPU time, which other work on a shared machine disturbs less):
 
 - ``ms_per_frame``: blend mode, all layers (skinning, simulation, Eq. 8, clean-up);
   ``lbs_ms_per_frame``, ``physics_ms_per_frame``: the other two modes;
 - ``penetrating_fraction_max``, ``edge_strain_mean``: the blend's quality (``pipeline.animation.bake``);
+- ``coat_shoulder_drop_*_m``: how far the coat's shoulders hang below where skinning carries them
+  (physics alone and the blend); ``skirt_edge_strain_max_*`` / ``_mean_*``: the skirt's largest
+  and mean edge strain, ``skirt_between_legs_strain_max_*`` the largest between the legs
+  (``pipeline.animation.bake.between_legs_edges``), skinning alone and the blend; at the top level
+  the smallest physics or skinning figure and the largest blend figure over the clips;
 - ``blender_ms_per_frame``: Debian's Blender cloth (``blender -b``) simulating one garment (the
   coat) over the animated body (glTF import, Collision modifier) for the first ``peer_frames``
-  frames of the same motion, quality = our substeps; ``same_garment_ms_per_frame``: this
+  frames of the first clip's motion, quality = our substeps; ``same_garment_ms_per_frame``: this
   project's physics for that garment alone with the same body motion, in the same run.
 """
 
@@ -31,6 +41,7 @@ import numpy as np
 
 MOCAP = Path(__file__).resolve().parents[2] / "shared" / "data" / "mocap"
 LAYERS = ["tshirt", "longsleeve", "trousers", "skirt", "coat"]
+CLIPS = {"cmu": "cmu_01_01.bvh", "walk": "games105_walk60.bvh", "mixamo": "games105_mixamo_motion.bvh"}
 
 _BLENDER_CLOTH = r'''
 import bpy, sys, json, time
@@ -129,7 +140,54 @@ def _same_garment_ms(anim, character, rig, layer: int, settings, frames: int, mo
     return statistics.median(times) * 1000.0
 
 
-def animate(clip: str = "cmu_01_01.bvh", seconds: float = 10.0, peer_frames: int = 16, seed: int = 1) -> dict:
+def clips_to_run(names: str | None = None) -> list[str]:
+    """The clip names the bench runs: ``names`` (or ``LAYERSCAN_BENCH_ANIMATE_CLIPS``), comma-separated, else all.
+
+    Raises:
+        KeyError: a name that is not one of :data:`CLIPS`.
+    """
+    names = os.environ.get("LAYERSCAN_BENCH_ANIMATE_CLIPS", "") if names is None else names
+    picked = [n.strip() for n in names.split(",") if n.strip()]
+    unknown = [n for n in picked if n not in CLIPS]
+    if unknown:
+        raise KeyError(f"LAYERSCAN_BENCH_ANIMATE_CLIPS: unknown clip(s) {', '.join(unknown)}; the bench's clips are {', '.join(CLIPS)}")
+    return picked or list(CLIPS)
+
+
+def _clip_figures(runs: dict) -> dict:
+    blend, lbs, phys = runs["blend"], runs["lbs"], runs["physics"]
+
+    def layer(a, kind):
+        return next(L for L in a.info["metrics"]["layers"] if L["type"] == kind)
+
+    return {
+        "frames": blend.n_frames,
+        "ms_per_frame": blend.info["timings"]["ms_per_frame_median"],
+        "cpu_ms_per_frame": blend.info["timings"]["cpu_ms_per_frame_median"],
+        "lbs_ms_per_frame": lbs.info["timings"]["ms_per_frame_median"],
+        "physics_ms_per_frame": phys.info["timings"]["ms_per_frame_median"],
+        "physics_cpu_ms_per_frame": phys.info["timings"]["cpu_ms_per_frame_median"],
+        "penetrating_fraction_max": blend.info["metrics"]["penetrating_fraction_max"],
+        "penetrating_fraction_mean": blend.info["metrics"]["penetrating_fraction_mean"],
+        "inside_body_raw_fraction_max": blend.info["metrics"]["inside_body_raw_fraction_max"],
+        "edge_strain_mean": blend.info["metrics"]["edge_strain_mean"],
+        "lbs_penetrating_fraction_max": lbs.info["metrics"]["penetrating_fraction_max"],
+        "lbs_edge_strain_mean": lbs.info["metrics"]["edge_strain_mean"],
+        "physics_penetrating_fraction_max": phys.info["metrics"]["penetrating_fraction_max"],
+        "physics_edge_strain_mean": phys.info["metrics"]["edge_strain_mean"],
+        "coat_shoulder_drop_physics_m": layer(phys, "coat")["shoulder_drop_max_m"],
+        "coat_shoulder_drop_blend_m": layer(blend, "coat")["shoulder_drop_max_m"],
+        "skirt_edge_strain_max_lbs": layer(lbs, "skirt")["edge_strain_max"],
+        "skirt_edge_strain_max_blend": layer(blend, "skirt")["edge_strain_max"],
+        "skirt_edge_strain_mean_lbs": layer(lbs, "skirt")["edge_strain_mean"],
+        "skirt_edge_strain_mean_blend": layer(blend, "skirt")["edge_strain_mean"],
+        "skirt_between_legs_strain_max_lbs": layer(lbs, "skirt")["between_legs_strain_max"],
+        "skirt_between_legs_strain_max_blend": layer(blend, "skirt")["between_legs_strain_max"],
+        "arm_raise_max_deg": blend.info["timings"]["arm_raise_max_deg"],
+    }
+
+
+def animate(clips: list[str] | None = None, seconds: float = 10.0, peer_frames: int = 16, seed: int = 1) -> dict:
     """Run the benchmark (see the module docstring) and return its figures."""
     from pipeline.animation import SimSettings, character_from_subject
     from pipeline.animation.bake import animate as run
@@ -138,51 +196,43 @@ def animate(clip: str = "cmu_01_01.bvh", seconds: float = 10.0, peer_frames: int
     from pipeline.mocap import read_bvh, retarget
     from pipeline.synth.subject import make_subject
 
+    clips = clips_to_run() if clips is None else clips
     model = BodyModel.load()
     t0 = time.perf_counter()
     character = character_from_subject(make_subject(seed, LAYERS, model=model), model)
     print(f"character: {', '.join(f'{L.type} ({len(L.vertices)})' for L in character.layers)} in {time.perf_counter() - t0:.1f} s", flush=True)
     settings = SimSettings()
-    motion = retarget(read_bvh(MOCAP / clip), model, betas=character.body.betas)
-    poses, root = resample_motion(motion.poses, motion.root_translation, motion.fps, settings.fps, seconds)
-    print(f"clip {clip}: {len(poses)} frames at {settings.fps:g} fps ({seconds:g} s)", flush=True)
     rig = prepare(character, model, "smooth")
-    out: dict = {"bench": "animate", "clip": clip, "frames": len(poses), "layers": LAYERS,
+    out: dict = {"bench": "animate", "clips": [CLIPS[c] for c in clips], "seconds": seconds, "layers": LAYERS,
                  "cloth_vertices": int(sum(len(L.vertices) for L in character.layers)), "load_average_1min": os.getloadavg()[0]}  # fmt: skip
-    runs = {}
-    for mode in ("blend", "lbs", "physics"):
-        t = time.perf_counter()
-        runs[mode] = a = run(character, poses, root, mode=mode, settings=settings, model=model, rig=rig)
-        tm, m = a.info["timings"], a.info["metrics"]
-        print(f"{mode}: {tm['ms_per_frame_median']:.1f} ms/frame (cpu {tm['cpu_ms_per_frame_median']:.1f}), penetrating <= {100 * m['penetrating_fraction_max']:.2f}%, "
-              f"strain mean {100 * m['edge_strain_mean']:.2f}% ({time.perf_counter() - t:.0f} s)", flush=True)  # fmt: skip
-    blend, lbs, phys = runs["blend"], runs["lbs"], runs["physics"]
+    per_clip, first_runs = {}, None
+    for name in clips:
+        motion = retarget(read_bvh(MOCAP / CLIPS[name]), model, betas=character.body.betas)
+        poses, root = resample_motion(motion.poses, motion.root_translation, motion.fps, settings.fps, seconds)
+        print(f"clip {CLIPS[name]}: {len(poses)} frames at {settings.fps:g} fps ({(len(poses) - 1) / settings.fps:g} s)", flush=True)
+        runs = {}
+        for mode in ("blend", "lbs", "physics"):
+            t = time.perf_counter()
+            runs[mode] = a = run(character, poses, root, mode=mode, settings=settings, model=model, rig=rig)
+            tm, m = a.info["timings"], a.info["metrics"]
+            print(f"  {mode}: {tm['ms_per_frame_median']:.1f} ms/frame (cpu {tm['cpu_ms_per_frame_median']:.1f}), penetrating <= {100 * m['penetrating_fraction_max']:.2f}%, "
+                  f"strain mean {100 * m['edge_strain_mean']:.2f}% ({time.perf_counter() - t:.0f} s)", flush=True)  # fmt: skip
+        per_clip[CLIPS[name]] = _clip_figures(runs)
+        first_runs = first_runs or runs
+    out["per_clip"] = per_clip
+    rows = list(per_clip.values())
+    worst = {"ms_per_frame": max, "cpu_ms_per_frame": max, "lbs_ms_per_frame": max, "physics_ms_per_frame": max, "physics_cpu_ms_per_frame": max,
+             "penetrating_fraction_max": max, "inside_body_raw_fraction_max": max, "edge_strain_mean": max, "lbs_penetrating_fraction_max": max,
+             "physics_penetrating_fraction_max": max, "physics_edge_strain_mean": max, "coat_shoulder_drop_physics_m": min,
+             "coat_shoulder_drop_blend_m": max, "skirt_edge_strain_max_lbs": min, "skirt_edge_strain_max_blend": max,
+             "skirt_edge_strain_mean_lbs": min, "skirt_edge_strain_mean_blend": max, "skirt_between_legs_strain_max_lbs": min,
+             "skirt_between_legs_strain_max_blend": max, "arm_raise_max_deg": max}  # fmt: skip
+    out.update({k: pick(r[k] for r in rows) for k, pick in worst.items()})
 
-    def layer(a, kind):
-        return next(L for L in a.info["metrics"]["layers"] if L["type"] == kind)
-
-    out.update({
-        "ms_per_frame": blend.info["timings"]["ms_per_frame_median"],
-        "cpu_ms_per_frame": blend.info["timings"]["cpu_ms_per_frame_median"],
-        "lbs_ms_per_frame": lbs.info["timings"]["ms_per_frame_median"],
-        "physics_ms_per_frame": phys.info["timings"]["ms_per_frame_median"],
-        "physics_cpu_ms_per_frame": phys.info["timings"]["cpu_ms_per_frame_median"],
-        "penetrating_fraction_max": blend.info["metrics"]["penetrating_fraction_max"],
-        "inside_body_raw_fraction_max": blend.info["metrics"]["inside_body_raw_fraction_max"],
-        "edge_strain_mean": blend.info["metrics"]["edge_strain_mean"],
-        "lbs_penetrating_fraction_max": lbs.info["metrics"]["penetrating_fraction_max"],
-        "physics_penetrating_fraction_max": phys.info["metrics"]["penetrating_fraction_max"],
-        "physics_edge_strain_mean": phys.info["metrics"]["edge_strain_mean"],
-        "coat_shoulder_drop_physics_m": layer(phys, "coat")["shoulder_drop_max_m"],
-        "coat_shoulder_drop_blend_m": layer(blend, "coat")["shoulder_drop_max_m"],
-        "skirt_edge_strain_max_lbs": layer(lbs, "skirt")["edge_strain_max"],
-        "skirt_edge_strain_max_blend": layer(blend, "skirt")["edge_strain_max"],
-        "arm_raise_max_deg": blend.info["timings"]["arm_raise_max_deg"],
-    })  # fmt: skip
-
+    lbs = first_runs["lbs"]
     coat = [L.type for L in character.layers].index("coat")
     frames = min(peer_frames, lbs.n_frames)
-    print(f"peer: Blender cloth on the coat ({len(character.layers[coat].vertices)} vertices), {frames} frames ...", flush=True)
+    print(f"peer: Blender cloth on the coat ({len(character.layers[coat].vertices)} vertices), {frames} frames of {CLIPS[clips[0]]} ...", flush=True)
     peer = _blender_peer(lbs, coat, settings, frames)
     out.update(peer)
     out["same_garment_ms_per_frame"] = _same_garment_ms(lbs, character, rig, coat, settings, frames, model)

@@ -255,6 +255,62 @@ def test_a_lower_layer_turning_over_does_not_throw_the_layer_above_through_it():
     assert len(over) > 0.5 * len(P) and np.allclose(sim.positions()[over, 1], P[0, 1] + 0.005, atol=1e-4)
 
 
+def test_clean_up_pushes_every_layer_out_of_the_body_and_the_layers_below():
+    """The clean-up's push-out on a box and two sheets over it: the lower sheet sunk 1 cm into the
+    box, the upper one 1 cm behind the lower (its driven corner too): afterwards each clears what
+    is below by its thickness, as closest points on the body and the lower sheet say."""
+    box, P, F, _ = _box_and_cloth(0.0)  # box top at y = 0.1; sheet at y = 0.103
+    lower, upper = P - np.array([0.0, 0.013, 0.0]), P - np.array([0.0, 0.003, 0.0])  # lower at 0.09, upper at 0.10
+    driven = np.zeros(len(P), bool)
+    driven[0] = True
+    specs = [LayerSpec(lower, F, 0.002, ClothParams()), LayerSpec(upper, F, 0.004, ClothParams(), pinned=driven)]
+    sim = ClothSim(specs, box.faces, box.vertices, SimSettings())
+    sim.set_body(box.vertices)
+    y = sim.project(np.concatenate([lower, upper]), relax=2)
+    lo, up = y[sim.layer_slice(0)], y[sim.layer_slice(1)]
+    inside = (np.abs(P[:, 0]) < 0.19) & (np.abs(P[:, 2]) < 0.19)  # the edge's vertices are past the lower sheet's hem, over the box only
+    assert lo[:, 1].min() > 0.1 + 0.002 - 1e-4 and up[:, 1].min() > 0.1 + 0.004 - 1e-4  # out of the body by their thickness
+    assert (up[inside, 1] - lo[inside, 1]).min() > 0.004 - 1e-4 and up[0, 1] > 0.104 - 1e-4  # over the lower sheet; the driven corner out of the body
+    assert np.abs(y[:, [0, 2]] - np.concatenate([lower, upper])[:, [0, 2]]).max() < 0.003  # pushed straight out, not sideways
+    assert (sim.body_face.numpy()[sim.layer_slice(0)] >= 0).all()  # contacts kept for the next step
+    with pytest.raises(ValueError, match="clean-up"):
+        sim.project(y, omega=2.0)
+
+
+def test_a_driven_particle_holds_the_layer_below_in():
+    """A waistband (driven) over a shirt hem: the contact moves the shirt, not the band."""
+    box, P, F, _ = _box_and_cloth(0.0)
+    box.apply_translation([0.0, -1.0, 0.0])  # the body, far below
+    band = P + np.array([0.0, 0.002, 0.0])  # 2 mm over the shirt, 5 mm thick
+    specs = [LayerSpec(P, F, 0.002, ClothParams(friction=0.0)), LayerSpec(band, F, 0.005, ClothParams(friction=0.0), pinned=np.ones(len(P), bool))]
+    sim = ClothSim(specs, box.faces, box.vertices, SimSettings())
+    sim.set_state(np.concatenate([P, band]))
+    sim._detect(1.0, 0.0)
+    wp.copy(sim.x_prev, sim.x)
+    sim._collide(1.0, 1.0, sim.no_friction)
+    y = sim.positions()
+    np.testing.assert_allclose(y[sim.layer_slice(1)], band, atol=1e-7)
+    inner = y[sim.layer_slice(0)]
+    interior = (np.abs(P[:, 0]) < 0.15) & (np.abs(P[:, 2]) < 0.15)
+    assert np.all(inner[interior, 1] < P[interior, 1] - 0.002)  # pushed down, towards the 5 mm the band asks for
+    # Lower triangles with only one free corner (a skirt's band over the trousers' band), and three
+    # driven particles over them where that corner's share is 5 %: each contact moves the corner
+    # by at most its shortfall (3 mm); the exact split (shortfall / share) threw it 6 cm per contact.
+    v = len(P) // 2 + 8
+    tris = [t for t in F if v in t][:3]
+    over = np.array([0.05 * P[v] + 0.475 * (P[t[t != v][0]] + P[t[t != v][1]]) for t in tris]) + np.array([0.0, 0.002, 0.0])
+    specs = [LayerSpec(P, F, 0.002, ClothParams(friction=0.0), pinned=np.arange(len(P)) != v),
+             LayerSpec(over, np.array([[0, 1, 2]]), 0.005, ClothParams(friction=0.0), pinned=np.ones(3, bool))]  # fmt: skip
+    sim = ClothSim(specs, box.faces, box.vertices, SimSettings())
+    sim.set_state(np.concatenate([P, over]))
+    sim._detect(1.0, 0.0)
+    assert (sim.layer_face.numpy().reshape(sim.n, sim.slots)[len(P):, 0] >= 0).all()
+    wp.copy(sim.x_prev, sim.x)
+    sim._collide(1.0, 1.0, sim.no_friction)
+    moved = np.linalg.norm(sim.positions()[sim.layer_slice(0)] - P, axis=1)
+    assert 0.002 < moved[v] <= 3 * 0.003 + 1e-6 and np.delete(moved, v).max() < 1e-6
+
+
 def test_colour_launches_equal_the_single_cpu_launch():
     """On the CPU the sorted constraints in one launch are the colour-by-colour Gauss-Seidel."""
     box, P, F, _ = _box_and_cloth(10.0)
@@ -307,6 +363,21 @@ def test_waistband_is_the_top_hem(character):
 
 
 # ---- Eq. 8 and Eq. 9 ----------------------------------------------------------------------------
+def test_arm_clearance_is_the_dressed_offsets(character, model, rig):
+    """The arm keeps the outermost layer's rest offsets over the chest and over the arm from the
+    torso: the coat's here (more than the t-shirt's alone), 5 mm naked."""
+    from pipeline.animation import Character
+    from pipeline.animation.bake import MIN_ARM_CLEARANCE, layer_clearance
+
+    full = layer_clearance(character, model, rig.layer_weights)
+    shirt = layer_clearance(Character(body=character.body, layers=character.layers[:1]), model, rig.layer_weights[:1])
+    assert layer_clearance(Character(body=character.body, layers=[]), model, []) == MIN_ARM_CLEARANCE
+    coat = rig.layer_weights[3].distance[~character.layers[3].free]
+    print(f"\narm clearance: t-shirt alone {1000 * shirt:.0f} mm, all four layers {1000 * full:.0f} mm")
+    assert 0.01 < shirt < 0.03 < full < 0.1 and full > 2 * shirt
+    assert full < 2 * np.percentile(coat, 50)  # quartiles of the coat's own offsets, not its loose hem
+
+
 def test_blend_is_eq8():
     rng = np.random.default_rng(0)
     xp, xl, w = rng.normal(size=(5, 3)), rng.normal(size=(5, 3)), rng.uniform(size=5)
@@ -351,9 +422,9 @@ def test_physics_drops_the_coat_lbs_stretches_the_skirt_blend_avoids_both(walk):
     assert drop_phys > 0.02 and drop_blend < 0.01
     assert _layer(lbs, "coat")["shoulder_drop_max_m"] == 0.0
     m = bl.info["metrics"]
-    assert m["edge_strain_mean"] < 0.05
-    assert m["penetrating_fraction_max"] <= 0.005  # the issue's target; measured 0.29% on these two seconds
-    assert lbs.info["metrics"]["penetrating_fraction_max"] > 5 * m["penetrating_fraction_max"]
+    assert m["edge_strain_mean"] < 0.05  # the issue's target; measured 3.5% on these two seconds
+    assert m["penetrating_fraction_max"] <= 0.005  # the issue's target; measured 0.03%
+    assert lbs.info["metrics"]["penetrating_fraction_max"] > 20 * m["penetrating_fraction_max"]
     assert skirt_lbs > 0.1 and seam_lbs > 0.05 and seam_blend < 10 * seam_lbs
     assert skirt_blend < 1.0  # no exploding edge (measured 0.57; 3.5 on the bench's 10 s, was 9.9 before the lower-layer contact fix)
 
@@ -365,8 +436,10 @@ def test_blend_on_the_other_clips(character, model, rig, motions, key, start):
     m = a.info["metrics"]
     print(f"\n{key} {start}-{start + 1} s: penetrating <= {100 * m['penetrating_fraction_max']:.2f}%, strain mean {100 * m['edge_strain_mean']:.2f}%, "
           f"coat shoulder drop {1000 * _layer(a, 'coat')['shoulder_drop_max_m']:.1f} mm")  # fmt: skip
+    # The issue's targets, penetration in every frame and strain over the whole clip (4.7% and 4.6%
+    # on the bench's 10 s); measured 0.13% / 4.0% (mixamo) and 0.33% / 5.2% (cmu) on these seconds.
+    assert m["penetrating_fraction_max"] <= 0.005
     assert m["edge_strain_mean"] < 0.06
-    assert m["penetrating_fraction_max"] < 0.03  # measured 0.8% (mixamo) and 1.5% (cmu): sleeves and the coat at the upper arms; the target (0.5%) is not met
     assert _layer(a, "coat")["shoulder_drop_max_m"] < 0.01
 
 
@@ -399,6 +472,36 @@ def test_quality_meter_on_a_body_that_overlaps_itself():
     q = QualityMeter(faces, [(pts, np.array([[0, 1, 2]]))]).measure(body, [pts])
     assert q["inside_raw"].tolist() == [True, True, True]
     assert q["in_body"].tolist() == [False, False, True]
+
+
+def test_quality_meter_is_not_fooled_by_a_sharp_fold():
+    """A lower layer folded into a sharp ridge (its faces' normals 150 degrees apart): a point just
+    in front of the ridge has its closest point on the ridge, and may lie behind the plane of the
+    face reported there, which the closest face's normal alone calls behind the layer; by the
+    ridge's pseudonormal (the two faces' normals summed) it is in front.  A point under the ridge is
+    behind by either test."""
+    half = np.radians(15.0)  # each face 15 degrees from vertical: a narrow tent, ridge along x
+    V = np.array([[-0.1, 0.0, 0.0], [0.1, 0.0, 0.0], [-0.1, -np.cos(half), np.sin(half)], [0.1, -np.cos(half), np.sin(half)],
+                  [-0.1, -np.cos(half), -np.sin(half)], [0.1, -np.cos(half), -np.sin(half)]]) * 0.1  # fmt: skip
+    F = np.array([[0, 2, 3], [0, 3, 1], [0, 1, 5], [0, 5, 4]])  # the +z face and the -z face, both outward
+    if np.cross(V[2] - V[0], V[3] - V[0])[2] < 0:
+        F = F[:, [0, 2, 1]]
+    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    fn /= np.linalg.norm(fn, axis=1, keepdims=True)
+    ridge = np.array([0.0, 0.0, 0.0])
+    surface = Surface(V, F)
+    probe = surface.clearance(np.array([ridge + [0.0, 0.002, 0.0]]))  # which face open3d reports on the ridge
+    import open3d as o3d
+
+    t = int(surface._scene.compute_closest_points(o3d.core.Tensor(np.array([ridge + [0.0, 0.002, 0.0]], np.float32)))["primitive_ids"].numpy()[0])
+    other = fn[(t + 2) % 4]  # a face of the other side
+    front = ridge + 0.002 * other  # in front of the ridge, along the other face's normal: in its normal cone
+    assert probe.covered[0] and surface.clearance(front[None]).distance[0] < 0  # the face-normal sign says behind
+    behind = ridge - np.array([0.0, 0.004, 0.0])  # inside the tent
+    body, body_faces = np.array([[0, 5, 0], [1, 5, 0], [0, 6, 0], [0, 5, 1.0]]), np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])  # far away
+    q = QualityMeter(body_faces, [(V, F), (np.array([front, behind, front + [0.001, 0, 0]]), np.array([[0, 1, 2]]))]).measure(
+        body.astype(float), [V, np.array([front, behind, front + [0.001, 0, 0]])])
+    assert q["behind_layer"][len(V):].tolist() == [False, True, False]
 
 
 def test_resample_motion_keeps_source_frames():
@@ -623,6 +726,18 @@ def test_animation_folder_round_trips(short, tmp_path):
 
 
 # ---- the commands -------------------------------------------------------------------------------
+def test_bench_animate_picks_its_clips(monkeypatch):
+    from station.bench_animate import CLIPS, clips_to_run
+
+    monkeypatch.delenv("LAYERSCAN_BENCH_ANIMATE_CLIPS", raising=False)
+    assert clips_to_run() == ["cmu", "walk", "mixamo"] and all((MOCAP / f).exists() for f in CLIPS.values())
+    monkeypatch.setenv("LAYERSCAN_BENCH_ANIMATE_CLIPS", "walk, mixamo")
+    assert clips_to_run() == ["walk", "mixamo"]
+    with pytest.raises(KeyError, match="unknown clip"):
+        clips_to_run("walk,dance")
+
+
+
 @pytest.fixture(scope="module")
 def cli():
     """The station's own command line (what the README's commands call)."""

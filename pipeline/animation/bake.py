@@ -8,9 +8,14 @@ Per frame f (at the simulation rate, ``SimSettings.fps``; the motion is resample
 2. ``lbs`` mode stops there.  ``physics`` and ``blend`` step the cloth simulation
    (``pipeline.animation.cloth``) one frame while the body moves from frame f-1 to f: Mesh_physical;
 3. ``blend`` mixes the two with Eq. 8 and the physics weights of Eq. 9 (``paper``) or the smooth
-   per-vertex weights (``smooth``) (``pipeline.animation.blend``), pushes the result out of the
-   body and the lower layers once more (blending two meshes can cross the body where skinning
-   does), and restarts the simulation from it.
+   per-vertex weights (``smooth``) (``pipeline.animation.blend``), cleans the result up (pushed
+   out of the body and of the lower layers, stretch relaxed: blending two meshes can cross the
+   body wherever either does; :meth:`pipeline.animation.cloth.ClothSim.project`), and restarts
+   the simulation from it.
+
+Before any of it the arms are raised just clear of the dressed torso (:func:`clear_arms`,
+:func:`layer_clearance`): motion capture retargeted by joint angles puts the arms of a body broader
+than the performer's, or one in a coat, into the chest, where no cloth can be.
 
 Before the clip, a warm-up (not part of the output) carries the character from its scanned pose
 to the clip's first pose with an ease-in-out over ``warmup`` seconds and holds it for ``settle``
@@ -18,7 +23,8 @@ seconds, so the cloth starts from its scanned rest shape and arrives at frame 0 
 
 Measured per frame (:class:`QualityMeter`, open3d, independent of the simulator's contacts): the
 share of garment vertices inside the body (occupancy of the closed body) or behind a lower layer
-(signed distance < 0, not counting closest points on that layer's hem); edge strain |l - l_0| / l_0 over
+(on its back side by the pseudonormal at the closest point, not counting closest points on that
+layer's hem); edge strain |l - l_0| / l_0 over
 every edge against the rest (scanned) lengths; for a coat, how far its shoulder region hangs
 below where skinning would carry it (the shoulder drop).
 
@@ -140,7 +146,7 @@ def _world_rotate(model: BodyModel, poses: np.ndarray, G: np.ndarray, j: int, Q:
     return Rotation.from_matrix(O.T @ Rn @ O).as_rotvec()
 
 
-def clear_arms(model: BodyModel, betas: np.ndarray, poses: np.ndarray, clearance: float, iterations: int = 3, max_angle: float = 0.4):
+def clear_arms(model: BodyModel, betas: np.ndarray, poses: np.ndarray, clearance: float, iterations: int = 3, max_angle: float = 0.8):
     """Raise each arm just enough that it clears the torso, hips and thighs by ``clearance``.
 
     Motion capture is retargeted by joint angles: on a body broader than the performer's (or one
@@ -208,24 +214,31 @@ def clear_arms(model: BodyModel, betas: np.ndarray, poses: np.ndarray, clearance
     return poses, turned
 
 
-ARM_AIR_GAP = 0.02  # metres of air the arm keeps from the dressed chest beyond the cloth itself
+MIN_ARM_CLEARANCE = 0.005  # metres: the naked arm keeps this much from the torso
 
 
-def layer_clearance(character: Character, model: BodyModel, indices: list[np.ndarray], weights: list[np.ndarray]) -> float:
-    """How far the arm must stay from the chest: the thicknesses of every layer over the chest and
-    of every sleeve over the arm (cloth does not compress) plus ``ARM_AIR_GAP`` (the air gaps a
-    kinematic arm cannot squeeze out of the cloth between them), metres; 5 mm with no layers."""
-    if not character.layers:
-        return 0.005
+def layer_clearance(character: Character, model: BodyModel, layer_weights: list) -> float:
+    """How far the arm must stay from the torso: how far the dressed chest stands off the body plus
+    how far the dressed arm does, metres (at least ``MIN_ARM_CLEARANCE``).
+
+    Skinned cloth keeps about its rest offset from the body it is skinned to, so an arm nearer the
+    torso than the two offsets together puts the sleeves into the cloth of the chest: layer through
+    layer, whatever the clean-up does.  Each offset is that of the outermost layer there: the
+    largest, over the layers with more than 20 fitted vertices skinned mostly to the chest
+    (spine_02, spine_03) or to the arm (upper or lower arm), of the first quartile of their rest
+    distances to the body (``GarmentWeights.distance``; the closer quarter of the cloth, where it
+    lies on the body rather than hangs from it)."""
     names = character.body.joint_names
     chest_ids = [names.index(n) for n in ("spine_02", "spine_03") if n in names]
     arm_ids = [i for i, n in enumerate(names) if n.startswith(("upperarm", "lowerarm"))]
-    total = ARM_AIR_GAP
-    for layer, idx, w in zip(character.layers, indices, weights):
-        dom = np.take_along_axis(idx, np.argmax(w, axis=1)[:, None], 1)[:, 0]
-        fitted = ~layer.free
-        total += layer.thickness * (int((np.isin(dom, chest_ids) & fitted).sum() > 20) + int((np.isin(dom, arm_ids) & fitted).sum() > 20))
-    return total
+    offset = {"chest": 0.0, "arm": 0.0}
+    for layer, gw in zip(character.layers, layer_weights):
+        dom = np.take_along_axis(gw.indices, np.argmax(gw.weights, axis=1)[:, None], 1)[:, 0]
+        for part, ids in (("chest", chest_ids), ("arm", arm_ids)):
+            sel = np.isin(dom, ids) & ~layer.free
+            if sel.sum() > 20:
+                offset[part] = max(offset[part], float(np.percentile(gw.distance[sel], 25)))
+    return max(MIN_ARM_CLEARANCE, offset["chest"] + offset["arm"])
 
 
 # ---- skinning (Warp) ----------------------------------------------------------------------------
@@ -276,6 +289,71 @@ BURIED_PROBE = 0.003  # metres
 PINCH_SEAM = 0.08  # metres: body points this close at rest are one surface (a joint), not a pinch
 
 
+def pseudonormal_side(surface, faces: np.ndarray, points: np.ndarray, eps: float = 1e-5) -> np.ndarray:
+    """(N,) +1 where each point is in front of an (open) triangle mesh, -1 behind, by the angle-
+    weighted pseudonormal at its closest point (Baerentzen and Aanaes 2005): the face normal inside
+    a face, the normalised sum of the two faces' normals on an edge, the angle-weighted mean of the
+    faces' normals at a vertex.  The closest face's own normal alone is wrong near a sharp fold: a
+    point in front of a ridge whose faces bend by more than 90 degrees has its closest point on the
+    ridge and can lie behind the plane of one of its faces.
+
+    Args:
+        surface: :class:`pipeline.layering.Surface` of the mesh (its ray-casting scene).
+        faces: (F, 3) the mesh's triangles.  points: (N, 3).
+    """
+    import open3d as o3d
+
+    V = surface.vertices.astype(np.float64)
+    F = np.asarray(faces, dtype=np.int64)
+    ans = surface._scene.compute_closest_points(o3d.core.Tensor(np.asarray(points, dtype=np.float32)))
+    tri = ans["primitive_ids"].numpy().astype(np.int64)
+    uv = ans["primitive_uvs"].numpy().astype(np.float64)
+    foot = ans["points"].numpy().astype(np.float64)
+    bary = np.c_[1.0 - uv.sum(1), uv]  # weights of corners 0, 1, 2
+    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
+    n = fn[tri].copy()
+    small = bary < eps
+    at_vertex = small.sum(1) == 2
+    on_edge = small.sum(1) == 1
+    if at_vertex.any():
+        vn = np.zeros_like(V)
+        for c in range(3):
+            a, b, d = F[:, c], F[:, (c + 1) % 3], F[:, (c + 2) % 3]
+            u, w = V[b] - V[a], V[d] - V[a]
+            cos = np.einsum("ij,ij->i", u, w) / np.maximum(np.linalg.norm(u, axis=1) * np.linalg.norm(w, axis=1), 1e-12)
+            np.add.at(vn, a, np.arccos(np.clip(cos, -1.0, 1.0))[:, None] * fn)
+        corner = F[tri[at_vertex], np.argmax(bary[at_vertex], axis=1)]
+        n[at_vertex] = vn[corner]
+    if on_edge.any():
+        e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+        keys, inv = np.unique(e[:, 0] * len(V) + e[:, 1], return_inverse=True)
+        en = np.zeros((len(keys), 3))
+        np.add.at(en, inv.ravel(), np.tile(fn, (3, 1)))
+        ids = np.flatnonzero(on_edge)
+        kept = F[tri[ids]][~small[ids]].reshape(-1, 2)  # the two corners the closest point lies between
+        kept.sort(axis=1)
+        n[ids] = en[np.searchsorted(keys, kept[:, 0] * len(V) + kept[:, 1])]
+    return np.where(np.einsum("ij,ij->i", np.asarray(points, dtype=np.float64) - foot, n) >= 0, 1.0, -1.0)
+
+
+def between_legs_edges(faces: np.ndarray, free: np.ndarray, raw_weights: np.ndarray, joint_names) -> np.ndarray:
+    """Indices into ``edges_of(faces)`` of a garment's free part between the legs: the edges whose
+    two ends lie closest to different legs (where skinning with the closest body point's weights
+    tears a skirt apart as the legs part) and the free edges next to them.
+
+    Args:
+        faces: (M, 3).  free: (N,) bool.  raw_weights: (N, J) the closest-point weights W0.
+    """
+    e = edges_of(faces)
+    limb = limb_groups(joint_names, np.argmax(raw_weights, axis=1)[:, None], np.ones((len(raw_weights), 1)))
+    free_edge = free[e[:, 0]] & free[e[:, 1]]
+    split = free_edge & (np.sort(limb[e], axis=1) == [3, 4]).all(1)
+    near = np.zeros(len(free), bool)
+    near[e[split].ravel()] = True
+    return np.flatnonzero(free_edge & (near[e[:, 0]] | near[e[:, 1]]))
+
+
 def limb_groups(joint_names, skin_indices: np.ndarray, skin_weights: np.ndarray) -> np.ndarray:
     """(V,) int limb of each body vertex by its strongest joint: 0 torso and head, 1 left arm,
     2 right arm, 3 left leg, 4 right leg."""
@@ -302,9 +380,9 @@ class QualityMeter:
     side of the chest, a forearm into the hip): cloth caught there is inside the body whatever the
     simulation does, and the surface it is closest to is itself inside the body (the point 3 mm out
     from it along its outward face normal is still inside); such vertices are reported apart (``inside_raw``
-    counts them too).  A vertex is behind a lower layer when its signed distance along that layer's
-    surface gradient is below zero where it is over that layer (its closest point not on the
-    layer's hem) and within ``max_dist``.
+    counts them too).  A vertex is behind a lower layer when it is within ``max_dist`` of that
+    layer, over it (its closest point not on the layer's hem) and on the back side of it by the
+    angle-weighted pseudonormal at its closest point (:func:`pseudonormal_side`).
 
     Args:
         layers: [(rest vertices (N, 3), faces (M, 3))] innermost first (rest lengths for the strain).
@@ -382,8 +460,12 @@ class QualityMeter:
         out["in_body"] = inside & ~pinched
         for k in range(len(layers) - 1):
             first = int(self.starts[k + 1])
-            c = Surface(layers[k], self.faces[k]).clearance(X[first:])
-            out["behind_layer"][first:] |= c.covered & (c.distance < 0) & (c.distance > -self.max_dist)
+            S = Surface(layers[k], self.faces[k])
+            c = S.clearance(X[first:])
+            depth = c.distance.copy()
+            side = pseudonormal_side(S, self.faces[k], X[first:])
+            depth[c.covered] = np.abs(depth[c.covered]) * side[c.covered]
+            out["behind_layer"][first:] |= c.covered & (depth < 0) & (depth > -self.max_dist)
         for L, e, r in zip(layers, self.edges, self.rest):
             out["strain"].append(np.abs(np.linalg.norm(L[e[:, 0]] - L[e[:, 1]], axis=1) - r) / np.maximum(r, 1e-9))
         return out
@@ -553,7 +635,7 @@ def animate(
     rig: Rig | None = None,
     info: dict | None = None,
     progress=None,
-    cleanup: tuple = (2, 2, True),
+    cleanup: dict | None = None,
     clear_arms_by: str | float | None = "layers",
 ) -> Animation:
     """Animate a character (see the module docstring).
@@ -568,8 +650,8 @@ def animate(
         measure: compute the per-frame quality figures (penetration, strain, shoulder drop).
         rig: a :func:`prepare` result to reuse (weights are then not recomputed).
         progress: optional callable(frame, n_frames).
-        cleanup: (passes, relax sweeps, re-detect contacts) of the clean-up after blending
-            (:meth:`pipeline.animation.cloth.ClothSim.project`).
+        cleanup: keyword arguments of the clean-up after blending
+            (:meth:`pipeline.animation.cloth.ClothSim.project`: relax, omega, reach, rounds, skip).
         clear_arms_by: raise the arms clear of the torso (:func:`clear_arms`) by the layers' own
             offsets (``"layers"``, :func:`layer_clearance`), by a distance in metres, or not (None).
     Returns:
@@ -590,7 +672,7 @@ def animate(
     arm_turn = np.zeros(len(poses))
     arm_gap = 0.0
     if clear_arms_by is not None:
-        gap = layer_clearance(character, model, [g.indices for g in rig.layer_weights], [g.weights for g in rig.layer_weights]) if clear_arms_by == "layers" else float(clear_arms_by)
+        gap = layer_clearance(character, model, rig.layer_weights) if clear_arms_by == "layers" else float(clear_arms_by)
         poses, arm_turn = clear_arms(model, character.body.betas, poses, gap)
         arm_gap = gap
     prep_s = time.perf_counter() - t_prep
@@ -654,6 +736,8 @@ def animate(
         e = edges_of(layers[k].faces)
         seam_edges[k] = np.flatnonzero(layers[k].free[e[:, 0]] != layers[k].free[e[:, 1]])
     seam = {k: [] for k in two_part}
+    legs_edges = {k: between_legs_edges(layers[k].faces, layers[k].free, rig.layer_weights[k].raw, b.joint_names) for k in two_part}
+    legs = {k: [] for k in two_part}
 
     for f in range(W + F):
         t0 = time.perf_counter()
@@ -664,15 +748,15 @@ def animate(
         if sim is None:
             x = x_lbs
         else:
-            # In blend mode the clean-up of the last frame searched the contacts where the cloth
-            # and the body now are (wider, no look-ahead): the step starts from those.
-            sim.step(body_f, x_lbs, detect_first=not (mode == "blend" and cleanup[2] and f > 0))
+            # In blend mode the clean-up of the last frame found the contacts where the cloth and
+            # the body now are (no look-ahead): the step starts from those.
+            sim.step(body_f, x_lbs, detect_first=not (mode == "blend" and f > 0))
             x_phys = sim.positions()
             if mode == "physics":
                 x = x_phys
             else:
                 v = w_all[:, None] * sim.velocities() + (1 - w_all[:, None]) * (x_lbs - x_lbs_prev) * settings.fps
-                x = sim.project(blend(x_phys, x_lbs, w_all), passes=cleanup[0], relax=cleanup[1], detect=cleanup[2])
+                x = sim.project(blend(x_phys, x_lbs, w_all), **(cleanup or {}))
                 sim.set_state(x, v)
         x_lbs_prev = x_lbs
         dt = time.perf_counter() - t0
@@ -703,6 +787,8 @@ def animate(
             for k in two_part:
                 se = q["strain"][k][seam_edges[k]]
                 seam[k].append(float(se.max()) if len(se) else 0.0)
+                le = q["strain"][k][legs_edges[k]]
+                legs[k].append(float(le.max()) if len(le) else 0.0)
         if progress is not None:
             progress(i + 1, F)
 
@@ -737,7 +823,8 @@ def animate(
             metrics["layers"][k].update({"shoulder_drop_max_m": float(max(drops[k])), "shoulder_drop_mean_m": float(np.mean(drops[k])),
                                          "shoulder_drop_last_m": float(drops[k][-1]), "shoulder_vertices": int(shoulder[k].sum())})  # fmt: skip
         for k in two_part:
-            metrics["layers"][k].update({"seam_strain_max": float(max(seam[k])), "seam_strain_mean": float(np.mean(seam[k]))})
+            metrics["layers"][k].update({"seam_strain_max": float(max(seam[k])), "seam_strain_mean": float(np.mean(seam[k])),
+                                         "between_legs_edges": int(len(legs_edges[k])), "between_legs_strain_max": float(max(legs[k]))})  # fmt: skip
     timings = {
         "ms_per_frame_median": statistics.median(frame_ms), "lbs_ms_per_frame_median": statistics.median(lbs_ms),
         "cpu_ms_per_frame_median": statistics.median(cpu_ms),

@@ -31,18 +31,31 @@ point on a lower layer's hem is no contact (the vertex is past that garment's ed
 
 Driven particles: inverse mass 0, moved along their skinned path (``LayerSpec.pinned``, and the
 ``waistband`` of trousers, shorts and skirts: a belt or an elastic band is what holds them on the
-hips, where gravity gives friction no normal force to work with).
+hips, where gravity gives friction no normal force to work with).  A driven particle over a lower
+layer holds that layer in: its contact moves the lower triangle's corners instead of the particle
+(by (tau - d) b_j w_j / sum_k b_k w_k along the triangle's normal, b the barycentric weights, w the
+inverse masses), so a shirt tucked into trousers stays under their waistband.
 
-Clean-up (:meth:`ClothSim.project`, used after blending with skinning): constraint sweeps and
-frictionless collisions on given positions, with contacts searched there (wider) and a second body
-contact on the other side of a crease (an arm beside the chest), since one contact plane alone
-pushes cloth caught in a crease out of one side into the other.
+Clean-up (:meth:`ClothSim.project`, used after blending with skinning), one layer at a time from
+the innermost out, each against the body and the finished layers below it: a push-out from the
+surfaces where they now are (closest points searched again, not contact planes kept from a step),
+a few under-relaxed sweeps of the layer's stretch constraints with frictionless collisions, and the
+push-out again where those sweeps may have undone it.  The push-out moves a particle x with
+closest point p on a surface to p + tau g when its signed distance d = s |x - p| is below tau, with
+g = s (x - p) / |x - p| the distance's gradient (the bisector in a crease) and s the side of the
+surface x is on, from the angle-weighted pseudonormal at p (Baerentzen and Aanaes 2005: a face's
+normal inside it, the sum of the two faces' normals on an edge, the angle-weighted normal at a
+vertex; the face normal alone puts a point in front of a sharp fold behind it); the body, then each
+lower layer, repeated while anything still moves, each repeat asking for half the clearance of the
+last (a particle caught in a crease narrower than 2 tau settles between its sides, in front of
+both, instead of being thrown from one to the other).
 
 Gauss-Seidel in parallel: the constraints are graph-coloured (no two in a colour share a vertex),
-sorted by colour, and solved one colour per launch on CUDA.  Warp runs a CPU launch's threads one
-after another in index order, so on the CPU the whole sorted list goes in one launch: the same
-updates in the same order as colour by colour, with one launch instead of one per colour.
-(``colour_launches=True`` forces the per-colour path anywhere; the tests compare both.)
+sorted by layer and by colour within a layer, and solved one colour of one layer per launch on
+CUDA.  Warp runs a CPU launch's threads one after another in index order, so on the CPU the whole
+sorted list goes in one launch: the same updates in the same order as colour by colour, with one
+launch instead of one per colour.  (``colour_launches=True`` forces the per-colour path anywhere;
+the tests compare both.)
 
 Units: metres, seconds, kilograms; +Y up.
 """
@@ -57,8 +70,8 @@ import warp as wp
 from pipeline.layering import boundary_loops
 
 GRAVITY = (0.0, -9.81, 0.0)
-CREASE_PROBE = 0.02  # metres
 SIDE_SLACK = 0.01  # metres: how far past a lower layer's plane a particle found in front of it may get before the next search
+PUSH_REACH = 0.03  # metres beyond its thickness within which the clean-up looks for a surface a particle is inside or behind
 
 
 @dataclasses.dataclass(frozen=True)
@@ -225,33 +238,6 @@ def _detect_body(mesh: wp.uint64, x: wp.array(dtype=wp.vec3), radius: wp.array(d
 
 
 @wp.kernel
-def _detect_crease(mesh: wp.uint64, x: wp.array(dtype=wp.vec3), radius: wp.array(dtype=float), probe: float, first_face: wp.array(dtype=int),
-                   first_bary: wp.array(dtype=wp.vec3), face: wp.array(dtype=int), bary: wp.array(dtype=wp.vec3)):  # fmt: skip
-    """The other side of a crease: the body triangle closest to a probe ``probe`` metres out from the
-    particle's first contact along that contact's normal (an arm beside the chest, the other thigh),
-    when it faces back towards the particle."""
-    i = wp.tid()
-    face[i] = -1
-    f0 = first_face[i]
-    if f0 < 0:
-        return
-    n0 = wp.mesh_eval_face_normal(mesh, f0)
-    p0 = wp.mesh_eval_position(mesh, f0, first_bary[i][0], first_bary[i][1])
-    xi = x[i]
-    side = wp.sign(wp.dot(xi - p0, n0))
-    if side == 0.0:
-        side = 1.0
-    q = wp.mesh_query_point_no_sign(mesh, xi + (side * probe) * n0, probe + radius[i])
-    if not q.result or q.face == f0:
-        return
-    n1 = wp.mesh_eval_face_normal(mesh, q.face)
-    if wp.dot(n1, n0) > -0.2:
-        return
-    face[i] = q.face
-    bary[i] = wp.vec3(q.u, q.v, 1.0 - q.u - q.v)
-
-
-@wp.kernel
 def _detect_layer(mesh: wp.uint64, face_offset: int, hem: wp.array(dtype=int), points: wp.array(dtype=wp.vec3), indices: wp.array(dtype=int),
                   x: wp.array(dtype=wp.vec3), first: int, radius: wp.array(dtype=float), margin: float, slot: int, slots: int,
                   slack: float, max_depth: float, face: wp.array(dtype=int), bary: wp.array(dtype=wp.vec3), depth: wp.array(dtype=float)):  # fmt: skip
@@ -326,8 +312,8 @@ def _contact(xi: wp.vec3, xp: wp.vec3, p0: wp.vec3, p1: wp.vec3, p2: wp.vec3, q0
 def _collide_body(x: wp.array(dtype=wp.vec3), x_prev: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=float),
                   body_a: wp.array(dtype=wp.vec3), body_b: wp.array(dtype=wp.vec3), t0: float, t1: float, body_faces: wp.array(dtype=int),
                   face: wp.array(dtype=int), bary: wp.array(dtype=wp.vec3), radius: wp.array(dtype=float), friction: wp.array(dtype=float),
-                  max_depth: float):  # fmt: skip
-    i = wp.tid()
+                  max_depth: float, first: int):  # fmt: skip
+    i = wp.tid() + first
     f = face[i]
     if f < 0 or inv_mass[i] == 0.0:
         return
@@ -346,19 +332,157 @@ def _collide_body(x: wp.array(dtype=wp.vec3), x_prev: wp.array(dtype=wp.vec3), i
 @wp.kernel
 def _collide_layers(x: wp.array(dtype=wp.vec3), x_prev: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=float), faces: wp.array(dtype=int),
                     face: wp.array(dtype=int), bary: wp.array(dtype=wp.vec3), slots: int, radius: wp.array(dtype=float),
-                    friction: wp.array(dtype=float), depth: wp.array(dtype=float)):  # fmt: skip
-    i = wp.tid()
-    if inv_mass[i] == 0.0:
-        return
+                    friction: wp.array(dtype=float), depth: wp.array(dtype=float), first: int):  # fmt: skip
+    """Each particle (first + tid) against its contact triangle on every lower layer; a driven
+    particle (inverse mass 0) moves the triangle's corners in instead (the lower layer is held under it)."""
+    i = wp.tid() + first
     xi = x[i]
+    driven = inv_mass[i] == 0.0
     for s in range(slots):
         f = face[i * slots + s]
         if f >= 0:
             a = faces[3 * f + 0]
             b = faces[3 * f + 1]
             c = faces[3 * f + 2]
-            xi = _contact(xi, x_prev[i], x[a], x[b], x[c], x_prev[a], x_prev[b], x_prev[c], bary[i * slots + s], radius[i], friction[i], depth[i * slots + s])
+            bc = bary[i * slots + s]
+            if not driven:
+                xi = _contact(xi, x_prev[i], x[a], x[b], x[c], x_prev[a], x_prev[b], x_prev[c], bc, radius[i], friction[i], depth[i * slots + s])
+                continue
+            p0 = x[a]
+            p1 = x[b]
+            p2 = x[c]
+            n = wp.cross(p1 - p0, p2 - p0)
+            nl = wp.length(n)
+            if nl < 1.0e-12:
+                continue
+            n = n / nl
+            d = wp.dot(xi - (p0 * bc[0] + p1 * bc[1] + p2 * bc[2]), n)
+            if d >= radius[i] or d < -depth[i * slots + s]:
+                continue
+            wa = inv_mass[a] * bc[0]
+            wb = inv_mass[b] * bc[1]
+            wc = inv_mass[c] * bc[2]
+            den = wa + wb + wc
+            if den <= 0.0:
+                continue
+            # each corner moves its share of the shortfall, never more than all of it (the
+            # exact split, b_j w_j / sum b_k^2 w_k, throws a corner with a tiny share far away
+            # when the triangle's other corners are driven too: a skirt's band on the trousers')
+            k = (radius[i] - d) / den
+            x[a] = p0 - (k * wa) * n
+            x[b] = p1 - (k * wb) * n
+            x[c] = p2 - (k * wc) * n
+    if not driven:
+        x[i] = xi
+
+
+@wp.func
+def _on_hem(mask: int, w0: float, w1: float, w2: float) -> bool:
+    """A closest point on a boundary edge of its triangle (bit 0: edge v0-v1, 1: v1-v2, 2: v2-v0)."""
+    eps = 1.0e-3
+    return ((mask & 1) != 0 and w2 < eps) or ((mask & 2) != 0 and w0 < eps) or ((mask & 4) != 0 and w1 < eps)
+
+
+@wp.func
+def _push_from(mesh: wp.uint64, xi: wp.vec3, r: float, reach: float, max_depth: float, hems: wp.array(dtype=int), hem_offset: int):
+    """One push of xi out of a surface to clearance r (see the module docstring).  Returns (new
+    position, signed distance d before the push, face or -1, barycentric weights, distance to the
+    surface): no face when nothing is within r + reach, the closest point is on the hem
+    (``hem_offset`` >= 0: a layer with hems) or the particle is more than ``max_depth`` behind."""
+    q = wp.mesh_query_point_sign_normal(mesh, xi, r + reach)
+    if not q.result:
+        return xi, 1.0e6, -1, wp.vec3(), r + reach
+    w = wp.vec3(q.u, q.v, 1.0 - q.u - q.v)
+    p = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
+    dv = xi - p
+    dl = wp.length(dv)
+    if hem_offset >= 0:
+        if _on_hem(hems[hem_offset + q.face], w[0], w[1], w[2]):
+            return xi, 1.0e6, -1, w, dl
+    d = q.sign * dl
+    if d < -max_depth:
+        return xi, d, -1, w, dl
+    if d < r:
+        # the gradient's direction, but the face normal where the particle is (within float
+        # precision) on the surface and x - p is rounding noise
+        g = wp.mesh_eval_face_normal(mesh, q.face)
+        if dl > 1.0e-5:
+            g = dv * (q.sign / dl)
+        xi = p + r * g
+    return xi, d, q.face, w, wp.max(dl, r)
+
+
+@wp.kernel
+def _push_out(x: wp.array(dtype=wp.vec3), first: int, layer: int, body: wp.uint64, meshes: wp.array(dtype=wp.uint64), hems: wp.array(dtype=int),
+              face_offsets: wp.array(dtype=int), radius: wp.array(dtype=float), reach: float, max_depth: float, margin: float, slack: float,
+              rounds: int, skip: float, slots: int, checked_at: wp.array(dtype=wp.vec3), gap: wp.array(dtype=float),
+              body_face: wp.array(dtype=int), body_bary: wp.array(dtype=wp.vec3), layer_face: wp.array(dtype=int),
+              layer_bary: wp.array(dtype=wp.vec3), layer_depth: wp.array(dtype=float)):  # fmt: skip
+    """Push-out of the particles of layer ``layer`` (first + tid) from the body and then from each
+    lower layer 0..layer-1, the whole sequence up to ``rounds`` times (a push out of one surface,
+    or of one side of a crease, can leave the particle behind another); contacts within ``margin``
+    are kept for the next step.  A particle that was ``skip`` clear of every surface (hems
+    included) at its last check, less how far it moved since, is left alone."""
+    i = wp.tid() + first
+    xi = x[i]
+    if gap[i] - wp.length(xi - checked_at[i]) > skip:
+        return
+    r0 = radius[i]
+    r = r0
+    g = float(reach)
+    for k in range(rounds):
+        pushed = False
+        g = float(reach)
+        xn, d, f, w, dist = _push_from(body, xi, r, reach, max_depth, hems, -1)
+        body_face[i] = -1
+        if f >= 0 and wp.max(d, r) < r + margin:
+            body_face[i] = f
+            body_bary[i] = w
+        g = wp.min(g, dist - r0)
+        pushed = pushed or (f >= 0 and d < r)
+        xi = xn
+        for l in range(layer):
+            s = i * slots + l
+            xn, d, f, w, dist = _push_from(meshes[l], xi, r, reach, max_depth, hems, face_offsets[l])
+            layer_face[s] = -1
+            if f >= 0 and wp.max(d, r) < r + margin:
+                layer_face[s] = f + face_offsets[l]
+                layer_bary[s] = w
+                layer_depth[s] = slack
+            g = wp.min(g, dist - r0)
+            pushed = pushed or (f >= 0 and d < r)
+            xi = xn
+        if not pushed:
+            break
+        # Still pushing after a round: caught between surfaces nearer each other than 2 r (a
+        # crease).  Each further round asks for half the clearance, so the particle settles
+        # between them, in front of both, instead of being thrown from one to the other.
+        r = 0.5 * r
     x[i] = xi
+    checked_at[i] = xi
+    gap[i] = g
+
+
+@wp.kernel
+def _relax_stretch(x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=float), pairs: wp.array(dtype=wp.vec2i), rest: wp.array(dtype=float),
+                   stretch: wp.array(dtype=int), omega: float, offset: int):  # fmt: skip
+    """One under-relaxed Gauss-Seidel sweep of the stretch (edge) constraints offset + tid: each
+    edge moves a fraction ``omega`` of the way back to its rest length, split by inverse mass."""
+    k = wp.tid() + offset
+    if stretch[k] == 0:
+        return
+    a = pairs[k][0]
+    b = pairs[k][1]
+    wa = inv_mass[a]
+    wb = inv_mass[b]
+    d = x[a] - x[b]
+    length = wp.length(d)
+    if wa + wb == 0.0 or length < 1.0e-9:
+        return
+    n = d / length
+    dl = omega * (rest[k] - length) / (wa + wb)
+    x[a] = x[a] + (wa * dl) * n
+    x[b] = x[b] - (wb * dl) * n
 
 
 @wp.kernel
@@ -465,7 +589,7 @@ class ClothSim:
         self.starts = np.r_[0, np.cumsum(sizes)].astype(np.int64)
         self.n = int(self.starts[-1])
         X = np.concatenate([np.asarray(L.vertices, dtype=np.float64) for L in layers])
-        pairs, rest, comp, faces, hems, face_offsets = [], [], [], [], [], [0]
+        pairs, rest, comp, kind, faces, hems, face_offsets = [], [], [], [], [], [], [0]
         inv_mass = np.empty(self.n)
         radius = np.empty(self.n)
         friction = np.empty(self.n)
@@ -485,21 +609,29 @@ class ClothSim:
             if L.pinned is not None:
                 pinned |= np.asarray(L.pinned, dtype=bool)
             inv_mass[s0:s1][pinned] = 0.0
-            for p, a in ((e, L.params.stretch_compliance), (b, L.params.bend_compliance)):
+            for p, a, stretch in ((e, L.params.stretch_compliance, 1), (b, L.params.bend_compliance, 0)):
                 pairs.append(p + s0)
                 rest.append(np.linalg.norm(v[p[:, 0]] - v[p[:, 1]], axis=1))
                 comp.append(np.full(len(p), a))
+                kind.append(np.full(len(p), stretch, dtype=np.int32))
             faces.append(f + s0)
             hems.append(hem)
             face_offsets.append(face_offsets[-1] + len(f))
         pairs = np.concatenate(pairs)
         rest = np.concatenate(rest)
         comp = np.concatenate(comp)
+        kind = np.concatenate(kind)
         colours = colour_constraints(pairs, self.n)
-        order = np.argsort(colours, kind="stable")
-        pairs, rest, comp, colours = pairs[order], rest[order], comp[order], colours[order]
-        bounds = np.r_[0, np.cumsum(np.bincount(colours))]
-        self.colour_ranges = [(int(bounds[c]), int(bounds[c + 1] - bounds[c])) for c in range(len(bounds) - 1)]
+        # Layers share no vertices: constraints go layer by layer (each layer's a contiguous range,
+        # for the clean-up's relaxation of one layer at a time), by colour within a layer.
+        owner = np.searchsorted(self.starts, pairs[:, 0], side="right") - 1
+        order = np.lexsort((colours, owner))
+        pairs, rest, comp, kind, colours, owner = pairs[order], rest[order], comp[order], kind[order], colours[order], owner[order]
+        chunk = owner * (int(colours.max()) + 1) + colours
+        cuts = np.r_[0, np.flatnonzero(np.diff(chunk)) + 1, len(chunk)]
+        self.colour_ranges = [(int(a), int(b - a)) for a, b in zip(cuts[:-1], cuts[1:])]
+        layer_cuts = np.searchsorted(owner, np.arange(self.n_layers + 1))
+        self.layer_constraints = [(int(layer_cuts[k]), int(layer_cuts[k + 1] - layer_cuts[k])) for k in range(self.n_layers)]
         self.n_constraints = len(pairs)
         self.rest_lengths = rest
         self.pairs = pairs
@@ -521,6 +653,7 @@ class ClothSim:
         self.rest_wp = wp.array(rest.astype(np.float32), dtype=float, device=dev)
         self.comp_wp = wp.array(comp.astype(np.float32), dtype=float, device=dev)
         self.lam = wp.zeros(len(pairs), dtype=float, device=dev)
+        self.stretch_wp = wp.array(kind, dtype=int, device=dev)
         self.faces_wp = wp.array(np.concatenate(faces).astype(np.int32).ravel(), dtype=int, device=dev)
 
         # body collider
@@ -533,8 +666,6 @@ class ClothSim:
         self.body_mesh = wp.Mesh(points=self.body_points, indices=self.body_faces_wp)
         self.body_face = wp.full(self.n, -1, dtype=int, device=dev)
         self.body_bary = wp.zeros(self.n, dtype=vec3, device=dev)
-        self.crease_face = wp.full(self.n, -1, dtype=int, device=dev)
-        self.crease_bary = wp.zeros(self.n, dtype=vec3, device=dev)
         self.x_query = wp.zeros(self.n, dtype=vec3, device=dev)
 
         # lower-layer colliders: one mesh per layer (all but the outermost) over a copy of its points
@@ -548,6 +679,13 @@ class ClothSim:
             self.layer_meshes.append(wp.Mesh(points=pts, indices=idx))
             self.layer_hems.append(wp.array(hems[k], dtype=int, device=dev))
         self.face_offsets = face_offsets
+        # the clean-up's push-out: every lower layer's mesh, hem masks (by global face index), and
+        # per particle where it was last checked and how far it then was from every surface
+        self.layer_mesh_ids = wp.array(np.array([m.id for m in self.layer_meshes] + [0], dtype=np.uint64), dtype=wp.uint64, device=dev)
+        self.hems_wp = wp.array(np.concatenate(hems).astype(np.int32), dtype=int, device=dev)
+        self.face_offsets_wp = wp.array(np.asarray(face_offsets, dtype=np.int32), dtype=int, device=dev)
+        self.checked_at = wp.zeros(self.n, dtype=vec3, device=dev)
+        self.gap = wp.zeros(self.n, dtype=float, device=dev)
         self.layer_face = wp.full(self.n * self.slots, -1, dtype=int, device=dev)
         self.layer_bary = wp.zeros(self.n * self.slots, dtype=vec3, device=dev)
         self.layer_depth = wp.zeros(self.n * self.slots, dtype=float, device=dev)
@@ -618,15 +756,15 @@ class ClothSim:
             for start, count in self.colour_ranges:
                 wp.launch(_solve_distance, count, inputs=args + [start], device=self.device)
 
-    def _collide(self, t0: float, t1: float, friction=None, creases: bool = False) -> None:
+    def _collide(self, t0: float, t1: float, friction=None, layer: int | None = None) -> None:
+        """Collisions with the current contacts of every particle (or of layer ``layer``'s)."""
         mu = self.friction if friction is None else friction
-        contacts = [(self.body_face, self.body_bary)] + ([(self.crease_face, self.crease_bary)] if creases else [])
-        for face, bary in contacts:
-            wp.launch(_collide_body, self.n, inputs=[self.x, self.x_prev, self.inv_mass, self.body_a, self.body_b, t0, t1, self.body_faces_wp,
-                                                     face, bary, self.radius, mu, self.max_depth], device=self.device)  # fmt: skip
-        if self.layer_meshes:
-            wp.launch(_collide_layers, self.n, inputs=[self.x, self.x_prev, self.inv_mass, self.faces_wp, self.layer_face, self.layer_bary,
-                                                       self.slots, self.radius, mu, self.layer_depth], device=self.device)  # fmt: skip
+        first, count = (0, self.n) if layer is None else (int(self.starts[layer]), int(self.starts[layer + 1] - self.starts[layer]))
+        wp.launch(_collide_body, count, inputs=[self.x, self.x_prev, self.inv_mass, self.body_a, self.body_b, t0, t1, self.body_faces_wp,
+                                                self.body_face, self.body_bary, self.radius, mu, self.max_depth, first], device=self.device)  # fmt: skip
+        if self.layer_meshes and layer != 0:
+            wp.launch(_collide_layers, count, inputs=[self.x, self.x_prev, self.inv_mass, self.faces_wp, self.layer_face, self.layer_bary,
+                                                      self.slots, self.radius, mu, self.layer_depth, first], device=self.device)  # fmt: skip
 
     def step(self, body_next: np.ndarray, targets_next: np.ndarray | None = None, detect_first: bool = True) -> None:
         """Advance one frame (1/fps s) while the body moves from its last pose to ``body_next`` (V, 3).
@@ -661,33 +799,56 @@ class ClothSim:
             self._collide(t0, t1)
             wp.launch(_update_velocity, self.n, inputs=[self.x, self.x_prev, self.v, 1.0 / h, s.max_speed], device=self.device)
 
-    def project(self, x: np.ndarray, passes: int = 2, relax: int = 2, detect: bool = True, creases: bool = True, redetect: bool = False) -> np.ndarray:
-        """Clean-up of given positions (N, 3): ``passes`` times, ``relax`` constraint sweeps (stretch
-        and bending back towards the rest lengths) then collisions with the body (at its current
-        pose) and every lower layer, inner layers first, without friction.  Driven particles stay.
+    def _push_out(self, k: int, reach: float, rounds: int, skip: float) -> None:
+        """Push-out (module docstring) of layer k's particles from the body and from layers 0..k-1
+        where they now are.  ``skip``: particles that were that far clear of everything at their
+        last check, less how far they moved since, are not checked again."""
+        s = self.settings
+        s0, s1 = int(self.starts[k]), int(self.starts[k + 1])
+        wp.launch(_push_out, s1 - s0, inputs=[self.x, s0, k, self.body_mesh.id, self.layer_mesh_ids, self.hems_wp, self.face_offsets_wp,
+                                              self.radius, reach, self.max_depth, s.contact_margin, SIDE_SLACK, rounds, skip, self.slots,
+                                              self.checked_at, self.gap, self.body_face, self.body_bary, self.layer_face, self.layer_bary,
+                                              self.layer_depth], device=self.device)  # fmt: skip
 
-        Used on the blended mesh (Eq. 8): a blend of two meshes can cross the body where skinning
-        does, and skinning squeezes and stretches cloth at bending joints.  ``detect`` searches the
-        contacts again at ``x`` (else those of the last :meth:`step` are used), and with ``creases``
-        a second body contact on the other side of a crease (:func:`_detect_crease`): between an
-        arm and the chest one plane alone pushes the cloth out of one into the other.  With
-        ``redetect`` the contacts are searched again before every pass, where the previous pass left
-        the cloth and the lower layers (a contact plane found at the blended positions goes stale
-        as the lower layer under it is pushed out in turn).
+    def project(self, x: np.ndarray, relax: int = 8, omega: float = 0.5, reach: float = PUSH_REACH, rounds: int = 3, skip: float = 0.0) -> np.ndarray:
+        """Clean-up of given positions (N, 3) against the body at its current pose (the end of the
+        last :meth:`step`, or :meth:`set_body`) and against each other, without friction, one layer
+        at a time from the innermost out, each against the finished layers below it:
+
+        1. push-out of the layer's particles (module docstring) from the body and every lower
+           layer within their thickness plus ``reach`` (metres), the body then each lower layer,
+           up to ``rounds`` times (each asking half the clearance of the last);
+        2. ``relax`` sweeps of the layer's stretch constraints, each moving every edge ``omega`` of
+           the way back to its rest length (skinning stretches and squeezes cloth at bending
+           joints), each followed by collisions with the contacts 1. found;
+        3. push-out again of the particles that 2. may have brought back: all but those still
+           ``skip`` metres clear of everything, less how far they moved (the surfaces below do not
+           move any more, so ``skip`` = 0 misses none);
+
+        then the layer's collision mesh is refitted for the layers above.  Driven particles are
+        pushed out too (a belt is not inside the body) but not relaxed.  The contacts of the
+        push-out stay for the next :meth:`step` (``detect_first=False``).  Used on the blended mesh
+        (Eq. 8): a blend of two meshes can cross the body and the lower layers wherever either of
+        them does, or where they differ.
         Returns (N, 3) float64.
         """
+        if relax < 0 or not 0 <= omega <= 1 or reach <= 0 or rounds < 1 or skip < 0:
+            raise ValueError(f"bad clean-up settings: relax {relax}, omega {omega}, reach {reach}, rounds {rounds}, skip {skip}")
         self.x.assign(np.asarray(x, dtype=np.float32))
-        h = 1.0 / (self.settings.fps * self.settings.substeps)
-        for k in range(passes):
-            if detect and (k == 0 or redetect):
-                # Blending can leave a vertex deep inside a limb: look farther than in a step.
-                self._detect(1.0, 0.0, margin=self.max_depth)
-                if creases:
-                    wp.launch(_detect_crease, self.n, inputs=[self.body_mesh.id, self.x, self.radius, CREASE_PROBE, self.body_face, self.body_bary,
-                                                              self.crease_face, self.crease_bary], device=self.device)  # fmt: skip
-            wp.copy(self.x_prev, self.x)
-            for _ in range(relax):
-                self.lam.zero_()
-                self._solve_constraints(1.0 / (h * h))
-            self._collide(1.0, 1.0, self.no_friction, creases=creases and detect)
+        wp.launch(_lerp_points, len(self.body_points), inputs=[self.body_a, self.body_b, 1.0, self.body_points], device=self.device)
+        self.body_mesh.refit()
+        for k in range(self.n_layers):
+            self._push_out(k, reach, rounds, np.inf)
+            if relax:
+                offset, count = self.layer_constraints[k]
+                for _ in range(relax):
+                    wp.copy(self.x_prev, self.x)
+                    wp.launch(_relax_stretch, count, inputs=[self.x, self.inv_mass, self.pairs_wp, self.rest_wp, self.stretch_wp, omega, offset],
+                              device=self.device)  # fmt: skip
+                    self._collide(1.0, 1.0, self.no_friction, layer=k)
+                self._push_out(k, reach, rounds, skip)
+            if k < self.n_layers - 1:
+                s0, s1 = int(self.starts[k]), int(self.starts[k + 1])
+                wp.launch(_copy_range, s1 - s0, inputs=[self.x, s0, self.layer_points[k]], device=self.device)
+                self.layer_meshes[k].refit()
         return self.positions()
