@@ -21,7 +21,8 @@ def scaled(tmp_path):
     if pg is None:
         pytest.skip("PostgreSQL is not reachable on 127.0.0.1:5432 with trust auth (set LAYERSCAN_TEST_POSTGRES to use another)")
     name = f"layerscan-test-{uuid.uuid4().hex[:8]}"
-    settings = {**FAST, "data_dir": tmp_path / "shared", "database_url": pg, "queue_url": redis, "queue_name": name, "embedded_worker": False}
+    # Live fusion off: the fusion is to run on the separate workers (one of which is killed mid-job).
+    settings = {**FAST, "data_dir": tmp_path / "shared", "database_url": pg, "queue_url": redis, "queue_name": name, "embedded_worker": False, "fusion_live": False}
     yield settings
     drop_postgres(pg)
     import redis as redis_lib
