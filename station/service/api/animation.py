@@ -23,7 +23,7 @@ from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.concurrency import run_in_threadpool
 
 from station.service import events
-from station.service.api.deps import IdPath, Operator, PageDep, StationDep, Viewer, not_found, paginate
+from station.service.api.deps import IdPath, Operator, PageDep, StationDep, Viewer, not_found, paginate, refuse_declared_size
 from station.service.api.review import newest_character, no_character_reason
 from station.service.api.schemas import AnimationCreate, AnimationStarted, ArtifactOut, ClipOut, Page
 from station.service.clips import NAME_PATTERN, UPLOAD_PREFIX, ClipError, clip_out, describe_bytes, library, library_file, session_uploads, store_clip
@@ -62,14 +62,7 @@ def list_clips(session_id: IdPath, st: StationDep, caller: Viewer) -> dict:
 async def upload_clip(session_id: IdPath, request: Request, st: StationDep, caller: Operator,
                       name: Annotated[str, Query(pattern=NAME_PATTERN, description="The clip's name (its file name).")] = "upload.bvh") -> dict:  # fmt: skip
     limit = st.settings.max_clip_bytes
-    declared = request.headers.get("content-length")
-    if declared is not None:
-        try:
-            n = int(declared)
-        except ValueError:
-            raise HTTPException(400, "invalid Content-Length") from None
-        if n > limit:
-            raise HTTPException(413, f"the clip is {n} bytes; this station accepts at most {limit} (max_clip_bytes)")
+    refuse_declared_size(request, limit, "clip", "max_clip_bytes")
     await run_in_threadpool(_check_session, st, session_id)
     chunks, size = [], 0
     async for chunk in request.stream():  # a BVH is text of a few MB: held in memory, capped

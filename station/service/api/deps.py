@@ -124,3 +124,17 @@ def paginate(db: Session, query, id_column, p: Page, render) -> dict:
 
 def not_found(what: str) -> HTTPException:
     return HTTPException(status_code=404, detail=f"no {what}")
+
+
+def refuse_declared_size(request: Request, limit: int, what: str, setting: str) -> None:
+    """413 before reading a body whose declared Content-Length is over ``limit`` bytes (400 for a
+    malformed one); the streamed body is counted against the limit too, by the route."""
+    declared = request.headers.get("content-length")
+    if declared is None:
+        return
+    try:
+        n = int(declared)
+    except ValueError:
+        raise HTTPException(400, "invalid Content-Length") from None
+    if n > limit:
+        raise HTTPException(413, f"the {what} is {n} bytes; this station accepts at most {limit} ({setting})")

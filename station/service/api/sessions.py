@@ -11,7 +11,7 @@ from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.concurrency import run_in_threadpool
 
 from station.service import events
-from station.service.api.deps import MAX_ID, IdPath, Operator, PageDep, StationDep, Viewer, not_found, paginate
+from station.service.api.deps import MAX_ID, IdPath, Operator, PageDep, StationDep, Viewer, not_found, paginate, refuse_declared_size
 from station.service.api.schemas import (CaptureCreate, CaptureStarted, Page, RotationUploaded, ScanDetail, ScanOut, ScanReprocessed, SessionCreate,
                                          SessionDeleted, SessionDetail, SessionOut, SessionUpdate)  # fmt: skip
 from station.service.booth import BoothBusy, BoothUnavailable, CaptureRefused
@@ -172,14 +172,7 @@ def start_capture(session_id: IdPath, body: CaptureCreate, st: StationDep, calle
 async def upload_rotation(session_id: IdPath, request: Request, st: StationDep, caller: Operator,
                           layer: Annotated[int, Query(ge=0, le=20)], garment: Annotated[str | None, Query(max_length=64)] = None) -> dict:  # fmt: skip
     limit = st.settings.max_upload_bytes
-    declared = request.headers.get("content-length")
-    if declared is not None:
-        try:
-            n = int(declared)
-        except ValueError:
-            raise HTTPException(400, "invalid Content-Length") from None
-        if n > limit:
-            raise HTTPException(413, f"the upload is {n} bytes; this station accepts at most {limit} (max_upload_bytes)")
+    refuse_declared_size(request, limit, "upload", "max_upload_bytes")
     await run_in_threadpool(_check_session_open, st, session_id, layer)
     staging = await run_in_threadpool(st.store.staging, f"upload-s{session_id}")
     archive = staging / "upload.bin"
