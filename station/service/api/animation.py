@@ -24,6 +24,7 @@ from fastapi.concurrency import run_in_threadpool
 
 from station.service import events
 from station.service.api.deps import IdPath, Operator, PageDep, StationDep, Viewer, not_found, paginate, refuse_declared_size
+from station.service.api.jobs_artifacts import artifact_out
 from station.service.api.review import newest_character, no_character_reason
 from station.service.api.schemas import AnimationCreate, AnimationStarted, ArtifactOut, ClipOut, Page
 from station.service.clips import NAME_PATTERN, UPLOAD_PREFIX, ClipError, clip_out, describe_bytes, library, library_file, session_uploads, store_clip
@@ -31,7 +32,6 @@ from station.service.db import utcnow
 from station.service.jobs import ACTIVE, artifact_dict, job_dict
 from station.service.models import Artifact, Job, SubjectSession
 from station.service.stages import ANIMATE, ANIMATION_MODES, inputs_key
-from station.service.storage import UnsafePath
 
 router = APIRouter(tags=["animation"])
 ANIMATION_FPS = 30.0  # animation and simulation rate of the bakes (pipeline.animation.SimSettings' default)
@@ -154,14 +154,6 @@ def start_animation(session_id: IdPath, body: AnimationCreate, st: StationDep, c
 @router.get("/sessions/{session_id}/animations", response_model=Page[ArtifactOut], response_model_exclude_unset=True,
             summary="The session's animations (kind animation), newest first, with their files (MODE/animation.glb per mode)")  # fmt: skip
 def list_animations(session_id: IdPath, st: StationDep, caller: Viewer, p: PageDep) -> dict:
-    def render(a: Artifact) -> dict:
-        d = artifact_dict(a)
-        try:
-            d["files"] = st.store.files(a.path)
-        except (UnsafePath, OSError):
-            d["files"], d["missing"] = [], True
-        return d
-
     with st.db.read() as db:
         _session(db, session_id)
-        return paginate(db, sa.select(Artifact).where(Artifact.session_id == session_id, Artifact.kind == "animation"), Artifact.id, p, render)
+        return paginate(db, sa.select(Artifact).where(Artifact.session_id == session_id, Artifact.kind == "animation"), Artifact.id, p, lambda a: artifact_out(st, a))

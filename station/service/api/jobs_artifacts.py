@@ -80,7 +80,8 @@ def retry_job(job_id: IdPath, st: StationDep, caller: Operator) -> dict:
 # --- artifacts -------------------------------------------------------------------------------------
 
 
-def _artifact_out(st, a: Artifact) -> dict:
+def artifact_out(st, a: Artifact) -> dict:
+    """An artifact with its files (``missing`` when its folder is gone from the store)."""
     d = artifact_dict(a)
     try:
         d["files"] = st.store.files(a.path)
@@ -108,7 +109,7 @@ def get_artifact(artifact_id: IdPath, st: StationDep, caller: Viewer) -> dict:
         a = db.get(Artifact, artifact_id)
         if a is None:
             raise not_found(f"artifact {artifact_id}")
-        return _artifact_out(st, a)
+        return artifact_out(st, a)
 
 
 @router.get("/artifacts/by-hash/{content_hash}", response_model=Page[ArtifactOut], response_model_exclude_unset=True, summary="Artifacts with this content hash", tags=["artifacts"])
@@ -130,7 +131,7 @@ def by_address(session_id: IdPath, layer: LayerPath, kind: Annotated[str, Path(p
         a = db.scalar(q)
         if a is None:
             raise not_found(f"{kind} version {version} of layer {layer} in session {session_id}")
-        return _artifact_out(st, a)
+        return artifact_out(st, a)
 
 
 # A file's media type follows its name (station.service.storage.MEDIA_TYPES).

@@ -23,6 +23,7 @@ from fastapi import APIRouter, HTTPException
 
 from station.service import events
 from station.service.api.deps import IdPath, LayerPath, Reviewer, StationDep, Viewer, not_found
+from station.service.api.jobs_artifacts import artifact_out
 from station.service.api.schemas import (ArtifactOut, ScalarMeshOut, SegmentationApprove, SegmentationApproved, SegmentationOut,
                                          SegmentationSubmit, SegmentationSubmitted)  # fmt: skip
 from station.service.db import utcnow
@@ -331,9 +332,4 @@ def character(session_id: IdPath, st: StationDep, caller: Viewer) -> dict:
         a = newest_character(db, session_id)
         if a is None:
             raise not_found(f"dressed character for session {session_id} yet: {no_character_reason(db, session_id)}")
-        d = artifact_dict(a)
-    try:
-        d["files"] = st.store.files(a.path)
-    except (UnsafePath, OSError):
-        d["files"], d["missing"] = [], True
-    return d
+        return artifact_out(st, a)
