@@ -47,6 +47,72 @@ class Clearance:
         return np.isfinite(self.distance)
 
 
+@dataclasses.dataclass
+class Closest:
+    """Closest points on a surface (:meth:`Surface.closest`).
+
+    Attributes:
+        points: (N, 3) float32 the query points.  foot: (N, 3) their closest points.
+        face: (N,) the triangle each lies on.  bary: (N, 3) its barycentric weights there
+            (corners 0, 1, 2).  face_normal: (N, 3) that triangle's unit normal.
+    """
+
+    points: np.ndarray
+    foot: np.ndarray
+    face: np.ndarray
+    bary: np.ndarray
+    face_normal: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class PseudoNormals:
+    """A mesh's angle-weighted pseudonormals (:func:`pseudo_normals`).
+
+    Attributes:
+        vertex: (V, 3) unit angle-weighted vertex normals.
+        edge: (F, 3, 3) per face edge (slot j runs from corner j to corner j + 1) the sum of the
+            unit normals of the faces on that edge.
+        vertex_folded, edge_folded, face_folded: (V,), (F, 3), (F,) bool: a face at that vertex or
+            on that edge faces against their sum; the face faces against those across its edges.
+    """
+
+    vertex: np.ndarray
+    edge: np.ndarray
+    vertex_folded: np.ndarray
+    edge_folded: np.ndarray
+    face_folded: np.ndarray
+
+
+def pseudo_normals(vertices: np.ndarray, faces: np.ndarray) -> PseudoNormals:
+    """The angle-weighted pseudonormals of a triangle mesh and where it folds over itself."""
+    V = np.asarray(vertices, dtype=np.float64)
+    F = np.asarray(faces, dtype=np.int64)
+    t = V[F]
+    n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
+    vn = np.zeros_like(V)
+    for j in range(3):
+        a = t[:, (j + 1) % 3] - t[:, j]
+        b = t[:, (j + 2) % 3] - t[:, j]
+        cos = np.einsum("ij,ij->i", a, b) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-20)
+        np.add.at(vn, F[:, j], np.arccos(np.clip(cos, -1.0, 1.0))[:, None] * n)
+    vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-20)
+    e = np.stack([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]], axis=1).reshape(-1, 2)
+    lo, hi = e.min(1), e.max(1)
+    _, inv = np.unique(lo * (int(F.max(initial=0)) + 1) + hi, return_inverse=True)
+    inv = inv.ravel()
+    n_rep = np.repeat(n, 3, axis=0)
+    en = np.zeros((inv.max() + 1, 3))
+    np.add.at(en, inv, n_rep)
+    edge_min = np.full(inv.max() + 1, np.inf)
+    np.minimum.at(edge_min, inv, np.einsum("ij,ij->i", n_rep, en[inv]) / np.maximum(np.linalg.norm(en[inv], axis=1), 1e-20))
+    vertex_min = np.full(len(V), np.inf)
+    np.minimum.at(vertex_min, F.ravel(), np.einsum("ij,ij->i", n_rep, vn[F.ravel()]))
+    per_face = en[inv].reshape(len(F), 3, 3)
+    neighbours = per_face.sum(1) - 3.0 * n  # the normals of the faces across its three edges
+    return PseudoNormals(vn, per_face, vertex_min < 0, (edge_min[inv] < 0).reshape(len(F), 3), np.einsum("ij,ij->i", n, neighbours) < 0)
+
+
 class Surface:
     """A triangle mesh prepared for closest-point queries (open3d raycasting scene).
 
@@ -70,13 +136,65 @@ class Surface:
         mesh.triangle.indices = o3d.core.Tensor(self.faces)
         self._scene.add_triangles(mesh)
         self._hem = None if closed else _boundary_samples(self.vertices, self.faces, _HEM_TOLERANCE / 2)
+        self._pseudo: PseudoNormals | None = None
 
-    def clearance(self, points: np.ndarray) -> Clearance:
-        """Signed distance of ``points`` (N, 3) to the surface and its unit gradient."""
+    def closest(self, points: np.ndarray) -> "Closest":
+        """The closest point on the surface to each of ``points`` (N, 3): one query, which
+        :meth:`clearance` and :meth:`side` can share."""
         pts = np.asarray(points, dtype=np.float32)
         ans = self._scene.compute_closest_points(o3d.core.Tensor(pts))
-        p = ans["points"].numpy().astype(np.float64)
-        n = ans["primitive_normals"].numpy().astype(np.float64)
+        uv = ans["primitive_uvs"].numpy().astype(np.float64)
+        return Closest(points=pts, foot=ans["points"].numpy().astype(np.float64), face=ans["primitive_ids"].numpy().astype(np.int64),
+                       bary=np.c_[1.0 - uv.sum(1), uv], face_normal=ans["primitive_normals"].numpy().astype(np.float64))  # fmt: skip
+
+    @property
+    def pseudo_normals(self) -> "PseudoNormals":
+        """The mesh's pseudonormals (computed once, on first use)."""
+        if self._pseudo is None:
+            self._pseudo = pseudo_normals(self.vertices, self.faces)
+        return self._pseudo
+
+    def side(self, closest: "Closest", eps: float = 1e-4) -> tuple[np.ndarray, np.ndarray]:
+        """Which side of the surface each queried point is on, by the angle-weighted pseudonormal
+        at its closest point (Baerentzen and Aanaes 2005): the face's normal inside a face, the
+        sum of the two faces' normals on an edge, the angle-weighted normal at a vertex.  The
+        closest face's normal alone is wrong near a sharp fold: a point in front of a ridge whose
+        faces bend by more than 90 degrees has its closest point on the ridge and can lie behind
+        the plane of one of its faces.
+
+        Args:
+            closest: :meth:`closest` of the points.
+            eps: a barycentric weight below this puts the closest point on an edge or a vertex.
+        Returns:
+            side (N,) +1 in front, -1 behind; folded (N,) bool: the faces where the closest point
+            lies face opposite ways (the surface folds over itself there, and no normal tells).
+        """
+        pn = self.pseudo_normals
+        fid, zero = closest.face, closest.bary < eps
+        n_zero = zero.sum(1)
+        normal = closest.face_normal.copy()
+        folded = pn.face_folded[fid].copy()
+        at_vertex = np.flatnonzero(n_zero >= 2)
+        if len(at_vertex):
+            corner = self.faces[fid[at_vertex], np.argmax(closest.bary[at_vertex], axis=1)].astype(np.int64)
+            normal[at_vertex] = pn.vertex[corner]
+            folded[at_vertex] |= pn.vertex_folded[corner]
+        on_edge = np.flatnonzero(n_zero == 1)
+        if len(on_edge):
+            # the edge opposite the zero weight: corners (k+1, k+2) of the face, edge slot (k+1) % 3
+            slot = (np.argmax(zero[on_edge], axis=1) + 1) % 3
+            normal[on_edge] = pn.edge[fid[on_edge], slot]
+            folded[on_edge] |= pn.edge_folded[fid[on_edge], slot]
+        diff = closest.points.astype(np.float64) - closest.foot
+        return np.where(np.einsum("ij,ij->i", diff, normal) >= 0, 1.0, -1.0), folded
+
+    def clearance(self, points: np.ndarray, closest: "Closest | None" = None) -> Clearance:
+        """Signed distance of ``points`` (N, 3) to the surface and its unit gradient (``closest``:
+        their :meth:`closest`, when it was queried already)."""
+        q = self.closest(points) if closest is None else closest
+        pts = q.points
+        p = q.foot
+        n = q.face_normal.copy()
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
         diff = pts.astype(np.float64) - p
         length = np.linalg.norm(diff, axis=1)

@@ -125,16 +125,18 @@ def _record_samples(record: RotationRecord) -> np.ndarray:
     return np.array([(record.t_start, record.start_angle_deg)] + [(s.t, s.angle_deg) for s in record.samples if s.t > record.t_start], dtype=np.float64)
 
 
-def turn_angles(record: RotationRecord, t_host: np.ndarray, time_scale: float, accel: float | None) -> np.ndarray:
+def turn_angles(record: RotationRecord, t_host: np.ndarray, time_scale: float, accel: float | None, samples: np.ndarray | None = None) -> np.ndarray:
     """Degrees turned since the start at host times ``t_host`` (s), from a rotation's status
     reports and its commanded profile (:func:`frame_angles`).  ``record`` may be a snapshot of a
     turn still running (:meth:`RotationJob.snapshot`): the angles of frames with a few reports after
     them are then the ones the finished turn will give, to within the reports' noise.
 
+    ``samples``: the record's :func:`_record_samples`, when the caller has them already.
+
     Returns:
         (N,) degrees, increasing.
     """
-    samples = _record_samples(record)
+    samples = _record_samples(record) if samples is None else samples
     direction = 1.0 if record.commanded_deg > 0 else -1.0
     return frame_angles(
         (np.asarray(t_host, dtype=np.float64) - record.t_start) * time_scale,
@@ -151,25 +153,22 @@ class LiveAngles:
 
     def __init__(self, job: RotationJob, time_scale: float, accel: float | None, settle: int = 3):
         self._job, self._scale, self._accel, self._settle = job, time_scale, accel, settle
-
-    @property
-    def t_start(self) -> float:
-        """Host time (s) of the turn's start: frames before it are not part of the rotation."""
-        return self._job.snapshot().t_start
+        self.t_start = job.snapshot().t_start  # host s: frames before it are not part of the rotation
 
     def at(self, t_host: np.ndarray) -> np.ndarray:
         """(N,) degrees at host times ``t_host``; NaN where the reports do not yet settle it."""
+        over = self._job.done()  # read first: a report can only come before the turn is over
         record = self._job.snapshot()
         t_host = np.asarray(t_host, dtype=np.float64)
         out = np.full(t_host.shape, np.nan)
         samples = _record_samples(record)
-        if len(samples) < 2 + self._settle and not self._job.done():
-            return out
         # Once the turn is over its reports are all in: every frame up to the last is settled.
-        settle = 0 if self._job.done() else self._settle
+        settle = 0 if over else self._settle
+        if len(samples) < 2 + settle:
+            return out
         known = (t_host >= samples[0, 0]) & (t_host <= samples[-1 - settle, 0])
         if known.any():
-            out[known] = turn_angles(record, t_host[known], self._scale, self._accel)
+            out[known] = turn_angles(record, t_host[known], self._scale, self._accel, samples)
         return out
 
 
@@ -288,8 +287,9 @@ def capture_rotation(
             raise CaptureError("no frame fell within the rotation")
         # Frames outside the span of status reports have no known angle; they are dropped above.
         direction = 1.0 if settings.degrees > 0 else -1.0
-        t_turn = (np.array([f.t_host for f, _, _ in kept]) - t_start) * settings.time_scale
-        angles = turn_angles(record, np.array([f.t_host for f, _, _ in kept]), settings.time_scale, accel)
+        t_kept = np.array([f.t_host for f, _, _ in kept])
+        t_turn = (t_kept - t_start) * settings.time_scale
+        angles = turn_angles(record, t_kept, settings.time_scale, accel, samples)
         indices = np.array([f.index for f, _, _ in kept])
         dropped = int(np.sum(np.maximum(np.diff(indices) - 1, 0)))
         gaps = np.diff(angles)

@@ -28,7 +28,7 @@ class DemoError(RuntimeError):
 def _wait(api: httpx.Client, scan_id: int, say, timeout: float) -> dict:
     """Follow a scan to the end of its processing, printing the capture and job progress."""
     deadline = time.monotonic() + timeout
-    last, shown, start = "", 0.0, None
+    last, shown = "", 0.0
     while time.monotonic() < deadline:
         scan = api.get(f"/scans/{scan_id}").json()
         if scan["state"] in ("ready", "in_review", "approved"):
@@ -37,10 +37,7 @@ def _wait(api: httpx.Client, scan_id: int, say, timeout: float) -> dict:
             raise DemoError(f"scan {scan_id} (layer {scan['layer']}) failed: {scan.get('failure_reason')}")
         cur = api.get("/devices").json().get("current") or {}
         if scan["state"] == "capturing" and cur.get("scan_id") == scan_id:
-            # The controller counts degrees since it was homed; show this rotation's own.
-            angle = float(cur.get("angle_deg") or 0.0)
-            start = angle if start is None else start
-            line = f"    capturing: {angle - start:5.0f} deg, {cur.get('frames', 0)} frames"
+            line = f"    capturing: {float(cur.get('angle_deg') or 0.0):5.0f} deg, {cur.get('frames', 0)} frames"
         else:
             jobs = [j for j in api.get("/jobs", params={"scan_id": scan_id}).json()["items"] if j["state"] == "running"]
             line = "    " + ("; ".join(f"{j['kind']} {100 * (j['progress'] or 0):3.0f}% {j.get('message') or ''}".rstrip() for j in jobs) or scan["state"])

@@ -38,13 +38,6 @@ def station(tmp_path_factory):
     yield from serve_for_tests(settings, d)
 
 
-@pytest.fixture(scope="module")
-def api(station):
-    st, token = station
-    with st.client(token) as c:
-        yield c
-
-
 def _wait_job(api, job_id: int, seen: list | None = None, timeout: float = 300.0) -> dict:
     def done():
         j = api.get(f"/jobs/{job_id}").json()

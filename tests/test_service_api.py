@@ -51,13 +51,6 @@ def station(tmp_path_factory):
     yield from serve_for_tests(settings, d)
 
 
-@pytest.fixture(scope="module")
-def api(station):
-    st, token = station
-    with st.client(token) as c:
-        yield c
-
-
 def _role_token(api, role: str) -> str:
     r = api.post("/tokens", json={"name": f"a {role}", "role": role})
     assert r.status_code == 201, r.text

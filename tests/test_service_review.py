@@ -54,13 +54,6 @@ def station(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def api(station):
-    st, token = station
-    with st.client(token) as c:
-        yield c
-
-
-@pytest.fixture(scope="module")
 def tokens(api) -> dict[str, str]:
     out = {}
     for role in ("asset", "reviewer", "operator"):

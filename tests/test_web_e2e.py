@@ -93,13 +93,6 @@ def station(tmp_path_factory, static_server):
 
 
 @pytest.fixture(scope="module")
-def api(station):
-    st, token = station
-    with st.client(token) as c:
-        yield c
-
-
-@pytest.fixture(scope="module")
 def openapi(station) -> dict:
     st, _ = station
     return httpx.get(f"{st.base}/openapi.json", timeout=10).json()

@@ -289,54 +289,6 @@ BURIED_PROBE = 0.003  # metres
 PINCH_SEAM = 0.08  # metres: body points this close at rest are one surface (a joint), not a pinch
 
 
-def pseudonormal_side(surface, faces: np.ndarray, points: np.ndarray, eps: float = 1e-5) -> np.ndarray:
-    """(N,) +1 where each point is in front of an (open) triangle mesh, -1 behind, by the angle-
-    weighted pseudonormal at its closest point (Baerentzen and Aanaes 2005): the face normal inside
-    a face, the normalised sum of the two faces' normals on an edge, the angle-weighted mean of the
-    faces' normals at a vertex.  The closest face's own normal alone is wrong near a sharp fold: a
-    point in front of a ridge whose faces bend by more than 90 degrees has its closest point on the
-    ridge and can lie behind the plane of one of its faces.
-
-    Args:
-        surface: :class:`pipeline.layering.Surface` of the mesh (its ray-casting scene).
-        faces: (F, 3) the mesh's triangles.  points: (N, 3).
-    """
-    import open3d as o3d
-
-    V = surface.vertices.astype(np.float64)
-    F = np.asarray(faces, dtype=np.int64)
-    ans = surface._scene.compute_closest_points(o3d.core.Tensor(np.asarray(points, dtype=np.float32)))
-    tri = ans["primitive_ids"].numpy().astype(np.int64)
-    uv = ans["primitive_uvs"].numpy().astype(np.float64)
-    foot = ans["points"].numpy().astype(np.float64)
-    bary = np.c_[1.0 - uv.sum(1), uv]  # weights of corners 0, 1, 2
-    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
-    n = fn[tri].copy()
-    small = bary < eps
-    at_vertex = small.sum(1) == 2
-    on_edge = small.sum(1) == 1
-    if at_vertex.any():
-        vn = np.zeros_like(V)
-        for c in range(3):
-            a, b, d = F[:, c], F[:, (c + 1) % 3], F[:, (c + 2) % 3]
-            u, w = V[b] - V[a], V[d] - V[a]
-            cos = np.einsum("ij,ij->i", u, w) / np.maximum(np.linalg.norm(u, axis=1) * np.linalg.norm(w, axis=1), 1e-12)
-            np.add.at(vn, a, np.arccos(np.clip(cos, -1.0, 1.0))[:, None] * fn)
-        corner = F[tri[at_vertex], np.argmax(bary[at_vertex], axis=1)]
-        n[at_vertex] = vn[corner]
-    if on_edge.any():
-        e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-        keys, inv = np.unique(e[:, 0] * len(V) + e[:, 1], return_inverse=True)
-        en = np.zeros((len(keys), 3))
-        np.add.at(en, inv.ravel(), np.tile(fn, (3, 1)))
-        ids = np.flatnonzero(on_edge)
-        kept = F[tri[ids]][~small[ids]].reshape(-1, 2)  # the two corners the closest point lies between
-        kept.sort(axis=1)
-        n[ids] = en[np.searchsorted(keys, kept[:, 0] * len(V) + kept[:, 1])]
-    return np.where(np.einsum("ij,ij->i", np.asarray(points, dtype=np.float64) - foot, n) >= 0, 1.0, -1.0)
-
-
 def between_legs_edges(faces: np.ndarray, free: np.ndarray, raw_weights: np.ndarray, joint_names) -> np.ndarray:
     """Indices into ``edges_of(faces)`` of a garment's free part between the legs: the edges whose
     two ends lie closest to different legs (where skinning with the closest body point's weights
@@ -382,7 +334,7 @@ class QualityMeter:
     from it along its outward face normal is still inside); such vertices are reported apart (``inside_raw``
     counts them too).  A vertex is behind a lower layer when it is within ``max_dist`` of that
     layer, over it (its closest point not on the layer's hem) and on the back side of it by the
-    angle-weighted pseudonormal at its closest point (:func:`pseudonormal_side`).
+    angle-weighted pseudonormal at its closest point (:meth:`pipeline.layering.Surface.side`).
 
     Args:
         layers: [(rest vertices (N, 3), faces (M, 3))] innermost first (rest lengths for the strain).
@@ -418,13 +370,10 @@ class QualityMeter:
             return out
         X = np.concatenate(layers)
         S = Surface(body, self.body_faces, closed=True)
-        c = S.clearance(X)
-        import open3d as o3d
-
-        closest = S._scene.compute_closest_points(o3d.core.Tensor(X.astype(np.float32)))
-        foot = closest["points"].numpy().astype(np.float64)
-        face_n = closest["primitive_normals"].numpy().astype(np.float64)
-        face_n /= np.maximum(np.linalg.norm(face_n, axis=1, keepdims=True), 1e-12)
+        q = S.closest(X)
+        c = S.clearance(X, q)
+        foot = q.foot
+        face_n = q.face_normal / np.maximum(np.linalg.norm(q.face_normal, axis=1, keepdims=True), 1e-12)
         # Inside: the occupancy test (ray parity), or well behind the closest triangle's face.  A
         # skinned body overlaps itself (an upper arm sunk into the chest); parity counts a point in
         # both parts as outside, the face test does not.
@@ -461,9 +410,10 @@ class QualityMeter:
         for k in range(len(layers) - 1):
             first = int(self.starts[k + 1])
             S = Surface(layers[k], self.faces[k])
-            c = S.clearance(X[first:])
+            q = S.closest(X[first:])
+            c = S.clearance(X[first:], q)
             depth = c.distance.copy()
-            side = pseudonormal_side(S, self.faces[k], X[first:])
+            side, _ = S.side(q, eps=1e-5)
             depth[c.covered] = np.abs(depth[c.covered]) * side[c.covered]
             out["behind_layer"][first:] |= c.covered & (depth < 0) & (depth > -self.max_dist)
         for L, e, r in zip(layers, self.edges, self.rest):

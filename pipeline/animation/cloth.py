@@ -180,24 +180,30 @@ def _predict(x: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), x_prev: wp.
     x[i] = x[i] + vi * h
 
 
-@wp.kernel
-def _solve_distance(x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=float), pairs: wp.array(dtype=wp.vec2i), rest: wp.array(dtype=float),
-                    compliance: wp.array(dtype=float), lam: wp.array(dtype=float), inv_h2: float, offset: int):  # fmt: skip
-    k = wp.tid() + offset
-    a = pairs[k][0]
-    b = pairs[k][1]
+@wp.func
+def _correct_pair(x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=float), a: int, b: int, rest: float, at: float, lam: float, omega: float):
+    """Move particles a and b towards ``rest`` apart, split by inverse mass w:
+    dl = omega (rest - l - at lam) / (w_a + w_b + at), XPBD's update with at = compliance / h^2
+    and lam its multiplier (at = lam = 0: a plain projection, under-relaxed by omega).
+    Returns dl (0 when neither moves)."""
     wa = inv_mass[a]
     wb = inv_mass[b]
     d = x[a] - x[b]
     length = wp.length(d)
     if wa + wb == 0.0 or length < 1.0e-9:
-        return
-    at = compliance[k] * inv_h2
-    dl = (rest[k] - length - at * lam[k]) / (wa + wb + at)
-    lam[k] = lam[k] + dl
+        return 0.0
+    dl = omega * (rest - length - at * lam) / (wa + wb + at)
     n = d / length
     x[a] = x[a] + (wa * dl) * n
     x[b] = x[b] - (wb * dl) * n
+    return dl
+
+
+@wp.kernel
+def _solve_distance(x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=float), pairs: wp.array(dtype=wp.vec2i), rest: wp.array(dtype=float),
+                    compliance: wp.array(dtype=float), lam: wp.array(dtype=float), inv_h2: float, offset: int):  # fmt: skip
+    k = wp.tid() + offset
+    lam[k] = lam[k] + _correct_pair(x, inv_mass, pairs[k][0], pairs[k][1], rest[k], compliance[k] * inv_h2, lam[k], 1.0)
 
 
 @wp.kernel
@@ -471,18 +477,7 @@ def _relax_stretch(x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=float), 
     k = wp.tid() + offset
     if stretch[k] == 0:
         return
-    a = pairs[k][0]
-    b = pairs[k][1]
-    wa = inv_mass[a]
-    wb = inv_mass[b]
-    d = x[a] - x[b]
-    length = wp.length(d)
-    if wa + wb == 0.0 or length < 1.0e-9:
-        return
-    n = d / length
-    dl = omega * (rest[k] - length) / (wa + wb)
-    x[a] = x[a] + (wa * dl) * n
-    x[b] = x[b] - (wb * dl) * n
+    _correct_pair(x, inv_mass, pairs[k][0], pairs[k][1], rest[k], 0.0, 0.0, omega)
 
 
 @wp.kernel

@@ -61,53 +61,28 @@ class GuardedSurface(Surface):
         super().__init__(vertices, faces)
         self.band = band
         self.rays = rays
-        self._vertex_normal, self._edge_normal, self._vertex_folded, self._edge_folded, self._face_folded = _pseudo_normals(self.vertices, self.faces)
         self._winding_tree = None
 
-    def clearance(self, points: np.ndarray):
+    def clearance(self, points: np.ndarray, closest=None):
         import open3d.core as o3c
 
-        c = super().clearance(points)
+        q = self.closest(points) if closest is None else closest
+        c = super().clearance(points, q)
         d = c.distance.copy()
         grad = c.normal.copy()
-        # The side from the pseudo-normal of where the closest point lies (Baerentzen and Aanaes
-        # 2005): the face's normal inside a face, the sum of the two faces' normals on an edge,
-        # the angle-weighted normal at a vertex.  One face's normal at an edge or a vertex gives
-        # the wrong side wherever that face is a sliver folded over (a hole's cap, a fused scan's
-        # fold): a coat vertex 18 mm outside a t-shirt's shoulder blade counted "inside" it so.
-        pts = np.asarray(points, dtype=np.float32)
-        ans = self._scene.compute_closest_points(o3c.Tensor(pts))
-        fid = ans["primitive_ids"].numpy().astype(np.int64)
-        uv = ans["primitive_uvs"].numpy().astype(np.float64)
-        bary = np.c_[1.0 - uv.sum(1), uv]  # weights of the face's corners 0, 1, 2
-        eps = 1e-4
-        zero = bary < eps
-        n_zero = zero.sum(1)
-        normal = ans["primitive_normals"].numpy().astype(np.float64)
-        at_vertex = n_zero >= 2
-        if at_vertex.any():
-            corner = np.argmax(bary[at_vertex], axis=1)
-            normal[at_vertex] = self._vertex_normal[self.faces[fid[at_vertex], corner].astype(np.int64)]
-        on_edge = n_zero == 1
-        if on_edge.any():
-            # the edge opposite the zero weight: corners (k+1, k+2) of the face, edge slot (k+1) % 3
-            k = np.argmax(zero[on_edge], axis=1)
-            normal[on_edge] = self._edge_normal[fid[on_edge], (k + 1) % 3]
-        diff = pts.astype(np.float64) - ans["points"].numpy().astype(np.float64)
-        length = np.linalg.norm(diff, axis=1)
+        # The side from the pseudo-normal of where the closest point lies (Surface.side): one
+        # face's normal at an edge or a vertex gives the wrong side wherever that face is a sliver
+        # folded over (a hole's cap, a fused scan's fold): a coat vertex 18 mm outside a t-shirt's
+        # shoulder blade counted "inside" it so.
+        side, folded = self.side(q)
+        length = np.linalg.norm(q.points.astype(np.float64) - q.foot, axis=1)
         far = length > 1e-7
-        side = np.where(np.einsum("ij,ij->i", diff, normal) >= 0, 1.0, -1.0)
         # Where the faces at that vertex or edge themselves face opposite ways (the surface is
         # folded over there), no normal tells the side: the local winding number of the faces
         # around decides (the sheets of a fold cancel in it).
-        folded = self._face_folded[fid].copy()
-        if at_vertex.any():
-            folded[np.flatnonzero(at_vertex)] |= self._vertex_folded[self.faces[fid[at_vertex], corner].astype(np.int64)]
-        if on_edge.any():
-            folded[np.flatnonzero(on_edge)] |= self._edge_folded[fid[on_edge], (k + 1) % 3]
         folded &= far & (length <= self.band)
         if folded.any():
-            side[folded] = np.where(self.local_winding(pts[folded]) > 0, -1.0, 1.0)
+            side[folded] = np.where(self.local_winding(q.points[folded]) > 0, -1.0, 1.0)
         turn = far & (side != np.sign(np.nan_to_num(d, nan=0.0))) & np.isfinite(d) & (d != 0)
         d[turn] *= -1.0
         grad[turn] *= -1.0
@@ -115,7 +90,7 @@ class GuardedSurface(Surface):
         if self.rays:
             neg = np.flatnonzero(np.nan_to_num(d, nan=1.0) < 0)
             if len(neg):
-                occ = self._scene.compute_occupancy(o3c.Tensor(np.asarray(points, dtype=np.float32)[neg]), nsamples=5).numpy()
+                occ = self._scene.compute_occupancy(o3c.Tensor(q.points[neg]), nsamples=5).numpy()
                 flip = neg[occ < 0.5]
                 d[flip] *= -1.0
                 grad[flip] *= -1.0
@@ -154,41 +129,6 @@ class GuardedSurface(Surface):
         return out
 
 
-def _pseudo_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Angle-weighted vertex normals (V, 3); per face edge (F, 3, 3) the sum of the unit normals of
-    the faces on that edge (edge slot j runs from corner j to corner j + 1); (V,), (F, 3) and (F,)
-    bool: a face at that vertex or on that edge faces against the sum, the face against the faces
-    across its edges (the surface folds there)."""
-    V = np.asarray(vertices, dtype=np.float64)
-    F = np.asarray(faces, dtype=np.int64)
-    t = V[F]
-    n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
-    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
-    vn = np.zeros_like(V)
-    for j in range(3):
-        a = t[:, (j + 1) % 3] - t[:, j]
-        b = t[:, (j + 2) % 3] - t[:, j]
-        cos = np.einsum("ij,ij->i", a, b) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-20)
-        np.add.at(vn, F[:, j], np.arccos(np.clip(cos, -1.0, 1.0))[:, None] * n)
-    vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-20)
-    e = np.stack([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]], axis=1).reshape(-1, 2)
-    lo, hi = e.min(1), e.max(1)
-    key = lo * (int(F.max(initial=0)) + 1) + hi
-    _, inv = np.unique(key, return_inverse=True)
-    inv = inv.ravel()
-    en = np.zeros((inv.max() + 1, 3))
-    np.add.at(en, inv, np.repeat(n, 3, axis=0))
-    # folded: a face on the edge (at the vertex) faces against the others
-    n_rep = np.repeat(n, 3, axis=0)
-    edge_min = np.full(inv.max() + 1, np.inf)
-    np.minimum.at(edge_min, inv, np.einsum("ij,ij->i", n_rep, en[inv]) / np.maximum(np.linalg.norm(en[inv], axis=1), 1e-20))
-    vertex_min = np.full(len(V), np.inf)
-    np.minimum.at(vertex_min, F.ravel(), np.einsum("ij,ij->i", n_rep, vn[F.ravel()]))
-    per_face = en[inv].reshape(len(F), 3, 3)
-    neighbours = per_face.sum(1) - 3.0 * n  # the normals of the faces across its three edges
-    return vn, per_face, vertex_min < 0, (edge_min[inv] < 0).reshape(len(F), 3), np.einsum("ij,ij->i", n, neighbours) < 0
-
-
 def split_free(model: BodyModel, rest_vertices: np.ndarray, body_model_vertices: np.ndarray, body_joints: np.ndarray, margin: float = 0.02) -> np.ndarray:
     """(N,) bool, the free lower part of a skirt, dress or coat in the rest placement.
 
@@ -208,12 +148,13 @@ def split_free(model: BodyModel, rest_vertices: np.ndarray, body_model_vertices:
 
 def penetrations(vertices: np.ndarray, inner: list[Surface], thickness: float = 0.0) -> dict:
     """How many of ``vertices`` (N, 3) lie inside any inner surface, and how many clear it by less than ``thickness``."""
-    inside = _inside(vertices, inner)
+    inside = np.zeros(len(vertices), dtype=bool)
     short = np.zeros(len(vertices), dtype=bool)
     worst = np.inf
     for s in inner:
         c = s.clearance(vertices)
         ok = c.covered
+        inside |= ok & (np.nan_to_num(c.distance, nan=1.0) < 0)
         short |= ok & (np.nan_to_num(c.distance, nan=1.0) < thickness - 1e-4)
         if ok.any():
             worst = min(worst, float(np.nanmin(c.distance)))

@@ -38,8 +38,8 @@ import sqlalchemy as sa
 
 from station.service import events
 from station.service.db import Database, utcnow
-from station.service.jobs import artifact_dict, fail_scan, job_dict, plan_session, record_artifact, scan_dict
-from station.service.models import Artifact, Calibration, Job, Scan, SubjectSession
+from station.service.jobs import artifact_dict, artifact_ref, fail_scan, job_dict, plan_session, record_artifact, scan_dict
+from station.service.models import Calibration, Job, Scan, SubjectSession
 from station.service.settings import ServiceSettings
 from station.service.storage import ArtifactStore
 
@@ -359,7 +359,7 @@ class Booth:
                 follow = plan_session(db, self.s, session_id)
                 if live is not None:
                     fuse_job = self._take_fuse_job(db, follow, scan_id)
-                    rotation = {"id": art.id, "kind": art.kind, "layer": art.layer, "version": art.version, "content_hash": art.content_hash}
+                    rotation = artifact_ref(art)
             self._last_error = None
             for jid in follow:
                 if jid != fuse_job:
@@ -426,40 +426,29 @@ class Booth:
         """Write the Scan from the live fusion and record it as the fuse job's artifact; on any
         failure hand the job to a worker instead (it fuses the stored Rotation from disk)."""
         from station.live_fusion import LiveFusionError
-        from station.service.jobs import renew, succeed
+        from station.service.jobs import Lease, discard_stored, renew, succeed
         from station.service.stages import FUSE, fuse_summary
 
         t0 = time.monotonic()
         msg = f"fused {live.frames_sent} frames during the turn; finishing the mesh"
-        stop = threading.Event()
-
-        def heartbeat() -> None:
-            # The lease says the booth is still on the job: while it holds, no worker takes it.
-            while not stop.wait(self.s.job_lease_seconds / 3.0):
-                try:
-                    with self.db.write() as db:
-                        renew(db, job_id, self.owner, self.s.job_lease_seconds, 0.9, msg)
-                except Exception:
-                    log.exception("renewing the lease of fuse job %s", job_id)
-
-        beat = threading.Thread(target=heartbeat, name=f"lease-{job_id}", daemon=True)
+        # While the lease holds, no worker takes the job.
+        lease = Lease(self.db, job_id, self.owner, self.s.job_lease_seconds, 0.9, msg)
         try:
             with self.db.write() as db:
                 renew(db, job_id, self.owner, self.s.job_lease_seconds, 0.9, msg)
                 events.publish(db, "job.progress", {"job_id": job_id, "kind": "fuse", "scan_id": scan_id, "progress": 0.9, "message": msg}, session_id)
-            beat.start()
+            lease.start()
             out = staging / "scan"
             try:
                 meta, faces = live.finish(manifest, out / "scan.ply", {"rotation": rotation}, timeout=max(120.0, 4 * self.s.job_lease_seconds))
             finally:
-                stop.set()
+                lease.stop()
             stored = self.store.ingest(out, FUSE.produces)
             with self.db.write() as db:
                 job = db.get(Job, job_id)
                 if job is None or job.state != "running" or job.lease_owner != self.owner:
                     log.info("the fuse job %s was cancelled or taken over while the live fusion finished; its Scan is not kept", job_id)
-                    if db.scalar(sa.select(Artifact.id).where(Artifact.path == stored.path).limit(1)) is None:
-                        shutil.rmtree(self.store.folder(stored.path), ignore_errors=True)
+                    discard_stored(db, self.store, stored)
                     return
                 art, created = record_artifact(db, session_id=session_id, scan_id=scan_id, layer=job.layer, kind=FUSE.produces, stored=stored,
                                                inputs_key=job.inputs_key, meta=fuse_summary(meta, faces), job_id=job_id)  # fmt: skip

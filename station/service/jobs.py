@@ -77,6 +77,12 @@ def artifact_dict(a: Artifact) -> dict[str, Any]:
     }  # fmt: skip
 
 
+def artifact_ref(a: Artifact) -> dict[str, Any]:
+    """What a stage records of an input artifact (in its outputs' metadata): id, kind, layer,
+    version, content hash."""
+    return {"id": a.id, "kind": a.kind, "layer": a.layer, "version": a.version, "content_hash": a.content_hash}
+
+
 def scan_dict(s: Scan) -> dict[str, Any]:
     return {
         "id": s.id, "session_id": s.session_id, "layer": s.layer, "version": s.version, "garment": s.garment, "source": s.source,
@@ -346,6 +352,54 @@ def reap(db: Session, stale_enqueue_seconds: float) -> list[int]:
 # --- running one job ------------------------------------------------------------------------------
 
 
+class Lease:
+    """Keeps a running job's lease while its owner works on it: a thread renews it every third of
+    its length with the latest progress and message; ``lost`` is set once the job is no longer
+    the owner's (cancelled, or taken over after a lapse)."""
+
+    def __init__(self, db: Database, job_id: int, owner: str, seconds: float, progress: float = 0.0, message: str = "running"):
+        self.db, self.job_id, self.owner, self.seconds = db, job_id, owner, seconds
+        self.lost = threading.Event()
+        self._halt = threading.Event()
+        self._lock = threading.Lock()
+        self._progress, self._message = progress, message
+        self._thread = threading.Thread(target=self._beat, name=f"lease-{job_id}", daemon=True)
+
+    def update(self, progress: float, message: str) -> float:
+        """Record the progress (clamped to [0, 1], returned) and message the next renewal writes."""
+        with self._lock:
+            self._progress, self._message = float(min(max(progress, 0.0), 1.0)), message
+            return self._progress
+
+    def start(self) -> "Lease":
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._halt.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=5)
+
+    def _beat(self) -> None:
+        while not self._halt.wait(self.seconds / 3.0):
+            try:
+                with self.db.write() as db:
+                    with self._lock:
+                        p, m = self._progress, self._message
+                    if not renew(db, self.job_id, self.owner, self.seconds, p, m):
+                        self.lost.set()
+                        return
+            except Exception:  # the database is briefly away: try again next beat
+                log.exception("lease renewal of job %s failed", self.job_id)
+
+
+def discard_stored(db: Session, store: ArtifactStore, stored: Stored) -> None:
+    """Remove a stored folder that no artifact row refers to (a result whose job was cancelled
+    or taken over while it was finished)."""
+    if db.scalar(sa.select(Artifact.id).where(Artifact.path == stored.path).limit(1)) is None:
+        shutil.rmtree(store.folder(stored.path), ignore_errors=True)
+
+
 @dataclasses.dataclass
 class JobContext:
     """What a worker needs to run jobs."""
@@ -395,47 +449,31 @@ def execute(ctx: JobContext, job_id: int) -> str:
     ctx.current.add(job_id)
     ctx.store.clean_staging(prefix=f"job{job_id}-")
     out = ctx.store.staging(f"job{job_id}-a")
-    lost = threading.Event()
-    stop = threading.Event()
-    state = {"progress": 0.0, "message": "running", "last": 0.0}
-    lock = threading.Lock()
-
-    def heartbeat() -> None:
-        while not stop.wait(s.job_lease_seconds / 3.0):
-            try:
-                with ctx.db.write() as db:
-                    with lock:
-                        p, m = state["progress"], state["message"]
-                    if not renew(db, job_id, ctx.owner, s.job_lease_seconds, p, m):
-                        lost.set()
-                        return
-            except Exception:  # the database is briefly away: try again next beat
-                log.exception("lease renewal of job %s failed", job_id)
+    lease = Lease(ctx.db, job_id, ctx.owner, s.job_lease_seconds)
+    last = {"t": 0.0}
 
     def progress(fraction: float, message: str) -> None:
-        if lost.is_set():
+        if lease.lost.is_set():
             raise StageAborted("the job was cancelled or taken over by another worker")
-        with lock:
-            state["progress"], state["message"] = float(min(max(fraction, 0.0), 1.0)), message
+        fraction = lease.update(fraction, message)
         now = time.monotonic()
-        if now - state["last"] >= 0.5:
-            state["last"] = now
+        if now - last["t"] >= 0.5:
+            last["t"] = now
             with ctx.db.write() as db:
-                if not renew(db, job_id, ctx.owner, s.job_lease_seconds, state["progress"], message):
-                    lost.set()
+                if not renew(db, job_id, ctx.owner, s.job_lease_seconds, fraction, message):
+                    lease.lost.set()
                     raise StageAborted("the job was cancelled or taken over by another worker")
-                events.publish(db, "job.progress", {"job_id": job_id, "kind": st.name, "scan_id": scan_id, "progress": round(state["progress"], 4), "message": message}, session_id)
+                events.publish(db, "job.progress", {"job_id": job_id, "kind": st.name, "scan_id": scan_id, "progress": round(fraction, 4), "message": message}, session_id)
 
-    beat = threading.Thread(target=heartbeat, name=f"lease-{job_id}", daemon=True)
-    beat.start()
+    lease.start()
     try:
         run = StageRun(
             inputs={n: ctx.store.folder(a.path) for n, a in inputs.items()},
-            artifacts={n: {"id": a.id, "kind": a.kind, "layer": a.layer, "version": a.version, "content_hash": a.content_hash} for n, a in inputs.items()},
+            artifacts={n: artifact_ref(a) for n, a in inputs.items()},
             params=params, out=out, session_id=session_id, layer=layer, progress=progress,
         )  # fmt: skip
         summary = st.run(run)
-        if lost.is_set():
+        if lease.lost.is_set():
             raise StageAborted("the job was cancelled or taken over by another worker")
         stored = ctx.store.ingest(out, st.produces)
     except StageAborted as e:
@@ -457,17 +495,14 @@ def execute(ctx: JobContext, job_id: int) -> str:
             return "retrying"
         return "failed"
     finally:
-        stop.set()
-        beat.join(timeout=5)
+        lease.stop()
         ctx.current.discard(job_id)
 
     with ctx.db.write() as db:
         job = db.get(Job, job_id)
         if job is None or job.state == "cancelled":  # cancelled (or its session deleted) after its last progress report
-            referenced = db.scalar(sa.select(Artifact.id).where(Artifact.path == stored.path).limit(1))
             log.info("job %s was cancelled while finishing; its result is not kept", job_id)
-            if referenced is None:
-                shutil.rmtree(ctx.store.folder(stored.path), ignore_errors=True)
+            discard_stored(db, ctx.store, stored)
             return "aborted"
         art, created = record_artifact(db, session_id=session_id, scan_id=scan_id, layer=layer, kind=st.produces, stored=stored,
                                        inputs_key=key, meta=summary, job_id=job_id)  # fmt: skip

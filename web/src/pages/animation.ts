@@ -18,11 +18,12 @@
  * canvas is drawn on).
  */
 
-import { ApiError, ROUTES, type AnimationMode, type Artifact, type Clip, type Job, type Session } from "../api";
+import { ApiError, ROUTES, type AnimationMode, type Artifact, type Clip, type Job } from "../api";
 import { SharedClock, clockText, percent } from "../clock";
-import { type App, type Cleanup, navigate } from "../main";
+import type { App, Cleanup } from "../main";
 import { AnimatedView } from "../player";
 import { button, clear, errorBox, field, h, missingNotice, toast } from "../ui";
+import { sessionPicker } from "./sessionpicker";
 
 const MODES: { mode: AnimationMode; title: string; what: string }[] = [
   { mode: "lbs", title: "LBS", what: "linear blend skinning only: the cloth follows the bones" },
@@ -34,21 +35,9 @@ export async function animationPage(app: App, root: HTMLElement, params: string[
   const api = app.api;
   root.append(h("h1", { class: "page-title" }, "Animation"));
   root.dataset.state = "empty";
-  let sessions: Session[] = [];
-  try {
-    sessions = (await api.sessions({ limit: 50 })).items;
-  } catch (e) {
-    root.append(errorBox(e));
-    return () => undefined;
-  }
-  const sessionId = params[0] ? Number(params[0]) : sessions[0]?.id;
-  const pick = h("select", { id: "anim-session" }, ...sessions.map((s) => h("option", { value: s.id, selected: s.id === sessionId }, `#${s.id} ${s.name}`)));
-  pick.addEventListener("change", () => navigate(`/animation/${pick.value}`));
-  root.append(h("div", { class: "row" }, field("Session", pick), sessionId ? h("a", { href: `#/session/${sessionId}` }, "Open in the console") : null));
-  if (!sessionId) {
-    root.append(h("p", { class: "muted" }, "No sessions yet: scan a subject first."));
-    return () => undefined;
-  }
+  const picked = await sessionPicker(app, root, "animation", params, "anim-session", "No sessions yet: scan a subject first.");
+  if (picked === null) return () => undefined;
+  const sessionId: number = picked;
   const missing = app.caps ? app.caps.missing(ROUTES.clips, ROUTES.startAnimation, ROUTES.animations) : [];
   if (missing.length) {
     root.append(missingNotice("Animating the dressed character", missing));

@@ -4,36 +4,25 @@
  * drift over the rotation of each layer's scan.
  */
 
-import { ROUTES, type Api, type LayerSummary, type ScalarMesh, type Session } from "../api";
+import { ROUTES, type Api, type LayerSummary, type ScalarMesh } from "../api";
 import { colours, gradientCss, type MapName, percentile, robustRange } from "../colormap";
 import { layerName } from "../garments";
-import { type App, type Cleanup, navigate } from "../main";
+import type { App, Cleanup } from "../main";
 import { PLYLoader } from "three/examples/jsm/loaders/PLYLoader.js";
 import { MeshDistance } from "../distance";
 import { meshFile } from "../layerview";
 import { flatten } from "../mesh";
 import { clear, errorBox, field, h, missingNotice, svg } from "../ui";
+import { sessionPicker } from "./sessionpicker";
 import { indexedMesh, Viewer } from "../viewer";
 
 export async function plotsPage(app: App, root: HTMLElement, params: string[]): Promise<Cleanup> {
   const api = app.api;
   const viewers: Viewer[] = [];
   root.append(h("h1", { class: "page-title" }, "Plots"));
-  let sessions: Session[] = [];
-  try {
-    sessions = (await api.sessions({ limit: 50 })).items;
-  } catch (e) {
-    root.append(errorBox(e));
-    return () => undefined;
-  }
-  const sessionId = params[0] ? Number(params[0]) : sessions[0]?.id;
-  const sel = h("select", { id: "plots-session" }, ...sessions.map((s) => h("option", { value: s.id, selected: s.id === sessionId }, `#${s.id} ${s.name}`)));
-  sel.addEventListener("change", () => navigate(`/plots/${sel.value}`));
-  root.append(h("div", { class: "row" }, field("Session", sel), sessionId ? h("a", { href: `#/session/${sessionId}` }, "Open in the console") : null));
-  if (!sessionId) {
-    root.append(h("p", { class: "muted" }, "No sessions yet."));
-    return () => undefined;
-  }
+  const picked = await sessionPicker(app, root, "plots", params, "plots-session", "No sessions yet.");
+  if (picked === null) return () => undefined;
+  const sessionId: number = picked;
   const session = await api.session(sessionId);
   const layers = session.layers ?? [];
 
