@@ -144,6 +144,7 @@ class Fusion:
         self._anchor = self._grid(settings.voxel_size * 2)
         u, v = np.meshgrid(np.arange(self.width), np.arange(self.height))
         self._rays = np.stack([(u - self.K[0, 2]) / self.K[0, 0], (v - self.K[1, 2]) / self.K[1, 1], np.ones(u.shape)], axis=-1)
+        self._rays_flat = self._rays.reshape(-1, 3).astype(np.float32)  # (H W, 3) z = 1 ray per pixel
         self._frames: list[dict] = []  # kept for loop closure and re-integration
         self._n_seen = 0
         self._n_integrated = 0
@@ -170,22 +171,30 @@ class Fusion:
         R[:3, :3] = platter_rotation(angle_deg)
         return self.T_ct @ R
 
-    def _crop(self, depth_mm: np.ndarray, angle_deg: float) -> tuple[np.ndarray, np.ndarray]:
-        """Depth with everything outside the capture cylinder removed; the subject-frame points."""
-        z = depth_mm.astype(np.float64) / 1000.0
-        pc = self._rays * z[..., None]
-        E_inv = np.linalg.inv(self.extrinsic(angle_deg))
-        ps = pc @ E_inv[:3, :3].T + E_inv[:3, 3]
-        r = np.hypot(ps[..., 0], ps[..., 2])
-        keep = (z > 0) & (z < self.s.depth_max) & (r < self.s.crop_radius) & (ps[..., 1] > self.s.crop_floor) & (ps[..., 1] < self.s.crop_top)
+    def _crop(self, depth_mm: np.ndarray, angle_deg: float) -> np.ndarray:
+        """(H, W) uint16 depth with everything outside the capture cylinder removed.
+
+        Only the pixels with a depth in range are taken to the subject frame, in float32 (a
+        millimetre depth needs no more): the full-image float64 version took 26 ms a frame here,
+        more than the integration itself.
+        """
+        idx = np.flatnonzero((depth_mm > 0) & (depth_mm < self.s.depth_max * 1000.0))
+        z = depth_mm.ravel()[idx].astype(np.float32) * np.float32(0.001)
+        E_inv = np.linalg.inv(self.extrinsic(angle_deg)).astype(np.float32)
+        # p_subject = R^-1 (z ray) + t^-1; only its x, z (radius about the axis) and y are needed.
+        ps = (self._rays_flat[idx] * z[:, None]) @ E_inv[:3, :3].T + E_inv[:3, 3]
+        r = np.hypot(ps[:, 0], ps[:, 2])
+        inside = (r < self.s.crop_radius) & (ps[:, 1] > self.s.crop_floor) & (ps[:, 1] < self.s.crop_top)
+        kept = idx[inside]
         # A subject partly outside the crop leaves a dense cut just inside the cylinder wall (flying
         # pixels, sparse, do not): the share of kept points in the last 3 cm is reported.
-        if keep.any():
-            rim = keep & (r > self.s.crop_radius - 0.03)
-            if rim.any():
-                rim &= ~depth_edges(z)  # surface pixels only, not flying ones
-                self._outside = max(self._outside, float(rim.sum()) / float(keep.sum()))
-        return np.where(keep, depth_mm, 0).astype(np.uint16), ps[keep]
+        rim = kept[r[inside] > self.s.crop_radius - 0.03]
+        if len(rim):
+            surface = ~depth_edges(depth_mm, 10, at=rim)  # surface pixels only (mm), not flying ones
+            self._outside = max(self._outside, float(surface.sum()) / float(len(kept)))
+        out = np.zeros(depth_mm.size, np.uint16)
+        out[kept] = depth_mm.ravel()[kept]
+        return out.reshape(depth_mm.shape)
 
     def _integrate(self, vbg, depth_mm: np.ndarray, color: np.ndarray | None, angle_deg: float) -> None:
         E = o3c.Tensor(self.extrinsic(angle_deg), o3c.float64)
@@ -303,7 +312,7 @@ class Fusion:
             raise ValueError(f"colour must be ({self.height}, {self.width}, 3), got {color.shape}")
         self._n_seen += 1
         t0 = time.perf_counter()
-        cropped, _ = self._crop(depth_mm, angle_deg)
+        cropped = self._crop(depth_mm, angle_deg)
         # Tracking: refine on some frames, carry the latest correction to the others.
         correction = self._corrections[-1][1] if self._corrections else 0.0
         rms, pairs = float("nan"), 0
@@ -333,8 +342,8 @@ class Fusion:
             The largest change of an integrated frame's angle, degrees.
         """
         motor_deg = np.asarray(motor_deg, dtype=np.float64)
-        if len(motor_deg) != self._n_seen:
-            raise ValueError(f"{len(motor_deg)} angles for {self._n_seen} frames")
+        if len(motor_deg) != self.frames_seen:
+            raise ValueError(f"{len(motor_deg)} angles for {self.frames_seen} frames")
         moved = 0.0
         for f in self._frames:
             change = float(motor_deg[f["seen"]]) - f["motor"]
@@ -343,14 +352,25 @@ class Fusion:
             f["angle"] += change
         if moved > tolerance_deg:
             t0 = time.perf_counter()
-            self._vbg = self._grid(self.s.voxel_size)
-            self._anchor = self._grid(self.s.voxel_size * 2)
-            for f in self._frames:
-                self._integrate(self._vbg, f["depth"], f["color"], f["angle"])
-                if f["motor"] <= self.s.anchor_deg:
-                    self._integrate(self._anchor, f["depth"], None, f["angle"])
+            self._reintegrate(anchor=True)
             self._t_integrate += time.perf_counter() - t0
         return moved
+
+    def _reintegrate(self, anchor: bool) -> None:
+        """Integrate the kept frames again at their (corrected) angles into a new volume (and a
+        new loop-closure model, with ``anchor``)."""
+        self._vbg = self._grid(self.s.voxel_size)
+        if anchor:
+            self._anchor = self._grid(self.s.voxel_size * 2)
+        for f in self._frames:
+            self._integrate(self._vbg, f["depth"], f["color"], f["angle"])
+            if anchor and f["motor"] <= self.s.anchor_deg:
+                self._integrate(self._anchor, f["depth"], None, f["angle"])
+
+    @property
+    def frames_seen(self) -> int:
+        """Frames given to :meth:`add` so far (integrated or skipped by ``frame_step``)."""
+        return self._n_seen
 
     def preview(self, cell: float = 0.012) -> tuple[np.ndarray, np.ndarray]:
         """The surface fused so far, coarse (vertex clustering at ``cell`` metres), for a live view.
@@ -394,10 +414,9 @@ class Fusion:
         redone = False
         if drift is not None and abs(drift) > self.s.redo_drift_deg:
             # Spread the correction linearly over the turn and integrate again.
-            self._vbg = self._grid(self.s.voxel_size)
             for f in self._frames:
                 f["angle"] += drift * f["motor"] / 360.0
-                self._integrate(self._vbg, f["depth"], f["color"], f["angle"])
+            self._reintegrate(anchor=False)
             redone = True
         if drift is None:
             warnings.append("the rotation does not close (less than 340 degrees): no loop-closure check")
@@ -427,12 +446,21 @@ class Fusion:
         return Scan(V, F, N, C, meta)
 
 
-def depth_edges(z: np.ndarray, jump: float = 0.01) -> np.ndarray:
+def depth_edges(z: np.ndarray, jump: float = 0.01, at: np.ndarray | None = None) -> np.ndarray:
     """(H, W) bool: pixels whose depth differs from a 4-neighbour's by more than ``jump`` (the
-    same units as ``z``): silhouettes, where flying pixels live."""
-    pad = np.pad(z, 1, mode="edge")
-    neighbours = np.stack([pad[:-2, 1:-1], pad[2:, 1:-1], pad[1:-1, :-2], pad[1:-1, 2:]])
-    return np.max(np.abs(neighbours - z), axis=0) >= jump
+    same units as ``z``): silhouettes, where flying pixels live.  With ``at`` (K,) flat pixel
+    indices: (K,) bool, the same test at those pixels only."""
+    if at is None:
+        pad = np.pad(z, 1, mode="edge")
+        neighbours = np.stack([pad[:-2, 1:-1], pad[2:, 1:-1], pad[1:-1, :-2], pad[1:-1, 2:]])
+        return np.max(np.abs(neighbours - z), axis=0) >= jump
+    h, w = z.shape
+    row, col = np.divmod(at, w)
+    here = z[row, col].astype(np.float64)
+    worst = np.zeros(len(at))
+    for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+        worst = np.maximum(worst, np.abs(z[np.clip(row + dr, 0, h - 1), np.clip(col + dc, 0, w - 1)] - here))
+    return worst >= jump
 
 
 def _drop_strays(mesh: o3d.geometry.TriangleMesh, s: FusionSettings) -> None:
@@ -453,6 +481,18 @@ def _drop_strays(mesh: o3d.geometry.TriangleMesh, s: FusionSettings) -> None:
     del V, F
     if stray.any():
         mesh.remove_vertices_by_mask(stray)
+
+
+def _carry_colors(before: np.ndarray, colors: np.ndarray, after: np.ndarray) -> np.ndarray:
+    """Colours (M, 3) for the vertices ``after`` (M, 3) of a mesh whose vertices were ``before``
+    (N, 3) with ``colors`` (N, 3): the same where the vertices are unchanged, else each from its
+    nearest old vertex (a vertex a filter added takes its neighbour's colour)."""
+    if len(colors) != len(before) or not len(before):
+        return np.zeros((0, 3))  # no colours to carry: the caller greys the scan
+    if len(after) == len(before) and np.allclose(after, before, atol=1e-9):
+        return colors
+    _, nearest = scipy.spatial.cKDTree(before).query(after)
+    return colors[nearest]
 
 
 def clean_mesh(mesh: o3d.geometry.TriangleMesh, s: FusionSettings):
@@ -486,11 +526,16 @@ def clean_mesh(mesh: o3d.geometry.TriangleMesh, s: FusionSettings):
         big = np.flatnonzero(counts >= s.min_piece * counts.sum())
         mesh.remove_triangles_by_mask(~np.isin(clusters, big))
         mesh.remove_unreferenced_vertices()
-    # Holes (the top of the head, armpits) closed where they are small.
+    # Holes (the top of the head, armpits) closed where they are small.  The colours are carried
+    # over by hand: in open3d 0.20 the filled mesh's vertex colours are read from freed memory in
+    # most runs (garbage, not the scan's), while its vertices come back intact and in order.
+    colors = np.array(mesh.vertex_colors, dtype=np.float64, copy=True)
+    points = np.array(mesh.vertices, dtype=np.float64, copy=True)
     try:
         mesh = o3d.t.geometry.TriangleMesh.from_legacy(mesh).fill_holes(hole_size=s.hole_size).to_legacy()
     except RuntimeError:
         pass  # fill_holes needs VTK; without it the mesh stays open where it was unseen
+    mesh.vertex_colors = o3d.utility.Vector3dVector(_carry_colors(points, colors, np.asarray(mesh.vertices)))
     if s.taubin_iterations:
         colors = np.asarray(mesh.vertex_colors).copy()
         mesh = mesh.filter_smooth_taubin(number_of_iterations=s.taubin_iterations)

@@ -39,6 +39,9 @@ from pipeline.fusion import FusionSettings
 log = logging.getLogger(__name__)
 
 
+_SPAWN_ENV = threading.Lock()  # the environment a spawned fusion process starts with is set under it
+
+
 class LiveFusionError(RuntimeError):
     """The live fusion failed or does not match the written rotation; fuse it from disk instead."""
 
@@ -83,12 +86,12 @@ def _fusion_process(K, width, height, T, settings: dict, inbox, outbox, preview_
                 add(*msg[1:])
                 if preview_every and time.monotonic() - last_preview >= preview_every:
                     V, F = fusion.preview()
-                    outbox.put(("preview", fusion._n_seen, V, F))
+                    outbox.put(("preview", fusion.frames_seen, V, F))
                     last_preview = time.monotonic()
             elif msg[0] == "finish":
                 _, angles, pending, scan_path, extra = msg
                 t0 = time.perf_counter()
-                n_live = fusion._n_seen
+                n_live = fusion.frames_seen
                 moved = fusion.reangle(np.asarray(angles[:n_live])) if n_live else 0.0
                 for (depth_path, color_path), a in zip(pending, angles[n_live:]):
                     add(depth_path, color_path, float(a))
@@ -115,10 +118,11 @@ class LiveFusion:
         camera_to_turntable: (4, 4) camera pose in the turntable frame.
         settings: the fusion settings (the fuse stage's, so the Scans agree).
         preview_every: host seconds between two live previews of the fused surface (0 = none).
+        threads: OpenMP threads of the fusion process.
     """
 
     def __init__(self, spool: Path, K: np.ndarray, width: int, height: int, camera_to_turntable: np.ndarray,
-                 settings: FusionSettings = FusionSettings(), preview_every: float = 1.5):  # fmt: skip
+                 settings: FusionSettings = FusionSettings(), preview_every: float = 1.5, threads: int = 1):  # fmt: skip
         self.spool = Path(spool)
         self.spool.mkdir(parents=True, exist_ok=False)
         ctx = multiprocessing.get_context("spawn")  # the daemon has threads: fork would copy held locks
@@ -126,7 +130,19 @@ class LiveFusion:
         self._proc = ctx.Process(target=_fusion_process, name="layerscan-live-fusion", daemon=True,
                                  args=(np.asarray(K, float), int(width), int(height), np.asarray(camera_to_turntable, float),
                                        dataclasses.asdict(settings), self._inbox, self._outbox, preview_every, os.getpid()))  # fmt: skip
-        self._proc.start()
+        # OpenMP threads of the fusion process, fixed before it loads Open3D: one integrates a
+        # 640x400 frame in 19 ms here, two take 26-35 ms (their hand-offs cost more than the split
+        # gains on a frame this small), and one leaves the other core to the camera and service.
+        with _SPAWN_ENV:
+            saved = os.environ.get("OMP_NUM_THREADS")
+            os.environ["OMP_NUM_THREADS"] = str(int(threads))
+            try:
+                self._proc.start()
+            finally:
+                if saved is None:
+                    os.environ.pop("OMP_NUM_THREADS", None)
+                else:
+                    os.environ["OMP_NUM_THREADS"] = saved
         self._waiting: collections.deque = collections.deque()  # (t_host, depth link, colour link) without a settled angle
         self._sent_t: list[float] = []  # host times of the frames sent, in order
         self._live = None

@@ -60,6 +60,31 @@ def _accuracy(scan, subject, layer, rotation):
     return scan_accuracy(scan.vertices, scan.faces, truth, vis)
 
 
+def _colour_agreement(vertices: np.ndarray, colors: np.ndarray, subject, layer: int) -> float:
+    """The share of scan vertices whose colour is that of the true surface they lie on: the
+    albedo (skin or a garment's colour) of the nearest true mesh is the nearest, by chromaticity,
+    to the vertex's colour.  Shading only scales the albedo, so chromaticity survives it."""
+    import open3d as o3d
+
+    meshes = read_scan(subject, layer).meshes
+    albedo = np.array([np.asarray(m.visual.vertex_colors[0, :3], dtype=np.float64) for m in meshes])
+    dist = []
+    for m in meshes:
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(np.asarray(m.vertices, np.float32)), o3d.core.Tensor(np.asarray(m.faces, np.uint32)))
+        dist.append(scene.compute_distance(o3d.core.Tensor(np.asarray(vertices, np.float32))).numpy())
+    on = np.argmin(np.stack(dist, 1), axis=1)
+
+    def chroma(rgb):
+        rgb = np.asarray(rgb, dtype=np.float64)
+        return rgb / np.maximum(rgb.sum(1, keepdims=True), 1e-9)
+
+    looks = np.argmin(np.linalg.norm(chroma(colors)[:, None, :] - chroma(albedo)[None], axis=2), axis=1)
+    if len(meshes) == 1:  # nothing to mistake it for: within 0.03 of the skin's chromaticity
+        return float(np.mean(np.linalg.norm(chroma(colors) - chroma(albedo), axis=1) < 0.03))
+    return float(np.mean(looks == on))
+
+
 def test_station_fuse_naked_subject_meets_the_accuracy(subject, naked_rotation, tmp_path):
     """`station fuse` on a plain folder: mean distance to the true surface <= 2 mm, 95th
     percentile <= 5 mm, most of the visible surface covered, the loop closes."""
@@ -79,8 +104,9 @@ def test_station_fuse_naked_subject_meets_the_accuracy(subject, naked_rotation, 
     assert acc["mean_error_mm"] <= 2.0
     assert acc["p95_error_mm"] <= 5.0
     assert acc["completeness"] >= 0.95  # the 98% target is reported by `station bench fusion`
-    # colour came through: skin, not grey
-    assert np.asarray(mesh.visual.vertex_colors)[:, :3].std() > 5
+    # colour came through: the skin's, on nearly every vertex (the hole filling once handed back
+    # colours from freed memory; a grey default or garbage fails this)
+    assert _colour_agreement(mesh.vertices, np.asarray(mesh.visual.vertex_colors)[:, :3], subject, 0) >= 0.95
 
 
 def test_three_layers_meet_the_accuracy(subject, tmp_path):
@@ -92,7 +118,8 @@ def test_three_layers_meet_the_accuracy(subject, tmp_path):
     acc = _accuracy(scan, subject, 3, rotation)
     print(acc)
     assert acc["mean_error_mm"] <= 2.0 and acc["p95_error_mm"] <= 5.0 and acc["completeness"] >= 0.95
-    assert scan.colors[:, 2].mean() != scan.colors[:, 0].mean()  # garment colours, not a grey default
+    # each garment's own colour where it is outermost (hems blur a few vertices either way)
+    assert _colour_agreement(scan.vertices, scan.colors, subject, 3) >= 0.95
 
 
 def _copy_rotation(src: Path, dst: Path, keep=lambda i, row: True, edit=lambda i, row: row) -> Path:
