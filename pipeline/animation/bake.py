@@ -125,13 +125,31 @@ def resample_motion(poses: np.ndarray, root: np.ndarray, fps_in: float, fps_out:
     return out, r
 
 
-def warmup_sequence(pose_from: np.ndarray, pose_to: np.ndarray, root_to: np.ndarray, fps: float, warmup: float, settle: float):
+def warmup_sequence(pose_from: np.ndarray, pose_to: np.ndarray, root_to: np.ndarray, fps: float, warmup: float, settle: float,
+                    root_velocity: np.ndarray | None = None):  # fmt: skip
     """Poses (W, J, 3) and root path (W, 3) from the scanned pose (root at 0) to the first clip pose
-    with a smoothstep ease over ``warmup`` seconds, then held for ``settle`` seconds."""
+    with a smoothstep ease over ``warmup`` seconds, then held for ``settle`` seconds.
+
+    With ``root_velocity`` v_0 (3,) m/s (the clip's speed at its first frame), the held pose does
+    not stand still and then jump to the clip's speed at frame 0 (an infinite acceleration that
+    leaves every free garment behind, stretched from its waistband): over the settle time T the
+    root accelerates uniformly from rest to v_0 and arrives at the first clip position r_0,
+
+        r(t) = r_0 - v_0 T / 2 + v_0 t^2 / (2 T),   0 <= t <= T,
+
+    the ease bringing it from 0 to r_0 - v_0 T / 2 first."""
     nw, ns = round(warmup * fps), round(settle * fps)
     t = np.r_[(np.arange(1, nw + 1) / max(nw, 1)), np.ones(ns)] if nw + ns else np.zeros(0)
     s = t * t * (3 - 2 * t)
-    return interpolate_poses(pose_from, pose_to, s), s[:, None] * np.asarray(root_to, dtype=np.float64)[None]
+    root_to = np.asarray(root_to, dtype=np.float64)
+    v0 = np.zeros(3) if root_velocity is None or ns == 0 else np.asarray(root_velocity, dtype=np.float64)
+    T = ns / fps
+    start = root_to - 0.5 * T * v0
+    root = s[:, None] * start[None]
+    if ns:
+        ts = np.arange(1, ns + 1) / fps
+        root[nw:] = start[None] + (ts * ts / (2.0 * T))[:, None] * v0[None]
+    return interpolate_poses(pose_from, pose_to, s), root
 
 
 # ---- arms clear of the dressed torso ------------------------------------------------------------
@@ -631,7 +649,8 @@ def animate(
     layers = character.layers
     simulate = mode != "lbs" and len(layers) > 0
     if simulate:
-        wp_, wr = warmup_sequence(b.pose, poses[0], root_translation[0], settings.fps, warmup, settle)
+        v0 = (root_translation[1] - root_translation[0]) * settings.fps if F > 1 else np.zeros(3)
+        wp_, wr = warmup_sequence(b.pose, poses[0], root_translation[0], settings.fps, warmup, settle, root_velocity=v0)
         all_poses, all_root = np.concatenate([wp_, poses]), np.concatenate([wr, root_translation])
     else:
         all_poses, all_root = poses, root_translation

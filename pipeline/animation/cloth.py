@@ -161,10 +161,13 @@ class SimSettings:
     max_speed: float = 12.0
     gravity: tuple = GRAVITY
     colour_launches: bool = False
+    tether_slack: float | None = 0.0
 
     def __post_init__(self) -> None:
         if not (self.fps > 0 and self.substeps >= 1 and self.iterations >= 1 and self.detect_every >= 1):
             raise ValueError(f"bad simulation settings: {self}")
+        if self.tether_slack is not None and not (np.isfinite(self.tether_slack) and self.tether_slack >= 0):
+            raise ValueError(f"tether_slack must be None (no tethers) or a finite fraction >= 0, got {self.tether_slack}")
 
 
 # ---- kernels ------------------------------------------------------------------------------------
@@ -481,6 +484,20 @@ def _relax_stretch(x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=float), 
 
 
 @wp.kernel
+def _tether(x: wp.array(dtype=wp.vec3), anchor: wp.array(dtype=int), length: wp.array(dtype=float), particle: wp.array(dtype=int)):
+    """Long-range attachment of particle[tid] to its driven anchor: if |x_i - x_a| > g, x_i moves
+    onto the sphere of radius g about x_a (the anchor does not move: inverse mass 0)."""
+    t = wp.tid()
+    i = particle[t]
+    a = anchor[t]
+    d = x[i] - x[a]
+    dl = wp.length(d)
+    g = length[t]
+    if dl > g:
+        x[i] = x[a] + d * (g / dl)
+
+
+@wp.kernel
 def _update_velocity(x: wp.array(dtype=wp.vec3), x_prev: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), inv_h: float, max_speed: float):
     i = wp.tid()
     vi = (x[i] - x_prev[i]) * inv_h
@@ -531,6 +548,40 @@ def waistband(vertices: np.ndarray, faces: np.ndarray, width: float) -> np.ndarr
     d, _ = scipy.spatial.cKDTree(vertices[top]).query(vertices)
     band[d <= width] = True
     return band
+
+
+def tethers(vertices: np.ndarray, edges: np.ndarray, driven: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Long-range attachments (Kim, Chentanez and Mueller 2012) of a layer's free particles to its
+    driven ones: for each particle i reachable over the rest mesh from a driven particle, the
+    nearest driven particle a(i) along the mesh's edges and that path's rest length g_i (the
+    shortest-path distance over edges weighted by their rest lengths, Dijkstra from every driven
+    particle at once).  The unilateral constraint C_i = |x_i - x_a(i)| - g_i <= 0 keeps cloth
+    hanging from a waistband from sagging past its rest length, however far the Gauss-Seidel
+    sweeps of the edge constraints are from converged: an error in the edges accumulates from the
+    band to the hem, a tether bounds it in one step.
+
+    Args:
+        vertices: (N, 3) rest positions.  edges: (E, 2) int.  driven: (N,) bool.
+    Returns:
+        particles (T,) int64, anchors (T,) int64, lengths (T,) float64 metres (T = the undriven
+        particles connected to a driven one; none when nothing is driven).
+    """
+    import scipy.sparse
+    import scipy.sparse.csgraph
+
+    v = np.asarray(vertices, dtype=np.float64)
+    e = np.asarray(edges, dtype=np.int64)
+    driven = np.asarray(driven, dtype=bool)
+    if len(driven) != len(v):
+        raise ValueError(f"driven must be ({len(v)},) bool, got {driven.shape}")
+    empty = np.zeros(0, np.int64)
+    if not driven.any() or len(e) == 0:
+        return empty, empty, np.zeros(0)
+    w = np.maximum(np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1), 1e-9)
+    G = scipy.sparse.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(len(v), len(v))).tocsr()
+    dist, _, source = scipy.sparse.csgraph.dijkstra(G, directed=False, indices=np.flatnonzero(driven), min_only=True, return_predecessors=True)
+    sel = np.flatnonzero(~driven & np.isfinite(dist) & (source >= 0))
+    return sel, source[sel].astype(np.int64), dist[sel]
 
 
 def colour_constraints(pairs: np.ndarray, n_vertices: int) -> np.ndarray:
@@ -585,6 +636,7 @@ class ClothSim:
         self.n = int(self.starts[-1])
         X = np.concatenate([np.asarray(L.vertices, dtype=np.float64) for L in layers])
         pairs, rest, comp, kind, faces, hems, face_offsets = [], [], [], [], [], [], [0]
+        tether_i, tether_a, tether_l = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros(0)]
         inv_mass = np.empty(self.n)
         radius = np.empty(self.n)
         friction = np.empty(self.n)
@@ -604,6 +656,11 @@ class ClothSim:
             if L.pinned is not None:
                 pinned |= np.asarray(L.pinned, dtype=bool)
             inv_mass[s0:s1][pinned] = 0.0
+            if settings.tether_slack is not None:
+                ti, ta, tl = tethers(v, e, pinned)
+                tether_i.append(ti + s0)
+                tether_a.append(ta + s0)
+                tether_l.append(tl * (1.0 + settings.tether_slack))
             for p, a, stretch in ((e, L.params.stretch_compliance, 1), (b, L.params.bend_compliance, 0)):
                 pairs.append(p + s0)
                 rest.append(np.linalg.norm(v[p[:, 0]] - v[p[:, 1]], axis=1))
@@ -650,6 +707,12 @@ class ClothSim:
         self.lam = wp.zeros(len(pairs), dtype=float, device=dev)
         self.stretch_wp = wp.array(kind, dtype=int, device=dev)
         self.faces_wp = wp.array(np.concatenate(faces).astype(np.int32).ravel(), dtype=int, device=dev)
+        self.tether_particles = np.concatenate(tether_i)
+        self.tether_anchors = np.concatenate(tether_a)
+        self.tether_lengths = np.concatenate(tether_l)
+        self.tether_i_wp = wp.array(self.tether_particles.astype(np.int32), dtype=int, device=dev)
+        self.tether_a_wp = wp.array(self.tether_anchors.astype(np.int32), dtype=int, device=dev)
+        self.tether_l_wp = wp.array(self.tether_lengths.astype(np.float32), dtype=float, device=dev)
 
         # body collider
         bf = np.asarray(body_faces, dtype=np.int32)
@@ -751,6 +814,12 @@ class ClothSim:
             for start, count in self.colour_ranges:
                 wp.launch(_solve_distance, count, inputs=args + [start], device=self.device)
 
+    def _tether(self) -> None:
+        """The long-range attachments (:func:`tethers`): particles past their tether's length
+        pulled back onto it."""
+        if len(self.tether_particles):
+            wp.launch(_tether, len(self.tether_particles), inputs=[self.x, self.tether_a_wp, self.tether_l_wp, self.tether_i_wp], device=self.device)
+
     def _collide(self, t0: float, t1: float, friction=None, layer: int | None = None) -> None:
         """Collisions with the current contacts of every particle (or of layer ``layer``'s)."""
         mu = self.friction if friction is None else friction
@@ -791,6 +860,7 @@ class ClothSim:
             self.lam.zero_()
             for _ in range(s.iterations):
                 self._solve_constraints(1.0 / (h * h))
+            self._tether()
             self._collide(t0, t1)
             wp.launch(_update_velocity, self.n, inputs=[self.x, self.x_prev, self.v, 1.0 / h, s.max_speed], device=self.device)
 
