@@ -212,6 +212,29 @@ def test_a_scan_hole_with_turned_rim_faces_is_no_hem():
     np.testing.assert_allclose(seg.figures["hem_lengths_m"], 2 * np.pi * 0.15, rtol=0.01)
 
 
+def test_a_short_loop_touching_a_longer_one_round_the_same_patch_is_a_lobe():
+    """A cuff split by the un-pinching into a long loop and a short one beside it, both round the
+    hand (bench subjects 1 and 2's coats, 5 hems for 4): the short one is a lobe.  Loops round
+    different patches, or apart, or long, are openings."""
+    from pipeline.garments.segment import lobe_loops
+
+    def circle(c, r, n=60):
+        t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+        return np.c_[c[0] + r * np.cos(t), c[1] + r * np.sin(t), np.zeros(n)]
+
+    cuff = circle((0.0, 0.0), 0.1)  # 0.63 m round
+    lobe = circle((0.125, 0.0), 0.022)  # 0.14 m round, 3 mm from the cuff
+    far = circle((0.3, 0.0), 0.022)  # as short, 18 cm away
+    lobe_flags, gaps = lobe_loops([cuff, lobe, far], [{1}, {1}, {1}], gap=0.008, max_length=0.25)
+    assert lobe_flags.tolist() == [False, True, False]
+    assert 0.002 < gaps[1] < 0.004 and np.isinf(gaps[0])
+    # round another patch (a neck opening beside the sleeve's): an opening
+    assert not lobe_loops([cuff, lobe], [{1}, {2}], 0.008, 0.25)[0].any()
+    # a loop as long as a sleeve's cuff beside a longer one: an opening, whatever touches it
+    big = circle((0.16, 0.0), 0.057)  # 0.36 m round
+    assert not lobe_loops([cuff, big], [{1}, {1}], 0.008, 0.25)[0].any()
+
+
 def test_hole_caps_follow_the_rim():
     from pipeline.garments.segment import cap_loop
 

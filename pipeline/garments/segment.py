@@ -84,6 +84,9 @@ class SegmentSettings:
         morphology: rings of the opening and closing after the cut.
         min_hem_length: boundary loops of the cut garment shorter than this are pinholes, capped, metres.
         max_hole_area: a loop whose outside on the scan is a patch smaller than this is a hole, capped, m^2.
+        lobe_gap, max_lobe_length: a loop shorter than ``max_lobe_length`` that borders the same
+            outside patch as a longer loop and comes within ``lobe_gap`` of it is a lobe of that
+            opening, capped, metres.
         hem_smoothing: smoothing passes of the indicator before the level-set cut.
         drift_smoothness, drift_reach, drift_max, drift_outlier: the drift b (:func:`offset_drift`):
             lambda_b, how far (metres) it carries from where it is measured, its bound and the
@@ -107,6 +110,8 @@ class SegmentSettings:
     morphology: int = 2
     min_hem_length: float = 0.1
     max_hole_area: float = 0.01
+    lobe_gap: float = 0.008
+    max_lobe_length: float = 0.25
     hem_smoothing: int = 3
     drift_smoothness: float = 10.0
     drift_reach: float = 0.2
@@ -614,25 +619,37 @@ def _cut(V, F, E, n0, f0, src, fg, area, s):
     # armpit or the crotch, or one the un-pinching opened there; capped when it is shorter round
     # than the scan holes capped before the cut (longer: where the scan itself ends, e.g. at a
     # coat's hem, which is an opening).
+    #
+    # A loop that borders the same outside patch as a longer loop and comes within ``lobe_gap`` of
+    # it is a lobe of that opening, not an opening of its own: where the scan is not a manifold (a
+    # fused hand against a cuff) the level set branches, the un-pinching splits the one hem there
+    # into a long loop and a short one beside it (a coat's cuff as 0.62 + 0.14 m on the bench, once
+    # the colour edges steered the cut through such a spot).  Capped when shorter than
+    # ``max_lobe_length``.  Two true openings never border one patch that close together.
     k, comp = _components(len(V), E, f <= 0.5)
     comp_area = np.bincount(comp[comp >= 0], weights=area[comp >= 0], minlength=max(k, 1))
-    holes = []
-    for loop in hem_loops(gf):
+    loops = hem_loops(gf)
+    lengths = [float(np.linalg.norm(cut.vertices[h] - cut.vertices[np.roll(h, -1)], axis=1).sum()) for h in loops]
+    outside_of = []
+    for loop in loops:
         a, b = cut.source_a[loop], cut.source_b[loop]
         outside = np.where(f[a] <= 0.5, a, b)
-        c = np.unique(comp[outside][comp[outside] >= 0])
-        if len(c):
-            hole = comp_area[c].sum() < s.max_hole_area
-        else:
-            p = cut.vertices[loop]
-            hole = float(np.linalg.norm(p - np.roll(p, -1, axis=0), axis=1).sum()) < s.max_hole_perimeter
-        if hole:
-            holes.append(cap_loop(cut.vertices, loop))
+        outside_of.append(set(np.unique(comp[outside][comp[outside] >= 0]).tolist()))
+    hole = np.zeros(len(loops), dtype=bool)
+    for i in range(len(loops)):
+        c = outside_of[i]
+        hole[i] = comp_area[list(c)].sum() < s.max_hole_area if c else lengths[i] < s.max_hole_perimeter
+    openings = np.flatnonzero(~hole)
+    lobe, gaps = lobe_loops([cut.vertices[loops[i]] for i in openings], [outside_of[i] for i in openings], s.lobe_gap, s.max_lobe_length)
+    hole[openings[lobe]] = True
+    lobes = [(round(lengths[i], 3), round(float(gaps[n]) * 1000, 1)) for n, i in enumerate(openings) if lobe[n]]
+    holes = [cap_loop(cut.vertices, loops[i]) for i in np.flatnonzero(hole)]
     if holes:
         gf = np.concatenate([gf, *holes])
     cut = GarmentCut(cut.vertices, gf.astype(np.int32), src[cut.source_a], src[cut.source_b], cut.t)
     fig["pinch_vertices_removed"] = pinches
-    fig["holes_capped"] = len(holes)
+    fig["holes_capped"] = len(holes) - len(lobes)
+    fig["lobes_capped"] = [{"length_m": a, "gap_mm": b} for a, b in lobes]
     hems = hem_loops(cut.faces)
     fig |= {
         "garment_area_m2": round(float(face_areas(cut.vertices, cut.faces).sum()), 4),
@@ -643,6 +660,38 @@ def _cut(V, F, E, n0, f0, src, fg, area, s):
     }
     inside = f > 0.5
     return inside[:n0], f[F[:f0]].mean(1) > 0.5, cut, hems, fig
+
+
+def lobe_loops(loops: list[np.ndarray], outside: list[set], gap: float, max_length: float) -> tuple[np.ndarray, np.ndarray]:
+    """Which boundary loops are lobes of a longer opening, not openings of their own.
+
+    Loop i is a lobe when it is shorter than ``max_length`` and than some loop j that borders one
+    of the same outside patches (``outside[i] & outside[j]``) and comes within ``gap`` of it.  On a
+    surface without handles each outside patch of a garment has one loop round it; two loops round
+    one patch, touching, are one hem the un-pinching split where the scan is not a manifold.
+
+    Args:
+        loops: per loop its (L, 3) points, in order.  outside: per loop the ids of the outside
+            patches it borders.  gap, max_length: metres.
+    Returns:
+        (n,) bool lobe, and (n,) the gap to the loop it is a lobe of, metres (inf for the others).
+    """
+    n = len(loops)
+    length = np.array([float(np.linalg.norm(p - np.roll(p, -1, axis=0), axis=1).sum()) for p in loops])
+    lobe = np.zeros(n, dtype=bool)
+    gaps = np.full(n, np.inf)
+    trees = [scipy.spatial.cKDTree(p) for p in loops]
+    for i in np.argsort(length):
+        if length[i] >= max_length or not outside[i]:
+            continue
+        for j in range(n):
+            if j == i or lobe[j] or length[j] <= length[i] or not (outside[i] & outside[j]):
+                continue
+            d = float(trees[j].query(loops[i])[0].min())
+            if d < gap:
+                lobe[i], gaps[i] = True, d
+                break
+    return lobe, gaps
 
 
 def _unpinch(faces: np.ndarray, n: int, rounds: int = 30) -> tuple[np.ndarray, int]:
