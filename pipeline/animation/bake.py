@@ -137,7 +137,8 @@ def warmup_sequence(pose_from: np.ndarray, pose_to: np.ndarray, root_to: np.ndar
 
         r(t) = r_0 - v_0 T / 2 + v_0 t^2 / (2 T),   0 <= t <= T,
 
-    the ease bringing it from 0 to r_0 - v_0 T / 2 first."""
+    the ease bringing it from 0 to r_0 - v_0 T / 2 first; the held frames are t = 0, dt, ..., T - dt
+    (dt = 1 / fps), so the clip's frame 0 is t = T, one frame on at about v_0, not a repeat."""
     nw, ns = round(warmup * fps), round(settle * fps)
     t = np.r_[(np.arange(1, nw + 1) / max(nw, 1)), np.ones(ns)] if nw + ns else np.zeros(0)
     s = t * t * (3 - 2 * t)
@@ -147,7 +148,7 @@ def warmup_sequence(pose_from: np.ndarray, pose_to: np.ndarray, root_to: np.ndar
     start = root_to - 0.5 * T * v0
     root = s[:, None] * start[None]
     if ns:
-        ts = np.arange(1, ns + 1) / fps
+        ts = np.arange(ns) / fps
         root[nw:] = start[None] + (ts * ts / (2.0 * T))[:, None] * v0[None]
     return interpolate_poses(pose_from, pose_to, s), root
 

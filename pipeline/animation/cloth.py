@@ -89,6 +89,11 @@ class ClothParams:
             or an elastic band holds trousers and skirts up on the near-vertical hips, where
             friction alone has no normal force to work with.  0 = none (everything simulated).
         thickness: tau override, metres (None: the layer's own).
+        extra_iterations: sweeps of this layer's constraints per substep on top of
+            ``SimSettings.iterations``: a garment hanging free over many rows of cloth (a skirt,
+            a dress) converges more slowly than one lying on the body, and pushed by the legs it
+            stretches where the sweeps leave the error; its own constraints are a small share of
+            the character's, so its extra sweeps cost little.
     """
 
     density: float = 0.20
@@ -98,9 +103,10 @@ class ClothParams:
     friction: float = 0.5
     waistband: float = 0.0
     thickness: float | None = None
+    extra_iterations: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("density", "stretch_compliance", "bend_compliance", "damping", "friction", "waistband"):
+        for name in ("density", "stretch_compliance", "bend_compliance", "damping", "friction", "waistband", "extra_iterations"):
             val = getattr(self, name)
             if not (np.isfinite(val) and val >= 0):
                 raise ValueError(f"cloth parameter {name} must be finite and >= 0, got {val}")
@@ -108,17 +114,20 @@ class ClothParams:
             raise ValueError(f"cloth density must be > 0 kg/m^2, got {self.density}")
         if self.waistband > 0.2:
             raise ValueError(f"waistband is a width in metres (at most 0.2), got {self.waistband}")
+        if self.extra_iterations != int(self.extra_iterations) or self.extra_iterations > 32:
+            raise ValueError(f"extra_iterations must be a whole number of sweeps, at most 32, got {self.extra_iterations}")
         if self.thickness is not None and not (0 <= self.thickness < 0.05):
             raise ValueError(f"cloth thickness must be in [0, 0.05) m, got {self.thickness}")
 
 
+EXTRA_FREE = 4  # extra constraint sweeps per substep for the free-hanging garments (skirt, dress)
 PRESETS: dict[str, ClothParams] = {
     "tshirt": ClothParams(density=0.15, bend_compliance=2.0, damping=1.0, friction=0.5),
     "longsleeve": ClothParams(density=0.18, bend_compliance=2.0, damping=1.0, friction=0.5),
     "shorts": ClothParams(density=0.30, bend_compliance=0.5, damping=1.0, friction=0.6, waistband=0.03),
     "trousers": ClothParams(density=0.30, bend_compliance=0.5, damping=1.0, friction=0.6, waistband=0.03),
-    "skirt": ClothParams(density=0.20, bend_compliance=1.0, damping=0.8, friction=0.5, waistband=0.03),
-    "dress": ClothParams(density=0.18, bend_compliance=1.5, damping=0.8, friction=0.4),
+    "skirt": ClothParams(density=0.20, bend_compliance=1.0, damping=0.8, friction=0.5, waistband=0.03, extra_iterations=EXTRA_FREE),
+    "dress": ClothParams(density=0.18, bend_compliance=1.5, damping=0.8, friction=0.4, extra_iterations=EXTRA_FREE),
     "coat": ClothParams(density=0.45, bend_compliance=0.1, damping=1.5, friction=0.5),
     "other": ClothParams(),
 }
@@ -685,6 +694,7 @@ class ClothSim:
         layer_cuts = np.searchsorted(owner, np.arange(self.n_layers + 1))
         self.layer_constraints = [(int(layer_cuts[k]), int(layer_cuts[k + 1] - layer_cuts[k])) for k in range(self.n_layers)]
         self.n_constraints = len(pairs)
+        self.extra_iterations = [int(L.params.extra_iterations) for L in layers]
         self.rest_lengths = rest
         self.pairs = pairs
         self.layer_faces = [np.asarray(L.faces, dtype=np.int64) for L in layers]
@@ -806,13 +816,18 @@ class ClothSim:
                                                     self.layer_face, self.layer_bary, self.layer_depth],
                       device=self.device)  # fmt: skip
 
-    def _solve_constraints(self, inv_h2: float) -> None:
+    def _solve_constraints(self, inv_h2: float, layer: int | None = None) -> None:
+        """One sweep of every constraint, or of layer ``layer``'s only."""
         args = [self.x, self.inv_mass, self.pairs_wp, self.rest_wp, self.comp_wp, self.lam, inv_h2]
+        first, count = (0, self.n_constraints) if layer is None else self.layer_constraints[layer]
+        if count == 0:
+            return
         if self.device.is_cpu and not self.settings.colour_launches:
-            wp.launch(_solve_distance, self.n_constraints, inputs=args + [0], device=self.device)
+            wp.launch(_solve_distance, count, inputs=args + [first], device=self.device)
         else:
-            for start, count in self.colour_ranges:
-                wp.launch(_solve_distance, count, inputs=args + [start], device=self.device)
+            for start, n in self.colour_ranges:
+                if first <= start < first + count:
+                    wp.launch(_solve_distance, n, inputs=args + [start], device=self.device)
 
     def _tether(self) -> None:
         """The long-range attachments (:func:`tethers`): particles past their tether's length
@@ -860,6 +875,9 @@ class ClothSim:
             self.lam.zero_()
             for _ in range(s.iterations):
                 self._solve_constraints(1.0 / (h * h))
+            for layer, extra in enumerate(self.extra_iterations):
+                for _ in range(extra):
+                    self._solve_constraints(1.0 / (h * h), layer)
             self._tether()
             self._collide(t0, t1)
             wp.launch(_update_velocity, self.n, inputs=[self.x, self.x_prev, self.v, 1.0 / h, s.max_speed], device=self.device)
@@ -906,7 +924,8 @@ class ClothSim:
             self._push_out(k, reach, rounds, np.inf)
             if relax:
                 offset, count = self.layer_constraints[k]
-                for _ in range(relax):
+                # a layer given extra sweeps in the step gets as many times more in the clean-up
+                for _ in range(relax + (relax * self.extra_iterations[k]) // self.settings.iterations):
                     wp.copy(self.x_prev, self.x)
                     wp.launch(_relax_stretch, count, inputs=[self.x, self.inv_mass, self.pairs_wp, self.rest_wp, self.stretch_wp, omega, offset],
                               device=self.device)  # fmt: skip
