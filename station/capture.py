@@ -119,10 +119,26 @@ def frame_angles(t: np.ndarray, t_samples: np.ndarray, a_samples: np.ndarray, pr
     return np.maximum.accumulate(a)  # a one-way turn never goes back
 
 
+LATE_REPLY_SECONDS = 0.015  # host s: a status reply read later than this after its '?' has an uncertain time
+
+
 def _record_samples(record: RotationRecord) -> np.ndarray:
     """(S, 2) host time (s), MPos angle (deg) of a rotation's status reports, the start first (the
-    platter was at rest at the start angle when the job began: that is a sample too)."""
-    return np.array([(record.t_start, record.start_angle_deg)] + [(s.t, s.angle_deg) for s in record.samples if s.t > record.t_start], dtype=np.float64)
+    platter was at rest at the start angle when the job began: that is a sample too).
+
+    Reports whose reply was read late (more than :data:`LATE_REPLY_SECONDS`, or three times the
+    usual latency, after the '?') are left out while at least half remain: their time stamp, the
+    midpoint, can be off by half that delay, and a busy host delays several in a row, which the
+    running median in :func:`frame_angles` cannot outvote (seen: 5 degrees off at time scale 10).
+    """
+    reports = [s for s in record.samples if s.t > record.t_start]
+    latency = np.array([s.latency for s in reports], dtype=np.float64)
+    known = np.isfinite(latency)
+    if known.sum() >= 10:
+        late = known & (latency > max(LATE_REPLY_SECONDS, 3.0 * float(np.median(latency[known]))))
+        if (~late).sum() >= max(5, len(reports) // 2):
+            reports = [s for s, drop in zip(reports, late) if not drop]
+    return np.array([(record.t_start, record.start_angle_deg)] + [(s.t, s.angle_deg) for s in reports], dtype=np.float64)
 
 
 def turn_angles(record: RotationRecord, t_host: np.ndarray, time_scale: float, accel: float | None, samples: np.ndarray | None = None) -> np.ndarray:

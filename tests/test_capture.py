@@ -22,13 +22,17 @@ def subject_dir(tmp_path_factory):
 
 
 def test_station_capture_writes_a_full_rotation(subject_dir, tmp_path):
-    """`station capture --camera virtual:... --turntable simulated --time-scale 10`: at least 25
+    """`station capture --camera virtual:... --turntable simulated --time-scale 3`: at least 25
     frames per turntable second over 360 degrees, every frame's angle within 0.5 degree of where
-    the simulated motor really was, depth PNG16 and colour files readable."""
+    the simulated motor really was, depth PNG16 and colour files readable.
+
+    Time scale 3, not 10: rendering the frames takes about a minute whatever the scale (the
+    virtual camera keeps its timeline when read late), while at 10 a 4 ms hiccup of the host's
+    threads (the simulated firmware runs in this process) is already half a degree."""
     out = tmp_path / "rot"
     r = subprocess.run(
         [sys.executable, "-m", "station.cli", "capture", "--camera", f"virtual:{subject_dir}:1",
-         "--turntable", "simulated", "--out", str(out), "--time-scale", "10"],
+         "--turntable", "simulated", "--out", str(out), "--time-scale", "3"],
         capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert r.returncode == 0, r.stderr[-2000:]
@@ -168,3 +172,36 @@ def test_virtual_camera_timeline_is_exact_when_read_late(subject_dir):
     for f in frames:
         assert abs(f.truth["platter_angle_deg"] - 10.0 * f.t_host) < 1e-9
     assert [f.index for f in frames] == list(range(12))
+
+
+def test_late_read_status_reports_do_not_bend_the_frame_angles():
+    """A host too busy to read the turntable's replies at once (a render holding the interpreter
+    lock) time-stamps a run of reports late.  Tried: 6 reports in a row read 60 ms after their
+    '?' during the cruise of a 30 s turn at 12 deg/s; their midpoint stamps are 30 ms late
+    (0.36 degree).  The frame angles stay within 0.02 degree of the true motion, where the running
+    median alone (latencies unknown) is off by more."""
+    from drivers.turntable import AngleSample
+    from drivers.turntable.driver import RotationRecord
+    from drivers.turntable.motion import Trapezoid
+    from station.capture import turn_angles
+
+    accel, feed = 60.0, 12.0 * 60.0
+    profile = Trapezoid(360.0, cruise=feed / 60.0, accel=accel)
+    t_poll = np.arange(0.02, profile.duration, 0.1)  # a '?' every 100 ms, host = turntable time
+    late = np.zeros(len(t_poll), bool)
+    late[120:126] = True
+    read = np.where(late, 0.060, 0.001)
+    truth = np.array([profile.position(t) for t in t_poll])  # the controller answers at once
+
+    def record(latency_known: bool) -> RotationRecord:
+        samples = tuple(AngleSample(float(p + r / 2), float(a), "Run", float(r) if latency_known else float("nan")) for p, r, a in zip(t_poll, read, truth))
+        return RotationRecord(commanded_deg=360.0, seconds=profile.duration, feed_deg_per_min=feed, start_angle_deg=0.0, end_angle_deg=360.0,
+                              t_start=0.0, t_end=profile.duration, samples=samples, complete=True)  # fmt: skip
+
+    t_frames = np.arange(0.0, profile.duration, 1.0 / 30.0)
+    exact = np.array([profile.position(t) for t in t_frames])
+    with_latency = np.abs(turn_angles(record(True), t_frames, 1.0, accel) - exact).max()
+    without = np.abs(turn_angles(record(False), t_frames, 1.0, accel) - exact).max()
+    print(f"max error {with_latency:.4f} deg with the latencies, {without:.4f} without")
+    assert with_latency < 0.02, with_latency
+    assert without > 0.1, without  # the case the latencies are for

@@ -73,11 +73,14 @@ _HISTORY = 200_000  # samples kept (about 5.5 h at 10 Hz)
 
 
 class AngleSample(NamedTuple):
-    """One status report: host time (s, monotonic), MPos X (deg), state (e.g. "Run", "Hold:0")."""
+    """One status report: host time (s, monotonic), MPos X (deg), state (e.g. "Run", "Hold:0"),
+    and the host seconds from our '?' to the reply being read (NaN when unknown): the time stamp
+    is uncertain by about half of it (a host too busy to read the reply at once)."""
 
     t: float
     angle_deg: float
     state: str
+    latency: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -818,9 +821,9 @@ class Turntable:
             return
         # GRBL samples its position between our '?' and its reply: the midpoint is the better
         # time stamp (the reply latency is a few ms; at speed that matters at 0.1 deg).
-        t = now
+        t, latency = now, float("nan")
         if link.last_poll_t is not None and now - link.last_poll_t < 0.25:
-            t = 0.5 * (link.last_poll_t + now)
+            t, latency = 0.5 * (link.last_poll_t + now), now - link.last_poll_t
         actions: list[Callable[[], None]] = []
         with self._cond:
             prev = self._samples[-1] if self._samples else None
@@ -842,7 +845,7 @@ class Turntable:
                     self._lose_position(f"position jumped from {prev.angle_deg:.3f} to {x:.3f} deg")
             link.implausible_run = 0
             link.last_status_t = now
-            sample = AngleSample(t, x, report.full_state)
+            sample = AngleSample(t, x, report.full_state, latency)
             self._samples.append(sample)
             self._status = report
             self._status_seq += 1
