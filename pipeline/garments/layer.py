@@ -148,11 +148,16 @@ def split_free(model: BodyModel, rest_vertices: np.ndarray, body_model_vertices:
 
 def penetrations(vertices: np.ndarray, inner: list[Surface], thickness: float = 0.0) -> dict:
     """How many of ``vertices`` (N, 3) lie inside any inner surface, and how many clear it by less than ``thickness``."""
-    inside = np.zeros(len(vertices), dtype=bool)
-    short = np.zeros(len(vertices), dtype=bool)
+    return _penetration_figures([s.clearance(vertices) for s in inner], thickness)
+
+
+def _penetration_figures(clearances: list, thickness: float) -> dict:
+    """:func:`penetrations` from the clearances of the vertices over each inner surface."""
+    n = len(clearances[0].distance) if clearances else 0
+    inside = np.zeros(n, dtype=bool)
+    short = np.zeros(n, dtype=bool)
     worst = np.inf
-    for s in inner:
-        c = s.clearance(vertices)
+    for c in clearances:
         ok = c.covered
         inside |= ok & (np.nan_to_num(c.distance, nan=1.0) < 0)
         short |= ok & (np.nan_to_num(c.distance, nan=1.0) < thickness - 1e-4)
@@ -170,7 +175,7 @@ def _inside(vertices: np.ndarray, inner: list[Surface]) -> np.ndarray:
     return inside
 
 
-def _escape(vertices: np.ndarray, outward: np.ndarray, inner: list[GuardedSurface], thickness: float) -> np.ndarray:
+def _escape(vertices: np.ndarray, outward: np.ndarray, inner: list[GuardedSurface], thickness: float, candidates: np.ndarray | None = None) -> np.ndarray:
     """Vertices still inside after Eq. 7 and the relaxation, moved out through everything in front of them.
 
     Where a lower layer is crumpled (an armpit, where Eq. 7 pushed it out through a bridge the
@@ -179,10 +184,12 @@ def _escape(vertices: np.ndarray, outward: np.ndarray, inner: list[GuardedSurfac
     (one coat vertex on the bench so).  Such a vertex goes along a ray, its garment's outward
     normal before layering or the gradient of the surface it is inside, past the last crossing
     of any inner surface within that surface's band, plus the thickness; the first ray whose end
-    is inside nothing is taken.  A vertex no ray frees stays (and is counted).
+    is inside nothing is taken.  A vertex no ray frees stays (and is counted).  Only the
+    ``candidates`` (ids; default all) are looked at.
     """
     v = np.array(vertices, dtype=np.float64, copy=True)
-    ids = np.flatnonzero(_inside(v, inner))
+    cand = np.arange(len(v)) if candidates is None else np.asarray(candidates, dtype=np.int64)
+    ids = cand[_inside(v[cand], inner)] if len(cand) else cand
     for i in ids:
         p = v[i : i + 1]
         directions = [outward[i]]
@@ -207,38 +214,45 @@ def _escape(vertices: np.ndarray, outward: np.ndarray, inner: list[GuardedSurfac
     return v
 
 
-def _relax(vertices: np.ndarray, faces: np.ndarray, inner: list[Surface], thickness: float, rounds: int = 6) -> np.ndarray:
+def _relax(vertices: np.ndarray, faces: np.ndarray, inner: list[Surface], thickness: float, rounds: int = 6,
+           candidates: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
     """Vertices Eq. 7 could not free (caught between two surfaces, in an armpit or a fold) move to the
-    mean of their neighbours, which did clear, and are pushed out again."""
-    import trimesh
+    mean of their neighbours, which did clear, and are pushed out again.  Only the ``candidates``
+    (ids; default all) can be short: the others did not move, and the surfaces do not."""
+    import scipy.sparse
 
-    v = vertices
-    neighbours = trimesh.Trimesh(v, faces, process=False).vertex_neighbors
-    for _ in range(rounds):
-        bad = np.zeros(len(v), dtype=bool)
+    v = np.array(vertices, dtype=np.float64, copy=True)
+    cand = np.arange(len(v)) if candidates is None else np.asarray(candidates, dtype=np.int64)
+    if len(cand) == 0:
+        return v
+    F = np.asarray(faces, dtype=np.int64)
+    e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    A = scipy.sparse.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(len(v), len(v))).tocsr()
+    A.data[:] = 1.0  # one per neighbour, however many faces share the edge
+    deg = np.asarray(A.sum(1)).ravel()
+
+    def failing(limit: float) -> np.ndarray:
+        bad = np.zeros(len(cand), dtype=bool)
         for s in inner:
-            c = s.clearance(v)
-            bad |= c.covered & (np.nan_to_num(c.distance, nan=1.0) < thickness - 1e-4)
-        if not bad.any():
+            c = s.clearance(v[cand])
+            bad |= c.covered & (np.nan_to_num(c.distance, nan=1.0) < limit)
+        return cand[bad]
+
+    for _ in range(rounds):
+        ids = failing(thickness - 1e-4)
+        if not len(ids):
             break
-        v = v.copy()
-        ids = np.flatnonzero(bad)
-        for i in ids:
-            if len(neighbours[i]):
-                v[i] = v[neighbours[i]].mean(0)
+        has = deg[ids] > 0
+        ids_n = ids[has]
+        v[ids_n] = (A[ids_n] @ v) / deg[ids_n, None]  # the mean of the neighbours (as they were)
         v[ids], _ = push_out(v[ids], inner, thickness, max_iterations=20)  # the others clear already
     # Where the gap between two inner surfaces is narrower than the thickness (a sleeve against the
     # hip), no place clears both by tau: such a vertex is pushed to clear them by a fraction of it,
     # just outside both (reported as short of the thickness, not inside).
     for _ in range(rounds):
-        inside = np.zeros(len(v), dtype=bool)
-        for s in inner:
-            c = s.clearance(v)
-            inside |= c.covered & (np.nan_to_num(c.distance, nan=1.0) < 0)
-        if not inside.any():
+        ids = failing(0.0)
+        if not len(ids):
             break
-        ids = np.flatnonzero(inside)
-        v = v.copy()
         v[ids], _ = push_out(v[ids], inner, min(thickness, _GAP_CLEARANCE), max_iterations=20)
     return v
 
@@ -268,21 +282,38 @@ def stack_layers(body: RiggedBody, layers: list[GarmentLayer], k: float = 1.2) -
     inner: list[GuardedSurface] = [GuardedSurface(body.vertices, body.faces, rays=True)]
     layered, report = [], []
     for g in layers:
-        before = penetrations(g.vertices, inner, g.thickness)
-        # Only vertices near an inner surface can be short of it, and only they move: Eq. 7 on those.
+        # One closest-point query per inner surface for all the layer's vertices: the figures
+        # before, and which vertices are near enough to be short.  Only those can move (Eq. 7, the
+        # relaxation, the escape), so only they are queried again: the surfaces do not move, and
+        # a vertex that did not move keeps its clearance.
+        first = [surface.clearance(g.vertices) for surface in inner]
+        before = _penetration_figures(first, g.thickness)
         near = np.zeros(len(g.vertices), dtype=bool)
-        for surface in inner:
-            c = surface.clearance(g.vertices)
+        for c in first:
             near |= c.covered & (np.nan_to_num(c.distance, nan=1.0) < g.thickness + 0.005)
         v = np.array(g.vertices, dtype=np.float64, copy=True)
         moved = 0
-        if near.any():
-            pushed, moved = push_out(v[near], inner, g.thickness, k=k)
-            v[near] = pushed
-            v = _relax(v, g.faces, inner, g.thickness)
-            v = _escape(v, _vertex_normals(g.vertices, g.faces), inner, g.thickness)
-        after = penetrations(v, inner, g.thickness)
-        report.append({"index": g.index, "type": g.type, "moved": int(moved), "before": before, "after": after,
+        ids = np.flatnonzero(near)
+        after_c = first
+        stages = {}
+        if len(ids):
+            pushed, moved = push_out(v[ids], inner, g.thickness, k=k)
+            v[ids] = pushed
+            stages["inside_after_eq7"] = int(_inside(v[ids], inner).sum())
+            v = _relax(v, g.faces, inner, g.thickness, candidates=ids)
+            stages["inside_after_relax"] = int(_inside(v[ids], inner).sum())
+            v = _escape(v, _vertex_normals(g.vertices, g.faces), inner, g.thickness, candidates=ids)
+            after_c = []
+            for surface, c in zip(inner, first):
+                c2 = surface.clearance(v[ids])
+                d, n = c.distance.copy(), c.normal.copy()
+                d[ids], n[ids] = c2.distance, c2.normal
+                after_c.append(type(c)(d, n))
+        after = _penetration_figures(after_c, g.thickness)
+        # Where a vertex is left inside: which surface (0 the body, j lower layer j), by how much.
+        left = [{"vertex": int(i), "surface": j, "inside_mm": round(float(-c.distance[i]) * 1000, 3)}
+                for j, c in enumerate(after_c) for i in np.flatnonzero(c.covered & (np.nan_to_num(c.distance, nan=1.0) < 0))[:20]]  # fmt: skip
+        report.append({"index": g.index, "type": g.type, "moved": int(moved), "before": before, "after": after, **stages, "left_inside": left,
                        "max_push_mm": round(float(np.linalg.norm(v - g.vertices, axis=1).max() * 1000), 2)})  # fmt: skip
         layered.append(v)
         inner.append(GuardedSurface(v, g.faces))
