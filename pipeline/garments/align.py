@@ -80,7 +80,10 @@ class AlignSettings:
         max_projection: the final projection moves a vertex at most this far, metres.
         person_p90_mm: refuse when the 90th percentile of |d| over the check vertices (head, hands,
             feet) is larger (a different person: the shape no longer fits where no garment is).
-        person_within_10mm: ... or when fewer of them lie within 10 mm.
+        person_within_10mm: ... or when fewer of them lie within 10 mm.  Both over the check
+            vertices the new scan has surface beside (closest point not on its boundary).
+        person_min_seen: refuse when fewer of the check vertices than this have scan surface
+            beside them (the scan does not show enough of the person to tell).
         seed: the vertex samples.
     """
 
@@ -98,6 +101,7 @@ class AlignSettings:
     max_projection: float = 0.02
     person_p90_mm: float = 12.0
     person_within_10mm: float = 0.8
+    person_min_seen: float = 0.5
     seed: int = 0
 
 
@@ -368,6 +372,19 @@ def align_to_scan(
         check_ids = np.flatnonzero(check_mask)
         check_ids = rng.choice(check_ids, min(3000, len(check_ids)), replace=False)
     figures |= residual_figures(check_ids, "check")
+    # The same-person check counts only where the new scan has surface to compare with: a check
+    # vertex whose closest point is on the scan's boundary lies past where the scan ends (a hand
+    # the capture cylinder cut off, or that fusion lost; the soles at the floor), which says
+    # nothing about who it is.  Counted as misfits, a scan missing one hand came out "80% within
+    # 10 mm" with every compared vertex within 1 mm (a full bench run refused such a scan).
+    dc = scan.clearance(surface[check_ids]).distance
+    seen = np.isfinite(dc)
+    ac = np.abs(dc[seen]) * 1000.0
+    figures |= {
+        "check_seen": round(float(seen.mean()), 4),
+        "check_seen_p90_mm": round(float(np.percentile(ac, 90)), 3) if seen.any() else None,
+        "check_seen_within_10mm": round(float((ac < 10.0).mean()), 4) if seen.any() else 0.0,
+    }
     occupancy = scan_occupancy(scan)
     surface_inside, fig_s = project_inside(surface, scan, s.inside_margin, s.max_projection, occupancy)
     if body.vertices is previous.vertices or (body.vertices.shape == previous.vertices.shape and np.array_equal(body.vertices, previous.vertices)):
@@ -378,11 +395,18 @@ def align_to_scan(
     figures["iterations"] = n_it
     figures["final_cost"] = history[-1]["cost"]
     figures["seconds"] = round(time.perf_counter() - t0, 3)
-    if figures["check_p90_mm"] is None or figures["check_p90_mm"] > s.person_p90_mm or figures["check_within_10mm"] < s.person_within_10mm:
+    if figures["check_seen"] < s.person_min_seen:
+        raise AlignError(
+            f"this scan does not show the parts no garment covers: only {100 * figures['check_seen']:.0f}% of the character's "
+            f"head, hands and feet have scan surface beside them (at least {100 * s.person_min_seen:.0f}% to tell the same "
+            "person). Scan the whole person, centred on the platter"
+        )
+    p90, within = figures["check_seen_p90_mm"], figures["check_seen_within_10mm"]
+    if p90 is None or p90 > s.person_p90_mm or within < s.person_within_10mm:
         raise AlignError(
             "this scan does not match the person of the body scan: where no garment covers them, "
-            f"only {100 * figures['check_within_10mm']:.0f}% of the character's surface lies within 10 mm of the new scan "
-            f"(the same person: >= {100 * s.person_within_10mm:.0f}%), 90% within {figures['check_p90_mm'] or float('nan'):.1f} mm "
+            f"only {100 * within:.0f}% of the character's surface lies within 10 mm of the new scan "
+            f"(the same person: >= {100 * s.person_within_10mm:.0f}%), 90% within {p90 or float('nan'):.1f} mm "
             f"(the same person: <= {s.person_p90_mm:.0f} mm). Scan the same person, or fit a new body for this one"
         )
     body_vertices, _ = model.posed(betas, pose, T)

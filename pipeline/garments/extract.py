@@ -87,6 +87,38 @@ class Extraction:
     figures: dict
 
 
+class CorruptScan(ValueError):
+    """The scan's vertices are not a surface: not finite, or piled up at one point."""
+
+
+def check_scan_vertices(vertices: np.ndarray, max_share: float = 0.001) -> None:
+    """Refuse a scan whose vertices are not a surface: more than ``max_share`` of them not finite,
+    at the origin (within 1 micrometre) or at exactly the position of another vertex.
+
+    A fused scan has one vertex per place (fusion merges duplicates), and none at the platter's
+    centre on its top (the person stands around it).  A bench run fused a scan whose 66,364
+    vertices all came back within 1e-12 m of the origin (memory open3d had freed, in
+    ``pipeline.fusion.clean_mesh``): by its height it was "not the same person"; one whose
+    vertices turn to zeros past some index is as tall as the person and fails the same-person
+    check instead.  Either is a broken fusion, to be fused again, not a different person.
+
+    Raises:
+        CorruptScan: with how many vertices are bad.
+    """
+    V = np.asarray(vertices, dtype=np.float64)
+    n = len(V)
+    finite = np.isfinite(V).all(1)
+    origin = finite & (np.linalg.norm(np.where(finite[:, None], V, 0.0), axis=1) < 1e-6)
+    _, first = np.unique(V[finite], axis=0, return_index=True)
+    repeated = int(finite.sum()) - len(first)
+    bad = int((~finite).sum()) + int(origin.sum()) + repeated
+    if n and bad > max_share * n:
+        raise CorruptScan(
+            f"the scan is corrupt: of its {n} vertices {int((~finite).sum())} are not finite, {int(origin.sum())} lie at the "
+            f"origin and {repeated} repeat another's position (a fused scan has none of these). Fuse the rotation again"
+        )
+
+
 def body_surface(body: RiggedBody) -> SkinnedSurface:
     """The rigged naked scan as a :class:`SkinnedSurface` (captured at its fitted placement)."""
     return SkinnedSurface(body.vertices, body.faces, body.colors, body.skin_indices, body.skin_weights, body.pose, body.global_transform)
@@ -112,6 +144,7 @@ def extract_garment(
         :class:`Extraction`.
     Raises:
         AlignError: a scan of a different person.  NoNewGarment: nothing new was put on.
+        CorruptScan: the scan's vertices are not a surface (:func:`check_scan_vertices`).
         ValueError: an unknown garment type, or a scan that is not a triangle mesh.
     """
     t0, c0 = time.perf_counter(), time.process_time()
@@ -121,6 +154,7 @@ def extract_garment(
     F = np.asarray(scan.faces, dtype=np.int64)
     if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
         raise ValueError(f"the scan must be a triangle mesh: vertices (N, 3) and faces (F, 3), got {V.shape} and {F.shape}")
+    check_scan_vertices(V)
     betas = body.betas
     warnings: list[str] = []
     stature_prev = float(np.ptp(previous.vertices[:, 1]))
