@@ -317,6 +317,18 @@ def test_a_vertex_caught_in_a_crumpled_lower_layer_escapes_it():
     assert q[0, 2] >= 0.004 + 0.002 - 1e-6 and np.allclose(q[0, :2], p[0, :2])
 
 
+def test_a_scan_whose_vertices_fusion_garbled_is_refused_as_corrupt():
+    """All vertices at the origin (a bench scan so), zeros past some index, NaN: corrupt; a mesh
+    with one vertex per place passes."""
+    from pipeline.garments.extract import CorruptScan, check_scan_vertices
+
+    V = np.asarray(trimesh.creation.icosphere(subdivisions=5, radius=0.3).vertices) + [0.05, 0.9, 0.0]
+    check_scan_vertices(V)
+    for bad in (np.full_like(V, 1e-13), np.r_[V[:9000], np.zeros((len(V) - 9000, 3))], np.where(np.arange(len(V))[:, None] % 50 == 0, np.nan, V)):
+        with pytest.raises(CorruptScan, match="corrupt"):
+            check_scan_vertices(bad)
+
+
 def test_templates_cover_what_each_type_covers(model):
     """Each type's template on landmark vertices: what it must, may and cannot cover."""
     J = model.joints()
@@ -428,6 +440,13 @@ def test_dress_leaves_no_layer_inside_the_body_or_a_lower_layer(model, dressed):
     assert _inside_count(lv[0], *body, rays=True) == 0
     assert _inside_count(lv[1], *body, rays=True) == 0
     assert _inside_count(lv[1], lv[0], ch.layers[0].faces) == 0
+    # The figures after layering re-query only the vertices that moved: they are those of all vertices.
+    from pipeline.garments.layer import GuardedSurface, penetrations
+
+    inner = [GuardedSurface(ch.body_vertices, ch.body_faces, rays=True)]
+    for g, v, r in zip(ch.layers, lv, doc["layering"]):
+        assert penetrations(v, inner, g.thickness) == r["after"], r
+        inner.append(GuardedSurface(v, g.faces))
     # Eq. 7 keeps the shape where nothing was inside: most vertices do not move.
     for g, v in zip(ch.layers, lv):
         moved = np.linalg.norm(v - g.vertices, axis=1)
@@ -521,6 +540,30 @@ def test_wrong_garment_type_is_flagged(model, dressed, tmp_path):
     assert doc["confidence"] < 0.75
     assert any("low confidence" in w and "tshirt" in w for w in doc["warnings"]), doc["warnings"]
     assert dressed["docs"][0]["confidence"] > doc["confidence"] + 0.3
+
+
+@pytest.mark.slow
+def test_a_scan_missing_a_hand_is_still_the_same_person(model, dressed):
+    """The same-person check compares where the new scan has surface: a hand the capture cylinder
+    cut off (or fusion lost) is missing data, not a misfit (counted as misfits, such a scan came
+    out at the 80 % limit with every compared vertex within 1 mm).  A garbled scan is corrupt,
+    not another person."""
+    from pipeline.garments.extract import CorruptScan, ScanMesh, body_surface, extract_garment
+
+    rigged = dressed["rigged"]
+    s1 = dressed["scans"][1]
+    _, J = model.posed(rigged.betas, rigged.pose, rigged.global_transform)
+    keep = np.ones(len(s1.vertices), bool)
+    for hand in ("hand_l", "hand_r"):
+        keep &= np.linalg.norm(s1.vertices - J[model.joint_index(hand)], axis=1) > 0.15
+    F = s1.faces[keep[s1.faces].all(1)]
+    ex = extract_garment(model, rigged, body_surface(rigged), ScanMesh(s1.vertices, F, s1.normals, s1.colors), "tshirt", 1)
+    fig = ex.alignment.figures
+    assert fig["check_seen"] < 0.8 and fig["check_seen_within_10mm"] > 0.95, fig
+    garbled = s1.vertices.copy()
+    garbled[len(garbled) // 3 :] = 0.0
+    with pytest.raises(CorruptScan):
+        extract_garment(model, rigged, body_surface(rigged), ScanMesh(garbled, s1.faces, s1.normals, s1.colors), "tshirt", 1)
 
 
 @pytest.mark.slow
