@@ -237,21 +237,16 @@ MIN_ARM_CLEARANCE = 0.005  # metres: the naked arm keeps this much from the tors
 
 
 def layer_clearance(character: Character, model: BodyModel, layer_weights: list) -> float:
-    """How far the arm must stay from the torso: the larger of how far the dressed chest stands
-    off the body and how far the dressed arm does, metres (at least ``MIN_ARM_CLEARANCE``).
+    """How far the arm must stay from the torso: how far the dressed chest stands off the body plus
+    how far the dressed arm does, metres (at least ``MIN_ARM_CLEARANCE``).
 
     Skinned cloth keeps about its rest offset from the body it is skinned to, so an arm nearer the
-    torso than that puts the sleeve's layers into the chest's, layer through layer, where the
-    clean-up cannot part them.  Each offset is that of the outermost layer there: the largest,
-    over the layers with more than 20 fitted vertices skinned mostly to the chest (spine_02,
-    spine_03) or to the arm (upper or lower arm), of the first quartile of their rest distances to
-    the body (``GarmentWeights.distance``; the closer quarter of the cloth, where it lies on the
-    body rather than hangs from it).  The larger offset, not the two added: the clean-up
-    (:meth:`pipeline.animation.cloth.ClothSim.project`) settles the outermost layer's sleeve and
-    side, caught between arm and chest, in front of every lower layer of both, so the two need not
-    stand fully apart (the sum, 61 mm on the bench's character, turned the arms by up to 46
-    degrees; the larger offset, 37 mm, by up to 37 with the penetration target kept on its three
-    clips: README, Animation)."""
+    torso than the two offsets together puts the sleeves into the cloth of the chest: layer through
+    layer, whatever the clean-up does.  Each offset is that of the outermost layer there: the
+    largest, over the layers with more than 20 fitted vertices skinned mostly to the chest
+    (spine_02, spine_03) or to the arm (upper or lower arm), of the first quartile of their rest
+    distances to the body (``GarmentWeights.distance``; the closer quarter of the cloth, where it
+    lies on the body rather than hangs from it)."""
     names = character.body.joint_names
     chest_ids = [names.index(n) for n in ("spine_02", "spine_03") if n in names]
     arm_ids = [i for i, n in enumerate(names) if n.startswith(("upperarm", "lowerarm"))]
@@ -262,7 +257,7 @@ def layer_clearance(character: Character, model: BodyModel, layer_weights: list)
             sel = np.isin(dom, ids) & ~layer.free
             if sel.sum() > 20:
                 offset[part] = max(offset[part], float(np.percentile(gw.distance[sel], 25)))
-    return max(MIN_ARM_CLEARANCE, offset["chest"], offset["arm"])
+    return max(MIN_ARM_CLEARANCE, offset["chest"] + offset["arm"])
 
 
 # ---- skinning (Warp) ----------------------------------------------------------------------------
