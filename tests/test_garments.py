@@ -329,6 +329,26 @@ def test_a_scan_whose_vertices_fusion_garbled_is_refused_as_corrupt():
             check_scan_vertices(bad)
 
 
+def test_a_vertex_behind_a_lower_layer_with_the_body_beyond_it_escapes_between_them():
+    """A vertex 1 mm behind a lower layer's sheet, the body 8 mm in front of the sheet (a sleeve
+    against the torso): past the last crossing along its normal is inside the body; it goes past
+    the sheet by the thickness instead, outside both."""
+    from pipeline.garments.layer import GuardedSurface, _escape, penetrations
+
+    x, y = np.meshgrid(np.linspace(-0.05, 0.05, 21), np.linspace(-0.05, 0.05, 21))
+    V = np.c_[x.ravel(), y.ravel(), np.full(x.size, 0.004)]
+    i = (np.arange(20)[:, None] * 21 + np.arange(20)[None]).ravel()
+    sheet = GuardedSurface(V, np.r_[np.c_[i, i + 1, i + 22], np.c_[i, i + 22, i + 21]])
+    box = trimesh.creation.box(extents=(0.1, 0.1, 0.088))
+    box.apply_translation((0.0, 0.0, 0.012 + 0.044))
+    body = GuardedSurface(np.asarray(box.vertices), np.asarray(box.faces), rays=True)
+    p = np.array([[0.001, 0.002, 0.003]])
+    assert penetrations(p, [body, sheet])["inside"] == 1
+    q = _escape(p, np.array([[0.0, 0.0, 1.0]]), [body, sheet], 0.002)
+    assert penetrations(q, [body, sheet])["inside"] == 0
+    assert 0.004 + 0.002 - 1e-6 <= q[0, 2] < 0.012 and np.allclose(q[0, :2], p[0, :2])
+
+
 def test_templates_cover_what_each_type_covers(model):
     """Each type's template on landmark vertices: what it must, may and cannot cover."""
     J = model.joints()

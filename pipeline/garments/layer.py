@@ -184,7 +184,10 @@ def _escape(vertices: np.ndarray, outward: np.ndarray, inner: list[GuardedSurfac
     (one coat vertex on the bench so).  Such a vertex goes along a ray, its garment's outward
     normal before layering or the gradient of the surface it is inside, past the last crossing
     of any inner surface within that surface's band, plus the thickness; the first ray whose end
-    is inside nothing is taken.  A vertex no ray frees stays (and is counted).  Only the
+    is inside nothing is taken.  When that end is inside something (the last crossing entered a
+    closed surface: the body behind a lower layer's sleeve in an armpit), the nearer places along
+    the ray are tried, past each crossing by the thickness or midway to the next crossing.  A
+    vertex no place frees stays (and is counted).  Only the
     ``candidates`` (ids; default all) are looked at.
     """
     v = np.array(vertices, dtype=np.float64, copy=True)
@@ -202,15 +205,21 @@ def _escape(vertices: np.ndarray, outward: np.ndarray, inner: list[GuardedSurfac
             if not np.isfinite(n) or n < 1e-9:
                 continue
             u = u / n
-            last = 0.0
-            for s in inner:
-                t = s.hits(p, u[None], s.band)[0]
-                if len(t):
-                    last = max(last, float(t[-1]))
-            q = p + (last + thickness) * u
-            if not _inside(q, inner)[0]:
-                v[i] = q[0]
-                break
+            crossings = np.sort(np.concatenate([[0.0]] + [s.hits(p, u[None], s.band)[0] for s in inner]))
+            # Past the last crossing first; when that is inside something (the last crossing
+            # entered a closed surface, the body behind a sleeve in an armpit), the nearer places
+            # along the ray: past each crossing by the thickness, or midway to the next one.
+            ends = [crossings[-1] + thickness]
+            for a, b in zip(crossings[:-1], crossings[1:]):
+                ends += [a + thickness, 0.5 * (a + b)] if a + thickness < b else [0.5 * (a + b)]
+            for t in ends:
+                q = p + t * u
+                if t > 0 and not _inside(q, inner)[0]:
+                    v[i] = q[0]
+                    break
+            else:
+                continue
+            break
     return v
 
 
