@@ -37,6 +37,7 @@ Units: metres and degrees; depth images uint16 millimetres.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time
 
 import numpy as np
@@ -45,6 +46,8 @@ import open3d as o3d
 import open3d.core as o3c
 
 from pipeline.rotation import platter_rotation
+
+log = logging.getLogger(__name__)
 
 # open3d's VoxelBlockGrid logs every buffer reallocation at INFO/WARNING level.
 o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
@@ -380,7 +383,7 @@ class Fusion:
         """
         if self._n_integrated == 0:
             return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32)
-        mesh = self._vbg.extract_triangle_mesh(weight_threshold=self.s.weight_threshold).to_legacy()
+        mesh = _extract(self._vbg, self.s.weight_threshold)
         if len(mesh.triangles):
             mesh = mesh.simplify_vertex_clustering(voxel_size=cell)
             mesh.remove_degenerate_triangles()
@@ -422,10 +425,14 @@ class Fusion:
             warnings.append("the rotation does not close (less than 340 degrees): no loop-closure check")
         if self._outside > 0.005:
             warnings.append(f"the subject reaches the edge of the {self.s.crop_radius:.2f} m capture cylinder ({self._outside:.1%} of a view's points at its wall): parts may be cut off; centre them on the platter")
-        mesh = self._vbg.extract_triangle_mesh(weight_threshold=self.s.weight_threshold).to_legacy()
+        mesh = _extract(self._vbg, self.s.weight_threshold)
         if len(mesh.triangles) == 0:
             raise ValueError("the fused volume holds no surface: is the subject inside the capture cylinder and in range?")
         V, F, N, C = clean_mesh(mesh, self.s)
+        if not len(F) or not np.isfinite(V).all() or np.ptp(V, axis=0).max() < 0.05:
+            # Open3D has handed back freed memory before (every vertex at the origin): never
+            # store such a mesh as the subject's scan.
+            raise ValueError(f"the cleaned mesh is degenerate ({len(V)} vertices spanning {np.ptp(V, axis=0).max() if len(V) else 0:.3f} m); fuse the rotation again")
         angles = np.array([f["angle"] - f["motor"] for f in self._frames])
         meta = {
             "voxel_size_m": self.s.voxel_size,
@@ -483,16 +490,54 @@ def _drop_strays(mesh: o3d.geometry.TriangleMesh, s: FusionSettings) -> None:
         mesh.remove_vertices_by_mask(stray)
 
 
-def _carry_colors(before: np.ndarray, colors: np.ndarray, after: np.ndarray) -> np.ndarray:
-    """Colours (M, 3) for the vertices ``after`` (M, 3) of a mesh whose vertices were ``before``
-    (N, 3) with ``colors`` (N, 3): the same where the vertices are unchanged, else each from its
-    nearest old vertex (a vertex a filter added takes its neighbour's colour)."""
-    if len(colors) != len(before) or not len(before):
-        return np.zeros((0, 3))  # no colours to carry: the caller greys the scan
-    if len(after) == len(before) and np.allclose(after, before, atol=1e-9):
-        return colors
-    _, nearest = scipy.spatial.cKDTree(before).query(after)
-    return colors[nearest]
+def _extract(vbg, weight_threshold: float) -> o3d.geometry.TriangleMesh:
+    """Marching cubes on the TSDF as a legacy mesh (vertices, triangles, colours, normals) built
+    from copies: the tensor mesh is kept alive while they are taken (a ``.to_legacy()`` of a
+    temporary is how Open3D 0.20 hands back freed memory, see :func:`_fill_holes`)."""
+    tmesh = vbg.extract_triangle_mesh(weight_threshold=weight_threshold)
+    V = np.array(tmesh.vertex.positions.numpy(), dtype=np.float64, copy=True)
+    F = np.array(tmesh.triangle.indices.numpy(), dtype=np.int32, copy=True) if "indices" in tmesh.triangle else np.zeros((0, 3), np.int32)
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(F))
+    for key, attr in (("colors", "vertex_colors"), ("normals", "vertex_normals")):
+        if key in tmesh.vertex:
+            values = np.array(tmesh.vertex[key].numpy(), dtype=np.float64, copy=True)
+            if len(values) == len(V):
+                setattr(mesh, attr, o3d.utility.Vector3dVector(values))
+    del tmesh
+    return mesh
+
+
+def _fill_holes(mesh: o3d.geometry.TriangleMesh, hole_size: float) -> o3d.geometry.TriangleMesh:
+    """The mesh with its holes up to ``hole_size`` (m, VTK's measure) closed, colours kept.
+
+    Open3D 0.20's ``from_legacy(...).fill_holes(...).to_legacy()`` hands back a mesh read partly
+    from freed memory: garbled vertex colours in most runs, and once in 17 bench scans every vertex
+    at the origin.  So the tensor mesh is built from arrays this function owns, kept alive while
+    the result is copied out, and the result is checked: VTK's filter only adds triangles, so the
+    vertices must come back as they went in (else the mesh stays unfilled).
+    """
+    V = np.array(mesh.vertices, dtype=np.float64, copy=True)
+    F = np.array(mesh.triangles, dtype=np.int64, copy=True)
+    C = np.array(mesh.vertex_colors, dtype=np.float64, copy=True)
+    if not len(F):
+        return mesh
+    tmesh = o3d.t.geometry.TriangleMesh()
+    tmesh.vertex.positions = o3c.Tensor(V.astype(np.float32))
+    tmesh.triangle.indices = o3c.Tensor(F.astype(np.int32))
+    try:
+        filled = tmesh.fill_holes(hole_size=hole_size)
+    except RuntimeError:
+        return mesh  # fill_holes needs VTK; without it the mesh stays open where it was unseen
+    V2 = np.array(filled.vertex.positions.numpy(), dtype=np.float64, copy=True)
+    F2 = np.array(filled.triangle.indices.numpy(), dtype=np.int64, copy=True)
+    del filled, tmesh
+    if len(V2) != len(V) or not np.allclose(V2, V, atol=1e-6) or len(F2) < len(F) or F2.min(initial=0) < 0 or F2.max(initial=0) >= len(V):
+        log.warning("hole filling returned a different mesh (%d vertices for %d); the scan keeps its holes", len(V2), len(V))
+        return mesh
+    out = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(F2.astype(np.int32)))
+    if len(C) == len(V):
+        out.vertex_colors = o3d.utility.Vector3dVector(C)
+    return out
 
 
 def clean_mesh(mesh: o3d.geometry.TriangleMesh, s: FusionSettings):
@@ -526,16 +571,8 @@ def clean_mesh(mesh: o3d.geometry.TriangleMesh, s: FusionSettings):
         big = np.flatnonzero(counts >= s.min_piece * counts.sum())
         mesh.remove_triangles_by_mask(~np.isin(clusters, big))
         mesh.remove_unreferenced_vertices()
-    # Holes (the top of the head, armpits) closed where they are small.  The colours are carried
-    # over by hand: in open3d 0.20 the filled mesh's vertex colours are read from freed memory in
-    # most runs (garbage, not the scan's), while its vertices come back intact and in order.
-    colors = np.array(mesh.vertex_colors, dtype=np.float64, copy=True)
-    points = np.array(mesh.vertices, dtype=np.float64, copy=True)
-    try:
-        mesh = o3d.t.geometry.TriangleMesh.from_legacy(mesh).fill_holes(hole_size=s.hole_size).to_legacy()
-    except RuntimeError:
-        pass  # fill_holes needs VTK; without it the mesh stays open where it was unseen
-    mesh.vertex_colors = o3d.utility.Vector3dVector(_carry_colors(points, colors, np.asarray(mesh.vertices)))
+    # Holes (the top of the head, armpits) closed where they are small.
+    mesh = _fill_holes(mesh, s.hole_size)
     if s.taubin_iterations:
         colors = np.asarray(mesh.vertex_colors).copy()
         mesh = mesh.filter_smooth_taubin(number_of_iterations=s.taubin_iterations)
