@@ -333,6 +333,62 @@ def test_cloth_parameters_validate_and_override():
         cloth_params("coat", {"frction": 0.2})
     with pytest.raises(ValueError, match="density"):
         ClothParams(density=-1)
+    with pytest.raises(ValueError, match="extra_iterations"):
+        ClothParams(extra_iterations=1.5)
+    with pytest.raises(ValueError, match="tether_slack"):
+        SimSettings(tether_slack=-0.1)
+    assert cloth_params("skirt").extra_iterations > 0 and cloth_params("coat").extra_iterations == 0
+
+
+def _hanging_strip(rows: int = 30, cols: int = 4, spacing: float = 0.02):
+    """A strip of cloth (rows x cols vertices, rows along -Y) whose top row is driven."""
+    i, j = np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij")
+    P = np.stack([j.ravel() * spacing, 1.0 - i.ravel() * spacing, np.zeros(rows * cols)], 1)
+    a = (i[:-1, :-1] * cols + j[:-1, :-1]).ravel()
+    F = np.concatenate([np.stack([a, a + 1, a + cols + 1], 1), np.stack([a, a + cols + 1, a + cols], 1)])
+    return P, F, P[:, 1] > 1.0 - 1e-9
+
+
+def test_tethers_are_the_shortest_rest_paths_to_the_driven_particles():
+    from pipeline.animation.cloth import tethers
+    from pipeline.animation.garment_weights import edges_of
+
+    P, F, top = _hanging_strip()
+    particles, anchors, lengths = tethers(P, edges_of(F), top)
+    assert set(particles.tolist()) == set(np.flatnonzero(~top).tolist()) and top[anchors].all()
+    # straight down a column: the anchor is the top of that column, the length the column's rest length
+    column = np.flatnonzero(np.isclose(P[particles, 0], 0.0))
+    np.testing.assert_allclose(lengths[column], 1.0 - P[particles[column], 1], rtol=1e-9)
+    np.testing.assert_allclose(P[anchors[column], 0], 0.0)
+    assert (lengths >= np.linalg.norm(P[particles] - P[anchors], axis=1) - 1e-12).all()  # a path is never shorter than the chord
+    none = tethers(P, edges_of(F), np.zeros(len(P), bool))
+    assert all(len(t) == 0 for t in none)
+
+
+def test_tethers_keep_a_hanging_strip_from_sagging_past_its_rest_length():
+    """A 58 cm strip hung from its top row with two constraint sweeps per substep: without tethers
+    the unconverged sweeps let it sag by more than 2 % of its length; with them no particle is
+    farther from its anchor than its rest path, and it sags by less than 0.5 %."""
+    import trimesh
+
+    P, F, top = _hanging_strip()
+    far = trimesh.creation.box((0.1, 0.1, 0.1))
+    far.apply_translation([0.0, -5.0, 0.0])  # a body out of reach
+    drop = {}
+    for slack in (None, 0.0):
+        spec = LayerSpec(P, F, 0.002, ClothParams(density=0.3, friction=0.0), pinned=top)
+        sim = ClothSim([spec], far.faces, far.vertices, SimSettings(tether_slack=slack))
+        sim.set_body(far.vertices)
+        for _ in range(30):
+            sim.step(far.vertices, P)
+        drop[slack] = float(P[:, 1].min() - sim.positions()[:, 1].min())
+        if slack is not None:
+            x = sim.positions()
+            gap = np.linalg.norm(x[sim.tether_particles] - x[sim.tether_anchors], axis=1)
+            assert (gap <= sim.tether_lengths + 1e-4).all()
+    length = 1.0 - P[:, 1].min()
+    print(f"\nhanging strip, lowest point sags: {1000 * drop[None]:.1f} mm untethered, {1000 * drop[0.0]:.1f} mm tethered (length {1000 * length:.0f} mm)")
+    assert drop[None] > 0.02 * length and drop[0.0] < 0.005 * length  # measured 15.9 mm (2.7 %) and 0
 
 
 def test_layers_hang_on_a_still_body_without_crossing(character):
@@ -426,6 +482,12 @@ def test_physics_drops_the_coat_lbs_stretches_the_skirt_blend_avoids_both(walk):
     assert m["penetrating_fraction_max"] <= 0.005  # the issue's target; measured 0.03%
     assert lbs.info["metrics"]["penetrating_fraction_max"] > 20 * m["penetrating_fraction_max"]
     assert skirt_lbs > 0.1 and seam_lbs > 0.05 and seam_blend < 10 * seam_lbs
+    legs_lbs, legs_blend = _layer(lbs, "skirt")["between_legs_strain_max"], _layer(bl, "skirt")["between_legs_strain_max"]
+    print(f"  skirt between the legs, largest edge strain: lbs {legs_lbs:.3f}, blend {legs_blend:.3f}")
+    # On the walk the legs part little and skinning stretches the skirt there little too: the blend
+    # is not below it yet (0.094 / 0.075 here, 0.071 / 0.066 on the bench's 3 s; README, Known gaps),
+    # but no longer far above it (0.216 on the bench's walk before the tethers and the warm-up's speed).
+    assert legs_blend < 1.5 * legs_lbs
     assert skirt_blend < 1.0  # no exploding edge (measured 0.57; 3.5 on the bench's 10 s, was 9.9 before the lower-layer contact fix)
 
 
@@ -433,6 +495,11 @@ def test_physics_drops_the_coat_lbs_stretches_the_skirt_blend_avoids_both(walk):
 def test_blend_on_the_other_clips(character, model, rig, motions, key, start):
     poses, root = clip(motions, key, 1.0, start)
     a = animate(character, poses, root, mode="blend", model=model, rig=rig, **QUICK)
+    lbs = animate(character, poses, root, mode="lbs", model=model, rig=rig, **QUICK)
+    legs_lbs, legs_blend = _layer(lbs, "skirt")["between_legs_strain_max"], _layer(a, "skirt")["between_legs_strain_max"]
+    print(f"\n{key}: skirt between the legs, largest edge strain: lbs {legs_lbs:.3f}, blend {legs_blend:.3f}")
+    if key == "cmu":  # a stride: skinning splits the skirt (0.187 here), the blend does not (0.091)
+        assert legs_blend < 0.7 * legs_lbs
     m = a.info["metrics"]
     print(f"\n{key} {start}-{start + 1} s: penetrating <= {100 * m['penetrating_fraction_max']:.2f}%, strain mean {100 * m['edge_strain_mean']:.2f}%, "
           f"coat shoulder drop {1000 * _layer(a, 'coat')['shoulder_drop_max_m']:.1f} mm")  # fmt: skip
@@ -502,6 +569,27 @@ def test_quality_meter_is_not_fooled_by_a_sharp_fold():
     q = QualityMeter(body_faces, [(V, F), (np.array([front, behind, front + [0.001, 0, 0]]), np.array([[0, 1, 2]]))]).measure(
         body.astype(float), [V, np.array([front, behind, front + [0.001, 0, 0]])])
     assert q["behind_layer"][len(V):].tolist() == [False, True, False]
+
+
+def test_warmup_accelerates_to_the_clips_first_speed():
+    """The held part of the warm-up accelerates the root uniformly from rest to the clip's
+    first-frame velocity and lands one frame before the clip's first position (no stop, no jump)."""
+    from pipeline.animation.bake import warmup_sequence
+
+    J = 3
+    p0, p1 = np.zeros((J, 3)), np.full((J, 3), 0.1)
+    r0, v0, fps = np.array([0.2, 0.9, 0.5]), np.array([0.0, 0.0, 1.4]), 30.0
+    poses, root = warmup_sequence(p0, p1, r0, fps, 1.0, 0.5, root_velocity=v0)
+    assert poses.shape == (45, J, 3) and root.shape == (45, 3)
+    np.testing.assert_allclose(poses[-15:], np.broadcast_to(p1, (15, J, 3)), atol=1e-9)  # the pose is held
+    path = np.vstack([root, r0])  # the clip's frame 0 follows
+    speed = np.diff(path, axis=0) * fps
+    assert np.linalg.norm(speed[-1] - v0) < 0.05 * np.linalg.norm(v0)  # arrives at the clip's speed
+    assert np.linalg.norm(speed[29]) < 0.05  # at rest where the hold starts
+    accel = np.linalg.norm(np.diff(speed[29:], axis=0), axis=1) * fps
+    assert accel.max() < 1.2 * np.linalg.norm(v0) / 0.5  # uniform, about v0 / T
+    _, still = warmup_sequence(p0, p1, r0, fps, 1.0, 0.5)
+    np.testing.assert_allclose(still[-15:], np.broadcast_to(r0, (15, 3)))  # without a velocity: held at r0
 
 
 def test_resample_motion_keeps_source_frames():

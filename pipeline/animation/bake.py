@@ -19,7 +19,9 @@ than the performer's, or one in a coat, into the chest, where no cloth can be.
 
 Before the clip, a warm-up (not part of the output) carries the character from its scanned pose
 to the clip's first pose with an ease-in-out over ``warmup`` seconds and holds it for ``settle``
-seconds, so the cloth starts from its scanned rest shape and arrives at frame 0 at rest.
+seconds while the root accelerates uniformly to the clip's first-frame speed
+(:func:`warmup_sequence`), so the cloth starts from its scanned rest shape and arrives at frame 0
+moving with the body, not left behind by a clip that starts mid-stride.
 
 Measured per frame (:class:`QualityMeter`, open3d, independent of the simulator's contacts): the
 share of garment vertices inside the body (occupancy of the closed body) or behind a lower layer

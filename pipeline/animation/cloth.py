@@ -12,7 +12,14 @@ h = 1 / (fps S):
        x_a += w_a dlambda n,  x_b -= w_b dlambda n,  n = (x_a - x_b) / |x_a - x_b|,
    with w = 1/m the inverse masses (m = density x one third of the adjacent triangle areas) and
    alpha the compliance (m/N): stretch constraints on every edge (alpha_s), bending constraints
-   between the two vertices opposite each interior edge (alpha_b, softer);
+   between the two vertices opposite each interior edge (alpha_b, softer); a garment that hangs
+   free (``ClothParams.extra_iterations``: skirts, dresses) gets that many more sweeps of its own
+   constraints; then the tethers (long-range attachments, Kim, Chentanez and Mueller 2012): a
+   particle i farther from its driven anchor a(i) than the rest path length g_i between them
+   (:func:`tethers`) moves back onto that sphere,
+       |x_i - x_a| > g_i (1 + ``SimSettings.tether_slack``):  x_i <- x_a + g_i (x_i - x_a) / |x_i - x_a|,
+   so cloth hung from a waistband cannot sag past its length however far the sweeps are from
+   converged;
 3. collisions, inner layers first, each vertex against the moving body and against every lower
    layer: with the contact point p on the closest triangle and that triangle's current normal n,
        d = (x - p) . n;   if d < tau:  x <- x + (tau - d) n
@@ -160,6 +167,8 @@ class SimSettings:
         max_speed: particle speed clamp, m/s.
         gravity: (3,) m/s^2.
         colour_launches: one launch per constraint colour even on the CPU.
+        tether_slack: how far past its rest path length a tether lets a particle get from its
+            driven anchor, as a fraction (None: no tethers).
     """
 
     fps: float = 30.0
