@@ -126,6 +126,7 @@ def extract_garment_files(
     model: BodyModel | None = None,
     settings: ExtractSettings = ExtractSettings(),
     return_extraction: bool = False,
+    progress=None,
 ) -> dict | tuple[dict, Extraction]:
     """Extract the garment of scan k into LAYER_DIR; returns layer.json (and the Extraction when asked).
 
@@ -133,6 +134,7 @@ def extract_garment_files(
         body_dir: BODY_DIR of the naked scan (``station fit``).
         scan_path: scan k, the fused mesh (PLY).
         garment: its type.  under: LAYER_DIR of every layer below (1..k-1, any order).
+        progress: ``progress(fraction 0..1, message)`` as each step of the extraction starts.
     Raises:
         pipeline.garments.align.AlignError: a scan of a different person.
         pipeline.garments.segment.NoNewGarment: nothing new was put on.
@@ -145,7 +147,7 @@ def extract_garment_files(
     previous = lower[-1][1] if lower else body_surface(rigged)
     index = len(lower) + 1
     scan = read_scan_mesh(scan_path)
-    ex = extract_garment(model, rigged, previous, scan, garment, index, settings)
+    ex = extract_garment(model, rigged, previous, scan, garment, index, settings, progress=progress)
     layer = ex.layer
     seg = ex.segmentation
     doc = {

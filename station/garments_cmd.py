@@ -28,7 +28,7 @@ def extract(
     from station.garments import extract_garment_files
 
     try:
-        doc = extract_garment_files(body, scan, garment, list(under or []), out)
+        doc = extract_garment_files(body, scan, garment, list(under or []), out, progress=lambda fraction, message: typer.echo(f"  {message}", err=True))
     except (AlignError, NoNewGarment) as e:
         _fail(str(e), code=1)
     except (ValueError, FileNotFoundError, FileExistsError, OSError) as e:

@@ -503,6 +503,9 @@ def test_layer_folder_and_cli(model, dressed, tmp_path):
                             "--under", str(d), "--out", str(tmp_path / "skirt")])  # fmt: skip
     assert r.exit_code == 0, r.output
     assert "layer 2 (skirt)" in r.output and (tmp_path / "skirt" / "layer.json").exists()
+    # progress as each step starts (stderr), in order
+    steps = [r.output.find(m) for m in ("aligning the body inside scan 2", "cutting the skirt out", "skin weights and the skirt at rest")]
+    assert -1 not in steps and steps == sorted(steps), r.output
     r = runner.invoke(app, ["dress", str(tmp / "body"), str(d), str(tmp_path / "skirt"), "--out", str(tmp_path / "character")])
     assert r.exit_code == 0, r.output
     assert "0 penetrating vertices" in r.output

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from typing import Callable
 
 import numpy as np
 import scipy.spatial
@@ -132,6 +133,7 @@ def extract_garment(
     garment: str,
     index: int,
     settings: ExtractSettings = ExtractSettings(),
+    progress: Callable[[float, str], None] | None = None,
 ) -> Extraction:
     """Extract garment layer ``index`` from scan k (see the module docstring).
 
@@ -140,6 +142,7 @@ def extract_garment(
         previous: the surface dressed up to layer k-1 (``body_surface(body)`` for the first garment,
             else the previous layer's ``scan_surface``).
         scan: scan k.  garment: its type (``templates.GARMENT_TYPES``).  index: k.
+        progress: ``progress(fraction 0..1, message)`` as each step starts.
     Returns:
         :class:`Extraction`.
     Raises:
@@ -165,7 +168,9 @@ def extract_garment(
             f"platter (scans of one person differ by less than {100 * s.max_stature_change:.0f} cm). Scan the same person, "
             "or fit a new body for this one"
         )
+    report = progress or (lambda fraction, message: None)
     # 1. Align (Eq. 5-6), the data term on what the new garment does not cover.
+    report(0.0, f"aligning the body inside scan {index} (articulated ICP, the body kept inside)")
     t = time.perf_counter()
     tpl = template(model, gs.name)
     prev_model, _ = model.posed(betas, previous.pose, previous.transform)
@@ -176,6 +181,7 @@ def extract_garment(
     alignment = align_to_scan(model, betas, previous, body_surface(body), scan_surface, data_mask, s.align, check_mask=check_mask)
     t_align = time.perf_counter() - t
     # 2-3. Template transfer and the automatic refinement.
+    report(0.5, f"cutting the {gs.name} out: template, offset from the layer below, colour edges, graph cut")
     t = time.perf_counter()
     _, nearest = scipy.spatial.cKDTree(alignment.body_vertices).query(V, workers=2)
     templates = {name: template(model, name)[nearest] for name in GARMENT_TYPES}
@@ -184,6 +190,7 @@ def extract_garment(
     seg = segment_garment(V, F, scan.colors, templates[gs.name], prev_posed, previous.colors[near_c], gs.name, templates, s.segment)
     t_segment = time.perf_counter() - t
     # 4. Skin weights for scan k, the garment at rest, its free part.
+    report(0.8, f"skin weights and the {gs.name} at rest")
     t = time.perf_counter()
     W, _ = transfer_weights(V, F, alignment.body_vertices, model.faces, _dense_weights(model))
     sidx, sw = sparse_influences(W)

@@ -397,7 +397,8 @@ def _run_extract(run: StageRun) -> dict[str, Any]:
     run.progress(0.0, f"aligning the body and cutting the {garment} from layer {run.layer}")
     layer_dir = run.out / "layer"
     try:
-        doc = extract_garment_files(run.inputs["body"], run.inputs["scan"] / "scan.ply", garment, under, layer_dir)
+        doc = extract_garment_files(run.inputs["body"], run.inputs["scan"] / "scan.ply", garment, under, layer_dir,
+                                    progress=lambda fraction, message: run.progress(0.8 * fraction, message))  # fmt: skip
         paint = _paint(run, layer_dir)
     except errors as e:
         raise StageInputError(f"{type(e).__name__}: {e}".replace(str(run.out), "the layer")) from None
