@@ -514,6 +514,20 @@ def test_layer_folder_and_cli(model, dressed, tmp_path):
     assert not (tmp_path / "c2").exists()
 
 
+def test_quads_from_pairs_skips_collapsed_quads():
+    """Instant Meshes' triangle pairs become quads; a degenerate triangle (a corner twice, seen in
+    a CI run as (0, 1, 1) followed by (2, 0, 1)) and its partner stay out, and the pairs after
+    them still pair up."""
+    from pipeline.garments.remesh import quads_from_pairs
+
+    faces = np.array([[0, 1, 1], [2, 0, 1],  # a collapsed quad, the degenerate half first
+                      [3, 4, 5], [6, 3, 5],  # a quad
+                      [7, 8, 9], [9, 9, 8],  # a collapsed quad, the degenerate half second
+                      [10, 11, 12], [13, 10, 12]])  # fmt: skip
+    quads = quads_from_pairs(faces)
+    assert quads.tolist() == [[4, 5, 6, 3], [11, 12, 13, 10]]  # each the cycle round its two triangles
+
+
 @pytest.mark.slow
 def test_painted_correction_is_a_new_version(model, dressed, tmp_path):
     """Quad remesh for painting; paint the whole left sleeve off the t-shirt; re-extract: a new

@@ -69,13 +69,20 @@ def quads_from_pairs(faces: np.ndarray) -> np.ndarray:
     """(P, 4) quads from consecutive triangle pairs (a, b, c), (d, a, c) that share an edge.
 
     Instant Meshes writes each quad as two consecutive triangles; a triangle without a partner stays out.
+    It also writes the odd degenerate triangle (a corner twice, e.g. (0, 1, 1), half of a collapsed
+    quad): that pair stays out too.
     """
     out = []
     i = 0
     while i < len(faces) - 1:
         t, u = [int(x) for x in faces[i]], [int(x) for x in faces[i + 1]]
+        if len(set(t)) < 3:
+            i += 1
+            continue
         shared = set(t) & set(u)
-        if len(shared) == 2:
+        if len(shared) == 2 and len(set(u)) < 3:
+            i += 2  # t's partner is the degenerate one: the quad collapsed
+        elif len(shared) == 2:
             lone_t = next(x for x in t if x not in shared)
             lone_u = next(x for x in u if x not in shared)
             k = t.index(lone_t)
