@@ -354,30 +354,29 @@ def align_to_scan(
     # Figures, and the projection that enforces Eq. 6 exactly.
     surface = previous.posed(model, betas, pose, T)
 
-    def residual_figures(ids, name):
-        dd = scan.clearance(surface[ids]).distance
+    def residual_figures(dd, name):
         ok = np.isfinite(dd) & (np.abs(np.nan_to_num(dd, nan=1.0)) < s.max_match)
         ad = np.abs(dd[ok]) * 1000.0
         return {
-            f"{name}_vertices": int(len(ids)),
+            f"{name}_vertices": int(len(dd)),
             f"{name}_matched": round(float(ok.mean()), 4),
             f"{name}_mean_mm": round(float(ad.mean()), 3) if ok.any() else None,
             f"{name}_p90_mm": round(float(np.percentile(ad, 90)), 3) if ok.any() else None,
             f"{name}_within_10mm": round(float((np.abs(np.nan_to_num(dd, nan=1.0)) < 0.01).mean()), 4),
         }
 
-    figures = residual_figures(data_ids, "data")
+    figures = residual_figures(scan.clearance(surface[data_ids]).distance, "data")
     check_ids = data_ids
     if check_mask is not None and np.count_nonzero(check_mask) >= 100:
         check_ids = np.flatnonzero(check_mask)
         check_ids = rng.choice(check_ids, min(3000, len(check_ids)), replace=False)
-    figures |= residual_figures(check_ids, "check")
+    dc = scan.clearance(surface[check_ids]).distance
+    figures |= residual_figures(dc, "check")
     # The same-person check counts only where the new scan has surface to compare with: a check
     # vertex whose closest point is on the scan's boundary lies past where the scan ends (a hand
     # the capture cylinder cut off, or that fusion lost; the soles at the floor), which says
     # nothing about who it is.  Counted as misfits, a scan missing one hand came out "80% within
     # 10 mm" with every compared vertex within 1 mm (a full bench run refused such a scan).
-    dc = scan.clearance(surface[check_ids]).distance
     seen = np.isfinite(dc)
     ac = np.abs(dc[seen]) * 1000.0
     figures |= {
