@@ -137,6 +137,7 @@ def _same_garment_ms(anim, character, rig, layer: int, settings, frames: int, mo
         sim.step(body)
         sim.positions()
         times.append(time.perf_counter() - t)
+    sim.close()
     return statistics.median(times) * 1000.0
 
 

@@ -325,6 +325,25 @@ def test_colour_launches_equal_the_single_cpu_launch():
     np.testing.assert_allclose(out[0], out[1], atol=1e-6)
 
 
+def test_cloth_threads_give_the_same_animation(character, model, rig, motions):
+    """The push-out and the layers' sweeps split over two CPU threads: the same positions to the
+    bit as one thread (each particle's push-out and each layer's sweeps touch nothing the other
+    thread does), with the split in use (the layers swept in two groups, push-outs dealt out)."""
+    poses, root = clip(motions, "walk", 0.2)
+    out = []
+    for threads in (1, 2):
+        a = animate(character, poses, root, mode="blend", model=model, rig=rig, measure=False, warmup=0.2, settle=0.1,
+                    settings=SimSettings(threads=threads))  # fmt: skip
+        out.append(np.concatenate([L.positions for L in a.layers], axis=1))
+    sim = ClothSim(rig.specs, character.body.faces, character.body.vertices, SimSettings(threads=2))
+    assert sim.split_layer is not None and 0 < sim.split_layer < len(rig.specs)
+    assert sim.threads == 2 and min(len(L.vertices) for L in character.layers) >= 2 * 512
+    sim.close()
+    np.testing.assert_array_equal(out[0], out[1])
+    with pytest.raises(ValueError, match="bad simulation settings"):
+        SimSettings(threads=-1)
+
+
 def test_cloth_parameters_validate_and_override():
     p = cloth_params("coat", {"friction": 0.2})
     assert p.friction == 0.2 and p.density == cloth_params("coat").density

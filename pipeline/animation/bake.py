@@ -764,6 +764,8 @@ def animate(
         if progress is not None:
             progress(i + 1, F)
 
+    if sim is not None:
+        sim.close()
     anim_layers = [
         AnimatedLayer(type=L.type, faces=L.faces.astype(np.int32), positions=out[:, starts[k]:starts[k + 1]], color=L.color, physics_weight=w_p[k])
         for k, L in enumerate(layers)

@@ -62,7 +62,10 @@ sorted by layer and by colour within a layer, and solved one colour of one layer
 CUDA.  Warp runs a CPU launch's threads one after another in index order, so on the CPU the whole
 sorted list goes in one launch: the same updates in the same order as colour by colour, with one
 launch instead of one per colour.  (``colour_launches=True`` forces the per-colour path anywhere;
-the tests compare both.)
+the tests compare both.)  A CPU launch runs on one core, so on a CPU with more than one the layers
+are swept in two groups on two threads (layers share no particles: each layer's sweeps are the same
+in the same order), and the clean-up's push-out, where every particle touches only itself, is dealt
+out over the threads (``SimSettings.threads``); the result is the same to the bit.
 
 Units: metres, seconds, kilograms; +Y up.
 """
@@ -70,6 +73,9 @@ Units: metres, seconds, kilograms; +Y up.
 from __future__ import annotations
 
 import dataclasses
+import os
+import sys
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import warp as wp
@@ -77,6 +83,7 @@ import warp as wp
 from pipeline.layering import boundary_loops
 
 GRAVITY = (0.0, -9.81, 0.0)
+MIN_SPLIT = 512  # particles: a range smaller than this is not worth handing to another thread
 SIDE_SLACK = 0.01  # metres: how far past a lower layer's plane a particle found in front of it may get before the next search
 PUSH_REACH = 0.03  # metres beyond its thickness within which the clean-up looks for a surface a particle is inside or behind
 
@@ -169,6 +176,11 @@ class SimSettings:
         colour_launches: one launch per constraint colour even on the CPU.
         tether_slack: how far past its rest path length a tether lets a particle get from its
             driven anchor, as a fraction (None: no tethers).
+        threads: CPU threads for the kernels whose particles are independent of each other (the
+            clean-up's push-out, the collisions with the body); 0: one per core this process may
+            run on.  (Warp runs a CPU launch on one thread and releases Python's interpreter lock
+            while it runs, so a launch split into ranges runs on as many cores.)  Results do not
+            depend on it.
     """
 
     fps: float = 30.0
@@ -180,9 +192,10 @@ class SimSettings:
     gravity: tuple = GRAVITY
     colour_launches: bool = False
     tether_slack: float | None = 0.0
+    threads: int = 0
 
     def __post_init__(self) -> None:
-        if not (self.fps > 0 and self.substeps >= 1 and self.iterations >= 1 and self.detect_every >= 1):
+        if not (self.fps > 0 and self.substeps >= 1 and self.iterations >= 1 and self.detect_every >= 1 and self.threads >= 0):
             raise ValueError(f"bad simulation settings: {self}")
         if self.tether_slack is not None and not (np.isfinite(self.tether_slack) and self.tether_slack >= 0):
             raise ValueError(f"tether_slack must be None (no tethers) or a finite fraction >= 0, got {self.tether_slack}")
@@ -444,13 +457,13 @@ def _push_out(x: wp.array(dtype=wp.vec3), first: int, layer: int, body: wp.uint6
               face_offsets: wp.array(dtype=int), radius: wp.array(dtype=float), reach: float, max_depth: float, margin: float, slack: float,
               rounds: int, skip: float, slots: int, checked_at: wp.array(dtype=wp.vec3), gap: wp.array(dtype=float),
               body_face: wp.array(dtype=int), body_bary: wp.array(dtype=wp.vec3), layer_face: wp.array(dtype=int),
-              layer_bary: wp.array(dtype=wp.vec3), layer_depth: wp.array(dtype=float)):  # fmt: skip
-    """Push-out of the particles of layer ``layer`` (first + tid) from the body and then from each
+              layer_bary: wp.array(dtype=wp.vec3), layer_depth: wp.array(dtype=float), stride: int):  # fmt: skip
+    """Push-out of the particles of layer ``layer`` (first + stride tid) from the body and then from each
     lower layer 0..layer-1, the whole sequence up to ``rounds`` times (a push out of one surface,
     or of one side of a crease, can leave the particle behind another); contacts within ``margin``
     are kept for the next step.  A particle that was ``skip`` clear of every surface (hems
     included) at its last check, less how far it moved since, is left alone."""
-    i = wp.tid() + first
+    i = first + stride * wp.tid()
     xi = x[i]
     if gap[i] - wp.length(xi - checked_at[i]) > skip:
         return
@@ -767,6 +780,40 @@ class ClothSim:
         self.layer_bary = wp.zeros(self.n * self.slots, dtype=vec3, device=dev)
         self.layer_depth = wp.zeros(self.n * self.slots, dtype=float, device=dev)
         self.max_depth = 0.05
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        self.threads = settings.threads or cores
+        self._pool = None
+        if self.device.is_cpu and self.threads > 1:
+            # loaded here, not by the first split launch's threads at once
+            wp.load_module(sys.modules[__name__], device=dev)
+            self._pool = ThreadPoolExecutor(self.threads - 1, thread_name_prefix="cloth")
+        # where the layers split into two groups of about equal sweeping work (constraints x sweeps)
+        self.split_layer = None
+        if self._pool is not None and self.n_layers > 1 and not settings.colour_launches:
+            work = np.array([n * (settings.iterations + e) for (_, n), e in zip(self.layer_constraints, self.extra_iterations)], dtype=float)
+            below = np.cumsum(work)[:-1]
+            self.split_layer = int(np.argmin(np.maximum(below, work.sum() - below))) + 1
+
+    def close(self) -> None:
+        """Let the CPU worker threads go (also when the simulation is garbage-collected)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=False)
+            self._pool = None
+            self.split_layer = None
+
+    def _per_particle(self, kernel, first: int, count: int, inputs) -> None:
+        """Launch ``kernel`` over particles first .. first + count - 1 whose threads touch only
+        their own particle's state; ``inputs(start, stride)`` its inputs for the particles start,
+        start + stride, ...  On the CPU these are dealt out over ``self.threads`` threads, every
+        n-th particle to one thread (neighbouring particles cost about the same: in contact or not)."""
+        n = 1 if self._pool is None else min(self.threads, count // MIN_SPLIT)
+        if n <= 1:
+            wp.launch(kernel, count, inputs=inputs(first, 1), device=self.device)
+            return
+        jobs = [self._pool.submit(wp.launch, kernel, len(range(t, count, n)), inputs=inputs(first + t, n), device=self.device) for t in range(1, n)]
+        wp.launch(kernel, len(range(0, count, n)), inputs=inputs(first, n), device=self.device)
+        for job in jobs:
+            job.result()
 
     # ---- state ------------------------------------------------------------------------------
     def positions(self) -> np.ndarray:
@@ -838,6 +885,35 @@ class ClothSim:
                 if first <= start < first + count:
                     wp.launch(_solve_distance, n, inputs=args + [start], device=self.device)
 
+    def _solve_layers(self, inv_h2: float) -> None:
+        """The substep's constraint sweeps: ``iterations`` of every constraint, then each layer's
+        extra sweeps of its own.  Layers share no particles, so on the CPU the layers below
+        ``self.split_layer`` are swept on another thread while this one sweeps the rest: each
+        layer's sweeps in the same order as in one launch, so the same result."""
+        c = self.split_layer
+        if self._pool is None or c is None:
+            for _ in range(self.settings.iterations):
+                self._solve_constraints(inv_h2)
+            for layer, extra in enumerate(self.extra_iterations):
+                for _ in range(extra):
+                    self._solve_constraints(inv_h2, layer)
+            return
+        job = self._pool.submit(self._solve_range, inv_h2, 0, c)
+        self._solve_range(inv_h2, c, self.n_layers)
+        job.result()
+
+    def _solve_range(self, inv_h2: float, k0: int, k1: int) -> None:
+        """The substep's sweeps of layers k0 .. k1 - 1 (their constraints are one contiguous range)."""
+        first = self.layer_constraints[k0][0]
+        count = sum(self.layer_constraints[k][1] for k in range(k0, k1))
+        args = [self.x, self.inv_mass, self.pairs_wp, self.rest_wp, self.comp_wp, self.lam, inv_h2]
+        if count:
+            for _ in range(self.settings.iterations):
+                wp.launch(_solve_distance, count, inputs=args + [first], device=self.device)
+        for k in range(k0, k1):
+            for _ in range(self.extra_iterations[k]):
+                self._solve_constraints(inv_h2, k)
+
     def _tether(self) -> None:
         """The long-range attachments (:func:`tethers`): particles past their tether's length
         pulled back onto it."""
@@ -882,11 +958,7 @@ class ClothSim:
             if drive:
                 wp.launch(_drive_pinned, self.n, inputs=[self.x, self.inv_mass, self.target_a, self.target_b, t1], device=self.device)
             self.lam.zero_()
-            for _ in range(s.iterations):
-                self._solve_constraints(1.0 / (h * h))
-            for layer, extra in enumerate(self.extra_iterations):
-                for _ in range(extra):
-                    self._solve_constraints(1.0 / (h * h), layer)
+            self._solve_layers(1.0 / (h * h))
             self._tether()
             self._collide(t0, t1)
             wp.launch(_update_velocity, self.n, inputs=[self.x, self.x_prev, self.v, 1.0 / h, s.max_speed], device=self.device)
@@ -897,10 +969,11 @@ class ClothSim:
         last check, less how far they moved since, are not checked again."""
         s = self.settings
         s0, s1 = int(self.starts[k]), int(self.starts[k + 1])
-        wp.launch(_push_out, s1 - s0, inputs=[self.x, s0, k, self.body_mesh.id, self.layer_mesh_ids, self.hems_wp, self.face_offsets_wp,
-                                              self.radius, reach, self.max_depth, s.contact_margin, SIDE_SLACK, rounds, skip, self.slots,
-                                              self.checked_at, self.gap, self.body_face, self.body_bary, self.layer_face, self.layer_bary,
-                                              self.layer_depth], device=self.device)  # fmt: skip
+        self._per_particle(_push_out, s0, s1 - s0, lambda start, stride: [self.x, start, k, self.body_mesh.id, self.layer_mesh_ids, self.hems_wp,
+                                                                  self.face_offsets_wp, self.radius, reach, self.max_depth, s.contact_margin,
+                                                                  SIDE_SLACK, rounds, skip, self.slots, self.checked_at, self.gap,
+                                                                  self.body_face, self.body_bary, self.layer_face, self.layer_bary,
+                                                                  self.layer_depth, stride])  # fmt: skip
 
     def project(self, x: np.ndarray, relax: int = 8, omega: float = 0.5, reach: float = PUSH_REACH, rounds: int = 3, skip: float = 0.0) -> np.ndarray:
         """Clean-up of given positions (N, 3) against the body at its current pose (the end of the
