@@ -18,7 +18,8 @@ median, the worst clip's quality), wall-clock medians per frame over the clip, w
 - ``coat_shoulder_drop_*_m``: how far the coat's shoulders hang below where skinning carries them
   (physics alone and the blend); ``skirt_edge_strain_max_*`` / ``_mean_*``: the skirt's largest
   and mean edge strain, ``skirt_between_legs_strain_max_*`` the largest between the legs
-  (``pipeline.animation.bake.between_legs_edges``), skinning alone and the blend; at the top level
+  (``pipeline.animation.bake.between_legs_edges``) in any frame, ``..._median_*`` that largest
+  strain in the median frame, skinning alone and the blend; at the top level
   the smallest physics or skinning figure and the largest blend figure over the clips;
 - ``blender_ms_per_frame``: Debian's Blender cloth (``blender -b``) simulating one garment (the
   coat) over the animated body (glTF import, Collision modifier) for the first ``peer_frames``
@@ -184,6 +185,8 @@ def _clip_figures(runs: dict) -> dict:
         "skirt_edge_strain_mean_blend": layer(blend, "skirt")["edge_strain_mean"],
         "skirt_between_legs_strain_max_lbs": layer(lbs, "skirt")["between_legs_strain_max"],
         "skirt_between_legs_strain_max_blend": layer(blend, "skirt")["between_legs_strain_max"],
+        "skirt_between_legs_strain_median_lbs": layer(lbs, "skirt")["between_legs_strain_median"],
+        "skirt_between_legs_strain_median_blend": layer(blend, "skirt")["between_legs_strain_median"],
         "arm_raise_max_deg": blend.info["timings"]["arm_raise_max_deg"],
     }
 
@@ -227,7 +230,8 @@ def animate(clips: list[str] | None = None, seconds: float = 10.0, peer_frames: 
              "physics_penetrating_fraction_max": max, "physics_edge_strain_mean": max, "coat_shoulder_drop_physics_m": min,
              "coat_shoulder_drop_blend_m": max, "skirt_edge_strain_max_lbs": min, "skirt_edge_strain_max_blend": max,
              "skirt_edge_strain_mean_lbs": min, "skirt_edge_strain_mean_blend": max, "skirt_between_legs_strain_max_lbs": min,
-             "skirt_between_legs_strain_max_blend": max, "arm_raise_max_deg": max}  # fmt: skip
+             "skirt_between_legs_strain_max_blend": max, "skirt_between_legs_strain_median_lbs": min,
+             "skirt_between_legs_strain_median_blend": max, "arm_raise_max_deg": max}  # fmt: skip
     out.update({k: pick(r[k] for r in rows) for k, pick in worst.items()})
 
     lbs = first_runs["lbs"]

@@ -798,7 +798,8 @@ def animate(
                                          "shoulder_drop_last_m": float(drops[k][-1]), "shoulder_vertices": int(shoulder[k].sum())})  # fmt: skip
         for k in two_part:
             metrics["layers"][k].update({"seam_strain_max": float(max(seam[k])), "seam_strain_mean": float(np.mean(seam[k])),
-                                         "between_legs_edges": int(len(legs_edges[k])), "between_legs_strain_max": float(max(legs[k]))})  # fmt: skip
+                                         "between_legs_edges": int(len(legs_edges[k])), "between_legs_strain_max": float(max(legs[k])),
+                                         "between_legs_strain_median": float(np.median(legs[k]))})  # fmt: skip
     timings = {
         "ms_per_frame_median": statistics.median(frame_ms), "lbs_ms_per_frame_median": statistics.median(lbs_ms),
         "cpu_ms_per_frame_median": statistics.median(cpu_ms),
