@@ -21,6 +21,8 @@ median, the worst clip's quality), wall-clock medians per frame over the clip, w
   (``pipeline.animation.bake.between_legs_edges``) in any frame, ``..._median_*`` that largest
   strain in the median frame, skinning alone and the blend; at the top level
   the smallest physics or skinning figure and the largest blend figure over the clips;
+- ``host_reference_ms``: :func:`host_reference_ms`, the median of its readings before the first
+  clip and after each (per clip: after it), for comparing runs on a shared machine;
 - ``blender_ms_per_frame``: Debian's Blender cloth (``blender -b``) simulating one garment (the
   coat) over the animated body (glTF import, Collision modifier) for the first ``peer_frames``
   frames of the first clip's motion, quality = our substeps; ``same_garment_ms_per_frame``: this
@@ -142,6 +144,20 @@ def _same_garment_ms(anim, character, rig, layer: int, settings, frames: int, mo
     return statistics.median(times) * 1000.0
 
 
+def host_reference_ms(repeats: int = 5) -> float:
+    """How fast this host runs one thread now: the median ms of a fixed loop of a million integer
+    additions.  A shared machine's speed varies from hour to hour; figures from runs whose
+    references differ are compared after scaling by them."""
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        s = 0
+        for i in range(1_000_000):
+            s += i
+        times.append(time.perf_counter() - t)
+    return statistics.median(times) * 1000.0
+
+
 def clips_to_run(names: str | None = None) -> list[str]:
     """The clip names the bench runs: ``names`` (or ``LAYERSCAN_BENCH_ANIMATE_CLIPS``), comma-separated, else all.
 
@@ -210,6 +226,7 @@ def animate(clips: list[str] | None = None, seconds: float = 10.0, peer_frames: 
     out: dict = {"bench": "animate", "clips": [CLIPS[c] for c in clips], "seconds": seconds, "layers": LAYERS,
                  "cloth_vertices": int(sum(len(L.vertices) for L in character.layers)), "load_average_1min": os.getloadavg()[0]}  # fmt: skip
     per_clip, first_runs = {}, None
+    references = [host_reference_ms()]
     for name in clips:
         motion = retarget(read_bvh(MOCAP / CLIPS[name]), model, betas=character.body.betas)
         poses, root = resample_motion(motion.poses, motion.root_translation, motion.fps, settings.fps, seconds)
@@ -222,8 +239,11 @@ def animate(clips: list[str] | None = None, seconds: float = 10.0, peer_frames: 
             print(f"  {mode}: {tm['ms_per_frame_median']:.1f} ms/frame (cpu {tm['cpu_ms_per_frame_median']:.1f}), penetrating <= {100 * m['penetrating_fraction_max']:.2f}%, "
                   f"strain mean {100 * m['edge_strain_mean']:.2f}% ({time.perf_counter() - t:.0f} s)", flush=True)  # fmt: skip
         per_clip[CLIPS[name]] = _clip_figures(runs)
+        references.append(host_reference_ms())
+        per_clip[CLIPS[name]]["host_reference_ms"] = references[-1]
         first_runs = first_runs or runs
     out["per_clip"] = per_clip
+    out["host_reference_ms"] = statistics.median(references)
     rows = list(per_clip.values())
     worst = {"ms_per_frame": max, "cpu_ms_per_frame": max, "lbs_ms_per_frame": max, "physics_ms_per_frame": max, "physics_cpu_ms_per_frame": max,
              "penetrating_fraction_max": max, "inside_body_raw_fraction_max": max, "edge_strain_mean": max, "lbs_penetrating_fraction_max": max,
