@@ -780,6 +780,7 @@ class ClothSim:
         self.layer_bary = wp.zeros(self.n * self.slots, dtype=vec3, device=dev)
         self.layer_depth = wp.zeros(self.n * self.slots, dtype=float, device=dev)
         self.max_depth = 0.05
+        self._commands: dict = {}
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
         self.threads = settings.threads or cores
         self._pool = None
@@ -801,6 +802,18 @@ class ClothSim:
             self._pool = None
             self.split_layer = None
 
+    def _launch(self, kernel, dim: int, inputs: list) -> None:
+        """``wp.launch`` on this simulation's device, recorded the first time for these inputs and
+        replayed after: a frame makes some 300 launches of the same few kernels on the same
+        arrays, and a launch's Python side (about 60 us here, 7 us replayed) outweighs many of the
+        kernels."""
+        key = (kernel.key, dim) + tuple(id(a) if isinstance(a, wp.array) else (tuple(a) if hasattr(a, "__len__") else a) for a in inputs)
+        entry = self._commands.get(key)
+        if entry is None:
+            # the inputs stay referenced with the record, so no array's id is reused while it lives
+            entry = self._commands[key] = (wp.launch(kernel, dim, inputs=inputs, device=self.device, record_cmd=True), list(inputs))
+        entry[0].launch()
+
     def _per_particle(self, kernel, first: int, count: int, inputs) -> None:
         """Launch ``kernel`` over particles first .. first + count - 1 whose threads touch only
         their own particle's state; ``inputs(start, stride)`` its inputs for the particles start,
@@ -808,10 +821,10 @@ class ClothSim:
         n-th particle to one thread (neighbouring particles cost about the same: in contact or not)."""
         n = 1 if self._pool is None else min(self.threads, count // MIN_SPLIT)
         if n <= 1:
-            wp.launch(kernel, count, inputs=inputs(first, 1), device=self.device)
+            self._launch(kernel, count, inputs(first, 1))
             return
-        jobs = [self._pool.submit(wp.launch, kernel, len(range(t, count, n)), inputs=inputs(first + t, n), device=self.device) for t in range(1, n)]
-        wp.launch(kernel, len(range(0, count, n)), inputs=inputs(first, n), device=self.device)
+        jobs = [self._pool.submit(self._launch, kernel, len(range(t, count, n)), inputs(first + t, n)) for t in range(1, n)]
+        self._launch(kernel, len(range(0, count, n)), inputs(first, n))
         for job in jobs:
             job.result()
 
@@ -879,11 +892,11 @@ class ClothSim:
         if count == 0:
             return
         if self.device.is_cpu and not self.settings.colour_launches:
-            wp.launch(_solve_distance, count, inputs=args + [first], device=self.device)
+            self._launch(_solve_distance, count, args + [first])
         else:
             for start, n in self.colour_ranges:
                 if first <= start < first + count:
-                    wp.launch(_solve_distance, n, inputs=args + [start], device=self.device)
+                    self._launch(_solve_distance, n, args + [start])
 
     def _solve_layers(self, inv_h2: float) -> None:
         """The substep's constraint sweeps: ``iterations`` of every constraint, then each layer's
@@ -909,7 +922,7 @@ class ClothSim:
         args = [self.x, self.inv_mass, self.pairs_wp, self.rest_wp, self.comp_wp, self.lam, inv_h2]
         if count:
             for _ in range(self.settings.iterations):
-                wp.launch(_solve_distance, count, inputs=args + [first], device=self.device)
+                self._launch(_solve_distance, count, args + [first])
         for k in range(k0, k1):
             for _ in range(self.extra_iterations[k]):
                 self._solve_constraints(inv_h2, k)
@@ -918,17 +931,17 @@ class ClothSim:
         """The long-range attachments (:func:`tethers`): particles past their tether's length
         pulled back onto it."""
         if len(self.tether_particles):
-            wp.launch(_tether, len(self.tether_particles), inputs=[self.x, self.tether_a_wp, self.tether_l_wp, self.tether_i_wp], device=self.device)
+            self._launch(_tether, len(self.tether_particles), [self.x, self.tether_a_wp, self.tether_l_wp, self.tether_i_wp])
 
     def _collide(self, t0: float, t1: float, friction=None, layer: int | None = None) -> None:
         """Collisions with the current contacts of every particle (or of layer ``layer``'s)."""
         mu = self.friction if friction is None else friction
         first, count = (0, self.n) if layer is None else (int(self.starts[layer]), int(self.starts[layer + 1] - self.starts[layer]))
-        wp.launch(_collide_body, count, inputs=[self.x, self.x_prev, self.inv_mass, self.body_a, self.body_b, t0, t1, self.body_faces_wp,
-                                                self.body_face, self.body_bary, self.radius, mu, self.max_depth, first], device=self.device)  # fmt: skip
+        self._launch(_collide_body, count, [self.x, self.x_prev, self.inv_mass, self.body_a, self.body_b, t0, t1, self.body_faces_wp,
+                                            self.body_face, self.body_bary, self.radius, mu, self.max_depth, first])  # fmt: skip
         if self.layer_meshes and layer != 0:
-            wp.launch(_collide_layers, count, inputs=[self.x, self.x_prev, self.inv_mass, self.faces_wp, self.layer_face, self.layer_bary,
-                                                      self.slots, self.radius, mu, self.layer_depth, first], device=self.device)  # fmt: skip
+            self._launch(_collide_layers, count, [self.x, self.x_prev, self.inv_mass, self.faces_wp, self.layer_face, self.layer_bary,
+                                                  self.slots, self.radius, mu, self.layer_depth, first])  # fmt: skip
 
     def step(self, body_next: np.ndarray, targets_next: np.ndarray | None = None, detect_first: bool = True) -> None:
         """Advance one frame (1/fps s) while the body moves from its last pose to ``body_next`` (V, 3).
@@ -954,14 +967,14 @@ class ClothSim:
             if k % s.detect_every == 0 and (k > 0 or detect_first):
                 t_next = min(1.0, (k + s.detect_every) / s.substeps)
                 self._detect(t_next, t_next - t0)
-            wp.launch(_predict, self.n, inputs=[self.x, self.v, self.x_prev, self.inv_mass, self.damping, g, h], device=self.device)
+            self._launch(_predict, self.n, [self.x, self.v, self.x_prev, self.inv_mass, self.damping, g, h])
             if drive:
-                wp.launch(_drive_pinned, self.n, inputs=[self.x, self.inv_mass, self.target_a, self.target_b, t1], device=self.device)
+                self._launch(_drive_pinned, self.n, [self.x, self.inv_mass, self.target_a, self.target_b, t1])
             self.lam.zero_()
             self._solve_layers(1.0 / (h * h))
             self._tether()
             self._collide(t0, t1)
-            wp.launch(_update_velocity, self.n, inputs=[self.x, self.x_prev, self.v, 1.0 / h, s.max_speed], device=self.device)
+            self._launch(_update_velocity, self.n, [self.x, self.x_prev, self.v, 1.0 / h, s.max_speed])
 
     def _push_out(self, k: int, reach: float, rounds: int, skip: float) -> None:
         """Push-out (module docstring) of layer k's particles from the body and from layers 0..k-1
@@ -1009,12 +1022,11 @@ class ClothSim:
                 # a layer given extra sweeps in the step gets as many times more in the clean-up
                 for _ in range(relax + (relax * self.extra_iterations[k]) // self.settings.iterations):
                     wp.copy(self.x_prev, self.x)
-                    wp.launch(_relax_stretch, count, inputs=[self.x, self.inv_mass, self.pairs_wp, self.rest_wp, self.stretch_wp, omega, offset],
-                              device=self.device)  # fmt: skip
+                    self._launch(_relax_stretch, count, [self.x, self.inv_mass, self.pairs_wp, self.rest_wp, self.stretch_wp, omega, offset])
                     self._collide(1.0, 1.0, self.no_friction, layer=k)
                 self._push_out(k, reach, rounds, skip)
             if k < self.n_layers - 1:
                 s0, s1 = int(self.starts[k]), int(self.starts[k + 1])
-                wp.launch(_copy_range, s1 - s0, inputs=[self.x, s0, self.layer_points[k]], device=self.device)
+                self._launch(_copy_range, s1 - s0, [self.x, s0, self.layer_points[k]])
                 self.layer_meshes[k].refit()
         return self.positions()
