@@ -1,5 +1,6 @@
 """Motion capture: BVH import (real clips, units, axes, bad input) and retargeting onto the body model."""
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -11,7 +12,7 @@ from typer.testing import CliRunner
 
 from pipeline.body.model import BodyModel, rodrigues
 from pipeline.mocap import BVHError, Clip, RetargetError, detect_frame, format_bvh, forward_kinematics, map_joints, parse_bvh, read_bvh, retarget
-from pipeline.mocap.retarget import swing
+from pipeline.mocap.retarget import reference_jump, swing
 from station.mocap_cmd import mocap
 
 MOCAP = Path(__file__).resolve().parents[2] / "shared" / "data" / "mocap"  # the three real clips, beside the checkout
@@ -94,7 +95,8 @@ def test_retarget_real_clips_mapping(motions):
 @pytest.mark.parametrize("key", ["cmu", "walk", "mixamo"])
 def test_retargeted_motion_is_plausible(model, clips, motions, key):
     clip, mo = clips[key], motions[key]
-    F = clip.n_frames
+    first = mo.report.first_frame  # the CMU clip's frame 0 is its T-pose (test_a_reference_first_frame_is_left_out)
+    F = clip.n_frames - first
     assert mo.poses.shape == (F, model.n_joints, 3) and mo.root_translation.shape == (F, 3)
     assert np.isfinite(mo.poses).all() and np.isfinite(mo.root_translation).all()
     assert mo.fps == pytest.approx(clip.fps)
@@ -102,13 +104,14 @@ def test_retargeted_motion_is_plausible(model, clips, motions, key):
     J = model.joints()
     W = mo.world_joints(model)
     kin = forward_kinematics(clip)
+    kin_positions = kin.positions[first:]
     src = {t: clip.index(s) for s, t, _ in mo.report.mapping if t}
 
     # every mapped limb bone points where the source bone points, in every frame
     for a, b in LIMBS:
         for s in "lr":
             ta, tb = idx[f"{a}_{s}"], idx[f"{b}_{s}"]
-            err = angle_deg(W[:, tb] - W[:, ta], kin.positions[:, src[f"{b}_{s}"]] - kin.positions[:, src[f"{a}_{s}"]])
+            err = angle_deg(W[:, tb] - W[:, ta], kin_positions[:, src[f"{b}_{s}"]] - kin_positions[:, src[f"{a}_{s}"]])
             assert err.max() < 10.0, f"{a}_{s}: {err.max():.2f} deg"
     # the head stays above the pelvis; frame 0 has the lowest foot vertex on the floor
     assert (W[:, idx["head"], 1] - W[:, idx["pelvis"], 1]).min() > 0.3
@@ -123,6 +126,33 @@ def test_retargeted_motion_is_plausible(model, clips, motions, key):
     # the hips stay at a standing height (crouches and jumps aside)
     hips = W[:, idx["pelvis"], 1] / J[idx["pelvis"], 1]
     assert 0.9 < np.median(hips) < 1.1
+
+
+def test_a_reference_first_frame_is_left_out(model, clips, motions):
+    """Exporters write the bind pose as frame 0 (the CMU clip: a T-pose, 136 deg from frame 1):
+    left out with a warning, the motion otherwise as retargeted.  Tried: the walk with its rest
+    pose (every rotation channel 0, a T-pose) put in front of it, which must come out as the walk;
+    the real walk and mixamo clips, whose first frames are motion, keep them."""
+    cmu = motions["cmu"]
+    assert cmu.report.first_frame == 1 and cmu.n_frames == clips["cmu"].n_frames - 1
+    assert any("frame 1 of the clip is a reference pose" in w and "136 deg" in w for w in cmu.report.warnings)
+    jump, after = reference_jump(cmu.poses, cmu.fps)
+    assert jump < 10 and after < 10  # what is left starts with motion
+    for key in ("walk", "mixamo"):
+        assert motions[key].report.first_frame == 0 and not any("reference pose" in w for w in motions[key].report.warnings)
+    walk = clips["walk"]
+    rest = walk.frames[:1].copy()
+    for j, chans in enumerate(walk.channels):
+        for c in chans:
+            if c.endswith("rotation"):
+                rest[0, walk.channel_column(j, c)] = 0.0
+    posed = retarget(dataclasses.replace(walk, frames=np.vstack([rest, walk.frames])), model)
+    assert posed.report.first_frame == 1 and posed.n_frames == walk.n_frames
+    np.testing.assert_allclose(posed.poses, motions["walk"].poses, atol=1e-9)
+    np.testing.assert_allclose(posed.root_translation, motions["walk"].root_translation, atol=1e-9)
+    # a clip whose first frames are a real fast turn is not cut: the walk played 4x faster
+    fast = retarget(dataclasses.replace(walk, frames=walk.frames[::4]), model)
+    assert fast.report.first_frame == 0
 
 
 def test_walk_alternates_feet_on_the_floor(model, motions):

@@ -41,6 +41,12 @@ rotation away from rest):
   rest poses), horizontal and vertical, then lifted or lowered once so that in frame 0 the lowest
   foot vertex of the skinned body touches y = 0.  ``Motion.root_translation`` is added to the posed
   body (``BodyModel.posed`` leaves ``Root`` at the origin).
+- A reference first frame: exporters often write the skeleton's bind pose (a T-pose) as frame 0
+  ahead of the capture (the CMU clip here: a joint turns 136 degrees from its frame 0 to frame 1,
+  then at most 6 degrees a frame).  Played, it is a jump in one frame that no cloth follows, so
+  a first frame from which some joint turns more than ``REFERENCE_TURN_DEG`` to the next, and
+  more than ``REFERENCE_RATIO`` times the largest turn between any two frames of the following
+  second, is left out with a warning (``RetargetReport.first_frame`` = 1).
 """
 
 from __future__ import annotations
@@ -54,6 +60,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline.body.model import BodyModel, rodrigues, skin_vertices
+
+REFERENCE_TURN_DEG = 45.0  # degrees a joint turns from a reference first frame to the next, at least
+REFERENCE_RATIO = 4.0  # ... and this many times the largest turn a frame over the following second
 from pipeline.mocap.bvh import Clip, ClipFrame, detect_frame, forward_kinematics
 
 SIDES = (("l", "left"), ("r", "right"))
@@ -411,6 +420,7 @@ class RetargetReport:
     leg_target_m: float
     scale: float
     warnings: tuple[str, ...]
+    first_frame: int = 0
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -579,6 +589,14 @@ def retarget(
         rot = Rotation.from_matrix(M.reshape(-1, 3, 3))
     poses = rot.as_rotvec().reshape(F, NJ, 3)
     poses[:, [j for j in range(NJ) if names[j] not in src]] = 0.0  # exactly the rest pose, not round-off
+    first = 0
+    jump, after = reference_jump(poses, clip.fps)
+    if jump > REFERENCE_TURN_DEG and jump > REFERENCE_RATIO * after:
+        first = 1
+        poses, P = poses[1:], P[1:]
+        F -= 1
+        warnings.append(f"frame 1 of the clip is a reference pose, not motion (a joint turns {jump:.0f} deg from it to frame 2, "
+                        f"at most {after:.0f} deg a frame over the next second): left out")  # fmt: skip
 
     # root motion: the pelvis follows the hips, scaled by the leg-length ratio
     leg_s = _leg_length_source(clip, kin, src, tol)
@@ -609,8 +627,23 @@ def retarget(
         leg_target_m=leg_t,
         scale=scale,
         warnings=tuple(warnings),
+        first_frame=first,
     )
     return Motion(poses=poses, root_translation=root, fps=clip.fps, joint_names=names, report=report)
+
+
+def reference_jump(poses: np.ndarray, fps: float) -> tuple[float, float]:
+    """How far the first frame of retargeted poses (F, J, 3) is from the next: the largest turn of
+    any joint from frame 0 to frame 1, and the largest turn of any joint between two consecutive
+    frames over the second after frame 1, both in degrees ((0, 0) for fewer than 3 frames)."""
+    n = min(len(poses), 2 + max(1, int(round(fps))))
+    if n < 3:
+        return 0.0, 0.0
+    R = Rotation.from_rotvec(poses[:n].reshape(-1, 3))
+    J = poses.shape[1]
+    a, b = R[: (n - 1) * J], R[J:]
+    turn = np.degrees((b * a.inv()).magnitude()).reshape(n - 1, J).max(axis=1)
+    return float(turn[0]), float(turn[1:].max())
 
 
 def _leg_length_source(clip: Clip, kin, src: dict[str, int], tol: float) -> float:
