@@ -176,11 +176,11 @@ class SimSettings:
         colour_launches: one launch per constraint colour even on the CPU.
         tether_slack: how far past its rest path length a tether lets a particle get from its
             driven anchor, as a fraction (None: no tethers).
-        threads: CPU threads for the kernels whose particles are independent of each other (the
-            clean-up's push-out, the collisions with the body); 0: one per core this process may
-            run on.  (Warp runs a CPU launch on one thread and releases Python's interpreter lock
-            while it runs, so a launch split into ranges runs on as many cores.)  Results do not
-            depend on it.
+        threads: CPU threads for the work that splits without changing the result (the layers'
+            constraint sweeps in two groups, the clean-up's push-out particle by particle); 0: one
+            per core this process may run on.  (Warp runs a CPU launch on one thread and releases
+            Python's interpreter lock while it runs, so launches from two threads run on two
+            cores.)  Results do not depend on it.
     """
 
     fps: float = 30.0

@@ -43,7 +43,7 @@ rotation away from rest):
   body (``BodyModel.posed`` leaves ``Root`` at the origin).
 - A reference first frame: exporters often write the skeleton's bind pose (a T-pose) as frame 0
   ahead of the capture (the CMU clip here: a joint turns 136 degrees from its frame 0 to frame 1,
-  then at most 6 degrees a frame).  Played, it is a jump in one frame that no cloth follows, so
+  then at most 5 degrees a frame).  Played, it is a jump in one frame that no cloth follows, so
   a first frame from which some joint turns more than ``REFERENCE_TURN_DEG`` to the next, and
   more than ``REFERENCE_RATIO`` times the largest turn between any two frames of the following
   second, is left out with a warning (``RetargetReport.first_frame`` = 1).
@@ -60,10 +60,10 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline.body.model import BodyModel, rodrigues, skin_vertices
+from pipeline.mocap.bvh import Clip, ClipFrame, detect_frame, forward_kinematics
 
 REFERENCE_TURN_DEG = 45.0  # degrees a joint turns from a reference first frame to the next, at least
 REFERENCE_RATIO = 4.0  # ... and this many times the largest turn a frame over the following second
-from pipeline.mocap.bvh import Clip, ClipFrame, detect_frame, forward_kinematics
 
 SIDES = (("l", "left"), ("r", "right"))
 FINGERS = ("thumb", "index", "middle", "ring", "pinky")
