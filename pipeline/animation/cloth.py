@@ -796,7 +796,7 @@ class ClothSim:
             self.split_layer = int(np.argmin(np.maximum(below, work.sum() - below))) + 1
 
     def close(self) -> None:
-        """Let the CPU worker threads go (also when the simulation is garbage-collected)."""
+        """Let the CPU worker threads go now (else they go when the simulation is garbage-collected)."""
         if self._pool is not None:
             self._pool.shutdown(wait=False)
             self._pool = None
@@ -885,12 +885,15 @@ class ClothSim:
                                                     self.layer_face, self.layer_bary, self.layer_depth],
                       device=self.device)  # fmt: skip
 
-    def _solve_constraints(self, inv_h2: float, layer: int | None = None) -> None:
-        """One sweep of every constraint, or of layer ``layer``'s only."""
-        args = [self.x, self.inv_mass, self.pairs_wp, self.rest_wp, self.comp_wp, self.lam, inv_h2]
-        first, count = (0, self.n_constraints) if layer is None else self.layer_constraints[layer]
+    def _solve_constraints(self, inv_h2: float, k0: int = 0, k1: int | None = None) -> None:
+        """One sweep of the constraints of layers k0 .. k1 - 1 (default: every layer); a layer's
+        constraints, and so a run of layers', are one contiguous range."""
+        k1 = self.n_layers if k1 is None else k1
+        first = self.layer_constraints[k0][0]
+        count = sum(n for _, n in self.layer_constraints[k0:k1])
         if count == 0:
             return
+        args = [self.x, self.inv_mass, self.pairs_wp, self.rest_wp, self.comp_wp, self.lam, inv_h2]
         if self.device.is_cpu and not self.settings.colour_launches:
             self._launch(_solve_distance, count, args + [first])
         else:
@@ -905,27 +908,19 @@ class ClothSim:
         layer's sweeps in the same order as in one launch, so the same result."""
         c = self.split_layer
         if self._pool is None or c is None:
-            for _ in range(self.settings.iterations):
-                self._solve_constraints(inv_h2)
-            for layer, extra in enumerate(self.extra_iterations):
-                for _ in range(extra):
-                    self._solve_constraints(inv_h2, layer)
+            self._solve_range(inv_h2, 0, self.n_layers)
             return
         job = self._pool.submit(self._solve_range, inv_h2, 0, c)
         self._solve_range(inv_h2, c, self.n_layers)
         job.result()
 
     def _solve_range(self, inv_h2: float, k0: int, k1: int) -> None:
-        """The substep's sweeps of layers k0 .. k1 - 1 (their constraints are one contiguous range)."""
-        first = self.layer_constraints[k0][0]
-        count = sum(self.layer_constraints[k][1] for k in range(k0, k1))
-        args = [self.x, self.inv_mass, self.pairs_wp, self.rest_wp, self.comp_wp, self.lam, inv_h2]
-        if count:
-            for _ in range(self.settings.iterations):
-                self._launch(_solve_distance, count, args + [first])
+        """The substep's sweeps of layers k0 .. k1 - 1: ``iterations`` of them all, then each one's extra sweeps."""
+        for _ in range(self.settings.iterations):
+            self._solve_constraints(inv_h2, k0, k1)
         for k in range(k0, k1):
             for _ in range(self.extra_iterations[k]):
-                self._solve_constraints(inv_h2, k)
+                self._solve_constraints(inv_h2, k, k + 1)
 
     def _tether(self) -> None:
         """The long-range attachments (:func:`tethers`): particles past their tether's length

@@ -204,23 +204,27 @@ def _escape(vertices: np.ndarray, outward: np.ndarray, inner: list[GuardedSurfac
             n = float(np.linalg.norm(u))
             if not np.isfinite(n) or n < 1e-9:
                 continue
-            u = u / n
-            crossings = np.sort(np.concatenate([[0.0]] + [s.hits(p, u[None], s.band)[0] for s in inner]))
-            # Past the last crossing first; when that is inside something (the last crossing
-            # entered a closed surface, the body behind a sleeve in an armpit), the nearer places
-            # along the ray: past each crossing by the thickness, or midway to the next one.
-            ends = [crossings[-1] + thickness]
-            for a, b in zip(crossings[:-1], crossings[1:]):
-                ends += [a + thickness, 0.5 * (a + b)] if a + thickness < b else [0.5 * (a + b)]
-            for t in ends:
-                q = p + t * u
-                if t > 0 and not _inside(q, inner)[0]:
-                    v[i] = q[0]
-                    break
-            else:
-                continue
-            break
+            q = _free_along(p, u / n, inner, thickness)
+            if q is not None:
+                v[i] = q
+                break
     return v
+
+
+def _free_along(p: np.ndarray, u: np.ndarray, inner: list[GuardedSurface], thickness: float) -> np.ndarray | None:
+    """The first place along the ray p (1, 3) + t u (t > 0) that is inside no inner surface, (3,),
+    or None.  Past the last crossing of any surface first; when that is inside something (the last
+    crossing entered a closed surface, the body behind a sleeve in an armpit), the nearer places:
+    past each crossing by the thickness, or midway to the next one."""
+    crossings = np.sort(np.concatenate([[0.0]] + [s.hits(p, u[None], s.band)[0] for s in inner]))
+    ends = [crossings[-1] + thickness]
+    for a, b in zip(crossings[:-1], crossings[1:]):
+        ends += [a + thickness, 0.5 * (a + b)] if a + thickness < b else [0.5 * (a + b)]
+    for t in ends:
+        q = p + t * u
+        if t > 0 and not _inside(q, inner)[0]:
+            return q[0]
+    return None
 
 
 def _relax(vertices: np.ndarray, faces: np.ndarray, inner: list[Surface], thickness: float, rounds: int = 6,
