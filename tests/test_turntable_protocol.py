@@ -228,12 +228,14 @@ def test_reset_while_moving_alarms_and_locks_until_unlock(term):
 
 
 def test_homing_answers_ok_when_done_and_zeroes_the_angle(term):
-    """Sent `$H` with a `?` in the same write: GRBL ignores status queries while homing, so the
-    first line back is the ok at the end of the cycle; the next report is Idle at MPos 0."""
+    """Sent `$H` with a `?` in the same write: as GRBL does, the `?` is answered at once, ahead of
+    the `$H` still in the input buffer (Idle at 90 deg); then no report during the cycle, its ok
+    when it ends, and the next report is Idle at MPos 0."""
     term.send("$X")
     term.send("G1 X90 F3600")
     _wait_state(term, "Idle")
     term.port.write(b"$H\n?")
+    assert STATUS.fullmatch(term.nonempty_line())["x"] == "90.000"
     assert term.nonempty_line() == "ok"
     m, _, _ = term.status()
     assert m["state"] == "Idle" and m["x"] == "0.000"

@@ -19,15 +19,22 @@ Failures it detects and how it reports them:
   rotation it ends; garbage on the line -> the line is dropped with a warning
   (:attr:`Turntable.protocol_errors`), and a run of garbage fails the operation with
   :class:`ProtocolError`; an angle that would need more than the max rate is dropped the same way.
-- the cable pulled (read/write fails, EOF, or no status report for ``status_timeout`` s) ->
+- the cable pulled (read/write fails, EOF, or no status report for ``status_timeout`` s while
+  at least :attr:`Turntable.watchdog_queries` ``?`` queries went out unanswered) ->
   :class:`TurntableDisconnected` for whatever was waiting; then it reopens the port in the
   background until it reappears, and reports the position as unknown (:attr:`position_known`,
   :attr:`lost_state`, ``on_event("reconnected", ...)``). A rotation cut by a disconnect has failed.
 - the platter not advancing while the controller says Run for ``stall_timeout`` s ->
   :class:`TurntableStalled`; the motor is stopped with a soft reset.
-- a lost ``ok`` (no answer within ``ack_timeout``) -> it re-syncs with a ``?`` query; if the
-  controller answers that, the acknowledgement is taken as lost (:attr:`lost_acks`), else
-  :class:`TurntableTimeout`.
+- a lost ``ok`` (no answer within ``ack_timeout``) -> it re-syncs with a ``$G`` probe: GRBL
+  answers lines strictly in order, so if the probe's ``[GC:...]`` comes while the line still waits,
+  that line's answer was lost (:attr:`lost_acks`); no answer to either -> :class:`TurntableTimeout`.
+  (A status report proves nothing here: GRBL answers ``?`` at once, ahead of lines still in its
+  input buffer, so a report can come before the ``ok`` of a line sent earlier.)
+- a homing cycle that fails (``ALARM:8``/``ALARM:9``, then the ``ok`` of ``$H``, then a reset
+  banner) -> :class:`GrblAlarm` from :meth:`Turntable.home`, once the reset is over.
+- the link watchdog counts unanswered ``?`` queries, not wall time: a reader thread starved of
+  the interpreter lock sends no queries and so is never taken for a dead controller.
 
 A rotation is complete only when status reports show MPos X advanced by the commanded amount and the
 state back to Idle.
@@ -37,12 +44,13 @@ from __future__ import annotations
 
 import concurrent.futures
 import logging
+import math
 import re
 import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Callable, NamedTuple
+from typing import Callable, Mapping, NamedTuple
 
 import numpy as np
 import serial
@@ -57,7 +65,7 @@ from .errors import (
     TurntableStalled,
     TurntableTimeout,
 )
-from .motion import cruise_for_duration
+from .motion import cruise_for_duration, cruise_needed
 
 log = logging.getLogger(__name__)
 
@@ -260,11 +268,21 @@ class RotationJob:
 
 @dataclass
 class _Pending:
-    """The one line command awaiting its ok/error, and the feedback lines that came before it."""
+    """A line command awaiting its ok/error, and the feedback lines that came before it.
+
+    ``future`` gets ``(lines, lost)``: ``lost`` is True when a ``$G`` probe proved the answer
+    lost. ``probe`` marks the driver's own ``$G`` re-sync probe (its result is not awaited).
+    """
 
     line: str
     future: concurrent.futures.Future = field(default_factory=concurrent.futures.Future)
     lines: list = field(default_factory=list)
+    probe: bool = False
+
+    def owns_gc(self) -> bool:
+        """True if a ``[GC:...]`` line now is this command's own answer (a ``$G`` without one)."""
+        mine = self.probe or self.line.replace(" ", "").upper() == "$G"
+        return mine and not any(isinstance(m, grbl.Feedback) and m.kind == "GC" for m in self.lines)
 
 
 class _Link:
@@ -282,6 +300,7 @@ class _Link:
         self.garbage_run = 0
         self.garbage_seen = 0
         self.implausible_run = 0
+        self.unanswered = 0  # '?' queries sent since the last status report
 
 
 class Turntable:
@@ -292,7 +311,8 @@ class Turntable:
         time_scale: controller seconds per host second (1.0 for hardware; the simulator's factor).
         poll_hz: status query rate, 5-10 Hz is what GRBL is comfortable with.
         ack_timeout: wait for an ``ok`` before re-syncing with a status query.
-        status_timeout: silence (no status report while polling) that counts as a disconnect.
+        status_timeout: silence (no status report while polling, and
+            :attr:`watchdog_queries` queries sent unanswered) that counts as a disconnect.
         stall_timeout: no progress while the controller says Run that counts as a stall.
         boot_wait: wait for the banner a controller prints when the port opens (an Arduino resets
             on open and boots in 1-2 s) before soft-resetting it to get one.
@@ -331,6 +351,9 @@ class Turntable:
         self.connect_timeout = connect_timeout
         self.reconnect = reconnect
         self.on_event = on_event
+        #: Unanswered ``?`` queries (as well as ``status_timeout`` s of silence) that make the
+        #: watchdog declare the link dead: most of the queries the timeout spans, at least 5.
+        self.watchdog_queries = max(5, round(0.8 * poll_hz * status_timeout))
         #: GRBL settings read with `$$` at connect ($110 deg/min, $120 deg/s^2, ...).
         self.settings: dict[int, float] = {}
         #: What `$I` reported at connect.
@@ -347,7 +370,7 @@ class Turntable:
         self._closed = threading.Event()
         self._link: _Link | None = None
         self._connected = False
-        self._pending: _Pending | None = None
+        self._pending: deque[_Pending] = deque()  # in the order GRBL will answer them
         self._samples: deque[AngleSample] = deque(maxlen=_HISTORY)
         self._status: grbl.StatusReport | None = None
         self._status_seq = 0
@@ -355,6 +378,8 @@ class Turntable:
         self._version: str | None = None
         self._reset_expected = False
         self._homing = False
+        self._alarms = 0  # ALARM:N lines seen so far
+        self._last_alarm = 0  # the N of the latest
         self._job: RotationJob | None = None
         self._position_known = False
         self._lost_state: str | None = "not homed since connecting"
@@ -480,24 +505,77 @@ class Turntable:
             self.settings[int(setting[1])] = float(setting[2])
         return [_render(m) for m in messages]
 
+    def read_settings(self, timeout: float | None = None) -> dict[int, float]:
+        """``$$``: every setting the controller holds ($N -> value; X in degrees, see
+        :mod:`.grbl`), also kept in :attr:`settings` for planning rotations."""
+        dump = self._command("$$", timeout=timeout)
+        settings = {m.number: m.value for m in dump if isinstance(m, grbl.Setting)}
+        if not settings:
+            raise ProtocolError(f"the controller on {self.port} answered $$ with no settings")
+        self.settings = settings
+        return dict(settings)
+
+    def write_settings(self, changes: Mapping[int, float],
+                       timeout: float | None = None) -> dict[int, float]:
+        """Write GRBL settings (``{110: 1440.0}`` sends ``$110=1440``), in order of number, then
+        read them all back with ``$$`` and check each holds its new value (GRBL prints 3 decimals).
+        Returns the settings read back.
+
+        Raises ``ValueError`` before writing anything when a value is one GRBL 1.1 cannot hold or
+        would truncate (:func:`.grbl.check_setting`); :class:`GrblError` (named, e.g. error 8
+        "not idle" while the platter turns) when the controller refuses one, the ones before it
+        written; :class:`TurntableError` when a value read back differs.
+        """
+        checked = {int(n): grbl.check_setting(int(n), v) for n, v in changes.items()}
+        for number in sorted(checked):
+            self.command(grbl.format_setting(number, checked[number]), timeout=timeout)
+        back = self.read_settings(timeout)
+        wrong = {n: back.get(n) for n, v in checked.items()
+                 if back.get(n) is None or abs(back[n] - v) > 0.0005 + 1e-9 * abs(v)}
+        if wrong:
+            detail = ", ".join(f"${n} wrote {checked[n]:g}, reads {v}" for n, v in wrong.items())
+            raise TurntableError(f"the controller on {self.port} did not keep its settings: {detail}")
+        return back
+
     def unlock(self, timeout: float | None = None) -> None:
         """``$X``: leave Alarm without homing. The position stays unknown (GRBL's caution)."""
         self._command("$X", timeout=timeout)
 
     def home(self, timeout: float = 60.0) -> None:
         """``$H``: run the homing cycle (up to ``timeout`` s); afterwards MPos X is 0 at the index
-        and the position is known. GRBL sends no status reports while homing."""
-        self._require_connected()
+        and the position is known. GRBL sends no status reports while homing.
+
+        Raises :class:`GrblError` 5 when homing is disabled (``$22=0``), and :class:`GrblAlarm`
+        (e.g. ``ALARM:8``, ``ALARM:9``) when the cycle fails: GRBL then still answers ``ok`` and
+        resets; this returns only after the reset banner, so that the next line is not lost in it.
+        The position stays unknown.
+        """
+        link = self._require_connected()
         with self._cond:
             self._homing = True
             self._samples.clear()  # the angle frame restarts at the index
+            alarms, banners = self._alarms, link.banners
         try:
             self._command("$H", timeout=timeout, resync=False)
+        except GrblError as e:
+            if e.code != 5:
+                raise
+            raise GrblError(5, "$H", hint=f"homing is off ($22=0); turn it on with `station "
+                            f"turntable configure {self.port} --homing on` (it needs an index "
+                            "switch), or unlock() to work without homing") from None
+        except TurntableError:
+            if self._alarms == alarms:
+                raise
         finally:
             with self._cond:
                 self._homing = False
                 if self._link is not None:
                     self._link.last_status_t = time.monotonic()
+                    self._link.unanswered = 0
+        if self._alarms != alarms:
+            self._wait(lambda: link.banners > banners or self._link is not link,
+                       self.ack_timeout + self.status_timeout)
+            raise GrblAlarm(self._last_alarm, "homing failed")
         with self._cond:
             self._position_known = True
             self._lost_state = None
@@ -529,7 +607,10 @@ class Turntable:
         max_rate = self.settings.get(grbl.SETTING_MAX_RATE)
         if not accel or not max_rate:
             raise ProtocolError("the controller did not report $110 and $120")
-        cruise = cruise_for_duration(degrees, seconds, accel, max_rate / 60.0)
+        try:
+            cruise = cruise_for_duration(degrees, seconds, accel, max_rate / 60.0)
+        except ValueError as e:
+            raise ValueError(f"{e}; {self._faster_hint(degrees, seconds, accel)}") from None
         with self._cmd_lock:
             start = self._fresh_sample(self.status_timeout)
             if start.state not in ("Idle", "Alarm"):
@@ -554,6 +635,22 @@ class Turntable:
                 log.warning("G90 after a rotation failed (%s); the controller stays in G91", e)
         self._flush_events()
         return job
+
+    def _faster_hint(self, degrees: float, seconds: float, accel: float) -> str:
+        """How to let the controller make a turn of ``degrees`` in ``seconds``: the command and
+        the ``$110`` (deg/min) it needs at this ``$120``, or a ``$120`` too when that is short."""
+        needed = cruise_needed(degrees, seconds, accel)
+        options = ""
+        if needed is None:
+            # No rate helps: even a profile that only ramps is too slow. Twice the least
+            # acceleration leaves a cruise at a moderate speed.
+            accel = float(math.ceil(8 * abs(degrees) / seconds ** 2))
+            needed = cruise_needed(degrees, seconds, accel)
+            options = f" --acceleration {accel:g}"
+        rate = math.ceil(needed * 60.0 + 1e-9)
+        return (f"let it turn faster with `station turntable configure {self.port}{options} "
+                f"--max-rate {rate}` (this turn needs at least {needed * 60.0:.1f} deg/min at "
+                f"$120={accel:g} deg/s^2)")
 
     def hold(self, timeout: float = 5.0) -> float:
         """Feed hold ``!``: decelerate and stop (controller state Hold:0). Returns the angle (deg)."""
@@ -607,6 +704,9 @@ class Turntable:
             parity=serial.PARITY_NONE, stopbits=serial.STOPBITS_ONE,
             timeout=0.05,  # the reader's wake-up period when the line is quiet
             write_timeout=2.0,
+            # An advisory lock: a second driver (another station process, `station devices`)
+            # then cannot open the port and steal the answers meant for this one.
+            exclusive=True,
         )
         link = _Link(port)
         with self._cond:
@@ -617,7 +717,7 @@ class Turntable:
             self._connected = False
             self._samples.clear()
             self._status = None
-            self._pending = None
+            self._pending.clear()  # a lost link failed them already
         link.thread = threading.Thread(target=self._reader, args=(link,),
                                        name=f"turntable reader {self.port}", daemon=True)
         link.thread.start()
@@ -662,6 +762,7 @@ class Turntable:
         self.settings = settings
         with self._cond:
             link.last_status_t = time.monotonic()
+            link.unanswered = 0
             link.polling = True
             seq = self._status_seq
         if not self._wait(lambda: self._status_seq > seq or link.stop.is_set(), remaining()):
@@ -754,10 +855,9 @@ class Turntable:
                 homing = self._homing
                 if homing:
                     link.last_status_t = now  # GRBL does not report while homing
-                elif link.polling and now - link.last_status_t > self.status_timeout:
-                    reason = f"no status report for {now - link.last_status_t:.1f} s"
-                    if link.garbage_run:
-                        reason += f" ({link.garbage_run} garbled lines instead)"
+                    link.unanswered = 0
+                else:
+                    reason = self._watchdog(link, now)
                 if self._job is not None and not link.stop.is_set():
                     actions = self._job._check(now)
             if reason:
@@ -771,10 +871,28 @@ class Turntable:
                     reason = str(e)
                     break
                 link.last_poll_t = now
+                link.unanswered += 1
+                # From now, not from the missed slots: a reader that wakes late sends one query.
                 next_poll = now + period
             self._flush_events()
         if reason and not link.stop.is_set():
             self._link_lost(link, reason)
+
+    def _watchdog(self, link: _Link, now: float) -> str | None:
+        """Under the lock: why the link counts as dead, or ``None``. Silence alone proves nothing
+        (a reader starved of the interpreter lock sends no queries, so none can be answered);
+        dead is ``watchdog_queries`` queries actually sent without a reply, over more than
+        ``status_timeout`` s. (Several ``?`` close together may get one reply: hence a count
+        since the last reply, not a balance of queries and replies.)"""
+        if not link.polling or link.unanswered < self.watchdog_queries:
+            return None
+        silent = now - link.last_status_t
+        if silent <= self.status_timeout:
+            return None
+        reason = f"no status report for {silent:.1f} s ({link.unanswered} queries unanswered)"
+        if link.garbage_run:
+            reason += f" ({link.garbage_run} garbled lines instead)"
+        return reason
 
     def _on_line(self, link: _Link, raw: bytes, now: float) -> None:
         try:
@@ -797,8 +915,7 @@ class Turntable:
             if isinstance(msg, grbl.Feedback) and msg.kind == "MSG":
                 log.info("turntable says: %s", msg.text)
             with self._cond:
-                if self._pending is not None:
-                    self._pending.lines.append(msg)
+                self._on_feedback(msg)
 
     def _on_garbage(self, link: _Link, error: ProtocolError) -> None:
         self.protocol_errors += 1
@@ -845,6 +962,7 @@ class Turntable:
                     self._lose_position(f"position jumped from {prev.angle_deg:.3f} to {x:.3f} deg")
             link.implausible_run = 0
             link.last_status_t = now
+            link.unanswered = 0
             sample = AngleSample(t, x, report.full_state, latency)
             self._samples.append(sample)
             self._status = report
@@ -858,16 +976,32 @@ class Turntable:
             except Exception:  # a caller's progress callback must not kill the reader
                 log.exception("turntable progress callback failed")
 
+    def _on_feedback(self, msg: grbl.Message) -> None:
+        """Under the lock: a feedback line belongs to the oldest command awaiting its answer,
+        except a ``[GC:...]`` that is not that command's own: it is the answer of a ``$G`` probe
+        behind it, and since GRBL answers in order, the command's own answer was lost."""
+        while self._pending:
+            head = self._pending[0]
+            if not (isinstance(msg, grbl.Feedback) and msg.kind == "GC") or head.owns_gc() \
+                    or not any(p.probe for p in self._pending):
+                head.lines.append(msg)
+                return
+            self._pending.popleft()
+            if not head.future.done():
+                head.future.set_result((list(head.lines), True))
+            self._cond.notify_all()
+
     def _on_answer(self, msg: grbl.Ok | grbl.Error) -> None:
         with self._cond:
-            pending = self._pending
-            if pending is None:
-                # e.g. the ok we gave up on arriving late: GRBL answers in order, so it is stale.
+            if not self._pending:
+                # e.g. an ok we gave up on arriving late: GRBL answers in order, so it is stale.
                 log.info("unsolicited %s from the turntable ignored", msg)
                 return
-            self._pending = None
-            if isinstance(msg, grbl.Ok):
-                pending.future.set_result(list(pending.lines))
+            pending = self._pending.popleft()
+            if pending.future.done():
+                pass  # its caller gave up on it
+            elif isinstance(msg, grbl.Ok):
+                pending.future.set_result((list(pending.lines), False))
             else:
                 pending.future.set_exception(GrblError(msg.code, pending.line))
             self._cond.notify_all()
@@ -876,6 +1010,10 @@ class Turntable:
         alarm = GrblAlarm(msg.code)
         log.warning("turntable %s", alarm)
         with self._cond:
+            self._alarms += 1
+            self._last_alarm = msg.code
+            if self._homing:
+                self._reset_expected = True  # GRBL resets after a failed homing cycle
             if alarm.position_lost:
                 self._lose_position(str(alarm))
             if self._job is not None:
@@ -890,10 +1028,12 @@ class Turntable:
             expected, self._reset_expected = self._reset_expected, False
             self._homing = False
             # GRBL empties its serial buffer on reset: a line in flight is never answered.
-            if self._pending is not None:
-                self._pending.future.set_exception(
-                    TurntableError(f"the controller reset before answering {self._pending.line!r}"))
-                self._pending = None
+            while self._pending:
+                pending = self._pending.popleft()
+                if not pending.future.done():
+                    pending.future.set_exception(TurntableError(
+                        f"the controller reset before answering {pending.line!r} (a line sent "
+                        "while GRBL resets is lost)"))
             if link.handshaken and not expected:
                 self._lose_position("the controller reset unexpectedly")
                 if self._job is not None:
@@ -912,45 +1052,56 @@ class Turntable:
                 target = link if link is not None else self._link
                 if target is None or (link is None and not self._connected):
                     raise TurntableDisconnected(f"turntable on {self.port} is not connected")
-                pending = _Pending(line)
-                self._pending = pending
+            pending = self._send_line(target, line)
             try:
-                self._write(target, (line + "\n").encode("ascii"))  # "\n" only: "\r\n" is 2 lines
-            except TurntableError:
-                with self._cond:
-                    if self._pending is pending:
-                        self._pending = None
-                raise
-            try:
-                return pending.future.result(timeout=wait)
+                return pending.future.result(timeout=wait)[0]
             except concurrent.futures.TimeoutError:
                 pass
             if not resync:
+                error = TurntableTimeout(f"no answer to {line!r} within {wait:.1f} s")
+                # Left queued, failed: its answer may still come, and must not be taken for the
+                # next command's.
                 with self._cond:
-                    if self._pending is pending:
-                        self._pending = None
-                raise TurntableTimeout(f"no answer to {line!r} within {wait:.1f} s")
-            # Lost ok? A status report generated after our line proves the controller read it
-            # (GRBL processes the serial stream in order) and is alive.
+                    if not pending.future.done():
+                        pending.future.set_exception(error)
+                return pending.future.result()[0]  # the answer, if it came just now
+            return self._resync(target, pending, wait)
+
+    def _send_line(self, link: _Link, line: str, probe: bool = False) -> _Pending:
+        """Queue a :class:`_Pending` for ``line`` and write it (``\\n`` only: ``\\r\\n`` would be
+        two lines to GRBL, two answers)."""
+        pending = _Pending(line, probe=probe)
+        with self._cond:
+            self._pending.append(pending)
+        try:
+            self._write(link, (line + "\n").encode("ascii"))
+        except TurntableError:
+            with self._cond:  # never sent: nothing will answer it
+                if pending in self._pending:
+                    self._pending.remove(pending)
+            raise
+        return pending
+
+    def _resync(self, link: _Link, pending: _Pending, waited: float) -> list:
+        """No answer to ``pending`` within ``waited`` s: probe with ``$G``. Its ``[GC:...]`` comes
+        only after every earlier line's answer, so if it comes first the answer was lost; if the
+        answer comes, it was only late (the probe's own answer is then consumed when it comes)."""
+        self._send_line(link, "$G", probe=True)
+        self._wait(lambda: pending.future.done(), self.status_timeout)
+        if not pending.future.done():
             with self._cond:
-                seq = self._status_seq
-            self._write(target, grbl.STATUS_QUERY)
-            alive = self._wait(lambda: self._status_seq > seq or pending.future.done(),
-                               self.status_timeout)
-            if pending.future.done():
-                return pending.future.result()  # the answer was only late
+                self._pending.clear()  # neither answered: nothing queued can be matched any more
+            raise TurntableTimeout(f"no answer to {pending.line!r} nor to a $G probe within "
+                                   f"{waited + self.status_timeout:.1f} s")
+        lines, lost = pending.future.result()  # raises GrblError for a late error:N
+        if lost:
             with self._cond:
-                if self._pending is pending:
-                    self._pending = None
-                if not alive:
-                    raise TurntableTimeout(f"no answer to {line!r} and no status report within "
-                                           f"{wait + self.status_timeout:.1f} s")
                 self.lost_acks += 1
-                self._events.append(("lost_ack", line))
-            log.warning("no ok for %r within %.1f s but the controller answers status queries: "
-                        "taking the acknowledgement as lost", line, wait)
+                self._events.append(("lost_ack", pending.line))
+            log.warning("no answer to %r within %.1f s and a $G probe sent after it was answered: "
+                        "taking the acknowledgement as lost", pending.line, waited)
             self._flush_events()
-            return list(pending.lines)
+        return lines
 
     def _write(self, link: _Link, data: bytes) -> None:
         with self._write_lock:
@@ -995,10 +1146,11 @@ class Turntable:
         self._samples.clear()
 
     def _fail_waiters(self, error: TurntableError) -> None:
-        """Under the lock: fail the command in flight and the running rotation with ``error``."""
-        if self._pending is not None:
-            self._pending.future.set_exception(error)
-            self._pending = None
+        """Under the lock: fail the commands in flight and the running rotation with ``error``."""
+        while self._pending:
+            pending = self._pending.popleft()
+            if not pending.future.done():
+                pending.future.set_exception(error)
         if self._job is not None:
             self._job._fail(type(error)(*error.args))  # its own instance: it gets `.rotation`
 

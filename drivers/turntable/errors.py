@@ -35,17 +35,18 @@ class GrblError(TurntableError):
 
     ``code`` is N, ``name`` the GRBL 1.1 message for it (e.g. error 22: "Feed rate has not yet
     been set or is undefined."), ``short`` the v1.0 name ("Undefined feed rate"), ``command`` the
-    line that was refused.
+    line that was refused, ``hint`` what to do about it (appended to the message) or ``None``.
     """
 
-    def __init__(self, code: int, command: str | None = None):
+    def __init__(self, code: int, command: str | None = None, hint: str | None = None):
         info = error_code(code)
         self.code = code
         self.name = info.message
         self.short = info.short
         self.command = command
+        self.hint = hint
         where = f" (command {command!r})" if command is not None else ""
-        super().__init__(f"error:{code} {info.message}{where}")
+        super().__init__(f"error:{code} {info.message}{where}" + (f": {hint}" if hint else ""))
 
 
 class GrblAlarm(TurntableError):
@@ -53,16 +54,18 @@ class GrblAlarm(TurntableError):
 
     ``code`` is N, ``name`` the GRBL 1.1 message (e.g. alarm 3: "Reset while in motion. ..."),
     ``short`` the v1.0 name ("Abort during cycle"), ``position_lost`` whether GRBL says the machine
-    position can no longer be trusted (re-home before relying on absolute angles).
+    position can no longer be trusted (re-home before relying on absolute angles). ``context``
+    (e.g. "homing failed") leads the message when given.
     """
 
-    def __init__(self, code: int):
+    def __init__(self, code: int, context: str | None = None):
         info = alarm_code(code)
         self.code = code
         self.name = info.message
         self.short = info.short
         self.position_lost = code in POSITION_LOST_ALARMS
-        super().__init__(f"ALARM:{code} {info.message}")
+        self.context = context
+        super().__init__((f"{context}: " if context else "") + f"ALARM:{code} {info.message}")
 
 
 class TurntableDisconnected(TurntableError):

@@ -44,6 +44,59 @@ SETTING_STEPS_PER_DEG = 100
 SETTING_MAX_RATE = 110  # degrees per minute
 SETTING_ACCELERATION = 120  # degrees per second squared
 
+#: Every GRBL 1.1 setting: number -> (what it sets, unit), units as the platter on X reads them.
+SETTINGS: dict[int, tuple[str, str]] = {
+    0: ("step pulse time", "us"), 1: ("step idle delay", "ms"), 2: ("step pulse invert", "mask"),
+    3: ("step direction invert", "mask"), 4: ("invert step enable pin", "bool"),
+    5: ("invert limit pins", "bool"), 6: ("invert probe pin", "bool"),
+    10: ("status report options", "mask"), 11: ("junction deviation", "deg"),
+    12: ("arc tolerance", "deg"), 13: ("report in inches", "bool"), 20: ("soft limits", "bool"),
+    21: ("hard limits", "bool"), 22: ("homing cycle", "bool"), 23: ("homing direction invert", "mask"),
+    24: ("homing locate rate", "deg/min"), 25: ("homing search rate", "deg/min"),
+    26: ("homing switch debounce", "ms"), 27: ("homing pull-off", "deg"),
+    30: ("maximum spindle speed", "RPM"), 31: ("minimum spindle speed", "RPM"),
+    32: ("laser mode", "bool"),
+    100: ("X steps per degree", "steps/deg"), 101: ("Y steps per mm", "steps/mm"),
+    102: ("Z steps per mm", "steps/mm"), 110: ("X max rate", "deg/min"),
+    111: ("Y max rate", "mm/min"), 112: ("Z max rate", "mm/min"),
+    120: ("X acceleration", "deg/s^2"), 121: ("Y acceleration", "mm/s^2"),
+    122: ("Z acceleration", "mm/s^2"), 130: ("X max travel", "deg"), 131: ("Y max travel", "mm"),
+    132: ("Z max travel", "mm"),
+}
+_WHOLE = {"us", "ms", "mask", "bool"}  # GRBL truncates these to integers: refuse fractions
+
+
+def check_setting(number: int, value: float) -> float:
+    """``value`` as GRBL 1.1 would store it for ``$number``, or ``ValueError`` saying why not.
+
+    GRBL's own checks (``error:3`` unknown number, ``error:4`` negative, ``error:6`` pulse under
+    3 us) plus ours, for values GRBL would take but truncate or cannot move with: fractions for
+    integer settings, booleans other than 0/1, zero steps per degree, rate or acceleration.
+    """
+    if number not in SETTINGS:
+        raise ValueError(f"${number} is not a GRBL 1.1 setting")
+    what, unit = SETTINGS[number]
+    value = float(value)
+    if value != value or value in (float("inf"), float("-inf")) or value < 0:
+        raise ValueError(f"${number} ({what}) must be a finite number >= 0, got {value}")
+    if unit in _WHOLE and value != int(value):
+        raise ValueError(f"${number} ({what}) takes a whole number, got {value}")
+    if unit == "bool" and value not in (0, 1):
+        raise ValueError(f"${number} ({what}) is 0 or 1, got {value:g}")
+    if number == 0 and value < 3:
+        raise ValueError(f"$0 (step pulse time) must be at least 3 us, got {value:g}")
+    if number in (100, 101, 102, 110, 111, 112, 120, 121, 122) and value == 0:
+        raise ValueError(f"${number} ({what}) must be > 0: the axis could not move")
+    return value
+
+
+def format_setting(number: int, value: float) -> str:
+    """The ``$N=V`` line that writes ``value`` (integers without decimals, others to 3)."""
+    if SETTINGS.get(number, ("", ""))[1] in _WHOLE:
+        return f"${number}={int(value)}"
+    return f"${number}={value:.3f}".rstrip("0").rstrip(".")
+
+
 #: Machine states a status report may start with (GRBL 1.1 interface.md).
 STATES = frozenset({"Idle", "Run", "Hold", "Jog", "Alarm", "Door", "Check", "Home", "Sleep"})
 

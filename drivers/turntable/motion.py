@@ -110,6 +110,17 @@ def min_duration(distance: float, accel: float, max_rate: float) -> float:
     return Trapezoid(abs(distance), max_rate, accel).duration
 
 
+def cruise_needed(distance: float, seconds: float, accel: float) -> float | None:
+    """Cruise speed (deg/s) a rest-to-rest move of ``distance`` deg needs to last ``seconds`` at
+    ``accel`` deg/s^2, with no max rate in the way; ``None`` when the acceleration is too low for
+    any speed (``accel * seconds^2 < 4 * distance``: the triangular profile is already too slow)."""
+    d = abs(distance)
+    disc = accel * accel * seconds * seconds - 4 * accel * d
+    if disc < 0:
+        return None
+    return (accel * seconds - math.sqrt(disc)) / 2
+
+
 def cruise_for_duration(distance: float, seconds: float, accel: float, max_rate: float) -> float:
     """Cruise speed (deg/s) for which a rest-to-rest move of ``distance`` deg lasts ``seconds``.
 

@@ -21,6 +21,14 @@ Faults (:meth:`SimulatedTurntable.inject`, or :class:`Faults` at construction):
 - noise: garbage bytes around (or inside) the next N status reports.
 - drop_ok: the next N ``ok`` answers are never sent.
 - alarm: an asynchronous ``ALARM:N`` (the platter halts and the firmware locks).
+- homing_alarm: every homing cycle fails with ``ALARM:N`` (8 or 9), then the ``ok`` of ``$H``,
+  then a reset banner (0 makes homing work again).
+- hang: the controller stops answering anything (the pty stays: a crashed board on a USB adapter).
+- corrupt: the next status reports damaged, one kind each (``byte``, ``cut``, ``digit``).
+
+``factory=True`` boots the firmware with GRBL 1.1h's own defaults and a fresh EEPROM, as a new
+controller (or grbl-sim) comes: ``$110=500`` deg/min, ``$120=10`` deg/s^2, homing off, no switch
+(see :mod:`.firmware`).
 
 Run it alone with ``python -m drivers.turntable.simulator --link PATH [--time-scale K]`` (or the
 station CLI's ``station turntable-sim``); it serves until SIGINT or SIGTERM.
@@ -41,7 +49,7 @@ import tty
 from dataclasses import dataclass
 from pathlib import Path
 
-from .firmware import Firmware
+from .firmware import CORRUPTIONS, Firmware
 
 log = logging.getLogger(__name__)
 
@@ -55,15 +63,17 @@ class Faults:
     outage: float = 1.0
     noise: int = 0
     drop_ok: int = 0
+    homing_alarm: int | None = None  # None: the firmware's own (factory: 8), 0: homing works
 
 
 class SimulatedTurntable:
     """A GRBL 1.1 turntable on a pty at ``link`` (see the module docstring).
 
     ``time_scale``: simulated seconds per host second. ``settings``: GRBL ``$N`` values overriding
-    :data:`~.firmware.DEFAULT_SETTINGS` (X in degrees). ``boot_delay``: host seconds from a client
-    opening the port to the banner. ``reset_on_open``: reboot when a client opens the port, as an
-    Arduino does. ``seed``: for the noise bytes.
+    :data:`~.firmware.DEFAULT_SETTINGS` (X in degrees), or :data:`~.firmware.FACTORY_SETTINGS`
+    with ``factory``. ``boot_delay``: host seconds from a client opening the port to the banner.
+    ``reset_on_open``: reboot when a client opens the port, as an Arduino does. ``seed``: for the
+    noise bytes.
     """
 
     def __init__(
@@ -76,6 +86,7 @@ class SimulatedTurntable:
         boot_delay: float = 0.1,
         reset_on_open: bool = True,
         seed: int = 0,
+        factory: bool = False,
     ):
         if time_scale <= 0:
             raise ValueError(f"time_scale must be positive, got {time_scale}")
@@ -83,7 +94,7 @@ class SimulatedTurntable:
         self.time_scale = float(time_scale)
         self.boot_delay = boot_delay
         self.reset_on_open = reset_on_open
-        self.firmware = Firmware(settings, seed=seed)
+        self.firmware = Firmware(settings, seed=seed, factory=factory)
         self._faults = faults or Faults()
         self._lock = threading.RLock()
         self._thread: threading.Thread | None = None
@@ -140,6 +151,8 @@ class SimulatedTurntable:
             self.firmware.disconnect_at_deg = f.disconnect_at_deg
             self.firmware.noise = f.noise
             self.firmware.drop_ok = f.drop_ok
+            if f.homing_alarm is not None:
+                self.firmware.homing_alarm = f.homing_alarm or None
         self._open_pty()
         self._running = True
         self._thread = threading.Thread(target=self._serve, name=f"grbl-sim {self.link}", daemon=True)
@@ -176,6 +189,9 @@ class SimulatedTurntable:
         noise: int | None = None,
         drop_ok: int | None = None,
         alarm: int | None = None,
+        homing_alarm: int | None = None,
+        hang: bool | None = None,
+        corrupt: tuple[str, ...] | list[str] | None = None,
     ) -> None:
         """Arm faults now.
 
@@ -184,6 +200,9 @@ class SimulatedTurntable:
         ``disconnect_at_deg`` when the platter passes that angle, for ``outage`` seconds.
         ``noise=N`` garbles the next N status reports, ``drop_ok=N`` swallows the next N ``ok``.
         ``alarm=N`` halts the platter and pushes ``ALARM:N`` (1 = hard limit) now.
+        ``homing_alarm=N`` fails every homing cycle with ``ALARM:N`` (0: homing works).
+        ``hang=True`` silences the controller (``False`` brings it back as it was).
+        ``corrupt=("byte", "digit", ...)`` damages the next status reports, one kind each.
         """
         with self._lock:
             fw, now = self.firmware, self.sim_time()
@@ -204,6 +223,15 @@ class SimulatedTurntable:
                 fw.drop_ok = drop_ok
             if alarm is not None:
                 self._write(fw.raise_alarm(alarm, now))
+            if homing_alarm is not None:
+                fw.homing_alarm = homing_alarm or None
+            if hang is not None:
+                fw.hung = hang
+            if corrupt is not None:
+                for kind in corrupt:
+                    if kind not in CORRUPTIONS:
+                        raise ValueError(f"unknown corruption {kind!r} (one of {CORRUPTIONS})")
+                fw.corrupt.extend(corrupt)
         self._wake()
 
     # ------------------------------------------------------------------ pty
@@ -369,8 +397,10 @@ class SimulatedTurntable:
             self._write(self.firmware.receive(data, self.sim_time()))
 
 
-def main(link: str, time_scale: float = 1.0, faults: Faults | None = None) -> int:
-    """Serve a simulated turntable at ``link`` until SIGINT or SIGTERM; returns the exit status."""
+def main(link: str, time_scale: float = 1.0, faults: Faults | None = None,
+         factory: bool = False) -> int:
+    """Serve a simulated turntable at ``link`` until SIGINT or SIGTERM (``factory``: with GRBL's
+    own default settings); returns the exit status."""
     stop = threading.Event()
 
     def on_signal(signum: int, frame: object) -> None:
@@ -378,7 +408,7 @@ def main(link: str, time_scale: float = 1.0, faults: Faults | None = None) -> in
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        with SimulatedTurntable(link, time_scale, faults=faults) as sim:
+        with SimulatedTurntable(link, time_scale, faults=faults, factory=factory) as sim:
             print(f"simulated GRBL 1.1 turntable at {sim.port} "
                   f"(time scale {time_scale:g}); Ctrl-C to stop", flush=True)
             while not stop.wait(0.5):
@@ -404,11 +434,17 @@ def _cli(argv: list[str] | None = None) -> int:
                         help="seconds the cable stays pulled (default 1.0)")
     parser.add_argument("--noise", type=int, default=0, metavar="N", help="garble the first N status reports")
     parser.add_argument("--drop-ok", type=int, default=0, metavar="N", help="never send the first N ok")
+    parser.add_argument("--factory", action="store_true",
+                        help="GRBL 1.1h's own default settings ($110=500, $120=10, homing off), as a "
+                             "new controller comes")
+    parser.add_argument("--homing-alarm", type=int, metavar="N",
+                        help="fail every homing cycle with ALARM:N (0: homing works)")
     parser.add_argument("-v", "--verbose", action="store_true", help="log connections and faults")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING)
-    faults = Faults(args.stall_at, args.disconnect_at, args.outage, args.noise, args.drop_ok)
-    return main(args.link, args.time_scale, faults)
+    faults = Faults(args.stall_at, args.disconnect_at, args.outage, args.noise, args.drop_ok,
+                    args.homing_alarm)
+    return main(args.link, args.time_scale, faults, args.factory)
 
 
 if __name__ == "__main__":
