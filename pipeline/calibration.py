@@ -18,10 +18,13 @@ Units: metres, degrees in reports.  Frames: OpenCV camera frame (x right, y down
 from __future__ import annotations
 
 import dataclasses
+import json
+from pathlib import Path
 
 import numpy as np
 
 from pipeline.body.model import rodrigues
+from pipeline.folders import write_json_atomic
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,8 +76,12 @@ class AxisCalibration:
     angles_deg: list[float]
 
     def camera_to_turntable(self) -> np.ndarray:
-        """(4, 4) transform from the camera frame to the turntable frame (origin at the platter
-        centre, +Y up the axis, +Z towards the camera)."""
+        """(4, 4) ``T_turntable_camera``: maps camera coordinates into turntable coordinates
+        (origin at the platter centre, +Y up the axis, +Z towards the camera).
+
+        It is also the camera's pose in the turntable frame: its translation is the camera's
+        position there (about (0, 1.0, 1.7) m on the virtual rig).  This is the matrix a Rotation
+        manifest stores as ``camera_to_turntable``; pass it as it is, never its inverse."""
         y = self.direction / np.linalg.norm(self.direction)
         to_cam = -self.centre  # from the centre towards the camera (at the camera origin)
         z = to_cam - (to_cam @ y) * y
@@ -98,7 +105,67 @@ class AxisCalibration:
 
     @classmethod
     def from_dict(cls, d: dict) -> AxisCalibration:
-        return cls(np.asarray(d["direction"], float), np.asarray(d["centre_m"], float), float(d["residual_mm"]), int(d["views"]), list(d["angles_deg"]))
+        """The calibration from a document's fields; ``ValueError`` naming what is missing or
+        not finite (the stored ``camera_to_turntable`` is derived, so it is not read back)."""
+        try:
+            direction = np.asarray(d["direction"], float)
+            centre = np.asarray(d["centre_m"], float)
+            residual, views, angles = float(d["residual_mm"]), int(d["views"]), [float(a) for a in d["angles_deg"]]
+        except KeyError as e:
+            raise ValueError(f"axis calibration lacks {e.args[0]!r}") from None
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"axis calibration has a malformed field ({e})") from None
+        if direction.shape != (3,) or centre.shape != (3,):
+            raise ValueError("axis calibration: direction and centre_m must be 3-vectors")
+        if not (np.all(np.isfinite(direction)) and np.all(np.isfinite(centre)) and np.isfinite(residual)):
+            raise ValueError("axis calibration: values must be finite")
+        if np.linalg.norm(direction) < 1e-6:
+            raise ValueError("axis calibration: direction must not be zero")
+        return cls(direction, centre, residual, views, angles)
+
+
+# --- the calibration document on disk -------------------------------------------------------------
+#
+# One JSON object: ``kind`` (CALIBRATION_KIND), ``created`` (ISO 8601, UTC), the AxisCalibration's
+# fields (``direction`` unit axis and ``centre_m`` platter centre in the OpenCV camera frame,
+# metres; ``residual_mm``; ``views``; ``angles_deg``), the derived ``camera_to_turntable``
+# (T_turntable_camera, see AxisCalibration.camera_to_turntable) and free-form provenance
+# (``camera``, ``turntable_port``).  A Rotation records the whole document as its ``axis``.
+
+CALIBRATION_KIND = "layerscan.axis_calibration"
+
+
+def calibration_document(cal: AxisCalibration, created: str, extra: dict | None = None) -> dict:
+    """The JSON document for ``cal``, made at ``created`` (ISO 8601), with provenance ``extra``."""
+    return {"kind": CALIBRATION_KIND, "created": created, **cal.to_dict(), **(extra or {})}
+
+
+def calibration_from_document(doc: object) -> AxisCalibration:
+    """The calibration in a document; ``ValueError`` saying what is wrong with it."""
+    if not isinstance(doc, dict) or doc.get("kind") != CALIBRATION_KIND:
+        raise ValueError(f"not an axis calibration: expected kind = {CALIBRATION_KIND} (as `station calibrate` writes)")
+    return AxisCalibration.from_dict(doc)
+
+
+def write_calibration(doc: dict, path: str | Path) -> None:
+    """Write a calibration document to ``path`` atomically (a reader sees the old file or the new)."""
+    calibration_from_document(doc)  # never store one that cannot be read back
+    write_json_atomic(path, doc)
+
+
+def read_calibration(path: str | Path) -> tuple[AxisCalibration, dict]:
+    """(calibration, document) from a file; ``ValueError`` naming the file and the problem."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read the calibration ({e.strerror})") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from None
+    try:
+        return calibration_from_document(doc), doc
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
 
 
 def detect_board(image: np.ndarray, camera_matrix: np.ndarray, spec: BoardSpec, min_corners: int = 6) -> BoardPose | None:

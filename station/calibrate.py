@@ -6,9 +6,6 @@ axis (:mod:`pipeline.calibration`).  The result is stored as JSON with its date.
 from __future__ import annotations
 
 import datetime
-import json
-import os
-import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -19,7 +16,17 @@ from drivers.camera.base import Camera
 from drivers.turntable import Turntable
 from drivers.turntable.grbl import SETTING_ACCELERATION, SETTING_MAX_RATE
 from drivers.turntable.motion import min_duration
-from pipeline.calibration import AxisCalibration, BoardSpec, axis_from_poses, detect_board, refine_axis, refine_with_depth
+from pipeline.calibration import (
+    AxisCalibration,
+    BoardSpec,
+    axis_from_poses,
+    calibration_document,
+    detect_board,
+    read_calibration,
+    refine_axis,
+    refine_with_depth,
+    write_calibration,
+)
 
 
 class CalibrationError(RuntimeError):
@@ -90,19 +97,12 @@ def calibrate_axis(
 
 
 def save_calibration(cal: AxisCalibration, path: str | Path, extra: dict | None = None) -> dict:
-    """Write the calibration atomically as JSON, with the time it was made."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    doc = {"kind": "layerscan.axis_calibration", "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"), **cal.to_dict(), **(extra or {})}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w") as f:
-        json.dump(doc, f, indent=1)
-    os.replace(tmp, path)
+    """Write the calibration document (:func:`pipeline.calibration.calibration_document`) atomically, dated now."""
+    doc = calibration_document(cal, datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"), extra)
+    write_calibration(doc, path)
     return doc
 
 
 def load_calibration(path: str | Path) -> tuple[AxisCalibration, dict]:
-    doc = json.loads(Path(path).read_text())
-    if doc.get("kind") != "layerscan.axis_calibration":
-        raise ValueError(f"{path} is not an axis calibration")
-    return AxisCalibration.from_dict(doc), doc
+    """(calibration, document) from a file; ``ValueError`` naming the file and the problem."""
+    return read_calibration(path)

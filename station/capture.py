@@ -3,7 +3,8 @@
 A Rotation on disk (written to a temporary folder beside its destination and renamed into place
 only when complete, so a crash or a failed rotation never leaves a half-written one)::
 
-    ROTATION_DIR/manifest.json      intrinsics, extrinsics, axis, per-frame time and angle, stats
+    ROTATION_DIR/manifest.json      intrinsics, camera pose, axis, per-frame time and angle, stats
+                                    (the format: :mod:`pipeline.rotation`)
     ROTATION_DIR/depth/000123.png   uint16 PNG, millimetres along the optical axis, 0 = no depth
     ROTATION_DIR/color/000123.jpg   RGB colour, aligned to the depth pixel for pixel
 
@@ -22,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
-import json
 import os
 import shutil
 import tempfile
@@ -40,9 +40,7 @@ from drivers.turntable import Turntable, TurntableError
 from drivers.turntable.driver import RotationJob, RotationRecord
 from drivers.turntable.grbl import SETTING_ACCELERATION
 from drivers.turntable.motion import Trapezoid
-
-ROTATION_KIND = "layerscan.rotation"
-
+from pipeline.rotation import rotation_manifest, write_rotation_manifest
 
 class CaptureError(RuntimeError):
     """The rotation could not be captured; nothing was written.  The message says why."""
@@ -320,48 +318,40 @@ def capture_rotation(
         if span < abs(settings.degrees) - 2 * settings.max_angle_gap_deg:
             warnings.append(f"frames cover only {span:.1f} of {abs(settings.degrees):.0f} degrees")
 
-        K = camera.intrinsics
-        ext = camera.extrinsics
-        manifest = {
-            "kind": ROTATION_KIND,
-            "version": 1,
-            "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-            "units": {"depth": "uint16 millimetres along the optical axis, 0 = none", "t": "seconds on the turntable clock since the start", "angle": "degrees turned since the start"},
-            "intrinsics": K.to_dict(),
-            "camera_to_turntable": None if ext is None else ext.tolist(),
-            "axis": axis,
-            "turntable": {
-                "commanded_deg": record.commanded_deg,
-                "seconds": record.seconds,
-                "feed_deg_per_min": record.feed_deg_per_min,
-                "start_angle_deg": record.start_angle_deg,
-                "end_angle_deg": record.end_angle_deg,
-                "time_scale": settings.time_scale,
-                "status_samples": [[round((t - t_start) * settings.time_scale, 4), round(a, 4)] for t, a in samples],
-            },
-            "stats": {
-                "frames": len(kept),
-                "dropped_frames": dropped,
-                "angle_span_deg": round(span, 3),
-                "duration_s": round(duration, 3),
-                "frames_per_second": round((len(kept) - 1) / duration, 2) if duration > 0 else 0.0,
-                "max_angle_gap_deg": round(float(gaps.max()), 3) if len(gaps) else None,
-            },
-            "warnings": warnings,
-            "frames": [
-                {"index": int(f.index), "t": round(float(t), 5), "angle_deg": round(float(a), 4), "depth": d, "color": c}
-                | ({"truth_angle_deg": round(direction * (f.truth["platter_angle_deg"] - record.start_angle_deg), 4)} if f.truth and "platter_angle_deg" in f.truth else {})
-                for (f, d, c), t, a in zip(kept, t_turn, angles)
-            ],
-            **(metadata or {}),
+        frame_docs = [
+            {"index": int(f.index), "t": round(float(t), 5), "angle_deg": round(float(a), 4), "depth": d, "color": c}
+            | ({"truth_angle_deg": round(direction * (f.truth["platter_angle_deg"] - record.start_angle_deg), 4)} if f.truth and "platter_angle_deg" in f.truth else {})
+            for (f, d, c), t, a in zip(kept, t_turn, angles)
+        ]  # fmt: skip
+        turn = {
+            "commanded_deg": record.commanded_deg,
+            "seconds": record.seconds,
+            "feed_deg_per_min": record.feed_deg_per_min,
+            "start_angle_deg": record.start_angle_deg,
+            "end_angle_deg": record.end_angle_deg,
+            "time_scale": settings.time_scale,
+            "status_samples": [[round((t - t_start) * settings.time_scale, 4), round(a, 4)] for t, a in samples],
         }
+        stats = {
+            "frames": len(kept),
+            "dropped_frames": dropped,
+            "angle_span_deg": round(span, 3),
+            "duration_s": round(duration, 3),
+            "frames_per_second": round((len(kept) - 1) / duration, 2) if duration > 0 else 0.0,
+            "max_angle_gap_deg": round(float(gaps.max()), 3) if len(gaps) else None,
+        }
+        manifest = rotation_manifest(
+            intrinsics=camera.intrinsics.to_dict(), camera_to_turntable=camera.extrinsics, axis=axis,
+            created=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            turntable=turn, stats=stats, warnings=warnings, frames=frame_docs, extra=metadata,
+        )  # fmt: skip
         # Frames outside the turn were written too; remove their files.
         kept_ids = {id(f) for f, _, _ in kept}
         for f, d, c in frames:
             if id(f) not in kept_ids:
                 (tmp / d).unlink(missing_ok=True)
                 (tmp / c).unlink(missing_ok=True)
-        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
+        write_rotation_manifest(tmp, manifest)
         os.replace(tmp, out_dir)
         report({"phase": "written", "angle_deg": span, "fraction": 1.0, "frames": len(kept), "path": str(out_dir)})
         return manifest

@@ -78,6 +78,7 @@ def capture(
     time_scale: Annotated[float, typer.Option(help="Turntable seconds per host second (simulated turntable only).")] = 1.0,
     seconds: Annotated[float, typer.Option(help="Duration of the revolution on the turntable's clock.")] = 30.0,
     fps: Annotated[float, typer.Option(help="Camera frames per second (turntable clock).")] = 30.0,
+    axis: Annotated[Optional[Path], typer.Option(help="Axis calibration JSON (station calibrate) to record in the rotation: its camera pose where the camera does not know its own (a real camera).")] = None,
 ) -> None:
     """Record one rotation: turn the platter once while streaming RGBD frames; write it to OUT atomically."""
     from drivers.camera.base import CameraError
@@ -90,6 +91,14 @@ def capture(
     if turntable != "simulated" and time_scale != 1.0:
         _fail("--time-scale only applies to the simulated turntable")
     settings = CaptureSettings(seconds=seconds, time_scale=time_scale)
+    axis_doc = None
+    if axis is not None:
+        from station.calibrate import load_calibration
+
+        try:
+            _, axis_doc = load_calibration(axis)
+        except ValueError as e:
+            _fail(str(e))
     try:
         with open_turntable(turntable, time_scale) as (tt, sim):
             cam = open_camera(camera, tt, sim, time_scale=time_scale, fps=fps)
@@ -103,7 +112,7 @@ def capture(
                         state["done"] += step
                     bar.label = f"turning {p['angle_deg']:6.1f} deg, {p['frames']} frames"
 
-                manifest = capture_rotation(cam, tt, out, settings, progress=progress, metadata={"camera": camera, "turntable_port": turntable})
+                manifest = capture_rotation(cam, tt, out, settings, progress=progress, axis=axis_doc, metadata={"camera": camera, "turntable_port": turntable})
     except (CaptureError, CameraError, TurntableError, ValueError, FileExistsError, FileNotFoundError) as e:
         _fail(str(e), code=1)
     st = manifest["stats"]
@@ -139,7 +148,7 @@ def calibrate(
 def fuse(
     rotation_dir: Annotated[Path, typer.Argument(help="A Rotation (station capture) or a plain folder: intrinsics.json + angles.csv + depth/*.png (see README).")],
     out: Annotated[Path, typer.Option(help="Scan PLY to write; its metadata goes beside it as .json.")],
-    axis: Annotated[Optional[Path], typer.Option(help="Axis calibration JSON (station calibrate) to use instead of the rotation's camera pose.")] = None,
+    axis: Annotated[Optional[Path], typer.Option(help="Axis calibration JSON (station calibrate): the camera pose, instead of the rotation's own or the one recorded in it at capture.")] = None,
     voxel_size: Annotated[float, typer.Option(help="TSDF voxel size, metres.")] = 0.004,
     frame_step: Annotated[int, typer.Option(help="Integrate every n-th frame.")] = 2,
     icp_every: Annotated[int, typer.Option(help="Refine the motor angle by axis-constrained ICP on every n-th integrated frame (0 = off).")] = 0,
@@ -151,23 +160,22 @@ def fuse(
     from pipeline.fusion import FusionSettings, fuse_rotation, write_scan
     from pipeline.rotation import RotationError, read_rotation
 
-    T = None
+    cal = None
     if axis is not None:
         from station.calibrate import load_calibration
 
         try:
             cal, _ = load_calibration(axis)
-        except (OSError, ValueError, KeyError) as e:
-            _fail(f"{axis}: {e}")
-        T = np.linalg.inv(cal.camera_to_turntable())
+        except ValueError as e:
+            _fail(str(e))
     if voxel_size <= 0 or frame_step < 1 or icp_every < 0:
         _fail("--voxel-size must be > 0, --frame-step >= 1, --icp-every >= 0")
     settings = _dc.replace(FusionSettings(), voxel_size=voxel_size, frame_step=frame_step, icp_every=icp_every, target_vertices=target_vertices)
     try:
-        rotation = read_rotation(rotation_dir, camera_to_turntable=T)
+        rotation = read_rotation(rotation_dir, axis=cal)
         with typer.progressbar(length=len(rotation), label="fusing", show_eta=False) as bar:
             scan = fuse_rotation(rotation, settings, progress=lambda i, n: bar.update(1))
-        meta = write_scan(scan, out, {"rotation": str(rotation_dir)})
+        meta = write_scan(scan, out, {"rotation": str(rotation_dir), "camera_pose": rotation.pose_source})
     except (RotationError, ValueError, OSError) as e:
         _fail(str(e), code=1)
     drift = meta["loop_drift_deg"]

@@ -1,7 +1,12 @@
 """The booth's devices from their specs: ``--camera virtual:SUBJECT_DIR[:LAYER] | virtual:board |
-oakd[:DEVICE_ID]``
-and ``--turntable simulated | PORT``.  The virtual camera sees the platter where the (simulated or
-real) turntable really is.
+oakd[:DEVICE_ID]`` and ``--turntable simulated | PORT``.
+
+As at a real booth, the simulated firmware and the virtual camera's sensor run in processes of
+their own (:class:`~drivers.turntable.sim_process.SimulatorProcess`, the camera's render process),
+so the capture's process keeps only the driver's serial reader and the frame writing.  The virtual
+camera renders each frame at the platter angle of its own exposure time: the simulator's true
+angle, or with a real controller the driver's angle interpolated between status reports (the
+frame waits for the report after it, so the image agrees with the angle the capture records).
 """
 
 from __future__ import annotations
@@ -40,13 +45,13 @@ def open_turntable(spec: str, time_scale: float = 1.0) -> Iterator[tuple[Turntab
 
     Yields (turntable driver, simulator or None).
     """
-    from drivers.turntable import SimulatedTurntable
+    from drivers.turntable.sim_process import SimulatorProcess
 
     with contextlib.ExitStack() as stack:
         sim = None
         if spec == "simulated":
             link = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="layerscan-tt-"))) / "turntable"
-            sim = stack.enter_context(SimulatedTurntable(link=str(link), time_scale=time_scale))
+            sim = stack.enter_context(SimulatorProcess(link=str(link), time_scale=time_scale))
             port = sim.port
         else:
             port = spec
@@ -61,7 +66,7 @@ def open_turntable(spec: str, time_scale: float = 1.0) -> Iterator[tuple[Turntab
 
 def open_camera(spec: str, turntable: Turntable, simulator=None, time_scale: float = 1.0, fps: float = 30.0, seed: int = 0) -> Camera:
     """A camera for ``spec`` (not yet opened).  A virtual camera follows the simulator's true platter
-    angle when there is one, else the driver's latest reported angle."""
+    angle when there is one, else the driver's angle at each frame's exposure time."""
     kind, arg, layer = parse_camera_spec(spec)
     if kind in ("virtual", "virtual-board"):
         from drivers.camera.virtual import CharucoTarget, VirtualCamera, VirtualScene
@@ -70,12 +75,11 @@ def open_camera(spec: str, turntable: Turntable, simulator=None, time_scale: flo
         if simulator is not None:
             angle = simulator.position_at
         else:
-            def angle(t: float) -> float:
+            def angle(t: float) -> float | None:
                 try:
                     return float(turntable.angle_at(t))
-                except ValueError:  # after the last status report: the latest angle
-                    a = turntable.angle_deg
-                    return 0.0 if a is None else a
+                except ValueError:  # no status report after t yet: the camera waits for one
+                    return None
         # The board needs anti-aliased colour for sub-pixel corners.
         return VirtualCamera(scene, angle, fps=fps, time_scale=time_scale, seed=seed, supersample=3 if kind == "virtual-board" else 1)
     from drivers.camera.oakd import OakD

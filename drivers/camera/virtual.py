@@ -19,8 +19,8 @@ but never changes what they show or when they were taken.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
-import queue
 import threading
 import time
 from collections.abc import Callable
@@ -29,7 +29,8 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
-from drivers.camera.base import Camera, CameraError, Intrinsics, RGBDFrame
+from drivers.camera.base import Camera, CameraDisconnected, CameraError, Intrinsics, RGBDFrame
+from drivers.child import start_child, stop_child
 from pipeline.calibration import BoardSpec
 from pipeline.rotation import platter_rotation
 
@@ -170,6 +171,7 @@ class VirtualScene:
     """
 
     def __init__(self, meshes: list[tuple[np.ndarray, np.ndarray, np.ndarray]], board: CharucoTarget | None = None):
+        self._meshes = [(np.asarray(v), np.asarray(f), np.asarray(c)) for v, f, c in meshes]
         self._turning = o3d.t.geometry.RaycastingScene()
         self._room = o3d.t.geometry.RaycastingScene()
         colors = []
@@ -195,6 +197,10 @@ class VirtualScene:
         self._room_colors = np.array([c for _, _, c in room], dtype=np.float32)
         self._turning_colors = self._turning_colors.astype(np.float32)
         self._view_cache = None
+
+    def __reduce__(self):
+        # Ray-casting scenes do not pickle: a render process rebuilds them from the meshes.
+        return (VirtualScene, (self._meshes, self.board))
 
     @classmethod
     def from_subject(cls, subject_dir: str | Path, layer: int, board: CharucoTarget | None = None) -> VirtualScene:
@@ -354,13 +360,101 @@ def default_rig(mount: str = "portrait") -> tuple[Intrinsics, np.ndarray]:
     return K, pose
 
 
+#: How far the renderer may work ahead of the reader, frames (bounds the memory of a backlog).
+RENDER_AHEAD = 3
+
+
+class _InlineRenderer:
+    """Renders in the reading thread (for short unit tests; holds the interpreter lock while it casts rays)."""
+
+    def __init__(self, scene: VirtualScene, K: Intrinsics, pose: np.ndarray, noise: StereoNoise | None, seed: int, supersample: int):
+        self._args = (scene, K, pose, noise, np.random.default_rng(seed), supersample)
+        self._queue: collections.deque[float] = collections.deque()
+
+    def submit(self, angle: float) -> None:
+        self._queue.append(angle)
+
+    def result(self, timeout: float) -> tuple[np.ndarray, np.ndarray]:
+        scene, K, pose, noise, rng, supersample = self._args
+        return scene.render(K, pose, self._queue.popleft(), noise, rng, supersample=supersample)
+
+    def close(self) -> None:
+        self._queue.clear()
+
+
+def _render_main(conn) -> None:
+    """The render process: after its set-up message, one (depth, colour) per angle received, in
+    order, until None."""
+    scene, K, pose, noise, seed, supersample = conn.recv()
+    rng = np.random.default_rng(seed)
+    conn.send("ready")
+    while True:
+        try:
+            angle = conn.recv()
+        except EOFError:
+            return
+        if angle is None:
+            return
+        try:
+            conn.send(scene.render(K, pose, angle, noise, rng, supersample=supersample))
+        except Exception as e:  # the reader raises it as a CameraError
+            conn.send(f"{type(e).__name__}: {e}")
+
+
+class _ProcessRenderer:
+    """Renders in a process of its own (:mod:`drivers.child`), as a real camera's sensor works beside the host:
+    ray casting holds the interpreter lock for 70-150 ms at a time, which in the capture's process
+    starves the turntable driver's reader on a busy host."""
+
+    def __init__(self, scene: VirtualScene, K: Intrinsics, pose: np.ndarray, noise: StereoNoise | None, seed: int, supersample: int):
+        self._proc, self._conn = start_child("drivers.camera.virtual:_render_main")
+        try:
+            self._conn.send((scene, K, pose, noise, seed, supersample))
+            ready = self._conn.poll(120.0) and self._conn.recv() == "ready"
+        except (EOFError, OSError):
+            ready = False
+        if not ready:
+            self.close()
+            raise CameraError("the virtual camera's render process did not start")
+
+    def submit(self, angle: float) -> None:
+        try:
+            self._conn.send(float(angle))
+        except OSError as e:
+            raise CameraDisconnected(f"the virtual camera's render process went away: {e}") from e
+
+    def result(self, timeout: float) -> tuple[np.ndarray, np.ndarray]:
+        try:
+            if not self._conn.poll(max(0.0, timeout)):
+                if self._proc.poll() is not None:
+                    raise CameraDisconnected("the virtual camera's render process died")
+                raise TimeoutError(f"no frame rendered within {timeout:.1f} s")
+            out = self._conn.recv()
+        except (EOFError, OSError) as e:
+            raise CameraDisconnected(f"the virtual camera's render process went away: {e}") from e
+        if isinstance(out, str):
+            raise CameraError(f"the virtual camera could not render a frame: {out}")
+        return out
+
+    def close(self) -> None:
+        stop_child(self._proc, self._conn)
+
+
 class VirtualCamera(Camera):
     """A camera that renders a :class:`VirtualScene` at the platter angle of each exposure.
 
+    Each frame is rendered at the angle of its own exposure time: ``platter_angle(t)`` is asked for
+    every exposure and may answer None while the angle at ``t`` is not known yet (a real
+    turntable's next status report has not come in); the frame then waits for it, up to
+    ``angle_wait`` host seconds, before it is rendered, so its image agrees with the angle a
+    capture records for it.  (After that it takes the last angle known and counts the frame in
+    :attr:`late_angles`.)
+
     Args:
         scene: what it sees.
-        platter_angle: callable giving the platter's angle (degrees) at a host monotonic time
-            (the simulated turntable's true position, or a real turntable driver's live angle).
+        platter_angle: callable giving the platter's angle (degrees) at a host monotonic time, or
+            None while it is not known yet (the simulated turntable's true position, or a real
+            turntable driver's angle interpolated between its status reports).
         fps: frames per simulated second.
         time_scale: simulated seconds per host second (the simulated turntable's factor).
         mount: ``portrait`` or ``landscape`` (see :func:`default_rig`).
@@ -369,12 +463,17 @@ class VirtualCamera(Camera):
         max_backlog: frames exposed but not yet read before the camera reports an overrun.
         supersample: colour rays per pixel side (see :meth:`VirtualScene.render`); 3 for
             calibration, where sub-pixel corners matter.
+        knows_pose: report the rig's pose as :attr:`extrinsics`; False behaves as a real camera,
+            whose pose on the turntable only an axis calibration gives.
+        separate_process: render in a process of its own (the default, as a real camera's sensor
+            works apart from the host); False renders in the reading thread.
+        angle_wait: host seconds a frame waits for its angle to become known.
     """
 
     def __init__(
         self,
         scene: VirtualScene,
-        platter_angle: Callable[[float], float],
+        platter_angle: Callable[[float], float | None],
         fps: float = 30.0,
         time_scale: float = 1.0,
         mount: str = "portrait",
@@ -382,6 +481,9 @@ class VirtualCamera(Camera):
         seed: int = 0,
         max_backlog: int = 200_000,
         supersample: int = 1,
+        knows_pose: bool = True,
+        separate_process: bool = True,
+        angle_wait: float = 2.0,
     ):
         if fps <= 0 or time_scale <= 0:
             raise ValueError("fps and time_scale must be > 0")
@@ -390,10 +492,20 @@ class VirtualCamera(Camera):
         self.fps = fps
         self.time_scale = time_scale
         self.noise = noise
+        self.seed = seed
         self.supersample = supersample
+        self.knows_pose = knows_pose
+        self.separate_process = separate_process
+        self.angle_wait = angle_wait
+        #: Frames whose angle was not known within ``angle_wait`` (rendered at the last one known).
+        self.late_angles = 0
         self._K, self._pose = default_rig(mount)
-        self._rng = np.random.default_rng(seed)
-        self._exposures: queue.Queue = queue.Queue(maxsize=max_backlog)
+        self._max_backlog = max_backlog
+        self._exposed: collections.deque[tuple[int, float, float | None]] = collections.deque()
+        self._cond = threading.Condition()
+        self._inflight: collections.deque[tuple[int, float, float]] = collections.deque()
+        self._renderer: _InlineRenderer | _ProcessRenderer | None = None
+        self._last_angle = 0.0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._overrun = False
@@ -403,67 +515,113 @@ class VirtualCamera(Camera):
         return self._K
 
     @property
-    def extrinsics(self) -> np.ndarray:
-        return self._pose.copy()
+    def extrinsics(self) -> np.ndarray | None:
+        """(4, 4) T_turntable_camera of the rig (None when ``knows_pose`` is False)."""
+        return self._pose.copy() if self.knows_pose else None
 
     def open(self) -> None:
         if self._thread is not None:
             return
+        make = _ProcessRenderer if self.separate_process else _InlineRenderer
+        self._renderer = make(self.scene, self._K, self._pose, self.noise, self.seed, self.supersample)
         self._stop.clear()
         self._thread = threading.Thread(target=self._expose, name="virtual-camera", daemon=True)
         self._thread.start()
 
     def close(self) -> None:
         self._stop.set()
+        with self._cond:
+            self._cond.notify_all()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
         self._thread = None
+        if self._renderer is not None:
+            self._renderer.close()
+        self._renderer = None
+        self._inflight.clear()
+        self._exposed.clear()
 
     def _expose(self) -> None:
+        """The exposure timeline: frame k at t0 + k / (fps * time_scale) host seconds."""
         period = 1.0 / (self.fps * self.time_scale)
         t0 = time.monotonic()
         k = 0
         while not self._stop.is_set():
             t_k = t0 + k * period
             delay = t_k - time.monotonic()
-            if delay > 0:
-                self._stop.wait(delay)
-                if self._stop.is_set():
-                    return
-            try:
-                angle = float(self.platter_angle(t_k))
-            except Exception:  # the turntable went away: the camera keeps its timeline
-                angle = float("nan")
-            try:
-                self._exposures.put_nowait((k, t_k, angle))
-            except queue.Full:
-                self._overrun = True
+            if delay > 0 and self._stop.wait(delay):
+                return
+            # Asked now, while the moment is current: a simulator knows its true angle at once (and
+            # only the current move's profile); a real turntable's answer comes with its next report.
+            angle = self._angle(t_k, wait=False)
+            with self._cond:
+                if len(self._exposed) >= self._max_backlog:
+                    self._overrun = True
+                else:
+                    self._exposed.append((k, t_k, angle))
+                    self._cond.notify_all()
             k += 1
 
-    def read_after(self, t: float, timeout: float = 5.0) -> RGBDFrame:
-        # Skip older exposures without rendering them.
-        deadline = time.monotonic() + timeout
+    def _angle(self, t_k: float, wait: bool) -> float | None:
+        """The platter angle at ``t_k``; None if not known yet and ``wait`` is False.  Waiting
+        ends ``angle_wait`` s after ``t_k``: then the angle of the frame before (counted late)."""
+        deadline = t_k + self.angle_wait
         while True:
             try:
-                k, t_k, angle = self._exposures.get(timeout=max(0.01, deadline - time.monotonic()))
-            except queue.Empty:
-                raise TimeoutError(f"no frame exposed after t={t:.3f} within {timeout} s") from None
-            if t_k > t:
-                return self._render(k, t_k, angle)
+                angle = self.platter_angle(t_k)
+            except Exception:  # the turntable went away: the camera keeps its timeline
+                angle = None
+            if angle is not None and np.isfinite(angle):
+                return float(angle)
+            if not wait:
+                return None
+            if time.monotonic() > deadline or self._stop.is_set():
+                self.late_angles += 1
+                return self._last_angle
+            time.sleep(0.005)
+
+    def _fill(self, deadline: float) -> None:
+        """Hand exposures to the renderer, in order, while fewer than RENDER_AHEAD are in flight;
+        waits (until ``deadline``) only while nothing is in flight."""
+        while len(self._inflight) < RENDER_AHEAD:
+            must = not self._inflight
+            with self._cond:
+                if not self._exposed and must:
+                    self._cond.wait_for(lambda: self._exposed or self._stop.is_set(), max(0.0, deadline - time.monotonic()))
+                if not self._exposed:
+                    return
+                k, t_k, angle = self._exposed[0]
+            if angle is None:
+                angle = self._angle(t_k, wait=must)
+                if angle is None:
+                    return
+            with self._cond:
+                self._exposed.popleft()
+            self._renderer.submit(angle)
+            self._inflight.append((k, t_k, angle))
+            self._last_angle = angle
 
     def read(self, timeout: float = 2.0) -> RGBDFrame:
-        if self._thread is None:
+        if self._thread is None or self._renderer is None:
             raise CameraError("virtual camera is not open; call open() or use it as a context manager")
         if self._overrun:
             raise CameraError("virtual camera overrun: frames were exposed faster than they were read for too long")
-        try:
-            k, t_k, angle = self._exposures.get(timeout=timeout)
-        except queue.Empty:
-            raise TimeoutError(f"no frame from the virtual camera within {timeout} s") from None
-        return self._render(k, t_k, angle)
-
-    def _render(self, k: int, t_k: float, angle: float) -> RGBDFrame:
-        if not np.isfinite(angle):
-            angle = 0.0
-        depth, color = self.scene.render(self._K, self._pose, angle, self.noise, self._rng, supersample=self.supersample)
+        deadline = time.monotonic() + timeout
+        self._fill(deadline)
+        if not self._inflight:
+            raise TimeoutError(f"no frame from the virtual camera within {timeout} s")
+        k, t_k, angle = self._inflight.popleft()
+        self._fill(0.0)  # keep the renderer busy while the caller works on this frame
+        depth, color = self._renderer.result(max(timeout, 60.0))  # a render takes what it takes
         return RGBDFrame(index=k, t_host=t_k, depth=depth, color=color, truth={"platter_angle_deg": angle})
+
+    def read_after(self, t: float, timeout: float = 5.0) -> RGBDFrame:
+        """The first frame exposed after ``t``; older exposures not yet rendered are skipped."""
+        deadline = time.monotonic() + timeout
+        while True:
+            with self._cond:
+                while self._exposed and self._exposed[0][1] <= t:
+                    self._exposed.popleft()
+            frame = self.read(timeout=max(0.01, deadline - time.monotonic()))
+            if frame.t_host > t:
+                return frame

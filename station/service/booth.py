@@ -34,6 +34,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import sqlalchemy as sa
 
 from station.service import events
@@ -613,6 +614,7 @@ class Booth:
     def _calibrate(self, job_id: int, actor: str) -> None:
         from drivers.camera.base import CameraError
         from drivers.turntable import TurntableError
+        from pipeline.calibration import calibration_document
         from station.calibrate import CalibrationError, calibrate_axis
         from station.rig import open_camera
 
@@ -628,7 +630,7 @@ class Booth:
                         db.execute(sa.update(Job).where(Job.id == job_id).values(progress=min(steps["n"] / 13.0, 0.99), message=line))
 
                 cal = calibrate_axis(cam, tt, progress=say)
-            doc = {"kind": "layerscan.axis_calibration", "created": utcnow().isoformat(timespec="seconds"), **cal.to_dict(), "camera": spec, "turntable_port": self.s.turntable}
+            doc = calibration_document(cal, utcnow().isoformat(timespec="seconds"), {"camera": spec, "turntable_port": self.s.turntable})
             with self.db.write() as db:
                 row = activate_calibration(db, doc, "run", actor)
                 j = db.get(Job, job_id)
@@ -688,20 +690,21 @@ def _frame_surface(depth, K, camera_to_turntable, angle_deg: float, step: int):
 
 
 def _camera_pose(cam, axis: dict | None):
-    """The camera's pose in the turntable frame: the virtual camera knows it; else the axis calibration's."""
-    import numpy as np
+    """(4, 4) T_turntable_camera for the live preview, as the fuse stage will read the Rotation:
+    the camera's own pose where it knows it (the virtual camera), else the axis calibration's
+    (:mod:`pipeline.rotation` states the direction); None when neither is there."""
+    from pipeline.calibration import calibration_from_document
 
     ext = getattr(cam, "extrinsics", None)
     if ext is not None:
         return np.asarray(ext, dtype=np.float64)
-    if isinstance(axis, dict):
-        try:
-            from pipeline.calibration import AxisCalibration
-
-            return np.linalg.inv(AxisCalibration.from_dict(axis).camera_to_turntable())  # as the fuse stage reads it
-        except (KeyError, TypeError, ValueError):
-            return None
-    return None
+    if axis is None:
+        return None
+    try:
+        return calibration_from_document(axis).camera_to_turntable()
+    except ValueError:
+        log.warning("the active axis calibration is unusable; no live preview", exc_info=True)
+        return None
 
 
 def calibration_dict(c: Calibration) -> dict[str, Any]:
@@ -710,19 +713,9 @@ def calibration_dict(c: Calibration) -> dict[str, Any]:
 
 def activate_calibration(db, doc: dict, source: str, actor: str) -> Calibration:
     """Validate a calibration document, store it and make it the active one."""
-    from pipeline.calibration import AxisCalibration
+    from pipeline.calibration import calibration_from_document
 
-    if doc.get("kind") != "layerscan.axis_calibration":
-        raise ValueError("not an axis calibration: expected kind = layerscan.axis_calibration (as `station calibrate` writes)")
-    try:
-        cal = AxisCalibration.from_dict(doc)
-        T = cal.camera_to_turntable()
-    except (KeyError, TypeError, ValueError) as e:
-        raise ValueError(f"malformed axis calibration: missing or invalid {e}") from None
-    import numpy as np
-
-    if not np.all(np.isfinite(T)) or not np.isfinite(cal.residual_mm):
-        raise ValueError("malformed axis calibration: values must be finite")
+    cal = calibration_from_document(doc)  # ValueError says what is wrong
     db.execute(sa.update(Calibration).where(Calibration.active.is_(True)).values(active=False))
     row = Calibration(source=source, residual_mm=float(cal.residual_mm), views=int(cal.views), doc=doc, active=True, created_by=actor)
     db.add(row)

@@ -215,33 +215,28 @@ def fuse_params(s: ServiceSettings) -> dict[str, Any]:
 def _run_fuse(run: StageRun) -> dict[str, Any]:
     """pipeline.fusion on the rotation; writes ``scan.ply`` and ``scan.json``.
 
-    The camera pose comes from the rotation (the virtual camera knows it); a rotation without one
-    uses the axis calibration recorded in it at capture time.
+    The camera pose comes from the rotation (:func:`pipeline.rotation.read_rotation` decides: its
+    own pose, else the axis calibration recorded in it at capture); a rotation with neither (an
+    upload from a real camera) uses the calibration that was active when it was planned
+    (``params["axis"]``, part of the job's inputs key).
     """
-    import numpy as np
-
-    from pipeline.calibration import AxisCalibration
+    from pipeline.calibration import calibration_from_document
     from pipeline.fusion import FusionSettings, fuse_rotation, write_scan
     from pipeline.rotation import RotationError, read_rotation
 
     folder = run.inputs["rotation"]
-    T = None
-    manifest = folder / "manifest.json"
-    if manifest.exists():
-        try:
-            m = json.loads(manifest.read_text())
-        except json.JSONDecodeError as e:
-            raise StageInputError(f"rotation manifest is not valid JSON: {e}") from None
-        if m.get("camera_to_turntable") is None and isinstance(m.get("axis"), dict):
-            try:
-                T = np.linalg.inv(AxisCalibration.from_dict(m["axis"]).camera_to_turntable())
-            except (KeyError, TypeError, ValueError) as e:
-                raise StageInputError(f"the axis calibration recorded in the rotation is malformed: {e}") from None
+    params = dict(run.params)
+    axis_doc = params.pop("axis", None)
     try:
-        rotation = read_rotation(folder, camera_to_turntable=T)
+        rotation = read_rotation(folder)
     except RotationError as e:
-        raise StageInputError(str(e).replace(str(folder), "rotation")) from None
-    settings = dataclasses.replace(FusionSettings(), **run.params)
+        if axis_doc is None:
+            raise StageInputError(str(e).replace(str(folder), "rotation")) from None
+        try:
+            rotation = read_rotation(folder, axis=calibration_from_document(axis_doc))
+        except (RotationError, ValueError) as e2:
+            raise StageInputError(str(e2).replace(str(folder), "rotation")) from None
+    settings = dataclasses.replace(FusionSettings(), **params)
     n = len(rotation)
     run.progress(0.0, f"fusing {n} frames")
     done = {"i": 0}
@@ -256,7 +251,7 @@ def _run_fuse(run: StageRun) -> dict[str, Any]:
     except RotationError as e:
         raise StageInputError(str(e).replace(str(folder), "rotation")) from None
     run.progress(0.95, "writing the mesh")
-    meta = write_scan(scan, run.out / "scan.ply", {"rotation": run.artifacts["rotation"]})
+    meta = write_scan(scan, run.out / "scan.ply", {"rotation": run.artifacts["rotation"], "camera_pose": rotation.pose_source})
     return fuse_summary(meta, int(len(scan.faces)))
 
 
@@ -269,6 +264,7 @@ def fuse_summary(meta: dict[str, Any], faces: int) -> dict[str, Any]:
         "frames_integrated": meta["frames_integrated"],
         "loop_drift_deg": meta["loop_drift_deg"],
         "warnings": meta["warnings"],
+        **({"camera_pose": meta["camera_pose"]} if "camera_pose" in meta else {}),
         **({"live": meta["live"]} if "live" in meta else {}),
         "files": {"mesh": "scan.ply", "meta": "scan.json"},
     }
@@ -540,6 +536,7 @@ FUSE = Stage(
     applies=lambda layer: True,
     inputs=lambda ctx: ctx.need(rotation=ctx.artifact("rotation")),
     params=fuse_params,
+    scan_params=lambda scan: {"axis": scan.capture["axis"]} if (scan.capture or {}).get("axis") else {},
     run=_run_fuse,
     description="TSDF fusion of the rotation into a clean, coloured mesh in the turntable frame (pipeline.fusion); "
     "done by the booth's live fusion during the capture when that is on, else by a worker.",

@@ -6,6 +6,7 @@ from typing import Any, Generic, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from pipeline.calibration import CALIBRATION_KIND
 from station.service.clips import CLIP_ID_PATTERN
 
 
@@ -80,10 +81,10 @@ class WebhookCreate(_In):
 
 
 class CalibrationUpload(BaseModel):
-    """A ``station calibrate`` document (kind layerscan.axis_calibration)."""
+    """A ``station calibrate`` document (:data:`pipeline.calibration.CALIBRATION_KIND`)."""
 
     model_config = ConfigDict(extra="allow")
-    kind: Literal["layerscan.axis_calibration"]
+    kind: Literal[CALIBRATION_KIND]  # type: ignore[valid-type]  # one definition of the kind string
     direction: list[float] = Field(min_length=3, max_length=3)
     centre_m: list[float] = Field(min_length=3, max_length=3)
     residual_mm: float
@@ -466,7 +467,7 @@ class CalibrationOut(BaseModel):
     views: int
     active: bool
     created_by: str
-    doc: dict[str, Any] = Field(description="The calibration document (kind layerscan.axis_calibration: direction, centre_m, residual_mm, views, angles_deg, ...).")
+    doc: dict[str, Any] = Field(description=f"The calibration document (kind {CALIBRATION_KIND}: direction, centre_m, residual_mm, views, angles_deg, ...).")
 
 
 class CalibrationStarted(BaseModel):

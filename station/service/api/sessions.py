@@ -16,7 +16,7 @@ from station.service.api.schemas import (CaptureCreate, CaptureStarted, Page, Ro
                                          SessionDeleted, SessionDetail, SessionOut, SessionUpdate)  # fmt: skip
 from station.service.booth import BoothBusy, BoothUnavailable, CaptureRefused
 from station.service.jobs import artifact_dict, job_dict, plan_session, record_artifact, scan_dict
-from station.service.models import Artifact, Job, Scan, SubjectSession
+from station.service.models import Artifact, Calibration, Job, Scan, SubjectSession
 from station.service.stages import PlanContext
 
 router = APIRouter(tags=["sessions"])
@@ -212,7 +212,15 @@ def _check_layer_order(db, session_id: IdPath, layer: int) -> None:
         raise HTTPException(409, f"add layer {highest + 1} first: layers come in order (0 = naked, then one more garment each time)")
 
 
+def _active_calibration_doc(st) -> dict | None:
+    """The active axis calibration document, or None."""
+    with st.db.read() as db:
+        row = db.scalar(sa.select(Calibration).where(Calibration.active.is_(True)).order_by(Calibration.id.desc()).limit(1))
+        return None if row is None else dict(row.doc)
+
+
 def _ingest_upload(st, session_id: IdPath, layer: int, garment: str | None, staging, archive, actor: str) -> dict:
+    from pipeline.calibration import calibration_from_document
     from pipeline.rotation import RotationError, read_rotation
     from station.service.uploads import ArchiveError, unpack
 
@@ -221,11 +229,19 @@ def _ingest_upload(st, session_id: IdPath, layer: int, garment: str | None, stag
         unpack(archive, folder, st.settings.max_unpacked_bytes)
     except ArchiveError as e:
         raise HTTPException(422, str(e)) from None
+    axis = None  # the station's calibration, for a rotation that carries no camera pose of its own
     try:
-        rot = read_rotation(folder)
+        try:
+            rot = read_rotation(folder)
+        except RotationError:
+            axis = _active_calibration_doc(st)
+            if axis is None:
+                raise
+            rot = read_rotation(folder, axis=calibration_from_document(axis))
         frames = len(rot)
     except RotationError as e:
-        raise HTTPException(422, f"not a readable rotation: {str(e).replace(str(folder), 'upload')}") from None
+        hint = "" if axis is not None else "; this station has no active axis calibration to take the camera pose from (run one at the booth or POST it to /api/v1/calibrations)"
+        raise HTTPException(422, f"not a readable rotation: {str(e).replace(str(folder), 'upload')}{hint}") from None
     stored = st.store.ingest(folder, "rotation")
     with st.db.write() as db:
         s = _session(db, session_id)
@@ -233,7 +249,8 @@ def _ingest_upload(st, session_id: IdPath, layer: int, garment: str | None, stag
         if garment is None and 1 <= layer <= len(s.garments):
             garment = s.garments[layer - 1]
         version = (db.scalar(sa.select(sa.func.max(Scan.version)).where(Scan.session_id == session_id, Scan.layer == layer)) or 0) + 1
-        scan = Scan(session_id=session_id, layer=layer, version=version, garment=garment, source="upload", state="processing", capture={"frames": frames, "by": actor})
+        capture = {"frames": frames, "by": actor} | ({"axis": axis} if axis is not None else {})
+        scan = Scan(session_id=session_id, layer=layer, version=version, garment=garment, source="upload", state="processing", capture=capture)
         db.add(scan)
         db.flush()
         key = hashlib.sha256(f"upload:{scan.id}".encode()).hexdigest()
