@@ -375,6 +375,7 @@ class Turntable:
         self._status: grbl.StatusReport | None = None
         self._status_seq = 0
         self._wco: tuple[float, ...] | None = None
+        self._spread = 0.0  # how far the latest sample's stamp may be off (host s)
         self._version: str | None = None
         self._reset_expected = False
         self._homing = False
@@ -416,6 +417,13 @@ class Turntable:
         """Latest reported controller state ("Idle", "Run", "Hold:0", "Alarm", ...)."""
         with self._cond:
             return self._status.full_state if self._status else None
+
+    @property
+    def status(self) -> grbl.StatusReport | None:
+        """The latest status report as parsed (e.g. its ``wpos``, ``wco`` or ``buffer`` fields,
+        which follow the controller's ``$10``), ``None`` before the first on this link."""
+        with self._cond:
+            return self._status
 
     def history(self) -> list[AngleSample]:
         """Status samples (t host s, angle deg, state) in time order, since the position frame
@@ -937,30 +945,22 @@ class Turntable:
             self._on_garbage(link, ProtocolError("WPos report before any WCO: angle unknown"))
             return
         # GRBL samples its position between our '?' and its reply: the midpoint is the better
-        # time stamp (the reply latency is a few ms; at speed that matters at 0.1 deg).
+        # time stamp (the reply latency is a few ms; at speed that matters at 0.1 deg). A reply
+        # read late (a busy host) is stamped when read, uncertain by the whole wait.
         t, latency = now, float("nan")
+        spread = 0.0 if link.last_poll_t is None else now - link.last_poll_t
         if link.last_poll_t is not None and now - link.last_poll_t < 0.25:
             t, latency = 0.5 * (link.last_poll_t + now), now - link.last_poll_t
+            spread = 0.5 * latency
         actions: list[Callable[[], None]] = []
         with self._cond:
             prev = self._samples[-1] if self._samples else None
             if prev is not None:
                 t = max(t, prev.t + 1e-6)
-                dt = t - prev.t
-                # No real platter turns faster than $110; a larger jump is a corrupted report.
-                max_speed = self.settings.get(grbl.SETTING_MAX_RATE, 3600.0) / 60.0 * self.time_scale
-                limit = 1.5 * max_speed * (dt + 0.05) + 0.05
-                if abs(x - prev.angle_deg) > limit:
-                    link.implausible_run += 1
-                    if link.implausible_run < 3:
-                        self.protocol_errors += 1
-                        log.warning("dropped an impossible angle %.3f deg (%.3f deg %.3f s before)",
-                                    x, prev.angle_deg, dt)
-                        self._events.append(("protocol_error", f"impossible angle {x:.3f} deg"))
-                        return
-                    # Three consistent reports: the position really jumped (e.g. set by GRBL).
-                    self._lose_position(f"position jumped from {prev.angle_deg:.3f} to {x:.3f} deg")
+                if self._implausible(link, prev, x, t - prev.t + spread + self._spread):
+                    return
             link.implausible_run = 0
+            self._spread = spread
             link.last_status_t = now
             link.unanswered = 0
             sample = AngleSample(t, x, report.full_state, latency)
@@ -990,6 +990,24 @@ class Turntable:
             if not head.future.done():
                 head.future.set_result((list(head.lines), True))
             self._cond.notify_all()
+
+    def _implausible(self, link: _Link, prev: AngleSample, x: float, window: float) -> bool:
+        """Under the lock: True if the angle ``x`` (deg) is to be dropped as a corrupted report.
+        No real platter turns faster than ``$110``: a jump larger than that over ``window`` (the
+        host seconds the two reports can lie apart, stamp uncertainties included) is noise, until
+        three reports in a row agree on it (then the position really jumped, e.g. set by GRBL)."""
+        max_speed = self.settings.get(grbl.SETTING_MAX_RATE, 3600.0) / 60.0 * self.time_scale
+        if abs(x - prev.angle_deg) <= 1.5 * max_speed * (window + 0.05) + 0.05:
+            return False
+        link.implausible_run += 1
+        if link.implausible_run >= 3:
+            self._lose_position(f"position jumped from {prev.angle_deg:.3f} to {x:.3f} deg")
+            return False
+        self.protocol_errors += 1
+        log.warning("dropped an impossible angle %.3f deg (%.3f deg %.3f s before)",
+                    x, prev.angle_deg, window)
+        self._events.append(("protocol_error", f"impossible angle {x:.3f} deg"))
+        return True
 
     def _on_answer(self, msg: grbl.Ok | grbl.Error) -> None:
         with self._cond:

@@ -51,9 +51,10 @@ server to pull the cable when the platter passes that angle, :meth:`raise_alarm`
 ``ALARM:N`` at once, ``homing_alarm`` makes every homing cycle fail with that alarm (8: the switch
 never clears on pull-off, as grbl-sim's inputs that always read triggered; 9: no switch found
 within 1.5 x ``$130``): ``ALARM:N``, then the ``ok`` of ``$H``, then a reset banner, locked, lines
-sent behind ``$H`` lost. ``hung`` makes the controller answer nothing at all (a crashed
-microcontroller behind a USB adapter that stays plugged in). ``corrupt`` damages the next status
-reports, one :data:`CORRUPTIONS` kind each (:func:`corrupt_report`).
+sent behind ``$H`` lost. ``hung`` makes the controller answer nothing at all until its next
+power-up (a crashed microcontroller behind a USB adapter that stays plugged in; reopening the port
+reboots it). ``corrupt`` damages the next status reports, one :data:`CORRUPTIONS` kind each
+(:func:`corrupt_report`).
 """
 
 from __future__ import annotations
@@ -211,6 +212,7 @@ class Firmware:
         (after ``error:7`` and a settings dump on the first power-up with a fresh EEPROM)."""
         self.x = 0.0  # deg, position while no segment runs (else the segment's start)
         self.y = self.z = 0.0
+        self.hung = False  # a reboot cures a crashed board
         self.alarm = bool(self.settings[22])
         self.stalled_x: float | None = None  # frozen angle while stalled
         self._segment: _Segment | None = None

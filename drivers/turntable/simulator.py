@@ -23,7 +23,8 @@ Faults (:meth:`SimulatedTurntable.inject`, or :class:`Faults` at construction):
 - alarm: an asynchronous ``ALARM:N`` (the platter halts and the firmware locks).
 - homing_alarm: every homing cycle fails with ``ALARM:N`` (8 or 9), then the ``ok`` of ``$H``,
   then a reset banner (0 makes homing work again).
-- hang: the controller stops answering anything (the pty stays: a crashed board on a USB adapter).
+- hang: the controller stops answering anything (the pty stays: a crashed board on a USB adapter)
+  until it reboots (a client reopening the port, as the DTR reset does).
 - corrupt: the next status reports damaged, one kind each (``byte``, ``cut``, ``digit``).
 
 ``factory=True`` boots the firmware with GRBL 1.1h's own defaults and a fresh EEPROM, as a new
