@@ -273,17 +273,15 @@ def read_rotation(root: str | Path, axis: AxisCalibration | None = None) -> Rota
 
 def _inside(root: Path, name: object) -> Path:
     """``root / name`` for a relative file name that stays inside ``root`` (no absolute path, no
-    ``..``, no symlink out of it); ValueError otherwise.  Frame names come from files that may
-    have been uploaded: they must never reach another folder."""
+    ``..``); ValueError otherwise.  Frame names come from files that may have been uploaded: they
+    must never reach another folder.  (Links inside a folder are the local user's own; an
+    uploaded archive cannot hold any, see station.service.uploads.)"""
     if not isinstance(name, str) or not name or "\0" in name:
         raise ValueError("a frame file name must be a non-empty string")
     rel = Path(os.path.normpath(name))
     if rel.is_absolute() or rel.parts[:1] == ("..",):
         raise ValueError(f"{name} is outside the folder")
-    path = root / rel
-    if path.is_symlink() or not path.resolve().is_relative_to(root.resolve()):
-        raise ValueError(f"{name} leads outside the folder")
-    return path
+    return root / rel
 
 
 def _checked(r: Rotation) -> Rotation:
