@@ -78,6 +78,10 @@ EventCallback = Callable[[str, str], None]
 _MAX_LINE = 256  # bytes without a line end before the buffer is declared garbage
 _GARBAGE_RUN = 10  # consecutive bad lines (1 s of polls) that fail the running operation
 _HISTORY = 200_000  # samples kept (about 5.5 h at 10 Hz)
+# Host seconds a wait for the controller lasts at most while the link is polled. The watchdog ends
+# such waits when the link dies (by unanswered queries); this only cuts off a reader that died.
+# It is long because a reader starved of the interpreter lock may take seconds to read a reply.
+_BACKSTOP = 30.0
 
 
 class AngleSample(NamedTuple):
@@ -581,13 +585,12 @@ class Turntable:
                     self._link.last_status_t = time.monotonic()
                     self._link.unanswered = 0
         if self._alarms != alarms:
-            self._wait(lambda: link.banners > banners or self._link is not link,
-                       self.ack_timeout + self.status_timeout)
+            self._wait(lambda: link.banners > banners or self._link is not link, _BACKSTOP)
             raise GrblAlarm(self._last_alarm, "homing failed")
         with self._cond:
             self._position_known = True
             self._lost_state = None
-        self._fresh_sample(self.status_timeout)
+        self._fresh_sample(_BACKSTOP)
 
     def rotate(self, degrees: float = 360.0, seconds: float = 30.0, *,
                progress: ProgressCallback | None = None,
@@ -620,7 +623,7 @@ class Turntable:
         except ValueError as e:
             raise ValueError(f"{e}; {self._faster_hint(degrees, seconds, accel)}") from None
         with self._cmd_lock:
-            start = self._fresh_sample(self.status_timeout)
+            start = self._fresh_sample(_BACKSTOP)
             if start.state not in ("Idle", "Alarm"):
                 # Alarm is left to GRBL: it refuses the move with a named error:9.
                 raise TurntableError(f"cannot start a rotation while the controller is {start.state}")
@@ -1104,13 +1107,24 @@ class Turntable:
         """No answer to ``pending`` within ``waited`` s: probe with ``$G``. Its ``[GC:...]`` comes
         only after every earlier line's answer, so if it comes first the answer was lost; if the
         answer comes, it was only late (the probe's own answer is then consumed when it comes)."""
+        with self._cond:
+            seq, t0, polled = self._status_seq, time.monotonic(), link.polling
         self._send_line(link, "$G", probe=True)
-        self._wait(lambda: pending.future.done(), self.status_timeout)
+
+        def settled() -> bool:
+            # Given up once the controller sent a watchdog's worth of reports (it is alive and
+            # read) over status_timeout without answering: a reader starved of the lock reads
+            # few reports, and keeps waiting.
+            alive = (self._status_seq - seq >= self.watchdog_queries
+                     and time.monotonic() - t0 > self.status_timeout)
+            return pending.future.done() or self._link is not link or alive
+
+        self._wait(settled, _BACKSTOP if polled else self.status_timeout)
         if not pending.future.done():
             with self._cond:
                 self._pending.clear()  # neither answered: nothing queued can be matched any more
-            raise TurntableTimeout(f"no answer to {pending.line!r} nor to a $G probe within "
-                                   f"{waited + self.status_timeout:.1f} s")
+            raise TurntableTimeout(f"no answer to {pending.line!r} within {waited:.1f} s nor to a "
+                                   f"$G probe within {time.monotonic() - t0:.1f} s more")
         lines, lost = pending.future.result()  # raises GrblError for a late error:N
         if lost:
             with self._cond:
@@ -1145,14 +1159,16 @@ class Turntable:
             return self._link
 
     def _fresh_sample(self, timeout: float) -> AngleSample:
-        """The first status sample received after now (waits at most ``timeout`` s)."""
+        """The first status sample received after now (waits at most ``timeout`` s, less if the
+        link is lost meanwhile)."""
         with self._cond:
             seq = self._status_seq
-            if not self._cond.wait_for(lambda: self._status_seq > seq or not self._connected,
-                                       timeout) or not self._samples:
-                raise TurntableTimeout(f"no status report within {timeout:.1f} s")
+            arrived = self._cond.wait_for(lambda: self._status_seq > seq or not self._connected,
+                                          timeout)
             if not self._connected:
                 raise TurntableDisconnected(f"turntable on {self.port} is not connected")
+            if not arrived or not self._samples:
+                raise TurntableTimeout(f"no status report within {timeout:.1f} s")
             return self._samples[-1]
 
     def _lose_position(self, reason: str) -> None:
