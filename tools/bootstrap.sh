@@ -1,9 +1,13 @@
 #!/usr/bin/env bash
 # Set up what Layerscan needs on a fresh Debian machine, idempotently:
 #   - system libraries (libusb for open3d and the OAK-D camera) through apt-get when missing,
-#   - a Python 3.11 virtualenv in .venv with the locked dependencies (requirements.lock),
-#   - the project itself, editable, so `station` is on .venv/bin.
-# Re-running it does nothing when nothing changed (a stamp holds the lock file's hash).
+#   - a Python 3.11-3.13 virtualenv in .venv with the locked dependencies, checked by hash
+#     (requirements.lock: the station with its extras; --test: requirements-test.lock, which adds
+#     the test tools), and the project itself, editable, so `station` is on .venv/bin,
+#   - the web front end (web/build.sh), with the system's Node when it is new enough, else a pinned
+#     Node from PyPI inside .venv (tools/node.sh).
+# Re-running it does nothing when nothing changed (stamps hold the lock files' hashes).
+# PYTHON=/path/to/python3.x picks the interpreter for a new .venv.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -26,8 +30,42 @@ ldconfig -p | grep -q 'libusb-1.0.so.0' || need+=(libusb-1.0-0)
 ldconfig -p | grep -q 'libgomp.so.1' || need+=(libgomp1)
 if [ "${#need[@]}" -gt 0 ]; then apt_install "${need[@]}"; fi
 
-# Node and npm build the browser front end (web/dist, which the station serves).
-if ! command -v npm >/dev/null || ! command -v node >/dev/null; then apt_install nodejs npm; fi
+PY="${PYTHON:-}"
+if [ -z "$PY" ]; then
+    for c in python3.11 python3.12 python3.13 python3; do
+        if command -v "$c" >/dev/null && "$c" -c 'import sys; sys.exit(not ((3, 11) <= sys.version_info[:2] <= (3, 13)))'; then
+            PY="$c"; break
+        fi
+    done
+fi
+if [ ! -x .venv/bin/python ] && [ -z "$PY" ]; then
+    log "Python 3.11, 3.12 or 3.13 not found (Debian 12 and 13: apt-get install python3 python3-venv), or set PYTHON=/path/to/python3.x"
+    exit 1
+fi
+
+if [ ! -x .venv/bin/python ]; then
+    log "creating .venv with $PY ($("$PY" --version))"
+    if ! "$PY" -m venv .venv; then
+        rm -rf .venv
+        log "$PY could not make a virtualenv: apt-get install python3-venv (Debian), then re-run"
+        exit 1
+    fi
+fi
+
+# One lock per kind of install; a stamp named for the lock, pyproject.toml and the interpreter.
+install_lock() {  # LOCK NAME
+    local stamp=".venv/.layerscan-$2-$(cat "$1" pyproject.toml | sha256sum | cut -c1-16)"
+    if [ -f "$stamp" ]; then return 0; fi
+    log "installing the locked Python dependencies ($1, hashes checked)"
+    .venv/bin/python -m pip install -q --disable-pip-version-check --require-hashes -r "$1"
+    .venv/bin/python -m pip install -q --disable-pip-version-check --no-deps -e .
+    rm -f .venv/.layerscan-"$2"-*
+    touch "$stamp"
+}
+install_lock requirements.lock station
+if [ "${1:-}" = "--test" ]; then install_lock requirements-test.lock test; fi
+
+# The browser front end (web/dist, which the station serves); Node from tools/node.sh.
 web/build.sh
 
 # The test tools: the Khronos glTF validator (on node), Blender (headless) to check exported files
@@ -40,33 +78,9 @@ if [ "${1:-}" = "--test" ]; then
     if [ "${#tneed[@]}" -gt 0 ]; then apt_install "${tneed[@]}"; fi
     if [ ! -f tools/gltf-validator/node_modules/gltf-validator/package.json ]; then
         log "installing the glTF validator (tools/gltf-validator, locked)"
+        . tools/node.sh
+        use_node
         (cd tools/gltf-validator && npm ci --no-audit --no-fund --loglevel=error)
     fi
 fi
-
-PY="${PYTHON:-}"
-if [ -z "$PY" ]; then
-    for c in python3.11 python3; do
-        if command -v "$c" >/dev/null && "$c" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))'; then
-            PY="$c"; break
-        fi
-    done
-fi
-if [ -z "$PY" ]; then
-    log "Python 3.11 not found; install it (apt-get install python3.11 python3.11-venv) or set PYTHON=/path/to/python3.11"
-    exit 1
-fi
-
-stamp=".venv/.layerscan-$(cat requirements.lock pyproject.toml | sha256sum | cut -c1-16)"
-if [ -f "$stamp" ]; then exit 0; fi
-
-if [ ! -x .venv/bin/python ]; then
-    log "creating .venv with $PY"
-    "$PY" -m venv .venv
-fi
-log "installing locked Python dependencies (requirements.lock)"
-.venv/bin/python -m pip install -q --disable-pip-version-check -r requirements.lock
-.venv/bin/python -m pip install -q --disable-pip-version-check --no-deps -e .
-rm -f .venv/.layerscan-*
-touch "$stamp"
 log "ready: .venv/bin/station"
