@@ -18,7 +18,26 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
 )
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            typer.echo(f"station (layerscan) {version('layerscan')}")
+        except PackageNotFoundError:
+            typer.echo("station (layerscan) not installed: run tools/bootstrap.sh")
+        raise typer.Exit()
+
+
+@app.callback()
+def _station(
+    version: Annotated[bool, typer.Option("--version", callback=_print_version, is_eager=True, help="Print the version and exit.")] = False,
+) -> None:
+    pass
 
 
 def _warn(warnings: list[str]) -> None:
