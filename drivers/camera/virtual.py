@@ -580,10 +580,10 @@ class VirtualCamera(Camera):
                 return self._last_angle
             time.sleep(0.005)
 
-    def _fill(self, deadline: float) -> None:
-        """Hand exposures to the renderer, in order, while fewer than RENDER_AHEAD are in flight;
+    def _fill(self, deadline: float, ahead: int) -> None:
+        """Hand exposures to the renderer, in order, while fewer than ``ahead`` are in flight;
         waits (until ``deadline``) only while nothing is in flight."""
-        while len(self._inflight) < RENDER_AHEAD:
+        while len(self._inflight) < ahead:
             must = not self._inflight
             with self._cond:
                 if not self._exposed and must:
@@ -606,22 +606,29 @@ class VirtualCamera(Camera):
             raise CameraError("virtual camera is not open; call open() or use it as a context manager")
         if self._overrun:
             raise CameraError("virtual camera overrun: frames were exposed faster than they were read for too long")
-        deadline = time.monotonic() + timeout
-        self._fill(deadline)
-        if not self._inflight:
-            raise TimeoutError(f"no frame from the virtual camera within {timeout} s")
-        k, t_k, angle = self._inflight.popleft()
-        self._fill(0.0)  # keep the renderer busy while the caller works on this frame
-        depth, color = self._renderer.result(max(timeout, 60.0))  # a render takes what it takes
-        return RGBDFrame(index=k, t_host=t_k, depth=depth, color=color, truth={"platter_angle_deg": angle})
+        return self._next(time.monotonic() + timeout, RENDER_AHEAD, timeout)
 
     def read_after(self, t: float, timeout: float = 5.0) -> RGBDFrame:
-        """The first frame exposed after ``t``; older exposures not yet rendered are skipped."""
+        """The first frame exposed after ``t``; older exposures not yet rendered are skipped, and
+        none is rendered ahead (the caller wants one frame, e.g. at each calibration stop)."""
         deadline = time.monotonic() + timeout
         while True:
             with self._cond:
                 while self._exposed and self._exposed[0][1] <= t:
                     self._exposed.popleft()
-            frame = self.read(timeout=max(0.01, deadline - time.monotonic()))
+            if self._thread is None or self._renderer is None:
+                raise CameraError("virtual camera is not open; call open() or use it as a context manager")
+            frame = self._next(deadline, 1, timeout)
             if frame.t_host > t:
                 return frame
+
+    def _next(self, deadline: float, ahead: int, timeout: float) -> RGBDFrame:
+        """The oldest frame in flight (or the next exposure), rendered; ``ahead`` - 1 more are
+        handed to the renderer while it works, so it is busy while the caller handles this one."""
+        self._fill(deadline, 1)
+        if not self._inflight:
+            raise TimeoutError(f"no frame from the virtual camera within {timeout} s")
+        k, t_k, angle = self._inflight.popleft()
+        self._fill(0.0, ahead - 1)
+        depth, color = self._renderer.result(60.0)  # a render takes what it takes
+        return RGBDFrame(index=k, t_host=t_k, depth=depth, color=color, truth={"platter_angle_deg": angle})
