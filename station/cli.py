@@ -275,11 +275,13 @@ def pose(
 
 
 @app.command()
-def devices() -> None:
-    """List attached cameras and turntable serial ports, and what is missing with the fix."""
+def devices(
+    port: Annotated[Optional[list[str]], typer.Option("--port", help="Also ask this serial port or pty for a GRBL controller (repeatable).")] = None,
+) -> None:
+    """List attached cameras and turntable controllers (USB serial ports asked for a GRBL banner: firmware and platter settings), and what is missing with the fix."""
     from drivers.discovery import discover
 
-    findings = discover()
+    findings = discover(port or [])
     for f in findings:
         typer.echo(f.line())
     try:
@@ -310,6 +312,7 @@ from station.demo_cmd import demo  # noqa: E402
 from station.garments_cmd import dress, extract  # noqa: E402
 from station.mocap_cmd import mocap  # noqa: E402
 from station.service_cmd import register as register_service  # noqa: E402
+from station.turntable_cmd import app as turntable_app  # noqa: E402
 
 app.command(name="extract")(extract)
 app.command(name="dress")(dress)
@@ -319,6 +322,7 @@ app.command(name="animate")(animate)
 app.command(name="export")(export)
 app.command(name="character")(character)
 register_service(app)  # serve, worker, config, db-upgrade, token create|list|revoke
+app.add_typer(turntable_app)  # turntable configure
 
 
 def main(argv: Optional[list[str]] = None) -> None:

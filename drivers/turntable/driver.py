@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import concurrent.futures
 import logging
-import math
 import re
 import threading
 import time
@@ -65,7 +64,8 @@ from .errors import (
     TurntableStalled,
     TurntableTimeout,
 )
-from .motion import cruise_for_duration, cruise_needed
+from .motion import cruise_for_duration
+from .platter import PlatterLimits
 
 log = logging.getLogger(__name__)
 
@@ -621,7 +621,7 @@ class Turntable:
         try:
             cruise = cruise_for_duration(degrees, seconds, accel, max_rate / 60.0)
         except ValueError as e:
-            raise ValueError(f"{e}; {self._faster_hint(degrees, seconds, accel)}") from None
+            raise ValueError(f"{e}; {self._faster_hint(degrees, seconds, accel, max_rate)}") from None
         with self._cmd_lock:
             start = self._fresh_sample(_BACKSTOP)
             if start.state not in ("Idle", "Alarm"):
@@ -647,21 +647,15 @@ class Turntable:
         self._flush_events()
         return job
 
-    def _faster_hint(self, degrees: float, seconds: float, accel: float) -> str:
-        """How to let the controller make a turn of ``degrees`` in ``seconds``: the command and
-        the ``$110`` (deg/min) it needs at this ``$120``, or a ``$120`` too when that is short."""
-        needed = cruise_needed(degrees, seconds, accel)
-        options = ""
-        if needed is None:
-            # No rate helps: even a profile that only ramps is too slow. Twice the least
-            # acceleration leaves a cruise at a moderate speed.
-            accel = float(math.ceil(8 * abs(degrees) / seconds ** 2))
-            needed = cruise_needed(degrees, seconds, accel)
-            options = f" --acceleration {accel:g}"
-        rate = math.ceil(needed * 60.0 + 1e-9)
-        return (f"let it turn faster with `station turntable configure {self.port}{options} "
-                f"--max-rate {rate}` (this turn needs at least {needed * 60.0:.1f} deg/min at "
-                f"$120={accel:g} deg/s^2)")
+    def _faster_hint(self, degrees: float, seconds: float, accel: float, max_rate: float) -> str:
+        """How to let the controller make a turn of ``degrees`` in ``seconds``: the command with
+        the ``$110`` (deg/min) it needs at this ``$120`` (deg/s^2), or a ``$120`` too."""
+        limits = PlatterLimits(self.settings.get(grbl.SETTING_STEPS_PER_DEG, 100.0), max_rate,
+                               accel, bool(self.settings.get(grbl.SETTING_HOMING_ENABLE, 0)))
+        need_accel, need_rate = limits.needs(degrees, seconds) or (accel, max_rate)
+        return (f"let it turn faster with `station turntable configure {self.port} "
+                f"{limits.configure_options(degrees, seconds)}` (this turn needs $110 >= "
+                f"{need_rate:g} deg/min at $120={need_accel:g} deg/s^2)")
 
     def hold(self, timeout: float = 5.0) -> float:
         """Feed hold ``!``: decelerate and stop (controller state Hold:0). Returns the angle (deg)."""
