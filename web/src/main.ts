@@ -6,7 +6,9 @@
  * `#/plots/SESSION`, `#/animation/SESSION`, `#/calibration`, `#/browse/TAB`, `#/login`.
  *
  * The station is this page's origin (the station serves the built files); `?station=URL` points
- * the page at another one (it must allow this origin in its `cors_origins` setting).
+ * the page at another one (it must allow this origin in its `cors_origins` setting), but only
+ * once the operator confirms it, and tokens are kept per station (`./station.ts`): a crafted link
+ * never hands a token to another host.
  */
 
 import "./style.css";
@@ -19,9 +21,7 @@ import { plotsPage } from "./pages/plots";
 import { calibrationPage } from "./pages/calibration";
 import { browsePage } from "./pages/browse";
 import { animationPage } from "./pages/animation";
-
-const KEY_TOKEN = "layerscan.token";
-const KEY_STATION = "layerscan.station";
+import { apiBase, chooseStation, loadToken, saveToken, type StationChoice } from "./station";
 
 export type Cleanup = () => void;
 export type PageFn = (app: App, root: HTMLElement, params: string[]) => Cleanup | void | Promise<Cleanup | void>;
@@ -39,8 +39,8 @@ export class App {
   /** Hooks the pages register (the 3D views' frame-rate bench, ...), exposed as `window.layerscan`. */
   readonly hooks: Record<string, (...a: any[]) => unknown> = {};
 
-  constructor(readonly stationUrl: string | null) {
-    this.api = new Api({ base: stationUrl ? `${stationUrl.replace(/\/+$/, "")}/api/v1` : "/api/v1", token: localStorage.getItem(KEY_TOKEN) });
+  constructor(readonly station: StationChoice) {
+    this.api = new Api({ base: apiBase(station), token: loadToken(localStorage, station) });
   }
 
   get signedIn(): boolean {
@@ -48,13 +48,13 @@ export class App {
   }
 
   signIn(token: string) {
-    localStorage.setItem(KEY_TOKEN, token);
+    saveToken(localStorage, this.station, token);
     this.api.token = token;
     this.startEvents();
   }
 
   signOut() {
-    localStorage.removeItem(KEY_TOKEN);
+    saveToken(localStorage, this.station, null);
     this.api.token = null;
     this.stream?.close();
     this.stream = null;
@@ -184,6 +184,7 @@ function loginPage(main: HTMLElement, then: string | null) {
   const err = h("div", { "aria-live": "assertive" });
   const form = h("form", { class: "card login", "aria-labelledby": "login-title" },
     h("h1", { id: "login-title" }, "Sign in to the station"),
+    app.station.sameOrigin ? null : h("p", { class: "hint", "data-testid": "station-origin" }, "Station: ", h("code", {}, app.station.origin)),
     field("API token", token),
     h("p", { id: "token-hint", class: "hint" }, "An operator, viewer or admin token: ask the station's admin, or run ", h("code", {}, "station token create --role operator"), " on the station."),
     h("div", { class: "row" }, button("Sign in", () => undefined, { type: "submit", cls: "primary", testid: "sign-in" })),
@@ -228,9 +229,11 @@ function helpDialog() {
 
 function boot() {
   const params = new URLSearchParams(location.search);
-  const station = params.get("station");
-  if (station) localStorage.setItem(KEY_STATION, station);
-  app = new App(station ?? localStorage.getItem(KEY_STATION));
+  const choice = chooseStation(params.get("station"), location.origin, localStorage, (origin) =>
+    window.confirm(`This link points the console at another station, ${origin}.\n\nUse it? Its own token will be asked for; tokens entered for other stations are never sent to it.`),
+  );
+  if (choice.refused) console.warn(choice.refused);
+  app = new App(choice);
   (window as any).layerscan = { app, hooks: app.hooks, stats: app.stats };
   document.getElementById("help-button")!.addEventListener("click", helpDialog);
   document.getElementById("help-close")!.addEventListener("click", () => (document.getElementById("help") as HTMLDialogElement).close());
