@@ -297,13 +297,14 @@ def devices(
 def turntable_sim(
     link: Annotated[Path, typer.Option(help="Stable symlink to create for the simulated serial port.")],
     time_scale: Annotated[float, typer.Option(help="Simulated seconds per host second (10 = ten times faster).")] = 1.0,
+    factory: Annotated[bool, typer.Option(help="Boot with GRBL 1.1h's own defaults ($110=500 deg/min, $120=10 deg/s^2, homing off), as a new controller comes (see `station turntable configure`).")] = False,
 ) -> None:
     """Run the simulated GRBL turntable firmware on a pseudo-terminal until stopped (Ctrl-C)."""
     from drivers.turntable.simulator import main as run_simulator
 
     if time_scale <= 0:
         _fail("--time-scale must be > 0")
-    run_simulator(str(link), time_scale)
+    run_simulator(str(link), time_scale, factory=factory)
 
 
 # Command modules of their own.

@@ -146,7 +146,8 @@ class RotationJob:
         self._hold_time = 0.0
         self._last: AngleSample | None = None
         host_seconds = seconds / turntable.time_scale
-        # Generous: only a hang should reach it. Holds extend it by their length.
+        # Generous: only a hang should reach it. Holds extend it by their length, and it never
+        # ends a turn that is still advancing (see _overdue).
         self._deadline = (self._t_start + 1.5 * host_seconds + 2.0 + turntable.ack_timeout
                           + turntable.status_timeout)
 
@@ -182,7 +183,7 @@ class RotationJob:
                 now = time.monotonic()
                 if limit is not None and now > limit:
                     raise TurntableTimeout(f"rotation still running after {timeout:.1f} s") from None
-                if now > self._deadline + self._hold_time + 5.0:
+                if self._overdue(now - 5.0):
                     # The reader thread enforces the deadline; this is the backstop if it died.
                     raise TurntableTimeout("rotation did not finish and the driver stopped "
                                            "watching it") from None
@@ -260,13 +261,20 @@ class RotationJob:
             self._fail(TurntableError(f"unexpected controller state {state} during the rotation"))
         return actions
 
+    def _overdue(self, now: float) -> bool:
+        """Past the deadline (holds not counted) and no progress for ``stall_timeout`` s: a
+        controller whose clock runs slow (grbl-sim on a busy host, a feed override) still
+        advancing is left to finish."""
+        return (now > self._deadline + self._hold_time
+                and now - self._best_t > max(self._tt.stall_timeout, 1.0))
+
     def _check(self, now: float) -> list[Callable[[], None]]:
         if self._future.done():
             return []
-        if now > self._deadline + self._hold_time:
+        if self._overdue(now):
             self._fail(TurntableTimeout(
                 f"rotation of {self.degrees:.3f} deg in {self.seconds:.1f} s not finished by its "
-                f"deadline ({self._best:.3f} deg turned)"))
+                f"deadline ({self._best:.3f} deg turned, none for {now - self._best_t:.1f} s)"))
         return []
 
 
