@@ -189,6 +189,143 @@ class LiveAngles:
 FrameCallback = Callable[[RGBDFrame, tuple[Path, Path], LiveAngles], None]
 
 
+class _Turn:
+    """The rotation job and a thread waiting for its end (the record, or the error that ended it)."""
+
+    def __init__(self, turntable: Turntable, settings: CaptureSettings):
+        self.angle_deg, self.fraction = 0.0, 0.0  # turned so far in this rotation, for progress
+        self.record: RotationRecord | None = None
+        self.error: TurntableError | None = None
+        self.done = threading.Event()
+        self._degrees = abs(settings.degrees)
+        self.job = turntable.start_rotation(settings.degrees, settings.seconds, progress=self._on_turn)
+        threading.Thread(target=self._watch, name="capture-turn", daemon=True).start()
+
+    def _on_turn(self, angle_deg: float, fraction: float) -> None:
+        # Degrees turned in this rotation (the controller's position counts on over every turn
+        # since it was homed).
+        self.angle_deg, self.fraction = fraction * self._degrees, fraction
+
+    def _watch(self) -> None:
+        try:
+            self.record = self.job.wait()
+        except TurntableError as e:
+            self.error = e
+        self.done.set()
+
+    def over(self, frames: list) -> bool:
+        """The turn failed, or it is complete and the frames exposed up to its end are read (a
+        virtual camera may still be rendering them)."""
+        if not self.done.is_set():
+            return False
+        if self.error is not None:
+            return True
+        return self.record is not None and self.record.t_end is not None and bool(frames) and frames[-1][0].t_host >= self.record.t_end
+
+    def checked_record(self, degrees: float) -> RotationRecord:
+        """The complete record; CaptureError saying how far it got otherwise."""
+        if self.error is not None:
+            failed = getattr(self.error, "rotation", None)
+            where = f" after {failed.end_angle_deg - failed.start_angle_deg:.1f} of {degrees:.0f} degrees" if failed and failed.end_angle_deg is not None else ""
+            raise CaptureError(f"the turntable did not complete the rotation{where}: {self.error}") from self.error
+        if self.record is None or not self.record.complete:
+            raise CaptureError("the turntable did not report the rotation complete")
+        return self.record
+
+
+def _record_frames(camera: Camera, turn: _Turn, tmp: Path, settings: CaptureSettings, live: LiveAngles, report: ProgressCallback,
+                   on_frame: FrameCallback | None, stop: Callable[[], str | None] | None, t_wall_start: float) -> list[tuple[RGBDFrame, str, str]]:
+    """Read and write every frame until the turn is over; returns (frame, depth file, colour file)."""
+    frames: list[tuple[RGBDFrame, str, str]] = []
+    last_report = 0.0
+    while True:
+        why = stop() if stop is not None else None
+        if why:
+            raise CaptureError(why)
+        if turn.over(frames):
+            return frames
+        try:
+            frame = camera.read(timeout=settings.frame_timeout)
+        except TimeoutError as e:
+            raise CaptureError(f"camera lost during the rotation: {e}") from e
+        except CameraError as e:
+            raise CaptureError(f"camera failed during the rotation: {e}") from e
+        if frame.t_host < t_wall_start:  # exposed before the turn started: not part of it
+            continue
+        paths = _write_frame(tmp, len(frames), frame, settings.jpeg_quality)
+        frames.append((frame, *paths))
+        if on_frame is not None:
+            on_frame(frame, (tmp / paths[0], tmp / paths[1]), live)
+        now = time.monotonic()
+        if now - last_report > 0.2:
+            report({"phase": "turning", "angle_deg": turn.angle_deg, "fraction": turn.fraction, "frames": len(frames)})
+            last_report = now
+
+
+def _warnings(dropped: int, angles: np.ndarray, settings: CaptureSettings) -> list[str]:
+    """What an operator should know about a rotation's frames: drops, gaps, missing coverage."""
+    gaps = np.diff(angles)
+    big = [(float(angles[i]), float(g)) for i, g in enumerate(gaps) if g > settings.max_angle_gap_deg]
+    span = float(angles[-1] - angles[0])
+    out = []
+    if dropped:
+        out.append(f"{dropped} frames dropped by the camera")
+    if big:
+        out.append(f"{len(big)} gaps over {settings.max_angle_gap_deg} degrees between frames, largest {max(g for _, g in big):.1f} at {big[0][0]:.1f} degrees")
+    if span < abs(settings.degrees) - 2 * settings.max_angle_gap_deg:
+        out.append(f"frames cover only {span:.1f} of {abs(settings.degrees):.0f} degrees")
+    return out
+
+
+def _manifest(camera: Camera, record: RotationRecord, frames: list[tuple[RGBDFrame, str, str]], settings: CaptureSettings, accel: float | None,
+              axis: dict | None, metadata: dict | None) -> tuple[dict, list[tuple[RGBDFrame, str, str]]]:
+    """The Rotation's manifest (:func:`pipeline.rotation.rotation_manifest`) and the frames it
+    keeps: those within the span of the status reports (outside it a frame's angle is unknown)."""
+    samples = _record_samples(record)
+    if len(samples) < 2:
+        raise CaptureError("the turntable sent too few status reports to know the angle of each frame")
+    t_start = record.t_start
+    kept = [(f, d, c) for f, d, c in frames if samples[0, 0] <= f.t_host <= samples[-1, 0]]
+    if not kept:
+        raise CaptureError("no frame fell within the rotation")
+    direction = 1.0 if settings.degrees > 0 else -1.0
+    t_kept = np.array([f.t_host for f, _, _ in kept])
+    t_turn = (t_kept - t_start) * settings.time_scale
+    angles = turn_angles(record, t_kept, settings.time_scale, accel, samples)
+    indices = np.array([f.index for f, _, _ in kept])
+    dropped = int(np.sum(np.maximum(np.diff(indices) - 1, 0)))
+    gaps = np.diff(angles)
+    duration = float(t_turn[-1] - t_turn[0]) if len(t_turn) > 1 else 0.0
+    frame_docs = [
+        {"index": int(f.index), "t": round(float(t), 5), "angle_deg": round(float(a), 4), "depth": d, "color": c}
+        | ({"truth_angle_deg": round(direction * (f.truth["platter_angle_deg"] - record.start_angle_deg), 4)} if f.truth and "platter_angle_deg" in f.truth else {})
+        for (f, d, c), t, a in zip(kept, t_turn, angles)
+    ]  # fmt: skip
+    turn = {
+        "commanded_deg": record.commanded_deg,
+        "seconds": record.seconds,
+        "feed_deg_per_min": record.feed_deg_per_min,
+        "start_angle_deg": record.start_angle_deg,
+        "end_angle_deg": record.end_angle_deg,
+        "time_scale": settings.time_scale,
+        "status_samples": [[round((t - t_start) * settings.time_scale, 4), round(a, 4)] for t, a in samples],
+    }
+    stats = {
+        "frames": len(kept),
+        "dropped_frames": dropped,
+        "angle_span_deg": round(float(angles[-1] - angles[0]), 3),
+        "duration_s": round(duration, 3),
+        "frames_per_second": round((len(kept) - 1) / duration, 2) if duration > 0 else 0.0,
+        "max_angle_gap_deg": round(float(gaps.max()), 3) if len(gaps) else None,
+    }
+    manifest = rotation_manifest(
+        intrinsics=camera.intrinsics.to_dict(), camera_to_turntable=camera.extrinsics, axis=axis,
+        created=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        turntable=turn, stats=stats, warnings=_warnings(dropped, angles, settings), frames=frame_docs, extra=metadata,
+    )  # fmt: skip
+    return manifest, kept
+
+
 def capture_rotation(
     camera: Camera,
     turntable: Turntable,
@@ -207,7 +344,8 @@ def capture_rotation(
         turntable: a connected, unlocked turntable.
         out_dir: the Rotation folder to create (must not exist).
         progress: called with {"angle_deg" (turned so far), "fraction", "frames", "phase"} as the capture goes.
-        axis: the stored turntable-axis calibration, recorded in the manifest.
+        axis: the stored turntable-axis calibration document, recorded in the manifest (the camera
+            pose of a camera that does not know its own).
         metadata: extra fields for the manifest (camera and turntable descriptions, subject).
         on_frame: called with each frame as it is recorded, the paths of its depth and colour
             files (in the partial folder, renamed when the Rotation is complete) and the turn's
@@ -229,122 +367,15 @@ def capture_rotation(
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.partial.", dir=out_dir.parent))
     (tmp / "depth").mkdir()
     (tmp / "color").mkdir()
-    frames: list[tuple[RGBDFrame, str, str]] = []
     report = progress or (lambda _: None)
-    angle_now = {"deg": 0.0, "fraction": 0.0}
-
-    def on_turn(angle_deg: float, fraction: float) -> None:
-        # Reported as degrees turned in this rotation (the controller's position counts on
-        # over every turn since it was homed).
-        angle_now["deg"], angle_now["fraction"] = fraction * abs(settings.degrees), fraction
-
     try:
-        # Frames exposed before the turn starts are not part of it.
         t_wall_start = time.monotonic()
-        job = turntable.start_rotation(settings.degrees, settings.seconds, progress=on_turn)
-        record = None
-        turn_error: TurntableError | None = None
-        done = threading.Event()
-
-        def watch() -> None:
-            nonlocal record, turn_error
-            try:
-                record = job.wait()
-            except TurntableError as e:
-                turn_error = e
-            done.set()
-
-        threading.Thread(target=watch, name="capture-turn", daemon=True).start()
+        turn = _Turn(turntable, settings)
         accel = turntable.settings.get(SETTING_ACCELERATION)
-        live = LiveAngles(job, settings.time_scale, accel)
-        last_report = 0.0
-        while True:
-            why = stop() if stop is not None else None
-            if why:
-                raise CaptureError(why)
-            if done.is_set():
-                if turn_error is not None:
-                    break
-                # The turn is over; take the frames exposed up to its end (a virtual camera may
-                # still be rendering them).
-                if record is not None and record.t_end is not None and frames and frames[-1][0].t_host >= record.t_end:
-                    break
-            try:
-                frame = camera.read(timeout=settings.frame_timeout)
-            except TimeoutError as e:
-                raise CaptureError(f"camera lost during the rotation: {e}") from e
-            except CameraError as e:
-                raise CaptureError(f"camera failed during the rotation: {e}") from e
-            if frame.t_host < t_wall_start:
-                continue
-            paths = _write_frame(tmp, len(frames), frame, settings.jpeg_quality)
-            frames.append((frame, *paths))
-            if on_frame is not None:
-                on_frame(frame, (tmp / paths[0], tmp / paths[1]), live)
-            now = time.monotonic()
-            if now - last_report > 0.2:
-                report({"phase": "turning", "angle_deg": angle_now["deg"], "fraction": angle_now["fraction"], "frames": len(frames)})
-                last_report = now
-        if turn_error is not None:
-            failed = getattr(turn_error, "rotation", None)
-            where = f" after {failed.end_angle_deg - failed.start_angle_deg:.1f} of {settings.degrees:.0f} degrees" if failed and failed.end_angle_deg is not None else ""
-            raise CaptureError(f"the turntable did not complete the rotation{where}: {turn_error}") from turn_error
-        if record is None or not record.complete:
-            raise CaptureError("the turntable did not report the rotation complete")
-
-        samples = _record_samples(record)
-        if len(samples) < 2:
-            raise CaptureError("the turntable sent too few status reports to know the angle of each frame")
-        t_start = record.t_start
-        kept = [(f, d, c) for f, d, c in frames if samples[0, 0] <= f.t_host <= samples[-1, 0]]
-        if not kept:
-            raise CaptureError("no frame fell within the rotation")
-        # Frames outside the span of status reports have no known angle; they are dropped above.
-        direction = 1.0 if settings.degrees > 0 else -1.0
-        t_kept = np.array([f.t_host for f, _, _ in kept])
-        t_turn = (t_kept - t_start) * settings.time_scale
-        angles = turn_angles(record, t_kept, settings.time_scale, accel, samples)
-        indices = np.array([f.index for f, _, _ in kept])
-        dropped = int(np.sum(np.maximum(np.diff(indices) - 1, 0)))
-        gaps = np.diff(angles)
-        big_gaps = [(float(angles[i]), float(g)) for i, g in enumerate(gaps) if g > settings.max_angle_gap_deg]
-        span = float(angles[-1] - angles[0])
-        duration = float(t_turn[-1] - t_turn[0]) if len(t_turn) > 1 else 0.0
-        warnings = []
-        if dropped:
-            warnings.append(f"{dropped} frames dropped by the camera")
-        if big_gaps:
-            warnings.append(f"{len(big_gaps)} gaps over {settings.max_angle_gap_deg} degrees between frames, largest {max(g for _, g in big_gaps):.1f} at {big_gaps[0][0]:.1f} degrees")
-        if span < abs(settings.degrees) - 2 * settings.max_angle_gap_deg:
-            warnings.append(f"frames cover only {span:.1f} of {abs(settings.degrees):.0f} degrees")
-
-        frame_docs = [
-            {"index": int(f.index), "t": round(float(t), 5), "angle_deg": round(float(a), 4), "depth": d, "color": c}
-            | ({"truth_angle_deg": round(direction * (f.truth["platter_angle_deg"] - record.start_angle_deg), 4)} if f.truth and "platter_angle_deg" in f.truth else {})
-            for (f, d, c), t, a in zip(kept, t_turn, angles)
-        ]  # fmt: skip
-        turn = {
-            "commanded_deg": record.commanded_deg,
-            "seconds": record.seconds,
-            "feed_deg_per_min": record.feed_deg_per_min,
-            "start_angle_deg": record.start_angle_deg,
-            "end_angle_deg": record.end_angle_deg,
-            "time_scale": settings.time_scale,
-            "status_samples": [[round((t - t_start) * settings.time_scale, 4), round(a, 4)] for t, a in samples],
-        }
-        stats = {
-            "frames": len(kept),
-            "dropped_frames": dropped,
-            "angle_span_deg": round(span, 3),
-            "duration_s": round(duration, 3),
-            "frames_per_second": round((len(kept) - 1) / duration, 2) if duration > 0 else 0.0,
-            "max_angle_gap_deg": round(float(gaps.max()), 3) if len(gaps) else None,
-        }
-        manifest = rotation_manifest(
-            intrinsics=camera.intrinsics.to_dict(), camera_to_turntable=camera.extrinsics, axis=axis,
-            created=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-            turntable=turn, stats=stats, warnings=warnings, frames=frame_docs, extra=metadata,
-        )  # fmt: skip
+        live = LiveAngles(turn.job, settings.time_scale, accel)
+        frames = _record_frames(camera, turn, tmp, settings, live, report, on_frame, stop, t_wall_start)
+        record = turn.checked_record(settings.degrees)
+        manifest, kept = _manifest(camera, record, frames, settings, accel, axis, metadata)
         # Frames outside the turn were written too; remove their files.
         kept_ids = {id(f) for f, _, _ in kept}
         for f, d, c in frames:
@@ -353,10 +384,9 @@ def capture_rotation(
                 (tmp / c).unlink(missing_ok=True)
         write_rotation_manifest(tmp, manifest)
         os.replace(tmp, out_dir)
+        span = manifest["stats"]["angle_span_deg"]
         report({"phase": "written", "angle_deg": span, "fraction": 1.0, "frames": len(kept), "path": str(out_dir)})
         return manifest
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-
-

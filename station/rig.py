@@ -16,8 +16,14 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
+from typing import TYPE_CHECKING
+
 from drivers.camera.base import Camera
 from drivers.turntable import Turntable
+from pipeline.calibration import BoardSpec
+
+if TYPE_CHECKING:
+    from drivers.camera.virtual import VirtualScene
 
 
 def parse_camera_spec(spec: str) -> tuple[str, str | None, int]:
@@ -64,6 +70,21 @@ def open_turntable(spec: str, time_scale: float = 1.0) -> Iterator[tuple[Turntab
         yield tt, sim
 
 
+def subject_scene(subject_dir: str | Path, layer: int) -> "VirtualScene":
+    """What the virtual camera sees for scan ``layer`` of a virtual subject folder (``station synth``):
+    its meshes in the platter frame at angle 0, each with its colour."""
+    import numpy as np
+
+    from drivers.camera.virtual import VirtualScene
+    from pipeline.synth.subject import read_scan
+
+    meshes = []
+    for m in read_scan(subject_dir, layer).meshes:
+        rgb = np.asarray(m.visual.vertex_colors[0, :3], dtype=np.float64) / 255.0 if len(m.vertices) else np.ones(3)
+        meshes.append((np.asarray(m.vertices), np.asarray(m.faces), rgb))
+    return VirtualScene(meshes)
+
+
 def open_camera(spec: str, turntable: Turntable, simulator=None, time_scale: float = 1.0, fps: float = 30.0, seed: int = 0) -> Camera:
     """A camera for ``spec`` (not yet opened).  A virtual camera follows the simulator's true platter
     angle when there is one, else the driver's angle at each frame's exposure time."""
@@ -71,7 +92,7 @@ def open_camera(spec: str, turntable: Turntable, simulator=None, time_scale: flo
     if kind in ("virtual", "virtual-board"):
         from drivers.camera.virtual import CharucoTarget, VirtualCamera, VirtualScene
 
-        scene = VirtualScene([], board=CharucoTarget()) if kind == "virtual-board" else VirtualScene.from_subject(arg, layer)
+        scene = VirtualScene([], board=CharucoTarget(BoardSpec())) if kind == "virtual-board" else subject_scene(arg, layer)
         if simulator is not None:
             angle = simulator.position_at
         else:

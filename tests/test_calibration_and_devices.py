@@ -34,7 +34,7 @@ def test_calibration_recovers_the_virtual_axis(tmp_path):
     try:
         tt.connect()
         tt.unlock()
-        cam = VirtualCamera(VirtualScene([], board=CharucoTarget()), sim.position_at, fps=30, time_scale=10.0, supersample=3, seed=4)
+        cam = VirtualCamera(VirtualScene([], board=CharucoTarget(BoardSpec())), sim.position_at, fps=30, time_scale=10.0, supersample=3, seed=4)
         with cam:
             cal = calibrate_axis(cam, tt)
         end = sim.position_deg()
@@ -116,7 +116,7 @@ def test_joint_fit_beats_the_pairwise_estimate_on_a_placed_board(seed):
 
     rng = np.random.default_rng(seed)
     spec = BoardSpec()
-    scene = VirtualScene([], board=CharucoTarget(offset=(rng.uniform(-0.05, 0.05), rng.uniform(0.05, 0.25)), yaw_deg=rng.uniform(-15, 15)))
+    scene = VirtualScene([], board=CharucoTarget(BoardSpec(), offset=(rng.uniform(-0.05, 0.05), rng.uniform(0.05, 0.25)), yaw_deg=rng.uniform(-15, 15)))
     K, pose = default_rig()
     poses, seen = [], []
     for a in range(-60, 61, 5):

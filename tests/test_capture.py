@@ -12,6 +12,7 @@ from drivers.camera.virtual import StereoNoise, VirtualCamera, VirtualScene, def
 from drivers.turntable import SimulatedTurntable, Turntable
 from pipeline.synth.subject import make_subject, write_subject
 from station.capture import CaptureError, CaptureSettings, capture_rotation
+from station.rig import subject_scene
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +65,7 @@ def _rig(subject_dir, link, time_scale, **sim_kwargs):
     tt = Turntable(sim.port, time_scale=time_scale, poll_hz=50.0)
     tt.connect()
     tt.unlock()
-    cam = VirtualCamera(VirtualScene.from_subject(subject_dir, 0), sim.position_at, fps=10, time_scale=time_scale)
+    cam = VirtualCamera(subject_scene(subject_dir, 0), sim.position_at, fps=10, time_scale=time_scale)
     return sim, tt, cam
 
 
@@ -111,7 +112,7 @@ def test_dropped_frames_are_counted_and_reported(subject_dir, tmp_path):
     tt = Turntable(sim.port, time_scale=10.0, poll_hz=50.0)
     tt.connect()
     tt.unlock()
-    cam = _DroppingCamera(VirtualScene.from_subject(subject_dir, 0), sim.position_at, fps=10, time_scale=10.0, noise=None)
+    cam = _DroppingCamera(subject_scene(subject_dir, 0), sim.position_at, fps=10, time_scale=10.0, noise=None)
     try:
         with cam:
             m = capture_rotation(cam, tt, tmp_path / "rot", CaptureSettings(seconds=8.0, time_scale=10.0))
@@ -164,7 +165,7 @@ def test_virtual_camera_timeline_is_exact_when_read_late(subject_dir):
     """Frames are exposed on a fixed timeline and carry the platter angle of their exposure, even
     when the reader falls behind."""
     angle_of = lambda t: 10.0 * t  # noqa: E731  a platter turning at 10 degrees per host second
-    cam = VirtualCamera(VirtualScene.from_subject(subject_dir, 0), angle_of, fps=20, time_scale=5.0, noise=None)
+    cam = VirtualCamera(subject_scene(subject_dir, 0), angle_of, fps=20, time_scale=5.0, noise=None)
     with cam:
         frames = [cam.read() for _ in range(12)]
     dt = np.diff([f.t_host for f in frames])

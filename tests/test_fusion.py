@@ -15,18 +15,19 @@ import cv2
 import numpy as np
 import pytest
 
-from drivers.camera.virtual import StereoNoise, VirtualScene, default_rig
+from drivers.camera.virtual import StereoNoise, default_rig
 from pipeline.fusion import FusionSettings, fuse_rotation
 from pipeline.rotation import RotationError, read_rotation
 from pipeline.scan_accuracy import scan_accuracy, visible_samples
 from pipeline.synth.subject import make_subject, read_scan, write_subject
+from station.rig import subject_scene
 
 FRAMES = 360  # one per degree
 
 
 def _render_plain_rotation(subject_dir: Path, layer: int, out: Path, frames: int = FRAMES, seed: int = 0) -> None:
     K, pose = default_rig("portrait")
-    scene = VirtualScene.from_subject(subject_dir, layer)
+    scene = subject_scene(subject_dir, layer)
     rng = np.random.default_rng(seed)
     (out / "depth").mkdir(parents=True)
     (out / "color").mkdir()

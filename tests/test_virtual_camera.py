@@ -11,15 +11,16 @@ import numpy as np
 import pytest
 
 from drivers.camera.base import CameraDisconnected
-from drivers.camera.virtual import VirtualCamera, VirtualScene, default_rig
+from drivers.camera.virtual import VirtualCamera, default_rig
 from pipeline.synth.subject import make_subject, write_subject
+from station.rig import subject_scene
 
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     d = tmp_path_factory.mktemp("vcam") / "s"
     write_subject(make_subject(2, []), d, preview=False)
-    return VirtualScene.from_subject(d, 0)
+    return subject_scene(d, 0)
 
 
 class _LateReports:
@@ -74,3 +75,23 @@ def test_a_dead_render_process_is_a_disconnect_not_a_hang(scene):
         with pytest.raises(CameraDisconnected, match="render process"):
             for _ in range(10):
                 cam.read(timeout=5.0)
+
+
+def test_the_drivers_depend_on_no_pipeline_code():
+    """drivers/ import nothing from pipeline/ (the station injects scenes and boards), and the
+    camera's platter rotation is the pipeline's convention (R_y, right-handed)."""
+    import ast
+    from pathlib import Path
+
+    from drivers.camera import virtual
+    from pipeline.rotation import platter_rotation
+
+    root = Path(virtual.__file__).resolve().parents[1]
+    offenders = []
+    for path in root.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            offenders += [f"{path.relative_to(root.parent)}: {n}" for n in names if n.split(".")[0] == "pipeline"]
+    assert offenders == []
+    for a in (0.0, 17.5, -90.0, 359.0):
+        assert np.allclose(virtual.platter_rotation(a), platter_rotation(a))

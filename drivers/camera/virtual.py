@@ -24,15 +24,13 @@ import dataclasses
 import threading
 import time
 from collections.abc import Callable
-from pathlib import Path
+from typing import Any, Protocol
 
 import numpy as np
 import open3d as o3d
 
 from drivers.camera.base import Camera, CameraDisconnected, CameraError, Intrinsics, RGBDFrame
 from drivers.child import start_child, stop_child
-from pipeline.calibration import BoardSpec
-from pipeline.rotation import platter_rotation
 
 PLATTER_RADIUS = 0.40
 PLATTER_HEIGHT = 0.10
@@ -70,17 +68,27 @@ class StereoNoise:
     color_sigma: float = 2.0
 
 
+class PrintedBoard(Protocol):
+    """What the camera needs of a printed ChArUco board (``pipeline.calibration.BoardSpec`` is one):
+    (columns, rows) squares, the square's side in metres, and the OpenCV board to draw it."""
+
+    squares: tuple[int, int]
+    square_m: float
+
+    def board(self) -> Any: ...
+
+
 @dataclasses.dataclass
 class CharucoTarget:
     """A printed ChArUco board standing upright on the platter (turns with it).
 
     Attributes:
-        spec: the board (squares, sizes, dictionary).
+        spec: the board (squares, sizes, dictionary), as the calibration that looks for it has it.
         offset: (x, z) of the board's bottom-edge centre on the platter at angle 0, metres.
         yaw_deg: rotation of the board about the vertical axis at angle 0 (0 = facing +Z).
     """
 
-    spec: BoardSpec = dataclasses.field(default_factory=BoardSpec)
+    spec: PrintedBoard
     offset: tuple[float, float] = (0.0, 0.15)
     yaw_deg: float = 0.0
 
@@ -113,6 +121,15 @@ class CharucoTarget:
         bottom_centre = np.array([self.offset[0], 0.0, self.offset[1]])
         T[:3, 3] = bottom_centre - right * w / 2 - down * h
         return T
+
+
+def platter_rotation(angle_deg: float) -> np.ndarray:
+    """(3, 3) R_y(theta): the platter turned by ``angle_deg`` about +Y, right-handed; the same
+    convention as ``pipeline.rotation.platter_rotation`` (a test checks they agree), kept here so
+    the driver depends on no pipeline code."""
+    a = np.radians(angle_deg)
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
 def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -166,7 +183,8 @@ class VirtualScene:
 
     Args:
         meshes: (vertices (V, 3), faces (F, 3), rgb (3,) in [0, 1]) standing on the platter, in the
-            platter frame at angle 0 (the subject's body and garments).
+            platter frame at angle 0 (the subject's body and garments;
+            :func:`station.rig.subject_scene` reads them from a virtual subject).
         board: an optional ChArUco board on the platter.
     """
 
@@ -201,18 +219,6 @@ class VirtualScene:
     def __reduce__(self):
         # Ray-casting scenes do not pickle: a render process rebuilds them from the meshes.
         return (VirtualScene, (self._meshes, self.board))
-
-    @classmethod
-    def from_subject(cls, subject_dir: str | Path, layer: int, board: CharucoTarget | None = None) -> VirtualScene:
-        """The scene of scan ``layer`` of a virtual subject folder (``station synth``)."""
-        from pipeline.synth.subject import read_scan
-
-        scan = read_scan(subject_dir, layer)
-        meshes = []
-        for m in scan.meshes:
-            rgb = np.asarray(m.visual.vertex_colors[0, :3], dtype=np.float64) / 255.0 if len(m.vertices) else np.ones(3)
-            meshes.append((np.asarray(m.vertices), np.asarray(m.faces), rgb))
-        return cls(meshes, board)
 
     def render(
         self,
