@@ -258,7 +258,9 @@ def _record_frames(camera: Camera, turn: _Turn, tmp: Path, settings: CaptureSett
             on_frame(frame, (tmp / paths[0], tmp / paths[1]), live)
         now = time.monotonic()
         if now - last_report > 0.2:
-            report({"phase": "turning", "angle_deg": turn.angle_deg, "fraction": turn.fraction, "frames": len(frames)})
+            # After the turn a camera may still deliver the frames it exposed (a virtual one renders them).
+            phase = "reading the last frames" if turn.done.is_set() else "turning"
+            report({"phase": phase, "angle_deg": turn.angle_deg, "fraction": turn.fraction, "frames": len(frames)})
             last_report = now
 
 

@@ -129,7 +129,9 @@ def capture(
                     if step > 0:
                         bar.update(step)
                         state["done"] += step
-                    bar.label = f"turning {p['angle_deg']:6.1f} deg, {p['frames']} frames"
+                    bar.label = f"{p['phase']} {p['angle_deg']:6.1f} deg, {p['frames']} frames"
+                    if step <= 0:
+                        bar.render_progress()  # the turn is over but frames still come: show them
 
                 manifest = capture_rotation(cam, tt, out, settings, progress=progress, axis=axis_doc, metadata={"camera": camera, "turntable_port": turntable})
     except (CaptureError, CameraError, TurntableError, ValueError, FileExistsError, FileNotFoundError) as e:
