@@ -46,12 +46,23 @@ class LiveFusionError(RuntimeError):
     """The live fusion failed or does not match the written rotation; fuse it from disk instead."""
 
 
+def _orphan_watch(parent: int) -> None:
+    """In the fusion process: exit at once when the daemon is gone, whatever the main thread is
+    blocked on (a half-written message from a parent killed mid-send, a long integration)."""
+    while True:
+        time.sleep(1.0)
+        if os.getppid() != parent:
+            os._exit(0)
+
+
 def _fusion_process(K, width, height, T, settings: dict, inbox, outbox, preview_every: float, parent: int) -> None:
     """The fusion process: ("frame", depth path, colour path, angle) messages in order, then
-    ("finish", final angles, scan path, extra metadata) or ("close",)."""
+    ("finish", final angles, scan path, extra metadata) or ("close",); answers go to ``outbox``
+    (the write end of a pipe)."""
     from pipeline.fusion import Fusion, write_scan
     from pipeline.rotation import Rotation
 
+    threading.Thread(target=_orphan_watch, args=(parent,), name="orphan-watch", daemon=True).start()
     try:
         fusion = Fusion(K, width, height, T, FusionSettings(**settings))
         files = Rotation(Path("."), np.asarray(K), width, height, np.asarray(T), [], {})
@@ -78,15 +89,12 @@ def _fusion_process(K, width, height, T, settings: dict, inbox, outbox, preview_
             except queue.Empty:
                 msg = ("idle",)
             if os.getppid() != parent:
-                # The daemon died (SIGKILL leaves no chance to say so): nothing to fuse for.  Exit
-                # at once: a normal exit would wait for the outbox's feeder thread, which waits
-                # for a reader that is gone.
-                os._exit(0)
+                os._exit(0)  # the daemon died (SIGKILL leaves no chance to say so): nothing to fuse for
             if msg[0] == "frame":
                 add(*msg[1:])
                 if preview_every and time.monotonic() - last_preview >= preview_every:
                     V, F = fusion.preview()
-                    outbox.put(("preview", fusion.frames_seen, V, F))
+                    outbox.send(("preview", fusion.frames_seen, V, F))
                     last_preview = time.monotonic()
             elif msg[0] == "finish":
                 _, angles, pending, scan_path, extra = msg
@@ -100,12 +108,15 @@ def _fusion_process(K, width, height, T, settings: dict, inbox, outbox, preview_
                                      "provisional_angle_error_max_deg": round(moved, 5), "reintegrated_for_angles": bool(moved > 0.02),
                                      "finish_after_turn_seconds": round(time.perf_counter() - t0, 3), "frame_seconds": round(busy[0], 3), "frame_cpu_seconds": round(busy[1], 3)}  # fmt: skip
                 meta = write_scan(scan, scan_path, extra)
-                outbox.put(("done", meta, int(len(scan.faces))))
+                outbox.send(("done", meta, int(len(scan.faces))))
                 return
             elif msg[0] == "close":
                 return
     except BaseException as e:  # reported to the parent
-        outbox.put(("error", f"{type(e).__name__}: {e}"))
+        try:
+            outbox.send(("error", f"{type(e).__name__}: {e}"))
+        except OSError:
+            pass
 
 
 class LiveFusion:
@@ -126,10 +137,16 @@ class LiveFusion:
         self.spool = Path(spool)
         self.spool.mkdir(parents=True, exist_ok=False)
         ctx = multiprocessing.get_context("spawn")  # the daemon has threads: fork would copy held locks
-        self._inbox, self._outbox = ctx.Queue(), ctx.Queue()
+        # Frames go out through a queue (its feeder thread buffers them: the capture never waits
+        # on the fusion); answers come back on a pipe whose write end only the fusion process
+        # holds, read by a thread of ours: if the process dies, even halfway through a message,
+        # the reader gets end-of-file instead of waiting for the rest of it for ever.
+        self._inbox = ctx.Queue()
+        self._inbox.cancel_join_thread()  # never wait at exit for frames a dead process will not read
+        self._outbox, child_end = ctx.Pipe(duplex=False)
         self._proc = ctx.Process(target=_fusion_process, name="layerscan-live-fusion", daemon=True,
                                  args=(np.asarray(K, float), int(width), int(height), np.asarray(camera_to_turntable, float),
-                                       dataclasses.asdict(settings), self._inbox, self._outbox, preview_every, os.getpid()))  # fmt: skip
+                                       dataclasses.asdict(settings), self._inbox, child_end, preview_every, os.getpid()))  # fmt: skip
         # OpenMP threads of the fusion process, fixed before it loads Open3D: one integrates a
         # 640x400 frame in 19 ms here, two take 26-35 ms (their hand-offs cost more than the split
         # gains on a frame this small), and one leaves the other core to the camera and service.
@@ -143,6 +160,7 @@ class LiveFusion:
                     os.environ.pop("OMP_NUM_THREADS", None)
                 else:
                     os.environ["OMP_NUM_THREADS"] = saved
+                child_end.close()  # the child has its own copy now; ours would keep the pipe open
         self._waiting: collections.deque = collections.deque()  # (t_host, depth link, colour link) without a settled angle
         self._sent_t: list[float] = []  # host times of the frames sent, in order
         self._live = None
@@ -151,8 +169,12 @@ class LiveFusion:
         self._preview: tuple[int, np.ndarray, np.ndarray] | None = None
         self._error: str | None = None
         self._result: tuple[dict, int] | None = None
-        self._rx_lock = threading.Lock()
+        self._ended = False  # the pipe reached end-of-file: the process is gone
+        self._abandoned: str | None = None
+        self._changed = threading.Condition()
         self._stop = threading.Event()
+        self._reader = threading.Thread(target=self._read, name="live-fusion-read", daemon=True)
+        self._reader.start()
         self._feeder = threading.Thread(target=self._feed, name="live-fusion-feed", daemon=True)
         self._feeder.start()
 
@@ -189,25 +211,30 @@ class LiveFusion:
     def preview(self) -> tuple[int, np.ndarray, np.ndarray] | None:
         """(frames fused, vertices (V, 3) float32 metres, faces (F, 3) int32) of the newest live
         preview of the fused surface, or None before the first."""
-        self._receive(0.0)
         return self._preview
 
-    def _receive(self, timeout: float) -> None:
-        """Take the fusion process's messages (the API's preview requests and :meth:`finish` both
-        read them, hence the lock): previews are kept, the result and errors recorded."""
-        with self._rx_lock:
+    def _read(self) -> None:
+        """The reader thread: the fusion process's answers, until end-of-file (previews are kept,
+        the result and errors recorded, and whoever waits in :meth:`finish` woken)."""
+        try:
             while True:
-                try:
-                    msg = self._outbox.get(timeout=timeout) if timeout else self._outbox.get_nowait()
-                except (queue.Empty, OSError, ValueError):
-                    return
-                timeout = 0.0
-                if msg[0] == "preview":
-                    self._preview = (msg[1], msg[2], msg[3])
-                elif msg[0] == "error":
-                    self._error = msg[1]
-                elif msg[0] == "done":
-                    self._result = (msg[1], msg[2])
+                msg = self._outbox.recv()
+                with self._changed:
+                    if msg[0] == "preview":
+                        self._preview = (msg[1], msg[2], msg[3])
+                    elif msg[0] == "error":
+                        self._error = msg[1]
+                    elif msg[0] == "done":
+                        self._result = (msg[1], msg[2])
+                    self._changed.notify_all()
+        except (EOFError, OSError, ValueError):
+            pass
+        except Exception as e:  # an answer that does not unpickle: the process is not to be trusted
+            self._error = f"unreadable answer from the fusion process ({type(e).__name__}: {e})"
+        finally:
+            with self._changed:
+                self._ended = True
+                self._changed.notify_all()
 
     # --- sending settled frames -------------------------------------------------------------
 
@@ -249,20 +276,21 @@ class LiveFusion:
     def finish(self, manifest: dict, scan_path: Path, extra: dict | None = None, timeout: float = 300.0) -> tuple[dict, int]:
         """Write the Scan of the written rotation from the frames fused live and the manifest's
         final angles; returns (the Scan's metadata as :func:`pipeline.fusion.write_scan` wrote
-        it, faces).
+        it, faces).  ``timeout``: host seconds from now; the deadline holds whatever the fusion
+        process does (it is killed when it passes).
 
         Raises:
-            LiveFusionError: the live fusion failed, or its frames are not the manifest's.
+            LiveFusionError: the live fusion failed, died, missed the deadline, was abandoned
+                (:meth:`abandon`), or its frames are not the manifest's.
         """
+        deadline = time.monotonic() + timeout
         self._stop.set()
-        self._feeder.join()
+        self._feeder.join(timeout=5)
         try:
             live = self._live
             if live is None:
                 raise LiveFusionError("no frame reached the live fusion")
-            self._receive(0.0)
-            if self._error:
-                raise LiveFusionError(f"live fusion failed: {self._error}")
+            self._raise_if_failed()
             start = live.t_start
             scale = float(manifest.get("turntable", {}).get("time_scale", 1.0))
             final = manifest["frames"]
@@ -277,20 +305,36 @@ class LiveFusion:
             if len(final) and np.max(np.abs(t_live - np.array([f["t"] for f in final]))) > 1e-3:
                 raise LiveFusionError("the live fusion's frames are not the rotation's (time stamps differ)")
             self._inbox.put(("finish", [float(f["angle_deg"]) for f in final], [(d, c) for _, d, c in pending], str(scan_path), extra or {}))
-            deadline = time.monotonic() + timeout
-            while self._result is None:
-                self._receive(0.5)
-                if self._error:
-                    raise LiveFusionError(f"live fusion failed: {self._error}")
-                if self._result is None and not self._proc.is_alive():
-                    self._receive(0.0)
-                    if self._result is None:
-                        raise LiveFusionError(f"the live fusion process ended (exit code {self._proc.exitcode})")
-                if time.monotonic() > deadline:
-                    raise LiveFusionError(f"the live fusion did not finish within {timeout:.0f} s")
+            with self._changed:
+                while self._result is None:
+                    self._raise_if_failed()
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        raise LiveFusionError(f"the live fusion did not finish within {timeout:.0f} s")
+                    self._changed.wait(min(left, 0.5))
+                    if self._result is None and not self._proc.is_alive() and not self._reader.is_alive():
+                        self._ended = True
             return self._result
         finally:
             self.close()
+
+    def _raise_if_failed(self) -> None:
+        if self._abandoned:
+            raise LiveFusionError(f"the live fusion was abandoned: {self._abandoned}")
+        if self._error:
+            raise LiveFusionError(f"live fusion failed: {self._error}")
+        if self._ended and self._result is None:
+            self._proc.join(timeout=1)
+            raise LiveFusionError(f"the live fusion process ended (exit code {self._proc.exitcode})")
+
+    def abandon(self, reason: str) -> None:
+        """From any thread: give up on this fusion now (its session was deleted, the daemon is
+        stopping); a :meth:`finish` waiting on it raises, and the process is killed."""
+        with self._changed:
+            self._abandoned = reason
+            self._changed.notify_all()
+        if self._proc.is_alive():
+            self._proc.kill()
 
     def close(self) -> None:
         """Stop the process and remove the spool (also after :meth:`finish`)."""
@@ -306,4 +350,10 @@ class LiveFusion:
             if self._proc.is_alive():
                 self._proc.kill()
                 self._proc.join(timeout=5)
+        self._reader.join(timeout=2)
+        try:
+            self._outbox.close()
+        except OSError:
+            pass
+        self._inbox.close()
         shutil.rmtree(self.spool, ignore_errors=True)

@@ -67,8 +67,8 @@ def _wait_scan(api, scan_id: int, timeout: float = 300.0) -> dict:
 
 def test_tokens_roles_and_the_audit_log(station, api):
     """No token, a malformed, an unknown or a revoked token: 401 with WWW-Authenticate; every role
-    reads; only operators (and admins) run sessions, only asset systems (and admins) manage
-    webhooks, only admins manage tokens (403 otherwise, naming the roles); refusals are audited."""
+    reads; only operators (and admins) run sessions, only admins manage webhooks and tokens (403
+    otherwise, naming the roles); refusals are audited."""
     st, _ = station
     with httpx.Client(base_url=st.base, timeout=10) as anon:
         r = anon.get("/sessions")
@@ -86,9 +86,11 @@ def test_tokens_roles_and_the_audit_log(station, api):
         assert r.status_code == 403 and r.json()["detail"] == "this needs the operator or admin role; token 'a asset' has asset"
         assert rv.post("/sessions", json={"name": "x"}).status_code == 403
         assert o.post("/webhooks", json=hook).status_code == 403
-        w = a.post("/webhooks", json=hook)
+        assert a.post("/webhooks", json=hook).status_code == 403  # an asset system asks an admin
+        w = api.post("/webhooks", json=hook)
         assert w.status_code == 201, w.text
-        assert a.delete(f"/webhooks/{w.json()['id']}").status_code == 200
+        assert a.delete(f"/webhooks/{w.json()['id']}").status_code == 403
+        assert api.delete(f"/webhooks/{w.json()['id']}").status_code == 200
         assert o.post("/tokens", json={"name": "y", "role": "admin"}).status_code == 403
         assert o.get("/audit").status_code == 403
         assert o.post("/sessions", json={"name": "by an operator"}).status_code == 201
@@ -327,10 +329,17 @@ def test_uploads_are_limited_and_checked(station, api, tmp_path):
     assert r.status_code == 422 and "not a readable rotation" in r.json()["detail"]
     assert api.post(url, params={"layer": 3}, content=zip_of({"a": b"b"})).status_code == 409
 
-    # A plain-folder rotation whose depth images are corrupt: accepted, then the fusion fails for good.
+    # A plain-folder rotation whose depth images are not PNGs: refused at once, naming the frame.
     intr = {"width": 64, "height": 48, "fx": 50, "fy": 50, "cx": 32, "cy": 24, "camera_to_turntable": np.eye(4).tolist()}
     members = {"rot/intrinsics.json": json.dumps(intr).encode(), "rot/angles.csv": "".join(f"depth/{i:03d}.png,{i * 10}\n" for i in range(12)).encode()}
-    members |= {f"rot/depth/{i:03d}.png": b"this is not a png" for i in range(12)}
+    r = api.post(url, params={"layer": 0}, content=zip_of(members | {f"rot/depth/{i:03d}.png": b"this is not a png" for i in range(12)}))
+    assert r.status_code == 422 and "frame 0: depth image depth/000.png is not a PNG" in r.json()["detail"], r.text
+    # One whose depth PNGs have a right header but are cut short after it (what a header check
+    # cannot see): accepted, then the fusion fails for good, and the scan says why.
+    import cv2
+
+    cut = cv2.imencode(".png", np.zeros((48, 64), np.uint16))[1].tobytes()[:40]
+    members |= {f"rot/depth/{i:03d}.png": cut for i in range(12)}
     r = api.post(url, params={"layer": 0}, content=zip_of(members))
     assert r.status_code == 201, r.text
     job_id = r.json()["jobs"][0]["id"]
@@ -365,8 +374,10 @@ def test_paths_from_requests_never_leave_the_artifact(station, api):
     with zipfile.ZipFile(buf, "w") as z:
         z.writestr("intrinsics.json", json.dumps(intr))
         z.writestr("angles.csv", "".join(f"depth/{i:03d}.png,{i * 30}\n" for i in range(12)))
+        import cv2
+
         for i in range(12):
-            z.writestr(f"depth/{i:03d}.png", b"not a png")
+            z.writestr(f"depth/{i:03d}.png", cv2.imencode(".png", np.zeros((8, 8), np.uint16))[1].tobytes()[:40])  # a header, cut short
     r = api.post(f"/sessions/{sid}/rotations", params={"layer": 0}, content=buf.getvalue())
     assert r.status_code == 201, r.text
     aid = r.json()["artifact"]["id"]

@@ -232,7 +232,7 @@ def test_tokens_authenticate_until_revoked_or_expired(db):
         auth.create_token(s, "x", "root")
     # what each role may do
     assert [r for r in ("asset", "reviewer", "operator", "admin") if auth.allowed(r, "operate")] == ["operator", "admin"]
-    assert [r for r in ("asset", "reviewer", "operator", "admin") if auth.allowed(r, "webhooks")] == ["asset", "admin"]
+    assert [r for r in ("asset", "reviewer", "operator", "admin") if auth.allowed(r, "webhooks")] == ["admin"]  # a webhook makes the station call a URL
     assert [r for r in ("asset", "reviewer", "operator", "admin") if auth.allowed(r, "review")] == ["reviewer", "operator", "admin"]
     assert all(auth.allowed(r, "read") for r in ("asset", "reviewer", "operator", "admin")) and not auth.allowed("operator", "admin")
 
@@ -421,7 +421,7 @@ def test_a_delivery_removed_while_it_is_sent_is_skipped(db, tmp_path):
     with db.write() as s:
         s.add(Webhook(url="http://127.0.0.1:9/hook", secret="k" * 32))
         s.add_all([Event(type="scan.ready", data={"n": 1}), Event(type="scan.ready", data={"n": 2})])
-    d = Dispatcher(load_settings(data_dir=tmp_path), db)
+    d = Dispatcher(load_settings(data_dir=tmp_path, webhook_allow=["127.0.0.1"]), db)
     posted = []
 
     def post(request):

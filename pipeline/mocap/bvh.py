@@ -243,6 +243,12 @@ def _number(tok: str, line: int, what: str, source: str) -> float:
     return v
 
 
+# Input bounds: deeper nesting would exhaust the parser's (and the skeleton walks') recursion; a
+# frame time outside these makes the frame rate or the duration overflow to infinity.
+MAX_DEPTH = 256
+MIN_FRAME_TIME = 1e-5  # 100,000 frames a second
+MAX_FRAME_TIME = 3600.0  # one frame an hour
+
 _FRAMES_RE = re.compile(r"^\s*frames\s*:?\s*(\S*)\s*$", re.I)
 _FRAME_TIME_RE = re.compile(r"^\s*frame\s*time\s*:?\s*(\S*)\s*$", re.I)
 
@@ -287,7 +293,9 @@ def parse_bvh(text: str, source: str = "<string>") -> Clip:
             vals.append(_number(tok, line, f"OFFSET {context}", source))
         return (vals[0], vals[1], vals[2])
 
-    def parse_joint(parent: int, keyword_line: int) -> None:
+    def parse_joint(parent: int, keyword_line: int, depth: int = 1) -> None:
+        if depth > MAX_DEPTH:
+            raise BVHError(f"joints nested more than {MAX_DEPTH} deep (a skeleton's chains are a few dozen at most)", keyword_line, source)
         name = hier.rest_of_line(keyword_line)
         if not name:
             raise BVHError("joint without a name", keyword_line, source)
@@ -339,7 +347,7 @@ def parse_bvh(text: str, source: str = "<string>") -> Clip:
             elif key == "JOINT":
                 if not has_offset:
                     raise BVHError(f"joint {name!r} has no OFFSET before its children", line, source)
-                parse_joint(j, line)
+                parse_joint(j, line, depth + 1)
             elif key == "END":
                 site, sline = hier.next("'Site'", context)
                 if site.upper() != "SITE":
@@ -396,8 +404,8 @@ def parse_bvh(text: str, source: str = "<string>") -> Clip:
         m = _FRAME_TIME_RE.match(s)
         if m:
             frame_time = _number(m.group(1), k + 1, "Frame Time", source)
-            if frame_time <= 0:
-                raise BVHError(f"Frame Time must be > 0 seconds, got {frame_time}", k + 1, source)
+            if not MIN_FRAME_TIME <= frame_time <= MAX_FRAME_TIME:
+                raise BVHError(f"Frame Time must be between {MIN_FRAME_TIME:g} and {MAX_FRAME_TIME:g} seconds, got {frame_time:g}", k + 1, source)
             k += 1
             continue
         break

@@ -6,8 +6,9 @@ creation, and never stored.  Send it as ``Authorization: Bearer lsk_...``.
 
 Roles and what they may do (:data:`PERMISSIONS`):
 
-- ``asset`` (a studio asset system): read sessions, scans, jobs, artifacts and their files, events;
-  manage webhooks.
+- ``asset`` (a studio asset system): read sessions, scans, jobs, artifacts and their files, events.
+  (Webhooks are an admin's: a webhook makes the station call a URL, and its URL may carry a
+  receiver's credentials.)
 - ``reviewer``: read, and review garment segmentation (the review routes join with extraction).
 - ``operator``: read, review, and run the booth: create, close and delete sessions, capture, upload
   rotations, reprocess scans, cancel and retry jobs, calibrate, abort a capture.
@@ -24,6 +25,8 @@ import hashlib
 import hmac
 import re
 import secrets
+import threading
+import time
 
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
@@ -43,7 +46,7 @@ PERMISSIONS: dict[str, tuple[str, ...]] = {
     "read": ("asset", "reviewer", "operator", "admin"),
     "review": ("reviewer", "operator", "admin"),
     "operate": ("operator", "admin"),
-    "webhooks": ("asset", "admin"),
+    "webhooks": ("admin",),
     "admin": ("admin",),
 }
 
@@ -150,3 +153,83 @@ def revoke(db: Session, token_id: int) -> ApiToken:
     if row.revoked_at is None:
         row.revoked_at = utcnow()
     return row
+
+
+class TokenCache:
+    """Tokens checked without a database read per request (the API's gate).
+
+    A token's row (id, name, role, secret hash, expiry, revocation) is kept for ``ttl`` seconds
+    after it was read; the secret is still checked against the hash on every request, and
+    expiry against the clock.  A revocation through this process's API takes effect at once
+    (:meth:`invalidate`); one made elsewhere (``station token revoke``, another replica) within
+    ``ttl`` seconds.  Unknown prefixes are remembered as unknown for ``ttl`` too (at most
+    ``max_unknown`` of them), so a flood of made-up tokens does not turn into database reads.
+    """
+
+    def __init__(self, read_session, ttl: float = 2.0, max_unknown: int = 10_000):
+        self._read = read_session  # () -> context manager yielding a Session (Database.read)
+        self.ttl = ttl
+        self.max_unknown = max_unknown
+        self._rows: dict[str, tuple[float, tuple | None]] = {}
+        self._touched: dict[int, float] = {}
+        self._lock = threading.Lock()
+
+    def invalidate(self, prefix: str | None = None) -> None:
+        with self._lock:
+            if prefix is None:
+                self._rows.clear()
+            else:
+                self._rows.pop(prefix, None)
+
+    def fresh(self, token: str | None) -> bool:
+        """True when checking ``token`` needs no database read (malformed, or its row is cached)."""
+        try:
+            prefix, _ = parse_token(token or "")
+        except ValueError:
+            return True
+        with self._lock:
+            got = self._rows.get(prefix)
+        return got is not None and time.monotonic() - got[0] < self.ttl
+
+    def _row(self, prefix: str) -> tuple | None:
+        now = time.monotonic()
+        with self._lock:
+            got = self._rows.get(prefix)
+        if got is not None and now - got[0] < self.ttl:
+            return got[1]
+        with self._read() as db:
+            r = db.scalar(sa.select(ApiToken).where(ApiToken.prefix == prefix))
+            snap = None if r is None else (r.id, r.name, r.role, r.secret_hash, r.expires_at, r.revoked_at)
+        with self._lock:
+            if snap is None and len(self._rows) >= self.max_unknown:
+                self._rows = {k: v for k, v in self._rows.items() if v[1] is not None}
+            self._rows[prefix] = (now, snap)
+        return snap
+
+    def authenticate(self, token: str | None) -> tuple[int, str, str]:
+        """(token id, name, role) of a valid token, else :class:`AuthError` (as :func:`authenticate`)."""
+        if not token:
+            raise AuthError("missing bearer token: send Authorization: Bearer lsk_...")
+        try:
+            prefix, secret = parse_token(token)
+        except ValueError as e:
+            raise AuthError(f"malformed token: {e}") from None
+        snap = self._row(prefix)
+        if snap is None or not hmac.compare_digest(snap[3], _hash(secret)):
+            raise AuthError("unknown token")
+        tid, name, role, _, expires_at, revoked_at = snap
+        if revoked_at is not None:
+            raise AuthError(f"token {name!r} was revoked")
+        if expires_at is not None and expires_at <= utcnow():
+            raise AuthError(f"token {name!r} expired at {expires_at.isoformat(timespec='seconds')}")
+        return tid, name, role
+
+    def touch_due(self, token_id: int) -> bool:
+        """True at most once every TOUCH_EVERY per token: record its use then."""
+        now = time.monotonic()
+        with self._lock:
+            last = self._touched.get(token_id)
+            if last is not None and now - last < TOUCH_EVERY.total_seconds():
+                return False
+            self._touched[token_id] = now
+            return True

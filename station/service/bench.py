@@ -112,8 +112,11 @@ def api(requests: int = 300) -> dict:
                     intr = {"width": 8, "height": 8, "fx": 5, "fy": 5, "cx": 4, "cy": 4, "camera_to_turntable": np.eye(4).tolist()}
                     z.writestr("intrinsics.json", json.dumps(intr))
                     z.writestr("angles.csv", "".join(f"depth/{i:03d}.png,{i * 30}\n" for i in range(12)))
+                    import cv2
+
+                    depth_png = cv2.imencode(".png", np.zeros((8, 8), np.uint16))[1].tobytes()  # checked at upload: a real 16-bit PNG header
                     for i in range(12):
-                        z.writestr(f"depth/{i:03d}.png", b"x")
+                        z.writestr(f"depth/{i:03d}.png", depth_png)
                     z.writestr("blob.bin", big)
                 t = time.perf_counter()
                 r = c.post(f"/sessions/{sid}/rotations", params={"layer": 0}, content=buf.getvalue(), headers={"content-type": "application/zip"})

@@ -119,6 +119,8 @@ class Booth:
         self._preview: dict[str, Any] | None = None
         self._preview_mesh: tuple[str, bytes] | None = None
         self._preview_lock = threading.Lock()
+        # The live fusion still finishing a Scan after its capture ended: {"session_id", "scan_id", "live", "staging"}.
+        self._finishing: dict[str, Any] | None = None
 
     # --- devices ------------------------------------------------------------------------------
 
@@ -386,10 +388,30 @@ class Booth:
             if live is not None and fuse_job is None:
                 live.close()
             if fuse_job is not None:
+                self._finishing = {"session_id": session_id, "scan_id": scan_id, "live": live, "staging": staging}
+                if self._closed:
+                    live.abandon("the daemon is stopping")
                 self._finish_live_fusion(live, manifest, staging, fuse_job, rotation, session_id, scan_id)
         finally:
+            self._finishing = None
             if staging is not None:
                 shutil.rmtree(staging, ignore_errors=True)
+
+    def discard_session(self, session_id: int, wait: float = 15.0) -> bool:
+        """The session is being deleted: abandon a live fusion still finishing one of its Scans
+        (its process is killed, its spool of the subject's frames removed) and wait up to
+        ``wait`` seconds for that; True if nothing of the session is left in the booth."""
+        cur = self._finishing
+        if cur is None or cur.get("session_id") != session_id:
+            return True
+        cur["live"].abandon(f"session {session_id} was deleted")
+        deadline = time.monotonic() + wait
+        while self._finishing is cur and time.monotonic() < deadline:
+            time.sleep(0.05)
+        staging = cur.get("staging")
+        if staging is not None:
+            shutil.rmtree(staging, ignore_errors=True)
+        return self._finishing is not cur
 
     # --- live fusion (station.live_fusion): the fuse job done beside the capture ------------------
 
@@ -441,7 +463,7 @@ class Booth:
             lease.start()
             out = staging / "scan"
             try:
-                meta, faces = live.finish(manifest, out / "scan.ply", {"rotation": rotation}, timeout=max(120.0, 4 * self.s.job_lease_seconds))
+                meta, faces = live.finish(manifest, out / "scan.ply", {"rotation": rotation}, timeout=self.s.fusion_live_deadline)
             finally:
                 lease.stop()
             stored = self.store.ingest(out, FUSE.produces)
@@ -650,15 +672,21 @@ class Booth:
             self._current = None
             self._busy.release()
 
-    def close(self) -> None:
+    def close(self, timeout: float = 6.0) -> None:
+        """Stop what runs (the capture fails, a live fusion still finishing is abandoned: its job
+        goes to a worker) and let go of the devices, within about ``timeout`` seconds."""
         self._closed = True
         if self._current is not None:
             try:
                 self.abort("the daemon shutting down")
             except Exception:
                 pass
+        fin = self._finishing
+        if fin is not None:
+            fin["live"].abandon("the daemon is stopping")
+        deadline = time.monotonic() + timeout
         for t in self._threads:
-            t.join(timeout=10)
+            t.join(timeout=max(0.1, deadline - time.monotonic()))
         with self._tt_lock:
             self._drop_turntable()
 

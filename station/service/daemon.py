@@ -31,7 +31,8 @@ from pathlib import Path
 
 import sqlalchemy as sa
 
-from station.service.auth import ensure_token
+from station.service.audit import AuditLog
+from station.service.auth import TokenCache, ensure_token
 from station.service.booth import Booth, recover
 from station.service.db import Database, migrate, utcnow
 from station.service.models import WorkerRecord
@@ -101,8 +102,10 @@ def _die_with_parent() -> None:
 class WorkerSupervisor:
     """Runs the embedded worker as a child process and restarts it when it dies."""
 
-    def __init__(self, settings: ServiceSettings):
+    def __init__(self, settings: ServiceSettings, db: Database | None = None, enqueue=None):
         self.s = settings
+        self.db = db
+        self.enqueue = enqueue
         self.proc: subprocess.Popen | None = None
         self.restarts = 0
         self._spawned_at = 0.0
@@ -129,6 +132,7 @@ class WorkerSupervisor:
                 if self._stop.is_set():
                     return
                 lived = time.monotonic() - self._spawned_at
+                self._buried(p.pid)
                 if lived > 60:
                     backoff = 1.0  # it ran a good while: restart at once; repeated quick deaths back off
                 log.warning("embedded worker (pid %s) exited with %s after %.0f s; restarting in %.0f s", p.pid, p.returncode, lived, backoff)
@@ -139,7 +143,29 @@ class WorkerSupervisor:
                 backoff = min(backoff * 2, 30.0)
             self._stop.wait(0.5)
 
-    def stop(self, timeout: float = 30.0) -> None:
+    def _buried(self, pid: int) -> None:
+        """The embedded worker ``pid`` died: its record says so at once (not ``running`` until its
+        heartbeat is missed) and its running jobs go back to the queue now, not when their leases
+        run out."""
+        if self.db is None:
+            return
+        from station.service.worker import release_jobs
+
+        try:
+            with self.db.read() as s:
+                owners = list(s.scalars(sa.select(WorkerRecord.id).where(WorkerRecord.kind == "worker", WorkerRecord.pid == pid,
+                                                                        WorkerRecord.host == socket.gethostname(), WorkerRecord.state == "running")))  # fmt: skip
+            for owner in owners:
+                ids = release_jobs(self.db, owner, state="lost", why=f"worker {owner} died")
+                for j in ids:
+                    if self.enqueue is not None:
+                        self.enqueue(j)
+                if ids:
+                    log.warning("jobs %s of the dead worker %s requeued", ids, owner)
+        except Exception:
+            log.exception("recording the death of worker pid %s", pid)
+
+    def stop(self, timeout: float = 5.0) -> None:
         self._stop.set()
         p = self.proc
         if p is not None and p.poll() is None:
@@ -168,8 +194,11 @@ class Station:
         self.queue = JobQueue(settings)
         self.booth = Booth(settings, self.db, self.store, self.queue.enqueue, self.id)
         self.lock = DataDirLock(settings.data_dir)
-        self.supervisor = WorkerSupervisor(settings) if settings.embedded_worker else None
+        self.supervisor = WorkerSupervisor(settings, self.db, self.queue.enqueue) if settings.embedded_worker else None
         self.dispatcher = Dispatcher(settings, self.db)
+        self.tokens = TokenCache(self.db.read)
+        self.audit = AuditLog(self.db)
+        self.upload_slots = threading.BoundedSemaphore(settings.max_concurrent_uploads)
         self.started_at = utcnow()
         self._stop = threading.Event()
         self._heartbeat: threading.Thread | None = None
@@ -190,6 +219,7 @@ class Station:
                 ensure_token(s, "bootstrap admin", "admin", self.settings.bootstrap_admin_token)
         with self.db.write() as s:
             s.add(WorkerRecord(id=self.id, kind="daemon", host=socket.gethostname(), pid=os.getpid()))
+        self.audit.start()
         self._heartbeat = threading.Thread(target=self._beat, name="daemon-heartbeat", daemon=True)
         self._heartbeat.start()
         if self.supervisor is not None:
@@ -211,6 +241,7 @@ class Station:
         if self.supervisor is not None:
             self.supervisor.stop()
         self.dispatcher.stop()
+        self.audit.stop()
         try:
             with self.db.write() as s:
                 s.execute(sa.update(WorkerRecord).where(WorkerRecord.id == self.id).values(state="stopped", last_seen_at=utcnow()))
@@ -231,8 +262,12 @@ def serve(settings: ServiceSettings) -> None:
     station = Station(settings)
     station.start()
     app = create_app(station)
+    # X-Forwarded-For is believed only from the proxies named in forwarded_allow_ips (uvicorn's
+    # default trusts loopback: any local process could then write the audit log's client address).
+    proxies = ",".join(settings.forwarded_allow_ips)
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=settings.log_level, access_log=settings.log_level == "debug",
-                            lifespan="on", timeout_graceful_shutdown=5)  # fmt: skip
+                            lifespan="on", timeout_graceful_shutdown=3, proxy_headers=bool(proxies), forwarded_allow_ips=proxies or None,
+                            server_header=False, backlog=2048)  # fmt: skip
     server = uvicorn.Server(config)
 
     def _terminate(signum, frame):

@@ -38,6 +38,7 @@ FAST = {
     "job_lease_seconds": 5.0,  # short, so a killed worker is replaced quickly; long enough for a busy host
     "job_retry_delay": 0.5,
     "log_level": "info",
+    "webhook_allow": '["127.0.0.1"]',  # the tests' receivers listen on loopback
 }
 
 

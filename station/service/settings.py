@@ -50,9 +50,13 @@ class ServiceSettings(BaseSettings):
     # The API.
     host: str = Field("127.0.0.1", description="Address uvicorn listens on.")
     port: int = Field(8470, ge=0, le=65535, description="Port uvicorn listens on (0 = any free port, printed at start).")
-    max_upload_bytes: int = Field(2 * 1024**3, gt=0, description="Largest accepted upload (a zipped Rotation), bytes.")
-    max_unpacked_bytes: int = Field(8 * 1024**3, gt=0, description="Largest total size of an uploaded archive once unpacked, bytes.")
+    max_upload_bytes: int = Field(1024**3, gt=0, description="Largest accepted upload (a zipped Rotation), bytes.")
+    max_unpacked_bytes: int = Field(2 * 1024**3, gt=0, description="Largest total size of an uploaded archive once unpacked, bytes (a 30 s rotation at 30 fps is about 0.3 GB).")
+    max_concurrent_uploads: int = Field(2, ge=1, le=64, description="Rotation and clip uploads received at once; more are refused with 429 (Retry-After).")
+    min_free_bytes: int = Field(1024**3, ge=0, description="Free space the artifact store's file system keeps: an upload that would leave less is refused (507).")
+    max_body_bytes: int = Field(8 * 1024**2, gt=0, description="Largest request body of the other routes (JSON), bytes; checked before it is read.")
     cors_origins: list[str] = Field(default_factory=list, description="Browser origins allowed to call the API (the web UI served elsewhere).")
+    forwarded_allow_ips: list[str] = Field(default_factory=list, description="Proxies whose X-Forwarded-For / X-Forwarded-Proto are believed (addresses or CIDRs); empty: none, the audit log records the peer's own address.")
     bootstrap_admin_token: str | None = Field(None, description="If set, an admin token with exactly this secret is ensured at start (for containers); format lsk_<8>_<32>.")
 
     # Devices.
@@ -71,6 +75,7 @@ class ServiceSettings(BaseSettings):
     fusion_frame_step: int = Field(2, ge=1, description="Integrate every n-th frame.")
     fusion_icp_every: int = Field(0, ge=0, description="Axis-constrained ICP on every n-th integrated frame (0 = motor angles).")
     fusion_target_vertices: int = Field(60000, ge=0, description="Decimate scans to about this many vertices (0 = keep).")
+    fusion_live_deadline: float = Field(120.0, gt=0, le=3600, description="Host seconds the live fusion has, once the turn ends, to write the Scan; past them (or when its process dies) the fuse job goes to a worker, which fuses the stored Rotation.")
     fusion_live: bool = Field(True, description="Fuse the frames while the rotation is captured (a fusion process beside the daemon); the Scan is then ready seconds after the turn, and a fused preview shows during it. Off: the fuse job runs on a worker after the capture.")
 
     # Animation (the animate stage and the clip library).
@@ -86,8 +91,9 @@ class ServiceSettings(BaseSettings):
     job_lease_seconds: float = Field(30.0, gt=0, description="A running job whose worker has not renewed its lease for this long is taken over.")
 
     # Webhooks.
-    webhook_timeout: float = Field(10.0, gt=0, description="Seconds to wait for a webhook receiver.")
+    webhook_timeout: float = Field(5.0, gt=0, le=60, description="Seconds to wait for a webhook receiver (connecting: at most 2 of them); each receiver has a queue of its own, so a slow one delays no other.")
     webhook_max_attempts: int = Field(8, ge=1, description="Deliveries tried before one is given up.")
+    webhook_allow: list[str] = Field(default_factory=list, description="Webhook targets allowed although they are loopback, private, link-local or otherwise internal: host names, addresses or CIDRs (10.0.0.0/8), each optionally with :PORT. Empty: only public addresses.")
 
     log_level: str = Field("info", description="debug, info, warning or error.")
 

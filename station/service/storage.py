@@ -92,7 +92,9 @@ def folder_hash(root: Path) -> tuple[str, int, int]:
 def safe_relative(name: str) -> PurePosixPath:
     """A member name from outside as a clean relative POSIX path, or :class:`UnsafePath`."""
     if not name or "\0" in name or "\\" in name:
-        raise UnsafePath(f"invalid path {name!r}")
+        raise UnsafePath(f"invalid path {name[:100]!r}")
+    if len(name) > 1024:
+        raise UnsafePath(f"invalid path {name[:60]!r}...: longer than 1024 characters")
     p = PurePosixPath(name)
     if p.is_absolute() or name.startswith("/"):
         raise UnsafePath(f"invalid path {name!r}: absolute")
@@ -100,6 +102,8 @@ def safe_relative(name: str) -> PurePosixPath:
     if not parts:
         raise UnsafePath(f"invalid path {name!r}")
     for part in parts:
+        if len(part.encode("utf-8", "surrogatepass")) > 255:
+            raise UnsafePath(f"invalid path {name[:60]!r}...: a name longer than 255 bytes")
         if part == ".." or part.startswith("."):
             raise UnsafePath(f"invalid path {name!r}: '..' and hidden names are not allowed")
         if ":" in part and len(part) >= 2 and part[1] == ":":
@@ -161,11 +165,16 @@ class ArtifactStore:
             FileNotFoundError: no such file in the artifact.
         """
         base = self.folder(rel)
-        target = (base / safe_relative(name)).resolve()
-        if not target.is_relative_to(base):
-            raise UnsafePath(f"invalid path {name!r}: outside the artifact")
-        if not target.is_file():
-            raise FileNotFoundError(name)
+        try:
+            target = (base / safe_relative(name)).resolve()
+            if not target.is_relative_to(base):
+                raise UnsafePath(f"invalid path {name[:100]!r}: outside the artifact")
+            if not target.is_file():
+                raise FileNotFoundError(name)
+        except (OSError, ValueError) as e:  # a name the file system refuses (too long, not encodable): no such file
+            if isinstance(e, (UnsafePath, FileNotFoundError)):
+                raise
+            raise FileNotFoundError(name[:100]) from None
         return target
 
     def files(self, rel: str) -> list[dict]:

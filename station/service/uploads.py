@@ -120,3 +120,107 @@ def _untar(archive: Path, dest: Path, max_bytes: int, max_files: int) -> int:
 
 def remove(path: Path) -> None:
     shutil.rmtree(path, ignore_errors=True)
+
+
+# --- what an uploaded Rotation must hold, checked from file headers (nothing is decoded) ---------
+
+MAX_SIDE = 8192  # pixels: a depth camera's frame is a few hundred to a couple of thousand wide
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def png_header(path: Path) -> tuple[int, int, int, int]:
+    """(width, height, bit depth, colour type) from a PNG's IHDR chunk, read from its first 29
+    bytes; ValueError when it is not a PNG."""
+    import struct
+
+    with open(path, "rb") as fh:
+        head = fh.read(29)
+    if len(head) < 29 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
+        raise ValueError("not a PNG")
+    w, h, depth, ctype = struct.unpack(">IIBB", head[16:26])
+    return w, h, depth, ctype
+
+
+def image_size(path: Path) -> tuple[int, int]:
+    """(width, height) of a PNG or JPEG from its header (Pillow reads the header only); ValueError
+    when it is neither."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            if im.format not in ("PNG", "JPEG"):
+                raise ValueError(f"a {im.format} image, not a PNG or JPEG")
+            return im.size
+    except (UnidentifiedImageError, OSError) as e:
+        raise ValueError("not a readable PNG or JPEG") from e
+
+
+def check_rotation_files(rot) -> None:
+    """Refuse (ValueError naming the frame, relative to the rotation's folder) a Rotation whose
+    intrinsics are not finite numbers of a sane size, or whose frames the fusion would only
+    fail on later: a depth image that is missing, empty, not a PNG, not single-channel 16-bit,
+    or not the intrinsics' size; a colour image that is not a PNG or JPEG of the same size.
+    Only headers are read, so a small file declaring a huge image is refused before anything
+    decodes it."""
+    import numpy as np
+
+    K = np.asarray(rot.K, dtype=float)
+    if not np.all(np.isfinite(K)):
+        raise ValueError("the intrinsics must be finite numbers (no NaN or Infinity)")
+    if not (0 < rot.width <= MAX_SIDE and 0 < rot.height <= MAX_SIDE):
+        raise ValueError(f"the intrinsics say {rot.width}x{rot.height} pixels; at most {MAX_SIDE} a side is accepted")
+    T = np.asarray(rot.camera_to_turntable, dtype=float)
+    if not np.all(np.isfinite(T)):
+        raise ValueError("the camera pose must be finite numbers")
+    root = Path(rot.root)
+
+    def name(p: Path) -> str:
+        try:
+            return Path(p).relative_to(root).as_posix()
+        except ValueError:
+            return Path(p).name
+
+    for index, _angle, depth, color, _truth in rot.entries:
+        d = Path(depth)
+        if not d.is_file():
+            raise ValueError(f"frame {index}: depth image {name(d)} is not in the upload")
+        try:
+            w, h, bits, ctype = png_header(d)
+        except ValueError:
+            raise ValueError(f"frame {index}: depth image {name(d)} is not a PNG") from None
+        if bits != 16 or ctype != 0:
+            raise ValueError(f"frame {index}: depth image {name(d)} must be a single-channel 16-bit PNG in millimetres (it is {bits}-bit, colour type {ctype})")
+        if (w, h) != (rot.width, rot.height):
+            raise ValueError(f"frame {index}: depth image {name(d)} is {w}x{h}, the intrinsics say {rot.width}x{rot.height}")
+        if color is not None:
+            c = Path(color)
+            if not c.is_file():
+                raise ValueError(f"frame {index}: colour image {name(c)} is not in the upload")
+            try:
+                cw, ch = image_size(c)
+            except ValueError as e:
+                raise ValueError(f"frame {index}: colour image {name(c)}: {e}") from None
+            if (cw, ch) != (rot.width, rot.height):
+                raise ValueError(f"frame {index}: colour image {name(c)} is {cw}x{ch}, the depth is {rot.width}x{rot.height}")
+
+
+def free_bytes(path: Path) -> int:
+    """Bytes free to an unprivileged writer on ``path``'s file system."""
+    import os
+
+    st = os.statvfs(path)
+    return st.f_bavail * st.f_frsize
+
+
+def declared_size(archive: Path) -> int | None:
+    """What the archive's headers say it unpacks to (bytes), or None if unknown."""
+    try:
+        if zipfile.is_zipfile(archive):
+            with zipfile.ZipFile(archive) as z:
+                return sum(i.file_size for i in z.infolist())
+        if tarfile.is_tarfile(archive):
+            with tarfile.open(archive) as t:
+                return sum(m.size for m in t if m.isfile())
+    except (zipfile.BadZipFile, tarfile.TarError, OSError):
+        return None
+    return None

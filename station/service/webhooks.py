@@ -10,8 +10,19 @@ starts with one of its ``event_types`` (all when empty) becomes a delivery row, 
 
 A 2xx answer delivers it; anything else (or no answer within ``webhook_timeout``) is retried after
 2, 4, 8 ... seconds (at most 10 minutes apart) until ``webhook_max_attempts``, then marked
-``failed`` with the last status or error.  The dispatcher runs in the daemon; deliveries survive
-restarts because their state is in the database.
+``failed``.  What the API shows of a failed attempt is the same whatever went wrong (a refused
+connection, a time-out, an HTTP error: see :data:`NOT_DELIVERED`), so deliveries cannot scan
+ports; the daemon's log has the reason.  Each webhook has its own queue (a sender thread), so a
+receiver that never answers delays no other.  The dispatcher runs in the daemon; deliveries
+survive restarts because their state is in the database.
+
+Targets (:class:`TargetPolicy`): public addresses only, unless the ``webhook_allow`` setting names
+the host or network: loopback, private, link-local (cloud metadata at 169.254.169.254), shared,
+reserved and multicast addresses, however spelt (``0x7f000001``, ``2130706433``, ``127.1``,
+``[::ffff:127.0.0.1]``), and local or metadata names (``localhost``, ``metadata.google.internal``,
+``*.internal``, ``*.local``) are refused at registration and again before each delivery (after
+resolving the name).  Only admins register webhooks; the API shows their URLs with any password
+and query values masked.
 """
 
 from __future__ import annotations
@@ -22,6 +33,7 @@ import hmac
 import json
 import logging
 import threading
+import time
 from typing import Any
 
 import httpx
@@ -40,7 +52,7 @@ def signature(secret: str, body: bytes) -> str:
 
 
 def webhook_dict(w: Webhook) -> dict[str, Any]:
-    return {"id": w.id, "url": w.url, "event_types": w.event_types, "active": w.active, "last_event_id": w.last_event_id,
+    return {"id": w.id, "url": mask_url(w.url), "event_types": w.event_types, "active": w.active, "last_event_id": w.last_event_id,
             "created_by": w.created_by, "created_at": w.created_at.isoformat()}  # fmt: skip
 
 
@@ -50,23 +62,164 @@ def delivery_dict(d: WebhookDelivery) -> dict[str, Any]:
             "delivered_at": d.delivered_at.isoformat() if d.delivered_at else None}  # fmt: skip
 
 
-def validate_url(url: str) -> str:
-    u = httpx.URL(url)
-    if u.scheme not in ("http", "https") or not u.host:
-        raise ValueError("a webhook URL must be http:// or https:// with a host")
+def mask_url(url: str) -> str:
+    """The URL as the API shows it: a password in it (``https://user:secret@host``) and the
+    query's values masked (receivers put tokens there too)."""
+    try:
+        u = httpx.URL(url)
+    except Exception:
+        return "(invalid URL)"
+    if u.password:
+        u = u.copy_with(username=u.username, password="***")
+    if u.query:
+        u = u.copy_with(query="&".join(f"{k}=***" for k, _ in u.params.multi_items()).encode())
     return str(u)
 
 
+class TargetRefused(ValueError):
+    """A webhook URL that the policy refuses (the message says why and which setting allows it)."""
+
+
+# Names of cloud metadata services and other names that are never a studio's receiver.
+METADATA_NAMES = frozenset({"metadata", "metadata.google.internal", "metadata.goog", "instance-data", "instance-data.ec2.internal",
+                            "metadata.azure.internal", "metadata.packet.net", "metadata.platformequinix.com", "kubernetes.default",
+                            "kubernetes.default.svc", "localhost", "localhost.localdomain", "ip6-localhost", "ip6-loopback"})  # fmt: skip
+_INTERNAL_SUFFIXES = (".localhost", ".local", ".internal", ".localdomain", ".home.arpa", ".svc", ".cluster.local")
+
+
+def _literal_ip(host: str):
+    """The address a host string stands for when it is one, in any of the spellings a resolver
+    accepts (``127.1``, ``0x7f.0.0.1``, ``2130706433``, ``0177.0.0.1``, ``[::ffff:127.0.0.1]``); else None."""
+    import ipaddress
+    import socket
+
+    h = host.strip("[]")
+    try:
+        return ipaddress.ip_address(h)
+    except ValueError:
+        pass
+    try:
+        return ipaddress.IPv4Address(socket.inet_aton(h))
+    except (OSError, ValueError):
+        return None
+
+
+def _internal(ip) -> bool:
+    """Loopback, private, link-local (169.254.169.254 included), shared, multicast, reserved or
+    unspecified: anything but a global unicast address (IPv4 inside IPv6 judged as IPv4)."""
+    mapped = getattr(ip, "ipv4_mapped", None) or getattr(ip, "sixtofour", None)
+    if mapped is not None and _internal(mapped):
+        return True
+    return not ip.is_global or ip.is_multicast
+
+
+class TargetPolicy:
+    """Which webhook targets may be called: public addresses only, unless ``allow`` (the
+    ``webhook_allow`` setting) names the host, address or network (each optionally ``:PORT``).
+
+    A host name is refused if it is a metadata or local name, or if any address it resolves to
+    is internal (checked at registration and again before every delivery, so a name that later
+    resolves inward is caught then).
+    """
+
+    def __init__(self, allow: list[str] | tuple[str, ...] = ()):
+        import ipaddress
+
+        self.names: list[tuple[str, int | None]] = []
+        self.nets: list[tuple[object, int | None]] = []
+        for entry in allow:
+            e = entry.strip()
+            if not e:
+                continue
+            port = None
+            host = e
+            if e.startswith("["):  # [v6]:port
+                host, _, rest = e[1:].partition("]")
+                port = int(rest[1:]) if rest.startswith(":") and rest[1:].isdigit() else None
+            elif e.count(":") == 1:
+                host, _, p = e.partition(":")
+                port = int(p) if p.isdigit() else None
+            try:
+                self.nets.append((ipaddress.ip_network(host, strict=False), port))
+                continue
+            except ValueError:
+                pass
+            ip = _literal_ip(host)
+            if ip is not None:
+                self.nets.append((ipaddress.ip_network(ip), port))
+            else:
+                self.names.append((host.lower().rstrip("."), port))
+
+    def _allowed_name(self, host: str, port: int) -> bool:
+        return any(n == host and (p is None or p == port) for n, p in self.names)
+
+    def _allowed_ip(self, ip, port: int) -> bool:
+        return any(ip.version == net.version and ip in net and (p is None or p == port) for net, p in self.nets)
+
+    def check(self, url: str, resolve: bool = True) -> str:
+        """The normalised URL, or :class:`TargetRefused`."""
+        import socket
+
+        try:
+            u = httpx.URL(url)
+        except Exception as e:
+            raise TargetRefused(f"invalid URL: {e}") from None
+        if u.scheme not in ("http", "https") or not u.host:
+            raise TargetRefused("a webhook URL must be http:// or https:// with a host")
+        host = u.host.lower().rstrip(".")
+        port = u.port or (443 if u.scheme == "https" else 80)
+        hint = "; an operator who means it can allow it with the webhook_allow setting"
+        if self._allowed_name(host, port):
+            return str(u)
+        ip = _literal_ip(host)
+        if ip is not None:
+            if _internal(ip) and not self._allowed_ip(ip, port):
+                raise TargetRefused(f"the webhook target {host} is an internal address (loopback, private, link-local or reserved){hint}")
+            return str(u)
+        if host in METADATA_NAMES or host.endswith(_INTERNAL_SUFFIXES) or "." not in host:
+            raise TargetRefused(f"the webhook target {host} is a local or metadata name{hint}")
+        if resolve:
+            try:
+                infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+            except OSError:
+                raise TargetRefused(f"the webhook target {host} does not resolve") from None
+            for info in infos:
+                a = _literal_ip(info[4][0].split("%", 1)[0])
+                if a is None or (_internal(a) and not self._allowed_ip(a, port)):
+                    raise TargetRefused(f"the webhook target {host} resolves to an internal address{hint}")
+        return str(u)
+
+
+def validate_url(url: str, allow: list[str] | tuple[str, ...] = ()) -> str:
+    """The normalised URL if the policy (:class:`TargetPolicy` with ``allow``) accepts it."""
+    return TargetPolicy(allow).check(url)
+
+
+# What the API says about a failed attempt: the same whatever happened (a refused connection, a
+# time-out, a 404 or a 500), so the deliveries cannot be used to scan ports; the daemon's log
+# has the actual reason.
+NOT_DELIVERED = "not delivered: no 2xx answer within webhook_timeout (the station's log has the reason)"
+MAX_SENDERS = 16
+
+
 class Dispatcher:
-    """Turns new events into deliveries and sends the due ones (one thread in the daemon)."""
+    """Turns new events into deliveries (one thread in the daemon) and sends them from one queue
+    per webhook: each target is drained by a thread of its own (at most MAX_SENDERS at once),
+    with short time-outs, and a target that failed is held back for a while (2, 4, ... 60 s)
+    before its next delivery is tried, so a receiver that never answers delays no other."""
 
     def __init__(self, settings: ServiceSettings, db: Database, period: float = 0.5):
         self.s = settings
         self.db = db
         self.period = period
+        self.policy = TargetPolicy(settings.webhook_allow)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._client = httpx.Client(timeout=settings.webhook_timeout, follow_redirects=False)
+        t = settings.webhook_timeout
+        self._client = httpx.Client(timeout=httpx.Timeout(t, connect=min(2.0, t)), follow_redirects=False, trust_env=False)
+        self._senders: dict[int, threading.Thread] = {}
+        self._hold: dict[int, tuple[float, int]] = {}  # webhook id -> (monotonic time before which it waits, failures in a row)
+        self._lock = threading.Lock()
 
     def start(self) -> None:
         self._thread = threading.Thread(target=self._loop, name="webhooks", daemon=True)
@@ -75,14 +228,16 @@ class Dispatcher:
     def stop(self) -> None:
         self._stop.set()
         if self._thread is not None:
-            self._thread.join(timeout=self.s.webhook_timeout + 2)
+            self._thread.join(timeout=2)
+        for t in list(self._senders.values()):
+            t.join(timeout=0.5)  # a sender stuck on a dead receiver is a daemon thread: not waited for
         self._client.close()
 
     def _loop(self) -> None:
         while not self._stop.is_set():
             try:
                 self.fan_out()
-                self.send_due()
+                self._start_senders()
             except Exception:
                 log.exception("webhook dispatch")
             self._stop.wait(self.period)
@@ -102,16 +257,61 @@ class Dispatcher:
                     w.last_event_id = evs[-1].id
         return made
 
-    def send_due(self, limit: int = 50) -> int:
-        """POST the deliveries that are due; returns how many were tried."""
+    def _start_senders(self) -> None:
         with self.db.read() as db:
-            due = [(d.id, d.webhook_id, d.event_id) for d in db.scalars(
-                sa.select(WebhookDelivery).where(WebhookDelivery.state == "pending", WebhookDelivery.next_attempt_at <= utcnow()).order_by(WebhookDelivery.id).limit(limit))]  # fmt: skip
+            due = list(db.scalars(sa.select(WebhookDelivery.webhook_id).where(WebhookDelivery.state == "pending", WebhookDelivery.next_attempt_at <= utcnow()).distinct()))
+        now = time.monotonic()
+        with self._lock:
+            self._senders = {k: t for k, t in self._senders.items() if t.is_alive()}
+            for wid in due:
+                if wid in self._senders or self._hold.get(wid, (0.0, 0))[0] > now:
+                    continue
+                if len(self._senders) >= MAX_SENDERS:
+                    break
+                t = threading.Thread(target=self._drain, args=(wid,), name=f"webhook-{wid}", daemon=True)
+                self._senders[wid] = t
+                t.start()
+
+    def _drain(self, webhook_id: int) -> None:
+        try:
+            while not self._stop.is_set() and self.send_due(limit=20, webhook_id=webhook_id) == 20:
+                if self._hold.get(webhook_id, (0.0, 0))[0] > time.monotonic():
+                    return
+        except Exception:
+            log.exception("webhook %s dispatch", webhook_id)
+
+    def _post(self, url: str, body: bytes, headers: dict) -> tuple[int | None, str | None]:
+        """(HTTP status or None, the actual reason it failed or None)."""
+        try:
+            self.policy.check(url)  # again at delivery: a name may resolve elsewhere by now
+        except TargetRefused as e:
+            return None, f"refused by the webhook policy: {e}"
+        try:
+            r = self._client.post(url, content=body, headers=headers)
+        except httpx.HTTPError as e:
+            return None, f"{type(e).__name__}: {e}"
+        if 200 <= r.status_code < 300:
+            return r.status_code, None
+        return r.status_code, f"HTTP {r.status_code}"
+
+    def send_due(self, limit: int = 50, webhook_id: int | None = None) -> int:
+        """POST the deliveries that are due (of one webhook, or all); returns how many were tried.
+        After a failure the rest of that webhook's deliveries wait (it is held back)."""
+        with self.db.read() as db:
+            q = sa.select(WebhookDelivery).where(WebhookDelivery.state == "pending", WebhookDelivery.next_attempt_at <= utcnow())
+            if webhook_id is not None:
+                q = q.where(WebhookDelivery.webhook_id == webhook_id)
+            due = [(d.id, d.webhook_id, d.event_id) for d in db.scalars(q.order_by(WebhookDelivery.id).limit(limit))]
             hooks = {w.id: (w.url, w.secret, w.active) for w in db.scalars(sa.select(Webhook).where(Webhook.id.in_({x[1] for x in due})))} if due else {}
             evs = {e.id: as_dict(e) for e in db.scalars(sa.select(Event).where(Event.id.in_({x[2] for x in due})))} if due else {}
+        tried = 0
+        failed_hooks: set[int] = set()
         for did, wid, eid in due:
             if self._stop.is_set():
                 break
+            if wid in failed_hooks:
+                continue
+            tried += 1
             url, secret, active = hooks.get(wid, (None, None, False))
             ev = evs.get(eid)
             status, error = None, None
@@ -121,23 +321,29 @@ class Dispatcher:
                 body = json.dumps(ev, separators=(",", ":")).encode()
                 headers = {"content-type": "application/json", "x-layerscan-event": ev["type"], "x-layerscan-delivery": str(did),
                            "x-layerscan-signature": signature(secret, body), "user-agent": "layerscan-station"}  # fmt: skip
-                try:
-                    r = self._client.post(url, content=body, headers=headers)
-                    status = r.status_code
-                    if not 200 <= status < 300:
-                        error = f"HTTP {status}"
-                except httpx.HTTPError as e:
-                    error = f"{type(e).__name__}: {e}"
+                status, error = self._post(url, body, headers)
+                if error is not None:
+                    log.info("webhook %s delivery %s to %s failed: %s", wid, did, mask_url(url), error)
+            with self._lock:
+                if error is None:
+                    self._hold.pop(wid, None)
+                elif active and ev is not None:
+                    n = self._hold.get(wid, (0.0, 0))[1] + 1
+                    self._hold[wid] = (time.monotonic() + min(2.0**n, 60.0), n)
+                    failed_hooks.add(wid)
             with self.db.write() as db:
                 d = db.get(WebhookDelivery, did)
                 if d is None:  # removed while it was being sent (its subject or webhook was deleted)
                     continue
                 d.attempts += 1
-                d.last_status, d.last_error = status, error
                 if error is None:
+                    d.last_status, d.last_error = status, None
                     d.state, d.delivered_at = "delivered", utcnow()
-                elif not active or ev is None or d.attempts >= self.s.webhook_max_attempts:
-                    d.state = "failed"
                 else:
-                    d.next_attempt_at = utcnow() + dt.timedelta(seconds=min(2.0**d.attempts, 600.0))
-        return len(due)
+                    d.last_status = None
+                    d.last_error = "webhook removed or disabled" if (not active or ev is None) else NOT_DELIVERED
+                    if not active or ev is None or d.attempts >= self.s.webhook_max_attempts:
+                        d.state = "failed"
+                    else:
+                        d.next_attempt_at = utcnow() + dt.timedelta(seconds=min(2.0**d.attempts, 600.0))
+        return tried

@@ -56,15 +56,17 @@ def _maintenance(ctx: JobContext, queue: JobQueue, stop: threading.Event) -> Non
             return
 
 
-def release_jobs(db: Database, owner: str) -> list[int]:
-    """Put this worker's running jobs back to queued (it is stopping); returns their ids."""
+def release_jobs(db: Database, owner: str, state: str = "stopped", why: str | None = None) -> list[int]:
+    """Put a worker's running jobs back to queued (it is stopping, or it died: ``state`` "lost");
+    returns their ids."""
     with db.write() as s:
         jobs = list(s.scalars(sa.select(Job).where(Job.lease_owner == owner, Job.state == "running")))
         for j in jobs:
             j.state, j.lease_owner, j.lease_expires_at, j.run_after, j.enqueued_at = "queued", None, None, None, utcnow()
-            j.message = f"requeued: worker {owner} stopped while running attempt {j.attempts}"
+            j.message = f"requeued: {why or f'worker {owner} stopped'} while running attempt {j.attempts}"
             events.publish(s, "job.requeued", job_dict(j), j.session_id)
-        s.execute(sa.update(WorkerRecord).where(WorkerRecord.id == owner).values(state="stopped", last_seen_at=utcnow(), current_job_id=None))
+        values = {"state": state, "current_job_id": None} | ({"last_seen_at": utcnow()} if state == "stopped" else {})
+        s.execute(sa.update(WorkerRecord).where(WorkerRecord.id == owner).values(**values))
     return [j.id for j in jobs]
 
 

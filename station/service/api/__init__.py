@@ -13,9 +13,14 @@ Conventions:
 - Lists: ``{"items": [...], "next_cursor": N | null}``, newest first; pass ``cursor=N`` for the next
   page and ``limit`` (1-500, default 50).
 - Long operations answer 202 with the job to follow (``GET /api/v1/jobs/{id}``, or the events).
-- Every request that changes something, every read of a subject's data (a session, a scan, an
-  artifact or its files: who viewed or downloaded what), and every refused request (401/403) is
-  written to the audit log with the token, method, path, status and client address.
+- Every request is written to the audit log (token, method, path, query with tokens masked,
+  status, client address), off the request path and with repeated reads and refusals aggregated
+  (:mod:`station.service.audit`); the gate in front of the routes checks the token and the body's
+  size before a route reads anything (:mod:`station.service.api.gate`).
+- Input: one validation of every number and string in the schema layer
+  (:func:`station.service.api.schemas.check_value`): no NaN or Infinity, integers within 64 bits
+  (32 where the column is), no NUL, control characters or lone surrogates; a refusal is a 422
+  whose body never echoes the input.
 """
 
 from __future__ import annotations
@@ -23,59 +28,39 @@ from __future__ import annotations
 from pathlib import Path
 
 import logging
-import re
 
-from fastapi import APIRouter, FastAPI
+from fastapi import APIRouter, FastAPI, Request
+from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
-from station.service.models import AuditEntry
+from station.service.api.gate import Gate
 from station.service.api.schemas import ERROR_RESPONSES
 
 log = logging.getLogger("layerscan.api")
 PREFIX = "/api/v1"
-# Reads of a subject's data (a session, its scans, artifacts and their files) are audited too.
-_PERSONAL = re.compile(r"^/api/v1/(sessions/\d+|scans/\d+|artifacts/\d+)")
 
 
-class AuditMiddleware:
-    """Writes an audit entry for every non-read request and every 401/403 (pure ASGI, so streaming
-    responses pass through untouched)."""
+def _printable(v) -> str | int:
+    """A location part or message safe to put in a JSON answer (surrogates and controls escaped)."""
+    if isinstance(v, int) and not isinstance(v, bool):
+        return v
+    s = str(v)[:200]
+    return s.encode("utf-8", "backslashreplace").decode("utf-8")
 
-    def __init__(self, app, station):
-        self.app = app
-        self.station = station
 
-    async def __call__(self, scope, receive, send):
-        if scope["type"] != "http":
-            return await self.app(scope, receive, send)
-        status = {"code": 500}
+async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+    """422 with where and what, never the input itself (it may be huge, or not encodable: a lone
+    surrogate, a NaN)."""
+    errors = [{"loc": [_printable(x) for x in e.get("loc", ())], "msg": _printable(e.get("msg", "invalid")), "type": _printable(e.get("type", "value_error"))}
+              for e in exc.errors()[:20]]  # fmt: skip
+    return JSONResponse({"detail": errors}, status_code=422)
 
-        async def send_wrapper(message):
-            if message["type"] == "http.response.start":
-                status["code"] = message["status"]
-            await send(message)
 
-        try:
-            await self.app(scope, receive, send_wrapper)
-        finally:
-            method = scope.get("method", "")
-            code = status["code"]
-            path = scope.get("path", "")
-            if method not in ("GET", "HEAD", "OPTIONS") or code in (401, 403) or (method == "GET" and _PERSONAL.match(path)):
-                state = scope.get("state") or {}
-                client = scope.get("client")
-                entry = dict(token_id=state.get("audit_token_id"), actor=state.get("audit_actor", "anonymous"), action=method,
-                             target=scope.get("path", "")[:500], status=code, client=f"{client[0]}:{client[1]}" if client else "",
-                             detail={"query": scope.get("query_string", b"").decode("latin-1")[:500]} if scope.get("query_string") else {})  # fmt: skip
-                try:
-                    await run_in_threadpool(self._write, entry)
-                except Exception:
-                    log.exception("writing the audit log")
-
-    def _write(self, entry: dict) -> None:
-        with self.station.db.write() as s:
-            s.add(AuditEntry(**entry))
+async def server_error(request: Request, exc: Exception) -> JSONResponse:
+    log.error("unhandled error on %s %s", request.method, request.url.path, exc_info=exc)
+    return JSONResponse({"detail": "internal error: the station's log has the details"}, status_code=500)
 
 
 def create_app(station, manage: bool = False) -> FastAPI:
@@ -116,7 +101,9 @@ def create_app(station, manage: bool = False) -> FastAPI:
         from fastapi.staticfiles import StaticFiles
 
         app.mount("/", StaticFiles(directory=web_dist, html=True), name="web")
-    app.add_middleware(AuditMiddleware, station=station)
+    app.add_exception_handler(RequestValidationError, validation_error)
+    app.add_exception_handler(Exception, server_error)
+    app.add_middleware(Gate, station=station)
     if station.settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=station.settings.cors_origins, allow_methods=["*"], allow_headers=["*"], expose_headers=["Content-Range", "ETag"])
     return app

@@ -11,7 +11,7 @@ from fastapi import APIRouter, HTTPException, Query
 from fastapi.responses import JSONResponse
 
 from station.service.api.deps import Admin, IdPath, PageDep, StationDep, Viewer, WebhookManager, not_found, paginate
-from station.service.api.schemas import (AuditOut, DeliveryOut, HealthOut, MeOut, Page, SystemOut, TokenCreate, TokenCreated, TokenOut, WebhookCreate,
+from station.service.api.schemas import (SafeText, AuditOut, DeliveryOut, HealthOut, MeOut, Page, SystemOut, TokenCreate, TokenCreated, TokenOut, WebhookCreate,
                                          WebhookCreated, WebhookOut)  # fmt: skip
 from station.service.auth import create_token, revoke
 from station.service.db import current_revision, head_revision, utcnow
@@ -24,6 +24,13 @@ public = APIRouter()  # the one route without a token
 
 def _alive(w: WorkerRecord, now: dt.datetime, window: float) -> bool:
     return w.state == "running" and (now - w.last_seen_at).total_seconds() < window
+
+
+def _shown_state(w: WorkerRecord, now: dt.datetime) -> str:
+    """running, stopped, or lost: recorded as running but silent for 10 s (killed, or its host is gone)."""
+    if w.state == "running" and not _alive(w, now, 10.0):
+        return "lost"
+    return w.state
 
 
 @public.get("/health", response_model=HealthOut, summary="Liveness and readiness (no token needed)", tags=["system"],
@@ -65,7 +72,7 @@ def me(caller: Viewer) -> dict:
 def system(st: StationDep, caller: Viewer) -> dict:
     now = utcnow()
     with st.db.read() as db:
-        workers = [{"id": w.id, "kind": w.kind, "host": w.host, "pid": w.pid, "state": w.state, "alive": _alive(w, now, 10.0),
+        workers = [{"id": w.id, "kind": w.kind, "host": w.host, "pid": w.pid, "state": _shown_state(w, now), "alive": _alive(w, now, 10.0),
                     "started_at": w.started_at.isoformat(), "last_seen_at": w.last_seen_at.isoformat(), "current_job_id": w.current_job_id}
                    for w in db.scalars(sa.select(WorkerRecord).order_by(WorkerRecord.started_at.desc()).limit(50))]  # fmt: skip
         counts = dict(db.execute(sa.select(Job.state, sa.func.count()).group_by(Job.state)).all())
@@ -94,7 +101,10 @@ def token_dict(t: ApiToken) -> dict:
 @router.post("/tokens", status_code=201, response_model=TokenCreated, response_model_exclude_unset=True, summary="Create a token (the secret is shown only in this answer)", tags=["tokens"])
 def new_token(body: TokenCreate, st: StationDep, caller: Admin) -> dict:
     with st.db.write() as db:
-        row, token = create_token(db, body.name, body.role, dt.timedelta(days=body.expires_in_days) if body.expires_in_days else None, created_by=caller.actor)
+        try:
+            row, token = create_token(db, body.name, body.role, dt.timedelta(days=body.expires_in_days) if body.expires_in_days else None, created_by=caller.actor)
+        except ValueError as e:
+            raise HTTPException(422, str(e)) from None
         return {**token_dict(row), "token": token}
 
 
@@ -108,9 +118,14 @@ def list_tokens(st: StationDep, caller: Admin, p: PageDep) -> dict:
 def revoke_token(token_id: IdPath, st: StationDep, caller: Admin) -> dict:
     with st.db.write() as db:
         try:
-            return token_dict(revoke(db, token_id))
+            row = revoke(db, token_id)
         except LookupError:
             raise not_found(f"token {token_id}") from None
+        out = token_dict(row)
+    tokens = getattr(st, "tokens", None)
+    if tokens is not None:
+        tokens.invalidate(out["prefix"])  # at once in this process (the gate's cache)
+    return out
 
 
 # --- webhooks -------------------------------------------------------------------------------------
@@ -119,9 +134,9 @@ def revoke_token(token_id: IdPath, st: StationDep, caller: Admin) -> dict:
 @router.post("/webhooks", status_code=201, response_model=WebhookCreated, response_model_exclude_unset=True, summary="Subscribe a URL to events (the secret is shown only in this answer)", tags=["webhooks"])
 def new_webhook(body: WebhookCreate, st: StationDep, caller: WebhookManager) -> dict:
     try:
-        url = validate_url(body.url)
-    except Exception as e:
-        raise HTTPException(422, str(e) if isinstance(e, ValueError) else f"invalid URL: {e}") from None
+        url = validate_url(body.url, st.settings.webhook_allow)
+    except ValueError as e:
+        raise HTTPException(422, str(e)) from None
     secret = body.secret or secrets.token_hex(24)
     from station.service import events
 
@@ -167,9 +182,12 @@ def audit_dict(a: AuditEntry) -> dict:
 
 
 @router.get("/audit", response_model=Page[AuditOut], response_model_exclude_unset=True, summary="The audit log, newest first", tags=["audit"])
-def audit(st: StationDep, caller: Admin, p: PageDep, actor: Annotated[str | None, Query(max_length=120)] = None) -> dict:
+def audit(st: StationDep, caller: Admin, p: PageDep, actor: Annotated[str | None, Query(max_length=120), SafeText] = None) -> dict:
+    log = getattr(st, "audit", None)
+    if log is not None:
+        log.flush()  # what is listed includes every request answered so far
     with st.db.read() as db:
         q = sa.select(AuditEntry)
         if actor:
-            q = q.where(AuditEntry.actor.startswith(actor))
+            q = q.where(AuditEntry.actor.startswith(actor, autoescape=True))  # % and _ are letters here
         return paginate(db, q, AuditEntry.id, p, audit_dict)

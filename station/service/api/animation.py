@@ -61,19 +61,22 @@ def list_clips(session_id: IdPath, st: StationDep, caller: Viewer) -> dict:
 )  # fmt: skip
 async def upload_clip(session_id: IdPath, request: Request, st: StationDep, caller: Operator,
                       name: Annotated[str, Query(pattern=NAME_PATTERN, description="The clip's name (its file name).")] = "upload.bvh") -> dict:  # fmt: skip
+    from station.service.api.sessions import upload_slot
+
     limit = st.settings.max_clip_bytes
     refuse_declared_size(request, limit, "clip", "max_clip_bytes")
-    await run_in_threadpool(_check_session, st, session_id)
-    chunks, size = [], 0
-    async for chunk in request.stream():  # a BVH is text of a few MB: held in memory, capped
-        size += len(chunk)
-        if size > limit:
-            raise HTTPException(413, f"the clip exceeds {limit} bytes (max_clip_bytes)")
-        chunks.append(chunk)
-    data = b"".join(chunks)
-    if not data:
-        raise HTTPException(422, "empty upload: send the BVH file as the request body")
-    return await run_in_threadpool(_store_upload, st, session_id, name, data, caller.actor)
+    with upload_slot(st):
+        await run_in_threadpool(_check_session, st, session_id)
+        chunks, size = [], 0
+        async for chunk in request.stream():  # a BVH is text of a few MB: held in memory, capped
+            size += len(chunk)
+            if size > limit:
+                raise HTTPException(413, f"the clip exceeds {limit} bytes (max_clip_bytes)")
+            chunks.append(chunk)
+        data = b"".join(chunks)
+        if not data:
+            raise HTTPException(422, "empty upload: send the BVH file as the request body")
+        return await run_in_threadpool(_store_upload, st, session_id, name, data, caller.actor)
 
 
 def _check_session(st, session_id: int) -> None:

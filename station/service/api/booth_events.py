@@ -13,7 +13,7 @@ from fastapi.responses import Response, StreamingResponse
 
 from station.service import events
 from station.service.api.deps import MAX_ID, Operator, PageDep, StationDep, Viewer, ViewerOrQuery, not_found, paginate
-from station.service.api.schemas import Aborted, CalibrationOut, CalibrationStarted, CalibrationUpload, DevicesOut, EventOut, EVENT_STREAM, Page, binary_content
+from station.service.api.schemas import SafeText, Aborted, CalibrationOut, CalibrationStarted, CalibrationUpload, DevicesOut, EventOut, EVENT_STREAM, Page, binary_content
 from station.service.booth import BoothBusy, BoothUnavailable, CaptureRefused, activate_calibration, calibration_dict
 from station.service.models import Calibration, Event
 
@@ -93,7 +93,7 @@ def run_calibration(st: StationDep, caller: Operator) -> dict:
 
 @router.get("/events/log", response_model=Page[EventOut], response_model_exclude_unset=True, summary="Events as JSON, newest first", tags=["events"])
 def event_log(st: StationDep, caller: Viewer, p: PageDep, session_id: Annotated[int | None, Query(ge=0, le=MAX_ID)] = None,
-              type: Annotated[str | None, Query(max_length=64, description="A type prefix: job., scan.ready, ...")] = None) -> dict:  # fmt: skip
+              type: Annotated[str | None, Query(max_length=64, description="A type prefix: job., scan.ready, ..."), SafeText] = None) -> dict:  # fmt: skip
     with st.db.read() as db:
         q = sa.select(Event)
         if session_id is not None:
@@ -107,16 +107,16 @@ def event_log(st: StationDep, caller: Viewer, p: PageDep, session_id: Annotated[
             response_class=StreamingResponse, responses={200: {"content": EVENT_STREAM}})  # fmt: skip
 async def event_stream(request: Request, st: StationDep, caller: ViewerOrQuery,
                        session_id: Annotated[int | None, Query(ge=0, le=MAX_ID)] = None,
-                       types: Annotated[str | None, Query(max_length=500, description="Comma-separated type prefixes.")] = None,
-                       after: Annotated[int | None, Query(ge=0, description="Start after this event id (default: now; Last-Event-ID wins).")] = None,
+                       types: Annotated[str | None, Query(max_length=500, description="Comma-separated type prefixes."), SafeText] = None,
+                       after: Annotated[int | None, Query(ge=0, le=MAX_ID, description="Start after this event id (default: now; Last-Event-ID wins).")] = None,
                        last_event_id: Annotated[str | None, Header(include_in_schema=False)] = None,
                        max_seconds: Annotated[float | None, Query(gt=0, le=86400, description="Close the stream after this long.")] = None):  # fmt: skip
     prefixes = [t.strip() for t in types.split(",") if t.strip()] if types else None
     if last_event_id is not None:
-        try:
-            after = int(last_event_id)
-        except ValueError:
-            raise HTTPException(400, "Last-Event-ID must be an event id") from None
+        v = last_event_id.strip()
+        if not (v.isascii() and v.isdigit() and len(v) <= 10 and int(v) <= MAX_ID):
+            raise HTTPException(400, f"Last-Event-ID must be an event id (0 to {MAX_ID})")
+        after = int(v)
     if after is None:
         with st.db.read() as db:
             after = events.last_id(db)

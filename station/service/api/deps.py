@@ -45,6 +45,11 @@ def _unauthorized(message: str) -> HTTPException:
 
 
 def _caller(request: Request, creds: HTTPAuthorizationCredentials | None, query_token: str | None = None) -> Caller:
+    """The caller the gate (:mod:`station.service.api.gate`) authenticated; without a gate in
+    front (an app used in-process), the token checked here."""
+    caller = getattr(request.state, "caller", None)
+    if caller is not None:
+        return caller
     token = creds.credentials if creds is not None else query_token
     if creds is not None and creds.scheme.lower() != "bearer":
         raise _unauthorized("use Authorization: Bearer <token>")

@@ -10,7 +10,7 @@ from fastapi.responses import FileResponse
 
 from station.service import events
 from station.service.api.deps import MAX_ID, IdPath, LayerPath, Operator, PageDep, StationDep, Viewer, not_found, paginate
-from station.service.api.schemas import ArtifactDetail, ArtifactOut, JobOut, Page, binary_content
+from station.service.api.schemas import SafeText, ArtifactDetail, ArtifactOut, JobOut, Page, binary_content
 from station.service.jobs import artifact_dict, cancel, job_dict
 from station.service.models import JOB_STATES, Artifact, Job
 from station.service.storage import MEDIA_TYPES, UnsafePath, media_type
@@ -21,7 +21,7 @@ router = APIRouter()
 @router.get("/jobs", response_model=Page[JobOut], response_model_exclude_unset=True, summary="Jobs, newest first", tags=["jobs"])
 def list_jobs(st: StationDep, caller: Viewer, p: PageDep,
               state: Annotated[str | None, Query(pattern="^(" + "|".join(JOB_STATES) + ")$")] = None,
-              kind: Annotated[str | None, Query(max_length=32)] = None,
+              kind: Annotated[str | None, Query(max_length=32), SafeText] = None,
               session_id: Annotated[int | None, Query(ge=0, le=MAX_ID)] = None, scan_id: Annotated[int | None, Query(ge=0, le=MAX_ID)] = None) -> dict:  # fmt: skip
     with st.db.read() as db:
         q = sa.select(Job)
@@ -93,7 +93,7 @@ def artifact_out(st, a: Artifact) -> dict:
 
 @router.get("/artifacts", response_model=Page[ArtifactOut], response_model_exclude_unset=True, summary="Artifacts, newest first", tags=["artifacts"])
 def list_artifacts(st: StationDep, caller: Viewer, p: PageDep, session_id: Annotated[int | None, Query(ge=0, le=MAX_ID)] = None,
-                   layer: Annotated[int | None, Query(ge=0, le=MAX_ID)] = None, kind: Annotated[str | None, Query(max_length=32)] = None,
+                   layer: Annotated[int | None, Query(ge=0, le=MAX_ID)] = None, kind: Annotated[str | None, Query(max_length=32), SafeText] = None,
                    scan_id: Annotated[int | None, Query(ge=0, le=MAX_ID)] = None) -> dict:  # fmt: skip
     with st.db.read() as db:
         q = sa.select(Artifact)

@@ -2,16 +2,105 @@
 
 from __future__ import annotations
 
-from typing import Any, Generic, Literal, TypeVar
+from typing import Annotated, Any, Generic, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+import math
+import re
+
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from pipeline.calibration import CALIBRATION_KIND
 from station.service.clips import CLIP_ID_PATTERN
 
+# --- the one validation of every number and string that comes from outside --------------------
+#
+# Every request body (every model below that reads one) and every free-text query parameter goes
+# through :func:`check_value` / :data:`SafeText`: strings hold no NUL, no other C0 control but
+# tab, LF and CR, and no lone UTF-16 surrogate (none can be stored in PostgreSQL, encoded as
+# UTF-8, or echoed back); numbers are finite (no NaN or Infinity, which JSON does not have) and
+# integers fit in 64 bits (SQLite's INTEGER); nesting is at most MAX_DEPTH deep.  Fields stored in
+# 32-bit columns are bounded by their own Field(le=...) too.
 
-class _In(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+INT64_MAX = 2**63 - 1
+MAX_DEPTH = 32
+_BAD_TEXT = re.compile("[\x00-\x08\x0b\x0c\x0e-\x1f\ud800-\udfff]")
+
+
+def text_problem(v: str) -> str | None:
+    """Why ``v`` is not acceptable text, or None."""
+    m = _BAD_TEXT.search(v)
+    if m is None:
+        return None
+    c = m.group(0)
+    if c == "\x00":
+        return "NUL characters are not accepted"
+    if "\ud800" <= c <= "\udfff":
+        return "a lone UTF-16 surrogate is not text (send valid Unicode)"
+    return f"control character U+{ord(c):04X} is not accepted"
+
+
+def check_value(v: Any, where: str = "", depth: int = 0) -> None:
+    """Raise ValueError naming the place of a non-finite number, an integer beyond 64 bits, bad
+    text (:func:`text_problem`) or nesting deeper than MAX_DEPTH anywhere inside ``v``."""
+    if depth > MAX_DEPTH:
+        raise ValueError(f"{where or 'value'}: nested more than {MAX_DEPTH} deep")
+    if isinstance(v, bool) or v is None:
+        return
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            raise ValueError(f"{where or 'value'}: numbers must be finite (no NaN or Infinity)")
+    elif isinstance(v, int):
+        if not -INT64_MAX - 1 <= v <= INT64_MAX:
+            raise ValueError(f"{where or 'value'}: integer out of range (at most 64 bits)")
+    elif isinstance(v, str):
+        why = text_problem(v)
+        if why:
+            raise ValueError(f"{where or 'value'}: {why}")
+    elif isinstance(v, dict):
+        for k, x in v.items():
+            if isinstance(k, str) and text_problem(k):
+                raise ValueError(f"{where or 'value'}: a key: {text_problem(k)}")
+            check_value(x, f"{where}.{k}" if where else str(k)[:64], depth + 1)
+    elif isinstance(v, (list, tuple)):
+        types = set(map(type, v))
+        if types == {int}:  # a long list of numbers (painted labels): checked at C speed
+            if min(v) < -INT64_MAX - 1 or max(v) > INT64_MAX:
+                raise ValueError(f"{where or 'value'}: integer out of range (at most 64 bits)")
+            return
+        if types == {float}:
+            if not all(map(math.isfinite, v)):
+                raise ValueError(f"{where or 'value'}: numbers must be finite (no NaN or Infinity)")
+            return
+        for i, x in enumerate(v):
+            check_value(x, f"{where}[{i}]", depth + 1)
+
+
+def _safe_text(v: str | None) -> str | None:
+    if v is not None:
+        why = text_problem(v)
+        if why:
+            raise ValueError(why)
+    return v
+
+
+SafeText = AfterValidator(_safe_text)
+"""Add to the ``Annotated`` of a free-text query parameter: :func:`text_problem` refuses it."""
+
+
+class _Checked(BaseModel):
+    """A request body: every value in it passes :func:`check_value` before the fields are read."""
+
+    model_config = ConfigDict(allow_inf_nan=False)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _values(cls, data: Any) -> Any:
+        check_value(data)
+        return data
+
+
+class _In(_Checked):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 def _garment_names(v: list[str]) -> list[str]:
@@ -69,9 +158,17 @@ class CaptureCreate(_In):
 
 
 class TokenCreate(_In):
-    name: str = Field(min_length=1, max_length=120)
+    name: str = Field(min_length=1, max_length=120, description="Who or what uses it (not blank).")
     role: Literal["asset", "reviewer", "operator", "admin"]
     expires_in_days: float | None = Field(None, gt=0, le=3650)
+
+    @field_validator("name")
+    @classmethod
+    def _named(cls, v: str) -> str:
+        v = v.strip()
+        if not v:
+            raise ValueError("a token needs a name (who or what uses it), not only spaces")
+        return v
 
 
 class WebhookCreate(_In):
@@ -80,16 +177,25 @@ class WebhookCreate(_In):
     event_types: list[str] = Field(default_factory=list, max_length=50, description="Event type prefixes (scan., job.succeeded, ...); empty = all.")
 
 
-class CalibrationUpload(BaseModel):
+class CalibrationUpload(_Checked):
     """A ``station calibrate`` document (:data:`pipeline.calibration.CALIBRATION_KIND`)."""
 
-    model_config = ConfigDict(extra="allow")
+    model_config = ConfigDict(extra="allow", allow_inf_nan=False)
     kind: Literal[CALIBRATION_KIND]  # type: ignore[valid-type]  # one definition of the kind string
-    direction: list[float] = Field(min_length=3, max_length=3)
-    centre_m: list[float] = Field(min_length=3, max_length=3)
-    residual_mm: float
-    views: int = Field(ge=3)
-    angles_deg: list[float]
+    direction: list[Annotated[float, Field(ge=-1e6, le=1e6)]] = Field(min_length=3, max_length=3)
+    centre_m: list[Annotated[float, Field(ge=-100.0, le=100.0)]] = Field(min_length=3, max_length=3, description="Metres from the camera: within 100 m.")
+    residual_mm: float = Field(ge=0, le=1e6)
+    views: int = Field(ge=3, le=100_000)
+    angles_deg: list[Annotated[float, Field(ge=-1e6, le=1e6)]] = Field(max_length=100_000)
+
+    @model_validator(mode="after")
+    def _small(self) -> CalibrationUpload:
+        import json
+
+        extra = self.model_extra or {}
+        if len(json.dumps(extra)) > 64 * 1024:
+            raise ValueError("the calibration's other keys take more than 64 KiB: send the document station calibrate wrote")
+        return self
 
 
 T = TypeVar("T")

@@ -12,7 +12,7 @@ from fastapi.concurrency import run_in_threadpool
 
 from station.service import events
 from station.service.api.deps import MAX_ID, IdPath, Operator, PageDep, StationDep, Viewer, not_found, paginate, refuse_declared_size
-from station.service.api.schemas import (CaptureCreate, CaptureStarted, Page, RotationUploaded, ScanDetail, ScanOut, ScanReprocessed, SessionCreate,
+from station.service.api.schemas import (SafeText, CaptureCreate, CaptureStarted, Page, RotationUploaded, ScanDetail, ScanOut, ScanReprocessed, SessionCreate,
                                          SessionDeleted, SessionDetail, SessionOut, SessionUpdate)  # fmt: skip
 from station.service.booth import BoothBusy, BoothUnavailable, CaptureRefused
 from station.service.jobs import artifact_dict, job_dict, plan_session, record_artifact, scan_dict
@@ -138,6 +138,8 @@ def delete_session(session_id: IdPath, st: StationDep, caller: Operator) -> dict
         db.execute(sa.delete(SubjectSession).where(SubjectSession.id == session_id))
         still_used = set(db.scalars(sa.select(Artifact.path).where(Artifact.path.in_(paths)))) if paths else set()
         events.publish(db, "session.deleted", {"id": session_id, "by": caller.actor}, None)
+    # A live fusion still finishing one of its Scans holds a spool of the subject's frames: gone too.
+    st.booth.discard_session(session_id)
     removed = 0
     for rel in sorted(paths - still_used):  # identical content of another session stays
         shutil.rmtree(st.store.folder(rel), ignore_errors=True)
@@ -170,25 +172,60 @@ def start_capture(session_id: IdPath, body: CaptureCreate, st: StationDep, calle
                                                                  "application/x-tar": {"schema": {"type": "string", "format": "binary"}}}}},
 )  # fmt: skip
 async def upload_rotation(session_id: IdPath, request: Request, st: StationDep, caller: Operator,
-                          layer: Annotated[int, Query(ge=0, le=20)], garment: Annotated[str | None, Query(max_length=64)] = None) -> dict:  # fmt: skip
+                          layer: Annotated[int, Query(ge=0, le=20)], garment: Annotated[str | None, Query(max_length=64), SafeText] = None) -> dict:  # fmt: skip
+    """Refused before the body is read: over ``max_upload_bytes`` (413), more than
+    ``max_concurrent_uploads`` at once (429), or less free space than the upload needs plus
+    ``min_free_bytes`` (507).  Once unpacked: over ``max_unpacked_bytes``, or frames the fusion
+    could not read (a depth PNG of the wrong bit depth or size, judged from its header; non-finite
+    intrinsics): 422."""
     limit = st.settings.max_upload_bytes
     refuse_declared_size(request, limit, "upload", "max_upload_bytes")
-    await run_in_threadpool(_check_session_open, st, session_id, layer)
-    staging = await run_in_threadpool(st.store.staging, f"upload-s{session_id}")
-    archive = staging / "upload.bin"
-    size = 0
-    try:
-        with open(archive, "wb") as fh:
-            async for chunk in request.stream():
-                size += len(chunk)
-                if size > limit:
-                    raise HTTPException(413, f"the upload exceeds {limit} bytes (max_upload_bytes)")
-                fh.write(chunk)
-        if size == 0:
-            raise HTTPException(422, "empty upload: send the archive as the request body")
-        return await run_in_threadpool(_ingest_upload, st, session_id, layer, garment, staging, archive, caller.actor)
-    finally:
-        await run_in_threadpool(_remove, staging)
+    with upload_slot(st):
+        declared = int(request.headers.get("content-length") or 0)
+        await run_in_threadpool(_check_free, st, declared)
+        await run_in_threadpool(_check_session_open, st, session_id, layer)
+        staging = await run_in_threadpool(st.store.staging, f"upload-s{session_id}")
+        archive = staging / "upload.bin"
+        size = 0
+        try:
+            with open(archive, "wb") as fh:
+                async for chunk in request.stream():
+                    size += len(chunk)
+                    if size > limit:
+                        raise HTTPException(413, f"the upload exceeds {limit} bytes (max_upload_bytes)")
+                    fh.write(chunk)
+            if size == 0:
+                raise HTTPException(422, "empty upload: send the archive as the request body")
+            return await run_in_threadpool(_ingest_upload, st, session_id, layer, garment, staging, archive, caller.actor)
+        finally:
+            await run_in_threadpool(_remove, staging)
+
+
+class upload_slot:
+    """One of the station's ``max_concurrent_uploads`` (429 with Retry-After when none is free)."""
+
+    def __init__(self, st):
+        self.slots = getattr(st, "upload_slots", None)
+        self.n = st.settings.max_concurrent_uploads
+
+    def __enter__(self):
+        if self.slots is not None and not self.slots.acquire(blocking=False):
+            raise HTTPException(429, f"{self.n} uploads are being received already (max_concurrent_uploads): try again shortly", headers={"Retry-After": "5"})
+        return self
+
+    def __exit__(self, *exc):
+        if self.slots is not None:
+            self.slots.release()
+        return False
+
+
+def _check_free(st, need: int) -> None:
+    """507 when writing ``need`` more bytes would leave the store less than ``min_free_bytes``."""
+    from station.service.uploads import free_bytes
+
+    free = free_bytes(st.store.staging_root)
+    if free - need < st.settings.min_free_bytes:
+        raise HTTPException(507, f"not enough free space for this upload: {free // 2**20} MiB free, {need // 2**20} MiB needed and {st.settings.min_free_bytes // 2**20} MiB kept free (min_free_bytes)")
 
 
 def _remove(path) -> None:
@@ -212,6 +249,13 @@ def _check_layer_order(db, session_id: IdPath, layer: int) -> None:
         raise HTTPException(409, f"add layer {highest + 1} first: layers come in order (0 = naked, then one more garment each time)")
 
 
+def _room(st) -> int:
+    """Bytes an upload may still write before the store's file system is down to min_free_bytes."""
+    from station.service.uploads import free_bytes
+
+    return max(0, free_bytes(st.store.staging_root) - st.settings.min_free_bytes)
+
+
 def _active_calibration_doc(st) -> dict | None:
     """The active axis calibration document, or None."""
     with st.db.read() as db:
@@ -224,11 +268,19 @@ def _ingest_upload(st, session_id: IdPath, layer: int, garment: str | None, stag
     from pipeline.rotation import RotationError, read_rotation
     from station.service.uploads import ArchiveError, unpack
 
+    from station.service.uploads import check_rotation_files, declared_size
+
     folder = staging / "rotation"
+    unpacked = declared_size(archive)
+    if unpacked is not None:
+        if unpacked > st.settings.max_unpacked_bytes:
+            raise HTTPException(422, f"the archive unpacks to {unpacked} bytes; this station accepts at most {st.settings.max_unpacked_bytes} (max_unpacked_bytes)")
+        _check_free(st, unpacked)
     try:
-        unpack(archive, folder, st.settings.max_unpacked_bytes)
+        unpack(archive, folder, min(st.settings.max_unpacked_bytes, _room(st)))
     except ArchiveError as e:
         raise HTTPException(422, str(e)) from None
+    archive.unlink(missing_ok=True)
     axis = None  # the station's calibration, for a rotation that carries no camera pose of its own
     try:
         try:
@@ -242,6 +294,10 @@ def _ingest_upload(st, session_id: IdPath, layer: int, garment: str | None, stag
     except RotationError as e:
         hint = "" if axis is not None else "; this station has no active axis calibration to take the camera pose from (run one at the booth or POST it to /api/v1/calibrations)"
         raise HTTPException(422, f"not a readable rotation: {str(e).replace(str(folder), 'upload')}{hint}") from None
+    try:
+        check_rotation_files(rot)
+    except ValueError as e:
+        raise HTTPException(422, f"not a usable rotation: {e}") from None
     stored = st.store.ingest(folder, "rotation")
     with st.db.write() as db:
         s = _session(db, session_id)
