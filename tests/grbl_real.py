@@ -232,11 +232,13 @@ class GrblSim:
             return b"".join(data for _, way, data in self._chunks if way == "<")
 
     def transcript(self, last: int | None = None) -> str:
-        """The bytes that crossed the bridge, one chunk a line: host seconds since start,
-        ``>`` client to firmware, ``<`` firmware to client, ``!`` a corrupted line as delivered."""
+        """The bytes that crossed the bridge, one chunk a line: host seconds since start (the
+        first line gives the start on the host's monotonic clock), ``>`` client to firmware, ``<``
+        firmware to client, ``!`` a corrupted line as delivered."""
         with self._lock:
             chunks = list(self._chunks)[-last:] if last else list(self._chunks)
-        return "\n".join(f"{t:9.3f} {way} {data!r}" for t, way, data in chunks)
+        head = f"# start at host monotonic {self._t0:.6f} s"
+        return "\n".join([head] + [f"{t:9.6f} {way} {data!r}" for t, way, data in chunks])
 
     # ------------------------------------------------------------------ process
 
