@@ -1,27 +1,37 @@
 # One booth PC: the daemon owns the devices, keeps its metadata in SQLite and its queue in Huey's
-# SQLite storage under /data, and runs its own worker.  Virtual devices by default; for the real
-# booth set LAYERSCAN_CAMERA=oakd and LAYERSCAN_TURNTABLE=/dev/layerscan-turntable and pass the devices through
-# (see the commented lines).
+# SQLite storage under /data, and runs its own worker.  Virtual devices by default; the real booth
+# is two variables, LAYERSCAN_CAMERA=oakd and LAYERSCAN_TURNTABLE=/dev/layerscan-turntable, with the
+# devices passed through (the commented lines; the host's udev rules are in the README, "docker/").
 #
-#   docker compose -f docker/compose.booth.yml up -d
-#   docker compose -f docker/compose.booth.yml exec station station token create --name console --role operator
+#   tools/image.sh build && tools/image.sh compose -f docker/compose.booth.yml up -d     # podman
+#   docker compose -f docker/compose.booth.yml up -d --build                             # docker
+#   ... exec station station token create --name console --role operator
+#
+# LAYERSCAN_TIME_SCALE (simulated turntable only) speeds a virtual rotation up; leave it at 1 with
+# a real turntable.  LAYERSCAN_HOST_PORT moves the loopback port the API and web UI publish on.
 name: layerscan-booth
 services:
   station:
     build:
       context: ..
       dockerfile: docker/Dockerfile
-    image: layerscan-station
+      additional_contexts:
+        mocap: ../../shared/data/mocap
+    image: localhost/layerscan-station:latest
     command: ["serve"]
     ports:
-      - "127.0.0.1:8470:8470"
+      - "127.0.0.1:${LAYERSCAN_HOST_PORT:-8470}:8470"
     environment:
       LAYERSCAN_CAMERA: ${LAYERSCAN_CAMERA:-virtual}
       LAYERSCAN_TURNTABLE: ${LAYERSCAN_TURNTABLE:-simulated}
-      LAYERSCAN_TIME_SCALE: ${LAYERSCAN_TIME_SCALE:-10}
-      LAYERSCAN_FPS: ${LAYERSCAN_FPS:-10}
-      # A fixed admin token for first contact (format lsk_<8>_<32>); remove once real tokens exist.
-      LAYERSCAN_BOOTSTRAP_ADMIN_TOKEN: ${LAYERSCAN_BOOTSTRAP_ADMIN_TOKEN:-}
+      LAYERSCAN_TIME_SCALE: ${LAYERSCAN_TIME_SCALE:-1}
+      LAYERSCAN_FPS: ${LAYERSCAN_FPS:-30}
+      # A fixed admin token for first contact (format lsk_<8>_<32>), passed on from the host's
+      # environment when set there; remove once real tokens exist.
+      LAYERSCAN_BOOTSTRAP_ADMIN_TOKEN:
+    # The turntable's serial port is group dialout's (the udev rule).
+    group_add:
+      - dialout
     volumes:
       - station-data:/data
     stop_grace_period: 40s

@@ -69,12 +69,15 @@ if [ "${1:-}" = "--test" ]; then install_lock requirements-test.lock test; fi
 web/build.sh
 
 # The test tools: the Khronos glTF validator (on node), Blender (headless) to check exported files
-# open in a DCC, Chromium for the browser tests.  Only with --test (make test); the main job needs none.
+# open in a DCC, Chromium for the browser tests, podman for the image.  Only with --test (make test); the main job needs none.
 if [ "${1:-}" = "--test" ]; then
     tneed=()
     command -v blender >/dev/null || tneed+=(blender)
     [ -x /usr/bin/chromium ] || tneed+=(chromium)
     dpkg -s python3-numpy >/dev/null 2>&1 || tneed+=(python3-numpy)  # Debian's blender imports glTF with it but does not depend on it
+    # The container test (tests/test_container.py): podman builds and runs the image, podman-compose
+    # starts docker/compose.booth.yml, debootstrap makes a base where no registry answers.
+    for t in podman runc debootstrap podman-compose; do command -v "$t" >/dev/null || tneed+=("$t"); done
     if [ "${#tneed[@]}" -gt 0 ]; then apt_install "${tneed[@]}"; fi
     if [ ! -f tools/gltf-validator/node_modules/gltf-validator/package.json ]; then
         log "installing the glTF validator (tools/gltf-validator, locked)"
