@@ -197,7 +197,7 @@ class Station:
         self.supervisor = WorkerSupervisor(settings, self.db, self.queue.enqueue) if settings.embedded_worker else None
         self.dispatcher = Dispatcher(settings, self.db)
         self.tokens = TokenCache(self.db.read)
-        self.audit = AuditLog(self.db)
+        self.audit = AuditLog(self.db, window=settings.audit_window_seconds)
         self.upload_slots = threading.BoundedSemaphore(settings.max_concurrent_uploads)
         self.started_at = utcnow()
         self._stop = threading.Event()

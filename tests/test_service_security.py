@@ -1,0 +1,607 @@
+"""The station under attack (issue 20), on a real `station serve` over loopback, on SQLite and (where
+the local server runs) PostgreSQL: every hole and every server error the issue lists, each test
+saying what it tried.  No devices and no worker: nothing here needs the booth."""
+
+from __future__ import annotations
+
+import functools
+import io
+import json
+import socket
+import threading
+import time
+import zipfile
+import zlib
+
+import httpx
+import numpy as np
+import pytest
+
+from station.service.harness import FAST, StationProcess, admin_token, drop_postgres, free_port, postgres_url, wait_for
+
+MAX_UPLOAD = 40 * 1024 * 1024
+MAX_UNPACKED = 20 * 1024 * 1024
+RECEIVERS = [free_port() for _ in range(4)]  # webhook receivers listen on the first three (allowed by port); nothing on the fourth
+
+
+@pytest.fixture(scope="module", params=["sqlite", "postgres"])
+def station(request, tmp_path_factory):
+    d = tmp_path_factory.mktemp(f"security-{request.param}")
+    url = None
+    if request.param == "postgres":
+        url = postgres_url()
+        if url is None:
+            pytest.skip("no PostgreSQL server on 127.0.0.1:5432")
+    settings = {
+        **FAST, "data_dir": d / "data", "devices": False, "embedded_worker": False, "database_url": url,
+        "max_upload_bytes": MAX_UPLOAD, "max_unpacked_bytes": MAX_UNPACKED, "max_concurrent_uploads": 1, "audit_window_seconds": 4.0,
+        "webhook_allow": json.dumps([f"127.0.0.1:{p}" for p in RECEIVERS]), "webhook_timeout": 2.0,
+    }  # fmt: skip
+    token = admin_token(settings)
+    st = StationProcess(settings, d / "station.log").start()
+    st.backend = request.param
+    yield st, token
+    code = st.stop()
+    log = st.log()
+    if url:
+        drop_postgres(url)
+    assert code == 0, log[-3000:]
+    assert "Traceback" not in log and " 500 " not in log, log[-5000:]
+
+
+@pytest.fixture(scope="module")
+def api(station):
+    st, token = station
+    with st.client(token) as c:
+        yield c
+
+
+def _role(api, role: str) -> str:
+    r = api.post("/tokens", json={"name": f"a {role}", "role": role})
+    assert r.status_code == 201, r.text
+    return r.json()["token"]
+
+
+def _raw(st, request: bytes, timeout: float = 10.0) -> bytes:
+    """Send bytes as written; what came back within ``timeout`` (the head of the answer)."""
+    port = int(st.base.split(":")[2].split("/")[0])
+    with socket.create_connection(("127.0.0.1", port), timeout=timeout) as s:
+        s.sendall(request)
+        s.settimeout(timeout)
+        out = b""
+        try:
+            while True:
+                head, sep, body = out.partition(b"\r\n\r\n")
+                if sep:
+                    length = next((int(x.split(b":")[1]) for x in head.lower().split(b"\r\n") if x.startswith(b"content-length:")), 0)
+                    if len(body) >= length:
+                        break
+                chunk = s.recv(65536)
+                if not chunk:
+                    break
+                out += chunk
+        except TimeoutError:
+            pass
+        return out
+
+
+def _png16(w: int, h: int) -> bytes:
+    import cv2
+
+    return cv2.imencode(".png", np.zeros((h, w), np.uint16))[1].tobytes()
+
+
+def _rotation_zip(intr: dict | None = None, depth=None, manifest: dict | None = None, n: int = 12) -> bytes:
+    """A plain-folder rotation (or one with ``manifest``) as a zip."""
+    intr = intr or {"width": 8, "height": 8, "fx": 5, "fy": 5, "cx": 4, "cy": 4, "camera_to_turntable": np.eye(4).tolist()}
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as z:
+        if manifest is not None:
+            z.writestr("manifest.json", json.dumps(manifest))
+        else:
+            z.writestr("intrinsics.json", json.dumps(intr) if isinstance(intr, dict) else intr)
+            z.writestr("angles.csv", "".join(f"depth/{i:03d}.png,{i * 30}\n" for i in range(n)))
+        for i in range(n):
+            z.writestr(f"depth/{i:03d}.png", _png16(8, 8) if depth is None else depth)
+    return buf.getvalue()
+
+
+# --- (5) limits before the body is read; refusals aggregated in the audit log --------------------
+
+
+def test_bodies_are_refused_before_they_are_read(station, api):
+    """A 200 MB body declared without a token is answered 401 before a byte of it is sent; with a
+    token but over the limit, 413 at once; a chunked body over max_body_bytes is cut off (413)."""
+    st, token = station
+    head = b"POST /api/v1/sessions HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 209715200\r\n"
+    t = time.monotonic()
+    got = _raw(st, head + b"\r\n")
+    assert got.startswith(b"HTTP/1.1 401"), got[:200]
+    got = _raw(st, head + f"Authorization: Bearer {token}\r\n\r\n".encode())
+    assert got.startswith(b"HTTP/1.1 413") and time.monotonic() - t < 10, got[:300]
+    got = _raw(st, b"POST /api/v1/sessions/1/rotations?layer=0 HTTP/1.1\r\nHost: x\r\nContent-Length: 209715200\r\n" + f"Authorization: Bearer {token}\r\n\r\n".encode())
+    assert got.startswith(b"HTTP/1.1 413") and b"max_upload_bytes" in got, got[:300]
+
+    def chunks():
+        for _ in range(10):
+            yield b" " * (1 << 20)
+
+    r = api.post("/sessions", content=chunks(), headers={"content-type": "application/json"})
+    assert r.status_code == 413 and "max_body_bytes" in r.json()["detail"]
+    assert api.get("/me").status_code == 200
+
+
+def test_refusals_are_aggregated_and_audit_writes_stay_off_the_request_path(station, api):
+    """300 requests with a made-up token from one client make a couple of audit rows (the first,
+    then one with the count), not 300; an operator's PATCH meanwhile is answered and audited."""
+    st, _ = station
+    sid = api.post("/sessions", json={"name": "audit subject"}).json()["id"]
+    operator = _role(api, "operator")
+    bad = {"Authorization": "Bearer lsk_ZZZZZZZZ_" + "Q" * 32}
+    flood_done = threading.Event()
+
+    def flood():
+        with httpx.Client(base_url=st.base, headers=bad, timeout=30) as c:
+            for _ in range(300):
+                assert c.get(f"/sessions/{sid}").status_code == 401
+        flood_done.set()
+
+    th = threading.Thread(target=flood)
+    th.start()
+    with st.client(operator) as o:
+        r = o.patch(f"/sessions/{sid}", json={"notes": "patched during a flood of refusals"})
+        assert r.status_code == 200, r.text
+    th.join(120)
+    assert flood_done.is_set()
+
+    def rows():
+        items = api.get("/audit", params={"actor": "anonymous", "limit": 500}).json()["items"]
+        mine = [a for a in items if a["target"] == f"/api/v1/sessions/{sid}" and a["status"] == 401]
+        return mine if sum(a["detail"].get("repeats", 1) for a in mine) == 300 else None  # a row with repeats counts them
+
+    mine = wait_for(rows, 30, "the refusals' count in the audit log")
+    assert len(mine) <= 8, mine  # per 4 s window: the first row, then one with the count
+    patched = [a for a in api.get("/audit", params={"limit": 500}).json()["items"] if a["action"] == "PATCH" and a["target"] == f"/api/v1/sessions/{sid}"]
+    assert patched and patched[0]["status"] == 200 and patched[0]["actor"].startswith("a operator")
+
+
+def test_the_audit_log_records_the_peer_and_never_a_token(station, api):
+    """X-Forwarded-For from loopback is not believed (no proxy is configured): the audit log has
+    the peer's address.  A wrong access_token (and a right one) are stored masked, never verbatim;
+    reads of lists, previews and the event stream are audited."""
+    st, token = station
+    wrong = "lsk_ABCDEFGH_" + "w" * 32
+    with httpx.Client(base_url=st.base, timeout=10) as c:
+        assert c.get("/events", params={"access_token": wrong, "max_seconds": 0.2}, headers={"X-Forwarded-For": "6.6.6.6"}).status_code == 401
+        with c.stream("GET", "/events", params={"access_token": token, "max_seconds": 0.3}) as r:
+            assert r.status_code == 200
+            r.read()
+    assert api.get("/sessions", params={"limit": 3}).status_code == 200
+    assert api.get("/devices/preview/depth").status_code in (204, 503)
+    items = api.get("/audit", params={"limit": 200}).json()["items"]
+    text = json.dumps(items)
+    assert wrong not in text and token not in text and "w" * 32 not in text and token.split("_")[2] not in text
+    ev = [a for a in items if a["target"] == "/api/v1/events"]
+    assert {a["status"] for a in ev} >= {200, 401}
+    assert all(a["client"].startswith("127.0.0.1:") and "6.6.6.6" not in json.dumps(a) for a in ev)
+    assert any("access_token=lsk_ABCDEFGH***" in a["detail"].get("query", "") for a in ev)
+    targets = {a["target"] for a in items}
+    assert {"/api/v1/sessions", "/api/v1/devices/preview/depth"} <= targets
+    # % and _ in the actor filter are letters, not wildcards
+    assert api.get("/audit", params={"actor": "%"}).json()["items"] == []
+    assert api.get("/audit", params={"actor": "_"}).json()["items"] == []
+
+
+# --- (3) (4) (7) webhooks ------------------------------------------------------------------------
+
+
+HOSTILE_TARGETS = [
+    "http://127.0.0.1:9/x", "http://localhost:8470/", "http://LOCALHOST./", "http://0x7f000001/", "http://2130706433/", "http://0177.0.0.1/",
+    "http://127.1/", "http://[::1]/", "http://[::ffff:127.0.0.1]/", "http://0.0.0.0/", "http://10.0.0.1/", "http://172.16.0.1/",
+    "http://192.168.1.1/", "http://100.64.0.1/", "http://169.254.169.254/latest/meta-data/", "http://metadata.google.internal/",
+    "http://metadata/", "http://instance-data/", "http://db.internal/", "http://printer.local/", "http://[fe80::1]/", "http://224.0.0.1/",
+    "file:///etc/passwd", "gopher://127.0.0.1/", f"http://127.0.0.1:{RECEIVERS[0] + 1 if RECEIVERS[0] < 65535 else 1}/",
+]  # fmt: skip
+
+
+def test_webhook_targets_follow_the_policy_and_only_admins_register(station, api):
+    """Every internal target, however spelt, is refused (422) unless webhook_allow names it; the
+    asset role may neither register webhooks nor list their URLs; URLs are shown with their
+    password and query values masked."""
+    st, _ = station
+    refused = []
+    for url in HOSTILE_TARGETS:
+        r = api.post("/webhooks", json={"url": url})
+        if r.status_code != 422:
+            refused.append((url, r.status_code, r.text[:200]))
+    assert not refused, refused
+    asset = _role(api, "asset")
+    with st.client(asset) as a:
+        assert a.post("/webhooks", json={"url": f"http://127.0.0.1:{RECEIVERS[0]}/"}).status_code == 403
+        assert a.get("/webhooks").status_code == 403
+    r = api.post("/webhooks", json={"url": f"http://studio:s3cret@127.0.0.1:{RECEIVERS[0]}/hook?key=abc", "event_types": ["nothing."]})
+    assert r.status_code == 201, r.text
+    assert r.json()["url"] == f"http://studio:***@127.0.0.1:{RECEIVERS[0]}/hook?key=***"
+    listed = json.dumps(api.get("/webhooks").json())
+    assert "s3cret" not in listed and "abc" not in listed
+    assert api.delete(f"/webhooks/{r.json()['id']}").status_code == 200
+
+
+class _Receivers:
+    """A receiver that answers 204, one that accepts connections and never answers, one that
+    answers 500; a closed port is the fourth target."""
+
+    def __init__(self):
+        import http.server
+
+        got = self.got = []
+
+        class Ok(http.server.BaseHTTPRequestHandler):
+            def do_POST(self):
+                got.append((time.monotonic(), json.loads(self.rfile.read(int(self.headers["content-length"])))))
+                self.send_response(204)
+                self.end_headers()
+
+            def log_message(self, *a):
+                pass
+
+        class Fail(Ok):
+            def do_POST(self):
+                self.rfile.read(int(self.headers["content-length"]))
+                self.send_response(500)
+                self.end_headers()
+
+        self.ok = http.server.ThreadingHTTPServer(("127.0.0.1", RECEIVERS[0]), Ok)
+        self.fail = http.server.ThreadingHTTPServer(("127.0.0.1", RECEIVERS[2]), Fail)
+        self.hole = socket.socket()
+        self.hole.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.hole.bind(("127.0.0.1", RECEIVERS[1]))
+        self.hole.listen(64)  # accepted by the kernel, never read or answered
+        for srv in (self.ok, self.fail):
+            threading.Thread(target=srv.serve_forever, daemon=True).start()
+
+    def close(self):
+        self.ok.shutdown()
+        self.fail.shutdown()
+        self.hole.close()
+
+
+def test_a_dead_receiver_delays_no_other_and_failures_look_alike(station, api):
+    """With a receiver that never answers registered first, a healthy one still gets each event
+    within seconds (each target has its own queue; 2 s time-outs); a refused connection, a
+    time-out and an HTTP 500 are reported to the API the same way (no port scanning)."""
+    st, _ = station
+    rx = _Receivers()
+    try:
+        closed = free_port()
+        hooks = {}
+        for name, port in (("hole", RECEIVERS[1]), ("fail", RECEIVERS[2]), ("refused", RECEIVERS[3]), ("ok", RECEIVERS[0])):
+            r = api.post("/webhooks", json={"url": f"http://127.0.0.1:{port}/hook", "event_types": ["session.created"]})
+            assert r.status_code == 201, r.text
+            hooks[name] = r.json()["id"]
+        # A closed port is refused by the policy unless allowed: the same answer as an internal target.
+        assert api.post("/webhooks", json={"url": f"http://127.0.0.1:{closed}/hook"}).status_code == 422
+        sent = {}
+        for i in range(6):
+            name = f"webhook subject {st.backend} {i}"
+            sent[name] = time.monotonic()
+            assert api.post("/sessions", json={"name": name}).status_code == 201
+            time.sleep(0.3)
+        wait_for(lambda: {e["data"]["name"] for _, e in rx.got} >= set(sent), 20, "the healthy receiver's deliveries")
+        lag = max(t - sent[e["data"]["name"]] for t, e in rx.got if e["data"]["name"] in sent)
+        assert lag < 10.0, lag  # serialised behind a 2 s time-out per delivery it would be 12 s and more
+
+        def tried(wid):
+            items = api.get(f"/webhooks/{wid}/deliveries").json()["items"]
+            return items if items and all(d["attempts"] >= 1 for d in items[-1:]) else None
+
+        seen = [[d for d in wait_for(lambda w=hooks[k]: tried(w), 30, f"a try at the {k} receiver") if d["attempts"]][0] for k in ("hole", "fail", "refused")]
+        assert [d["last_status"] for d in seen] == [None, None, None], seen
+        assert len({d["last_error"] for d in seen}) == 1, seen  # a time-out, an HTTP 500 and a refused connection look alike
+        assert not any(w in seen[0]["last_error"] for w in ("500", "Timeout", "refused", "Connect")), seen
+    finally:
+        for wid in hooks.values():
+            api.delete(f"/webhooks/{wid}")
+        rx.close()
+
+
+# --- (2) Rotation manifests: frame paths ---------------------------------------------------------
+
+
+def _manifest(frames: list[dict]) -> dict:
+    from pipeline.rotation import ROTATION_KIND
+
+    return {"kind": ROTATION_KIND, "version": 1, "intrinsics": {"width": 8, "height": 8, "fx": 5, "fy": 5, "cx": 4, "cy": 4},
+            "camera_to_turntable": np.eye(4).tolist(), "axis": None, "frames": frames}  # fmt: skip
+
+
+def test_a_manifest_cannot_name_files_outside_its_upload(station, api):
+    """Frame paths in manifest.json naming /etc/passwd, a file that does not exist, another
+    session's stored depth frames (by absolute path and by '..'), or a file missing from the
+    upload: all 422, with the same answer whether the file exists or not; nothing is stored."""
+    st, _ = station
+    a = api.post("/sessions", json={"name": "first subject"}).json()["id"]
+    r = api.post(f"/sessions/{a}/rotations", params={"layer": 0}, content=_rotation_zip())
+    assert r.status_code == 201, r.text
+    h = r.json()["artifact"]["content_hash"]
+    other = st.settings["data_dir"] / "artifacts" / "rotation" / h[:2] / h / "depth" / "000.png"
+    assert other.is_file()
+    b = api.post("/sessions", json={"name": "second subject"}).json()["id"]
+    names = {
+        "etc_passwd": "/etc/passwd", "missing_abs": "/etc/no-such-file-here", "other_abs": str(other),
+        "other_dotdot": f"../../../rotation/{h[:2]}/{h}/depth/000.png", "missing_dotdot": "../../../no/such/file.png",
+        "hidden_dotdot": "depth/../../x.png", "not_in_upload": "depth/999.png",
+    }  # fmt: skip
+    answers = {}
+    for label, name in names.items():
+        frames = [{"index": i, "t": i * 0.1, "angle_deg": i * 30.0, "depth": name if i == 3 else f"depth/{i:03d}.png", "color": None} for i in range(12)]
+        r = api.post(f"/sessions/{b}/rotations", params={"layer": 0}, content=_rotation_zip(manifest=_manifest(frames)))
+        assert r.status_code == 422, (label, r.status_code, r.text)
+        answers[label] = r.json()["detail"].replace(name, "NAME")
+        assert "root:" not in r.text  # nothing of the file comes back
+    assert answers["etc_passwd"] == answers["missing_abs"] == answers["other_abs"], answers
+    assert answers["other_dotdot"] == answers["missing_dotdot"], answers
+    assert api.get(f"/sessions/{b}").json()["layers"] == []
+    assert api.delete(f"/sessions/{a}").status_code == 200 and not other.exists()
+
+
+# --- (6) bombs, and frames the fusion could not read (refused at upload) ---------------------------
+
+
+@functools.lru_cache(maxsize=2)
+def _huge_png(w: int, h: int) -> bytes:
+    """A real PNG of w x h 16-bit grey zeros, compressed row by row (a few hundred KB on the wire)."""
+    import struct
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    comp = zlib.compressobj(9)
+    row = b"\0" + b"\0" * (2 * w)
+    body = b"".join(comp.compress(row) for _ in range(h)) + comp.flush()
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 16, 0, 0, 0, 0)) + chunk(b"IDAT", body) + chunk(b"IEND", b"")
+
+
+def _peak_rss_kb(pid: int) -> int:
+    for line in open(f"/proc/{pid}/status"):
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1])
+    return 0
+
+
+def test_bombs_and_unreadable_frames_are_refused_at_upload(station, api):
+    """A zip that unpacks past max_unpacked_bytes (its headers say so: refused before unpacking),
+    a 20000x20000 depth PNG of ~0.8 MB (refused from its header: the station's peak memory does
+    not grow by the 800 MB it would decode to), 8-bit or wrong-sized depth PNGs, a colour image of
+    the wrong size, intrinsics of NaN or Infinity or 10^6 pixels a side: 422 each, naming why."""
+    st, _ = station
+    sid = api.post("/sessions", json={"name": "bomb subject"}).json()["id"]
+    url = f"/sessions/{sid}/rotations"
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as z:
+        z.writestr("zeros.bin", b"\0" * (MAX_UNPACKED + 1))
+    r = api.post(url, params={"layer": 0}, content=buf.getvalue())
+    assert r.status_code == 422 and "max_unpacked_bytes" in r.json()["detail"], r.text
+
+    before = _peak_rss_kb(st.pid)
+    big = _huge_png(20000, 20000)
+    assert len(big) < 2_000_000
+    intr = {"width": 20000, "height": 20000, "fx": 5, "fy": 5, "cx": 4, "cy": 4, "camera_to_turntable": np.eye(4).tolist()}
+    r = api.post(url, params={"layer": 0}, content=_rotation_zip(intr=intr, depth=big))
+    assert r.status_code == 422 and "at most 8192 a side" in r.json()["detail"], r.text
+    r = api.post(url, params={"layer": 0}, content=_rotation_zip(depth=big))
+    assert r.status_code == 422 and "is 20000x20000, the intrinsics say 8x8" in r.json()["detail"], r.text
+    assert _peak_rss_kb(st.pid) - before < 300_000  # decoding it would take 800 MB
+
+    import cv2
+
+    cases = {
+        "8-bit": (None, cv2.imencode(".png", np.zeros((8, 8), np.uint8))[1].tobytes(), "single-channel 16-bit"),
+        "size": (None, _png16(9, 8), "is 9x8, the intrinsics say 8x8"),
+        "jpeg": (None, cv2.imencode(".jpg", np.zeros((8, 8, 3), np.uint8))[1].tobytes(), "is not a PNG"),
+        "nan": ('{"width": 8, "height": 8, "fx": NaN, "fy": 5, "cx": 4, "cy": 4, "camera_to_turntable": ' + json.dumps(np.eye(4).tolist()) + "}", None, "intrinsics"),
+        "inf": ('{"width": 8, "height": 8, "fx": Infinity, "fy": 5, "cx": 4, "cy": 4, "camera_to_turntable": ' + json.dumps(np.eye(4).tolist()) + "}", None, "finite"),
+        "side": ({"width": 10**6, "height": 8, "fx": 5, "fy": 5, "cx": 4, "cy": 4, "camera_to_turntable": np.eye(4).tolist()}, None, "at most 8192"),
+    }  # fmt: skip
+    for label, (intr, depth, why) in cases.items():
+        r = api.post(url, params={"layer": 0}, content=_rotation_zip(intr=intr, depth=depth))
+        assert r.status_code == 422 and why in r.json()["detail"], (label, r.text)
+    # A colour image of the wrong size beside good depth frames.
+    good = io.BytesIO(_rotation_zip())
+    with zipfile.ZipFile(good, "a") as z:
+        z.writestr("color/000.png", cv2.imencode(".png", np.zeros((4, 4, 3), np.uint8))[1].tobytes())
+    r = api.post(url, params={"layer": 0}, content=good.getvalue())
+    assert r.status_code == 422 and "colour image color/000.png is 4x4" in r.json()["detail"], r.text
+    assert api.get(f"/sessions/{sid}").json()["layers"] == []
+    assert not list((st.settings["data_dir"] / "artifacts" / ".staging").glob("upload-*"))
+
+
+def test_concurrent_uploads_are_limited(station, api):
+    """With max_concurrent_uploads = 1, a second upload while one is being received is refused
+    with 429 and Retry-After before its body is read; once the first ends, uploads go again."""
+    st, token = station
+    sid = api.post("/sessions", json={"name": "concurrent uploads"}).json()["id"]
+    port = int(st.base.split(":")[2].split("/")[0])
+    body = _rotation_zip()
+    slow = socket.create_connection(("127.0.0.1", port), timeout=30)
+    try:
+        slow.sendall(f"POST /api/v1/sessions/{sid}/rotations?layer=0 HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {token}\r\nContent-Length: {len(body)}\r\n\r\n".encode() + body[:100])
+
+        def refused():  # layer 5 would be 409 (inside the slot): 429 shows the slot is taken
+            r = api.post(f"/sessions/{sid}/rotations", params={"layer": 5}, content=body)
+            return r if r.status_code == 429 else None
+
+        r = wait_for(refused, 10, "the second upload to be refused")
+        assert r.headers["retry-after"] == "5" and "max_concurrent_uploads" in r.json()["detail"]
+        slow.sendall(body[100:])
+        slow.settimeout(30)
+        assert slow.recv(100).startswith(b"HTTP/1.1 201")
+    finally:
+        slow.close()
+    assert api.post(f"/sessions/{sid}/rotations", params={"layer": 1}, content=body).status_code == 201
+
+
+def test_free_space_is_kept():
+    """An upload that would leave the store's file system with less than min_free_bytes is
+    refused with 507 (checked in the route's own function, with the real statvfs)."""
+    import types
+
+    from fastapi import HTTPException
+
+    from station.service.api.sessions import _check_free
+    from station.service.storage import ArtifactStore
+    from station.service.uploads import free_bytes
+
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        store = ArtifactStore(d)
+        free = free_bytes(store.staging_root)
+        st = types.SimpleNamespace(store=store, settings=types.SimpleNamespace(min_free_bytes=1 << 30))
+        _check_free(st, 0)
+        with pytest.raises(HTTPException) as e:
+            _check_free(st, free)
+        assert e.value.status_code == 507 and "min_free_bytes" in e.value.detail
+
+
+# --- every 500 of the issue ------------------------------------------------------------------------
+
+
+def _bvh(depth: int = 3, frame_time: str = "0.0333333") -> str:
+    lines = ["HIERARCHY", "ROOT Hips", "{", "  OFFSET 0 0 0", "  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation"]
+    for k in range(depth):
+        lines += [f"JOINT j{k}", "{", "  OFFSET 0 1 0", "  CHANNELS 3 Zrotation Xrotation Yrotation"]
+    lines += ["End Site", "{", "  OFFSET 0 1 0", "}"] + ["}"] * (depth + 1)
+    n = 6 + 3 * depth
+    lines += ["MOTION", "Frames: 2", f"Frame Time: {frame_time}", " ".join(["0"] * n), " ".join(["0"] * n)]
+    return "\n".join(lines) + "\n"
+
+
+SERVER_ERRORS = [  # (what, method, path, keyword arguments to httpx, expected status)
+    ("lone surrogate in a JSON string", "POST", "/sessions", {"content": '{"name": "\\ud800"}'}, 422),
+    ("NUL in a JSON string", "POST", "/sessions", {"content": '{"name": "a\\u0000b"}'}, 422),
+    ("NaN in a number", "POST", "/sessions/{sid}/captures", {"content": '{"layer": 0, "seconds": NaN}'}, 422),
+    ("Infinity in a number", "POST", "/sessions/{sid}/captures", {"content": '{"layer": 0, "seconds": Infinity}'}, 422),
+    ("-Infinity in an extra key", "POST", "/calibrations", {"content": '{"kind": "layerscan.axis_calibration", "direction": [0, -1, 0], "centre_m": [0, 0.3, 1.7], "residual_mm": 0.5, "views": 13, "angles_deg": [0, 10], "junk": -Infinity}'}, 422),
+    ("an integer beyond 2^63", "POST", "/calibrations", {"content": '{"kind": "layerscan.axis_calibration", "direction": [0, -1, 0], "centre_m": [0, 0.3, 1.7], "residual_mm": 0.5, "views": 9223372036854775808, "angles_deg": [0]}'}, 422),
+    ("an integer beyond 2^31 (PostgreSQL's integer)", "POST", "/calibrations", {"content": '{"kind": "layerscan.axis_calibration", "direction": [0, -1, 0], "centre_m": [0, 0.3, 1.7], "residual_mm": 0.5, "views": 2147483648, "angles_deg": [0]}'}, 422),
+    ("an absurd calibration (direction 1e308)", "POST", "/calibrations", {"content": '{"kind": "layerscan.axis_calibration", "direction": [0, -1e308, 0], "centre_m": [0, 0.3, 1.7], "residual_mm": 0.5, "views": 13, "angles_deg": [0]}'}, 422),
+    ("a 5 MB junk key in a calibration", "POST", "/calibrations", {"json": {"kind": "layerscan.axis_calibration", "direction": [0, -1, 0], "centre_m": [0, 0.3, 1.7], "residual_mm": 0.5, "views": 13, "angles_deg": [0], "junk": "x" * 5_000_000}}, 422),
+    ("a huge after", "GET", "/events", {"params": {"after": "9223372036854775808", "max_seconds": "0.2"}}, 422),
+    ("a huge Last-Event-ID", "GET", "/events", {"params": {"max_seconds": "0.2"}, "headers": {"Last-Event-ID": "9" * 30}}, 400),
+    ("a negative Last-Event-ID", "GET", "/events", {"params": {"max_seconds": "0.2"}, "headers": {"Last-Event-ID": "-1"}}, 400),
+    ("a token name of spaces", "POST", "/tokens", {"json": {"name": "     ", "role": "asset"}}, 422),
+    ("an artifact file name of 300 characters", "GET", "/artifacts/{aid}/files/" + "a" * 300, {}, 400),
+    ("an artifact file name of 250 characters", "GET", "/artifacts/{aid}/files/" + "a" * 250, {}, 404),
+    ("a path of 5,000 characters", "GET", "/artifacts/{aid}/files/" + "a/" * 2500, {}, 400),
+    ("a BVH with 2,000 nested joints", "POST", "/sessions/{sid}/clips", {"content": _bvh(2000)}, 422),
+    ("a BVH with Frame Time 5e-324", "POST", "/sessions/{sid}/clips", {"content": _bvh(2, "5e-324")}, 422),
+    ("a BVH with Frame Time 1e308", "POST", "/sessions/{sid}/clips", {"content": _bvh(2, "1e308")}, 422),
+    ("NUL in a text filter", "GET", "/jobs", {"params": {"kind": "fuse\x00"}}, 400),
+    ("NUL in the audit filter", "GET", "/audit", {"params": {"actor": "a\x00"}}, 400),
+    ("a control character in a filter", "GET", "/artifacts", {"params": {"kind": "a\x01b"}}, 422),
+    ("NUL in a session's notes (PATCH)", "PATCH", "/sessions/{sid}", {"json": {"notes": "x\x00y"}}, 422),
+    ("NUL in a garment (query)", "POST", "/sessions/{sid}/rotations", {"params": {"layer": "0", "garment": "t\x00"}, "content": b"PK"}, 400),
+    ("a surrogate key", "POST", "/sessions", {"content": '{"\\udc00": 1, "name": "x"}'}, 422),
+    ("JSON nested 10,000 deep", "POST", "/sessions", {"content": "[" * 10000 + "]" * 10000}, 400),
+    ("JSON nested 40 deep", "POST", "/sessions", {"content": '{"name": "x", "notes": ' + "[" * 40 + "]" * 40 + "}"}, 422),
+]  # fmt: skip
+
+
+def test_every_listed_server_error_is_a_refusal(station, api):
+    """Each request of the issue's list of 500s (and a few of their kin) is answered with a 4xx
+    naming the problem, as JSON, and the next request on the same connection is answered."""
+    st, _ = station
+    sid = api.post("/sessions", json={"name": "five hundred"}).json()["id"]
+    aid = api.post(f"/sessions/{sid}/rotations", params={"layer": 0}, content=_rotation_zip()).json()["artifact"]["id"]
+    wrong = []
+    for what, method, path, kw, expected in SERVER_ERRORS:
+        kw = dict(kw)
+        if "content" in kw and isinstance(kw["content"], str):
+            kw["content"] = kw["content"].encode()
+            kw.setdefault("headers", {})["content-type"] = "application/json" if not path.endswith("/clips") else "application/octet-stream"
+        r = api.request(method, path.format(sid=sid, aid=aid), **kw)
+        ok = r.status_code == expected and r.headers.get("content-type", "").startswith("application/json") and "detail" in r.json()
+        if not ok:
+            wrong.append(f"{what}: {r.status_code} (expected {expected}) {r.text[:200]}")
+        after = api.get("/me")  # the same client, the same connection: still answered
+        if after.status_code != 200:
+            wrong.append(f"after {what}: /me answered {after.status_code}")
+    assert not wrong, "\n".join(wrong)
+    assert api.get(f"/sessions/{sid}").json()["notes"] == ""
+
+
+# --- a bounded property-based run: non-finite numbers, lone surrogates, NUL ------------------------
+
+
+def test_generated_hostile_input_never_makes_a_server_error(station):
+    """Every operation of the OpenAPI document (but those that turn the platter, call out or lock
+    the fuzzer out), its generated case mutated with one hostile value -- NaN, +-Infinity, 1e308,
+    integers beyond 2^63, lone surrogates, NUL and other controls, 300-character names, deep
+    nesting -- put in its JSON body or one query parameter: no answer is a 5xx (hypothesis,
+    derandomised, 8 cases an operation)."""
+    schemathesis = pytest.importorskip("schemathesis", reason="schemathesis is not installed")
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as hs
+
+    from urllib.parse import quote, urlencode
+
+    @schemathesis.serializer("application/zip", "application/x-tar")
+    def _archive(ctx, value):  # generated upload bodies go out as raw bytes
+        return None if value is None else value if isinstance(value, bytes) else str(value).encode()
+
+    st, token = station
+    excluded = {("POST", "/api/v1/sessions/{session_id}/captures"), ("POST", "/api/v1/calibrations/run"), ("POST", "/api/v1/devices/abort"),
+                ("DELETE", "/api/v1/tokens/{token_id}"), ("GET", "/api/v1/events")}  # fmt: skip
+    schema = schemathesis.openapi.from_url(f"{st.base}/openapi.json")
+    ops = [r.ok() for r in schema.get_all_operations()]
+    ops = [op for op in ops if (op.method.upper(), op.path) not in excluded]
+    hostile_number = hs.sampled_from(["NaN", "Infinity", "-Infinity", "1e308", "-1e400", "9223372036854775808", "-9223372036854775809", "1e-324", "2147483648"])
+    hostile_text = hs.sampled_from(["\ud800", "a\udfffb", "\x00", "x\x00y", "\x01\x02", "a" * 300, "%00", "\u202e", "\ufeff", "..", "/etc/passwd"])
+    problems: list[str] = []
+    calls = {"n": 0}
+    statuses: dict[int, int] = {}
+    with httpx.Client(base_url=st.base.rsplit("/api/v1", 1)[0], headers={"Authorization": f"Bearer {token}"}, timeout=30) as c:
+        for op in ops:
+
+            @given(case=op.as_strategy(), number=hostile_number, text=hostile_text, where=hs.integers(0, 1000), kind=hs.sampled_from(["number", "text", "nest"]))
+            @settings(max_examples=8, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True, database=None)
+            def run(case, number, text, where, kind):
+                calls["n"] += 1
+                query = dict(case.query or {})
+                extra = ""
+                headers = {"content-type": "application/json"}
+                body = case.body if isinstance(case.body, dict) else None
+                if body is not None or op.method.upper() in ("POST", "PATCH") and "requestBody" in op.definition.raw and "application/json" in op.definition.raw["requestBody"].get("content", {}):
+                    body = dict(body or {})
+                    keys = list(body) or ["name"]
+                    key = keys[where % len(keys)]
+                    if kind == "nest":
+                        value = "[" * 40 + number + "]" * 40
+                    else:
+                        value = number if kind == "number" else json.dumps(text)  # json.dumps escapes a surrogate as \\ud800
+                    raw = json.dumps({k: v for k, v in body.items() if k != key}, default=str)[:-1]
+                    raw = (raw + ", " if len(raw) > 1 else raw) + f"{json.dumps(key)}: {value}}}"
+                    content = raw.encode()
+                else:
+                    params = [p["name"] for p in op.definition.raw.get("parameters", []) if p.get("in") == "query"]
+                    if params:
+                        name = params[where % len(params)]
+                        query.pop(name, None)
+                        extra = f"{name}={quote(number if kind == 'number' else text.encode('utf-8', 'surrogatepass'))}"  # a surrogate as its raw UTF-8 bytes
+                    content = None
+                    headers = {}
+                url = case.formatted_path + "?" + "&".join(filter(None, [urlencode(query, doseq=True), extra]))
+                try:
+                    r = c.request(op.method.upper(), url, content=content, headers=headers)
+                except httpx.HTTPError as e:
+                    problems.append(f"{op.method} {case.formatted_path}: no answer ({e})")
+                    return
+                statuses[r.status_code] = statuses.get(r.status_code, 0) + 1
+                if r.status_code >= 500:
+                    problems.append(f"{op.method} {case.formatted_path} {kind} -> {r.status_code}: {r.text[:200]}")
+
+            run()
+    assert not problems, "\n".join(problems[:20])
+    assert calls["n"] >= 4 * len(ops) and len(ops) >= 25
+    assert statuses.get(422, 0) >= 40 and statuses.get(400, 0) >= 5, statuses  # the hostile values were refused, not ignored
