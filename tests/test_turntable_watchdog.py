@@ -111,8 +111,11 @@ def test_a_controller_that_stops_answering_is_declared_gone(tmp_path):
     TurntableDisconnected; reopening the port reboots the board and the driver is back."""
     events = Events()
     with SimulatedTurntable(tmp_path / "ttyGRBL", time_scale=K) as sim:
+        # connect_timeout 3: a reopen too quick for the simulator to see the port closed does
+        # not reboot it (no DTR reset), and the reconnect loop then tries again.
         table = Turntable(sim.port, time_scale=K, boot_wait=1.0, ack_timeout=1.0,
-                          status_timeout=0.5, stall_timeout=5.0, on_event=events)
+                          status_timeout=0.5, stall_timeout=5.0, connect_timeout=3.0,
+                          on_event=events)
         table.connect()
         try:
             table.unlock()
@@ -123,6 +126,7 @@ def test_a_controller_that_stops_answering_is_declared_gone(tmp_path):
             with pytest.raises(TurntableDisconnected) as info:
                 job.wait(timeout=30.0)
             assert "queries unanswered" in str(info.value)
+            _until(lambda: events.of("disconnected"), what="the event")  # sent after the failure
             t, _, detail = events.of("disconnected")[0]
             assert t - hung_at >= table.status_timeout
             assert int(detail.split("(")[1].split()[0]) >= table.watchdog_queries
