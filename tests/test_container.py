@@ -138,3 +138,68 @@ def test_booth_compose_runs_the_demo_scans_through_the_container_api(image):
         log = subprocess.run([*compose, "logs"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120).stdout[-3000:]
         subprocess.run([*compose, "down", "-v"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
         print(log)
+
+
+def test_scaled_compose_runs_a_scan_on_postgres_redis_and_two_workers(image):
+    """compose.scaled.yml: PostgreSQL and Redis built from Debian's packages, the daemon without a
+    worker of its own, and two workers (`deploy.replicas`) on the Redis queue; one scan through it."""
+    from station.demo_cmd import _wait
+
+    r = subprocess.run([str(IMAGE_SH), "services"], cwd=ROOT, capture_output=True, text=True, timeout=1800)
+    assert r.returncode == 0, (r.stdout + r.stderr)[-4000:]
+    base = subprocess.run([str(IMAGE_SH), "base"], cwd=ROOT, capture_output=True, text=True, timeout=600).stdout.strip()
+    port, token = _free_port(), _token()
+    project = f"layerscan-scaled-test-{os.getpid()}"
+    env = os.environ | {
+        "LAYERSCAN_HOST_PORT": str(port),
+        "LAYERSCAN_BOOTSTRAP_ADMIN_TOKEN": token,
+        "LAYERSCAN_TIME_SCALE": "10",
+        "LAYERSCAN_FPS": "10",
+        "LAYERSCAN_IMAGE_BASE": base,
+    }
+    compose = [str(IMAGE_SH), "compose", "-p", project, "-f", str(ROOT / "docker" / "compose.scaled.yml")]
+    podman = [str(IMAGE_SH), "podman"]
+    t0 = time.monotonic()
+    r = subprocess.run([*compose, "up", "-d"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, (r.stdout + r.stderr)[-4000:]
+    try:
+        api_base = f"http://127.0.0.1:{port}/api/v1"
+        deadline = time.monotonic() + 240
+        while True:
+            try:
+                if httpx.get(f"{api_base}/health", timeout=5).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            assert time.monotonic() < deadline, "the scaled station did not answer /api/v1/health within 240 s"
+            time.sleep(1)
+        started = time.monotonic() - t0
+        with httpx.Client(base_url=api_base, headers={"Authorization": f"Bearer {token}"}, timeout=60) as api:
+            deadline = time.monotonic() + 300
+            while not api.get("/devices").json()["camera"].get("subject_ready"):
+                assert time.monotonic() < deadline, "the virtual subject was not built in time"
+                time.sleep(1)
+            sid = api.post("/sessions", json={"name": "scaled", "subject_ref": "SCALED-1", "garments": ["tshirt"]}).json()["id"]
+            r = api.post(f"/sessions/{sid}/captures", json={"layer": 0})
+            assert r.status_code == 202, r.text
+            _wait(api, r.json()["scan"]["id"], lambda *_: None, 600)
+            body = api.get(f"/sessions/{sid}").json()["layers"][0]["artifacts"]["body"]
+            assert body["id"]
+            jobs = api.get("/jobs", params={"session_id": sid}).json()["items"]
+            assert jobs and all(j["state"] == "succeeded" for j in jobs), jobs
+        # Both workers are up on the Redis queue and the PostgreSQL database; the jobs ran on them.
+        workers = []
+        for name in (f"{project}_worker_1", f"{project}_worker_2"):
+            out = subprocess.run([*podman, "logs", name], capture_output=True, text=True, timeout=60)
+            text = out.stdout + out.stderr
+            assert "queue redis://redis:6379/0" in text and "postgresql" in text, (name, text[-2000:])
+            if "succeeded" in text:
+                workers.append(name.rsplit("_", 1)[1])
+        assert workers, "no worker's log shows a job that succeeded"
+        ps = subprocess.run([*podman, "ps", "--filter", f"label=io.podman.compose.project={project}", "--format", "{{.Names}}"],
+                            capture_output=True, text=True, timeout=60).stdout.split()
+        assert any("postgres" in n for n in ps) and any("redis" in n for n in ps), ps
+        print(json.dumps({"scaled_started_s": round(started, 1), "scaled_scan_s": round(time.monotonic() - t0 - started, 1), "jobs": len(jobs), "workers_used": workers}))
+    finally:
+        print(subprocess.run([*compose, "logs"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120).stdout[-3000:])
+        subprocess.run([*compose, "down", "-v"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)

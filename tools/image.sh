@@ -3,7 +3,8 @@
 # reachable:
 #
 #   tools/image.sh build    the front end (web/build.sh), then localhost/layerscan-station:latest
-#   tools/image.sh base     only the base image (see BASE below)
+#   tools/image.sh services localhost/layerscan-postgres:15 and -redis:7 (compose.scaled.yml), same base
+#   tools/image.sh base     only the base image (see BASE below); prints its name
 #   tools/image.sh podman ARGS...          podman with the settings below (e.g. `images`)
 #   tools/image.sh compose ARGS...         podman-compose with them (e.g. `-f docker/compose.booth.yml up -d`)
 #
@@ -124,10 +125,21 @@ build() {
     log "built $IMAGE in $((SECONDS - t0)) s ($(podman image inspect -f '{{.Size}}' "$IMAGE" | awk '{printf "%.0f MB", $1 / 1e6}'))"
 }
 
+# PostgreSQL and Redis from Debian's packages on the same base (compose.scaled.yml's images).
+build_services() {
+    need podman
+    local base t0=$SECONDS
+    base="$(pick_base)"
+    podman build -q --pull=never --network=host -f docker/Dockerfile.postgres --build-arg "BASE=$base" -t localhost/layerscan-postgres:15 docker >/dev/null
+    podman build -q --pull=never --network=host -f docker/Dockerfile.redis --build-arg "BASE=$base" -t localhost/layerscan-redis:7 docker >/dev/null
+    log "built localhost/layerscan-postgres:15 and localhost/layerscan-redis:7 on $base in $((SECONDS - t0)) s"
+}
+
 podman_conf
 case "${1:-build}" in
     build) build ;;
-    base) need podman; BASE="${BASE:-local}"; pick_base >/dev/null ;;
+    services) build_services ;;
+    base) need podman; pick_base ;;
     podman) shift; exec podman "$@" ;;
     compose) shift; need podman-compose; exec podman-compose "$@" ;;
     *) sed -n '2,25p' "$0" >&2; exit 2 ;;
