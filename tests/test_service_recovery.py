@@ -29,8 +29,8 @@ def settings(tmp_path):
 
 
 def test_a_worker_killed_mid_job_is_replaced_and_the_job_completes(settings, tmp_path):
-    """SIGKILL the embedded worker while it fuses: the daemon starts a new one, which takes the job
-    over when its lease runs out; the job succeeds on its second attempt and makes one artifact.
+    """SIGKILL the embedded worker while it fuses: the daemon sees it die, puts its job back in the
+    queue at once and starts a new worker, which takes the job over; the job succeeds on its second attempt and makes one artifact.
     (Live fusion off: with it the booth, not a worker, makes the Scan.)"""
     settings = {**settings, "fusion_live": False}
     token = admin_token(settings)
@@ -58,7 +58,8 @@ def test_a_worker_killed_mid_job_is_replaced_and_the_job_completes(settings, tmp
             system = api.get("/system").json()
             assert system["embedded_worker"]["restarts"] == 1 and system["embedded_worker"]["pid"] not in (None, first)
             requeued = api.get("/events/log", params={"type": "job.requeued", "session_id": sid}).json()["items"]
-            assert any(e["data"]["id"] == job["id"] and "stopped renewing its lease" in e["data"]["message"] for e in requeued)
+            # The daemon saw its worker die and put the job back at once (no wait for the lease).
+            assert any(e["data"]["id"] == job["id"] and "died" in e["data"]["message"] for e in requeued), requeued
             arts = api.get("/artifacts", params={"session_id": sid, "kind": "scan"}).json()["items"]
             assert len(arts) == 1 and arts[0]["job_id"] == job["id"]
             # the naked layer is fitted after it is fused; the scan is ready when both stages are done
