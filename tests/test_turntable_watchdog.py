@@ -48,9 +48,13 @@ class GilHog:
     or a TSDF integration does."""
 
     def __init__(self, seconds: float):
-        t = time.perf_counter()
-        sum(range(2_000_000))
-        self.n = max(1, int(2_000_000 * seconds / (time.perf_counter() - t)))
+        def timed() -> float:
+            t = time.perf_counter()
+            sum(range(2_000_000))
+            return time.perf_counter() - t
+
+        # The fastest of three: on a loaded host the calls then last longer, never shorter.
+        self.n = max(1, int(2_000_000 * seconds / min(timed() for _ in range(3))))
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, name="gil hog", daemon=True)
 
@@ -85,16 +89,16 @@ def sim_process(tmp_path):
 
 
 def test_a_starved_reader_is_not_taken_for_a_dead_controller(sim_process):
-    """Held the interpreter lock in 1 s calls (twice the 0.5 s status timeout) through a whole
-    turn: the reader went longer than the timeout without a report, yet the driver kept the link
-    (no disconnect, no false stall or impossible angle) and the turn completed."""
+    """Held the interpreter lock in 1.5 s calls (three times the 0.5 s status timeout) through a
+    whole turn: the reader went longer than the timeout without a report, yet the driver kept the
+    link (no disconnect, no false stall or impossible angle) and the turn completed."""
     events = Events()
     table = Turntable(sim_process, time_scale=K, boot_wait=1.0, ack_timeout=10.0,
                       status_timeout=0.5, stall_timeout=5.0, reconnect=False, on_event=events)
     table.connect(timeout=30.0)
     try:
         table.unlock()
-        with GilHog(1.0):
+        with GilHog(1.5):
             record = table.rotate(360.0, 30.0, timeout=60.0)  # 3 host s
         assert record.complete and record.end_angle_deg == pytest.approx(360.0, abs=0.02)
         gaps = np.diff([s.t for s in record.samples])
