@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.body.model import rodrigues
+from pipeline.geometry import rodrigues
 from pipeline.folders import write_json_atomic
 
 

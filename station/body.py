@@ -14,7 +14,6 @@ rigged mesh is then the fitted body, which ``fit.json`` says.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from collections.abc import Callable
@@ -27,7 +26,7 @@ from pipeline.body.fit import FitError, FitSettings, fit_body, prepare_scan
 from pipeline.body.gltf import write_skinned_glb
 from pipeline.body.model import BodyModel
 from pipeline.body.rig import RiggedBody, rig_scan
-from pipeline.folders import staged_folder
+from pipeline.folders import file_sha256, staged_folder
 
 BODY_KIND = "layerscan.body"
 
@@ -69,14 +68,6 @@ def read_scan_file(path: str | Path) -> tuple[np.ndarray, np.ndarray | None, np.
     raise FitError(f"{path}: unsupported geometry {type(geom).__name__}")
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def fit_scan_file(
     scan_path: str | Path,
     out_dir: str | Path,
@@ -115,7 +106,7 @@ def fit_scan_file(
     doc = {
         "kind": BODY_KIND,
         "version": 1,
-        "input": {"path": str(scan_path), "sha256": _sha256(scan_path), "points": int(len(points)),
+        "input": {"path": str(scan_path), "sha256": file_sha256(scan_path), "points": int(len(points)),
                   "faces": 0 if faces is None else int(len(faces)), "to_metres_y_up": to_metres.round(6).tolist()},  # fmt: skip
         "units": "metres, the scan's frame after conversion (+Y up)",
         "model": model.provenance.get("source", "layerscan body model"),

@@ -25,7 +25,6 @@ higher and the painted labels beside it; the layer it corrects is left as it was
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from collections.abc import Callable
@@ -34,7 +33,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from pipeline.folders import staged_folder
+from pipeline.folders import file_sha256, staged_folder
 from pipeline.body.model import BodyModel
 from pipeline.garments.character import GarmentLayer, SkinnedSurface
 from pipeline.garments.extract import Extraction, ExtractSettings, ScanMesh, body_surface, extract_garment, reextract
@@ -47,14 +46,6 @@ LAYER_KIND = "layerscan.garment_layer"
 CHARACTER_KIND = "layerscan.dressed_character"
 _HIGHLIGHT = np.array([0.95, 0.35, 0.1])
 _REST = np.array([0.78, 0.78, 0.78])
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def write_dir_atomically(out_dir: Path, marker: str, kind: str, write: Callable[[Path], None]) -> None:
@@ -160,7 +151,7 @@ def extract_garment_files(
         "type_scores": seg.type_scores,
         "warnings": ex.warnings,
         "inputs": {
-            "scan": {"path": str(scan_path), "sha256": _sha256(scan_path), "vertices": int(len(scan.vertices))},
+            "scan": {"path": str(scan_path), "sha256": file_sha256(scan_path), "vertices": int(len(scan.vertices))},
             "body": {"path": str(body_dir), "scan_sha256": body_doc.get("input", {}).get("sha256")},
             "under": [{"path": str(u), "index": d["index"], "type": d["type"], "version": d["version"]} for u, (_, _, d) in zip(under, lower)],
         },
@@ -241,7 +232,7 @@ def apply_correction_files(body_dir: str | Path, layer_dir: str | Path, paint_pa
         "version": layer.version,
         "confidence": 1.0,
         "warnings": [],
-        "corrected_from": {"path": str(layer_dir), "version": doc["version"], "layer_sha256": _sha256(layer_dir / "layer.npz")},
+        "corrected_from": {"path": str(layer_dir), "version": doc["version"], "layer_sha256": file_sha256(layer_dir / "layer.npz")},
         "correction": {"painted_vertices": int(len(painted)), "scan_vertices_changed": int((labels != before).sum()),
                        "garment_vertices_before": int(before.sum()), "garment_vertices_after": int(labels.sum())},  # fmt: skip
         "segmentation": seg.figures,

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipeline.body.model import BodyModel, load_heldout, rodrigues
+from pipeline.body.model import BodyModel, load_heldout
+from pipeline.geometry import rodrigues
 from pipeline.body.mvc import mean_value_coordinates
 
 # Stated error bounds (measured with `station bench body-model`: PCA 13.2 mm, MVC mean 6.2 mm /

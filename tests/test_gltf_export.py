@@ -21,7 +21,8 @@ import numpy as np
 import pytest
 
 from pipeline.body import gltf as G
-from pipeline.body.model import BodyModel, rodrigues
+from pipeline.body.model import BodyModel
+from pipeline.geometry import rodrigues
 
 ROOT = Path(__file__).resolve().parents[1]
 _spec = importlib.util.spec_from_file_location("gltf_check", ROOT / "tools" / "gltf_check.py")

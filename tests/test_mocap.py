@@ -10,7 +10,8 @@ import typer
 from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
-from pipeline.body.model import BodyModel, rodrigues
+from pipeline.body.model import BodyModel
+from pipeline.geometry import rodrigues
 from pipeline.mocap import BVHError, Clip, RetargetError, detect_frame, format_bvh, forward_kinematics, map_joints, parse_bvh, read_bvh, retarget
 from pipeline.mocap.retarget import reference_jump, swing
 from station.mocap_cmd import mocap

@@ -43,8 +43,8 @@ from pipeline.body.gltf import (
     _glb,
     _pack_influences,
     quat_from_matrix,
-    vertex_normals,
 )
+from pipeline.geometry import vertex_normals
 
 
 def _linear(rgb) -> list[float]:

@@ -52,7 +52,8 @@ import scipy.spatial
 from scipy.spatial.transform import Rotation
 from threadpoolctl import threadpool_limits
 
-from pipeline.body.model import BodyModel, rodrigues
+from pipeline.body.model import BodyModel
+from pipeline.geometry import rodrigues
 
 
 class FitError(ValueError):

@@ -52,7 +52,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.body.model import rodrigues
+from pipeline.geometry import rodrigues, vertex_normals
 
 # glTF enums
 _FLOAT = 5126
@@ -268,18 +268,6 @@ def _pack_influences(idx: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.nda
     w32[:, 0] = np.float32(1.0) - w32[:, 1:].sum(axis=1, dtype=np.float32)  # column 0 is the largest
     joints[w32 == 0] = 0
     return joints, w32
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals.  (V, 3), (F, 3) -> (V, 3) float64; +Y for isolated vertices."""
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces)
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # length = 2 area
-    n = np.zeros_like(v)
-    for c in range(3):
-        np.add.at(n, f[:, c], fn)
-    length = np.linalg.norm(n, axis=1, keepdims=True)
-    return np.where(length > 1e-20, n / np.where(length > 1e-20, length, 1.0), np.array([0.0, 1.0, 0.0]))
 
 
 def _linear_colors(colors, nv: int) -> np.ndarray:

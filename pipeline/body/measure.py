@@ -92,7 +92,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, QhullError
 
-from pipeline.body.model import BodyModel, rodrigues
+from pipeline.body.model import BodyModel
+from pipeline.geometry import rodrigues
 
 # Bands, offsets and radii as fractions of stature H (so that measurements scale with the body).
 NECK_BAND = (0.10, 0.90)  # fractions of the neck_01 -> head axis

@@ -29,30 +29,11 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.geometry import rodrigues
+
 DATA_DIR = Path(__file__).with_name("data")
 MODEL_PATH = DATA_DIR / "body_model.npz"
 HELDOUT_PATH = DATA_DIR / "heldout_bodies.npz"
-
-
-def rodrigues(axis_angle: np.ndarray) -> np.ndarray:
-    """Rotation matrices from axis-angle vectors.
-
-    Args:
-        axis_angle: (..., 3) rotation vectors, radians (direction = axis, norm = angle).
-    Returns:
-        (..., 3, 3) rotation matrices.
-    """
-    aa = np.asarray(axis_angle, dtype=np.float64)
-    theta = np.linalg.norm(aa, axis=-1, keepdims=True)
-    small = theta < 1e-12
-    k = aa / np.where(small, 1.0, theta)
-    kx, ky, kz = k[..., 0], k[..., 1], k[..., 2]
-    zero = np.zeros_like(kx)
-    K = np.stack([zero, -kz, ky, kz, zero, -kx, -ky, kx, zero], axis=-1).reshape(aa.shape[:-1] + (3, 3))
-    s = np.sin(theta)[..., None]
-    c = np.cos(theta)[..., None]
-    eye = np.broadcast_to(np.eye(3), K.shape)
-    return eye + s * K + (1.0 - c) * (K @ K)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -30,7 +30,7 @@ import scipy.sparse.linalg
 from scipy.spatial.transform import Rotation
 
 from pipeline.body.fit import FitResult
-from pipeline.body.gltf import vertex_normals
+from pipeline.geometry import vertex_normals
 from pipeline.body.model import BodyModel, skin_vertices
 
 MAX_INFLUENCES = 8

@@ -51,8 +51,8 @@ import open3d.core as o3c
 from scipy.spatial.transform import Rotation
 
 from pipeline.body.fit import ALL_JOINTS
-from pipeline.body.gltf import vertex_normals
-from pipeline.body.model import BodyModel, rodrigues, skin_vertices
+from pipeline.geometry import rodrigues, vertex_normals
+from pipeline.body.model import BodyModel, skin_vertices
 from pipeline.garments.character import SkinnedSurface, joint_world_transforms, relative_skinning
 from pipeline.layering import Surface
 

@@ -59,7 +59,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipeline.body.model import BodyModel, rodrigues, skin_vertices
+from pipeline.body.model import BodyModel, skin_vertices
+from pipeline.geometry import rodrigues
 from pipeline.mocap.bvh import Clip, ClipFrame, detect_frame, forward_kinematics
 
 REFERENCE_TURN_DEG = 45.0  # degrees a joint turns from a reference first frame to the next, at least
