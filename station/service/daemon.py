@@ -262,6 +262,13 @@ def serve(settings: ServiceSettings) -> None:
     station = Station(settings)
     station.start()
     app = create_app(station)
+    # What is loaded now (the app, the libraries) lives as long as the process: keep it out of the
+    # garbage collector's full passes, which otherwise walk it all (tens of milliseconds, a
+    # request's worth of latency many times over) every few thousand allocations under load.
+    import gc
+
+    gc.collect()
+    gc.freeze()
     # X-Forwarded-For is believed only from the proxies named in forwarded_allow_ips (uvicorn's
     # default trusts loopback: any local process could then write the audit log's client address).
     proxies = ",".join(settings.forwarded_allow_ips)

@@ -245,6 +245,10 @@ class Dispatcher:
     def fan_out(self) -> int:
         """Create deliveries for events newer than each webhook's cursor; returns how many."""
         made = 0
+        with self.db.read() as db:  # most of the time there is nothing new: no write transaction then
+            behind = db.scalar(sa.select(sa.func.min(Webhook.last_event_id)).where(Webhook.active.is_(True)))
+            if behind is None or db.scalar(sa.select(Event.id).where(Event.id > behind).limit(1)) is None:
+                return 0
         with self.db.write() as db:
             for w in db.scalars(sa.select(Webhook).where(Webhook.active.is_(True))):
                 evs = list(db.scalars(sa.select(Event).where(Event.id > w.last_event_id).order_by(Event.id).limit(500)))

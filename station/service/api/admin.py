@@ -62,7 +62,7 @@ def health(st: StationDep):
 
 
 @router.get("/me", response_model=MeOut, summary="Whose token this is: its name, role and what the role may do", tags=["system"])
-def me(caller: Viewer) -> dict:
+async def me(caller: Viewer) -> dict:
     from station.service.auth import PERMISSIONS
 
     return {"token_id": caller.token_id, "name": caller.name, "role": caller.role, "permissions": [p for p, roles in PERMISSIONS.items() if caller.role in roles]}

@@ -21,7 +21,7 @@ router = APIRouter()
 
 
 @router.get("/devices", response_model=DevicesOut, response_model_exclude_unset=True, summary="The booth's camera and turntable, and what runs on them", tags=["devices"])
-def devices(st: StationDep, caller: Viewer) -> dict:
+async def devices(st: StationDep, caller: Viewer) -> dict:  # in memory: no thread hand-off
     return st.booth.status()
 
 

@@ -8,6 +8,7 @@ from typing import Annotated
 
 from fastapi import Depends, HTTPException, Path, Query, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from starlette.concurrency import run_in_threadpool
 from sqlalchemy.orm import Session
 
 from station.service.auth import PERMISSIONS, AuthError, allowed, authenticate, touch_due, touch_if_due
@@ -19,7 +20,7 @@ LayerPath = Annotated[int, Path(ge=0, le=1000)]
 _bearer = HTTPBearer(auto_error=False, description="An API token: lsk_<prefix>_<secret> (`station token create`).")
 
 
-def get_station(request: Request):
+async def get_station(request: Request):
     """The :class:`station.service.daemon.Station` this app serves.  Routes open their own
     transactions (``with st.db.write() as s:``) so that a write is committed before its response
     is sent."""
@@ -76,14 +77,18 @@ def require(permission: str, allow_query_token: bool = False):
 
     if allow_query_token:
 
-        def dep(request: Request, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
-                access_token: Annotated[str | None, Query(description="The token, for clients that cannot send headers (EventSource).")] = None) -> Caller:  # fmt: skip
-            return _check(_caller(request, creds, access_token), permission)
+        async def dep(request: Request, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+                      access_token: Annotated[str | None, Query(description="The token, for clients that cannot send headers (EventSource).")] = None) -> Caller:  # fmt: skip
+            caller = getattr(request.state, "caller", None) or await run_in_threadpool(_caller, request, creds, access_token)
+            return _check(caller, permission)
 
     else:
 
-        def dep(request: Request, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> Caller:
-            return _check(_caller(request, creds), permission)
+        async def dep(request: Request, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> Caller:
+            # Async, like the other dependencies here: no thread hand-off per request (the gate
+            # has authenticated the caller already).
+            caller = getattr(request.state, "caller", None) or await run_in_threadpool(_caller, request, creds)
+            return _check(caller, permission)
 
     return dep
 
@@ -109,7 +114,7 @@ class Page:
     cursor: int | None
 
 
-def page(limit: Annotated[int, Query(ge=1, le=500, description="Items per page.")] = 50,
+async def page(limit: Annotated[int, Query(ge=1, le=500, description="Items per page.")] = 50,
          cursor: Annotated[int | None, Query(ge=0, le=MAX_ID, description="next_cursor of the previous page.")] = None) -> Page:  # fmt: skip
     return Page(limit, cursor)
 

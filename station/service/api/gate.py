@@ -12,7 +12,12 @@ In order, before a byte of the body is read:
    (``max_upload_bytes`` for rotations, ``max_clip_bytes`` for clips, ``max_body_bytes`` for
    everything else), and a body sent without one is counted as it streams and cut off at the
    limit;
-4. the audit: the answer's status is recorded when it starts (:class:`station.service.audit.AuditLog`,
+4. the polling reads (``GET /devices``, ``GET /sessions``: what every open console asks for
+   again and again) are answered from a short-lived cache of their exact bytes
+   (:class:`ReadCache`): per path, query and role, for at most ``read_cache_seconds`` (a quarter
+   of a second for the booth's status), and dropped by any request that changes something
+   here, before its answer is sent, so a client never reads its own write stale;
+5. the audit: the answer's status is recorded when it starts (:class:`station.service.audit.AuditLog`,
    batched and aggregated off the request path), so a stream (``/events``) is recorded when it
    opens, and a request that ends without an answer is recorded too.
 """
@@ -21,6 +26,7 @@ from __future__ import annotations
 
 import json
 import re
+import time
 
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException
@@ -33,6 +39,44 @@ QUERY_TOKEN = frozenset({f"{PREFIX}/events"})  # EventSource cannot send headers
 _UPLOAD = re.compile(r"^/api/v1/sessions/[^/]+/rotations/?$")
 _CLIP = re.compile(r"^/api/v1/sessions/[^/]+/clips/?$")
 _WITH_BODY = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+
+
+# Reads served from the cache, and their longest life (seconds; the setting caps them).
+CACHED_READS = {f"{PREFIX}/devices": 0.25, f"{PREFIX}/sessions": 1.0}
+_READ_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
+
+
+class ReadCache:
+    """Whole 200 answers of :data:`CACHED_READS`, by (path, query, role).  ``generation`` moves on
+    with every request that may change something (when it starts and again when its answer
+    starts), and an entry is only good for the generation it was made in: what this process
+    writes is never read stale.  What changes without a request here (the booth's angle during
+    a capture, another replica's writes) is at most the entry's age old."""
+
+    def __init__(self, max_entries: int = 256):
+        self.max_entries = max_entries
+        self.generation = 0
+        self._items: dict[tuple, tuple[float, int, list, bytes]] = {}
+
+    def bump(self) -> None:
+        self.generation += 1
+
+    def get(self, key: tuple, ttl: float):
+        got = self._items.get(key)
+        if got is None:
+            return None
+        t, gen, headers, body = got
+        if gen != self.generation or time.monotonic() - t > ttl:
+            self._items.pop(key, None)
+            return None
+        return headers, body
+
+    def put(self, key: tuple, gen: int, headers: list, body: bytes) -> None:
+        if gen != self.generation:
+            return  # something was written while it was made
+        if len(self._items) >= self.max_entries:
+            self._items.clear()
+        self._items[key] = (time.monotonic(), gen, headers, body)
 
 
 def _query_token(raw: bytes) -> str | None:
@@ -59,6 +103,8 @@ class Gate:
     def __init__(self, app, station):
         self.app = app
         self.station = station
+        self.cache = ReadCache()
+        self._flights: dict[tuple, tuple] = {}  # key -> (generation, future of (headers, body) or None)
 
     def _limit(self, path: str) -> tuple[int, str]:
         s = self.station.settings
@@ -119,6 +165,17 @@ class Gate:
             state["caller"] = Caller(tid, name, role)
             if audit is not None and tokens.touch_due(tid):
                 audit.touch(tid)
+            if method == "GET" and path in CACHED_READS:
+                return await self._cached(scope, receive, send_recorded, (path, raw_query, role), record)
+
+        if method not in _READ_METHODS:
+            self.cache.bump()  # before the write, and again before its answer goes out
+            inner_send = send_recorded
+
+            async def send_recorded(message):
+                if message["type"] == "http.response.start":
+                    self.cache.bump()
+                await inner_send(message)
 
         if method in _WITH_BODY:
             limit, setting = self._limit(path)
@@ -141,6 +198,60 @@ class Gate:
             record(500)
             raise
         record(499)  # ended without an answer: the client went away
+
+
+    async def _cached(self, scope, receive, send, key: tuple, record) -> None:
+        import asyncio
+
+        ttl = min(CACHED_READS[key[0]], self.station.settings.read_cache_seconds)
+        gen = self.cache.generation
+        if ttl > 0:
+            hit = self.cache.get(key, ttl)
+            flight = self._flights.get(key)
+            if hit is None and flight is not None and flight[0] == gen:
+                # The same answer is being made (same generation: no write since): wait for it
+                # rather than make it again -- an expired entry under load is one miss, not fifty.
+                try:
+                    hit = await asyncio.wait_for(asyncio.shield(flight[1]), 10.0)
+                except Exception:
+                    hit = None
+            if hit is not None:
+                headers, body = hit
+                await send({"type": "http.response.start", "status": 200, "headers": headers})
+                await send({"type": "http.response.body", "body": body})
+                return
+        future = asyncio.get_running_loop().create_future()
+        mine = ttl > 0 and key not in self._flights
+        if mine:
+            self._flights[key] = (gen, future)
+        start: dict = {}
+        parts: list[bytes] = []
+
+        async def keep(message):
+            if message["type"] == "http.response.start":
+                start.update(message)
+            elif message["type"] == "http.response.body":
+                parts.append(message.get("body", b""))
+                if not message.get("more_body") and start.get("status") == 200 and ttl > 0:
+                    body = b"".join(parts)
+                    if len(body) <= 1 << 20:
+                        headers = list(start.get("headers", []))
+                        self.cache.put(key, gen, headers, body)
+                        if not future.done():
+                            future.set_result((headers, body))
+            await send(message)
+
+        try:
+            await self.app(scope, receive, keep)
+        except BaseException:
+            record(500)
+            raise
+        finally:
+            if mine and self._flights.get(key, (None, None))[1] is future:
+                del self._flights[key]
+            if not future.done():
+                future.set_result(None)  # not cacheable (an error): the waiters make their own
+        record(499)
 
 
 def _counted(receive, limit: int, setting: str):
