@@ -50,6 +50,18 @@ def _fail(message: str, code: int = 2) -> None:
     raise typer.Exit(code)
 
 
+def _load_axis(path: Optional[Path]):
+    """(AxisCalibration, its document) from ``--axis``, (None, None) without one; exits naming the problem."""
+    if path is None:
+        return None, None
+    from station.calibrate import load_calibration
+
+    try:
+        return load_calibration(path)
+    except ValueError as e:
+        _fail(str(e))
+
+
 @app.command()
 def synth(
     out_dir: Annotated[Path, typer.Argument(help="Folder to write the subject to (created; replaced if it holds a subject).")],
@@ -110,14 +122,7 @@ def capture(
     if turntable != "simulated" and time_scale != 1.0:
         _fail("--time-scale only applies to the simulated turntable")
     settings = CaptureSettings(seconds=seconds, time_scale=time_scale)
-    axis_doc = None
-    if axis is not None:
-        from station.calibrate import load_calibration
-
-        try:
-            _, axis_doc = load_calibration(axis)
-        except ValueError as e:
-            _fail(str(e))
+    axis_doc = _load_axis(axis)[1]
     try:
         with open_turntable(turntable, time_scale) as (tt, sim):
             cam = open_camera(camera, tt, sim, time_scale=time_scale, fps=fps)
@@ -181,14 +186,7 @@ def fuse(
     from pipeline.fusion import FusionSettings, fuse_rotation, write_scan
     from pipeline.rotation import RotationError, read_rotation
 
-    cal = None
-    if axis is not None:
-        from station.calibrate import load_calibration
-
-        try:
-            cal, _ = load_calibration(axis)
-        except ValueError as e:
-            _fail(str(e))
+    cal = _load_axis(axis)[0]
     if voxel_size <= 0 or frame_step < 1 or icp_every < 0:
         _fail("--voxel-size must be > 0, --frame-step >= 1, --icp-every >= 0")
     settings = _dc.replace(FusionSettings(), voxel_size=voxel_size, frame_step=frame_step, icp_every=icp_every, target_vertices=target_vertices)
