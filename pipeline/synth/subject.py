@@ -31,6 +31,8 @@ from pipeline.body.model import BodyModel, load_heldout
 from pipeline.synth.garments import Garment, GarmentType, OuterSurface, body_frame, check_order, make_garment
 from pipeline.folders import staged_folder
 
+SUBJECT_KIND = "layerscan.virtual_subject"
+
 SKIN_TONES = np.array([[0.96, 0.80, 0.69], [0.89, 0.68, 0.55], [0.78, 0.57, 0.44], [0.55, 0.38, 0.26], [0.36, 0.24, 0.17]])
 PALETTE = np.array(
     [[0.80, 0.15, 0.15], [0.15, 0.35, 0.75], [0.95, 0.75, 0.15], [0.20, 0.55, 0.30], [0.55, 0.25, 0.60],
@@ -233,7 +235,7 @@ def write_subject(subject: VirtualSubject, out_dir: str | Path, preview: bool = 
                 }
             )
         manifest = {
-            "kind": "layerscan.virtual_subject",
+            "kind": SUBJECT_KIND,
             "version": 1,
             "seed": subject.seed,
             "body": subject.body_source,
@@ -274,7 +276,7 @@ def read_scan(subject_dir: str | Path, layer: int) -> SubjectScan:
     if not mpath.exists():
         raise FileNotFoundError(f"{subject_dir} is not a virtual subject (no manifest.json); create one with `station synth`")
     manifest = json.loads(mpath.read_text())
-    if manifest.get("kind") != "layerscan.virtual_subject":
+    if manifest.get("kind") != SUBJECT_KIND:
         raise ValueError(f"{mpath} is not a virtual subject manifest")
     scans = {s["layer"]: s for s in manifest["scans"]}
     if layer not in scans:
