@@ -165,3 +165,42 @@ def test_the_daemon_stops_on_sigterm_within_10_s_while_its_live_fusion_hangs(sta
             assert job["state"] == "succeeded", job
     finally:
         assert again.stop() == 0
+
+
+def test_a_worker_silent_for_15_s_loses_its_jobs_before_its_lease_runs_out(tmp_path):
+    """A worker on another host killed outright (nobody sees it die): once its heartbeat is 15 s
+    old the reaper records it lost and puts its running job back, although the job's lease (30
+    min here) has long to run; a live worker's job is left alone."""
+    import datetime as dt
+
+    import sqlalchemy as sa
+
+    from station.service.db import Database, migrate, utcnow
+    from station.service.jobs import claim, reap
+    from station.service.models import Job, SubjectSession, WorkerRecord
+
+    db = Database(f"sqlite:///{tmp_path / 'station.db'}")
+    migrate(db)
+    with db.write() as s:
+        sess = SubjectSession(name="x", garments=[])
+        s.add(sess)
+        s.flush()
+        ids = []
+        for k in range(2):
+            j = Job(kind="fuse", session_id=sess.id, layer=0, state="queued", inputs={}, inputs_key=str(k) * 64, params={}, max_attempts=3)
+            s.add(j)
+            s.flush()
+            ids.append(j.id)
+        old = utcnow() - dt.timedelta(seconds=40)
+        s.add_all([WorkerRecord(id="worker:far:1:a", kind="worker", host="far", pid=1, last_seen_at=old),
+                   WorkerRecord(id="worker:near:2:b", kind="worker", host="near", pid=2)])  # fmt: skip
+    with db.write() as s:
+        claim(s, ids[0], "worker:far:1:a", 1800.0)
+        claim(s, ids[1], "worker:near:2:b", 1800.0)
+    with db.write() as s:
+        assert reap(s, 60.0) == [ids[0]]
+    with db.read() as s:
+        a, b = s.get(Job, ids[0]), s.get(Job, ids[1])
+        assert a.state == "queued" and "is gone (no heartbeat)" in a.message and b.state == "running"
+        assert s.scalar(sa.select(WorkerRecord.state).where(WorkerRecord.id == "worker:far:1:a")) == "lost"
+    db.dispose()

@@ -128,7 +128,11 @@ def test_bodies_are_refused_before_they_are_read(station, api):
 
     r = api.post("/sessions", content=chunks(), headers={"content-type": "application/json"})
     assert r.status_code == 413 and "max_body_bytes" in r.json()["detail"]
-    assert api.get("/me").status_code == 200
+    me = api.get("/me")
+    assert me.status_code == 200
+    # every answer, refusals included, says: no sniffing, no framing, no referrer
+    for r in (me, r, httpx.get(st.base.rsplit("/api/v1", 1)[0] + "/", timeout=10)):
+        assert r.headers["x-content-type-options"] == "nosniff" and r.headers["x-frame-options"] == "DENY" and r.headers["referrer-policy"] == "no-referrer"
 
 
 def test_refusals_are_aggregated_and_audit_writes_stay_off_the_request_path(station, api):

@@ -323,15 +323,28 @@ def cancel(db: Session, job: Job, who: str) -> None:
     _fail_scan_of(db, job, f"{job.kind} cancelled by {who}; reprocess the scan to run it again")
 
 
-def reap(db: Session, stale_enqueue_seconds: float) -> list[int]:
-    """Jobs to (re)send: running jobs whose lease expired (their worker died) go back to queued or
-    fail when out of attempts; queued jobs not claimed long after being sent are sent again."""
+HEARTBEAT_LOST = 15.0  # seconds without a heartbeat after which a process is taken for dead
+
+
+def reap(db: Session, stale_enqueue_seconds: float, heartbeat_lost: float = HEARTBEAT_LOST) -> list[int]:
+    """Jobs to (re)send: running jobs whose lease expired, or whose worker is known to be gone
+    (recorded ``stopped`` or ``lost``, or silent for ``heartbeat_lost`` seconds: it is then
+    recorded ``lost``), go back to queued or fail when out of attempts -- without waiting for a
+    long lease to run out; queued jobs not claimed long after being sent are sent again."""
+    from station.service.models import WorkerRecord
+
     now = utcnow()
     out = []
-    for job in db.scalars(sa.select(Job).where(Job.state == "running", Job.kind != "capture", Job.lease_expires_at < now).with_for_update(skip_locked=True)):
+    db.execute(sa.update(WorkerRecord).where(WorkerRecord.state == "running", WorkerRecord.last_seen_at < now - dt.timedelta(seconds=heartbeat_lost))
+               .values(state="lost").execution_options(synchronize_session=False))  # fmt: skip
+    gone = sa.select(WorkerRecord.id).where(WorkerRecord.state.in_(("stopped", "lost")))
+    for job in db.scalars(sa.select(Job).where(Job.state == "running", Job.kind != "capture", sa.or_(Job.lease_expires_at < now, Job.lease_owner.in_(gone)))
+                          .with_for_update(skip_locked=True)):  # fmt: skip
         previous = job.lease_owner
+        expired = job.lease_expires_at is not None and job.lease_expires_at < now
         job.lease_owner, job.lease_expires_at = None, None
-        reason = f"worker {previous} stopped renewing its lease while running attempt {job.attempts}"
+        reason = (f"worker {previous} stopped renewing its lease while running attempt {job.attempts}" if expired
+                  else f"worker {previous} is gone (no heartbeat) while running attempt {job.attempts}")  # fmt: skip
         if job.attempts >= job.max_attempts:
             job.state, job.error, job.finished_at = "failed", reason, now
             job.message = f"failed (gave up after {job.attempts} attempts)"

@@ -44,6 +44,10 @@ _WITH_BODY = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 # Reads served from the cache, and their longest life (seconds; the setting caps them).
 CACHED_READS = {f"{PREFIX}/devices": 0.25, f"{PREFIX}/sessions": 1.0}
 _READ_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
+# On every answer: no MIME sniffing of downloads, no framing of the console (click-jacking), no
+# referrer carrying a URL with a token in it to another site.
+SECURITY_HEADERS = ((b"x-content-type-options", b"nosniff"), (b"x-frame-options", b"DENY"), (b"content-security-policy", b"frame-ancestors 'none'"),
+                    (b"referrer-policy", b"no-referrer"))  # fmt: skip
 
 
 class ReadCache:
@@ -138,6 +142,7 @@ class Gate:
         async def send_recorded(message):
             if message["type"] == "http.response.start":
                 record(message["status"])
+                message = {**message, "headers": [*message.get("headers", []), *SECURITY_HEADERS]}
             await send(message)
 
         if "\x00" in path or b"%00" in raw_query:
