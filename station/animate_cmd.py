@@ -12,10 +12,28 @@ Registered in ``station/cli.py`` as::
 from __future__ import annotations
 
 import json
+from enum import Enum
 from pathlib import Path
 from typing import Annotated
 
 import typer
+
+
+# The choices of pipeline.animation.bake (MODES, WEIGHTINGS), here so that --help needs no Warp.
+class Mode(str, Enum):
+    blend = "blend"
+    lbs = "lbs"
+    physics = "physics"
+
+
+class Weights(str, Enum):
+    smooth = "smooth"
+    paper = "paper"
+
+
+class ExportFormat(str, Enum):
+    gltf = "gltf"
+    usd = "usd"
 
 
 def _cloth_overrides(items: list[str], layer_types: list[str]) -> dict[int, dict]:
@@ -44,18 +62,18 @@ def _cloth_overrides(items: list[str], layer_types: list[str]) -> dict[int, dict
 
 
 def animate(
-    character_dir: Annotated[Path, typer.Argument(metavar="CHARACTER_DIR", help="A character folder (character.json + body.npz + layers; see pipeline/animation/character.py).")],
-    motion: Annotated[Path, typer.Option("--motion", metavar="CLIP.bvh", help="The motion capture clip (BVH).")],
+    character_dir: Annotated[Path, typer.Argument(metavar="CHARACTER_DIR", exists=True, file_okay=False, help="A character folder (character.json + body.npz + layers; see pipeline/animation/character.py).")],
+    motion: Annotated[Path, typer.Option("--motion", metavar="CLIP.bvh", exists=True, dir_okay=False, help="The motion capture clip (BVH).")],
     out: Annotated[Path, typer.Option("--out", metavar="ANIM_DIR", help="Folder to write the Animation to (created; replaced if it holds an animation).")],
-    mode: Annotated[str, typer.Option(help="blend (Eq. 8: simulation blended with skinning), lbs (skinning only) or physics (simulation only).")] = "blend",
-    weights: Annotated[str, typer.Option(help="Physics weights for blend: smooth (per vertex, by distance from the body) or paper (Eq. 9, per garment part).")] = "smooth",
+    mode: Annotated[Mode, typer.Option(help="blend (Eq. 8: simulation blended with skinning), lbs (skinning only) or physics (simulation only).")] = Mode.blend,
+    weights: Annotated[Weights, typer.Option(help="Physics weights for blend: smooth (per vertex, by distance from the body) or paper (Eq. 9, per garment part).")] = Weights.smooth,
     seconds: Annotated[float | None, typer.Option(help="Only the first SECONDS of the clip.")] = None,
     fps: Annotated[float, typer.Option(help="Animation (and simulation) frame rate.")] = 30.0,
     substeps: Annotated[int, typer.Option(help="Simulation substeps per frame.")] = 10,
     iterations: Annotated[int, typer.Option(help="Constraint sweeps per substep.")] = 2,
     cloth: Annotated[list[str] | None, typer.Option(help="Override a cloth parameter: LAYER.param=value, LAYER a garment type or a 1-based layer index (repeatable), e.g. coat.friction=0.3.")] = None,
     arm_clearance: Annotated[str | None, typer.Option(help="Raise the arms clear of the dressed torso: 'layers' (by how far the dressed chest and the dressed arm stand off the body), a distance in metres, or 'none'.")] = "layers",
-    mapping: Annotated[Path | None, typer.Option(help='Joint mapping JSON {"source_joint": "body_joint" or null} for the clip.')] = None,
+    mapping: Annotated[Path | None, typer.Option(exists=True, dir_okay=False, help='Joint mapping JSON {"source_joint": "body_joint" or null} for the clip.')] = None,
     gltf: Annotated[bool, typer.Option(help="Also write ANIM_DIR/animation.glb (what a browser fetches).")] = True,
     json_output: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of text.")] = False,
 ) -> None:
@@ -63,15 +81,14 @@ def animate(
     import dataclasses
 
     from pipeline.animation import SimSettings, load_character, save_animation
-    from pipeline.animation.bake import MODES, WEIGHTINGS, animate_clip
+    from pipeline.animation.bake import animate_clip
     from pipeline.body.model import BodyModel
     from pipeline.mocap import BVHError, RetargetError
-    from station.cli import _fail, _warn
+    from station.cli import ExitCode, _check_out_folder, _fail, _warn
 
-    if mode not in MODES:
-        _fail(f"--mode {mode!r}: use {', '.join(MODES)}")
-    if weights not in WEIGHTINGS:
-        _fail(f"--weights {weights!r}: use {', '.join(WEIGHTINGS)}")
+    mode, weights = mode.value, weights.value
+    if fps <= 0 or substeps < 1 or iterations < 1 or (seconds is not None and seconds <= 0):
+        _fail("--fps and --seconds must be > 0, --substeps and --iterations >= 1", ExitCode.USAGE)
     if arm_clearance in (None, "none"):
         clear = None
     elif arm_clearance == "layers":
@@ -80,14 +97,18 @@ def animate(
         try:
             clear = float(arm_clearance)
         except ValueError:
-            _fail(f"--arm-clearance {arm_clearance!r}: use 'layers', 'none' or metres")
+            _fail(f"--arm-clearance {arm_clearance!r}: use 'layers', 'none' or metres", ExitCode.USAGE)
+    _check_out_folder(out, "animation.json", "animation")
     try:
         character = load_character(character_dir)
+    except (FileNotFoundError, ValueError) as e:
+        _fail(str(e), ExitCode.FAILED)
+    try:
         for k, over in _cloth_overrides(list(cloth or []), [L.type for L in character.layers]).items():
             character.layers[k].cloth = {**character.layers[k].cloth, **over}
         settings = SimSettings(fps=fps, substeps=substeps, iterations=iterations)
-    except (FileNotFoundError, ValueError) as e:
-        _fail(str(e))
+    except ValueError as e:
+        _fail(str(e), ExitCode.USAGE)
     model = BodyModel.load()
 
     def progress(i: int, n: int) -> None:
@@ -100,13 +121,15 @@ def animate(
     except (BVHError, RetargetError) as e:
         if json_output:
             typer.echo(json.dumps({"ok": False, "clip": str(motion), "error": str(e)}))
-        _fail(str(e), code=1)
+        _fail(str(e), ExitCode.FAILED)
     except ValueError as e:
-        _fail(str(e))
+        _fail(str(e), ExitCode.FAILED)
     try:
         save_animation(anim, out, gltf=gltf)
-    except (FileExistsError, ValueError) as e:
-        _fail(str(e))
+    except (FileExistsError, OSError) as e:
+        _fail(str(e), ExitCode.OUTPUT)
+    except ValueError as e:
+        _fail(str(e), ExitCode.FAILED)
     m, t = anim.info.get("metrics", {}), anim.info["timings"]
     summary = {
         "ok": True, "out": str(out), "mode": mode, "weights": anim.weighting, "frames": anim.n_frames, "fps": anim.fps,
@@ -136,35 +159,42 @@ def animate(
 
 
 def export(
-    anim_dir: Annotated[Path, typer.Argument(metavar="ANIM_DIR", help="An Animation folder written by `station animate`.")],
-    format: Annotated[str, typer.Option("--format", help="gltf (GLB: skinned body, garments as morph targets) or usd (UsdSkel body, time-sampled garment points).")] = "gltf",
+    anim_dir: Annotated[Path, typer.Argument(metavar="ANIM_DIR", exists=True, file_okay=False, help="An Animation folder written by `station animate`.")],
+    format: Annotated[ExportFormat, typer.Option("--format", help="gltf (GLB: skinned body, garments as morph targets) or usd (UsdSkel body, time-sampled garment points).")] = ExportFormat.gltf,
     out: Annotated[Path | None, typer.Option(help="Output file (default: ANIM_DIR.glb or ANIM_DIR.usdc beside the folder).")] = None,
     frame_step: Annotated[int, typer.Option(help="Keep every k-th frame.")] = 1,
 ) -> None:
     """Export an Animation to glTF 2.0 or USD."""
     from pipeline.animation import load_animation
-    from station.cli import _fail
+    from station.cli import ExitCode, _check_out_file, _fail
 
-    if format not in ("gltf", "usd"):
-        _fail(f"--format {format!r}: use gltf or usd")
+    format = format.value
+    if frame_step < 1:
+        _fail("--frame-step must be >= 1", ExitCode.USAGE)
+    target = out or anim_dir.with_name(anim_dir.name + (".glb" if format == "gltf" else ".usdc"))
+    _check_out_file(target)
+    if format == "usd":
+        import importlib.util
+
+        if importlib.util.find_spec("pxr") is None:
+            _fail("USD export needs the usd extra (usd-core): .venv/bin/pip install '.[usd]'", ExitCode.NOT_INSTALLED)
     try:
         anim = load_animation(anim_dir)
     except (FileNotFoundError, ValueError) as e:
-        _fail(str(e))
-    target = out or anim_dir.with_name(anim_dir.name + (".glb" if format == "gltf" else ".usdc"))
+        _fail(str(e), ExitCode.FAILED)
     try:
         if format == "gltf":
             from pipeline.animation.export_gltf import write_gltf
 
             write_gltf(anim, target, frame_step=frame_step)
         else:
-            try:
-                from pipeline.animation.export_usd import write_usd
-            except ImportError:
-                _fail("USD export needs usd-core: .venv/bin/pip install usd-core")
+            from pipeline.animation.export_usd import write_usd
+
             write_usd(anim, target, frame_step=frame_step)
     except ValueError as e:
-        _fail(str(e))
+        _fail(str(e), ExitCode.FAILED)
+    except OSError as e:
+        _fail(f"cannot write {target}: {e}", ExitCode.OUTPUT)
     typer.echo(f"{target}: {anim.n_frames} frames, body + {len(anim.layers)} layer(s), {target.stat().st_size / 1e6:.1f} MB")
 
 
@@ -177,12 +207,16 @@ def character(
     """Write a CHARACTER_DIR from a virtual subject's exact garments (for `station animate`)."""
     from pipeline.animation import character_from_subject, save_character
     from pipeline.synth.subject import make_subject
-    from station.cli import _fail
+    from station.cli import ExitCode, _check_out_folder, _fail
 
     names = [s for s in (x.strip() for x in layers.split(",")) if s]
+    _check_out_folder(out_dir, "character.json", "character")
     try:
         ch = character_from_subject(make_subject(seed, names, body=body))
+    except ValueError as e:
+        _fail(str(e), ExitCode.USAGE)
+    try:
         save_character(ch, out_dir)
-    except (ValueError, FileExistsError) as e:
-        _fail(str(e))
+    except (FileExistsError, OSError) as e:
+        _fail(str(e), ExitCode.OUTPUT)
     typer.echo(f"{out_dir}: body ({len(ch.body.vertices)} vertices) + {', '.join(f'{L.type} ({len(L.vertices)})' for L in ch.layers) or 'no layers'}")

@@ -6,15 +6,21 @@ as they are built.
 
 from __future__ import annotations
 
+import json
+from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
 
 import numpy as np
 import typer
 
+from station.exit_codes import ExitCode, device_code, epilog
+from station.exit_codes import fail as _fail
+
 app = typer.Typer(
     name="station",
     help="Layerscan capture station: scan a person layer by layer, rig the body, extract garments, animate.",
+    epilog=epilog(),
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
@@ -45,11 +51,6 @@ def _warn(warnings: list[str]) -> None:
         typer.secho(f"warning: {w}", fg=typer.colors.YELLOW, err=True)
 
 
-def _fail(message: str, code: int = 2) -> None:
-    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
-    raise typer.Exit(code)
-
-
 def _load_axis(path: Optional[Path]):
     """(AxisCalibration, its document) from ``--axis``, (None, None) without one; exits naming the problem."""
     if path is None:
@@ -59,7 +60,62 @@ def _load_axis(path: Optional[Path]):
     try:
         return load_calibration(path)
     except ValueError as e:
-        _fail(str(e))
+        _fail(str(e), ExitCode.FAILED)
+
+
+def _check_out_folder(out_dir: Path, marker: str, what: str, kind: str | None = None) -> None:
+    """Refuse (OUTPUT) before any work an output folder that the final write would refuse: one that
+    exists, is not empty and is not a ``what`` folder (holding ``marker``, of ``kind``); see
+    :func:`pipeline.folders.staged_folder`."""
+    if out_dir.exists() and not out_dir.is_dir():
+        _fail(f"{out_dir} exists and is not a folder; refusing to overwrite it", ExitCode.OUTPUT)
+    if out_dir.exists() and any(out_dir.iterdir()):
+        doc = out_dir / marker
+        same = doc.exists()
+        if same and kind is not None:
+            try:
+                same = json.loads(doc.read_text()).get("kind") == kind
+            except (json.JSONDecodeError, OSError):
+                same = False
+        if not same:
+            _fail(f"{out_dir} exists, is not empty and is not a {what} folder; refusing to overwrite it", ExitCode.OUTPUT)
+
+
+def _check_out_file(path: Path) -> None:
+    """Refuse (OUTPUT) an output file path that is a folder."""
+    if path.is_dir():
+        _fail(f"{path} is a folder; give a file name", ExitCode.OUTPUT)
+
+
+def _check_camera(camera: str) -> None:
+    """Refuse a ``--camera`` spec that is not one (USAGE) or a virtual subject that is not there,
+    before any device is opened."""
+    from station.rig import parse_camera_spec
+
+    try:
+        kind, arg, _ = parse_camera_spec(camera)
+    except ValueError as e:
+        _fail(str(e), ExitCode.USAGE)
+    if kind == "virtual" and not Path(arg).is_dir():
+        _fail(f"--camera {camera}: no virtual subject folder {arg} (make one with `station synth {arg}`)", ExitCode.USAGE)
+
+
+def _check_rig_timing(turntable: str, time_scale: float) -> None:
+    if time_scale <= 0:
+        _fail("--time-scale must be > 0", ExitCode.USAGE)
+    if turntable != "simulated" and time_scale != 1.0:
+        _fail("--time-scale only applies to the simulated turntable", ExitCode.USAGE)
+
+
+class Benchmark(str, Enum):
+    """The benchmarks of :mod:`station.bench` (``BENCHMARKS``)."""
+
+    body_model = "body-model"
+    fusion = "fusion"
+    fit = "fit"
+    garments = "garments"
+    api = "api"
+    animate = "animate"
 
 
 @app.command()
@@ -77,8 +133,12 @@ def synth(
     try:
         subject = make_subject(seed, names, body=body)
         manifest = write_subject(subject, out_dir, preview=preview)
-    except (ValueError, FileExistsError, FileNotFoundError) as e:
-        _fail(str(e))
+    except ValueError as e:
+        _fail(str(e), ExitCode.USAGE)
+    except FileExistsError as e:
+        _fail(str(e), ExitCode.OUTPUT)
+    except FileNotFoundError as e:
+        _fail(str(e), ExitCode.FAILED)
     typer.echo(f"virtual subject, seed {seed}, body {body}: {len(manifest['scans'])} scans in {out_dir}")
     for s in manifest["scans"]:
         worn = ", ".join(s["garments"]) or "naked"
@@ -90,15 +150,12 @@ def synth(
 
 @app.command()
 def bench(
-    name: Annotated[str, typer.Argument(help="Benchmark to run: body-model, fusion, fit, garments, api, animate.")],
+    name: Annotated[Benchmark, typer.Argument(help="Benchmark to run.", case_sensitive=False)],
 ) -> None:
     """Run a benchmark; its last output line is one JSON object of figures."""
     from station import bench as benchmarks
 
-    try:
-        benchmarks.run(name)
-    except KeyError as e:
-        _fail(e.args[0])
+    benchmarks.run(name.value)
 
 
 @app.command()
@@ -109,7 +166,7 @@ def capture(
     time_scale: Annotated[float, typer.Option(help="Turntable seconds per host second (simulated turntable only).")] = 1.0,
     seconds: Annotated[float, typer.Option(help="Duration of the revolution on the turntable's clock.")] = 30.0,
     fps: Annotated[float, typer.Option(help="Camera frames per second (turntable clock).")] = 30.0,
-    axis: Annotated[Optional[Path], typer.Option(help="Axis calibration JSON (station calibrate) to record in the rotation: its camera pose where the camera does not know its own (a real camera).")] = None,
+    axis: Annotated[Optional[Path], typer.Option(exists=True, dir_okay=False, help="Axis calibration JSON (station calibrate) to record in the rotation: its camera pose where the camera does not know its own (a real camera).")] = None,
 ) -> None:
     """Record one rotation: turn the platter once while streaming RGBD frames; write it to OUT atomically."""
     from drivers.camera.base import CameraError
@@ -118,9 +175,11 @@ def capture(
     from station.rig import open_camera, open_turntable
 
     if time_scale <= 0 or seconds <= 0 or fps <= 0:
-        _fail("--time-scale, --seconds and --fps must be > 0")
-    if turntable != "simulated" and time_scale != 1.0:
-        _fail("--time-scale only applies to the simulated turntable")
+        _fail("--time-scale, --seconds and --fps must be > 0", ExitCode.USAGE)
+    _check_rig_timing(turntable, time_scale)
+    _check_camera(camera)
+    if out.exists():
+        _fail(f"{out} exists; a Rotation is written once, never over another", ExitCode.OUTPUT)
     settings = CaptureSettings(seconds=seconds, time_scale=time_scale)
     axis_doc = _load_axis(axis)[1]
     try:
@@ -139,8 +198,14 @@ def capture(
                         bar.render_progress()  # the turn is over but frames still come: show them
 
                 manifest = capture_rotation(cam, tt, out, settings, progress=progress, axis=axis_doc, metadata={"camera": camera, "turntable_port": turntable})
-    except (CaptureError, CameraError, TurntableError, ValueError, FileExistsError, FileNotFoundError) as e:
-        _fail(str(e), code=1)
+    except (CameraError, TurntableError) as e:
+        _fail(str(e), device_code(e))
+    except (CaptureError, FileNotFoundError) as e:
+        _fail(str(e), ExitCode.FAILED)
+    except ValueError as e:  # the turntable cannot make the turn in --seconds, a frame rate it refuses
+        _fail(str(e), ExitCode.USAGE)
+    except (FileExistsError, PermissionError) as e:
+        _fail(str(e), ExitCode.OUTPUT)
     st = manifest["stats"]
     typer.echo(f"rotation written to {out}: {st['frames']} frames over {st['angle_span_deg']:.1f} deg in {st['duration_s']:.1f} s ({st['frames_per_second']:.1f} frames/s), {st['dropped_frames']} dropped")
     _warn(manifest["warnings"])
@@ -159,22 +224,31 @@ def calibrate(
     from station.calibrate import CalibrationError, calibrate_axis, save_calibration
     from station.rig import open_camera, open_turntable
 
+    _check_rig_timing(turntable, time_scale)
+    _check_camera(camera)
+    _check_out_file(out)
     try:
         with open_turntable(turntable, time_scale) as (tt, sim):
             with open_camera(camera, tt, sim, time_scale=time_scale) as cam:
                 cal = calibrate_axis(cam, tt, progress=typer.echo)
                 doc = save_calibration(cal, out, {"camera": camera, "turntable_port": turntable})
-    except (CalibrationError, CameraError, TurntableError, ValueError) as e:
-        _fail(str(e), code=1)
+    except (CameraError, TurntableError) as e:
+        _fail(str(e), device_code(e))
+    except CalibrationError as e:
+        _fail(str(e), ExitCode.FAILED)
+    except ValueError as e:
+        _fail(str(e), ExitCode.USAGE)
+    except OSError as e:
+        _fail(f"cannot write {out}: {e}", ExitCode.OUTPUT)
     typer.echo(f"axis (camera frame): direction {np.round(cal.direction, 4).tolist()}, platter centre {np.round(cal.centre * 1000, 1).tolist()} mm")
     typer.echo(f"{cal.views} views, fit residual {cal.residual_mm:.2f} mm; stored in {out} ({doc['created']})")
 
 
 @app.command()
 def fuse(
-    rotation_dir: Annotated[Path, typer.Argument(help="A Rotation (station capture) or a plain folder: intrinsics.json + angles.csv + depth/*.png (see README).")],
+    rotation_dir: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="A Rotation (station capture) or a plain folder: intrinsics.json + angles.csv + depth/*.png (see README).")],
     out: Annotated[Path, typer.Option(help="Scan PLY to write; its metadata goes beside it as .json.")],
-    axis: Annotated[Optional[Path], typer.Option(help="Axis calibration JSON (station calibrate): the camera pose, instead of the rotation's own or the one recorded in it at capture.")] = None,
+    axis: Annotated[Optional[Path], typer.Option(exists=True, dir_okay=False, help="Axis calibration JSON (station calibrate): the camera pose, instead of the rotation's own or the one recorded in it at capture.")] = None,
     voxel_size: Annotated[float, typer.Option(help="TSDF voxel size, metres.")] = 0.004,
     frame_step: Annotated[int, typer.Option(help="Integrate every n-th frame.")] = 2,
     icp_every: Annotated[int, typer.Option(help="Refine the motor angle by axis-constrained ICP on every n-th integrated frame (0 = off).")] = 0,
@@ -186,17 +260,21 @@ def fuse(
     from pipeline.fusion import FusionSettings, fuse_rotation, write_scan
     from pipeline.rotation import RotationError, read_rotation
 
+    if voxel_size <= 0 or frame_step < 1 or icp_every < 0 or target_vertices < 1:
+        _fail("--voxel-size must be > 0, --frame-step >= 1, --icp-every >= 0, --target-vertices >= 1", ExitCode.USAGE)
+    _check_out_file(out)
     cal = _load_axis(axis)[0]
-    if voxel_size <= 0 or frame_step < 1 or icp_every < 0:
-        _fail("--voxel-size must be > 0, --frame-step >= 1, --icp-every >= 0")
     settings = _dc.replace(FusionSettings(), voxel_size=voxel_size, frame_step=frame_step, icp_every=icp_every, target_vertices=target_vertices)
     try:
         rotation = read_rotation(rotation_dir, axis=cal)
         with typer.progressbar(length=len(rotation), label="fusing", show_eta=False) as bar:
             scan = fuse_rotation(rotation, settings, progress=lambda i, n: bar.update(1))
+    except (RotationError, ValueError) as e:
+        _fail(str(e), ExitCode.FAILED)
+    try:
         meta = write_scan(scan, out, {"rotation": str(rotation_dir), "camera_pose": rotation.pose_source})
-    except (RotationError, ValueError, OSError) as e:
-        _fail(str(e), code=1)
+    except OSError as e:
+        _fail(f"cannot write {out}: {e}", ExitCode.OUTPUT)
     drift = meta["loop_drift_deg"]
     typer.echo(f"scan written to {out} ({meta['vertices']} vertices, {meta['frames_integrated']} frames fused, loop drift {'n/a' if drift is None else f'{drift:.3f} deg'})")
     _warn(meta["warnings"])
@@ -204,13 +282,14 @@ def fuse(
 
 @app.command()
 def fit(
-    scan: Annotated[Path, typer.Argument(help="The naked scan: a mesh or point cloud (PLY, OBJ, STL...), metres, +Y up (millimetres/centimetres and Z-up are detected and converted with a warning).")],
+    scan: Annotated[Path, typer.Argument(exists=True, dir_okay=False, help="The naked scan: a mesh or point cloud (PLY, OBJ, STL...), metres, +Y up (millimetres/centimetres and Z-up are detected and converted with a warning).")],
     out: Annotated[Path, typer.Option(help="Body folder to write: rigged.glb, rigged.npz, fitted.ply, fit.json.")],
 ) -> None:
     """Fit the body model to a naked scan (shape and joint angles, Eq. 4), rig the scan with it, measure the body."""
     from pipeline.body.fit import FitError
     from station.body import fit_scan_file
 
+    _check_out_folder(out, "fit.json", "body")
     names = {"1a": "choosing the start", "1": "shape + major joints", "2": "all joints"}
     last = {"stage": None}
 
@@ -221,8 +300,10 @@ def fit(
 
     try:
         doc = fit_scan_file(scan, out, progress=progress)
-    except (FitError, FileExistsError, OSError) as e:
-        _fail(str(e), code=1)
+    except FitError as e:
+        _fail(str(e), ExitCode.FAILED)
+    except (FileExistsError, OSError) as e:
+        _fail(str(e), ExitCode.OUTPUT)
     r = doc["residuals"]
     typer.echo(
         f"fitted in {doc['fit_seconds']:.1f} s, rigged in {doc['rig_seconds']:.1f} s: scan to body {r['scan_to_model_mean_mm']:.1f} mm mean "
@@ -236,7 +317,7 @@ def fit(
 
 @app.command()
 def pose(
-    body_dir: Annotated[Path, typer.Argument(help="A body folder written by `station fit`.")],
+    body_dir: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="A body folder written by `station fit`.")],
     joint: Annotated[list[str], typer.Option(help="Joint to turn (repeat with --angles for several), e.g. lowerarm_l, thigh_r, spine_02.")],
     angles: Annotated[list[str], typer.Option(help="X,Y,Z degrees about the joint's bone axes (Y runs along the bone), one per --joint, added to the scanned pose.")],
     out: Annotated[Path, typer.Option(help="Posed mesh to write (PLY/OBJ/GLB by extension).")] = Path("posed.ply"),
@@ -249,11 +330,12 @@ def pose(
     from station.body import load_body_dir
 
     if len(joint) != len(angles):
-        _fail(f"give one --angles per --joint ({len(joint)} joints, {len(angles)} angle triples)")
+        _fail(f"give one --angles per --joint ({len(joint)} joints, {len(angles)} angle triples)", ExitCode.USAGE)
+    _check_out_file(out)
     try:
         rigged, _ = load_body_dir(body_dir)
     except (OSError, ValueError) as e:
-        _fail(str(e), code=1)
+        _fail(str(e), ExitCode.FAILED)
     model = BodyModel.load()
     p = rigged.pose
     for name, a in zip(joint, angles):
@@ -262,15 +344,18 @@ def pose(
         except ValueError:
             xyz = []
         if len(xyz) != 3:
-            _fail(f"--angles {a!r}: expected X,Y,Z in degrees, e.g. 0,0,45")
+            _fail(f"--angles {a!r}: expected X,Y,Z in degrees, e.g. 0,0,45", ExitCode.USAGE)
         try:
             p = compose_pose(model, p, name, xyz)
         except KeyError as e:
-            _fail(e.args[0])
+            _fail(e.args[0], ExitCode.USAGE)
     v = rigged.posed(model, p)
     moved = np.linalg.norm(v - rigged.vertices, axis=1)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    trimesh.Trimesh(v, rigged.faces, vertex_colors=rigged.colors, process=False).export(out)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        trimesh.Trimesh(v, rigged.faces, vertex_colors=rigged.colors, process=False).export(out)
+    except (OSError, ValueError) as e:  # trimesh: ValueError for an extension it cannot write
+        _fail(f"cannot write {out}: {e}", ExitCode.OUTPUT)
     typer.echo(f"posed mesh written to {out}: {int((moved > 0.005).sum())} of {len(v)} vertices moved more than 5 mm (at most {moved.max() * 1000:.0f} mm)")
 
 
@@ -303,7 +388,7 @@ def turntable_sim(
     from drivers.turntable.simulator import main as run_simulator
 
     if time_scale <= 0:
-        _fail("--time-scale must be > 0")
+        _fail("--time-scale must be > 0", ExitCode.USAGE)
     run_simulator(str(link), time_scale, factory=factory)
 
 

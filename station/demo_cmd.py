@@ -102,7 +102,7 @@ def demo(
     serve: Annotated[bool, typer.Option(help="Keep the station running with the web UI after the scans (until Ctrl-C).")] = True,
 ) -> None:
     """The main job on virtual devices: start the station, scan a virtual subject naked and after each garment through its API (capture, fusion, fit, extraction, approval, dressed character), and leave the web UI on a loopback port."""
-    from station.cli import _fail
+    from station.cli import ExitCode, _fail
     from station.service.harness import StationProcess, admin_token
 
     names = [g.strip() for g in garments.split(",") if g.strip()]
@@ -119,7 +119,7 @@ def demo(
     try:
         st = StationProcess(settings, out_dir / "station.log").start(timeout=120)
     except RuntimeError as e:
-        _fail(f"the station did not start: {e}")
+        _fail(f"the station did not start: {e}", ExitCode.FAILED)
     origin = st.base.rsplit("/api/v1", 1)[0]
     code = 0
     try:
@@ -129,7 +129,7 @@ def demo(
             ch = got["character"]
             say(f"\ndressed character: artifact {ch['id']} ({', '.join(f['path'] for f in ch.get('files', []))}) in {time.monotonic() - t0:.0f} s")
             say(f"\nweb UI: {origin}/#/session/{got['session_id']}   (sign in with the token in {out_dir / 'token.txt'})")
-            say(f"REST API: {st.base} (OpenAPI at {origin}/docs), token: {token}")
+            say(f"REST API: {st.base} (OpenAPI at {st.base}/docs), token: {token}")
         if serve:
             say("the station keeps running; Ctrl-C stops it")
             signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))

@@ -6,6 +6,7 @@ Registered in ``station/cli.py`` as ``app.command(name="extract")(extract)`` and
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -13,26 +14,30 @@ import typer
 
 from pipeline.garments.templates import GARMENT_TYPES
 
+#: The garment types of the templates, as ``--garment`` choices.
+GarmentType = Enum("GarmentType", {g: g for g in GARMENT_TYPES}, type=str)
+
 
 def extract(
-    body: Annotated[Path, typer.Option(help="Body folder of the naked scan (`station fit`).")],
-    scan: Annotated[Path, typer.Option(help="The scan after the new garment was put on: the fused mesh (PLY).")],
-    garment: Annotated[str, typer.Option(help=f"What was put on: {', '.join(GARMENT_TYPES)}.")],
+    body: Annotated[Path, typer.Option(exists=True, file_okay=False, help="Body folder of the naked scan (`station fit`).")],
+    scan: Annotated[Path, typer.Option(exists=True, dir_okay=False, help="The scan after the new garment was put on: the fused mesh (PLY).")],
+    garment: Annotated[GarmentType, typer.Option(help="What was put on.")],
     out: Annotated[Path, typer.Option(help="Layer folder to write: garment.ply, labels.npy, layer.json (pose, figures), layer.npz, scan.npz, preview.png.")],
-    under: Annotated[Optional[list[Path]], typer.Option(help="Layer folder of each garment already worn (repeat: --under L1 --under L2).")] = None,
+    under: Annotated[Optional[list[Path]], typer.Option(exists=True, file_okay=False, help="Layer folder of each garment already worn (repeat: --under L1 --under L2).")] = None,
 ) -> None:
     """Cut the new garment out of a scan: align the body (dressed up to the layers under it) inside the scan (Eq. 5-6), segment the garment (template, offset, colour, graph cut), skin it and bring it to the rest pose."""
     from pipeline.garments.align import AlignError
     from pipeline.garments.segment import NoNewGarment
-    from station.cli import _fail, _warn
-    from station.garments import extract_garment_files
+    from station.cli import ExitCode, _check_out_folder, _fail, _warn
+    from station.garments import LAYER_KIND, extract_garment_files
 
+    _check_out_folder(out, "layer.json", LAYER_KIND, kind=LAYER_KIND)
     try:
-        doc = extract_garment_files(body, scan, garment, list(under or []), out, progress=lambda fraction, message: typer.echo(f"  {message}", err=True))
-    except (AlignError, NoNewGarment) as e:
-        _fail(str(e), code=1)
-    except (ValueError, FileNotFoundError, FileExistsError, OSError) as e:
-        _fail(str(e), code=1)
+        doc = extract_garment_files(body, scan, garment.value, list(under or []), out, progress=lambda fraction, message: typer.echo(f"  {message}", err=True))
+    except (AlignError, NoNewGarment, ValueError, FileNotFoundError) as e:
+        _fail(str(e), ExitCode.FAILED)
+    except (FileExistsError, OSError) as e:
+        _fail(str(e), ExitCode.OUTPUT)
     a, s, x = doc["alignment"], doc["segmentation"], doc["extraction"]
     typer.echo(
         f"layer {doc['index']} ({doc['type']}): {doc['garment_vertices']} vertices, {s['garment_area_m2']:.2f} m^2, "
@@ -49,18 +54,21 @@ def extract(
 
 
 def dress(
-    body_dir: Annotated[Path, typer.Argument(help="Body folder of the naked scan (`station fit`).")],
-    layer_dirs: Annotated[list[Path], typer.Argument(help="Layer folders (`station extract`), one per garment.")],
+    body_dir: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="Body folder of the naked scan (`station fit`).")],
+    layer_dirs: Annotated[list[Path], typer.Argument(exists=True, file_okay=False, help="Layer folders (`station extract`), one per garment.")],
     out: Annotated[Path, typer.Option(help="Character folder to write: character.npz, character.json, body.ply, layer_I_TYPE.ply, preview.png.")],
 ) -> None:
     """Stack garment layers on the rigged body, innermost first, pushing out whatever lies inside the body or a lower layer (Eq. 7)."""
-    from station.cli import _fail
-    from station.garments import dress_files
+    from station.cli import ExitCode, _check_out_folder, _fail
+    from station.garments import CHARACTER_KIND, dress_files
 
+    _check_out_folder(out, "character.json", CHARACTER_KIND, kind=CHARACTER_KIND)
     try:
         doc = dress_files(body_dir, list(layer_dirs), out)
-    except (ValueError, FileNotFoundError, FileExistsError, OSError) as e:
-        _fail(str(e), code=1)
+    except (ValueError, FileNotFoundError) as e:
+        _fail(str(e), ExitCode.FAILED)
+    except (FileExistsError, OSError) as e:
+        _fail(str(e), ExitCode.OUTPUT)
     for r in doc["layering"]:
         typer.echo(
             f"layer {r['index']} ({r['type']}): {r['moved']} vertices pushed out (at most {r['max_push_mm']:.1f} mm); "

@@ -42,14 +42,14 @@ def clip_summary(clip, motion, model) -> dict:
 
 
 def mocap(
-    clip_path: Annotated[Path, typer.Argument(metavar="CLIP.bvh", help="A BVH motion capture file.")],
-    mapping: Annotated[Optional[Path], typer.Option(help='JSON {"source_joint": "body_joint" or null}, laid over the detected naming convention.')] = None,
+    clip_path: Annotated[Path, typer.Argument(metavar="CLIP.bvh", exists=True, dir_okay=False, help="A BVH motion capture file.")],
+    mapping: Annotated[Optional[Path], typer.Option(exists=True, dir_okay=False, help='JSON {"source_joint": "body_joint" or null}, laid over the detected naming convention.')] = None,
     json_output: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of text.")] = False,
 ) -> None:
     """Read a BVH clip, say what it holds (convention, joints and how they map, frames, rate, units, up axis) and retarget it onto the body model; exit 1 when it cannot drive a humanoid."""
     from pipeline.body.model import BodyModel
     from pipeline.mocap import BVHError, RetargetError, read_bvh, retarget
-    from station.cli import _fail, _warn
+    from station.cli import ExitCode, _fail, _warn
 
     try:
         clip = read_bvh(clip_path)
@@ -58,7 +58,7 @@ def mocap(
     except (BVHError, RetargetError) as e:
         if json_output:
             typer.echo(json.dumps({"ok": False, "clip": str(clip_path), "error": str(e)}))
-        _fail(str(e), code=1)
+        _fail(str(e), ExitCode.FAILED)
     rep = motion.report
     summary = clip_summary(clip, motion, model)
     if json_output:

@@ -18,12 +18,16 @@ from pathlib import Path
 
 from typing import TYPE_CHECKING
 
-from drivers.camera.base import Camera
+from drivers.camera.base import Camera, CameraNotFound
 from drivers.turntable import Turntable
 from pipeline.calibration import BoardSpec
 
 if TYPE_CHECKING:
     from drivers.camera.virtual import VirtualScene
+
+
+class CameraDriverMissing(CameraNotFound):
+    """``--camera oakd`` where the ``oakd`` extra (depthai) is not installed."""
 
 
 def parse_camera_spec(spec: str) -> tuple[str, str | None, int]:
@@ -103,6 +107,12 @@ def open_camera(spec: str, turntable: Turntable, simulator=None, time_scale: flo
                     return None
         # The board needs anti-aliased colour for sub-pixel corners.
         return VirtualCamera(scene, angle, fps=fps, time_scale=time_scale, seed=seed, supersample=3 if kind == "virtual-board" else 1)
-    from drivers.camera.oakd import OakD
+    try:
+        from drivers.camera.oakd import OakD
+    except ImportError as e:
+        raise CameraDriverMissing(
+            f"--camera {spec}: the OAK-D driver needs the oakd extra ({e}); install it with "
+            "`.venv/bin/pip install '.[oakd]'` (depthai, pyusb)"
+        ) from e
 
     return OakD(device_id=arg, fps=fps)

@@ -9,10 +9,14 @@ Every option falls back to the ``LAYERSCAN_*`` environment variables and the TOM
 from __future__ import annotations
 
 import json
+from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
+
+from station.exit_codes import ExitCode, epilog
+from station.exit_codes import fail as _fail
 
 ConfigOpt = Annotated[Optional[Path], typer.Option("--config", help="TOML settings file (default: $LAYERSCAN_CONFIG).")]
 DataDirOpt = Annotated[Optional[Path], typer.Option(help="Data directory: database, queue, artifacts (default: ./data).")]
@@ -20,9 +24,13 @@ DbOpt = Annotated[Optional[str], typer.Option(help="Metadata database URL (defau
 QueueOpt = Annotated[Optional[str], typer.Option(help="Job queue URL (default: sqlite:///DATA_DIR/queue.db; redis://HOST:6379/0 for Redis).")]
 
 
-def _fail(message: str, code: int = 2) -> None:
-    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
-    raise typer.Exit(code)
+class Role(str, Enum):
+    """The token roles (``station.service.models.ROLES``; a test keeps the two equal)."""
+
+    asset = "asset"
+    reviewer = "reviewer"
+    operator = "operator"
+    admin = "admin"
 
 
 def _settings(config: Optional[Path], **overrides):
@@ -31,7 +39,7 @@ def _settings(config: Optional[Path], **overrides):
     try:
         return load_settings(config_file=config, **overrides)
     except ValueError as e:
-        _fail(str(e))
+        _fail(str(e), ExitCode.USAGE)
 
 
 def serve(
@@ -55,12 +63,12 @@ def serve(
     try:
         run(s)
     except AlreadyRunning as e:
-        _fail(str(e), code=1)
+        _fail(str(e), ExitCode.FAILED)
     except Exception as e:  # the database or queue cannot be reached: say which
         from sqlalchemy.exc import OperationalError
 
         if isinstance(e, OperationalError):
-            _fail(f"cannot use the database {s.public_dict()['database_url']}: {e.orig}", code=1)
+            _fail(f"cannot use the database {s.public_dict()['database_url']}: {e.orig}", ExitCode.FAILED)
         raise
     _ = Station  # the daemon's class, for readers following serve -> Station
 
@@ -81,7 +89,7 @@ def worker(
     try:
         run_worker(s)
     except OperationalError as e:
-        _fail(f"cannot use the database {s.public_dict()['database_url']}: {e.orig}", code=1)
+        _fail(f"cannot use the database {s.public_dict()['database_url']}: {e.orig}", ExitCode.FAILED)
 
 
 def config(
@@ -124,7 +132,7 @@ def _db(config, data_dir, database_url):
 @token_app.command("create")
 def token_create(
     name: Annotated[str, typer.Option(help="Who or what uses the token (e.g. 'booth console', 'asset sync').")],
-    role: Annotated[str, typer.Option(help="viewer, operator or admin.")] = "operator",
+    role: Annotated[Role, typer.Option(help="operator (booth console), reviewer (segmentation review), asset (asset systems: downloads) or admin.")] = Role.operator,
     expires_in_days: Annotated[Optional[float], typer.Option(help="Expire after this many days (default: never).")] = None,
     config: ConfigOpt = None,
     data_dir: DataDirOpt = None,
@@ -135,13 +143,19 @@ def token_create(
 
     from station.service.auth import create_token
 
+    # Everything checked before the database is opened (and, the first time, created).
+    role = role.value
+    if not name.strip():
+        _fail("--name is empty: say who or what uses the token (e.g. 'booth console')", ExitCode.USAGE)
+    if expires_in_days is not None and expires_in_days <= 0:
+        _fail("--expires-in-days must be > 0", ExitCode.USAGE)
     db = _db(config, data_dir, database_url)
     try:
         with db.write() as s:
             row, token = create_token(s, name, role, dt.timedelta(days=expires_in_days) if expires_in_days else None, created_by="station token create")
             tid = row.id
     except ValueError as e:
-        _fail(str(e))
+        _fail(str(e), ExitCode.USAGE)
     typer.echo(token)
     typer.secho(f"token {tid} ({role}, {name!r}) created; it is shown only now: send it as 'Authorization: Bearer <token>'", err=True)
 
@@ -171,7 +185,7 @@ def token_revoke(token_id: Annotated[int, typer.Argument(help="The token's id (s
         with db.write() as s:
             revoke(s, token_id)
     except LookupError as e:
-        _fail(str(e))
+        _fail(str(e), ExitCode.USAGE)
     typer.echo(f"token {token_id} revoked")
 
 
@@ -184,7 +198,8 @@ def register(app: typer.Typer) -> None:
     app.add_typer(token_app, name="token")
 
 
-app = typer.Typer(name="station", no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
+app = typer.Typer(name="station", no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False, epilog=epilog(),
+                  context_settings={"help_option_names": ["-h", "--help"]})
 register(app)
 
 if __name__ == "__main__":

@@ -15,15 +15,20 @@ from typing import Annotated, Optional
 
 import typer
 
+from station.exit_codes import ExitCode, device_code
+from station.exit_codes import fail as _fail
+
 app = typer.Typer(name="turntable", help="Set up the turntable's GRBL controller.",
                   no_args_is_help=True)
 
 CAPTURE_SECONDS = 30.0  # the turn `station capture` makes by default (controller seconds)
 
 
-def _fail(message: str, code: int = 2) -> None:
-    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
-    raise typer.Exit(code)
+def _on_off(value: str) -> str:
+    """``--homing``: ``on`` or ``off`` (shown as ``<on|off>`` in --help); else a usage error (2)."""
+    if value not in ("on", "off"):
+        raise typer.BadParameter(f"takes on or off, not {value!r}")
+    return value
 
 
 def _show(limits, title: str) -> None:
@@ -39,13 +44,11 @@ def _wanted(steps: float | None, rate: float | None, accel: float | None,
     """The settings the options ask for ($N -> value), each checked as GRBL would store it."""
     from drivers.turntable.grbl import check_setting
 
-    if homing is not None and homing not in ("on", "off"):
-        _fail(f"--homing takes on or off, not {homing!r}")
     given = {100: steps, 110: rate, 120: accel, 22: None if homing is None else float(homing == "on")}
     try:
         return {n: check_setting(n, v) for n, v in given.items() if v is not None}
     except ValueError as e:
-        _fail(str(e))
+        _fail(str(e), ExitCode.USAGE)
 
 
 @app.command()
@@ -54,7 +57,7 @@ def configure(
     steps_per_degree: Annotated[Optional[float], typer.Option("--steps-per-degree", help="$100: motor steps per degree of platter (microsteps x gearing / 360).")] = None,
     max_rate: Annotated[Optional[float], typer.Option("--max-rate", help="$110: top speed, degrees per minute.")] = None,
     acceleration: Annotated[Optional[float], typer.Option("--acceleration", help="$120: acceleration, degrees per second squared.")] = None,
-    homing: Annotated[Optional[str], typer.Option("--homing", help="$22: on (needs an index switch; the controller is locked at power-up until homed) or off.")] = None,
+    homing: Annotated[Optional[str], typer.Option("--homing", metavar="<on|off>", parser=_on_off, help="$22: on (needs an index switch; the controller is locked at power-up until homed) or off.")] = None,
     yes: Annotated[bool, typer.Option("--yes", help="Write without asking.")] = False,
 ) -> None:
     """Show the controller's platter settings and what they allow; with options, write new ones (asks first) and read them back."""
@@ -79,12 +82,14 @@ def configure(
         _show(PlatterLimits.from_settings({**settings, **changes}), "after:")
         if not yes:
             if not sys.stdin.isatty():
-                _fail("not asking without a terminal: run it in one, or pass --yes to write the settings")
+                _fail("not asking without a terminal: run it in one, or pass --yes to write the settings", ExitCode.USAGE)
             if not typer.confirm(f"write {len(changes)} setting(s) to the controller on {port}?", default=False):
-                _fail("nothing written", code=1)
+                _fail("nothing written", ExitCode.FAILED)
         back = table.write_settings(changes)
         typer.echo(f"written and read back: {', '.join(format_setting(n, back[n]) for n in changes)}")
-    except (TurntableError, KeyError) as e:
-        _fail(str(e), code=1)
+    except TurntableError as e:
+        _fail(str(e), device_code(e))
+    except KeyError as e:
+        _fail(str(e), ExitCode.FAILED)
     finally:
         table.close()
