@@ -1,6 +1,7 @@
 """The audit log, written off the request path.
 
-Every request the API answers is recorded (:class:`AuditLog.record`): who (token and actor), what
+Every request the API answers is recorded (:class:`AuditLog.record`; the gate leaves out
+successful reads of the station's own state, see :mod:`station.service.api.gate`): who (token and actor), what
 (method and path, the query with any ``access_token`` value masked), the status and the client's
 address.  A request never waits for the database: entries go to memory and a writer thread
 inserts them in batches (one transaction every ``flush_every`` seconds), so a burst of requests,
@@ -57,7 +58,7 @@ def mask_query(query: str, limit: int = 500) -> str:
 class AuditLog:
     """Batched, aggregated audit writes (see the module docstring)."""
 
-    def __init__(self, db: Database, flush_every: float = 0.25, window: float = 10.0, max_keys_per_client: int = 20):
+    def __init__(self, db: Database, flush_every: float = 0.25, window: float = 60.0, max_keys_per_client: int = 20):
         self.db = db
         self.flush_every = flush_every
         self.window = window

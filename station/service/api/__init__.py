@@ -13,8 +13,10 @@ Conventions:
 - Lists: ``{"items": [...], "next_cursor": N | null}``, newest first; pass ``cursor=N`` for the next
   page and ``limit`` (1-500, default 50).
 - Long operations answer 202 with the job to follow (``GET /api/v1/jobs/{id}``, or the events).
-- Every request is written to the audit log (token, method, path, query with tokens masked,
-  status, client address), off the request path and with repeated reads and refusals aggregated
+- Every change, every refusal and every read of a subject's data (sessions and their lists,
+  scans, artifacts, previews, events) is written to the audit log (token, method, path, query
+  with tokens masked, status, client address), off the request path and with repeated reads and
+  refusals aggregated
   (:mod:`station.service.audit`); the gate in front of the routes checks the token and the body's
   size before a route reads anything (:mod:`station.service.api.gate`).
 - Input: one validation of every number and string in the schema layer

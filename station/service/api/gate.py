@@ -19,7 +19,8 @@ In order, before a byte of the body is read:
    here, before its answer is sent, so a client never reads its own write stale;
 5. the audit: the answer's status is recorded when it starts (:class:`station.service.audit.AuditLog`,
    batched and aggregated off the request path), so a stream (``/events``) is recorded when it
-   opens, and a request that ends without an answer is recorded too.
+   opens, and a request that ends without an answer is recorded too; successful reads of the
+   station's own state (``_STATUS_READS``: devices, jobs, ...) are not.
 """
 
 from __future__ import annotations
@@ -40,6 +41,13 @@ _UPLOAD = re.compile(r"^/api/v1/sessions/[^/]+/rotations/?$")
 _CLIP = re.compile(r"^/api/v1/sessions/[^/]+/clips/?$")
 _WITH_BODY = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 
+
+# Reads of the station's own state (devices, workers, jobs, calibrations, tokens, webhooks, the
+# audit log itself) are not audited when they succeed: they hold no subject's data, and the
+# consoles poll them.  Everything else is: every change, every refusal, and every read of a
+# subject's data -- sessions and their lists, scans, artifacts and files, previews of the
+# camera, events.
+_STATUS_READS = re.compile(r"^/api/v1/(devices|system|me|jobs(/\d+)?|calibrations(/current)?|audit|tokens|webhooks(/\d+/deliveries)?|openapi\.json|docs)/?$")
 
 # Reads served from the cache, and their longest life (seconds; the setting caps them).
 CACHED_READS = {f"{PREFIX}/devices": 0.25, f"{PREFIX}/sessions": 1.0}
@@ -135,6 +143,8 @@ class Gate:
             done[0] = True
             if audit is None or not path.startswith(PREFIX + "/") or path == f"{PREFIX}/health":
                 return  # the front end's files and the health probe are not audited
+            if method in _READ_METHODS and code < 400 and _STATUS_READS.match(path):
+                return  # the station's own state, polled by every console: not a subject's data
             caller = state.get("caller")
             audit.record(token_id=caller.token_id if caller else None, actor=caller.actor if caller else "anonymous", action=method, target=path,
                          status=code, client=scope.get("client"), query=raw_query.decode("latin-1"))  # fmt: skip
