@@ -229,8 +229,9 @@ class Dispatcher:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2)
+        deadline = time.monotonic() + 1.0
         for t in list(self._senders.values()):
-            t.join(timeout=0.5)  # a sender stuck on a dead receiver is a daemon thread: not waited for
+            t.join(timeout=max(0.0, deadline - time.monotonic()))  # a sender stuck on a dead receiver is a daemon thread: not waited for
         self._client.close()
 
     def _loop(self) -> None:
