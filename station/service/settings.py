@@ -56,7 +56,7 @@ class ServiceSettings(BaseSettings):
     min_free_bytes: int = Field(1024**3, ge=0, description="Free space the artifact store's file system keeps: an upload that would leave less is refused (507).")
     max_body_bytes: int = Field(8 * 1024**2, gt=0, description="Largest request body of the other routes (JSON), bytes; checked before it is read.")
     cors_origins: list[str] = Field(default_factory=list, description="Browser origins allowed to call the API (the web UI served elsewhere).")
-    read_cache_seconds: float = Field(1.0, ge=0, le=60, description="Longest life of a cached answer to a polling read (GET /devices: at most 0.25 s; GET /sessions); any change made through this process drops them at once, so this bounds only how late another replica's writes show. 0: no cache.")
+    read_cache_seconds: float = Field(1.0, ge=0, le=60, description="Life of a cached answer to a polling read (GET /devices: at most 0.25 s; GET /sessions), twice that while it is being made again; any change made through this process drops them at once, so this bounds only how late the booth's own progress or another replica's writes show. 0: no cache.")
     audit_window_seconds: float = Field(60.0, gt=0, le=3600, description="Repeated reads and refusals (same client, token, method, path and status) within this many seconds make one audit row and one with their count.")
     forwarded_allow_ips: list[str] = Field(default_factory=list, description="Proxies whose X-Forwarded-For / X-Forwarded-Proto are believed (addresses or CIDRs); empty: none, the audit log records the peer's own address.")
     bootstrap_admin_token: str | None = Field(None, description="If set, an admin token with exactly this secret is ensured at start (for containers); format lsk_<8>_<32>.")

@@ -15,8 +15,10 @@ In order, before a byte of the body is read:
 4. the polling reads (``GET /devices``, ``GET /sessions``: what every open console asks for
    again and again) are answered from a short-lived cache of their exact bytes
    (:class:`ReadCache`): per path, query and role, for at most ``read_cache_seconds`` (a quarter
-   of a second for the booth's status), and dropped by any request that changes something
-   here, before its answer is sent, so a client never reads its own write stale;
+   of a second for the booth's status; while one request makes an expired answer again the
+   others get the previous one, at most twice that old), and dropped by any request that
+   changes something here, before its answer is sent, so a client never reads its own write
+   stale;
 5. the audit: the answer's status is recorded when it starts (:class:`station.service.audit.AuditLog`,
    batched and aggregated off the request path), so a stream (``/events``) is recorded when it
    opens, and a request that ends without an answer is recorded too; successful reads of the
@@ -73,13 +75,18 @@ class ReadCache:
     def bump(self) -> None:
         self.generation += 1
 
-    def get(self, key: tuple, ttl: float):
+    def get(self, key: tuple, ttl: float, stale_ok: bool = False):
+        """(headers, body) of a good entry: made in this generation, at most ``ttl`` seconds ago
+        (or, ``stale_ok``, at most twice that: while its refresh is being made)."""
         got = self._items.get(key)
         if got is None:
             return None
         t, gen, headers, body = got
-        if gen != self.generation or time.monotonic() - t > ttl:
+        age = time.monotonic() - t
+        if gen != self.generation or age > 2 * ttl:
             self._items.pop(key, None)
+            return None
+        if age > ttl and not stale_ok:
             return None
         return headers, body
 
@@ -221,8 +228,10 @@ class Gate:
         ttl = min(CACHED_READS[key[0]], self.station.settings.read_cache_seconds)
         gen = self.cache.generation
         if ttl > 0:
-            hit = self.cache.get(key, ttl)
             flight = self._flights.get(key)
+            # While one request makes an expired entry again, the others keep getting the entry
+            # they would have got a moment ago (same generation: nothing was written since).
+            hit = self.cache.get(key, ttl, stale_ok=flight is not None and flight[0] == gen)
             if hit is None and flight is not None and flight[0] == gen:
                 # The same answer is being made (same generation: no write since): wait for it
                 # rather than make it again -- an expired entry under load is one miss, not fifty.
