@@ -104,9 +104,10 @@ def _has(openapi: dict, method: str, template: str) -> bool:
 
 
 def _need(openapi: dict, *routes: str) -> None:
+    """The routes a page uses must be in the station's OpenAPI schema: a missing one is a failure
+    (the page would break), never a skip."""
     missing = [r for r in routes if not _has(openapi, *r.split(" ", 1))]
-    if missing:
-        pytest.skip("the station does not offer " + ", ".join(f"{r.split(' ', 1)[0]} /api/v1{r.split(' ', 1)[1]}" for r in missing) + " yet")
+    assert not missing, "the station does not offer " + ", ".join(f"{r.split(' ', 1)[0]} /api/v1{r.split(' ', 1)[1]}" for r in missing)
 
 
 @pytest.fixture(scope="module")
@@ -285,7 +286,7 @@ def test_layers_in_3d_show_hide_and_frame_rate(page):
     print("orbit frame rate:", json.dumps(RESULTS["orbit"]))
     assert bench["vertices"] >= 20000, bench  # the one visible layer, decimated to about 30,000
     assert bench["frames"] > 0 and bench["fps"] > 0
-    assert "SwiftShader" in bench["renderer"] or bench["renderer"]
+    assert bench["renderer"].strip(), bench  # WebGL came up and named its renderer (SwiftShader without a GPU)
 
 
 def test_abort_a_capture_shows_what_to_do(page, api):
