@@ -566,8 +566,11 @@ def test_bad_values_fail_clearly(good_text):
         parse_bvh(good_text.replace("CHANNELS 3 Zrotation Xrotation Yrotation", "CHANNELS 3 Zrotation Wrotation Yrotation", 1))
     with pytest.raises(BVHError, match="OFFSET in joint 'Spine1': 'x' is not a number"):
         parse_bvh(good_text.replace("OFFSET 0 0.12 0", "OFFSET 0 x 0", 1))
-    with pytest.raises(BVHError, match="Frame Time must be > 0"):
-        parse_bvh(good_text.replace("Frame Time: 0.0333333333", "Frame Time: 0"))
+    for bad in ("0", "-0.01", "5e-324", "1e308"):  # zero, negative, a denormal, an infinite clip
+        with pytest.raises(BVHError, match=r"Frame Time must be between 1e-05 and 3600 seconds"):
+            parse_bvh(good_text.replace("Frame Time: 0.0333333333", f"Frame Time: {bad}"))
+    with pytest.raises(BVHError, match=r"Frame Time: 'nan' is not finite"):
+        parse_bvh(good_text.replace("Frame Time: 0.0333333333", "Frame Time: nan"))
     with pytest.raises(BVHError, match=r"x.bvh: line 1: not a BVH file"):
         parse_bvh("ply\nformat ascii 1.0\n", source="x.bvh")
 
