@@ -53,9 +53,12 @@ def table(controller):
 
 
 def test_status_report_overtakes_an_ok(raw):
-    """Wrote `$I` and `?` together: the status report comes back first, ahead of the `$I`
-    answer still in the controller's input buffer, then `[VER:1.1h...]`, `[OPT:...]`, `ok`."""
-    raw.write(b"$I\n?")
+    """Wrote `$I?` then the line's end in one write: GRBL picks a real-time `?` out of the byte
+    stream the moment it arrives, so the status report comes back first, ahead of the answer to
+    the line it was sent inside, then `[VER:1.1h...]`, `[OPT:...]`, `ok`.  (Sent after the line
+    end, `$I\n?`, the order depends on whether the main loop reached the line first: grbl-sim
+    feeds its input byte by byte, and on a busy host either comes first.)"""
+    raw.write(b"$I?\n")
     first = raw.line()
     assert first.startswith("<Idle|MPos:0.000,"), first
     assert raw.line().startswith("[VER:1.1h.20190830:")
