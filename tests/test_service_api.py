@@ -265,7 +265,15 @@ def test_a_session_through_the_api(station, api, receiver, tmp_path):
     assert api.get(f"/sessions/{other}").status_code == 404 and api.get(f"/jobs/{fuse_id}").status_code == 404
     assert api.get("/events/log", params={"session_id": other}).json()["items"] == []
     assert api.get(f"/artifacts/{rotation['id']}/files/manifest.json").status_code == 200
-    downloads = api.get("/audit", params={"limit": 500}).json()["items"]
+    # The download is in the audit log (walked whole: lists, events and previews are audited too,
+    # so a busy module has more than one page of it by now).
+    downloads, cursor = [], None
+    while True:
+        page = api.get("/audit", params={"limit": 500, **({"cursor": cursor} if cursor else {})}).json()
+        downloads += page["items"]
+        cursor = page["next_cursor"]
+        if cursor is None:
+            break
     assert any(a["action"] == "GET" and a["target"] == f"/api/v1/artifacts/{mesh['id']}/files/scan.ply" and a["status"] == 200 for a in downloads)
 
     # Pagination walks every job once.

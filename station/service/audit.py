@@ -11,10 +11,11 @@ queue behind the booth's own writes.
 Repeats are aggregated: reads (GET, HEAD) and refusals (401, 403, 413, 429) with the same client
 host, token, method, path and status within ``window`` seconds are written once when they first
 happen, then as one more row at the end of the window carrying ``detail.repeats`` (how many more
-there were) -- 2,000 refused requests in 20 s make a handful of rows.  A client that varies the
-path is capped at ``max_keys_per_client`` distinct rows a window; the rest of its requests go
-into one row per status (target ``*``).  Requests that change something (any other method that
-was not refused) always get a row of their own.
+there were) -- 2,000 refused requests in 20 s make a handful of rows.  A client whose refused
+requests vary the path (a prober) is capped at ``max_keys_per_client`` distinct rows a window;
+the rest of its refusals go into one row per status (target ``*``).  A read that was answered
+always keeps its own target (who downloaded which artifact is what the log is for), and requests
+that change something (any other method that was not refused) always get a row of their own.
 
 :meth:`AuditLog.flush` writes what is pending now (the audit route calls it, so what it lists is
 complete); :meth:`AuditLog.stop` writes everything, open windows included.  Token use
@@ -90,7 +91,7 @@ class AuditLog:
                 if w is not None:
                     w[1] += 1
                     return
-                if self._keys_per_host.get(host, 0) >= self.max_keys:
+                if status in REFUSALS and self._keys_per_host.get(host, 0) >= self.max_keys:
                     key = (host, None, "*", "*", status)  # a client varying the path: the rest in one row per status
                     w = self._windows.get(key)
                     if w is not None:
