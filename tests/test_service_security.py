@@ -420,28 +420,60 @@ def test_bombs_and_unreadable_frames_are_refused_at_upload(station, api):
     assert not list((st.settings["data_dir"] / "artifacts" / ".staging").glob("upload-*"))
 
 
-def test_concurrent_uploads_are_limited(station, api):
+@pytest.fixture
+def fresh_station(tmp_path):
+    """A station of its own (SQLite, max_concurrent_uploads = 1): the upload slots are one
+    process's, and the module's station carries the state of the attacks before (in the whole
+    suite a first upload there once never held its slot)."""
+    settings = {**FAST, "data_dir": tmp_path / "data", "devices": False, "embedded_worker": False,
+                "max_upload_bytes": MAX_UPLOAD, "max_unpacked_bytes": MAX_UNPACKED, "max_concurrent_uploads": 1}  # fmt: skip
+    token = admin_token(settings)
+    st = StationProcess(settings, tmp_path / "station.log").start()
+    with st.client(token) as api:
+        yield st, token, api
+    assert st.stop() == 0, st.log()[-3000:]
+
+
+def _early_answer(sock: socket.socket, wait: float) -> bytes:
+    """What the station answered on ``sock`` within ``wait`` s (b"" for nothing yet)."""
+    sock.settimeout(wait)
+    try:
+        return sock.recv(300)
+    except socket.timeout:
+        return b""
+
+
+def test_concurrent_uploads_are_limited(fresh_station):
     """With max_concurrent_uploads = 1, a second upload while one is being received is refused
-    with 429 and Retry-After before its body is read; once the first ends, uploads go again."""
-    st, token = station
+    with 429 and Retry-After before its body is read; once the first ends, uploads go again.
+
+    The first upload is sent raw (headers and 100 bytes of its body) and left unanswered; only
+    once it has held its slot unanswered for a moment is the second sent (sent at once, the two
+    race for the slot: in the whole suite the second once won it and the first got the 429)."""
+    st, token, api = fresh_station
     sid = api.post("/sessions", json={"name": "concurrent uploads"}).json()["id"]
     port = int(st.base.split(":")[2].split("/")[0])
     body = _rotation_zip()
-    slow = socket.create_connection(("127.0.0.1", port), timeout=30)
-    try:
-        slow.sendall(f"POST /api/v1/sessions/{sid}/rotations?layer=0 HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {token}\r\nContent-Length: {len(body)}\r\n\r\n".encode() + body[:100])
-
-        def refused():  # layer 5 would be 409 (inside the slot): 429 shows the slot is taken
-            r = api.post(f"/sessions/{sid}/rotations", params={"layer": 5}, content=body)
-            return r if r.status_code == 429 else None
-
-        r = wait_for(refused, 10, "the second upload to be refused")
-        assert r.headers["retry-after"] == "5" and "max_concurrent_uploads" in r.json()["detail"]
-        slow.sendall(body[100:])
-        slow.settimeout(30)
-        assert slow.recv(100).startswith(b"HTTP/1.1 201")
-    finally:
-        slow.close()
+    answers = []
+    for attempt in range(5):
+        slow = socket.create_connection(("127.0.0.1", port), timeout=30)
+        try:
+            slow.sendall(f"POST /api/v1/sessions/{sid}/rotations?layer=0 HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {token}\r\nContent-Length: {len(body)}\r\n\r\n".encode() + body[:100])
+            early = _early_answer(slow, 0.5 * (attempt + 1))
+            assert early == b"", early[:300]  # the first upload is being received, not refused
+            r = api.post(f"/sessions/{sid}/rotations", params={"layer": 5}, content=body)  # 409 if it got a slot
+            answers.append((r.status_code, r.text[:120]))
+            if r.status_code != 429:
+                continue  # the first had not reached its slot yet: try again, waiting longer
+            assert r.headers["retry-after"] == "5" and "max_concurrent_uploads" in r.json()["detail"]
+            slow.sendall(body[100:])
+            slow.settimeout(30)
+            assert slow.recv(100).startswith(b"HTTP/1.1 201")
+            break
+        finally:
+            slow.close()
+    else:
+        raise AssertionError(f"a second upload was never refused while the first was received: {answers}")
     assert api.post(f"/sessions/{sid}/rotations", params={"layer": 1}, content=body).status_code == 201
 
 
