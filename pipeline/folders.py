@@ -14,15 +14,9 @@ from collections.abc import Iterator
 from pathlib import Path
 
 
-@contextlib.contextmanager
-def staged_folder(out_dir: str | Path, marker: str, what: str, kind: str | None = None) -> Iterator[Path]:
-    """Yield an empty temporary folder; on a normal exit it replaces ``out_dir``.
-
-    An existing, non-empty ``out_dir`` is replaced only when it holds ``marker`` (and, with
-    ``kind``, that JSON file's "kind" is ``kind``): anything else raises FileExistsError naming
-    ``what`` the folder should have been.  On an exception the temporary folder is removed.
-    """
-    out_dir = Path(out_dir)
+def check_replaceable(out_dir: Path, marker: str, what: str, kind: str | None = None) -> None:
+    """FileExistsError unless ``out_dir`` is absent, empty, or a ``what`` folder (holding
+    ``marker``, whose JSON "kind" is ``kind`` when given): the folders :func:`staged_folder` may replace."""
     if out_dir.exists() and any(out_dir.iterdir()):
         doc = out_dir / marker
         same = doc.exists()
@@ -33,6 +27,18 @@ def staged_folder(out_dir: str | Path, marker: str, what: str, kind: str | None 
                 same = False
         if not same:
             raise FileExistsError(f"{out_dir} exists, is not empty and is not a {what} folder; refusing to overwrite it")
+
+
+@contextlib.contextmanager
+def staged_folder(out_dir: str | Path, marker: str, what: str, kind: str | None = None) -> Iterator[Path]:
+    """Yield an empty temporary folder; on a normal exit it replaces ``out_dir``.
+
+    An existing, non-empty ``out_dir`` is replaced only when it holds ``marker`` (and, with
+    ``kind``, that JSON file's "kind" is ``kind``): anything else raises FileExistsError naming
+    ``what`` the folder should have been.  On an exception the temporary folder is removed.
+    """
+    out_dir = Path(out_dir)
+    check_replaceable(out_dir, marker, what, kind)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
     try:

@@ -6,7 +6,6 @@ as they are built.
 
 from __future__ import annotations
 
-import json
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
@@ -69,16 +68,12 @@ def _check_out_folder(out_dir: Path, marker: str, what: str, kind: str | None = 
     :func:`pipeline.folders.staged_folder`."""
     if out_dir.exists() and not out_dir.is_dir():
         _fail(f"{out_dir} exists and is not a folder; refusing to overwrite it", ExitCode.OUTPUT)
-    if out_dir.exists() and any(out_dir.iterdir()):
-        doc = out_dir / marker
-        same = doc.exists()
-        if same and kind is not None:
-            try:
-                same = json.loads(doc.read_text()).get("kind") == kind
-            except (json.JSONDecodeError, OSError):
-                same = False
-        if not same:
-            _fail(f"{out_dir} exists, is not empty and is not a {what} folder; refusing to overwrite it", ExitCode.OUTPUT)
+    from pipeline.folders import check_replaceable
+
+    try:
+        check_replaceable(out_dir, marker, what, kind)
+    except FileExistsError as e:
+        _fail(str(e), ExitCode.OUTPUT)
 
 
 def _check_out_file(path: Path) -> None:
