@@ -9,32 +9,17 @@ the firmware's own reports, never wall-clock timing; timeouts only turn a hang i
 
 from __future__ import annotations
 
-import time
+import functools
 
-import numpy as np
 import pytest
 
 from drivers.turntable import GrblAlarm, GrblError, TurntableError
 from drivers.turntable.codes import ALARMS, ERRORS
-from turntable_controllers import RawPort, controller, grbl_build  # noqa: F401 (fixtures)
+from turntable_controllers import RawPort, assert_consistent, controller, grbl_build, until  # noqa: F401 (fixtures)
 
 FAST = {110: 1800.0, 120: 100.0}  # deg/min, deg/s^2: a quick platter for short tests
 STEP = 1.0 / 250.0  # deg: one step at the factory $100
-
-
-def _until(predicate, timeout: float = 30.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.02)
-
-
-def _assert_consistent(samples, start: float, end: float) -> None:
-    """Angles (deg) never go backwards nor leave [start, end]; times strictly increase."""
-    angles = np.array([s.angle_deg for s in samples])
-    assert np.all(np.diff([s.t for s in samples]) > 0)
-    assert np.all(np.diff(angles) >= -1e-9), angles
-    assert angles.min() >= start - 1e-6 and angles.max() <= end + 1e-6, angles
+_until = functools.partial(until, timeout=30.0)  # grbl-sim runs at a fraction of real time
 
 
 @pytest.fixture
@@ -125,7 +110,7 @@ def test_a_move_ends_where_the_firmware_says(table, controller):
     assert record.complete and record.samples[-1].state == "Idle"
     assert record.end_angle_deg == pytest.approx(90.0, abs=STEP)
     assert any(s.state == "Run" for s in record.samples)
-    _assert_consistent(record.samples, 0.0, 90.0)
+    assert_consistent(record.samples, 0.0, 90.0)
     reported = controller.reported_angles()
     if reported is not None:  # real GRBL: the bridge saw every report
         assert set(s.angle_deg for s in record.samples) <= set(reported)
@@ -150,7 +135,7 @@ def test_hold_and_resume(table):
     record = job.wait(timeout=60.0)
     assert record.complete and record.end_angle_deg == pytest.approx(180.0, abs=STEP)
     assert any(s.state.startswith("Hold") for s in record.samples)
-    _assert_consistent(record.samples, 0.0, 180.0)
+    assert_consistent(record.samples, 0.0, 180.0)
 
 
 def test_ctrl_x_while_moving_alarms_and_loses_the_line_sent_with_it(raw):
@@ -246,6 +231,6 @@ def test_corrupted_status_lines_never_become_angles(table, controller):
     record = job.wait(timeout=60.0)
     assert record.complete and record.end_angle_deg == pytest.approx(180.0, abs=STEP)
     _until(lambda: table.protocol_errors >= before + 5, what="the damaged reports")
-    _assert_consistent(record.samples, 0.0, 180.0)
-    _assert_consistent(table.history(), 0.0, 180.0)
+    assert_consistent(record.samples, 0.0, 180.0)
+    assert_consistent(table.history(), 0.0, 180.0)
     assert table.position_known is False and table.lost_state == "not homed since connecting"

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-dai = pytest.importorskip("depthai")
+import depthai as dai  # noqa: E402  (the oakd extra is part of the test install)
 
 from drivers.camera.base import CameraDisconnected, CameraError, CameraNotFound, Intrinsics  # noqa: E402
 from drivers.camera.oakd import (  # noqa: E402

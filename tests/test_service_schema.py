@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import pytest
 
-schemathesis = pytest.importorskip("schemathesis", reason="schemathesis is not installed")
+import schemathesis  # noqa: E402  (declared in the test extra: missing means a broken install, not a skip)
 
 from hypothesis import HealthCheck, settings  # noqa: E402
 

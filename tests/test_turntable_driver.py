@@ -26,6 +26,7 @@ from drivers.turntable import (
 )
 from drivers.turntable.codes import ALARMS, ERRORS
 from drivers.turntable.motion import Trapezoid, cruise_for_duration
+from turntable_controllers import assert_consistent, until
 
 K = 20.0
 
@@ -60,22 +61,6 @@ def table(sim, events):
     tt.close()
 
 
-def _until(predicate, timeout: float = 10.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.02)
-
-
-def _assert_consistent(samples, start: float, end: float) -> None:
-    """Angles never go backwards and never leave [start, end] (deg); times strictly increase."""
-    angles = np.array([s.angle_deg for s in samples])
-    times = np.array([s.t for s in samples])
-    assert np.all(np.diff(times) > 0)
-    assert np.all(np.diff(angles) >= -1e-9), angles
-    assert angles.min() >= start - 1e-6 and angles.max() <= end + 1e-6, angles
-
-
 def test_connect_reads_banner_build_info_and_settings(table, sim):
     """Connected to a freshly booted controller: version 1.1h from `$I`, `$110`/`$120` from `$$`,
     the power-up Alarm state from the first status report, position not yet known."""
@@ -101,7 +86,7 @@ def test_full_rotation_completes_and_samples_match(table, sim):
     assert sim.position_deg() == pytest.approx(360.0, abs=1e-6)
     assert record.samples[-1].state == "Idle"
     assert any(s.state == "Run" for s in record.samples)
-    _assert_consistent(record.samples, 0.0, 360.0)
+    assert_consistent(record.samples, 0.0, 360.0)
     fractions = [f for _, f in progress]
     assert fractions == sorted(fractions) and fractions[-1] == 1.0
     assert record.feed_deg_per_min == pytest.approx(cruise_for_duration(360, 30, 30, 60) * 60)
@@ -145,7 +130,7 @@ def test_stall_raises_and_rotation_is_not_complete(table, sim, events):
     assert rotation.samples[-1].state == "Run"
     assert rotation.end_angle_deg == pytest.approx(120.0, abs=0.02)
     assert not table.position_known and "stall" in table.lost_state
-    _until(lambda: table.state == "Alarm", what="Alarm after the stall reset")
+    until(lambda: table.state == "Alarm", what="Alarm after the stall reset")
     assert sim.state() == "Alarm"
     assert "alarm" in events.kinds()
     table.home()
@@ -168,7 +153,7 @@ def test_disconnect_mid_rotation_fails_it_reconnects_and_reports_lost_state(tabl
     assert table.reconnects == 1 and sim.disconnects == 1
     assert not table.position_known and table.lost_state.startswith("disconnected")
     assert "disconnected" in events.kinds() and "reconnected" in events.kinds()
-    _until(lambda: table.state is not None)
+    until(lambda: table.state is not None)
     assert table.state == "Alarm"
     assert table.angle_deg == 0.0  # a fresh controller: the angle frame restarted
     table.home()
@@ -180,7 +165,7 @@ def test_calls_while_disconnected_fail_fast(table, sim):
     """Pulled the cable for 2 s while idle: a rotate() during the outage raises
     TurntableDisconnected at once instead of hanging; the driver is back after the outage."""
     sim.inject(disconnect=2.0)
-    _until(lambda: not table.connected, what="the disconnect to be seen")
+    until(lambda: not table.connected, what="the disconnect to be seen")
     with pytest.raises(TurntableDisconnected):
         table.rotate(90.0, 5.0)
     with pytest.raises(TurntableDisconnected):
@@ -197,10 +182,10 @@ def test_noise_is_dropped_and_never_gives_a_wrong_angle(table, sim, events):
     sim.inject(noise=8)
     record = job.wait(timeout=20.0)
     assert record.complete
-    _assert_consistent(record.samples, 0.0, 360.0)
-    _until(lambda: table.protocol_errors >= 8, what="the garbled reports to arrive")
+    assert_consistent(record.samples, 0.0, 360.0)
+    until(lambda: table.protocol_errors >= 8, what="the garbled reports to arrive")
     assert "protocol_error" in events.kinds()
-    _assert_consistent(table.history(), 0.0, 360.0)
+    assert_consistent(table.history(), 0.0, 360.0)
 
 
 def test_lost_ok_is_recovered_by_a_status_resync(table, sim, events):
@@ -209,7 +194,7 @@ def test_lost_ok_is_recovered_by_a_status_resync(table, sim, events):
     sim.inject(drop_ok=1)
     table.unlock()
     assert table.lost_acks == 1
-    _until(lambda: table.state == "Idle")
+    until(lambda: table.state == "Idle")
     sim.inject(drop_ok=1)
     record = table.rotate(180.0, 15.0, timeout=20.0)
     assert record.complete and record.end_angle_deg == pytest.approx(180.0, abs=0.02)
@@ -231,7 +216,7 @@ def test_errors_and_alarms_carry_their_names(table, sim, events):
     assert info.value.code == 22 and info.value.name == "Feed rate has not yet been set or is undefined."
     table.home()
     job = table.start_rotation(360.0, 120.0)  # long: the alarm must land mid-rotation
-    _until(lambda: (table.angle_deg or 0.0) > 20.0, what="the platter to pass 20 deg")
+    until(lambda: (table.angle_deg or 0.0) > 20.0, what="the platter to pass 20 deg")
     sim.inject(alarm=1)
     with pytest.raises(GrblAlarm) as alarm:
         job.wait(timeout=20.0)
@@ -247,7 +232,7 @@ def test_hold_and_resume_during_a_rotation(table, sim):
     the rotation completes (its deadline stretched by the hold) with Hold samples in its record."""
     table.home()
     job = table.start_rotation(360.0, 60.0)  # 3 host s: time to act mid-rotation on a slow machine
-    _until(lambda: (table.angle_deg or 0.0) > 30.0, what="the platter to pass 30 deg")
+    until(lambda: (table.angle_deg or 0.0) > 30.0, what="the platter to pass 30 deg")
     held_at = table.hold()
     assert table.state == "Hold:0"
     time.sleep(0.3)
@@ -257,7 +242,7 @@ def test_hold_and_resume_during_a_rotation(table, sim):
     record = job.wait(timeout=20.0)
     assert record.complete
     assert any(s.state.startswith("Hold") for s in record.samples)
-    _assert_consistent(record.samples, 0.0, 360.0)
+    assert_consistent(record.samples, 0.0, 360.0)
 
 
 def test_stop_aborts_a_rotation(table, sim):
@@ -274,12 +259,12 @@ def test_stop_aborts_a_rotation(table, sim):
 
     worker = threading.Thread(target=run)
     worker.start()
-    _until(lambda: (table.angle_deg or 0.0) > 30.0, what="the platter to pass 30 deg")
+    until(lambda: (table.angle_deg or 0.0) > 30.0, what="the platter to pass 30 deg")
     table.stop()
     worker.join(timeout=20.0)
     assert len(errors) == 1 and "stop()" in str(errors[0])
     assert not errors[0].rotation.complete
-    _until(lambda: table.state == "Alarm", what="the ALARM:3 lock")
+    until(lambda: table.state == "Alarm", what="the ALARM:3 lock")
     assert not table.position_known and table.lost_state.startswith("ALARM:3")
 
 

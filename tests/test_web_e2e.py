@@ -43,7 +43,7 @@ pytestmark = [
     pytest.mark.skipif(shutil.which("npm") is None, reason="node and npm are needed to build the front end (apt-get install -y nodejs npm)"),
 ]
 
-sync_api = pytest.importorskip("playwright.sync_api", reason="the Python playwright package is not installed")
+from playwright import sync_api  # noqa: E402  (declared in the test extra; only Chromium may be absent)
 
 RESULTS: dict = {}
 

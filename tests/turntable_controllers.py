@@ -17,6 +17,7 @@ import re
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import serial
 
@@ -165,3 +166,19 @@ class RawPort:
         while not (text := self.line()).startswith("<"):
             pass
         return text[1:].split("|")[0]
+
+
+def until(predicate, timeout: float = 10.0, what: str = "condition") -> None:
+    """Poll ``predicate`` every 20 ms; AssertionError naming ``what`` after ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.02)
+
+
+def assert_consistent(samples, start: float, end: float) -> None:
+    """Angles (deg) never go backwards nor leave [start, end]; times strictly increase."""
+    angles = np.array([s.angle_deg for s in samples])
+    assert np.all(np.diff([s.t for s in samples]) > 0)
+    assert np.all(np.diff(angles) >= -1e-9), angles
+    assert angles.min() >= start - 1e-6 and angles.max() <= end + 1e-6, angles

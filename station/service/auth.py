@@ -112,18 +112,23 @@ def ensure_token(db: Session, name: str, role: str, token: str) -> ApiToken:
 TOUCH_EVERY = dt.timedelta(seconds=60)
 
 
+def _bearer(token: str | None) -> tuple[str, str]:
+    """(prefix, secret) of a presented token, or :class:`AuthError` saying what is wrong with it."""
+    if not token:
+        raise AuthError("missing bearer token: send Authorization: Bearer lsk_...")
+    try:
+        return parse_token(token)
+    except ValueError as e:
+        raise AuthError(f"malformed token: {e}") from None
+
+
 def authenticate(db: Session, token: str | None, touch: bool = True) -> ApiToken:
     """The token's row, or :class:`AuthError`.
 
     ``touch``: also record the use (``last_used_at``, at most once a minute); pass False inside a
     read-only transaction and call :func:`touch_if_due` in a write one.
     """
-    if not token:
-        raise AuthError("missing bearer token: send Authorization: Bearer lsk_...")
-    try:
-        prefix, secret = parse_token(token)
-    except ValueError as e:
-        raise AuthError(f"malformed token: {e}") from None
+    prefix, secret = _bearer(token)
     row = db.scalar(sa.select(ApiToken).where(ApiToken.prefix == prefix))
     if row is None or not hmac.compare_digest(row.secret_hash, _hash(secret)):
         raise AuthError("unknown token")
@@ -208,12 +213,7 @@ class TokenCache:
 
     def authenticate(self, token: str | None) -> tuple[int, str, str]:
         """(token id, name, role) of a valid token, else :class:`AuthError` (as :func:`authenticate`)."""
-        if not token:
-            raise AuthError("missing bearer token: send Authorization: Bearer lsk_...")
-        try:
-            prefix, secret = parse_token(token)
-        except ValueError as e:
-            raise AuthError(f"malformed token: {e}") from None
+        prefix, secret = _bearer(token)
         snap = self._row(prefix)
         if snap is None or not hmac.compare_digest(snap[3], _hash(secret)):
             raise AuthError("unknown token")
