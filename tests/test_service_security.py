@@ -113,13 +113,13 @@ def test_bodies_are_refused_before_they_are_read(station, api):
     """A 200 MB body declared without a token is answered 401 before a byte of it is sent; with a
     token but over the limit, 413 at once; a chunked body over max_body_bytes is cut off (413)."""
     st, token = station
-    head = b"POST /api/v1/sessions HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 209715200\r\n"
+    head = b"POST /api/v1/sessions HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\nContent-Length: 209715200\r\n"
     t = time.monotonic()
     got = _raw(st, head + b"\r\n")
     assert got.startswith(b"HTTP/1.1 401"), got[:200]
     got = _raw(st, head + f"Authorization: Bearer {token}\r\n\r\n".encode())
     assert got.startswith(b"HTTP/1.1 413") and time.monotonic() - t < 10, got[:300]
-    got = _raw(st, b"POST /api/v1/sessions/1/rotations?layer=0 HTTP/1.1\r\nHost: x\r\nContent-Length: 209715200\r\n" + f"Authorization: Bearer {token}\r\n\r\n".encode())
+    got = _raw(st, b"POST /api/v1/sessions/1/rotations?layer=0 HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: 209715200\r\n" + f"Authorization: Bearer {token}\r\n\r\n".encode())
     assert got.startswith(b"HTTP/1.1 413") and b"max_upload_bytes" in got, got[:300]
 
     def chunks():
@@ -133,6 +133,62 @@ def test_bodies_are_refused_before_they_are_read(station, api):
     # every answer, refusals included, says: no sniffing, no framing, no referrer
     for r in (me, r, httpx.get(st.base.rsplit("/api/v1", 1)[0] + "/", timeout=10)):
         assert r.headers["x-content-type-options"] == "nosniff" and r.headers["x-frame-options"] == "DENY" and r.headers["referrer-policy"] == "no-referrer"
+
+
+# --- DNS rebinding: the Host header ------------------------------------------------------------
+
+
+def test_a_loopback_station_answers_only_to_loopback_names(station):
+    """DNS rebinding: a page on evil.example whose name its owner made resolve to 127.0.0.1 sends
+    ``Host: evil.example`` (with the port or without) to the station from the operator's browser.
+    A station on loopback refuses every such name -- also ones that look local (127.0.0.1.evil.example,
+    localhost.evil.example, 0x7f000001) or a LAN address -- with 421 and the setting that allows a
+    name, on the API (with a valid token too: the check comes first) and on the console's pages; a
+    request without a Host header is 400; localhost, 127.0.0.x and [::1], any case, with a port or
+    a trailing dot, are answered."""
+    st, token = station
+    port = int(st.base.split(":")[2].split("/")[0])
+    wrong = []
+    for host in ("evil.example", f"evil.example:{port}", "127.0.0.1.evil.example", "localhost.evil.example", "0x7f000001", "192.168.1.20", "[fd00::1]:80", ""):
+        for target, auth in (("/api/v1/health", ""), ("/api/v1/sessions", f"Authorization: Bearer {token}\r\n"), ("/", "")):
+            got = _raw(st, f"GET {target} HTTP/1.1\r\nHost: {host}\r\n{auth}\r\n".encode())
+            if not (got.startswith(b"HTTP/1.1 421") and b"allowed_hosts" in got):
+                wrong.append((host, target, got[:200]))
+    assert not wrong, wrong
+    got = _raw(st, b"GET /api/v1/health HTTP/1.0\r\n\r\n")
+    assert got.startswith(b"HTTP/1.1 400") and b"Host header" in got, got[:200]
+    for host in (f"localhost:{port}", "LocalHost", "localhost.", f"127.0.0.1:{port}", "127.0.0.2", f"[::1]:{port}"):
+        got = _raw(st, f"GET /api/v1/health HTTP/1.1\r\nHost: {host}\r\n\r\n".encode())
+        assert got.startswith(b"HTTP/1.1 200"), (host, got[:200])
+    got = _raw(st, f"GET /api/v1/sessions?limit=1 HTTP/1.1\r\nHost: localhost:{port}\r\nAuthorization: Bearer {token}\r\n\r\n".encode())
+    assert got.startswith(b"HTTP/1.1 200"), got[:200]
+
+
+def test_allowed_hosts_setting_names_the_other_hosts():
+    """The allow-list: entries normalised (case, trailing dot, brackets) and checked (a URL or a
+    port is refused, naming the setting); a listed name and subdomains of a *. entry are answered
+    (not the bare domain, not a longer name that only ends alike); a station listening on all
+    addresses answers any name with no list, and only loopback and listed names with one; * turns
+    the check off."""
+    from station.service.api.gate import HostCheck
+    from station.service.settings import load_settings
+
+    s = load_settings(allowed_hosts=["Booth.Studio.example.", "*.scan.example", "[fd00::5]"])
+    assert s.allowed_hosts == ["booth.studio.example", "*.scan.example", "fd00::5"]
+    for bad in ("http://booth.example", "booth.example:8470", "a b", "", ".example"):
+        with pytest.raises(ValueError, match="allowed_hosts"):
+            load_settings(allowed_hosts=[bad])
+    check = HostCheck("127.0.0.1", s.allowed_hosts)
+    answered = [b"booth.studio.example:8470", b"BOOTH.studio.example", b"a.scan.example", b"x.y.scan.example:1", b"[fd00::5]:8470", b"localhost", b"127.3.4.5:9"]
+    refused = [b"scan.example", b"evilscan.example", b"booth.studio.example.evil", b"fd00::6", b"studio.example", b"[::2]"]
+    assert [h for h in answered if check.refusal(h) is not None] == []
+    assert [h for h in refused if (check.refusal(h) or (0,))[0] != 421] == []
+    assert check.refusal(None)[0] == 400
+    assert HostCheck("0.0.0.0", []).refusal(b"anything.example") is None
+    listed = HostCheck("0.0.0.0", ["booth.studio.example"])
+    assert listed.refusal(b"anything.example")[0] == 421 and listed.refusal(b"booth.studio.example") is None and listed.refusal(b"127.0.0.1:8470") is None
+    assert HostCheck("::1", []).refusal(b"evil.example")[0] == 421 and HostCheck("localhost", []).refusal(b"evil.example")[0] == 421
+    assert HostCheck("127.0.0.1", load_settings(allowed_hosts=["*"]).allowed_hosts).refusal(b"evil.example") is None
 
 
 def test_refusals_are_aggregated_and_audit_writes_stay_off_the_request_path(station, api):
@@ -458,7 +514,7 @@ def test_concurrent_uploads_are_limited(fresh_station):
     for attempt in range(5):
         slow = socket.create_connection(("127.0.0.1", port), timeout=30)
         try:
-            slow.sendall(f"POST /api/v1/sessions/{sid}/rotations?layer=0 HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {token}\r\nContent-Length: {len(body)}\r\n\r\n".encode() + body[:100])
+            slow.sendall(f"POST /api/v1/sessions/{sid}/rotations?layer=0 HTTP/1.1\r\nHost: 127.0.0.1\r\nAuthorization: Bearer {token}\r\nContent-Length: {len(body)}\r\n\r\n".encode() + body[:100])
             early = _early_answer(slow, 0.5 * (attempt + 1))
             assert early == b"", early[:300]  # the first upload is being received, not refused
             r = api.post(f"/sessions/{sid}/rotations", params={"layer": 5}, content=body)  # 409 if it got a slot

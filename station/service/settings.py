@@ -56,6 +56,7 @@ class ServiceSettings(BaseSettings):
     min_free_bytes: int = Field(1024**3, ge=0, description="Free space the artifact store's file system keeps: an upload that would leave less is refused (507).")
     max_body_bytes: int = Field(8 * 1024**2, gt=0, description="Largest request body of the other routes (JSON), bytes; checked before it is read.")
     cors_origins: list[str] = Field(default_factory=list, description="Browser origins allowed to call the API (the web UI served elsewhere).")
+    allowed_hosts: list[str] = Field(default_factory=list, description="Host names or addresses (no port; *.example.org for its subdomains, * for any) that requests may name in their Host header besides the loopback ones (localhost, 127.x.x.x, [::1]), which are always accepted. Empty: a station listening on a loopback address answers only to loopback names (a web page whose name was made to resolve to 127.0.0.1, DNS rebinding, is refused with 421); one listening on other addresses answers any name. Not empty: enforced wherever it listens.")
     read_cache_seconds: float = Field(1.0, ge=0, le=60, description="Life of a cached answer to a polling read (GET /devices: at most 0.25 s; GET /sessions), twice that while it is being made again; any change made through this process drops them at once, so this bounds only how late the booth's own progress or another replica's writes show. 0: no cache.")
     audit_window_seconds: float = Field(60.0, gt=0, le=3600, description="Repeated reads and refusals (same client, token, method, path and status) within this many seconds make one audit row and one with their count.")
     forwarded_allow_ips: list[str] = Field(default_factory=list, description="Proxies whose X-Forwarded-For / X-Forwarded-Proto are believed (addresses or CIDRs); empty: none, the audit log records the peer's own address.")
@@ -103,6 +104,25 @@ class ServiceSettings(BaseSettings):
     @classmethod
     def _absolute(cls, v: Path) -> Path:
         return Path(os.path.abspath(os.path.expanduser(v)))
+
+    @field_validator("allowed_hosts")
+    @classmethod
+    def _hosts(cls, v: list[str]) -> list[str]:
+        import ipaddress
+
+        out = []
+        for h in v:
+            h = h.strip().lower().rstrip(".").removeprefix("[").removesuffix("]")
+            name = h[2:] if h.startswith("*.") else h
+            try:
+                out.append(str(ipaddress.ip_address(h)))  # an address, IPv6 too (as a Host header gives it, without brackets)
+                continue
+            except ValueError:
+                pass
+            if h != "*" and (not name or any(c in name for c in "/:@ *[]") or name.startswith(".")):
+                raise ValueError(f"allowed_hosts entry {h!r}: a host name or address without a port (*.example.org for subdomains, * for any)")
+            out.append(h)
+        return out
 
     @field_validator("log_level")
     @classmethod

@@ -2,6 +2,10 @@
 
 In order, before a byte of the body is read:
 
+0. the Host header (:class:`HostCheck`): a station listening on loopback answers only requests
+   that name it by a loopback name or address, or by one of ``allowed_hosts`` (421 otherwise,
+   400 without a Host header), so a web page whose own name an attacker made resolve to
+   127.0.0.1 (DNS rebinding) cannot read the API or the console from the operator's browser;
 1. the URL: a NUL byte (``%00``) in the path or query is refused (400);
 2. the token: every route under ``/api/v1`` but the public ones (health, the OpenAPI document
    and its docs page) needs ``Authorization: Bearer lsk_...`` (the event stream also takes
@@ -98,6 +102,64 @@ class ReadCache:
         self._items[key] = (time.monotonic(), gen, headers, body)
 
 
+def host_name(value: str) -> str:
+    """The host of a Host header (``Name:8470``, ``[::1]:8470``), lower case, without the port
+    or a trailing dot."""
+    v = value.strip().lower()
+    if v.startswith("["):
+        v = v[1:].partition("]")[0]
+    elif v.count(":") == 1:
+        v = v.partition(":")[0]
+    return v.rstrip(".")
+
+
+def is_loopback(host: str) -> bool:
+    """``localhost`` or a loopback address (127.0.0.0/8, ::1, ::ffff:127.x.x.x); ``host`` without a port."""
+    import ipaddress
+
+    h = host.lower().rstrip(".").strip("[]")
+    if h == "localhost":
+        return True
+    try:
+        ip = ipaddress.ip_address(h)
+    except ValueError:
+        return False
+    mapped = getattr(ip, "ipv4_mapped", None)
+    return ip.is_loopback or (mapped is not None and mapped.is_loopback)
+
+
+class HostCheck:
+    """Which Host headers a station answers (the ``allowed_hosts`` setting): loopback names and
+    addresses always; the listed names (``*.example.org``: its subdomains; ``*``: any) too.  With
+    an empty list the check applies only when the station listens on a loopback address: there
+    no other name can be meant, and a browser that sends one was pointed at the station by a name
+    it does not own.  A station listening elsewhere with no list answers any name (its names are
+    not known)."""
+
+    def __init__(self, listen_host: str, allowed: list[str] | tuple[str, ...] = ()):
+        self.allowed = frozenset(a for a in allowed if not a.startswith("*."))
+        self.suffixes = tuple(a[1:] for a in allowed if a.startswith("*."))  # ".example.org"
+        self.enforced = "*" not in self.allowed and (bool(allowed) or is_loopback(listen_host))
+        self._seen: dict[bytes, str | None] = {}
+
+    def refusal(self, header: bytes | None) -> tuple[int, str] | None:
+        """None when a request with this Host header is answered, else (status, reason)."""
+        if not self.enforced:
+            return None
+        if header is None:
+            return 400, "a Host header is needed"
+        got = self._seen.get(header, False)
+        if got is False:
+            name = host_name(header.decode("latin-1"))
+            ok = is_loopback(name) or name in self.allowed or (bool(self.suffixes) and name.endswith(self.suffixes))
+            got = None if ok else (f"this station does not answer to the name {name[:100]!r} (Host header): it answers to loopback names"
+                                   " and addresses and to the allowed_hosts setting")  # fmt: skip
+            if len(self._seen) >= 1024:
+                self._seen.clear()  # many made-up names: forget them rather than grow
+            self._seen[header] = got
+        return None if got is None else (421, got)
+
+
 def _query_token(raw: bytes) -> str | None:
     from urllib.parse import unquote_plus
 
@@ -123,6 +185,7 @@ class Gate:
         self.app = app
         self.station = station
         self.cache = ReadCache()
+        self.hosts = HostCheck(station.settings.host, station.settings.allowed_hosts)
         self._flights: dict[tuple, tuple] = {}  # key -> (generation, future of (headers, body) or None)
 
     def _limit(self, path: str) -> tuple[int, str]:
@@ -162,6 +225,9 @@ class Gate:
                 message = {**message, "headers": [*message.get("headers", []), *SECURITY_HEADERS]}
             await send(message)
 
+        refused = self.hosts.refusal(next((v for k, v in scope.get("headers") or () if k == b"host"), None))
+        if refused is not None:
+            return await _answer(send_recorded, *refused)
         if "\x00" in path or b"%00" in raw_query:
             return await _answer(send_recorded, 400, "NUL bytes are not accepted in a URL")
 
