@@ -8,6 +8,7 @@ used for its painting interface), labels carried between it and the scan.
 - :func:`labels_from_paint`: painted labels back on the scan: each scan vertex takes the label of
   the paint-mesh triangle closest to it, by the barycentric vote of its three corners (> 1/2 is
   garment).
+- :func:`correction_outcome`: what the re-extraction kept of the painting, and why not the rest.
 
 Re-extracting with the painted labels is :func:`pipeline.garments.extract.reextract`; the
 corrected layer is a new version, the automatic one stays as it was.
@@ -21,6 +22,8 @@ import os
 
 import numpy as np
 import open3d as o3d
+import scipy.sparse
+import scipy.sparse.csgraph
 import scipy.spatial
 
 
@@ -137,3 +140,63 @@ def labels_from_paint(paint: PaintMesh, painted: np.ndarray, scan_vertices: np.n
     bary = np.c_[1.0 - uv.sum(1), uv]  # open3d's uv weigh the 2nd and 3rd corners
     vote = np.einsum("nc,nc->n", bary, (painted[paint.faces[tri]] > 0).astype(np.float64))
     return vote > 0.5
+
+
+def _vertex_components(n: int, faces: np.ndarray, mask: np.ndarray) -> tuple[int, np.ndarray]:
+    """Connected components of the vertices in ``mask`` over the faces' edges: (count, (n,) label, -1 outside)."""
+    F = np.asarray(faces, dtype=np.int64)
+    E = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    E = E[mask[E[:, 0]] & mask[E[:, 1]]]
+    g = scipy.sparse.coo_matrix((np.ones(len(E)), (E[:, 0], E[:, 1])), shape=(n, n))
+    k, comp = scipy.sparse.csgraph.connected_components(g, directed=False)
+    comp = np.where(mask, comp, -1)
+    used = np.unique(comp[mask])
+    relabel = np.full(k, -1)
+    relabel[used] = np.arange(len(used))
+    return len(used), np.where(mask, relabel[np.maximum(comp, 0)], -1)
+
+
+def correction_outcome(faces: np.ndarray, base: np.ndarray, painted: np.ndarray, result: np.ndarray, min_piece_m2: float) -> dict:
+    """What a re-extraction kept of a reviewer's painting, and why it changed the rest, on the paint mesh.
+
+    The re-extraction (:func:`pipeline.garments.segment.cut_garment`) keeps the painting but drops
+    a separate painted piece smaller than ``min_piece_m2``, fills a hole painted inside the garment
+    smaller than that, and smooths the hem to within about one quad of the painted edge.
+
+    Args:
+        faces: (T, 3) paint-mesh triangles.  base: (Q,) 0/1 labels painted on.  painted: (Q,) 0/1
+        the reviewer's labels.  result: (Q,) 0/1 labels of the re-extracted version.
+    Returns:
+        ``added``/``removed`` (paint vertices the reviewer changed), ``added_kept``/``removed_kept``,
+        ``changed_unpainted`` (vertices the reviewer left that changed at the hem) and ``reverted``:
+        one entry per painted region not fully kept, {kind, vertices, kept, reason}.
+    """
+    base, painted, result = (np.asarray(x).astype(bool) for x in (base, painted, result))
+    if not (base.shape == painted.shape == result.shape):
+        raise ValueError(f"base, painted and result must be one label per paint vertex; got {base.shape}, {painted.shape}, {result.shape}")
+    n = len(base)
+    cm2 = f"{min_piece_m2 * 1e4:.0f} cm²"
+    out: dict = {"added": 0, "added_kept": 0, "removed": 0, "removed_kept": 0, "reverted": [], "min_piece_cm2": round(min_piece_m2 * 1e4, 1)}
+    for kind, change, want in (("addition", painted & ~base, True), ("removal", ~painted & base, False)):
+        kept = change & (result == want)
+        out["added" if want else "removed"] = int(change.sum())
+        out["added_kept" if want else "removed_kept"] = int(kept.sum())
+        # The piece of the painted labels (garment for an addition, not garment for a removal) each change is in:
+        # apart from the largest such piece, it is a separate piece (an addition) or a hole (a removal).
+        k, piece = _vertex_components(n, faces, painted == want)
+        main = int(np.argmax(np.bincount(piece[piece >= 0], minlength=max(k, 1)))) if k else -1
+        r, region = _vertex_components(n, faces, change)
+        for i in range(r):
+            m = region == i
+            if kept[m].all():
+                continue
+            apart = bool(np.any(piece[m] != main))
+            if want:
+                reason = (f"a piece painted apart from the garment and smaller than {cm2} is taken for a slip of the brush: paint it larger or join it to the garment"
+                          if apart and not kept[m].any() else "the hem is smoothed: the cut follows the painted edge to within about one quad")
+            else:
+                reason = (f"a hole painted inside the garment and smaller than {cm2} is filled: paint a larger area, or out to the garment's edge"
+                          if apart and not kept[m].any() else "the hem is smoothed: the cut follows the painted edge to within about one quad")
+            out["reverted"].append({"kind": kind, "vertices": int(m.sum()), "kept": int(kept[m].sum()), "reason": reason})
+    out["changed_unpainted"] = int(((painted == base) & (result != painted)).sum())
+    return out

@@ -77,6 +77,9 @@ class SegmentSettings:
         seed_offset: vertices standing out more than this (and in the template's CORE) give c_g.
         evidence_logodds: D + C above this is strong evidence (confidence, nothing-new check).
         min_hole_area: holes in the garment smaller than this are filled, islands dropped, m^2.
+        min_island_area: None: only the largest piece of the labels is kept (the automatic
+            labelling's stray islands go); a number: every piece at least this large is kept too
+            (a reviewer's painting, where a separate piece is meant), m^2.
         min_garment_area: less strong evidence than this is "no new garment", m^2.
         max_hole_perimeter: scan holes shorter than this round are capped before the cut, metres.
         max_colour_noise: colour is no evidence when the median colour difference between
@@ -104,6 +107,7 @@ class SegmentSettings:
     seed_offset: float = 0.006
     evidence_logodds: float = 2.0
     min_hole_area: float = 0.004
+    min_island_area: float | None = None
     min_garment_area: float = 0.02
     max_hole_perimeter: float = 0.5
     max_colour_noise: float = 15.0
@@ -593,7 +597,9 @@ def cut_garment(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, set
     Returns:
         :class:`Segmentation` with the evidence fields empty (NaN) and confidence 1.
     """
-    s = dataclasses.replace(settings, morphology=0)
+    # A piece painted apart from the rest is kept when it is at least a hole's size: the reviewer
+    # meant it (smaller ones are slips of the brush, as holes that small are filled).
+    s = dataclasses.replace(settings, morphology=0, min_island_area=settings.min_hole_area if settings.min_island_area is None else settings.min_island_area)
     V0, F0 = np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
     n0, f0 = len(V0), len(F0)
     V, F = cap_holes(V0, F0, s.max_hole_perimeter)
@@ -737,12 +743,14 @@ def _clean(V: np.ndarray, E: np.ndarray, fg: np.ndarray, area: np.ndarray, s: Se
         for _ in range(s.morphology):
             fg = op(fg)
     k, comp = _components(n, E, fg)
-    dropped = 0.0
+    dropped, islands, island_area = 0.0, 0, 0.0
     if k > 1:
         sizes = np.bincount(comp[fg], weights=area[fg], minlength=k)
-        keep = int(np.argmax(sizes))
-        dropped = float(sizes.sum() - sizes[keep])
-        fg &= comp == keep
+        keep = sizes >= (np.inf if s.min_island_area is None else s.min_island_area)
+        keep[int(np.argmax(sizes))] = True
+        dropped = float(sizes[~keep].sum())
+        islands, island_area = int(keep.sum()) - 1, float(sizes[keep].sum() - sizes.max())
+        fg &= keep[np.maximum(comp, 0)] & (comp >= 0)
     filled = 0.0
     k, comp = _components(n, E, ~fg)
     if k > 0:
@@ -755,4 +763,4 @@ def _clean(V: np.ndarray, E: np.ndarray, fg: np.ndarray, area: np.ndarray, s: Se
     for _ in range(s.hem_smoothing):
         f = 0.5 * f + 0.5 * (A @ f) / deg
     f = np.where(np.abs(f - 0.5) < 1e-6, 0.5 + 1e-6, f)  # the level set passes through no vertex
-    return f, {"dropped_island_area_m2": round(dropped, 5), "filled_hole_area_m2": round(filled, 5)}
+    return f, {"dropped_island_area_m2": round(dropped, 5), "filled_hole_area_m2": round(filled, 5), "islands_kept": islands, "kept_island_area_m2": round(island_area, 5)}

@@ -279,7 +279,7 @@ def _run_fit(run: StageRun) -> dict[str, Any]:
     import shutil
 
     from pipeline.body.fit import FitError
-    from station.body import fit_scan_file
+    from station.body import FitAttemptError, fit_scan_file
 
     run.progress(0.0, "fitting the body model to the naked scan")
     names = {"1a": 0.1, "1": 0.3, "2": 0.6}
@@ -291,6 +291,15 @@ def _run_fit(run: StageRun) -> dict[str, Any]:
     body = run.out / "body"
     try:
         doc = fit_scan_file(run.inputs["scan"] / "scan.ply", body, progress=on_step)
+    except FitAttemptError as e:
+        # The job's folder is removed on failure: the attempt moves to the artifacts folder
+        # (run.out is artifacts/.staging/<job>), one per session, the newest kept.
+        kept = run.out.parent.parent / "fit-attempts" / f"session-{run.session_id}-layer-{run.layer}"
+        shutil.rmtree(kept, ignore_errors=True)
+        kept.parent.mkdir(parents=True, exist_ok=True)
+        shutil.move(str(e.attempt_dir), kept)
+        raise StageInputError(f"{e.reason} The best attempt (fitted.ply, fit.json with the residual per vertex) is kept in "
+                              f"fit-attempts/{kept.name}/ under the station's artifacts folder.") from None  # fmt: skip
     except FitError as e:
         raise StageInputError(str(e)) from None
     for f in body.iterdir():  # the artifact is the folder's files, flat
@@ -417,13 +426,23 @@ def _run_correct(run: StageRun) -> dict[str, Any]:
     try:
         doc = apply_correction_files(run.inputs["body"], base, base / "paint.npz", painted, layer_dir)
         paint = _repaint(base / "paint.npz", layer_dir, run.out)
+        outcome = _outcome(base / "paint.npz", painted, run.out / "paint.npz") | {"base_version": run.artifacts["garment"].get("version")}
     except errors as e:
         raise StageInputError(f"{type(e).__name__}: {e}".replace(str(run.out), "the layer")) from None
     _flatten(layer_dir, run.out)
     out = _layer_summary(doc, paint)
     out |= {"root_artifact_id": run.params["root_artifact_id"], "corrected_from": run.artifacts["garment"]["id"],
-            "correction": doc.get("correction", {}), "correction_artifact_id": run.artifacts["correction"]["id"]}  # fmt: skip
+            "correction": doc.get("correction", {}) | {"outcome": outcome}, "correction_artifact_id": run.artifacts["correction"]["id"]}  # fmt: skip
     return out
+
+
+def _outcome(base_paint: Path, painted, new_paint: Path) -> dict[str, Any]:
+    """pipeline.garments.remesh.correction_outcome of a correction: what was kept of the painting and why not the rest."""
+    from pipeline.garments.remesh import PaintMesh, correction_outcome
+    from pipeline.garments.segment import SegmentSettings
+
+    base, new = PaintMesh.load(base_paint), PaintMesh.load(new_paint)
+    return correction_outcome(base.faces, base.labels, painted, new.labels, SegmentSettings().min_hole_area)
 
 
 def _run_dress(run: StageRun) -> dict[str, Any]:
@@ -478,6 +497,7 @@ def _run_animate(run: StageRun) -> dict[str, Any]:
     """
     from pipeline.animation import SimSettings, save_animation
     from pipeline.animation.bake import animate, prepare, resample_motion
+    from pipeline.animation.export_gltf import write_preview
     from pipeline.body.model import BodyModel
     from pipeline.mocap import read_bvh, retarget
 
@@ -510,10 +530,14 @@ def _run_animate(run: StageRun) -> dict[str, Any]:
 
         run.progress(0.05 + 0.93 * k / len(modes), f"{mode}: {'warming the cloth up' if mode != 'lbs' and character.layers else 'skinning'} ({n} frames to bake)")
         anim = animate(character, poses, root, mode=mode, weighting=run.params["weights"], settings=settings, model=model, rig=rig, info=info, progress=on_frame)
-        save_animation(anim, run.out / mode, gltf=True)
+        # The glb is the browser's preview (quantised, within 1 mm, <= 5 MB per second); the
+        # full-resolution export comes from animation.npz with `station export`.
+        save_animation(anim, run.out / mode, gltf=False)
+        preview = write_preview(anim, run.out / mode / "animation.glb", name=character.name)
         m, t = anim.info.get("metrics", {}), anim.info["timings"]
         per_mode[mode] = {
             "files": {"glb": f"{mode}/animation.glb", "doc": f"{mode}/animation.json", "data": f"{mode}/animation.npz"},
+            "preview": {k: preview[k] for k in ("bytes", "mb_per_second", "frame_step", "frames", "position_error_max_m", "between_keys_error_max_m", "within_budget")},
             "ms_per_frame": round(t["ms_per_frame_median"], 2),
             **{key: m[key] for key in ("penetrating_fraction_max", "in_body_fraction_max", "behind_layer_fraction_max", "edge_strain_mean", "edge_strain_max") if key in m},
         }  # fmt: skip

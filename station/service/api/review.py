@@ -24,10 +24,10 @@ from fastapi import APIRouter, HTTPException
 from station.service import events
 from station.service.api.deps import IdPath, LayerPath, Reviewer, StationDep, Viewer, not_found
 from station.service.api.jobs_artifacts import artifact_out
-from station.service.api.schemas import (ArtifactOut, ScalarMeshOut, SegmentationApprove, SegmentationApproved, SegmentationOut,
-                                         SegmentationSubmit, SegmentationSubmitted)  # fmt: skip
+from station.service.api.schemas import (ArtifactOut, ScalarMeshOut, SegmentationApprove, SegmentationApproved, SegmentationOut, SegmentationReopen,
+                                         SegmentationReopened, SegmentationSubmit, SegmentationSubmitted)  # fmt: skip
 from station.service.db import utcnow
-from station.service.jobs import ACTIVE, artifact_dict, job_dict, plan_session, planned_layers, record_artifact, scan_dict
+from station.service.jobs import ACTIVE, artifact_dict, character_status, job_dict, plan_session, planned_layers, record_artifact, scan_dict
 from station.service.models import SCAN_LIVE, Artifact, Job, Scan, SubjectSession
 from station.service.stages import CORRECT, PlanContext, inputs_key
 from station.service.storage import UnsafePath
@@ -115,6 +115,12 @@ def _active_correction(db, scan: Scan) -> Job | None:
     return db.scalar(sa.select(Job).where(Job.kind == CORRECT.name, Job.scan_id == scan.id, Job.state.in_(ACTIVE)).order_by(Job.id.desc()).limit(1))
 
 
+def _outcome(garment: Artifact) -> dict | None:
+    """What a corrected version kept of the painting (``correction_outcome``, stored by the correct
+    job); None for an automatic extraction, or a correction made before the outcome was recorded."""
+    return ((garment.meta or {}).get("correction") or {}).get("outcome")
+
+
 def _versions(db, ctx: PlanContext, layer: int) -> list[int]:
     root = ctx.artifact("garment")
     if root is None:
@@ -139,7 +145,7 @@ def get_segmentation(session_id: IdPath, layer: LayerPath, st: StationDep, calle
             "state": "approved" if scan.state == "approved" else "extracting" if running is not None else "in_review",
             "scan_id": scan.id, "scan_version": scan.version, "garment_artifact_id": garment.id, "scan_artifact_id": scan_art.id if scan_art else None,
             "approved_version": approved.version if approved else None, "versions": _versions(db, ctx, layer),
-            "confidence": (garment.meta or {}).get("confidence"),
+            "confidence": (garment.meta or {}).get("confidence"), "correction": _outcome(garment),
         }  # fmt: skip
         g = garment
     paint = _paint_mesh(st, g)
@@ -230,6 +236,29 @@ def approve_segmentation(session_id: IdPath, layer: LayerPath, body: Segmentatio
     for j in new:
         st.queue.enqueue(j)
     return out
+
+
+@router.post("/sessions/{session_id}/layers/{layer}/segmentation/reopen", response_model=SegmentationReopened,
+             summary="Reopen an approved garment layer for review (painting and a new approval), without a re-scan")  # fmt: skip
+def reopen_segmentation(session_id: IdPath, layer: LayerPath, body: SegmentationReopen, st: StationDep, caller: Reviewer) -> dict:
+    """The approval is withdrawn and the approved version is in review again; nothing is deleted.
+    The layers above keep their approval until this layer is approved again: with the same
+    version they stand, with another they go back to review (their inputs changed).  Audited as
+    every change is, and published as ``scan.reopened`` with who and why."""
+    with st.db.write() as db:
+        scan, ctx, garment = _target(db, st.settings, session_id, layer)
+        if scan.state != "approved":
+            raise HTTPException(409, f"layer {layer} is {scan.state}, not approved: there is nothing to reopen (review it as it is)")
+        if body.version != garment.version:
+            raise HTTPException(409, f"version {garment.version} of layer {layer} is the approved one, not {body.version}: reload and reopen it")
+        was = {"approved_by": scan.approved_by, "approved_at": scan.approved_at.isoformat() if scan.approved_at else None}
+        scan.state, scan.approved_artifact_id, scan.approved_by, scan.approved_at = "in_review", None, None, None
+        db.flush()
+        above = [k for k in range(layer + 1, planned_layers(db, session_id) + 1) if ctx.approved_garment(k) is not None]
+        kept = newest_character(db, session_id) is not None
+        events.publish(db, "scan.reopened", {**scan_dict(scan), "garment_version": garment.version, "by": caller.actor, "reason": body.reason, "was": was,
+                                             "layers_above": above}, session_id)  # fmt: skip
+        return {"scan": scan_dict(scan), "version": garment.version, "layers_above": above, "character_kept": kept}
 
 
 @router.get("/sessions/{session_id}/layers/{layer}/clearance", response_model=ScalarMeshOut,
@@ -332,4 +361,7 @@ def character(session_id: IdPath, st: StationDep, caller: Viewer) -> dict:
         a = newest_character(db, session_id)
         if a is None:
             raise not_found(f"dressed character for session {session_id} yet: {no_character_reason(db, session_id)}")
+        status = character_status(db, st.settings, session_id)
+        if status["state"] != "current":  # the newest one stays readable as an artifact, not as the session's character
+            raise HTTPException(409, f"session {session_id}'s dressed character {status['reason']} (the out-of-date one is artifact {a.id})")
         return artifact_out(st, a)

@@ -104,7 +104,8 @@ class _In(_Checked):
 
 
 def _garment_names(v: list[str]) -> list[str]:
-    from pipeline.synth.garments import CATALOGUE
+    """Known garments in an order that can be worn (a coat outermost, ...), normalised."""
+    from pipeline.synth.garments import CATALOGUE, check_order
 
     out = []
     for g in v:
@@ -112,6 +113,7 @@ def _garment_names(v: list[str]) -> list[str]:
         if key not in CATALOGUE:
             raise ValueError(f"unknown garment {g!r}; choose from: {', '.join(CATALOGUE)}")
         out.append(key)
+    check_order(out)  # ValueError: why that stack cannot be worn
     return out
 
 
@@ -297,6 +299,27 @@ class SegmentationOut(BaseModel):
     approved_version: int | None
     versions: list[int] = Field(description="Every garment version of this scan: the extracted one, then each correction.")
     confidence: float | None = None
+    correction: CorrectionOutcome | None = Field(None, description="When this version is a reviewer's correction: what it kept of the painting, and why not the rest.")
+
+
+class CorrectionReverted(BaseModel):
+    kind: Literal["addition", "removal"]
+    vertices: int = Field(description="Paint vertices in this painted region.")
+    kept: int = Field(description="Of them, the ones the new version kept.")
+    reason: str = Field(description="Why the rest went, and what to paint instead.")
+
+
+class CorrectionOutcome(BaseModel):
+    """What a re-extraction kept of a painting, counted on the paint mesh against the version painted on."""
+
+    base_version: int | None = None
+    added: int = Field(description="Paint vertices painted garment that were not.")
+    added_kept: int
+    removed: int = Field(description="Paint vertices painted not garment that were.")
+    removed_kept: int
+    changed_unpainted: int = Field(description="Vertices not painted whose label changed (the hem smoothed beside a stroke).")
+    reverted: list[CorrectionReverted] = Field(description="Each painted region not kept in full, with the reason.")
+    min_piece_cm2: float = Field(description="A piece painted apart, or a hole painted inside, smaller than this is not kept, cm².")
 
 
 class SegmentationSubmit(_In):
@@ -312,6 +335,18 @@ class SegmentationSubmitted(BaseModel):
 
 class SegmentationApprove(_In):
     version: int = Field(ge=1, le=2**31 - 1, description="The garment version approved (GET's version).")
+
+
+class SegmentationReopen(_In):
+    version: int = Field(ge=1, le=2**31 - 1, description="The approved garment version being reopened (GET's version).")
+    reason: str = Field("", max_length=500, description="Why it goes back to review (kept in the event log).")
+
+
+class SegmentationReopened(BaseModel):
+    scan: ScanOut
+    version: int = Field(description="The version now in review again (the one that was approved).")
+    layers_above: list[int] = Field(description="Approved layers above, extracted on this one: approving another version sends them back to review.")
+    character_kept: bool = Field(description="True when a dressed character exists: it stays until every layer is approved again.")
 
 
 class SegmentationApproved(BaseModel):
@@ -371,11 +406,20 @@ class LayerSummary(BaseModel):
     versions: list[int] = Field(description="Every scan version of the layer.")
     artifacts: dict[str, ArtifactOut] = Field(description="kind -> artifact of the current scan; garment and segmentation name the version under review.")
     waiting_for_approval: list[int] = Field(description="Garment layers below whose approval this layer's extraction waits for.")
+    reopened: str | None = Field(None, description="Why this approved layer went back to processing and review (a layer below it was scanned or approved again), while it is not approved.")
+
+
+class CharacterStatus(BaseModel):
+    state: Literal["none", "current", "stale", "building"] = Field(description="current: made from the layers as they are; stale: a layer changed since (reason); building: its successor is being made.")
+    artifact: ArtifactOut | None = Field(description="The newest DressedCharacter, stale or not.")
+    reason: str | None = Field(description="Why it is stale, and what makes it current again.")
+    job: JobOut | None = Field(description="The dress job of the current layers, if there is one.")
 
 
 class SessionDetail(SessionOut):
     layers: list[LayerSummary]
-    character: ArtifactOut | None = Field(description="The newest DressedCharacter, once made.")
+    character: ArtifactOut | None = Field(description="The DressedCharacter of the layers as they are (None while the newest is stale: see character_status).")
+    character_status: CharacterStatus | None = Field(None, description="The newest DressedCharacter and whether it is current.")
 
 
 class CaptureStarted(BaseModel):
