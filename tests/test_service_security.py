@@ -476,6 +476,41 @@ def test_bombs_and_unreadable_frames_are_refused_at_upload(station, api):
     assert not list((st.settings["data_dir"] / "artifacts" / ".staging").glob("upload-*"))
 
 
+# --- (8) files at rest ---------------------------------------------------------------------------
+
+
+def test_files_at_rest_are_the_station_users_alone(station, api):
+    """After a Rotation upload is stored, every folder under the data directory (it, artifacts/,
+    staging, the stored rotation's folders) is 0700 and every file (station.db and its -wal and
+    -shm on SQLite, the queue's file, the lock files, the rotation's frames and manifest) 0600:
+    no group or other bit anywhere (os.stat), so another user of the booth PC reads no subject's
+    scan and no token hash."""
+    import stat
+
+    st, _ = station
+    sid = api.post("/sessions", json={"name": "files at rest"}).json()["id"]
+    r = api.post(f"/sessions/{sid}/rotations", params={"layer": 0}, content=_rotation_zip())
+    assert r.status_code == 201, r.text
+    data = st.settings["data_dir"]
+    seen, loose = {"dir": 0, "file": 0}, []
+    for p in [data, *data.rglob("*")]:
+        try:
+            m = p.lstat()
+        except FileNotFoundError:
+            continue  # a staging folder or WAL file removed meanwhile
+        if stat.S_ISLNK(m.st_mode):
+            continue
+        kind = "dir" if stat.S_ISDIR(m.st_mode) else "file"
+        seen[kind] += 1
+        if stat.S_IMODE(m.st_mode) != (0o700 if kind == "dir" else 0o600):
+            loose.append(f"{p.relative_to(data)}: {stat.S_IMODE(m.st_mode):o}")
+    assert not loose, loose
+    names = {p.name for p in data.iterdir()}
+    assert {"artifacts", "queue.db"} <= names and ("station.db" in names) == (st.backend == "sqlite"), names
+    rotations = [p for p in (data / "artifacts").rglob("*.png")]
+    assert rotations and seen["file"] >= 12 and seen["dir"] >= 5, (seen, rotations[:3])
+
+
 @pytest.fixture
 def fresh_station(tmp_path):
     """A station of its own (SQLite, max_concurrent_uploads = 1): the upload slots are one

@@ -38,7 +38,7 @@ from station.service.db import Database, migrate, utcnow
 from station.service.models import WorkerRecord
 from station.service.queue import JobQueue
 from station.service.settings import ServiceSettings
-from station.service.storage import ArtifactStore
+from station.service.storage import ArtifactStore, keep_private
 from station.service.webhooks import Dispatcher
 
 log = logging.getLogger("layerscan.daemon")
@@ -259,6 +259,7 @@ def serve(settings: ServiceSettings) -> None:
     from station.service.worker import configure_logging
 
     configure_logging(settings.log_level, "station")
+    keep_private()  # what the daemon and its children write is the station user's alone
     station = Station(settings)
     station.start()
     app = create_app(station)

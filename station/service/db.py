@@ -7,6 +7,9 @@ start, so two processes never deadlock upgrading a read lock), :meth:`Database.r
 deferred ones.  On PostgreSQL both are ordinary transactions; the job queue's claims are single
 conditional ``UPDATE`` statements, atomic on both.
 
+An SQLite file is its user's alone (0600, its folder 0700 when this makes it; SQLite gives its
+``-wal`` and ``-shm`` files the database's mode), whatever the umask.
+
 Migrations are Alembic's (``station/service/migrations``), run by :func:`migrate` from the
 daemon and the workers at start: serialised by an advisory lock on PostgreSQL and by a lock
 file beside the SQLite database, so several processes starting at once migrate once.
@@ -53,12 +56,26 @@ class UTCDateTime(sa.types.TypeDecorator):
         return value.replace(tzinfo=dt.timezone.utc)
 
 
+def _private_file(path: Path) -> None:
+    """Create ``path`` (and a missing folder, 0700) as 0600 before SQLite opens it, and take
+    group and other access from one made before (by an older version, under a looser umask)."""
+    import os
+
+    if not path.parent.is_dir():
+        path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+    os.close(os.open(path, os.O_CREAT | os.O_WRONLY, 0o600))
+    for p in (path, path.with_name(path.name + "-wal"), path.with_name(path.name + "-shm")):
+        with contextlib.suppress(FileNotFoundError):
+            if p.stat().st_mode & 0o077:
+                os.chmod(p, 0o600)
+
+
 def create_engine(url: str, echo: bool = False) -> sa.Engine:
     """An engine for ``url``; SQLite files get WAL, foreign keys, a busy timeout and explicit BEGINs."""
     u = make_url(url)
     if u.get_backend_name() == "sqlite":
         if u.database and u.database != ":memory:":
-            Path(u.database).parent.mkdir(parents=True, exist_ok=True)
+            _private_file(Path(u.database))
         engine = sa.create_engine(url, echo=echo, connect_args={"timeout": 30, "check_same_thread": False}, pool_size=20, max_overflow=20)
 
         @event.listens_for(engine, "connect")
@@ -139,7 +156,9 @@ def _migration_lock(db: Database) -> Iterator[None]:
     if db.is_sqlite:
         path = Path(make_url(db.url).database or "station.db")
         lock = path.with_name(path.name + ".migrate.lock")
-        with open(lock, "w") as fh:
+        import os
+
+        with open(os.open(lock, os.O_CREAT | os.O_WRONLY, 0o600), "w") as fh:
             fcntl.flock(fh, fcntl.LOCK_EX)
             try:
                 yield

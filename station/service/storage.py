@@ -10,6 +10,11 @@ the file> NUL <size> LF``.  Producing a folder always happens in staging; :meth:
 hashes it and renames it into place (or drops it if an identical folder is already there), so a
 crash leaves at most a staging folder, which :meth:`ArtifactStore.clean_staging` removes.
 
+At rest, everything is the station user's alone: the store's folders are 0700 and its files
+0600 whatever wrote them (:meth:`ArtifactStore.ingest` sets the modes of each folder it takes in),
+and the station's processes run with :func:`keep_private`'s umask, so what they write before an
+ingest (staging, the queue, spools) is private too.
+
 Paths from requests: :meth:`ArtifactStore.member` turns an artifact's relative path plus a member
 name from a URL into a file, refusing anything that is absolute, climbs with ``..``, holds a NUL
 or backslash, is hidden, or resolves (through a symlink) outside the artifact's folder.
@@ -40,6 +45,31 @@ MEDIA_TYPES = {
     ".bvh": "application/octet-stream",
     ".txt": "text/plain",
 }
+
+
+PRIVATE_UMASK = 0o077  # files 0600, folders 0700
+PRIVATE_FILE, PRIVATE_DIR = 0o600, 0o700
+
+
+def keep_private() -> int:
+    """Give this process the umask under which what it creates is its user's alone (the daemon
+    and the workers call it first: subjects' scans are personal data); returns the one before."""
+    return os.umask(PRIVATE_UMASK)
+
+
+def make_private(root: Path) -> None:
+    """Folders under ``root`` (and it) 0700, files 0600; symbolic links are left alone (an
+    artifact holds none: :func:`folder_hash` refuses them)."""
+    os.chmod(root, PRIVATE_DIR)
+    for dirpath, dirnames, filenames in os.walk(root):
+        for name in dirnames:
+            p = os.path.join(dirpath, name)
+            if not os.path.islink(p):
+                os.chmod(p, PRIVATE_DIR)
+        for name in filenames:
+            p = os.path.join(dirpath, name)
+            if not os.path.islink(p):
+                os.chmod(p, PRIVATE_FILE)
 
 
 class UnsafePath(ValueError):
@@ -117,7 +147,9 @@ class ArtifactStore:
     def __init__(self, root: str | Path):
         self.root = Path(root).resolve()
         self.staging_root = self.root / ".staging"
-        self.staging_root.mkdir(parents=True, exist_ok=True)
+        self.staging_root.mkdir(parents=True, exist_ok=True, mode=PRIVATE_DIR)
+        for p in (self.root, self.staging_root):
+            os.chmod(p, PRIVATE_DIR)  # also a store made by an older version, or under a looser umask
 
     def staging(self, label: str) -> Path:
         """A new, empty staging folder whose name starts with ``label-``."""
@@ -138,7 +170,9 @@ class ArtifactStore:
             raise ValueError(f"{folder}: an artifact needs at least one file")
         rel = f"{kind}/{digest[:2]}/{digest}"
         final = self.root / rel
-        final.parent.mkdir(parents=True, exist_ok=True)
+        make_private(folder)  # files copied in keep their source's mode (shutil.copy2): not here
+        for p in (final.parent.parent, final.parent):
+            p.mkdir(exist_ok=True, mode=PRIVATE_DIR)
         if final.exists():
             shutil.rmtree(folder, ignore_errors=True)
         else:

@@ -25,7 +25,7 @@ from station.service.jobs import JobContext, job_dict, reap
 from station.service.models import Job, WorkerRecord
 from station.service.queue import JobQueue, bind_worker
 from station.service.settings import ServiceSettings, load_settings
-from station.service.storage import ArtifactStore
+from station.service.storage import ArtifactStore, keep_private
 
 log = logging.getLogger("layerscan.worker")
 
@@ -73,6 +73,7 @@ def release_jobs(db: Database, owner: str, state: str = "stopped", why: str | No
 def run_worker(settings: ServiceSettings, threads: int | None = None) -> None:
     """Run jobs until SIGINT/SIGTERM (must be called from the main thread)."""
     configure_logging(settings.log_level, "worker")
+    keep_private()  # the artifacts it writes are the station user's alone
     db = Database(settings.resolved_database_url)
     migrate(db)
     store = ArtifactStore(settings.artifacts_dir)
