@@ -4,9 +4,22 @@
 
     BODY_DIR/rigged.glb     the scan, skinned to the fitted skeleton (glTF 2.0 binary)
     BODY_DIR/rigged.npz     the RiggedBody (pipeline.body.rig), for posing and the garment stages
-    BODY_DIR/fitted.ply     the fitted model surface M(beta*, theta*) in the scan frame
+    BODY_DIR/fitted.ply     the fitted model surface M(beta*, theta*) in the INPUT's own frame and
+                            units (to overlay on the scan in any tool), vertex colours from its
+                            distance to the scan (green 0 mm .. red 50 mm and more)
     BODY_DIR/fit.json       coefficients, joint angles, joint positions, residuals, measurements,
-                            timings, what was converted on the way in
+                            timings, what was converted on the way in (``frames``)
+
+Frames: the fit, ``rigged.glb``, ``rigged.npz`` and the joints and ``global_transform`` of
+``fit.json`` are in the fit frame (metres, +Y up: the input after the unit and up-axis conversion of
+``pipeline.body.fit.prepare_scan``); ``fit.json["frames"]`` holds ``fit_from_input`` (4, 4) and its
+inverse ``input_from_fit``, which maps the fit frame back to the input's (``fitted.ply`` is written
+through it).
+
+When the fit refuses (residuals too large for a person) the folder holds the best attempt instead:
+``fitted.ply`` and ``fit.json`` of kind ``layerscan.fit-attempt`` with ``status`` "refused", the
+``reason``, the residuals and ``vertex_residual_mm`` (one distance per fitted vertex), and
+:class:`FitAttemptError` says where it is.
 
 A scan given as a point cloud (no faces) is rigged through the fitted model surface instead: the
 rigged mesh is then the fitted body, which ``fit.json`` says.
@@ -22,13 +35,23 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from pipeline.body.fit import FitError, FitSettings, fit_body, prepare_scan
+from pipeline.body.fit import FitError, FitRefused, FitResult, FitSettings, fit_body, prepare_scan
 from pipeline.body.gltf import write_skinned_glb
 from pipeline.body.model import BodyModel
 from pipeline.body.rig import RiggedBody, rig_scan
 from pipeline.folders import file_sha256, staged_folder
 
 BODY_KIND = "layerscan.body"
+ATTEMPT_KIND = "layerscan.fit-attempt"
+
+
+class FitAttemptError(FitError):
+    """The fit refused the scan and left its best attempt in ``attempt_dir`` (the message says so)."""
+
+    def __init__(self, message: str, attempt_dir: Path, reason: str):
+        super().__init__(message)
+        self.attempt_dir = attempt_dir
+        self.reason = reason
 
 
 def read_scan_file(path: str | Path) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None, np.ndarray | None]:
@@ -78,7 +101,8 @@ def fit_scan_file(
     """Fit, rig, measure and export one naked scan; returns the ``fit.json`` document.
 
     Raises:
-        FitError: unreadable input, wrong units/axes that cannot be converted, or not a person.
+        FitError: unreadable input, or wrong units/axes that cannot be converted (nothing written).
+        FitAttemptError: the fit refused the scan; its best attempt is in ``out_dir``.
     """
     scan_path, out_dir = Path(scan_path), Path(out_dir)
     model = model or BodyModel.load()
@@ -88,7 +112,18 @@ def fit_scan_file(
     if faces is not None:
         mesh = trimesh.Trimesh(points, faces, process=False)
         normals = np.asarray(mesh.vertex_normals)
-    fit = fit_body(points, normals, model, settings, progress=progress)
+    frames = _frames(to_metres, warnings)
+    inputs = {"path": str(scan_path), "sha256": file_sha256(scan_path), "points": int(len(points)), "faces": 0 if faces is None else int(len(faces))}
+    try:
+        fit = fit_body(points, normals, model, settings, progress=progress)
+    except FitRefused as e:
+        write_attempt_dir(out_dir, e.attempt, model, {"input": inputs, "frames": frames, "warnings": warnings}, e.reason)
+        raise FitAttemptError(
+            f"{e} The best attempt is in {out_dir}: fitted.ply (the fitted body in the scan's frame, coloured by its distance "
+            "to the scan) and fit.json (the reason, the residuals, the distance per vertex).",
+            out_dir,
+            e.reason,
+        ) from None
     t0 = time.perf_counter()
     if faces is not None:
         rigged = rig_scan(points, faces, fit, model, colors)
@@ -106,9 +141,9 @@ def fit_scan_file(
     doc = {
         "kind": BODY_KIND,
         "version": 1,
-        "input": {"path": str(scan_path), "sha256": file_sha256(scan_path), "points": int(len(points)),
-                  "faces": 0 if faces is None else int(len(faces)), "to_metres_y_up": to_metres.round(6).tolist()},  # fmt: skip
-        "units": "metres, the scan's frame after conversion (+Y up)",
+        "input": inputs | {"to_metres_y_up": to_metres.round(6).tolist()},
+        "units": "metres, the scan's frame after conversion (+Y up); fitted.ply is in the input's own frame and units",
+        "frames": frames,
         "model": model.provenance.get("source", "layerscan body model"),
         "betas": np.round(fit.betas, 6).tolist(),
         "pose_axis_angle": {n: np.round(fit.pose[j], 6).tolist() for j, n in enumerate(model.joint_names)},
@@ -123,12 +158,73 @@ def fit_scan_file(
         "rig_seconds": round(rig_seconds, 3),
         "warnings": warnings + fit.warnings,
     }
-    write_body_dir(out_dir, rigged, fit.vertices, model.faces, doc)
+    write_body_dir(out_dir, rigged, _to_input(fit.vertices, to_metres), model.faces, doc, fit.vertex_residuals)
     return doc
 
 
-def write_body_dir(out_dir: Path, rigged: RiggedBody, fitted_vertices: np.ndarray, fitted_faces: np.ndarray, doc: dict) -> None:
-    """Write BODY_DIR atomically (see the module docstring)."""
+def _frames(fit_from_input: np.ndarray, warnings: list[str]) -> dict:
+    """The ``frames`` record of fit.json: the conversion applied to the input and its inverse."""
+    return {
+        "fit_frame": "metres, +Y up: the input after conversion (the fit, rigged.glb, rigged.npz, joints, global_transform)",
+        "fitted_ply": "the input's own frame and units",
+        "fit_from_input": np.round(fit_from_input, 9).tolist(),
+        "input_from_fit": np.round(np.linalg.inv(fit_from_input), 9).tolist(),
+        "conversions": [w for w in warnings if "converted" in w or "turned" in w] or ["none: the input is in metres, +Y up"],
+    }
+
+
+def _to_input(vertices: np.ndarray, fit_from_input: np.ndarray) -> np.ndarray:
+    """(V, 3) fit-frame vertices mapped back into the input's frame and units."""
+    T = np.linalg.inv(fit_from_input)
+    return vertices @ T[:3, :3].T + T[:3, 3]
+
+
+def _residual_colours(residuals_m: np.ndarray | None, n: int) -> np.ndarray:
+    """(V, 4) uint8 vertex colours: green at 0 mm to red at 50 mm and more (grey without residuals)."""
+    if residuals_m is None:
+        return np.tile(np.array([200, 200, 200, 255], np.uint8), (n, 1))
+    a = np.clip(np.asarray(residuals_m, np.float64) / 0.05, 0.0, 1.0)
+    return np.stack([255 * a, 255 * (1 - a), 40 + 0 * a, 255 + 0 * a], axis=1).astype(np.uint8)
+
+
+def _write_fitted_ply(path: Path, vertices: np.ndarray, faces: np.ndarray, residuals_m: np.ndarray | None) -> None:
+    mesh = trimesh.Trimesh(vertices, faces, vertex_colors=_residual_colours(residuals_m, len(vertices)), process=False)
+    mesh.export(path)
+
+
+def write_attempt_dir(out_dir: Path, attempt: FitResult, model: BodyModel, meta: dict, reason: str) -> dict:
+    """Write a refused fit's best attempt to ``out_dir`` atomically: ``fitted.ply`` (input frame) and
+    ``fit.json`` (kind ``layerscan.fit-attempt``).  ``meta`` holds ``input``, ``frames`` (from
+    :func:`_frames`) and ``warnings``.  Returns the document."""
+    fit_from_input = np.asarray(meta["frames"]["fit_from_input"], np.float64)
+    doc = {
+        "kind": ATTEMPT_KIND,
+        "version": 1,
+        "status": "refused",
+        "reason": reason,
+        "input": meta["input"],
+        "frames": meta["frames"],
+        "model": model.provenance.get("source", "layerscan body model"),
+        "betas": np.round(attempt.betas, 6).tolist(),
+        "pose_axis_angle": {n: np.round(attempt.pose[j], 6).tolist() for j, n in enumerate(model.joint_names)},
+        "global_transform": np.round(attempt.global_transform, 6).tolist(),
+        "joints": {n: np.round(attempt.joints[j], 6).tolist() for j, n in enumerate(model.joint_names)},
+        "residuals": attempt.residuals,
+        "vertex_residual_mm": np.round(np.asarray(attempt.vertex_residuals, np.float64) * 1000.0, 1).tolist(),
+        "stages": attempt.stages,
+        "fit_seconds": round(attempt.seconds, 3),
+        "warnings": meta["warnings"] + attempt.warnings,
+    }
+    with staged_folder(out_dir, "fit.json", "body") as tmp:
+        _write_fitted_ply(tmp / "fitted.ply", _to_input(attempt.vertices, fit_from_input), model.faces, attempt.vertex_residuals)
+        (tmp / "fit.json").write_text(json.dumps(doc, indent=1) + "\n")
+    return doc
+
+
+def write_body_dir(out_dir: Path, rigged: RiggedBody, fitted_vertices: np.ndarray, fitted_faces: np.ndarray, doc: dict,
+                   vertex_residuals: np.ndarray | None = None) -> None:  # fmt: skip
+    """Write BODY_DIR atomically (see the module docstring); ``fitted_vertices`` (V, 3) in the input's frame,
+    ``vertex_residuals`` (V,) metres colour them."""
     out_dir = Path(out_dir)
     with staged_folder(out_dir, "fit.json", "body") as tmp:
         rigged.save(tmp / "rigged.npz")
@@ -137,7 +233,7 @@ def write_body_dir(out_dir: Path, rigged: RiggedBody, fitted_vertices: np.ndarra
             parents=rigged.parents, joint_positions=rigged.joint_positions, joint_rotations=rigged.joint_rotations,
             skin_indices=rigged.skin_indices, skin_weights=rigged.skin_weights, vertex_colors=rigged.colors, name="rigged_scan",
         )  # fmt: skip
-        trimesh.Trimesh(fitted_vertices, fitted_faces, process=False).export(tmp / "fitted.ply")
+        _write_fitted_ply(tmp / "fitted.ply", fitted_vertices, fitted_faces, vertex_residuals)
         (tmp / "fit.json").write_text(json.dumps(doc, indent=1) + "\n")
 
 
@@ -148,6 +244,8 @@ def load_body_dir(body_dir: str | Path) -> tuple[RiggedBody, dict]:
     if not doc_path.exists():
         raise FileNotFoundError(f"{body_dir} is not a body folder (no fit.json); make one with `station fit SCAN.ply --out {body_dir}`")
     doc = json.loads(doc_path.read_text())
+    if doc.get("kind") == ATTEMPT_KIND:
+        raise ValueError(f"{body_dir} holds a refused fit's attempt, not a body: {doc.get('reason')} (see fitted.ply and fit.json there)")
     if doc.get("kind") != BODY_KIND:
         raise ValueError(f"{doc_path} is not a Layerscan body (kind {doc.get('kind')!r})")
     return RiggedBody.load(body_dir / "rigged.npz"), doc

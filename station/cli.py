@@ -278,7 +278,7 @@ def fuse(
 @app.command()
 def fit(
     scan: Annotated[Path, typer.Argument(exists=True, dir_okay=False, help="The naked scan: a mesh or point cloud (PLY, OBJ, STL...), metres, +Y up (millimetres/centimetres and Z-up are detected and converted with a warning).")],
-    out: Annotated[Path, typer.Option(help="Body folder to write: rigged.glb, rigged.npz, fitted.ply, fit.json.")],
+    out: Annotated[Path, typer.Option(help="Body folder to write: rigged.glb, rigged.npz, fitted.ply (in the scan's own frame and units), fit.json. When the fit refuses the scan, the best attempt (fitted.ply, fit.json with the reason and the residual per vertex) is left here and the command exits 1.")],
 ) -> None:
     """Fit the body model to a naked scan (shape and joint angles, Eq. 4), rig the scan with it, measure the body."""
     from pipeline.body.fit import FitError

@@ -22,6 +22,7 @@ from pipeline.body.rig import RiggedBody, compose_pose, rig_scan
 from pipeline.synth.raw_scan import make_raw_scan
 from pipeline.synth.subject import make_subject, write_subject
 from station.bench import _posed_distance_mm, evaluate_fit
+from station.body import load_body_dir
 
 
 @pytest.fixture(scope="module")
@@ -161,6 +162,12 @@ def test_prepare_scan_detects_units_and_up_axis(model):
     assert any("Z-up" in s for s in w)
     np.testing.assert_allclose(p, r.points, atol=1e-9)
     np.testing.assert_allclose(p, (np.c_[zup, np.ones(len(zup))] @ T.T)[:, :3], atol=1e-9)
+    # fitted.ply goes back through the inverse: into the input's frame and units.
+    from station.body import _to_input
+
+    mm_zup = zup * 1000.0
+    p, T, w = prepare_scan(mm_zup)
+    np.testing.assert_allclose(_to_input(p, T), mm_zup, atol=1e-6)
 
 
 @pytest.mark.parametrize(
@@ -178,13 +185,32 @@ def test_prepare_scan_refuses_what_no_person_is(points, message):
 
 
 @pytest.mark.slow
-def test_a_box_is_not_a_person(model):
-    """A 1.7 m box, tall as a person: the fit fails from its residuals instead of returning a body."""
-    box = trimesh.creation.box(extents=(0.5, 1.7, 0.3))
-    box.apply_translation((0, 0.85, 0))
-    pts, face = trimesh.sample.sample_surface(box, 20000, seed=0)
-    with pytest.raises(FitError, match="does not fit this scan"):
-        fit_body(pts, box.face_normals[face], model)
+def test_a_box_is_not_a_person_and_its_attempt_is_left(model, tmp_path):
+    """A 1.7 m box, tall as a person, in millimetres and Z-up: `station fit` refuses it from its
+    residuals, exits 1 naming where the attempt is, and leaves fitted.ply (in the input's own frame
+    and units) and fit.json (the reason, the residual per vertex, the conversions)."""
+    box = trimesh.creation.box(extents=(500.0, 300.0, 1700.0)).subdivide_to_size(40.0)
+    box.apply_translation((200.0, -100.0, 850.0))
+    path = tmp_path / "box_mm_zup.ply"
+    box.export(path)
+    out = tmp_path / "body"
+    r = _run("fit", str(path), "--out", str(out))
+    assert r.returncode == 1, r.stderr
+    assert "does not fit this scan" in r.stderr and f"best attempt is in {out}" in r.stderr, r.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["fit.json", "fitted.ply"]
+    doc = json.loads((out / "fit.json").read_text())
+    assert doc["kind"] == "layerscan.fit-attempt" and doc["status"] == "refused"
+    assert doc["reason"].startswith("the body model does not fit this scan")
+    assert len(doc["vertex_residual_mm"]) == model.n_vertices
+    assert np.percentile(doc["vertex_residual_mm"], 90) > 30.0  # the attempt shows where it misses
+    assert any("millimetres" in c for c in doc["frames"]["conversions"]) and any("Z-up" in c for c in doc["frames"]["conversions"])
+    fitted = trimesh.load(out / "fitted.ply", process=False)
+    lo, hi = fitted.bounds
+    # In the input's frame: millimetres, standing along +Z over the box's footprint.
+    assert 1500.0 < hi[2] - lo[2] < 1900.0 and abs(lo[2]) < 100.0, fitted.bounds
+    assert np.linalg.norm(fitted.bounds.mean(0)[:2] - (200.0, -100.0)) < 150.0, fitted.bounds
+    with pytest.raises(ValueError, match="refused fit's attempt"):
+        load_body_dir(out)
 
 
 def _check_glb_in_tools(path, n_vertices, n_joints):

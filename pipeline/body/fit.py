@@ -60,6 +60,21 @@ class FitError(ValueError):
     """The scan cannot be fitted: wrong units or axes, too few points, or not a person.  The message says why and what to do."""
 
 
+class FitRefused(FitError):
+    """The fit ran but its result is not a person on this scan (residuals too large).
+
+    Attributes:
+        attempt: the best :class:`FitResult` found, with its residuals, so the operator can see
+            what went wrong (``station.body`` writes it as the attempt folder).
+        reason: the message without advice, one line.
+    """
+
+    def __init__(self, message: str, attempt: FitResult):
+        super().__init__(message)
+        self.attempt = attempt
+        self.reason = message
+
+
 MAJOR_JOINTS = (
     "spine_01", "spine_02", "clavicle_l", "clavicle_r", "upperarm_l", "upperarm_r", "lowerarm_l", "lowerarm_r",
     "thigh_l", "thigh_r", "calf_l", "calf_r",
@@ -138,6 +153,7 @@ class FitResult:
         seconds: total fitting time (wall clock).
         cpu_seconds: the CPU time this process spent on it (all threads): on a shared, busy machine
             a truer figure of the work than the wall clock.
+        vertex_residuals: (V,) float32 distance from each fitted vertex to the closest scan point, metres.
     """
 
     betas: np.ndarray
@@ -150,6 +166,7 @@ class FitResult:
     warnings: list[str]
     seconds: float
     cpu_seconds: float = 0.0
+    vertex_residuals: np.ndarray | None = None
 
 
 # ---- input checks and the coarse placement ---------------------------------------------------
@@ -624,20 +641,23 @@ def _finish(state, model, pts, nrm, s, stages, warnings, t0) -> FitResult:
     T[:3, :3], T[:3, 3] = Rg, t
     verts, joints = model.posed(betas, pose, T)
     residuals = fit_residuals(verts, model.faces, pts, nrm, s)
-    elapsed = time.perf_counter() - t0[0]
+    per_vertex, _ = scipy.spatial.cKDTree(pts).query(verts, workers=2)
+    if np.any(np.abs(betas) > 3.5):
+        warnings.append(f"shape coefficients up to {np.abs(betas).max():.1f} sigma: an unusual body, or a scan that is not a naked person")
+    result = FitResult(
+        betas=betas, pose=pose, global_transform=T, vertices=verts, joints=joints, residuals=residuals, stages=stages,
+        warnings=warnings, seconds=time.perf_counter() - t0[0], cpu_seconds=time.process_time() - t0[1],
+        vertex_residuals=per_vertex.astype(np.float32),
+    )  # fmt: skip
     if residuals["scan_to_model_p90_mm"] > s.max_residual_p90_mm or residuals["scan_within_20mm"] < s.min_inliers:
-        raise FitError(
+        raise FitRefused(
             "the body model does not fit this scan: "
             f"90% of scan points lie within {residuals['scan_to_model_p90_mm']:.1f} mm of the fitted body "
             f"(a person fits within {s.max_residual_p90_mm:.0f} mm), only {100 * residuals['scan_within_20mm']:.1f}% within 20 mm "
-            f"(a person: >= {100 * s.min_inliers:.0f}%). Is it a single standing person, in metres, +Y up, feet on the floor?"
+            f"(a person: >= {100 * s.min_inliers:.0f}%). Is it a single standing person, in metres, +Y up?",
+            result,
         )
-    if np.any(np.abs(betas) > 3.5):
-        warnings.append(f"shape coefficients up to {np.abs(betas).max():.1f} sigma: an unusual body, or a scan that is not a naked person")
-    return FitResult(
-        betas=betas, pose=pose, global_transform=T, vertices=verts, joints=joints,
-        residuals=residuals, stages=stages, warnings=warnings, seconds=elapsed, cpu_seconds=time.process_time() - t0[1],
-    )  # fmt: skip
+    return result
 
 
 def fit_residuals(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, normals: np.ndarray, settings: FitSettings = FitSettings()) -> dict:
