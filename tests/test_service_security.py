@@ -295,10 +295,13 @@ class _Receivers:
         import http.server
 
         got = self.got = []
+        raw = self.raw = []  # (headers, body) as they came
 
         class Ok(http.server.BaseHTTPRequestHandler):
             def do_POST(self):
-                got.append((time.monotonic(), json.loads(self.rfile.read(int(self.headers["content-length"])))))
+                body = self.rfile.read(int(self.headers["content-length"]))
+                raw.append(({k.lower(): v for k, v in self.headers.items()}, body))
+                got.append((time.monotonic(), json.loads(body)))
                 self.send_response(204)
                 self.end_headers()
 
@@ -364,6 +367,93 @@ def test_a_dead_receiver_delays_no_other_and_failures_look_alike(station, api):
             api.delete(f"/webhooks/{wid}")
         rx.close()
 
+
+def _stored_secrets(st) -> dict[int, str]:
+    """The webhooks' secret column as the database holds it."""
+    import sqlalchemy as sa
+
+    from station.service.db import Database
+    from station.service.settings import load_settings
+
+    db = Database(load_settings(data_dir=st.settings["data_dir"], database_url=st.settings.get("database_url")).resolved_database_url)
+    try:
+        with db.read() as s:
+            return dict(s.execute(sa.text("SELECT id, secret FROM webhooks")).all())
+    finally:
+        db.dispose()
+
+
+def test_webhook_secrets_are_sealed_and_shown_only_at_registration(station, api):
+    """A webhook registered with a known secret: the registration's answer has it and nothing after
+    does (the list, its deliveries, /system, the audit log, its deletion's answer); the database
+    holds it sealed (v1:..., opened by the station key beside it, which is 0600; on SQLite the
+    secret is nowhere in station.db or its WAL); a delivery is still signed with it (the receiver's
+    HMAC-SHA256 of the body matches)."""
+    import hashlib
+    import hmac
+    import secrets
+    import stat
+
+    from station.service.webhooks import SecretBox
+
+    st, _ = station
+    rx = _Receivers()
+    secret = "sealed-" + secrets.token_hex(20)
+    try:
+        r = api.post("/webhooks", json={"url": f"http://127.0.0.1:{RECEIVERS[0]}/signed", "secret": secret, "event_types": ["session.created"]})
+        assert r.status_code == 201 and r.json()["secret"] == secret, r.text
+        wid = r.json()["id"]
+        name = f"signed delivery {st.backend}"
+        assert api.post("/sessions", json={"name": name}).status_code == 201
+        got = wait_for(lambda: [x for x in rx.raw if json.loads(x[1])["data"].get("name") == name] or None, 20, "the signed delivery")
+        headers, body = got[0]
+        assert headers["x-layerscan-signature"] == "sha256=" + hmac.new(secret.encode(), body, hashlib.sha256).hexdigest()
+        shown = json.dumps([api.get("/webhooks", params={"limit": 500}).json(), api.get(f"/webhooks/{wid}/deliveries").json(), api.get("/system").json(),
+                            api.get("/audit", params={"limit": 500}).json()])  # fmt: skip
+        assert secret not in shown and secret[7:23] not in shown
+        stored = _stored_secrets(st)[wid]
+        assert stored.startswith("v1:") and secret not in stored and secret[7:23] not in stored
+        key = st.settings["data_dir"] / "station.key"
+        assert stat.S_IMODE(key.stat().st_mode) == 0o600 and SecretBox(key).unseal(stored) == secret
+        if st.backend == "sqlite":
+            for f in st.settings["data_dir"].glob("station.db*"):
+                assert secret.encode() not in f.read_bytes(), f
+        gone = api.delete(f"/webhooks/{wid}")
+        assert gone.status_code == 200 and secret not in gone.text
+    finally:
+        rx.close()
+
+
+def test_secrets_stored_in_the_clear_are_sealed_and_a_wrong_key_opens_nothing(tmp_path):
+    """A secret an earlier version stored as it was is sealed when the dispatcher starts (and still
+    signs until then); a sealed value altered by one character, or opened with another station's
+    key, is refused (SecretUnreadable), never read as some other secret; two boxes on one key file
+    share its key (the first makes it, 0600)."""
+    import sqlalchemy as sa
+
+    from station.service.db import Database, migrate
+    from station.service.models import Webhook
+    from station.service.webhooks import SecretBox, SecretUnreadable, seal_stored_secrets
+
+    db = Database(f"sqlite:///{tmp_path / 'station.db'}")
+    migrate(db)
+    with db.write() as s:
+        s.add_all([Webhook(url="http://receiver.example/a", secret="k" * 32), Webhook(url="http://receiver.example/b", secret="é" * 128)])
+    box, again = SecretBox(tmp_path / "station.key"), SecretBox(tmp_path / "station.key")
+    assert oct((tmp_path / "station.key").stat().st_mode & 0o777) == "0o600"
+    assert seal_stored_secrets(db, box) == 2 and seal_stored_secrets(db, box) == 0
+    with db.read() as s:
+        sealed = [w.secret for w in s.scalars(sa.select(Webhook).order_by(Webhook.id))]
+    assert [again.unseal(x) for x in sealed] == ["k" * 32, "é" * 128] and all("kkkk" not in x and "é" not in x for x in sealed)
+    other = SecretBox(tmp_path / "other.key")
+    mid = len(sealed[0]) // 2  # inside the ciphertext: still valid base64, the tag no longer matches
+    for bad in (sealed[0][:mid] + ("A" if sealed[0][mid] != "A" else "B") + sealed[0][mid + 1:], sealed[0][:20], "v1:", "v1:!!!!", "k" * 32):
+        with pytest.raises(SecretUnreadable):
+            box.unseal(bad)
+    with pytest.raises(SecretUnreadable):
+        other.unseal(sealed[0])
+    assert box.seal("same") != box.seal("same")  # a fresh nonce each time
+    db.dispose()
 
 # --- (2) Rotation manifests: frame paths ---------------------------------------------------------
 

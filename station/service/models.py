@@ -224,7 +224,10 @@ class Webhook(Base):
 
     id: Mapped[int] = mapped_column(primary_key=True)
     url: Mapped[str] = mapped_column(sa.String(1000))
-    secret: Mapped[str] = mapped_column(sa.String(128))
+    # Sealed (station.service.webhooks.SecretBox): up to about 730 characters for a 128-character
+    # secret.  SQLite does not enforce a VARCHAR's length, and widening it there would rewrite the
+    # table (cascading to its deliveries), so it stays as it was made there.
+    secret: Mapped[str] = mapped_column(sa.String(1000).with_variant(sa.String(128), "sqlite"))
     event_types: Mapped[list[Any]] = mapped_column(default=list)  # prefixes; empty = all
     active: Mapped[bool] = mapped_column(default=True)
     last_event_id: Mapped[int] = mapped_column(default=0)

@@ -10,6 +10,7 @@ Every field can be set, highest priority first, by:
 The embedded defaults put everything under ``data_dir``::
 
     data_dir/station.db        metadata (SQLite, WAL)
+    data_dir/station.key       the key that seals webhook secrets in the database (secret_key_file)
     data_dir/queue.db          the Huey job queue (SQLite storage)
     data_dir/artifacts/        the artifact store (write-once, content-addressed folders)
     data_dir/virtual_subject/  the virtual subject, when ``camera = "virtual"``
@@ -96,14 +97,15 @@ class ServiceSettings(BaseSettings):
     # Webhooks.
     webhook_timeout: float = Field(5.0, gt=0, le=60, description="Seconds to wait for a webhook receiver (connecting: at most 2 of them); each receiver has a queue of its own, so a slow one delays no other.")
     webhook_max_attempts: int = Field(8, ge=1, description="Deliveries tried before one is given up.")
+    secret_key_file: Path | None = Field(None, description="The station key that seals the webhook secrets in the database (made at first start, 0600); default DATA_DIR/station.key, beside station.db. Keep it out of the database's backups (a backup with both opens the secrets); lost, webhooks must be registered again.")
     webhook_allow: list[str] = Field(default_factory=list, description="Webhook targets allowed although they are loopback, private, link-local or otherwise internal: host names, addresses or CIDRs (10.0.0.0/8), each optionally with :PORT. Empty: only public addresses.")
 
     log_level: str = Field("info", description="debug, info, warning or error.")
 
-    @field_validator("data_dir", "mocap_dir")
+    @field_validator("data_dir", "mocap_dir", "secret_key_file")
     @classmethod
-    def _absolute(cls, v: Path) -> Path:
-        return Path(os.path.abspath(os.path.expanduser(v)))
+    def _absolute(cls, v: Path | None) -> Path | None:
+        return None if v is None else Path(os.path.abspath(os.path.expanduser(v)))
 
     @field_validator("allowed_hosts")
     @classmethod
@@ -166,6 +168,10 @@ class ServiceSettings(BaseSettings):
     @property
     def resolved_queue_url(self) -> str:
         return self.queue_url or f"sqlite:///{self.data_dir / 'queue.db'}"
+
+    @property
+    def resolved_secret_key_file(self) -> Path:
+        return self.secret_key_file or self.data_dir / "station.key"
 
     @property
     def artifacts_dir(self) -> Path:

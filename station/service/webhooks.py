@@ -8,6 +8,11 @@ starts with one of its ``event_types`` (all when empty) becomes a delivery row, 
     X-Layerscan-Delivery:   the delivery id (the same on every retry: receivers deduplicate on it)
     X-Layerscan-Signature:  sha256=HMAC-SHA256(secret, raw body), hex
 
+The secret is stored sealed (:class:`SecretBox`: encrypted and authenticated with the station's
+key, a 0600 file beside the database, ``secret_key_file``), so the database alone -- a dump, a
+backup, the PostgreSQL server, a leaked ``station.db`` -- gives no one the key to sign events as
+the station; the API shows it only in the answer to its registration.
+
 A 2xx answer delivers it; anything else (or no answer within ``webhook_timeout``) is retried after
 2, 4, 8 ... seconds (at most 10 minutes apart) until ``webhook_max_attempts``, then marked
 ``failed``.  What the API shows of a failed attempt is the same whatever went wrong (a refused
@@ -32,8 +37,10 @@ import hashlib
 import hmac
 import json
 import logging
+import os
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 import httpx
@@ -45,6 +52,107 @@ from station.service.models import Event, Webhook, WebhookDelivery
 from station.service.settings import ServiceSettings
 
 log = logging.getLogger("layerscan.webhooks")
+
+
+class SecretUnreadable(ValueError):
+    """A sealed secret that the station's key does not open (another key, or altered)."""
+
+
+class SecretBox:
+    """Webhook secrets sealed with the station's key (32 random bytes, hex, in ``key_file``,
+    0600, made at first use).
+
+    ``seal(s) = "v1:" + base64url(nonce | c | tag)`` with a fresh 16-byte ``nonce``,
+    ``c = utf8(s) XOR HMAC-SHA256(K_enc, nonce | i)`` for the 32-byte blocks ``i = 0, 1, ...``
+    (HMAC as a pseudorandom function in counter mode: a stream cipher, as NIST SP 800-108's
+    counter-mode derivation) and ``tag = HMAC-SHA256(K_mac, "v1" | nonce | c)[:16]``
+    (encrypt-then-MAC), where ``K_enc`` and ``K_mac`` are HMAC-SHA256 of the station's key
+    with their purposes.  Only the standard library: no cipher package needed for 200 bytes.
+    """
+
+    PREFIX = "v1:"
+
+    def __init__(self, key_file: str | Path):
+        key = self._key(Path(key_file))
+        self._enc = hmac.new(key, b"layerscan webhook secret: encryption", hashlib.sha256).digest()
+        self._mac = hmac.new(key, b"layerscan webhook secret: authentication", hashlib.sha256).digest()
+
+    @staticmethod
+    def _key(path: Path) -> bytes:
+        """The key in ``path``, made first if there is none (written aside and linked into place,
+        so two processes starting at once end up with the same one, never a half-written file)."""
+        import secrets
+
+        if not path.exists():
+            path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+            tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}")
+            fd = os.open(tmp, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600)
+            with os.fdopen(fd, "w") as f:
+                f.write(secrets.token_hex(32) + "\n")
+                f.flush()
+                os.fsync(f.fileno())
+            try:
+                os.link(tmp, path)
+                log.info("made the station key %s (it opens the webhook secrets: keep it with the database's backups, apart from them)", path)
+            except FileExistsError:
+                pass  # another process made it first: that one counts
+            finally:
+                os.unlink(tmp)
+        if path.stat().st_mode & 0o077:
+            os.chmod(path, 0o600)
+        try:
+            key = bytes.fromhex(path.read_text().strip())
+        except ValueError:
+            key = b""
+        if len(key) != 32:
+            raise ValueError(f"{path}: not a station key (64 hex digits); move it away and a new one is made (webhooks registered with the old one must then be registered again)")
+        return key
+
+    def _stream(self, nonce: bytes, n: int) -> bytes:
+        blocks = (hmac.new(self._enc, nonce + i.to_bytes(4, "big"), hashlib.sha256).digest() for i in range((n + 31) // 32))
+        return b"".join(blocks)[:n]
+
+    def _tag(self, nonce: bytes, c: bytes) -> bytes:
+        return hmac.new(self._mac, b"v1" + nonce + c, hashlib.sha256).digest()[:16]
+
+    def seal(self, secret: str) -> str:
+        import base64
+        import secrets
+
+        plain = secret.encode()
+        nonce = secrets.token_bytes(16)
+        c = bytes(a ^ b for a, b in zip(plain, self._stream(nonce, len(plain))))
+        return self.PREFIX + base64.urlsafe_b64encode(nonce + c + self._tag(nonce, c)).decode()
+
+    def unseal(self, sealed: str) -> str:
+        """The secret, or :class:`SecretUnreadable`."""
+        import base64
+
+        if not self.is_sealed(sealed):
+            raise SecretUnreadable("not a sealed secret")
+        try:
+            raw = base64.urlsafe_b64decode(sealed[len(self.PREFIX):].encode())
+        except ValueError:
+            raise SecretUnreadable("not a sealed secret") from None
+        nonce, c, tag = raw[:16], raw[16:-16], raw[-16:]
+        if len(raw) < 32 or not hmac.compare_digest(tag, self._tag(nonce, c)):
+            raise SecretUnreadable("the station key does not open this secret (another key, or the value was altered)")
+        return bytes(a ^ b for a, b in zip(c, self._stream(nonce, len(c)))).decode()
+
+    @classmethod
+    def is_sealed(cls, value: str) -> bool:
+        return value.startswith(cls.PREFIX)
+
+
+def seal_stored_secrets(db: Database, box: SecretBox) -> int:
+    """Seal the secrets that a version before this one stored as they were; returns how many."""
+    n = 0
+    with db.write() as s:
+        for w in s.scalars(sa.select(Webhook)):
+            if not SecretBox.is_sealed(w.secret):
+                w.secret = box.seal(w.secret)
+                n += 1
+    return n
 
 
 def signature(secret: str, body: bytes) -> str:
@@ -213,6 +321,7 @@ class Dispatcher:
         self.db = db
         self.period = period
         self.policy = TargetPolicy(settings.webhook_allow)
+        self.box = SecretBox(settings.resolved_secret_key_file)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         t = settings.webhook_timeout
@@ -222,6 +331,8 @@ class Dispatcher:
         self._lock = threading.Lock()
 
     def start(self) -> None:
+        if n := seal_stored_secrets(self.db, self.box):
+            log.info("sealed %d webhook secret(s) stored in the clear by an earlier version", n)
         self._thread = threading.Thread(target=self._loop, name="webhooks", daemon=True)
         self._thread.start()
 
@@ -324,9 +435,14 @@ class Dispatcher:
                 error = "webhook removed or disabled"
             else:
                 body = json.dumps(ev, separators=(",", ":")).encode()
-                headers = {"content-type": "application/json", "x-layerscan-event": ev["type"], "x-layerscan-delivery": str(did),
-                           "x-layerscan-signature": signature(secret, body), "user-agent": "layerscan-station"}  # fmt: skip
-                status, error = self._post(url, body, headers)
+                try:
+                    key = self.box.unseal(secret) if SecretBox.is_sealed(secret) else secret  # in the clear: not sealed yet by start()
+                except SecretUnreadable as e:
+                    status, error = None, f"its secret cannot be read: {e}"
+                else:
+                    headers = {"content-type": "application/json", "x-layerscan-event": ev["type"], "x-layerscan-delivery": str(did),
+                               "x-layerscan-signature": signature(key, body), "user-agent": "layerscan-station"}  # fmt: skip
+                    status, error = self._post(url, body, headers)
                 if error is not None:
                     log.info("webhook %s delivery %s to %s failed: %s", wid, did, mask_url(url), error)
             with self._lock:

@@ -141,7 +141,7 @@ def new_webhook(body: WebhookCreate, st: StationDep, caller: WebhookManager) -> 
     from station.service import events
 
     with st.db.write() as db:
-        w = Webhook(url=url, secret=secret, event_types=body.event_types, created_by=caller.actor, last_event_id=events.last_id(db))
+        w = Webhook(url=url, secret=st.dispatcher.box.seal(secret), event_types=body.event_types, created_by=caller.actor, last_event_id=events.last_id(db))
         db.add(w)
         db.flush()
         return {**webhook_dict(w), "secret": secret}
