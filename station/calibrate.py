@@ -40,11 +40,16 @@ def _turn(turntable: Turntable, degrees: float, seconds: float) -> None:
     turntable.rotate(degrees, max(seconds, 1.2 * min_duration(abs(degrees), accel, max_rate)))
 
 
+# The board's angles relative to where it stands, degrees: what `station calibrate` and the
+# booth's calibration take (the web page shows them from GET /devices).
+ANGLES_DEG: tuple[float, ...] = tuple(float(a) for a in range(-60, 61, 5))
+
+
 def calibrate_axis(
     camera: Camera,
     turntable: Turntable,
     spec: BoardSpec = BoardSpec(),
-    angles_deg: tuple[float, ...] = tuple(range(-60, 61, 5)),
+    angles_deg: tuple[float, ...] = ANGLES_DEG,
     seconds_per_step: float = 1.5,
     progress: Callable[[str], None] | None = None,
 ) -> AxisCalibration:

@@ -5,7 +5,8 @@ Huey queue under ``OUT_DIR/station``, the embedded worker, the virtual camera wi
 subject and the simulated turntable firmware on a pseudo-terminal), then drives it only over the
 REST API, as the operator's browser would: a session with two garments planned; the naked layer
 captured, fused, fitted and rigged; each garment captured, fused and extracted, its automatic
-segmentation approved; the dressed character built.  It then leaves the station running with the
+segmentation approved; the dressed character built; the top garment layer reopened for review,
+so that a reviewer can try painting it.  It then leaves the station running with the
 web UI on the loopback port until Ctrl-C (``--no-serve`` stops instead, for scripts).
 """
 
@@ -50,8 +51,12 @@ def _wait(api: httpx.Client, scan_id: int, say, timeout: float) -> dict:
     raise DemoError(f"scan {scan_id} did not finish within {timeout:.0f} s")
 
 
-def run_demo(api: httpx.Client, garments: list[str], say, timeout: float = 900.0) -> dict:
-    """Scan a subject layer by layer through the API; returns the session and its character."""
+def run_demo(api: httpx.Client, garments: list[str], say, timeout: float = 900.0, leave_in_review: bool = False) -> dict:
+    """Scan a subject layer by layer through the API; returns the session and its character.
+
+    ``leave_in_review``: once the character is made, reopen the top garment layer for review
+    (``POST .../segmentation/reopen``), so that a reviewer trying the demo finds a layer to paint.
+    """
     deadline = time.monotonic() + timeout
     while not (dev := api.get("/devices").json())["camera"].get("subject_ready"):
         if dev["camera"].get("subject_error"):
@@ -90,7 +95,16 @@ def run_demo(api: httpx.Client, garments: list[str], say, timeout: float = 900.0
         if time.monotonic() > deadline:
             raise DemoError("the dressed character was not made in time")
         time.sleep(0.5)
-    return {"session_id": sid, "character": r.json()}
+    out = {"session_id": sid, "character": r.json(), "in_review": None}
+    if leave_in_review and garments:
+        top = len(garments)
+        seg = api.get(f"/sessions/{sid}/layers/{top}/segmentation").json()
+        r2 = api.post(f"/sessions/{sid}/layers/{top}/segmentation/reopen", json={"version": seg["version"], "reason": "left in review by the demo, for a reviewer to try painting"})
+        if r2.status_code != 200:
+            raise DemoError(f"reopening layer {top} for review failed: {r2.status_code} {r2.json().get('detail', r2.text)}")
+        say(f"layer {top} ({garments[-1]}) reopened for review: paint it in the web UI's Review page (the character above stays until it is approved again)")
+        out["in_review"] = top
+    return out
 
 
 def demo(
@@ -125,10 +139,12 @@ def demo(
     try:
         with st.client(token, timeout=60) as api:
             t0 = time.monotonic()
-            got = run_demo(api, names, say)
+            got = run_demo(api, names, say, leave_in_review=True)
             ch = got["character"]
             say(f"\ndressed character: artifact {ch['id']} ({', '.join(f['path'] for f in ch.get('files', []))}) in {time.monotonic() - t0:.0f} s")
             say(f"\nweb UI: {origin}/#/session/{got['session_id']}   (sign in with the token in {out_dir / 'token.txt'})")
+            if got["in_review"]:
+                say(f"review:  {origin}/#/review/{got['session_id']}/{got['in_review']}   (layer {got['in_review']} is in review)")
             say(f"REST API: {st.base} (OpenAPI at {st.base}/docs), token: {token}")
         if serve:
             say("the station keeps running; Ctrl-C stops it")

@@ -141,6 +141,8 @@ export interface Devices {
   fps: number;
   capture_seconds: number;
   last_error: string | null;
+  /** The board angles a calibration run takes, degrees from where it stands. */
+  calibration_angles_deg?: number[];
   /** Proposed: faults with their fixes, as `station devices` prints them. */
   faults?: { device: string; message: string; fix: string }[];
 }
@@ -211,6 +213,22 @@ export interface Segmentation {
   hem?: number[][];
   garment_artifact_id?: number | null;
   scan_artifact_id?: number | null;
+  approved_version?: number | null;
+  versions?: number[];
+  /** For a reviewer's correction: what the re-extraction kept of the painting, and why not the rest. */
+  correction?: CorrectionOutcome | null;
+}
+
+/** What a re-extraction kept of a painting, counted in paint vertices against the version painted on. */
+export interface CorrectionOutcome {
+  base_version: number | null;
+  added: number;
+  added_kept: number;
+  removed: number;
+  removed_kept: number;
+  changed_unpainted: number;
+  reverted: { kind: "addition" | "removal"; vertices: number; kept: number; reason: string }[];
+  min_piece_cm2: number;
 }
 
 export interface SegmentationSubmit {
@@ -303,8 +321,12 @@ export function errorDetail(body: unknown, fallback: string): string {
  * parameters are called (`/sessions/{id}` matches `/sessions/{session_id}`). */
 export class Capabilities {
   private readonly routes = new Set<string>();
+  /** The roles a token may have (the `role` of `GET /me` in the document), [] when it does not say. */
+  readonly roles: string[];
 
-  constructor(openapi: { paths?: Record<string, Record<string, unknown>> }, prefix = "/api/v1") {
+  constructor(openapi: { paths?: Record<string, Record<string, unknown>>; components?: any }, prefix = "/api/v1") {
+    const role = openapi.components?.schemas?.MeOut?.properties?.role;
+    this.roles = Array.isArray(role?.enum) ? role.enum.filter((r: unknown): r is string => typeof r === "string") : [];
     for (const [path, ops] of Object.entries(openapi.paths ?? {})) {
       const rel = path.startsWith(prefix) ? path.slice(prefix.length) : path;
       for (const method of Object.keys(ops)) this.routes.add(`${method.toUpperCase()} ${Capabilities.shape(rel)}`);
@@ -337,6 +359,7 @@ export const ROUTES = {
   segmentation: "GET /sessions/{session_id}/layers/{layer}/segmentation",
   submitSegmentation: "POST /sessions/{session_id}/layers/{layer}/segmentation",
   approveSegmentation: "POST /sessions/{session_id}/layers/{layer}/segmentation/approve",
+  reopenSegmentation: "POST /sessions/{session_id}/layers/{layer}/segmentation/reopen",
   fitResidual: "GET /sessions/{session_id}/layers/{layer}/fit/residual",
   clearance: "GET /sessions/{session_id}/layers/{layer}/clearance",
   depthPreview: "GET /devices/preview/depth",
@@ -356,6 +379,8 @@ export interface ApiOptions {
   base: string;
   token?: string | null;
   fetch?: typeof fetch;
+  /** Told after every request whether the station answered (any status) or not (no answer at all). */
+  onReach?: (answered: boolean) => void;
 }
 
 type Query = Record<string, string | number | boolean | null | undefined>;
@@ -376,10 +401,12 @@ export class Api {
   token: string | null;
   private readonly doFetch: typeof fetch;
   private caps: Promise<Capabilities> | null = null;
+  private readonly onReach: (answered: boolean) => void;
 
   constructor(opts: ApiOptions) {
     this.base = opts.base.replace(/\/+$/, "");
     this.token = opts.token ?? null;
+    this.onReach = opts.onReach ?? (() => undefined);
     // Bound, so that `window.fetch` is not called with another `this`.
     const f = opts.fetch ?? globalThis.fetch;
     this.doFetch = (input, init) => f(input, init);
@@ -408,8 +435,10 @@ export class Api {
       res = await this.doFetch(this.url(path, opts.query), { method, headers, body, signal: opts.signal, credentials: "omit" });
     } catch (e) {
       if ((e as Error)?.name === "AbortError") throw e;
+      this.onReach(false);
       throw new ApiError(method, path, 0, `cannot reach the station at ${this.base} (${(e as Error)?.message ?? e})`);
     }
+    this.onReach(true);
     if (!res.ok) {
       const text = await res.text().catch(() => "");
       let parsed: unknown = text;
@@ -458,7 +487,7 @@ export class Api {
   abort(): Promise<{ aborted: Devices["current"] }> {
     return this.post("/devices/abort");
   }
-  me(): Promise<{ name: string; role: string }> {
+  me(): Promise<{ token_id: number; name: string; role: string; permissions: string[] }> {
     return this.get("/me");
   }
 
@@ -547,6 +576,10 @@ export class Api {
   }
   approveSegmentation(sessionId: number, layer: number, version: number): Promise<Segmentation | Record<string, unknown>> {
     return this.post(`/sessions/${sessionId}/layers/${layer}/segmentation/approve`, { version });
+  }
+  /** Withdraw an approval: the approved version is in review again (no re-scan). */
+  reopenSegmentation(sessionId: number, layer: number, version: number, reason = ""): Promise<{ scan: Scan; version: number; layers_above: number[]; character_kept: boolean }> {
+    return this.post(`/sessions/${sessionId}/layers/${layer}/segmentation/reopen`, { version, reason });
   }
 
   // plots

@@ -14,7 +14,7 @@
 import "./style.css";
 import { Api, ApiError, type Capabilities, type EventStream, type StationEvent, type StreamState } from "./api";
 import { Shortcuts, label } from "./shortcuts";
-import { button, clear, field, h } from "./ui";
+import { applyRole, button, clear, confirmDialog, errorBox, field, fmtTime, h, ROLE_TEXT, type Me } from "./ui";
 import { consolePage } from "./pages/console";
 import { reviewPage } from "./pages/review";
 import { plotsPage } from "./pages/plots";
@@ -38,9 +38,46 @@ export class App {
   readonly stats = { events: 0, progressEvents: 0, lastProgress: null as null | Record<string, unknown>, byType: {} as Record<string, number> };
   /** Hooks the pages register (the 3D views' frame-rate bench, ...), exposed as `window.layerscan`. */
   readonly hooks: Record<string, (...a: any[]) => unknown> = {};
+  /** Whose token this is (`GET /me`): the pages show and enable only what the role may do. */
+  me: Me | null = null;
+  /** Why the login page is shown (a refused or expired token), and the page to go back to. */
+  loginReason: string | null = null;
+  loginNext: string | null = null;
+  /** The station's answers: null while it answers, else when the first unanswered request went out. */
+  unreachableSince: Date | null = null;
+  lastAnswer: Date | null = null;
+  /** The page's "leaving loses work" check: a message to ask with, or null to leave freely. */
+  leaveGuard: (() => string | null) | null = null;
 
   constructor(readonly station: StationChoice) {
-    this.api = new Api({ base: apiBase(station), token: loadToken(localStorage, station) });
+    this.api = new Api({ base: apiBase(station), token: loadToken(localStorage, station), onReach: (ok) => this.reached(ok) });
+  }
+
+  /** May this token do `permission` (read, review, operate, webhooks, admin)?  Unknown (no answer yet): yes, the station refuses. */
+  can(permission: string): boolean {
+    return !this.me || this.me.permissions.includes(permission);
+  }
+
+  async loadMe(): Promise<Me | null> {
+    this.me = await this.api.me();
+    renderWho();
+    return this.me;
+  }
+
+  /** Every request's outcome: an answer (any status) or none (status 0). */
+  private reached(ok: boolean) {
+    if (ok) {
+      this.lastAnswer = new Date();
+      if (this.unreachableSince) {
+        this.unreachableSince = null;
+        renderOutage();
+        // Back: pages that could not load try again by themselves.
+        if (document.querySelector("#main [data-testid=load-failed]")) void route();
+      }
+    } else if (!this.unreachableSince) {
+      this.unreachableSince = new Date();
+      renderOutage();
+    }
   }
 
   get signedIn(): boolean {
@@ -53,12 +90,20 @@ export class App {
     this.startEvents();
   }
 
-  signOut() {
+  /** Forget the token and show the login page; `reason` says why there (a refused token), and
+   * the page asked for is opened again after signing in. */
+  signOut(reason: string | null = null) {
     saveToken(localStorage, this.station, null);
     this.api.token = null;
+    this.me = null;
     this.stream?.close();
     this.stream = null;
-    navigate("/login");
+    this.loginReason = reason;
+    // Signed out twice over (the event stream and the page both meet the refused token): the page asked for stays.
+    const here = currentPath();
+    if (here !== "/login") this.loginNext = reason ? here : null;
+    renderWho();
+    navigate("/login", true);
   }
 
   /** Live events for as long as the page wants them; returns the unsubscribe function. */
@@ -87,8 +132,9 @@ export class App {
         }
         if (s === "closed" && this.api.token) {
           // 401 on the stream: the token went bad.
-          void this.api.devices().catch((e) => e instanceof ApiError && e.status === 401 && this.signOut());
+          void this.api.devices().catch((e) => e instanceof ApiError && e.status === 401 && this.signOut(refusedText(e)));
         }
+        if (s === "reconnecting") void this.api.health().catch(() => undefined); // notices an outage on pages that poll nothing
       },
     });
   }
@@ -103,10 +149,23 @@ export class App {
   }
 }
 
-export function navigate(path: string) {
+/** Go to `path` (a hash route); unsaved work on the page is asked about first unless `force`. */
+export function navigate(path: string, force = false) {
   const target = `#${path}`;
   if (location.hash === target) void route();
-  else location.hash = target;
+  else {
+    skipGuard = force;
+    location.hash = target;
+  }
+}
+
+function currentPath(): string {
+  return decodeURIComponent(location.hash.replace(/^#/, "")) || "/";
+}
+
+/** The login page's text for a token the station refused. */
+function refusedText(e: ApiError): string {
+  return `The station refused the saved token (${e.detail}): it may have expired or been revoked. Sign in with a valid token.`;
 }
 
 const PAGES: { pattern: RegExp; page: PageFn; nav: string }[] = [
@@ -131,20 +190,51 @@ const NAV = [
 let app: App;
 let cleanup: Cleanup | null = null;
 let routing = 0;
+/** The route shown now (to go back to when the user stays on a page with unsaved work). */
+let shownHash = "";
+let skipGuard = false;
+
+/** On a hash change: ask first when the page would lose work, else show the new route. */
+async function onHashChange() {
+  const msg = !skipGuard && app.leaveGuard ? app.leaveGuard() : null;
+  skipGuard = false;
+  if (msg && location.hash !== shownHash) {
+    const target = location.hash;
+    // Back on the page while asking, so that nothing else moves under the dialog.
+    history.replaceState(null, "", shownHash || "#/");
+    const leave = await confirmDialog("Leave without submitting?", msg, { confirm: "Leave and discard", danger: true });
+    if (!leave) return;
+    skipGuard = true;
+    location.hash = target;
+    return;
+  }
+  void route();
+}
 
 async function route() {
   const mine = ++routing;
-  const path = decodeURIComponent(location.hash.replace(/^#/, "")) || "/";
+  const path = currentPath();
   const main = document.getElementById("main")!;
   cleanup?.();
   cleanup = null;
+  app.leaveGuard = null;
+  shownHash = location.hash;
   app.shortcuts.clearPage();
   clear(main);
   (document.getElementById("signout-button") as HTMLButtonElement).hidden = !app.signedIn;
   if (path === "/login" || !app.signedIn) {
     renderNav(null);
-    loginPage(main, path === "/login" ? null : path);
+    loginPage(main, path === "/login" ? app.loginNext : path);
     return;
+  }
+  if (!app.me) {
+    try {
+      await app.loadMe();
+    } catch (e) {
+      if (e instanceof ApiError && e.status === 401) return app.signOut(refusedText(e));
+      // Unreachable: the page says so below; the role is asked again once it answers.
+    }
+    if (mine !== routing) return;
   }
   for (const p of PAGES) {
     const m = path.match(p.pattern);
@@ -155,14 +245,89 @@ async function route() {
       const c = await p.page(app, main, m.slice(1).filter((x) => x !== undefined));
       if (mine !== routing) c?.();
       else cleanup = c ?? null;
+      applyRole(main, app.me);
     } catch (e) {
-      if (e instanceof ApiError && e.status === 401) return app.signOut();
-      main.append(h("div", { class: "error-box", role: "alert" }, h("strong", {}, "This page could not load"), h("p", {}, String((e as Error).message ?? e))));
+      if (e instanceof ApiError && e.status === 401) return app.signOut(refusedText(e));
+      loadFailed(main, e);
     }
     return;
   }
   renderNav(null);
   main.append(h("h1", {}, "Not found"), h("p", {}, "No page here. "), h("a", { href: "#/" }, "Go to the console"));
+}
+
+/** A page that could not load: why, what to do, and (station unreachable) a retry that really
+ * happens: every few seconds until the station answers, then the page loads by itself. */
+function loadFailed(main: HTMLElement, e: unknown) {
+  const box = h("div", { "data-testid": "load-failed" }, h("h1", {}, "This page could not load"), errorBox(e));
+  main.append(box);
+  if (!(e instanceof ApiError && e.status === 0)) return;
+  const mine = routing;
+  const status = h("p", { role: "status", class: "muted", "data-testid": "retry-status" });
+  box.append(status, h("div", { class: "row" }, button("Retry now", () => void route(), { testid: "retry-now" })));
+  let delay = 2000;
+  const tick = async () => {
+    if (mine !== routing) return;
+    status.textContent = `Trying again every ${Math.round(delay / 1000)} s; last try ${new Date().toLocaleTimeString()}.`;
+    try {
+      await app.api.health();
+    } catch {
+      /* still away */
+    }
+    // An answer re-routes (App.reached); no answer: again, a little later.
+    if (mine === routing && app.unreachableSince) {
+      delay = Math.min(delay * 1.5, 10_000);
+      window.setTimeout(() => void tick(), delay);
+    }
+  };
+  window.setTimeout(() => void tick(), delay);
+}
+
+/** The banner while the station does not answer, and the Devices panel's dots greyed: the states
+ * shown are as of the last answer, not now. */
+let outageTimer = 0;
+function renderOutage() {
+  const since = app.unreachableSince;
+  document.body.dataset.station = since ? "unreachable" : "answering";
+  let banner = document.getElementById("outage");
+  window.clearInterval(outageTimer);
+  if (!since) {
+    banner?.remove();
+    document.querySelectorAll("[data-testid=devices] .outage-note").forEach((n) => n.remove());
+    return;
+  }
+  if (!banner) {
+    banner = h("div", { id: "outage", class: "outage", role: "alert", "data-testid": "outage" });
+    document.getElementById("main")!.before(banner);
+  }
+  const paint = () => {
+    const last = app.lastAnswer ? fmtTime(app.lastAnswer.toISOString()) : "this page was opened";
+    const secs = Math.round((Date.now() - since.getTime()) / 1000);
+    banner!.textContent = `The station does not answer (no answer since ${last}, ${secs} s). What is shown is as of then. Check that the station runs (\`station serve\`, the booth PC on and on the network); this page keeps asking and picks up by itself when it answers.`;
+    for (const panel of document.querySelectorAll<HTMLElement>("[data-testid=devices]")) {
+      let note = panel.querySelector<HTMLElement>(".outage-note");
+      if (!note) {
+        note = h("p", { class: "outage-note", "data-testid": "devices-unknown" });
+        panel.prepend(note);
+      }
+      note.textContent = `Unknown: no answer from the station since ${last}.`;
+    }
+  };
+  paint();
+  outageTimer = window.setInterval(paint, 1000);
+}
+
+/** Who is signed in, in the top bar. */
+function renderWho() {
+  let el = document.getElementById("whoami");
+  if (!el) {
+    el = h("span", { id: "whoami", class: "whoami", "data-testid": "whoami" });
+    document.getElementById("signout-button")!.before(el);
+  }
+  el.textContent = app.me ? `${app.me.name} · ${app.me.role}` : "";
+  el.title = app.me ? `Signed in as ${app.me.name}, role ${app.me.role}: ${ROLE_TEXT[app.me.role] ?? ""}` : "";
+  el.hidden = !app.me;
+  document.body.dataset.role = app.me?.role ?? "";
 }
 
 function renderNav(active: string | null) {
@@ -182,11 +347,15 @@ function loginPage(main: HTMLElement, then: string | null) {
   const token = h("input", { type: "password", id: "token", name: "token", autocomplete: "current-password", required: true, placeholder: "lsk_…", "aria-describedby": "token-hint", spellcheck: "false" });
   const status = h("p", { role: "status", class: "muted" });
   const err = h("div", { "aria-live": "assertive" });
+  if (app.loginReason) err.append(h("p", { class: "error-box", role: "alert", "data-testid": "login-reason" }, app.loginReason));
+  if (then && then !== "/" && then !== "/login") err.append(h("p", { class: "hint", "data-testid": "login-next" }, "After signing in: ", h("code", {}, `#${then}`), "."));
   const form = h("form", { class: "card login", "aria-labelledby": "login-title" },
     h("h1", { id: "login-title" }, "Sign in to the station"),
     app.station.sameOrigin ? null : h("p", { class: "hint", "data-testid": "station-origin" }, "Station: ", h("code", {}, app.station.origin)),
     field("API token", token),
-    h("p", { id: "token-hint", class: "hint" }, "An operator, viewer or admin token: ask the station's admin, or run ", h("code", {}, "station token create --role operator"), " on the station."),
+    h("p", { id: "token-hint", class: "hint", "data-testid": "roles-hint" }, "A token of one of the station's roles: ",
+      ...roles().flatMap((r, i) => [i ? "; " : "", h("strong", {}, r), ROLE_TEXT[r] ? ` (${ROLE_TEXT[r]})` : ""]),
+      ". Ask the station's admin for one, or run ", h("code", {}, `station token create --role ${roles().includes("operator") ? "operator" : roles()[0]}`), " on the station."),
     h("div", { class: "row" }, button("Sign in", () => undefined, { type: "submit", cls: "primary", testid: "sign-in" })),
     status, err,
   );
@@ -209,7 +378,13 @@ function loginPage(main: HTMLElement, then: string | null) {
       return;
     }
     app.signIn(t);
-    navigate(then && then !== "/login" ? then : "/");
+    app.loginReason = app.loginNext = null;
+    try {
+      await app.loadMe();
+    } catch {
+      /* asked again by the next page */
+    }
+    navigate(then && then !== "/login" ? then : "/", true);
   });
   main.append(form);
   void app.api.health().then(
@@ -227,6 +402,11 @@ function helpDialog() {
   dlg.showModal();
 }
 
+/** The station's roles, from its OpenAPI document (the `role` of `GET /me`), else the ones this page knows. */
+function roles(): string[] {
+  return app.caps?.roles.length ? app.caps.roles : Object.keys(ROLE_TEXT);
+}
+
 function boot() {
   const params = new URLSearchParams(location.search);
   const choice = chooseStation(params.get("station"), location.origin, localStorage, (origin) =>
@@ -240,7 +420,10 @@ function boot() {
   document.getElementById("signout-button")!.addEventListener("click", () => app.signOut());
   app.shortcuts.addGlobal({ keys: "?", description: "Show the keyboard shortcuts", run: helpDialog });
   for (const n of NAV) app.shortcuts.addGlobal({ keys: n.keys, description: `Go to ${n.text}`, run: () => navigate(n.href) });
-  window.addEventListener("hashchange", () => void route());
+  window.addEventListener("hashchange", () => void onHashChange());
+  window.addEventListener("beforeunload", (e) => {
+    if (app.leaveGuard?.()) e.preventDefault();
+  });
   window.addEventListener("unhandledrejection", (e) => {
     if ((e.reason as Error)?.name === "AbortError") e.preventDefault();
   });

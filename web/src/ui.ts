@@ -88,7 +88,9 @@ export function fmtBytes(n: number): string {
 export function errorBox(err: unknown, opts: { context?: "job" | "capture" | "request"; actions?: Partial<Record<NonNullable<Advice["action"]>, () => void>>; onDismiss?: () => void } = {}): HTMLElement {
   const status = err instanceof ApiError ? err.status : undefined;
   const message = err instanceof ApiError ? err.detail : err instanceof Error ? err.message : String(err);
-  const a = adviceFor(message, status, opts.context);
+  const a = status === 0
+    ? { title: "Station unreachable", next: "Check that the station runs (`station serve`; the booth PC on, its network cable in) and that this page points at it. The banner at the top says when it answers again; then do this again.", action: "none" as const }
+    : adviceFor(message, status, opts.context);
   const act = a.action && opts.actions?.[a.action];
   const names: Record<string, string> = { "retry-job": "Retry the job", rescan: "Scan the layer again", "sign-in": "Sign in", abort: "Abort", calibrate: "Open calibration" };
   const box = h("div", { class: "error-box", role: "alert", "data-testid": "error" },
@@ -153,4 +155,72 @@ export function toast(text: string, kind: "info" | "ok" | "error" = "info"): voi
   const t = h("div", { class: `toast ${kind}` }, text);
   region.append(t);
   setTimeout(() => t.remove(), 5000);
+}
+
+// --- roles ------------------------------------------------------------------------------------------
+
+/** Whose token this is (`GET /me`). */
+export interface Me {
+  token_id: number;
+  name: string;
+  role: string;
+  permissions: string[];
+}
+
+/** What each role may do (station/service/auth.py), for the login hint and the top bar. */
+export const ROLE_TEXT: Record<string, string> = {
+  asset: "reads sessions and results, for asset systems",
+  reviewer: "reads, and reviews garment segmentation",
+  operator: "runs the booth: sessions, scans, calibration, jobs, and reviews",
+  admin: "everything, with tokens and the audit log",
+};
+
+/** The controls that need more than reading, by the permission (`GET /me`'s permissions) they need. */
+export const NEEDS: { selector: string; permission: string; text?: RegExp }[] = [
+  // The console's session controls without a test id: matched by their text.
+  { selector: "[data-testid=session] button", text: /^(Close session|Reopen session|Add to plan|Remove from plan|Reprocess)$/, permission: "operate" },
+  { selector: "[data-testid=create-session], [data-testid=scan-next], [data-testid^=rescan-], [data-testid=abort], [data-testid=run-calibration]", permission: "operate" },
+  { selector: "[data-testid^=delete-], [data-testid^=retry-], [data-testid=jobs] button, [data-testid=animate], [data-testid=upload-clip]", permission: "operate" },
+  { selector: "[data-testid^=tool-], [data-testid=submit], [data-testid=approve], [data-testid=reopen]", permission: "review" },
+];
+
+const LOCK_NOTE = "role-lock-note";
+let roleObserver: MutationObserver | null = null;
+
+/**
+ * Disable, in `root` and whatever later appears there, each control the signed-in role may not
+ * use, saying why (a title and one note per page): the role is known before the click, not from
+ * the 403 after it.  The pages keep enabling their controls as their state changes; this keeps
+ * the role's limit on top.
+ */
+export function applyRole(root: HTMLElement, me: Me | null): void {
+  roleObserver?.disconnect();
+  roleObserver = null;
+  if (!me) return;
+  const denied = NEEDS.filter((n) => !me.permissions.includes(n.permission));
+  if (!denied.length) return;
+  const needs = (p: string) => (p === "operate" ? "an operator or admin token" : p === "review" ? "a reviewer, operator or admin token" : `a token allowed to ${p}`);
+  const why = (p: string) => `Your token's role (${me.role}) may not do this: it needs ${needs(p)}.`;
+  const apply = () => {
+    let locked = 0;
+    for (const n of denied) {
+      for (const el of root.querySelectorAll<HTMLButtonElement | HTMLInputElement>(n.selector)) {
+        if (n.text && !n.text.test((el.textContent ?? "").trim())) continue;
+        locked++;
+        if (!el.disabled) el.disabled = true;
+        if (el.dataset.roleLocked !== n.permission) {
+          el.dataset.roleLocked = n.permission;
+          el.title = why(n.permission);
+        }
+      }
+    }
+    if (locked && !root.querySelector(`.${LOCK_NOTE}`)) {
+      const p = denied.map((n) => n.permission).includes("operate") ? "operate" : "review";
+      root.prepend(h("p", { class: `notice ${LOCK_NOTE}`, role: "note", "data-testid": "role-note" },
+        `Signed in as ${me.name} (${me.role}): the controls that need ${needs(p)} are disabled; ask the station's admin for one if you need them.`));
+    }
+  };
+  apply();
+  roleObserver = new MutationObserver(apply);
+  roleObserver.observe(root, { subtree: true, childList: true, attributes: true, attributeFilter: ["disabled"] });
 }

@@ -22,7 +22,9 @@ router = APIRouter()
 
 @router.get("/devices", response_model=DevicesOut, response_model_exclude_unset=True, summary="The booth's camera and turntable, and what runs on them", tags=["devices"])
 async def devices(st: StationDep, caller: Viewer) -> dict:  # in memory: no thread hand-off
-    return st.booth.status()
+    from station.calibrate import ANGLES_DEG
+
+    return {**st.booth.status(), "calibration_angles_deg": list(ANGLES_DEG)}
 
 
 @router.get("/devices/preview/depth", summary="The newest depth frame of the running capture, as a PNG (near is bright, no depth black)", tags=["devices"],

@@ -566,13 +566,16 @@ class BoothRun(BaseModel):
     kind: str = Field(description="capture or calibrate.")
     job_id: int
     started_at: str
-    fraction: float
+    fraction: float = Field(description="A capture's progress: angle_deg over degrees (the turn the frames read cover), what its job row and events say too.")
     scan_id: int | None = None
     session_id: int | None = None
     layer: int | None = None
-    angle_deg: float | None = None
-    frames: int | None = None
+    angle_deg: float | None = Field(None, description="Degrees of the turn covered by the frames read so far (0 to degrees; the platter may be ahead).")
+    platter_deg: float | None = Field(None, description="Degrees the platter has turned in this rotation (its status reports).")
+    degrees: float | None = Field(None, description="The turn commanded, degrees.")
+    frames: int | None = Field(None, description="Frames received so far.")
     phase: str | None = None
+    message: str | None = Field(None, description="The capture job's message (the same text as its row).")
     live_fusion_pid: int | None = Field(None, description="The process fusing this capture's frames as they come (station.live_fusion), when live fusion is on.")
 
 
@@ -583,6 +586,7 @@ class CameraStatus(BaseModel):
     subject_ready: bool
     subject_error: str | None
     layers_available: int | None
+    subject_garments: list[str] | None = Field(None, description="The garments the virtual subject wears, innermost first: a plan must be these or a prefix of them.")
 
 
 class TurntableStatus(BaseModel):
@@ -603,6 +607,7 @@ class DevicesOut(BaseModel):
     fps: float
     capture_seconds: float
     last_error: str | None
+    calibration_angles_deg: list[float] = Field(default_factory=list, description="The board angles a calibration run takes, degrees from where it stands.")
 
 
 class Aborted(BaseModel):

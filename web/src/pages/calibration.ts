@@ -24,13 +24,23 @@ export async function calibrationPage(app: App, root: HTMLElement): Promise<Clea
   const bar = h("progress", { max: 1, value: 0, "aria-label": "Calibration progress", hidden: true });
   const log = h("ol", { class: "calib-log", "aria-label": "Calibration steps", "aria-live": "polite" });
   const messages = h("div", { "aria-live": "assertive" });
+  // The angles the station really takes (GET /devices), not a number typed here.
+  const plan = h("span", {}, "The station turns it through a range of angles and detects it at each.");
+  void api.devices().then((d) => {
+    const a = d.calibration_angles_deg ?? [];
+    if (a.length < 2) return;
+    const steps = a.slice(1).map((x, i) => x - a[i]);
+    const even = steps.every((x) => Math.abs(x - steps[0]) < 1e-6);
+    const deg = (x: number) => `${x > 0 ? "+" : x < 0 ? "−" : ""}${Math.abs(x).toFixed(Number.isInteger(x) ? 0 : 1)}°`;
+    plan.textContent = `The station turns it from ${deg(a[0])} to ${deg(a[a.length - 1])}${even ? ` in ${Math.abs(steps[0])}° steps` : ""} (${a.length} views).`;
+  }, () => undefined);
 
   root.append(
     h("h1", { class: "page-title" }, "Turntable-axis calibration"),
     h("ol", { class: "steps" },
       h("li", { class: "panel" }, h("h2", {}, "1. Place the board"),
         h("p", {}, "Print a ChArUco board of 5 × 4 squares of 10 cm with 7.5 cm markers from OpenCV's DICT_4X4_50 on a rigid sheet."),
-        h("p", {}, "Stand it upright on the platter, facing the camera, near the platter's edge; nobody on the platter. The station turns it from −60° to +60° in 10° steps."),
+        h("p", { "data-testid": "calibration-plan" }, "Stand it upright on the platter, facing the camera, near the platter's edge; nobody on the platter. ", plan),
         h("p", { class: "muted small" }, "On a virtual booth the station renders the board itself.")),
       h("li", { class: "panel" }, h("h2", {}, "2. Run"), h("div", { class: "row" }, runBtn, abortBtn), bar, step2, log, messages),
       h("li", { class: "panel" }, h("h2", {}, "3. The recovered axis"), h("div", { class: "calib-result" }, result, stage))),

@@ -5,13 +5,13 @@
  */
 
 import * as THREE from "three";
-import { ROUTES, type Artifact, type Segmentation, type Session } from "../api";
+import { ApiError, ROUTES, type Artifact, type CorrectionOutcome, type Segmentation, type Session } from "../api";
 import { layerName } from "../garments";
 import { meshFile } from "../layerview";
 import { type App, type Cleanup, navigate } from "../main";
 import { adjacency, brushSelect, hem, quadEdges, quadMesh, triangulate, vertexCount, type Adjacency, type QuadMesh } from "../mesh";
 import { brushRadius, type Label, LabelEditor } from "../paint";
-import { button, clear, errorBox, field, h, missingNotice, toast } from "../ui";
+import { button, clear, confirmDialog, errorBox, field, h, missingNotice, toast } from "../ui";
 import { indexedMesh, lines, plyMesh, Viewer, WebGLUnavailable } from "../viewer";
 
 const GARMENT_RGB = [0.91, 0.45, 0.1]; // orange
@@ -38,6 +38,7 @@ export async function reviewPage(app: App, root: HTMLElement, params: string[]):
   try {
     seg = await api.segmentation(sessionId, layer);
   } catch (e) {
+    if (e instanceof ApiError && e.status === 0) throw e; // the shell retries until the station answers
     root.append(errorBox(e), h("p", {}, h("a", { href: `#/session/${sessionId}` }, "Back to the session")));
     return;
   }
@@ -73,6 +74,9 @@ export async function reviewPage(app: App, root: HTMLElement, params: string[]):
   const submitBtn = button("Submit corrections", () => void submit(), { cls: "primary", keys: "Control+Enter", testid: "submit" });
   const approveBtn = button("Approve", () => void approve(), { cls: "ok", keys: "Control+Shift+Enter", testid: "approve" });
   const hemList = h("ul", { class: "hem-list", "data-testid": "hem-list" });
+  const hemNote = h("p", { class: "small muted", "data-testid": "hem-note" });
+  const reopenBtn = button("Reopen for review", () => void reopen(), { testid: "reopen" });
+  const readOnly = h("div", { class: "notice readonly-note", role: "note", "data-testid": "read-only" });
 
   root.append(
     h("div", { class: "review-grid" },
@@ -86,8 +90,9 @@ export async function reviewPage(app: App, root: HTMLElement, params: string[]):
           h("label", { class: "check" }, wireBox, " Quads ", h("kbd", { "aria-hidden": "true" }, "Q")),
           h("label", { class: "check" }, garmentBox, " Extracted garment ", h("kbd", { "aria-hidden": "true" }, "E"))),
         h("div", { class: "legend" }, h("span", { class: "swatch garment" }), " garment ", h("span", { class: "swatch other" }), " not garment ", h("span", { class: "swatch hem" }), " hem"),
+        readOnly,
         sideInfo,
-        h("h3", {}, "Hem"), hemList,
+        h("h3", {}, "Hem"), hemList, hemNote,
         h("div", { class: "row" }, submitBtn, approveBtn),
         messages,
         h("p", { class: "hint" }, "Left button or pen: paint. Right-drag (or the pen's barrel button): orbit; wheel: zoom; Orbit tool (O): the left button orbits."),
@@ -150,10 +155,7 @@ export async function reviewPage(app: App, root: HTMLElement, params: string[]):
   function updateHem() {
     const hm = hem(mesh, editor.labels);
     viewer.set("hem", "hem", lines(hm.segments, 0xffe14d, true), hemBox.checked);
-    clear(hemList);
-    if (!hm.loops.length) hemList.append(h("li", { class: "muted" }, "No hem: every vertex has one label."));
-    hm.loops.slice(0, 8).forEach((l, i) => hemList.append(h("li", {}, `${i + 1}: ${(l.length * 100).toFixed(0)} cm${l.closed ? ", closed" : ", open (at a hole)"}`)));
-    if (hm.loops.length > 8) hemList.append(h("li", { class: "muted" }, `and ${hm.loops.length - 8} more small pieces: paint them away`));
+    renderHemList(hemList, hemNote, hm.loops);
     root.dataset.hemLoops = String(hm.loops.length);
     renderInfo();
   }
@@ -167,10 +169,24 @@ export async function reviewPage(app: App, root: HTMLElement, params: string[]):
       h("div", {}, `${editor.size.toLocaleString()} vertices, ${g.toLocaleString()} garment`),
       h("div", { "data-testid": "changed" }, changed ? `${changed.toLocaleString()} vertices changed, not yet submitted` : "No unsubmitted changes"),
     );
-    undoBtn.disabled = !editor.canUndo || busy;
-    redoBtn.disabled = !editor.canRedo || busy;
-    submitBtn.disabled = !changed || busy || seg.state === "approved";
-    approveBtn.disabled = !!changed || busy || seg.state === "approved";
+    const approved = seg.state === "approved";
+    undoBtn.disabled = !editor.canUndo || busy || approved;
+    redoBtn.disabled = !editor.canRedo || busy || approved;
+    submitBtn.disabled = !changed || busy || approved;
+    approveBtn.disabled = !!changed || busy || approved;
+    approveBtn.hidden = approved;
+    // An approved version is read-only: painting it would be ignored, so the tools are off and the page says how to change it.
+    for (const b of [toolButtons.garment, toolButtons.not]) b.disabled = approved || busy;
+    sizeIn.disabled = approved;
+    reopenBtn.disabled = busy;
+    clear(readOnly);
+    readOnly.hidden = !approved;
+    if (approved) {
+      readOnly.append(h("strong", {}, `Approved: version ${seg.version} is read-only.`), " ",
+        app.can("review") ? "To correct it, reopen it for review (no re-scan; approving again moves the session on), or scan the layer again." : "A reviewer or operator can reopen it for review.",
+        ...(app.can("review") ? [h("div", { class: "row" }, reopenBtn)] : []));
+      if (tool !== "orbit") setTool("orbit");
+    }
     root.dataset.version = String(seg.version);
     root.dataset.state = seg.state;
     root.dataset.garmentCount = String(g);
@@ -178,6 +194,7 @@ export async function reviewPage(app: App, root: HTMLElement, params: string[]):
   }
 
   function setTool(t: Tool) {
+    if (t !== "orbit" && seg.state === "approved") return; // read-only
     tool = t;
     for (const [k, b] of Object.entries(toolButtons)) b.setAttribute("aria-pressed", String(k === t));
     // The left button paints unless orbiting; right always orbits, middle zooms.
@@ -204,7 +221,7 @@ export async function reviewPage(app: App, root: HTMLElement, params: string[]):
   viewer.scene.add(cursor);
 
   build();
-  setTool("garment");
+  setTool(seg.state === "approved" ? "orbit" : "garment");
   setSize(4);
   viewer.frame();
 
@@ -353,7 +370,7 @@ export async function reviewPage(app: App, root: HTMLElement, params: string[]):
     const status = h("p", { role: "status", class: "busy", "data-testid": "submit-status" }, "Sending the corrections…");
     const bar = h("progress", { max: 1, value: 0, "aria-label": "Re-extraction progress" });
     messages.append(status, bar);
-    const before = { version: seg.version, garment: seg.garment_artifact_id ?? null, count: editor.countGarment() };
+    const before = { version: seg.version, garment: seg.garment_artifact_id ?? null, count: seg.labels.reduce((a, x) => a + (x ? 1 : 0), 0), painted: editor.countGarment() };
     try {
       const r = await api.submitSegmentation(sessionId!, layer!, { base_version: seg.version, labels: Array.from(editor.labels) });
       status.textContent = `Re-extracting the garment (job ${r.job.id})…`;
@@ -362,9 +379,10 @@ export async function reviewPage(app: App, root: HTMLElement, params: string[]):
       await reload();
       clear(messages);
       const next = seg.garment_artifact_id ?? null;
-      messages.append(h("p", { class: "ok-box", role: "status", "data-testid": "submit-result" },
-        `Re-extracted: version ${before.version} → ${seg.version}; ${before.count.toLocaleString()} → ${editor.countGarment().toLocaleString()} garment vertices`,
-        next !== before.garment ? `; new garment artifact ${next}` : "", "."));
+      messages.append(h("div", { class: "ok-box", role: "status", "data-testid": "submit-result" },
+        h("p", {}, `Re-extracted: version ${before.version} → ${seg.version}; garment vertices ${before.count.toLocaleString()} in version ${before.version}, ${before.painted.toLocaleString()} as painted, ${editor.countGarment().toLocaleString()} in version ${seg.version}`,
+          next !== before.garment ? `; new garment artifact ${next}` : "", "."),
+        seg.correction ? outcomeView(seg.correction) : h("p", { class: "small" }, "The station did not say what it kept of the painting (an older station): compare the colours with your strokes.")));
       garmentBox.checked = true;
       await showGarment();
       toast("Garment re-extracted", "ok");
@@ -392,6 +410,31 @@ export async function reviewPage(app: App, root: HTMLElement, params: string[]):
     }
     garmentArtifact = null;
     renderInfo();
+  }
+
+  async function reopen() {
+    if (busy || seg.state !== "approved") return;
+    const ok = await confirmDialog(`Reopen layer ${layer} for review?`,
+      `Version ${seg.version} goes back to review: you can paint and submit corrections, then approve again. Nothing is deleted. ` +
+      "Layers above keep their approval if you approve this same version again; approving another version sends them back to review.",
+      { confirm: "Reopen for review" });
+    if (!ok) return;
+    busy = true;
+    renderInfo();
+    try {
+      const r = await api.reopenSegmentation(sessionId!, layer!, seg.version, "reopened from the review page");
+      await reload();
+      setTool("garment");
+      clear(messages);
+      messages.append(h("p", { class: "ok-box", role: "status", "data-testid": "reopen-result" }, `Version ${r.version} is in review again.`,
+        r.layers_above.length ? ` Layer(s) ${r.layers_above.join(", ")} above were extracted on it: approving another version sends them back to review.` : "",
+        r.character_kept ? " The dressed character made from it stays until every layer is approved again." : ""));
+    } catch (e) {
+      messages.append(errorBox(e, { onDismiss: () => undefined }));
+    } finally {
+      busy = false;
+      renderInfo();
+    }
   }
 
   async function approve() {
@@ -447,21 +490,59 @@ export async function reviewPage(app: App, root: HTMLElement, params: string[]):
   app.hooks.reviewLabels = () => Array.from(editor.labels);
   app.hooks.benchOrbit = (s?: number) => viewer.benchOrbit(s);
 
-  const beforeUnload = (e: BeforeUnloadEvent) => {
-    if (editor.dirty) e.preventDefault();
+  // Leaving by a link, the nav, a shortcut or closing the tab: the shell asks first while there is unsubmitted paint.
+  app.leaveGuard = () => {
+    const n = editor.changedFromBase();
+    return n ? `${n.toLocaleString()} painted vertices of layer ${layer} are not submitted: leaving discards them. Submit them first (Ctrl+Enter) to keep them.` : null;
   };
-  window.addEventListener("beforeunload", beforeUnload);
   renderInfo();
   if (seg.garment_artifact_id) root.dataset.garmentArtifact = String(seg.garment_artifact_id);
 
   return () => {
-    window.removeEventListener("beforeunload", beforeUnload);
     window.clearTimeout(hemTimer);
     delete app.hooks.reviewTarget;
     delete app.hooks.reviewLabels;
     delete app.hooks.benchOrbit;
     viewer.dispose();
   };
+}
+
+/** Hems shorter than this are specks of paint, not openings: counted, not listed. */
+const MIN_HEM_M = 0.02;
+
+/**
+ * The hem loops as a reviewer reads them: the openings longest first with their length; specks
+ * (under 2 cm) counted in one line; "open" explained once (a loop that runs into a hole of the
+ * scan, under an arm or at the crotch, where there is no surface to close it on).
+ */
+function renderHemList(list: HTMLElement, note: HTMLElement, loops: { length: number; closed: boolean }[]) {
+  clear(list);
+  clear(note);
+  if (!loops.length) {
+    list.append(h("li", { class: "muted" }, "No hem: every vertex has one label."));
+    return;
+  }
+  const real = loops.filter((l) => l.length >= MIN_HEM_M).sort((a, b) => b.length - a.length);
+  const specks = loops.length - real.length;
+  real.slice(0, 8).forEach((l, i) => list.append(h("li", { "data-closed": String(l.closed) }, `${i + 1}: ${(l.length * 100).toFixed(0)} cm`)));
+  if (real.length > 8) list.append(h("li", { class: "muted" }, `and ${real.length - 8} shorter ones`));
+  if (specks) list.append(h("li", { class: "muted", "data-testid": "hem-specks" }, `${specks} speck${specks > 1 ? "s" : ""} under ${MIN_HEM_M * 100} cm round (a few stray vertices): paint them away`));
+  const open = real.slice(0, 8).map((l, i) => (l.closed ? 0 : i + 1)).filter(Boolean);
+  if (open.length) note.append(`${open.length === 1 ? "Hem" : "Hems"} ${open.join(", ")} end${open.length === 1 ? "s" : ""} at holes of the scan (under the arms, at the crotch: no surface there to close on); nothing to paint.`);
+}
+
+/** What the re-extraction kept of the painting, and why not the rest (the station's correction outcome). */
+function outcomeView(o: CorrectionOutcome): HTMLElement {
+  const part = (n: number, kept: number, what: string) => (n ? `${kept.toLocaleString()} of ${n.toLocaleString()} vertices painted ${what} kept` : null);
+  const said = [part(o.added, o.added_kept, "garment"), part(o.removed, o.removed_kept, "not garment")].filter(Boolean).join("; ");
+  const box = h("div", { class: "outcome", "data-testid": "correction-outcome" }, h("p", {}, said ? `${said}.` : "Nothing painted differed from the version painted on."));
+  if (o.reverted.length) {
+    const ul = h("ul", { class: "small" });
+    for (const r of o.reverted) ul.append(h("li", { "data-kind": r.kind }, `${r.vertices - r.kept} of ${r.vertices} painted ${r.kind === "addition" ? "garment" : "not garment"} not kept: ${r.reason}.`));
+    box.append(h("p", { class: "small" }, "Not kept, and why:"), ul);
+  }
+  if (o.changed_unpainted) box.append(h("p", { class: "small muted" }, `${o.changed_unpainted.toLocaleString()} unpainted vertices beside the strokes changed as the hem was smoothed.`));
+  return box;
 }
 
 /** Without a session and layer: choose them. */
