@@ -7,6 +7,7 @@ from __future__ import annotations
 import functools
 import io
 import json
+import re
 import socket
 import threading
 import time
@@ -599,6 +600,75 @@ def test_files_at_rest_are_the_station_users_alone(station, api):
     assert {"artifacts", "queue.db"} <= names and ("station.db" in names) == (st.backend == "sqlite"), names
     rotations = [p for p in (data / "artifacts").rglob("*.png")]
     assert rotations and seen["file"] >= 12 and seen["dir"] >= 5, (seen, rotations[:3])
+
+
+# --- (8) the API docs on an offline booth --------------------------------------------------------
+
+
+def _docs_page(st) -> tuple[str, list[str]]:
+    """The docs page's HTML and the URLs of what it loads (scripts, style sheets, icons)."""
+
+
+    r = httpx.get(f"{st.base}/docs", timeout=10)
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/html"), r.text[:300]
+    return r.text, re.findall(r"""(?:src|href)\s*=\s*["']([^"']+)["']""", r.text)
+
+
+def test_api_docs_are_served_by_the_station(station):
+    """/api/v1/docs with no token: Swagger UI's page, everything it loads on the station itself (no
+    CDN, no validator badge from validator.swagger.io), each file answered 200 with its type and no
+    token; the bundle is Swagger UI 5 (the schema is OpenAPI 3.1, which Swagger UI 4 cannot show);
+    any other name under /docs needs a token and is not there."""
+    st, token = station
+    html, loads = _docs_page(st)
+    assert loads and all(u.startswith("/api/v1/docs/") for u in loads), loads
+    assert "validatorUrl" in html and '"validatorUrl": null' in html and "https://" not in html and "http://" not in html
+    origin = st.base.rsplit("/api/v1", 1)[0]
+    types = {}
+    for u in loads:
+        r = httpx.get(origin + u, timeout=10)
+        assert r.status_code == 200, (u, r.status_code)
+        types[u.rsplit("/", 1)[1]] = r.headers["content-type"].split(";")[0]
+        if u.endswith(".js"):
+            assert "SwaggerUIBundle" in r.text
+            assert re.search(r'"5\.\d+\.\d+"', r.text), "not Swagger UI 5"
+    assert types == {"swagger-ui-bundle.js": "text/javascript", "swagger-ui.css": "text/css", "favicon.png": "image/png"}, types
+    assert httpx.get(f"{st.base}/openapi.json", timeout=10).json()["openapi"].startswith("3.1")
+    for name in ("redoc.standalone.js", "..%2F..%2Fsettings.py", "nothing.js"):  # not public (401), and not there (404)
+        assert httpx.get(f"{st.base}/docs/{name}", timeout=10).status_code == 401, name
+        assert httpx.get(f"{st.base}/docs/{name}", headers={"Authorization": f"Bearer {token}"}, timeout=10).status_code == 404, name
+
+
+@pytest.mark.skipif(not __import__("pathlib").Path("/usr/bin/chromium").exists(), reason="Debian's chromium is not installed (apt-get install -y chromium)")
+@pytest.mark.parametrize("station", ["sqlite"], indirect=True)  # the page does not depend on the database
+def test_api_docs_render_in_a_browser_with_no_other_host(station, tmp_path):
+    """Chromium opens /api/v1/docs with every request to another host refused (an offline booth):
+    none is even tried, Swagger UI shows every operation of the schema (OpenAPI 3.1) and its
+    Authorize button (for the bearer token), with no error in the console."""
+    from playwright import sync_api
+
+    st, _ = station
+    origin = st.base.rsplit("/api/v1", 1)[0]
+    elsewhere, errors = [], []
+    paths = httpx.get(f"{st.base}/openapi.json", timeout=10).json()["paths"]
+    ops = sum(max(1, len(op.get("tags", []))) for item in paths.values() for op in item.values())  # shown once under each of its tags
+    flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run"]
+    with sync_api.sync_playwright() as p:
+        ctx = p.chromium.launch_persistent_context(str(tmp_path / "profile"), executable_path="/usr/bin/chromium", headless=True, args=flags)
+        try:
+            page = ctx.new_page()
+            page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.route("**/*", lambda route: route.continue_() if route.request.url.startswith(origin + "/") else (elsewhere.append(route.request.url), route.abort()))
+            page.goto(f"{st.base}/docs")
+            page.wait_for_selector(".opblock", timeout=30000)
+            shown = page.locator(".opblock").count()
+            assert page.locator("button.authorize").count() == 1
+        finally:
+            ctx.close()
+    assert not elsewhere, elsewhere
+    assert not errors, errors
+    assert shown == ops and ops >= 25, (shown, ops)
 
 
 @pytest.fixture

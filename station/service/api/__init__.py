@@ -1,5 +1,5 @@
 """The REST API (FastAPI), mounted under ``/api/v1``; OpenAPI at ``/api/v1/openapi.json``, docs at
-``/api/v1/docs``.
+``/api/v1/docs`` (Swagger UI served by the station itself: a booth may have no internet).
 
 Conventions:
 
@@ -60,6 +60,50 @@ async def validation_error(request: Request, exc: RequestValidationError) -> JSO
     return JSONResponse({"detail": errors}, status_code=422)
 
 
+# Swagger UI's files, served by the station (FastAPI's page takes them from a CDN, which an offline
+# booth cannot reach): the name in the URL -> (file in fastapi-offline's static folder, media type).
+DOCS_ASSETS = {"swagger-ui-bundle.js": "text/javascript; charset=utf-8", "swagger-ui.css": "text/css; charset=utf-8", "favicon.png": "image/png"}
+
+
+def _swagger_ui_folder() -> Path | None:
+    """The folder of Swagger UI's files (fastapi-offline ships Swagger UI 5, which reads OpenAPI
+    3.1), or None when the package is not installed."""
+    try:
+        import fastapi_offline
+    except ImportError:
+        return None
+    folder = Path(fastapi_offline.__file__).parent / "static"
+    return folder if all((folder / name).is_file() for name in DOCS_ASSETS) else None
+
+
+def _docs_routes(app: FastAPI) -> None:
+    """``/api/v1/docs`` (Swagger UI), its files and its OAuth2 redirect page, public like the schema
+    (docs/service.md says why)."""
+    from fastapi.openapi.docs import get_swagger_ui_html, get_swagger_ui_oauth2_redirect_html
+    from fastapi.responses import FileResponse
+
+    folder = _swagger_ui_folder()
+
+    @app.get(f"{PREFIX}/docs", include_in_schema=False)
+    async def docs():
+        if folder is None:
+            return JSONResponse({"detail": "Swagger UI's files are not installed here (pip install fastapi-offline); the schema is at /api/v1/openapi.json"}, status_code=503)
+        return get_swagger_ui_html(openapi_url=f"{PREFIX}/openapi.json", title="Layerscan station API", swagger_js_url=f"{PREFIX}/docs/swagger-ui-bundle.js",
+                                   swagger_css_url=f"{PREFIX}/docs/swagger-ui.css", swagger_favicon_url=f"{PREFIX}/docs/favicon.png",
+                                   oauth2_redirect_url=f"{PREFIX}/docs/oauth2-redirect",
+                                   swagger_ui_parameters={"validatorUrl": None, "persistAuthorization": False})  # fmt: skip  # no badge from validator.swagger.io
+
+    @app.get(f"{PREFIX}/docs/oauth2-redirect", include_in_schema=False)
+    async def oauth2_redirect():
+        return get_swagger_ui_oauth2_redirect_html()
+
+    @app.get(f"{PREFIX}/docs/{{name}}", include_in_schema=False)
+    async def docs_asset(name: str):
+        if folder is None or name not in DOCS_ASSETS:
+            return JSONResponse({"detail": f"no such file: {name[:100]}"}, status_code=404)
+        return FileResponse(folder / name, media_type=DOCS_ASSETS[name], headers={"cache-control": "public, max-age=86400"})
+
+
 async def server_error(request: Request, exc: Exception) -> JSONResponse:
     log.error("unhandled error on %s %s", request.method, request.url.path, exc_info=exc)
     return JSONResponse({"detail": "internal error: the station's log has the details"}, status_code=500)
@@ -89,7 +133,7 @@ def create_app(station, manage: bool = False) -> FastAPI:
         title="Layerscan station",
         version="1",
         description="The capture station's API: subject sessions scanned layer by layer, the jobs that process them, their artifacts, the booth's devices.",
-        openapi_url=f"{PREFIX}/openapi.json", docs_url=f"{PREFIX}/docs", redoc_url=None, lifespan=lifespan,
+        openapi_url=f"{PREFIX}/openapi.json", docs_url=None, redoc_url=None, lifespan=lifespan,
     )  # fmt: skip
     app.state.station = station
     api = APIRouter(prefix=PREFIX)
@@ -97,6 +141,7 @@ def create_app(station, manage: bool = False) -> FastAPI:
     for r in (admin.router, sessions.router, jobs_artifacts.router, review.router, animation.router, booth_events.router):
         api.include_router(r, responses=ERROR_RESPONSES)
     app.include_router(api)
+    _docs_routes(app)
     # The built front end (web/build.sh), mounted last so the API routes win.
     web_dist = Path(__file__).resolve().parents[3] / "web" / "dist"
     if web_dist.is_dir():

@@ -41,7 +41,8 @@ from starlette.exceptions import HTTPException
 from station.service.auth import AuthError
 
 PREFIX = "/api/v1"
-PUBLIC = frozenset({f"{PREFIX}/health", f"{PREFIX}/openapi.json", f"{PREFIX}/docs", f"{PREFIX}/docs/oauth2-redirect"})
+PUBLIC = frozenset({f"{PREFIX}/health", f"{PREFIX}/openapi.json", f"{PREFIX}/docs", f"{PREFIX}/docs/oauth2-redirect", f"{PREFIX}/docs/swagger-ui-bundle.js",
+                    f"{PREFIX}/docs/swagger-ui.css", f"{PREFIX}/docs/favicon.png"})  # fmt: skip
 QUERY_TOKEN = frozenset({f"{PREFIX}/events"})  # EventSource cannot send headers
 _UPLOAD = re.compile(r"^/api/v1/sessions/[^/]+/rotations/?$")
 _CLIP = re.compile(r"^/api/v1/sessions/[^/]+/clips/?$")
@@ -53,7 +54,7 @@ _WITH_BODY = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 # consoles poll them.  Everything else is: every change, every refusal, and every read of a
 # subject's data -- sessions and their lists, scans, artifacts and files, previews of the
 # camera, events.
-_STATUS_READS = re.compile(r"^/api/v1/(devices|system|me|jobs(/\d+)?|calibrations(/current)?|audit|tokens|webhooks(/\d+/deliveries)?|openapi\.json|docs)/?$")
+_STATUS_READS = re.compile(r"^/api/v1/(devices|system|me|jobs(/\d+)?|calibrations(/current)?|audit|tokens|webhooks(/\d+/deliveries)?|openapi\.json|docs(/[\w.-]+)?)/?$")
 
 # Reads served from the cache, and their longest life (seconds; the setting caps them).
 CACHED_READS = {f"{PREFIX}/devices": 0.25, f"{PREFIX}/sessions": 1.0}
