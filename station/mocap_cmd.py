@@ -41,6 +41,26 @@ def clip_summary(clip, motion, model) -> dict:
     }
 
 
+def matched_summary(mapping) -> str:
+    """How the driving joints were matched, counted: ``"20 by structure and name, 2 by structure alone"``."""
+    kinds = Counter()
+    for _, t, how in mapping:
+        if t is None:
+            continue
+        if how.startswith("structure and name"):
+            kinds["by structure and name"] += 1
+        elif how.startswith("structure (the name says"):
+            kinds["by structure against the name"] += 1
+        elif how.startswith("structure"):
+            kinds["by structure alone"] += 1
+        elif how.startswith("mapping file"):
+            kinds["by the mapping file"] += 1
+        else:
+            kinds["by name alone"] += 1
+    driving = sum(kinds.values())
+    return f"{driving} joints drive the body: " + ", ".join(f"{k} {what}" for what, k in kinds.most_common())
+
+
 def mocap(
     clip_path: Annotated[Path, typer.Argument(metavar="CLIP.bvh", exists=True, dir_okay=False, help="A BVH motion capture file.")],
     mapping: Annotated[Optional[Path], typer.Option(exists=True, dir_okay=False, help='JSON {"source_joint": "body_joint" or null}, laid over the detected naming convention.')] = None,
@@ -74,6 +94,7 @@ def mocap(
     for b in rep.frame_basis:
         typer.echo(f"    {b}")
     typer.echo(f"  convention: {rep.convention} ({rep.names_known} of {rep.source_joints} joint names known)")
+    typer.echo(f"  matched by {rep.matched_by}: {matched_summary(rep.mapping)}")
     typer.echo("  joints:")
     width = max(len(s) for s, _, _ in rep.mapping)
     for s, t, how in rep.mapping:

@@ -413,37 +413,65 @@ KINECT = [  # "LeftShoulder" is the upper arm here: shoulder -> elbow -> wrist
 ]
 
 
-def test_shoulder_means_clavicle_or_upper_arm_by_hierarchy_and_bone_length(model):
+def test_shoulder_means_clavicle_or_upper_arm_by_structure(model):
+    """"LeftShoulder" is the upper arm in a Kinect-like skeleton (shoulder -> elbow -> wrist) and the
+    clavicle in a Mixamo-like one: the bones decide, not the name; hands not named hands (Palm, Paw)
+    are found as the ends of the arms."""
     m = map_joints(_rest_clip(KINECT), model)
     to = {s: (t, how) for s, t, how in m.source}
-    assert to["LeftShoulder"][0] == "upperarm_l" and "2 bones down to LeftWrist" in to["LeftShoulder"][1]
+    assert m.matched_by == "structure"
+    assert to["LeftShoulder"][0] == "upperarm_l" and to["LeftShoulder"][1] == "structure and name: left upper arm: shoulder to elbow 0.280 m"
     assert to["RightElbow"][0] == "lowerarm_r" and to["LeftHip"][0] == "thigh_l" and to["Hips"][0] == "pelvis"
-    # no hand joint named: bone lengths decide (0.28 m shoulder bone against 0.25 m: an upper arm)
+    assert to["Neck"][0] == "neck_01" and to["Spine"][0] == "spine_01"  # the arms hang from the neck: its name says so
     no_hand = [(n.replace("Wrist", "Palm"), p.replace("Wrist", "Palm") if p else p, o, e) for n, p, o, e in KINECT]
     to = {s: (t, how) for s, t, how in map_joints(_rest_clip(no_hand), model).source}
-    assert to["LeftShoulder"][0] == "upperarm_l" and "bone lengths" in to["LeftShoulder"][1]
+    assert to["LeftShoulder"][0] == "upperarm_l" and to["LeftPalm"][0] == "hand_l"
     # the Mixamo-like skeleton without hand names: 0.14 m against 0.28 m is a clavicle
     mixamo_no_hand = [(n.replace("Hand", "Paw"), p.replace("Hand", "Paw") if p else p, o, e) for n, p, o, e in SKELETON]
     to = {s: (t, how) for s, t, how in map_joints(_rest_clip(mixamo_no_hand), model).source}
-    assert to["RightShoulder"][0] == "clavicle_r" and "bone lengths" in to["RightShoulder"][1]
-    assert to["RightArm"][0] == "upperarm_r"
+    assert to["RightShoulder"] == ("clavicle_r", "structure and name: right clavicle: 0.50 of the upper arm, before it")
+    assert to["RightArm"][0] == "upperarm_r" and to["RightPaw"] == ("hand_r", "structure: right hand: the end of the arm")
+
+
+def test_names_decide_when_the_structure_is_not_a_standing_humanoid(model):
+    """A skeleton sitting in its rest pose (thighs forward) does not read as a standing humanoid: its
+    names map it, with a warning that says why; "shoulder" is then decided by the hierarchy."""
+    sitting = [(n, p, (o[0], 0.0, 0.42) if n.endswith("Leg") and not n.endswith("UpLeg") else o, e) for n, p, o, e in SKELETON]
+    m = map_joints(_rest_clip(sitting), model)
+    assert m.matched_by == "names" and m.convention == "Mixamo"
+    assert any(w.startswith("mapped by names alone: the skeleton's structure does not read as a humanoid (the left leg") for w in m.warnings)
+    to = {s: (t, how) for s, t, how in m.source}
+    assert to["LeftShoulder"] == ("clavicle_l", "name (Mixamo), hierarchy: 3 bones down to LeftHand (clavicle, upper arm, forearm)")
+    assert to["LeftLeg"] == ("calf_l", "name (Mixamo)")
+    # unknown names on it as well: refused, with both reasons
+    renamed = [(f"bone{i:02d}", None if p is None else f"bone{[r[0] for r in sitting].index(p):02d}", o, e) for i, (n, p, o, e) in enumerate(sitting)]
+    with pytest.raises(RetargetError) as e:
+        map_joints(_rest_clip(renamed), model)
+    msg = str(e.value)
+    assert "cannot drive a humanoid: the left leg" in msg and "two straight bones of similar length going down" in msg
+    assert "by names there is no joint for pelvis/hips" in msg and "mapping file" in msg
 
 
 def test_mapping_file_drives_unknown_names(model, tmp_path):
     clip = yup_metres_clip()
     renamed = Clip(**{**{f: getattr(clip, f) for f in ("parents", "offsets", "channels", "frame_time", "frames", "end_parents", "end_offsets")},
                       "names": tuple(f"studio:bone{j:02d}" for j in range(clip.n_joints))})  # fmt: skip
-    with pytest.raises(RetargetError) as e:
-        retarget(renamed, model)
-    msg = str(e.value)
-    assert "cannot drive a humanoid" in msg and "pelvis/hips" in msg and "left upper arm (upperarm_l)" in msg and "mapping file" in msg
     reference = retarget(clip, model)
+    # names nobody knows: the structure maps them as the named clip
+    by_structure = retarget(renamed, model)
+    assert by_structure.report.convention == "unknown" and by_structure.report.matched_by == "structure"
+    assert [t for _, t, _ in by_structure.report.mapping] == [t for _, t, _ in reference.report.mapping]
+    assert all(h.startswith("structure: ") for _, t, h in by_structure.report.mapping if t)  # no name said anything
+    np.testing.assert_allclose(by_structure.poses, reference.poses, atol=1e-12)
+    # a mapping file laid over it: the file's word is final
     table = {f"bone{j:02d}": t for j, (s, t, _) in enumerate(reference.report.mapping)}  # prefix may be left off
+    table["bone05"], table["bone04"] = "neck_01", None  # Head drives the neck, Neck nothing
     path = tmp_path / "map.json"
     path.write_text(json.dumps(table))
     mo = retarget(renamed, model, mapping=path)
     assert mo.report.convention == "mapping file"
-    np.testing.assert_allclose(mo.poses, reference.poses, atol=1e-12)
+    assert {s: (t, h) for s, t, h in mo.report.mapping}["studio:bone05"] == ("neck_01", "mapping file")
+    assert "head" in mo.report.targets_at_rest
     path.write_text(json.dumps({"bone00": "pelvis_bone", "nope": "head"}))
     with pytest.raises(RetargetError, match=r"not in the clip: nope.*not in the body model: pelvis_bone"):
         retarget(renamed, model, mapping=path)
@@ -616,13 +644,15 @@ def test_mocap_command_reports_the_clip(cli):
     assert r.exit_code == 0, r.output
     out = r.stdout
     for needed in ("31 joints, 2752 frames at 120 fps", "rotation orders: ZYX", "units: unit-less, 0.0554", "up +Y, front +Z",
-                   "convention: CMU (31 of 31", "LeftShoulder", "clavicle_l", "3 bones down to LeftHand", "root motion scaled by"):  # fmt: skip
+                   "convention: CMU (31 of 31", "matched by structure: 22 joints drive the body: 22 by structure and name",
+                   "structure and name: left clavicle: 0.72 of the upper arm", "structure: at the chest joint (Spine1)'s position", "root motion scaled by"):  # fmt: skip
         assert needed in out, needed
     r = CliRunner().invoke(cli, ["mocap", str(MIXAMO), "--json"])
     assert r.exit_code == 0
     doc = json.loads(r.stdout.strip().splitlines()[-1])
     assert doc["ok"] and doc["convention"] == "Mixamo" and doc["unit_factor"] == 0.01 and doc["frames"] == 250 and doc["up"] == "+Y"
-    assert {"source": "mixamorig:LeftArm", "target": "upperarm_l", "how": "Mixamo name"} in doc["mapping"]
+    assert {"source": "mixamorig:LeftArm", "target": "upperarm_l", "how": "structure and name: left upper arm: shoulder to elbow 0.242 m"} in doc["mapping"]
+    assert doc["matched_by"] == "structure"
     assert doc["summary"]["channels_per_joint"] == {"3": 64, "6": 1}
 
 

@@ -62,6 +62,7 @@ from scipy.spatial.transform import Rotation
 from pipeline.body.model import BodyModel, skin_vertices
 from pipeline.geometry import rodrigues
 from pipeline.mocap.bvh import Clip, ClipFrame, detect_frame, forward_kinematics
+from pipeline.mocap.structure import NotHumanoid, match_structure, part_of
 
 REFERENCE_TURN_DEG = 45.0  # degrees a joint turns from a reference first frame to the next, at least
 REFERENCE_RATIO = 4.0  # ... and this many times the largest turn a frame over the following second
@@ -180,6 +181,8 @@ class JointMapping:
         source: per source joint (clip order): (source name, target name or None, how it was decided).
         target_to_source: target joint name -> source joint index.
         warnings: doubts (conflicting names, decisions by the hierarchy that were close).
+        matched_by: ``"structure"`` (the skeleton's shape decided, names as evidence) or ``"names"``
+            (the structure did not read as a humanoid; the naming tables decided).
     """
 
     convention: str
@@ -187,6 +190,7 @@ class JointMapping:
     source: tuple[tuple[str, str | None, str], ...]
     target_to_source: dict[str, int]
     warnings: tuple[str, ...] = ()
+    matched_by: str = "structure"
 
 
 def load_mapping_file(path: str | Path) -> dict[str, str | None]:
@@ -281,19 +285,64 @@ def _resolve_shoulder(clip: Clip, j: int, side: str, table: dict[str, str | None
     return f"upperarm_{side}", "no hand and no next bone below it: taken as the upper arm"
 
 
-def map_joints(clip: Clip, model: BodyModel | None = None, mapping: dict[str, str | None] | str | Path | None = None) -> JointMapping:
+def _named(clip: Clip, convention: str, known: int) -> list[set[str] | None]:
+    """Per source joint, the parts the naming tables say (the recognised convention's first, then
+    any table's), ``{"none"}`` for names that drive nothing, None where no table knows the name."""
+    out: list[set[str] | None] = []
+    for name in clip.names:
+        key = normalise(name)
+        tabs = [TABLES[convention]] if known and key in TABLES[convention] else [t for t in TABLES.values() if key in t]
+        if not tabs:
+            out.append(None)
+            continue
+        parts: set[str] = set()
+        for tab in tabs:
+            t = tab[key]
+            parts |= {"clavicle", "upperarm"} if t is not None and t.startswith("?shoulder_") else {part_of(t)}
+        out.append(parts)
+    return out
+
+
+def _map_by_names(clip: Clip, convention: str, table: dict[str, str | None], tol: float) -> dict[int, tuple[str | None, str]]:
+    """The naming table's mapping ("shoulder" decided by the hierarchy): source index -> (target, how)."""
+    assigned: dict[int, tuple[str | None, str]] = {}
+    for j, name in enumerate(clip.names):
+        key = normalise(name)
+        if key not in table:
+            continue
+        t = table[key]
+        if t is not None and t.startswith("?shoulder_"):
+            t, how = _resolve_shoulder(clip, j, t[-1], table, tol)
+            assigned[j] = (t, f"name ({convention}), {how}")
+        else:
+            assigned[j] = (t, f"name ({convention})" if t else f"name ({convention}): drives nothing")
+    return assigned
+
+
+def map_joints(
+    clip: Clip,
+    model: BodyModel | None = None,
+    mapping: dict[str, str | None] | str | Path | None = None,
+    frame: ClipFrame | None = None,
+) -> JointMapping:
     """Map a clip's joints onto the body model's joints.
+
+    The skeleton's structure decides (:func:`pipeline.mocap.structure.match_structure`), with the
+    names as evidence; when the structure does not read as a humanoid, the naming tables decide
+    alone (with a warning saying why the structure could not).  A mapping file is laid over either.
 
     Args:
         clip: the parsed clip.
         model: the body model (its joint names validate a mapping file); None: the names in the tables.
         mapping: a user mapping ``{source_name: target_name or None}`` or the path of a JSON file
-            holding one; laid over the detected convention's table.
+            holding one; laid over the structure's (or the names') mapping.
+        frame: units and axes of the clip (default :func:`pipeline.mocap.bvh.detect_frame`).
     Returns:
         the :class:`JointMapping`.
     Raises:
-        RetargetError: the clip lacks the humanoid set (the message names what is missing and the
-            clip's joints), or the mapping names joints that do not exist.
+        RetargetError: the clip lacks the humanoid set (the message says why its structure is not a
+            humanoid's, names what is missing and lists the clip's joints), or the mapping names
+            joints that do not exist.
     """
     target_names = set(model.joint_names) if model is not None else {t for tab in TABLES.values() for t in tab.values() if t and not t.startswith("?")}
     tol = 1e-6 * _span(clip)
@@ -303,18 +352,19 @@ def map_joints(clip: Clip, model: BodyModel | None = None, mapping: dict[str, st
     known = scores[convention]
     table = TABLES[convention] if known else {}
     warnings: list[str] = []
-
-    assigned: dict[int, tuple[str | None, str]] = {}
-    for j, (name, key) in enumerate(zip(clip.names, keys)):
-        if key not in table:
-            continue
-        t = table[key]
-        if t is not None and t.startswith("?shoulder_"):
-            t, how = _resolve_shoulder(clip, j, t[-1], table, tol)
-            assigned[j] = (t, f"{convention} name, {how}")
-        else:
-            assigned[j] = (t, f"{convention} name" if t else f"{convention} name, drives nothing")
     convention_label = convention if known else "unknown"
+
+    frame = detect_frame(clip) if frame is None else frame
+    structure_reason = None
+    try:
+        sm = match_structure(clip, frame, _named(clip, convention, known))
+        assigned: dict[int, tuple[str | None, str]] = {j: (sm.targets.get(j), sm.how[j]) for j in range(clip.n_joints)}
+        matched_by = "structure"
+        warnings += sm.warnings
+    except NotHumanoid as e:
+        structure_reason = str(e)
+        assigned = _map_by_names(clip, convention, table, tol)
+        matched_by = "names"
 
     if mapping is not None:
         user = load_mapping_file(mapping) if isinstance(mapping, (str, Path)) else dict(mapping)
@@ -329,6 +379,10 @@ def map_joints(clip: Clip, model: BodyModel | None = None, mapping: dict[str, st
             if bad_targets:
                 parts.append(f"target joints not in the body model: {', '.join(bad_targets)} (it has {', '.join(sorted(target_names))})")
             raise RetargetError(f"{'mapping file ' + str(mapping) if isinstance(mapping, (str, Path)) else 'mapping'}: " + "; ".join(parts))
+        overridden = {by_name.get(s, by_stripped.get(s)) for s in user}
+        for j, (t, _) in list(assigned.items()):  # a target the file gives to another joint is that joint's
+            if j not in overridden and t is not None and t in user.values():
+                assigned[j] = (None, f"{assigned[j][1]}; {t} given to another joint by the mapping file")
         for s, t in user.items():
             j = by_name.get(s, by_stripped.get(s))
             assigned[j] = (t, "mapping file")
@@ -350,13 +404,17 @@ def map_joints(clip: Clip, model: BodyModel | None = None, mapping: dict[str, st
     if missing:
         found = ", ".join(f"{clip.names[j]}->{t}" for t, j in sorted(target_to_source.items(), key=lambda kv: kv[1])) or "none"
         raise RetargetError(
-            f"{clip.source}: cannot drive a humanoid: no joint for {'; '.join(missing)}. "
+            f"{clip.source}: cannot drive a humanoid: {structure_reason or 'the structure gave too few joints'}; "
+            f"and by names there is no joint for {'; '.join(missing)}. "
             f"Convention guessed: {convention_label} ({known} of {clip.n_joints} names known); mapped: {found}; "
             f"the clip's joints: {', '.join(clip.names)}. "
             "Give a mapping file (JSON {\"source_name\": \"target_name\"}) to name them."
         )
+    if structure_reason is not None:
+        warnings.append(f"mapped by names alone: the skeleton's structure does not read as a humanoid ({structure_reason})")
     rows = tuple((n, *assigned.get(j, (None, "unknown name"))) for j, n in enumerate(clip.names))
-    return JointMapping(convention=convention_label, names_known=known, source=rows, target_to_source=target_to_source, warnings=tuple(warnings))
+    return JointMapping(convention=convention_label, names_known=known, source=rows, target_to_source=target_to_source,
+                        warnings=tuple(warnings), matched_by=matched_by)  # fmt: skip
 
 
 # ---- the transfer ------------------------------------------------------------------------------
@@ -422,6 +480,7 @@ class RetargetReport:
     scale: float
     warnings: tuple[str, ...]
     first_frame: int = 0
+    matched_by: str = "structure"
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -500,8 +559,8 @@ def retarget(
     Raises:
         RetargetError: the clip cannot drive a humanoid (what is missing is named).
     """
-    jm = map_joints(clip, model, mapping)
     frame = detect_frame(clip) if frame is None else frame
+    jm = map_joints(clip, model, mapping, frame)
     kin = forward_kinematics(clip, frame)
     tol = 1e-6 * _span(clip)
     names = model.joint_names
@@ -629,6 +688,7 @@ def retarget(
         scale=scale,
         warnings=tuple(warnings),
         first_frame=first,
+        matched_by=jm.matched_by,
     )
     return Motion(poses=poses, root_translation=root, fps=clip.fps, joint_names=names, report=report)
 
