@@ -473,3 +473,143 @@ def test_write_leaves_no_file_on_bad_input(rig, model, tmp_path):
     with pytest.raises(ValueError):
         G.write_skinned_glb(path, **_bad(rig, model, "nan_vertices"))
     assert list(tmp_path.iterdir()) == []
+
+
+# ---- the browser preview of a baked animation (pipeline.animation.export_gltf.preview_glb) --------
+def _tube(nu: int, nv: int, r: float = 0.2, h: float = 0.5, y0: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
+    """(nu*nv, 3) vertices and faces of an open cylinder around the body's waist, metres."""
+    u, v = np.meshgrid(np.linspace(0, 2 * np.pi, nu, endpoint=False), np.linspace(0, 1, nv), indexing="ij")
+    P = np.stack([r * np.cos(u), y0 + h * v, r * np.sin(u)], -1).reshape(-1, 3)
+    i, j = np.meshgrid(np.arange(nu), np.arange(nv - 1), indexing="ij")
+    a, b = i * nv + j, ((i + 1) % nu) * nv + j
+    return P, np.concatenate([np.stack([a, b, a + 1], -1).reshape(-1, 3), np.stack([b, b + 1, a + 1], -1).reshape(-1, 3)])
+
+
+def _baked(model: BodyModel, nu: int, nv: int, frames: int = 31, flap: float = 0.0):
+    """A baked Animation at 30 fps: the body walking forward 1.2 m/s, a tube garment moving with it
+    and waving (3 cm), and with ``flap`` 20 of its vertices jumping ``flap`` metres on odd frames
+    (an increment an 8-bit target cannot hold within 1 mm)."""
+    from pipeline.animation.bake import AnimatedLayer, Animation
+
+    B = np.tile(np.eye(4), (model.n_joints, 1, 1))
+    B[:, :3, :3], B[:, :3, 3] = model.rest_rotations, model.joints()
+    t = np.arange(frames) / 30.0
+    shift = np.stack([0.1 * t, 0 * t, 1.2 * t], 1)
+    M = np.repeat(B[None], frames, 0)
+    M[:, :, :3, 3] += shift[:, None]
+    P, F = _tube(nu, nv)
+    wave = 0.03 * np.sin(6 * t[:, None] + 8 * P[None, :, 1])[..., None] * np.array([1.0, 0.0, 0.5])
+    pos = P[None] + shift[:, None] + wave
+    pos[:, :20, 1] += flap * (np.arange(frames) % 2)[:, None]
+    layer = AnimatedLayer(type="tshirt", faces=F, positions=pos.astype(np.float32), color=np.array([0.2, 0.4, 0.8]), physics_weight=np.ones(len(P)))
+    return Animation(fps=30.0, mode="blend", weighting="smooth", joint_names=tuple(model.joint_names), parents=model.parents, bind_transforms=B,
+                     joint_transforms=M, body_vertices=model.template, body_faces=model.faces, body_skin_indices=model.skin_indices,
+                     body_skin_weights=model.skin_weights, body_color=np.array([0.8, 0.6, 0.5]), layers=[layer], info={})  # fmt: skip
+
+
+def _garment_at_keys(gltf: dict, binary: bytes, node_name: str) -> np.ndarray:
+    """(keys, V, 3): what a viewer shows of a garment node at each animation key, from the file
+    alone: base POSITION + sum_t weight_t(key) * target_t, the weights read from the animation."""
+    index = next(i for i, n in enumerate(gltf["nodes"]) if n.get("name") == node_name)
+    prim = gltf["meshes"][gltf["nodes"][index]["mesh"]]["primitives"][0]
+    base = accessor(gltf, binary, prim["attributes"]["POSITION"]).astype(np.float64)
+    targets = np.stack([accessor(gltf, binary, t["POSITION"]).astype(np.float64) for t in prim["targets"]])  # (n, V, 3)
+    anim = gltf["animations"][0]
+    ch = next(c for c in anim["channels"] if c["target"] == {"node": index, "path": "weights"})
+    w = accessor(gltf, binary, anim["samplers"][ch["sampler"]]["output"]).astype(np.float64).reshape(-1, len(targets))
+    return base[None] + np.einsum("kt,tvc->kvc", w, targets)
+
+
+@pytest.fixture(scope="module")
+def flapping(model):
+    return _baked(model, 60, 40, flap=0.2)
+
+
+def test_preview_plays_the_bake_within_a_millimetre(flapping):
+    """At every key the preview's garment, as a viewer sums it from the file, is within the 1 mm
+    tolerance of the bake; the targets are 8-bit where that holds and 16-bit where it does not (the
+    flap), the garment has no normals (shaded flat from the morphed triangles), the skeleton
+    keys are the bake's, and the file declares KHR_mesh_quantization."""
+    from pipeline.animation.export_gltf import preview_glb
+
+    data, info = preview_glb(flapping)
+    gltf, binary = read_glb(data)
+    assert gltf["extensionsRequired"] == gltf["extensionsUsed"] == ["KHR_mesh_quantization"]
+    assert info["frame_step"] == 1 and info["frames"] == 31 and gltf["asset"]["extras"]["preview"]["frames"] == list(range(31))
+    prim = next(m for m in gltf["meshes"] if m["name"] == "layer_1_tshirt_mesh")["primitives"][0]
+    assert set(prim["attributes"]) == {"POSITION"}
+    kinds = [gltf["accessors"][t["POSITION"]]["componentType"] for t in prim["targets"]]
+    assert set(kinds) == {5120, 5122}, kinds  # BYTE targets and, for the flap's jumps, SHORT ones
+    for t in prim["targets"]:
+        acc = gltf["accessors"][t["POSITION"]]
+        assert gltf["bufferViews"][acc["bufferView"]]["byteStride"] == (4 if acc["componentType"] == 5120 else 8)
+    shown = _garment_at_keys(gltf, binary, "layer_1_tshirt")
+    baked = flapping.layers[0].positions.astype(np.float64)
+    err = np.linalg.norm(shown - baked, axis=2)
+    assert err.max() <= 1e-3 + 1e-6, err.max()
+    assert abs(err.max() - info["position_error_max_m"]) < 1e-6 and err.max() > 1e-5  # the figure it reports is the file's; quantised, not exact
+    assert np.abs(shown[1:] - shown[:-1]).max() > 0.19  # the flap's jumps are in the file
+    # The skeleton: the root node's translation keys are the bake's root.
+    a = gltf["animations"][0]
+    ch = next(c for c in a["channels"] if c["target"]["path"] == "translation")
+    np.testing.assert_allclose(accessor(gltf, binary, a["samplers"][ch["sampler"]]["output"]), flapping.joint_transforms[:, 0, :3, 3], atol=1e-6)
+
+
+def test_preview_keeps_fewer_frames_only_when_over_the_budget(model):
+    """A budget the full frame rate exceeds: every k-th frame for the smallest k that fits, the
+    last frame kept, the key times the bake's; in between the viewer interpolates, and the figure
+    for that error is the interpolation's against the bake."""
+    from pipeline.animation.export_gltf import preview_glb
+
+    anim = _baked(model, 100, 50)
+    every, info1 = preview_glb(anim, mb_per_second=50.0)
+    assert info1["frame_step"] == 1 and info1["between_keys_error_max_m"] == 0.0
+    budget = 0.75 * len(every) / 1e6  # per second: the clip is 1 s long
+    data, info = preview_glb(anim, mb_per_second=budget)
+    assert info["within_budget"] and len(data) / 1e6 <= budget and info["frame_step"] > 1
+    smaller_step, _ = preview_glb(anim, mb_per_second=budget * 10)  # sanity of the search: step 1 again
+    assert len(smaller_step) == len(every)
+    gltf, binary = read_glb(data)
+    kept = gltf["asset"]["extras"]["preview"]["frames"]
+    assert kept[0] == 0 and kept[-1] == 30 and len(kept) == info["frames"] < 31
+    a = gltf["animations"][0]
+    np.testing.assert_allclose(accessor(gltf, binary, a["samplers"][0]["input"])[:, 0], np.array(kept) / 30.0, atol=1e-6)
+    shown = _garment_at_keys(gltf, binary, "layer_1_tshirt")
+    baked = anim.layers[0].positions.astype(np.float64)
+    assert np.linalg.norm(shown - baked[kept], axis=2).max() <= 1e-3 + 1e-6
+    f = kept[0] + 1  # a frame left out: the viewer shows the interpolation of its two keys
+    u = (f - kept[0]) / (kept[1] - kept[0])
+    between = np.linalg.norm((1 - u) * shown[0] + u * shown[1] - baked[f], axis=1).max()
+    assert 0 < between <= info["between_keys_error_max_m"] + 1e-9
+
+
+def test_preview_refuses_bad_settings(flapping):
+    from pipeline.animation.export_gltf import preview_glb
+
+    for kw, msg in (({"mb_per_second": 0}, "mb_per_second"), ({"tolerance": -1e-3}, "tolerance"), ({"tolerance": float("nan")}, "tolerance"), ({"min_fps": 0}, "min_fps")):
+        with pytest.raises(ValueError, match=msg):
+            preview_glb(flapping, **kw)
+
+
+@needs_node
+def test_validator_accepts_the_preview(flapping, tmp_path):
+    from pipeline.animation.export_gltf import write_preview
+
+    info = write_preview(flapping, tmp_path / "preview.glb")
+    report = gltf_check.validate(info["path"])
+    _assert_clean(report)
+    assert report["info"]["animationCount"] == 1
+
+
+@needs_blender
+@pytest.mark.slow
+def test_blender_plays_the_preview(flapping, tmp_path):
+    """Blender's importer reads the quantised targets and their weights (a shape key value per
+    frame, kept under 1: Blender clamps them there) and shows the bake at a key within 1 mm."""
+    from pipeline.animation.export_gltf import write_preview
+    from test_animation import _blender_dump
+
+    path = Path(write_preview(flapping, tmp_path / "preview.glb")["path"])
+    got = _blender_dump(path, 9, tmp_path)  # scene at 30 fps: frame 9 = key 9
+    np.testing.assert_allclose(got["layer_1_tshirt"], flapping.layers[0].positions[9], atol=1e-3)
+    assert np.abs(got["layer_1_tshirt"] - flapping.layers[0].positions[0]).max() > 0.1  # it moved: not the rest shape

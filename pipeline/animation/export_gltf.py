@@ -22,6 +22,23 @@ Conventions at the format boundary (glTF 2.0 spec sections 3.7, 3.11, 5):
   ``mesh.extras.targetNames`` names the targets ``frame_0001``... (Blender's shape key names).
 - Colours: material base colours (linear, converted from the sRGB colours of the artifact);
   garments are double sided (open cloth).
+
+The browser preview (:func:`preview_glb`) is the same scene, made small enough to download
+(``KHR_mesh_quantization``): a scanned character's garments carry 50k vertices, whose float
+position and normal morph targets cost 83 MB for 2 s.  In the preview:
+
+- morph target t holds the *increment* from the previously reconstructed frame, d_t = p_t - r_{t-1}
+  (closed loop, so quantisation errors do not add up), as integers q_t = round(d_t qmax / s_t),
+  s_t = max |d_t|, in a BYTE (qmax 127) when that keeps every vertex within the tolerance, else a
+  SHORT (qmax 32767) (VEC3 padded to 4 or 8 bytes, the 4-byte alignment glTF asks of vertex
+  attributes).  The integers are not normalized: the target's weight carries the step
+  u_t = s_t / qmax (metres per unit), which stays well under 1 (Blender clamps shape key values
+  to [0, 1]).  Key f sets w_t = u_t for t <= f and 0 after, so the viewer's morph sum base +
+  sum_t w_t q_t is r_f, and LINEAR interpolation moves from r_f to r_{f+1} as before;
+- garments carry no normals: a viewer then shades them flat from the morphed triangles (glTF 2.0
+  section 3.7.2.1), exactly as they are at every frame, at no cost in bytes;
+- when even that exceeds the budget (MB per second of animation), only every k-th frame is kept
+  (the last one always), the smallest k that fits; the skeleton keeps the same keys.
 """
 
 from __future__ import annotations
@@ -65,8 +82,13 @@ def _normals(positions: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.stack([vertex_normals(p, faces) for p in positions])
 
 
+_BYTE = 5120
+_SHORT = 5122
+_QUANTISATION = "KHR_mesh_quantization"
+
+
 def animation_glb(anim, name: str = "character", normals: bool = True, frame_step: int = 1) -> bytes:
-    """The GLB bytes of a baked animation (see the module docstring).
+    """The GLB bytes of a baked animation, full resolution (see the module docstring).
 
     Args:
         anim: :class:`pipeline.animation.bake.Animation`.
@@ -75,11 +97,140 @@ def animation_glb(anim, name: str = "character", normals: bool = True, frame_ste
     Raises:
         ValueError: an empty animation or a bad frame step.
     """
-    if anim.n_frames < 1:
-        raise ValueError("the animation has no frames")
+    _check(anim)
     if frame_step < 1:
         raise ValueError(f"frame_step must be >= 1, got {frame_step}")
-    frames = np.arange(0, anim.n_frames, frame_step)
+    gltf, binary, _ = _scene(anim, name, np.arange(0, anim.n_frames, frame_step), normals=normals, tolerance=None)
+    return _glb(gltf, binary)
+
+
+def preview_glb(anim, name: str = "character", mb_per_second: float = 5.0, tolerance: float = 1e-3, min_fps: float = 5.0) -> tuple[bytes, dict]:
+    """The browser preview of a baked animation: quantised garment increments, no garment normals,
+    every k-th frame for the smallest k whose file fits the budget (see the module docstring).
+
+    Args:
+        anim: :class:`pipeline.animation.bake.Animation`.
+        mb_per_second: the budget, MB (10^6 bytes) of file per second of animation.
+        tolerance: metres; at every kept frame each garment vertex of the preview is within this
+            distance of the bake's (the quantisation's bound; the GPU's float32 sum adds ~1e-6 m).
+        min_fps: never keep fewer frames per second than this, even over the budget.
+    Returns:
+        (GLB bytes, info): ``frame_step``, ``frames`` (kept), ``of_frames``, ``bytes``,
+        ``seconds``, ``mb_per_second``, ``within_budget``, ``tolerance_m``,
+        ``position_error_max_m`` (at the kept frames, against the bake), ``between_keys_error_max_m``
+        (at the frames left out, of the linear interpolation the viewer shows), ``short_targets``
+        (targets that needed 16 bits), ``targets``.
+    Raises:
+        ValueError: an empty animation, or a budget, tolerance or rate that is not positive.
+    """
+    _check(anim)
+    for label, x in (("mb_per_second", mb_per_second), ("tolerance", tolerance), ("min_fps", min_fps)):
+        if not (np.isfinite(x) and x > 0):
+            raise ValueError(f"{label} must be a positive number, got {x!r}")
+    n = anim.n_frames
+    seconds = (n - 1) / anim.fps if n > 1 else 1.0 / anim.fps
+    max_step = max(1, min(n - 1, int(anim.fps // min_fps)))
+    budget = mb_per_second * 1e6 * seconds
+    for step in range(1, max_step + 1):
+        frames = np.unique(np.r_[np.arange(0, n, step), n - 1])
+        gltf, binary, info = _scene(anim, name, frames, normals=False, tolerance=tolerance)
+        data = _glb(gltf, binary)
+        if len(data) <= budget:
+            break
+    info.update(frame_step=step, frames=int(len(frames)), of_frames=int(n), bytes=len(data), seconds=seconds,
+                mb_per_second=len(data) / 1e6 / seconds, budget_mb_per_second=mb_per_second,
+                within_budget=len(data) <= budget, tolerance_m=tolerance)  # fmt: skip
+    return data, info
+
+
+def _check(anim) -> None:
+    if anim.n_frames < 1:
+        raise ValueError("the animation has no frames")
+
+
+def _quantised_increments(pos: np.ndarray, tolerance: float) -> tuple[list[tuple[np.ndarray, float]], np.ndarray]:
+    """Closed-loop quantisation of a point cache into per-frame increments.
+
+    Args:
+        pos: (T, V, 3) float64 positions, metres.
+        tolerance: metres, the largest distance allowed between r_t and p_t.
+    Returns:
+        ([(q_t, u_t)] for t = 1..T-1, r): q_t (V, 4) int8 or int16 (the VEC3 padded with a zero)
+        and u_t its step, metres per unit (float32), so that r_t = r_{t-1} + u_t q_t; r (T, V, 3)
+        float64 the reconstruction the file gives (r_0 = p_0 in float32).
+    """
+    r = np.empty_like(pos)
+    r[0] = pos[0].astype(np.float32)
+    out = []
+    for t in range(1, len(pos)):
+        d = pos[t] - r[t - 1]
+        s = float(np.abs(d).max())
+        for dtype in (np.int8, np.int16):
+            qmax = np.iinfo(dtype).max
+            u = float(np.float32(s / qmax)) if s > 0 else 0.0  # the weight the file stores
+            q = np.zeros(d.shape, dtype) if s == 0 else np.clip(np.rint(d / u), -qmax, qmax).astype(dtype)
+            step = q.astype(np.float64) * u
+            if dtype is np.int16 or np.linalg.norm(step - d, axis=1).max() <= tolerance:
+                break
+        r[t] = r[t - 1] + step
+        out.append((np.pad(q, ((0, 0), (0, 1))), u))
+    return out, r
+
+
+def _garment_quantised(buf: _Buffer, pos: np.ndarray, tolerance: float) -> tuple[dict, list[dict], np.ndarray, np.ndarray]:
+    """(base attributes, targets, (T, T-1) weight keys, (T, V, 3) reconstruction) of a preview garment."""
+    increments, recon = _quantised_increments(pos, tolerance)
+    attributes = {"POSITION": buf.accessor(recon[0].astype(np.float32), _FLOAT, "VEC3", _ARRAY_BUFFER, minmax=True)}
+    targets = []
+    for q, _ in increments:
+        view = buf.view(q, _ARRAY_BUFFER)
+        buf.views[view]["byteStride"] = 4 * q.itemsize
+        acc = buf.accessor(q, _BYTE if q.dtype == np.int8 else _SHORT, "VEC3", view=view)
+        buf.accessors[acc]["min"] = [int(x) for x in q[:, :3].min(axis=0)]
+        buf.accessors[acc]["max"] = [int(x) for x in q[:, :3].max(axis=0)]
+        targets.append({"POSITION": acc})
+    T = len(pos)
+    keys = np.zeros((T, T - 1), np.float32)
+    scales = np.array([s for _, s in increments], np.float32)
+    for f in range(1, T):
+        keys[f, :f] = scales[:f]
+    return attributes, targets, keys, recon
+
+
+def _garment_float(buf: _Buffer, pos: np.ndarray, faces: np.ndarray, normals: bool) -> tuple[dict, list[dict], np.ndarray]:
+    """(base attributes, targets, (T, T-1) one-hot weight keys) of a full-resolution garment."""
+    T = len(pos)
+    base = pos[0]
+    attributes = {"POSITION": buf.accessor(base.astype(np.float32), _FLOAT, "VEC3", _ARRAY_BUFFER, minmax=True)}
+    nrm = _normals(pos, faces) if normals else None
+    if nrm is not None:
+        attributes["NORMAL"] = buf.accessor(nrm[0].astype(np.float32), _FLOAT, "VEC3", _ARRAY_BUFFER)
+    targets = []
+    for t in range(1, T):
+        tgt = {"POSITION": buf.accessor((pos[t] - base).astype(np.float32), _FLOAT, "VEC3", _ARRAY_BUFFER, minmax=True)}
+        if nrm is not None:
+            tgt["NORMAL"] = buf.accessor((nrm[t] - nrm[0]).astype(np.float32), _FLOAT, "VEC3", _ARRAY_BUFFER)
+        targets.append(tgt)
+    keys = np.zeros((T, T - 1), np.float32)
+    keys[np.arange(1, T), np.arange(T - 1)] = 1.0
+    return attributes, targets, keys
+
+
+def _between_keys_error(pos_all: np.ndarray, frames: np.ndarray, recon: np.ndarray) -> float:
+    """Metres: the largest distance, over the frames left out, between the bake and the linear
+    interpolation of the reconstruction at the kept frames (pos_all (N, V, 3), recon (T, V, 3))."""
+    worst = 0.0
+    for i in range(len(frames) - 1):
+        a, b = int(frames[i]), int(frames[i + 1])
+        for f in range(a + 1, b):
+            u = (f - a) / (b - a)
+            worst = max(worst, float(np.linalg.norm((1 - u) * recon[i] + u * recon[i + 1] - pos_all[f], axis=1).max()))
+    return worst
+
+
+def _scene(anim, name: str, frames: np.ndarray, normals: bool, tolerance: float | None) -> tuple[dict, bytes, dict]:
+    """(glTF JSON, binary chunk, preview figures) of the animation at the key ``frames``; garments
+    as float morph targets (``tolerance`` None) or as quantised increments within ``tolerance``."""
     T = len(frames)
     times = (frames / anim.fps).astype(np.float32)
     names = list(anim.joint_names)
@@ -124,22 +275,19 @@ def animation_glb(anim, name: str = "character", normals: bool = True, frame_ste
 
     # ---- garments: morph-target point caches --------------------------------------------------
     garment_nodes = []
+    info = {"position_error_max_m": 0.0, "between_keys_error_max_m": 0.0, "short_targets": 0, "targets": 0}
     for k, L in enumerate(anim.layers, start=1):
-        pos = np.asarray(L.positions, dtype=np.float64)[frames]
-        base = pos[0]
-        prim = {
-            "attributes": {"POSITION": buf.accessor(base.astype(np.float32), _FLOAT, "VEC3", _ARRAY_BUFFER, minmax=True)},
-            "indices": indices(L.faces, len(base)), "mode": _TRIANGLES, "material": len(materials),
-        }  # fmt: skip
-        nrm = _normals(pos, L.faces) if normals else None
-        if nrm is not None:
-            prim["attributes"]["NORMAL"] = buf.accessor(nrm[0].astype(np.float32), _FLOAT, "VEC3", _ARRAY_BUFFER)
-        targets = []
-        for t in range(1, T):
-            tgt = {"POSITION": buf.accessor((pos[t] - base).astype(np.float32), _FLOAT, "VEC3", _ARRAY_BUFFER, minmax=True)}
-            if nrm is not None:
-                tgt["NORMAL"] = buf.accessor((nrm[t] - nrm[0]).astype(np.float32), _FLOAT, "VEC3", _ARRAY_BUFFER)
-            targets.append(tgt)
+        pos_all = np.asarray(L.positions, dtype=np.float64)
+        pos = pos_all[frames]
+        if tolerance is None:
+            attrs, targets, keys = _garment_float(buf, pos, L.faces, normals)
+        else:
+            attrs, targets, keys, recon = _garment_quantised(buf, pos, tolerance)
+            info["position_error_max_m"] = max(info["position_error_max_m"], float(np.linalg.norm(recon - pos, axis=2).max()))
+            info["between_keys_error_max_m"] = max(info["between_keys_error_max_m"], _between_keys_error(pos_all, frames, recon))
+            info["short_targets"] += sum(buf.accessors[t["POSITION"]]["componentType"] == _SHORT for t in targets)
+            info["targets"] += len(targets)
+        prim = {"attributes": attrs, "indices": indices(L.faces, len(pos[0])), "mode": _TRIANGLES, "material": len(materials)}
         mesh = {"name": f"layer_{k}_{L.type}_mesh", "primitives": [prim]}
         if targets:
             prim["targets"] = targets
@@ -148,7 +296,7 @@ def animation_glb(anim, name: str = "character", normals: bool = True, frame_ste
         meshes.append(mesh)
         materials.append({"name": f"layer_{k}_{L.type}_material", "doubleSided": True,
                           "pbrMetallicRoughness": {"baseColorFactor": _linear(L.color), "metallicFactor": 0.0, "roughnessFactor": 0.9}})  # fmt: skip
-        garment_nodes.append((len(nodes), len(targets)))
+        garment_nodes.append((len(nodes), keys))
         scene_nodes.append(len(nodes))
         nodes.append({"name": f"layer_{k}_{L.type}", "mesh": len(meshes) - 1})
 
@@ -161,6 +309,11 @@ def animation_glb(anim, name: str = "character", normals: bool = True, frame_ste
         "materials": materials,
         "skins": [{"name": "body_skin", "joints": list(range(J)), "skeleton": 0, "inverseBindMatrices": ibm_acc}],
     }
+    if tolerance is not None and info["targets"]:
+        gltf["extensionsUsed"] = [_QUANTISATION]
+        gltf["extensionsRequired"] = [_QUANTISATION]  # a viewer without it would read the targets as floats
+        gltf["asset"]["extras"] = {"preview": {"frames": [int(f) for f in frames], "tolerance_m": tolerance,
+                                               "full_resolution": "station export --format gltf"}}  # fmt: skip
 
     # ---- animation ----------------------------------------------------------------------------
     M = np.asarray(anim.joint_transforms, dtype=np.float64)[frames]
@@ -182,12 +335,10 @@ def animation_glb(anim, name: str = "character", normals: bool = True, frame_ste
         acc = buf.accessor(np.ascontiguousarray(local[:, j, :3, 3]).astype(np.float32), _FLOAT, "VEC3")
         samplers.append({"input": time_acc, "output": acc, "interpolation": "LINEAR"})
         channels.append({"sampler": len(samplers) - 1, "target": {"node": int(j), "path": "translation"}})
-    for node, n_targets in garment_nodes:
-        if n_targets == 0:
+    for node, keys in garment_nodes:
+        if keys.shape[1] == 0:
             continue
-        w = np.zeros((T, n_targets), np.float32)
-        w[np.arange(1, T), np.arange(n_targets)] = 1.0
-        acc = buf.accessor(w.reshape(-1), _FLOAT, "SCALAR")
+        acc = buf.accessor(keys.reshape(-1), _FLOAT, "SCALAR")
         samplers.append({"input": time_acc, "output": acc, "interpolation": "LINEAR"})
         channels.append({"sampler": len(samplers) - 1, "target": {"node": node, "path": "weights"}})
     gltf["animations"] = [{"name": f"{anim.mode}", "samplers": samplers, "channels": channels}]
@@ -196,13 +347,21 @@ def animation_glb(anim, name: str = "character", normals: bool = True, frame_ste
     gltf["buffers"] = [{"byteLength": len(binary)}]
     gltf["bufferViews"] = buf.views
     gltf["accessors"] = buf.accessors
-    return _glb(gltf, binary)
+    return gltf, binary, info
 
 
 def write_gltf(anim, path: str | Path, **kwargs) -> Path:
     """Write :func:`animation_glb` to ``path`` atomically (temporary file + rename)."""
-    data = animation_glb(anim, **kwargs)
-    path = Path(path)
+    return _write(animation_glb(anim, **kwargs), Path(path))
+
+
+def write_preview(anim, path: str | Path, **kwargs) -> dict:
+    """Write :func:`preview_glb` to ``path`` atomically; returns its figures (with ``path``)."""
+    data, info = preview_glb(anim, **kwargs)
+    return {**info, "path": str(_write(data, Path(path)))}
+
+
+def _write(data: bytes, path: Path) -> Path:
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         tmp.write_bytes(data)
