@@ -54,11 +54,14 @@ def _twist(R: np.ndarray, axis: np.ndarray) -> np.ndarray:
     return Rotation.from_quat(t).as_matrix()
 
 
-def convert(clip: Clip, names: dict[str, str], root: str | None = None, six: bool = False, twists: dict[str, str] | None = None) -> Clip:
+def convert(clip: Clip, names: dict[str, str], root: str | None = None, six: bool = False, twists: dict[str, str] | None = None,
+            leaves: dict[str, str] | None = None, ik: list[tuple[str, str, str]] | None = None) -> Clip:
     """The same motion with other joint names, an extra root above the old one, six channels on
-    every joint, and twist joints: ``twists[joint] = name`` splits the bone from ``joint`` to its
-    only child at its middle, the new joint taking the twist of ``joint``'s rotation about the bone."""
-    twists = twists or {}
+    every joint, and helper joints: ``twists[joint] = name`` splits the bone from ``joint`` to its
+    only child at its middle, the new joint taking the twist of ``joint``'s rotation about the bone;
+    ``leaves[joint] = name`` hangs a still joint at the middle of that bone (Unreal's twist bones);
+    ``ik`` = [(name, parent, joint at whose rest position it sits, or "")] adds still joints under the root."""
+    twists, leaves, ends = twists or {}, leaves or {}, []
     R, T = local_rotations(clip), local_translations(clip)
     F = clip.n_frames
     rows = []  # (name, parent row, offset, channels, (F,3,3) rotation, (F,3) translation)
@@ -76,7 +79,8 @@ def convert(clip: Clip, names: dict[str, str], root: str | None = None, six: boo
         if six or (j == 0):
             chans = (POS if six or any(c.endswith("position") for c in chans) else ()) + rot_order(chans)
         kids = clip.children[j]
-        if name in twists:
+        key = name.rsplit(":", 1)[-1]
+        if key in twists:
             assert len(kids) == 1, name
             c = kids[0]
             axis = clip.offsets[c] / np.linalg.norm(clip.offsets[c])
@@ -85,15 +89,27 @@ def convert(clip: Clip, names: dict[str, str], root: str | None = None, six: boo
             rows.append((rename(names, name), parent_row, offset, chans, S, T_j))
             new_index[j] = me = len(rows) - 1
             half = clip.offsets[c] / 2
-            rows.append((twists[name], me, half, (POS if six else ()) + rot_order(chans), Tw, np.broadcast_to(half, (F, 3))))
+            rows.append((twists[key], me, half, (POS if six else ()) + rot_order(chans), Tw, np.broadcast_to(half, (F, 3))))
             emit(c, len(rows) - 1, R[:, c], np.broadcast_to(half, (F, 3)) if not any(x.endswith("position") for x in clip.channels[c]) else T[:, c] - half, half)
             return
         rows.append((rename(names, name), parent_row, offset, chans, R_j, T_j))
         new_index[j] = me = len(rows) - 1
         for c in kids:
             emit(c, me, R[:, c], T[:, c], clip.offsets[c])
+        if key in leaves:
+            half = clip.offsets[kids[0]] / 2
+            rows.append((leaves[key], me, half, (POS if six else ()) + ("Zrotation", "Xrotation", "Yrotation"), np.broadcast_to(np.eye(3), (F, 3, 3)), np.broadcast_to(half, (F, 3))))
+            ends.append((len(rows) - 1, 0.1 * half))
 
     emit(0, 0 if root is not None else -1, R[:, 0], T[:, 0], clip.offsets[0])
+    at = {rows[0][0]: np.zeros(3)}
+    for name, parent, joint in ik or []:
+        pos = clip.rest_positions[next(j for j, n in enumerate(clip.names) if n.rsplit(":", 1)[-1] == joint)] if joint else at[parent]
+        at[name] = pos
+        rows.append((name, next(i for i, r in enumerate(rows) if r[0] == parent), pos - at[parent], ("Zrotation", "Xrotation", "Yrotation"),
+                     np.broadcast_to(np.eye(3), (F, 3, 3)), np.broadcast_to(pos - at[parent], (F, 3))))  # fmt: skip
+        if joint:
+            ends.append((len(rows) - 1, np.array([0.0, 0.0, 1.0])))
     cols = []
     for name, _, _, chans, Rj, Tj in rows:
         rot = "".join(c[0] for c in chans if c.endswith("rotation"))
@@ -102,7 +118,8 @@ def convert(clip: Clip, names: dict[str, str], root: str | None = None, six: boo
             cols.append(Tj[:, "XYZ".index(c[0])] if c.endswith("position") else eul[:, rot.index(c[0])])
     new = Clip(names=tuple(r[0] for r in rows), parents=np.array([r[1] for r in rows]), offsets=np.array([r[2] for r in rows]),
                channels=tuple(r[3] for r in rows), frame_time=clip.frame_time, frames=np.column_stack(cols),
-               end_parents=np.array([new_index[int(p)] for p in clip.end_parents], dtype=np.int64), end_offsets=clip.end_offsets)  # fmt: skip
+               end_parents=np.array([new_index[int(p)] for p in clip.end_parents] + [j for j, _ in ends], dtype=np.int64),
+               end_offsets=np.vstack([clip.end_offsets] + [o for _, o in ends]))  # fmt: skip
     return new
 
 
@@ -167,20 +184,36 @@ BIPED = {"Hips": "Bip01 Pelvis", "LowerBack": "Bip01 Spine", "Spine": "Bip01 Spi
          **{f"{S}{a}": f"Bip01 {S[0]} {b}" for S in ("Left", "Right") for a, b in (("Shoulder", "Clavicle"), ("Arm", "UpperArm"), ("ForeArm", "Forearm"),
             ("Hand", "Hand"), ("UpLeg", "Thigh"), ("Leg", "Calf"), ("Foot", "Foot"), ("ToeBase", "Toe0"), ("FingerBase", "Finger1"))},
          **{f"{s}{a}": f"Bip01 {s} {b}" for s in ("L", "R") for a, b in (("HipJoint", "HipHelper"), ("Fingers", "Finger11"), ("Thumb", "Finger0"))}}  # fmt: skip
+UNREAL = {"Hips": "pelvis", "Spine": "spine_01", "Spine1": "spine_02", "Spine2": "spine_03", "Neck": "neck_01", "Head": "head", "HeadTop_End": "head_end",
+          **{f"{S}{a}": f"{b}_{S[0].lower()}" for S in ("Left", "Right") for a, b in (("Shoulder", "clavicle"), ("Arm", "upperarm"), ("ForeArm", "lowerarm"),
+             ("Hand", "hand"), ("UpLeg", "thigh"), ("Leg", "calf"), ("Foot", "foot"), ("ToeBase", "ball"), ("Toe_End", "ball_end"))},
+          **{f"{S}Hand{f}{n}": f"{f.lower()}_{'0' + str(n) if n < 4 else 'end'}_{S[0].lower()}" for S in ("Left", "Right")
+             for f in ("Thumb", "Index", "Middle", "Ring", "Pinky") for n in (1, 2, 3, 4)}}  # fmt: skip
+UNREAL_LEAVES = {f"{S}{a}": f"{b}_twist_01_{S[0].lower()}" for S in ("Left", "Right") for a, b in (("Arm", "upperarm"), ("ForeArm", "lowerarm"), ("UpLeg", "thigh"), ("Leg", "calf"))}
+UNREAL_IK = [("ik_foot_root", "root", ""), ("ik_foot_l", "ik_foot_root", "LeftFoot"), ("ik_foot_r", "ik_foot_root", "RightFoot"), ("ik_hand_root", "root", ""),
+             ("ik_hand_gun", "ik_hand_root", "RightHand"), ("ik_hand_l", "ik_hand_gun", "LeftHand"), ("ik_hand_r", "ik_hand_gun", "RightHand")]  # fmt: skip
 DAZ = {"RootJoint": "hip", "pelvis_lowerback": "abdomenLower", "lowerback_torso": "chestUpper", "torso_head": "neckLower",
        **{f"{s}{a}": f"{s}{b}" for s in "lr" for a, b in (("Torso_Clavicle", "Collar"), ("Shoulder", "ShldrBend"), ("Elbow", "ForearmBend"),
           ("Wrist", "Hand"), ("Hip", "ThighBend"), ("Knee", "Shin"), ("Ankle", "Foot"), ("ToeJoint", "Toe"))}}  # fmt: skip
+RIGIFY = {"Hips": "DEF-spine", "Spine": "DEF-spine.001", "Spine1": "DEF-spine.002", "Spine2": "DEF-spine.003", "Neck": "DEF-spine.004",
+          "Head": "DEF-spine.006", "HeadTop_End": "DEF-spine.006_end",
+          **{f"{S}{a}": f"DEF-{b}.{S[0]}" for S in ("Left", "Right") for a, b in (("Shoulder", "shoulder"), ("Arm", "upper_arm"), ("ForeArm", "forearm"),
+             ("Hand", "hand"), ("UpLeg", "thigh"), ("Leg", "shin"), ("Foot", "foot"), ("ToeBase", "toe"), ("Toe_End", "toe_end"))},
+          **{f"{S}Hand{f}{n}": f"DEF-{'thumb' if f == 'Thumb' else 'f_' + f.lower()}.0{n}.{S[0]}" for S in ("Left", "Right")
+             for f in ("Thumb", "Index", "Middle", "Ring", "Pinky") for n in (1, 2, 3, 4)}}  # fmt: skip
+RIGIFY_TWISTS = {f"{S}{a}": f"DEF-{b}.{S[0]}.001" for S in ("Left", "Right") for a, b in (("Arm", "upper_arm"), ("ForeArm", "forearm"), ("UpLeg", "thigh"), ("Leg", "shin"))}
 DAZ_TWISTS = {f"{s}{a}": f"{s}{b}" for s in "lr" for a, b in (("Shoulder", "ShldrTwist"), ("Elbow", "ForearmTwist"), ("Hip", "ThighTwist"), ("Knee", "ShinTwist"))}
 
 
 @pytest.mark.parametrize(
-    "key, names, root, six, twists",
-    [("mixamo", UNITY, "Root", True, None), ("cmu", BIPED, "Bip01", False, None), ("walk", DAZ, None, False, DAZ_TWISTS)],
-    ids=["unity-humanoid", "3ds-max-biped", "daz-twist-joints"],
-)
-def test_other_conventions_map_and_move_as_the_original(model, originals, tmp_path, key, names, root, six, twists):
+    "key, names, root, six, twists, leaves, ik",
+    [("mixamo", UNITY, "Root", True, None, None, None), ("cmu", BIPED, "Bip01", False, None, None, None), ("walk", DAZ, None, False, DAZ_TWISTS, None, None),
+     ("mixamo", RIGIFY, None, False, RIGIFY_TWISTS, None, None), ("mixamo", UNREAL, "root", False, None, UNREAL_LEAVES, UNREAL_IK)],
+    ids=["unity-humanoid", "3ds-max-biped", "daz-twist-joints", "rigify-twist-segments", "unreal-twist-and-ik-bones"],
+)  # fmt: skip
+def test_other_conventions_map_and_move_as_the_original(model, originals, tmp_path, key, names, root, six, twists, leaves, ik):
     orig = originals[key]
-    conv = write_read(convert(orig, names, root, six, twists), tmp_path / f"{key}.bvh")
+    conv = write_read(convert(orig, names, root, six, twists, leaves, ik), tmp_path / f"{key}.bvh")
     if six:
         assert all(len(c) == 6 for c in conv.channels)
     m = map_joints(conv, model)
@@ -189,7 +222,7 @@ def test_other_conventions_map_and_move_as_the_original(model, originals, tmp_pa
     assert all(rename(names, s) != s for s in orig.names)  # every joint renamed
     got = targets(m)
     extra = {n for n in conv.names if n not in want}
-    assert extra == ({root} if root else set()) | set((twists or {}).values())
+    assert extra == ({root} if root else set()) | set((twists or {}).values()) | set((leaves or {}).values()) | {n for n, _, _ in ik or []}
     assert {n: got[n] for n in want} == want
     assert all(got[n] is None for n in extra)
     # said how: the structure, and the names agree with it where they name a part

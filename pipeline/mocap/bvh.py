@@ -591,14 +591,28 @@ def _is_side(name: str, side: str) -> bool:
     )
 
 
+_HELPER_WORDS = {"ik", "pole", "target", "helper", "prop", "weapon", "gun", "socket", "attach", "ctrl"}
+
+
+def _helper_name(name: str) -> bool:
+    """Whether a joint's name says it is a rig helper (Unreal's ``ik_foot_l``, a prop or weapon socket)."""
+    words = re.findall(r"[A-Z]+(?=[A-Z][a-z])|[A-Z]?[a-z]+|[A-Z]+|\d+", name.rsplit(":", 1)[-1])
+    return bool({w.lower() for w in words} & _HELPER_WORDS)
+
+
 def _leg_chains(clip: Clip) -> tuple[int | None, list[list[np.ndarray]], list[int]]:
     """The rest skeleton's branch joint (pelvis), leg chains (rest points from the branch joint along
     the longest path to a leaf or End Site, file units) and the upper-body subtree's joints.
-    Name-free: the upper body is the branch's biggest subtree; every other subtree is a leg."""
+    The upper body is the branch's biggest subtree; every other subtree is a leg.  Subtrees whose
+    joints are all named as helpers (Unreal's ``ik_foot_root`` beside the pelvis) are passed over."""
+
+    def kids_of(j: int) -> list[int]:
+        return [k for k in clip.children[j] if not all(_helper_name(clip.names[i]) for i in clip.subtree(k))]
+
     b = 0
-    while len(clip.children[b]) == 1:
-        b = clip.children[b][0]
-    kids = clip.children[b]
+    while len(kids_of(b)) == 1:
+        b = kids_of(b)[0]
+    kids = kids_of(b)
     if len(kids) < 2:
         return None, [], []
     P, E = clip.rest_positions, clip.rest_end_positions

@@ -213,7 +213,9 @@ def _refuse_non_humanoids(clip: Clip, tree: _Tree) -> None:
         return
     P = tree.clip.rest_positions
     up = P[upper].mean(axis=0) - P[b]
-    legs = sorted(chains, key=lambda c: -float(np.sum(np.linalg.norm(np.diff(c, axis=0), axis=1))))[:2]
+    length = lambda c: float(np.sum(np.linalg.norm(np.diff(c, axis=0), axis=1)))  # noqa: E731
+    reach = float(np.linalg.norm(P[upper] - P[b], axis=1).max())
+    legs = [c for c in sorted(chains, key=lambda c: -length(c))[:2] if length(c) > 0.25 * reach]  # not IK or prop helpers
     for c in legs:
         d = c[-1] - P[b]
         if np.linalg.norm(up) > 0 and np.linalg.norm(d) > 0:
@@ -363,14 +365,29 @@ class _Matcher:
         self.skip(chain[a + 1 :], f"structure: beyond the {side} toes' joint; drives nothing")
 
     # -- arms
+    def inside(self, c: int, j: int, d: int) -> bool:
+        """Whether joint c lies inside the bone from j to d (a twist joint beside the joint it helps)."""
+        P = self.tree.P
+        v, w = P[c] - P[j], P[d] - P[j]
+        L2 = float(w @ w)
+        if L2 <= self.tree.tol**2:
+            return False
+        t = float(v @ w) / L2
+        return 0.05 < t < 0.95 and float(np.linalg.norm(v - t * w)) < STRAIGHT * np.sqrt(L2)
+
     def hand_of(self, chain: list[int]) -> int:
-        """The wrist: the last joint of the chain where short branches (fingers) split, else the last joint."""
+        """The wrist: the last joint of the chain where two or more short branches (fingers) split
+        (shorter than the straight bone that leads to it; a twist joint inside a bone is no branch),
+        else the last joint that does not end the chain by name."""
         tree = self.tree
         for i in range(len(chain) - 1, 0, -1):
             j = chain[i]
-            kids = tree.kids[j]
+            kids = [c for c in tree.kids[j] if not any(self.inside(c, j, d) for d in tree.kids[j] if d != c)]
             if len(kids) >= 2:
-                incoming = self.m(j, next((c for c in reversed(chain[:i]) if self.m(c, j) > tree.tol), chain[0]))
+                b = i - 1
+                while b > 0 and tree.straight(chain, b - 1, i):
+                    b -= 1
+                incoming = self.m(chain[b], j)
                 if max(tree.reach(c) + self.m(c, j) for c in kids) < incoming:
                     return j
         for j in reversed(chain):
@@ -425,10 +442,13 @@ class _Matcher:
                 ch.append(max(tree.kids[ch[-1]], key=lambda k: len(self.clip.subtree(k))))
             chains.append(ch)
         long = [ch for ch in chains if len(ch) >= 3 and not any(tree.coincident(j) for j in ch)]
-        for ch in chains:
-            self.skip(self.clip.subtree(ch[0]), f"structure: a {side} hand joint without five three-joint fingers to tell them apart; drives nothing")
         if len(long) != 5:
+            for ch in chains:
+                self.skip(self.clip.subtree(ch[0]), f"structure: a {side} hand joint; the hand has {len(long)} fingers of three joints, not five to tell apart; drives nothing")
             return
+        for ch in chains:
+            if ch not in long:
+                self.skip(self.clip.subtree(ch[0]), f"structure: a {side} hand joint off the five fingers; drives nothing")
         picked = []
         for ch in long:
             bones = [self.m(j, int(self.clip.parents[j])) for j in ch]
