@@ -92,6 +92,9 @@ _POSE_PRIOR = {
     "foot_l": 0.02, "foot_r": 0.02, "ball_l": 0.05, "ball_r": 0.05,
 }  # fmt: skip
 _TWIST_FACTOR = 4.0
+# Largest rotation from rest a fit may give a joint, radians: where a hand lies on the thigh (fused
+# into one surface in a scan) the data term can fold the hand back over the wrist.
+_JOINT_LIMITS = {"hand_l": 1.0, "hand_r": 1.0, "head": 1.2, "neck_01": 0.8, "ball_l": 0.8, "ball_r": 0.8}
 _K_NEAREST = 6
 _MAX_JOINT_STEP = 0.2  # radians per iteration
 
@@ -111,7 +114,14 @@ class FitSettings:
         stage1_iterations, stage2_iterations, hand_iterations: LM iterations per stage (the hands
             join for the last few).
         sigma_coarse, sigma_fine: Geman-McClure scale in stage 1 and at the end of stage 2, metres.
-        arm_elevations: stage-1 starts, degrees the upper arms are raised above the rest A-pose.
+        arm_elevations: stage-0 arm poses, degrees the upper arms are raised above the rest A-pose
+            (-35: hanging at the sides, 48: a T-pose).
+        starts: how many stage-0 starts stage 1a fits briefly: half at the best heading (scored by
+            the share of the scan a posed model explains), half at its reverse, each with the arm
+            elevations that explain most.
+        max_points: a larger scan is fitted to a random subset of this many points.
+        rose_margin: a compass heading replaces the principal axes' only when it explains this
+            much more of the scan (a share).
         max_residual_p90_mm: a fit whose 90th-percentile scan -> model distance is larger fails
             (the scan is not a person, or not one the model can represent).
         min_inliers: ... or where fewer scan points than this share lie within 2 cm of the body.
@@ -130,7 +140,10 @@ class FitSettings:
     hand_iterations: int = 3
     sigma_coarse: float = 0.03
     sigma_fine: float = 0.006
-    arm_elevations: tuple[float, ...] = (0.0, 25.0, 50.0)
+    arm_elevations: tuple[float, ...] = (-35.0, 0.0, 25.0, 50.0)
+    starts: int = 6
+    max_points: int = 200_000
+    rose_margin: float = 0.05
     max_residual_p90_mm: float = 25.0
     min_inliers: float = 0.85
     seed: int = 0
@@ -431,6 +444,18 @@ class _Problem:
         return r1, r2
 
 
+def _within_limits(model: BodyModel, state):
+    """The state with each joint of ``_JOINT_LIMITS`` rotated back to its limit where it went past it."""
+    betas, pose, Rg, t = state
+    for name, limit in _JOINT_LIMITS.items():
+        j = model.joint_index(name)
+        angle = np.linalg.norm(pose[j])
+        if angle > limit:
+            pose = pose.copy()
+            pose[j] *= limit / angle
+    return betas, pose, Rg, t
+
+
 def _robust_weights(r: np.ndarray, sigma: float) -> np.ndarray:
     return (sigma**2 / (r**2 + sigma**2)) ** 2
 
@@ -457,25 +482,95 @@ def _arm_raise_pose(model: BodyModel, degrees: float) -> np.ndarray:
     return pose
 
 
-def _estimate_normals(points: np.ndarray) -> np.ndarray:
-    """Outward normals of a point cloud: PCA over 16 neighbours, oriented away from the body's vertical axis."""
+def _estimate_normals(points: np.ndarray, k: int = 16) -> np.ndarray:
+    """(N, 3) outward unit normals of a standing person's point cloud.
+
+    The direction is the smallest principal axis of the ``k`` nearest neighbours.  Its sign:
+    outward from the centre of the point's own cross-section blob (a 5 cm horizontal slice split
+    into connected parts on a 2 cm grid, so an arm or a leg is its own blob, not the torso's: the
+    whole slice's centre turns an arm's inner side inward); where the normal is nearly vertical
+    (crown, soles, shoulders, under a T-pose arm) by local convexity, away from the neighbours'
+    centroid; then two rounds of a vote of the neighbours fix isolated flips.
+    """
+    import scipy.ndimage
+
     tree = scipy.spatial.cKDTree(points)
-    _, nb = tree.query(points, k=16)
-    q = points[nb] - points[nb].mean(1, keepdims=True)
+    _, nb = tree.query(points, k=k, workers=2)
+    mean = points[nb].mean(1)
+    q = points[nb] - mean[:, None]
     cov = np.einsum("nkc,nkd->ncd", q, q)
     _, vecs = np.linalg.eigh(cov)
     n = vecs[:, :, 0]
-    # Orient outward from the local centre of the horizontal slice (good enough for a standing body).
-    ctr = np.empty_like(points)
-    ybin = np.floor((points[:, 1] - points[:, 1].min()) / 0.05).astype(int)
-    for b in np.unique(ybin):
-        sel = ybin == b
-        ctr[sel] = points[sel].mean(0)
-    ctr[:, 1] = points[:, 1]
-    out = points - ctr
-    flip = np.einsum("nc,nc->n", n, out) < 0
-    n[flip] *= -1
+    y0 = points[:, 1].min()
+    ybin = np.floor((points[:, 1] - y0) / 0.05).astype(np.int64)
+    cell = np.floor((points[:, [0, 2]] - points[:, [0, 2]].min(0)) / 0.02).astype(np.int64)
+    grid = np.zeros((ybin.max() + 1, cell[:, 0].max() + 1, cell[:, 1].max() + 1), dtype=bool)
+    grid[ybin, cell[:, 0], cell[:, 1]] = True
+    # Connected within each slice only: the structure links the two horizontal axes, not Y.
+    labels, count = scipy.ndimage.label(grid, structure=np.pad(np.ones((1, 3, 3), bool), ((1, 1), (0, 0), (0, 0))))
+    lab = labels[ybin, cell[:, 0], cell[:, 1]]
+    cx = np.bincount(lab, points[:, 0], count + 1) / np.maximum(np.bincount(lab, minlength=count + 1), 1)
+    cz = np.bincount(lab, points[:, 2], count + 1) / np.maximum(np.bincount(lab, minlength=count + 1), 1)
+    out = np.zeros_like(points)
+    out[:, 0], out[:, 2] = points[:, 0] - cx[lab], points[:, 2] - cz[lab]
+    out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-9)
+    d = np.einsum("nc,nc->n", n, out)
+    convex = np.einsum("nc,nc->n", n, points - mean)
+    sign = np.where(np.abs(d) > 0.3, np.sign(d), np.sign(convex))
+    n *= np.where(sign == 0, 1.0, sign)[:, None]
+    for _ in range(2):
+        agree = np.einsum("nc,nkc->nk", n, n[nb[:, 1:]])
+        n[np.mean(agree < 0, axis=1) > 0.5] *= -1
     return n
+
+
+def _scored_starts(prob: _Problem, model: BodyModel, pts: np.ndarray, betas0: np.ndarray, floor: float, s: FitSettings) -> list:
+    """Starting states for stage 1a, from the scan alone.
+
+    Placement: the model's middle over the scan's horizontal median, its soles on the scan's lowest
+    points (so the pelvis may be at the origin or the feet on any floor).  Heading: the two of
+    :func:`_facing_candidates` (principal axes, accurate to a few degrees on a standing person), or
+    the best of 8 directions 45 degrees apart where one of them explains clearly more
+    (``s.rose_margin``), refined in steps of 20, 10 and 5 degrees.  Arms: ``s.arm_elevations``
+    (hanging at the sides to a T-pose).  Each combination is posed (no fitting) and scored by the
+    share of the scan it explains: scan points within 4 cm of the posed model and model vertices
+    within 4 cm of the scan, averaged.  Kept: the heading and its reverse (front and back explain a standing body's
+    silhouette almost alike: the short fits of stage 1a tell them apart), each with the
+    ``s.starts // 2`` arm elevations that explain most.
+
+    Returns:
+        [(explained share, yaw rad, arm elevation deg, state (betas, pose, R_g, t))], best first.
+    """
+    centre_xz = np.median(pts[:, [0, 2]], axis=0)
+    model_centre = np.median(model.shape(betas0), axis=0)  # the Root (origin) is not under the body's middle
+    sj = prob.scan_order[: s.points_start[0]]
+    mi = prob.model_order[: s.points_start[1]]
+    posed = {e: prob.evaluate(betas0, _arm_raise_pose(model, e), np.eye(3), np.zeros(3))["vw"] for e in s.arm_elevations}
+
+    def score(yaw: float, elev: float) -> tuple:
+        Rg = Rotation.from_rotvec([0.0, yaw, 0.0]).as_matrix()
+        c = Rg @ model_centre
+        t = np.array([centre_xz[0] - c[0], floor, centre_xz[1] - c[2]])
+        vw = posed[elev] @ Rg.T + t
+        d_sm, _ = scipy.spatial.cKDTree(vw[mi]).query(prob.points[sj], distance_upper_bound=0.04)
+        d_ms, _ = prob.tree.query(vw[mi], distance_upper_bound=0.04)
+        explained = 0.5 * (np.isfinite(d_sm).mean() + np.isfinite(d_ms).mean())
+        return float(explained), float(yaw), elev, (betas0.copy(), _arm_raise_pose(model, elev), Rg, t)
+
+    axes = max((score(yaw, e) for e in s.arm_elevations for yaw in _facing_candidates(pts)), key=lambda x: x[0])
+    rose = max((score(yaw, e) for e in s.arm_elevations for yaw in np.arange(8) * np.pi / 4), key=lambda x: x[0])
+    best = axes
+    if rose[0] > axes[0] + s.rose_margin:
+        # The principal axes misled (a body as deep as it is wide, arms held forward): refine the
+        # rose's heading by the same score.
+        best = rose
+        for step in (20.0, 10.0, 5.0):
+            best = max([best] + [score(best[1] + np.radians(d), best[2]) for d in (-step, step)], key=lambda x: x[0])
+    starts = []
+    for yaw in (best[1], best[1] + np.pi):
+        at = sorted((score(yaw, e) for e in s.arm_elevations), key=lambda x: -x[0])
+        starts += at[: max(1, s.starts // 2)]
+    return sorted(starts, key=lambda x: -x[0])
 
 
 def fit_body(
@@ -519,6 +614,13 @@ def _fit_body(points, normals, model, settings, progress, init) -> FitResult:
     if not np.all(np.isfinite(pts)):
         raise FitError("the scan has NaN or inf coordinates")
     warnings: list[str] = []
+    if len(pts) > s.max_points:
+        # The fit uses a few thousand points per term: a million-point scan costs only in the
+        # normal estimate and the KD-trees, so a fixed random subset is taken.
+        keep = np.random.default_rng(s.seed).choice(len(pts), s.max_points, replace=False)
+        pts = pts[keep]
+        normals = None if normals is None else np.asarray(normals)[keep]
+        warnings.append(f"the scan has {len(points)} points: fitted to a random {s.max_points}")
     if normals is None:
         nrm = _estimate_normals(pts)
         warnings.append("the scan has no normals: estimated from the points")
@@ -582,7 +684,7 @@ def _fit_body(points, normals, model, settings, progress, init) -> FitResult:
             for _ in range(6):
                 A = H + Hp + lam * np.diag(np.diag(H + Hp) + 1e-9)
                 delta = -np.linalg.solve(A, g + gp)
-                cand = prob.apply(state, delta, joints, ev, centre)
+                cand = _within_limits(model, prob.apply(state, delta, joints, ev, centre))
                 c2 = total(cand)
                 if c2 < cost:
                     state, cost = cand, c2
@@ -598,28 +700,26 @@ def _fit_body(points, normals, model, settings, progress, init) -> FitResult:
         betas_i, pose_i, T_i = init
         state = (np.asarray(betas_i, float).copy(), np.asarray(pose_i, float).copy(), np.asarray(T_i)[:3, :3].copy(), np.asarray(T_i)[:3, 3].copy())
         return _finish(run(state, every, s.stage2_iterations, [s.sigma_fine], "2", s.points_fine)[0], model, pts, nrm, s, stages, warnings, t0)
-    # Stage 0: placement from the extent: floor, centre, facing; shape from the stature.
-    centre_xz = np.median(pts[:, [0, 2]], axis=0)
-    starts = []
-    model_centre = np.median(model.shape(betas0), axis=0)  # the Root (origin) is not under the body's middle
-    for yaw in _facing_candidates(pts):
-        Rg = Rotation.from_rotvec([0.0, yaw, 0.0]).as_matrix()
-        c = Rg @ model_centre
-        t = np.array([centre_xz[0] - c[0], floor, centre_xz[1] - c[2]])
-        for elev in s.arm_elevations:
-            starts.append((yaw, elev, (betas0.copy(), _arm_raise_pose(model, elev), Rg, t)))
-    # Stage 1a: from every start, a short placement + shape + major-joint fit; keep the best.
+    # Stage 0: starts from the scan itself: the floor (lowest points), the centre, the stature;
+    # every heading of a compass rose and the two of the principal axes, every arm elevation,
+    # scored by how much of the scan each explains, and a few kept that differ.
     t1 = time.perf_counter()
+    starts = _scored_starts(prob, model, pts, betas0, floor, s)
+    # Stage 1a: from each kept start, a short placement + shape + upper-arm fit; keep the best.
+    arms = [model.joint_index(n) for n in ("upperarm_l", "upperarm_r")]
     trials = []
-    for yaw, elev, st in starts:
-        st1, _ = run(st, [], 3, [s.sigma_coarse], "1a", s.points_start)
+    for explained, yaw, elev, st in starts:
+        st1, _ = run(st, arms, 3, [s.sigma_coarse], "1a", s.points_start)
         # Judge the starts by truncated point-to-point distances: point-to-plane pairs are blind to
         # an arm lying along the torso's side, which is exactly what a wrong start does.
-        trials.append((prob.chamfer(prob.evaluate(*st1)["vw"], s.points_start), yaw, elev, st1))
+        trials.append((prob.chamfer(prob.evaluate(*st1)["vw"], s.points_start), yaw, elev, explained, st1))
     trials.sort(key=lambda x: x[0])
-    best_cost, yaw, elev, state = trials[0]
+    best_cost, yaw, elev, explained, state = trials[0]
     stages.append({"stage": "1a start", "starts": len(trials), "facing_deg": round(float(np.degrees(yaw)) % 360, 1),
-                   "arm_elevation_deg": elev, "cost": best_cost, "seconds": round(time.perf_counter() - t1, 2)})  # fmt: skip
+                   "arm_elevation_deg": elev, "explained_at_start": round(explained, 3), "cost": best_cost,
+                   "tried": [{"facing_deg": round(float(np.degrees(t[1])) % 360, 1), "arm_elevation_deg": t[2], "explained": round(t[3], 3),
+                              "chamfer_mm": round(1000 * t[0], 1)} for t in trials],
+                   "seconds": round(time.perf_counter() - t1, 2)})  # fmt: skip
     # Stage 1b: shape and major joints.
     t1 = time.perf_counter()
     state, c = run(state, major, s.stage1_iterations, [s.sigma_coarse, 0.02, 0.015], "1", s.points_coarse)
