@@ -63,10 +63,10 @@ def matched_summary(mapping) -> str:
 
 def mocap(
     clip_path: Annotated[Path, typer.Argument(metavar="CLIP.bvh", exists=True, dir_okay=False, help="A BVH motion capture file.")],
-    mapping: Annotated[Optional[Path], typer.Option(exists=True, dir_okay=False, help='JSON {"source_joint": "body_joint" or null}, laid over the detected naming convention.')] = None,
+    mapping: Annotated[Optional[Path], typer.Option(exists=True, dir_okay=False, help='JSON {"source_joint": "body_joint" or null}, laid over the mapping found from the skeleton\'s structure and names.')] = None,
     json_output: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of text.")] = False,
 ) -> None:
-    """Read a BVH clip, say what it holds (convention, joints and how they map, frames, rate, units, up axis) and retarget it onto the body model; exit 1 when it cannot drive a humanoid."""
+    """Read a BVH clip, say what it holds (joints and how each was matched: by the skeleton's structure, its name, or both; frames, rate, units, up axis) and retarget it onto the body model; exit 1 when it cannot drive a humanoid (the reason said)."""
     from pipeline.body.model import BodyModel
     from pipeline.mocap import BVHError, RetargetError, read_bvh, retarget
     from station.cli import ExitCode, _fail, _warn

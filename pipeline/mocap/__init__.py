@@ -1,4 +1,5 @@
-"""Motion capture: BVH import (``bvh``) and retargeting onto the body model's skeleton (``retarget``).
+"""Motion capture: BVH import (``bvh``), joint mapping by the skeleton's structure (``structure``) and
+retargeting onto the body model's skeleton (``retarget``).
 
 Public surface::
 
@@ -10,6 +11,7 @@ Public surface::
 
 from pipeline.mocap.bvh import BVHError, Clip, ClipFrame, ClipKinematics, detect_frame, forward_kinematics, format_bvh, parse_bvh, read_bvh
 from pipeline.mocap.retarget import JointMapping, Motion, RetargetError, load_mapping_file, map_joints, retarget
+from pipeline.mocap.structure import NotHumanoid, StructureMatch, match_structure
 
 __all__ = [
     "BVHError",
@@ -18,12 +20,15 @@ __all__ = [
     "ClipKinematics",
     "JointMapping",
     "Motion",
+    "NotHumanoid",
     "RetargetError",
+    "StructureMatch",
     "detect_frame",
     "format_bvh",
     "forward_kinematics",
     "load_mapping_file",
     "map_joints",
+    "match_structure",
     "parse_bvh",
     "read_bvh",
     "retarget",

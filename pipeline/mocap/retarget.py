@@ -1,15 +1,23 @@
 """Retarget a BVH clip onto the body model's skeleton: joint mapping, rest-pose alignment, root motion.
 
-Mapping.  Source joint names (any ``prefix:`` such as ``mixamorig:`` stripped, then lower-cased
-without separators) are looked up in one table per convention: CMU (cgspeed conversion), Mixamo,
-GAMES-105, game engine / Unreal (the body model's own ``game_engine`` names), and Biovision-like
-names (Biovision, MotionBuilder, Daz/Poser).  The convention whose table knows the most names wins.
-A user mapping file (JSON ``{source_name: target_name_or_null}``) is laid over the table.  Names
-that mean different bones in different conventions are decided by the hierarchy: a "shoulder" joint
-with three bones between it and the hand (shoulder -> arm -> forearm -> hand) is the clavicle, with
-two it is the upper arm; without a hand joint, its bone shorter than 0.8 of the next one makes it a
-clavicle (clavicles run 0.3-0.75 of the upper arm, upper arms 1.0-1.4 of the forearm).  A clip must provide the humanoid set (pelvis, a spine joint, neck or head, both upper arms,
-forearms, thighs and calves), otherwise :class:`RetargetError` names what is missing.
+Mapping.  By the skeleton's structure (:mod:`pipeline.mocap.structure`): the pelvis is where both
+legs and the chain to the head meet, the chest where the arms split off it; legs, arms, spine, neck
+and fingers are read from the rest pose's bones (straight bones of human proportion, which way is
+down, which side is left), whatever the joints are called and whatever extra roots, twist, roll or
+IK joints the tool adds.  Names are evidence: source joint names (any ``prefix:`` such as
+``mixamorig:`` stripped, then lower-cased without separators) are looked up in one table per
+convention (CMU (cgspeed conversion), Mixamo, GAMES-105, game engine / Unreal (the body model's own
+``game_engine`` names), Biovision-like (Biovision, MotionBuilder, Daz/Poser)), else read word by
+word (``LeftUpperLeg``, ``Bip01 L Thigh``, ``DEF-thigh.L``); they decide where the shape leaves a
+choice (one joint above the arms: neck, or head if so named) and are reported beside each joint
+("structure and name", "structure", "structure (the name says ...)").  The convention whose table
+knows the most names is reported.  When the structure does not read as a standing humanoid, the
+tables decide alone, as they did before the structure was read (a "shoulder" joint with three
+bones to the hand is the clavicle, with two the upper arm; without a hand, its bone shorter than
+0.8 of the next makes it a clavicle), with a warning saying why.  A user mapping file (JSON
+``{source_name: target_name_or_null}``) is laid over either.  A clip must provide the humanoid
+set (pelvis, a spine joint, neck or head, both upper arms, forearms, thighs and calves), otherwise
+:class:`RetargetError` says why the structure is not a humanoid's and what the names lack.
 
 Motion transfer (per frame f, all in world terms, metres, +Y up, +Z front; the rest poses of both
 skeletons have every world rotation equal to the identity, so a joint's world rotation is its
@@ -404,8 +412,9 @@ def map_joints(
     if missing:
         found = ", ".join(f"{clip.names[j]}->{t}" for t, j in sorted(target_to_source.items(), key=lambda kv: kv[1])) or "none"
         raise RetargetError(
-            f"{clip.source}: cannot drive a humanoid: {structure_reason or 'the structure gave too few joints'}; "
-            f"and by names there is no joint for {'; '.join(missing)}. "
+            f"{clip.source}: cannot drive a humanoid: "
+            + (f"{structure_reason}; and by names there is no joint for " if structure_reason else "with the mapping file there is no joint for ")
+            + f"{'; '.join(missing)}. "
             f"Convention guessed: {convention_label} ({known} of {clip.n_joints} names known); mapped: {found}; "
             f"the clip's joints: {', '.join(clip.names)}. "
             "Give a mapping file (JSON {\"source_name\": \"target_name\"}) to name them."
