@@ -3,6 +3,7 @@ conventions (Unity Humanoid names under an extra root with six channels on every
 Biped names, Daz-like twist joints inside the limbs) map as the originals do and retarget to the
 same motion; non-humanoids are refused with the reason."""
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -267,6 +268,11 @@ def test_names_decide_only_where_the_shape_leaves_a_choice(model, originals):
     got = targets(m)
     assert (got["lElbow"], got["lHip"], got["rWrist"], got["rKnee"]) == ("thigh_l", "lowerarm_l", "calf_r", "hand_r")
     assert "the name says" in {s: h for s, _, h in m.source}["lElbow"]
+    # names for the wrong side: where the joints lie decides, with a warning
+    mirrored = Clip(**{**_fields(walk), "names": tuple(re.sub(r"^([lr])(?=[A-Z])", lambda g: "r" if g[1] == "l" else "l", n) for n in walk.names)})
+    m = map_joints(mirrored, model)
+    assert targets(m)["rHip"] == "thigh_l" and targets(m)["lWrist"] == "hand_r"
+    assert any("rHip is named for the other side" in w for w in m.warnings)
 
 
 # ---- not humanoids ---------------------------------------------------------------------------------
@@ -308,7 +314,8 @@ SNAKE = _limb("Spine", None, [(0.0, 0.1, 0.0)] + [(0.0, 0.0, 0.2)] * 7, (0.0, 0.
 
 @pytest.mark.parametrize(
     "rows, reason",
-    [(DOG, "quadruped"), (HAND, "branches at one joint only (LeftHand, into 5 chains): a hand"), (SNAKE, "a single chain of 8 joints")],
+    [(DOG, "quadruped"), (HAND, "branches at one joint only (LeftHand, into 5 chains), where a humanoid branches at its pelvis and again at its chest: a hand rig"),
+     (SNAKE, "a single chain of 8 joints")],
     ids=["quadruped", "hand-rig", "single-chain"],
 )
 def test_non_humanoids_are_refused_with_the_reason(model, rows, reason):

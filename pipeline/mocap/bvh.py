@@ -579,12 +579,13 @@ class ClipFrame:
 
 
 def _is_side(name: str, side: str) -> bool:
-    """Whether a joint name says left (side ``"l"``) or right (``"r"``): Left*, lHip, LThumb, hand_l, Hand.L."""
+    """Whether a joint name says left (side ``"l"``) or right (``"r"``): Left*, lHip, LThumb, hand_l, Hand.L, Lft_Arm."""
     n = name.rsplit(":", 1)[-1].rsplit("|", 1)[-1]
     word = "left" if side == "l" else "right"
     s = side
     return bool(
         re.search(word, n, re.I)
+        or re.search(r"(^|[^a-z])" + ("lft" if side == "l" else "rgt"), n, re.I)
         or re.match(rf"^[{s}{s.upper()}][A-Z_.\s]", n)
         or re.search(rf"[_.\s][{s}{s.upper()}]$", n)
         or re.search(rf"[_.\s][{s}{s.upper()}][_.\s]", n)

@@ -207,7 +207,10 @@ def _refuse_non_humanoids(clip: Clip, tree: _Tree) -> None:
         raise NotHumanoid(f"the skeleton is a single chain of {clip.n_joints} joints (no branches), not a humanoid")
     if len(branches) == 1:
         b = branches[0]
-        raise NotHumanoid(f"the skeleton branches at one joint only ({clip.names[b]}, into {len(real[b])} chains): a hand or a single limb, not a humanoid")
+        raise NotHumanoid(
+            f"the skeleton branches at one joint only ({clip.names[b]}, into {len(real[b])} chains), where a humanoid branches at its "
+            "pelvis and again at its chest: a hand rig or a part of a body, not a humanoid"
+        )
     b, chains, upper = _leg_chains(clip)
     if b is None:
         return
