@@ -91,7 +91,8 @@ def _docs_routes(app: FastAPI) -> None:
         return get_swagger_ui_html(openapi_url=f"{PREFIX}/openapi.json", title="Layerscan station API", swagger_js_url=f"{PREFIX}/docs/swagger-ui-bundle.js",
                                    swagger_css_url=f"{PREFIX}/docs/swagger-ui.css", swagger_favicon_url=f"{PREFIX}/docs/favicon.png",
                                    oauth2_redirect_url=f"{PREFIX}/docs/oauth2-redirect",
-                                   swagger_ui_parameters={"validatorUrl": None, "persistAuthorization": False})  # fmt: skip  # no badge from validator.swagger.io
+                                   # no badge fetched from validator.swagger.io; the token typed into Authorize not kept in the browser
+                                   swagger_ui_parameters={"validatorUrl": None, "persistAuthorization": False})  # fmt: skip
 
     @app.get(f"{PREFIX}/docs/oauth2-redirect", include_in_schema=False)
     async def oauth2_redirect():
