@@ -153,8 +153,8 @@ class HostCheck:
         if got is False:
             name = host_name(header.decode("latin-1"))
             ok = is_loopback(name) or name in self.allowed or (bool(self.suffixes) and name.endswith(self.suffixes))
-            got = None if ok else (f"this station does not answer to the name {name[:100]!r} (Host header): it answers to loopback names"
-                                   " and addresses and to the allowed_hosts setting")  # fmt: skip
+            # The name is not echoed (as a 422 echoes no input): the log of refusals has the request.
+            got = None if ok else "this station does not answer to the name in the Host header: only to loopback names and addresses and to the allowed_hosts setting"
             if len(self._seen) >= 1024:
                 self._seen.clear()  # many made-up names: forget them rather than grow
             self._seen[header] = got
