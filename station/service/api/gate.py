@@ -153,7 +153,7 @@ class HostCheck:
         if got is False:
             name = host_name(header.decode("latin-1"))
             ok = is_loopback(name) or name in self.allowed or (bool(self.suffixes) and name.endswith(self.suffixes))
-            # The name is not echoed (as a 422 echoes no input): the log of refusals has the request.
+            # The name is not echoed back, as a 422 echoes no input.
             got = None if ok else "this station does not answer to the name in the Host header: only to loopback names and addresses and to the allowed_hosts setting"
             if len(self._seen) >= 1024:
                 self._seen.clear()  # many made-up names: forget them rather than grow
