@@ -486,16 +486,24 @@ def _tube(nu: int, nv: int, r: float = 0.2, h: float = 0.5, y0: float = 0.9) -> 
 
 
 def _baked(model: BodyModel, nu: int, nv: int, frames: int = 31, flap: float = 0.0):
-    """A baked Animation at 30 fps: the body walking forward 1.2 m/s, a tube garment moving with it
-    and waving (3 cm), and with ``flap`` 20 of its vertices jumping ``flap`` metres on odd frames
-    (an increment an 8-bit target cannot hold within 1 mm)."""
+    """A baked Animation at 30 fps: the body walking forward 1.2 m/s and bending its left elbow
+    by up to 60 degrees, a tube garment moving with it and waving (3 cm), and with ``flap`` 20 of
+    its vertices jumping ``flap`` metres on odd frames (an increment an 8-bit target cannot hold
+    within 1 mm)."""
     from pipeline.animation.bake import AnimatedLayer, Animation
 
     B = np.tile(np.eye(4), (model.n_joints, 1, 1))
     B[:, :3, :3], B[:, :3, 3] = model.rest_rotations, model.joints()
     t = np.arange(frames) / 30.0
     shift = np.stack([0.1 * t, 0 * t, 1.2 * t], 1)
+    elbow = model.joint_index("lowerarm_l")
+    forearm = [j for j in range(model.n_joints) if j == elbow or _descends(model.parents, j, elbow)]
     M = np.repeat(B[None], frames, 0)
+    for f in range(frames):
+        T = np.eye(4)
+        T[:3, :3] = rodrigues(np.array([np.pi / 3 * f / max(frames - 1, 1), 0.0, 0.0]))
+        T[:3, 3] = B[elbow, :3, 3] - T[:3, :3] @ B[elbow, :3, 3]  # about the elbow
+        M[f, forearm] = T @ B[forearm]
     M[:, :, :3, 3] += shift[:, None]
     P, F = _tube(nu, nv)
     wave = 0.03 * np.sin(6 * t[:, None] + 8 * P[None, :, 1])[..., None] * np.array([1.0, 0.0, 0.5])
@@ -505,6 +513,14 @@ def _baked(model: BodyModel, nu: int, nv: int, frames: int = 31, flap: float = 0
     return Animation(fps=30.0, mode="blend", weighting="smooth", joint_names=tuple(model.joint_names), parents=model.parents, bind_transforms=B,
                      joint_transforms=M, body_vertices=model.template, body_faces=model.faces, body_skin_indices=model.skin_indices,
                      body_skin_weights=model.skin_weights, body_color=np.array([0.8, 0.6, 0.5]), layers=[layer], info={})  # fmt: skip
+
+
+def _descends(parents, j: int, ancestor: int) -> bool:
+    while parents[j] >= 0:
+        j = parents[j]
+        if j == ancestor:
+            return True
+    return False
 
 
 def _garment_at_keys(gltf: dict, binary: bytes, node_name: str) -> np.ndarray:
@@ -549,44 +565,85 @@ def test_preview_plays_the_bake_within_a_millimetre(flapping):
     assert err.max() <= 1e-3 + 1e-6, err.max()
     assert abs(err.max() - info["position_error_max_m"]) < 1e-6 and err.max() > 1e-5  # the figure it reports is the file's; quantised, not exact
     assert np.abs(shown[1:] - shown[:-1]).max() > 0.19  # the flap's jumps are in the file
-    # The skeleton: the root node's translation keys are the bake's root.
-    a = gltf["animations"][0]
-    ch = next(c for c in a["channels"] if c["target"]["path"] == "translation")
-    np.testing.assert_allclose(accessor(gltf, binary, a["samplers"][ch["sampler"]]["output"]), flapping.joint_transforms[:, 0, :3, 3], atol=1e-6)
+    # The body (16-bit weights, 8-bit normals) skins from the file to the baked body at a key.
+    body = gltf["meshes"][0]["primitives"][0]["attributes"]
+    assert gltf["accessors"][body["WEIGHTS_0"]]["componentType"] == 5123 and gltf["accessors"][body["NORMAL"]]["componentType"] == 5120
+    k = 27
+    skinned = skin_from_file(gltf, binary, animated_locals(gltf, binary, k))
+    assert np.abs(flapping.body_positions(k) - flapping.body_positions(0)).max() > 0.3  # the forearm bent, the body walked
+    np.testing.assert_allclose(skinned, flapping.body_positions(k), atol=1e-4)
 
 
-def test_preview_keeps_fewer_frames_only_when_over_the_budget(model):
-    """A budget the full frame rate exceeds: every k-th frame for the smallest k that fits, the
-    last frame kept, the key times the bake's; in between the viewer interpolates, and the figure
-    for that error is the interpolation's against the bake."""
+@pytest.fixture(scope="module")
+def dense(model):
+    return _baked(model, 100, 50)
+
+
+def test_preview_decimates_the_garments_to_fit_the_budget(dense):
+    """Over the budget at every frame, the garments are decimated to fit and every frame is kept:
+    each preview vertex is within the tolerance of the bake's surface at every key, the bake's
+    vertices are within a millimetre of the preview's surface (p99), and the hems stay."""
+    from pipeline.animation.export_gltf import preview_glb
+    from pipeline.animation.garment_weights import closest_points
+
+    every, info1 = preview_glb(dense, mb_per_second=50.0)
+    assert info1["frame_step"] == 1 and info1["garment_fraction"] == 1.0 and info1["garment_vertices"] == 5000
+    budget = 0.75 * len(every) / 1e6  # per second: the clip is 1 s long
+    data, info = preview_glb(dense, mb_per_second=budget)
+    assert info["within_budget"] and len(data) / 1e6 <= budget
+    assert info["frame_step"] == 1 and info["frames"] == 31 and info["garment_fraction"] < 1 and info["garment_vertices"] < 5000
+    gltf, binary = read_glb(data)
+    assert gltf["asset"]["extras"]["preview"]["garment_vertices"] == info["garment_vertices"]
+    shown = _garment_at_keys(gltf, binary, "layer_1_tshirt")
+    prim = next(m for m in gltf["meshes"] if m["name"] == "layer_1_tshirt_mesh")["primitives"][0]
+    low_faces = accessor(gltf, binary, prim["indices"]).reshape(-1, 3).astype(np.int64)
+    L = dense.layers[0]
+    baked = L.positions.astype(np.float64)
+    on_bake = max(closest_points(shown[k], baked[k], L.faces)[2].max() for k in range(31))
+    assert on_bake <= 1e-3 + 1e-5, on_bake
+    to_preview = np.concatenate([closest_points(baked[k], shown[k], low_faces)[2] for k in (0, 15, 30)])
+    assert np.percentile(to_preview, 99) < 1e-3 and info["surface_error_p99_m"] < 1e-3, (np.percentile(to_preview, 99), info)
+    # The hems: the preview's open edges lie on the tube's two rims (y 0.9 and 1.4 at rest), both kept whole.
+    tri_edges = np.sort(np.concatenate([low_faces[:, [0, 1]], low_faces[:, [1, 2]], low_faces[:, [2, 0]]]), axis=1)
+    edges, counts = np.unique(tri_edges, axis=0, return_counts=True)
+    rim = np.unique(edges[counts == 1])  # edges of one triangle only: the open ones
+    y = shown[0][rim, 1]
+    assert np.all((np.abs(y - 0.9) < 1e-3) | (np.abs(y - 1.4) < 1e-3)), y
+    assert np.abs(shown[0][:, 1].min() - 0.9) < 1e-3 and np.abs(shown[0][:, 1].max() - 1.4) < 1e-3
+
+
+def test_preview_keeps_fewer_frames_only_below_the_decimation_floor(dense):
+    """When the garments may not be decimated that far, every k-th frame for the smallest k that
+    fits, the last frame kept, the key times the bake's; in between the viewer interpolates, and
+    the figure for that error is the interpolation's against the bake."""
     from pipeline.animation.export_gltf import preview_glb
 
-    anim = _baked(model, 100, 50)
-    every, info1 = preview_glb(anim, mb_per_second=50.0)
-    assert info1["frame_step"] == 1 and info1["between_keys_error_max_m"] == 0.0
-    budget = 0.75 * len(every) / 1e6  # per second: the clip is 1 s long
-    data, info = preview_glb(anim, mb_per_second=budget)
-    assert info["within_budget"] and len(data) / 1e6 <= budget and info["frame_step"] > 1
-    smaller_step, _ = preview_glb(anim, mb_per_second=budget * 10)  # sanity of the search: step 1 again
-    assert len(smaller_step) == len(every)
+    every, _ = preview_glb(dense, mb_per_second=50.0)
+    budget = 0.75 * len(every) / 1e6
+    data, info = preview_glb(dense, mb_per_second=budget, min_fraction=0.95)
+    assert info["within_budget"] and len(data) / 1e6 <= budget and info["frame_step"] > 1 and info["garment_fraction"] == 0.95
     gltf, binary = read_glb(data)
     kept = gltf["asset"]["extras"]["preview"]["frames"]
     assert kept[0] == 0 and kept[-1] == 30 and len(kept) == info["frames"] < 31
     a = gltf["animations"][0]
     np.testing.assert_allclose(accessor(gltf, binary, a["samplers"][0]["input"])[:, 0], np.array(kept) / 30.0, atol=1e-6)
+    from pipeline.animation.garment_weights import closest_points
+
     shown = _garment_at_keys(gltf, binary, "layer_1_tshirt")
-    baked = anim.layers[0].positions.astype(np.float64)
-    assert np.linalg.norm(shown - baked[kept], axis=2).max() <= 1e-3 + 1e-6
+    prim = next(m for m in gltf["meshes"] if m["name"] == "layer_1_tshirt_mesh")["primitives"][0]
+    low_faces = accessor(gltf, binary, prim["indices"]).reshape(-1, 3).astype(np.int64)
     f = kept[0] + 1  # a frame left out: the viewer shows the interpolation of its two keys
     u = (f - kept[0]) / (kept[1] - kept[0])
-    between = np.linalg.norm((1 - u) * shown[0] + u * shown[1] - baked[f], axis=1).max()
-    assert 0 < between <= info["between_keys_error_max_m"] + 1e-9
+    off = closest_points(dense.layers[0].positions[f], (1 - u) * shown[0] + u * shown[1], low_faces)[2].max()
+    at_key = closest_points(dense.layers[0].positions[kept[1]], shown[1], low_faces)[2].max()
+    assert at_key < 1e-3 < off <= info["between_keys_error_max_m"] + 1e-3, (at_key, off, info)
 
 
 def test_preview_refuses_bad_settings(flapping):
     from pipeline.animation.export_gltf import preview_glb
 
-    for kw, msg in (({"mb_per_second": 0}, "mb_per_second"), ({"tolerance": -1e-3}, "tolerance"), ({"tolerance": float("nan")}, "tolerance"), ({"min_fps": 0}, "min_fps")):
+    for kw, msg in (({"mb_per_second": 0}, "mb_per_second"), ({"tolerance": -1e-3}, "tolerance"), ({"tolerance": float("nan")}, "tolerance"),
+                    ({"min_fps": 0}, "min_fps"), ({"min_fraction": 0}, "min_fraction"), ({"min_fraction": 1.5}, "min_fraction")):  # fmt: skip
         with pytest.raises(ValueError, match=msg):
             preview_glb(flapping, **kw)
 
@@ -605,11 +662,13 @@ def test_validator_accepts_the_preview(flapping, tmp_path):
 @pytest.mark.slow
 def test_blender_plays_the_preview(flapping, tmp_path):
     """Blender's importer reads the quantised targets and their weights (a shape key value per
-    frame, kept under 1: Blender clamps them there) and shows the bake at a key within 1 mm."""
+    frame, kept under 1: Blender clamps them there) and the quantised body, and shows the bake at a
+    key within 1 mm."""
     from pipeline.animation.export_gltf import write_preview
     from test_animation import _blender_dump
 
     path = Path(write_preview(flapping, tmp_path / "preview.glb")["path"])
     got = _blender_dump(path, 9, tmp_path)  # scene at 30 fps: frame 9 = key 9
     np.testing.assert_allclose(got["layer_1_tshirt"], flapping.layers[0].positions[9], atol=1e-3)
+    np.testing.assert_allclose(got["body"], flapping.body_positions(9), atol=1e-3)  # 16-bit weights, 8-bit normals: the body as baked
     assert np.abs(got["layer_1_tshirt"] - flapping.layers[0].positions[0]).max() > 0.1  # it moved: not the rest shape

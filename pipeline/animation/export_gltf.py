@@ -37,8 +37,16 @@ position and normal morph targets cost 83 MB for 2 s.  In the preview:
   sum_t w_t q_t is r_f, and LINEAR interpolation moves from r_f to r_{f+1} as before;
 - garments carry no normals: a viewer then shades them flat from the morphed triangles (glTF 2.0
   section 3.7.2.1), exactly as they are at every frame, at no cost in bytes;
-- when even that exceeds the budget (MB per second of animation), only every k-th frame is kept
-  (the last one always), the smallest k that fits; the skeleton keeps the same keys.
+- the body's normals are BYTE and its skin weights UNSIGNED_SHORT (normalized, each vertex's
+  summing to exactly 65535, so skinning moves by at most ~2e-5 of a bone's travel): the dressed
+  character's body of 60k vertices otherwise costs 4.6 MB;
+- when that still exceeds the budget (MB per second of animation), the garments are decimated
+  (quadric, hems kept) to the share of their vertices that fits, and each preview vertex is carried
+  by the bake's mesh (the closest point on it at frame 0, as barycentric weights of a triangle:
+  its position at frame f is that blend of the bake's corners at f).  Decimation keeps the surface
+  within a fraction of a millimetre (measured and reported) and every frame; only below a fifth of
+  the vertices are frames dropped instead: every k-th (the last one always), the smallest k that
+  fits, the skeleton keyed at the same frames.
 """
 
 from __future__ import annotations
@@ -61,6 +69,7 @@ from pipeline.body.gltf import (
     _pack_influences,
     quat_from_matrix,
 )
+from pipeline.animation.garment_weights import closest_points
 from pipeline.geometry import vertex_normals
 
 
@@ -104,42 +113,67 @@ def animation_glb(anim, name: str = "character", normals: bool = True, frame_ste
     return _glb(gltf, binary)
 
 
-def preview_glb(anim, name: str = "character", mb_per_second: float = 5.0, tolerance: float = 1e-3, min_fps: float = 5.0) -> tuple[bytes, dict]:
-    """The browser preview of a baked animation: quantised garment increments, no garment normals,
-    every k-th frame for the smallest k whose file fits the budget (see the module docstring).
+def preview_glb(anim, name: str = "character", mb_per_second: float = 5.0, tolerance: float = 1e-3, min_fps: float = 5.0,
+                min_fraction: float = 0.2) -> tuple[bytes, dict]:
+    """The browser preview of a baked animation (see the module docstring): quantised garment
+    increments and a lighter body, the garments decimated to fit the budget, and only below
+    ``min_fraction`` of their vertices every k-th frame instead.
 
     Args:
         anim: :class:`pipeline.animation.bake.Animation`.
         mb_per_second: the budget, MB (10^6 bytes) of file per second of animation.
-        tolerance: metres; at every kept frame each garment vertex of the preview is within this
-            distance of the bake's (the quantisation's bound; the GPU's float32 sum adds ~1e-6 m).
+        tolerance: metres; at every kept frame each preview garment vertex is within this
+            distance of the bake's surface point it stands for (the quantisation's bound; the
+            GPU's float32 sum adds ~1e-6 m).
         min_fps: never keep fewer frames per second than this, even over the budget.
+        min_fraction: never decimate a garment below this share of its triangles.
     Returns:
         (GLB bytes, info): ``frame_step``, ``frames`` (kept), ``of_frames``, ``bytes``,
-        ``seconds``, ``mb_per_second``, ``within_budget``, ``tolerance_m``,
-        ``position_error_max_m`` (at the kept frames, against the bake), ``between_keys_error_max_m``
-        (at the frames left out, of the linear interpolation the viewer shows), ``short_targets``
-        (targets that needed 16 bits), ``targets``.
+        ``seconds``, ``mb_per_second``, ``within_budget``, ``tolerance_m``, ``garment_fraction``
+        (the share of the garments' triangles kept), ``garment_vertices`` / ``of_garment_vertices``,
+        ``position_error_max_m`` (quantisation, at the kept frames), ``surface_error_p99_m`` and
+        ``surface_error_max_m`` (decimation: distance of the bake's garment vertices to the preview
+        surface, at up to 11 keys), ``between_keys_error_max_m`` (at the frames left out, of the
+        linear interpolation the viewer shows), ``short_targets`` (16-bit ones), ``targets``.
     Raises:
-        ValueError: an empty animation, or a budget, tolerance or rate that is not positive.
+        ValueError: an empty animation, or a budget, tolerance, rate or fraction out of range.
     """
     _check(anim)
     for label, x in (("mb_per_second", mb_per_second), ("tolerance", tolerance), ("min_fps", min_fps)):
         if not (np.isfinite(x) and x > 0):
             raise ValueError(f"{label} must be a positive number, got {x!r}")
+    if not 0 < min_fraction <= 1:
+        raise ValueError(f"min_fraction must be in (0, 1], got {min_fraction!r}")
     n = anim.n_frames
     seconds = (n - 1) / anim.fps if n > 1 else 1.0 / anim.fps
-    max_step = max(1, min(n - 1, int(anim.fps // min_fps)))
     budget = mb_per_second * 1e6 * seconds
-    for step in range(1, max_step + 1):
+    every = np.arange(n)
+    gltf, binary, info = _scene(anim, name, every, normals=False, tolerance=tolerance)
+    data, fraction, step, embeds = _glb(gltf, binary), 1.0, 1, None
+    if len(data) > budget and anim.layers:
+        # Garment bytes scale with their vertices: aim at the share that fits, then tighten.
+        garments = sum(info["layer_bytes"])
+        fraction = (0.97 * budget - (len(data) - garments)) / garments
+        while True:
+            fraction = float(np.clip(fraction, min_fraction, 0.999))
+            embeds = [_decimated(L.positions[0], L.faces, fraction) for L in anim.layers]
+            gltf, binary, info = _scene(anim, name, every, normals=False, tolerance=tolerance, embeds=embeds)
+            data = _glb(gltf, binary)
+            if len(data) <= budget or fraction <= min_fraction:
+                break
+            fraction *= 0.85
+    max_step = max(1, min(n - 1, int(anim.fps // min_fps)))
+    frames = every
+    while len(data) > budget and step < max_step:
+        step += 1
         frames = np.unique(np.r_[np.arange(0, n, step), n - 1])
-        gltf, binary, info = _scene(anim, name, frames, normals=False, tolerance=tolerance)
+        gltf, binary, info = _scene(anim, name, frames, normals=False, tolerance=tolerance, embeds=embeds)
         data = _glb(gltf, binary)
-        if len(data) <= budget:
-            break
+    info.pop("layer_bytes")
     info.update(frame_step=step, frames=int(len(frames)), of_frames=int(n), bytes=len(data), seconds=seconds,
-                mb_per_second=len(data) / 1e6 / seconds, budget_mb_per_second=mb_per_second,
-                within_budget=len(data) <= budget, tolerance_m=tolerance)  # fmt: skip
+                mb_per_second=len(data) / 1e6 / seconds, budget_mb_per_second=mb_per_second, within_budget=len(data) <= budget,
+                tolerance_m=tolerance, garment_fraction=1.0 if embeds is None else round(float(fraction), 4),
+                of_garment_vertices=int(sum(L.positions.shape[1] for L in anim.layers)))  # fmt: skip
     return data, info
 
 
@@ -228,9 +262,62 @@ def _between_keys_error(pos_all: np.ndarray, frames: np.ndarray, recon: np.ndarr
     return worst
 
 
-def _scene(anim, name: str, frames: np.ndarray, normals: bool, tolerance: float | None) -> tuple[dict, bytes, dict]:
+class _Embedding:
+    """A decimated garment carried by the bake's mesh: vertex i of the preview is the barycentric
+    blend ``bary[i]`` of the corners ``corners[i]`` of a triangle of the full mesh."""
+
+    def __init__(self, faces: np.ndarray, corners: np.ndarray, bary: np.ndarray):
+        self.faces, self.corners, self.bary = faces, corners, bary  # (Fd, 3), (Vd, 3) int64, (Vd, 3)
+
+    def positions(self, pos: np.ndarray) -> np.ndarray:
+        """(T, V, 3) positions of the full mesh -> (T, Vd, 3) of the preview's vertices."""
+        return np.einsum("vk,tvkc->tvc", self.bary, np.asarray(pos, dtype=np.float64)[:, self.corners])
+
+
+def _decimated(vertices: np.ndarray, faces: np.ndarray, fraction: float) -> _Embedding:
+    """Quadric decimation of a garment at rest (``vertices`` (V, 3), ``faces`` (F, 3)) to about
+    ``fraction`` of its triangles, open edges (hems, waistbands) weighted to stay, embedded in it."""
+    import open3d as o3d
+
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, dtype=np.float64)), o3d.utility.Vector3iVector(np.asarray(faces, dtype=np.int32)))
+    low = mesh.simplify_quadric_decimation(max(4, int(round(len(faces) * fraction))), boundary_weight=100.0)
+    low.remove_degenerate_triangles()
+    low.remove_unreferenced_vertices()
+    tri, bary, _ = closest_points(np.asarray(low.vertices), vertices, faces)
+    return _Embedding(np.asarray(low.triangles, dtype=np.int64), np.asarray(faces, dtype=np.int64)[tri], bary)
+
+
+def _surface_error(pos_all: np.ndarray, shown: np.ndarray, low_faces: np.ndarray, keys: np.ndarray) -> np.ndarray:
+    """Metres: distances of the bake's vertices at frames ``keys[i]`` to the preview's surface
+    ``shown[i]`` (at up to 11 of the keys, evenly spread, first and last included)."""
+    pick = np.unique(np.linspace(0, len(keys) - 1, min(11, len(keys))).round().astype(int))
+    return np.concatenate([closest_points(pos_all[keys[i]], shown[i], low_faces)[2] for i in pick])
+
+
+def _quantised_body(buf: _Buffer, normals: np.ndarray, weights: np.ndarray, joints: np.ndarray) -> tuple[int, list[int], np.ndarray]:
+    """(NORMAL accessor as normalized BYTE VEC3, WEIGHTS_s accessors as normalized UNSIGNED_SHORT
+    VEC4, the joints) of the body: (V, 3) unit normals, (V, 4S) weights summing to 1 per vertex and
+    their joints.  Weights are rounded down to 1/65535 and the missing units go to the largest
+    remainders, so that each vertex's sum is exactly 65535 (the validator's and the viewers' 1); a
+    weight rounded to 0 gets joint 0, as the spec advises."""
+    n = np.pad(np.clip(np.rint(normals * 127), -127, 127).astype(np.int8), ((0, 0), (0, 1)))
+    view = buf.view(n, _ARRAY_BUFFER)
+    buf.views[view]["byteStride"] = 4
+    nrm = buf.accessor(n, _BYTE, "VEC3", view=view, normalized=True)
+    scaled = np.asarray(weights, dtype=np.float64) * 65535
+    q = np.floor(scaled).astype(np.int64)
+    missing = 65535 - q.sum(axis=1)
+    order = np.argsort(-(scaled - q), axis=1, kind="stable")
+    bump = np.arange(q.shape[1])[None, :] < missing[:, None]
+    np.add.at(q, (np.repeat(np.arange(len(q)), q.shape[1])[bump.ravel()], order[bump]), 1)
+    accs = [buf.accessor(q[:, 4 * s:4 * s + 4].astype(np.uint16), _UNSIGNED_SHORT, "VEC4", _ARRAY_BUFFER, normalized=True) for s in range(q.shape[1] // 4)]
+    return nrm, accs, np.where(q > 0, joints, 0)
+
+
+def _scene(anim, name: str, frames: np.ndarray, normals: bool, tolerance: float | None, embeds: list | None = None) -> tuple[dict, bytes, dict]:
     """(glTF JSON, binary chunk, preview figures) of the animation at the key ``frames``; garments
-    as float morph targets (``tolerance`` None) or as quantised increments within ``tolerance``."""
+    as float morph targets (``tolerance`` None) or as quantised increments within ``tolerance``
+    (and then a quantised body, and the garments decimated where ``embeds[k]`` is an embedding)."""
     T = len(frames)
     times = (frames / anim.fps).astype(np.float32)
     names = list(anim.joint_names)
@@ -244,15 +331,17 @@ def _scene(anim, name: str, frames: np.ndarray, normals: bool, tolerance: float 
     # ---- body: skinned mesh -------------------------------------------------------------------
     V = np.asarray(anim.body_vertices, dtype=np.float64)
     F = np.asarray(anim.body_faces, dtype=np.int64)
-    attributes = {
-        "POSITION": buf.accessor(V.astype(np.float32), _FLOAT, "VEC3", _ARRAY_BUFFER, minmax=True),
-        "NORMAL": buf.accessor(vertex_normals(V, F).astype(np.float32), _FLOAT, "VEC3", _ARRAY_BUFFER),
-    }
+    attributes = {"POSITION": buf.accessor(V.astype(np.float32), _FLOAT, "VEC3", _ARRAY_BUFFER, minmax=True)}
     joints, weights = _pack_influences(np.asarray(anim.body_skin_indices, dtype=np.int64), np.asarray(anim.body_skin_weights, dtype=np.float64))
     jtype, jdtype = (_UNSIGNED_BYTE, np.uint8) if J <= 256 else (_UNSIGNED_SHORT, np.uint16)
+    if tolerance is None:
+        attributes["NORMAL"] = buf.accessor(vertex_normals(V, F).astype(np.float32), _FLOAT, "VEC3", _ARRAY_BUFFER)
+        weight_accs = [buf.accessor(weights[:, 4 * s:4 * s + 4], _FLOAT, "VEC4", _ARRAY_BUFFER) for s in range(joints.shape[1] // 4)]
+    else:
+        attributes["NORMAL"], weight_accs, joints = _quantised_body(buf, vertex_normals(V, F), weights, joints)
     for s in range(joints.shape[1] // 4):
         attributes[f"JOINTS_{s}"] = buf.accessor(joints[:, 4 * s:4 * s + 4].astype(jdtype), jtype, "VEC4", _ARRAY_BUFFER)
-        attributes[f"WEIGHTS_{s}"] = buf.accessor(weights[:, 4 * s:4 * s + 4], _FLOAT, "VEC4", _ARRAY_BUFFER)
+        attributes[f"WEIGHTS_{s}"] = weight_accs[s]
 
     def indices(faces: np.ndarray, nv: int) -> int:
         itype, idtype = (_UNSIGNED_SHORT, np.uint16) if nv < 65535 else (_UNSIGNED_INT, np.uint32)
@@ -275,19 +364,28 @@ def _scene(anim, name: str, frames: np.ndarray, normals: bool, tolerance: float 
 
     # ---- garments: morph-target point caches --------------------------------------------------
     garment_nodes = []
-    info = {"position_error_max_m": 0.0, "between_keys_error_max_m": 0.0, "short_targets": 0, "targets": 0}
+    info = {"position_error_max_m": 0.0, "between_keys_error_max_m": 0.0, "surface_error_p99_m": 0.0, "surface_error_max_m": 0.0,
+            "short_targets": 0, "targets": 0, "garment_vertices": 0, "layer_bytes": []}  # fmt: skip
     for k, L in enumerate(anim.layers, start=1):
-        pos_all = np.asarray(L.positions, dtype=np.float64)
+        start = buf.length
+        embed = embeds[k - 1] if embeds else None
+        pos_all = np.asarray(L.positions, dtype=np.float64) if embed is None else embed.positions(L.positions)
+        faces = np.asarray(L.faces) if embed is None else embed.faces
         pos = pos_all[frames]
         if tolerance is None:
-            attrs, targets, keys = _garment_float(buf, pos, L.faces, normals)
+            attrs, targets, keys = _garment_float(buf, pos, faces, normals)
         else:
             attrs, targets, keys, recon = _garment_quantised(buf, pos, tolerance)
             info["position_error_max_m"] = max(info["position_error_max_m"], float(np.linalg.norm(recon - pos, axis=2).max()))
             info["between_keys_error_max_m"] = max(info["between_keys_error_max_m"], _between_keys_error(pos_all, frames, recon))
             info["short_targets"] += sum(buf.accessors[t["POSITION"]]["componentType"] == _SHORT for t in targets)
             info["targets"] += len(targets)
-        prim = {"attributes": attrs, "indices": indices(L.faces, len(pos[0])), "mode": _TRIANGLES, "material": len(materials)}
+            if embed is not None:
+                d = _surface_error(np.asarray(L.positions, dtype=np.float64), recon, faces, frames)
+                info["surface_error_p99_m"] = max(info["surface_error_p99_m"], float(np.percentile(d, 99)))
+                info["surface_error_max_m"] = max(info["surface_error_max_m"], float(d.max()))
+        info["garment_vertices"] += int(pos.shape[1])
+        prim = {"attributes": attrs, "indices": indices(faces, len(pos[0])), "mode": _TRIANGLES, "material": len(materials)}
         mesh = {"name": f"layer_{k}_{L.type}_mesh", "primitives": [prim]}
         if targets:
             prim["targets"] = targets
@@ -299,6 +397,7 @@ def _scene(anim, name: str, frames: np.ndarray, normals: bool, tolerance: float 
         garment_nodes.append((len(nodes), keys))
         scene_nodes.append(len(nodes))
         nodes.append({"name": f"layer_{k}_{L.type}", "mesh": len(meshes) - 1})
+        info["layer_bytes"].append(buf.length - start)
 
     gltf: dict = {
         "asset": {"version": "2.0", "generator": "Layerscan pipeline.animation.export_gltf"},
@@ -312,7 +411,8 @@ def _scene(anim, name: str, frames: np.ndarray, normals: bool, tolerance: float 
     if tolerance is not None and info["targets"]:
         gltf["extensionsUsed"] = [_QUANTISATION]
         gltf["extensionsRequired"] = [_QUANTISATION]  # a viewer without it would read the targets as floats
-        gltf["asset"]["extras"] = {"preview": {"frames": [int(f) for f in frames], "tolerance_m": tolerance,
+        gltf["asset"]["extras"] = {"preview": {"frames": [int(f) for f in frames], "tolerance_m": tolerance, "garment_vertices": info["garment_vertices"],
+                                               "of_garment_vertices": int(sum(L.positions.shape[1] for L in anim.layers)),
                                                "full_resolution": "station export --format gltf"}}  # fmt: skip
 
     # ---- animation ----------------------------------------------------------------------------
