@@ -312,6 +312,58 @@ HAND = [("LeftHand", None, (0.0, 1.0, 0.0), None),
 SNAKE = _limb("Spine", None, [(0.0, 0.1, 0.0)] + [(0.0, 0.0, 0.2)] * 7, (0.0, 0.0, 0.1))
 
 
+def _chain(names, parent, offsets, end):
+    rows = []
+    for n, o in zip(names, offsets):
+        rows.append((n, parent, o, None))
+        parent = n
+    rows[-1] = (*rows[-1][:3], end)
+    return rows
+
+
+BIP01 = [("Bip01", None, (0.0, 0.95, 0.0), None), ("Bip01 Pelvis", "Bip01", (0.0, 0.0, 0.0), None), ("Bip01 Spine", "Bip01 Pelvis", (0.0, 0.08, 0.0), None),
+         *[r for S, x in (("L", 1.0), ("R", -1.0)) for r in _chain([f"Bip01 {S} {n}" for n in ("Thigh", "Calf", "Foot", "Toe0")], "Bip01 Spine",
+                                                                   [(0.09 * x, -0.14, 0.0), (0.0, -0.42, 0.0), (0.0, -0.41, 0.0), (0.0, -0.05, 0.12)], (0.0, 0.0, 0.05))],
+         ("Bip01 Spine1", "Bip01 Spine", (0.0, 0.12, 0.0), None), ("Bip01 Spine2", "Bip01 Spine1", (0.0, 0.12, 0.0), None),
+         ("Bip01 Neck", "Bip01 Spine2", (0.0, 0.14, 0.0), None), ("Bip01 Head", "Bip01 Neck", (0.0, 0.1, 0.02), None), ("Bip01 HeadNub", "Bip01 Head", (0.0, 0.18, 0.0), (0.0, 0.01, 0.0)),
+         *[r for S, x in (("L", 1.0), ("R", -1.0)) for r in _chain([f"Bip01 {S} {n}" for n in ("Clavicle", "UpperArm", "Forearm", "Hand")], "Bip01 Neck",
+                                                                   [(0.02 * x, -0.02, 0.0), (0.15 * x, 0.0, 0.0), (0.28 * x, 0.0, 0.0), (0.25 * x, 0.0, 0.0)], (0.15 * x, 0.0, 0.0))],
+         *[(f"Bip01 {S} UpArmTwist", f"Bip01 {S} UpperArm", (0.14 * x, 0.0, 0.0), (0.02 * x, 0.0, 0.0)) for S, x in (("L", 1.0), ("R", -1.0))]]  # fmt: skip
+BIP01_PARTS = {"Thigh": "thigh", "Calf": "calf", "Foot": "foot", "Toe0": "ball", "Clavicle": "clavicle", "UpperArm": "upperarm", "Forearm": "lowerarm", "Hand": "hand",
+               "UpArmTwist": None}  # fmt: skip
+
+
+def test_biped_hierarchy_with_the_legs_under_the_spine(model):
+    """3ds Max Biped hangs the thighs from ``Bip01 Spine`` (under ``Bip01 Pelvis``) and the clavicles
+    from ``Bip01 Neck``: where the legs meet the spine is a joint named spine, just above the one
+    named pelvis; the names settle it.  A twist bone beside the upper arm drives nothing."""
+    clip = parse_bvh(_bvh(_dfs(BIP01)), source="biped.bvh")
+    got = targets(map_joints(clip, model))
+    assert {n: got[n] for n in ("Bip01", "Bip01 Pelvis", "Bip01 Spine", "Bip01 Spine1", "Bip01 Spine2", "Bip01 Neck", "Bip01 Head", "Bip01 HeadNub")} == {
+        "Bip01": None, "Bip01 Pelvis": "pelvis", "Bip01 Spine": "spine_01", "Bip01 Spine1": "spine_02", "Bip01 Spine2": "spine_03",
+        "Bip01 Neck": "neck_01", "Bip01 Head": "head", "Bip01 HeadNub": None}  # fmt: skip
+    for S in "LR":
+        for n, part in BIP01_PARTS.items():
+            assert got[f"Bip01 {S} {n}"] == (part and f"{part}_{S.lower()}"), n
+    assert retarget(clip, model).poses.shape == (2, model.n_joints, 3)
+
+
+def _dfs(rows):
+    """Rows ordered depth-first (each joint's subtree right after it), as a BVH lists them."""
+    kids: dict = {}
+    for r in rows:
+        kids.setdefault(r[1], []).append(r)
+    out: list = []
+
+    def walk(parent):
+        for r in kids.get(parent, []):
+            out.append(r)
+            walk(r[0])
+
+    walk(None)
+    return out
+
+
 @pytest.mark.parametrize(
     "rows, reason",
     [(DOG, "quadruped"), (HAND, "branches at one joint only (LeftHand, into 5 chains), where a humanoid branches at its pelvis and again at its chest: a hand rig"),

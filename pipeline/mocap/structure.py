@@ -12,7 +12,9 @@ the shape leaves a choice open:
    is the highest leaf near the midline; a hand is the leaf farthest out on each side above 0.3 H.
 2. Pelvis and chest.  The pelvis is the lowest common ancestor of both feet and the head (extra
    roots above it, Unity's or 3ds Max's ``Bip01``, drive nothing); the chest is the common ancestor
-   of both hands and must lie on the way from the pelvis to the head.
+   of both hands and must lie on the way from the pelvis to the head.  When that joint is named a
+   spine joint and one just above it is named the pelvis (3ds Max Biped hangs the thighs from
+   ``Bip01 Spine``), the named one is the pelvis and the other leads the spine.
 3. Spine and neck.  The joints from the pelvis to the chest are the spine (1: spine_01; 2: spine_01
    and spine_03; 3: all three; more: first, middle, last); those from the chest to the head are the
    neck (1: neck_01, or head if its name says so; more: first neck_01, last head).  Joints at the
@@ -216,7 +218,10 @@ def _refuse_non_humanoids(clip: Clip, tree: _Tree) -> None:
         return
     P = tree.clip.rest_positions
     up = P[upper].mean(axis=0) - P[b]
-    length = lambda c: float(np.sum(np.linalg.norm(np.diff(c, axis=0), axis=1)))  # noqa: E731
+
+    def length(c: list[np.ndarray]) -> float:
+        return float(np.sum(np.linalg.norm(np.diff(c, axis=0), axis=1)))
+
     reach = float(np.linalg.norm(P[upper] - P[b], axis=1).max())
     legs = [c for c in sorted(chains, key=lambda c: -length(c))[:2] if length(c) > 0.25 * reach]  # not IK or prop helpers
     for c in legs:
@@ -234,7 +239,10 @@ def _refuse_non_humanoids(clip: Clip, tree: _Tree) -> None:
 def _extremities(tree: _Tree) -> tuple[dict[str, int], dict[str, int], int]:
     """Feet and hands per side ("l"/"r": leaf joint) and the head's leaf joint."""
     H, y0, xc = tree.height, tree.floor, tree.midline
-    side = lambda pt: "l" if pt[0] > xc else "r"  # noqa: E731 - left is +X in Layerscan axes
+
+    def side(pt: np.ndarray) -> str:
+        return "l" if pt[0] > xc else "r"  # the subject's left is +X in Layerscan axes
+
     feet: dict[str, tuple[float, int]] = {}
     hands: dict[str, tuple[float, int]] = {}
     head: tuple[float, int] | None = None
@@ -283,7 +291,7 @@ class _Matcher:
     def cost(self, j: int, part: str) -> float:
         """What the name says against taking joint j as ``part``: 0 when it agrees or says nothing."""
         ev = self.evidence(j) - {"none"}
-        return (0.0 if not ev or part in ev else 0.5) + (1.0 if self.twisty(j) else 0.0)
+        return (0.0 if not ev or part in ev else 0.2) + (0.5 if self.twisty(j) else 0.0)
 
     def put(self, j: int, target: str, what: str) -> None:
         self.targets[j] = target
@@ -332,7 +340,7 @@ class _Matcher:
     def leg(self, s: str, pelvis: int, foot_leaf: int) -> None:
         tree, names = self.tree, self.clip.names
         side = "left" if s == "l" else "right"
-        chain = tree.path(pelvis, foot_leaf)
+        chain = [j for j in tree.path(pelvis, foot_leaf) if j not in self.targets]  # a spine joint the legs hang from is no leg joint
         best = None
         cands = []
         for t in range(len(chain)):
@@ -469,6 +477,20 @@ class _Matcher:
                 if j not in self.targets:
                     self.how[j] = f"structure: a {side} metacarpal or fingertip joint; drives nothing"
 
+    def named_pelvis(self, pelvis: int) -> tuple[int, str]:
+        """The pelvis, and how it was found: where the legs and the spine meet, unless that joint's
+        name says spine and a joint just above it (within 0.15 of the height) says pelvis, as in
+        3ds Max Biped, whose thighs hang from ``Bip01 Spine`` under ``Bip01 Pelvis``: then the
+        named one, and the legs' joint leads the spine."""
+        tree = self.tree
+        if "spine" in self.evidence(pelvis) and "pelvis" not in self.evidence(pelvis):
+            j = int(self.clip.parents[pelvis])
+            while j >= 0 and self.m(j, pelvis) <= 0.15 * tree.height:
+                if "pelvis" in self.evidence(j):
+                    return j, f"just below {self.clip.names[pelvis]}, where the legs and the spine meet; named the pelvis"
+                j = int(self.clip.parents[j])
+        return pelvis, "where the legs and the spine meet"
+
     def run(self) -> StructureMatch:
         clip, tree, names = self.clip, self.tree, self.clip.names
         _refuse_non_humanoids(clip, tree)
@@ -484,7 +506,8 @@ class _Matcher:
         leg = tree.P[pelvis, 1] - tree.floor
         if not 0.3 * tree.height <= leg <= 0.75 * tree.height:
             raise NotHumanoid(f"the pelvis ({names[pelvis]}) is {leg / tree.height:.2f} of the skeleton's height above its lowest point (a standing humanoid's: 0.45-0.6)")
-        self.put(pelvis, "pelvis", "where the legs and the spine meet")
+        pelvis, how = self.named_pelvis(pelvis)
+        self.put(pelvis, "pelvis", how)
         self.skip(tree.path(0, pelvis)[:-1] + ([0] if pelvis != 0 else []), "structure: above the pelvis (an extra root); drives nothing, its motion reaches the pelvis")
         self.column(pelvis, chest, head)
         for s in "lr":
