@@ -212,6 +212,30 @@ def test_a_scan_hole_with_turned_rim_faces_is_no_hem():
     np.testing.assert_allclose(seg.figures["hem_lengths_m"], 2 * np.pi * 0.15, rtol=0.01)
 
 
+def test_a_piece_painted_apart_is_kept_and_a_speck_is_not_and_the_outcome_says_why():
+    """A reviewer's painting (issue 21): a band of garment, a 10 x 10 cm patch painted apart from
+    it and a 2 x 2 cm speck.  The re-extraction keeps the patch (it kept only the largest piece:
+    every painted-apart stroke was silently reverted) and drops the speck, and the outcome on the
+    paint mesh says which and why."""
+    from pipeline.garments.remesh import correction_outcome
+    from pipeline.garments.segment import SegmentSettings, cut_garment
+
+    V, F = _tube(lambda T, Y: np.full_like(Y, 0.15))  # about 1 cm quads
+    band = np.abs(V[:, 1]) < 0.1
+    arc = 0.15 * np.arctan2(V[:, 2], V[:, 0])  # metres round the tube
+    patch = (np.abs(V[:, 1] - 0.3) < 0.05) & (np.abs(arc) < 0.05)
+    speck = (np.abs(V[:, 1] + 0.3) < 0.01) & (np.abs(arc - 0.2) < 0.01)
+    painted = band | patch | speck
+    seg = cut_garment(V, F, painted)
+    assert seg.labels[patch].mean() > 0.8 and not seg.labels[speck].any()
+    assert seg.figures["islands_kept"] == 1 and seg.figures["dropped_island_area_m2"] > 0
+    out = correction_outcome(F, band, painted, seg.labels, SegmentSettings().min_hole_area)
+    assert (out["added"], out["min_piece_cm2"]) == (int((patch | speck).sum()), 40.0)
+    assert out["added_kept"] == int(seg.labels[patch | speck].sum()) >= 0.8 * patch.sum()
+    dropped = [r for r in out["reverted"] if r["kept"] == 0]
+    assert len(dropped) == 1 and dropped[0]["vertices"] == int(speck.sum()) and "slip of the brush" in dropped[0]["reason"], out
+
+
 def test_a_short_loop_touching_a_longer_one_round_the_same_patch_is_a_lobe():
     """A cuff split by the un-pinching into a long loop and a short one beside it, both round the
     hand (bench subjects 1 and 2's coats, 5 hems for 4): the short one is a lobe.  Loops round

@@ -124,7 +124,8 @@ def test_roles_on_the_review_routes(station, api, tokens):
             r = anon.request(method, path, json=body)
             assert r.status_code == 401 and r.headers["www-authenticate"].startswith("Bearer"), (method, path, r.status_code)
     with st.client(tokens["asset"]) as a, st.client(tokens["reviewer"]) as rv:
-        for method, path, body in (("GET", seg, None), ("POST", seg, {"base_version": 1, "labels": [0]}), ("POST", seg + "/approve", {"version": 1})):
+        for method, path, body in (("GET", seg, None), ("POST", seg, {"base_version": 1, "labels": [0]}), ("POST", seg + "/approve", {"version": 1}),
+                                   ("POST", seg + "/reopen", {"version": 1})):  # fmt: skip
             r = a.request(method, path, json=body)
             assert r.status_code == 403 and "reviewer" in r.json()["detail"], (method, path, r.text)
         assert a.get(f"/sessions/{sid}/layers/1/clearance").status_code == 200
@@ -175,6 +176,9 @@ def test_review_a_correction_makes_a_new_version(station, tokens):
         assert len(L2) == len(L) and L2.sum() < L.sum()
         flipped = (painted == 0) & (L == 1)
         assert (L2[flipped] == 0).mean() > 0.9, "the painted region is no longer garment"
+        # The new version says what it kept of the painting, counted on the same paint mesh.
+        o = seg2["correction"]
+        assert (o["base_version"], o["removed"], o["added"]) == (1, int(flipped.sum()), 0) and o["removed_kept"] == int((L2[flipped] == 0).sum()), o
         # Version 1 is still there, byte for byte.
         still = {f["path"]: f for f in rv.get(f"/artifacts/{seg['garment_artifact_id']}").json()["files"]}
         assert still == v1_files

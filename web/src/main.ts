@@ -14,7 +14,7 @@
 import "./style.css";
 import { Api, ApiError, type Capabilities, type EventStream, type StationEvent, type StreamState } from "./api";
 import { Shortcuts, label } from "./shortcuts";
-import { applyRole, button, clear, confirmDialog, errorBox, field, fmtTime, h, ROLE_TEXT, type Me } from "./ui";
+import { applyRole, button, clear, confirmDialog, errorBox, field, h, ROLE_TEXT, type Me } from "./ui";
 import { consolePage } from "./pages/console";
 import { reviewPage } from "./pages/review";
 import { plotsPage } from "./pages/plots";
@@ -265,7 +265,7 @@ function loadFailed(main: HTMLElement, e: unknown) {
   const mine = routing;
   const status = h("p", { role: "status", class: "muted", "data-testid": "retry-status" });
   box.append(status, h("div", { class: "row" }, button("Retry now", () => void route(), { testid: "retry-now" })));
-  let delay = 2000;
+  let delay = 1500;
   const tick = async () => {
     if (mine !== routing) return;
     status.textContent = `Trying again every ${Math.round(delay / 1000)} s; last try ${new Date().toLocaleTimeString()}.`;
@@ -276,7 +276,7 @@ function loadFailed(main: HTMLElement, e: unknown) {
     }
     // An answer re-routes (App.reached); no answer: again, a little later.
     if (mine === routing && app.unreachableSince) {
-      delay = Math.min(delay * 1.5, 10_000);
+      delay = Math.min(delay * 1.5, 5000);
       window.setTimeout(() => void tick(), delay);
     }
   };
@@ -301,9 +301,9 @@ function renderOutage() {
     document.getElementById("main")!.before(banner);
   }
   const paint = () => {
-    const last = app.lastAnswer ? fmtTime(app.lastAnswer.toISOString()) : "this page was opened";
+    const last = app.lastAnswer ? app.lastAnswer.toLocaleTimeString() : "this page was opened";
     const secs = Math.round((Date.now() - since.getTime()) / 1000);
-    banner!.textContent = `The station does not answer (no answer since ${last}, ${secs} s). What is shown is as of then. Check that the station runs (\`station serve\`, the booth PC on and on the network); this page keeps asking and picks up by itself when it answers.`;
+    banner!.textContent = `The station does not answer (no answer since ${last}, ${secs} s). What is shown is as of then. Check that the station runs ("station serve" on the booth PC, which is on and on the network); this page keeps asking and picks up by itself when it answers.`;
     for (const panel of document.querySelectorAll<HTMLElement>("[data-testid=devices]")) {
       let note = panel.querySelector<HTMLElement>(".outage-note");
       if (!note) {

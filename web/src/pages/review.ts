@@ -487,6 +487,22 @@ export async function reviewPage(app: App, root: HTMLElement, params: string[]):
     }
     return null;
   };
+  /** For tests: like reviewTarget, but a vertex at least `apart` metres from every vertex of the other label (a spot well away from the hem). */
+  app.hooks.reviewTargetApart = (label: number, apart: number) => {
+    const P = mesh.positions;
+    const mine: number[] = [], other: number[] = [];
+    for (let i = 0; i < editor.size; i++) (editor.labels[i] === label ? mine : other).push(i);
+    const far = (i: number) => other.every((j) => (P[3 * i] - P[3 * j]) ** 2 + (P[3 * i + 1] - P[3 * j + 1]) ** 2 + (P[3 * i + 2] - P[3 * j + 2]) ** 2 > apart * apart);
+    const rect = canvas.getBoundingClientRect();
+    for (const i of mine) {
+      const v = new THREE.Vector3(P[3 * i], P[3 * i + 1], P[3 * i + 2]).project(viewer.camera);
+      const x = rect.left + ((v.x + 1) / 2) * rect.width, y = rect.top + ((1 - v.y) / 2) * rect.height;
+      if (x < rect.left + 30 || x > rect.right - 30 || y < rect.top + 30 || y > rect.bottom - 30) continue;
+      const hit = viewer.pick(x, y, surface);
+      if (hit?.face && [hit.face.a, hit.face.b, hit.face.c].every((k) => editor.labels[k] === label) && far(i)) return { x, y, vertex: i };
+    }
+    return null;
+  };
   app.hooks.reviewLabels = () => Array.from(editor.labels);
   app.hooks.benchOrbit = (s?: number) => viewer.benchOrbit(s);
 
@@ -502,6 +518,7 @@ export async function reviewPage(app: App, root: HTMLElement, params: string[]):
     window.clearTimeout(hemTimer);
     delete app.hooks.reviewTarget;
     delete app.hooks.reviewLabels;
+    delete app.hooks.reviewTargetApart;
     delete app.hooks.benchOrbit;
     viewer.dispose();
   };
