@@ -7,7 +7,10 @@ built in a temporary copy, never shipped.
 
 :func:`build` compiles it once per source tree (about 10 s with gcc) into a cache under the
 system temp folder keyed by a hash of the sources, with the ``host-shim/fasttty.c`` LD_PRELOAD
-shim that keeps grbl-sim near real time on a busy host.
+shim that keeps grbl-sim near real time on a busy host, and with ``tests/grbl_host/
+sreg_watchdog.c`` hooked into grbl-sim's host tick: it undoes a race between grbl-sim's two threads
+that otherwise freezes the stepper for good (that file says how). Neither touches the firmware.
+grbl-sim runs on one CPU (:func:`_one_cpu`), as the firmware runs on one core.
 
 :class:`GrblSim` runs one grbl-sim process in a fresh working folder (no ``EEPROM.DAT``: factory
 settings) on a raw pty of its own, and bridges it to a second pty, the one a serial client opens
@@ -49,6 +52,11 @@ REPO = Path(__file__).resolve().parents[1]
 #: The firmware sources (read-only in CI); LAYERSCAN_GRBL_SRC overrides it.
 SOURCE = Path(os.environ.get("LAYERSCAN_GRBL_SRC", REPO.parent / "shared" / "third_party" / "grbl-1.1h"))
 BANNER = b"Grbl 1.1h ['$' for help]"
+#: Our host-side repair, compiled into grbl-sim's simulator (not into the firmware).
+SREG_WATCHDOG = Path(__file__).resolve().parent / "grbl_host" / "sreg_watchdog.c"
+#: Where it hooks in: grbl-sim's simulator.c, before the emulated timers run each tick.
+_TICK_HOOK = ("simulator.c", "  timer_interrupts();\n",
+              "  layerscan_sreg_watchdog();\n  timer_interrupts();\n")
 
 
 
@@ -63,11 +71,25 @@ def missing_tools() -> list[str]:
 
 
 def source_hash(source: Path = SOURCE) -> str:
-    """SHA-256 (hex, first 16) over every file's relative path and bytes under ``source``."""
+    """SHA-256 (hex, first 16) over every file's relative path and bytes under ``source``, and
+    over the host-side repair compiled in with it."""
     h = hashlib.sha256()
     for path in sorted(p for p in source.rglob("*") if p.is_file()):
         h.update(str(path.relative_to(source)).encode() + b"\0" + path.read_bytes() + b"\0")
+    h.update(SREG_WATCHDOG.read_bytes() + repr(_TICK_HOOK).encode())
     return h.hexdigest()[:16]
+
+
+def _hook_sreg_watchdog(sim_dir: Path) -> None:
+    """Compile :data:`SREG_WATCHDOG` into the copy's simulator and call it every tick."""
+    name, anchor, hooked = _TICK_HOOK
+    path = sim_dir / name
+    text = path.read_text()
+    if text.count(anchor) != 1:
+        raise RuntimeError(f"grbl-sim's {name} no longer has one {anchor.strip()!r} to hook the "
+                           f"SREG watchdog in: update tests/grbl_real.py for this grbl-sim")
+    shutil.copy(SREG_WATCHDOG, sim_dir / SREG_WATCHDOG.name)
+    path.write_text(f'#include "{SREG_WATCHDOG.name}"\n' + text.replace(anchor, hooked))
 
 
 def build(source: Path = SOURCE, cache_root: Path | None = None) -> tuple[Path, Path]:
@@ -95,6 +117,7 @@ def build(source: Path = SOURCE, cache_root: Path | None = None) -> tuple[Path, 
         for path in copy.rglob("*"):  # the copy keeps the read-only modes of shared/
             path.chmod(path.stat().st_mode | 0o200)
         copy.chmod(copy.stat().st_mode | 0o200)
+        _hook_sreg_watchdog(copy / "grbl" / "grbl-sim")
         steps = [
             # -fcommon: newer gcc refuses grbl-sim's duplicate globals otherwise.
             (["make", "main", "FLAGS=-g -O2 -fcommon"], copy / "grbl" / "grbl-sim"),
@@ -111,6 +134,16 @@ def build(source: Path = SOURCE, cache_root: Path | None = None) -> tuple[Path, 
         copy.rename(root)
         shutil.rmtree(work, ignore_errors=True)
         return exe, shim
+
+
+def _one_cpu() -> None:
+    """Run grbl-sim's two threads on one CPU, as the firmware runs on one core. On two, an
+    interrupt handler runs truly alongside the main loop, which a single-core AVR never does: the
+    homing cycle's ``st_reset()`` then clears the stepper state under a running stepper interrupt,
+    which dereferences the cleared block pointer (stepper.c:397) and grbl-sim dies of SIGSEGV
+    mid-homing (seen 1 in 10 homing cycles on a loaded host, and in CI as a ``$H`` that never got
+    an answer). On one CPU the two interleave only where the kernel preempts one for the other."""
+    os.sched_setaffinity(0, {max(os.sched_getaffinity(0))})
 
 
 class GrblSim:
@@ -160,7 +193,8 @@ class GrblSim:
         self._child_master = child_master
         self._proc = subprocess.Popen(self._argv(), stdin=child_slave, stdout=child_slave,
                                       stderr=subprocess.DEVNULL, cwd=self.workdir,
-                                      env=self._env(), start_new_session=True)
+                                      env=self._env(), start_new_session=True,
+                                      preexec_fn=_one_cpu)
         os.close(child_slave)
         self._wake_r, self._wake_w = os.pipe()
         self._t0 = time.monotonic()

@@ -137,6 +137,28 @@ def test_stall_raises_and_rotation_is_not_complete(table, sim, events):
     assert table.rotate(360.0, 30.0).complete
 
 
+def test_a_rotation_past_its_deadline_raises_its_own_timeout(sim):
+    """A stall the stall check would name only later (stall_timeout above the deadline, as the
+    grbl-sim tests set it): the reader ends the rotation at its deadline with a TurntableTimeout
+    saying how far it got, and wait() raises that one at once. (It used to take the job's own
+    TurntableTimeout, a TimeoutError, for "not done yet" and, 5 s later, raise "the driver stopped
+    watching it" instead: seen in CI when grbl-sim froze.)"""
+    tt = Turntable(sim.port, time_scale=K, boot_wait=1.0, ack_timeout=0.5, status_timeout=1.0,
+                   stall_timeout=4.5, connect_timeout=10.0)
+    tt.connect()
+    try:
+        tt.home()
+        sim.inject(stall_at_deg=30.0)
+        job = tt.start_rotation(360.0, 10.0)  # 0.5 host s at K=20: deadline 4.25 s after start
+        with pytest.raises(TurntableTimeout) as info:
+            job.wait(timeout=30.0)
+        assert "not finished by its deadline" in str(info.value)
+        assert "30.0" in str(info.value)  # how far it got: 30 of 360 deg
+        assert not info.value.rotation.complete
+    finally:
+        tt.close()
+
+
 def test_disconnect_mid_rotation_fails_it_reconnects_and_reports_lost_state(table, sim, events):
     """Homed, armed a cable pull at 90 deg for 0.5 s, rotated 360: the rotation failed with
     TurntableDisconnected (never reported complete); the driver reconnected by itself when the link

@@ -176,17 +176,17 @@ class RotationJob:
         the platter keeps turning, call :meth:`Turntable.stop` to stop it.
         """
         limit = None if timeout is None else time.monotonic() + timeout
-        while True:
-            try:
-                return self._future.result(timeout=0.25)
-            except concurrent.futures.TimeoutError:
-                now = time.monotonic()
-                if limit is not None and now > limit:
-                    raise TurntableTimeout(f"rotation still running after {timeout:.1f} s") from None
-                if self._overdue(now - 5.0):
-                    # The reader thread enforces the deadline; this is the backstop if it died.
-                    raise TurntableTimeout("rotation did not finish and the driver stopped "
-                                           "watching it") from None
+        # Waited on with futures.wait, not result(timeout=): the job's own TurntableTimeout is a
+        # TimeoutError too, and must not be taken for "still running".
+        while not concurrent.futures.wait([self._future], timeout=0.25).done:
+            now = time.monotonic()
+            if limit is not None and now > limit:
+                raise TurntableTimeout(f"rotation still running after {timeout:.1f} s")
+            if self._overdue(now - 5.0):
+                # The reader thread enforces the deadline; this is the backstop if it died.
+                raise TurntableTimeout("rotation did not finish and the driver stopped "
+                                       "watching it")
+        return self._future.result()
 
     # -- called by the turntable's reader thread, under its lock
 
@@ -1076,10 +1076,9 @@ class Turntable:
                 if target is None or (link is None and not self._connected):
                     raise TurntableDisconnected(f"turntable on {self.port} is not connected")
             pending = self._send_line(target, line)
-            try:
-                return pending.future.result(timeout=wait)[0]
-            except concurrent.futures.TimeoutError:
-                pass
+            # (futures.wait: an answer that failed with a TurntableTimeout is an answer)
+            if concurrent.futures.wait([pending.future], timeout=wait).done:
+                return pending.future.result()[0]
             if not resync:
                 error = TurntableTimeout(f"no answer to {line!r} within {wait:.1f} s")
                 # Left queued, failed: its answer may still come, and must not be taken for the
