@@ -308,7 +308,7 @@ def test_zup_cm_six_channel_clip_retargets_like_yup_metres(model):
     assert (fb.unit_name, fb.unit_factor, fb.up, fb.front) == ("centimetres", 0.01, "+Z", "-Y")
     np.testing.assert_allclose(forward_kinematics(b).positions, forward_kinematics(a).positions, atol=1e-6)
     ma, mb = retarget(a, model), retarget(b, model)
-    assert ma.report.convention == mb.report.convention == "Mixamo"
+    assert ma.report.convention == mb.report.convention == "Mixamo" and ma.report.matched_by == mb.report.matched_by == "structure"
     np.testing.assert_allclose(rodrigues(mb.poses), rodrigues(ma.poses), atol=1e-6)
     np.testing.assert_allclose(mb.root_translation, ma.root_translation, atol=1e-6)
     # and the body does move: not the rest pose, and the root walks about 1.7 m forward (scaled)
@@ -374,7 +374,7 @@ def test_body_skeleton_round_trip_is_exact(model):
     layouts = [("Xposition", "Yposition", "Zposition", "Yrotation", "Xrotation", "Zrotation")] + [("Zrotation", "Xrotation", "Yrotation")] * (len(names) - 1)
     clip = parse_bvh(format_bvh(make_clip(names, parents, offsets, ends, local, root, layouts)))
     mo = retarget(clip, model)
-    assert mo.report.convention == "game engine (Unreal)" and mo.report.scale == pytest.approx(1.0, abs=1e-9)
+    assert mo.report.convention == "game engine (Unreal)" and mo.report.matched_by == "structure" and mo.report.scale == pytest.approx(1.0, abs=1e-9)
     assert set(mo.report.targets_at_rest) == {"Root"}
     kin = forward_kinematics(clip)
     G = model.joint_transforms(mo.poses, J)

@@ -378,6 +378,21 @@ def test_non_humanoids_are_refused_with_the_reason(model, rows, reason):
     assert msg.startswith("x.bvh: cannot drive a humanoid") and reason in msg, msg
 
 
+def test_a_quadruped_named_like_a_humanoid_is_still_refused(model):
+    """The dog with Mixamo's names on its legs: the names alone would give the whole humanoid set;
+    the shape says quadruped and no naming overrules that (a mapping file still could)."""
+    names = {f"{S}FrontLeg{i}": f"{S}{n}" for S in ("Left", "Right") for i, n in enumerate(("Shoulder", "Arm", "ForeArm", "Hand"))}
+    names |= {f"{S}HindLeg{i}": f"{S}{n}" for S in ("Left", "Right") for i, n in enumerate(("UpLeg", "Leg", "Foot", "ToeBase"))}
+    dog = [(names.get(n, n), names.get(p, p), o, e) for n, p, o, e in DOG]
+    clip = parse_bvh(_bvh(dog), source="dog.bvh")
+    named = {t for t in _by_names(clip, model).values() if t}
+    assert {"pelvis", "spine_01", "head", *(f"{p}_{s}" for p in ("upperarm", "lowerarm", "thigh", "calf") for s in "lr")} <= named
+    with pytest.raises(RetargetError, match=r"dog.bvh: cannot drive a humanoid: .*a quadruped.*, whatever its joints are named"):
+        map_joints(clip, model)
+    forced = map_joints(clip, model, mapping=dict(_by_names(clip, model)))
+    assert forced.matched_by == "mapping file" and forced.target_to_source["thigh_l"] == clip.index("LeftUpLeg")
+
+
 # ---- the command -------------------------------------------------------------------------------------
 def test_mocap_command_says_how_each_joint_was_matched(model, originals, tmp_path):
     app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)

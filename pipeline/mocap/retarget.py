@@ -189,8 +189,9 @@ class JointMapping:
         source: per source joint (clip order): (source name, target name or None, how it was decided).
         target_to_source: target joint name -> source joint index.
         warnings: doubts (conflicting names, decisions by the hierarchy that were close).
-        matched_by: ``"structure"`` (the skeleton's shape decided, names as evidence) or ``"names"``
-            (the structure did not read as a humanoid; the naming tables decided).
+        matched_by: ``"structure"`` (the skeleton's shape decided, names as evidence), ``"names"``
+            (the structure did not read as a humanoid; the naming tables decided) or ``"mapping
+            file"`` (the shape is not a humanoid's, only a mapping file can make it drive one).
     """
 
     convention: str
@@ -327,6 +328,28 @@ def _map_by_names(clip: Clip, convention: str, table: dict[str, str | None], tol
     return assigned
 
 
+def _by_target(clip: Clip, assigned: dict[int, tuple[str | None, str]], warnings: list[str]) -> dict[str, int]:
+    """target -> source index; a target named twice goes to the joint nearer the root (warned, and
+    the other joint's row says so)."""
+    target_to_source: dict[str, int] = {}
+    for j in sorted(assigned):
+        t, how = assigned[j]
+        if t is None:
+            continue
+        if t in target_to_source:
+            other = target_to_source[t]
+            warnings.append(f"{clip.names[j]} and {clip.names[other]} both name {t}: {clip.names[other]} (nearer the root) drives it")
+            assigned[j] = (None, how + f"; {t} already driven by {clip.names[other]}")
+            continue
+        target_to_source[t] = j
+    return target_to_source
+
+
+def _missing(target_to_source: dict[str, int]) -> list[str]:
+    """The humanoid parts (REQUIRED) no joint drives, described with their target names."""
+    return [desc + f" ({'/'.join(ts)})" for desc, ts in REQUIRED if not any(t in target_to_source for t in ts)]
+
+
 def map_joints(
     clip: Clip,
     model: BodyModel | None = None,
@@ -363,16 +386,16 @@ def map_joints(
     convention_label = convention if known else "unknown"
 
     frame = detect_frame(clip) if frame is None else frame
-    structure_reason = None
+    structure_reason, definite = None, False
     try:
         sm = match_structure(clip, frame, _named(clip, convention, known))
         assigned: dict[int, tuple[str | None, str]] = {j: (sm.targets.get(j), sm.how[j]) for j in range(clip.n_joints)}
         matched_by = "structure"
         warnings += sm.warnings
     except NotHumanoid as e:
-        structure_reason = str(e)
-        assigned = _map_by_names(clip, convention, table, tol)
-        matched_by = "names"
+        structure_reason, definite = str(e), e.definite
+        assigned = {} if e.definite else _map_by_names(clip, convention, table, tol)  # a dog named like Mixamo is still a dog
+        matched_by = "mapping file" if e.definite else "names"
 
     if mapping is not None:
         user = load_mapping_file(mapping) if isinstance(mapping, (str, Path)) else dict(mapping)
@@ -396,25 +419,20 @@ def map_joints(
             assigned[j] = (t, "mapping file")
         convention_label = "mapping file" if not known else f"{convention} + mapping file"
 
-    target_to_source: dict[str, int] = {}
-    for j in sorted(assigned):
-        t, how = assigned[j]
-        if t is None:
-            continue
-        if t in target_to_source:
-            other = target_to_source[t]
-            warnings.append(f"{clip.names[j]} and {clip.names[other]} both name {t}: {clip.names[other]} (nearer the root) drives it")
-            assigned[j] = (None, how + f"; {t} already driven by {clip.names[other]}")
-            continue
-        target_to_source[t] = j
-
-    missing = [desc + f" ({'/'.join(ts)})" for desc, ts in REQUIRED if not any(t in target_to_source for t in ts)]
+    target_to_source = _by_target(clip, assigned, warnings)
+    missing = _missing(target_to_source)
     if missing:
+        if structure_reason is None:
+            why = f"with the mapping file there is no joint for {'; '.join(missing)}"
+        elif not definite:
+            why = f"{structure_reason}; and by names there is no joint for {'; '.join(missing)}"
+        else:
+            by_names = _missing(_by_target(clip, _map_by_names(clip, convention, table, tol), []))
+            why = structure_reason + (f"; by names there is no joint for {'; '.join(by_names)} either" if by_names else ", whatever its joints are named")
+            why += f"; with the mapping file there is no joint for {'; '.join(missing)}" if mapping is not None else ""
         found = ", ".join(f"{clip.names[j]}->{t}" for t, j in sorted(target_to_source.items(), key=lambda kv: kv[1])) or "none"
         raise RetargetError(
-            f"{clip.source}: cannot drive a humanoid: "
-            + (f"{structure_reason}; and by names there is no joint for " if structure_reason else "with the mapping file there is no joint for ")
-            + f"{'; '.join(missing)}. "
+            f"{clip.source}: cannot drive a humanoid: {why}. "
             f"Convention guessed: {convention_label} ({known} of {clip.n_joints} names known); mapped: {found}; "
             f"the clip's joints: {', '.join(clip.names)}. "
             "Give a mapping file (JSON {\"source_name\": \"target_name\"}) to name them."

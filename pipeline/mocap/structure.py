@@ -48,7 +48,16 @@ STRAIGHT = 0.04  # a joint lies inside a bone when within this fraction of the b
 
 
 class NotHumanoid(ValueError):
-    """The skeleton's structure does not read as a humanoid; the message says why."""
+    """The skeleton's structure does not read as a humanoid; the message says why.
+
+    ``definite`` is True when the shape is positively something else (a single chain, a hand rig,
+    a quadruped), so that no naming should make it drive a humanoid; False when the reading merely
+    failed (a rest pose sitting down, limbs out of proportion), where names may still map it.
+    """
+
+    def __init__(self, message: str, definite: bool = False):
+        super().__init__(message)
+        self.definite = definite
 
 
 @dataclasses.dataclass(frozen=True)
@@ -206,18 +215,26 @@ def _refuse_non_humanoids(clip: Clip, tree: _Tree) -> None:
     real = [[k for k in tree.kids[j] if len(clip.subtree(k)) > 1 or not tree.coincident(k) or k in clip.end_parents] for j in range(clip.n_joints)]
     branches = [j for j in range(clip.n_joints) if len(real[j]) >= 2]
     if not branches:
-        raise NotHumanoid(f"the skeleton is a single chain of {clip.n_joints} joints (no branches), not a humanoid")
+        raise NotHumanoid(f"the skeleton is a single chain of {clip.n_joints} joints (no branches), not a humanoid", definite=True)
     if len(branches) == 1:
         b = branches[0]
         raise NotHumanoid(
             f"the skeleton branches at one joint only ({clip.names[b]}, into {len(real[b])} chains), where a humanoid branches at its "
-            "pelvis and again at its chest: a hand rig or a part of a body, not a humanoid"
+            "pelvis and again at its chest: a hand rig or a part of a body, not a humanoid",
+            definite=True,
         )
     b, chains, upper = _leg_chains(clip)
     if b is None:
         return
     P = tree.clip.rest_positions
-    up = P[upper].mean(axis=0) - P[b]
+    # which way the body lies from b: along the chain up to its next branch (a humanoid's chest), not
+    # the upper body's centroid, which its arms and fingers drag sideways and forwards in an A-pose
+    j = upper[0]
+    while len(clip.children[j]) == 1:
+        j = clip.children[j][0]
+    up = P[j] - P[b]
+    if np.linalg.norm(tree.P[j] - tree.P[b]) <= tree.tol:
+        up = P[upper].mean(axis=0) - P[b]
 
     def length(c: list[np.ndarray]) -> float:
         return float(np.sum(np.linalg.norm(np.diff(c, axis=0), axis=1)))
@@ -231,7 +248,8 @@ def _refuse_non_humanoids(clip: Clip, tree: _Tree) -> None:
             if ang < 120.0:
                 raise NotHumanoid(
                     f"the limbs below {clip.names[b]} leave it {ang:.0f} degrees from the way the rest of the body lies "
-                    "(a humanoid's legs run opposite its spine, about 180): a quadruped or a lying skeleton, not a standing humanoid"
+                    "(a humanoid's legs run opposite its spine, about 180): a quadruped or a lying skeleton, not a standing humanoid",
+                    definite=True,
                 )
 
 
