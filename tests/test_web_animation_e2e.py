@@ -1,8 +1,9 @@
 """The animation preview end to end: Debian's Chromium (headless, Playwright) against a real
 `station serve` (uvicorn on a loopback port, a real SQLite file, the embedded worker that runs the
 animate job): from the console's link to the animation page, upload a real BVH clip, bake 1 s of
-it in the three modes and follow the job, then the three three.js views side by side: each draws
-the character, all are posed from one clock, scrubbing shows another frame in all of them, the
+it in the three modes and follow the job (with its overall estimate of the time left), download
+the three previews with progress (bytes received of the total, which is what the station served),
+then the three three.js views side by side: each draws the character, all are posed from one clock, scrubbing shows another frame in all of them, the
 frame keys step, hiding the garment layer changes every view, play and pause; no console error.
 
 The character is a virtual subject's exact t-shirt and skirt (:func:`station.service.harness.virtual_character`,
@@ -61,14 +62,29 @@ def test_animation_preview(page, station):
     wait_js(page, "document.querySelector('[data-testid=anim-clip]').value.startsWith('upload:')", 60, "the uploaded clip to be chosen")
 
     page.get_by_test_id("anim-seconds").fill("1")
+    # Main-thread blocks while the views load (reported, not asserted: timings are not tests here).
+    page.evaluate("window.__longTasks = []; new PerformanceObserver((l) => window.__longTasks.push(...l.getEntries().map((e) => e.duration))).observe({ type: 'longtask' })")
     t0 = time.monotonic()
     page.get_by_test_id("animate").click()
     wait_js(page, "document.querySelector('[data-testid=anim-job]').dataset.state === 'running'", 120, "the animate job to run")
+    # The bake says how far it is overall and, once it has seen the rate, about how long is left.
+    wait_js(page, "document.querySelector('[data-testid=anim-eta]')?.dataset.secondsLeft !== undefined", 240, "the estimate of the time left")
+    eta = page.get_by_test_id("anim-eta").inner_text()
+    assert eta.startswith("overall ") and " left" in eta, eta
     shot(page, "30-animation-running")
     root = page.locator("main")
     page.locator("main[data-state=ready]").wait_for(timeout=300_000)
     seconds = round(time.monotonic() - t0, 1)
     assert page.get_by_test_id("anim-job").get_attribute("data-state") == "succeeded"
+    # The download's progress ended at the whole of the three previews the station wrote.
+    with st.client(token) as api:
+        art = api.get(f"/artifacts/{root.get_attribute('data-animation')}").json()
+    served = {m: art["meta"]["per_mode"][m]["preview"] for m in art["meta"]["modes"]}
+    bar = page.get_by_test_id("anim-download")
+    assert int(bar.get_attribute("data-received")) == int(bar.get_attribute("data-total")) == sum(p["bytes"] for p in served.values()), served
+    assert all(p["within_budget"] and p["position_error_max_m"] <= 1e-3 for p in served.values()), served
+    status = page.get_by_test_id("anim-status").inner_text()
+    assert "Preview: every frame, garments within 1.0 mm of the bake" in status, status
     assert root.get_attribute("data-frames") == "31" and root.get_attribute("data-frame") == "0"
     assert page.locator(".anim-view canvas").count() == 3
     views = page.evaluate("window.layerscan.hooks.animationViews()")
@@ -108,8 +124,11 @@ def test_animation_preview(page, station):
     page.get_by_test_id("play").click()
     assert root.get_attribute("data-playing") == "false"
     SHOTS.mkdir(parents=True, exist_ok=True)
-    (SHOTS / "animation-results.json").write_text(json.dumps({"animate_seconds": seconds, "views": views}, indent=1) + "\n")
-    print("animation: 1 s of the walk in three modes,", seconds, "s from the click to the views")
+    long_tasks = page.evaluate("window.__longTasks")
+    results = {"animate_seconds": seconds, "views": views, "eta": eta, "preview": served, "longest_main_thread_task_ms": max(long_tasks, default=0)}
+    (SHOTS / "animation-results.json").write_text(json.dumps(results, indent=1) + "\n")
+    print("animation: 1 s of the walk in three modes,", seconds, "s from the click to the views;",
+          f"{sum(p['bytes'] for p in served.values()) / 1e6:.1f} MB of previews, longest main-thread task {max(long_tasks, default=0):.0f} ms")
 
 
 def test_no_character_says_what_to_do(page, station):

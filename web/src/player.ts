@@ -13,6 +13,13 @@
  * body's whole path (its poses at the start, middle and end), not only the first pose, and not
  * the cloth: a simulation that goes wrong (cloth falling off, a loose bit dropping away) must not
  * take the camera with it.
+ *
+ * What the station serves is the browser preview (`preview_glb`): garments as quantised
+ * per-frame increments (KHR_mesh_quantization, within 1 mm of the bake at every key), without
+ * normals (three.js then shades them flat from the morphed triangles), and for a large scanned
+ * garment only every k-th frame; `asset.extras.preview` says which frames (see {@link PreviewInfo}).
+ * Downloads report their bytes ({@link readWithProgress}) and loading yields to the browser between
+ * its steps, so the page keeps answering while the views are prepared.
  */
 
 import * as THREE from "three";
@@ -20,7 +27,55 @@ import { GLTFLoader } from "three/examples/jsm/loaders/GLTFLoader.js";
 import { type AnimLayer, layerOfNode } from "./clock";
 import { Viewer } from "./viewer";
 
+/** What the file says about itself (`asset.extras.preview`), null for a full-resolution export. */
+export interface PreviewInfo {
+  /** The bake's frame numbers kept as keys. */
+  frames: number[];
+  /** Metres: every garment vertex at a key is within this of the bake. */
+  tolerance_m: number;
+  full_resolution?: string;
+}
+
+/** Let the browser paint and answer input before the next step of a long job. */
+export function nextFrame(): Promise<void> {
+  return new Promise((resolve) => requestAnimationFrame(() => setTimeout(resolve, 0)));
+}
+
+/**
+ * The body of a response, read chunk by chunk: `onProgress(received, total)` after each chunk
+ * (total from Content-Length, null when the station did not send one).
+ */
+export async function readWithProgress(res: Response, onProgress: (received: number, total: number | null) => void): Promise<ArrayBuffer> {
+  const declared = Number(res.headers.get("Content-Length"));
+  const total = Number.isFinite(declared) && declared > 0 ? declared : null;
+  if (!res.body) {
+    const buf = await res.arrayBuffer();
+    onProgress(buf.byteLength, total ?? buf.byteLength);
+    return buf;
+  }
+  const reader = res.body.getReader();
+  const chunks: Uint8Array[] = [];
+  let received = 0;
+  onProgress(0, total);
+  for (;;) {
+    const { done, value } = await reader.read();
+    if (done) break;
+    chunks.push(value);
+    received += value.byteLength;
+    onProgress(received, total);
+  }
+  const out = new Uint8Array(received);
+  let at = 0;
+  for (const c of chunks) {
+    out.set(c, at);
+    at += c.byteLength;
+  }
+  return out.buffer;
+}
+
 export class AnimatedView {
+  /** Null for a full-resolution file; else which frames the preview keeps and how exactly. */
+  preview: PreviewInfo | null = null;
   readonly layers = new Map<string, { layer: AnimLayer; object: THREE.Object3D }>();
   /** Seconds: the time of the clip's last keyframe. */
   readonly duration: number;
@@ -49,15 +104,22 @@ export class AnimatedView {
     viewer.set("animation", "animated character", root);
   }
 
-  /** Parse a GLB (ArrayBuffer) and put it in a new view inside `container`. */
+  /** Parse a GLB (ArrayBuffer) and put it in a new view inside `container`.  Yields to the
+   * browser between parsing, building the view and its first draw (which uploads the morph
+   * targets to the GPU), so several views load without one long freeze. */
   static async load(container: HTMLElement, label: string, data: ArrayBuffer): Promise<AnimatedView> {
     const gltf = await new GLTFLoader().parseAsync(data, "");
     const clip = gltf.animations[0];
     if (!clip) throw new Error(`${label}: the glTF holds no animation`);
+    await nextFrame();
     const viewer = new Viewer(container, { label, platter: false });
     viewer.camera.position.set(1.4, 1.3, 3.4); // three-quarter view from the character's front left
     const view = new AnimatedView(viewer, gltf.scene, clip);
+    const extras = (gltf.asset as { extras?: { preview?: PreviewInfo } }).extras;
+    view.preview = extras?.preview ?? null;
     view.viewer.frameBox(view.motionBox());
+    await nextFrame();
+    view.render();
     return view;
   }
 

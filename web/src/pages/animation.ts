@@ -12,8 +12,15 @@
  *   time; orbiting one view moves the others' cameras with it; each layer (the body, every
  *   garment) shows or hides in all views at once.
  *
+ * The views load the station's preview glTFs (quantised, a few MB per second of animation): the
+ * download shows bytes received of the total over all views, then each view is prepared in turn,
+ * yielding to the browser between steps.  A running bake shows its overall share and an estimate
+ * of the time left (from the job's progress rate as this page saw it), not only the mode's frame.
+ *
  * For the tests and the curious: `main[data-state]` (empty, loading, ready), `data-frame`,
- * `data-frames`, `data-playing`, `data-animation` (the artifact id) and
+ * `data-frames`, `data-playing`, `data-animation` (the artifact id), the download's
+ * `[data-testid=anim-download]` (`data-received`, `data-total`, bytes), the bake's estimate
+ * `[data-testid=anim-eta]` (`data-seconds-left`) and
  * `window.layerscan.hooks.animationViews()` (per view: its mode, clip time and how much of its
  * canvas is drawn on).
  */
@@ -21,8 +28,8 @@
 import { ApiError, ROUTES, type AnimationMode, type Artifact, type Clip, type Job } from "../api";
 import { SharedClock, clockText, percent } from "../clock";
 import type { App, Cleanup } from "../main";
-import { AnimatedView } from "../player";
-import { button, clear, errorBox, field, h, missingNotice, toast } from "../ui";
+import { AnimatedView, nextFrame, readWithProgress } from "../player";
+import { button, clear, errorBox, field, fmtBytes, h, missingNotice, toast } from "../ui";
 import { sessionPicker } from "./sessionpicker";
 
 const MODES: { mode: AnimationMode; title: string; what: string }[] = [
@@ -170,6 +177,26 @@ export async function animationPage(app: App, root: HTMLElement, params: string[
   }
 
   // --- the job ------------------------------------------------------------------------------------------
+  /** The first progress this page saw of the running job (local clock, so server clock skew does
+   * not matter): the rate since then gives the estimate. */
+  let firstSeen: { id: number; t: number; p: number } | null = null;
+
+  function estimate(j: Job): { text: string; seconds: number | null } {
+    const p = j.progress ?? 0;
+    if (j.state !== "running") {
+      firstSeen = null;
+      return { text: "", seconds: null };
+    }
+    const now = performance.now();
+    if (!firstSeen || firstSeen.id !== j.id) firstSeen = { id: j.id, t: now, p };
+    const dt = (now - firstSeen.t) / 1000;
+    const dp = p - firstSeen.p;
+    const overall = `overall ${Math.round(100 * p)} %`;
+    if (dt < 2 || dp < 0.01) return { text: `${overall}, estimating the time left…`, seconds: null };
+    const left = (dt * (1 - p)) / dp;
+    return { text: `${overall}, about ${duration(left)} left`, seconds: left };
+  }
+
   function showJob(j: Job) {
     clear(jobBox);
     jobBox.dataset.state = j.state;
@@ -180,6 +207,12 @@ export async function animationPage(app: App, root: HTMLElement, params: string[
       h("progress", { max: "1", value: j.state === "succeeded" ? 1 : j.progress, "aria-label": `Animation job progress, ${pct}%`, "data-testid": "anim-progress" }),
       h("p", { class: "small", "data-testid": "anim-message" }, j.message ?? ""),
     );
+    const eta = estimate(j);
+    if (eta.text) {
+      const el = h("p", { class: "small", "data-testid": "anim-eta" }, eta.text);
+      if (eta.seconds !== null) el.dataset.secondsLeft = String(Math.round(eta.seconds));
+      jobBox.append(el);
+    }
   }
 
   async function follow(id: number) {
@@ -260,7 +293,10 @@ export async function animationPage(app: App, root: HTMLElement, params: string[
     if (a) void play(a);
   });
 
+  let downloadRow: HTMLElement | null = null;
   function disposeViews() {
+    downloadRow?.remove();
+    downloadRow = null;
     cancelAnimationFrame(raf);
     raf = 0;
     for (const v of views) v.view.dispose();
@@ -279,7 +315,27 @@ export async function animationPage(app: App, root: HTMLElement, params: string[
     root.dataset.animation = String(a.id);
     const m = a.meta ?? {};
     const modes = MODES.filter((x) => (m.modes ?? []).includes(x.mode));
-    status.textContent = `Loading ${modes.length} view(s)…`;
+    status.textContent = `Downloading ${modes.length} view(s)…`;
+    const download = h("progress", { max: "1", value: "0", "aria-label": "Download of the animation's views", "data-testid": "anim-download" });
+    const downloadText = h("span", { class: "small muted", "data-testid": "anim-download-text" });
+    downloadRow = h("div", { class: "row small anim-download" }, download, downloadText);
+    viewsBox.before(downloadRow);
+    const received = modes.map(() => 0);
+    const totals: (number | null)[] = modes.map(() => null);
+    const showDownload = () => {
+      const got = received.reduce((x, y) => x + y, 0);
+      const known = totals.every((t) => t !== null);
+      const total = known ? totals.reduce((x: number, y) => x + (y ?? 0), 0) : 0;
+      download.dataset.received = String(got);
+      if (known) {
+        download.dataset.total = String(total);
+        download.value = total ? got / total : 0;
+        downloadText.textContent = `${fmtBytes(got)} of ${fmtBytes(total)}`;
+      } else {
+        download.removeAttribute("value"); // indeterminate: a size is not known yet
+        downloadText.textContent = `${fmtBytes(got)} received`;
+      }
+    };
     const slots = modes.map(({ mode, title, what }) => {
       const stage = h("div", { class: "viewer anim-stage", "data-testid": `view-${mode}` });
       const pm = m.per_mode?.[mode] ?? {};
@@ -294,18 +350,31 @@ export async function animationPage(app: App, root: HTMLElement, params: string[
       return { mode, title, stage };
     });
     try {
-      const loaded = await Promise.all(slots.map(async ({ mode, title, stage }) => {
-        const data = await api.file(a.id, m.files?.[mode] ?? `${mode}/animation.glb`, ctrl.signal);
+      const loaded = await Promise.all(slots.map(async ({ mode, title, stage }, i) => {
+        const name: string = m.files?.[mode] ?? `${mode}/animation.glb`;
+        const res = await api.request<Response>("GET", `/artifacts/${a.id}/files/${name.split("/").map(encodeURIComponent).join("/")}`, { raw: true, signal: ctrl.signal });
+        const data = await readWithProgress(res, (got, total) => {
+          received[i] = got;
+          totals[i] = total;
+          showDownload();
+        });
+        totals[i] = data.byteLength; // known now, whether or not the station sent a length
+        showDownload();
         return { mode, stage, title, data };
       }));
       if (ctrl.signal.aborted || disposed) return;
-      for (const { mode, stage, title, data } of loaded) {
+      performance.mark("layerscan:animation-downloaded"); // the steps, for a performance trace
+      for (const [i, { mode, stage, title, data }] of loaded.entries()) {
+        status.textContent = `Preparing view ${i + 1} of ${loaded.length} (${title})…`;
+        await nextFrame();
+        if (ctrl.signal.aborted || disposed) return;
         const view = await AnimatedView.load(stage, `${title} view of the animation`, data);
         if (ctrl.signal.aborted || disposed) {
           view.dispose();
           return;
         }
         views.push({ mode, view });
+        performance.mark(`layerscan:animation-view-${i + 1}`);
       }
     } catch (e) {
       if ((e as Error)?.name === "AbortError" || ctrl.signal.aborted) return;
@@ -326,7 +395,7 @@ export async function animationPage(app: App, root: HTMLElement, params: string[
     renderLayers();
     root.dataset.frames = String(clock.frames);
     root.dataset.state = "ready";
-    status.textContent = `${m.frames} frames at ${m.fps} fps of ${m.clip}; ${(m.layers ?? []).map((l: any) => l.type).join(", ") || "no garment layers"}.`;
+    status.textContent = `${m.frames} frames at ${m.fps} fps of ${m.clip}; ${(m.layers ?? []).map((l: any) => l.type).join(", ") || "no garment layers"}.${previewText(views[0]?.view.preview ?? null, Number(m.frames) || 0)}`;
     show();
   }
 
@@ -445,6 +514,21 @@ export async function animationPage(app: App, root: HTMLElement, params: string[
     disposeViews();
     delete app.hooks.animationViews;
   };
+}
+
+/** "about 3 min 20 s": a duration in words, rounded to what an estimate can promise. */
+function duration(seconds: number): string {
+  const s = Math.max(1, Math.round(seconds));
+  if (s < 60) return `${s} s`;
+  if (s < 3600) return `${Math.floor(s / 60)} min${s % 60 >= 10 && s < 600 ? ` ${Math.round((s % 60) / 10) * 10} s` : ""}`;
+  return `${Math.floor(s / 3600)} h ${Math.round((s % 3600) / 60)} min`;
+}
+
+/** What the preview keeps of the bake, for the status line ("" for a full-resolution file). */
+function previewText(p: { frames: number[]; tolerance_m: number } | null, frames: number): string {
+  if (!p) return "";
+  const kept = p.frames.length === frames ? "every frame" : `${p.frames.length} of the ${frames} frames (in between, interpolated)`;
+  return ` Preview: ${kept}, garments within ${(1000 * p.tolerance_m).toFixed(1)} mm of the bake; the full resolution comes from \`station export\`.`;
 }
 
 /** The share of a WebGL canvas's pixels that differ from its top-left (background) pixel, on a
