@@ -7,6 +7,8 @@
     BODY_DIR/fitted.ply     the fitted model surface M(beta*, theta*) in the INPUT's own frame and
                             units (to overlay on the scan in any tool), vertex colours from its
                             distance to the scan (green 0 mm .. red 50 mm and more)
+    BODY_DIR/detailed.ply   the fitted surface displaced toward the scan vertex by vertex
+                            (pipeline.body.detail), input frame and units
     BODY_DIR/fit.json       coefficients, joint angles, joint positions, residuals, measurements,
                             timings, what was converted on the way in (``frames``)
 
@@ -35,7 +37,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from pipeline.body.fit import FitError, FitRefused, FitResult, FitSettings, fit_body, prepare_scan
+from pipeline.body.detail import displace_to_scan
+from pipeline.body.fit import FitError, FitRefused, FitResult, FitSettings, estimate_normals, fit_body, prepare_scan
 from pipeline.body.gltf import write_skinned_glb
 from pipeline.body.model import BodyModel
 from pipeline.body.rig import RiggedBody, rig_scan
@@ -108,10 +111,14 @@ def fit_scan_file(
     model = model or BodyModel.load()
     points, faces, _, colors = read_scan_file(scan_path)
     points, to_metres, warnings = prepare_scan(points)
-    normals = None
     if faces is not None:
-        mesh = trimesh.Trimesh(points, faces, process=False)
-        normals = np.asarray(mesh.vertex_normals)
+        normals = np.asarray(trimesh.Trimesh(points, faces, process=False).vertex_normals)
+    else:  # once, for the fit and the displacement toward the scan
+        if len(points) > settings.max_points:  # as fit_body would: the normals of a million points cost seconds
+            points = points[np.random.default_rng(settings.seed).choice(len(points), settings.max_points, replace=False)]
+            warnings.append(f"the point cloud is fitted to a random {settings.max_points} of its points")
+        normals = estimate_normals(points)
+        warnings.append("the scan has no normals: estimated from the points")
     frames = _frames(to_metres, warnings)
     inputs = {"path": str(scan_path), "sha256": file_sha256(scan_path), "points": int(len(points)), "faces": 0 if faces is None else int(len(faces))}
     try:
@@ -125,13 +132,14 @@ def fit_scan_file(
             e.reason,
         ) from None
     t0 = time.perf_counter()
+    detail = displace_to_scan(model, fit, points, normals)
     if faces is not None:
         rigged = rig_scan(points, faces, fit, model, colors)
         rig_source = "scan"
     else:
-        rigged = rig_scan(fit.vertices, model.faces, fit, model)
-        rig_source = "fitted model (the input is a point cloud)"
-        warnings.append("the scan has no faces: the rigged mesh is the fitted model surface")
+        rigged = rig_scan(detail.vertices, model.faces, fit, model)
+        rig_source = "fitted model displaced toward the scan (the input is a point cloud)"
+        warnings.append("the scan has no faces: the rigged mesh is the fitted model surface displaced toward the scan (detailed.ply)")
     rig_seconds = time.perf_counter() - t0
     from pipeline.body.measure import measure
 
@@ -152,13 +160,16 @@ def fit_scan_file(
         "residuals": fit.residuals,
         "stages": fit.stages,
         "measurements": measurements,
+        "detail": {"file": "detailed.ply", "mean_abs_displacement_mm": round(float(np.abs(detail.displacement).mean() * 1000), 3),
+                   "max_abs_displacement_mm": round(float(np.abs(detail.displacement).max() * 1000), 3),
+                   "matched_share": round(float(detail.matched.mean()), 4)},  # fmt: skip
         "rigged_from": rig_source,
         "ambiguous_weight_share": round(float(rigged.ambiguous.mean()), 4),
         "fit_seconds": round(fit.seconds, 3),
         "rig_seconds": round(rig_seconds, 3),
         "warnings": warnings + fit.warnings,
     }
-    write_body_dir(out_dir, rigged, _to_input(fit.vertices, to_metres), model.faces, doc, fit.vertex_residuals)
+    write_body_dir(out_dir, rigged, _to_input(fit.vertices, to_metres), model.faces, doc, fit.vertex_residuals, _to_input(detail.vertices, to_metres))
     return doc
 
 
@@ -222,9 +233,9 @@ def write_attempt_dir(out_dir: Path, attempt: FitResult, model: BodyModel, meta:
 
 
 def write_body_dir(out_dir: Path, rigged: RiggedBody, fitted_vertices: np.ndarray, fitted_faces: np.ndarray, doc: dict,
-                   vertex_residuals: np.ndarray | None = None) -> None:  # fmt: skip
+                   vertex_residuals: np.ndarray | None = None, detailed_vertices: np.ndarray | None = None) -> None:  # fmt: skip
     """Write BODY_DIR atomically (see the module docstring); ``fitted_vertices`` (V, 3) in the input's frame,
-    ``vertex_residuals`` (V,) metres colour them."""
+    ``vertex_residuals`` (V,) metres colour them; ``detailed_vertices`` (V, 3) input frame, ``detailed.ply``."""
     out_dir = Path(out_dir)
     with staged_folder(out_dir, "fit.json", "body") as tmp:
         rigged.save(tmp / "rigged.npz")
@@ -234,6 +245,8 @@ def write_body_dir(out_dir: Path, rigged: RiggedBody, fitted_vertices: np.ndarra
             skin_indices=rigged.skin_indices, skin_weights=rigged.skin_weights, vertex_colors=rigged.colors, name="rigged_scan",
         )  # fmt: skip
         _write_fitted_ply(tmp / "fitted.ply", fitted_vertices, fitted_faces, vertex_residuals)
+        if detailed_vertices is not None:
+            trimesh.Trimesh(detailed_vertices, fitted_faces, process=False).export(tmp / "detailed.ply")
         (tmp / "fit.json").write_text(json.dumps(doc, indent=1) + "\n")
 
 

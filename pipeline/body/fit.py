@@ -482,7 +482,7 @@ def _arm_raise_pose(model: BodyModel, degrees: float) -> np.ndarray:
     return pose
 
 
-def _estimate_normals(points: np.ndarray, k: int = 16) -> np.ndarray:
+def estimate_normals(points: np.ndarray, k: int = 16) -> np.ndarray:
     """(N, 3) outward unit normals of a standing person's point cloud.
 
     The direction is the smallest principal axis of the ``k`` nearest neighbours.  Its sign:
@@ -622,7 +622,7 @@ def _fit_body(points, normals, model, settings, progress, init) -> FitResult:
         normals = None if normals is None else np.asarray(normals)[keep]
         warnings.append(f"the scan has {len(points)} points: fitted to a random {s.max_points}")
     if normals is None:
-        nrm = _estimate_normals(pts)
+        nrm = estimate_normals(pts)
         warnings.append("the scan has no normals: estimated from the points")
     else:
         nrm = np.asarray(normals, dtype=np.float64)
