@@ -42,6 +42,12 @@ def originals():
     return {"cmu": cmu, "walk": read_bvh(WALK), "mixamo": read_bvh(MIXAMO)}
 
 
+@pytest.fixture(scope="module")
+def motions(model, originals):
+    """The originals retargeted, computed once for every conversion of them."""
+    return {k: retarget(c, model) for k, c in originals.items()}
+
+
 def _fields(clip):
     return {f: getattr(clip, f) for f in ("names", "parents", "offsets", "channels", "frame_time", "frames", "end_parents", "end_offsets", "source")}
 
@@ -180,6 +186,9 @@ UNITY = {"Hips": "Hips", "Spine": "Spine", "Spine1": "Chest", "Spine2": "UpperCh
             ("Hand", "Hand"), ("UpLeg", "UpperLeg"), ("Leg", "LowerLeg"), ("Foot", "Foot"), ("ToeBase", "Toes"), ("Toe_End", "Toes_End"))},
          **{f"{S}Hand{f}{n}": f"{S}{f}{p}" for S in ("Left", "Right") for f in ("Thumb", "Index", "Middle", "Ring", "Pinky")
             for n, p in ((1, "Proximal"), (2, "Intermediate"), (3, "Distal"), (4, "Distal_End"))}}  # fmt: skip
+WALK_UNITY = {"RootJoint": "Hips", "pelvis_lowerback": "Spine", "lowerback_torso": "Chest", "torso_head": "Neck",
+              **{f"{s}{a}": f"{S}{b}" for s, S in (("l", "Left"), ("r", "Right")) for a, b in (("Torso_Clavicle", "Shoulder"), ("Shoulder", "UpperArm"),
+                 ("Elbow", "LowerArm"), ("Wrist", "Hand"), ("Hip", "UpperLeg"), ("Knee", "LowerLeg"), ("Ankle", "Foot"), ("ToeJoint", "Toes"))}}  # fmt: skip
 BIPED = {"Hips": "Bip01 Pelvis", "LowerBack": "Bip01 Spine", "Spine": "Bip01 Spine1", "Spine1": "Bip01 Spine2", "Neck": "Bip01 Neck", "Neck1": "Bip01 Neck1",
          "Head": "Bip01 Head",
          **{f"{S}{a}": f"Bip01 {S[0]} {b}" for S in ("Left", "Right") for a, b in (("Shoulder", "Clavicle"), ("Arm", "UpperArm"), ("ForeArm", "Forearm"),
@@ -212,14 +221,14 @@ DAZ_TWISTS = {f"{s}{a}": f"{s}{b}" for s in "lr" for a, b in (("Shoulder", "Shld
      ("mixamo", RIGIFY, None, False, RIGIFY_TWISTS, None, None), ("mixamo", UNREAL, "root", False, None, UNREAL_LEAVES, UNREAL_IK)],
     ids=["unity-humanoid", "3ds-max-biped", "daz-twist-joints", "rigify-twist-segments", "unreal-twist-and-ik-bones"],
 )  # fmt: skip
-def test_other_conventions_map_and_move_as_the_original(model, originals, tmp_path, key, names, root, six, twists, leaves, ik):
+def test_other_conventions_map_and_move_as_the_original(model, originals, motions, tmp_path, key, names, root, six, twists, leaves, ik):
     orig = originals[key]
     conv = write_read(convert(orig, names, root, six, twists, leaves, ik), tmp_path / f"{key}.bvh")
     if six:
         assert all(len(c) == 6 for c in conv.channels)
     m = map_joints(conv, model)
     assert m.matched_by == "structure"
-    want = {rename(names, s): t for s, t in targets(map_joints(orig, model)).items()}
+    want = {rename(names, s): t for s, t, _ in motions[key].report.mapping}
     assert all(rename(names, s) != s for s in orig.names)  # every joint renamed
     got = targets(m)
     extra = {n for n in conv.names if n not in want}
@@ -232,7 +241,7 @@ def test_other_conventions_map_and_move_as_the_original(model, originals, tmp_pa
     assert "drives nothing" in how[conv.names[0]] if root else True
     for n in (twists or {}).values():
         assert "inside the" in how[n] and "twist" in how[n]
-    a, b = retarget(orig, model), retarget(conv, model)
+    a, b = motions[key], retarget(conv, model)
     assert a.report.first_frame == b.report.first_frame
     pose_err = float(np.abs(b.poses - a.poses).max())
     root_err = float(np.abs(b.root_translation - a.root_translation).max())
@@ -399,7 +408,7 @@ def test_mocap_command_says_how_each_joint_was_matched(model, originals, tmp_pat
     app.command(name="mocap")(mocap)
     app.command(name="noop")(lambda: None)
     path = tmp_path / "unity.bvh"
-    path.write_text(format_bvh(convert(originals["mixamo"], UNITY, "Root", True)))
+    path.write_text(format_bvh(convert(originals["walk"], WALK_UNITY, "Root", True)))
     r = CliRunner().invoke(app, ["mocap", str(path)])
     assert r.exit_code == 0, r.output
     out = r.stdout
