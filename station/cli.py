@@ -306,7 +306,7 @@ def fit(
     )
     m = doc["measurements"]
     typer.echo("measurements: " + ", ".join(f"{k.removesuffix('_mm')} {v:.0f} mm" for k, v in m.items() if k.endswith("_mm")))
-    typer.echo(f"body written to {out}: rigged.glb, rigged.npz, fitted.ply, fit.json")
+    typer.echo(f"body written to {out}: rigged.glb, rigged.npz, fitted.ply, detailed.ply, fit.json")
     _warn(doc["warnings"])
 
 
