@@ -67,13 +67,11 @@ class StructureMatch:
     Attributes:
         targets: source joint index -> target joint name (mapped joints only).
         how: source joint index -> how it was decided (every joint).
-        agree: how many mapped joints have names that say the same part.
         warnings: doubts (names that contradict the structure, a mirrored skeleton).
     """
 
     targets: dict[int, str]
     how: dict[int, str]
-    agree: int
     warnings: tuple[str, ...] = ()
 
 
@@ -533,22 +531,24 @@ class _Matcher:
         for s in "lr":
             self.fingers(s, self.arm(s, chest, hands[s]))
         self.skip(range(clip.n_joints), "structure: off the humanoid's chains (helper, twist or prop joint); drives nothing")
-        agree = 0
         for j, t in self.targets.items():
-            ev = self.evidence(j) - {"none"}
-            ns = name_side(names[j])
-            part = part_of(t)
-            if t[-2:] in ("_l", "_r") and ns is not None and ns != t[-1]:
-                self.warnings.append(f"{names[j]} is named for the other side than where it lies in the rest pose; it drives {t} (the rest pose decides)")
-                self.how[j] = f"structure (the name says the other side): {self.how[j]}"
-            elif ev and part not in ev:
-                self.how[j] = f"structure (the name says {'/'.join(sorted(ev))}): {self.how[j]}"
-            elif ev:
-                agree += 1
-                self.how[j] = f"structure and name: {self.how[j]}"
-            else:
-                self.how[j] = f"structure: {self.how[j]}"
-        return StructureMatch(targets=dict(self.targets), how=dict(self.how), agree=agree, warnings=tuple(self.warnings))
+            self.weigh_name(j, t)
+        return StructureMatch(targets=dict(self.targets), how=dict(self.how), warnings=tuple(self.warnings))
+
+    def weigh_name(self, j: int, t: str) -> None:
+        """Say beside a mapped joint whether its name agrees with the structure, says nothing, or differs."""
+        name = self.clip.names[j]
+        ev = self.evidence(j) - {"none"}
+        ns = name_side(name)
+        if t[-2:] in ("_l", "_r") and ns is not None and ns != t[-1]:
+            self.warnings.append(f"{name} is named for the other side than where it lies in the rest pose; it drives {t} (the rest pose decides)")
+            self.how[j] = f"structure (the name says the other side): {self.how[j]}"
+        elif ev and part_of(t) not in ev:
+            self.how[j] = f"structure (the name says {'/'.join(sorted(ev))}): {self.how[j]}"
+        elif ev:
+            self.how[j] = f"structure and name: {self.how[j]}"
+        else:
+            self.how[j] = f"structure: {self.how[j]}"
 
 
 def match_structure(clip: Clip, frame: ClipFrame, named: list[set[str] | None] | None = None) -> StructureMatch:
