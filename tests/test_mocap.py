@@ -478,6 +478,9 @@ def test_mapping_file_drives_unknown_names(model, tmp_path):
     path.write_text("[1, 2]")
     with pytest.raises(RetargetError, match="must be a JSON object"):
         retarget(renamed, model, mapping=path)
+    # the file's target taken from the joint the structure gave it to: Neck drives the head, Head nothing
+    rows = {s: (t, h) for s, t, h in map_joints(clip, model, mapping={"Neck": "head"}).source}
+    assert rows["Neck"] == ("head", "mapping file") and rows["Head"][0] is None and "head given to another joint by the mapping file" in rows["Head"][1]
     # a mapping laid over a detected convention: unmap the head, it then stays at rest relative to the neck
     mo = retarget(clip, model, mapping={"Head": None})
     assert "head" in mo.report.targets_at_rest and mo.report.convention == "Mixamo + mapping file"
