@@ -43,10 +43,11 @@ position and normal morph targets cost 83 MB for 2 s.  In the preview:
 - when that still exceeds the budget (MB per second of animation), the garments are decimated
   (quadric, hems kept) to the share of their vertices that fits, and each preview vertex is carried
   by the bake's mesh (the closest point on it at frame 0, as barycentric weights of a triangle:
-  its position at frame f is that blend of the bake's corners at f).  Decimation keeps the surface
-  within a fraction of a millimetre (measured and reported) and every frame; only below a fifth of
-  the vertices are frames dropped instead: every k-th (the last one always), the smallest k that
-  fits, the skeleton keyed at the same frames.
+  its position at frame f is that blend of the bake's corners at f, quantised as above).  On the
+  demo's scanned character at half the vertices the bake's vertices stay within 0.4 mm (lbs) to
+  1.4 mm (blend) of the preview's surface (p99; measured and reported) and every frame is kept;
+  only below a fifth of the vertices are frames dropped instead: every k-th (the last one always),
+  the smallest k that fits, the skeleton keyed at the same frames.
 """
 
 from __future__ import annotations

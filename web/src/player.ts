@@ -33,6 +33,9 @@ export interface PreviewInfo {
   frames: number[];
   /** Metres: every garment vertex at a key is within this of the bake. */
   tolerance_m: number;
+  /** The preview's garment vertices, and the bake's (fewer when the garments were decimated to fit). */
+  garment_vertices?: number;
+  of_garment_vertices?: number;
   full_resolution?: string;
 }
 

@@ -28,7 +28,7 @@
 import { ApiError, ROUTES, type AnimationMode, type Artifact, type Clip, type Job } from "../api";
 import { SharedClock, clockText, percent } from "../clock";
 import type { App, Cleanup } from "../main";
-import { AnimatedView, nextFrame, readWithProgress } from "../player";
+import { AnimatedView, type PreviewInfo, nextFrame, readWithProgress } from "../player";
 import { button, clear, errorBox, field, fmtBytes, h, missingNotice, toast } from "../ui";
 import { sessionPicker } from "./sessionpicker";
 
@@ -525,10 +525,12 @@ function duration(seconds: number): string {
 }
 
 /** What the preview keeps of the bake, for the status line ("" for a full-resolution file). */
-function previewText(p: { frames: number[]; tolerance_m: number } | null, frames: number): string {
+function previewText(p: PreviewInfo | null, frames: number): string {
   if (!p) return "";
   const kept = p.frames.length === frames ? "every frame" : `${p.frames.length} of the ${frames} frames (in between, interpolated)`;
-  return ` Preview: ${kept}, garments within ${(1000 * p.tolerance_m).toFixed(1)} mm of the bake; the full resolution comes from \`station export\`.`;
+  const mesh = p.garment_vertices !== undefined && p.of_garment_vertices !== undefined && p.garment_vertices < p.of_garment_vertices
+    ? ` on ${p.garment_vertices.toLocaleString("en")} of the garments' ${p.of_garment_vertices.toLocaleString("en")} vertices` : "";
+  return ` Preview: ${kept}${mesh}, garments within ${(1000 * p.tolerance_m).toFixed(1)} mm of the bake; the full resolution comes from \`station export\`.`;
 }
 
 /** The share of a WebGL canvas's pixels that differ from its top-left (background) pixel, on a
