@@ -1,5 +1,5 @@
 # The two commands a new user needs; both set everything up themselves (tools/bootstrap.sh).
-.PHONY: demo test setup deps lock image
+.PHONY: demo test test-fast lint setup deps lock image
 
 SHELL := /bin/bash
 
@@ -11,8 +11,17 @@ demo: setup
 # has none.
 test: setup
 	@tools/bootstrap.sh --test
-	@$(MAKE) --no-print-directory deps
+	@$(MAKE) --no-print-directory deps lint
 	@. tools/node.sh && use_node && .venv/bin/python -m pytest -q --durations=25
+
+# The edit-test loop: the unit layer without its slow tests (tests/conftest.py says the layers).
+test-fast:
+	@tools/bootstrap.sh --test
+	@.venv/bin/python -m pytest -q -m "unit and not slow" --durations=5
+
+# ruff: pyflakes' checks and syntax errors (pyproject.toml [tool.ruff]).
+lint:
+	.venv/bin/ruff check --output-format concise .
 
 setup:
 	@tools/bootstrap.sh

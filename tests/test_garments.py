@@ -22,7 +22,7 @@ from pipeline.garments.character import DressedCharacter, GarmentLayer, SkinnedS
 from pipeline.garments.segment import NoNewGarment, cut_along_level, graph_cut, hem_loops, simple_loops
 from pipeline.garments.templates import BAND, CORE, GARMENT_TYPES, OUT, spec, template
 from pipeline.synth.subject import make_subject, read_scan, write_subject
-from station.bench_garments import evaluate_extraction, truth_labels
+from station.bench_garments import evaluate_extraction
 
 LAYERS = ["tshirt", "skirt"]
 

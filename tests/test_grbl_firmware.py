@@ -15,7 +15,7 @@ import pytest
 
 from drivers.turntable import GrblAlarm, GrblError, TurntableError
 from drivers.turntable.codes import ALARMS, ERRORS
-from turntable_controllers import RawPort, assert_consistent, controller, grbl_build, until  # noqa: F401 (fixtures)
+from turntable_controllers import RawPort, assert_consistent, until
 
 FAST = {110: 1800.0, 120: 100.0}  # deg/min, deg/s^2: a quick platter for short tests
 STEP = 1.0 / 250.0  # deg: one step at the factory $100

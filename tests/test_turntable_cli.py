@@ -9,12 +9,10 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 
-from turntable_controllers import controller, grbl_build  # noqa: F401 (fixtures)
 
 REPO = Path(__file__).resolve().parents[1]
 
