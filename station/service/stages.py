@@ -311,7 +311,7 @@ def _run_fit(run: StageRun) -> dict[str, Any]:
         "fit_seconds": doc["fit_seconds"],
         "rig_seconds": doc["rig_seconds"],
         "warnings": doc["warnings"],
-        "files": {"rigged_glb": "rigged.glb", "rigged": "rigged.npz", "fitted": "fitted.ply", "fit": "fit.json"},
+        "files": {"rigged_glb": "rigged.glb", "rigged": "rigged.npz", "fitted": "fitted.ply", "detailed": "detailed.ply", "fit": "fit.json"},
     }
 
 
