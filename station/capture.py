@@ -193,7 +193,7 @@ class _Turn:
     """The rotation job and a thread waiting for its end (the record, or the error that ended it)."""
 
     def __init__(self, turntable: Turntable, settings: CaptureSettings):
-        self.angle_deg, self.fraction = 0.0, 0.0  # turned so far in this rotation, for progress
+        self.angle_deg = 0.0  # degrees the platter has turned in this rotation (its status reports)
         self.record: RotationRecord | None = None
         self.error: TurntableError | None = None
         self.done = threading.Event()
@@ -204,7 +204,7 @@ class _Turn:
     def _on_turn(self, angle_deg: float, fraction: float) -> None:
         # Degrees turned in this rotation (the controller's position counts on over every turn
         # since it was homed).
-        self.angle_deg, self.fraction = fraction * self._degrees, fraction
+        self.angle_deg = fraction * self._degrees
 
     def _watch(self) -> None:
         try:
@@ -233,16 +233,55 @@ class _Turn:
         return self.record
 
 
+class Coverage:
+    """How much of the turn the frames read so far cover: the one measure of a capture's progress.
+
+    A frame read covers the platter's turn up to the instant it was exposed; the angle there comes
+    from the turntable's status reports (linear between them, the last one held after it).  While
+    the camera keeps up this is the platter's own angle; when the frames arrive late (a busy host,
+    a virtual camera rendering them) the platter may have stopped long before the last frame is
+    read, and the capture is not done until then.  So the progress of a capture is
+    ``covered_deg / degrees`` (never the platter's fraction), it only grows, and it reaches 1
+    together with the angle, when the frame exposed at the end of the turn is read.
+    """
+
+    def __init__(self, job: RotationJob, degrees: float):
+        self._job, self._degrees = job, abs(degrees)
+        self.covered_deg = 0.0  # degrees turned at the newest frame's exposure, non-decreasing
+
+    def add(self, t_host: float) -> float:
+        """Count a frame exposed at host time ``t_host`` (s); returns the degrees covered now."""
+        record = self._job.snapshot()
+        samples = _record_samples(record)
+        direction = 1.0 if record.commanded_deg > 0 else -1.0
+        a = float(np.interp(t_host, samples[:, 0], direction * (samples[:, 1] - record.start_angle_deg)))
+        self.covered_deg = max(self.covered_deg, min(max(a, 0.0), self._degrees))
+        return self.covered_deg
+
+    def report(self, phase: str, frames: int, platter_deg: float, final: bool = False) -> dict:
+        """The progress record (the keys :func:`capture_rotation`'s ``progress`` gets).  Until
+        ``final`` (every frame of the turn read) it stays half a degree short of the whole turn:
+        frames exposed while the platter settles at its target all lie at the end angle, and the
+        figure must not say "done" while they still come."""
+        full = self._degrees or 1.0
+        angle = self._degrees if final else min(self.covered_deg, max(0.0, self._degrees - 0.5))
+        return {"phase": phase, "angle_deg": angle, "fraction": min(1.0, angle / full), "frames": frames, "platter_deg": platter_deg, "degrees": self._degrees}
+
+
 def _record_frames(camera: Camera, turn: _Turn, tmp: Path, settings: CaptureSettings, live: LiveAngles, report: ProgressCallback,
                    on_frame: FrameCallback | None, stop: Callable[[], str | None] | None, t_wall_start: float) -> list[tuple[RGBDFrame, str, str]]:
-    """Read and write every frame until the turn is over; returns (frame, depth file, colour file)."""
+    """Read and write every frame until the turn is over; returns (frame, depth file, colour file).
+    Reports the :class:`Coverage` of the frames read, every 0.2 s and once more at the end."""
     frames: list[tuple[RGBDFrame, str, str]] = []
+    coverage = Coverage(turn.job, settings.degrees)
     last_report = 0.0
     while True:
         why = stop() if stop is not None else None
         if why:
             raise CaptureError(why)
         if turn.over(frames):
+            if turn.error is None:
+                report(coverage.report("frames read", len(frames), turn.angle_deg, final=True))
             return frames
         try:
             frame = camera.read(timeout=settings.frame_timeout)
@@ -254,13 +293,14 @@ def _record_frames(camera: Camera, turn: _Turn, tmp: Path, settings: CaptureSett
             continue
         paths = _write_frame(tmp, len(frames), frame, settings.jpeg_quality)
         frames.append((frame, *paths))
+        coverage.add(frame.t_host)
         if on_frame is not None:
             on_frame(frame, (tmp / paths[0], tmp / paths[1]), live)
         now = time.monotonic()
         if now - last_report > 0.2:
             # After the turn a camera may still deliver the frames it exposed (a virtual one renders them).
-            phase = "reading the last frames" if turn.done.is_set() else "turning"
-            report({"phase": phase, "angle_deg": turn.angle_deg, "fraction": turn.fraction, "frames": len(frames)})
+            phase = "reading the frames taken during the turn" if turn.done.is_set() else "turning"
+            report(coverage.report(phase, len(frames), turn.angle_deg))
             last_report = now
 
 
@@ -345,7 +385,10 @@ def capture_rotation(
         camera: an open camera.
         turntable: a connected, unlocked turntable.
         out_dir: the Rotation folder to create (must not exist).
-        progress: called with {"angle_deg" (turned so far), "fraction", "frames", "phase"} as the capture goes.
+        progress: called as the capture goes with {"angle_deg": degrees of the turn the frames read so
+            far cover (:class:`Coverage`), "fraction": that over ``degrees``, "frames": frames read,
+            "platter_deg": degrees the platter has turned (its status reports), "degrees", "phase"};
+            both angle and fraction only grow, and reach the whole turn together at the end.
         axis: the stored turntable-axis calibration document, recorded in the manifest (the camera
             pose of a camera that does not know its own).
         metadata: extra fields for the manifest (camera and turntable descriptions, subject).
@@ -386,8 +429,9 @@ def capture_rotation(
                 (tmp / c).unlink(missing_ok=True)
         write_rotation_manifest(tmp, manifest)
         os.replace(tmp, out_dir)
-        span = manifest["stats"]["angle_span_deg"]
-        report({"phase": "written", "angle_deg": span, "fraction": 1.0, "frames": len(kept), "path": str(out_dir)})
+        # Every frame up to the end of the turn is read: the whole turn is covered.
+        report({"phase": "written", "angle_deg": abs(settings.degrees), "fraction": 1.0, "frames": len(frames), "frames_kept": len(kept),
+                "platter_deg": turn.angle_deg, "degrees": abs(settings.degrees), "path": str(out_dir)})
         return manifest
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

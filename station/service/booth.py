@@ -150,10 +150,12 @@ class Booth:
             self._subject_ready.set()
             return
 
+        # Imported here, not in the thread: a first import of open3d in two threads at once (this
+        # one and a request validating a garment plan) fails ("dictionary changed size during iteration").
+        from pipeline.synth.subject import make_subject, write_subject
+
         def build() -> None:
             try:
-                from pipeline.synth.subject import make_subject, write_subject
-
                 names = [x.strip() for x in self.s.virtual_subject_layers.split(",") if x.strip()]
                 log.info("building the virtual subject (seed %s, %s) in %s", self.s.virtual_subject_seed, names or "naked", d)
                 write_subject(make_subject(self.s.virtual_subject_seed, names), d, preview=False)
@@ -202,12 +204,39 @@ class Booth:
             "current": cur,
             "camera": {"spec": self.s.camera, "virtual": self.virtual, "subject_dir": str(self.subject_dir) if self.subject_dir else None,
                        "subject_ready": self._subject_ready.is_set() and self._subject_error is None, "subject_error": self._subject_error,
-                       "layers_available": self._layers_available()},
+                       "layers_available": self._layers_available(), "subject_garments": self.subject_garments()},
             "turntable": {"spec": self.s.turntable, "connected": bool(tt and tt.connected), "state": tt.state if tt else None,
                           "angle_deg": tt.angle_deg if tt else None, "firmware": getattr(getattr(tt, "build_info", None), "version", None) if tt else None},
             "time_scale": self.s.time_scale, "fps": self.s.fps, "capture_seconds": self.s.capture_seconds,
             "last_error": self._last_error,
         }  # fmt: skip
+
+    def subject_garments(self) -> list[str] | None:
+        """The garments the virtual subject wears, innermost first (layer K wears the first K), or
+        None when the booth has no virtual subject (a real camera, another process's devices) or it
+        is not built yet."""
+        d = self.subject_dir
+        if not self.s.devices or d is None or not (d / "manifest.json").exists():
+            return None
+        try:
+            return [str(g["type"]) for g in json.loads((d / "manifest.json").read_text())["garments"]]
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+
+    def plan_refusal(self, garments: list[str]) -> str | None:
+        """Why this booth cannot scan a session planned with ``garments`` (innermost first), or
+        None: the virtual subject wears fewer garments, or others, than the plan asks (its scan of
+        layer K shows its own first K garments, whatever the plan says)."""
+        worn = self.subject_garments()
+        if worn is None:
+            return None
+        for k, g in enumerate(garments, start=1):
+            if k > len(worn):
+                return (f"layer {k} ({g}): the virtual subject cannot wear it, it wears {len(worn)} garment(s) ({', '.join(worn) or 'none'}, innermost first): "
+                        f"plan at most those")  # fmt: skip
+            if g != worn[k - 1]:
+                return f"layer {k} ({g}): the virtual subject wears a {worn[k - 1]} as layer {k}; plan {', '.join(worn[:k])} (innermost first) or a prefix of it"
+        return None
 
     def _layers_available(self) -> int | None:
         d = self.subject_dir
@@ -268,7 +297,7 @@ class Booth:
                 events.publish(db, "job.running", job_dict(job), session_id)
                 out = (scan_dict(scan), job_dict(job))
                 self._current = {"kind": "capture", "scan_id": scan.id, "job_id": job.id, "session_id": session_id, "layer": layer,
-                                 "started_at": utcnow().isoformat(), "fraction": 0.0, "angle_deg": 0.0, "frames": 0, "phase": "starting"}  # fmt: skip
+                                 "started_at": utcnow().isoformat(), **capture_progress({"phase": "starting"})}  # fmt: skip
         except BaseException:
             self._current = None
             self._busy.release()
@@ -290,25 +319,24 @@ class Booth:
             return None if cal is None else dict(cal.doc)
 
     def _progress_writer(self, job_id: int, session_id: int | None, scan_id: int | None, event_type: str):
+        """The capture's progress callback: one record (:func:`capture_progress`) goes to the
+        booth's status (``current``), the job row (progress, message) and the event, so the
+        console's dial, bar, busy line and job row all show the same figures."""
         last = {"t": 0.0}
 
         def write(p: dict) -> None:
+            rec = capture_progress(p)
             cur = self._current
             if cur is not None:
-                cur.update(fraction=float(p.get("fraction", 0.0)), angle_deg=float(p.get("angle_deg", 0.0)), frames=int(p.get("frames", 0)), phase=p.get("phase", ""))
-            pv = self._preview
-            if pv is not None and pv.get("start_angle") is None and int(p.get("frames", 0)) > 0:
-                pv["start_angle"] = float(p.get("angle_deg", 0.0))
+                cur.update(rec)
             now = time.monotonic()
             if now - last["t"] < 0.5 and p.get("phase") != "written":
                 return
             last["t"] = now
-            msg = f"{p.get('phase', 'turning')} {p.get('angle_deg', 0.0):.1f} deg, {p.get('frames', 0)} frames"
             try:
                 with self.db.write() as db:
-                    db.execute(sa.update(Job).where(Job.id == job_id).values(progress=float(p.get("fraction", 0.0)), message=msg))
-                    events.publish(db, event_type, {"job_id": job_id, "scan_id": scan_id, "angle_deg": round(float(p.get("angle_deg", 0.0)), 2),
-                                                    "fraction": round(float(p.get("fraction", 0.0)), 4), "frames": int(p.get("frames", 0))}, session_id)  # fmt: skip
+                    db.execute(sa.update(Job).where(Job.id == job_id).values(progress=rec["fraction"], message=rec["message"]))
+                    events.publish(db, event_type, {"job_id": job_id, "scan_id": scan_id, **rec}, session_id)
             except Exception:
                 log.exception("recording capture progress")
 
@@ -338,7 +366,7 @@ class Booth:
             axis = self._active_calibration()
             pose = _camera_pose(cam, axis)
             live = self._start_live_fusion(staging, cam, pose)
-            self._preview = {"staging": staging, "intrinsics": cam.intrinsics, "camera_to_turntable": pose, "start_angle": None, "live": live}
+            self._preview = {"staging": staging, "intrinsics": cam.intrinsics, "camera_to_turntable": pose, "live": live}
             if live is not None and self._current is not None:
                 self._current["live_fusion_pid"] = live.pid
             meta = {"camera": self._camera_spec(layer) if not self.virtual else f"virtual (layer {layer})", "turntable_port": self.s.turntable,
@@ -586,7 +614,8 @@ class Booth:
             cached = self._preview_mesh
             if cached is not None and cached[0] == name:
                 return cached
-            angle = float((self._current or {}).get("angle_deg", 0.0)) - float(pv.get("start_angle") or 0.0)
+            # The newest frame read was exposed at the turn's covered angle (station.capture.Coverage).
+            angle = float((self._current or {}).get("angle_deg", 0.0))
             kept = pv.setdefault("pieces", [])
             if all(abs(((angle - a) + 180.0) % 360.0 - 180.0) >= 30.0 for a, _ in kept):
                 piece = _frame_surface(depth, pv["intrinsics"], pv["camera_to_turntable"], angle, step=8)
@@ -689,6 +718,26 @@ class Booth:
             t.join(timeout=max(0.1, deadline - time.monotonic()))
         with self._tt_lock:
             self._drop_turntable()
+
+
+def capture_progress(p: dict) -> dict[str, Any]:
+    """The capture's progress as the booth reports it everywhere, from one report of
+    :func:`station.capture.capture_rotation` (``angle_deg`` is the turn the frames read cover,
+    ``platter_deg`` where the platter is): {"phase", "angle_deg", "platter_deg", "degrees",
+    "fraction", "frames", "message"}, angles rounded to 0.01 degree."""
+    degrees = float(p.get("degrees", 360.0))
+    covered, platter = float(p.get("angle_deg", 0.0)), float(p.get("platter_deg", p.get("angle_deg", 0.0)))
+    frames, phase = int(p.get("frames", 0)), str(p.get("phase", "turning"))
+    if phase == "starting":
+        message = "starting the turntable"
+    elif phase == "written":
+        message = f"rotation written: {int(p.get('frames_kept', frames))} frames over {degrees:.0f} deg"
+    elif phase == "turning":
+        message = f"turning: {covered:.0f} of {degrees:.0f} deg covered, {frames} frames"
+    else:  # the platter stopped; the camera still delivers the frames it took during the turn
+        message = f"platter stopped at {platter:.0f} deg; reading its frames: {covered:.0f} of {degrees:.0f} deg covered, {frames} frames"
+    return {"phase": phase, "angle_deg": round(covered, 2), "platter_deg": round(platter, 2), "degrees": degrees,
+            "fraction": round(min(1.0, max(0.0, float(p.get("fraction", 0.0)))), 4), "frames": frames, "message": message}
 
 
 def _frame_surface(depth, K, camera_to_turntable, angle_deg: float, step: int):

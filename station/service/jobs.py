@@ -185,9 +185,10 @@ def _settle(db: Session, scan: Scan, complete: bool, missing: bool) -> None:
     if scan.state == "approved":
         if not missing:
             return
+        reason = reopen_reason(db, scan)
         scan.approved_artifact_id, scan.approved_by, scan.approved_at = None, None, None
         scan.state = "processing"
-        events.publish(db, "scan.processing", {**scan_dict(scan), "reason": "the garment's inputs changed (a layer below was scanned or approved again): review it again"}, scan.session_id)
+        events.publish(db, "scan.processing", {**scan_dict(scan), "reason": reason}, scan.session_id)
         return
     if complete and scan.state != done_state:
         scan.state = done_state
@@ -195,6 +196,73 @@ def _settle(db: Session, scan: Scan, complete: bool, missing: bool) -> None:
     elif not complete and scan.state in ("ready", "in_review"):
         scan.state = "processing"
         events.publish(db, "scan.processing", scan_dict(scan), scan.session_id)
+
+
+def reopen_reason(db: Session, scan: Scan) -> str:
+    """Why an approved garment layer goes back to processing (its garment is extracted again, then
+    reviewed again): the layers below it scanned or approved again since it was approved."""
+    since = scan.approved_at or scan.updated_at
+    changes = []
+    for k in range(scan.layer):
+        below = db.scalar(sa.select(Scan).where(Scan.session_id == scan.session_id, Scan.layer == k, Scan.state.in_(SCAN_LIVE)).order_by(Scan.version.desc()).limit(1))
+        if below is None:
+            continue
+        name = "layer 0 (naked)" if k == 0 else f"layer {k}"
+        if since is None or (below.created_at is not None and below.created_at > since):
+            changes.append(f"{name} below it was scanned again (v{below.version})")
+        elif below.approved_at is not None and below.approved_at > since:
+            changes.append(f"{name} below it was approved again")
+    what = "; ".join(changes) or "the garment's inputs changed (a layer below was scanned or approved again)"
+    return f"layer {scan.layer} was approved, and {what}: its garment is extracted again over the new layers, then it needs a review again"
+
+
+def character_status(db: Session, settings: ServiceSettings, session_id: int) -> dict[str, Any]:
+    """Whether the session's newest DressedCharacter is made of its current layers.
+
+    Returns {"state", "artifact", "reason", "job"}: ``state`` is ``none`` (never made), ``current``
+    (made from the approved layers as they are), ``stale`` (a layer was scanned or approved again
+    since: ``reason`` says which and what to do), or ``building`` (stale, its successor's ``dress``
+    job queued or running; ``reason`` says why too); ``artifact`` the newest character (stale or not), ``job`` the dress
+    job of the current layers if there is one.  A character not made by a ``dress`` job (``station
+    character``, an import) has no recorded inputs and counts as current.
+    """
+    art = db.scalar(sa.select(Artifact).where(Artifact.session_id == session_id, Artifact.kind == DRESS.produces).order_by(Artifact.id.desc()).limit(1))
+    inputs, n = dress_inputs(db, settings, session_id)
+    key = None if inputs is None else inputs_key(DRESS, inputs, DRESS.params(settings))
+    job = None if key is None else db.scalar(sa.select(Job).where(Job.kind == DRESS.name, Job.session_id == session_id, Job.inputs_key == key).order_by(Job.id.desc()).limit(1))
+    out = {"state": "none", "artifact": None if art is None else artifact_dict(art), "reason": None, "job": None if job is None else job_dict(job)}
+    if art is None:
+        return out
+    made_by = db.get(Job, art.job_id) if art.job_id is not None else None
+    if made_by is None or made_by.kind != DRESS.name or art.inputs_key == key:
+        return {**out, "state": "current"}
+    used = made_by.inputs or {}
+    changed, todo = [], []
+    scan0 = db.scalar(sa.select(Scan).where(Scan.session_id == session_id, Scan.layer == 0, Scan.state.in_(SCAN_LIVE)).order_by(Scan.version.desc()).limit(1))
+    if scan0 is not None:
+        body = PlanContext(db, scan0, settings).artifact("body")
+        if body is None or body.id != used.get("body"):
+            changed.append(f"layer 0 was scanned again (v{scan0.version})")
+        ctx = PlanContext(db, scan0, settings)
+        for k in range(1, n + 1):
+            g = ctx.approved_garment(k)
+            if g is None:
+                cur = ctx.current_scan(k)
+                todo.append(k)
+                if used.get(f"garment_{k}") is not None:
+                    changed.append(f"layer {k} is {cur.state.replace('_', ' ') if cur else 'not scanned'}, no longer approved")
+            elif g.id != used.get(f"garment_{k}"):
+                changed.append(f"layer {k} was approved again (garment v{g.version})")
+    what = "; ".join(changed) or "the station's character parameters changed"
+    if todo:
+        next_step = f"approve layer{'s' if len(todo) > 1 else ''} {', '.join(map(str, todo))} and it is made again"
+    elif job is not None and job.state in ACTIVE:
+        return {**out, "state": "building", "reason": f"{what}; the new one is being made (job {job.id})"}
+    elif job is not None and job.state == "failed":
+        next_step = f"making the new one failed (job {job.id}: {job.error}): retry that job"
+    else:
+        next_step = "it is made again once the session is planned (reprocess a layer)"
+    return {**out, "state": "stale", "reason": f"{what}; {next_step}"}
 
 
 def planned_layers(db: Session, session_id: int) -> int:

@@ -20,6 +20,15 @@ export function meshFile(a: Artifact): string | null {
   return a.kind === "scan" ? "scan.ply" : a.kind === "garment" ? "garment.ply" : null;
 }
 
+/** Sort key of a list entry: `layer-K-kind` by layer, then kind (scan, garment, fitted body); others (the live mesh) last. */
+export function entryOrder(id: string): number {
+  const m = id.match(/^layer-(\d+)-(\w+)$/);
+  if (!m) return 1e9;
+  const kinds = Object.keys(KINDS);
+  const k = kinds.indexOf(m[2]);
+  return Number(m[1]) * 10 + (k < 0 ? kinds.length : k);
+}
+
 /** Which artifact kinds are drawn, and how. */
 const KINDS: Record<string, { label: string; color?: number }> = {
   scan: { label: "scan" },
@@ -142,7 +151,8 @@ export class LayerView {
   private renderList() {
     if (!this.viewer) return;
     clear(this.list);
-    const entries = this.viewer.list();
+    // In layer order (innermost first, scan before garment before body), whatever order the files arrived in.
+    const entries = [...this.viewer.list()].sort((a, b) => entryOrder(a.id) - entryOrder(b.id) || a.id.localeCompare(b.id));
     if (!entries.length) this.list.append(h("li", { class: "muted" }, "No finished layer yet."));
     for (const e of entries) {
       const box = h("input", { type: "checkbox", checked: e.visible, "data-testid": `show-${e.id}` });

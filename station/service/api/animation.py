@@ -29,7 +29,7 @@ from station.service.api.review import newest_character, no_character_reason
 from station.service.api.schemas import AnimationCreate, AnimationStarted, ArtifactOut, ClipOut, Page
 from station.service.clips import NAME_PATTERN, UPLOAD_PREFIX, ClipError, clip_out, describe_bytes, library, library_file, session_uploads, store_clip
 from station.service.db import utcnow
-from station.service.jobs import ACTIVE, artifact_dict, job_dict
+from station.service.jobs import ACTIVE, artifact_dict, character_status, job_dict
 from station.service.models import Artifact, Job, SubjectSession
 from station.service.stages import ANIMATE, ANIMATION_MODES, inputs_key
 
@@ -125,6 +125,9 @@ def start_animation(session_id: IdPath, body: AnimationCreate, st: StationDep, c
         character = newest_character(db, session_id)
         if character is None:
             raise HTTPException(409, f"session {session_id} has no dressed character to animate yet: {no_character_reason(db, session_id)}")
+        status = character_status(db, s, session_id)
+        if status["state"] != "current":
+            raise HTTPException(409, f"session {session_id}'s dressed character v{character.version} is out of date: {status['reason']}")
         clip, source = _resolve_clip(db, st, session_id, body.clip)
         if not isinstance(source, Artifact):  # a library clip: stored with the session, so the job's inputs are artifacts
             source = store_clip(db, st.store, session_id, source, {"name": clip["name"], "source": "library",

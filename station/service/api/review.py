@@ -363,5 +363,5 @@ def character(session_id: IdPath, st: StationDep, caller: Viewer) -> dict:
             raise not_found(f"dressed character for session {session_id} yet: {no_character_reason(db, session_id)}")
         status = character_status(db, st.settings, session_id)
         if status["state"] != "current":  # the newest one stays readable as an artifact, not as the session's character
-            raise HTTPException(409, f"session {session_id}'s dressed character {status['reason']} (the out-of-date one is artifact {a.id})")
+            raise HTTPException(409, f"session {session_id}'s dressed character v{a.version} is out of date: {status['reason']} (it stays readable as artifact {a.id})")
         return artifact_out(st, a)

@@ -15,7 +15,7 @@ from station.service.api.deps import MAX_ID, IdPath, Operator, PageDep, StationD
 from station.service.api.schemas import (SafeText, CaptureCreate, CaptureStarted, Page, RotationUploaded, ScanDetail, ScanOut, ScanReprocessed, SessionCreate,
                                          SessionDeleted, SessionDetail, SessionOut, SessionUpdate)  # fmt: skip
 from station.service.booth import BoothBusy, BoothUnavailable, CaptureRefused
-from station.service.jobs import artifact_dict, job_dict, plan_session, record_artifact, scan_dict
+from station.service.jobs import artifact_dict, character_status, job_dict, plan_session, record_artifact, scan_dict
 from station.service.models import Artifact, Calibration, Job, Scan, SubjectSession
 from station.service.stages import PlanContext
 
@@ -58,8 +58,22 @@ def layers_summary(db, settings, session_id: int) -> list[dict[str, Any]]:
         out.append({
             "layer": layer, "garment": cur.garment, "state": cur.state, "scan": scan_dict(cur), "versions": [s.version for s in mine],
             "artifacts": scan_artifacts(db, settings, cur), "waiting_for_approval": waiting,
+            "reopened": _reopened(db, cur) if layer >= 1 and cur.state in ("processing", "in_review") else None,
         })  # fmt: skip
     return out
+
+
+def _reopened(db, scan: Scan) -> str | None:
+    """The reason of the newest return of this scan from approved to processing
+    (:func:`station.service.jobs.reopen_reason`, kept in its ``scan.processing`` event), or None."""
+    from station.service.models import Event
+
+    rows = db.scalars(sa.select(Event).where(Event.session_id == scan.session_id, Event.type == "scan.processing").order_by(Event.id.desc()).limit(50))
+    for ev in rows:
+        d = ev.data or {}
+        if d.get("id") == scan.id and d.get("reason"):
+            return str(d["reason"])
+    return None
 
 
 def _session(db, session_id: int) -> SubjectSession:
@@ -69,8 +83,16 @@ def _session(db, session_id: int) -> SubjectSession:
     return s
 
 
+def _check_plan(st, garments: list[str] | None) -> None:
+    """A plan the booth is known not to be able to scan is refused when it is made, not at the scan."""
+    why = None if garments is None else st.booth.plan_refusal(garments)
+    if why:
+        raise HTTPException(422, f"garments: {why}")
+
+
 @router.post("/sessions", status_code=201, response_model=SessionOut, response_model_exclude_unset=True, summary="Create a subject session")
 def create_session(body: SessionCreate, st: StationDep, caller: Operator) -> dict:
+    _check_plan(st, body.garments)
     with st.db.write() as db:
         s = SubjectSession(name=body.name, subject_ref=body.subject_ref, notes=body.notes, garments=body.garments)
         db.add(s)
@@ -93,12 +115,15 @@ def list_sessions(st: StationDep, caller: Viewer, p: PageDep, state: Annotated[s
 def get_session(session_id: IdPath, st: StationDep, caller: Viewer) -> dict:
     with st.db.read() as db:
         s = _session(db, session_id)
-        character = db.scalar(sa.select(Artifact).where(Artifact.session_id == session_id, Artifact.kind == "character").order_by(Artifact.id.desc()).limit(1))
-        return {**session_dict(s), "layers": layers_summary(db, st.settings, session_id), "character": artifact_dict(character) if character else None}
+        status = character_status(db, st.settings, session_id)
+        # A stale character is not offered as the session's character (the animation page, asset systems).
+        current = status["artifact"] if status["state"] == "current" else None
+        return {**session_dict(s), "layers": layers_summary(db, st.settings, session_id), "character": current, "character_status": status}
 
 
 @router.patch("/sessions/{session_id}", response_model=SessionOut, response_model_exclude_unset=True, summary="Rename, annotate, plan garments, close or reopen a session")
 def update_session(session_id: IdPath, body: SessionUpdate, st: StationDep, caller: Operator) -> dict:
+    _check_plan(st, body.garments)
     with st.db.write() as db:
         s = _session(db, session_id)
         for k, v in body.model_dump(exclude_unset=True).items():

@@ -4,20 +4,22 @@
  * what to do next, and the finished layers in 3D.
  */
 
-import { ApiError, ROUTES, type Devices, type Job, type LayerSummary, type Session, type StationEvent } from "../api";
+import { ApiError, ROUTES, type Devices, type Job, type Session, type StationEvent } from "../api";
 import { adviceFor } from "../advice";
 import { GARMENTS, garmentName, layerName } from "../garments";
 import { LayerView } from "../layerview";
 import { type App, type Cleanup, navigate } from "../main";
-import { button, clear, errorBox, field, fmtAge, h, missingNotice, svg, toast } from "../ui";
+import { button, clear, confirmDialog, errorBox, field, fmtAge, h, missingNotice, svg, toast } from "../ui";
 import { plyMesh } from "../viewer";
+import { type Layer, planRefusal, rescanWarning } from "../boothplan";
+import { type CaptureProgress, type ProgressReport, completeProgress, fmtLeft, mergeProgress, phaseText, secondsLeft } from "../progress";
 
-interface Progress {
-  job_id: number;
-  scan_id: number | null;
-  angle_deg: number;
-  fraction: number;
-  frames: number;
+/** Whether the session's newest DressedCharacter is made of its layers as they are. */
+interface CharacterStatus {
+  state: "none" | "current" | "stale" | "building";
+  artifact: { id: number; version: number } | null;
+  reason: string | null;
+  job: { id: number; state: string } | null;
 }
 
 export async function consolePage(app: App, root: HTMLElement, params: string[]): Promise<Cleanup> {
@@ -27,7 +29,8 @@ export async function consolePage(app: App, root: HTMLElement, params: string[])
   let session: Session | null = null;
   let devices: Devices | null = null;
   let jobs: Job[] = [];
-  let progress: Progress | null = null;
+  /** The running (or last) capture's progress: the one record the dial, the bar, the busy line and the job row show. */
+  let progress: CaptureProgress | null = null;
   let captureJobId: number | null = null;
   let disposed = false;
   const timers: number[] = [];
@@ -44,7 +47,7 @@ export async function consolePage(app: App, root: HTMLElement, params: string[])
 
   root.append(
     h("h1", { class: "visually-hidden" }, "Operator console"),
-    h("div", { class: "console-grid" },
+    h("div", { class: sessionId ? "console-grid" : "console-grid no-session" },
       h("div", { class: "col-left" },
         h("section", { class: "panel", "aria-labelledby": "devices-h" }, h("h2", { id: "devices-h" }, "Devices"), devicesBody),
         h("section", { class: "panel", "aria-labelledby": "sessions-h" }, h("h2", { id: "sessions-h" }, "Sessions"), sessionsBody),
@@ -103,7 +106,10 @@ export async function consolePage(app: App, root: HTMLElement, params: string[])
     }
     devicesBody.append(dl);
     if (!d.owns_devices) devicesBody.append(h("p", { class: "fault" }, "This station process does not own the booth devices: captures run on the booth's station."));
-    if (d.busy && d.current) devicesBody.append(h("p", { class: "busy", role: "status" }, `Busy: ${d.current.kind} (job ${d.current.job_id}, ${Math.round(100 * (d.current.fraction ?? 0))}%)`));
+    if (d.busy && d.current) {
+      const f = progress && progress.job_id === d.current.job_id ? progress.fraction : (d.current.fraction ?? 0);
+      devicesBody.append(h("p", { class: "busy", role: "status", "data-testid": "busy" }, `Busy: ${d.current.kind} (job ${d.current.job_id}, ${Math.floor(100 * f)}%)`));
+    }
     for (const f of d.faults ?? []) devicesBody.append(h("div", { class: "fault" }, h("strong", {}, `${f.device}: `), f.message, h("div", {}, "Fix: ", f.fix)));
     if (d.last_error) {
       const a = adviceFor(d.last_error);
@@ -115,8 +121,8 @@ export async function consolePage(app: App, root: HTMLElement, params: string[])
   async function refreshDevices() {
     try {
       devices = await api.devices();
+      renderCapture(); // first: it takes the booth's progress report, which the busy line shows
       renderDevices();
-      renderCapture();
       renderScanForm();
     } catch (e) {
       if (e instanceof ApiError && e.status === 401) app.signOut();
@@ -151,8 +157,14 @@ export async function consolePage(app: App, root: HTMLElement, params: string[])
       nameIn.focus();
       return;
     }
+    const garments = garmentBoxes.filter((b) => b.checked).map((b) => b.value);
+    const why = planRefusal(subjectGarments(), garments);
+    if (why) {
+      showError(`plan-${Date.now()}`, new Error(`This booth cannot scan that plan: ${why}.`), "request");
+      return;
+    }
     try {
-      const s = await api.createSession({ name, subject_ref: refIn.value.trim() || null, garments: garmentBoxes.filter((b) => b.checked).map((b) => b.value) });
+      const s = await api.createSession({ name, subject_ref: refIn.value.trim() || null, garments });
       toast(`Session ${s.id} created`, "ok");
       navigate(`/session/${s.id}`);
     } catch (e) {
@@ -185,8 +197,19 @@ export async function consolePage(app: App, root: HTMLElement, params: string[])
     field("Revolution, seconds", secondsIn, "empty = the station's default"),
     scanBtn, scanNote);
 
-  function layers(): LayerSummary[] {
-    return session?.layers ?? [];
+  function layers(): Layer[] {
+    return (session?.layers ?? []) as Layer[];
+  }
+
+  /** Capture a layer again, after a confirmation when that undoes an approval. */
+  async function rescan(layer: number, garment: string | null) {
+    const warn = rescanWarning(layers(), layer, !!characterStatus()?.artifact);
+    if (warn && !(await confirmDialog(`Re-scan layer ${layer}?`, warn, { confirm: `Re-scan layer ${layer}` }))) return;
+    await startCapture(layer, garment);
+  }
+
+  function characterStatus(): CharacterStatus | null {
+    return ((session as unknown as { character_status?: CharacterStatus })?.character_status) ?? null;
   }
 
   /** The next layer to capture: one above the highest layer that has not failed. */
@@ -258,7 +281,7 @@ export async function consolePage(app: App, root: HTMLElement, params: string[])
       const garment = k === 0 ? null : (l?.garment ?? s.garments[k - 1] ?? null);
       const scanArt = l?.artifacts?.scan;
       const actions = h("div", { class: "actions" });
-      if (l && l.state !== "capturing") actions.append(button("Re-scan", () => void startCapture(k, garment), { title: `Capture layer ${k} again (a new version)`, testid: `rescan-${k}`, disabled: !!devices?.busy || s.state !== "open" }));
+      if (l && l.state !== "capturing") actions.append(button("Re-scan", () => void rescan(k, garment), { title: `Capture layer ${k} again (a new version)`, testid: `rescan-${k}`, disabled: !!devices?.busy || s.state !== "open" }));
       if (l && k >= 1 && (l.state === "ready" || l.artifacts?.segmentation)) actions.append(h("a", { href: `#/review/${s.id}/${k}`, class: "button-link", "data-testid": `review-${k}` }, "Review"));
       if (l?.state === "failed" && l.artifacts?.rotation) actions.append(button("Reprocess", () => void api.reprocess(l.scan.id).then(refreshSession, (e) => showError(`re-${Date.now()}`, e, "request"))));
       if (!l && k >= 1 && k === count - 1 && k - 1 < s.garments.length) actions.append(button("Remove from plan", () => void setPlan(s.garments.slice(0, -1))));
@@ -267,20 +290,41 @@ export async function consolePage(app: App, root: HTMLElement, params: string[])
         h("td", {}, garmentName(garment)),
         h("td", {}, l ? stateBadge(l.state) : h("span", { class: "muted" }, "not scanned"),
           l?.state === "processing" && l.scan.step ? h("span", { class: "muted small", "data-testid": `step-${k}` }, ` ${l.scan.step}`) : null,
-          l?.scan.failure_reason ? h("div", { class: "fault small" }, l.scan.failure_reason) : null),
+          l?.scan.failure_reason ? h("div", { class: "fault small" }, l.scan.failure_reason) : null,
+          l?.reopened ? h("div", { class: "notice small", role: "note", "data-testid": `reopened-${k}` }, h("strong", {}, "Back to review: "), l.reopened) : null),
         h("td", { class: "small" }, l ? `v${l.scan.version}${l.versions.length > 1 ? ` of ${l.versions.length}` : ""}${scanArt ? `, ${scanArt.meta?.vertices ?? "?"} vertices` : ""}` : ""),
         h("td", {}, actions)));
     }
     table.append(tbody);
     const addSel = h("select", { id: "plan-add", "aria-label": "Garment to add to the plan" }, ...GARMENTS.map((g) => h("option", { value: g }, garmentName(g))));
-    sessionBody.append(table,
+    sessionBody.append(table, characterNote(s.id) ?? "",
       h("div", { class: "row small" }, addSel, button("Add to plan", () => void setPlan([...s.garments, addSel.value]), { disabled: s.state !== "open" })),
       scanForm);
     renderScanForm();
   }
 
+  /** The dressed character under the plan: current, out of date (why, and what makes it current), being made. */
+  function characterNote(sid: number): HTMLElement | null {
+    const c = characterStatus();
+    if (!c || c.state === "none" || !c.artifact) return null;
+    const v = `Dressed character v${c.artifact.version}`;
+    if (c.state === "current") return h("p", { class: "small", "data-testid": "character-status", "data-state": c.state }, `${v}: made from the approved layers as they are. `, h("a", { href: `#/animation/${sid}` }, "Animate it"));
+    return h("div", { class: c.state === "building" ? "notice small" : "notice small stale", role: "status", "data-testid": "character-status", "data-state": c.state },
+      h("strong", {}, `${v} is out of date: `), c.reason ?? "");
+  }
+
+  /** The garments the booth's virtual subject wears (null: a real camera, or not built yet). */
+  function subjectGarments(): string[] | null {
+    return (devices?.camera as { subject_garments?: string[] | null } | undefined)?.subject_garments ?? null;
+  }
+
   async function setPlan(garments: string[]) {
     if (!session) return;
+    const why = planRefusal(subjectGarments(), garments);
+    if (why) {
+      showError(`plan-${Date.now()}`, new Error(`This booth cannot scan that plan: ${why}.`), "request");
+      return;
+    }
     try {
       const s = await api.updateSession(session.id, { garments });
       session = { ...s, layers: session.layers };
@@ -323,7 +367,7 @@ export async function consolePage(app: App, root: HTMLElement, params: string[])
     try {
       const r = await api.startCapture(session.id, { layer, garment: g, seconds });
       captureJobId = r.job.id;
-      progress = { job_id: r.job.id, scan_id: r.scan.id, angle_deg: 0, fraction: 0, frames: 0 };
+      progress = mergeProgress(null, { job_id: r.job.id, scan_id: r.scan.id, phase: "starting", message: r.job.message ?? "starting the turntable" }, Date.now());
       captureState = "running";
       captureBody.dataset.job = String(r.job.id);
       renderCapture();
@@ -369,21 +413,27 @@ export async function consolePage(app: App, root: HTMLElement, params: string[])
   function renderCapture() {
     const cur = devices?.current;
     const running = !!cur && cur.kind === "capture";
-    if (running && cur && (!progress || progress.job_id !== cur.job_id)) {
-      progress = { job_id: cur.job_id, scan_id: cur.scan_id ?? null, angle_deg: cur.angle_deg ?? 0, fraction: cur.fraction ?? 0, frames: cur.frames ?? 0 };
-      captureState = "running";
+    if (running && cur) {
+      if (!progress || progress.job_id !== cur.job_id) captureState = "running";
+      const was = progress;
+      progress = mergeProgress(progress, cur as ProgressReport, Date.now());
+      if (progress !== was) renderJobs(); // the job row shows the same record
     }
     if (progress) {
-      // The controller counts degrees since it was homed; the platter's angle is that modulo a turn.
-      const a = ((progress.angle_deg % 360) + 360) % 360;
+      // Degrees of this turn the frames read cover (0 to 360, not the controller's position):
+      // the dial and the bar are the same figure, so they move and end together.
+      const a = Math.min(progress.degrees, Math.max(0, progress.angle_deg));
       angleOut.textContent = a.toFixed(1);
       framesOut.textContent = String(progress.frames);
       bar.value = Math.min(1, progress.fraction);
       dialNeedle.setAttribute("transform", `rotate(${a % 360} 60 60)`);
-      const t = (Math.min(359.9, Math.max(0, a)) * Math.PI) / 180;
+      const t = (Math.min(359.9, a) * Math.PI) / 180;
       dialArc.setAttribute("d", a > 0 ? `M60 10 A50 50 0 ${t > Math.PI ? 1 : 0} 1 ${60 + 50 * Math.sin(t)} ${60 - 50 * Math.cos(t)}` : "");
+      dial.dataset.angle = a.toFixed(2);
     }
-    phaseOut.textContent = running ? `Turning: ${cur?.phase || "capturing"}` : { idle: "No capture running.", running: "Starting…", succeeded: "Rotation captured; fusion follows in the job queue.", failed: "The capture failed (see the message)." }[captureState];
+    const left = progress && captureState === "running" ? fmtLeft(secondsLeft(progress, Date.now())) : "";
+    phaseOut.textContent = (running || captureState === "running") && progress ? `${phaseText(progress)}${left ? ` ${left[0].toUpperCase()}${left.slice(1)}.` : ""}`
+      : { idle: "No capture running.", running: "Starting…", succeeded: "Rotation captured; fusion follows in the job queue.", failed: "The capture failed (see the message)." }[captureState];
     captureBody.dataset.state = running ? "running" : captureState;
     if (progress) captureBody.dataset.job = String(progress.job_id);
     abortBtn.disabled = !devices?.busy;
@@ -429,10 +479,14 @@ export async function consolePage(app: App, root: HTMLElement, params: string[])
     }
     const ul = h("ul", { class: "jobs" });
     for (const j of jobs) {
+      // The running capture's row shows the capture's own progress record (the dial's and the bar's).
+      const live = j.kind === "capture" && j.state === "running" && progress?.job_id === j.id ? progress : null;
+      const value = live ? live.fraction : j.progress;
+      const message = live ? [live.message, fmtLeft(secondsLeft(live, Date.now()))].filter(Boolean).join("; ") : j.message;
       const li = h("li", { "data-state": j.state, "data-kind": j.kind, "data-testid": `job-${j.id}` },
         h("div", { class: "job-head" }, h("strong", {}, `#${j.id} ${j.kind}`), j.layer != null && j.session_id ? h("span", { class: "muted" }, ` layer ${j.layer}`) : null, " ", stateBadge(j.state)),
-        j.state === "running" || j.state === "queued" ? h("progress", { max: 1, value: j.progress, "aria-label": `Job ${j.id} progress` }) : null,
-        j.message ? h("div", { class: "small muted" }, j.message) : null);
+        j.state === "running" || j.state === "queued" ? h("progress", { max: 1, value, "aria-label": `Job ${j.id} progress` }) : null,
+        message ? h("div", { class: "small muted job-message" }, message) : null);
       if (j.error) {
         const a = adviceFor(j.error, undefined, j.kind === "capture" ? "capture" : "job");
         li.append(h("div", { class: "fault small" }, j.error, h("div", {}, "What to do: ", a.next)));
@@ -474,12 +528,25 @@ export async function consolePage(app: App, root: HTMLElement, params: string[])
     const d = e.data ?? {};
     switch (true) {
       case e.type === "capture.progress":
-        progress = { job_id: d.job_id, scan_id: d.scan_id, angle_deg: Number(d.angle_deg) || 0, fraction: Number(d.fraction) || 0, frames: Number(d.frames) || 0 };
+        if (progress?.job_id !== d.job_id || captureState === "idle") captureState = "running";
+        if (progress !== null && progress.job_id === d.job_id && progress.phase === "written") return; // the capture is over
+        progress = mergeProgress(progress, d as ProgressReport, Date.now());
         if (devices && !devices.busy) devices.busy = true;
-        captureState = "running";
         renderCapture();
+        renderJobs();
+        renderDevices();
         void pollPreview();
         return;
+      case e.type === "job.progress": {
+        // {job_id, kind, progress, message}: a running job's figures, not a whole job.
+        const j = jobs.find((x) => x.id === d.job_id);
+        if (j) {
+          j.progress = Number(d.progress) || j.progress;
+          j.message = d.message ?? j.message;
+          renderJobs();
+        }
+        return;
+      }
       case e.type.startsWith("job."): {
         const j = d as Job;
         const i = jobs.findIndex((x) => x.id === j.id);
@@ -490,7 +557,7 @@ export async function consolePage(app: App, root: HTMLElement, params: string[])
         if (j.kind === "capture" && (j.state === "succeeded" || j.state === "failed")) {
           if (j.id === captureJobId || j.session_id === sessionId) {
             captureState = j.state === "succeeded" ? "succeeded" : "failed";
-            if (j.state === "succeeded" && progress) progress.fraction = 1;
+            if (j.state === "succeeded" && progress?.job_id === j.id) progress = completeProgress(progress, Date.now());
           }
           if (j.state === "failed" && j.session_id === sessionId) showError(`job-${j.id}`, new Error(j.error ?? "the capture failed"), "capture", { layer: j.layer });
           void refreshDevices();
@@ -505,8 +572,10 @@ export async function consolePage(app: App, root: HTMLElement, params: string[])
         void refreshDevices();
         if (e.session_id !== sessionId) showError(`dev-${e.id}`, new Error(String(d.message ?? "device error")), "capture");
         return;
-      case e.type.startsWith("scan.") || e.type === "artifact.created" || e.type.startsWith("session."):
+      case e.type.startsWith("scan.") || e.type === "artifact.created" || e.type.startsWith("session.") || e.type === "character.ready":
         if (e.session_id === sessionId) refreshSessionSoon();
+        // An approved layer sent back to review by a change below it: say so now (the plan keeps the reason).
+        if (e.type === "scan.processing" && d.reason && e.session_id === sessionId) toast(`Layer ${d.layer} back to review: ${d.reason}`, "info");
         if (e.type.startsWith("session.")) void refreshSessions();
         return;
     }
