@@ -206,3 +206,41 @@ def test_late_read_status_reports_do_not_bend_the_frame_angles():
     print(f"max error {with_latency:.4f} deg with the latencies, {without:.4f} without")
     assert with_latency < 0.02, with_latency
     assert without > 0.1, without  # the case the latencies are for
+
+
+class _SlowCamera(VirtualCamera):
+    """Delivers each frame 60 ms late (a busy host): the platter stops long before the last one is read."""
+
+    def read(self, timeout=2.0):
+        import time
+
+        time.sleep(0.06)
+        return super().read(timeout)
+
+
+def test_progress_is_the_turn_the_frames_read_cover(subject_dir, tmp_path):
+    """The progress reports of a capture whose frames arrive late: the angle and the fraction are
+    the same figure (angle = fraction x 360), never go back, stay short of the whole turn while
+    frames still come, and reach it together once the last frame is in; the platter's own angle is
+    reported apart (it reaches 360 first)."""
+    sim = SimulatedTurntable(link=str(tmp_path / "tt"), time_scale=10.0).start()
+    tt = Turntable(sim.port, time_scale=10.0, poll_hz=50.0)
+    tt.connect()
+    tt.unlock()
+    cam = _SlowCamera(subject_scene(subject_dir, 0), sim.position_at, fps=5, time_scale=10.0, noise=None)
+    reports: list[dict] = []
+    try:
+        with cam:
+            m = capture_rotation(cam, tt, tmp_path / "rot", CaptureSettings(seconds=8.0, time_scale=10.0), progress=reports.append)
+    finally:
+        tt.close()
+        sim.stop()
+    angle, fraction, frames = (np.array([r[k] for r in reports], dtype=float) for k in ("angle_deg", "fraction", "frames"))
+    assert len(reports) >= 4 and np.all(np.diff(angle) >= 0) and np.all(np.diff(fraction) >= 0) and np.all(np.diff(frames) >= 0)
+    np.testing.assert_allclose(angle, 360.0 * fraction, atol=1e-9)
+    done = int(np.argmax(fraction >= 1.0))
+    assert fraction[done] == 1.0 and angle[done] == 360.0 and reports[done]["phase"] == "frames read"  # the report after the last frame
+    assert np.all(fraction[:done] < 1.0) and np.all(frames[done:] == frames[-1])
+    assert reports[-1]["phase"] == "written" and reports[-1]["frames_kept"] == m["stats"]["frames"]
+    late = [r for r in reports[:done] if r["platter_deg"] >= 359.9]
+    assert late and all(r["angle_deg"] < 360.0 for r in late)  # the platter stopped while frames still came
