@@ -152,19 +152,26 @@ export class AnimatedView {
     this.viewer.requestRender();
   }
 
-  /** The box (world, metres) the body fills over the clip: its poses at the start, the middle
-   * and the end, plus 10 cm for the cloth over it (the whole scene when there is no body). */
+  /** The box (world, metres) the body fills over the clip: its joints at the start, the middle
+   * and the end, plus 25 cm for the flesh and the cloth around them (the whole scene when there is
+   * no skeleton).  From the joints, not the skinned vertices: skinning a 60k-vertex scanned body
+   * on the CPU three times held the page for a second per view. */
   motionBox(): THREE.Box3 {
     const box = new THREE.Box3();
-    const target = this.layers.get("body")?.object ?? this.root;
+    const bones: THREE.Object3D[] = [];
+    this.root.traverse((o) => {
+      if ((o as THREE.Bone).isBone) bones.push(o);
+    });
     const keep = this.action.time;
+    const p = new THREE.Vector3();
     for (const f of [0, 0.5, 1]) {
       this.setTime(f * this.duration);
       this.root.updateMatrixWorld(true);
-      box.expandByObject(target, true);
+      if (bones.length) for (const b of bones) box.expandByPoint(b.getWorldPosition(p));
+      else box.expandByObject(this.root);
     }
     this.setTime(keep);
-    return box.isEmpty() ? box : box.expandByScalar(0.1);
+    return box.isEmpty() ? box : box.expandByScalar(bones.length ? 0.25 : 0.1);
   }
 
   render(): void {
