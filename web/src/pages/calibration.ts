@@ -166,7 +166,7 @@ export async function calibrationPage(app: App, root: HTMLElement): Promise<Clea
     }
   }
 
-  app.shortcuts.add({ keys: "r", description: "Run the calibration", when: () => !running, run: () => void run() });
+  app.shortcuts.add({ keys: "r", description: "Run the calibration", when: () => !running && !runBtn.disabled, run: () => void run() }); // disabled: the role may not
   app.shortcuts.add({ keys: "Escape", description: "Abort the running calibration", when: () => !!running, run: () => void api.abort().catch(() => undefined) });
   const off = app.on((e) => {
     if (e.type === "calibration.created") void refresh();
