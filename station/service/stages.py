@@ -537,7 +537,8 @@ def _run_animate(run: StageRun) -> dict[str, Any]:
         m, t = anim.info.get("metrics", {}), anim.info["timings"]
         per_mode[mode] = {
             "files": {"glb": f"{mode}/animation.glb", "doc": f"{mode}/animation.json", "data": f"{mode}/animation.npz"},
-            "preview": {k: preview[k] for k in ("bytes", "mb_per_second", "frame_step", "frames", "position_error_max_m", "between_keys_error_max_m", "within_budget")},
+            "preview": {k: preview[k] for k in ("bytes", "mb_per_second", "within_budget", "frame_step", "frames", "garment_vertices", "of_garment_vertices",
+                                                "position_error_max_m", "surface_error_p99_m", "surface_error_max_m", "between_keys_error_max_m")},  # fmt: skip
             "ms_per_frame": round(t["ms_per_frame_median"], 2),
             **{key: m[key] for key in ("penetrating_fraction_max", "in_body_fraction_max", "behind_layer_fraction_max", "edge_strain_mean", "edge_strain_max") if key in m},
         }  # fmt: skip
