@@ -94,7 +94,7 @@ def test_a_plan_the_subject_cannot_wear_is_refused(page, ui_url, station, api):
     page.get_by_test_id("create-session").click()
     err = page.get_by_test_id("errors").get_by_role("alert").filter(has_text="cannot wear")  # said before asking: no refused request
     err.wait_for()
-    assert "layer 2 (coat)" in err.inner_text() and "tshirt" in err.inner_text(), err.inner_text()
+    assert "layer 2 (coat)" in err.inner_text() and "tshirt" in err.inner_text() and "Not wearable on this booth" in err.inner_text(), err.inner_text()
     assert "#/session/" not in page.url
     shot(page, "40-plan-refused-1024")
     page.get_by_test_id("plan-coat").uncheck()

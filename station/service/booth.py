@@ -382,7 +382,10 @@ class Booth:
                 art, _ = record_artifact(db, session_id=session_id, scan_id=scan_id, layer=layer, kind="rotation", stored=stored, inputs_key=j.inputs_key,
                                          meta={"stats": manifest["stats"], "warnings": manifest["warnings"], "source": "capture"}, job_id=job_id)  # fmt: skip
                 j.state, j.progress, j.finished_at, j.artifact_id, j.lease_owner = "succeeded", 1.0, utcnow(), art.id, None
-                j.message = f"{manifest['stats']['frames']} frames over {manifest['stats']['angle_span_deg']:.1f} deg"
+                kept, read = manifest["stats"]["frames"], int((self._current or {}).get("frames", 0))
+                # The console counted every frame received; say which of them the rotation keeps.
+                outside = f" ({read - kept} received outside the turn left out)" if read > kept else ""
+                j.message = f"{kept} frames over {manifest['stats']['angle_span_deg']:.1f} deg{outside}"
                 events.publish(db, "job.succeeded", job_dict(j), session_id)
                 sc.state = "processing"
                 sc.capture = {**sc.capture, "stats": manifest["stats"], "warnings": manifest["warnings"]}

@@ -65,6 +65,11 @@ const RULES: { test: RegExp; advice: Advice }[] = [
     advice: { title: "Capture interrupted", next: "The station restarted during the capture and stored nothing: scan the layer again.", action: "rescan" },
   },
   {
+    // A plan (or a layer) beyond what the booth's virtual subject wears: not a wait, a change of plan.
+    test: /cannot wear|virtual subject wears/i,
+    advice: { title: "Not wearable on this booth", next: "Plan the garments the virtual subject wears, innermost first, or fewer of them (the plan's error names them).", action: "none" },
+  },
+  {
     test: /virtual subject/i,
     advice: { title: "Virtual subject not ready", next: "The station is still building its virtual subject; wait a few seconds and try again.", action: "none" },
   },

@@ -1,5 +1,6 @@
 import { describe, expect, it } from "vitest";
 import { completeProgress, fmtLeft, mergeProgress, phaseText, secondsLeft } from "../src/progress";
+import { adviceFor } from "../src/advice";
 import { entryOrder } from "../src/layerview";
 import { planRefusal, rescanWarning } from "../src/boothplan";
 
@@ -32,6 +33,9 @@ describe("booth checks", () => {
     expect(planRefusal(null, ["coat"])).toBeNull(); // a real camera: any plan
     expect(planRefusal(["tshirt"], ["tshirt", "coat"])).toContain("layer 2 (coat): the virtual subject cannot wear it");
     expect(planRefusal(["tshirt", "trousers"], ["trousers"])).toContain("wears a tshirt as layer 1");
+    // Said as a change of plan, not as "wait for the subject to be built".
+    expect(adviceFor(`This booth cannot scan that plan: ${planRefusal(["tshirt"], ["tshirt", "coat"])}.`).title).toBe("Not wearable on this booth");
+    expect(adviceFor("the virtual subject is still being built", 503).title).toBe("Virtual subject not ready");
   });
 
   it("warns before a re-scan undoes an approval", () => {
