@@ -384,7 +384,7 @@ class Booth:
                 j.state, j.progress, j.finished_at, j.artifact_id, j.lease_owner = "succeeded", 1.0, utcnow(), art.id, None
                 kept, read = manifest["stats"]["frames"], int((self._current or {}).get("frames", 0))
                 # The console counted every frame received; say which of them the rotation keeps.
-                outside = f" ({read - kept} received outside the turn left out)" if read > kept else ""
+                outside = f" (of {read} received: the rest fell outside the turn)" if read > kept else ""
                 j.message = f"{kept} frames over {manifest['stats']['angle_span_deg']:.1f} deg{outside}"
                 events.publish(db, "job.succeeded", job_dict(j), session_id)
                 sc.state = "processing"
