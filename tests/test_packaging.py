@@ -134,12 +134,17 @@ def _path_without_node(tmp: Path) -> str:
 
 @pytest.mark.slow
 def test_web_build_without_node_on_path_uses_the_pinned_node_from_pypi(tmp_path):
-    """web/build.sh in a copy of web/ with a fresh venv, on a PATH where no node or npm is found."""
+    """web/build.sh in a copy of web/ with a fresh venv, on a PATH where no node or npm is found.
+    The copy takes the checkout's installed npm packages (hard links; `npm ci` is the same
+    command on either Node, and what the test is about is the Node that builds), not its build."""
     repo = tmp_path / "repo"
     (repo / "tools").mkdir(parents=True)
     shutil.copy(ROOT / "tools" / "node.sh", repo / "tools")
     shutil.copy(ROOT / "requirements-node.lock", repo)
     shutil.copytree(ROOT / "web", repo / "web", ignore=shutil.ignore_patterns("node_modules", "dist"))
+    if (ROOT / "web" / "node_modules" / ".layerscan-lock").is_file():
+        shutil.copytree(ROOT / "web" / "node_modules", repo / "web" / "node_modules", symlinks=True,
+                        copy_function=os.link, ignore=shutil.ignore_patterns(".layerscan-build", ".vite"))
     subprocess.run([sys.executable, "-m", "venv", str(repo / ".venv")], check=True, timeout=120)
 
     path = _path_without_node(tmp_path)
