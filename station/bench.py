@@ -287,6 +287,8 @@ def fit(subjects: int = 10) -> dict:
             others[name] = {"failed": str(ex)}
         print(f"{name}: {json.dumps(others[name])}", flush=True)
 
+    outside = _outside_sample(model)
+
     def mean(rows, k):
         return round(float(np.mean([r[k] for r in rows])), 3)
 
@@ -307,6 +309,7 @@ def fit(subjects: int = 10) -> dict:
         "posed_vertex_distance_mm": round(float(np.mean(posed)), 3),
         "raw": {k: mean(raw, k) for k in ("vertex_error_mm", "joint_error_mm", "girth_error_mm", "length_error_mm", "beta_rms_error", "fit_seconds")},
         "other_tools": others,
+        "outside_sample": outside,
     }
     out["targets_met"] = {
         "vertex_error_mm<=6": out["vertex_error_mm"] <= 6.0,
@@ -314,8 +317,55 @@ def fit(subjects: int = 10) -> dict:
         "girth_error_mm<=10": out["girth_error_mm"] <= 10.0,
         "length_error_mm<=5": out["length_error_mm"] <= 5.0,
         "fit_seconds<=10": out["fit_seconds"] <= 10.0,
+        "outside_two_way_mean_mm<=10": outside["two_way_mean_mm_max"] <= 10.0,
+        "outside_fit_seconds<=10": outside["fit_seconds_median"] <= 10.0,
     }
     return out
+
+
+def _outside_sample(model) -> dict:
+    """Bodies from outside the model's sample (pipeline.body.outside), each pose and placement of
+    issue 18: two-way mean distance to the true body, body-joint error, fit seconds."""
+    import trimesh
+
+    from pipeline.body.fit import ALL_JOINTS, FitError, fit_body
+    from pipeline.body.outside import POSES, make_outside_body, two_way_mean_mm
+
+    body = [model.joint_index(n) for n in ALL_JOINTS]
+    rows = {}
+    cases = [(shape, False) for shape in ("far", "reproportioned", "heldout:7")] + [("reproportioned", True)]
+    for k, (shape, cloud) in enumerate(cases):
+        for i, pose in enumerate(POSES):
+            b = make_outside_body(model, shape, pose, seed=100 + 10 * k + i)
+            mesh = trimesh.Trimesh(b.vertices, b.faces, process=False)
+            pts, nrm = (trimesh.sample.sample_surface(mesh, 30000, seed=k)[0], None) if cloud else (b.vertices, mesh.vertex_normals)
+            name = f"{shape}{' cloud' if cloud else ''} / {pose}"
+            try:
+                f = fit_body(pts, nrm, model)
+                refused = None
+            except FitError as e:
+                f, refused = getattr(e, "attempt", None), str(e)
+            if f is None:
+                rows[name] = {"failed": refused}
+                continue
+            a, c = two_way_mean_mm(f.vertices, model.faces, b.true_vertices, model.faces)
+            je = np.linalg.norm(f.joints - b.true_joints, axis=1)[body] * 1000
+            rows[name] = {"two_way_mean_mm": round((a + c) / 2, 2), "body_joint_error_mm": round(float(je.mean()), 1),
+                          "body_joint_max_mm": round(float(je.max()), 1), "fit_seconds": round(f.seconds, 2),
+                          "fit_cpu_seconds": round(f.cpu_seconds, 2), "refused": refused, "heading_deg": b.description["heading_deg"]}  # fmt: skip
+            print(f"outside the sample, {name}: {json.dumps(rows[name])}", flush=True)
+    ok = [r for r in rows.values() if "two_way_mean_mm" in r]
+    by_pose = {p: round(max(r["two_way_mean_mm"] for n, r in rows.items() if n.endswith(p) and "two_way_mean_mm" in r), 2) for p in POSES}
+    return {
+        "bodies": rows,
+        "two_way_mean_mm_by_pose_worst": by_pose,
+        "two_way_mean_mm_max": max(r["two_way_mean_mm"] for r in ok),
+        "two_way_mean_mm_mean": round(float(np.mean([r["two_way_mean_mm"] for r in ok])), 2),
+        "body_joint_error_mm_mean": round(float(np.mean([r["body_joint_error_mm"] for r in ok])), 1),
+        "refused": sum(r.get("refused") is not None or "failed" in r for r in rows.values()),
+        "fit_seconds_median": round(statistics.median(r["fit_seconds"] for r in ok), 2),
+        "fit_cpu_seconds_median": round(statistics.median(r["fit_cpu_seconds"] for r in ok), 2),
+    }
 
 
 def _api() -> dict:

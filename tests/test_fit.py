@@ -130,16 +130,18 @@ def test_rigged_scan_poses_like_the_true_body(model, fused):
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
-    "shape, pose, cloud",
+    "shape, pose, cloud, seed",
     [
-        ("heldout:7", "arms_hanging_pelvis_origin", False),
-        ("reproportioned", "a_pose_feet_on_floor", True),
-        ("far", "t_pose_pelvis_origin", False),
-        ("reproportioned", "arms_hanging_bent_feet_on_floor", False),
+        # Before the starts from the scan (one facing pair, arms only raised, normals outward from
+        # the whole slice's centre) this one folded the left forearm away: 10.4 mm two-way, its fingers 0.5 m off.
+        ("heldout:7", "arms_hanging_pelvis_origin", True, 10),
+        ("reproportioned", "a_pose_feet_on_floor", False, 1),
+        ("far", "t_pose_pelvis_origin", False, 2),
+        ("reproportioned", "arms_hanging_bent_feet_on_floor", False, 3),
     ],
-    ids=["heldout_build_arms_hanging_pelvis_origin", "other_proportions_a_pose_floor_cloud", "far_shape_t_pose_pelvis_origin", "other_proportions_arms_hanging_bent_floor"],
+    ids=["heldout_build_arms_hanging_pelvis_origin_cloud", "other_proportions_a_pose_floor", "far_shape_t_pose_pelvis_origin", "other_proportions_arms_hanging_bent_floor"],
 )
-def test_bodies_from_outside_the_sample_fit_in_any_placement_and_pose(model, shape, pose, cloud):
+def test_bodies_from_outside_the_sample_fit_in_any_placement_and_pose(model, shape, pose, cloud, seed):
     """Issue 18: a body the model was not built from (held-out anny build, a second generator's
     proportions, shape coefficients at 2.5-3 sigma), retopologised through Poisson (hands fused to
     the thighs where they touch), at any heading, pelvis at the origin or feet on a floor somewhere,
@@ -147,7 +149,7 @@ def test_bodies_from_outside_the_sample_fit_in_any_placement_and_pose(model, sha
     the true body, its body joints within 25 mm (the generator's joints, not the model's MVC)."""
     from pipeline.body.outside import make_outside_body, two_way_mean_mm
 
-    b = make_outside_body(model, shape, pose, seed=len(shape) + len(pose))
+    b = make_outside_body(model, shape, pose, seed=seed)
     mesh = trimesh.Trimesh(b.vertices, b.faces, process=False)
     if cloud:  # a point cloud without normals, as another tool writes it
         pts, nrm = trimesh.sample.sample_surface(mesh, 30000, seed=1)[0], None
@@ -161,11 +163,13 @@ def test_bodies_from_outside_the_sample_fit_in_any_placement_and_pose(model, sha
     assert je.mean() <= 25.0, (dict(zip(ALL_JOINTS, je.round(1))), b.description)
     # Point 2: displaced vertex by vertex toward the scan, the surface follows what 15 components
     # cannot (measured 2.8 -> 1.5 mm and 3.4 -> 2.0 mm two-way), joints re-placed on it stay as good.
+    # A body the components span (0.6 mm) goes to the scan itself, which the Poisson mesh puts
+    # about 0.8 mm from the truth: hence the 1.5 mm floor.
     from pipeline.body.detail import displace_to_scan
 
     d = displace_to_scan(model, f, pts, nrm if nrm is not None else fitmod.estimate_normals(pts))
     a2, c2 = two_way_mean_mm(d.vertices, model.faces, b.true_vertices, model.faces)
-    assert (a2 + c2) / 2 <= 0.8 * (a + c) / 2, ((a, c), (a2, c2))
+    assert (a2 + c2) / 2 <= max(0.8 * (a + c) / 2, 1.5), ((a, c), (a2, c2))
     assert np.linalg.norm(d.joints - b.true_joints, axis=1)[body].mean() * 1000 <= je.mean() + 2.0
 
 

@@ -115,7 +115,7 @@ class FitSettings:
             join for the last few).
         sigma_coarse, sigma_fine: Geman-McClure scale in stage 1 and at the end of stage 2, metres.
         arm_elevations: stage-0 arm poses, degrees the upper arms are raised above the rest A-pose
-            (-35: hanging at the sides, 48: a T-pose).
+            (-37 would be hanging at the sides, 48 a T-pose; a -35 start fitted an in-sample A-pose scan with its arms at its sides, refused: -20 and stage 1 take them down).
         starts: how many stage-0 starts stage 1a fits briefly: half at the best heading (scored by
             the share of the scan a posed model explains), half at its reverse, each with the arm
             elevations that explain most.
@@ -140,7 +140,7 @@ class FitSettings:
     hand_iterations: int = 3
     sigma_coarse: float = 0.03
     sigma_fine: float = 0.006
-    arm_elevations: tuple[float, ...] = (-35.0, 0.0, 25.0, 50.0)
+    arm_elevations: tuple[float, ...] = (-20.0, 0.0, 25.0, 50.0)
     starts: int = 6
     max_points: int = 200_000
     rose_margin: float = 0.05
@@ -714,16 +714,43 @@ def _fit_body(points, normals, model, settings, progress, init) -> FitResult:
         # an arm lying along the torso's side, which is exactly what a wrong start does.
         trials.append((prob.chamfer(prob.evaluate(*st1)["vw"], s.points_start), yaw, elev, explained, st1))
     trials.sort(key=lambda x: x[0])
+    # A body turned back to front with its arms at its sides can explain a standing scan about as
+    # well after a short fit (a fused in-sample scan chose so, 52.0 against 54.1 mm, and was
+    # refused): the best start of the other facing goes through stage 1 too, the better kept.
+    t2 = time.perf_counter()
+    # Likewise arms hanging at the sides against an A-pose (the arms are a small part of the
+    # distance): the best start with arms 30 degrees or more away goes through stage 1 as well.
+    turned = lambda t: abs((t[1] - trials[0][1] + np.pi) % (2 * np.pi) - np.pi) > np.pi / 2  # noqa: E731
+    other = [next((t for t in trials[1:] if turned(t)), None), next((t for t in trials[1:] if not turned(t) and abs(t[2] - trials[0][2]) >= 30), None)]
+    other = [t for t in other if t is not None]
+    if other:
+        finals = []
+        for t in [trials[0], *other]:
+            st2, c2 = run(t[4], major, s.stage1_iterations, [s.sigma_coarse, 0.02, 0.015], "1", s.points_coarse)
+            vw = prob.evaluate(*st2)["vw"]
+            d, _ = scipy.spatial.cKDTree(vw).query(prob.points[prob.scan_order[: s.points_coarse[0]]], workers=2)
+            # Kept by the share of the scan explained within 2 cm (what refuses a fit), then the distance.
+            finals.append((-round(float(np.mean(d < 0.02)), 2), prob.chamfer(vw, s.points_coarse), t, st2, c2))
+        finals.sort(key=lambda x: x[:2])
+        finals = [f[1:] for f in finals]
+        trials = [finals[0][1]] + [t for t in trials if t is not finals[0][1]]
+        stage1 = (finals[0][2], finals[0][3])
+    else:
+        stage1 = None
     best_cost, yaw, elev, explained, state = trials[0]
     stages.append({"stage": "1a start", "starts": len(trials), "facing_deg": round(float(np.degrees(yaw)) % 360, 1),
                    "arm_elevation_deg": elev, "explained_at_start": round(explained, 3), "cost": best_cost,
                    "tried": [{"facing_deg": round(float(np.degrees(t[1])) % 360, 1), "arm_elevation_deg": t[2], "explained": round(t[3], 3),
                               "chamfer_mm": round(1000 * t[0], 1)} for t in trials],
                    "seconds": round(time.perf_counter() - t1, 2)})  # fmt: skip
-    # Stage 1b: shape and major joints.
+    # Stage 1b: shape and major joints (already run for both facings when there were two).
     t1 = time.perf_counter()
-    state, c = run(state, major, s.stage1_iterations, [s.sigma_coarse, 0.02, 0.015], "1", s.points_coarse)
-    stages.append({"stage": "1 shape + major joints", "iterations": s.stage1_iterations, "cost": c, "seconds": round(time.perf_counter() - t1, 2)})
+    if stage1 is None:
+        state, c = run(state, major, s.stage1_iterations, [s.sigma_coarse, 0.02, 0.015], "1", s.points_coarse)
+    else:
+        (state, c), t1 = stage1, t2
+    stages.append({"stage": "1 shape + major joints", "iterations": s.stage1_iterations, "cost": c, "starts": 1 if stage1 is None else 1 + len(other),
+                   "seconds": round(time.perf_counter() - t1, 2)})  # fmt: skip
     # Stage 2: every body joint but the hands, sigma annealed to the fine scale; then the hands,
     # whose orientation the scan pins down only once the forearms are in place.
     t1 = time.perf_counter()
