@@ -74,15 +74,16 @@ export function fmtLeft(s: number | null): string {
 /** The line under the bar: what the booth is doing, in the operator's words. */
 export function phaseText(p: CaptureProgress): string {
   const of = `${Math.round(p.degrees)}°`;
+  const n = `${p.frames} frame${p.frames === 1 ? "" : "s"}`;
   switch (p.phase) {
     case "starting":
       return "Starting the turntable…";
     case "turning":
-      return `Turning: ${p.angle_deg.toFixed(0)}° of ${of} captured, ${p.frames} frames. The subject stays still.`;
+      return `Turning: ${p.angle_deg.toFixed(0)}° of ${of} captured, ${n}. The subject stays still.`;
     case "written":
       return "Rotation captured; fusion follows in the job queue.";
     default:
       // The platter has stopped; the frames it took during the turn are still coming in.
-      return `Platter stopped at ${p.platter_deg.toFixed(0)}°; receiving the frames taken during the turn: ${p.angle_deg.toFixed(0)}° of ${of}, ${p.frames} frames. The subject stays still until this ends.`;
+      return `Platter stopped at ${p.platter_deg.toFixed(0)}°; receiving the frames taken during the turn: ${p.angle_deg.toFixed(0)}° of ${of}, ${n}. The subject stays still until this ends.`;
   }
 }
