@@ -103,6 +103,8 @@ def open_review(page, ui: str, sid: int) -> None:
     page.goto(f"{ui}#/review/{sid}/1")
     page.get_by_test_id("review-viewer").locator("canvas").wait_for()
     wait_js(page, "document.querySelector('main').dataset.version !== undefined", 60)
+    # Two drawn frames: the view is framed on the mesh before a test picks a point on the screen.
+    page.evaluate("new Promise((r) => requestAnimationFrame(() => requestAnimationFrame(r)))")
 
 
 def paint(page, target: dict, tool: str = "tool-garment") -> None:
@@ -173,6 +175,7 @@ def test_a_piece_painted_apart_from_the_garment_is_kept_and_the_result_says_what
     painted = np.array(page.evaluate("window.layerscan.hooks.reviewLabels()"))
     base = np.array(before["labels"])
     added = np.flatnonzero((painted == 1) & (base == 0))
+    assert len(added), f"the stroke at {target} painted nothing"
     V = np.array(before["vertices"])
     gap = np.min(np.linalg.norm(V[added][:, None] - V[base == 1][None], axis=2))
     assert len(added) >= 15 and gap > 0.05, (len(added), gap)  # a piece of its own, apart from the garment

@@ -492,6 +492,7 @@ export async function reviewPage(app: App, root: HTMLElement, params: string[]):
     const P = mesh.positions;
     const mine: number[] = [], other: number[] = [];
     for (let i = 0; i < editor.size; i++) (editor.labels[i] === label ? mine : other).push(i);
+    viewer.camera.updateMatrixWorld(); // the camera as the next frame draws it, also before the first frame
     const far = (i: number) => other.every((j) => (P[3 * i] - P[3 * j]) ** 2 + (P[3 * i + 1] - P[3 * j + 1]) ** 2 + (P[3 * i + 2] - P[3 * j + 2]) ** 2 > apart * apart);
     const rect = canvas.getBoundingClientRect();
     for (const i of mine) {
