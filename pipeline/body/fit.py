@@ -705,11 +705,11 @@ def _fit_body(points, normals, model, settings, progress, init) -> FitResult:
     # scored by how much of the scan each explains, and a few kept that differ.
     t1 = time.perf_counter()
     starts = _scored_starts(prob, model, pts, betas0, floor, s)
-    # Stage 1a: from each kept start, a short placement + shape + upper-arm fit; keep the best.
-    arms = [model.joint_index(n) for n in ("upperarm_l", "upperarm_r")]
+    # Stage 1a: from each kept start, a short placement + shape fit (the arms stay as started: freed
+    # here, a T-pose-ish arm of a leaning body folded its forearm, 0.81 -> 13.8 mm).
     trials = []
     for explained, yaw, elev, st in starts:
-        st1, _ = run(st, arms, 3, [s.sigma_coarse], "1a", s.points_start)
+        st1, _ = run(st, [], 3, [s.sigma_coarse], "1a", s.points_start)
         # Judge the starts by truncated point-to-point distances: point-to-plane pairs are blind to
         # an arm lying along the torso's side, which is exactly what a wrong start does.
         trials.append((prob.chamfer(prob.evaluate(*st1)["vw"], s.points_start), yaw, elev, explained, st1))
