@@ -283,7 +283,7 @@ def test_when_the_station_stops_answering_the_devices_go_grey_and_the_pages_reco
     shot(page, "08-outage-console", TABLET)
     page.evaluate(f"location.hash = '#/review/{subject}/1'")  # in the page (a reload would need the station to serve it)
     page.get_by_test_id("retry-status").wait_for(timeout=30_000)
-    assert "What to do" in page.get_by_test_id("load-failed").inner_text()
+    assert "What to do" in page.get_by_test_id("load-failed").inner_text() and page.get_by_test_id("load-retry").is_enabled()
     shot(page, "09-outage-review")
     t0 = time.monotonic()
     st.start()

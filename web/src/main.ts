@@ -264,7 +264,7 @@ function loadFailed(main: HTMLElement, e: unknown) {
   if (!(e instanceof ApiError && e.status === 0)) return;
   const mine = routing;
   const status = h("p", { role: "status", class: "muted", "data-testid": "retry-status" });
-  box.append(status, h("div", { class: "row" }, button("Retry now", () => void route(), { testid: "retry-now" })));
+  box.append(status, h("div", { class: "row" }, button("Retry now", () => void route(), { testid: "load-retry" })));
   let delay = 1500;
   const tick = async () => {
     if (mine !== routing) return;

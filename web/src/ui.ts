@@ -89,7 +89,7 @@ export function errorBox(err: unknown, opts: { context?: "job" | "capture" | "re
   const status = err instanceof ApiError ? err.status : undefined;
   const message = err instanceof ApiError ? err.detail : err instanceof Error ? err.message : String(err);
   const a = status === 0
-    ? { title: "Station unreachable", next: "Check that the station runs (`station serve`; the booth PC on, its network cable in) and that this page points at it. The banner at the top says when it answers again; then do this again.", action: "none" as const }
+    ? { title: "Station unreachable", next: "Check that the station runs (\"station serve\" on the booth PC, which is on, its network cable in) and that this page points at it. The banner at the top says when it answers again; then do this again.", action: "none" as const }
     : adviceFor(message, status, opts.context);
   const act = a.action && opts.actions?.[a.action];
   const names: Record<string, string> = { "retry-job": "Retry the job", rescan: "Scan the layer again", "sign-in": "Sign in", abort: "Abort", calibrate: "Open calibration" };
