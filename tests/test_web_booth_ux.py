@@ -241,6 +241,14 @@ def test_rescan_under_an_approved_layer_asks_and_the_character_follows(page, api
     assert r.status_code == 409 and "out of date" in r.json()["detail"] and "approve layer 1" in r.json()["detail"], r.text
     detail = api.get(f"/sessions/{sid}").json()
     assert detail["character"] is None and detail["character_status"]["state"] == "stale" and detail["character_status"]["artifact"]["id"] == v1["id"]
+    # The animation page offers nothing to animate, and says why (not "no dressed character yet").
+    console_url = page.url
+    page.goto(console_url.split("#")[0] + f"#/animation/{sid}")
+    notice = page.get_by_test_id("no-character")
+    notice.wait_for(timeout=30_000)
+    assert f"v{v1['version']} of session #{sid} is out of date" in notice.inner_text() and "approve layer 1" in notice.inner_text(), notice.inner_text()
+    assert page.get_by_test_id("animate").is_disabled()
+    page.goto(console_url)
 
     seg = api.get(f"/sessions/{sid}/layers/1/segmentation").json()
     assert api.post(f"/sessions/{sid}/layers/1/segmentation/approve", json={"version": seg["version"]}).status_code == 200

@@ -30,8 +30,18 @@ export interface Session {
   created_at: string;
   updated_at: string;
   layers?: LayerSummary[] | null;
-  /** The newest DressedCharacter (`GET /sessions/{id}` only), null until every layer is approved. */
+  /** The DressedCharacter of the layers as they are (`GET /sessions/{id}` only): null until every
+   * layer is approved, and while the newest one is out of date (see `character_status`). */
   character?: Artifact | null;
+  /** The newest DressedCharacter and whether it is current (`GET /sessions/{id}` only). */
+  character_status?: CharacterStatus | null;
+}
+
+export interface CharacterStatus {
+  state: "none" | "current" | "stale" | "building";
+  artifact: Artifact | null;
+  /** Why it is stale, and what makes it current again. */
+  reason: string | null;
 }
 
 export interface SessionCreate {

@@ -25,7 +25,7 @@
  * canvas is drawn on).
  */
 
-import { ApiError, ROUTES, type AnimationMode, type Artifact, type Clip, type Job } from "../api";
+import { ApiError, ROUTES, type AnimationMode, type Artifact, type Clip, type Job, type Session } from "../api";
 import { SharedClock, clockText, percent } from "../clock";
 import type { App, Cleanup } from "../main";
 import { AnimatedView, type PreviewInfo, nextFrame, readWithProgress } from "../player";
@@ -116,9 +116,7 @@ export async function animationPage(app: App, root: HTMLElement, params: string[
   const updateAnimate = () => (animateBtn.disabled = busy || !character || !clipSel.value);
   animateBtn.disabled = true;
   if (!character) {
-    makePanel.insertBefore(h("div", { class: "notice", "data-testid": "no-character" },
-      h("strong", {}, `Session #${session.id} has no dressed character yet. `),
-      "It is made once every planned garment layer is approved in the review; then it can be animated here."), clipSel.parentElement);
+    makePanel.insertBefore(h("div", { class: "notice", "data-testid": "no-character" }, ...noCharacterText(session)), clipSel.parentElement);
   }
 
   // --- clips --------------------------------------------------------------------------------------------
@@ -549,4 +547,16 @@ function drawnFraction(canvas: HTMLCanvasElement): number {
     if (Math.abs(px[i] - px[0]) + Math.abs(px[i + 1] - px[1]) + Math.abs(px[i + 2] - px[2]) > 24) drawn++;
   }
   return drawn / (n * n);
+}
+
+/** Why there is nothing to animate: no character yet, one out of date (the station's reason), or its successor being made. */
+function noCharacterText(session: Session): (string | HTMLElement)[] {
+  const st = session.character_status;
+  const v = st?.artifact ? ` v${st.artifact.version}` : "";
+  if (st?.state === "stale")
+    return [h("strong", {}, `Dressed character${v} of session #${session.id} is out of date. `), `${st.reason ?? "A layer changed since it was made."}`];
+  if (st?.state === "building")
+    return [h("strong", {}, `Dressed character of session #${session.id} is being made again. `), "It can be animated here once its job is done."];
+  return [h("strong", {}, `Session #${session.id} has no dressed character yet. `),
+    "It is made once every planned garment layer is approved in the review; then it can be animated here."];
 }
