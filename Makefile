@@ -19,9 +19,11 @@ test-fast:
 	@tools/bootstrap.sh --test
 	@.venv/bin/python -m pytest -q -m "unit and not slow" --durations=5
 
-# ruff: pyflakes' checks and syntax errors (pyproject.toml [tool.ruff]).
+# ruff: pyflakes' checks and syntax errors, and the formatting (pyproject.toml [tool.ruff];
+# `.venv/bin/ruff format .` formats).
 lint:
 	.venv/bin/ruff check --output-format concise .
+	.venv/bin/ruff format --check .
 
 setup:
 	@tools/bootstrap.sh

@@ -33,8 +33,12 @@ def start_child(target: str) -> tuple[subprocess.Popen, Connection]:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (_ROOT, env.get("PYTHONPATH")) if p)
     try:
-        proc = subprocess.Popen([sys.executable, "-m", "drivers.child", target, str(theirs.fileno())],
-                                pass_fds=(theirs.fileno(),), env=env, stdin=subprocess.DEVNULL)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "drivers.child", target, str(theirs.fileno())],
+            pass_fds=(theirs.fileno(),),
+            env=env,
+            stdin=subprocess.DEVNULL,
+        )
     finally:
         theirs.close()
     return proc, Connection(ours.detach())

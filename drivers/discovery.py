@@ -14,7 +14,7 @@ import os
 LUXONIS_VENDOR_ID = 0x03E7
 OAK_PRODUCTS = {0x2485: "OAK (unbooted, USB 2 boot loader)", 0xF63B: "OAK (booted)", 0xF63C: "OAK (boot loader)"}
 UDEV_FIX = (
-    "install the udev rule: echo 'SUBSYSTEM==\"usb\", ATTRS{idVendor}==\"03e7\", MODE=\"0666\"' | "
+    'install the udev rule: echo \'SUBSYSTEM=="usb", ATTRS{idVendor}=="03e7", MODE="0666"\' | '
     "sudo tee /etc/udev/rules.d/80-movidius.rules && sudo udevadm control --reload-rules && sudo udevadm trigger"
 )
 
@@ -32,7 +32,9 @@ class Finding:
     details: tuple[str, ...] = ()  # more lines about what was found (e.g. its settings)
 
     def line(self) -> str:
-        mark = {"ok": "found  ", "missing": "MISSING", "no-access": "NO ACCESS", "error": "ERROR  "}.get(self.status, self.status)
+        mark = {"ok": "found  ", "missing": "MISSING", "no-access": "NO ACCESS", "error": "ERROR  "}.get(
+            self.status, self.status
+        )
         out = f"{mark} {self.kind:9s} {self.name}" + (f"  [{self.where}]" if self.where else "")
         out += "".join(f"\n          {d}" for d in self.details)
         return out + (f"\n          fix: {self.fix}" if self.fix else "")
@@ -49,7 +51,14 @@ def usb_cameras() -> list[Finding]:
     except usb.core.NoBackendError:
         return [Finding("camera", "error", "no libusb backend for pyusb", fix="apt-get install libusb-1.0-0")]
     except (usb.core.USBError, OSError) as e:
-        return [Finding("camera", "error", f"USB bus not readable: {e}", fix="run as a user in the plugdev group, or check /dev/bus/usb is mounted")]
+        return [
+            Finding(
+                "camera",
+                "error",
+                f"USB bus not readable: {e}",
+                fix="run as a user in the plugdev group, or check /dev/bus/usb is mounted",
+            )
+        ]
     out = []
     for d in devices:
         name = OAK_PRODUCTS.get(d.idProduct, f"Luxonis device {d.idProduct:04x}")
@@ -92,7 +101,13 @@ def probe_grbl(port: str, boot_wait: float | None = None, timeout: float = 8.0) 
     from drivers.turntable.platter import PlatterLimits
 
     if not os.access(port, os.R_OK | os.W_OK) and os.path.exists(port):
-        return Finding("turntable", "no-access", "serial port", port, fix=f"add this user to the dialout group (sudo usermod -aG dialout $USER) or chmod {port}")
+        return Finding(
+            "turntable",
+            "no-access",
+            "serial port",
+            port,
+            fix=f"add this user to the dialout group (sudo usermod -aG dialout $USER) or chmod {port}",
+        )
     wait = boot_wait_for(port) if boot_wait is None else boot_wait
     table = Turntable(port, reconnect=False, boot_wait=wait, connect_timeout=timeout)
     try:
@@ -100,22 +115,55 @@ def probe_grbl(port: str, boot_wait: float | None = None, timeout: float = 8.0) 
         limits = PlatterLimits.from_settings(table.settings)
     except TurntableDisconnected as e:
         busy = "lock" in str(e).lower()
-        return Finding("turntable", "error", "in use by another program" if busy else "cannot open", port, fix="stop the program using it (a running station?)" if busy else str(e))
+        return Finding(
+            "turntable",
+            "error",
+            "in use by another program" if busy else "cannot open",
+            port,
+            fix="stop the program using it (a running station?)" if busy else str(e),
+        )
     except (TurntableError, KeyError) as e:
-        return Finding("turntable", "error", "no GRBL 1.1 controller answers", port, fix=f"{e}; check it is the turntable controller, at 115200 baud, running GRBL 1.1")
+        return Finding(
+            "turntable",
+            "error",
+            "no GRBL 1.1 controller answers",
+            port,
+            fix=f"{e}; check it is the turntable controller, at 115200 baud, running GRBL 1.1",
+        )
     finally:
         table.close()
     name = f"GRBL {info.version} (build {info.build_date}{', ' + info.user_text if info.user_text else ''})"
     options = limits.configure_options(360.0, 30.0)  # a capture's turn
     fix = f"to capture, let it turn faster: station turntable configure {port} {options}" if options else ""
-    return Finding("turntable", "ok", name, port, fix=fix, details=(*limits.describe(), limits.verdict(360.0, 30.0), *limits.warnings()))
+    return Finding(
+        "turntable",
+        "ok",
+        name,
+        port,
+        fix=fix,
+        details=(*limits.describe(), limits.verdict(360.0, 30.0), *limits.warnings()),
+    )
 
 
 def discover(extra_ports: list[str] | tuple[str, ...] = ()) -> list[Finding]:
     """Everything attached, and what is missing with its fix; ``extra_ports`` are probed for a
     GRBL controller along with the USB serial ports."""
     cams = usb_cameras()
-    found = cams or [Finding("camera", "missing", "no OAK-D on USB", fix="plug the OAK-D into a USB 3 port; use --camera virtual:SUBJECT_DIR to work without it")]
+    found = cams or [
+        Finding(
+            "camera",
+            "missing",
+            "no OAK-D on USB",
+            fix="plug the OAK-D into a USB 3 port; use --camera virtual:SUBJECT_DIR to work without it",
+        )
+    ]
     ports = [probe_grbl(p) for p in candidate_ports(extra_ports)]
-    found += ports or [Finding("turntable", "missing", "no serial port", fix="plug in the turntable controller's USB cable (or name a pty with --port); use --turntable simulated to work without it")]
+    found += ports or [
+        Finding(
+            "turntable",
+            "missing",
+            "no serial port",
+            fix="plug in the turntable controller's USB cable (or name a pty with --port); use --turntable simulated to work without it",
+        )
+    ]
     return found

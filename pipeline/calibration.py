@@ -168,7 +168,9 @@ def read_calibration(path: str | Path) -> tuple[AxisCalibration, dict]:
         raise ValueError(f"{path}: {e}") from None
 
 
-def detect_board(image: np.ndarray, camera_matrix: np.ndarray, spec: BoardSpec, min_corners: int = 6) -> BoardPose | None:
+def detect_board(
+    image: np.ndarray, camera_matrix: np.ndarray, spec: BoardSpec, min_corners: int = 6
+) -> BoardPose | None:
     """Find the board in an image and estimate its pose.
 
     Args:
@@ -217,7 +219,9 @@ def refine_with_depth(pose: BoardPose, depth_mm: np.ndarray, camera_matrix: np.n
 
     cols, rows = spec.squares
     sq = spec.square_m
-    inset = np.array([[sq, sq, 0], [(cols - 1) * sq, sq, 0], [(cols - 1) * sq, (rows - 1) * sq, 0], [sq, (rows - 1) * sq, 0]])
+    inset = np.array(
+        [[sq, sq, 0], [(cols - 1) * sq, sq, 0], [(cols - 1) * sq, (rows - 1) * sq, 0], [sq, (rows - 1) * sq, 0]]
+    )
     rvec, _ = cv2.Rodrigues(pose.rotation)
     poly, _ = cv2.projectPoints(inset, rvec, pose.translation, camera_matrix, None)
     mask = np.zeros(depth_mm.shape, np.uint8)
@@ -248,7 +252,15 @@ def refine_with_depth(pose: BoardPose, depth_mm: np.ndarray, camera_matrix: np.n
     R = tilt @ pose.rotation
     centre_cam = centre_cam + (d - n_fit @ centre_cam) * n_fit
     t = centre_cam - R @ centre_board
-    return BoardPose(R, t, pose.rms_px, pose.corners, plane=(n_fit, d), object_points=pose.object_points, image_points=pose.image_points)
+    return BoardPose(
+        R,
+        t,
+        pose.rms_px,
+        pose.corners,
+        plane=(n_fit, d),
+        object_points=pose.object_points,
+        image_points=pose.image_points,
+    )
 
 
 def _rotation_axis(R: np.ndarray) -> tuple[np.ndarray, float]:
@@ -335,7 +347,9 @@ def _axis_from_planes(poses: list[BoardPose], w_guess: np.ndarray) -> tuple[np.n
     return w, c_perp, residual
 
 
-def _finish(poses: list[BoardPose], spec: BoardSpec, w: np.ndarray, c_perp: np.ndarray, residual: float) -> AxisCalibration:
+def _finish(
+    poses: list[BoardPose], spec: BoardSpec, w: np.ndarray, c_perp: np.ndarray, residual: float
+) -> AxisCalibration:
     # Level with the board's bottom edge (board y = rows * square, in board coordinates).
     bottom = np.array([0.0, spec.squares[1] * spec.square_m, 0.0])
     bottoms = np.array([p.rotation @ bottom + p.translation for p in poses])
@@ -410,7 +424,9 @@ def refine_axis(
     R00, t00 = poses[0].rotation, poses[0].translation
     cols, rows = spec.squares
     sq = spec.square_m
-    inset = np.array([[sq, sq, 0], [(cols - 1) * sq, sq, 0], [(cols - 1) * sq, (rows - 1) * sq, 0], [sq, (rows - 1) * sq, 0]])
+    inset = np.array(
+        [[sq, sq, 0], [(cols - 1) * sq, sq, 0], [(cols - 1) * sq, (rows - 1) * sq, 0], [sq, (rows - 1) * sq, 0]]
+    )
 
     def unpack(x):
         w = w0 + x[0] * e1 + x[1] * e2

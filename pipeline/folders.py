@@ -26,7 +26,9 @@ def check_replaceable(out_dir: Path, marker: str, what: str, kind: str | None = 
             except (json.JSONDecodeError, OSError):
                 same = False
         if not same:
-            raise FileExistsError(f"{out_dir} exists, is not empty and is not a {what} folder; refusing to overwrite it")
+            raise FileExistsError(
+                f"{out_dir} exists, is not empty and is not a {what} folder; refusing to overwrite it"
+            )
 
 
 @contextlib.contextmanager

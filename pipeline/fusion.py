@@ -136,7 +136,14 @@ class Fusion:
         settings: :class:`FusionSettings`.
     """
 
-    def __init__(self, K: np.ndarray, width: int, height: int, camera_to_turntable: np.ndarray, settings: FusionSettings = FusionSettings()):
+    def __init__(
+        self,
+        K: np.ndarray,
+        width: int,
+        height: int,
+        camera_to_turntable: np.ndarray,
+        settings: FusionSettings = FusionSettings(),
+    ):
         self.s = settings
         self.K = np.asarray(K, dtype=np.float64)
         self.width, self.height = int(width), int(height)
@@ -146,7 +153,9 @@ class Fusion:
         self._vbg = self._grid(settings.voxel_size)
         self._anchor = self._grid(settings.voxel_size * 2)
         u, v = np.meshgrid(np.arange(self.width), np.arange(self.height))
-        self._rays = np.stack([(u - self.K[0, 2]) / self.K[0, 0], (v - self.K[1, 2]) / self.K[1, 1], np.ones(u.shape)], axis=-1)
+        self._rays = np.stack(
+            [(u - self.K[0, 2]) / self.K[0, 0], (v - self.K[1, 2]) / self.K[1, 1], np.ones(u.shape)], axis=-1
+        )
         self._rays_flat = self._rays.reshape(-1, 3).astype(np.float32)  # (H W, 3) z = 1 ray per pixel
         self._frames: list[dict] = []  # kept for loop closure and re-integration
         self._n_seen = 0
@@ -204,10 +213,14 @@ class Fusion:
         depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth_mm)))
         rgb = color if color is not None else np.full((self.height, self.width, 3), 128, np.uint8)
         col = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb)))
-        blocks = vbg.compute_unique_block_coordinates(depth, self._K_t, E, 1000.0, self.s.depth_max, self.s.trunc_voxels)
+        blocks = vbg.compute_unique_block_coordinates(
+            depth, self._K_t, E, 1000.0, self.s.depth_max, self.s.trunc_voxels
+        )
         vbg.integrate(blocks, depth, col, self._K_t, self._K_t, E, 1000.0, self.s.depth_max, self.s.trunc_voxels)
 
-    def _model(self, vbg, angle_deg: float, depth_mm: np.ndarray, scale: int = 2) -> tuple[np.ndarray, np.ndarray] | None:
+    def _model(
+        self, vbg, angle_deg: float, depth_mm: np.ndarray, scale: int = 2
+    ) -> tuple[np.ndarray, np.ndarray] | None:
         """Vertex and normal maps (subject frame; zero where nothing was hit) ray-cast from the TSDF
         at ``angle_deg``, at 1/``scale`` resolution."""
         if vbg.hashmap().size() == 0:
@@ -216,7 +229,9 @@ class Fusion:
         # holds unused slots too, and casting through those hangs open3d 0.20).
         E = o3c.Tensor(self.extrinsic(angle_deg), o3c.float64)
         depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth_mm)))
-        blocks = vbg.compute_unique_block_coordinates(depth, self._K_t, E, 1000.0, self.s.depth_max, self.s.trunc_voxels)
+        blocks = vbg.compute_unique_block_coordinates(
+            depth, self._K_t, E, 1000.0, self.s.depth_max, self.s.trunc_voxels
+        )
         K = self.K.copy()
         K[:2] /= scale
         w, h = self.width // scale, self.height // scale
@@ -236,7 +251,9 @@ class Fusion:
         N = N @ E_inv[:3, :3].T
         return V, N
 
-    def _register(self, vbg, depth_mm: np.ndarray, angle_deg: float, prior_deg: float = 0.0, scale: int = 2) -> tuple[float, float, int]:
+    def _register(
+        self, vbg, depth_mm: np.ndarray, angle_deg: float, prior_deg: float = 0.0, scale: int = 2
+    ) -> tuple[float, float, int]:
         """1-DoF point-to-plane ICP about the axis (module doc), from ``angle_deg``.
 
         ``prior_deg`` is how far ``angle_deg`` already is from the motor angle: the prior pulls the
@@ -320,14 +337,18 @@ class Fusion:
         correction = self._corrections[-1][1] if self._corrections else 0.0
         rms, pairs = float("nan"), 0
         if self.s.icp_every and self._n_integrated >= 4 and (self._n_integrated % self.s.icp_every == 0):
-            delta, rms, pairs = self._register(self._vbg, cropped, angle_deg + correction, prior_deg=correction, scale=self.s.icp_scale)
+            delta, rms, pairs = self._register(
+                self._vbg, cropped, angle_deg + correction, prior_deg=correction, scale=self.s.icp_scale
+            )
             correction += delta
             self._corrections.append((angle_deg, correction))
         theta = angle_deg + correction
         self._integrate(self._vbg, cropped, color, theta)
         if angle_deg <= self.s.anchor_deg:
             self._integrate(self._anchor, cropped, None, theta)
-        self._frames.append({"seen": n, "depth": cropped, "color": color, "motor": angle_deg, "angle": theta, "rms": rms})
+        self._frames.append(
+            {"seen": n, "depth": cropped, "color": color, "motor": angle_deg, "angle": theta, "rms": rms}
+        )
         self._n_integrated += 1
         self._t_integrate += time.perf_counter() - t0
         return {"integrated": True, "angle_deg": theta, "icp_rms_m": rms, "icp_pairs": pairs}
@@ -424,15 +445,21 @@ class Fusion:
         if drift is None:
             warnings.append("the rotation does not close (less than 340 degrees): no loop-closure check")
         if self._outside > 0.005:
-            warnings.append(f"the subject reaches the edge of the {self.s.crop_radius:.2f} m capture cylinder ({self._outside:.1%} of a view's points at its wall): parts may be cut off; centre them on the platter")
+            warnings.append(
+                f"the subject reaches the edge of the {self.s.crop_radius:.2f} m capture cylinder ({self._outside:.1%} of a view's points at its wall): parts may be cut off; centre them on the platter"
+            )
         mesh = _extract(self._vbg, self.s.weight_threshold)
         if len(mesh.triangles) == 0:
-            raise ValueError("the fused volume holds no surface: is the subject inside the capture cylinder and in range?")
+            raise ValueError(
+                "the fused volume holds no surface: is the subject inside the capture cylinder and in range?"
+            )
         V, F, N, C = clean_mesh(mesh, self.s)
         if not len(F) or not np.isfinite(V).all() or np.ptp(V, axis=0).max() < 0.05:
             # Open3D has handed back freed memory before (every vertex at the origin): never
             # store such a mesh as the subject's scan.
-            raise ValueError(f"the cleaned mesh is degenerate ({len(V)} vertices spanning {np.ptp(V, axis=0).max() if len(V) else 0:.3f} m); fuse the rotation again")
+            raise ValueError(
+                f"the cleaned mesh is degenerate ({len(V)} vertices spanning {np.ptp(V, axis=0).max() if len(V) else 0:.3f} m); fuse the rotation again"
+            )
         angles = np.array([f["angle"] - f["motor"] for f in self._frames])
         meta = {
             "voxel_size_m": self.s.voxel_size,
@@ -441,7 +468,9 @@ class Fusion:
             "frames_integrated": self._n_integrated,
             "frame_step": self.s.frame_step,
             "angle_correction_deg": {"mean": float(angles.mean()), "max_abs": float(np.abs(angles).max())},
-            "icp_rms_mm": float(np.nanmedian([f["rms"] for f in self._frames]) * 1000) if any(np.isfinite(f["rms"]) for f in self._frames) else None,
+            "icp_rms_mm": float(np.nanmedian([f["rms"] for f in self._frames]) * 1000)
+            if any(np.isfinite(f["rms"]) for f in self._frames)
+            else None,
             "loop_drift_deg": drift,
             "reintegrated": redone,
             "integrate_seconds": round(self._t_integrate, 3),
@@ -477,7 +506,12 @@ def _drop_strays(mesh: o3d.geometry.TriangleMesh, s: FusionSettings) -> None:
     away, also to a place inside the cylinder (seen: a few vertices together at the platter
     centre, wired to the body a metre above)."""
     V = np.asarray(mesh.vertices)
-    stray = ~np.isfinite(V).all(1) | (np.hypot(V[:, 0], V[:, 2]) > s.crop_radius + 0.05) | (V[:, 1] < -0.05) | (V[:, 1] > s.crop_top + 0.05)
+    stray = (
+        ~np.isfinite(V).all(1)
+        | (np.hypot(V[:, 0], V[:, 2]) > s.crop_radius + 0.05)
+        | (V[:, 1] < -0.05)
+        | (V[:, 1] > s.crop_top + 0.05)
+    )
     F = np.asarray(mesh.triangles)
     if len(F):
         e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
@@ -496,7 +530,11 @@ def _extract(vbg, weight_threshold: float) -> o3d.geometry.TriangleMesh:
     temporary is how Open3D 0.20 hands back freed memory, see :func:`_fill_holes`)."""
     tmesh = vbg.extract_triangle_mesh(weight_threshold=weight_threshold)
     V = np.array(tmesh.vertex.positions.numpy(), dtype=np.float64, copy=True)
-    F = np.array(tmesh.triangle.indices.numpy(), dtype=np.int32, copy=True) if "indices" in tmesh.triangle else np.zeros((0, 3), np.int32)
+    F = (
+        np.array(tmesh.triangle.indices.numpy(), dtype=np.int32, copy=True)
+        if "indices" in tmesh.triangle
+        else np.zeros((0, 3), np.int32)
+    )
     mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(F))
     for key, attr in (("colors", "vertex_colors"), ("normals", "vertex_normals")):
         if key in tmesh.vertex:
@@ -531,8 +569,16 @@ def _fill_holes(mesh: o3d.geometry.TriangleMesh, hole_size: float) -> o3d.geomet
     V2 = np.array(filled.vertex.positions.numpy(), dtype=np.float64, copy=True)
     F2 = np.array(filled.triangle.indices.numpy(), dtype=np.int64, copy=True)
     del filled, tmesh
-    if len(V2) != len(V) or not np.allclose(V2, V, atol=1e-6) or len(F2) < len(F) or F2.min(initial=0) < 0 or F2.max(initial=0) >= len(V):
-        log.warning("hole filling returned a different mesh (%d vertices for %d); the scan keeps its holes", len(V2), len(V))
+    if (
+        len(V2) != len(V)
+        or not np.allclose(V2, V, atol=1e-6)
+        or len(F2) < len(F)
+        or F2.min(initial=0) < 0
+        or F2.max(initial=0) >= len(V)
+    ):
+        log.warning(
+            "hole filling returned a different mesh (%d vertices for %d); the scan keeps its holes", len(V2), len(V)
+        )
         return mesh
     out = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(F2.astype(np.int32)))
     if len(C) == len(V):
@@ -639,4 +685,3 @@ def write_scan(scan: Scan, path, extra: dict | None = None) -> dict:
     os.replace(tmp, path)
     os.replace(tmp_json, path.with_suffix(".json"))
     return meta
-

@@ -105,12 +105,16 @@ def pseudo_normals(vertices: np.ndarray, faces: np.ndarray) -> PseudoNormals:
     en = np.zeros((inv.max() + 1, 3))
     np.add.at(en, inv, n_rep)
     edge_min = np.full(inv.max() + 1, np.inf)
-    np.minimum.at(edge_min, inv, np.einsum("ij,ij->i", n_rep, en[inv]) / np.maximum(np.linalg.norm(en[inv], axis=1), 1e-20))
+    np.minimum.at(
+        edge_min, inv, np.einsum("ij,ij->i", n_rep, en[inv]) / np.maximum(np.linalg.norm(en[inv], axis=1), 1e-20)
+    )
     vertex_min = np.full(len(V), np.inf)
     np.minimum.at(vertex_min, F.ravel(), np.einsum("ij,ij->i", n_rep, vn[F.ravel()]))
     per_face = en[inv].reshape(len(F), 3, 3)
     neighbours = per_face.sum(1) - 3.0 * n  # the normals of the faces across its three edges
-    return PseudoNormals(vn, per_face, vertex_min < 0, (edge_min[inv] < 0).reshape(len(F), 3), np.einsum("ij,ij->i", n, neighbours) < 0)
+    return PseudoNormals(
+        vn, per_face, vertex_min < 0, (edge_min[inv] < 0).reshape(len(F), 3), np.einsum("ij,ij->i", n, neighbours) < 0
+    )
 
 
 class Surface:

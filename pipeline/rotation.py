@@ -119,9 +119,13 @@ class Rotation:
         if d is None:
             raise RotationError(f"{path}: not a readable image (corrupt or not a PNG)")
         if d.dtype != np.uint16 or d.ndim != 2:
-            raise RotationError(f"{path}: depth must be a single-channel 16-bit PNG in millimetres, got {d.dtype} with shape {d.shape}")
+            raise RotationError(
+                f"{path}: depth must be a single-channel 16-bit PNG in millimetres, got {d.dtype} with shape {d.shape}"
+            )
         if d.shape != (self.height, self.width):
-            raise RotationError(f"{path}: depth is {d.shape[1]}x{d.shape[0]}, the intrinsics say {self.width}x{self.height}")
+            raise RotationError(
+                f"{path}: depth is {d.shape[1]}x{d.shape[0]}, the intrinsics say {self.width}x{self.height}"
+            )
         return d
 
     def read_color(self, path: Path | None) -> np.ndarray | None:
@@ -162,7 +166,9 @@ def _pose(doc: dict, where: Path, axis: AxisCalibration | None) -> tuple[np.ndar
         except ValueError as e:
             raise RotationError(f"{where}: the axis calibration recorded in it is unusable ({e})") from None
         return _checked_pose(cal.camera_to_turntable(), where, "the recorded axis calibration"), "recorded calibration"
-    raise RotationError(f"{where}: no camera_to_turntable pose and no axis calibration recorded; calibrate the turntable axis (`station calibrate`) and pass it with --axis")
+    raise RotationError(
+        f"{where}: no camera_to_turntable pose and no axis calibration recorded; calibrate the turntable axis (`station calibrate`) and pass it with --axis"
+    )
 
 
 def _checked_pose(value: object, where: Path, what: str) -> np.ndarray:
@@ -177,8 +183,18 @@ def _checked_pose(value: object, where: Path, what: str) -> np.ndarray:
     return T
 
 
-def rotation_manifest(*, intrinsics: dict, camera_to_turntable: np.ndarray | None, axis: dict | None, created: str,
-                      turntable: dict, stats: dict, warnings: list[str], frames: list[dict], extra: dict | None = None) -> dict:
+def rotation_manifest(
+    *,
+    intrinsics: dict,
+    camera_to_turntable: np.ndarray | None,
+    axis: dict | None,
+    created: str,
+    turntable: dict,
+    stats: dict,
+    warnings: list[str],
+    frames: list[dict],
+    extra: dict | None = None,
+) -> dict:
     """The manifest of a Rotation (see the module docstring for each field).
 
     Args:
@@ -239,7 +255,9 @@ def read_rotation(root: str | Path, axis: AxisCalibration | None = None) -> Rota
         return _checked(Rotation(root, K, w, h, T, entries, m, source))
     ipath, apath = root / "intrinsics.json", root / "angles.csv"
     if not ipath.exists() or not apath.exists():
-        raise RotationError(f"{root}: neither a Rotation (manifest.json) nor a plain folder (intrinsics.json + angles.csv + depth/*.png)")
+        raise RotationError(
+            f"{root}: neither a Rotation (manifest.json) nor a plain folder (intrinsics.json + angles.csv + depth/*.png)"
+        )
     try:
         intr = json.loads(ipath.read_text())
     except json.JSONDecodeError as e:

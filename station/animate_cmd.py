@@ -55,25 +55,72 @@ def _cloth_overrides(items: list[str], layer_types: list[str]) -> dict[int, dict
         else:
             ks = [k for k, t in enumerate(layer_types) if t == target]
             if not ks:
-                raise ValueError(f"--cloth {item!r}: no {target!r} layer; the character has {', '.join(layer_types) or 'no layers'}")
+                raise ValueError(
+                    f"--cloth {item!r}: no {target!r} layer; the character has {', '.join(layer_types) or 'no layers'}"
+                )
         for k in ks:
             out.setdefault(k, {})[param] = val
     return out
 
 
 def animate(
-    character_dir: Annotated[Path, typer.Argument(metavar="CHARACTER_DIR", exists=True, file_okay=False, help="A character folder (character.json + body.npz + layers; see pipeline/animation/character.py).")],
-    motion: Annotated[Path, typer.Option("--motion", metavar="CLIP.bvh", exists=True, dir_okay=False, help="The motion capture clip (BVH).")],
-    out: Annotated[Path, typer.Option("--out", metavar="ANIM_DIR", help="Folder to write the Animation to (created; replaced if it holds an animation).")],
-    mode: Annotated[Mode, typer.Option(help="blend (Eq. 8: simulation blended with skinning), lbs (skinning only) or physics (simulation only).")] = Mode.blend,
-    weights: Annotated[Weights, typer.Option(help="Physics weights for blend: smooth (per vertex, by distance from the body) or paper (Eq. 9, per garment part).")] = Weights.smooth,
+    character_dir: Annotated[
+        Path,
+        typer.Argument(
+            metavar="CHARACTER_DIR",
+            exists=True,
+            file_okay=False,
+            help="A character folder (character.json + body.npz + layers; see pipeline/animation/character.py).",
+        ),
+    ],
+    motion: Annotated[
+        Path,
+        typer.Option(
+            "--motion", metavar="CLIP.bvh", exists=True, dir_okay=False, help="The motion capture clip (BVH)."
+        ),
+    ],
+    out: Annotated[
+        Path,
+        typer.Option(
+            "--out",
+            metavar="ANIM_DIR",
+            help="Folder to write the Animation to (created; replaced if it holds an animation).",
+        ),
+    ],
+    mode: Annotated[
+        Mode,
+        typer.Option(
+            help="blend (Eq. 8: simulation blended with skinning), lbs (skinning only) or physics (simulation only)."
+        ),
+    ] = Mode.blend,
+    weights: Annotated[
+        Weights,
+        typer.Option(
+            help="Physics weights for blend: smooth (per vertex, by distance from the body) or paper (Eq. 9, per garment part)."
+        ),
+    ] = Weights.smooth,
     seconds: Annotated[float | None, typer.Option(help="Only the first SECONDS of the clip.")] = None,
     fps: Annotated[float, typer.Option(help="Animation (and simulation) frame rate.")] = 30.0,
     substeps: Annotated[int, typer.Option(help="Simulation substeps per frame.")] = 10,
     iterations: Annotated[int, typer.Option(help="Constraint sweeps per substep.")] = 2,
-    cloth: Annotated[list[str] | None, typer.Option(help="Override a cloth parameter: LAYER.param=value, LAYER a garment type or a 1-based layer index (repeatable), e.g. coat.friction=0.3.")] = None,
-    arm_clearance: Annotated[str | None, typer.Option(help="Raise the arms clear of the dressed torso: 'layers' (by how far the dressed chest and the dressed arm stand off the body), a distance in metres, or 'none'.")] = "layers",
-    mapping: Annotated[Path | None, typer.Option(exists=True, dir_okay=False, help='Joint mapping JSON {"source_joint": "body_joint" or null} for the clip.')] = None,
+    cloth: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="Override a cloth parameter: LAYER.param=value, LAYER a garment type or a 1-based layer index (repeatable), e.g. coat.friction=0.3."
+        ),
+    ] = None,
+    arm_clearance: Annotated[
+        str | None,
+        typer.Option(
+            help="Raise the arms clear of the dressed torso: 'layers' (by how far the dressed chest and the dressed arm stand off the body), a distance in metres, or 'none'."
+        ),
+    ] = "layers",
+    mapping: Annotated[
+        Path | None,
+        typer.Option(
+            exists=True, dir_okay=False, help='Joint mapping JSON {"source_joint": "body_joint" or null} for the clip.'
+        ),
+    ] = None,
     gltf: Annotated[bool, typer.Option(help="Also write ANIM_DIR/animation.glb (what a browser fetches).")] = True,
     json_output: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of text.")] = False,
 ) -> None:
@@ -140,17 +187,24 @@ def animate(
     if json_output:
         typer.echo(json.dumps(summary))
         return
-    typer.echo(f"{out}: {anim.n_frames} frames at {anim.fps:g} fps, mode {mode}" + (f" ({anim.weighting} weights)" if mode == "blend" else ""))
+    typer.echo(
+        f"{out}: {anim.n_frames} frames at {anim.fps:g} fps, mode {mode}"
+        + (f" ({anim.weighting} weights)" if mode == "blend" else "")
+    )
     if not anim.layers:
         typer.echo("  the character has no garment layers: the body alone is animated")
     else:
-        typer.echo(f"  layers: {', '.join(L.type for L in anim.layers)} ({t['cloth_vertices']} cloth vertices); {t['ms_per_frame_median']:.1f} ms per frame (median)")
+        typer.echo(
+            f"  layers: {', '.join(L.type for L in anim.layers)} ({t['cloth_vertices']} cloth vertices); {t['ms_per_frame_median']:.1f} ms per frame (median)"
+        )
         typer.echo(f"  penetrating vertices: at most {100 * m['penetrating_fraction_max']:.2f}% in a frame "
                    f"(inside the body {100 * m['in_body_fraction_max']:.2f}%, behind a lower layer {100 * m['behind_layer_fraction_max']:.2f}%)")  # fmt: skip
         typer.echo(f"  edge strain: mean {100 * m['edge_strain_mean']:.2f}%, max {100 * m['edge_strain_max']:.0f}%")
         for L in m["layers"]:
             extra = f", shoulder drop {1000 * L['shoulder_drop_max_m']:.1f} mm" if "shoulder_drop_max_m" in L else ""
-            typer.echo(f"    {L['index']} {L['type']}: strain mean {100 * L['edge_strain_mean']:.2f}% max {100 * L['edge_strain_max']:.0f}%{extra}")
+            typer.echo(
+                f"    {L['index']} {L['type']}: strain mean {100 * L['edge_strain_mean']:.2f}% max {100 * L['edge_strain_max']:.0f}%{extra}"
+            )
         if t["arm_raise_max_deg"] > 0:
             typer.echo(f"  arms raised clear of the torso by up to {t['arm_raise_max_deg']:.1f} degrees")
     if gltf:
@@ -159,9 +213,22 @@ def animate(
 
 
 def export(
-    anim_dir: Annotated[Path, typer.Argument(metavar="ANIM_DIR", exists=True, file_okay=False, help="An Animation folder written by `station animate`.")],
-    format: Annotated[ExportFormat, typer.Option("--format", help="gltf (GLB: skinned body, garments as morph targets) or usd (UsdSkel body, time-sampled garment points).")] = ExportFormat.gltf,
-    out: Annotated[Path | None, typer.Option(help="Output file (default: ANIM_DIR.glb or ANIM_DIR.usdc beside the folder).")] = None,
+    anim_dir: Annotated[
+        Path,
+        typer.Argument(
+            metavar="ANIM_DIR", exists=True, file_okay=False, help="An Animation folder written by `station animate`."
+        ),
+    ],
+    format: Annotated[
+        ExportFormat,
+        typer.Option(
+            "--format",
+            help="gltf (GLB: skinned body, garments as morph targets) or usd (UsdSkel body, time-sampled garment points).",
+        ),
+    ] = ExportFormat.gltf,
+    out: Annotated[
+        Path | None, typer.Option(help="Output file (default: ANIM_DIR.glb or ANIM_DIR.usdc beside the folder).")
+    ] = None,
     frame_step: Annotated[int, typer.Option(help="Keep every k-th frame.")] = 1,
 ) -> None:
     """Export an Animation to glTF 2.0 or USD."""
@@ -195,13 +262,17 @@ def export(
         _fail(str(e), ExitCode.FAILED)
     except OSError as e:
         _fail(f"cannot write {target}: {e}", ExitCode.OUTPUT)
-    typer.echo(f"{target}: {anim.n_frames} frames, body + {len(anim.layers)} layer(s), {target.stat().st_size / 1e6:.1f} MB")
+    typer.echo(
+        f"{target}: {anim.n_frames} frames, body + {len(anim.layers)} layer(s), {target.stat().st_size / 1e6:.1f} MB"
+    )
 
 
 def character(
     out_dir: Annotated[Path, typer.Argument(metavar="CHARACTER_DIR", help="Folder to write the character to.")],
     seed: Annotated[int, typer.Option(help="Seed of the virtual subject.")] = 1,
-    layers: Annotated[str, typer.Option(help="Garments innermost first, comma separated (empty: the body alone).")] = "tshirt,trousers,skirt,coat",
+    layers: Annotated[
+        str, typer.Option(help="Garments innermost first, comma separated (empty: the body alone).")
+    ] = "tshirt,trousers,skirt,coat",
     body: Annotated[str, typer.Option(help="random, mean or heldout:N.")] = "random",
 ) -> None:
     """Write a CHARACTER_DIR from a virtual subject's exact garments (for `station animate`)."""
@@ -219,4 +290,6 @@ def character(
         save_character(ch, out_dir)
     except (FileExistsError, OSError) as e:
         _fail(str(e), ExitCode.OUTPUT)
-    typer.echo(f"{out_dir}: body ({len(ch.body.vertices)} vertices) + {', '.join(f'{L.type} ({len(L.vertices)})' for L in ch.layers) or 'no layers'}")
+    typer.echo(
+        f"{out_dir}: body ({len(ch.body.vertices)} vertices) + {', '.join(f'{L.type} ({len(L.vertices)})' for L in ch.layers) or 'no layers'}"
+    )

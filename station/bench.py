@@ -64,7 +64,9 @@ def body_model(repeats: int = 50) -> dict:
 
     lbs_ms = _median_ms(lbs, repeats)
     dense_ms = _median_ms(lbs_dense, repeats)
-    print(f"LBS {model.n_vertices} vertices, {model.n_joints} joints: {lbs_ms:.2f} ms/frame (dense peer {dense_ms:.2f} ms)")
+    print(
+        f"LBS {model.n_vertices} vertices, {model.n_joints} joints: {lbs_ms:.2f} ms/frame (dense peer {dense_ms:.2f} ms)"
+    )
     return {
         "bench": "body-model",
         "heldout_bodies": int(len(verts)),
@@ -111,13 +113,24 @@ def fusion(seconds: float = 30.0, fps: float = 30.0, time_scale: float = 10.0) -
         write_subject(make_subject(1, ["tshirt", "trousers", "coat"]), subject, preview=False)
         for layer, name in ((0, "naked"), (3, "three_layers")):
             rot_dir = Path(tmp) / f"rotation_{layer}"
-            print(f"{name}: capturing a {seconds:.0f} s rotation at {fps:.0f} frames/s (time scale {time_scale}), fusing it live", flush=True)
+            print(
+                f"{name}: capturing a {seconds:.0f} s rotation at {fps:.0f} frames/s (time scale {time_scale}), fusing it live",
+                flush=True,
+            )
             with open_turntable("simulated", time_scale) as (tt, sim):
                 with open_camera(f"virtual:{subject}:{layer}", tt, sim, time_scale=time_scale, fps=fps) as cam:
                     K = cam.intrinsics
-                    live = LiveFusion(Path(tmp) / f"spool_{layer}", K.matrix, K.width, K.height, cam.extrinsics, FusionSettings())
+                    live = LiveFusion(
+                        Path(tmp) / f"spool_{layer}", K.matrix, K.width, K.height, cam.extrinsics, FusionSettings()
+                    )
                     t = time.perf_counter()
-                    manifest = capture_rotation(cam, tt, rot_dir, CaptureSettings(seconds=seconds, time_scale=time_scale), on_frame=live.on_frame)
+                    manifest = capture_rotation(
+                        cam,
+                        tt,
+                        rot_dir,
+                        CaptureSettings(seconds=seconds, time_scale=time_scale),
+                        on_frame=live.on_frame,
+                    )
                     capture_s = time.perf_counter() - t
             t = time.perf_counter()
             meta, _ = live.finish(manifest, Path(tmp) / f"scan_{layer}.ply")
@@ -126,7 +139,9 @@ def fusion(seconds: float = 30.0, fps: float = 30.0, time_scale: float = 10.0) -
             rotation = read_rotation(rot_dir)
             truth_scan = read_scan(subject, layer)
             truth = [(np.asarray(m.vertices), np.asarray(m.faces)) for m in truth_scan.meshes]
-            vis = visible_samples(truth, rotation.K, rotation.width, rotation.height, rotation.camera_to_turntable, np.arange(0, 360, 10))
+            vis = visible_samples(
+                truth, rotation.K, rotation.width, rotation.height, rotation.camera_to_turntable, np.arange(0, 360, 10)
+            )
             acc = scan_accuracy(np.asarray(mesh.vertices), np.asarray(mesh.faces), truth, vis)
             fusion_s = float(meta["live"]["frame_seconds"])
             # The frames' angles (from the turntable's time-stamped reports) against where the
@@ -144,7 +159,10 @@ def fusion(seconds: float = 30.0, fps: float = 30.0, time_scale: float = 10.0) -
                 "ms_per_frame": round(1000 * fusion_s / max(len(manifest["frames"]), 1), 2),
                 "mesh_ready_seconds": round(ready, 3),
                 "vertices": meta["vertices"],
-                "frame_angle_error_deg": {"mean": round(float(angle_err.mean()), 4), "max": round(float(angle_err.max()), 4)},
+                "frame_angle_error_deg": {
+                    "mean": round(float(angle_err.mean()), 4),
+                    "max": round(float(angle_err.max()), 4),
+                },
                 "live": meta["live"],
             }
             print(f"{name}: {json.dumps(results[name])}", flush=True)
@@ -183,7 +201,12 @@ def _posed_distance_mm(model, rigged, fit_pose, true_rest, true_pose, true_T) ->
 
     from pipeline.body.rig import compose_pose
 
-    change = [("lowerarm_l", (0.0, 0.0, 60.0)), ("upperarm_r", (30.0, 0.0, 0.0)), ("thigh_l", (-25.0, 0.0, 0.0)), ("spine_02", (10.0, 0.0, 0.0))]
+    change = [
+        ("lowerarm_l", (0.0, 0.0, 60.0)),
+        ("upperarm_r", (30.0, 0.0, 0.0)),
+        ("thigh_l", (-25.0, 0.0, 0.0)),
+        ("spine_02", (10.0, 0.0, 0.0)),
+    ]
     p_fit, p_true = fit_pose, true_pose
     for joint, xyz in change:
         p_fit = compose_pose(model, p_fit, joint, xyz)
@@ -282,7 +305,10 @@ def fit(subjects: int = 10) -> dict:
         r = make_raw_scan(model=model, **kw)
         try:
             f = fit_body(r.points, r.normals, model)
-            others[name] = {k: round(v, 2) if isinstance(v, float) else v for k, v in evaluate_fit(model, f, r.body, r.joints, r.rest, r.betas).items()}
+            others[name] = {
+                k: round(v, 2) if isinstance(v, float) else v
+                for k, v in evaluate_fit(model, f, r.body, r.joints, r.rest, r.betas).items()
+            }
         except ValueError as ex:
             others[name] = {"failed": str(ex)}
         print(f"{name}: {json.dumps(others[name])}", flush=True)
@@ -307,7 +333,17 @@ def fit(subjects: int = 10) -> dict:
         "load_average": round(__import__("os").getloadavg()[0], 2),
         "rig_seconds": round(statistics.median(rig_s), 3),
         "posed_vertex_distance_mm": round(float(np.mean(posed)), 3),
-        "raw": {k: mean(raw, k) for k in ("vertex_error_mm", "joint_error_mm", "girth_error_mm", "length_error_mm", "beta_rms_error", "fit_seconds")},
+        "raw": {
+            k: mean(raw, k)
+            for k in (
+                "vertex_error_mm",
+                "joint_error_mm",
+                "girth_error_mm",
+                "length_error_mm",
+                "beta_rms_error",
+                "fit_seconds",
+            )
+        },
         "other_tools": others,
         "outside_sample": outside,
     }
@@ -338,7 +374,11 @@ def _outside_sample(model) -> dict:
         for i, pose in enumerate(POSES):
             b = make_outside_body(model, shape, pose, seed=100 + 10 * k + i)
             mesh = trimesh.Trimesh(b.vertices, b.faces, process=False)
-            pts, nrm = (trimesh.sample.sample_surface(mesh, 30000, seed=k)[0], None) if cloud else (b.vertices, mesh.vertex_normals)
+            pts, nrm = (
+                (trimesh.sample.sample_surface(mesh, 30000, seed=k)[0], None)
+                if cloud
+                else (b.vertices, mesh.vertex_normals)
+            )
             name = f"{shape}{' cloud' if cloud else ''} / {pose}"
             try:
                 f = fit_body(pts, nrm, model)
@@ -355,7 +395,10 @@ def _outside_sample(model) -> dict:
                           "fit_cpu_seconds": round(f.cpu_seconds, 2), "refused": refused, "heading_deg": b.description["heading_deg"]}  # fmt: skip
             print(f"outside the sample, {name}: {json.dumps(rows[name])}", flush=True)
     ok = [r for r in rows.values() if "two_way_mean_mm" in r]
-    by_pose = {p: round(max(r["two_way_mean_mm"] for n, r in rows.items() if n.endswith(p) and "two_way_mean_mm" in r), 2) for p in POSES}
+    by_pose = {
+        p: round(max(r["two_way_mean_mm"] for n, r in rows.items() if n.endswith(p) and "two_way_mean_mm" in r), 2)
+        for p in POSES
+    }
     return {
         "bodies": rows,
         "two_way_mean_mm_by_pose_worst": by_pose,
@@ -386,7 +429,14 @@ def _garments() -> dict:
     return garments()
 
 
-BENCHMARKS = {"body-model": body_model, "fusion": fusion, "fit": fit, "garments": _garments, "api": _api, "animate": _animate}
+BENCHMARKS = {
+    "body-model": body_model,
+    "fusion": fusion,
+    "fit": fit,
+    "garments": _garments,
+    "api": _api,
+    "animate": _animate,
+}
 
 
 def run(name: str) -> dict:

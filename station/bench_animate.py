@@ -46,7 +46,7 @@ MOCAP = Path(__file__).resolve().parents[2] / "shared" / "data" / "mocap"
 LAYERS = ["tshirt", "longsleeve", "trousers", "skirt", "coat"]
 CLIPS = {"cmu": "cmu_01_01.bvh", "walk": "games105_walk60.bvh", "mixamo": "games105_mixamo_motion.bvh"}
 
-_BLENDER_CLOTH = r'''
+_BLENDER_CLOTH = r"""
 import bpy, sys, json, time
 import numpy as np
 if "bool" not in np.__dict__:
@@ -82,7 +82,7 @@ for f in range(2, frames + 1):
 ev = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
 low = min(p.co.z for p in ev.to_mesh().vertices)
 print("\nBLENDER " + json.dumps({"ms": [1000 * t for t in times], "version": bpy.app.version_string, "lowest_z": low}))
-'''
+"""
 
 
 def _blender_peer(anim, layer: int, sim_settings, frames: int) -> dict:
@@ -117,8 +117,12 @@ def _blender_peer(anim, layer: int, sim_settings, frames: int) -> dict:
     if line is None:
         tail = "\n".join((proc.stdout + proc.stderr).strip().splitlines()[-10:])
         return {"blender_error": f"blender exited {proc.returncode}: {tail}"}
-    res = json.loads(line[len("BLENDER "):])
-    return {"blender_ms_per_frame": statistics.median(res["ms"]), "blender_version": res["version"], "blender_quality": sim_settings.substeps}
+    res = json.loads(line[len("BLENDER ") :])
+    return {
+        "blender_ms_per_frame": statistics.median(res["ms"]),
+        "blender_version": res["version"],
+        "blender_quality": sim_settings.substeps,
+    }
 
 
 def _same_garment_ms(anim, character, rig, layer: int, settings, frames: int, model) -> float:
@@ -168,7 +172,9 @@ def clips_to_run(names: str | None = None) -> list[str]:
     picked = [n.strip() for n in names.split(",") if n.strip()]
     unknown = [n for n in picked if n not in CLIPS]
     if unknown:
-        raise KeyError(f"LAYERSCAN_BENCH_ANIMATE_CLIPS: unknown clip(s) {', '.join(unknown)}; the bench's clips are {', '.join(CLIPS)}")
+        raise KeyError(
+            f"LAYERSCAN_BENCH_ANIMATE_CLIPS: unknown clip(s) {', '.join(unknown)}; the bench's clips are {', '.join(CLIPS)}"
+        )
     return picked or list(CLIPS)
 
 
@@ -220,7 +226,10 @@ def animate(clips: list[str] | None = None, seconds: float = 10.0, peer_frames: 
     model = BodyModel.load()
     t0 = time.perf_counter()
     character = character_from_subject(make_subject(seed, LAYERS, model=model), model)
-    print(f"character: {', '.join(f'{L.type} ({len(L.vertices)})' for L in character.layers)} in {time.perf_counter() - t0:.1f} s", flush=True)
+    print(
+        f"character: {', '.join(f'{L.type} ({len(L.vertices)})' for L in character.layers)} in {time.perf_counter() - t0:.1f} s",
+        flush=True,
+    )
     settings = SimSettings()
     rig = prepare(character, model, "smooth")
     out: dict = {"bench": "animate", "clips": [CLIPS[c] for c in clips], "seconds": seconds, "layers": LAYERS,
@@ -230,7 +239,10 @@ def animate(clips: list[str] | None = None, seconds: float = 10.0, peer_frames: 
     for name in clips:
         motion = retarget(read_bvh(MOCAP / CLIPS[name]), model, betas=character.body.betas)
         poses, root = resample_motion(motion.poses, motion.root_translation, motion.fps, settings.fps, seconds)
-        print(f"clip {CLIPS[name]}: {len(poses)} frames at {settings.fps:g} fps ({(len(poses) - 1) / settings.fps:g} s)", flush=True)
+        print(
+            f"clip {CLIPS[name]}: {len(poses)} frames at {settings.fps:g} fps ({(len(poses) - 1) / settings.fps:g} s)",
+            flush=True,
+        )
         runs = {}
         for mode in ("blend", "lbs", "physics"):
             t = time.perf_counter()
@@ -257,13 +269,19 @@ def animate(clips: list[str] | None = None, seconds: float = 10.0, peer_frames: 
     lbs = first_runs["lbs"]
     coat = [L.type for L in character.layers].index("coat")
     frames = min(peer_frames, lbs.n_frames)
-    print(f"peer: Blender cloth on the coat ({len(character.layers[coat].vertices)} vertices), {frames} frames of {CLIPS[clips[0]]} ...", flush=True)
+    print(
+        f"peer: Blender cloth on the coat ({len(character.layers[coat].vertices)} vertices), {frames} frames of {CLIPS[clips[0]]} ...",
+        flush=True,
+    )
     peer = _blender_peer(lbs, coat, settings, frames)
     out.update(peer)
     out["same_garment_ms_per_frame"] = _same_garment_ms(lbs, character, rig, coat, settings, frames, model)
     if "blender_ms_per_frame" in out:
         out["blender_ratio"] = out["blender_ms_per_frame"] / out["same_garment_ms_per_frame"]
-        print(f"Blender {out['blender_ms_per_frame']:.0f} ms/frame, ours {out['same_garment_ms_per_frame']:.1f} ms/frame on the same garment: {out['blender_ratio']:.1f}x", flush=True)
+        print(
+            f"Blender {out['blender_ms_per_frame']:.0f} ms/frame, ours {out['same_garment_ms_per_frame']:.1f} ms/frame on the same garment: {out['blender_ratio']:.1f}x",
+            flush=True,
+        )
     out["targets"] = {
         "ms_per_frame<=100": out["ms_per_frame"] <= 100.0,
         "blender_ratio>=20": out.get("blender_ratio", 0.0) >= 20.0,

@@ -46,7 +46,9 @@ SUBJECTS = (
 )
 
 
-def truth_labels(scan_vertices: np.ndarray, truth_meshes: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+def truth_labels(
+    scan_vertices: np.ndarray, truth_meshes: list[tuple[np.ndarray, np.ndarray]]
+) -> tuple[np.ndarray, np.ndarray]:
     """(N,) index of the nearest true mesh per scan vertex (0 = body, i = garment i) and (N,) its distance, metres."""
     from pipeline.scan_accuracy import distance_to
 
@@ -61,7 +63,9 @@ def iou(pred: np.ndarray, true: np.ndarray, weights: np.ndarray | None = None) -
     return float(w[pred & true].sum()) / union if union > 0 else 1.0
 
 
-def evaluate_extraction(ex, scan_vertices, scan_faces, truth_meshes, index: int, true_free: np.ndarray | None = None) -> dict:
+def evaluate_extraction(
+    ex, scan_vertices, scan_faces, truth_meshes, index: int, true_free: np.ndarray | None = None
+) -> dict:
     """One extracted layer against the truth of its scan: IoU, garment error (mm), free-part agreement."""
     from pipeline.garments.segment import vertex_areas
     from pipeline.scan_accuracy import distance_to
@@ -72,7 +76,9 @@ def evaluate_extraction(ex, scan_vertices, scan_faces, truth_meshes, index: int,
     out = {
         "iou": round(iou(ex.segmentation.labels, true, area), 4),
         "iou_vertices": round(iou(ex.segmentation.labels, true), 4),
-        "garment_error_mm": round(float(distance_to(ex.layer.scanned_vertices, [truth_meshes[index]]).mean() * 1000), 3),
+        "garment_error_mm": round(
+            float(distance_to(ex.layer.scanned_vertices, [truth_meshes[index]]).mean() * 1000), 3
+        ),
         "hems": len(ex.segmentation.hems),
         "hems_simple": bool(ex.segmentation.figures["hems_simple"]),
         "confidence": round(ex.layer.confidence, 4),
@@ -109,7 +115,9 @@ def garments(subjects=None) -> dict:
         seeds = [int(x) for x in os.environ.get("LAYERSCAN_BENCH_GARMENT_SEEDS", "").split(",") if x.strip()]
         subjects = tuple(s for s in SUBJECTS if s[0] in seeds) if seeds else SUBJECTS
         if not subjects:
-            raise KeyError(f"LAYERSCAN_BENCH_GARMENT_SEEDS names none of the bench's subjects ({', '.join(str(s[0]) for s in SUBJECTS)})")
+            raise KeyError(
+                f"LAYERSCAN_BENCH_GARMENT_SEEDS names none of the bench's subjects ({', '.join(str(s[0]) for s in SUBJECTS)})"
+            )
 
     from pipeline.body.model import BodyModel
     from pipeline.fusion import write_scan
@@ -124,7 +132,9 @@ def garments(subjects=None) -> dict:
     layers, dressed, seconds = [], [], []
     keep = os.environ.get("LAYERSCAN_BENCH_GARMENT_DIR", "").strip()
     reused = 0
-    with contextlib.nullcontext(keep) if keep else tempfile.TemporaryDirectory(prefix="layerscan-bench-garments-") as tmp:
+    with (
+        contextlib.nullcontext(keep) if keep else tempfile.TemporaryDirectory(prefix="layerscan-bench-garments-") as tmp
+    ):
         for seed, names in subjects:
             root = Path(tmp) / f"subject_{seed}"
             subj = make_subject(seed, list(names), model=model)
@@ -151,13 +161,17 @@ def garments(subjects=None) -> dict:
             for k, name in enumerate(names, start=1):
                 out = root / f"layer_{k}"
                 try:
-                    doc, ex = extract_garment_files(root / "body", root / f"scan_{k}.ply", name, under, out, model=model, return_extraction=True)
+                    doc, ex = extract_garment_files(
+                        root / "body", root / f"scan_{k}.ply", name, under, out, model=model, return_extraction=True
+                    )
                 except ValueError as err:  # AlignError, NoNewGarment, CorruptScan: the layer is not extracted
                     layers.append({"subject": seed, "layer": k, "type": name, "error": f"{type(err).__name__}: {err}"})
                     print(f"subject {seed} layer {k} ({name}): not extracted: {type(err).__name__}: {err}", flush=True)
                     break  # the layers above need this one under them
                 truth = [(np.asarray(m.vertices), np.asarray(m.faces)) for m in read_scan(root / "subject", k).meshes]
-                e = evaluate_extraction(ex, scans[k].vertices, scans[k].faces, truth, k, subj.scans[k].garments[k - 1].free)
+                e = evaluate_extraction(
+                    ex, scans[k].vertices, scans[k].faces, truth, k, subj.scans[k].garments[k - 1].free
+                )
                 e |= {"subject": seed, "layer": k, "type": name, "warnings": doc["warnings"]}
                 layers.append(e)
                 seconds.append(ex.figures["seconds"])
@@ -190,7 +204,9 @@ def garments(subjects=None) -> dict:
         "penetrating_vertices": int(sum(d["penetrating_vertices"] for d in dressed)),
         "icp_outside_max_mm": max(r["icp_outside_max_mm"] for r in done),
         "icp_outside_max_mm_before_projection": max(r["icp_outside_max_mm_before_projection"] for r in done),
-        "check_seen_within_10mm_min": min((r.get("check_seen_within_10mm", 1.0) for r in layers if "error" not in r), default=None),
+        "check_seen_within_10mm_min": min(
+            (r.get("check_seen_within_10mm", 1.0) for r in layers if "error" not in r), default=None
+        ),
         "seconds_per_layer": round(statistics.median(seconds), 3) if seconds else None,
         "seconds_per_layer_max": round(max(seconds), 3) if seconds else None,
         "cpu_seconds_per_layer": round(statistics.median(r["cpu_seconds"] for r in done), 3),

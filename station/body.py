@@ -115,16 +115,25 @@ def fit_scan_file(
         normals = np.asarray(trimesh.Trimesh(points, faces, process=False).vertex_normals)
     else:  # once, for the fit and the displacement toward the scan
         if len(points) > settings.max_points:  # as fit_body would: the normals of a million points cost seconds
-            points = points[np.random.default_rng(settings.seed).choice(len(points), settings.max_points, replace=False)]
+            points = points[
+                np.random.default_rng(settings.seed).choice(len(points), settings.max_points, replace=False)
+            ]
             warnings.append(f"the point cloud is fitted to a random {settings.max_points} of its points")
         normals = estimate_normals(points)
         warnings.append("the scan has no normals: estimated from the points")
     frames = _frames(to_metres, warnings)
-    inputs = {"path": str(scan_path), "sha256": file_sha256(scan_path), "points": int(len(points)), "faces": 0 if faces is None else int(len(faces))}
+    inputs = {
+        "path": str(scan_path),
+        "sha256": file_sha256(scan_path),
+        "points": int(len(points)),
+        "faces": 0 if faces is None else int(len(faces)),
+    }
     try:
         fit = fit_body(points, normals, model, settings, progress=progress)
     except FitRefused as e:
-        write_attempt_dir(out_dir, e.attempt, model, {"input": inputs, "frames": frames, "warnings": warnings}, e.reason)
+        write_attempt_dir(
+            out_dir, e.attempt, model, {"input": inputs, "frames": frames, "warnings": warnings}, e.reason
+        )
         raise FitAttemptError(
             f"{e} The best attempt is in {out_dir}: fitted.ply (the fitted body in the scan's frame, coloured by its distance "
             "to the scan) and fit.json (the reason, the residuals, the distance per vertex).",
@@ -139,7 +148,9 @@ def fit_scan_file(
     else:
         rigged = rig_scan(detail.vertices, model.faces, fit, model)
         rig_source = "fitted model displaced toward the scan (the input is a point cloud)"
-        warnings.append("the scan has no faces: the rigged mesh is the fitted model surface displaced toward the scan (detailed.ply)")
+        warnings.append(
+            "the scan has no faces: the rigged mesh is the fitted model surface displaced toward the scan (detailed.ply)"
+        )
     rig_seconds = time.perf_counter() - t0
     from pipeline.body.measure import measure
 
@@ -160,16 +171,27 @@ def fit_scan_file(
         "residuals": fit.residuals,
         "stages": fit.stages,
         "measurements": measurements,
-        "detail": {"file": "detailed.ply", "mean_abs_displacement_mm": round(float(np.abs(detail.displacement).mean() * 1000), 3),
-                   "max_abs_displacement_mm": round(float(np.abs(detail.displacement).max() * 1000), 3),
-                   "matched_share": round(float(detail.matched.mean()), 4)},  # fmt: skip
+        "detail": {
+            "file": "detailed.ply",
+            "mean_abs_displacement_mm": round(float(np.abs(detail.displacement).mean() * 1000), 3),
+            "max_abs_displacement_mm": round(float(np.abs(detail.displacement).max() * 1000), 3),
+            "matched_share": round(float(detail.matched.mean()), 4),
+        },  # fmt: skip
         "rigged_from": rig_source,
         "ambiguous_weight_share": round(float(rigged.ambiguous.mean()), 4),
         "fit_seconds": round(fit.seconds, 3),
         "rig_seconds": round(rig_seconds, 3),
         "warnings": warnings + fit.warnings,
     }
-    write_body_dir(out_dir, rigged, _to_input(fit.vertices, to_metres), model.faces, doc, fit.vertex_residuals, _to_input(detail.vertices, to_metres))
+    write_body_dir(
+        out_dir,
+        rigged,
+        _to_input(fit.vertices, to_metres),
+        model.faces,
+        doc,
+        fit.vertex_residuals,
+        _to_input(detail.vertices, to_metres),
+    )
     return doc
 
 
@@ -180,7 +202,8 @@ def _frames(fit_from_input: np.ndarray, warnings: list[str]) -> dict:
         "fitted_ply": "the input's own frame and units",
         "fit_from_input": np.round(fit_from_input, 9).tolist(),
         "input_from_fit": np.round(np.linalg.inv(fit_from_input), 9).tolist(),
-        "conversions": [w for w in warnings if "converted" in w or "turned" in w] or ["none: the input is in metres, +Y up"],
+        "conversions": [w for w in warnings if "converted" in w or "turned" in w]
+        or ["none: the input is in metres, +Y up"],
     }
 
 
@@ -227,7 +250,9 @@ def write_attempt_dir(out_dir: Path, attempt: FitResult, model: BodyModel, meta:
         "warnings": meta["warnings"] + attempt.warnings,
     }
     with staged_folder(out_dir, "fit.json", "body") as tmp:
-        _write_fitted_ply(tmp / "fitted.ply", _to_input(attempt.vertices, fit_from_input), model.faces, attempt.vertex_residuals)
+        _write_fitted_ply(
+            tmp / "fitted.ply", _to_input(attempt.vertices, fit_from_input), model.faces, attempt.vertex_residuals
+        )
         (tmp / "fit.json").write_text(json.dumps(doc, indent=1) + "\n")
     return doc
 
@@ -255,10 +280,14 @@ def load_body_dir(body_dir: str | Path) -> tuple[RiggedBody, dict]:
     body_dir = Path(body_dir)
     doc_path = body_dir / "fit.json"
     if not doc_path.exists():
-        raise FileNotFoundError(f"{body_dir} is not a body folder (no fit.json); make one with `station fit SCAN.ply --out {body_dir}`")
+        raise FileNotFoundError(
+            f"{body_dir} is not a body folder (no fit.json); make one with `station fit SCAN.ply --out {body_dir}`"
+        )
     doc = json.loads(doc_path.read_text())
     if doc.get("kind") == ATTEMPT_KIND:
-        raise ValueError(f"{body_dir} holds a refused fit's attempt, not a body: {doc.get('reason')} (see fitted.ply and fit.json there)")
+        raise ValueError(
+            f"{body_dir} holds a refused fit's attempt, not a body: {doc.get('reason')} (see fitted.ply and fit.json there)"
+        )
     if doc.get("kind") != BODY_KIND:
         raise ValueError(f"{doc_path} is not a Layerscan body (kind {doc.get('kind')!r})")
     return RiggedBody.load(body_dir / "rigged.npz"), doc

@@ -96,7 +96,9 @@ def calibrate_axis(
     # together: a loose board, or a platter that slipped, would bend the joint fit.
     told = np.array(seen) - seen[0]
     if np.abs(np.abs(np.array(pairwise.angles_deg)) - np.abs(told)).max() > 2.0:
-        raise CalibrationError(f"the board's turns ({np.round(pairwise.angles_deg, 1).tolist()}) disagree with the turntable's ({told.tolist()}); is the board loose?")
+        raise CalibrationError(
+            f"the board's turns ({np.round(pairwise.angles_deg, 1).tolist()}) disagree with the turntable's ({told.tolist()}); is the board loose?"
+        )
     # The turntable stands at each target when the frame is taken (rotate() returns at Idle).
     return refine_axis(poses, seen, K, spec, pairwise)
 

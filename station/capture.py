@@ -42,6 +42,7 @@ from drivers.turntable.grbl import SETTING_ACCELERATION
 from drivers.turntable.motion import Trapezoid
 from pipeline.rotation import rotation_manifest, write_rotation_manifest
 
+
 class CaptureError(RuntimeError):
     """The rotation could not be captured; nothing was written.  The message says why."""
 
@@ -136,10 +137,18 @@ def _record_samples(record: RotationRecord) -> np.ndarray:
         late = known & (latency > max(LATE_REPLY_SECONDS, 3.0 * float(np.median(latency[known]))))
         if (~late).sum() >= max(5, len(reports) // 2):
             reports = [s for s, drop in zip(reports, late) if not drop]
-    return np.array([(record.t_start, record.start_angle_deg)] + [(s.t, s.angle_deg) for s in reports], dtype=np.float64)
+    return np.array(
+        [(record.t_start, record.start_angle_deg)] + [(s.t, s.angle_deg) for s in reports], dtype=np.float64
+    )
 
 
-def turn_angles(record: RotationRecord, t_host: np.ndarray, time_scale: float, accel: float | None, samples: np.ndarray | None = None) -> np.ndarray:
+def turn_angles(
+    record: RotationRecord,
+    t_host: np.ndarray,
+    time_scale: float,
+    accel: float | None,
+    samples: np.ndarray | None = None,
+) -> np.ndarray:
     """Degrees turned since the start at host times ``t_host`` (s), from a rotation's status
     reports and its commanded profile (:func:`frame_angles`).  ``record`` may be a snapshot of a
     turn still running (:meth:`RotationJob.snapshot`): the angles of frames with a few reports after
@@ -220,13 +229,22 @@ class _Turn:
             return False
         if self.error is not None:
             return True
-        return self.record is not None and self.record.t_end is not None and bool(frames) and frames[-1][0].t_host >= self.record.t_end
+        return (
+            self.record is not None
+            and self.record.t_end is not None
+            and bool(frames)
+            and frames[-1][0].t_host >= self.record.t_end
+        )
 
     def checked_record(self, degrees: float) -> RotationRecord:
         """The complete record; CaptureError saying how far it got otherwise."""
         if self.error is not None:
             failed = getattr(self.error, "rotation", None)
-            where = f" after {failed.end_angle_deg - failed.start_angle_deg:.1f} of {degrees:.0f} degrees" if failed and failed.end_angle_deg is not None else ""
+            where = (
+                f" after {failed.end_angle_deg - failed.start_angle_deg:.1f} of {degrees:.0f} degrees"
+                if failed and failed.end_angle_deg is not None
+                else ""
+            )
             raise CaptureError(f"the turntable did not complete the rotation{where}: {self.error}") from self.error
         if self.record is None or not self.record.complete:
             raise CaptureError("the turntable did not report the rotation complete")
@@ -265,11 +283,27 @@ class Coverage:
         figure must not say "done" while they still come."""
         full = self._degrees or 1.0
         angle = self._degrees if final else min(self.covered_deg, max(0.0, self._degrees - 0.5))
-        return {"phase": phase, "angle_deg": angle, "fraction": min(1.0, angle / full), "frames": frames, "platter_deg": platter_deg, "degrees": self._degrees}
+        return {
+            "phase": phase,
+            "angle_deg": angle,
+            "fraction": min(1.0, angle / full),
+            "frames": frames,
+            "platter_deg": platter_deg,
+            "degrees": self._degrees,
+        }
 
 
-def _record_frames(camera: Camera, turn: _Turn, tmp: Path, settings: CaptureSettings, live: LiveAngles, report: ProgressCallback,
-                   on_frame: FrameCallback | None, stop: Callable[[], str | None] | None, t_wall_start: float) -> list[tuple[RGBDFrame, str, str]]:
+def _record_frames(
+    camera: Camera,
+    turn: _Turn,
+    tmp: Path,
+    settings: CaptureSettings,
+    live: LiveAngles,
+    report: ProgressCallback,
+    on_frame: FrameCallback | None,
+    stop: Callable[[], str | None] | None,
+    t_wall_start: float,
+) -> list[tuple[RGBDFrame, str, str]]:
     """Read and write every frame until the turn is over; returns (frame, depth file, colour file).
     Reports the :class:`Coverage` of the frames read, every 0.2 s and once more at the end."""
     frames: list[tuple[RGBDFrame, str, str]] = []
@@ -313,14 +347,23 @@ def _warnings(dropped: int, angles: np.ndarray, settings: CaptureSettings) -> li
     if dropped:
         out.append(f"{dropped} frames dropped by the camera")
     if big:
-        out.append(f"{len(big)} gaps over {settings.max_angle_gap_deg} degrees between frames, largest {max(g for _, g in big):.1f} at {big[0][0]:.1f} degrees")
+        out.append(
+            f"{len(big)} gaps over {settings.max_angle_gap_deg} degrees between frames, largest {max(g for _, g in big):.1f} at {big[0][0]:.1f} degrees"
+        )
     if span < abs(settings.degrees) - 2 * settings.max_angle_gap_deg:
         out.append(f"frames cover only {span:.1f} of {abs(settings.degrees):.0f} degrees")
     return out
 
 
-def _manifest(camera: Camera, record: RotationRecord, frames: list[tuple[RGBDFrame, str, str]], settings: CaptureSettings, accel: float | None,
-              axis: dict | None, metadata: dict | None) -> tuple[dict, list[tuple[RGBDFrame, str, str]]]:
+def _manifest(
+    camera: Camera,
+    record: RotationRecord,
+    frames: list[tuple[RGBDFrame, str, str]],
+    settings: CaptureSettings,
+    accel: float | None,
+    axis: dict | None,
+    metadata: dict | None,
+) -> tuple[dict, list[tuple[RGBDFrame, str, str]]]:
     """The Rotation's manifest (:func:`pipeline.rotation.rotation_manifest`) and the frames it
     keeps: those within the span of the status reports (outside it a frame's angle is unknown)."""
     samples = _record_samples(record)
@@ -430,8 +473,18 @@ def capture_rotation(
         write_rotation_manifest(tmp, manifest)
         os.replace(tmp, out_dir)
         # Every frame up to the end of the turn is read: the whole turn is covered.
-        report({"phase": "written", "angle_deg": abs(settings.degrees), "fraction": 1.0, "frames": len(frames), "frames_kept": len(kept),
-                "platter_deg": turn.angle_deg, "degrees": abs(settings.degrees), "path": str(out_dir)})
+        report(
+            {
+                "phase": "written",
+                "angle_deg": abs(settings.degrees),
+                "fraction": 1.0,
+                "frames": len(frames),
+                "frames_kept": len(kept),
+                "platter_deg": turn.angle_deg,
+                "degrees": abs(settings.degrees),
+                "path": str(out_dir),
+            }
+        )
         return manifest
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

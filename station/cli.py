@@ -40,7 +40,9 @@ def _print_version(value: bool) -> None:
 
 @app.callback()
 def _station(
-    version: Annotated[bool, typer.Option("--version", callback=_print_version, is_eager=True, help="Print the version and exit.")] = False,
+    version: Annotated[
+        bool, typer.Option("--version", callback=_print_version, is_eager=True, help="Print the version and exit.")
+    ] = False,
 ) -> None:
     pass
 
@@ -92,7 +94,9 @@ def _check_camera(camera: str) -> None:
     except ValueError as e:
         _fail(str(e), ExitCode.USAGE)
     if kind == "virtual" and not Path(arg).is_dir():
-        _fail(f"--camera {camera}: no virtual subject folder {arg} (make one with `station synth {arg}`)", ExitCode.USAGE)
+        _fail(
+            f"--camera {camera}: no virtual subject folder {arg} (make one with `station synth {arg}`)", ExitCode.USAGE
+        )
 
 
 def _check_rig_timing(turntable: str, time_scale: float) -> None:
@@ -115,10 +119,22 @@ class Benchmark(str, Enum):
 
 @app.command()
 def synth(
-    out_dir: Annotated[Path, typer.Argument(help="Folder to write the subject to (created; replaced if it holds a subject).")],
+    out_dir: Annotated[
+        Path, typer.Argument(help="Folder to write the subject to (created; replaced if it holds a subject).")
+    ],
     seed: Annotated[int, typer.Option(help="Seed: shape, pose, breathing, colours and folds follow from it.")] = 1,
-    layers: Annotated[str, typer.Option(help="Garments innermost first, comma separated: tshirt, longsleeve, shorts, trousers, skirt, dress, coat. Empty = naked only.")] = "tshirt,trousers,coat",
-    body: Annotated[str, typer.Option(help="random (from the PCA model), mean, or heldout:N (an anny body not in the PCA sample, N = 0..11).")] = "random",
+    layers: Annotated[
+        str,
+        typer.Option(
+            help="Garments innermost first, comma separated: tshirt, longsleeve, shorts, trousers, skirt, dress, coat. Empty = naked only."
+        ),
+    ] = "tshirt,trousers,coat",
+    body: Annotated[
+        str,
+        typer.Option(
+            help="random (from the PCA model), mean, or heldout:N (an anny body not in the PCA sample, N = 0..11)."
+        ),
+    ] = "random",
     preview: Annotated[bool, typer.Option(help="Write preview.png (front, side, back of every scan).")] = True,
 ) -> None:
     """Build a virtual subject (body + garment layers with exact ground truth) and write it to OUT_DIR."""
@@ -155,13 +171,26 @@ def bench(
 
 @app.command()
 def capture(
-    camera: Annotated[str, typer.Option(help="virtual:SUBJECT_DIR[:LAYER] (LAYER = garments worn, 0 = naked) or oakd[:DEVICE_ID].")],
-    turntable: Annotated[str, typer.Option(help="simulated (firmware on a pseudo-terminal) or the controller's serial PORT.")],
+    camera: Annotated[
+        str, typer.Option(help="virtual:SUBJECT_DIR[:LAYER] (LAYER = garments worn, 0 = naked) or oakd[:DEVICE_ID].")
+    ],
+    turntable: Annotated[
+        str, typer.Option(help="simulated (firmware on a pseudo-terminal) or the controller's serial PORT.")
+    ],
     out: Annotated[Path, typer.Option(help="Rotation folder to write (must not exist).")],
-    time_scale: Annotated[float, typer.Option(help="Turntable seconds per host second (simulated turntable only).")] = 1.0,
+    time_scale: Annotated[
+        float, typer.Option(help="Turntable seconds per host second (simulated turntable only).")
+    ] = 1.0,
     seconds: Annotated[float, typer.Option(help="Duration of the revolution on the turntable's clock.")] = 30.0,
     fps: Annotated[float, typer.Option(help="Camera frames per second (turntable clock).")] = 30.0,
-    axis: Annotated[Optional[Path], typer.Option(exists=True, dir_okay=False, help="Axis calibration JSON (station calibrate) to record in the rotation: its camera pose where the camera does not know its own (a real camera).")] = None,
+    axis: Annotated[
+        Optional[Path],
+        typer.Option(
+            exists=True,
+            dir_okay=False,
+            help="Axis calibration JSON (station calibrate) to record in the rotation: its camera pose where the camera does not know its own (a real camera).",
+        ),
+    ] = None,
 ) -> None:
     """Record one rotation: turn the platter once while streaming RGBD frames; write it to OUT atomically."""
     from drivers.camera.base import CameraError
@@ -192,7 +221,15 @@ def capture(
                     if step <= 0:
                         bar.render_progress()  # the turn is over but frames still come: show them
 
-                manifest = capture_rotation(cam, tt, out, settings, progress=progress, axis=axis_doc, metadata={"camera": camera, "turntable_port": turntable})
+                manifest = capture_rotation(
+                    cam,
+                    tt,
+                    out,
+                    settings,
+                    progress=progress,
+                    axis=axis_doc,
+                    metadata={"camera": camera, "turntable_port": turntable},
+                )
     except (CameraError, TurntableError) as e:
         _fail(str(e), device_code(e))
     except (CaptureError, FileNotFoundError) as e:
@@ -202,16 +239,24 @@ def capture(
     except (FileExistsError, PermissionError) as e:
         _fail(str(e), ExitCode.OUTPUT)
     st = manifest["stats"]
-    typer.echo(f"rotation written to {out}: {st['frames']} frames over {st['angle_span_deg']:.1f} deg in {st['duration_s']:.1f} s ({st['frames_per_second']:.1f} frames/s), {st['dropped_frames']} dropped")
+    typer.echo(
+        f"rotation written to {out}: {st['frames']} frames over {st['angle_span_deg']:.1f} deg in {st['duration_s']:.1f} s ({st['frames_per_second']:.1f} frames/s), {st['dropped_frames']} dropped"
+    )
     _warn(manifest["warnings"])
 
 
 @app.command()
 def calibrate(
-    camera: Annotated[str, typer.Option(help="oakd[:DEVICE_ID], or virtual:board (a virtual ChArUco board on the platter).")],
+    camera: Annotated[
+        str, typer.Option(help="oakd[:DEVICE_ID], or virtual:board (a virtual ChArUco board on the platter).")
+    ],
     turntable: Annotated[str, typer.Option(help="simulated or the controller's serial PORT.")],
-    out: Annotated[Path, typer.Option(help="Where to store the calibration (JSON).")] = Path("data/calibration/axis.json"),
-    time_scale: Annotated[float, typer.Option(help="Turntable seconds per host second (simulated turntable only).")] = 1.0,
+    out: Annotated[Path, typer.Option(help="Where to store the calibration (JSON).")] = Path(
+        "data/calibration/axis.json"
+    ),
+    time_scale: Annotated[
+        float, typer.Option(help="Turntable seconds per host second (simulated turntable only).")
+    ] = 1.0,
 ) -> None:
     """Turntable-axis calibration: stand the ChArUco board (5x4 squares of 10 cm, DICT_4X4_50) on the platter; the station turns it and recovers the axis."""
     from drivers.camera.base import CameraError
@@ -235,18 +280,37 @@ def calibrate(
         _fail(str(e), ExitCode.USAGE)
     except OSError as e:
         _fail(f"cannot write {out}: {e}", ExitCode.OUTPUT)
-    typer.echo(f"axis (camera frame): direction {np.round(cal.direction, 4).tolist()}, platter centre {np.round(cal.centre * 1000, 1).tolist()} mm")
+    typer.echo(
+        f"axis (camera frame): direction {np.round(cal.direction, 4).tolist()}, platter centre {np.round(cal.centre * 1000, 1).tolist()} mm"
+    )
     typer.echo(f"{cal.views} views, fit residual {cal.residual_mm:.2f} mm; stored in {out} ({doc['created']})")
 
 
 @app.command()
 def fuse(
-    rotation_dir: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="A Rotation (station capture) or a plain folder: intrinsics.json + angles.csv + depth/*.png (see README).")],
+    rotation_dir: Annotated[
+        Path,
+        typer.Argument(
+            exists=True,
+            file_okay=False,
+            help="A Rotation (station capture) or a plain folder: intrinsics.json + angles.csv + depth/*.png (see README).",
+        ),
+    ],
     out: Annotated[Path, typer.Option(help="Scan PLY to write; its metadata goes beside it as .json.")],
-    axis: Annotated[Optional[Path], typer.Option(exists=True, dir_okay=False, help="Axis calibration JSON (station calibrate): the camera pose, instead of the rotation's own or the one recorded in it at capture.")] = None,
+    axis: Annotated[
+        Optional[Path],
+        typer.Option(
+            exists=True,
+            dir_okay=False,
+            help="Axis calibration JSON (station calibrate): the camera pose, instead of the rotation's own or the one recorded in it at capture.",
+        ),
+    ] = None,
     voxel_size: Annotated[float, typer.Option(help="TSDF voxel size, metres.")] = 0.004,
     frame_step: Annotated[int, typer.Option(help="Integrate every n-th frame.")] = 2,
-    icp_every: Annotated[int, typer.Option(help="Refine the motor angle by axis-constrained ICP on every n-th integrated frame (0 = off).")] = 0,
+    icp_every: Annotated[
+        int,
+        typer.Option(help="Refine the motor angle by axis-constrained ICP on every n-th integrated frame (0 = off)."),
+    ] = 0,
     target_vertices: Annotated[int, typer.Option(help="Decimate the mesh to about this many vertices.")] = 60000,
 ) -> None:
     """Fuse one rotation into a clean, coloured Scan mesh (PLY + JSON metadata)."""
@@ -259,7 +323,13 @@ def fuse(
         _fail("--voxel-size must be > 0, --frame-step >= 1, --icp-every >= 0, --target-vertices >= 1", ExitCode.USAGE)
     _check_out_file(out)
     cal = _load_axis(axis)[0]
-    settings = _dc.replace(FusionSettings(), voxel_size=voxel_size, frame_step=frame_step, icp_every=icp_every, target_vertices=target_vertices)
+    settings = _dc.replace(
+        FusionSettings(),
+        voxel_size=voxel_size,
+        frame_step=frame_step,
+        icp_every=icp_every,
+        target_vertices=target_vertices,
+    )
     try:
         rotation = read_rotation(rotation_dir, axis=cal)
         with typer.progressbar(length=len(rotation), label="fusing", show_eta=False) as bar:
@@ -271,14 +341,28 @@ def fuse(
     except OSError as e:
         _fail(f"cannot write {out}: {e}", ExitCode.OUTPUT)
     drift = meta["loop_drift_deg"]
-    typer.echo(f"scan written to {out} ({meta['vertices']} vertices, {meta['frames_integrated']} frames fused, loop drift {'n/a' if drift is None else f'{drift:.3f} deg'})")
+    typer.echo(
+        f"scan written to {out} ({meta['vertices']} vertices, {meta['frames_integrated']} frames fused, loop drift {'n/a' if drift is None else f'{drift:.3f} deg'})"
+    )
     _warn(meta["warnings"])
 
 
 @app.command()
 def fit(
-    scan: Annotated[Path, typer.Argument(exists=True, dir_okay=False, help="The naked scan: a mesh or point cloud (PLY, OBJ, STL...), metres, +Y up (millimetres/centimetres and Z-up are detected and converted with a warning).")],
-    out: Annotated[Path, typer.Option(help="Body folder to write: rigged.glb, rigged.npz, fitted.ply (in the scan's own frame and units), fit.json. When the fit refuses the scan, the best attempt (fitted.ply, fit.json with the reason and the residual per vertex) is left here and the command exits 1.")],
+    scan: Annotated[
+        Path,
+        typer.Argument(
+            exists=True,
+            dir_okay=False,
+            help="The naked scan: a mesh or point cloud (PLY, OBJ, STL...), metres, +Y up (millimetres/centimetres and Z-up are detected and converted with a warning).",
+        ),
+    ],
+    out: Annotated[
+        Path,
+        typer.Option(
+            help="Body folder to write: rigged.glb, rigged.npz, fitted.ply (in the scan's own frame and units), fit.json. When the fit refuses the scan, the best attempt (fitted.ply, fit.json with the reason and the residual per vertex) is left here and the command exits 1."
+        ),
+    ],
 ) -> None:
     """Fit the body model to a naked scan (shape and joint angles, Eq. 4), rig the scan with it, measure the body."""
     from pipeline.body.fit import FitError
@@ -305,16 +389,28 @@ def fit(
         f"({r['scan_to_model_p95_mm']:.1f} mm p95), {100 * r['model_matched']:.0f}% of the body matched"
     )
     m = doc["measurements"]
-    typer.echo("measurements: " + ", ".join(f"{k.removesuffix('_mm')} {v:.0f} mm" for k, v in m.items() if k.endswith("_mm")))
+    typer.echo(
+        "measurements: " + ", ".join(f"{k.removesuffix('_mm')} {v:.0f} mm" for k, v in m.items() if k.endswith("_mm"))
+    )
     typer.echo(f"body written to {out}: rigged.glb, rigged.npz, fitted.ply, detailed.ply, fit.json")
     _warn(doc["warnings"])
 
 
 @app.command()
 def pose(
-    body_dir: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="A body folder written by `station fit`.")],
-    joint: Annotated[list[str], typer.Option(help="Joint to turn (repeat with --angles for several), e.g. lowerarm_l, thigh_r, spine_02.")],
-    angles: Annotated[list[str], typer.Option(help="X,Y,Z degrees about the joint's bone axes (Y runs along the bone), one per --joint, added to the scanned pose.")],
+    body_dir: Annotated[
+        Path, typer.Argument(exists=True, file_okay=False, help="A body folder written by `station fit`.")
+    ],
+    joint: Annotated[
+        list[str],
+        typer.Option(help="Joint to turn (repeat with --angles for several), e.g. lowerarm_l, thigh_r, spine_02."),
+    ],
+    angles: Annotated[
+        list[str],
+        typer.Option(
+            help="X,Y,Z degrees about the joint's bone axes (Y runs along the bone), one per --joint, added to the scanned pose."
+        ),
+    ],
     out: Annotated[Path, typer.Option(help="Posed mesh to write (PLY/OBJ/GLB by extension).")] = Path("posed.ply"),
 ) -> None:
     """Pose the rigged scan (joint angles on top of the scanned pose) and write the posed mesh."""
@@ -351,12 +447,17 @@ def pose(
         trimesh.Trimesh(v, rigged.faces, vertex_colors=rigged.colors, process=False).export(out)
     except (OSError, ValueError) as e:  # trimesh: ValueError for an extension it cannot write
         _fail(f"cannot write {out}: {e}", ExitCode.OUTPUT)
-    typer.echo(f"posed mesh written to {out}: {int((moved > 0.005).sum())} of {len(v)} vertices moved more than 5 mm (at most {moved.max() * 1000:.0f} mm)")
+    typer.echo(
+        f"posed mesh written to {out}: {int((moved > 0.005).sum())} of {len(v)} vertices moved more than 5 mm (at most {moved.max() * 1000:.0f} mm)"
+    )
 
 
 @app.command()
 def devices(
-    port: Annotated[Optional[list[str]], typer.Option("--port", help="Also ask this serial port or pty for a GRBL controller (repeatable).")] = None,
+    port: Annotated[
+        Optional[list[str]],
+        typer.Option("--port", help="Also ask this serial port or pty for a GRBL controller (repeatable)."),
+    ] = None,
 ) -> None:
     """List attached cameras and turntable controllers (USB serial ports asked for a GRBL banner: firmware and platter settings), and what is missing with the fix."""
     from drivers.discovery import discover
@@ -377,7 +478,12 @@ def devices(
 def turntable_sim(
     link: Annotated[Path, typer.Option(help="Stable symlink to create for the simulated serial port.")],
     time_scale: Annotated[float, typer.Option(help="Simulated seconds per host second (10 = ten times faster).")] = 1.0,
-    factory: Annotated[bool, typer.Option(help="Boot with GRBL 1.1h's own defaults ($110=500 deg/min, $120=10 deg/s^2, homing off), as a new controller comes (see `station turntable configure`).")] = False,
+    factory: Annotated[
+        bool,
+        typer.Option(
+            help="Boot with GRBL 1.1h's own defaults ($110=500 deg/min, $120=10 deg/s^2, homing off), as a new controller comes (see `station turntable configure`)."
+        ),
+    ] = False,
 ) -> None:
     """Run the simulated GRBL turntable firmware on a pseudo-terminal until stopped (Ctrl-C)."""
     from drivers.turntable.simulator import main as run_simulator

@@ -41,7 +41,12 @@ def _wait(api: httpx.Client, scan_id: int, say, timeout: float) -> dict:
             line = f"    capturing: {float(cur.get('angle_deg') or 0.0):5.0f} deg, {cur.get('frames', 0)} frames"
         else:
             jobs = [j for j in api.get("/jobs", params={"scan_id": scan_id}).json()["items"] if j["state"] == "running"]
-            line = "    " + ("; ".join(f"{j['kind']} {100 * (j['progress'] or 0):3.0f}% {j.get('message') or ''}".rstrip() for j in jobs) or scan["state"])
+            line = "    " + (
+                "; ".join(
+                    f"{j['kind']} {100 * (j['progress'] or 0):3.0f}% {j.get('message') or ''}".rstrip() for j in jobs
+                )
+                or scan["state"]
+            )
         # A line when the step changes, else every few seconds: progress, not a flood.
         step = line.split(":")[0].split("%")[0].rstrip("0123456789 ")
         if step != last or time.monotonic() - shown > 5.0:
@@ -51,7 +56,9 @@ def _wait(api: httpx.Client, scan_id: int, say, timeout: float) -> dict:
     raise DemoError(f"scan {scan_id} did not finish within {timeout:.0f} s")
 
 
-def run_demo(api: httpx.Client, garments: list[str], say, timeout: float = 900.0, leave_in_review: bool = False) -> dict:
+def run_demo(
+    api: httpx.Client, garments: list[str], say, timeout: float = 900.0, leave_in_review: bool = False
+) -> dict:
     """Scan a subject layer by layer through the API; returns the session and its character.
 
     ``leave_in_review``: once the character is made, reopen the top garment layer for review
@@ -71,7 +78,10 @@ def run_demo(api: httpx.Client, garments: list[str], say, timeout: float = 900.0
     say(f"session {sid}: naked, then {', '.join(garments)}")
     for layer in range(len(garments) + 1):
         what = "naked" if layer == 0 else garments[layer - 1]
-        say(f"\nlayer {layer} ({what}): one rotation of the simulated turntable, then fusion" + (", fit and rig" if layer == 0 else " and garment extraction"))
+        say(
+            f"\nlayer {layer} ({what}): one rotation of the simulated turntable, then fusion"
+            + (", fit and rig" if layer == 0 else " and garment extraction")
+        )
         r = api.post(f"/sessions/{sid}/captures", json={"layer": layer})
         if r.status_code != 202:
             raise DemoError(f"capturing layer {layer} was refused: {r.status_code} {r.json().get('detail', r.text)}")
@@ -79,17 +89,25 @@ def run_demo(api: httpx.Client, garments: list[str], say, timeout: float = 900.0
         if layer == 0:
             body = api.get(f"/sessions/{sid}").json()["layers"][0]["artifacts"]["body"]
             m = api.get(f"/artifacts/{body['id']}/files/fit.json").json().get("measurements", {})
-            say(f"    fitted and rigged: stature {m.get('stature_mm', 0):.0f} mm, residual {body['meta']['residuals']['scan_to_model_mean_mm']:.1f} mm")
+            say(
+                f"    fitted and rigged: stature {m.get('stature_mm', 0):.0f} mm, residual {body['meta']['residuals']['scan_to_model_mean_mm']:.1f} mm"
+            )
             continue
         seg = api.get(f"/sessions/{sid}/layers/{layer}/segmentation").json()
         n = sum(1 for x in seg["labels"] if x)
-        say(f"    extracted: {n} of {len(seg['labels'])} review-mesh vertices labelled {what}; approving version {seg['version']}")
+        say(
+            f"    extracted: {n} of {len(seg['labels'])} review-mesh vertices labelled {what}; approving version {seg['version']}"
+        )
         r = api.post(f"/sessions/{sid}/layers/{layer}/segmentation/approve", json={"version": seg["version"]})
         if r.status_code != 200:
             raise DemoError(f"approving layer {layer} failed: {r.status_code} {r.json().get('detail', r.text)}")
     say("\nbuilding the dressed character")
     while (r := api.get(f"/sessions/{sid}/character")).status_code == 404:
-        failed = [j for j in api.get("/jobs", params={"session_id": sid, "kind": "dress"}).json()["items"] if j["state"] == "failed"]
+        failed = [
+            j
+            for j in api.get("/jobs", params={"session_id": sid, "kind": "dress"}).json()["items"]
+            if j["state"] == "failed"
+        ]
         if failed:
             raise DemoError(f"the dressed character failed: {failed[0].get('error')}")
         if time.monotonic() > deadline:
@@ -99,21 +117,36 @@ def run_demo(api: httpx.Client, garments: list[str], say, timeout: float = 900.0
     if leave_in_review and garments:
         top = len(garments)
         seg = api.get(f"/sessions/{sid}/layers/{top}/segmentation").json()
-        r2 = api.post(f"/sessions/{sid}/layers/{top}/segmentation/reopen", json={"version": seg["version"], "reason": "left in review by the demo, for a reviewer to try painting"})
+        r2 = api.post(
+            f"/sessions/{sid}/layers/{top}/segmentation/reopen",
+            json={"version": seg["version"], "reason": "left in review by the demo, for a reviewer to try painting"},
+        )
         if r2.status_code != 200:
-            raise DemoError(f"reopening layer {top} for review failed: {r2.status_code} {r2.json().get('detail', r2.text)}")
-        say(f"layer {top} ({garments[-1]}) reopened for review: paint it in the web UI's Review page (the character above stays until it is approved again)")
+            raise DemoError(
+                f"reopening layer {top} for review failed: {r2.status_code} {r2.json().get('detail', r2.text)}"
+            )
+        say(
+            f"layer {top} ({garments[-1]}) reopened for review: paint it in the web UI's Review page (the character above stays until it is approved again)"
+        )
         out["in_review"] = top
     return out
 
 
 def demo(
-    out_dir: Annotated[Path, typer.Option(help="Where the station keeps its data (database, queue, artifacts) and its log.")] = Path("out/demo"),
+    out_dir: Annotated[
+        Path, typer.Option(help="Where the station keeps its data (database, queue, artifacts) and its log.")
+    ] = Path("out/demo"),
     port: Annotated[int, typer.Option(help="Loopback port of the station (REST API and web UI).")] = 8470,
-    garments: Annotated[str, typer.Option(help="Garments of the virtual subject, innermost first.")] = "tshirt,trousers",
+    garments: Annotated[
+        str, typer.Option(help="Garments of the virtual subject, innermost first.")
+    ] = "tshirt,trousers",
     seed: Annotated[int, typer.Option(help="Seed of the virtual subject.")] = 1,
-    time_scale: Annotated[float, typer.Option(help="Turntable seconds per host second (1 = a real 30-second rotation).")] = 5.0,
-    serve: Annotated[bool, typer.Option(help="Keep the station running with the web UI after the scans (until Ctrl-C).")] = True,
+    time_scale: Annotated[
+        float, typer.Option(help="Turntable seconds per host second (1 = a real 30-second rotation).")
+    ] = 5.0,
+    serve: Annotated[
+        bool, typer.Option(help="Keep the station running with the web UI after the scans (until Ctrl-C).")
+    ] = True,
 ) -> None:
     """The main job on virtual devices: start the station, scan a virtual subject naked and after each garment through its API (capture, fusion, fit, extraction, approval, dressed character), and leave the web UI on a loopback port."""
     from station.cli import ExitCode, _fail
@@ -141,10 +174,16 @@ def demo(
             t0 = time.monotonic()
             got = run_demo(api, names, say, leave_in_review=True)
             ch = got["character"]
-            say(f"\ndressed character: artifact {ch['id']} ({', '.join(f['path'] for f in ch.get('files', []))}) in {time.monotonic() - t0:.0f} s")
-            say(f"\nweb UI: {origin}/#/session/{got['session_id']}   (sign in with the token in {out_dir / 'token.txt'})")
+            say(
+                f"\ndressed character: artifact {ch['id']} ({', '.join(f['path'] for f in ch.get('files', []))}) in {time.monotonic() - t0:.0f} s"
+            )
+            say(
+                f"\nweb UI: {origin}/#/session/{got['session_id']}   (sign in with the token in {out_dir / 'token.txt'})"
+            )
             if got["in_review"]:
-                say(f"review:  {origin}/#/review/{got['session_id']}/{got['in_review']}   (layer {got['in_review']} is in review)")
+                say(
+                    f"review:  {origin}/#/review/{got['session_id']}/{got['in_review']}   (layer {got['in_review']} is in review)"
+                )
             say(f"REST API: {st.base} (OpenAPI at {st.base}/docs), token: {token}")
         if serve:
             say("the station keeps running; Ctrl-C stops it")
@@ -157,7 +196,11 @@ def demo(
         typer.secho(f"error: {e}\n(station log: {out_dir / 'station.log'})", fg=typer.colors.RED, err=True)
         code = 1
     except httpx.HTTPError as e:
-        typer.secho(f"error: the station stopped answering: {e}\n(station log: {out_dir / 'station.log'})", fg=typer.colors.RED, err=True)
+        typer.secho(
+            f"error: the station stopped answering: {e}\n(station log: {out_dir / 'station.log'})",
+            fg=typer.colors.RED,
+            err=True,
+        )
         code = 1
     finally:
         st.stop()

@@ -66,7 +66,9 @@ def read_scan_mesh(path: str | Path) -> ScanMesh:
         raise ValueError(f"{path} is a point cloud: garment extraction needs the fused scan mesh (faces)")
     mesh = trimesh.Trimesh(points, faces, process=False)
     colors = np.full((len(points), 3), 180, np.uint8) if colors is None else colors
-    return ScanMesh(np.asarray(points, dtype=np.float64), np.asarray(faces, dtype=np.int64), np.asarray(mesh.vertex_normals), colors)
+    return ScanMesh(
+        np.asarray(points, dtype=np.float64), np.asarray(faces, dtype=np.int64), np.asarray(mesh.vertex_normals), colors
+    )
 
 
 def load_layer_dir(layer_dir: str | Path) -> tuple[GarmentLayer, SkinnedSurface, dict]:
@@ -74,7 +76,9 @@ def load_layer_dir(layer_dir: str | Path) -> tuple[GarmentLayer, SkinnedSurface,
     layer_dir = Path(layer_dir)
     doc_path = layer_dir / "layer.json"
     if not doc_path.exists():
-        raise FileNotFoundError(f"{layer_dir} is not a garment layer folder (no layer.json); make one with `station extract`")
+        raise FileNotFoundError(
+            f"{layer_dir} is not a garment layer folder (no layer.json); make one with `station extract`"
+        )
     doc = json.loads(doc_path.read_text())
     if doc.get("kind") != LAYER_KIND:
         raise ValueError(f"{doc_path} is not a Layerscan garment layer (kind {doc.get('kind')!r})")
@@ -104,7 +108,9 @@ def _under_layers(under: list[Path]) -> list[tuple[GarmentLayer, SkinnedSurface,
     layers.sort(key=lambda t: t[0].index)
     idx = [t[0].index for t in layers]
     if idx != list(range(1, len(layers) + 1)):
-        raise ValueError(f"the layers under the new garment must be layers 1..{len(layers)}, one each; got layer indices {idx}")
+        raise ValueError(
+            f"the layers under the new garment must be layers 1..{len(layers)}, one each; got layer indices {idx}"
+        )
     return layers
 
 
@@ -153,7 +159,10 @@ def extract_garment_files(
         "inputs": {
             "scan": {"path": str(scan_path), "sha256": file_sha256(scan_path), "vertices": int(len(scan.vertices))},
             "body": {"path": str(body_dir), "scan_sha256": body_doc.get("input", {}).get("sha256")},
-            "under": [{"path": str(u), "index": d["index"], "type": d["type"], "version": d["version"]} for u, (_, _, d) in zip(under, lower)],
+            "under": [
+                {"path": str(u), "index": d["index"], "type": d["type"], "version": d["version"]}
+                for u, (_, _, d) in zip(under, lower)
+            ],
         },
         "pose_axis_angle": {n: np.round(layer.pose[j], 6).tolist() for j, n in enumerate(model.joint_names)},
         "global_transform": np.round(layer.transform, 6).tolist(),
@@ -162,19 +171,34 @@ def extract_garment_files(
         "extraction": ex.figures,
         "garment_vertices": int(len(layer.vertices)),
         "free_vertices": int(layer.free.sum()),
-        "files": {"garment": "garment.ply", "labels": "labels.npy", "layer": "layer.npz", "scan": "scan.npz", "preview": "preview.png"},
+        "files": {
+            "garment": "garment.ply",
+            "labels": "labels.npy",
+            "layer": "layer.npz",
+            "scan": "scan.npz",
+            "preview": "preview.png",
+        },
     }
     write_layer_dir(out_dir, ex.layer, ex.segmentation, ex.scan_surface, doc)
     return (doc, ex) if return_extraction else doc
 
 
-def write_layer_dir(out_dir: Path, layer: GarmentLayer, seg: Segmentation, scan: SkinnedSurface, doc: dict, extra: dict[str, np.ndarray] | None = None) -> None:
+def write_layer_dir(
+    out_dir: Path,
+    layer: GarmentLayer,
+    seg: Segmentation,
+    scan: SkinnedSurface,
+    doc: dict,
+    extra: dict[str, np.ndarray] | None = None,
+) -> None:
     """Write LAYER_DIR (see the module docstring); ``extra`` arrays are saved as NAME.npy beside the rest."""
 
     def write(tmp: Path) -> None:
         layer.save(tmp / "layer.npz")
         np.savez_compressed(tmp / "scan.npz", **scan.arrays())
-        trimesh.Trimesh(layer.scanned_vertices, layer.faces, vertex_colors=layer.colors, process=False).export(tmp / "garment.ply")
+        trimesh.Trimesh(layer.scanned_vertices, layer.faces, vertex_colors=layer.colors, process=False).export(
+            tmp / "garment.ply"
+        )
         np.save(tmp / "labels.npy", seg.labels.astype(np.int8))
         for name, arr in (extra or {}).items():
             np.save(tmp / f"{name}.npy", arr)
@@ -201,7 +225,9 @@ def paint_mesh_files(layer_dir: str | Path, out_path: str | Path, target_vertice
     paint.save(tmp)
     os.replace(tmp, out_path)
     colors = np.where(paint.labels[:, None] > 0, np.round(_HIGHLIGHT * 255), np.round(_REST * 255)).astype(np.uint8)
-    trimesh.Trimesh(paint.vertices, paint.faces, vertex_colors=colors, process=False).export(out_path.with_suffix(".ply"))
+    trimesh.Trimesh(paint.vertices, paint.faces, vertex_colors=colors, process=False).export(
+        out_path.with_suffix(".ply")
+    )
     return {"vertices": int(len(paint.vertices)), "triangles": int(len(paint.faces)), "quads": int(len(paint.quads)),
             "garment_vertices": int(paint.labels.sum()), "layer": str(layer_dir), "layer_version": doc["version"]}  # fmt: skip
 
@@ -232,9 +258,17 @@ def apply_correction_files(body_dir: str | Path, layer_dir: str | Path, paint_pa
         "version": layer.version,
         "confidence": 1.0,
         "warnings": [],
-        "corrected_from": {"path": str(layer_dir), "version": doc["version"], "layer_sha256": file_sha256(layer_dir / "layer.npz")},
-        "correction": {"painted_vertices": int(len(painted)), "scan_vertices_changed": int((labels != before).sum()),
-                       "garment_vertices_before": int(before.sum()), "garment_vertices_after": int(labels.sum())},  # fmt: skip
+        "corrected_from": {
+            "path": str(layer_dir),
+            "version": doc["version"],
+            "layer_sha256": file_sha256(layer_dir / "layer.npz"),
+        },
+        "correction": {
+            "painted_vertices": int(len(painted)),
+            "scan_vertices_changed": int((labels != before).sum()),
+            "garment_vertices_before": int(before.sum()),
+            "garment_vertices_after": int(labels.sum()),
+        },  # fmt: skip
         "segmentation": seg.figures,
         "garment_vertices": int(len(layer.vertices)),
         "free_vertices": int(layer.free.sum()),
@@ -261,16 +295,25 @@ def dress_files(body_dir: str | Path, layer_dirs: list[str | Path], out_dir: str
         **character.summary(),
         "layering": report,
         "penetrating_vertices": int(sum(r["after"]["inside"] for r in report)),
-        "inputs": {"body": str(body_dir), "layers": [{"path": str(p), "index": d["index"], "type": d["type"], "version": d["version"]}
-                                                      for p, (_, _, d) in zip(layer_dirs, loaded)]},  # fmt: skip
+        "inputs": {
+            "body": str(body_dir),
+            "layers": [
+                {"path": str(p), "index": d["index"], "type": d["type"], "version": d["version"]}
+                for p, (_, _, d) in zip(layer_dirs, loaded)
+            ],
+        },  # fmt: skip
     }
 
     def write(tmp: Path) -> None:
         character.save(tmp / "character.npz")
-        trimesh.Trimesh(rigged.vertices, rigged.faces, vertex_colors=rigged.colors, process=False).export(tmp / "body.ply")
+        trimesh.Trimesh(rigged.vertices, rigged.faces, vertex_colors=rigged.colors, process=False).export(
+            tmp / "body.ply"
+        )
         meshes = [(rigged.vertices, rigged.faces, _REST)]
         for g, v in zip(character.layers, character.layered_vertices):
-            trimesh.Trimesh(v, g.faces, vertex_colors=g.colors, process=False).export(tmp / f"layer_{g.index}_{g.type}.ply")
+            trimesh.Trimesh(v, g.faces, vertex_colors=g.colors, process=False).export(
+                tmp / f"layer_{g.index}_{g.type}.ply"
+            )
             meshes.append((v, g.faces, np.median(g.colors, axis=0) / 255.0))
         render_views(meshes, tmp / "preview.png", "dressed: " + " + ".join(g.type for g in character.layers))
         (tmp / "character.json").write_text(json.dumps(doc, indent=1) + "\n")

@@ -19,11 +19,30 @@ GarmentType = Enum("GarmentType", {g: g for g in GARMENT_TYPES}, type=str)
 
 
 def extract(
-    body: Annotated[Path, typer.Option(exists=True, file_okay=False, help="Body folder of the naked scan (`station fit`).")],
-    scan: Annotated[Path, typer.Option(exists=True, dir_okay=False, help="The scan after the new garment was put on: the fused mesh (PLY).")],
+    body: Annotated[
+        Path, typer.Option(exists=True, file_okay=False, help="Body folder of the naked scan (`station fit`).")
+    ],
+    scan: Annotated[
+        Path,
+        typer.Option(
+            exists=True, dir_okay=False, help="The scan after the new garment was put on: the fused mesh (PLY)."
+        ),
+    ],
     garment: Annotated[GarmentType, typer.Option(help="What was put on.")],
-    out: Annotated[Path, typer.Option(help="Layer folder to write: garment.ply, labels.npy, layer.json (pose, figures), layer.npz, scan.npz, preview.png.")],
-    under: Annotated[Optional[list[Path]], typer.Option(exists=True, file_okay=False, help="Layer folder of each garment already worn (repeat: --under L1 --under L2).")] = None,
+    out: Annotated[
+        Path,
+        typer.Option(
+            help="Layer folder to write: garment.ply, labels.npy, layer.json (pose, figures), layer.npz, scan.npz, preview.png."
+        ),
+    ],
+    under: Annotated[
+        Optional[list[Path]],
+        typer.Option(
+            exists=True,
+            file_okay=False,
+            help="Layer folder of each garment already worn (repeat: --under L1 --under L2).",
+        ),
+    ] = None,
 ) -> None:
     """Cut the new garment out of a scan: align the body (dressed up to the layers under it) inside the scan (Eq. 5-6), segment the garment (template, offset, colour, graph cut), skin it and bring it to the rest pose."""
     from pipeline.garments.align import AlignError
@@ -33,7 +52,14 @@ def extract(
 
     _check_out_folder(out, "layer.json", LAYER_KIND, kind=LAYER_KIND)
     try:
-        doc = extract_garment_files(body, scan, garment.value, list(under or []), out, progress=lambda fraction, message: typer.echo(f"  {message}", err=True))
+        doc = extract_garment_files(
+            body,
+            scan,
+            garment.value,
+            list(under or []),
+            out,
+            progress=lambda fraction, message: typer.echo(f"  {message}", err=True),
+        )
     except (AlignError, NoNewGarment, ValueError, FileNotFoundError) as e:
         _fail(str(e), ExitCode.FAILED)
     except (FileExistsError, OSError) as e:
@@ -54,9 +80,19 @@ def extract(
 
 
 def dress(
-    body_dir: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="Body folder of the naked scan (`station fit`).")],
-    layer_dirs: Annotated[list[Path], typer.Argument(exists=True, file_okay=False, help="Layer folders (`station extract`), one per garment.")],
-    out: Annotated[Path, typer.Option(help="Character folder to write: character.npz, character.json, body.ply, layer_I_TYPE.ply, preview.png.")],
+    body_dir: Annotated[
+        Path, typer.Argument(exists=True, file_okay=False, help="Body folder of the naked scan (`station fit`).")
+    ],
+    layer_dirs: Annotated[
+        list[Path],
+        typer.Argument(exists=True, file_okay=False, help="Layer folders (`station extract`), one per garment."),
+    ],
+    out: Annotated[
+        Path,
+        typer.Option(
+            help="Character folder to write: character.npz, character.json, body.ply, layer_I_TYPE.ply, preview.png."
+        ),
+    ],
 ) -> None:
     """Stack garment layers on the rigged body, innermost first, pushing out whatever lies inside the body or a lower layer (Eq. 7)."""
     from station.cli import ExitCode, _check_out_folder, _fail
@@ -74,4 +110,6 @@ def dress(
             f"layer {r['index']} ({r['type']}): {r['moved']} vertices pushed out (at most {r['max_push_mm']:.1f} mm); "
             f"inside the body or a lower layer: {r['before']['inside']} before, {r['after']['inside']} after"
         )
-    typer.echo(f"dressed character written to {out}: {len(doc['layers'])} layer(s), {doc['penetrating_vertices']} penetrating vertices")
+    typer.echo(
+        f"dressed character written to {out}: {len(doc['layers'])} layer(s), {doc['penetrating_vertices']} penetrating vertices"
+    )

@@ -73,7 +73,10 @@ def _fusion_process(K, width, height, T, settings: dict, inbox, outbox, preview_
         def add(depth_path: str, color_path: str | None, angle: float) -> None:
             t0, c0 = time.perf_counter(), time.process_time()
             if fusion.wants_next():
-                depth, color = files.read_depth(Path(depth_path)), files.read_color(Path(color_path) if color_path else None)
+                depth, color = (
+                    files.read_depth(Path(depth_path)),
+                    files.read_color(Path(color_path) if color_path else None),
+                )
             else:
                 depth = color = None
             fusion.add(depth, color, angle)
@@ -161,7 +164,9 @@ class LiveFusion:
                 else:
                     os.environ["OMP_NUM_THREADS"] = saved
                 child_end.close()  # the child has its own copy now; ours would keep the pipe open
-        self._waiting: collections.deque = collections.deque()  # (t_host, depth link, colour link) without a settled angle
+        self._waiting: collections.deque = (
+            collections.deque()
+        )  # (t_host, depth link, colour link) without a settled angle
         self._sent_t: list[float] = []  # host times of the frames sent, in order
         self._live = None
         self._n = 0
@@ -273,7 +278,9 @@ class LiveFusion:
 
     # --- the end ----------------------------------------------------------------------------
 
-    def finish(self, manifest: dict, scan_path: Path, extra: dict | None = None, timeout: float = 300.0) -> tuple[dict, int]:
+    def finish(
+        self, manifest: dict, scan_path: Path, extra: dict | None = None, timeout: float = 300.0
+    ) -> tuple[dict, int]:
         """Write the Scan of the written rotation from the frames fused live and the manifest's
         final angles; returns (the Scan's metadata as :func:`pipeline.fusion.write_scan` wrote
         it, faces).  ``timeout``: host seconds from now; the deadline holds whatever the fusion
@@ -299,12 +306,22 @@ class LiveFusion:
             pending = [w for w in self._waiting if w[0] >= start]
             n_sent = len(self._sent_t)
             if not n_sent <= len(final) <= n_sent + len(pending):
-                raise LiveFusionError(f"the rotation keeps {len(final)} frames, the live fusion had {n_sent} + {len(pending)} waiting")
+                raise LiveFusionError(
+                    f"the rotation keeps {len(final)} frames, the live fusion had {n_sent} + {len(pending)} waiting"
+                )
             pending = pending[: len(final) - n_sent]
             t_live = (np.array(self._sent_t + [w[0] for w in pending]) - start) * scale
             if len(final) and np.max(np.abs(t_live - np.array([f["t"] for f in final]))) > 1e-3:
                 raise LiveFusionError("the live fusion's frames are not the rotation's (time stamps differ)")
-            self._inbox.put(("finish", [float(f["angle_deg"]) for f in final], [(d, c) for _, d, c in pending], str(scan_path), extra or {}))
+            self._inbox.put(
+                (
+                    "finish",
+                    [float(f["angle_deg"]) for f in final],
+                    [(d, c) for _, d, c in pending],
+                    str(scan_path),
+                    extra or {},
+                )
+            )
             with self._changed:
                 while self._result is None:
                     self._raise_if_failed()

@@ -36,8 +36,15 @@ def clip_summary(clip, motion, model) -> dict:
         "fps": clip.fps,
         "duration_s": clip.n_frames * clip.frame_time,
         "root_path_m": float(np.linalg.norm(step, axis=1).sum()),
-        "root_displacement_m": float(np.linalg.norm(motion.root_translation[-1, [0, 2]] - motion.root_translation[0, [0, 2]])),
-        "hip_height_m": {"min": float(hips.min()), "median": float(np.median(hips)), "max": float(hips.max()), "rest": float(J[pelvis, 1])},
+        "root_displacement_m": float(
+            np.linalg.norm(motion.root_translation[-1, [0, 2]] - motion.root_translation[0, [0, 2]])
+        ),
+        "hip_height_m": {
+            "min": float(hips.min()),
+            "median": float(np.median(hips)),
+            "max": float(hips.max()),
+            "rest": float(J[pelvis, 1]),
+        },
     }
 
 
@@ -62,8 +69,17 @@ def matched_summary(mapping) -> str:
 
 
 def mocap(
-    clip_path: Annotated[Path, typer.Argument(metavar="CLIP.bvh", exists=True, dir_okay=False, help="A BVH motion capture file.")],
-    mapping: Annotated[Optional[Path], typer.Option(exists=True, dir_okay=False, help='JSON {"source_joint": "body_joint" or null}, laid over the mapping found from the skeleton\'s structure and names.')] = None,
+    clip_path: Annotated[
+        Path, typer.Argument(metavar="CLIP.bvh", exists=True, dir_okay=False, help="A BVH motion capture file.")
+    ],
+    mapping: Annotated[
+        Optional[Path],
+        typer.Option(
+            exists=True,
+            dir_okay=False,
+            help='JSON {"source_joint": "body_joint" or null}, laid over the mapping found from the skeleton\'s structure and names.',
+        ),
+    ] = None,
     json_output: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of text.")] = False,
 ) -> None:
     """Read a BVH clip, say what it holds (joints and how each was matched: by the skeleton's structure, its name, or both; frames, rate, units, up axis) and retarget it onto the body model; exit 1 when it cannot drive a humanoid (the reason said)."""
@@ -85,9 +101,13 @@ def mocap(
         typer.echo(json.dumps({"ok": True, "clip": str(clip_path), **rep.to_dict(), "summary": summary}))
         return
 
-    per_joint = ", ".join(f"{n} on {k} joint{'s' if k > 1 else ''}" for n, k in reversed(summary["channels_per_joint"].items()))
+    per_joint = ", ".join(
+        f"{n} on {k} joint{'s' if k > 1 else ''}" for n, k in reversed(summary["channels_per_joint"].items())
+    )
     orders = ", ".join(f"{o} ({k})" for o, k in summary["rotation_orders"].items())
-    typer.echo(f"{clip_path}: {clip.n_joints} joints, {clip.n_frames} frames at {_fmt_rate(clip.fps)} fps ({summary['duration_s']:.2f} s)")
+    typer.echo(
+        f"{clip_path}: {clip.n_joints} joints, {clip.n_frames} frames at {_fmt_rate(clip.fps)} fps ({summary['duration_s']:.2f} s)"
+    )
     typer.echo(f"  channels: {clip.n_channels} ({per_joint}); rotation orders: {orders}")
     typer.echo(f"  units: {rep.unit_name}, {rep.unit_factor:.5g} m per file unit")
     typer.echo(f"  axes: up {rep.up}, front {rep.front} (converted to +Y up, +Z front)")
@@ -99,7 +119,9 @@ def mocap(
     width = max(len(s) for s, _, _ in rep.mapping)
     for s, t, how in rep.mapping:
         typer.echo(f"    {s:<{width}}  -> {t or '-':<12}  {how}")
-    typer.echo(f"  body joints driven: {len(rep.targets_driven)}; kept at rest: {len(rep.targets_at_rest)} ({', '.join(rep.targets_at_rest)})")
+    typer.echo(
+        f"  body joints driven: {len(rep.targets_driven)}; kept at rest: {len(rep.targets_at_rest)} ({', '.join(rep.targets_at_rest)})"
+    )
     hh = summary["hip_height_m"]
     typer.echo(
         f"  retargeted: leg {rep.leg_target_m:.3f} m on the body, {rep.leg_source_m:.3f} m in the clip (root motion scaled by {rep.scale:.3f}); "

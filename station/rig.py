@@ -38,7 +38,9 @@ def parse_camera_spec(spec: str) -> tuple[str, str | None, int]:
         return "virtual-board", None, 0
     if kind == "virtual":
         if not rest:
-            raise ValueError("--camera virtual needs a subject: virtual:SUBJECT_DIR[:LAYER] (make one with `station synth`)")
+            raise ValueError(
+                "--camera virtual needs a subject: virtual:SUBJECT_DIR[:LAYER] (make one with `station synth`)"
+            )
         path, layer = rest, 0
         head, sep, tail = rest.rpartition(":")
         if sep and tail.isdigit():
@@ -89,24 +91,32 @@ def subject_scene(subject_dir: str | Path, layer: int) -> "VirtualScene":
     return VirtualScene(meshes)
 
 
-def open_camera(spec: str, turntable: Turntable, simulator=None, time_scale: float = 1.0, fps: float = 30.0, seed: int = 0) -> Camera:
+def open_camera(
+    spec: str, turntable: Turntable, simulator=None, time_scale: float = 1.0, fps: float = 30.0, seed: int = 0
+) -> Camera:
     """A camera for ``spec`` (not yet opened).  A virtual camera follows the simulator's true platter
     angle when there is one, else the driver's angle at each frame's exposure time."""
     kind, arg, layer = parse_camera_spec(spec)
     if kind in ("virtual", "virtual-board"):
         from drivers.camera.virtual import CharucoTarget, VirtualCamera, VirtualScene
 
-        scene = VirtualScene([], board=CharucoTarget(BoardSpec())) if kind == "virtual-board" else subject_scene(arg, layer)
+        scene = (
+            VirtualScene([], board=CharucoTarget(BoardSpec())) if kind == "virtual-board" else subject_scene(arg, layer)
+        )
         if simulator is not None:
             angle = simulator.position_at
         else:
+
             def angle(t: float) -> float | None:
                 try:
                     return float(turntable.angle_at(t))
                 except ValueError:  # no status report after t yet: the camera waits for one
                     return None
+
         # The board needs anti-aliased colour for sub-pixel corners.
-        return VirtualCamera(scene, angle, fps=fps, time_scale=time_scale, seed=seed, supersample=3 if kind == "virtual-board" else 1)
+        return VirtualCamera(
+            scene, angle, fps=fps, time_scale=time_scale, seed=seed, supersample=3 if kind == "virtual-board" else 1
+        )
     try:
         from drivers.camera.oakd import OakD
     except ImportError as e:

@@ -19,9 +19,19 @@ from station.exit_codes import ExitCode, epilog
 from station.exit_codes import fail as _fail
 
 ConfigOpt = Annotated[Optional[Path], typer.Option("--config", help="TOML settings file (default: $LAYERSCAN_CONFIG).")]
-DataDirOpt = Annotated[Optional[Path], typer.Option(help="Data directory: database, queue, artifacts (default: ./data).")]
-DbOpt = Annotated[Optional[str], typer.Option(help="Metadata database URL (default: sqlite:///DATA_DIR/station.db; postgresql://... for PostgreSQL).")]
-QueueOpt = Annotated[Optional[str], typer.Option(help="Job queue URL (default: sqlite:///DATA_DIR/queue.db; redis://HOST:6379/0 for Redis).")]
+DataDirOpt = Annotated[
+    Optional[Path], typer.Option(help="Data directory: database, queue, artifacts (default: ./data).")
+]
+DbOpt = Annotated[
+    Optional[str],
+    typer.Option(
+        help="Metadata database URL (default: sqlite:///DATA_DIR/station.db; postgresql://... for PostgreSQL)."
+    ),
+]
+QueueOpt = Annotated[
+    Optional[str],
+    typer.Option(help="Job queue URL (default: sqlite:///DATA_DIR/queue.db; redis://HOST:6379/0 for Redis)."),
+]
 
 
 class Role(str, Enum):
@@ -49,11 +59,22 @@ def serve(
     queue_url: QueueOpt = None,
     host: Annotated[Optional[str], typer.Option(help="Address to listen on (default 127.0.0.1).")] = None,
     port: Annotated[Optional[int], typer.Option(help="Port to listen on (default 8470).")] = None,
-    camera: Annotated[Optional[str], typer.Option(help="virtual, virtual:SUBJECT_DIR or oakd[:ID] (default virtual).")] = None,
-    turntable: Annotated[Optional[str], typer.Option(help="simulated or the controller's serial PORT (default simulated).")] = None,
-    time_scale: Annotated[Optional[float], typer.Option(help="Turntable seconds per host second (simulated turntable only).")] = None,
+    camera: Annotated[
+        Optional[str], typer.Option(help="virtual, virtual:SUBJECT_DIR or oakd[:ID] (default virtual).")
+    ] = None,
+    turntable: Annotated[
+        Optional[str], typer.Option(help="simulated or the controller's serial PORT (default simulated).")
+    ] = None,
+    time_scale: Annotated[
+        Optional[float], typer.Option(help="Turntable seconds per host second (simulated turntable only).")
+    ] = None,
     fps: Annotated[Optional[float], typer.Option(help="Camera frames per turntable second.")] = None,
-    embedded_worker: Annotated[Optional[bool], typer.Option("--embedded-worker/--no-embedded-worker", help="Start a worker process with the daemon (default on).")] = None,
+    embedded_worker: Annotated[
+        Optional[bool],
+        typer.Option(
+            "--embedded-worker/--no-embedded-worker", help="Start a worker process with the daemon (default on)."
+        ),
+    ] = None,
 ) -> None:
     """Run the station daemon: the booth's devices, the REST API, and an embedded worker."""
     from station.service.daemon import AlreadyRunning, Station, serve as run
@@ -132,8 +153,15 @@ def _db(config, data_dir, database_url):
 @token_app.command("create")
 def token_create(
     name: Annotated[str, typer.Option(help="Who or what uses the token (e.g. 'booth console', 'asset sync').")],
-    role: Annotated[Role, typer.Option(help="operator (booth console), reviewer (segmentation review), asset (asset systems: downloads) or admin.")] = Role.operator,
-    expires_in_days: Annotated[Optional[float], typer.Option(help="Expire after this many days (default: never).")] = None,
+    role: Annotated[
+        Role,
+        typer.Option(
+            help="operator (booth console), reviewer (segmentation review), asset (asset systems: downloads) or admin."
+        ),
+    ] = Role.operator,
+    expires_in_days: Annotated[
+        Optional[float], typer.Option(help="Expire after this many days (default: never).")
+    ] = None,
     config: ConfigOpt = None,
     data_dir: DataDirOpt = None,
     database_url: DbOpt = None,
@@ -152,12 +180,21 @@ def token_create(
     db = _db(config, data_dir, database_url)
     try:
         with db.write() as s:
-            row, token = create_token(s, name, role, dt.timedelta(days=expires_in_days) if expires_in_days else None, created_by="station token create")
+            row, token = create_token(
+                s,
+                name,
+                role,
+                dt.timedelta(days=expires_in_days) if expires_in_days else None,
+                created_by="station token create",
+            )
             tid = row.id
     except ValueError as e:
         _fail(str(e), ExitCode.USAGE)
     typer.echo(token)
-    typer.secho(f"token {tid} ({role}, {name!r}) created; it is shown only now: send it as 'Authorization: Bearer <token>'", err=True)
+    typer.secho(
+        f"token {tid} ({role}, {name!r}) created; it is shown only now: send it as 'Authorization: Bearer <token>'",
+        err=True,
+    )
 
 
 @token_app.command("list")
@@ -170,7 +207,11 @@ def token_list(config: ConfigOpt = None, data_dir: DataDirOpt = None, database_u
     db = _db(config, data_dir, database_url)
     with db.read() as s:
         for t in s.scalars(sa.select(ApiToken).order_by(ApiToken.id)):
-            state = "revoked" if t.revoked_at else ("expires " + t.expires_at.isoformat(timespec="minutes") if t.expires_at else "active")
+            state = (
+                "revoked"
+                if t.revoked_at
+                else ("expires " + t.expires_at.isoformat(timespec="minutes") if t.expires_at else "active")
+            )
             typer.echo(f"{t.id:4d}  lsk_{t.prefix}_...  {t.role:8s}  {state:24s}  {t.name}")
 
 
@@ -198,8 +239,14 @@ def register(app: typer.Typer) -> None:
     app.add_typer(token_app, name="token")
 
 
-app = typer.Typer(name="station", no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False, epilog=epilog(),
-                  context_settings={"help_option_names": ["-h", "--help"]})
+app = typer.Typer(
+    name="station",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    epilog=epilog(),
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
 register(app)
 
 if __name__ == "__main__":

@@ -18,8 +18,7 @@ import typer
 from station.exit_codes import ExitCode, device_code
 from station.exit_codes import fail as _fail
 
-app = typer.Typer(name="turntable", help="Set up the turntable's GRBL controller.",
-                  no_args_is_help=True)
+app = typer.Typer(name="turntable", help="Set up the turntable's GRBL controller.", no_args_is_help=True)
 
 CAPTURE_SECONDS = 30.0  # the turn `station capture` makes by default (controller seconds)
 
@@ -39,8 +38,7 @@ def _show(limits, title: str) -> None:
         typer.secho(f"  warning: {warning}", fg=typer.colors.YELLOW)
 
 
-def _wanted(steps: float | None, rate: float | None, accel: float | None,
-            homing: str | None) -> dict[int, float]:
+def _wanted(steps: float | None, rate: float | None, accel: float | None, homing: str | None) -> dict[int, float]:
     """The settings the options ask for ($N -> value), each checked as GRBL would store it."""
     from drivers.turntable.grbl import check_setting
 
@@ -54,10 +52,27 @@ def _wanted(steps: float | None, rate: float | None, accel: float | None,
 @app.command()
 def configure(
     port: Annotated[str, typer.Argument(help="The controller's serial port (e.g. /dev/ttyACM0 or a pty).")],
-    steps_per_degree: Annotated[Optional[float], typer.Option("--steps-per-degree", help="$100: motor steps per degree of platter (microsteps x gearing / 360).")] = None,
-    max_rate: Annotated[Optional[float], typer.Option("--max-rate", help="$110: top speed, degrees per minute.")] = None,
-    acceleration: Annotated[Optional[float], typer.Option("--acceleration", help="$120: acceleration, degrees per second squared.")] = None,
-    homing: Annotated[Optional[str], typer.Option("--homing", metavar="<on|off>", parser=_on_off, help="$22: on (needs an index switch; the controller is locked at power-up until homed) or off.")] = None,
+    steps_per_degree: Annotated[
+        Optional[float],
+        typer.Option(
+            "--steps-per-degree", help="$100: motor steps per degree of platter (microsteps x gearing / 360)."
+        ),
+    ] = None,
+    max_rate: Annotated[
+        Optional[float], typer.Option("--max-rate", help="$110: top speed, degrees per minute.")
+    ] = None,
+    acceleration: Annotated[
+        Optional[float], typer.Option("--acceleration", help="$120: acceleration, degrees per second squared.")
+    ] = None,
+    homing: Annotated[
+        Optional[str],
+        typer.Option(
+            "--homing",
+            metavar="<on|off>",
+            parser=_on_off,
+            help="$22: on (needs an index switch; the controller is locked at power-up until homed) or off.",
+        ),
+    ] = None,
     yes: Annotated[bool, typer.Option("--yes", help="Write without asking.")] = False,
 ) -> None:
     """Show the controller's platter settings and what they allow; with options, write new ones (asks first) and read them back."""
@@ -78,11 +93,15 @@ def configure(
             return
         typer.echo("changes:")
         for number, value in changes.items():
-            typer.echo(f"  {format_setting(number, settings.get(number, float('nan')))} -> {format_setting(number, value)}")
+            typer.echo(
+                f"  {format_setting(number, settings.get(number, float('nan')))} -> {format_setting(number, value)}"
+            )
         _show(PlatterLimits.from_settings({**settings, **changes}), "after:")
         if not yes:
             if not sys.stdin.isatty():
-                _fail("not asking without a terminal: run it in one, or pass --yes to write the settings", ExitCode.USAGE)
+                _fail(
+                    "not asking without a terminal: run it in one, or pass --yes to write the settings", ExitCode.USAGE
+                )
             if not typer.confirm(f"write {len(changes)} setting(s) to the controller on {port}?", default=False):
                 _fail("nothing written", ExitCode.FAILED)
         back = table.write_settings(changes)

@@ -19,9 +19,19 @@ import pytest
 from turntable_controllers import controller, grbl_build  # noqa: F401 (fixtures for the turntable modules)
 
 UNIT = {
-    "test_body_model", "test_cli_exit_codes", "test_cli_help", "test_gltf_export", "test_measure",
-    "test_mocap", "test_mocap_mapping", "test_oakd", "test_packaging", "test_service_units",
-    "test_synth", "test_turntable_protocol", "test_web_unit",
+    "test_body_model",
+    "test_cli_exit_codes",
+    "test_cli_help",
+    "test_gltf_export",
+    "test_measure",
+    "test_mocap",
+    "test_mocap_mapping",
+    "test_oakd",
+    "test_packaging",
+    "test_service_units",
+    "test_synth",
+    "test_turntable_protocol",
+    "test_web_unit",
 }
 E2E_PREFIXES = ("test_service_", "test_web_", "test_container", "test_busy_host")
 

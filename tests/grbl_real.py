@@ -54,9 +54,7 @@ BANNER = b"Grbl 1.1h ['$' for help]"
 #: Our host-side repair, compiled into grbl-sim's simulator (not into the firmware).
 SREG_WATCHDOG = Path(__file__).resolve().parent / "grbl_host" / "sreg_watchdog.c"
 #: Where it hooks in: grbl-sim's simulator.c, before the emulated timers run each tick.
-_TICK_HOOK = ("simulator.c", "  timer_interrupts();\n",
-              "  layerscan_sreg_watchdog();\n  timer_interrupts();\n")
-
+_TICK_HOOK = ("simulator.c", "  timer_interrupts();\n", "  layerscan_sreg_watchdog();\n  timer_interrupts();\n")
 
 
 class BuildUnavailable(RuntimeError):
@@ -85,8 +83,10 @@ def _hook_sreg_watchdog(sim_dir: Path) -> None:
     path = sim_dir / name
     text = path.read_text()
     if text.count(anchor) != 1:
-        raise RuntimeError(f"grbl-sim's {name} no longer has one {anchor.strip()!r} to hook the "
-                           f"SREG watchdog in: update tests/grbl_real.py for this grbl-sim")
+        raise RuntimeError(
+            f"grbl-sim's {name} no longer has one {anchor.strip()!r} to hook the "
+            f"SREG watchdog in: update tests/grbl_real.py for this grbl-sim"
+        )
     shutil.copy(SREG_WATCHDOG, sim_dir / SREG_WATCHDOG.name)
     path.write_text(f'#include "{SREG_WATCHDOG.name}"\n' + text.replace(anchor, hooked))
 
@@ -120,15 +120,27 @@ def build(source: Path = SOURCE, cache_root: Path | None = None) -> tuple[Path, 
         steps = [
             # -fcommon: newer gcc refuses grbl-sim's duplicate globals otherwise.
             (["make", "main", "FLAGS=-g -O2 -fcommon"], copy / "grbl" / "grbl-sim"),
-            (["gcc", "-shared", "-fPIC", "-O2", "-o", str(copy / "fasttty.so"),
-              str(copy / "host-shim" / "fasttty.c"), "-ldl"], copy),
+            (
+                [
+                    "gcc",
+                    "-shared",
+                    "-fPIC",
+                    "-O2",
+                    "-o",
+                    str(copy / "fasttty.so"),
+                    str(copy / "host-shim" / "fasttty.c"),
+                    "-ldl",
+                ],
+                copy,
+            ),
         ]
         for argv, cwd in steps:
             r = subprocess.run(argv, cwd=cwd, capture_output=True, text=True)
             if r.returncode != 0:
                 shutil.rmtree(work, ignore_errors=True)
-                raise RuntimeError(f"building grbl-sim failed ({' '.join(argv)}):\n{r.stdout[-3000:]}"
-                                   f"\n{r.stderr[-3000:]}")
+                raise RuntimeError(
+                    f"building grbl-sim failed ({' '.join(argv)}):\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
+                )
         shutil.rmtree(root, ignore_errors=True)
         copy.rename(root)
         shutil.rmtree(work, ignore_errors=True)
@@ -154,15 +166,22 @@ class GrblSim:
     ``transcript_limit``: chunks kept (oldest dropped first).
     """
 
-    def __init__(self, exe: Path, shim: Path | None, workdir: Path, *, link: Path | None = None,
-                 keep_eeprom: bool = False, time_factor: float = 1.0,
-                 transcript_limit: int = 50_000):
+    def __init__(
+        self,
+        exe: Path,
+        shim: Path | None,
+        workdir: Path,
+        *,
+        link: Path | None = None,
+        keep_eeprom: bool = False,
+        time_factor: float = 1.0,
+        transcript_limit: int = 50_000,
+    ):
         self.exe, self.shim, self.workdir = Path(exe), shim, Path(workdir)
         self.link = Path(link) if link is not None else None
         self.keep_eeprom = keep_eeprom
         self.time_factor = time_factor
-        self._chunks: collections.deque[tuple[float, str, bytes]] = collections.deque(
-            maxlen=transcript_limit)
+        self._chunks: collections.deque[tuple[float, str, bytes]] = collections.deque(maxlen=transcript_limit)
         self._lock = threading.Lock()
         self._corruptions: collections.deque[str] = collections.deque()
         self.corrupted = 0  # status lines damaged so far
@@ -190,10 +209,16 @@ class GrblSim:
         child_master, child_slave = os.openpty()
         tty.setraw(child_slave)
         self._child_master = child_master
-        self._proc = subprocess.Popen(self._argv(), stdin=child_slave, stdout=child_slave,
-                                      stderr=subprocess.DEVNULL, cwd=self.workdir,
-                                      env=self._env(), start_new_session=True,
-                                      preexec_fn=_one_cpu)
+        self._proc = subprocess.Popen(
+            self._argv(),
+            stdin=child_slave,
+            stdout=child_slave,
+            stderr=subprocess.DEVNULL,
+            cwd=self.workdir,
+            env=self._env(),
+            start_new_session=True,
+            preexec_fn=_one_cpu,
+        )
         os.close(child_slave)
         self._wake_r, self._wake_w = os.pipe()
         self._t0 = time.monotonic()
@@ -210,8 +235,7 @@ class GrblSim:
         while BANNER not in self.received():
             if self._proc.poll() is not None or time.monotonic() > deadline:
                 self.stop()
-                raise RuntimeError(f"grbl-sim printed no banner within {timeout:.0f} s:\n"
-                                   + self.transcript())
+                raise RuntimeError(f"grbl-sim printed no banner within {timeout:.0f} s:\n" + self.transcript())
             time.sleep(0.02)
         return self
 
@@ -229,8 +253,7 @@ class GrblSim:
                 self._proc.wait()
         if self._thread is not None:
             self._thread.join(timeout=5)
-        for fd in (self._client_master, self._client_slave, self._child_master, self._wake_r,
-                   self._wake_w):
+        for fd in (self._client_master, self._client_slave, self._child_master, self._wake_r, self._wake_w):
             if fd >= 0:
                 os.close(fd)
         self._client_master = self._client_slave = self._child_master = -1
@@ -297,8 +320,7 @@ class GrblSim:
     def _serve(self) -> None:
         pending = b""  # firmware output short of a line end
         while self._running:
-            r, _, _ = select.select([self._client_master, self._child_master, self._wake_r], [], [],
-                                    0.05)
+            r, _, _ = select.select([self._client_master, self._child_master, self._wake_r], [], [], 0.05)
             if self._client_master in r:
                 try:
                     data = os.read(self._client_master, 4096)
@@ -347,14 +369,20 @@ class GrblSim:
 def _cli(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m tests.grbl_real",
-        description="Serve the real GRBL 1.1h firmware (grbl-sim) on a pseudo-terminal until stopped.")
+        description="Serve the real GRBL 1.1h firmware (grbl-sim) on a pseudo-terminal until stopped.",
+    )
     parser.add_argument("--link", required=True, type=Path, help="symlink to create for the port")
-    parser.add_argument("--workdir", type=Path,
-                        help="working folder (EEPROM.DAT); default: a fresh temporary one")
-    parser.add_argument("--keep-eeprom", action="store_true",
-                        help="keep the settings saved in WORKDIR/EEPROM.DAT (default: factory)")
-    parser.add_argument("--set", action="append", default=[], metavar="N=V",
-                        help="write setting $N=V after boot (repeatable), e.g. --set 110=1440")
+    parser.add_argument("--workdir", type=Path, help="working folder (EEPROM.DAT); default: a fresh temporary one")
+    parser.add_argument(
+        "--keep-eeprom", action="store_true", help="keep the settings saved in WORKDIR/EEPROM.DAT (default: factory)"
+    )
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="N=V",
+        help="write setting $N=V after boot (repeatable), e.g. --set 110=1440",
+    )
     parser.add_argument("--time-factor", type=float, default=1.0, help="grbl-sim's -t clock factor")
     parser.add_argument("--transcript", type=Path, help="write the bridge transcript here on exit")
     args = parser.parse_args(argv)
@@ -363,13 +391,13 @@ def _cli(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, lambda *_: stop.set())
-    sim = GrblSim(exe, shim, workdir, link=args.link, keep_eeprom=args.keep_eeprom,
-                  time_factor=args.time_factor).start()
+    sim = GrblSim(
+        exe, shim, workdir, link=args.link, keep_eeprom=args.keep_eeprom, time_factor=args.time_factor
+    ).start()
     try:
         for item in args.set:
             _write_setting(sim, item)
-        print(f"GRBL 1.1h (grbl-sim) at {sim.port} (working folder {workdir}); Ctrl-C to stop",
-              flush=True)
+        print(f"GRBL 1.1h (grbl-sim) at {sim.port} (working folder {workdir}); Ctrl-C to stop", flush=True)
         while not stop.wait(0.5) and sim.alive:
             pass
     finally:

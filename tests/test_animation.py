@@ -46,12 +46,20 @@ from pipeline.synth.subject import make_subject
 
 ROOT = Path(__file__).resolve().parents[1]
 MOCAP = ROOT.parent / "shared" / "data" / "mocap"
-CLIPS = {"walk": MOCAP / "games105_walk60.bvh", "mixamo": MOCAP / "games105_mixamo_motion.bvh", "cmu": MOCAP / "cmu_01_01.bvh"}
+CLIPS = {
+    "walk": MOCAP / "games105_walk60.bvh",
+    "mixamo": MOCAP / "games105_mixamo_motion.bvh",
+    "cmu": MOCAP / "cmu_01_01.bvh",
+}
 _spec = importlib.util.spec_from_file_location("gltf_check", ROOT / "tools" / "gltf_check.py")
 gltf_check = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(gltf_check)
-needs_node = pytest.mark.skipif(shutil.which("node") is None, reason="node is not installed: the Khronos glTF-Validator runs on node")
-needs_blender = pytest.mark.skipif(shutil.which("blender") is None, reason="blender is not installed (apt-get install -y blender python3-numpy)")
+needs_node = pytest.mark.skipif(
+    shutil.which("node") is None, reason="node is not installed: the Khronos glTF-Validator runs on node"
+)
+needs_blender = pytest.mark.skipif(
+    shutil.which("blender") is None, reason="blender is not installed (apt-get install -y blender python3-numpy)"
+)
 QUICK = {"warmup": 0.5, "settle": 0.25}
 
 
@@ -89,7 +97,10 @@ def clip(motions, key, seconds, start=0.0):
 def walk(character, model, rig, motions):
     """Two seconds of the walk in each mode."""
     poses, root = clip(motions, "walk", 2.0)
-    return {mode: animate(character, poses, root, mode=mode, model=model, rig=rig, **QUICK) for mode in ("lbs", "physics", "blend")}
+    return {
+        mode: animate(character, poses, root, mode=mode, model=model, rig=rig, **QUICK)
+        for mode in ("lbs", "physics", "blend")
+    }
 
 
 # ---- the character and its folder ---------------------------------------------------------------
@@ -155,7 +166,9 @@ def test_garment_weights_follow_the_body_and_do_not_split_the_skirt(character, m
 
     for L, gw in zip(character.layers, rig.layer_weights):
         assert np.all(gw.weights >= 0) and np.allclose(gw.weights.sum(1), 1.0)
-        change = 0.5 * np.abs(dense_weights(gw.indices, gw.weights, J) - gw.raw).sum(1)  # 0 = the body's weights, 1 = none of them
+        change = 0.5 * np.abs(dense_weights(gw.indices, gw.weights, J) - gw.raw).sum(
+            1
+        )  # 0 = the body's weights, 1 = none of them
         if L.type in ("tshirt", "trousers"):  # lying on the body: they keep the body's weights
             assert change.mean() < 0.15, L.type
         else:  # hanging away from it (skirt, coat): re-solved across the cloth
@@ -164,7 +177,9 @@ def test_garment_weights_follow_the_body_and_do_not_split_the_skirt(character, m
     L = character.layers[skirt]
     raw_jump = _max_jump(rig.layer_weights[skirt].raw, None, L.faces, L.free, J)
     smooth_jump = _max_jump(rig.layer_weights[skirt].indices, rig.layer_weights[skirt].weights, L.faces, L.free, J)
-    print(f"\nskirt free part, largest weight change across an edge: closest point {raw_jump:.2f}, smoothed {smooth_jump:.2f}")
+    print(
+        f"\nskirt free part, largest weight change across an edge: closest point {raw_jump:.2f}, smoothed {smooth_jump:.2f}"
+    )
     assert raw_jump > 0.5 and smooth_jump < 0.5 * raw_jump
 
     # In a stride, skinning with the raw weights tears the skirt between the legs much more.
@@ -175,12 +190,17 @@ def test_garment_weights_follow_the_body_and_do_not_split_the_skirt(character, m
     A = skinning_matrices(model, character, stride, np.zeros((1, 3)))[0]
     rest_len = None
     strains = {}
-    for name, (idx, w) in {"raw": _sparse(rig.layer_weights[skirt].raw), "smooth": (rig.layer_weights[skirt].indices, rig.layer_weights[skirt].weights)}.items():
+    for name, (idx, w) in {
+        "raw": _sparse(rig.layer_weights[skirt].raw),
+        "smooth": (rig.layer_weights[skirt].indices, rig.layer_weights[skirt].weights),
+    }.items():
         x = skin_vertices(L.vertices, idx, w, A)
         e = edges_of(L.faces)
         rest_len = np.linalg.norm(L.vertices[e[:, 0]] - L.vertices[e[:, 1]], axis=1)
         strains[name] = float((np.abs(np.linalg.norm(x[e[:, 0]] - x[e[:, 1]], axis=1) - rest_len) / rest_len).max())
-    print(f"skirt in a stride, max edge strain under LBS: closest point {strains['raw']:.2f}, smoothed {strains['smooth']:.2f}")
+    print(
+        f"skirt in a stride, max edge strain under LBS: closest point {strains['raw']:.2f}, smoothed {strains['smooth']:.2f}"
+    )
     assert strains["smooth"] < 0.7 * strains["raw"]
 
 
@@ -236,7 +256,9 @@ def test_a_lower_layer_turning_over_does_not_throw_the_layer_above_through_it():
     X = np.concatenate([lower, upper])
     sim.set_state(X)
     sim._detect(1.0, 0.0, margin=sim.max_depth)
-    over = np.flatnonzero(sim.layer_face.numpy().reshape(sim.n, sim.slots)[len(P):, 0] >= 0) + len(P)  # not over the hem
+    over = np.flatnonzero(sim.layer_face.numpy().reshape(sim.n, sim.slots)[len(P) :, 0] >= 0) + len(
+        P
+    )  # not over the hem
     assert len(over) > 0.5 * len(P)
     turned = X.copy()
     turned[: len(P), 0] *= -1.0  # the lower layer mirrored in its plane: the same sheet, facing down
@@ -247,11 +269,11 @@ def test_a_lower_layer_turning_over_does_not_throw_the_layer_above_through_it():
     assert np.abs(y[over] - turned[over]).max() < 1e-6
     # Found behind it, a particle is pushed out, as deep as it was found.
     behind = X.copy()
-    behind[len(P):, 1] = P[:, 1] - 0.02
+    behind[len(P) :, 1] = P[:, 1] - 0.02
     sim.set_state(behind)
     sim._detect(1.0, 0.0, margin=sim.max_depth)
     sim._collide(1.0, 1.0, sim.no_friction)
-    over = np.flatnonzero(sim.layer_face.numpy().reshape(sim.n, sim.slots)[len(P):, 0] >= 0) + len(P)
+    over = np.flatnonzero(sim.layer_face.numpy().reshape(sim.n, sim.slots)[len(P) :, 0] >= 0) + len(P)
     assert len(over) > 0.5 * len(P) and np.allclose(sim.positions()[over, 1], P[0, 1] + 0.005, atol=1e-4)
 
 
@@ -268,10 +290,18 @@ def test_clean_up_pushes_every_layer_out_of_the_body_and_the_layers_below():
     sim.set_body(box.vertices)
     y = sim.project(np.concatenate([lower, upper]), relax=2)
     lo, up = y[sim.layer_slice(0)], y[sim.layer_slice(1)]
-    inside = (np.abs(P[:, 0]) < 0.19) & (np.abs(P[:, 2]) < 0.19)  # the edge's vertices are past the lower sheet's hem, over the box only
-    assert lo[:, 1].min() > 0.1 + 0.002 - 1e-4 and up[:, 1].min() > 0.1 + 0.004 - 1e-4  # out of the body by their thickness
-    assert (up[inside, 1] - lo[inside, 1]).min() > 0.004 - 1e-4 and up[0, 1] > 0.104 - 1e-4  # over the lower sheet; the driven corner out of the body
-    assert np.abs(y[:, [0, 2]] - np.concatenate([lower, upper])[:, [0, 2]]).max() < 0.003  # pushed straight out, not sideways
+    inside = (np.abs(P[:, 0]) < 0.19) & (
+        np.abs(P[:, 2]) < 0.19
+    )  # the edge's vertices are past the lower sheet's hem, over the box only
+    assert (
+        lo[:, 1].min() > 0.1 + 0.002 - 1e-4 and up[:, 1].min() > 0.1 + 0.004 - 1e-4
+    )  # out of the body by their thickness
+    assert (up[inside, 1] - lo[inside, 1]).min() > 0.004 - 1e-4 and up[
+        0, 1
+    ] > 0.104 - 1e-4  # over the lower sheet; the driven corner out of the body
+    assert (
+        np.abs(y[:, [0, 2]] - np.concatenate([lower, upper])[:, [0, 2]]).max() < 0.003
+    )  # pushed straight out, not sideways
     assert (sim.body_face.numpy()[sim.layer_slice(0)] >= 0).all()  # contacts kept for the next step
     with pytest.raises(ValueError, match="clean-up"):
         sim.project(y, omega=2.0)
@@ -282,7 +312,10 @@ def test_a_driven_particle_holds_the_layer_below_in():
     box, P, F, _ = _box_and_cloth(0.0)
     box.apply_translation([0.0, -1.0, 0.0])  # the body, far below
     band = P + np.array([0.0, 0.002, 0.0])  # 2 mm over the shirt, 5 mm thick
-    specs = [LayerSpec(P, F, 0.002, ClothParams(friction=0.0)), LayerSpec(band, F, 0.005, ClothParams(friction=0.0), pinned=np.ones(len(P), bool))]
+    specs = [
+        LayerSpec(P, F, 0.002, ClothParams(friction=0.0)),
+        LayerSpec(band, F, 0.005, ClothParams(friction=0.0), pinned=np.ones(len(P), bool)),
+    ]
     sim = ClothSim(specs, box.faces, box.vertices, SimSettings())
     sim.set_state(np.concatenate([P, band]))
     sim._detect(1.0, 0.0)
@@ -298,13 +331,15 @@ def test_a_driven_particle_holds_the_layer_below_in():
     # by at most its shortfall (3 mm); the exact split (shortfall / share) threw it 6 cm per contact.
     v = len(P) // 2 + 8
     tris = [t for t in F if v in t][:3]
-    over = np.array([0.05 * P[v] + 0.475 * (P[t[t != v][0]] + P[t[t != v][1]]) for t in tris]) + np.array([0.0, 0.002, 0.0])
+    over = np.array([0.05 * P[v] + 0.475 * (P[t[t != v][0]] + P[t[t != v][1]]) for t in tris]) + np.array(
+        [0.0, 0.002, 0.0]
+    )
     specs = [LayerSpec(P, F, 0.002, ClothParams(friction=0.0), pinned=np.arange(len(P)) != v),
              LayerSpec(over, np.array([[0, 1, 2]]), 0.005, ClothParams(friction=0.0), pinned=np.ones(3, bool))]  # fmt: skip
     sim = ClothSim(specs, box.faces, box.vertices, SimSettings())
     sim.set_state(np.concatenate([P, over]))
     sim._detect(1.0, 0.0)
-    assert (sim.layer_face.numpy().reshape(sim.n, sim.slots)[len(P):, 0] >= 0).all()
+    assert (sim.layer_face.numpy().reshape(sim.n, sim.slots)[len(P) :, 0] >= 0).all()
     wp.copy(sim.x_prev, sim.x)
     sim._collide(1.0, 1.0, sim.no_friction)
     moved = np.linalg.norm(sim.positions()[sim.layer_slice(0)] - P, axis=1)
@@ -316,7 +351,9 @@ def test_colour_launches_equal_the_single_cpu_launch():
     box, P, F, _ = _box_and_cloth(10.0)
     out = []
     for colours in (False, True):
-        sim = ClothSim([LayerSpec(P, F, 0.002, ClothParams())], box.faces, box.vertices, SimSettings(colour_launches=colours))
+        sim = ClothSim(
+            [LayerSpec(P, F, 0.002, ClothParams())], box.faces, box.vertices, SimSettings(colour_launches=colours)
+        )
         sim.set_body(box.vertices)
         for _ in range(3):
             sim.step(box.vertices)
@@ -379,7 +416,9 @@ def test_tethers_are_the_shortest_rest_paths_to_the_driven_particles():
     column = np.flatnonzero(np.isclose(P[particles, 0], 0.0))
     np.testing.assert_allclose(lengths[column], 1.0 - P[particles[column], 1], rtol=1e-9)
     np.testing.assert_allclose(P[anchors[column], 0], 0.0)
-    assert (lengths >= np.linalg.norm(P[particles] - P[anchors], axis=1) - 1e-12).all()  # a path is never shorter than the chord
+    assert (
+        lengths >= np.linalg.norm(P[particles] - P[anchors], axis=1) - 1e-12
+    ).all()  # a path is never shorter than the chord
     none = tethers(P, edges_of(F), np.zeros(len(P), bool))
     assert all(len(t) == 0 for t in none)
 
@@ -406,7 +445,9 @@ def test_tethers_keep_a_hanging_strip_from_sagging_past_its_rest_length():
             gap = np.linalg.norm(x[sim.tether_particles] - x[sim.tether_anchors], axis=1)
             assert (gap <= sim.tether_lengths + 1e-4).all()
     length = 1.0 - P[:, 1].min()
-    print(f"\nhanging strip, lowest point sags: {1000 * drop[None]:.1f} mm untethered, {1000 * drop[0.0]:.1f} mm tethered (length {1000 * length:.0f} mm)")
+    print(
+        f"\nhanging strip, lowest point sags: {1000 * drop[None]:.1f} mm untethered, {1000 * drop[0.0]:.1f} mm tethered (length {1000 * length:.0f} mm)"
+    )
     assert drop[None] > 0.02 * length and drop[0.0] < 0.005 * length  # measured 15.9 mm (2.7 %) and 0
 
 
@@ -415,13 +456,20 @@ def test_layers_hang_on_a_still_body_without_crossing(character):
     the t-shirt (inner layers push outer ones) and both outside the body."""
     b = character.body
     layers = [character.layers[0], character.layers[3]]
-    sim = ClothSim([LayerSpec(L.vertices, L.faces, L.thickness, cloth_params(L.type)) for L in layers], b.faces, b.vertices, SimSettings())
+    sim = ClothSim(
+        [LayerSpec(L.vertices, L.faces, L.thickness, cloth_params(L.type)) for L in layers],
+        b.faces,
+        b.vertices,
+        SimSettings(),
+    )
     sim.set_body(b.vertices)
     for _ in range(15):
         sim.step(b.vertices)
     x = sim.positions()
     tshirt, coat = x[sim.layer_slice(0)], x[sim.layer_slice(1)]
-    assert (Surface(b.vertices, b.faces, closed=True).clearance(np.concatenate([tshirt, coat])).distance < 0).mean() < 0.002
+    assert (
+        Surface(b.vertices, b.faces, closed=True).clearance(np.concatenate([tshirt, coat])).distance < 0
+    ).mean() < 0.002
     c = Surface(tshirt, layers[0].faces).clearance(coat)
     assert (c.covered & (c.distance < 0)).mean() < 0.002
     d = x - np.concatenate([L.vertices for L in layers])
@@ -466,7 +514,9 @@ def test_paper_weights_are_per_part_and_smooth_weights_have_no_seam(character, r
     d = rig.layer_weights[2].distance
     wp = paper_weights("skirt", skirt.free, d)
     assert len(np.unique(wp)) == 2 and wp[skirt.free].mean() > wp[~skirt.free].mean()
-    assert len(np.unique(paper_weights("coat", coat.free, rig.layer_weights[3].distance))) == 1  # one part: the paper splits skirts and dresses
+    assert (
+        len(np.unique(paper_weights("coat", coat.free, rig.layer_weights[3].distance))) == 1
+    )  # one part: the paper splits skirts and dresses
     ws = smooth_weights(d, skirt.faces, skirt.vertices)
     e = edges_of(skirt.faces)
     length = np.linalg.norm(skirt.vertices[e[:, 0]] - skirt.vertices[e[:, 1]], axis=1)
@@ -501,13 +551,18 @@ def test_physics_drops_the_coat_lbs_stretches_the_skirt_blend_avoids_both(walk):
     assert m["penetrating_fraction_max"] <= 0.005  # the issue's target; measured 0.03%
     assert lbs.info["metrics"]["penetrating_fraction_max"] > 20 * m["penetrating_fraction_max"]
     assert skirt_lbs > 0.1 and seam_lbs > 0.05 and seam_blend < 10 * seam_lbs
-    legs_lbs, legs_blend = _layer(lbs, "skirt")["between_legs_strain_max"], _layer(bl, "skirt")["between_legs_strain_max"]
+    legs_lbs, legs_blend = (
+        _layer(lbs, "skirt")["between_legs_strain_max"],
+        _layer(bl, "skirt")["between_legs_strain_max"],
+    )
     print(f"  skirt between the legs, largest edge strain: lbs {legs_lbs:.3f}, blend {legs_blend:.3f}")
     # On the walk the legs part little and skinning stretches the skirt there little too: the blend
     # is not below it yet (0.094 / 0.075 here, 0.071 / 0.066 on the bench's 3 s; README, Known gaps),
     # but no longer far above it (0.216 on the bench's walk before the tethers and the warm-up's speed).
     assert legs_blend < 1.5 * legs_lbs
-    assert skirt_blend < 1.0  # no exploding edge (measured 0.57; 3.5 on the bench's 10 s, was 9.9 before the lower-layer contact fix)
+    assert (
+        skirt_blend < 1.0
+    )  # no exploding edge (measured 0.57; 3.5 on the bench's 10 s, was 9.9 before the lower-layer contact fix)
 
 
 @pytest.mark.parametrize("key, start", [("mixamo", 1.0), ("cmu", 4.0)])
@@ -515,7 +570,10 @@ def test_blend_on_the_other_clips(character, model, rig, motions, key, start):
     poses, root = clip(motions, key, 1.0, start)
     a = animate(character, poses, root, mode="blend", model=model, rig=rig, **QUICK)
     lbs = animate(character, poses, root, mode="lbs", model=model, rig=rig, **QUICK)
-    legs_lbs, legs_blend = _layer(lbs, "skirt")["between_legs_strain_max"], _layer(a, "skirt")["between_legs_strain_max"]
+    legs_lbs, legs_blend = (
+        _layer(lbs, "skirt")["between_legs_strain_max"],
+        _layer(a, "skirt")["between_legs_strain_max"],
+    )
     print(f"\n{key}: skirt between the legs, largest edge strain: lbs {legs_lbs:.3f}, blend {legs_blend:.3f}")
     if key == "cmu":  # a stride: skinning splits the skirt (0.187 here), the blend does not (0.091)
         assert legs_blend < 0.7 * legs_lbs
@@ -537,7 +595,9 @@ def test_quality_meter_agrees_with_trimesh(walk, character):
     f = a.n_frames // 2
     body = a.body_positions(f)
     X = np.concatenate([L.positions[f] for L in a.layers]).astype(np.float64)
-    q = QualityMeter(a.body_faces, [(L.vertices, L.faces) for L in character.layers]).measure(body, [L.positions[f].astype(np.float64) for L in a.layers])
+    q = QualityMeter(a.body_faces, [(L.vertices, L.faces) for L in character.layers]).measure(
+        body, [L.positions[f].astype(np.float64) for L in a.layers]
+    )
     inside = trimesh.Trimesh(body, a.body_faces, process=False).contains(X)
     assert inside.sum() > 20  # skinning alone does put cloth inside the body
     assert (inside == q["inside_raw"]).mean() > 0.999
@@ -579,15 +639,23 @@ def test_quality_meter_is_not_fooled_by_a_sharp_fold():
     probe = surface.clearance(np.array([ridge + [0.0, 0.002, 0.0]]))  # which face open3d reports on the ridge
     import open3d as o3d
 
-    t = int(surface._scene.compute_closest_points(o3d.core.Tensor(np.array([ridge + [0.0, 0.002, 0.0]], np.float32)))["primitive_ids"].numpy()[0])
+    t = int(
+        surface._scene.compute_closest_points(o3d.core.Tensor(np.array([ridge + [0.0, 0.002, 0.0]], np.float32)))[
+            "primitive_ids"
+        ].numpy()[0]
+    )
     other = fn[(t + 2) % 4]  # a face of the other side
     front = ridge + 0.002 * other  # in front of the ridge, along the other face's normal: in its normal cone
     assert probe.covered[0] and surface.clearance(front[None]).distance[0] < 0  # the face-normal sign says behind
     behind = ridge - np.array([0.0, 0.004, 0.0])  # inside the tent
-    body, body_faces = np.array([[0, 5, 0], [1, 5, 0], [0, 6, 0], [0, 5, 1.0]]), np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])  # far away
-    q = QualityMeter(body_faces, [(V, F), (np.array([front, behind, front + [0.001, 0, 0]]), np.array([[0, 1, 2]]))]).measure(
-        body.astype(float), [V, np.array([front, behind, front + [0.001, 0, 0]])])
-    assert q["behind_layer"][len(V):].tolist() == [False, True, False]
+    body, body_faces = (
+        np.array([[0, 5, 0], [1, 5, 0], [0, 6, 0], [0, 5, 1.0]]),
+        np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]),
+    )  # far away
+    q = QualityMeter(
+        body_faces, [(V, F), (np.array([front, behind, front + [0.001, 0, 0]]), np.array([[0, 1, 2]]))]
+    ).measure(body.astype(float), [V, np.array([front, behind, front + [0.001, 0, 0]])])
+    assert q["behind_layer"][len(V) :].tolist() == [False, True, False]
 
 
 def test_warmup_accelerates_to_the_clips_first_speed():
@@ -620,7 +688,9 @@ def test_resample_motion_keeps_source_frames():
     from scipy.spatial.transform import Rotation
 
     for k in (0, 5, 10):
-        np.testing.assert_allclose(Rotation.from_rotvec(p[k]).as_matrix(), Rotation.from_rotvec(poses[4 * k]).as_matrix(), atol=1e-9)
+        np.testing.assert_allclose(
+            Rotation.from_rotvec(p[k]).as_matrix(), Rotation.from_rotvec(poses[4 * k]).as_matrix(), atol=1e-9
+        )
     np.testing.assert_allclose(r, root[::4])
 
 
@@ -646,8 +716,8 @@ def _read_glb(data: bytes):
     magic, version, length = struct.unpack_from("<III", data, 0)
     assert magic == 0x46546C67 and version == 2 and length == len(data)
     jlen, _ = struct.unpack_from("<II", data, 12)
-    gltf = json.loads(data[20:20 + jlen])
-    binary = data[28 + jlen:]
+    gltf = json.loads(data[20 : 20 + jlen])
+    binary = data[28 + jlen :]
 
     def acc(i):
         a = gltf["accessors"][i]
@@ -673,7 +743,10 @@ def test_gltf_plays_the_bake_exactly(short):
     gltf, acc = _read_glb(animation_glb(short))
     anim = gltf["animations"][0]
     k = 7
-    trs = {i: [np.array(n.get("translation", [0, 0, 0]), float), np.array(n.get("rotation", [0, 0, 0, 1]), float)] for i, n in enumerate(gltf["nodes"])}
+    trs = {
+        i: [np.array(n.get("translation", [0, 0, 0]), float), np.array(n.get("rotation", [0, 0, 0, 1]), float)]
+        for i, n in enumerate(gltf["nodes"])
+    }
     for ch in anim["channels"]:
         out = acc(anim["samplers"][ch["sampler"]]["output"])
         if ch["target"]["path"] in ("translation", "rotation"):
@@ -747,7 +820,7 @@ def test_usd_skinning_matches_the_bake(short, tmp_path):
         assert np.abs(np.array(g.GetPointsAttr().Get(9)) - L.positions[9]).max() < 1e-6
 
 
-_BLENDER_DUMP = r'''
+_BLENDER_DUMP = r"""
 import bpy, sys, json
 import numpy as np
 if "bool" not in np.__dict__:
@@ -776,7 +849,7 @@ for o in bpy.context.scene.objects:
     ev.to_mesh_clear()
 np.savez(out, **res)
 print("\nDUMPED " + json.dumps(sorted(res)))
-'''
+"""
 
 
 def _blender_dump(path: Path, frame: int, tmp_path: Path) -> dict:
@@ -813,11 +886,17 @@ def _blender_has_usd() -> bool:
 def test_blender_imports_the_usd(short, tmp_path):
     pytest.importorskip("pxr", reason="usd-core is not installed")
     if not _blender_has_usd():
-        pytest.skip("this Blender is built without USD (bpy.app.build_options.usd is False; Debian's 3.4 package): no USD importer to try")
+        pytest.skip(
+            "this Blender is built without USD (bpy.app.build_options.usd is False; Debian's 3.4 package): no USD importer to try"
+        )
     from pipeline.animation.export_usd import write_usd
 
     got = _blender_dump(write_usd(short, tmp_path / "a.usdc"), 9, tmp_path)
-    assert any(np.abs(v - short.layers[3].positions[9]).max() < 1e-3 for v in got.values() if len(v) == len(short.layers[3].positions[9]))
+    assert any(
+        np.abs(v - short.layers[3].positions[9]).max() < 1e-3
+        for v in got.values()
+        if len(v) == len(short.layers[3].positions[9])
+    )
 
 
 def test_animation_folder_round_trips(short, tmp_path):
@@ -844,7 +923,6 @@ def test_bench_animate_picks_its_clips(monkeypatch):
         clips_to_run("walk,dance")
 
 
-
 @pytest.fixture(scope="module")
 def cli():
     """The station's own command line (what the README's commands call)."""
@@ -866,7 +944,19 @@ def test_station_animate_and_export(cli, character, tmp_path):
     if importlib.util.find_spec("pxr"):
         r = CliRunner().invoke(cli, ["export", str(tmp_path / "a"), "--format", "usd"])
         assert r.exit_code == 0 and (tmp_path / "a.usdc").exists(), r.output
-    r = CliRunner().invoke(cli, ["animate", str(tmp_path / "c"), "--motion", str(CLIPS["walk"]), "--out", str(tmp_path / "x"), "--cloth", "cape.friction=1"])
+    r = CliRunner().invoke(
+        cli,
+        [
+            "animate",
+            str(tmp_path / "c"),
+            "--motion",
+            str(CLIPS["walk"]),
+            "--out",
+            str(tmp_path / "x"),
+            "--cloth",
+            "cape.friction=1",
+        ],
+    )
     assert r.exit_code == 2 and "no 'cape' layer" in r.output
 
 
@@ -883,7 +973,19 @@ def test_a_character_without_layers_animates_the_body_only(cli, character, tmp_p
     from pipeline.animation import Character
 
     save_character(Character(body=character.body, layers=[], name="naked"), tmp_path / "n")
-    r = CliRunner().invoke(cli, ["animate", str(tmp_path / "n"), "--motion", str(CLIPS["mixamo"]), "--out", str(tmp_path / "a"), "--seconds", "0.5"])
+    r = CliRunner().invoke(
+        cli,
+        [
+            "animate",
+            str(tmp_path / "n"),
+            "--motion",
+            str(CLIPS["mixamo"]),
+            "--out",
+            str(tmp_path / "a"),
+            "--seconds",
+            "0.5",
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert "no garment layers" in r.output
     a = load_animation(tmp_path / "a")

@@ -43,7 +43,19 @@ def test_model_is_complete_and_consistent(model):
     R = model.rest_rotations
     np.testing.assert_allclose(R @ np.swapaxes(R, 1, 2), np.broadcast_to(np.eye(3), R.shape), atol=1e-5)
     # every required part exists, on both sides
-    for part in ["head", "neck", "torso_upper", "torso_lower", "pelvis", "upperarm_l", "forearm_r", "hand_l", "thigh_r", "shin_l", "foot_r"]:
+    for part in [
+        "head",
+        "neck",
+        "torso_upper",
+        "torso_lower",
+        "pelvis",
+        "upperarm_l",
+        "forearm_r",
+        "hand_l",
+        "thigh_r",
+        "shin_l",
+        "foot_r",
+    ]:
         assert model.part_mask(part).sum() > 100
 
 

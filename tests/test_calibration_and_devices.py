@@ -34,7 +34,14 @@ def test_calibration_recovers_the_virtual_axis(tmp_path):
     try:
         tt.connect()
         tt.unlock()
-        cam = VirtualCamera(VirtualScene([], board=CharucoTarget(BoardSpec())), sim.position_at, fps=30, time_scale=10.0, supersample=3, seed=4)
+        cam = VirtualCamera(
+            VirtualScene([], board=CharucoTarget(BoardSpec())),
+            sim.position_at,
+            fps=30,
+            time_scale=10.0,
+            supersample=3,
+            seed=4,
+        )
         with cam:
             cal = calibrate_axis(cam, tt)
         end = sim.position_deg()
@@ -116,7 +123,12 @@ def test_joint_fit_beats_the_pairwise_estimate_on_a_placed_board(seed):
 
     rng = np.random.default_rng(seed)
     spec = BoardSpec()
-    scene = VirtualScene([], board=CharucoTarget(BoardSpec(), offset=(rng.uniform(-0.05, 0.05), rng.uniform(0.05, 0.25)), yaw_deg=rng.uniform(-15, 15)))
+    scene = VirtualScene(
+        [],
+        board=CharucoTarget(
+            BoardSpec(), offset=(rng.uniform(-0.05, 0.05), rng.uniform(0.05, 0.25)), yaw_deg=rng.uniform(-15, 15)
+        ),
+    )
     K, pose = default_rig()
     poses, seen = [], []
     for a in range(-60, 61, 5):
@@ -131,7 +143,9 @@ def test_joint_fit_beats_the_pairwise_estimate_on_a_placed_board(seed):
     joint = refine_axis(poses, seen, K.matrix, spec, pairwise)
 
     def errors(cal):
-        return np.degrees(np.arccos(np.clip(cal.direction @ direction, -1, 1))), np.linalg.norm(cal.centre - centre) * 1000
+        return np.degrees(np.arccos(np.clip(cal.direction @ direction, -1, 1))), np.linalg.norm(
+            cal.centre - centre
+        ) * 1000
 
     (a0, c0), (a1, c1) = errors(pairwise), errors(joint)
     print(f"pairwise {a0:.3f} deg {c0:.2f} mm; joint {a1:.3f} deg {c1:.2f} mm; residual {joint.residual_mm:.3f} mm")

@@ -195,7 +195,10 @@ def test_late_read_status_reports_do_not_bend_the_frame_angles():
     truth = np.array([profile.position(t) for t in t_poll])  # the controller answers at once
 
     def record(latency_known: bool) -> RotationRecord:
-        samples = tuple(AngleSample(float(p + r / 2), float(a), "Run", float(r) if latency_known else float("nan")) for p, r, a in zip(t_poll, read, truth))
+        samples = tuple(
+            AngleSample(float(p + r / 2), float(a), "Run", float(r) if latency_known else float("nan"))
+            for p, r, a in zip(t_poll, read, truth)
+        )
         return RotationRecord(commanded_deg=360.0, seconds=profile.duration, feed_deg_per_min=feed, start_angle_deg=0.0, end_angle_deg=360.0,
                               t_start=0.0, t_end=profile.duration, samples=samples, complete=True)  # fmt: skip
 
@@ -231,15 +234,26 @@ def test_progress_is_the_turn_the_frames_read_cover(subject_dir, tmp_path):
     reports: list[dict] = []
     try:
         with cam:
-            m = capture_rotation(cam, tt, tmp_path / "rot", CaptureSettings(seconds=8.0, time_scale=10.0), progress=reports.append)
+            m = capture_rotation(
+                cam, tt, tmp_path / "rot", CaptureSettings(seconds=8.0, time_scale=10.0), progress=reports.append
+            )
     finally:
         tt.close()
         sim.stop()
-    angle, fraction, frames = (np.array([r[k] for r in reports], dtype=float) for k in ("angle_deg", "fraction", "frames"))
-    assert len(reports) >= 4 and np.all(np.diff(angle) >= 0) and np.all(np.diff(fraction) >= 0) and np.all(np.diff(frames) >= 0)
+    angle, fraction, frames = (
+        np.array([r[k] for r in reports], dtype=float) for k in ("angle_deg", "fraction", "frames")
+    )
+    assert (
+        len(reports) >= 4
+        and np.all(np.diff(angle) >= 0)
+        and np.all(np.diff(fraction) >= 0)
+        and np.all(np.diff(frames) >= 0)
+    )
     np.testing.assert_allclose(angle, 360.0 * fraction, atol=1e-9)
     done = int(np.argmax(fraction >= 1.0))
-    assert fraction[done] == 1.0 and angle[done] == 360.0 and reports[done]["phase"] == "frames read"  # the report after the last frame
+    assert (
+        fraction[done] == 1.0 and angle[done] == 360.0 and reports[done]["phase"] == "frames read"
+    )  # the report after the last frame
     assert np.all(fraction[:done] < 1.0) and np.all(frames[done:] == frames[-1])
     assert reports[-1]["phase"] == "written" and reports[-1]["frames_kept"] == m["stats"]["frames"]
     late = [r for r in reports[:done] if r["platter_deg"] >= 359.9]

@@ -30,7 +30,7 @@ def test_the_exit_codes_are_documented_in_help_and_readme():
     for c in ExitCode:
         assert f"{int(c)} {' '.join(MEANING[c].split())}" in out, c
     readme = (ROOT / "README.md").read_text()
-    section = readme[readme.index("### Exit codes"):]
+    section = readme[readme.index("### Exit codes") :]
     rows = dict(re.findall(r"^\| (\d+) \| `(\w+)` \|", section, flags=re.M))
     assert rows == {str(int(c)): c.name for c in ExitCode}, rows
 

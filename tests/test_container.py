@@ -35,7 +35,12 @@ def _podman_problem() -> str | None:
     for tool in ("podman", "podman-compose", "runc"):
         if shutil.which(tool) is None:
             return f"{tool} is not installed (apt-get install -y podman runc debootstrap podman-compose)"
-    r = subprocess.run([str(IMAGE_SH), "podman", "info", "--format", "{{.Host.OCIRuntime.Name}}"], capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [str(IMAGE_SH), "podman", "info", "--format", "{{.Host.OCIRuntime.Name}}"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     if r.returncode != 0:
         return f"podman cannot run here: {(r.stderr or r.stdout).strip()[-400:]}"
     return None
@@ -53,7 +58,9 @@ def image():
     return IMAGE
 
 
-def _run(image: str, *args: str, env: dict[str, str] | None = None, entrypoint: str | None = None) -> subprocess.CompletedProcess:
+def _run(
+    image: str, *args: str, env: dict[str, str] | None = None, entrypoint: str | None = None
+) -> subprocess.CompletedProcess:
     cmd = [str(IMAGE_SH), "podman", "run", "--rm", "--network=none"]
     if entrypoint:
         cmd += ["--entrypoint", entrypoint]
@@ -66,7 +73,12 @@ def test_image_holds_the_runtime_only_and_accepts_real_devices(image):
     r = _run(image, "--version")
     assert r.returncode == 0 and r.stdout.startswith("station (layerscan) "), r.stdout + r.stderr
     # Runtime dependencies only: the test tools are not in the image.
-    r = _run(image, "-c", "import importlib.util as u; print([m for m in ('pytest', 'playwright', 'schemathesis', 'deptry', 'hypothesis') if u.find_spec(m)])", entrypoint="python")
+    r = _run(
+        image,
+        "-c",
+        "import importlib.util as u; print([m for m in ('pytest', 'playwright', 'schemathesis', 'deptry', 'hypothesis') if u.find_spec(m)])",
+        entrypoint="python",
+    )
     assert r.returncode == 0 and r.stdout.strip() == "[]", r.stdout + r.stderr
     # The turntable's group, the clip library and the front end inside.
     r = _run(image, "-c", "id -nG; ls $LAYERSCAN_MOCAP_DIR; ls /opt/layerscan/web/dist", entrypoint="sh")
@@ -74,12 +86,22 @@ def test_image_holds_the_runtime_only_and_accepts_real_devices(image):
     assert "dialout" in r.stdout.splitlines()[0].split()
     assert "cmu_01_01.bvh" in r.stdout and "index.html" in r.stdout
     # The real booth is two variables: the compose defaults must not refuse them.
-    real = {"LAYERSCAN_CAMERA": "oakd", "LAYERSCAN_TURNTABLE": "/dev/layerscan-turntable", "LAYERSCAN_TIME_SCALE": "1", "LAYERSCAN_FPS": "30"}
+    real = {
+        "LAYERSCAN_CAMERA": "oakd",
+        "LAYERSCAN_TURNTABLE": "/dev/layerscan-turntable",
+        "LAYERSCAN_TIME_SCALE": "1",
+        "LAYERSCAN_FPS": "30",
+    }
     r = _run(image, "config", env=real)
     assert r.returncode == 0, r.stdout + r.stderr
     assert '"turntable": "/dev/layerscan-turntable"' in r.stdout or "/dev/layerscan-turntable" in r.stdout
     # open3d's system libraries: every shared object of the big native packages resolves.
-    r = _run(image, "-c", "for f in $(find /opt/venv/lib/python3*/site-packages/open3d/libOpen3D* /opt/venv/lib/python3*/site-packages/open3d/pybind* /opt/venv/lib/python3*/site-packages/cv2/*.so /opt/venv/lib/python3*/site-packages/depthai*.so -name '*.so*'); do ldd $f | grep 'not found' && echo \"in $f\"; done; true", entrypoint="sh")
+    r = _run(
+        image,
+        "-c",
+        "for f in $(find /opt/venv/lib/python3*/site-packages/open3d/libOpen3D* /opt/venv/lib/python3*/site-packages/open3d/pybind* /opt/venv/lib/python3*/site-packages/cv2/*.so /opt/venv/lib/python3*/site-packages/depthai*.so -name '*.so*'); do ldd $f | grep 'not found' && echo \"in $f\"; done; true",
+        entrypoint="sh",
+    )
     assert r.returncode == 0 and "not found" not in r.stdout, r.stdout
 
 
@@ -91,7 +113,12 @@ def _free_port() -> int:
 
 def _token() -> str:
     alnum = string.ascii_letters + string.digits
-    return "lsk_" + "".join(secrets.choice(alnum) for _ in range(8)) + "_" + "".join(secrets.choice(alnum) for _ in range(32))
+    return (
+        "lsk_"
+        + "".join(secrets.choice(alnum) for _ in range(8))
+        + "_"
+        + "".join(secrets.choice(alnum) for _ in range(32))
+    )
 
 
 def test_booth_compose_runs_the_demo_scans_through_the_container_api(image):
@@ -120,9 +147,24 @@ def test_booth_compose_runs_the_demo_scans_through_the_container_api(image):
             except httpx.HTTPError:
                 pass
             assert time.monotonic() < deadline, "the container's station did not answer /api/v1/health within 180 s"
-            ps = subprocess.run([str(IMAGE_SH), "podman", "ps", "-a", "--filter", f"label=io.podman.compose.project={project}", "--format", "{{.Restarts}} {{.Status}}"],
-                                capture_output=True, text=True, timeout=60).stdout.split()
-            assert not ps or (ps[0] == "0" and not ps[1].startswith("Exited")), f"the station container stopped or restarted: {' '.join(ps)}"
+            ps = subprocess.run(
+                [
+                    str(IMAGE_SH),
+                    "podman",
+                    "ps",
+                    "-a",
+                    "--filter",
+                    f"label=io.podman.compose.project={project}",
+                    "--format",
+                    "{{.Restarts}} {{.Status}}",
+                ],
+                capture_output=True,
+                text=True,
+                timeout=60,
+            ).stdout.split()
+            assert not ps or (ps[0] == "0" and not ps[1].startswith("Exited")), (
+                f"the station container stopped or restarted: {' '.join(ps)}"
+            )
             time.sleep(1)
         started = time.monotonic() - t0
         lines: list[str] = []
@@ -133,9 +175,13 @@ def test_booth_compose_runs_the_demo_scans_through_the_container_api(image):
             assert {"cmu_01_01.bvh", "games105_walk60.bvh"} <= {c.get("name") for c in clips}, clips
         page = httpx.get(f"{base}/", timeout=10)
         assert page.status_code == 200 and "<html" in page.text.lower(), page.text[:200]
-        print(json.dumps({"container_started_s": round(started, 1), "scans_s": round(time.monotonic() - t0 - started, 1)}))
+        print(
+            json.dumps({"container_started_s": round(started, 1), "scans_s": round(time.monotonic() - t0 - started, 1)})
+        )
     finally:
-        log = subprocess.run([*compose, "logs"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120).stdout[-3000:]
+        log = subprocess.run([*compose, "logs"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120).stdout[
+            -3000:
+        ]
         subprocess.run([*compose, "down", "-v"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
         print(log)
 
@@ -179,7 +225,9 @@ def test_scaled_compose_runs_a_scan_on_postgres_redis_and_two_workers(image):
             while not api.get("/devices").json()["camera"].get("subject_ready"):
                 assert time.monotonic() < deadline, "the virtual subject was not built in time"
                 time.sleep(1)
-            sid = api.post("/sessions", json={"name": "scaled", "subject_ref": "SCALED-1", "garments": ["tshirt"]}).json()["id"]
+            sid = api.post(
+                "/sessions", json={"name": "scaled", "subject_ref": "SCALED-1", "garments": ["tshirt"]}
+            ).json()["id"]
             r = api.post(f"/sessions/{sid}/captures", json={"layer": 0})
             assert r.status_code == 202, r.text
             _wait(api, r.json()["scan"]["id"], lambda *_: None, 600)
@@ -196,10 +244,27 @@ def test_scaled_compose_runs_a_scan_on_postgres_redis_and_two_workers(image):
             if "succeeded" in text:
                 workers.append(name.rsplit("_", 1)[1])
         assert workers, "no worker's log shows a job that succeeded"
-        ps = subprocess.run([*podman, "ps", "--filter", f"label=io.podman.compose.project={project}", "--format", "{{.Names}}"],
-                            capture_output=True, text=True, timeout=60).stdout.split()
+        ps = subprocess.run(
+            [*podman, "ps", "--filter", f"label=io.podman.compose.project={project}", "--format", "{{.Names}}"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        ).stdout.split()
         assert any("postgres" in n for n in ps) and any("redis" in n for n in ps), ps
-        print(json.dumps({"scaled_started_s": round(started, 1), "scaled_scan_s": round(time.monotonic() - t0 - started, 1), "jobs": len(jobs), "workers_used": workers}))
+        print(
+            json.dumps(
+                {
+                    "scaled_started_s": round(started, 1),
+                    "scaled_scan_s": round(time.monotonic() - t0 - started, 1),
+                    "jobs": len(jobs),
+                    "workers_used": workers,
+                }
+            )
+        )
     finally:
-        print(subprocess.run([*compose, "logs"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120).stdout[-3000:])
+        print(
+            subprocess.run([*compose, "logs"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120).stdout[
+                -3000:
+            ]
+        )
         subprocess.run([*compose, "down", "-v"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)

@@ -55,7 +55,12 @@ def test_jacobian_is_exact_against_finite_differences(model):
     pose[joints] = rng.normal(0, 0.3, (len(joints), 3))
     from scipy.spatial.transform import Rotation
 
-    state = (rng.normal(0, 1, model.n_shape), pose, Rotation.from_rotvec([0.1, 0.7, -0.05]).as_matrix(), np.array([0.2, 0.01, -0.1]))
+    state = (
+        rng.normal(0, 1, model.n_shape),
+        pose,
+        Rotation.from_rotvec([0.1, 0.7, -0.05]).as_matrix(),
+        np.array([0.2, 0.01, -0.1]),
+    )
     ev = prob.evaluate(*state)
     vid = rng.choice(model.n_vertices, 300)
     n = rng.normal(size=(300, 3))
@@ -139,7 +144,12 @@ def test_rigged_scan_poses_like_the_true_body(model, fused):
         ("far", "t_pose_pelvis_origin", False, 2),
         ("reproportioned", "arms_hanging_bent_feet_on_floor", False, 3),
     ],
-    ids=["heldout_build_arms_hanging_pelvis_origin_cloud", "other_proportions_a_pose_floor", "far_shape_t_pose_pelvis_origin", "other_proportions_arms_hanging_bent_floor"],
+    ids=[
+        "heldout_build_arms_hanging_pelvis_origin_cloud",
+        "other_proportions_a_pose_floor",
+        "far_shape_t_pose_pelvis_origin",
+        "other_proportions_arms_hanging_bent_floor",
+    ],
 )
 def test_bodies_from_outside_the_sample_fit_in_any_placement_and_pose(model, shape, pose, cloud, seed):
     """Issue 18: a body the model was not built from (held-out anny build, a second generator's
@@ -238,7 +248,9 @@ def test_a_box_is_not_a_person_and_its_attempt_is_left(model, tmp_path):
     assert doc["reason"].startswith("the body model does not fit this scan")
     assert len(doc["vertex_residual_mm"]) == model.n_vertices
     assert np.percentile(doc["vertex_residual_mm"], 90) > 30.0  # the attempt shows where it misses
-    assert any("millimetres" in c for c in doc["frames"]["conversions"]) and any("Z-up" in c for c in doc["frames"]["conversions"])
+    assert any("millimetres" in c for c in doc["frames"]["conversions"]) and any(
+        "Z-up" in c for c in doc["frames"]["conversions"]
+    )
     fitted = trimesh.load(out / "fitted.ply", process=False)
     lo, hi = fitted.bounds
     # In the input's frame: millimetres, standing along +Z over the box's footprint.
@@ -279,7 +291,18 @@ def test_cli_fit_and_pose_write_a_body_folder(model, fused, tmp_path):
     doc = json.loads((body / "fit.json").read_text())
     assert set(doc["joints"]) == set(model.joint_names)
     assert len(doc["betas"]) == model.n_shape
-    for k in ("stature", "neck_girth", "chest_girth", "waist_girth", "hip_girth", "thigh_girth", "upper_arm_girth", "shoulder_width", "arm_length", "inside_leg"):
+    for k in (
+        "stature",
+        "neck_girth",
+        "chest_girth",
+        "waist_girth",
+        "hip_girth",
+        "thigh_girth",
+        "upper_arm_girth",
+        "shoulder_width",
+        "arm_length",
+        "inside_leg",
+    ):
         assert 0.1 < doc["measurements"][f"{k}_mm"] / 1000 < 2.2, k
     assert doc["residuals"]["scan_to_model_mean_mm"] < 3.0
     fitted = trimesh.load(body / "fitted.ply", process=False)

@@ -57,7 +57,9 @@ def naked_rotation(subject, tmp_path_factory):
 
 def _accuracy(scan, subject, layer, rotation):
     truth = [(np.asarray(m.vertices), np.asarray(m.faces)) for m in read_scan(subject, layer).meshes]
-    vis = visible_samples(truth, rotation.K, rotation.width, rotation.height, rotation.camera_to_turntable, np.arange(0, 360, 15))
+    vis = visible_samples(
+        truth, rotation.K, rotation.width, rotation.height, rotation.camera_to_turntable, np.arange(0, 360, 15)
+    )
     return scan_accuracy(scan.vertices, scan.faces, truth, vis)
 
 
@@ -72,7 +74,9 @@ def _colour_agreement(vertices: np.ndarray, colors: np.ndarray, subject, layer: 
     dist = []
     for m in meshes:
         scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3d.core.Tensor(np.asarray(m.vertices, np.float32)), o3d.core.Tensor(np.asarray(m.faces, np.uint32)))
+        scene.add_triangles(
+            o3d.core.Tensor(np.asarray(m.vertices, np.float32)), o3d.core.Tensor(np.asarray(m.faces, np.uint32))
+        )
         dist.append(scene.compute_distance(o3d.core.Tensor(np.asarray(vertices, np.float32))).numpy())
     on = np.argmin(np.stack(dist, 1), axis=1)
 
@@ -90,7 +94,12 @@ def test_station_fuse_naked_subject_meets_the_accuracy(subject, naked_rotation, 
     """`station fuse` on a plain folder: mean distance to the true surface <= 2 mm, 95th
     percentile <= 5 mm, most of the visible surface covered, the loop closes."""
     out = tmp_path / "scan.ply"
-    r = subprocess.run([sys.executable, "-m", "station.cli", "fuse", str(naked_rotation), "--out", str(out), "--frame-step", "1"], capture_output=True, text=True, timeout=600)
+    r = subprocess.run(
+        [sys.executable, "-m", "station.cli", "fuse", str(naked_rotation), "--out", str(out), "--frame-step", "1"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     meta = json.loads(out.with_suffix(".json").read_text())
     assert meta["frames_integrated"] == FRAMES and abs(meta["loop_drift_deg"]) <= 0.5
@@ -99,7 +108,13 @@ def test_station_fuse_naked_subject_meets_the_accuracy(subject, naked_rotation, 
     mesh = trimesh.load(out, process=False)
     from pipeline.fusion import Scan
 
-    scan = Scan(np.asarray(mesh.vertices), np.asarray(mesh.faces), np.zeros((len(mesh.vertices), 3)), np.zeros((len(mesh.vertices), 3), np.uint8), meta)
+    scan = Scan(
+        np.asarray(mesh.vertices),
+        np.asarray(mesh.faces),
+        np.zeros((len(mesh.vertices), 3)),
+        np.zeros((len(mesh.vertices), 3), np.uint8),
+        meta,
+    )
     acc = _accuracy(scan, subject, 0, read_rotation(naked_rotation))
     print(acc)
     assert acc["mean_error_mm"] <= 2.0
@@ -158,11 +173,21 @@ def test_corrupt_or_empty_depth_is_refused_and_nothing_is_written(naked_rotation
     shutil.copytree(naked_rotation / "depth", bad / "depth")
     (bad / "depth" / "00040.png").write_bytes(b"")
     out = tmp_path / "scan.ply"
-    r = subprocess.run([sys.executable, "-m", "station.cli", "fuse", str(bad), "--out", str(out)], capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [sys.executable, "-m", "station.cli", "fuse", str(bad), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 1 and "00040.png" in r.stderr and "empty" in r.stderr
     assert not out.exists() and not list(tmp_path.glob(".scan*"))
     (bad / "depth" / "00040.png").write_bytes(b"\x89PNG\r\n\x1a\nnot really")
-    r = subprocess.run([sys.executable, "-m", "station.cli", "fuse", str(bad), "--out", str(out)], capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [sys.executable, "-m", "station.cli", "fuse", str(bad), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 1 and "not a readable image" in r.stderr
     assert not out.exists()
 
@@ -170,7 +195,9 @@ def test_corrupt_or_empty_depth_is_refused_and_nothing_is_written(naked_rotation
 def test_malformed_rotation_folders_are_refused(naked_rotation, tmp_path):
     with pytest.raises(RotationError, match="neither a Rotation"):
         read_rotation(tmp_path)
-    back = _copy_rotation(naked_rotation, tmp_path / "back", edit=lambda i, r: r if i != 50 else r.split(",")[0] + ",3.0")
+    back = _copy_rotation(
+        naked_rotation, tmp_path / "back", edit=lambda i, r: r if i != 50 else r.split(",")[0] + ",3.0"
+    )
     with pytest.raises(RotationError, match="must increase"):
         read_rotation(back)
     nopose = _copy_rotation(naked_rotation, tmp_path / "nopose")
@@ -198,7 +225,9 @@ def test_reangle_reintegrates_with_the_final_angles(naked_rotation):
     s = FusionSettings(voxel_size=0.006, frame_step=3, target_vertices=15000)
     frames = list(rotation.frames())
     true = np.array([f.angle_deg for f in frames])
-    right, wrong = (Fusion(rotation.K, rotation.width, rotation.height, rotation.camera_to_turntable, s) for _ in range(2))
+    right, wrong = (
+        Fusion(rotation.K, rotation.width, rotation.height, rotation.camera_to_turntable, s) for _ in range(2)
+    )
     for f in frames:
         right.add(f.depth, f.color, f.angle_deg)
         wrong.add(f.depth, f.color, f.angle_deg + 1.0)
@@ -224,8 +253,16 @@ def _capture_fused_live(subject: Path, tmp_path: Path, settings: FusionSettings,
     with open_turntable("simulated", 20.0) as (tt, sim):
         with open_camera(f"virtual:{subject}:0", tt, sim, time_scale=20.0, fps=5.0) as cam:
             K = cam.intrinsics
-            live = LiveFusion(tmp_path / "spool", K.matrix, K.width, K.height, cam.extrinsics, settings, preview_every=preview_every)
-            manifest = capture_rotation(cam, tt, tmp_path / "rotation", CaptureSettings(seconds=seconds, time_scale=20.0), on_frame=live.on_frame)
+            live = LiveFusion(
+                tmp_path / "spool", K.matrix, K.width, K.height, cam.extrinsics, settings, preview_every=preview_every
+            )
+            manifest = capture_rotation(
+                cam,
+                tt,
+                tmp_path / "rotation",
+                CaptureSettings(seconds=seconds, time_scale=20.0),
+                on_frame=live.on_frame,
+            )
     return live, manifest
 
 
@@ -243,7 +280,9 @@ def test_live_fusion_during_a_capture_gives_the_scan_of_the_stored_rotation(subj
     meta, faces = live.finish(manifest, tmp_path / "scan.ply", {"note": "live"})
     assert not (tmp_path / "spool").exists() and not live._proc.is_alive()
     assert meta["note"] == "live" and meta["frames_seen"] == len(manifest["frames"])
-    assert meta["live"]["frames_fused_during_turn"] > 0 and meta["live"]["provisional_angle_error_max_deg"] < 0.02, meta["live"]
+    assert meta["live"]["frames_fused_during_turn"] > 0 and meta["live"]["provisional_angle_error_max_deg"] < 0.02, (
+        meta["live"]
+    )
     assert preview is None or (len(preview[1]) > 0 and preview[2].max() < len(preview[1]))
     offline = fuse_rotation(read_rotation(tmp_path / "rotation"), s)
     scan = trimesh.load(tmp_path / "scan.ply", process=False)
@@ -256,7 +295,13 @@ def test_live_fusion_refuses_frames_that_are_not_the_rotations(subject, tmp_path
     """A manifest whose frames the live fusion did not see (another capture's) is refused, not fused."""
     from station.live_fusion import LiveFusionError
 
-    live, manifest = _capture_fused_live(subject, tmp_path, FusionSettings(voxel_size=0.008, frame_step=1, target_vertices=5000), seconds=10.0, preview_every=0)
+    live, manifest = _capture_fused_live(
+        subject,
+        tmp_path,
+        FusionSettings(voxel_size=0.008, frame_step=1, target_vertices=5000),
+        seconds=10.0,
+        preview_every=0,
+    )
     shifted = {**manifest, "frames": [{**f, "t": f["t"] + 0.5} for f in manifest["frames"]]}
     with pytest.raises(LiveFusionError, match="not the rotation's"):
         live.finish(shifted, tmp_path / "scan.ply")

@@ -53,14 +53,26 @@ def dressed(model, tmp_path_factory):
     truth0 = subj.scans[0]
     fit = fit_body(scans[0].vertices, scans[0].normals, model, FitSettings(), init=(subj.betas, truth0.pose, np.eye(4)))
     rigged = rig_scan(scans[0].vertices, scans[0].faces, fit, model, scans[0].colors)
-    write_body_dir(tmp / "body", rigged, fit.vertices, model.faces, {"kind": "layerscan.body", "version": 1, "input": {}})
+    write_body_dir(
+        tmp / "body", rigged, fit.vertices, model.faces, {"kind": "layerscan.body", "version": 1, "input": {}}
+    )
     extractions, docs, under = [], [], []
     for k, name in enumerate(LAYERS, start=1):
-        doc, ex = extract_garment_files(tmp / "body", tmp / f"scan_{k}.ply", name, under, tmp / f"layer_{k}", model=model, return_extraction=True)
+        doc, ex = extract_garment_files(
+            tmp / "body", tmp / f"scan_{k}.ply", name, under, tmp / f"layer_{k}", model=model, return_extraction=True
+        )
         extractions.append(ex)
         docs.append(doc)
         under.append(tmp / f"layer_{k}")
-    return {"tmp": tmp, "subject": subj, "scans": scans, "rigged": rigged, "extractions": extractions, "docs": docs, "layer_dirs": under}
+    return {
+        "tmp": tmp,
+        "subject": subj,
+        "scans": scans,
+        "rigged": rigged,
+        "extractions": extractions,
+        "docs": docs,
+        "layer_dirs": under,
+    }
 
 
 # ---- pieces, on small inputs ---------------------------------------------------------------
@@ -74,7 +86,9 @@ def test_articulated_jacobian_is_exact(model):
     T_s = np.eye(4)
     T_s[:3, 3] = [0.1, 0.0, -0.2]
     v, _ = model.posed(betas, pose_s, T_s)
-    surf = SkinnedSurface(v, model.faces, np.zeros((len(v), 3), np.uint8), model.skin_indices, model.skin_weights, pose_s, T_s)
+    surf = SkinnedSurface(
+        v, model.faces, np.zeros((len(v), 3), np.uint8), model.skin_indices, model.skin_weights, pose_s, T_s
+    )
     joints = [model.joint_index(n) for n in ALL_JOINTS]
     vid = rng.choice(len(v), 200, replace=False)
     art = _Articulated(model, betas, surf, vid, joints)
@@ -233,7 +247,9 @@ def test_a_piece_painted_apart_is_kept_and_a_speck_is_not_and_the_outcome_says_w
     assert (out["added"], out["min_piece_cm2"]) == (int((patch | speck).sum()), 40.0)
     assert out["added_kept"] == int(seg.labels[patch | speck].sum()) >= 0.8 * patch.sum()
     dropped = [r for r in out["reverted"] if r["kept"] == 0]
-    assert len(dropped) == 1 and dropped[0]["vertices"] == int(speck.sum()) and "slip of the brush" in dropped[0]["reason"], out
+    assert (
+        len(dropped) == 1 and dropped[0]["vertices"] == int(speck.sum()) and "slip of the brush" in dropped[0]["reason"]
+    ), out
 
 
 def test_a_short_loop_touching_a_longer_one_round_the_same_patch_is_a_lobe():
@@ -271,7 +287,9 @@ def test_hole_caps_follow_the_rim():
     longest = np.linalg.norm(rim[caps] - rim[np.roll(caps, 1, axis=1)], axis=2).max(1)
     assert (longest > 0.05).sum() < 12
     # the cap runs the rim the other way: together with a strip along the rim, no edge is used twice the same way
-    d = np.concatenate([caps[:, [0, 1]], caps[:, [1, 2]], caps[:, [2, 0]], np.c_[np.arange(60), (np.arange(60) + 1) % 60]])
+    d = np.concatenate(
+        [caps[:, [0, 1]], caps[:, [1, 2]], caps[:, [2, 0]], np.c_[np.arange(60), (np.arange(60) + 1) % 60]]
+    )
     assert len(np.unique(d, axis=0)) == len(d)
 
 
@@ -348,7 +366,11 @@ def test_a_scan_whose_vertices_fusion_garbled_is_refused_as_corrupt():
 
     V = np.asarray(trimesh.creation.icosphere(subdivisions=5, radius=0.3).vertices) + [0.05, 0.9, 0.0]
     check_scan_vertices(V)
-    for bad in (np.full_like(V, 1e-13), np.r_[V[:9000], np.zeros((len(V) - 9000, 3))], np.where(np.arange(len(V))[:, None] % 50 == 0, np.nan, V)):
+    for bad in (
+        np.full_like(V, 1e-13),
+        np.r_[V[:9000], np.zeros((len(V) - 9000, 3))],
+        np.where(np.arange(len(V))[:, None] % 50 == 0, np.nan, V),
+    ):
         with pytest.raises(CorruptScan, match="corrupt"):
             check_scan_vertices(bad)
 
@@ -421,7 +443,9 @@ def test_layers_meet_the_issue_targets(model, dressed):
         assert ex.alignment.figures["body_max_outside_mm_before"] < 20.0, e
         # The change of joint positions between the scans is recovered (the truth moved a few mm).
         _, jk = model.posed(dressed["rigged"].betas, ex.alignment.pose, ex.alignment.transform)
-        change_err = np.linalg.norm((jk - fit_joints) - (subj.scans[k].joints - subj.scans[0].joints), axis=1)[body_joints]
+        change_err = np.linalg.norm((jk - fit_joints) - (subj.scans[k].joints - subj.scans[0].joints), axis=1)[
+            body_joints
+        ]
         assert change_err.mean() < 0.004, change_err
         assert e["confidence"] >= 0.75, e
         assert not dressed["docs"][k - 1]["warnings"] or all("hem" in w for w in dressed["docs"][k - 1]["warnings"])
@@ -528,9 +552,14 @@ def test_layer_folder_and_cli(model, dressed, tmp_path):
     assert r.exit_code == 0, r.output
     assert "layer 2 (skirt)" in r.output and (tmp_path / "skirt" / "layer.json").exists()
     # progress as each step starts (stderr), in order
-    steps = [r.output.find(m) for m in ("aligning the body inside scan 2", "cutting the skirt out", "skin weights and the skirt at rest")]
+    steps = [
+        r.output.find(m)
+        for m in ("aligning the body inside scan 2", "cutting the skirt out", "skin weights and the skirt at rest")
+    ]
     assert -1 not in steps and steps == sorted(steps), r.output
-    r = runner.invoke(app, ["dress", str(tmp / "body"), str(d), str(tmp_path / "skirt"), "--out", str(tmp_path / "character")])
+    r = runner.invoke(
+        app, ["dress", str(tmp / "body"), str(d), str(tmp_path / "skirt"), "--out", str(tmp_path / "character")]
+    )
     assert r.exit_code == 0, r.output
     assert "0 penetrating vertices" in r.output
     r = runner.invoke(app, ["dress", str(tmp / "body"), str(tmp_path / "skirt"), "--out", str(tmp_path / "c2")])
@@ -568,7 +597,9 @@ def test_painted_correction_is_a_new_version(model, dressed, tmp_path):
     painted = paint.labels.copy()
     arm = paint.vertices[:, 0] > 0.18  # the subject's left arm and shoulder edge (+X)
     painted[arm] = 0
-    doc = apply_correction_files(dressed["tmp"] / "body", d, tmp_path / "paint.npz", painted, tmp_path / "corrected", model=model)
+    doc = apply_correction_files(
+        dressed["tmp"] / "body", d, tmp_path / "paint.npz", painted, tmp_path / "corrected", model=model
+    )
     assert doc["version"] == 2 and doc["corrected_from"]["version"] == 1
     layer, scan, _ = load_layer_dir(tmp_path / "corrected")
     assert layer.version == 2 and layer.scanned_vertices[:, 0].max() < 0.2
@@ -587,7 +618,9 @@ def test_nothing_new_put_on_is_refused(model, dressed, tmp_path):
 
     tmp = dressed["tmp"]
     with pytest.raises(NoNewGarment, match="no new garment found"):
-        extract_garment_files(tmp / "body", tmp / "scan_1.ply", "skirt", [dressed["layer_dirs"][0]], tmp_path / "l2", model=model)
+        extract_garment_files(
+            tmp / "body", tmp / "scan_1.ply", "skirt", [dressed["layer_dirs"][0]], tmp_path / "l2", model=model
+        )
     assert not (tmp_path / "l2").exists()
 
 
@@ -618,13 +651,17 @@ def test_a_scan_missing_a_hand_is_still_the_same_person(model, dressed):
     for hand in ("hand_l", "hand_r"):
         keep &= np.linalg.norm(s1.vertices - J[model.joint_index(hand)], axis=1) > 0.15
     F = s1.faces[keep[s1.faces].all(1)]
-    ex = extract_garment(model, rigged, body_surface(rigged), ScanMesh(s1.vertices, F, s1.normals, s1.colors), "tshirt", 1)
+    ex = extract_garment(
+        model, rigged, body_surface(rigged), ScanMesh(s1.vertices, F, s1.normals, s1.colors), "tshirt", 1
+    )
     fig = ex.alignment.figures
     assert fig["check_seen"] < 0.8 and fig["check_seen_within_10mm"] > 0.95, fig
     garbled = s1.vertices.copy()
     garbled[len(garbled) // 3 :] = 0.0
     with pytest.raises(CorruptScan):
-        extract_garment(model, rigged, body_surface(rigged), ScanMesh(garbled, s1.faces, s1.normals, s1.colors), "tshirt", 1)
+        extract_garment(
+            model, rigged, body_surface(rigged), ScanMesh(garbled, s1.faces, s1.normals, s1.colors), "tshirt", 1
+        )
 
 
 @pytest.mark.slow
@@ -635,10 +672,18 @@ def test_a_different_person_is_refused(model, dressed, tmp_path):
 
     rigged: RiggedBody = dressed["rigged"]
     other = make_subject(11, ["tshirt"], model=model).scans[1]
-    parts = [trimesh.Trimesh(other.body, model.faces, process=False), trimesh.Trimesh(other.garments[0].vertices, other.garments[0].faces, process=False)]
-    colors = [np.full((len(parts[0].vertices), 3), (200, 150, 120), np.uint8), np.full((len(parts[1].vertices), 3), (40, 80, 200), np.uint8)]
+    parts = [
+        trimesh.Trimesh(other.body, model.faces, process=False),
+        trimesh.Trimesh(other.garments[0].vertices, other.garments[0].faces, process=False),
+    ]
+    colors = [
+        np.full((len(parts[0].vertices), 3), (200, 150, 120), np.uint8),
+        np.full((len(parts[1].vertices), 3), (40, 80, 200), np.uint8),
+    ]
     m = trimesh.util.concatenate(parts)
-    other_scan = ScanMesh(np.asarray(m.vertices), np.asarray(m.faces), np.asarray(m.vertex_normals), np.concatenate(colors))
+    other_scan = ScanMesh(
+        np.asarray(m.vertices), np.asarray(m.faces), np.asarray(m.vertex_normals), np.concatenate(colors)
+    )
     s1 = dressed["scans"][1]
     scaled = ScanMesh(s1.vertices * 1.06, s1.faces, s1.normals, s1.colors)
     for scan in (other_scan, scaled):

@@ -29,8 +29,14 @@ _spec = importlib.util.spec_from_file_location("gltf_check", ROOT / "tools" / "g
 gltf_check = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(gltf_check)
 
-needs_node = pytest.mark.skipif(shutil.which("node") is None, reason="node is not installed: the Khronos glTF-Validator runs on node (apt-get install -y nodejs npm)")
-needs_blender = pytest.mark.skipif(shutil.which("blender") is None, reason="blender is not installed (apt-get install -y blender python3-numpy); the headless import check needs it")
+needs_node = pytest.mark.skipif(
+    shutil.which("node") is None,
+    reason="node is not installed: the Khronos glTF-Validator runs on node (apt-get install -y nodejs npm)",
+)
+needs_blender = pytest.mark.skipif(
+    shutil.which("blender") is None,
+    reason="blender is not installed (apt-get install -y blender python3-numpy); the headless import check needs it",
+)
 
 
 # ---- an independent GLB reader ------------------------------------------------------------------
@@ -43,11 +49,11 @@ def read_glb(data: bytes) -> tuple[dict, bytes]:
     assert magic == 0x46546C67 and version == 2 and length == len(data)
     jlen, jtype = struct.unpack_from("<II", data, 12)
     assert jtype == 0x4E4F534A and jlen % 4 == 0
-    gltf = json.loads(data[20:20 + jlen])
+    gltf = json.loads(data[20 : 20 + jlen])
     blen, btype = struct.unpack_from("<II", data, 20 + jlen)
     assert btype == 0x004E4942 and blen % 4 == 0
     assert 28 + jlen + blen == len(data)
-    binary = data[28 + jlen:28 + jlen + blen]
+    binary = data[28 + jlen : 28 + jlen + blen]
     assert gltf["buffers"][0]["byteLength"] <= blen
     return gltf, binary
 
@@ -60,9 +66,19 @@ def accessor(gltf: dict, binary: bytes, i: int) -> np.ndarray:
     start = view.get("byteOffset", 0) + acc.get("byteOffset", 0)
     assert start % 4 == 0 and view.get("byteOffset", 0) % 4 == 0
     stride = view.get("byteStride", width * dtype.itemsize)
-    rows = [np.frombuffer(binary, dtype, width, start + k * stride) for k in range(acc["count"])] if stride != width * dtype.itemsize else None
-    a = np.stack(rows) if rows is not None else np.frombuffer(binary, dtype, acc["count"] * width, start).reshape(acc["count"], width)
-    assert start + (acc["count"] - 1) * stride + width * dtype.itemsize <= view.get("byteOffset", 0) + view["byteLength"]
+    rows = (
+        [np.frombuffer(binary, dtype, width, start + k * stride) for k in range(acc["count"])]
+        if stride != width * dtype.itemsize
+        else None
+    )
+    a = (
+        np.stack(rows)
+        if rows is not None
+        else np.frombuffer(binary, dtype, acc["count"] * width, start).reshape(acc["count"], width)
+    )
+    assert (
+        start + (acc["count"] - 1) * stride + width * dtype.itemsize <= view.get("byteOffset", 0) + view["byteLength"]
+    )
     if acc.get("normalized"):
         a = a.astype(np.float64) / np.iinfo(dtype).max
     return a.reshape(acc["count"], 4, 4).transpose(0, 2, 1) if acc["type"] == "MAT4" else a  # column-major
@@ -70,11 +86,13 @@ def accessor(gltf: dict, binary: bytes, i: int) -> np.ndarray:
 
 def quat_matrix(q: np.ndarray) -> np.ndarray:
     x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def node_locals(gltf: dict) -> list[np.ndarray]:
@@ -127,7 +145,10 @@ def skin_from_file(gltf: dict, binary: bytes, locals_: list[np.ndarray]) -> np.n
 def animated_locals(gltf: dict, binary: bytes, frame: int) -> list[np.ndarray]:
     """Node local matrices with the animation's key ``frame`` applied."""
     anim = gltf["animations"][0]
-    trs = {i: {"translation": n.get("translation", [0, 0, 0]), "rotation": n.get("rotation", [0, 0, 0, 1])} for i, n in enumerate(gltf["nodes"])}
+    trs = {
+        i: {"translation": n.get("translation", [0, 0, 0]), "rotation": n.get("rotation", [0, 0, 0, 1])}
+        for i, n in enumerate(gltf["nodes"])
+    }
     for ch in anim["channels"]:
         sampler = anim["samplers"][ch["sampler"]]
         assert sampler["interpolation"] == "LINEAR"
@@ -144,9 +165,14 @@ def model() -> BodyModel:
 @pytest.fixture(scope="module")
 def rig(model) -> dict:
     return dict(
-        vertices=model.template, faces=model.faces, joint_names=model.joint_names, parents=model.parents,
-        joint_positions=model.joints(), joint_rotations=model.rest_rotations,
-        skin_indices=model.skin_indices, skin_weights=model.skin_weights,
+        vertices=model.template,
+        faces=model.faces,
+        joint_names=model.joint_names,
+        parents=model.parents,
+        joint_positions=model.joints(),
+        joint_rotations=model.rest_rotations,
+        skin_indices=model.skin_indices,
+        skin_weights=model.skin_weights,
     )
 
 
@@ -191,7 +217,14 @@ def test_glb_container_and_mesh_attributes(body_glb, model):
         assert v["byteOffset"] % 4 == 0
     prim = gltf["meshes"][0]["primitives"][0]
     attrs = prim["attributes"]
-    assert set(attrs) == {"POSITION", "NORMAL", "JOINTS_0", "WEIGHTS_0", "JOINTS_1", "WEIGHTS_1"}  # 6 influences -> 2 sets
+    assert set(attrs) == {
+        "POSITION",
+        "NORMAL",
+        "JOINTS_0",
+        "WEIGHTS_0",
+        "JOINTS_1",
+        "WEIGHTS_1",
+    }  # 6 influences -> 2 sets
 
     pos = accessor(gltf, binary, attrs["POSITION"])
     assert pos.shape == (13718, 3) == model.template.shape
@@ -270,7 +303,17 @@ def test_skinning_by_the_file_matches_the_body_model(body_glb, model, case):
         P[model.joint_index("lowerarm_l")] = [np.deg2rad(60), 0, 0]
     else:
         rng = np.random.default_rng(7)
-        for name in ("pelvis", "spine_02", "upperarm_l", "lowerarm_l", "hand_l", "thigh_r", "calf_r", "neck_01", "head"):
+        for name in (
+            "pelvis",
+            "spine_02",
+            "upperarm_l",
+            "lowerarm_l",
+            "hand_l",
+            "thigh_r",
+            "calf_r",
+            "neck_01",
+            "head",
+        ):
             P[model.joint_index(name)] = rng.normal(0, 0.4, 3)
     expected, _ = model.posed(pose=P)
 
@@ -340,7 +383,9 @@ def test_validator_accepts_the_body(body_glb):
 @needs_node
 def test_validator_accepts_an_animation_and_vertex_colours(model, rig, tmp_path):
     anim, _, _ = _animation(model, n=5)
-    colors = (np.clip(model.template - model.template.min(0), 0, None) / np.ptp(model.template, axis=0) * 255).astype(np.uint8)
+    colors = (np.clip(model.template - model.template.min(0), 0, None) / np.ptp(model.template, axis=0) * 255).astype(
+        np.uint8
+    )
     path = tmp_path / "animated.glb"
     G.write_skinned_glb(path, **rig, vertex_colors=colors, animation=anim, name="subject")
     report = gltf_check.validate(path)
@@ -361,7 +406,13 @@ def test_validator_catches_a_broken_file(body_glb, tmp_path):
     gltf["accessors"][gltf["meshes"][0]["primitives"][0]["attributes"]["POSITION"]]["min"] = [0.0, 0.0, 0.0]
     js = json.dumps(gltf).encode()
     js += b" " * (-len(js) % 4)
-    data = struct.pack("<III", 0x46546C67, 2, 28 + len(js) + len(binary)) + struct.pack("<II", len(js), 0x4E4F534A) + js + struct.pack("<II", len(binary), 0x004E4942) + binary
+    data = (
+        struct.pack("<III", 0x46546C67, 2, 28 + len(js) + len(binary))
+        + struct.pack("<II", len(js), 0x4E4F534A)
+        + js
+        + struct.pack("<II", len(binary), 0x004E4942)
+        + binary
+    )
     bad = tmp_path / "bad.glb"
     bad.write_bytes(data)
     report = gltf_check.validate(bad)
@@ -374,8 +425,10 @@ def test_validator_catches_a_broken_file(body_glb, tmp_path):
 @pytest.mark.slow
 def test_blender_imports_the_rigged_body(body_glb, model):
     report = gltf_check.blender_import(body_glb)
-    print(f"\nblender {report['blender_version']} importer {report.get('importer_version')}: "
-          f"{report['armatures']} armature, {report['bones']} bones, {report['meshes']} mesh, {report['vertices']} vertices")
+    print(
+        f"\nblender {report['blender_version']} importer {report.get('importer_version')}: "
+        f"{report['armatures']} armature, {report['bones']} bones, {report['meshes']} mesh, {report['vertices']} vertices"
+    )
     assert report["armatures"] == 1
     assert report["bones"] == 53 and set(report["bone_names"]) == set(model.joint_names)
     assert report["meshes"] == 1 and report["vertices"] == 13718
@@ -482,7 +535,9 @@ def _tube(nu: int, nv: int, r: float = 0.2, h: float = 0.5, y0: float = 0.9) -> 
     P = np.stack([r * np.cos(u), y0 + h * v, r * np.sin(u)], -1).reshape(-1, 3)
     i, j = np.meshgrid(np.arange(nu), np.arange(nv - 1), indexing="ij")
     a, b = i * nv + j, ((i + 1) % nu) * nv + j
-    return P, np.concatenate([np.stack([a, b, a + 1], -1).reshape(-1, 3), np.stack([b, b + 1, a + 1], -1).reshape(-1, 3)])
+    return P, np.concatenate(
+        [np.stack([a, b, a + 1], -1).reshape(-1, 3), np.stack([b, b + 1, a + 1], -1).reshape(-1, 3)]
+    )
 
 
 def _baked(model: BodyModel, nu: int, nv: int, frames: int = 31, flap: float = 0.0):
@@ -509,7 +564,13 @@ def _baked(model: BodyModel, nu: int, nv: int, frames: int = 31, flap: float = 0
     wave = 0.03 * np.sin(6 * t[:, None] + 8 * P[None, :, 1])[..., None] * np.array([1.0, 0.0, 0.5])
     pos = P[None] + shift[:, None] + wave
     pos[:, :20, 1] += flap * (np.arange(frames) % 2)[:, None]
-    layer = AnimatedLayer(type="tshirt", faces=F, positions=pos.astype(np.float32), color=np.array([0.2, 0.4, 0.8]), physics_weight=np.ones(len(P)))
+    layer = AnimatedLayer(
+        type="tshirt",
+        faces=F,
+        positions=pos.astype(np.float32),
+        color=np.array([0.2, 0.4, 0.8]),
+        physics_weight=np.ones(len(P)),
+    )
     return Animation(fps=30.0, mode="blend", weighting="smooth", joint_names=tuple(model.joint_names), parents=model.parents, bind_transforms=B,
                      joint_transforms=M, body_vertices=model.template, body_faces=model.faces, body_skin_indices=model.skin_indices,
                      body_skin_weights=model.skin_weights, body_color=np.array([0.8, 0.6, 0.5]), layers=[layer], info={})  # fmt: skip
@@ -551,7 +612,11 @@ def test_preview_plays_the_bake_within_a_millimetre(flapping):
     data, info = preview_glb(flapping)
     gltf, binary = read_glb(data)
     assert gltf["extensionsRequired"] == gltf["extensionsUsed"] == ["KHR_mesh_quantization"]
-    assert info["frame_step"] == 1 and info["frames"] == 31 and gltf["asset"]["extras"]["preview"]["frames"] == list(range(31))
+    assert (
+        info["frame_step"] == 1
+        and info["frames"] == 31
+        and gltf["asset"]["extras"]["preview"]["frames"] == list(range(31))
+    )
     prim = next(m for m in gltf["meshes"] if m["name"] == "layer_1_tshirt_mesh")["primitives"][0]
     assert set(prim["attributes"]) == {"POSITION"}
     kinds = [gltf["accessors"][t["POSITION"]]["componentType"] for t in prim["targets"]]
@@ -563,14 +628,21 @@ def test_preview_plays_the_bake_within_a_millimetre(flapping):
     baked = flapping.layers[0].positions.astype(np.float64)
     err = np.linalg.norm(shown - baked, axis=2)
     assert err.max() <= 1e-3 + 1e-6, err.max()
-    assert abs(err.max() - info["position_error_max_m"]) < 1e-6 and err.max() > 1e-5  # the figure it reports is the file's; quantised, not exact
+    assert (
+        abs(err.max() - info["position_error_max_m"]) < 1e-6 and err.max() > 1e-5
+    )  # the figure it reports is the file's; quantised, not exact
     assert np.abs(shown[1:] - shown[:-1]).max() > 0.19  # the flap's jumps are in the file
     # The body (16-bit weights, 8-bit normals) skins from the file to the baked body at a key.
     body = gltf["meshes"][0]["primitives"][0]["attributes"]
-    assert gltf["accessors"][body["WEIGHTS_0"]]["componentType"] == 5123 and gltf["accessors"][body["NORMAL"]]["componentType"] == 5120
+    assert (
+        gltf["accessors"][body["WEIGHTS_0"]]["componentType"] == 5123
+        and gltf["accessors"][body["NORMAL"]]["componentType"] == 5120
+    )
     k = 27
     skinned = skin_from_file(gltf, binary, animated_locals(gltf, binary, k))
-    assert np.abs(flapping.body_positions(k) - flapping.body_positions(0)).max() > 0.3  # the forearm bent, the body walked
+    assert (
+        np.abs(flapping.body_positions(k) - flapping.body_positions(0)).max() > 0.3
+    )  # the forearm bent, the body walked
     np.testing.assert_allclose(skinned, flapping.body_positions(k), atol=1e-4)
 
 
@@ -591,7 +663,12 @@ def test_preview_decimates_the_garments_to_fit_the_budget(dense):
     budget = 0.75 * len(every) / 1e6  # per second: the clip is 1 s long
     data, info = preview_glb(dense, mb_per_second=budget)
     assert info["within_budget"] and len(data) / 1e6 <= budget
-    assert info["frame_step"] == 1 and info["frames"] == 31 and info["garment_fraction"] < 1 and info["garment_vertices"] < 5000
+    assert (
+        info["frame_step"] == 1
+        and info["frames"] == 31
+        and info["garment_fraction"] < 1
+        and info["garment_vertices"] < 5000
+    )
     gltf, binary = read_glb(data)
     assert gltf["asset"]["extras"]["preview"]["garment_vertices"] == info["garment_vertices"]
     shown = _garment_at_keys(gltf, binary, "layer_1_tshirt")
@@ -602,7 +679,10 @@ def test_preview_decimates_the_garments_to_fit_the_budget(dense):
     on_bake = max(closest_points(shown[k], baked[k], L.faces)[2].max() for k in range(31))
     assert on_bake <= 1e-3 + 1e-5, on_bake
     to_preview = np.concatenate([closest_points(baked[k], shown[k], low_faces)[2] for k in (0, 15, 30)])
-    assert np.percentile(to_preview, 99) < 1e-3 and info["surface_error_p99_m"] < 1e-3, (np.percentile(to_preview, 99), info)
+    assert np.percentile(to_preview, 99) < 1e-3 and info["surface_error_p99_m"] < 1e-3, (
+        np.percentile(to_preview, 99),
+        info,
+    )
     # The hems: the preview's open edges lie on the tube's two rims (y 0.9 and 1.4 at rest), both kept whole.
     tri_edges = np.sort(np.concatenate([low_faces[:, [0, 1]], low_faces[:, [1, 2]], low_faces[:, [2, 0]]]), axis=1)
     edges, counts = np.unique(tri_edges, axis=0, return_counts=True)
@@ -621,12 +701,19 @@ def test_preview_keeps_fewer_frames_only_below_the_decimation_floor(dense):
     every, _ = preview_glb(dense, mb_per_second=50.0)
     budget = 0.75 * len(every) / 1e6
     data, info = preview_glb(dense, mb_per_second=budget, min_fraction=0.95)
-    assert info["within_budget"] and len(data) / 1e6 <= budget and info["frame_step"] > 1 and info["garment_fraction"] == 0.95
+    assert (
+        info["within_budget"]
+        and len(data) / 1e6 <= budget
+        and info["frame_step"] > 1
+        and info["garment_fraction"] == 0.95
+    )
     gltf, binary = read_glb(data)
     kept = gltf["asset"]["extras"]["preview"]["frames"]
     assert kept[0] == 0 and kept[-1] == 30 and len(kept) == info["frames"] < 31
     a = gltf["animations"][0]
-    np.testing.assert_allclose(accessor(gltf, binary, a["samplers"][0]["input"])[:, 0], np.array(kept) / 30.0, atol=1e-6)
+    np.testing.assert_allclose(
+        accessor(gltf, binary, a["samplers"][0]["input"])[:, 0], np.array(kept) / 30.0, atol=1e-6
+    )
     from pipeline.animation.garment_weights import closest_points
 
     shown = _garment_at_keys(gltf, binary, "layer_1_tshirt")
@@ -670,5 +757,7 @@ def test_blender_plays_the_preview(flapping, tmp_path):
     path = Path(write_preview(flapping, tmp_path / "preview.glb")["path"])
     got = _blender_dump(path, 9, tmp_path)  # scene at 30 fps: frame 9 = key 9
     np.testing.assert_allclose(got["layer_1_tshirt"], flapping.layers[0].positions[9], atol=1e-3)
-    np.testing.assert_allclose(got["body"], flapping.body_positions(9), atol=1e-3)  # 16-bit weights, 8-bit normals: the body as baked
+    np.testing.assert_allclose(
+        got["body"], flapping.body_positions(9), atol=1e-3
+    )  # 16-bit weights, 8-bit normals: the body as baked
     assert np.abs(got["layer_1_tshirt"] - flapping.layers[0].positions[0]).max() > 0.1  # it moved: not the rest shape

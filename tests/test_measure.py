@@ -113,7 +113,13 @@ def test_mean_body_figures_are_plausible_adult_measurements(model, mean_body, me
     assert r.stature == pytest.approx(V[:, 1].max(), abs=1e-9)
     # landmarks where they belong
     L = r.landmarks
-    assert L["acromion_l"][0] > J[model.joint_index("upperarm_l"), 0] > 0 > J[model.joint_index("upperarm_r"), 0] > L["acromion_r"][0]
+    assert (
+        L["acromion_l"][0]
+        > J[model.joint_index("upperarm_l"), 0]
+        > 0
+        > J[model.joint_index("upperarm_r"), 0]
+        > L["acromion_r"][0]
+    )
     assert L["acromion_l"][1] > J[model.joint_index("upperarm_l"), 1]
     assert r.shoulder_width == pytest.approx(np.linalg.norm(L["acromion_l"] - L["acromion_r"]), abs=1e-9)
     assert abs(L["crotch"][0]) < 0.01 and L["crotch"][1] < J[model.joint_index("thigh_l"), 1]
@@ -262,7 +268,10 @@ def test_posture_changes_the_raw_mesh_more_than_the_measurements(model):
     torso = _faces_of(model, "torso_upper", "torso_lower")
     up = np.array([0.0, 1.0, 0.0])
     raw = abs(tape_girth(V1, torso, [0, y, 0], up) - tape_girth(V0, torso, [0, y, 0], up))
-    std = abs(tape_girth(standard_posture(V1, J1, model)[0], torso, [0, y, 0], up) - tape_girth(standard_posture(V0, J0, model)[0], torso, [0, y, 0], up))
+    std = abs(
+        tape_girth(standard_posture(V1, J1, model)[0], torso, [0, y, 0], up)
+        - tape_girth(standard_posture(V0, J0, model)[0], torso, [0, y, 0], up)
+    )
     assert raw > 0.004 and std < raw / 4
 
 

@@ -12,7 +12,18 @@ from typer.testing import CliRunner
 
 from pipeline.body.model import BodyModel
 from pipeline.geometry import rodrigues
-from pipeline.mocap import BVHError, Clip, RetargetError, detect_frame, format_bvh, forward_kinematics, map_joints, parse_bvh, read_bvh, retarget
+from pipeline.mocap import (
+    BVHError,
+    Clip,
+    RetargetError,
+    detect_frame,
+    format_bvh,
+    forward_kinematics,
+    map_joints,
+    parse_bvh,
+    read_bvh,
+    retarget,
+)
 from pipeline.mocap.retarget import reference_jump, swing
 from station.mocap_cmd import mocap
 
@@ -66,7 +77,10 @@ def test_real_clips_parse(clips, key, root, joints, frames, fps, channels, order
     assert np.isfinite(c.frames).all()
 
 
-@pytest.mark.parametrize("key, unit, factor, rel", [("cmu", "unit-less", 0.056, 0.03), ("walk", "metres", 1.0, 1e-12), ("mixamo", "centimetres", 0.01, 1e-12)])
+@pytest.mark.parametrize(
+    "key, unit, factor, rel",
+    [("cmu", "unit-less", 0.056, 0.03), ("walk", "metres", 1.0, 1e-12), ("mixamo", "centimetres", 0.01, 1e-12)],
+)
 def test_units_and_axes_detected(clips, key, unit, factor, rel):
     """README: CMU about 5.6 cm per unit (thigh 7.1, shin 7.4 units), GAMES-105 walk metres, Mixamo cm."""
     f = detect_frame(clips[key])
@@ -81,7 +95,11 @@ def test_units_and_axes_detected(clips, key, unit, factor, rel):
 
 def test_retarget_real_clips_mapping(motions):
     rep = {k: m.report for k, m in motions.items()}
-    assert rep["cmu"].convention == "CMU" and rep["walk"].convention == "GAMES-105" and rep["mixamo"].convention == "Mixamo"
+    assert (
+        rep["cmu"].convention == "CMU"
+        and rep["walk"].convention == "GAMES-105"
+        and rep["mixamo"].convention == "Mixamo"
+    )
     to = {k: {s: t for s, t, _ in r.mapping} for k, r in rep.items()}
     # "shoulder" is the clavicle in CMU and Mixamo, the upper arm in GAMES-105: the hierarchy decides
     assert to["cmu"]["LeftShoulder"] == "clavicle_l" and to["mixamo"]["mixamorig:RightShoulder"] == "clavicle_r"
@@ -140,7 +158,9 @@ def test_a_reference_first_frame_is_left_out(model, clips, motions):
     jump, after = reference_jump(cmu.poses, cmu.fps)
     assert jump < 10 and after < 10  # what is left starts with motion
     for key in ("walk", "mixamo"):
-        assert motions[key].report.first_frame == 0 and not any("reference pose" in w for w in motions[key].report.warnings)
+        assert motions[key].report.first_frame == 0 and not any(
+            "reference pose" in w for w in motions[key].report.warnings
+        )
     walk = clips["walk"]
     rest = walk.frames[:1].copy()
     for j, chans in enumerate(walk.channels):
@@ -179,7 +199,13 @@ def test_root_motion_scales_with_leg_length(model, clips, motions):
 
     def leg(betas):
         J = model.joints(betas)
-        return np.mean([np.linalg.norm(J[idx[f"thigh_{s}"]] - J[idx[f"calf_{s}"]]) + np.linalg.norm(J[idx[f"calf_{s}"]] - J[idx[f"foot_{s}"]]) for s in "lr"])
+        return np.mean(
+            [
+                np.linalg.norm(J[idx[f"thigh_{s}"]] - J[idx[f"calf_{s}"]])
+                + np.linalg.norm(J[idx[f"calf_{s}"]] - J[idx[f"foot_{s}"]])
+                for s in "lr"
+            ]
+        )
 
     base = leg(None)
     k = int(np.argmax([abs(leg(2.0 * np.eye(model.n_shape)[i]) - base) for i in range(model.n_shape)]))
@@ -192,7 +218,9 @@ def test_root_motion_scales_with_leg_length(model, clips, motions):
 
     assert path(b) / path(a) == pytest.approx(leg(betas) / base, rel=1e-9)
     src = forward_kinematics(clips["walk"]).positions[:, 0, :]
-    assert path(a) == pytest.approx(np.linalg.norm(np.diff(src[:, [0, 2]], axis=0), axis=1).sum() * a.report.scale, rel=1e-9)
+    assert path(a) == pytest.approx(
+        np.linalg.norm(np.diff(src[:, [0, 2]], axis=0), axis=1).sum() * a.report.scale, rel=1e-9
+    )
     assert a.report.scale == pytest.approx(base / 0.80, rel=1e-6)  # GAMES-105 legs: 0.41 + 0.39 m
     # the vertical motion is kept too (scaled): the hips bob as the source's do
     bob_src = np.ptp(src[:, 1])
@@ -278,7 +306,9 @@ def yup_metres_clip(local=None, root=None):
     names, parents, offsets, ends = skeleton_arrays()
     if local is None:
         local, root = synthetic_motion(len(names))
-    layouts = [("Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation")] + [("Zrotation", "Xrotation", "Yrotation")] * (len(names) - 1)
+    layouts = [("Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation")] + [
+        ("Zrotation", "Xrotation", "Yrotation")
+    ] * (len(names) - 1)
     return make_clip(names, parents, offsets, ends, local, root, layouts)
 
 
@@ -308,12 +338,17 @@ def test_zup_cm_six_channel_clip_retargets_like_yup_metres(model):
     assert (fb.unit_name, fb.unit_factor, fb.up, fb.front) == ("centimetres", 0.01, "+Z", "-Y")
     np.testing.assert_allclose(forward_kinematics(b).positions, forward_kinematics(a).positions, atol=1e-6)
     ma, mb = retarget(a, model), retarget(b, model)
-    assert ma.report.convention == mb.report.convention == "Mixamo" and ma.report.matched_by == mb.report.matched_by == "structure"
+    assert (
+        ma.report.convention == mb.report.convention == "Mixamo"
+        and ma.report.matched_by == mb.report.matched_by == "structure"
+    )
     np.testing.assert_allclose(rodrigues(mb.poses), rodrigues(ma.poses), atol=1e-6)
     np.testing.assert_allclose(mb.root_translation, ma.root_translation, atol=1e-6)
     # and the body does move: not the rest pose, and the root walks about 1.7 m forward (scaled)
     assert np.abs(ma.poses).max() > 0.3
-    assert ma.root_translation[-1, 2] - ma.root_translation[0, 2] == pytest.approx(1.1 * 47 / 30 * ma.report.scale, rel=1e-6)
+    assert ma.root_translation[-1, 2] - ma.root_translation[0, 2] == pytest.approx(
+        1.1 * 47 / 30 * ma.report.scale, rel=1e-6
+    )
 
 
 def test_clip_facing_back_in_millimetres_retargets_like_facing_front(model):
@@ -345,7 +380,9 @@ def test_tpose_source_onto_apose_body_keeps_twist(model):
         local[1, names.index(f"{side}ForeArm")] = A.T @ swing(x, d_fore)  # world = A @ local
     # frame 2: T-pose with the left forearm turned 60 degrees about its own axis (+X)
     local[2, names.index("LeftForeArm")] = Rotation.from_rotvec([np.radians(60), 0, 0]).as_matrix()
-    mo = retarget(parse_bvh(format_bvh(make_clip(names, parents, offsets, ends, local, root, yup_metres_clip().channels))), model)
+    mo = retarget(
+        parse_bvh(format_bvh(make_clip(names, parents, offsets, ends, local, root, yup_metres_clip().channels))), model
+    )
     G = model.joint_transforms(mo.poses, J)
     W = G[..., :3, 3]
     for s, x in (("l", 1.0), ("r", -1.0)):
@@ -355,7 +392,9 @@ def test_tpose_source_onto_apose_body_keeps_twist(model):
         assert rot_angle_deg(G[1, idx[j], :3, :3])[0] < 1e-4  # the body's own rest, twist included
     twist = G[2, idx["lowerarm_l"], :3, :3] @ G[0, idx["lowerarm_l"], :3, :3].T
     rv = Rotation.from_matrix(twist).as_rotvec()
-    assert np.degrees(np.linalg.norm(rv)) == pytest.approx(60.0, abs=1e-4) and abs(rv[0]) / np.linalg.norm(rv) > 1 - 1e-9
+    assert (
+        np.degrees(np.linalg.norm(rv)) == pytest.approx(60.0, abs=1e-4) and abs(rv[0]) / np.linalg.norm(rv) > 1 - 1e-9
+    )
     hand_twist = G[2, idx["hand_l"], :3, :3] @ G[0, idx["hand_l"], :3, :3].T
     assert rot_angle_deg(hand_twist @ twist.T)[0] < 1e-4  # the hand turns with the forearm
     assert rot_angle_deg(G[2, idx["upperarm_l"], :3, :3] @ G[0, idx["upperarm_l"], :3, :3].T)[0] < 1e-4
@@ -371,10 +410,16 @@ def test_body_skeleton_round_trip_is_exact(model):
     leaves = set(range(len(names))) - set(parents)
     ends = [tuple(0.04 * model.rest_rotations[j][:, 1]) if j in leaves else None for j in range(len(names))]
     local, root = synthetic_motion(len(names), frames=24, seed=11, amplitude=0.4)
-    layouts = [("Xposition", "Yposition", "Zposition", "Yrotation", "Xrotation", "Zrotation")] + [("Zrotation", "Xrotation", "Yrotation")] * (len(names) - 1)
+    layouts = [("Xposition", "Yposition", "Zposition", "Yrotation", "Xrotation", "Zrotation")] + [
+        ("Zrotation", "Xrotation", "Yrotation")
+    ] * (len(names) - 1)
     clip = parse_bvh(format_bvh(make_clip(names, parents, offsets, ends, local, root, layouts)))
     mo = retarget(clip, model)
-    assert mo.report.convention == "game engine (Unreal)" and mo.report.matched_by == "structure" and mo.report.scale == pytest.approx(1.0, abs=1e-9)
+    assert (
+        mo.report.convention == "game engine (Unreal)"
+        and mo.report.matched_by == "structure"
+        and mo.report.scale == pytest.approx(1.0, abs=1e-9)
+    )
     assert set(mo.report.targets_at_rest) == {"Root"}
     kin = forward_kinematics(clip)
     G = model.joint_transforms(mo.poses, J)
@@ -388,7 +433,9 @@ def test_body_skeleton_round_trip_is_exact(model):
 # ---- mapping: ambiguity, mapping files, too few joints -------------------------------------------
 def _rest_clip(skel):
     names, parents, offsets, ends = skeleton_arrays(skel)
-    layouts = [("Xposition", "Yposition", "Zposition", "Zrotation", "Yrotation", "Xrotation")] + [("Zrotation", "Yrotation", "Xrotation")] * (len(names) - 1)
+    layouts = [("Xposition", "Yposition", "Zposition", "Zrotation", "Yrotation", "Xrotation")] + [
+        ("Zrotation", "Yrotation", "Xrotation")
+    ] * (len(names) - 1)
     local = np.broadcast_to(np.eye(3), (2, len(names), 3, 3))
     return make_clip(names, parents, offsets, ends, local, np.tile(offsets[0], (2, 1)), layouts)
 
@@ -414,13 +461,16 @@ KINECT = [  # "LeftShoulder" is the upper arm here: shoulder -> elbow -> wrist
 
 
 def test_shoulder_means_clavicle_or_upper_arm_by_structure(model):
-    """"LeftShoulder" is the upper arm in a Kinect-like skeleton (shoulder -> elbow -> wrist) and the
+    """ "LeftShoulder" is the upper arm in a Kinect-like skeleton (shoulder -> elbow -> wrist) and the
     clavicle in a Mixamo-like one: the bones decide, not the name; hands not named hands (Palm, Paw)
     are found as the ends of the arms."""
     m = map_joints(_rest_clip(KINECT), model)
     to = {s: (t, how) for s, t, how in m.source}
     assert m.matched_by == "structure"
-    assert to["LeftShoulder"][0] == "upperarm_l" and to["LeftShoulder"][1] == "structure and name: left upper arm: shoulder to elbow 0.280 m"
+    assert (
+        to["LeftShoulder"][0] == "upperarm_l"
+        and to["LeftShoulder"][1] == "structure and name: left upper arm: shoulder to elbow 0.280 m"
+    )
     assert to["RightElbow"][0] == "lowerarm_r" and to["LeftHip"][0] == "thigh_l" and to["Hips"][0] == "pelvis"
     assert to["Neck"][0] == "neck_01" and to["Spine"][0] == "spine_01"  # the arms hang from the neck: its name says so
     no_hand = [(n.replace("Wrist", "Palm"), p.replace("Wrist", "Palm") if p else p, o, e) for n, p, o, e in KINECT]
@@ -430,21 +480,35 @@ def test_shoulder_means_clavicle_or_upper_arm_by_structure(model):
     mixamo_no_hand = [(n.replace("Hand", "Paw"), p.replace("Hand", "Paw") if p else p, o, e) for n, p, o, e in SKELETON]
     to = {s: (t, how) for s, t, how in map_joints(_rest_clip(mixamo_no_hand), model).source}
     assert to["RightShoulder"] == ("clavicle_r", "structure and name: right clavicle: 0.50 of the upper arm, before it")
-    assert to["RightArm"][0] == "upperarm_r" and to["RightPaw"] == ("hand_r", "structure: right hand: the end of the arm")
+    assert to["RightArm"][0] == "upperarm_r" and to["RightPaw"] == (
+        "hand_r",
+        "structure: right hand: the end of the arm",
+    )
 
 
 def test_names_decide_when_the_structure_is_not_a_standing_humanoid(model):
     """A skeleton sitting in its rest pose (thighs forward) does not read as a standing humanoid: its
     names map it, with a warning that says why; "shoulder" is then decided by the hierarchy."""
-    sitting = [(n, p, (o[0], 0.0, 0.42) if n.endswith("Leg") and not n.endswith("UpLeg") else o, e) for n, p, o, e in SKELETON]
+    sitting = [
+        (n, p, (o[0], 0.0, 0.42) if n.endswith("Leg") and not n.endswith("UpLeg") else o, e) for n, p, o, e in SKELETON
+    ]
     m = map_joints(_rest_clip(sitting), model)
     assert m.matched_by == "names" and m.convention == "Mixamo"
-    assert any(w.startswith("mapped by names alone: the skeleton's structure does not read as a humanoid (the left leg") for w in m.warnings)
+    assert any(
+        w.startswith("mapped by names alone: the skeleton's structure does not read as a humanoid (the left leg")
+        for w in m.warnings
+    )
     to = {s: (t, how) for s, t, how in m.source}
-    assert to["LeftShoulder"] == ("clavicle_l", "name (Mixamo), hierarchy: 3 bones down to LeftHand (clavicle, upper arm, forearm)")
+    assert to["LeftShoulder"] == (
+        "clavicle_l",
+        "name (Mixamo), hierarchy: 3 bones down to LeftHand (clavicle, upper arm, forearm)",
+    )
     assert to["LeftLeg"] == ("calf_l", "name (Mixamo)")
     # unknown names on it as well: refused, with both reasons
-    renamed = [(f"bone{i:02d}", None if p is None else f"bone{[r[0] for r in sitting].index(p):02d}", o, e) for i, (n, p, o, e) in enumerate(sitting)]
+    renamed = [
+        (f"bone{i:02d}", None if p is None else f"bone{[r[0] for r in sitting].index(p):02d}", o, e)
+        for i, (n, p, o, e) in enumerate(sitting)
+    ]
     with pytest.raises(RetargetError) as e:
         map_joints(_rest_clip(renamed), model)
     msg = str(e.value)
@@ -480,7 +544,11 @@ def test_mapping_file_drives_unknown_names(model, tmp_path):
         retarget(renamed, model, mapping=path)
     # the file's target taken from the joint the structure gave it to: Neck drives the head, Head nothing
     rows = {s: (t, h) for s, t, h in map_joints(clip, model, mapping={"Neck": "head"}).source}
-    assert rows["Neck"] == ("head", "mapping file") and rows["Head"][0] is None and "head given to another joint by the mapping file" in rows["Head"][1]
+    assert (
+        rows["Neck"] == ("head", "mapping file")
+        and rows["Head"][0] is None
+        and "head given to another joint by the mapping file" in rows["Head"][1]
+    )
     # a mapping laid over a detected convention: unmap the head, it then stays at rest relative to the neck
     mo = retarget(clip, model, mapping={"Head": None})
     assert "head" in mo.report.targets_at_rest and mo.report.convention == "Mixamo + mapping file"
@@ -521,7 +589,16 @@ def test_too_few_joints_is_a_clear_error(model):
         retarget(clip, model)
     msg = str(e.value)
     assert msg.startswith("leg.bvh: cannot drive a humanoid")
-    for missing in ("spine", "neck or head", "left upper arm", "right upper arm", "left forearm", "right forearm", "right thigh (thigh_r)", "right calf (calf_r)"):
+    for missing in (
+        "spine",
+        "neck or head",
+        "left upper arm",
+        "right upper arm",
+        "left forearm",
+        "right forearm",
+        "right thigh (thigh_r)",
+        "right calf (calf_r)",
+    ):
         assert missing in msg
     assert "left thigh" not in msg and "Hips, LeftUpLeg, LeftLeg" in msg
 
@@ -553,7 +630,9 @@ def test_truncated_files_fail_clearly(good_text):
     lines = good_text.rstrip("\n").splitlines()
     half = lines[-1][: len(lines[-1]) // 2]
     text = "\n".join(lines[:-1] + [half]) + "\n"
-    with pytest.raises(BVHError, match=rf"line {len(lines)}: file truncated: the last frame \(48\) has \d+ of 69 values"):
+    with pytest.raises(
+        BVHError, match=rf"line {len(lines)}: file truncated: the last frame \(48\) has \d+ of 69 values"
+    ):
         parse_bvh(text)
     with pytest.raises(BVHError, match="no frames of motion data"):
         parse_bvh(good_text[: good_text.index("Frame Time")] + "Frame Time: 0.0333333\n")
@@ -563,8 +642,12 @@ def test_wrong_channel_count_fails_clearly(good_text):
     line = _line_of(good_text, "JOINT LeftLeg") + 3  # its CHANNELS line
     lines = good_text.splitlines()
     assert "CHANNELS 3" in lines[line - 1]
-    lines[line - 1] = lines[line - 1].replace("CHANNELS 3 Zrotation Xrotation Yrotation", "CHANNELS 2 Zrotation Xrotation")
-    with pytest.raises(BVHError, match=r"every frame has 69 values but the hierarchy declares 68 channels over 22 joints"):
+    lines[line - 1] = lines[line - 1].replace(
+        "CHANNELS 3 Zrotation Xrotation Yrotation", "CHANNELS 2 Zrotation Xrotation"
+    )
+    with pytest.raises(
+        BVHError, match=r"every frame has 69 values but the hierarchy declares 68 channels over 22 joints"
+    ):
         parse_bvh("\n".join(lines))
     lines = good_text.splitlines()
     lines[line - 1] = lines[line - 1].replace("CHANNELS 3", "CHANNELS 6")
@@ -594,7 +677,9 @@ def test_bad_values_fail_clearly(good_text):
     with pytest.raises(BVHError, match=rf"line {k}: frame 5: '1.2.3' is not a number"):
         parse_bvh("\n".join(lines))
     with pytest.raises(BVHError, match=r"unknown channel 'Wrotation' in joint 'Spine'"):
-        parse_bvh(good_text.replace("CHANNELS 3 Zrotation Xrotation Yrotation", "CHANNELS 3 Zrotation Wrotation Yrotation", 1))
+        parse_bvh(
+            good_text.replace("CHANNELS 3 Zrotation Xrotation Yrotation", "CHANNELS 3 Zrotation Wrotation Yrotation", 1)
+        )
     with pytest.raises(BVHError, match="OFFSET in joint 'Spine1': 'x' is not a number"):
         parse_bvh(good_text.replace("OFFSET 0 0.12 0", "OFFSET 0 x 0", 1))
     for bad in ("0", "-0.01", "5e-324", "1e308"):  # zero, negative, a denormal, an infinite clip
@@ -653,8 +738,18 @@ def test_mocap_command_reports_the_clip(cli):
     r = CliRunner().invoke(cli, ["mocap", str(MIXAMO), "--json"])
     assert r.exit_code == 0
     doc = json.loads(r.stdout.strip().splitlines()[-1])
-    assert doc["ok"] and doc["convention"] == "Mixamo" and doc["unit_factor"] == 0.01 and doc["frames"] == 250 and doc["up"] == "+Y"
-    assert {"source": "mixamorig:LeftArm", "target": "upperarm_l", "how": "structure and name: left upper arm: shoulder to elbow 0.242 m"} in doc["mapping"]
+    assert (
+        doc["ok"]
+        and doc["convention"] == "Mixamo"
+        and doc["unit_factor"] == 0.01
+        and doc["frames"] == 250
+        and doc["up"] == "+Y"
+    )
+    assert {
+        "source": "mixamorig:LeftArm",
+        "target": "upperarm_l",
+        "how": "structure and name: left upper arm: shoulder to elbow 0.242 m",
+    } in doc["mapping"]
     assert doc["matched_by"] == "structure"
     assert doc["summary"]["channels_per_joint"] == {"3": 64, "6": 1}
 

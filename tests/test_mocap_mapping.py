@@ -38,7 +38,9 @@ def model():
 @pytest.fixture(scope="module")
 def originals():
     cmu = read_bvh(CMU)
-    cmu = Clip(**{**_fields(cmu), "frames": cmu.frames[:120]})  # two seconds is enough, and the reference frame 0 is kept
+    cmu = Clip(
+        **{**_fields(cmu), "frames": cmu.frames[:120]}
+    )  # two seconds is enough, and the reference frame 0 is kept
     return {"cmu": cmu, "walk": read_bvh(WALK), "mixamo": read_bvh(MIXAMO)}
 
 
@@ -49,7 +51,20 @@ def motions(model, originals):
 
 
 def _fields(clip):
-    return {f: getattr(clip, f) for f in ("names", "parents", "offsets", "channels", "frame_time", "frames", "end_parents", "end_offsets", "source")}
+    return {
+        f: getattr(clip, f)
+        for f in (
+            "names",
+            "parents",
+            "offsets",
+            "channels",
+            "frame_time",
+            "frames",
+            "end_parents",
+            "end_offsets",
+            "source",
+        )
+    }
 
 
 def _twist(R: np.ndarray, axis: np.ndarray) -> np.ndarray:
@@ -61,8 +76,15 @@ def _twist(R: np.ndarray, axis: np.ndarray) -> np.ndarray:
     return Rotation.from_quat(t).as_matrix()
 
 
-def convert(clip: Clip, names: dict[str, str], root: str | None = None, six: bool = False, twists: dict[str, str] | None = None,
-            leaves: dict[str, str] | None = None, ik: list[tuple[str, str, str]] | None = None) -> Clip:
+def convert(
+    clip: Clip,
+    names: dict[str, str],
+    root: str | None = None,
+    six: bool = False,
+    twists: dict[str, str] | None = None,
+    leaves: dict[str, str] | None = None,
+    ik: list[tuple[str, str, str]] | None = None,
+) -> Clip:
     """The same motion with other joint names, an extra root above the old one, six channels on
     every joint, and helper joints: ``twists[joint] = name`` splits the bone from ``joint`` to its
     only child at its middle, the new joint taking the twist of ``joint``'s rotation about the bone;
@@ -77,7 +99,16 @@ def convert(clip: Clip, names: dict[str, str], root: str | None = None, six: boo
         return tuple(c for c in chans if c.endswith("rotation")) or ("Zrotation", "Xrotation", "Yrotation")
 
     if root is not None:
-        rows.append((root, -1, np.zeros(3), POS + ("Zrotation", "Xrotation", "Yrotation"), np.broadcast_to(np.eye(3), (F, 3, 3)), np.zeros((F, 3))))
+        rows.append(
+            (
+                root,
+                -1,
+                np.zeros(3),
+                POS + ("Zrotation", "Xrotation", "Yrotation"),
+                np.broadcast_to(np.eye(3), (F, 3, 3)),
+                np.zeros((F, 3)),
+            )
+        )
     new_index: dict[int, int] = {}
 
     def emit(j: int, parent_row: int, R_j: np.ndarray, T_j: np.ndarray, offset: np.ndarray) -> None:
@@ -96,8 +127,18 @@ def convert(clip: Clip, names: dict[str, str], root: str | None = None, six: boo
             rows.append((rename(names, name), parent_row, offset, chans, S, T_j))
             new_index[j] = me = len(rows) - 1
             half = clip.offsets[c] / 2
-            rows.append((twists[key], me, half, (POS if six else ()) + rot_order(chans), Tw, np.broadcast_to(half, (F, 3))))
-            emit(c, len(rows) - 1, R[:, c], np.broadcast_to(half, (F, 3)) if not any(x.endswith("position") for x in clip.channels[c]) else T[:, c] - half, half)
+            rows.append(
+                (twists[key], me, half, (POS if six else ()) + rot_order(chans), Tw, np.broadcast_to(half, (F, 3)))
+            )
+            emit(
+                c,
+                len(rows) - 1,
+                R[:, c],
+                np.broadcast_to(half, (F, 3))
+                if not any(x.endswith("position") for x in clip.channels[c])
+                else T[:, c] - half,
+                half,
+            )
             return
         rows.append((rename(names, name), parent_row, offset, chans, R_j, T_j))
         new_index[j] = me = len(rows) - 1
@@ -105,13 +146,26 @@ def convert(clip: Clip, names: dict[str, str], root: str | None = None, six: boo
             emit(c, me, R[:, c], T[:, c], clip.offsets[c])
         if key in leaves:
             half = clip.offsets[kids[0]] / 2
-            rows.append((leaves[key], me, half, (POS if six else ()) + ("Zrotation", "Xrotation", "Yrotation"), np.broadcast_to(np.eye(3), (F, 3, 3)), np.broadcast_to(half, (F, 3))))
+            rows.append(
+                (
+                    leaves[key],
+                    me,
+                    half,
+                    (POS if six else ()) + ("Zrotation", "Xrotation", "Yrotation"),
+                    np.broadcast_to(np.eye(3), (F, 3, 3)),
+                    np.broadcast_to(half, (F, 3)),
+                )
+            )
             ends.append((len(rows) - 1, 0.1 * half))
 
     emit(0, 0 if root is not None else -1, R[:, 0], T[:, 0], clip.offsets[0])
     at = {rows[0][0]: np.zeros(3)}
     for name, parent, joint in ik or []:
-        pos = clip.rest_positions[next(j for j, n in enumerate(clip.names) if n.rsplit(":", 1)[-1] == joint)] if joint else at[parent]
+        pos = (
+            clip.rest_positions[next(j for j, n in enumerate(clip.names) if n.rsplit(":", 1)[-1] == joint)]
+            if joint
+            else at[parent]
+        )
         at[name] = pos
         rows.append((name, next(i for i, r in enumerate(rows) if r[0] == parent), pos - at[parent], ("Zrotation", "Xrotation", "Yrotation"),
                      np.broadcast_to(np.eye(3), (F, 3, 3)), np.broadcast_to(pos - at[parent], (F, 3))))  # fmt: skip
@@ -148,7 +202,12 @@ def _by_names(clip, model):
     """The naming tables' mapping (the mapper before structure), duplicates resolved as map_joints does."""
     keys = [normalise(n) for n in clip.names]
     conv = max(TABLES, key=lambda n: sum(k in TABLES[n] for k in keys))
-    assigned = _map_by_names(clip, conv, TABLES[conv], 1e-6 * float(np.ptp(np.vstack([clip.rest_positions, clip.rest_end_positions]), axis=0).max()))
+    assigned = _map_by_names(
+        clip,
+        conv,
+        TABLES[conv],
+        1e-6 * float(np.ptp(np.vstack([clip.rest_positions, clip.rest_end_positions]), axis=0).max()),
+    )
     out, seen = {}, set()
     for j, n in enumerate(clip.names):
         t = assigned.get(j, (None, ""))[0]
@@ -177,7 +236,9 @@ def test_real_clips_map_as_before(model, originals):
         m = map_joints(clip, model)
         assert m.matched_by == "structure" and m.warnings == ()
         assert targets(m) == _by_names(clip, model), key
-        assert all(h.startswith("structure and name") for _, t, h in m.source if t), key  # every driving joint: both agree
+        assert all(h.startswith("structure and name") for _, t, h in m.source if t), (
+            key
+        )  # every driving joint: both agree
 
 
 # ---- other conventions ----------------------------------------------------------------------------
@@ -199,7 +260,11 @@ UNREAL = {"Hips": "pelvis", "Spine": "spine_01", "Spine1": "spine_02", "Spine2":
              ("Hand", "hand"), ("UpLeg", "thigh"), ("Leg", "calf"), ("Foot", "foot"), ("ToeBase", "ball"), ("Toe_End", "ball_end"))},
           **{f"{S}Hand{f}{n}": f"{f.lower()}_{'0' + str(n) if n < 4 else 'end'}_{S[0].lower()}" for S in ("Left", "Right")
              for f in ("Thumb", "Index", "Middle", "Ring", "Pinky") for n in (1, 2, 3, 4)}}  # fmt: skip
-UNREAL_LEAVES = {f"{S}{a}": f"{b}_twist_01_{S[0].lower()}" for S in ("Left", "Right") for a, b in (("Arm", "upperarm"), ("ForeArm", "lowerarm"), ("UpLeg", "thigh"), ("Leg", "calf"))}
+UNREAL_LEAVES = {
+    f"{S}{a}": f"{b}_twist_01_{S[0].lower()}"
+    for S in ("Left", "Right")
+    for a, b in (("Arm", "upperarm"), ("ForeArm", "lowerarm"), ("UpLeg", "thigh"), ("Leg", "calf"))
+}
 UNREAL_IK = [("ik_foot_root", "root", ""), ("ik_foot_l", "ik_foot_root", "LeftFoot"), ("ik_foot_r", "ik_foot_root", "RightFoot"), ("ik_hand_root", "root", ""),
              ("ik_hand_gun", "ik_hand_root", "RightHand"), ("ik_hand_l", "ik_hand_gun", "LeftHand"), ("ik_hand_r", "ik_hand_gun", "RightHand")]  # fmt: skip
 DAZ = {"RootJoint": "hip", "pelvis_lowerback": "abdomenLower", "lowerback_torso": "chestUpper", "torso_head": "neckLower",
@@ -211,8 +276,16 @@ RIGIFY = {"Hips": "DEF-spine", "Spine": "DEF-spine.001", "Spine1": "DEF-spine.00
              ("Hand", "hand"), ("UpLeg", "thigh"), ("Leg", "shin"), ("Foot", "foot"), ("ToeBase", "toe"), ("Toe_End", "toe_end"))},
           **{f"{S}Hand{f}{n}": f"DEF-{'thumb' if f == 'Thumb' else 'f_' + f.lower()}.0{n}.{S[0]}" for S in ("Left", "Right")
              for f in ("Thumb", "Index", "Middle", "Ring", "Pinky") for n in (1, 2, 3, 4)}}  # fmt: skip
-RIGIFY_TWISTS = {f"{S}{a}": f"DEF-{b}.{S[0]}.001" for S in ("Left", "Right") for a, b in (("Arm", "upper_arm"), ("ForeArm", "forearm"), ("UpLeg", "thigh"), ("Leg", "shin"))}
-DAZ_TWISTS = {f"{s}{a}": f"{s}{b}" for s in "lr" for a, b in (("Shoulder", "ShldrTwist"), ("Elbow", "ForearmTwist"), ("Hip", "ThighTwist"), ("Knee", "ShinTwist"))}
+RIGIFY_TWISTS = {
+    f"{S}{a}": f"DEF-{b}.{S[0]}.001"
+    for S in ("Left", "Right")
+    for a, b in (("Arm", "upper_arm"), ("ForeArm", "forearm"), ("UpLeg", "thigh"), ("Leg", "shin"))
+}
+DAZ_TWISTS = {
+    f"{s}{a}": f"{s}{b}"
+    for s in "lr"
+    for a, b in (("Shoulder", "ShldrTwist"), ("Elbow", "ForearmTwist"), ("Hip", "ThighTwist"), ("Knee", "ShinTwist"))
+}
 
 
 @pytest.mark.parametrize(
@@ -221,7 +294,9 @@ DAZ_TWISTS = {f"{s}{a}": f"{s}{b}" for s in "lr" for a, b in (("Shoulder", "Shld
      ("mixamo", RIGIFY, None, False, RIGIFY_TWISTS, None, None), ("mixamo", UNREAL, "root", False, None, UNREAL_LEAVES, UNREAL_IK)],
     ids=["unity-humanoid", "3ds-max-biped", "daz-twist-joints", "rigify-twist-segments", "unreal-twist-and-ik-bones"],
 )  # fmt: skip
-def test_other_conventions_map_and_move_as_the_original(model, originals, motions, tmp_path, key, names, root, six, twists, leaves, ik):
+def test_other_conventions_map_and_move_as_the_original(
+    model, originals, motions, tmp_path, key, names, root, six, twists, leaves, ik
+):
     orig = originals[key]
     conv = write_read(convert(orig, names, root, six, twists, leaves, ik), tmp_path / f"{key}.bvh")
     if six:
@@ -232,7 +307,9 @@ def test_other_conventions_map_and_move_as_the_original(model, originals, motion
     assert all(rename(names, s) != s for s in orig.names)  # every joint renamed
     got = targets(m)
     extra = {n for n in conv.names if n not in want}
-    assert extra == ({root} if root else set()) | set((twists or {}).values()) | set((leaves or {}).values()) | {n for n, _, _ in ik or []}
+    assert extra == ({root} if root else set()) | set((twists or {}).values()) | set((leaves or {}).values()) | {
+        n for n, _, _ in ik or []
+    }
     assert {n: got[n] for n in want} == want
     assert all(got[n] is None for n in extra)
     # said how: the structure, and the names agree with it where they name a part
@@ -278,7 +355,12 @@ def test_names_decide_only_where_the_shape_leaves_a_choice(model, originals):
     assert (got["lElbow"], got["lHip"], got["rWrist"], got["rKnee"]) == ("thigh_l", "lowerarm_l", "calf_r", "hand_r")
     assert "the name says" in {s: h for s, _, h in m.source}["lElbow"]
     # names for the wrong side: where the joints lie decides, with a warning
-    mirrored = Clip(**{**_fields(walk), "names": tuple(re.sub(r"^([lr])(?=[A-Z])", lambda g: "r" if g[1] == "l" else "l", n) for n in walk.names)})
+    mirrored = Clip(
+        **{
+            **_fields(walk),
+            "names": tuple(re.sub(r"^([lr])(?=[A-Z])", lambda g: "r" if g[1] == "l" else "l", n) for n in walk.names),
+        }
+    )
     m = map_joints(mirrored, model)
     assert targets(m)["rHip"] == "thigh_l" and targets(m)["lWrist"] == "hand_r"
     assert any("rHip is named for the other side" in w for w in m.warnings)
@@ -375,8 +457,14 @@ def _dfs(rows):
 
 @pytest.mark.parametrize(
     "rows, reason",
-    [(DOG, "quadruped"), (HAND, "branches at one joint only (LeftHand, into 5 chains), where a humanoid branches at its pelvis and again at its chest: a hand rig"),
-     (SNAKE, "a single chain of 8 joints")],
+    [
+        (DOG, "quadruped"),
+        (
+            HAND,
+            "branches at one joint only (LeftHand, into 5 chains), where a humanoid branches at its pelvis and again at its chest: a hand rig",
+        ),
+        (SNAKE, "a single chain of 8 joints"),
+    ],
     ids=["quadruped", "hand-rig", "single-chain"],
 )
 def test_non_humanoids_are_refused_with_the_reason(model, rows, reason):
@@ -390,13 +478,28 @@ def test_non_humanoids_are_refused_with_the_reason(model, rows, reason):
 def test_a_quadruped_named_like_a_humanoid_is_still_refused(model):
     """The dog with Mixamo's names on its legs: the names alone would give the whole humanoid set;
     the shape says quadruped and no naming overrules that (a mapping file still could)."""
-    names = {f"{S}FrontLeg{i}": f"{S}{n}" for S in ("Left", "Right") for i, n in enumerate(("Shoulder", "Arm", "ForeArm", "Hand"))}
-    names |= {f"{S}HindLeg{i}": f"{S}{n}" for S in ("Left", "Right") for i, n in enumerate(("UpLeg", "Leg", "Foot", "ToeBase"))}
+    names = {
+        f"{S}FrontLeg{i}": f"{S}{n}"
+        for S in ("Left", "Right")
+        for i, n in enumerate(("Shoulder", "Arm", "ForeArm", "Hand"))
+    }
+    names |= {
+        f"{S}HindLeg{i}": f"{S}{n}"
+        for S in ("Left", "Right")
+        for i, n in enumerate(("UpLeg", "Leg", "Foot", "ToeBase"))
+    }
     dog = [(names.get(n, n), names.get(p, p), o, e) for n, p, o, e in DOG]
     clip = parse_bvh(_bvh(dog), source="dog.bvh")
     named = {t for t in _by_names(clip, model).values() if t}
-    assert {"pelvis", "spine_01", "head", *(f"{p}_{s}" for p in ("upperarm", "lowerarm", "thigh", "calf") for s in "lr")} <= named
-    with pytest.raises(RetargetError, match=r"dog.bvh: cannot drive a humanoid: .*a quadruped.*, whatever its joints are named"):
+    assert {
+        "pelvis",
+        "spine_01",
+        "head",
+        *(f"{p}_{s}" for p in ("upperarm", "lowerarm", "thigh", "calf") for s in "lr"),
+    } <= named
+    with pytest.raises(
+        RetargetError, match=r"dog.bvh: cannot drive a humanoid: .*a quadruped.*, whatever its joints are named"
+    ):
         map_joints(clip, model)
     forced = map_joints(clip, model, mapping=dict(_by_names(clip, model)))
     assert forced.matched_by == "mapping file" and forced.target_to_source["thigh_l"] == clip.index("LeftUpLeg")

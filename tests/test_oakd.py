@@ -125,7 +125,14 @@ def host_stream():
 
 def test_settings_defaults_validation_and_the_public_constructor():
     s = OakDSettings()
-    assert (s.size, s.fps, s.preset, s.left_right_check, s.subpixel, s.temporal_filter) == ((640, 400), 30.0, "DEFAULT", True, True, False)
+    assert (s.size, s.fps, s.preset, s.left_right_check, s.subpixel, s.temporal_filter) == (
+        (640, 400),
+        30.0,
+        "DEFAULT",
+        True,
+        True,
+        False,
+    )
     assert s.preset_mode == dai.node.StereoDepth.PresetMode.DEFAULT
     assert OakDSettings(preset="HIGH_DETAIL").preset_mode == dai.node.StereoDepth.PresetMode.HIGH_DETAIL
     assert s.sync_threshold == datetime.timedelta(microseconds=16_667)
@@ -135,7 +142,13 @@ def test_settings_defaults_validation_and_the_public_constructor():
         with pytest.raises(ValueError):
             OakDSettings(**bad)
     cam = OakD(device_id="18443010C1A2B3C4D5", fps=15)  # as station/rig.py makes it
-    assert (cam.device_id, cam.settings.size, cam.settings.fps, cam.size, cam.fps) == ("18443010C1A2B3C4D5", (640, 400), 15.0, (640, 400), 15.0)
+    assert (cam.device_id, cam.settings.size, cam.settings.fps, cam.size, cam.fps) == (
+        "18443010C1A2B3C4D5",
+        (640, 400),
+        15.0,
+        (640, 400),
+        15.0,
+    )
 
 
 def test_stereo_settings_override_what_the_preset_set():
@@ -151,7 +164,11 @@ def test_stereo_settings_override_what_the_preset_set():
     assert cfg.postProcessing.decimationFilter.decimationFactor == 1
     assert cfg.postProcessing.temporalFilter.enable is False
     configure_stereo(cfg, OakDSettings(left_right_check=False, subpixel=False, temporal_filter=True))
-    assert (cfg.getLeftRightCheck(), cfg.getSubpixel(), cfg.postProcessing.temporalFilter.enable) == (False, False, True)
+    assert (cfg.getLeftRightCheck(), cfg.getSubpixel(), cfg.postProcessing.temporalFilter.enable) == (
+        False,
+        False,
+        True,
+    )
 
 
 def test_device_nodes_are_refused_without_a_device():
@@ -167,7 +184,10 @@ def test_host_side_structure_read_back_from_depthai():
     sync, queue = build_host_side(p, standin.color, standin.depth, OakDSettings(fps=25.0, queue_size=5))
     assert sorted(n.getName() for n in p.getAllNodes()) == ["DeviceStandIn", "Sync"]
     links = {(c.outputId, c.outputName, c.inputId, c.inputGroup, c.inputName) for c in p.getConnections()}
-    assert links == {(standin.id, "color", sync.id, "inputs", "color"), (standin.id, "depth", sync.id, "inputs", "depth")}
+    assert links == {
+        (standin.id, "color", sync.id, "inputs", "color"),
+        (standin.id, "depth", sync.id, "inputs", "depth"),
+    }
     assert sync.runOnHost() is True
     assert sync.getSyncThreshold() == datetime.timedelta(milliseconds=20)
     assert sync.getSyncAttempts() == -1  # only pairs within the threshold are sent
@@ -245,7 +265,9 @@ def test_first_frame_intrinsics_must_agree_with_the_calibration(host_stream):
         cam.read(timeout=2.0)
     K_same = [[6.0, 0.0, 3.5 + 0.4], [0.0, 6.0, 2.0], [0.0, 0.0, 1.0]]
     check_intrinsics(img_frame(dai.ImgFrame.Type.RGB888i, rgb_pattern(), K=K_same), K_SMALL)
-    check_intrinsics(img_frame(dai.ImgFrame.Type.RGB888i, rgb_pattern()), K_SMALL)  # no transformation: nothing to check
+    check_intrinsics(
+        img_frame(dai.ImgFrame.Type.RGB888i, rgb_pattern()), K_SMALL
+    )  # no transformation: nothing to check
 
 
 # --- frame conversion ---------------------------------------------------------------------------
@@ -275,7 +297,9 @@ def test_colour_orders_become_rgb():
 
 
 def test_depth_of_the_wrong_type_or_size_is_a_clear_error():
-    np.testing.assert_array_equal(depth_image(img_frame(dai.ImgFrame.Type.RAW16, depth_pattern()), (W, H)), depth_pattern())
+    np.testing.assert_array_equal(
+        depth_image(img_frame(dai.ImgFrame.Type.RAW16, depth_pattern()), (W, H)), depth_pattern()
+    )
     half = img_frame(dai.ImgFrame.Type.RAW16, np.full((H * 2, W * 2), 1500, np.uint16))
     with pytest.raises(CameraError, match="depth of 16x10 .*expected RAW16 depth .*8x5"):
         depth_image(half, (W, H))
@@ -305,7 +329,9 @@ def test_intrinsics_from_an_eeprom_json_file(tmp_path):
     """A calibration as the device's EEPROM dump stores it (JSON file), 1920x1080 colour, read back
     at 640x400: scaled by 400/1080 and centre-cropped in width, as the camera crops."""
     calib = dai.CalibrationHandler()
-    calib.setCameraIntrinsics(dai.CameraBoardSocket.CAM_A, [[1500.0, 0.0, 950.0], [0.0, 1500.0, 530.0], [0.0, 0.0, 1.0]], 1920, 1080)
+    calib.setCameraIntrinsics(
+        dai.CameraBoardSocket.CAM_A, [[1500.0, 0.0, 950.0], [0.0, 1500.0, 530.0], [0.0, 0.0, 1.0]], 1920, 1080
+    )
     path = tmp_path / "eeprom.json"
     assert calib.eepromToJsonFile(path)
     for handler in (dai.CalibrationHandler(path), dai.CalibrationHandler.fromJson(calib.eepromToJson())):
@@ -319,7 +345,9 @@ def test_intrinsics_from_an_eeprom_json_file(tmp_path):
 
 def test_calibration_without_colour_intrinsics_is_a_camera_error():
     mono_only = dai.CalibrationHandler()
-    mono_only.setCameraIntrinsics(dai.CameraBoardSocket.CAM_B, [[800.0, 0.0, 640.0], [0.0, 800.0, 400.0], [0.0, 0.0, 1.0]], 1280, 800)
+    mono_only.setCameraIntrinsics(
+        dai.CameraBoardSocket.CAM_B, [[800.0, 0.0, 640.0], [0.0, 800.0, 400.0], [0.0, 0.0, 1.0]], 1280, 800
+    )
     for calib in (dai.CalibrationHandler(), mono_only):
         with pytest.raises(CameraError, match="no colour intrinsics.*recalibrate"):
             intrinsics_from_calibration(calib, 640, 400)
@@ -343,7 +371,12 @@ BOOTED = dai.XLinkDeviceState.X_LINK_BOOTED
 def test_choose_device_by_id_or_name_and_its_errors():
     a = device_info("18443010A1A1A1A1A1", "1.3", BOOTED)
     b = device_info("18443010B2B2B2B2B2", "1.4.2", FREE)
-    assert describe_device(b) == {"name": "1.4.2", "device_id": "18443010B2B2B2B2B2", "state": "X_LINK_UNBOOTED", "protocol": "X_LINK_USB_VSC"}
+    assert describe_device(b) == {
+        "name": "1.4.2",
+        "device_id": "18443010B2B2B2B2B2",
+        "state": "X_LINK_UNBOOTED",
+        "protocol": "X_LINK_USB_VSC",
+    }
     assert choose_device(None, [a, b]) is b  # the first free one
     assert choose_device("18443010B2B2B2B2B2", [a, b]) is b
     assert choose_device("1.4.2", [a, b]) is b

@@ -45,15 +45,32 @@ def _rig_calibration() -> AxisCalibration:
     """The virtual rig's exact axis, in the calibration's own terms (camera frame)."""
     _, T_tc = default_rig()
     T_ct = np.linalg.inv(T_tc)
-    return AxisCalibration(direction=T_ct[:3, :3] @ [0.0, 1.0, 0.0], centre=T_ct[:3, 3], residual_mm=0.0, views=3, angles_deg=[0.0, 10.0, 20.0])
+    return AxisCalibration(
+        direction=T_ct[:3, :3] @ [0.0, 1.0, 0.0],
+        centre=T_ct[:3, 3],
+        residual_mm=0.0,
+        views=3,
+        angles_deg=[0.0, 10.0, 20.0],
+    )
 
 
 def _tiny_rotation(folder: Path, **manifest_fields) -> Path:
     """A manifest with 12 frame entries (the files need not exist to read the manifest)."""
     K, pose = default_rig()
     fields = {"camera_to_turntable": pose, "axis": None} | manifest_fields
-    frames = [{"index": i, "t": i / 30, "angle_deg": 30.0 * i, "depth": f"depth/{i:06d}.png", "color": f"color/{i:06d}.jpg"} for i in range(12)]
-    m = rotation_manifest(intrinsics=K.to_dict(), created="2026-01-01T00:00:00+00:00", turntable={}, stats={}, warnings=[], frames=frames, **fields)
+    frames = [
+        {"index": i, "t": i / 30, "angle_deg": 30.0 * i, "depth": f"depth/{i:06d}.png", "color": f"color/{i:06d}.jpg"}
+        for i in range(12)
+    ]
+    m = rotation_manifest(
+        intrinsics=K.to_dict(),
+        created="2026-01-01T00:00:00+00:00",
+        turntable={},
+        stats={},
+        warnings=[],
+        frames=frames,
+        **fields,
+    )
     folder.mkdir(parents=True)
     write_rotation_manifest(folder, m)
     return folder
@@ -85,7 +102,9 @@ def test_the_pose_comes_from_the_manifest_then_the_recorded_calibration(tmp_path
 
     other = AxisCalibration(cal.direction, cal.centre + [0.01, 0.0, 0.0], 0.5, 4, [0.0, 5.0, 10.0, 15.0])
     given = read_rotation(tmp_path / "own", axis=other)
-    assert given.pose_source == "given calibration" and np.allclose(given.camera_to_turntable, other.camera_to_turntable())
+    assert given.pose_source == "given calibration" and np.allclose(
+        given.camera_to_turntable, other.camera_to_turntable()
+    )
 
     folder = _tiny_rotation(tmp_path / "broken", camera_to_turntable=None, axis=doc)
     m = json.loads((folder / "manifest.json").read_text())
@@ -100,7 +119,16 @@ def test_a_pose_that_is_not_rigid_or_a_bad_calibration_is_refused(tmp_path):
     skewed = pose.copy()
     skewed[:3, :3] *= 1.5
     with pytest.raises(ValueError, match="rigid"):
-        rotation_manifest(intrinsics=K.to_dict(), camera_to_turntable=skewed, axis=None, created="x", turntable={}, stats={}, warnings=[], frames=[])
+        rotation_manifest(
+            intrinsics=K.to_dict(),
+            camera_to_turntable=skewed,
+            axis=None,
+            created="x",
+            turntable={},
+            stats={},
+            warnings=[],
+            frames=[],
+        )
     doc = calibration_document(_rig_calibration(), "x")
     for broken, why in (({**doc, "kind": "layerscan.rotation"}, "not an axis calibration"), ({**doc, "direction": [0, 0, 0]}, "must not be zero"),
                         ({k: v for k, v in doc.items() if k != "centre_m"}, "lacks 'centre_m'"), ({**doc, "residual_mm": float("inf")}, "finite")):  # fmt: skip
@@ -129,8 +157,30 @@ def calibrated_capture(tmp_path_factory):
     """(folder, calibration JSON, the captured rotation, its pose-less copy)."""
     d = tmp_path_factory.mktemp("calibrated")
     write_subject(make_subject(5, []), d / "subject", preview=False)
-    _station("calibrate", "--camera", "virtual:board", "--turntable", "simulated", "--time-scale", "10", "--out", str(d / "axis.json"))
-    _station("capture", "--camera", f"virtual:{d / 'subject'}:0", "--turntable", "simulated", "--time-scale", "3", "--fps", "10", "--out", str(d / "rot"))
+    _station(
+        "calibrate",
+        "--camera",
+        "virtual:board",
+        "--turntable",
+        "simulated",
+        "--time-scale",
+        "10",
+        "--out",
+        str(d / "axis.json"),
+    )
+    _station(
+        "capture",
+        "--camera",
+        f"virtual:{d / 'subject'}:0",
+        "--turntable",
+        "simulated",
+        "--time-scale",
+        "3",
+        "--fps",
+        "10",
+        "--out",
+        str(d / "rot"),
+    )
     nopose = d / "nopose"
     shutil.copytree(d / "rot", nopose, copy_function=os.link)
     m = json.loads((nopose / "manifest.json").read_text())
@@ -163,7 +213,11 @@ def test_the_cli_fuses_a_rotation_without_its_pose_through_the_calibration(calib
     (it was 85 mm with the calibration's matrix inverted); without --axis it is refused, naming
     the fix; with the calibration recorded at capture (`station capture --axis`) it needs none."""
     d, axis, rot, nopose = calibrated_capture
-    refused = subprocess.run([sys.executable, "-m", "station.cli", "fuse", str(nopose), "--out", str(d / "x.ply")], capture_output=True, text=True)
+    refused = subprocess.run(
+        [sys.executable, "-m", "station.cli", "fuse", str(nopose), "--out", str(d / "x.ply")],
+        capture_output=True,
+        text=True,
+    )
     assert refused.returncode == 1 and "station calibrate" in refused.stderr and not (d / "x.ply").exists()
     _station("fuse", str(nopose), "--axis", str(axis), "--out", str(d / "cal.ply"))
     assert json.loads((d / "cal.json").read_text())["camera_pose"] == "given calibration"
@@ -172,10 +226,15 @@ def test_the_cli_fuses_a_rotation_without_its_pose_through_the_calibration(calib
     assert true_pose_error < 2.0 and abs(err - true_pose_error) <= 0.2
 
     doc = json.loads(axis.read_text())
-    assert np.allclose(read_rotation(nopose, axis=calibration_from_document(doc)).camera_to_turntable, np.asarray(doc["camera_to_turntable"]))
+    assert np.allclose(
+        read_rotation(nopose, axis=calibration_from_document(doc)).camera_to_turntable,
+        np.asarray(doc["camera_to_turntable"]),
+    )
 
 
-def test_the_service_fuses_an_upload_without_its_pose_through_the_active_calibration(calibrated_capture, true_pose_error, tmp_path):
+def test_the_service_fuses_an_upload_without_its_pose_through_the_active_calibration(
+    calibrated_capture, true_pose_error, tmp_path
+):
     """A pose-less rotation uploaded to a station without a calibration: 422 naming the fix; after
     the calibration is uploaded and active: accepted, and its scan within 0.2 mm (mean) of the
     true-pose fusion."""
@@ -188,7 +247,10 @@ def test_the_service_fuses_an_upload_without_its_pose_through_the_active_calibra
             if p.is_file():
                 z.write(p, p.relative_to(nopose).as_posix())
     settings = {**FAST, **FUSION, "data_dir": tmp_path / "data", "max_upload_bytes": 1 << 30}
-    with contextlib.contextmanager(serve_for_tests)(settings, tmp_path) as (st, token), st.client(token, timeout=120) as api:
+    with (
+        contextlib.contextmanager(serve_for_tests)(settings, tmp_path) as (st, token),
+        st.client(token, timeout=120) as api,
+    ):
         sid = api.post("/sessions", json={"name": "calibrated upload"}).json()["id"]
         r = api.post(f"/sessions/{sid}/rotations", params={"layer": 0}, content=buf.getvalue())
         assert r.status_code == 422 and "no active axis calibration" in r.json()["detail"], r.text

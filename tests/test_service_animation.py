@@ -33,7 +33,14 @@ pytestmark = pytest.mark.skipif(not WALK.exists(), reason=f"the shared motion cl
 def station(tmp_path_factory):
     d = tmp_path_factory.mktemp("animation-station")
     # No devices: nothing here captures, and the virtual camera's subject need not be built.
-    settings = {**FAST, "data_dir": d / "data", "devices": False, "job_lease_seconds": 30.0, "max_clip_bytes": CLIP_LIMIT, "mocap_dir": MOCAP}
+    settings = {
+        **FAST,
+        "data_dir": d / "data",
+        "devices": False,
+        "job_lease_seconds": 30.0,
+        "max_clip_bytes": CLIP_LIMIT,
+        "mocap_dir": MOCAP,
+    }
     STATE.update(virtual_character(settings, name="dressed subject", layers=("tshirt",)), data_dir=d / "data")
     yield from serve_for_tests(settings, d)
 
@@ -54,7 +61,7 @@ def _glb_json(data: bytes) -> dict:
     assert magic == b"glTF" and version == 2 and length == len(data)
     n, kind = struct.unpack_from("<I4s", data, 12)
     assert kind == b"JSON"
-    return json.loads(data[20:20 + n])
+    return json.loads(data[20 : 20 + n])
 
 
 def test_clips_on_offer(api):
@@ -63,7 +70,13 @@ def test_clips_on_offer(api):
     clips = {c["id"]: c for c in api.get(f"/sessions/{sid}/clips").json()["items"]}
     assert {"cmu_01_01.bvh", "games105_walk60.bvh", "games105_mixamo_motion.bvh"} <= set(clips)
     walk = clips["games105_walk60.bvh"]
-    assert walk["source"] == "library" and walk["frames"] == 182 and abs(walk["fps"] - 60) < 0.01 and walk["joints"] == 20 and walk["error"] is None
+    assert (
+        walk["source"] == "library"
+        and walk["frames"] == 182
+        and abs(walk["fps"] - 60) < 0.01
+        and walk["joints"] == 20
+        and walk["error"] is None
+    )
     assert abs(walk["duration_s"] - 181 / 60) < 0.01
     assert api.get("/sessions/999999/clips").status_code == 404
 
@@ -74,15 +87,26 @@ def test_uploads_are_checked_by_the_parser(station, api):
     sid = STATE["session_id"]
 
     def up(data: bytes, name: str = "walk.bvh"):
-        return api.post(f"/sessions/{sid}/clips", params={"name": name}, content=data, headers={"Content-Type": "application/octet-stream"})
+        return api.post(
+            f"/sessions/{sid}/clips",
+            params={"name": name},
+            content=data,
+            headers={"Content-Type": "application/octet-stream"},
+        )
 
     r = up(b"HIERARCHY\nROOT Hips\n{\n  OFFSET 0 0 0\n  CHANNELS 3 Xposition Yposition Wrotation\n}\n")
-    assert r.status_code == 422 and "line 5" in r.json()["detail"] and "unknown channel 'Wrotation'" in r.json()["detail"], r.text
+    assert (
+        r.status_code == 422 and "line 5" in r.json()["detail"] and "unknown channel 'Wrotation'" in r.json()["detail"]
+    ), r.text
     r = up(b"\x00\x01\x02binary" * 10)
     assert r.status_code == 422 and "not a text file" in r.json()["detail"]
     two = b"HIERARCHY\nROOT Hips\n{\n OFFSET 0 0 0\n CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n JOINT Spine\n {\n  OFFSET 0 10 0\n  CHANNELS 3 Zrotation Xrotation Yrotation\n  End Site\n  {\n   OFFSET 0 10 0\n  }\n }\n}\nMOTION\nFrames: 2\nFrame Time: 0.033333\n0 90 0 0 0 0 0 0 0\n0 90 0 0 5 0 0 0 0\n"
     r = up(two, "two.bvh")
-    assert r.status_code == 422 and "not a usable motion clip" in r.json()["detail"] and "cannot drive a humanoid" in r.json()["detail"], r.text
+    assert (
+        r.status_code == 422
+        and "not a usable motion clip" in r.json()["detail"]
+        and "cannot drive a humanoid" in r.json()["detail"]
+    ), r.text
     r = up(b"MOTION\n" + b"0 " * (CLIP_LIMIT // 2 + 10))
     assert r.status_code == 413 and "max_clip_bytes" in r.json()["detail"]
     assert up(b"").status_code == 422
@@ -93,7 +117,12 @@ def test_uploads_are_checked_by_the_parser(station, api):
         assert anon.post(f"/sessions/{sid}/clips", content=WALK.read_bytes()).status_code == 401
     reviewer = api.post("/tokens", json={"name": "a reviewer", "role": "reviewer"}).json()["token"]
     STATE["reviewer"] = reviewer
-    assert httpx.post(f"{st.base}/sessions/{sid}/clips", content=b"x", headers={"Authorization": f"Bearer {reviewer}"}).status_code == 403
+    assert (
+        httpx.post(
+            f"{st.base}/sessions/{sid}/clips", content=b"x", headers={"Authorization": f"Bearer {reviewer}"}
+        ).status_code
+        == 403
+    )
 
     r = up(WALK.read_bytes(), "games105_walk60.bvh")
     assert r.status_code == 201, r.text
@@ -110,7 +139,11 @@ def test_refusals_before_anything_is_queued(station, api):
     sid = STATE["session_id"]
     bare = api.post("/sessions", json={"name": "not dressed", "garments": ["tshirt"]}).json()["id"]
     r = api.post(f"/sessions/{bare}/animations", json={"clip": "games105_walk60.bvh"})
-    assert r.status_code == 409 and "no dressed character" in r.json()["detail"] and "approve layer(s) 1 first" in r.json()["detail"], r.text
+    assert (
+        r.status_code == 409
+        and "no dressed character" in r.json()["detail"]
+        and "approve layer(s) 1 first" in r.json()["detail"]
+    ), r.text
     r = api.post(f"/sessions/{sid}/animations", json={"clip": "dance.bvh"})
     assert r.status_code == 404 and "games105_walk60.bvh" in r.json()["detail"], r.text  # names what there is
     r = api.post(f"/sessions/{sid}/animations", json={"clip": "upload:999999"})
@@ -125,7 +158,11 @@ def test_refusals_before_anything_is_queued(station, api):
     st, _ = station
     import httpx
 
-    r = httpx.post(f"{st.base}/sessions/{sid}/animations", json={"clip": "games105_walk60.bvh"}, headers={"Authorization": f"Bearer {STATE['reviewer']}"})
+    r = httpx.post(
+        f"{st.base}/sessions/{sid}/animations",
+        json={"clip": "games105_walk60.bvh"},
+        headers={"Authorization": f"Bearer {STATE['reviewer']}"},
+    )
     assert r.status_code == 403
     assert api.get("/jobs", params={"kind": "animate"}).json()["items"] == []
 
@@ -139,8 +176,17 @@ def test_animate_in_three_modes(api):
     started = r.json()
     job = started["job"]
     assert job["kind"] == "animate" and job["state"] == "queued" and started["character"]["id"] == STATE["artifact_id"]
-    assert started["params"] == {"modes": ["lbs", "physics", "blend"], "seconds": 1.0, "weights": "smooth", "fps": 30.0, "clip_name": "games105_walk60.bvh"}
-    twin = api.post(f"/sessions/{sid}/animations", json={"clip": "games105_walk60.bvh", "seconds": 1.0, "modes": ["blend", "physics", "lbs"]}).json()
+    assert started["params"] == {
+        "modes": ["lbs", "physics", "blend"],
+        "seconds": 1.0,
+        "weights": "smooth",
+        "fps": 30.0,
+        "clip_name": "games105_walk60.bvh",
+    }
+    twin = api.post(
+        f"/sessions/{sid}/animations",
+        json={"clip": "games105_walk60.bvh", "seconds": 1.0, "modes": ["blend", "physics", "lbs"]},
+    ).json()
     assert twin["job"]["id"] == job["id"]  # the same request while it runs: the same job
     seen: list = []
     done = _wait_job(api, job["id"], seen)
@@ -153,11 +199,20 @@ def test_animate_in_three_modes(api):
     a = api.get(f"/artifacts/{done['artifact_id']}").json()
     assert a["kind"] == "animation" and a["layer"] == 1
     meta = a["meta"]
-    assert meta["modes"] == ["lbs", "physics", "blend"] and meta["frames"] == 31 and meta["fps"] == 30.0 and meta["layers"][0]["type"] == "tshirt"
+    assert (
+        meta["modes"] == ["lbs", "physics", "blend"]
+        and meta["frames"] == 31
+        and meta["fps"] == 30.0
+        and meta["layers"][0]["type"] == "tshirt"
+    )
     assert meta["files"] == {m: f"{m}/animation.glb" for m in ("lbs", "physics", "blend")}
-    assert {f"{m}/{n}" for m in meta["modes"] for n in ("animation.glb", "animation.json", "animation.npz")} <= {f["path"] for f in a["files"]}
+    assert {f"{m}/{n}" for m in meta["modes"] for n in ("animation.glb", "animation.json", "animation.npz")} <= {
+        f["path"] for f in a["files"]
+    }
     for mode in meta["modes"]:
-        assert 0 <= meta["per_mode"][mode]["penetrating_fraction_max"] <= 1 and meta["per_mode"][mode]["ms_per_frame"] > 0
+        assert (
+            0 <= meta["per_mode"][mode]["penetrating_fraction_max"] <= 1 and meta["per_mode"][mode]["ms_per_frame"] > 0
+        )
         r = api.get(f"/artifacts/{a['id']}/files/{mode}/animation.glb")
         assert r.status_code == 200 and r.headers["content-type"] == "model/gltf-binary"
         g = _glb_json(r.content)

@@ -72,9 +72,16 @@ def test_tokens_roles_and_the_audit_log(station, api):
     st, _ = station
     with httpx.Client(base_url=st.base, timeout=10) as anon:
         r = anon.get("/sessions")
-        assert r.status_code == 401 and r.headers["www-authenticate"].startswith("Bearer") and "missing bearer token" in r.json()["detail"]
+        assert (
+            r.status_code == 401
+            and r.headers["www-authenticate"].startswith("Bearer")
+            and "missing bearer token" in r.json()["detail"]
+        )
         assert anon.get("/sessions", headers={"Authorization": "Bearer nonsense"}).status_code == 401
-        assert anon.get("/sessions", headers={"Authorization": "Bearer lsk_AAAAAAAA_" + "B" * 32}).json()["detail"] == "unknown token"
+        assert (
+            anon.get("/sessions", headers={"Authorization": "Bearer lsk_AAAAAAAA_" + "B" * 32}).json()["detail"]
+            == "unknown token"
+        )
         assert anon.get("/health").status_code == 200  # the only open route
         assert anon.delete("/sessions/1").status_code == 401
     asset, reviewer, operator = _role_token(api, "asset"), _role_token(api, "reviewer"), _role_token(api, "operator")
@@ -83,7 +90,10 @@ def test_tokens_roles_and_the_audit_log(station, api):
         for c in (a, rv, o):
             assert c.get("/sessions").status_code == 200 and c.get("/jobs").status_code == 200
         r = a.post("/sessions", json={"name": "x"})
-        assert r.status_code == 403 and r.json()["detail"] == "this needs the operator or admin role; token 'a asset' has asset"
+        assert (
+            r.status_code == 403
+            and r.json()["detail"] == "this needs the operator or admin role; token 'a asset' has asset"
+        )
         assert rv.post("/sessions", json={"name": "x"}).status_code == 403
         assert o.post("/webhooks", json=hook).status_code == 403
         assert a.post("/webhooks", json=hook).status_code == 403  # an asset system asks an admin
@@ -128,7 +138,16 @@ def test_a_session_through_the_api(station, api, receiver, tmp_path):
 
     def follow():
         with httpx.Client(base_url=st.base, timeout=None) as c:
-            with c.stream("GET", "/events", params={"session_id": sid, "after": start, "max_seconds": 240, "access_token": api.headers["authorization"].split()[1]}) as resp:
+            with c.stream(
+                "GET",
+                "/events",
+                params={
+                    "session_id": sid,
+                    "after": start,
+                    "max_seconds": 240,
+                    "access_token": api.headers["authorization"].split()[1],
+                },
+            ) as resp:
                 for line in resp.iter_lines():
                     if line.startswith("data: "):
                         ev = json.loads(line[6:])
@@ -162,13 +181,25 @@ def test_a_session_through_the_api(station, api, receiver, tmp_path):
 
     # The events came live, in order, with the capture's progress.
     types = [e["type"] for e in seen]
-    assert types.index("scan.capturing") < types.index("scan.processing") < types.index("scan.ready") < types.index("scan.in_review")
+    assert (
+        types.index("scan.capturing")
+        < types.index("scan.processing")
+        < types.index("scan.ready")
+        < types.index("scan.in_review")
+    )
     # ... and each scan's steps while it was processing.
     for scan, last in ((scan0, "fitted"), (scan1, "extracted")):
-        steps = [e["type"] for e in seen if e["type"] in ("scan.captured", "scan.fused", "scan.fitted", "scan.extracted") and e["data"]["id"] == scan["id"]]
+        steps = [
+            e["type"]
+            for e in seen
+            if e["type"] in ("scan.captured", "scan.fused", "scan.fitted", "scan.extracted")
+            and e["data"]["id"] == scan["id"]
+        ]
         assert steps == ["scan.captured", "scan.fused", f"scan.{last}"] and scan["step"] == last, (steps, scan)
     for scan_id in (scan0["id"], scan1["id"]):
-        progress = [e["data"]["fraction"] for e in seen if e["type"] == "capture.progress" and e["data"]["scan_id"] == scan_id]
+        progress = [
+            e["data"]["fraction"] for e in seen if e["type"] == "capture.progress" and e["data"]["scan_id"] == scan_id
+        ]
         assert progress and progress == sorted(progress) and progress[-1] == 1.0
     assert any(e["type"] == "job.progress" and e["data"]["kind"] == "fuse" for e in seen)
     # The booth fused each rotation while capturing it (station.live_fusion): the fuse job is the
@@ -187,7 +218,9 @@ def test_a_session_through_the_api(station, api, receiver, tmp_path):
     for layer in detail["layers"]:
         # The naked layer is also fitted and rigged; a garment layer's garment is extracted (and is what the review shows).
         want = {"rotation", "scan", "body"} if layer["layer"] == 0 else {"rotation", "scan", "garment", "segmentation"}
-        assert layer["state"] == ("ready" if layer["layer"] == 0 else "in_review") and set(layer["artifacts"]) == want, layer
+        assert (
+            layer["state"] == ("ready" if layer["layer"] == 0 else "in_review") and set(layer["artifacts"]) == want
+        ), layer
     body = detail["layers"][0]["artifacts"]["body"]
     assert body["meta"]["residuals"]["scan_to_model_mean_mm"] < 5.0, body["meta"]
     fit_doc = api.get(f"/artifacts/{body['id']}/files/fit.json").json()
@@ -208,10 +241,15 @@ def test_a_session_through_the_api(station, api, receiver, tmp_path):
     assert len(m.vertices) == mesh["meta"]["vertices"] and len(m.vertices) > 3000
     assert 1.2 < np.ptp(m.vertices[:, 1]) < 2.2  # a standing person, metres, +Y up
     r = api.get(f"/artifacts/{mesh['id']}/files/scan.ply", headers={"Range": "bytes=100-199"})
-    assert r.status_code == 206 and r.content == ply[100:200] and r.headers["content-range"] == f"bytes 100-199/{len(ply)}"
+    assert (
+        r.status_code == 206 and r.content == ply[100:200] and r.headers["content-range"] == f"bytes 100-199/{len(ply)}"
+    )
     r = api.get(f"/artifacts/{mesh['id']}/files/scan.ply", headers={"Range": "bytes=-64"})
     assert r.status_code == 206 and r.content == ply[-64:]
-    assert api.get(f"/artifacts/{mesh['id']}/files/scan.ply", headers={"Range": f"bytes={len(ply) + 10}-"}).status_code == 416
+    assert (
+        api.get(f"/artifacts/{mesh['id']}/files/scan.ply", headers={"Range": f"bytes={len(ply) + 10}-"}).status_code
+        == 416
+    )
     meta = api.get(f"/artifacts/{mesh['id']}/files/scan.json").json()
     assert meta["kind"] == "layerscan.scan" and meta["rotation"]["id"] == rotation["id"]
     by_addr = api.get(f"/sessions/{sid}/layers/1/artifacts/scan/latest").json()
@@ -231,16 +269,25 @@ def test_a_session_through_the_api(station, api, receiver, tmp_path):
     assert r.status_code == 202 and sorted(j["kind"] for j in r.json()["jobs"]) == ["extract", "fuse"], r.text
     garment = detail["layers"][1]["artifacts"]["garment"]
     for planned in r.json()["jobs"]:
-        job = wait_for(lambda: (j := api.get(f"/jobs/{planned['id']}").json())["state"] == "succeeded" and j, 60, "the re-run")
+        job = wait_for(
+            lambda: (j := api.get(f"/jobs/{planned['id']}").json())["state"] == "succeeded" and j, 60, "the re-run"
+        )
         assert job["reused"] and job["artifact_id"] == (mesh["id"] if job["kind"] == "fuse" else garment["id"])
     after = api.get("/artifacts", params={"session_id": sid, "kind": "scan"}).json()["items"]
     assert [a["id"] for a in after] == [a["id"] for a in before]
 
     # Uploading the same rotation again as a new version of layer 1 reuses the fused scan too.
-    r = api.post(f"/sessions/{sid}/rotations", params={"layer": 1}, content=(tmp_path / "rotation.zip").read_bytes(), headers={"content-type": "application/zip"})
+    r = api.post(
+        f"/sessions/{sid}/rotations",
+        params={"layer": 1},
+        content=(tmp_path / "rotation.zip").read_bytes(),
+        headers={"content-type": "application/zip"},
+    )
     assert r.status_code == 201, r.text
     up = r.json()
-    assert up["scan"]["version"] == 2 and up["artifact"]["content_hash"] == rotation["content_hash"] and up["jobs"] == []
+    assert (
+        up["scan"]["version"] == 2 and up["artifact"]["content_hash"] == rotation["content_hash"] and up["jobs"] == []
+    )
     again = api.get(f"/scans/{up['scan']['id']}").json()
     assert again["state"] == "in_review" and again["artifacts"]["scan"]["id"] == mesh["id"]
 
@@ -253,7 +300,11 @@ def test_a_session_through_the_api(station, api, receiver, tmp_path):
     assert api.post(f"/jobs/{fuse_id}/cancel").status_code == 409
     s_other = api.get(f"/scans/{r.json()['scan']['id']}").json()
     assert s_other["state"] == "failed" and s_other["failure_reason"].startswith("fuse cancelled by test")
-    outcome = wait_for(lambda: next((w for w in ("aborted", "not claimed") if f"job {fuse_id}: {w}" in st.log()), None), 60, "the worker to let go of the job")
+    outcome = wait_for(
+        lambda: next((w for w in ("aborted", "not claimed") if f"job {fuse_id}: {w}" in st.log()), None),
+        60,
+        "the worker to let go of the job",
+    )
     assert outcome in ("aborted", "not claimed")
     assert api.get("/artifacts", params={"session_id": other, "kind": "scan"}).json()["items"] == []
     assert api.get(f"/jobs/{fuse_id}").json()["state"] == "cancelled"
@@ -261,7 +312,9 @@ def test_a_session_through_the_api(station, api, receiver, tmp_path):
     # Deleting that subject removes its rows; the rotation's folder is shared with this session's
     # identical rotation, so it stays, and this session's files still download.
     gone = api.delete(f"/sessions/{other}")
-    assert gone.status_code == 200 and gone.json()["folders_kept_shared"] == 1 and gone.json()["folders_removed"] == 0, gone.text
+    assert (
+        gone.status_code == 200 and gone.json()["folders_kept_shared"] == 1 and gone.json()["folders_removed"] == 0
+    ), gone.text
     assert api.get(f"/sessions/{other}").status_code == 404 and api.get(f"/jobs/{fuse_id}").status_code == 404
     assert api.get("/events/log", params={"session_id": other}).json()["items"] == []
     assert api.get(f"/artifacts/{rotation['id']}/files/manifest.json").status_code == 200
@@ -274,7 +327,10 @@ def test_a_session_through_the_api(station, api, receiver, tmp_path):
         cursor = page["next_cursor"]
         if cursor is None:
             break
-    assert any(a["action"] == "GET" and a["target"] == f"/api/v1/artifacts/{mesh['id']}/files/scan.ply" and a["status"] == 200 for a in downloads)
+    assert any(
+        a["action"] == "GET" and a["target"] == f"/api/v1/artifacts/{mesh['id']}/files/scan.ply" and a["status"] == 200
+        for a in downloads
+    )
 
     # Pagination walks every job once.
     ids, cursor = [], None
@@ -294,7 +350,9 @@ def test_a_session_through_the_api(station, api, receiver, tmp_path):
     wait_for(lambda: len(got_ready()) >= 2, 30, "webhook deliveries")
     for headers, body in received:
         h = {k.lower(): v for k, v in headers.items()}
-        assert h["x-layerscan-signature"] == "sha256=" + hmac.new(hook_secret.encode(), body, hashlib.sha256).hexdigest()
+        assert (
+            h["x-layerscan-signature"] == "sha256=" + hmac.new(hook_secret.encode(), body, hashlib.sha256).hexdigest()
+        )
         assert json.loads(body)["type"].startswith("scan.")
 
 
@@ -321,7 +379,7 @@ def test_uploads_are_limited_and_checked(station, api, tmp_path):
                 z.writestr(name, data)
             if symlink:
                 info = zipfile.ZipInfo(symlink)
-                info.external_attr = (0o120777 << 16)
+                info.external_attr = 0o120777 << 16
                 z.writestr(info, "/etc/passwd")
         return buf.getvalue()
 
@@ -338,9 +396,24 @@ def test_uploads_are_limited_and_checked(station, api, tmp_path):
     assert api.post(url, params={"layer": 3}, content=zip_of({"a": b"b"})).status_code == 409
 
     # A plain-folder rotation whose depth images are not PNGs: refused at once, naming the frame.
-    intr = {"width": 64, "height": 48, "fx": 50, "fy": 50, "cx": 32, "cy": 24, "camera_to_turntable": np.eye(4).tolist()}
-    members = {"rot/intrinsics.json": json.dumps(intr).encode(), "rot/angles.csv": "".join(f"depth/{i:03d}.png,{i * 10}\n" for i in range(12)).encode()}
-    r = api.post(url, params={"layer": 0}, content=zip_of(members | {f"rot/depth/{i:03d}.png": b"this is not a png" for i in range(12)}))
+    intr = {
+        "width": 64,
+        "height": 48,
+        "fx": 50,
+        "fy": 50,
+        "cx": 32,
+        "cy": 24,
+        "camera_to_turntable": np.eye(4).tolist(),
+    }
+    members = {
+        "rot/intrinsics.json": json.dumps(intr).encode(),
+        "rot/angles.csv": "".join(f"depth/{i:03d}.png,{i * 10}\n" for i in range(12)).encode(),
+    }
+    r = api.post(
+        url,
+        params={"layer": 0},
+        content=zip_of(members | {f"rot/depth/{i:03d}.png": b"this is not a png" for i in range(12)}),
+    )
     assert r.status_code == 422 and "frame 0: depth image depth/000.png is not a PNG" in r.json()["detail"], r.text
     # One whose depth PNGs have a right header but are cut short after it (what a header check
     # cannot see): accepted, then the fusion fails for good, and the scan says why.
@@ -351,15 +424,26 @@ def test_uploads_are_limited_and_checked(station, api, tmp_path):
     r = api.post(url, params={"layer": 0}, content=zip_of(members))
     assert r.status_code == 201, r.text
     job_id = r.json()["jobs"][0]["id"]
-    job = wait_for(lambda: (j := api.get(f"/jobs/{job_id}").json())["state"] in ("failed", "succeeded") and j, 60, "the fusion of a corrupt rotation")
+    job = wait_for(
+        lambda: (j := api.get(f"/jobs/{job_id}").json())["state"] in ("failed", "succeeded") and j,
+        60,
+        "the fusion of a corrupt rotation",
+    )
     assert job["state"] == "failed" and job["attempts"] == 1 and "cannot work on these inputs" in job["message"]
     scan = api.get(f"/scans/{r.json()['scan']['id']}").json()
     assert scan["state"] == "failed" and "depth" in scan["failure_reason"] and "rotation" in scan["failure_reason"]
     assert api.post(f"/jobs/{job_id}/cancel").status_code == 409  # failed already
     r2 = api.post(f"/jobs/{job_id}/retry")  # an operator insists: fresh attempts, same verdict
     assert r2.status_code == 202 and r2.json()["state"] == "queued" and r2.json()["attempts"] == 0
-    again = wait_for(lambda: (j := api.get(f"/jobs/{job_id}").json())["state"] == "failed" and j["attempts"] == 1 and j, 60, "the retried job")
-    assert "cannot work on these inputs" in again["message"] and api.get(f"/scans/{scan['id']}").json()["state"] == "failed"
+    again = wait_for(
+        lambda: (j := api.get(f"/jobs/{job_id}").json())["state"] == "failed" and j["attempts"] == 1 and j,
+        60,
+        "the retried job",
+    )
+    assert (
+        "cannot work on these inputs" in again["message"]
+        and api.get(f"/scans/{scan['id']}").json()["state"] == "failed"
+    )
     # nothing of it escaped into the store or beside it
     assert not list((station[0].settings["data_dir"]).glob("**/evil.txt"))
 
@@ -368,7 +452,12 @@ def test_uploads_are_limited_and_checked(station, api, tmp_path):
     folder = station[0].settings["data_dir"] / "artifacts" / "rotation" / rot["content_hash"][:2] / rot["content_hash"]
     assert folder.is_dir()
     r = api.delete(f"/sessions/{sid}")
-    assert r.status_code == 200 and r.json() == {"deleted": sid, "artifacts": 1, "folders_removed": 1, "folders_kept_shared": 0}
+    assert r.status_code == 200 and r.json() == {
+        "deleted": sid,
+        "artifacts": 1,
+        "folders_removed": 1,
+        "folders_kept_shared": 0,
+    }
     assert not folder.exists() and api.get(f"/artifacts/{rot['id']}").status_code == 404
     assert api.delete(f"/sessions/{sid}").status_code == 404
 
@@ -385,7 +474,9 @@ def test_paths_from_requests_never_leave_the_artifact(station, api):
         import cv2
 
         for i in range(12):
-            z.writestr(f"depth/{i:03d}.png", cv2.imencode(".png", np.zeros((8, 8), np.uint16))[1].tobytes()[:40])  # a header, cut short
+            z.writestr(
+                f"depth/{i:03d}.png", cv2.imencode(".png", np.zeros((8, 8), np.uint16))[1].tobytes()[:40]
+            )  # a header, cut short
     r = api.post(f"/sessions/{sid}/rotations", params={"layer": 0}, content=buf.getvalue())
     assert r.status_code == 201, r.text
     aid = r.json()["artifact"]["id"]
@@ -395,13 +486,24 @@ def test_paths_from_requests_never_leave_the_artifact(station, api):
 
     port = urllib.parse.urlsplit(st.base).port
     attempts = [
-        "../../station.db", "..%2F..%2Fstation.db", "%2e%2e/%2e%2e/station.db", "..%5C..%5Cstation.db", "%2Fetc%2Fpasswd",
-        "scan.ply%00.json", ".hidden", "a/../../scan.ply", "....//....//station.db", "../../../../../../etc/passwd",
-        "..%252F..%252Fstation.db", "%c0%ae%c0%ae/station.db",
+        "../../station.db",
+        "..%2F..%2Fstation.db",
+        "%2e%2e/%2e%2e/station.db",
+        "..%5C..%5Cstation.db",
+        "%2Fetc%2Fpasswd",
+        "scan.ply%00.json",
+        ".hidden",
+        "a/../../scan.ply",
+        "....//....//station.db",
+        "../../../../../../etc/passwd",
+        "..%252F..%252Fstation.db",
+        "%c0%ae%c0%ae/station.db",
     ]
     for name in attempts:
         conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
-        conn.request("GET", f"/api/v1/artifacts/{aid}/files/{name}", headers={"Authorization": f"Bearer {token}"})  # sent as written
+        conn.request(
+            "GET", f"/api/v1/artifacts/{aid}/files/{name}", headers={"Authorization": f"Bearer {token}"}
+        )  # sent as written
         r = conn.getresponse()
         body = r.read()
         conn.close()
@@ -428,7 +530,9 @@ def test_calibration_run_on_the_booth(api):
     assert r.status_code == 202, r.text
     jid = r.json()["job"]["id"]
     assert api.post("/calibrations/run").status_code == 409  # the booth is busy
-    job = wait_for(lambda: (j := api.get(f"/jobs/{jid}").json())["state"] in ("succeeded", "failed") and j, 120, "the calibration")
+    job = wait_for(
+        lambda: (j := api.get(f"/jobs/{jid}").json())["state"] in ("succeeded", "failed") and j, 120, "the calibration"
+    )
     assert job["state"] == "succeeded", job
     cur = api.get("/calibrations/current").json()
     assert cur["id"] == job["params"]["calibration_id"] and cur["source"] == "run" and cur["views"] >= 10

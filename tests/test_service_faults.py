@@ -52,10 +52,18 @@ def _capture_with(api, name: str, fault) -> tuple[dict, int]:
     r = api.post(f"/sessions/{sid}/captures", json={"layer": 0})
     assert r.status_code == 202, r.text
     scan_id = r.json()["scan"]["id"]
-    cur = wait_for(lambda: (c := api.get("/devices").json()["current"]) and c.get("live_fusion_pid") and c.get("frames", 0) >= 3 and c, 300, "live fusion with frames")
+    cur = wait_for(
+        lambda: (
+            (c := api.get("/devices").json()["current"]) and c.get("live_fusion_pid") and c.get("frames", 0) >= 3 and c
+        ),
+        300,
+        "live fusion with frames",
+    )
     pid = cur["live_fusion_pid"]
     fault(pid)
-    scan = wait_for(lambda: (s := api.get(f"/scans/{scan_id}").json())["state"] != "capturing" and s, 120, "the capture to end")
+    scan = wait_for(
+        lambda: (s := api.get(f"/scans/{scan_id}").json())["state"] != "capturing" and s, 120, "the capture to end"
+    )
     return scan, pid
 
 
@@ -79,7 +87,14 @@ def test_a_half_written_answer_from_a_dead_fusion_process_is_end_of_file():
     p.start()
     writer_end.close()  # as LiveFusion does: only the child holds the write end
     lf = LiveFusion.__new__(LiveFusion)
-    lf._outbox, lf._changed, lf._preview, lf._error, lf._result, lf._ended = reader_end, threading.Condition(), None, None, None, False
+    lf._outbox, lf._changed, lf._preview, lf._error, lf._result, lf._ended = (
+        reader_end,
+        threading.Condition(),
+        None,
+        None,
+        None,
+        False,
+    )
     t = threading.Thread(target=lf._read, daemon=True)
     t.start()
     t.join(20)
@@ -103,13 +118,23 @@ def test_live_fusion_killed_mid_capture_hands_the_scan_to_a_worker(station, sett
         scan, pid = _capture_with(api, "live fusion killed", lambda pid: os.kill(pid, signal.SIGKILL))
         assert scan["state"] != "failed", scan
         t = time.monotonic()
-        job = wait_for(lambda: (j := _fuse_job(api, scan["id"]))["state"] in ("succeeded", "failed") and j, 60, "the fuse job to end")
+        job = wait_for(
+            lambda: (j := _fuse_job(api, scan["id"]))["state"] in ("succeeded", "failed") and j,
+            60,
+            "the fuse job to end",
+        )
         assert job["state"] == "succeeded" or job["error"], job
         assert job["worker"] is None and time.monotonic() - t < 60
-        events = api.get("/events/log", params={"session_id": scan["session_id"], "type": "job.requeued", "limit": 20}).json()["items"]
+        events = api.get(
+            "/events/log", params={"session_id": scan["session_id"], "type": "job.requeued", "limit": 20}
+        ).json()["items"]
         assert any("live fusion failed" in e["data"]["message"] for e in events), events
         assert not _alive(pid)
-        wait_for(lambda: not [n for n in _staging(settings) if n.startswith(f"capture-scan{scan['id']}-")], 30, "the capture's staging folder to go")
+        wait_for(
+            lambda: not [n for n in _staging(settings) if n.startswith(f"capture-scan{scan['id']}-")],
+            30,
+            "the capture's staging folder to go",
+        )
 
 
 def test_deleting_the_session_removes_the_live_fusion_spool(station, settings):
@@ -120,8 +145,19 @@ def test_deleting_the_session_removes_the_live_fusion_spool(station, settings):
     with st.client(token) as api:
         scan, pid = _capture_with(api, "live fusion hung, then deleted", lambda pid: os.kill(pid, signal.SIGSTOP))
         prefix = f"capture-scan{scan['id']}-"
-        job = wait_for(lambda: (j := _fuse_job(api, scan["id"]))["state"] == "running" and "finishing the mesh" in j["message"] and j, 60, "the live fusion to be finishing")
-        spool = [p for n in _staging(settings) if n.startswith(prefix) for p in (settings["data_dir"] / "artifacts" / ".staging" / n / "live-spool").glob("*")]
+        job = wait_for(
+            lambda: (
+                (j := _fuse_job(api, scan["id"]))["state"] == "running" and "finishing the mesh" in j["message"] and j
+            ),
+            60,
+            "the live fusion to be finishing",
+        )
+        spool = [
+            p
+            for n in _staging(settings)
+            if n.startswith(prefix)
+            for p in (settings["data_dir"] / "artifacts" / ".staging" / n / "live-spool").glob("*")
+        ]
         assert spool, "the hung live fusion's spool holds the frames"
         r = api.delete(f"/sessions/{scan['session_id']}")
         assert r.status_code == 200, r.text
@@ -136,12 +172,22 @@ def test_a_dead_worker_is_not_shown_running_and_its_jobs_go_back_at_once(station
     st, token = station
     with st.client(token) as api:
         pid = wait_for(lambda: api.get("/system").json()["embedded_worker"]["pid"], 30, "the embedded worker")
-        wait_for(lambda: any(w["pid"] == pid and w["state"] == "running" for w in api.get("/system").json()["workers"]), 30, "its record")
+        wait_for(
+            lambda: any(w["pid"] == pid and w["state"] == "running" for w in api.get("/system").json()["workers"]),
+            30,
+            "its record",
+        )
         os.kill(pid, signal.SIGKILL)
         t = time.monotonic()
-        rec = wait_for(lambda: [w for w in api.get("/system").json()["workers"] if w["pid"] == pid and w["state"] != "running"], 15, "the dead worker shown not running")
+        rec = wait_for(
+            lambda: [w for w in api.get("/system").json()["workers"] if w["pid"] == pid and w["state"] != "running"],
+            15,
+            "the dead worker shown not running",
+        )
         assert rec[0]["state"] == "lost" and not rec[0]["alive"] and time.monotonic() - t < 15
-        wait_for(lambda: (w := api.get("/system").json()["embedded_worker"]["pid"]) and w != pid, 30, "a new embedded worker")
+        wait_for(
+            lambda: (w := api.get("/system").json()["embedded_worker"]["pid"]) and w != pid, 30, "a new embedded worker"
+        )
 
 
 def test_the_daemon_stops_on_sigterm_within_10_s_while_its_live_fusion_hangs(station, settings, tmp_path):
@@ -150,7 +196,13 @@ def test_the_daemon_stops_on_sigterm_within_10_s_while_its_live_fusion_hangs(sta
     st, token = station
     with st.client(token) as api:
         scan, pid = _capture_with(api, "live fusion hung, daemon stopped", lambda pid: os.kill(pid, signal.SIGSTOP))
-        wait_for(lambda: (j := _fuse_job(api, scan["id"]))["state"] == "running" and "finishing the mesh" in j["message"] and j, 60, "the live fusion to be finishing")
+        wait_for(
+            lambda: (
+                (j := _fuse_job(api, scan["id"]))["state"] == "running" and "finishing the mesh" in j["message"] and j
+            ),
+            60,
+            "the live fusion to be finishing",
+        )
     t = time.monotonic()
     st.proc.send_signal(signal.SIGTERM)
     st.proc.wait(timeout=30)
@@ -161,7 +213,11 @@ def test_the_daemon_stops_on_sigterm_within_10_s_while_its_live_fusion_hangs(sta
     again = StationProcess(settings, tmp_path / "station-again.log").start()
     try:
         with again.client(token) as api:
-            job = wait_for(lambda: (j := _fuse_job(api, scan["id"]))["state"] in ("succeeded", "failed") and j, 120, "the fuse job after the restart")
+            job = wait_for(
+                lambda: (j := _fuse_job(api, scan["id"]))["state"] in ("succeeded", "failed") and j,
+                120,
+                "the fuse job after the restart",
+            )
             assert job["state"] == "succeeded", job
     finally:
         assert again.stop() == 0
@@ -187,7 +243,16 @@ def test_a_worker_silent_for_15_s_loses_its_jobs_before_its_lease_runs_out(tmp_p
         s.flush()
         ids = []
         for k in range(2):
-            j = Job(kind="fuse", session_id=sess.id, layer=0, state="queued", inputs={}, inputs_key=str(k) * 64, params={}, max_attempts=3)
+            j = Job(
+                kind="fuse",
+                session_id=sess.id,
+                layer=0,
+                state="queued",
+                inputs={},
+                inputs_key=str(k) * 64,
+                params={},
+                max_attempts=3,
+            )
             s.add(j)
             s.flush()
             ids.append(j.id)

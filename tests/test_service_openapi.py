@@ -99,4 +99,6 @@ def test_refusals_are_typed(spec):
         for code in ("401", "403", "404", "409"):
             r = op["responses"].get(code)
             assert r is not None, f"{where}: {code} not documented"
-            assert r["content"]["application/json"]["schema"] == {"$ref": "#/components/schemas/ErrorOut"}, f"{where} {code}"
+            assert r["content"]["application/json"]["schema"] == {"$ref": "#/components/schemas/ErrorOut"}, (
+                f"{where} {code}"
+            )

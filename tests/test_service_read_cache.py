@@ -14,7 +14,9 @@ from station.service.harness import FAST, serve_for_tests
 @pytest.fixture(scope="module")
 def station(tmp_path_factory):
     d = tmp_path_factory.mktemp("read-cache")
-    yield from serve_for_tests({**FAST, "data_dir": d / "data", "devices": False, "embedded_worker": False, "read_cache_seconds": 30.0}, d)
+    yield from serve_for_tests(
+        {**FAST, "data_dir": d / "data", "devices": False, "embedded_worker": False, "read_cache_seconds": 30.0}, d
+    )
 
 
 def _names(api) -> list[str]:
@@ -26,7 +28,10 @@ def test_a_write_is_seen_by_the_next_read(station, api):
     also while other clients keep the cache warm with the same read."""
     st, token = station
     assert _names(api) == []
-    with concurrent.futures.ThreadPoolExecutor(8) as pool, httpx.Client(base_url=st.base, headers={"Authorization": f"Bearer {token}"}) as other:
+    with (
+        concurrent.futures.ThreadPoolExecutor(8) as pool,
+        httpx.Client(base_url=st.base, headers={"Authorization": f"Bearer {token}"}) as other,
+    ):
         for i in range(10):
             warm = [pool.submit(other.get, "/sessions", params={"limit": 20}) for _ in range(8)]
             sid = api.post("/sessions", json={"name": f"subject {i}"}).json()["id"]

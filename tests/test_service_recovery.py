@@ -63,8 +63,11 @@ def test_a_worker_killed_mid_job_is_replaced_and_the_job_completes(settings, tmp
             arts = api.get("/artifacts", params={"session_id": sid, "kind": "scan"}).json()["items"]
             assert len(arts) == 1 and arts[0]["job_id"] == job["id"]
             # the naked layer is fitted after it is fused; the scan is ready when both stages are done
-            ready = wait_for(lambda: (s := api.get(f"/scans/{scan['id']}").json())["state"] in ("ready", "failed") and s, 300,
-                             "the scan to be fitted after its fusion")
+            ready = wait_for(
+                lambda: (s := api.get(f"/scans/{scan['id']}").json())["state"] in ("ready", "failed") and s,
+                300,
+                "the scan to be fitted after its fusion",
+            )
             assert ready["state"] == "ready", ready
             assert api.get(f"/artifacts/{arts[0]['id']}/files/scan.ply").status_code == 200
         staging = settings["data_dir"] / "artifacts" / ".staging"
@@ -83,7 +86,11 @@ def test_a_daemon_killed_mid_capture_marks_the_capture_failed_on_restart(setting
         sid = api.post("/sessions", json={"name": "power cut"}).json()["id"]
         r = api.post(f"/sessions/{sid}/captures", json={"layer": 0})
         scan, job = r.json()["scan"], r.json()["job"]
-        current = wait_for(lambda: (c := api.get("/devices").json()["current"] or {}).get("frames", 0) > 3 and c, 60, "frames to arrive")
+        current = wait_for(
+            lambda: (c := api.get("/devices").json()["current"] or {}).get("frames", 0) > 3 and c,
+            60,
+            "frames to arrive",
+        )
         worker_pid = api.get("/system").json()["embedded_worker"]["pid"]
     st.kill()
     wait_for(lambda: not _alive(worker_pid), 10, "the orphaned worker to stop")
@@ -107,9 +114,17 @@ def test_a_daemon_killed_mid_capture_marks_the_capture_failed_on_restart(setting
             r = api.post(f"/sessions/{sid}/captures", json={"layer": 0})
             assert r.status_code == 202, r.text
             assert r.json()["scan"]["version"] == 2
-            wait_for(lambda: (api.get("/devices").json()["current"] or {}).get("frames", 0) > 0, 60, "the new capture to turn")
+            wait_for(
+                lambda: (api.get("/devices").json()["current"] or {}).get("frames", 0) > 0,
+                60,
+                "the new capture to turn",
+            )
             assert api.post("/devices/abort").status_code == 200
-            s2 = wait_for(lambda: (x := api.get(f"/scans/{r.json()['scan']['id']}").json())["state"] == "failed" and x, 30, "the abort")
+            s2 = wait_for(
+                lambda: (x := api.get(f"/scans/{r.json()['scan']['id']}").json())["state"] == "failed" and x,
+                30,
+                "the abort",
+            )
             assert s2["failure_reason"] == "aborted by test (token 1)"
             assert api.post("/devices/abort").status_code == 409  # nothing runs now
     finally:
@@ -128,7 +143,11 @@ def test_a_daemon_killed_while_its_live_fusion_finishes_leaves_the_scan_to_a_wor
 
         def finishing():
             jobs = api.get("/jobs", params={"scan_id": scan["id"], "kind": "fuse"}).json()["items"]
-            return jobs[0] if jobs and jobs[0]["state"] == "running" and "finishing the mesh" in (jobs[0]["message"] or "") else None
+            return (
+                jobs[0]
+                if jobs and jobs[0]["state"] == "running" and "finishing the mesh" in (jobs[0]["message"] or "")
+                else None
+            )
 
         job = wait_for(finishing, 120, "the live fusion to finish the mesh", interval=0.05)
         assert job["worker"] == api.get("/system").json()["daemon"]["id"], job  # the booth's, not a worker's
@@ -138,13 +157,23 @@ def test_a_daemon_killed_while_its_live_fusion_finishes_leaves_the_scan_to_a_wor
     st2 = StationProcess({**settings, "port": None}, tmp_path / "station2.log").start()
     try:
         with st2.client(token) as api:
-            done = wait_for(lambda: (j := api.get(f"/jobs/{job['id']}").json())["state"] in ("succeeded", "failed") and j, 180, "the fuse job to finish on a worker")
+            done = wait_for(
+                lambda: (j := api.get(f"/jobs/{job['id']}").json())["state"] in ("succeeded", "failed") and j,
+                180,
+                "the fuse job to finish on a worker",
+            )
             assert done["state"] == "succeeded" and done["attempts"] == 2 and "fused live" not in done["message"], done
             requeued = api.get("/events/log", params={"type": "job.requeued", "session_id": sid}).json()["items"]
-            assert any(e["data"]["id"] == job["id"] and "stopped renewing its lease" in e["data"]["message"] for e in requeued)
+            assert any(
+                e["data"]["id"] == job["id"] and "stopped renewing its lease" in e["data"]["message"] for e in requeued
+            )
             arts = api.get("/artifacts", params={"session_id": sid, "kind": "scan"}).json()["items"]
             assert len(arts) == 1 and arts[0]["job_id"] == job["id"] and "live" not in arts[0]["meta"]
-            ready = wait_for(lambda: (s := api.get(f"/scans/{scan['id']}").json())["state"] in ("ready", "failed") and s, 300, "the scan to be fitted")
+            ready = wait_for(
+                lambda: (s := api.get(f"/scans/{scan['id']}").json())["state"] in ("ready", "failed") and s,
+                300,
+                "the scan to be fitted",
+            )
             assert ready["state"] == "ready", ready
     finally:
         assert st2.stop() == 0, st2.log()[-3000:]

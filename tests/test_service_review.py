@@ -64,18 +64,35 @@ def tokens(api) -> dict[str, str]:
 
 
 def _wait_scan(api, scan_id: int, states: tuple[str, ...], timeout: float = 300.0) -> dict:
-    return wait_for(lambda: (s := api.get(f"/scans/{scan_id}").json())["state"] in (*states, "failed") and s, timeout, f"scan {scan_id} to reach {states}")
+    return wait_for(
+        lambda: (s := api.get(f"/scans/{scan_id}").json())["state"] in (*states, "failed") and s,
+        timeout,
+        f"scan {scan_id} to reach {states}",
+    )
 
 
 def _wait_job(api, job_id: int, timeout: float = 180.0) -> dict:
-    return wait_for(lambda: (j := api.get(f"/jobs/{job_id}").json())["state"] in ("succeeded", "failed", "cancelled") and j, timeout, f"job {job_id}")
+    return wait_for(
+        lambda: (j := api.get(f"/jobs/{job_id}").json())["state"] in ("succeeded", "failed", "cancelled") and j,
+        timeout,
+        f"job {job_id}",
+    )
 
 
 def test_capture_a_garment_layer_into_review(station, api, receiver):
     """Layer 0 is fitted (ready); layer 1 is extracted and waits for review (in_review); the
     depth preview and the partial mesh answer while the platter turns, 204 (nothing to show) otherwise."""
     srv, _ = receiver
-    assert api.post("/webhooks", json={"url": f"http://127.0.0.1:{srv.server_address[1]}/hook", "event_types": ["character.", "scan.approved"]}).status_code == 201
+    assert (
+        api.post(
+            "/webhooks",
+            json={
+                "url": f"http://127.0.0.1:{srv.server_address[1]}/hook",
+                "event_types": ["character.", "scan.approved"],
+            },
+        ).status_code
+        == 201
+    )
     assert api.get("/devices/preview/depth").status_code == 204
     sid = api.post("/sessions", json={"name": "review subject", "garments": ["tshirt"]}).json()["id"]
     STATE["sid"] = sid
@@ -90,7 +107,9 @@ def test_capture_a_garment_layer_into_review(station, api, receiver):
         m = api.get("/devices/preview/mesh")
         if m.status_code == 200 and mesh is None:
             mesh = m
-    assert depth is not None and depth.headers["content-type"] == "image/png" and depth.content[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (
+        depth is not None and depth.headers["content-type"] == "image/png" and depth.content[:8] == b"\x89PNG\r\n\x1a\n"
+    )
     assert mesh is not None and mesh.content.startswith(b"ply") and mesh.headers["etag"]
     import trimesh
 
@@ -105,7 +124,11 @@ def test_capture_a_garment_layer_into_review(station, api, receiver):
     layers = api.get(f"/sessions/{sid}").json()["layers"]
     assert [(x["layer"], x["state"]) for x in layers] == [(0, "ready"), (1, "in_review")]
     garment = layers[1]["artifacts"]["garment"]
-    assert garment["version"] == 1 and garment["meta"]["garment"] == "tshirt" and garment["meta"]["files"]["mesh"] == "garment.ply"
+    assert (
+        garment["version"] == 1
+        and garment["meta"]["garment"] == "tshirt"
+        and garment["meta"]["files"]["mesh"] == "garment.ply"
+    )
     assert layers[1]["artifacts"]["segmentation"]["id"] == garment["id"]
     STATE["garment_v1"] = garment
     assert api.get("/devices/preview/mesh").status_code == 204  # nothing is turning now
@@ -122,7 +145,11 @@ def test_roles_on_the_review_routes(station, api, tokens):
                                    ("GET", f"/sessions/{sid}/layers/1/clearance", None), ("GET", f"/sessions/{sid}/layers/0/fit/residual", None), ("GET", "/me", None), ("GET", "/devices/preview/depth", None),
                                    ("GET", "/devices/preview/mesh", None), ("GET", f"/sessions/{sid}/character", None)):  # fmt: skip
             r = anon.request(method, path, json=body)
-            assert r.status_code == 401 and r.headers["www-authenticate"].startswith("Bearer"), (method, path, r.status_code)
+            assert r.status_code == 401 and r.headers["www-authenticate"].startswith("Bearer"), (
+                method,
+                path,
+                r.status_code,
+            )
     with st.client(tokens["asset"]) as a, st.client(tokens["reviewer"]) as rv:
         for method, path, body in (("GET", seg, None), ("POST", seg, {"base_version": 1, "labels": [0]}), ("POST", seg + "/approve", {"version": 1}),
                                    ("POST", seg + "/reopen", {"version": 1})):  # fmt: skip
@@ -132,7 +159,12 @@ def test_roles_on_the_review_routes(station, api, tokens):
         assert rv.get(seg).status_code == 200
         assert rv.post(f"/sessions/{sid}/captures", json={"layer": 1}).status_code == 403
         me = rv.get("/me").json()
-        assert me["name"] == "the reviewer" and me["role"] == "reviewer" and "review" in me["permissions"] and "operate" not in me["permissions"]
+        assert (
+            me["name"] == "the reviewer"
+            and me["role"] == "reviewer"
+            and "review" in me["permissions"]
+            and "operate" not in me["permissions"]
+        )
     assert api.get("/me").json()["role"] == "admin"
 
 
@@ -146,8 +178,19 @@ def test_review_a_correction_makes_a_new_version(station, tokens):
     with st.client(tokens["reviewer"]) as rv:
         seg = rv.get(seg_path).json()
         V, Q, L = np.asarray(seg["vertices"]), np.asarray(seg["quads"]), np.asarray(seg["labels"])
-        assert seg["state"] == "in_review" and seg["version"] == 1 and seg["versions"] == [1] and seg["garment"] == "tshirt"
-        assert V.shape[1] == 3 and Q.shape[1] == 4 and len(L) == len(V) > 1000 and Q.max() < len(V) and set(L.tolist()) == {0, 1}
+        assert (
+            seg["state"] == "in_review"
+            and seg["version"] == 1
+            and seg["versions"] == [1]
+            and seg["garment"] == "tshirt"
+        )
+        assert (
+            V.shape[1] == 3
+            and Q.shape[1] == 4
+            and len(L) == len(V) > 1000
+            and Q.max() < len(V)
+            and set(L.tolist()) == {0, 1}
+        )
         assert seg["garment_artifact_id"] == STATE["garment_v1"]["id"] and seg["garment_vertices"] == int(L.sum())
         v1_files = {f["path"]: f for f in rv.get(f"/artifacts/{seg['garment_artifact_id']}").json()["files"]}
         assert {"layer.json", "garment.ply", "labels.npy", "layer.npz", "paint.npz"} <= set(v1_files)
@@ -163,7 +206,9 @@ def test_review_a_correction_makes_a_new_version(station, tokens):
         r = rv.post(seg_path, json={"base_version": 1, "labels": painted.tolist()})
         assert r.status_code == 202, r.text
         out = r.json()
-        assert out["job"]["kind"] == "correct" and out["base_version"] == 1 and out["correction"]["kind"] == "correction"
+        assert (
+            out["job"]["kind"] == "correct" and out["base_version"] == 1 and out["correction"]["kind"] == "correction"
+        )
         assert rv.get(seg_path).json()["state"] in ("extracting", "in_review")
         busy = rv.post(seg_path + "/approve", json={"version": 1})
         assert busy.status_code == 409, "approved while the correction was running"
@@ -172,18 +217,28 @@ def test_review_a_correction_makes_a_new_version(station, tokens):
 
         seg2 = rv.get(seg_path).json()
         L2 = np.asarray(seg2["labels"])
-        assert seg2["version"] == 2 and seg2["versions"] == [1, 2] and seg2["garment_artifact_id"] == job["artifact_id"] != seg["garment_artifact_id"]
+        assert (
+            seg2["version"] == 2
+            and seg2["versions"] == [1, 2]
+            and seg2["garment_artifact_id"] == job["artifact_id"] != seg["garment_artifact_id"]
+        )
         assert len(L2) == len(L) and L2.sum() < L.sum()
         flipped = (painted == 0) & (L == 1)
         assert (L2[flipped] == 0).mean() > 0.9, "the painted region is no longer garment"
         # The new version says what it kept of the painting, counted on the same paint mesh.
         o = seg2["correction"]
-        assert (o["base_version"], o["removed"], o["added"]) == (1, int(flipped.sum()), 0) and o["removed_kept"] == int((L2[flipped] == 0).sum()), o
+        assert (o["base_version"], o["removed"], o["added"]) == (1, int(flipped.sum()), 0) and o["removed_kept"] == int(
+            (L2[flipped] == 0).sum()
+        ), o
         # Version 1 is still there, byte for byte.
         still = {f["path"]: f for f in rv.get(f"/artifacts/{seg['garment_artifact_id']}").json()["files"]}
         assert still == v1_files
         v2 = rv.get(f"/artifacts/{seg2['garment_artifact_id']}").json()
-        assert v2["version"] == 2 and v2["meta"]["root_artifact_id"] == seg["garment_artifact_id"] and "painted.npy" in {f["path"] for f in v2["files"]}
+        assert (
+            v2["version"] == 2
+            and v2["meta"]["root_artifact_id"] == seg["garment_artifact_id"]
+            and "painted.npy" in {f["path"] for f in v2["files"]}
+        )
         layer_doc = rv.get(f"/artifacts/{v2['id']}/files/layer.json").json()
         assert layer_doc["corrected_from"]["version"] == 1
         # The same painting on version 1 again is stale now.
@@ -201,7 +256,9 @@ def test_clearance_and_fit_residual_maps(api):
     assert -20 < np.median(c["values"]) < 60, c["summary"]  # a t-shirt lies on the body, within centimetres
     assert api.get(f"/sessions/{sid}/layers/0/clearance").status_code == 404
     r = api.get(f"/sessions/{sid}/layers/0/fit/residual").json()
-    assert r["unit"] == "mm" and len(r["values"]) == len(r["vertices"]) > 1000 and 0 <= r["summary"]["median_mm"] < 15, r["summary"]
+    assert (
+        r["unit"] == "mm" and len(r["values"]) == len(r["vertices"]) > 1000 and 0 <= r["summary"]["median_mm"] < 15
+    ), r["summary"]
     assert api.get(f"/sessions/{sid}/layers/1/fit/residual").status_code == 404
     assert api.get(f"/sessions/{sid}/layers/5/clearance").status_code == 404
 
@@ -220,7 +277,11 @@ def test_approve_moves_the_session_on_and_dresses_the_character(station, api, to
         r = rv.post(seg_path + "/approve", json={"version": 2})
         assert r.status_code == 200, r.text
         out = r.json()
-        assert out["scan"]["state"] == "approved" and out["scan"]["approved_artifact_id"] == STATE["v2"]["id"] and out["layers_to_approve"] == []
+        assert (
+            out["scan"]["state"] == "approved"
+            and out["scan"]["approved_artifact_id"] == STATE["v2"]["id"]
+            and out["layers_to_approve"] == []
+        )
         assert [j["kind"] for j in out["jobs"]] == ["dress"]
         assert rv.post(seg_path + "/approve", json={"version": 2}).status_code == 200  # idempotent
         seg = rv.get(seg_path).json()
@@ -231,7 +292,11 @@ def test_approve_moves_the_session_on_and_dresses_the_character(station, api, to
     layers = api.get(f"/sessions/{sid}").json()["layers"]
     assert [(x["layer"], x["state"]) for x in layers] == [(0, "ready"), (1, "approved")]
     ch = api.get(f"/sessions/{sid}/character").json()
-    assert ch["kind"] == "character" and ch["id"] == job["artifact_id"] and {"character.json", "character.npz", "body.ply", "layer_1_tshirt.ply"} <= {f["path"] for f in ch["files"]}
+    assert (
+        ch["kind"] == "character"
+        and ch["id"] == job["artifact_id"]
+        and {"character.json", "character.npz", "body.ply", "layer_1_tshirt.ply"} <= {f["path"] for f in ch["files"]}
+    )
     assert ch["meta"]["layers"] == [{"index": 1, "type": "tshirt", "artifact_id": STATE["v2"]["id"]}]
     doc = api.get(f"/artifacts/{ch['id']}/files/character.json").json()
     assert doc["kind"] == "layerscan.dressed_character"
@@ -249,7 +314,13 @@ def test_paths_from_requests_are_refused(station, api):
     st, _ = station
     sid = STATE["sid"]
     for aid in (STATE["v2"]["id"], STATE["character"]["id"]):
-        for name in ("../../../etc/passwd", "..%2f..%2fsecrets", "%2e%2e/%2e%2e/x", "/etc/passwd", "layer.json/../../x"):
+        for name in (
+            "../../../etc/passwd",
+            "..%2f..%2fsecrets",
+            "%2e%2e/%2e%2e/x",
+            "/etc/passwd",
+            "layer.json/../../x",
+        ):
             r = httpx.get(f"{st.base}/artifacts/{aid}/files/{name}", headers=api.headers, timeout=10)
             assert r.status_code in (400, 404), (name, r.status_code)
             assert b"root:" not in r.content

@@ -16,6 +16,7 @@ from hypothesis import HealthCheck, settings  # noqa: E402
 
 from station.service.harness import FAST, StationProcess, admin_token  # noqa: E402
 
+
 @schemathesis.serializer("application/zip", "application/x-tar")
 def _archive_body(ctx, value):
     """Generated upload bodies go out as raw bytes (the route checks them as archives)."""
@@ -61,7 +62,9 @@ def test_no_route_fails_on_generated_input(live):
     for op in ops:
 
         @given(case=op.as_strategy())
-        @settings(max_examples=12, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True, database=None)
+        @settings(
+            max_examples=12, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True, database=None
+        )
         def run(case):
             calls["n"] += 1
             response = case.call(headers={"Authorization": f"Bearer {token}"}, timeout=20)

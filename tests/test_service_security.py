@@ -22,7 +22,9 @@ from station.service.harness import FAST, StationProcess, admin_token, drop_post
 
 MAX_UPLOAD = 40 * 1024 * 1024
 MAX_UNPACKED = 20 * 1024 * 1024
-RECEIVERS = [free_port() for _ in range(4)]  # webhook receivers listen on the first three (allowed by port); nothing on the fourth
+RECEIVERS = [
+    free_port() for _ in range(4)
+]  # webhook receivers listen on the first three (allowed by port); nothing on the fourth
 
 
 @pytest.fixture(scope="module", params=["sqlite", "postgres"])
@@ -74,7 +76,14 @@ def _raw(st, request: bytes, timeout: float = 10.0) -> bytes:
             while True:
                 head, sep, body = out.partition(b"\r\n\r\n")
                 if sep:
-                    length = next((int(x.split(b":")[1]) for x in head.lower().split(b"\r\n") if x.startswith(b"content-length:")), 0)
+                    length = next(
+                        (
+                            int(x.split(b":")[1])
+                            for x in head.lower().split(b"\r\n")
+                            if x.startswith(b"content-length:")
+                        ),
+                        0,
+                    )
                     if len(body) >= length:
                         break
                 chunk = s.recv(65536)
@@ -94,7 +103,15 @@ def _png16(w: int, h: int) -> bytes:
 
 def _rotation_zip(intr: dict | None = None, depth=None, manifest: dict | None = None, n: int = 12) -> bytes:
     """A plain-folder rotation (or one with ``manifest``) as a zip."""
-    intr = intr or {"width": 8, "height": 8, "fx": 5, "fy": 5, "cx": 4, "cy": 4, "camera_to_turntable": np.eye(4).tolist()}
+    intr = intr or {
+        "width": 8,
+        "height": 8,
+        "fx": 5,
+        "fy": 5,
+        "cx": 4,
+        "cy": 4,
+        "camera_to_turntable": np.eye(4).tolist(),
+    }
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w") as z:
         if manifest is not None:
@@ -120,7 +137,11 @@ def test_bodies_are_refused_before_they_are_read(station, api):
     assert got.startswith(b"HTTP/1.1 401"), got[:200]
     got = _raw(st, head + f"Authorization: Bearer {token}\r\n\r\n".encode())
     assert got.startswith(b"HTTP/1.1 413") and time.monotonic() - t < 10, got[:300]
-    got = _raw(st, b"POST /api/v1/sessions/1/rotations?layer=0 HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: 209715200\r\n" + f"Authorization: Bearer {token}\r\n\r\n".encode())
+    got = _raw(
+        st,
+        b"POST /api/v1/sessions/1/rotations?layer=0 HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: 209715200\r\n"
+        + f"Authorization: Bearer {token}\r\n\r\n".encode(),
+    )
     assert got.startswith(b"HTTP/1.1 413") and b"max_upload_bytes" in got, got[:300]
 
     def chunks():
@@ -133,7 +154,11 @@ def test_bodies_are_refused_before_they_are_read(station, api):
     assert me.status_code == 200
     # every answer, refusals included, says: no sniffing, no framing, no referrer
     for r in (me, r, httpx.get(st.base.rsplit("/api/v1", 1)[0] + "/", timeout=10)):
-        assert r.headers["x-content-type-options"] == "nosniff" and r.headers["x-frame-options"] == "DENY" and r.headers["referrer-policy"] == "no-referrer"
+        assert (
+            r.headers["x-content-type-options"] == "nosniff"
+            and r.headers["x-frame-options"] == "DENY"
+            and r.headers["referrer-policy"] == "no-referrer"
+        )
 
 
 # --- DNS rebinding: the Host header ------------------------------------------------------------
@@ -150,8 +175,21 @@ def test_a_loopback_station_answers_only_to_loopback_names(station):
     st, token = station
     port = int(st.base.split(":")[2].split("/")[0])
     wrong = []
-    for host in ("evil.example", f"evil.example:{port}", "127.0.0.1.evil.example", "localhost.evil.example", "0x7f000001", "192.168.1.20", "[fd00::1]:80", ""):
-        for target, auth in (("/api/v1/health", ""), ("/api/v1/sessions", f"Authorization: Bearer {token}\r\n"), ("/", "")):
+    for host in (
+        "evil.example",
+        f"evil.example:{port}",
+        "127.0.0.1.evil.example",
+        "localhost.evil.example",
+        "0x7f000001",
+        "192.168.1.20",
+        "[fd00::1]:80",
+        "",
+    ):
+        for target, auth in (
+            ("/api/v1/health", ""),
+            ("/api/v1/sessions", f"Authorization: Bearer {token}\r\n"),
+            ("/", ""),
+        ):
             got = _raw(st, f"GET {target} HTTP/1.1\r\nHost: {host}\r\n{auth}\r\n".encode())
             if not (got.startswith(b"HTTP/1.1 421") and b"allowed_hosts" in got):
                 wrong.append((host, target, got[:200]))
@@ -161,7 +199,10 @@ def test_a_loopback_station_answers_only_to_loopback_names(station):
     for host in (f"localhost:{port}", "LocalHost", "localhost.", f"127.0.0.1:{port}", "127.0.0.2", f"[::1]:{port}"):
         got = _raw(st, f"GET /api/v1/health HTTP/1.1\r\nHost: {host}\r\n\r\n".encode())
         assert got.startswith(b"HTTP/1.1 200"), (host, got[:200])
-    got = _raw(st, f"GET /api/v1/sessions?limit=1 HTTP/1.1\r\nHost: localhost:{port}\r\nAuthorization: Bearer {token}\r\n\r\n".encode())
+    got = _raw(
+        st,
+        f"GET /api/v1/sessions?limit=1 HTTP/1.1\r\nHost: localhost:{port}\r\nAuthorization: Bearer {token}\r\n\r\n".encode(),
+    )
     assert got.startswith(b"HTTP/1.1 200"), got[:200]
 
 
@@ -180,15 +221,37 @@ def test_allowed_hosts_setting_names_the_other_hosts():
         with pytest.raises(ValueError, match="allowed_hosts"):
             load_settings(allowed_hosts=[bad])
     check = HostCheck("127.0.0.1", s.allowed_hosts)
-    answered = [b"booth.studio.example:8470", b"BOOTH.studio.example", b"a.scan.example", b"x.y.scan.example:1", b"[fd00::5]:8470", b"localhost", b"127.3.4.5:9"]
-    refused = [b"scan.example", b"evilscan.example", b"booth.studio.example.evil", b"fd00::6", b"studio.example", b"[::2]"]
+    answered = [
+        b"booth.studio.example:8470",
+        b"BOOTH.studio.example",
+        b"a.scan.example",
+        b"x.y.scan.example:1",
+        b"[fd00::5]:8470",
+        b"localhost",
+        b"127.3.4.5:9",
+    ]
+    refused = [
+        b"scan.example",
+        b"evilscan.example",
+        b"booth.studio.example.evil",
+        b"fd00::6",
+        b"studio.example",
+        b"[::2]",
+    ]
     assert [h for h in answered if check.refusal(h) is not None] == []
     assert [h for h in refused if (check.refusal(h) or (0,))[0] != 421] == []
     assert check.refusal(None)[0] == 400
     assert HostCheck("0.0.0.0", []).refusal(b"anything.example") is None
     listed = HostCheck("0.0.0.0", ["booth.studio.example"])
-    assert listed.refusal(b"anything.example")[0] == 421 and listed.refusal(b"booth.studio.example") is None and listed.refusal(b"127.0.0.1:8470") is None
-    assert HostCheck("::1", []).refusal(b"evil.example")[0] == 421 and HostCheck("localhost", []).refusal(b"evil.example")[0] == 421
+    assert (
+        listed.refusal(b"anything.example")[0] == 421
+        and listed.refusal(b"booth.studio.example") is None
+        and listed.refusal(b"127.0.0.1:8470") is None
+    )
+    assert (
+        HostCheck("::1", []).refusal(b"evil.example")[0] == 421
+        and HostCheck("localhost", []).refusal(b"evil.example")[0] == 421
+    )
     assert HostCheck("127.0.0.1", load_settings(allowed_hosts=["*"]).allowed_hosts).refusal(b"evil.example") is None
 
 
@@ -218,11 +281,17 @@ def test_refusals_are_aggregated_and_audit_writes_stay_off_the_request_path(stat
     def rows():
         items = api.get("/audit", params={"actor": "anonymous", "limit": 500}).json()["items"]
         mine = [a for a in items if a["target"] == f"/api/v1/sessions/{sid}" and a["status"] == 401]
-        return mine if sum(a["detail"].get("repeats", 1) for a in mine) == 300 else None  # a row with repeats counts them
+        return (
+            mine if sum(a["detail"].get("repeats", 1) for a in mine) == 300 else None
+        )  # a row with repeats counts them
 
     mine = wait_for(rows, 30, "the refusals' count in the audit log")
     assert len(mine) <= 8, mine  # per 4 s window: the first row, then one with the count
-    patched = [a for a in api.get("/audit", params={"limit": 500}).json()["items"] if a["action"] == "PATCH" and a["target"] == f"/api/v1/sessions/{sid}"]
+    patched = [
+        a
+        for a in api.get("/audit", params={"limit": 500}).json()["items"]
+        if a["action"] == "PATCH" and a["target"] == f"/api/v1/sessions/{sid}"
+    ]
     assert patched and patched[0]["status"] == 200 and patched[0]["actor"].startswith("a operator")
 
 
@@ -233,7 +302,12 @@ def test_the_audit_log_records_the_peer_and_never_a_token(station, api):
     st, token = station
     wrong = "lsk_ABCDEFGH_" + "w" * 32
     with httpx.Client(base_url=st.base, timeout=10) as c:
-        assert c.get("/events", params={"access_token": wrong, "max_seconds": 0.2}, headers={"X-Forwarded-For": "6.6.6.6"}).status_code == 401
+        assert (
+            c.get(
+                "/events", params={"access_token": wrong, "max_seconds": 0.2}, headers={"X-Forwarded-For": "6.6.6.6"}
+            ).status_code
+            == 401
+        )
         with c.stream("GET", "/events", params={"access_token": token, "max_seconds": 0.3}) as r:
             assert r.status_code == 200
             r.read()
@@ -280,7 +354,10 @@ def test_webhook_targets_follow_the_policy_and_only_admins_register(station, api
     with st.client(asset) as a:
         assert a.post("/webhooks", json={"url": f"http://127.0.0.1:{RECEIVERS[0]}/"}).status_code == 403
         assert a.get("/webhooks").status_code == 403
-    r = api.post("/webhooks", json={"url": f"http://studio:s3cret@127.0.0.1:{RECEIVERS[0]}/hook?key=abc", "event_types": ["nothing."]})
+    r = api.post(
+        "/webhooks",
+        json={"url": f"http://studio:s3cret@127.0.0.1:{RECEIVERS[0]}/hook?key=abc", "event_types": ["nothing."]},
+    )
     assert r.status_code == 201, r.text
     assert r.json()["url"] == f"http://studio:***@127.0.0.1:{RECEIVERS[0]}/hook?key=***"
     listed = json.dumps(api.get("/webhooks").json())
@@ -339,7 +416,12 @@ def test_a_dead_receiver_delays_no_other_and_failures_look_alike(station, api):
     try:
         closed = free_port()
         hooks = {}
-        for name, port in (("hole", RECEIVERS[1]), ("fail", RECEIVERS[2]), ("refused", RECEIVERS[3]), ("ok", RECEIVERS[0])):
+        for name, port in (
+            ("hole", RECEIVERS[1]),
+            ("fail", RECEIVERS[2]),
+            ("refused", RECEIVERS[3]),
+            ("ok", RECEIVERS[0]),
+        ):
             r = api.post("/webhooks", json={"url": f"http://127.0.0.1:{port}/hook", "event_types": ["session.created"]})
             assert r.status_code == 201, r.text
             hooks[name] = r.json()["id"]
@@ -359,9 +441,14 @@ def test_a_dead_receiver_delays_no_other_and_failures_look_alike(station, api):
             items = api.get(f"/webhooks/{wid}/deliveries").json()["items"]
             return items if items and all(d["attempts"] >= 1 for d in items[-1:]) else None
 
-        seen = [[d for d in wait_for(lambda w=hooks[k]: tried(w), 30, f"a try at the {k} receiver") if d["attempts"]][0] for k in ("hole", "fail", "refused")]
+        seen = [
+            [d for d in wait_for(lambda w=hooks[k]: tried(w), 30, f"a try at the {k} receiver") if d["attempts"]][0]
+            for k in ("hole", "fail", "refused")
+        ]
         assert [d["last_status"] for d in seen] == [None, None, None], seen
-        assert len({d["last_error"] for d in seen}) == 1, seen  # a time-out, an HTTP 500 and a refused connection look alike
+        assert len({d["last_error"] for d in seen}) == 1, (
+            seen
+        )  # a time-out, an HTTP 500 and a refused connection look alike
         assert not any(w in seen[0]["last_error"] for w in ("500", "Timeout", "refused", "Connect")), seen
     finally:
         for wid in hooks.values():
@@ -376,7 +463,11 @@ def _stored_secrets(st) -> dict[int, str]:
     from station.service.db import Database
     from station.service.settings import load_settings
 
-    db = Database(load_settings(data_dir=st.settings["data_dir"], database_url=st.settings.get("database_url")).resolved_database_url)
+    db = Database(
+        load_settings(
+            data_dir=st.settings["data_dir"], database_url=st.settings.get("database_url")
+        ).resolved_database_url
+    )
     try:
         with db.read() as s:
             return dict(s.execute(sa.text("SELECT id, secret FROM webhooks")).all())
@@ -401,14 +492,27 @@ def test_webhook_secrets_are_sealed_and_shown_only_at_registration(station, api)
     rx = _Receivers()
     secret = "sealed-" + secrets.token_hex(20)
     try:
-        r = api.post("/webhooks", json={"url": f"http://127.0.0.1:{RECEIVERS[0]}/signed", "secret": secret, "event_types": ["session.created"]})
+        r = api.post(
+            "/webhooks",
+            json={
+                "url": f"http://127.0.0.1:{RECEIVERS[0]}/signed",
+                "secret": secret,
+                "event_types": ["session.created"],
+            },
+        )
         assert r.status_code == 201 and r.json()["secret"] == secret, r.text
         wid = r.json()["id"]
         name = f"signed delivery {st.backend}"
         assert api.post("/sessions", json={"name": name}).status_code == 201
-        got = wait_for(lambda: [x for x in rx.raw if json.loads(x[1])["data"].get("name") == name] or None, 20, "the signed delivery")
+        got = wait_for(
+            lambda: [x for x in rx.raw if json.loads(x[1])["data"].get("name") == name] or None,
+            20,
+            "the signed delivery",
+        )
         headers, body = got[0]
-        assert headers["x-layerscan-signature"] == "sha256=" + hmac.new(secret.encode(), body, hashlib.sha256).hexdigest()
+        assert (
+            headers["x-layerscan-signature"] == "sha256=" + hmac.new(secret.encode(), body, hashlib.sha256).hexdigest()
+        )
         shown = json.dumps([api.get("/webhooks", params={"limit": 500}).json(), api.get(f"/webhooks/{wid}/deliveries").json(), api.get("/system").json(),
                             api.get("/audit", params={"limit": 500}).json()])  # fmt: skip
         assert secret not in shown and secret[7:23] not in shown
@@ -439,22 +543,36 @@ def test_secrets_stored_in_the_clear_are_sealed_and_a_wrong_key_opens_nothing(tm
     db = Database(f"sqlite:///{tmp_path / 'station.db'}")
     migrate(db)
     with db.write() as s:
-        s.add_all([Webhook(url="http://receiver.example/a", secret="k" * 32), Webhook(url="http://receiver.example/b", secret="é" * 128)])
+        s.add_all(
+            [
+                Webhook(url="http://receiver.example/a", secret="k" * 32),
+                Webhook(url="http://receiver.example/b", secret="é" * 128),
+            ]
+        )
     box, again = SecretBox(tmp_path / "station.key"), SecretBox(tmp_path / "station.key")
     assert oct((tmp_path / "station.key").stat().st_mode & 0o777) == "0o600"
     assert seal_stored_secrets(db, box) == 2 and seal_stored_secrets(db, box) == 0
     with db.read() as s:
         sealed = [w.secret for w in s.scalars(sa.select(Webhook).order_by(Webhook.id))]
-    assert [again.unseal(x) for x in sealed] == ["k" * 32, "é" * 128] and all("kkkk" not in x and "é" not in x for x in sealed)
+    assert [again.unseal(x) for x in sealed] == ["k" * 32, "é" * 128] and all(
+        "kkkk" not in x and "é" not in x for x in sealed
+    )
     other = SecretBox(tmp_path / "other.key")
     mid = len(sealed[0]) // 2  # inside the ciphertext: still valid base64, the tag no longer matches
-    for bad in (sealed[0][:mid] + ("A" if sealed[0][mid] != "A" else "B") + sealed[0][mid + 1:], sealed[0][:20], "v1:", "v1:!!!!", "k" * 32):
+    for bad in (
+        sealed[0][:mid] + ("A" if sealed[0][mid] != "A" else "B") + sealed[0][mid + 1 :],
+        sealed[0][:20],
+        "v1:",
+        "v1:!!!!",
+        "k" * 32,
+    ):
         with pytest.raises(SecretUnreadable):
             box.unseal(bad)
     with pytest.raises(SecretUnreadable):
         other.unseal(sealed[0])
     assert box.seal("same") != box.seal("same")  # a fresh nonce each time
     db.dispose()
+
 
 # --- (2) Rotation manifests: frame paths ---------------------------------------------------------
 
@@ -485,7 +603,16 @@ def test_a_manifest_cannot_name_files_outside_its_upload(station, api):
     }  # fmt: skip
     answers = {}
     for label, name in names.items():
-        frames = [{"index": i, "t": i * 0.1, "angle_deg": i * 30.0, "depth": name if i == 3 else f"depth/{i:03d}.png", "color": None} for i in range(12)]
+        frames = [
+            {
+                "index": i,
+                "t": i * 0.1,
+                "angle_deg": i * 30.0,
+                "depth": name if i == 3 else f"depth/{i:03d}.png",
+                "color": None,
+            }
+            for i in range(12)
+        ]
         r = api.post(f"/sessions/{b}/rotations", params={"layer": 0}, content=_rotation_zip(manifest=_manifest(frames)))
         assert r.status_code == 422, (label, r.status_code, r.text)
         answers[label] = r.json()["detail"].replace(name, "NAME")
@@ -510,7 +637,12 @@ def _huge_png(w: int, h: int) -> bytes:
     comp = zlib.compressobj(9)
     row = b"\0" + b"\0" * (2 * w)
     body = b"".join(comp.compress(row) for _ in range(h)) + comp.flush()
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 16, 0, 0, 0, 0)) + chunk(b"IDAT", body) + chunk(b"IEND", b"")
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 16, 0, 0, 0, 0))
+        + chunk(b"IDAT", body)
+        + chunk(b"IEND", b"")
+    )
 
 
 def _peak_rss_kb(pid: int) -> int:
@@ -537,7 +669,15 @@ def test_bombs_and_unreadable_frames_are_refused_at_upload(station, api):
     before = _peak_rss_kb(st.pid)
     big = _huge_png(20000, 20000)
     assert len(big) < 2_000_000
-    intr = {"width": 20000, "height": 20000, "fx": 5, "fy": 5, "cx": 4, "cy": 4, "camera_to_turntable": np.eye(4).tolist()}
+    intr = {
+        "width": 20000,
+        "height": 20000,
+        "fx": 5,
+        "fy": 5,
+        "cx": 4,
+        "cy": 4,
+        "camera_to_turntable": np.eye(4).tolist(),
+    }
     r = api.post(url, params={"layer": 0}, content=_rotation_zip(intr=intr, depth=big))
     assert r.status_code == 422 and "at most 8192 a side" in r.json()["detail"], r.text
     r = api.post(url, params={"layer": 0}, content=_rotation_zip(depth=big))
@@ -608,7 +748,6 @@ def test_files_at_rest_are_the_station_users_alone(station, api):
 def _docs_page(st) -> tuple[str, list[str]]:
     """The docs page's HTML and the URLs of what it loads (scripts, style sheets, icons)."""
 
-
     r = httpx.get(f"{st.base}/docs", timeout=10)
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/html"), r.text[:300]
     return r.text, re.findall(r"""(?:src|href)\s*=\s*["']([^"']+)["']""", r.text)
@@ -622,7 +761,9 @@ def test_api_docs_are_served_by_the_station(station):
     st, token = station
     html, loads = _docs_page(st)
     assert loads and all(u.startswith("/api/v1/docs/") for u in loads), loads
-    assert "validatorUrl" in html and '"validatorUrl": null' in html and "https://" not in html and "http://" not in html
+    assert (
+        "validatorUrl" in html and '"validatorUrl": null' in html and "https://" not in html and "http://" not in html
+    )
     origin = st.base.rsplit("/api/v1", 1)[0]
     types = {}
     for u in loads:
@@ -632,14 +773,24 @@ def test_api_docs_are_served_by_the_station(station):
         if u.endswith(".js"):
             assert "SwaggerUIBundle" in r.text
             assert re.search(r'"5\.\d+\.\d+"', r.text), "not Swagger UI 5"
-    assert types == {"swagger-ui-bundle.js": "text/javascript", "swagger-ui.css": "text/css", "favicon.png": "image/png"}, types
+    assert types == {
+        "swagger-ui-bundle.js": "text/javascript",
+        "swagger-ui.css": "text/css",
+        "favicon.png": "image/png",
+    }, types
     assert httpx.get(f"{st.base}/openapi.json", timeout=10).json()["openapi"].startswith("3.1")
     for name in ("redoc.standalone.js", "..%2F..%2Fsettings.py", "nothing.js"):  # not public (401), and not there (404)
         assert httpx.get(f"{st.base}/docs/{name}", timeout=10).status_code == 401, name
-        assert httpx.get(f"{st.base}/docs/{name}", headers={"Authorization": f"Bearer {token}"}, timeout=10).status_code == 404, name
+        assert (
+            httpx.get(f"{st.base}/docs/{name}", headers={"Authorization": f"Bearer {token}"}, timeout=10).status_code
+            == 404
+        ), name
 
 
-@pytest.mark.skipif(not __import__("pathlib").Path("/usr/bin/chromium").exists(), reason="Debian's chromium is not installed (apt-get install -y chromium)")
+@pytest.mark.skipif(
+    not __import__("pathlib").Path("/usr/bin/chromium").exists(),
+    reason="Debian's chromium is not installed (apt-get install -y chromium)",
+)
 @pytest.mark.parametrize("station", ["sqlite"], indirect=True)  # the page does not depend on the database
 def test_api_docs_render_in_a_browser_with_no_other_host(station, tmp_path):
     """Chromium opens /api/v1/docs with every request to another host refused (an offline booth):
@@ -651,15 +802,34 @@ def test_api_docs_render_in_a_browser_with_no_other_host(station, tmp_path):
     origin = st.base.rsplit("/api/v1", 1)[0]
     elsewhere, errors = [], []
     paths = httpx.get(f"{st.base}/openapi.json", timeout=10).json()["paths"]
-    ops = sum(max(1, len(op.get("tags", []))) for item in paths.values() for op in item.values())  # shown once under each of its tags
-    flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run"]
+    ops = sum(
+        max(1, len(op.get("tags", []))) for item in paths.values() for op in item.values()
+    )  # shown once under each of its tags
+    flags = [
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        "--no-first-run",
+    ]
     with sync_api.sync_playwright() as p:
-        ctx = p.chromium.launch_persistent_context(str(tmp_path / "profile"), executable_path="/usr/bin/chromium", headless=True, args=flags)
+        ctx = p.chromium.launch_persistent_context(
+            str(tmp_path / "profile"), executable_path="/usr/bin/chromium", headless=True, args=flags
+        )
         try:
             page = ctx.new_page()
             page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
             page.on("pageerror", lambda e: errors.append(str(e)))
-            page.route("**/*", lambda route: route.continue_() if route.request.url.startswith(origin + "/") else (elsewhere.append(route.request.url), route.abort()))
+            page.route(
+                "**/*",
+                lambda route: (
+                    route.continue_()
+                    if route.request.url.startswith(origin + "/")
+                    else (elsewhere.append(route.request.url), route.abort())
+                ),
+            )
             page.goto(f"{st.base}/docs")
             page.wait_for_selector(".opblock", timeout=30000)
             shown = page.locator(".opblock").count()
@@ -709,7 +879,10 @@ def test_concurrent_uploads_are_limited(fresh_station):
     for attempt in range(5):
         slow = socket.create_connection(("127.0.0.1", port), timeout=30)
         try:
-            slow.sendall(f"POST /api/v1/sessions/{sid}/rotations?layer=0 HTTP/1.1\r\nHost: 127.0.0.1\r\nAuthorization: Bearer {token}\r\nContent-Length: {len(body)}\r\n\r\n".encode() + body[:100])
+            slow.sendall(
+                f"POST /api/v1/sessions/{sid}/rotations?layer=0 HTTP/1.1\r\nHost: 127.0.0.1\r\nAuthorization: Bearer {token}\r\nContent-Length: {len(body)}\r\n\r\n".encode()
+                + body[:100]
+            )
             early = _early_answer(slow, 0.5 * (attempt + 1))
             assert early == b"", early[:300]  # the first upload is being received, not refused
             r = api.post(f"/sessions/{sid}/rotations", params={"layer": 5}, content=body)  # 409 if it got a slot
@@ -755,7 +928,13 @@ def test_free_space_is_kept():
 
 
 def _bvh(depth: int = 3, frame_time: str = "0.0333333") -> str:
-    lines = ["HIERARCHY", "ROOT Hips", "{", "  OFFSET 0 0 0", "  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation"]
+    lines = [
+        "HIERARCHY",
+        "ROOT Hips",
+        "{",
+        "  OFFSET 0 0 0",
+        "  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation",
+    ]
     for k in range(depth):
         lines += [f"JOINT j{k}", "{", "  OFFSET 0 1 0", "  CHANNELS 3 Zrotation Xrotation Yrotation"]
     lines += ["End Site", "{", "  OFFSET 0 1 0", "}"] + ["}"] * (depth + 1)
@@ -806,9 +985,15 @@ def test_every_listed_server_error_is_a_refusal(station, api):
         kw = dict(kw)
         if "content" in kw and isinstance(kw["content"], str):
             kw["content"] = kw["content"].encode()
-            kw.setdefault("headers", {})["content-type"] = "application/json" if not path.endswith("/clips") else "application/octet-stream"
+            kw.setdefault("headers", {})["content-type"] = (
+                "application/json" if not path.endswith("/clips") else "application/octet-stream"
+            )
         r = api.request(method, path.format(sid=sid, aid=aid), **kw)
-        ok = r.status_code == expected and r.headers.get("content-type", "").startswith("application/json") and "detail" in r.json()
+        ok = (
+            r.status_code == expected
+            and r.headers.get("content-type", "").startswith("application/json")
+            and "detail" in r.json()
+        )
         if not ok:
             wrong.append(f"{what}: {r.status_code} (expected {expected}) {r.text[:200]}")
         after = api.get("/me")  # the same client, the same connection: still answered
@@ -843,30 +1028,61 @@ def test_generated_hostile_input_never_makes_a_server_error(station):
     schema = schemathesis.openapi.from_url(f"{st.base}/openapi.json")
     ops = [r.ok() for r in schema.get_all_operations()]
     ops = [op for op in ops if (op.method.upper(), op.path) not in excluded]
-    hostile_number = hs.sampled_from(["NaN", "Infinity", "-Infinity", "1e308", "-1e400", "9223372036854775808", "-9223372036854775809", "1e-324", "2147483648"])
-    hostile_text = hs.sampled_from(["\ud800", "a\udfffb", "\x00", "x\x00y", "\x01\x02", "a" * 300, "%00", "\u202e", "\ufeff", "..", "/etc/passwd"])
+    hostile_number = hs.sampled_from(
+        [
+            "NaN",
+            "Infinity",
+            "-Infinity",
+            "1e308",
+            "-1e400",
+            "9223372036854775808",
+            "-9223372036854775809",
+            "1e-324",
+            "2147483648",
+        ]
+    )
+    hostile_text = hs.sampled_from(
+        ["\ud800", "a\udfffb", "\x00", "x\x00y", "\x01\x02", "a" * 300, "%00", "\u202e", "\ufeff", "..", "/etc/passwd"]
+    )
     problems: list[str] = []
     calls = {"n": 0}
     statuses: dict[int, int] = {}
-    with httpx.Client(base_url=st.base.rsplit("/api/v1", 1)[0], headers={"Authorization": f"Bearer {token}"}, timeout=30) as c:
+    with httpx.Client(
+        base_url=st.base.rsplit("/api/v1", 1)[0], headers={"Authorization": f"Bearer {token}"}, timeout=30
+    ) as c:
         for op in ops:
 
-            @given(case=op.as_strategy(), number=hostile_number, text=hostile_text, where=hs.integers(0, 1000), kind=hs.sampled_from(["number", "text", "nest"]))
-            @settings(max_examples=8, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True, database=None)
+            @given(
+                case=op.as_strategy(),
+                number=hostile_number,
+                text=hostile_text,
+                where=hs.integers(0, 1000),
+                kind=hs.sampled_from(["number", "text", "nest"]),
+            )
+            @settings(
+                max_examples=8, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True, database=None
+            )
             def run(case, number, text, where, kind):
                 calls["n"] += 1
                 query = dict(case.query or {})
                 extra = ""
                 headers = {"content-type": "application/json"}
                 body = case.body if isinstance(case.body, dict) else None
-                if body is not None or op.method.upper() in ("POST", "PATCH") and "requestBody" in op.definition.raw and "application/json" in op.definition.raw["requestBody"].get("content", {}):
+                if (
+                    body is not None
+                    or op.method.upper() in ("POST", "PATCH")
+                    and "requestBody" in op.definition.raw
+                    and "application/json" in op.definition.raw["requestBody"].get("content", {})
+                ):
                     body = dict(body or {})
                     keys = list(body) or ["name"]
                     key = keys[where % len(keys)]
                     if kind == "nest":
                         value = "[" * 40 + number + "]" * 40
                     else:
-                        value = number if kind == "number" else json.dumps(text)  # json.dumps escapes a surrogate as \\ud800
+                        value = (
+                            number if kind == "number" else json.dumps(text)
+                        )  # json.dumps escapes a surrogate as \\ud800
                     raw = json.dumps({k: v for k, v in body.items() if k != key}, default=str)[:-1]
                     raw = (raw + ", " if len(raw) > 1 else raw) + f"{json.dumps(key)}: {value}}}"
                     content = raw.encode()
@@ -891,4 +1107,6 @@ def test_generated_hostile_input_never_makes_a_server_error(station):
             run()
     assert not problems, "\n".join(problems[:20])
     assert calls["n"] >= 4 * len(ops) and len(ops) >= 25
-    assert statuses.get(422, 0) >= 40 and statuses.get(400, 0) >= 5, statuses  # the hostile values were refused, not ignored
+    assert statuses.get(422, 0) >= 40 and statuses.get(400, 0) >= 5, (
+        statuses
+    )  # the hostile values were refused, not ignored

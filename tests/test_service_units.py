@@ -131,7 +131,9 @@ def test_the_store_is_content_addressed_and_write_once(tmp_path):
         store.ingest(d, "scan")
 
 
-@pytest.mark.parametrize("name", ["../x", "a/../../x", "/etc/passwd", "a\\..\\x", "a\0b", ".hidden", "a/.git/config", "C:/x", "", "./"])
+@pytest.mark.parametrize(
+    "name", ["../x", "a/../../x", "/etc/passwd", "a\\..\\x", "a\0b", ".hidden", "a/.git/config", "C:/x", "", "./"]
+)
 def test_member_names_from_requests_are_validated(name):
     with pytest.raises(UnsafePath):
         safe_relative(name)
@@ -172,7 +174,10 @@ def _zip(members: dict[str, bytes]) -> bytes:
 def test_archives_unpack_with_one_top_folder_stripped(tmp_path):
     (tmp_path / "a.zip").write_bytes(_zip({"rot/manifest.json": b"{}", "rot/depth/000000.png": b"p"}))
     assert unpack(tmp_path / "a.zip", tmp_path / "out", 1000) == 3
-    assert sorted(p.relative_to(tmp_path / "out").as_posix() for p in (tmp_path / "out").rglob("*") if p.is_file()) == ["depth/000000.png", "manifest.json"]
+    assert sorted(p.relative_to(tmp_path / "out").as_posix() for p in (tmp_path / "out").rglob("*") if p.is_file()) == [
+        "depth/000000.png",
+        "manifest.json",
+    ]
     buf = io.BytesIO()
     with tarfile.open(fileobj=buf, mode="w:gz") as t:
         info = tarfile.TarInfo("intrinsics.json")
@@ -231,10 +236,21 @@ def test_tokens_authenticate_until_revoked_or_expired(db):
     with db.write() as s, pytest.raises(ValueError, match="unknown role"):
         auth.create_token(s, "x", "root")
     # what each role may do
-    assert [r for r in ("asset", "reviewer", "operator", "admin") if auth.allowed(r, "operate")] == ["operator", "admin"]
-    assert [r for r in ("asset", "reviewer", "operator", "admin") if auth.allowed(r, "webhooks")] == ["admin"]  # a webhook makes the station call a URL
-    assert [r for r in ("asset", "reviewer", "operator", "admin") if auth.allowed(r, "review")] == ["reviewer", "operator", "admin"]
-    assert all(auth.allowed(r, "read") for r in ("asset", "reviewer", "operator", "admin")) and not auth.allowed("operator", "admin")
+    assert [r for r in ("asset", "reviewer", "operator", "admin") if auth.allowed(r, "operate")] == [
+        "operator",
+        "admin",
+    ]
+    assert [r for r in ("asset", "reviewer", "operator", "admin") if auth.allowed(r, "webhooks")] == [
+        "admin"
+    ]  # a webhook makes the station call a URL
+    assert [r for r in ("asset", "reviewer", "operator", "admin") if auth.allowed(r, "review")] == [
+        "reviewer",
+        "operator",
+        "admin",
+    ]
+    assert all(auth.allowed(r, "read") for r in ("asset", "reviewer", "operator", "admin")) and not auth.allowed(
+        "operator", "admin"
+    )
 
 
 # --- the job lifecycle ----------------------------------------------------------------------------
@@ -249,7 +265,17 @@ def job(db):
         scan = Scan(session_id=sess.id, layer=0, version=1, source="capture", state="processing")
         s.add(scan)
         s.flush()
-        j = Job(kind="fuse", session_id=sess.id, scan_id=scan.id, layer=0, state="queued", inputs={}, inputs_key="k" * 64, params={}, max_attempts=2)
+        j = Job(
+            kind="fuse",
+            session_id=sess.id,
+            scan_id=scan.id,
+            layer=0,
+            state="queued",
+            inputs={},
+            inputs_key="k" * 64,
+            params={},
+            max_attempts=2,
+        )
         s.add(j)
         s.flush()
         return j.id, scan.id, sess.id
@@ -289,7 +315,9 @@ def test_failures_retry_with_backoff_then_fail_the_scan(db, job):
     with db.read() as s:
         j, scan = s.get(Job, jid), s.get(Scan, scan_id)
         assert j.state == "failed" and j.error == "OSError: again"
-        assert scan.state == "failed" and scan.failure_reason == "fuse failed (gave up after 2 attempts): OSError: again"
+        assert (
+            scan.state == "failed" and scan.failure_reason == "fuse failed (gave up after 2 attempts): OSError: again"
+        )
 
 
 def test_the_same_inputs_record_one_artifact_version(db, job, tmp_path):
@@ -299,9 +327,39 @@ def test_the_same_inputs_record_one_artifact_version(db, job, tmp_path):
     (f / "scan.ply").write_bytes(b"ply 1")
     stored = store.ingest(f, "scan")
     with db.write() as s:
-        a1, made = record_artifact(s, session_id=sid, scan_id=scan_id, layer=0, kind="scan", stored=stored, inputs_key="i" * 64, meta={}, job_id=None)
-        a2, again = record_artifact(s, session_id=sid, scan_id=scan_id, layer=0, kind="scan", stored=stored, inputs_key="i" * 64, meta={}, job_id=None)
-        a3, other = record_artifact(s, session_id=sid, scan_id=scan_id, layer=0, kind="scan", stored=stored, inputs_key="j" * 64, meta={}, job_id=None)
+        a1, made = record_artifact(
+            s,
+            session_id=sid,
+            scan_id=scan_id,
+            layer=0,
+            kind="scan",
+            stored=stored,
+            inputs_key="i" * 64,
+            meta={},
+            job_id=None,
+        )
+        a2, again = record_artifact(
+            s,
+            session_id=sid,
+            scan_id=scan_id,
+            layer=0,
+            kind="scan",
+            stored=stored,
+            inputs_key="i" * 64,
+            meta={},
+            job_id=None,
+        )
+        a3, other = record_artifact(
+            s,
+            session_id=sid,
+            scan_id=scan_id,
+            layer=0,
+            kind="scan",
+            stored=stored,
+            inputs_key="j" * 64,
+            meta={},
+            job_id=None,
+        )
     assert made and not again and other
     assert a1.id == a2.id and (a1.version, a3.version) == (1, 2)
     with db.read() as s:
@@ -364,7 +422,17 @@ def test_garment_layers_wait_for_the_approved_layer_below_and_the_character_for_
             s.add(scan)
             s.flush()
             h = hashlib.sha256(f"rotation {layer}".encode()).hexdigest()
-            record_artifact(s, session_id=sid, scan_id=scan.id, layer=layer, kind="rotation", stored=Stored(f"r/{h}", h, 1, 1), inputs_key=h, meta={}, job_id=None)
+            record_artifact(
+                s,
+                session_id=sid,
+                scan_id=scan.id,
+                layer=layer,
+                kind="rotation",
+                stored=Stored(f"r/{h}", h, 1, 1),
+                inputs_key=h,
+                meta={},
+                job_id=None,
+            )
             ids.append(scan.id)
 
     def states():
@@ -378,7 +446,10 @@ def test_garment_layers_wait_for_the_approved_layer_below_and_the_character_for_
     assert states() == ["ready", "approved", "in_review"]
     with db.read() as s:
         j = s.scalars(sa.select(Job).where(Job.kind == "extract", Job.layer == 2)).one()
-        assert j.inputs["garment_1"] == s.get(Scan, ids[1]).approved_artifact_id and j.params == {"paint_vertices": 8000, "garment": "skirt"}
+        assert j.inputs["garment_1"] == s.get(Scan, ids[1]).approved_artifact_id and j.params == {
+            "paint_vertices": 8000,
+            "garment": "skirt",
+        }
     _approve(db, settings, ids[2])
     assert _complete_jobs(db, settings, sid) == ["dress"]
     assert _complete_jobs(db, settings, sid) == []  # made once
@@ -392,11 +463,25 @@ def test_garment_layers_wait_for_the_approved_layer_below_and_the_character_for_
         s.add(scan)
         s.flush()
         h = hashlib.sha256(b"rotation 1 again").hexdigest()
-        record_artifact(s, session_id=sid, scan_id=scan.id, layer=1, kind="rotation", stored=Stored(f"r/{h}", h, 1, 1), inputs_key=h, meta={}, job_id=None)
+        record_artifact(
+            s,
+            session_id=sid,
+            scan_id=scan.id,
+            layer=1,
+            kind="rotation",
+            stored=Stored(f"r/{h}", h, 1, 1),
+            inputs_key=h,
+            meta={},
+            job_id=None,
+        )
         again = scan.id
     assert sorted(_complete_jobs(db, settings, sid)) == ["extract", "fuse"]
     with db.read() as s:
-        assert s.get(Scan, again).state == "in_review" and s.get(Scan, ids[2]).state == "processing" and s.get(Scan, ids[2]).approved_artifact_id is None
+        assert (
+            s.get(Scan, again).state == "in_review"
+            and s.get(Scan, ids[2]).state == "processing"
+            and s.get(Scan, ids[2]).approved_artifact_id is None
+        )
     _approve(db, settings, again)
     assert _complete_jobs(db, settings, sid) == ["extract"]
     _approve(db, settings, ids[2])
@@ -428,7 +513,9 @@ def test_a_delivery_removed_while_it_is_sent_is_skipped(db, tmp_path):
         posted.append(request)
         if len(posted) == 1:  # the subject is deleted while the first POST is on the wire
             with db.write() as s:
-                s.execute(sa.delete(WebhookDelivery).where(WebhookDelivery.id == int(request.headers["x-layerscan-delivery"])))
+                s.execute(
+                    sa.delete(WebhookDelivery).where(WebhookDelivery.id == int(request.headers["x-layerscan-delivery"]))
+                )
         return httpx.Response(204)
 
     d._client = httpx.Client(transport=httpx.MockTransport(post))

@@ -18,8 +18,9 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _station(*args: str, stdin=subprocess.DEVNULL) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "station.cli", *args], cwd=REPO, stdin=stdin,
-                          capture_output=True, text=True, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "station.cli", *args], cwd=REPO, stdin=stdin, capture_output=True, text=True, timeout=120
+    )
 
 
 def test_configure_shows_the_settings_then_writes_and_reads_them_back(controller):
@@ -56,8 +57,7 @@ def test_configure_asks_before_writing(controller):
         master, slave = os.openpty()
         try:
             os.write(master, answer)
-            r = _station("turntable", "configure", controller.port, "--acceleration", "60",
-                         stdin=slave)
+            r = _station("turntable", "configure", controller.port, "--acceleration", "60", stdin=slave)
         finally:
             os.close(slave)
             os.close(master)

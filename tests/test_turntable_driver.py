@@ -54,8 +54,16 @@ def events():
 
 @pytest.fixture
 def table(sim, events):
-    tt = Turntable(sim.port, time_scale=K, boot_wait=1.0, ack_timeout=0.5, status_timeout=1.0,
-                   stall_timeout=0.5, connect_timeout=10.0, on_event=events)
+    tt = Turntable(
+        sim.port,
+        time_scale=K,
+        boot_wait=1.0,
+        ack_timeout=0.5,
+        status_timeout=1.0,
+        stall_timeout=0.5,
+        connect_timeout=10.0,
+        on_event=events,
+    )
     tt.connect()
     yield tt
     tt.close()
@@ -143,8 +151,15 @@ def test_a_rotation_past_its_deadline_raises_its_own_timeout(sim):
     saying how far it got, and wait() raises that one at once. (It used to take the job's own
     TurntableTimeout, a TimeoutError, for "not done yet" and, 5 s later, raise "the driver stopped
     watching it" instead: seen in CI when grbl-sim froze.)"""
-    tt = Turntable(sim.port, time_scale=K, boot_wait=1.0, ack_timeout=0.5, status_timeout=1.0,
-                   stall_timeout=4.5, connect_timeout=10.0)
+    tt = Turntable(
+        sim.port,
+        time_scale=K,
+        boot_wait=1.0,
+        ack_timeout=0.5,
+        status_timeout=1.0,
+        stall_timeout=4.5,
+        connect_timeout=10.0,
+    )
     tt.connect()
     try:
         tt.home()

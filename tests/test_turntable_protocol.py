@@ -25,8 +25,10 @@ from drivers.turntable.motion import Trapezoid, cruise_for_duration
 
 K = 10.0  # simulated seconds per host second
 REPO = Path(__file__).resolve().parents[1]
-STATUS = re.compile(r"<(?P<state>[A-Za-z]+(?::\d)?)\|MPos:(?P<x>-?\d+\.\d{3}),(?P<y>-?\d+\.\d{3}),"
-                    r"(?P<z>-?\d+\.\d{3})\|FS:(?P<feed>\d+),(?P<speed>\d+)(?:\|[A-Za-z]+:[^|>]*)*>")
+STATUS = re.compile(
+    r"<(?P<state>[A-Za-z]+(?::\d)?)\|MPos:(?P<x>-?\d+\.\d{3}),(?P<y>-?\d+\.\d{3}),"
+    r"(?P<z>-?\d+\.\d{3})\|FS:(?P<feed>\d+),(?P<speed>\d+)(?:\|[A-Za-z]+:[^|>]*)*>"
+)
 
 
 class Terminal:
@@ -126,8 +128,7 @@ def test_banner_build_info_and_settings(term):
     assert dump[-1] == "ok"
     settings = dict(re.fullmatch(r"\$(\d+)=([\d.]+)", line).groups() for line in dump[:-1])
     assert settings["110"] == "3600.000" and settings["120"] == "30.000" and settings["22"] == "1"
-    assert term.send("$") == [
-        "[HLP:$$ $# $G $I $N $x=val $Nx=line $J=line $SLP $C $X $H ~ ! ? ctrl-x]", "ok"]
+    assert term.send("$") == ["[HLP:$$ $# $G $I $N $x=val $Nx=line $J=line $SLP $C $X $H ~ ! ? ctrl-x]", "ok"]
 
 
 def test_bad_commands_get_grbl_error_codes(term):
@@ -268,7 +269,10 @@ def test_module_main_serves_until_sigterm(tmp_path):
     link = tmp_path / "tty"
     proc = subprocess.Popen(
         [sys.executable, "-m", "drivers.turntable.simulator", "--link", str(link), "--time-scale", "5"],
-        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
     try:
         deadline = time.monotonic() + 20
         while not link.exists():
@@ -332,12 +336,23 @@ def test_parser_reads_status_fields():
 @pytest.mark.parametrize(
     "line",
     [
-        b"o\x07k", b"\x00\xff\x13", b"<Run|MPos:12.3\x0045,0.000,0.000|FS:720,0>",
-        b"<Run|MPos:1.000,2.000|FS:0,0>", b"<Walk|MPos:0.000,0.000,0.000>", b"<Idle>",
-        b"<Idle|FS:0,0|MPos:0.000,0.000,0.000>", b"<Idle|MPos:1.0.0,0.000,0.000>",
-        b"<Idle|MPos:0.000,0.000,0.000|XX:1>", b"<Idle|MPos:0.000,0.000,0.000|FS:1,2|FS:1,2>",
-        b"<Idle|MPos:0.000,0.000,0.000", b"error:abc", b"ALARM:", b"hello", b"[FOO:bar]",
-        b"Grbl 0.9j ['$' for help]x", "ok\u00e9".encode("utf-8"),
+        b"o\x07k",
+        b"\x00\xff\x13",
+        b"<Run|MPos:12.3\x0045,0.000,0.000|FS:720,0>",
+        b"<Run|MPos:1.000,2.000|FS:0,0>",
+        b"<Walk|MPos:0.000,0.000,0.000>",
+        b"<Idle>",
+        b"<Idle|FS:0,0|MPos:0.000,0.000,0.000>",
+        b"<Idle|MPos:1.0.0,0.000,0.000>",
+        b"<Idle|MPos:0.000,0.000,0.000|XX:1>",
+        b"<Idle|MPos:0.000,0.000,0.000|FS:1,2|FS:1,2>",
+        b"<Idle|MPos:0.000,0.000,0.000",
+        b"error:abc",
+        b"ALARM:",
+        b"hello",
+        b"[FOO:bar]",
+        b"Grbl 0.9j ['$' for help]x",
+        "ok\u00e9".encode("utf-8"),
     ],
 )
 def test_parser_rejects_garbage(line):
@@ -371,8 +386,7 @@ def test_feed_for_a_duration_accounts_for_acceleration():
     v = cruise_for_duration(360.0, 30.0, 30.0, 60.0)
     assert v > 12.0  # faster than 360/30, to make up for the ramps
     assert Trapezoid(360.0, v, 30.0).duration == pytest.approx(30.0, abs=1e-9)
-    assert cruise_for_duration(-90.0, 10.0, 5.0, 60.0) == pytest.approx(
-        cruise_for_duration(90.0, 10.0, 5.0, 60.0))
+    assert cruise_for_duration(-90.0, 10.0, 5.0, 60.0) == pytest.approx(cruise_for_duration(90.0, 10.0, 5.0, 60.0))
     with pytest.raises(ValueError, match="shortest"):
         cruise_for_duration(360.0, 5.0, 30.0, 60.0)
     hold = Trapezoid(12.0**2 / 60.0, 12.0, 30.0, v0=12.0)  # a feed hold from 12 deg/s

@@ -76,9 +76,12 @@ class GilHog:
 def sim_process(tmp_path):
     """The project simulator in its own process (``python -m drivers.turntable.simulator``)."""
     link = tmp_path / "ttyGRBL"
-    proc = subprocess.Popen([sys.executable, "-m", "drivers.turntable.simulator", "--link", str(link),
-                             "--time-scale", str(K)], cwd=REPO, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "drivers.turntable.simulator", "--link", str(link), "--time-scale", str(K)],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     try:
         _until(lambda: link.exists() or proc.poll() is not None, 60.0, "the simulator's link")
         assert proc.poll() is None, proc.stderr.read().decode()
@@ -93,8 +96,16 @@ def test_a_starved_reader_is_not_taken_for_a_dead_controller(sim_process):
     whole turn: the reader went longer than the timeout without a report, yet the driver kept the
     link (no disconnect, no false stall or impossible angle) and the turn completed."""
     events = Events()
-    table = Turntable(sim_process, time_scale=K, boot_wait=1.0, ack_timeout=10.0,
-                      status_timeout=0.5, stall_timeout=5.0, reconnect=False, on_event=events)
+    table = Turntable(
+        sim_process,
+        time_scale=K,
+        boot_wait=1.0,
+        ack_timeout=10.0,
+        status_timeout=0.5,
+        stall_timeout=5.0,
+        reconnect=False,
+        on_event=events,
+    )
     table.connect(timeout=30.0)
     try:
         table.unlock()
@@ -117,9 +128,16 @@ def test_a_controller_that_stops_answering_is_declared_gone(tmp_path):
     with SimulatedTurntable(tmp_path / "ttyGRBL", time_scale=K) as sim:
         # connect_timeout 3: a reopen too quick for the simulator to see the port closed does
         # not reboot it (no DTR reset), and the reconnect loop then tries again.
-        table = Turntable(sim.port, time_scale=K, boot_wait=1.0, ack_timeout=1.0,
-                          status_timeout=0.5, stall_timeout=5.0, connect_timeout=3.0,
-                          on_event=events)
+        table = Turntable(
+            sim.port,
+            time_scale=K,
+            boot_wait=1.0,
+            ack_timeout=1.0,
+            status_timeout=0.5,
+            stall_timeout=5.0,
+            connect_timeout=3.0,
+            on_event=events,
+        )
         table.connect()
         try:
             table.unlock()

@@ -90,7 +90,13 @@ def test_the_drivers_depend_on_no_pipeline_code():
     offenders = []
     for path in root.rglob("*.py"):
         for node in ast.walk(ast.parse(path.read_text())):
-            names = [a.name for a in node.names] if isinstance(node, ast.Import) else [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            names = (
+                [a.name for a in node.names]
+                if isinstance(node, ast.Import)
+                else [node.module or ""]
+                if isinstance(node, ast.ImportFrom)
+                else []
+            )
             offenders += [f"{path.relative_to(root.parent)}: {n}" for n in names if n.split(".")[0] == "pipeline"]
     assert offenders == []
     for a in (0.0, 17.5, -90.0, 359.0):

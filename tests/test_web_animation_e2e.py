@@ -24,7 +24,9 @@ import pytest
 from station.service.harness import FAST, serve_for_tests, virtual_character, wait_for
 from test_web_e2e import SHOTS, assert_accessible, browser_page, dist, page, pytestmark, shot, wait_js  # noqa: F401  (fixtures and the skips)
 
-WALK = Path(__file__).resolve().parents[2] / "shared" / "data" / "mocap" / "games105_walk60.bvh"  # a real clip, beside the checkout
+WALK = (
+    Path(__file__).resolve().parents[2] / "shared" / "data" / "mocap" / "games105_walk60.bvh"
+)  # a real clip, beside the checkout
 CANVASES = "[...document.querySelectorAll('.anim-view canvas')].map((c) => c.toDataURL())"
 STATE: dict = {}
 
@@ -51,7 +53,12 @@ def test_animation_preview(page, station):
     page.goto(origin + f"/#/session/{sid}")
     page.get_by_test_id("animation-link").click()
     page.get_by_test_id("animate").wait_for()
-    wait_js(page, "!document.querySelector('[data-testid=animate]').disabled", 30, "the animate button (the page sees the character)")
+    wait_js(
+        page,
+        "!document.querySelector('[data-testid=animate]').disabled",
+        30,
+        "the animate button (the page sees the character)",
+    )
     library = page.evaluate("[...document.querySelectorAll('[data-testid=anim-clip] option')].map((o) => o.value)")
     assert "games105_walk60.bvh" in library, library
     assert_accessible(page)
@@ -59,16 +66,33 @@ def test_animation_preview(page, station):
     # An uploaded clip is offered and chosen.
     page.locator("#anim-upload").set_input_files(str(WALK))
     page.get_by_test_id("upload-clip").click()
-    wait_js(page, "document.querySelector('[data-testid=anim-clip]').value.startsWith('upload:')", 60, "the uploaded clip to be chosen")
+    wait_js(
+        page,
+        "document.querySelector('[data-testid=anim-clip]').value.startsWith('upload:')",
+        60,
+        "the uploaded clip to be chosen",
+    )
 
     page.get_by_test_id("anim-seconds").fill("1")
     # Main-thread blocks while the views load (reported, not asserted: timings are not tests here).
-    page.evaluate("window.__longTasks = []; new PerformanceObserver((l) => window.__longTasks.push(...l.getEntries().map((e) => e.duration))).observe({ type: 'longtask' })")
+    page.evaluate(
+        "window.__longTasks = []; new PerformanceObserver((l) => window.__longTasks.push(...l.getEntries().map((e) => e.duration))).observe({ type: 'longtask' })"
+    )
     t0 = time.monotonic()
     page.get_by_test_id("animate").click()
-    wait_js(page, "document.querySelector('[data-testid=anim-job]').dataset.state === 'running'", 120, "the animate job to run")
+    wait_js(
+        page,
+        "document.querySelector('[data-testid=anim-job]').dataset.state === 'running'",
+        120,
+        "the animate job to run",
+    )
     # The bake says how far it is overall and, once it has seen the rate, about how long is left.
-    wait_js(page, "document.querySelector('[data-testid=anim-eta]')?.dataset.secondsLeft !== undefined", 240, "the estimate of the time left")
+    wait_js(
+        page,
+        "document.querySelector('[data-testid=anim-eta]')?.dataset.secondsLeft !== undefined",
+        240,
+        "the estimate of the time left",
+    )
     eta = page.get_by_test_id("anim-eta").inner_text()
     assert eta.startswith("overall ") and " left" in eta, eta
     shot(page, "30-animation-running")
@@ -81,7 +105,11 @@ def test_animation_preview(page, station):
         art = api.get(f"/artifacts/{root.get_attribute('data-animation')}").json()
     served = {m: art["meta"]["per_mode"][m]["preview"] for m in art["meta"]["modes"]}
     bar = page.get_by_test_id("anim-download")
-    assert int(bar.get_attribute("data-received")) == int(bar.get_attribute("data-total")) == sum(p["bytes"] for p in served.values()), served
+    assert (
+        int(bar.get_attribute("data-received"))
+        == int(bar.get_attribute("data-total"))
+        == sum(p["bytes"] for p in served.values())
+    ), served
     assert all(p["within_budget"] and p["position_error_max_m"] <= 1e-3 for p in served.values()), served
     status = page.get_by_test_id("anim-status").inner_text()
     assert "Preview: every frame, garments within 1.0 mm of the bake" in status, status
@@ -90,7 +118,9 @@ def test_animation_preview(page, station):
     views = page.evaluate("window.layerscan.hooks.animationViews()")
     assert [v["mode"] for v in views] == ["lbs", "physics", "blend"], views
     assert all(v["drawn"] > 0.02 for v in views), views  # each view drew the character, not only the background
-    layers = page.evaluate("[...document.querySelectorAll('[data-testid=anim-layers] input')].map((i) => i.dataset.testid)")
+    layers = page.evaluate(
+        "[...document.querySelectorAll('[data-testid=anim-layers] input')].map((i) => i.dataset.testid)"
+    )
     assert layers == ["show-body", "show-layer_1_tshirt", "show-layer_2_skirt"], layers
     assert_accessible(page)
     shot(page, "31-animation-frame0")
@@ -100,7 +130,9 @@ def test_animation_preview(page, station):
     page.get_by_test_id("scrub").fill("25")
     assert root.get_attribute("data-frame") == "25"
     assert page.get_by_test_id("frame-counter").inner_text().startswith("frame 25 / 30")
-    assert {round(v["time"], 6) for v in page.evaluate("window.layerscan.hooks.animationViews()")} == {round(25 / 30, 6)}
+    assert {round(v["time"], 6) for v in page.evaluate("window.layerscan.hooks.animationViews()")} == {
+        round(25 / 30, 6)
+    }
     scrubbed = page.evaluate(CANVASES)
     assert all(a != b for a, b in zip(before, scrubbed)), "scrubbing did not change every view"
     page.evaluate("document.activeElement && document.activeElement.blur()")
@@ -125,10 +157,20 @@ def test_animation_preview(page, station):
     assert root.get_attribute("data-playing") == "false"
     SHOTS.mkdir(parents=True, exist_ok=True)
     long_tasks = page.evaluate("window.__longTasks")
-    results = {"animate_seconds": seconds, "views": views, "eta": eta, "preview": served, "longest_main_thread_task_ms": max(long_tasks, default=0)}
+    results = {
+        "animate_seconds": seconds,
+        "views": views,
+        "eta": eta,
+        "preview": served,
+        "longest_main_thread_task_ms": max(long_tasks, default=0),
+    }
     (SHOTS / "animation-results.json").write_text(json.dumps(results, indent=1) + "\n")
-    print("animation: 1 s of the walk in three modes,", seconds, "s from the click to the views;",
-          f"{sum(p['bytes'] for p in served.values()) / 1e6:.1f} MB of previews, longest main-thread task {max(long_tasks, default=0):.0f} ms")
+    print(
+        "animation: 1 s of the walk in three modes,",
+        seconds,
+        "s from the click to the views;",
+        f"{sum(p['bytes'] for p in served.values()) / 1e6:.1f} MB of previews, longest main-thread task {max(long_tasks, default=0):.0f} ms",
+    )
 
 
 def test_no_character_says_what_to_do(page, station):

@@ -26,7 +26,7 @@ import time
 import pytest
 
 from station.service.harness import FAST, serve_for_tests, wait_for
-from test_web_e2e import SHOTS, assert_accessible, browser_page, dist, page, pytestmark, shot, static_server, ui_url, wait_js  # noqa: F401  (fixtures and the skips)
+from test_web_e2e import SHOTS, assert_accessible, browser_page, dist, page, pytestmark, shot, static_server, ui_url, wait_js  # fmt: skip  # noqa: F401 (fixtures and the skips)
 
 STATE: dict = {}
 TABLET = {"width": 1024, "height": 768}
@@ -58,7 +58,14 @@ def station(tmp_path_factory, static_server):
     camera still renders the frames it took; and a late status report on a loaded host (the suite
     shares two cores) bends the recorded angles 4x less than at 20x."""
     d = tmp_path_factory.mktemp("web-booth-station")
-    settings = {**FAST, "time_scale": 5.0, "fps": 4.0, "data_dir": d / "data", "job_lease_seconds": 30.0, "cors_origins": json.dumps([static_server])}
+    settings = {
+        **FAST,
+        "time_scale": 5.0,
+        "fps": 4.0,
+        "data_dir": d / "data",
+        "job_lease_seconds": 30.0,
+        "cors_origins": json.dumps([static_server]),
+    }
     yield from serve_for_tests(settings, d)
 
 
@@ -81,20 +88,33 @@ def test_a_plan_the_subject_cannot_wear_is_refused(page, ui_url, station, api):
                       (["coat", "tshirt"], "cannot go over a coat")):  # fmt: skip
         r = api.post("/sessions", json={"name": "unwearable", "garments": plan})
         assert r.status_code == 422 and why in r.text, (plan, r.text)
-    assert api.patch("/sessions/999999", json={"garments": ["tshirt", "coat"]}).status_code == 422  # the plan first, then the session
+    assert (
+        api.patch("/sessions/999999", json={"garments": ["tshirt", "coat"]}).status_code == 422
+    )  # the plan first, then the session
     page.set_viewport_size(TABLET)
     page.goto(ui_url)
     page.get_by_label("API token").fill(token)
     page.get_by_test_id("sign-in").click()
     page.get_by_role("heading", name="Devices").wait_for()
-    wait_js(page, "document.querySelector('[data-testid=devices]').textContent.includes('subject ready')", 180, "the virtual subject")
+    wait_js(
+        page,
+        "document.querySelector('[data-testid=devices]').textContent.includes('subject ready')",
+        180,
+        "the virtual subject",
+    )
     page.get_by_test_id("new-session-name").fill("booth ux subject")
     page.get_by_test_id("plan-tshirt").check()
     page.get_by_test_id("plan-coat").check()
     page.get_by_test_id("create-session").click()
-    err = page.get_by_test_id("errors").get_by_role("alert").filter(has_text="cannot wear")  # said before asking: no refused request
+    err = (
+        page.get_by_test_id("errors").get_by_role("alert").filter(has_text="cannot wear")
+    )  # said before asking: no refused request
     err.wait_for()
-    assert "layer 2 (coat)" in err.inner_text() and "tshirt" in err.inner_text() and "Not wearable on this booth" in err.inner_text(), err.inner_text()
+    assert (
+        "layer 2 (coat)" in err.inner_text()
+        and "tshirt" in err.inner_text()
+        and "Not wearable on this booth" in err.inner_text()
+    ), err.inner_text()
     assert "#/session/" not in page.url
     shot(page, "40-plan-refused-1024")
     page.get_by_test_id("plan-coat").uncheck()
@@ -110,30 +130,45 @@ def _samples_of(page, job: str) -> list[dict]:
 
 def _check_progress(samples: list[dict]) -> dict:
     """The dial and the bar: forward only, the same figure, ending together when the frames end."""
-    moving = [s for s in samples if s["state"] in ("running", "succeeded") and s["angle"] == s["angle"]]  # NaN: no figure yet
+    moving = [
+        s for s in samples if s["state"] in ("running", "succeeded") and s["angle"] == s["angle"]
+    ]  # NaN: no figure yet
     assert len(moving) > 10, samples[-5:]
     angles, bars, frames = [s["angle"] for s in moving], [s["bar"] for s in moving], [s["frames"] for s in moving]
     assert all(b >= a for a, b in zip(angles, angles[1:])), [a for a in angles]
     assert all(b >= a for a, b in zip(bars, bars[1:])), bars
     assert all(b >= a for a, b in zip(frames, frames[1:])), frames
-    assert all(abs(s["bar"] * 360 - s["angle"]) < 0.2 for s in moving), [(s["bar"], s["angle"]) for s in moving if abs(s["bar"] * 360 - s["angle"]) >= 0.2]
+    assert all(abs(s["bar"] * 360 - s["angle"]) < 0.2 for s in moving), [
+        (s["bar"], s["angle"]) for s in moving if abs(s["bar"] * 360 - s["angle"]) >= 0.2
+    ]
     assert len(set(bars)) >= 4, sorted(set(bars))  # it moved through the turn, not 0 then 1
     end = next(i for i, s in enumerate(moving) if s["bar"] >= 1.0)
     assert moving[end]["angle"] == 360.0 and moving[-1]["angle"] == 360.0 and moving[-1]["bar"] == 1.0
     # 100 % only once the last frame is in: no more frames after it, and the busy line agrees.
     final = moving[-1]["frames"]
-    assert all(s["frames"] == final for s in moving[end:]), sorted({(s["frames"], s["state"], s["phase"][:40]) for s in moving[end:]})
+    assert all(s["frames"] == final for s in moving[end:]), sorted(
+        {(s["frames"], s["state"], s["phase"][:40]) for s in moving[end:]}
+    )
     assert not [s for s in moving if s["busy"] and "100%" in s["busy"] and s["frames"] < final]
     # The job row shows the capture's figure, never "starting the turntable" once frames come.
     rows = [s for s in moving if s["row"] and s["rowBar"] is not None]
-    assert rows and all(abs(s["rowBar"] - s["bar"]) < 1e-6 for s in rows), [(s["rowBar"], s["bar"]) for s in rows if abs(s["rowBar"] - s["bar"]) >= 1e-6][:5]
+    assert rows and all(abs(s["rowBar"] - s["bar"]) < 1e-6 for s in rows), [
+        (s["rowBar"], s["bar"]) for s in rows if abs(s["rowBar"] - s["bar"]) >= 1e-6
+    ][:5]
     assert not [s for s in rows if s["frames"] > 0 and "starting the turntable" in (s["rowMsg"] or "")]
     stopped = [s for s in moving if s["phase"].startswith("Platter stopped")]
-    return {"samples": len(moving), "distinct_bar_values": len(set(bars)), "frames": final, "samples_after_platter_stopped": len(stopped)}
+    return {
+        "samples": len(moving),
+        "distinct_bar_values": len(set(bars)),
+        "frames": final,
+        "samples_after_platter_stopped": len(stopped),
+    }
 
 
 def _above_fold(page, testid: str) -> bool:
-    return page.evaluate(f"(() => {{ const r = document.querySelector('[data-testid={testid}]').closest('section').getBoundingClientRect(); return r.top >= 0 && r.top + 60 <= window.innerHeight && r.left >= 0 && r.right <= window.innerWidth; }})()")
+    return page.evaluate(
+        f"(() => {{ const r = document.querySelector('[data-testid={testid}]').closest('section').getBoundingClientRect(); return r.top >= 0 && r.top + 60 <= window.innerHeight && r.left >= 0 && r.right <= window.innerWidth; }})()"
+    )
 
 
 def _one_line(page) -> dict:
@@ -154,12 +189,21 @@ def test_capture_progress_is_one_figure(page):
     page.evaluate(SAMPLER)
     t0 = time.monotonic()
     page.get_by_test_id("scan-next").click()
-    wait_js(page, f"(document.querySelector('[data-testid=capture]').dataset.job || null) !== {json.dumps(before)}", 30, "the capture to start")
+    wait_js(
+        page,
+        f"(document.querySelector('[data-testid=capture]').dataset.job || null) !== {json.dumps(before)}",
+        30,
+        "the capture to start",
+    )
     job = page.get_by_test_id("capture").get_attribute("data-job")
-    wait_js(page, "Number(document.querySelector('[data-testid=capture-frames]').textContent) > 0", 60, "the first frames")
+    wait_js(
+        page, "Number(document.querySelector('[data-testid=capture-frames]').textContent) > 0", 60, "the first frames"
+    )
     # Pressing Scan on a tablet: the capture and the job queue are in view, nothing scrolled.
     assert page.evaluate("window.scrollY") == 0
-    assert _above_fold(page, "capture") and _above_fold(page, "jobs"), page.evaluate("[...document.querySelectorAll('.col-right section')].map((s) => JSON.stringify(s.getBoundingClientRect()))")
+    assert _above_fold(page, "capture") and _above_fold(page, "jobs"), page.evaluate(
+        "[...document.querySelectorAll('.col-right section')].map((s) => JSON.stringify(s.getBoundingClientRect()))"
+    )
     shot(page, "41-capturing-1024")
     page.locator(f"[data-testid=jobs] li[data-testid=job-{job}][data-state=succeeded]").wait_for(timeout=120_000)
     page.wait_for_timeout(300)
@@ -179,7 +223,12 @@ def test_desktop_layout_and_the_garment_layer(page):
     wait_js(page, "!document.querySelector('[data-testid=scan-next]').disabled", 120, "the booth to be free")
     assert "Scan layer 1 (T-shirt)" in page.get_by_test_id("scan-next").inner_text()
     page.get_by_test_id("scan-next").click()
-    wait_js(page, "Number(document.querySelector('[data-testid=capture-frames]').textContent) > 0 && document.querySelector('[data-testid=capture]').dataset.state === 'running'", 60, "layer 1's frames")
+    wait_js(
+        page,
+        "Number(document.querySelector('[data-testid=capture-frames]').textContent) > 0 && document.querySelector('[data-testid=capture]').dataset.state === 'running'",
+        60,
+        "layer 1's frames",
+    )
     assert page.evaluate("window.scrollY") == 0 and _above_fold(page, "capture") and _above_fold(page, "jobs")
     assert _one_line(page) == {"navRows": 1, "signOutLines": 1, "overflow": 0}, _one_line(page)
     shot(page, "43-capturing-1440")
@@ -207,8 +256,15 @@ def test_rescan_under_an_approved_layer_asks_and_the_character_follows(page, api
     sid = STATE["sid"]
     wait_for(lambda: _settled(api, sid), 120, "layer 1's jobs", interval=0.5)
     seg = api.get(f"/sessions/{sid}/layers/1/segmentation").json()
-    assert api.post(f"/sessions/{sid}/layers/1/segmentation/approve", json={"version": seg["version"]}).status_code == 200
-    v1 = wait_for(lambda: (r := api.get(f"/sessions/{sid}/character")).status_code == 200 and r.json(), 240, "the dressed character", interval=0.5)
+    assert (
+        api.post(f"/sessions/{sid}/layers/1/segmentation/approve", json={"version": seg["version"]}).status_code == 200
+    )
+    v1 = wait_for(
+        lambda: (r := api.get(f"/sessions/{sid}/character")).status_code == 200 and r.json(),
+        240,
+        "the dressed character",
+        interval=0.5,
+    )
     status = page.get_by_test_id("character-status")
     page.locator("[data-testid=character-status][data-state=current]").wait_for(timeout=30_000)
     assert f"v{v1['version']}" in status.inner_text()
@@ -217,42 +273,70 @@ def test_rescan_under_an_approved_layer_asks_and_the_character_follows(page, api
     page.get_by_test_id("rescan-0").click()
     dlg = page.get_by_role("dialog", name="Re-scan layer 0?")
     dlg.wait_for()
-    assert "Approved layer 1 above is extracted again" in dlg.inner_text() and "dressed character is out of date" in dlg.inner_text()
+    assert (
+        "Approved layer 1 above is extracted again" in dlg.inner_text()
+        and "dressed character is out of date" in dlg.inner_text()
+    )
     shot(page, "44-rescan-confirm-1440")
     dlg.get_by_test_id("confirm-cancel").click()
     dlg.wait_for(state="detached")
     page.wait_for_timeout(500)
-    assert len(api.get("/jobs", params={"session_id": sid, "kind": "capture"}).json()["items"]) == captures  # cancelled: nothing started
+    assert (
+        len(api.get("/jobs", params={"session_id": sid, "kind": "capture"}).json()["items"]) == captures
+    )  # cancelled: nothing started
 
     page.get_by_test_id("rescan-0").click()
     page.get_by_role("dialog", name="Re-scan layer 0?").get_by_test_id("confirm-ok").click()
-    wait_for(lambda: len(api.get("/jobs", params={"session_id": sid, "kind": "capture"}).json()["items"]) == captures + 1, 30, "the re-scan", interval=0.3)
+    wait_for(
+        lambda: len(api.get("/jobs", params={"session_id": sid, "kind": "capture"}).json()["items"]) == captures + 1,
+        30,
+        "the re-scan",
+        interval=0.3,
+    )
     note = page.get_by_test_id("reopened-1")
     note.wait_for(timeout=300_000)
     page.get_by_test_id("layer-plan").locator("tr[data-layer='1'][data-state='in_review']").wait_for(timeout=300_000)
     assert "layer 0 (naked) below it was scanned again (v2)" in note.inner_text(), note.inner_text()
     stale = page.locator("[data-testid=character-status][data-state=stale]")
     stale.wait_for(timeout=30_000)
-    assert f"v{v1['version']} is out of date" in stale.inner_text() and "approve layer 1" in stale.inner_text(), stale.inner_text()
+    assert f"v{v1['version']} is out of date" in stale.inner_text() and "approve layer 1" in stale.inner_text(), (
+        stale.inner_text()
+    )
     shot(page, "45-character-stale-1440")
     page.set_viewport_size(TABLET)
     shot(page, "46-character-stale-1024")
     r = api.get(f"/sessions/{sid}/character")
-    assert r.status_code == 409 and "out of date" in r.json()["detail"] and "approve layer 1" in r.json()["detail"], r.text
+    assert r.status_code == 409 and "out of date" in r.json()["detail"] and "approve layer 1" in r.json()["detail"], (
+        r.text
+    )
     detail = api.get(f"/sessions/{sid}").json()
-    assert detail["character"] is None and detail["character_status"]["state"] == "stale" and detail["character_status"]["artifact"]["id"] == v1["id"]
+    assert (
+        detail["character"] is None
+        and detail["character_status"]["state"] == "stale"
+        and detail["character_status"]["artifact"]["id"] == v1["id"]
+    )
     # The animation page offers nothing to animate, and says why (not "no dressed character yet").
     console_url = page.url
     page.goto(console_url.split("#")[0] + f"#/animation/{sid}")
     notice = page.get_by_test_id("no-character")
     notice.wait_for(timeout=30_000)
-    assert f"v{v1['version']} of session #{sid} is out of date" in notice.inner_text() and "approve layer 1" in notice.inner_text(), notice.inner_text()
+    assert (
+        f"v{v1['version']} of session #{sid} is out of date" in notice.inner_text()
+        and "approve layer 1" in notice.inner_text()
+    ), notice.inner_text()
     assert page.get_by_test_id("animate").is_disabled()
     page.goto(console_url)
 
     seg = api.get(f"/sessions/{sid}/layers/1/segmentation").json()
-    assert api.post(f"/sessions/{sid}/layers/1/segmentation/approve", json={"version": seg["version"]}).status_code == 200
-    v2 = wait_for(lambda: (r := api.get(f"/sessions/{sid}/character")).status_code == 200 and r.json(), 240, "the character made again", interval=0.5)
+    assert (
+        api.post(f"/sessions/{sid}/layers/1/segmentation/approve", json={"version": seg["version"]}).status_code == 200
+    )
+    v2 = wait_for(
+        lambda: (r := api.get(f"/sessions/{sid}/character")).status_code == 200 and r.json(),
+        240,
+        "the character made again",
+        interval=0.5,
+    )
     assert v2["id"] != v1["id"] and v2["version"] == v1["version"] + 1
     page.locator("[data-testid=character-status][data-state=current]").wait_for(timeout=30_000)
     assert f"v{v2['version']}" in status.inner_text()

@@ -39,8 +39,13 @@ SHOTS = Path(os.environ.get("LAYERSCAN_WEB_SCREENSHOTS", ROOT / "out" / "web-e2e
 VIEWPORT = {"width": 1366, "height": 768}
 
 pytestmark = [
-    pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium is not installed (apt-get install -y chromium)"),
-    pytest.mark.skipif(shutil.which("npm") is None, reason="node and npm are needed to build the front end (apt-get install -y nodejs npm)"),
+    pytest.mark.skipif(
+        not CHROMIUM.exists(), reason="Debian's chromium is not installed (apt-get install -y chromium)"
+    ),
+    pytest.mark.skipif(
+        shutil.which("npm") is None,
+        reason="node and npm are needed to build the front end (apt-get install -y nodejs npm)",
+    ),
 ]
 
 from playwright import sync_api  # noqa: E402  (declared in the test extra; only Chromium may be absent)
@@ -100,14 +105,18 @@ def openapi(station) -> dict:
 
 def _has(openapi: dict, method: str, template: str) -> bool:
     shape = re.sub(r"\{[^}]*\}", "{}", "/api/v1" + template)
-    return any(re.sub(r"\{[^}]*\}", "{}", p) == shape and method.lower() in ops for p, ops in openapi.get("paths", {}).items())
+    return any(
+        re.sub(r"\{[^}]*\}", "{}", p) == shape and method.lower() in ops for p, ops in openapi.get("paths", {}).items()
+    )
 
 
 def _need(openapi: dict, *routes: str) -> None:
     """The routes a page uses must be in the station's OpenAPI schema: a missing one is a failure
     (the page would break), never a skip."""
     missing = [r for r in routes if not _has(openapi, *r.split(" ", 1))]
-    assert not missing, "the station does not offer " + ", ".join(f"{r.split(' ', 1)[0]} /api/v1{r.split(' ', 1)[1]}" for r in missing)
+    assert not missing, "the station does not offer " + ", ".join(
+        f"{r.split(' ', 1)[0]} /api/v1{r.split(' ', 1)[1]}" for r in missing
+    )
 
 
 @pytest.fixture(scope="module")
@@ -135,7 +144,14 @@ def browser_page(tmp_path_factory, station):
         page = ctx.pages[0] if ctx.pages else ctx.new_page()
         page.set_default_timeout(30_000)
         errors: list[str] = []
-        page.on("console", lambda m: errors.append(f"console.{m.type}: {m.text[:500]} ({m.location.get('url', '')})") if m.type == "error" else None)
+        page.on(
+            "console",
+            lambda m: (
+                errors.append(f"console.{m.type}: {m.text[:500]} ({m.location.get('url', '')})")
+                if m.type == "error"
+                else None
+            ),
+        )
         page.on("pageerror", lambda e: errors.append(f"page error: {str(e)[:500]}"))
         page._layerscan_errors = errors  # type: ignore[attr-defined]
         yield page
@@ -227,9 +243,16 @@ def test_create_session_and_scan_two_layers(page, station, api):
     before = page.evaluate("window.layerscan.stats.progressEvents")
     page.evaluate("document.activeElement && document.activeElement.blur()")
     page.keyboard.press("s")  # the shortcut shown on the button
-    wait_js(page, "document.querySelector('[data-testid=capture]').dataset.state === 'running'", 30, "the capture to start")
+    wait_js(
+        page, "document.querySelector('[data-testid=capture]').dataset.state === 'running'", 30, "the capture to start"
+    )
     wait_js(page, f"window.layerscan.stats.progressEvents > {before}", 60, "capture.progress events")
-    wait_js(page, "Number(document.querySelector('[data-testid=capture-frames]').textContent) > 0", 30, "frames in the capture panel")
+    wait_js(
+        page,
+        "Number(document.querySelector('[data-testid=capture-frames]').textContent) > 0",
+        30,
+        "frames in the capture panel",
+    )
     angle = float(page.get_by_test_id("capture-angle").inner_text())
     shot(page, "03-console-capturing")
     plan.locator("tr[data-layer='0'][data-state='ready']").wait_for(timeout=180_000)
@@ -295,8 +318,18 @@ def test_abort_a_capture_shows_what_to_do(page, api):
     page.get_by_test_id("scan-seconds").fill("400")  # 20 s at the time scale of 20
     before = page.get_by_test_id("capture").get_attribute("data-job")
     page.get_by_test_id("rescan-1").click()
-    wait_js(page, f"document.querySelector('[data-testid=capture]').dataset.job !== {json.dumps(before)}", 30, "the new capture")
-    wait_js(page, "document.querySelector('[data-testid=capture]').dataset.state === 'running' && Number(document.querySelector('[data-testid=capture-progress]').value) > 0.01", 60, "the platter to turn")
+    wait_js(
+        page,
+        f"document.querySelector('[data-testid=capture]').dataset.job !== {json.dumps(before)}",
+        30,
+        "the new capture",
+    )
+    wait_js(
+        page,
+        "document.querySelector('[data-testid=capture]').dataset.state === 'running' && Number(document.querySelector('[data-testid=capture-progress]').value) > 0.01",
+        60,
+        "the platter to turn",
+    )
     page.get_by_test_id("abort").wait_for(state="visible")
     wait_js(page, "!document.querySelector('[data-testid=abort]').disabled", 30, "the abort button")
     page.keyboard.press("Escape")
@@ -309,7 +342,9 @@ def test_abort_a_capture_shows_what_to_do(page, api):
     sid = RESULTS["session_id"]
     scans = api.get(f"/sessions/{sid}/scans", params={"layer": 1}).json()["items"]
     assert scans[0]["state"] == "failed" and "aborted by" in scans[0]["failure_reason"]
-    page.get_by_test_id("layer-plan").locator("tr[data-layer='1'][data-state='in_review']").wait_for()  # the earlier version stays current
+    page.get_by_test_id("layer-plan").locator(
+        "tr[data-layer='1'][data-state='in_review']"
+    ).wait_for()  # the earlier version stays current
     shot(page, "06-console-aborted")
 
 
@@ -327,7 +362,11 @@ def _layer_settled(poller, layer: int) -> dict | None:
     """The layer's newest scan once it waits for review and none of the session's jobs runs."""
     sid = RESULTS["session_id"]
     newest = poller.get(f"/sessions/{sid}/scans", params={"layer": layer}).json()["items"][0]
-    busy = [j for j in poller.get("/jobs", params={"session_id": sid}).json()["items"] if j["state"] in ("queued", "running")]
+    busy = [
+        j
+        for j in poller.get("/jobs", params={"session_id": sid}).json()["items"]
+        if j["state"] in ("queued", "running")
+    ]
     return newest if newest["state"] == "in_review" and not busy else None
 
 
@@ -340,12 +379,19 @@ def test_live_depth_preview_and_growing_mesh(page, poller, openapi):
     wait_js(page, "document.querySelector('.layers-3d').dataset.visible.includes('live')", 60, "the growing mesh")
     # The re-scan is a new version of layer 1: wait for *its* extraction (the row of the layer plan
     # may still show the earlier version's state for a moment), so the review sees the newest garment.
-    wait_for(lambda: (s := _layer_settled(poller, 1)) and s["id"] != before and s, 240, "the re-scanned layer 1 to wait for review", interval=1.0)
+    wait_for(
+        lambda: (s := _layer_settled(poller, 1)) and s["id"] != before and s,
+        240,
+        "the re-scanned layer 1 to wait for review",
+        interval=1.0,
+    )
     page.get_by_test_id("layer-plan").locator("tr[data-layer='1'][data-state='in_review']").wait_for(timeout=60_000)
 
 
 def test_shortcuts_dialog(page):
-    page.evaluate("document.activeElement && document.activeElement.blur()")  # single keys do not fire while typing in a field
+    page.evaluate(
+        "document.activeElement && document.activeElement.blur()"
+    )  # single keys do not fire while typing in a field
     page.keyboard.press("?")
     dlg = page.get_by_role("dialog", name="Keyboard shortcuts")
     dlg.wait_for()
@@ -405,15 +451,27 @@ def test_animate_the_scanned_character(page, poller, openapi):
     """The approval above made the dressed character from the scans: 1 s of a library clip in the
     three modes from the animation page (the full preview is tested on a virtual subject in
     test_web_animation_e2e.py); every view draws the scanned body, and scrubbing changes them all."""
-    _need(openapi, "GET /sessions/{session_id}/clips", "POST /sessions/{session_id}/animations", "GET /sessions/{session_id}/animations")
+    _need(
+        openapi,
+        "GET /sessions/{session_id}/clips",
+        "POST /sessions/{session_id}/animations",
+        "GET /sessions/{session_id}/animations",
+    )
     sid = RESULTS["session_id"]
-    wait_for(lambda: poller.get(f"/sessions/{sid}/character").status_code == 200, 240, "the dressed character", interval=1.0)
+    wait_for(
+        lambda: poller.get(f"/sessions/{sid}/character").status_code == 200, 240, "the dressed character", interval=1.0
+    )
     clips = [c["id"] for c in poller.get(f"/sessions/{sid}/clips").json()["items"] if not c["error"]]
     if "games105_walk60.bvh" not in clips:
         pytest.skip("the shared motion clips are not in the station's mocap_dir")
     page.goto(page.url.split("#")[0] + f"#/session/{sid}")
     page.get_by_test_id("animation-link").click()
-    wait_js(page, "!document.querySelector('[data-testid=animate]')?.disabled", 60, "the animate button (the page sees the character and the clips)")
+    wait_js(
+        page,
+        "!document.querySelector('[data-testid=animate]')?.disabled",
+        60,
+        "the animate button (the page sees the character and the clips)",
+    )
     page.get_by_test_id("anim-clip").select_option("games105_walk60.bvh")
     page.get_by_test_id("anim-seconds").fill("1")
     t0 = time.monotonic()
@@ -475,7 +533,12 @@ def test_calibration_page(page):
     assert_accessible(page)
     shot(page, "13-calibration-before")
     page.get_by_test_id("run-calibration").click()
-    wait_js(page, "['succeeded', 'failed'].includes(document.querySelector('main').dataset.state)", 240, "the calibration to finish")
+    wait_js(
+        page,
+        "['succeeded', 'failed'].includes(document.querySelector('main').dataset.state)",
+        240,
+        "the calibration to finish",
+    )
     assert page.locator("main").get_attribute("data-state") == "succeeded", page.locator("main").inner_text()
     residual = page.get_by_test_id("axis-residual").inner_text()
     assert residual.endswith("mm") and float(residual.split()[0]) < 5
@@ -504,7 +567,9 @@ def test_browse_sessions_subjects_audit_events(page):
     assert audit.locator("tr", has_text="/captures").count() >= 2
     shot(page, "17-browse-audit")
     page.get_by_role("tab", name="Events").click()
-    page.get_by_test_id("events-table").get_by_role("cell", name=re.compile(r"^scan\.(ready|in_review|approved)$")).first.wait_for()
+    page.get_by_test_id("events-table").get_by_role(
+        "cell", name=re.compile(r"^scan\.(ready|in_review|approved)$")
+    ).first.wait_for()
     shot(page, "18-browse-events")
 
 

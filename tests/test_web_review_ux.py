@@ -36,7 +36,13 @@ def station(tmp_path_factory, static_server):  # noqa: F811
     """A station of this module (it serves web/dist itself); stopped and started again by the outage test."""
     d = tmp_path_factory.mktemp("ux-station")
     # FAST with fewer frames per turn: the scans here only need a garment to review.
-    settings = {**FAST, "data_dir": d / "data", "fps": 3.0, "job_lease_seconds": 30.0, "cors_origins": json.dumps([static_server])}
+    settings = {
+        **FAST,
+        "data_dir": d / "data",
+        "fps": 3.0,
+        "job_lease_seconds": 30.0,
+        "cors_origins": json.dumps([static_server]),
+    }
     token = admin_token(settings)
     st = StationProcess(settings, d / "station.log").start()
     yield st, token
@@ -50,14 +56,19 @@ def station(tmp_path_factory, static_server):  # noqa: F811
 def ui(station) -> str:
     st, _ = station
     origin = st.base.rsplit("/api/v1", 1)[0]
-    assert "Layerscan station" in httpx.get(origin + "/", timeout=10).text, "the station does not serve the built front end"
+    assert "Layerscan station" in httpx.get(origin + "/", timeout=10).text, (
+        "the station does not serve the built front end"
+    )
     return origin + "/"
 
 
 @pytest.fixture(scope="module")
 def tokens(station, api) -> dict[str, str]:
     """A reviewer's and an asset system's token (the admin's is the station fixture's)."""
-    return {role: api.post("/tokens", json={"name": f"ux {role}", "role": role}).json()["token"] for role in ("reviewer", "asset")}
+    return {
+        role: api.post("/tokens", json={"name": f"ux {role}", "role": role}).json()["token"]
+        for role in ("reviewer", "asset")
+    }
 
 
 @pytest.fixture(scope="module")
@@ -67,7 +78,12 @@ def subject(api) -> int:
     sid = api.post("/sessions", json={"name": "ux subject", "subject_ref": "UX-1", "garments": ["tshirt"]}).json()["id"]
     for layer, done in ((0, "ready"), (1, "in_review")):
         scan = api.post(f"/sessions/{sid}/captures", json={"layer": layer}).json()["scan"]["id"]
-        wait_for(lambda: (s := api.get(f"/scans/{scan}").json()["state"]) in (done, "failed") and s, 240, f"layer {layer} to be {done}", interval=0.5)
+        wait_for(
+            lambda: (s := api.get(f"/scans/{scan}").json()["state"]) in (done, "failed") and s,
+            240,
+            f"layer {layer} to be {done}",
+            interval=0.5,
+        )
         assert api.get(f"/scans/{scan}").json()["state"] == done
     return sid
 
@@ -134,7 +150,9 @@ def test_refused_token_goes_to_login_with_the_reason_then_to_the_page_asked_for(
     assert "refused the saved token" in reason.inner_text() and "Sign in with a valid token" in reason.inner_text()
     assert f"#/plots/{subject}" in page.get_by_test_id("login-next").inner_text()
     hint = page.get_by_test_id("roles-hint").inner_text()
-    assert all(r in hint for r in ("asset", "reviewer", "operator", "admin")) and "viewer" not in hint.replace("reviewer", ""), hint
+    assert all(r in hint for r in ("asset", "reviewer", "operator", "admin")) and "viewer" not in hint.replace(
+        "reviewer", ""
+    ), hint
     assert_accessible(page)
     shot(page, "01-login-refused", TABLET)
     sign_in(page, tokens["reviewer"])
@@ -148,11 +166,17 @@ def test_a_reviewer_sees_the_booth_controls_disabled_with_the_reason(page, ui, s
     calibration are disabled before any click, and the page says why."""
     page.goto(f"{ui}#/session/{subject}")
     page.get_by_test_id("layer-plan").wait_for()
-    wait_js(page, "document.querySelector('[data-testid=scan-next]') && document.querySelector('[data-testid=scan-next]').disabled", 30)
+    wait_js(
+        page,
+        "document.querySelector('[data-testid=scan-next]') && document.querySelector('[data-testid=scan-next]').disabled",
+        30,
+    )
     for testid in ("create-session", "scan-next", "rescan-0", "rescan-1"):
         el = page.get_by_test_id(testid)
         assert el.is_disabled() and "reviewer" in el.get_attribute("title"), testid
-    page.wait_for_timeout(2500)  # a devices poll later (the console re-enables its buttons as the booth frees): still disabled
+    page.wait_for_timeout(
+        2500
+    )  # a devices poll later (the console re-enables its buttons as the booth frees): still disabled
     assert page.get_by_test_id("scan-next").is_disabled()
     assert "Signed in as ux reviewer (reviewer)" in page.get_by_test_id("role-note").inner_text()
     shot(page, "02-console-reviewer", TABLET)
@@ -222,7 +246,11 @@ def test_an_approved_layer_is_read_only_and_reopens_for_review(page, ui, subject
     note = page.get_by_test_id("read-only")
     note.wait_for()
     assert "read-only" in note.inner_text()
-    assert page.get_by_test_id("tool-garment").is_disabled() and page.get_by_test_id("tool-not").is_disabled() and page.get_by_test_id("submit").is_disabled()
+    assert (
+        page.get_by_test_id("tool-garment").is_disabled()
+        and page.get_by_test_id("tool-not").is_disabled()
+        and page.get_by_test_id("submit").is_disabled()
+    )
     shot(page, "05-review-approved-read-only", TABLET)
     version = int(page.locator("main").get_attribute("data-version"))
     st, _ = station
@@ -232,11 +260,22 @@ def test_an_approved_layer_is_read_only_and_reopens_for_review(page, ui, subject
     page.get_by_test_id("reopen").click()
     page.get_by_role("dialog").get_by_test_id("confirm-ok").click()
     page.get_by_test_id("reopen-result").wait_for()
-    assert page.locator("main").get_attribute("data-state") == "in_review" and not page.get_by_test_id("tool-garment").is_disabled()
+    assert (
+        page.locator("main").get_attribute("data-state") == "in_review"
+        and not page.get_by_test_id("tool-garment").is_disabled()
+    )
     assert int(page.locator("main").get_attribute("data-version")) == version
     ev = api.get("/events/log", params={"session_id": subject, "type": "scan.reopened"}).json()["items"]
     assert ev and ev[0]["data"]["by"].startswith("ux reviewer") and ev[0]["data"]["garment_version"] == version, ev
-    wait_for(lambda: [a for a in api.get("/audit", params={"actor": "ux reviewer"}).json()["items"] if a["target"].endswith("/segmentation/reopen")], 10, "the reopen in the audit log")
+    wait_for(
+        lambda: [
+            a
+            for a in api.get("/audit", params={"actor": "ux reviewer"}).json()["items"]
+            if a["target"].endswith("/segmentation/reopen")
+        ],
+        10,
+        "the reopen in the audit log",
+    )
     shot(page, "06-review-reopened")
 
 
@@ -261,7 +300,10 @@ def test_the_figures_on_screen_say_what_they_are(page, ui, subject):
     page.goto(f"{ui}#/calibration")
     step = ANGLES_DEG[1] - ANGLES_DEG[0]
     wait_js(page, "document.querySelector('[data-testid=calibration-plan]').textContent.includes('steps')", 10)
-    assert f"in {step:g}° steps" in page.get_by_test_id("calibration-plan").inner_text() and f"{len(ANGLES_DEG)} views" in page.get_by_test_id("calibration-plan").inner_text()
+    assert (
+        f"in {step:g}° steps" in page.get_by_test_id("calibration-plan").inner_text()
+        and f"{len(ANGLES_DEG)} views" in page.get_by_test_id("calibration-plan").inner_text()
+    )
 
 
 def test_when_the_station_stops_answering_the_devices_go_grey_and_the_pages_recover(page, ui, subject, station):
@@ -281,9 +323,14 @@ def test_when_the_station_stops_answering_the_devices_go_grey_and_the_pages_reco
     grey = page.evaluate("getComputedStyle(document.querySelector('[data-testid=devices] .dot')).backgroundColor")
     assert grey != green and grey == "rgb(138, 143, 152)", (green, grey)
     shot(page, "08-outage-console", TABLET)
-    page.evaluate(f"location.hash = '#/review/{subject}/1'")  # in the page (a reload would need the station to serve it)
+    page.evaluate(
+        f"location.hash = '#/review/{subject}/1'"
+    )  # in the page (a reload would need the station to serve it)
     page.get_by_test_id("retry-status").wait_for(timeout=30_000)
-    assert "What to do" in page.get_by_test_id("load-failed").inner_text() and page.get_by_test_id("load-retry").is_enabled()
+    assert (
+        "What to do" in page.get_by_test_id("load-failed").inner_text()
+        and page.get_by_test_id("load-retry").is_enabled()
+    )
     shot(page, "09-outage-review")
     t0 = time.monotonic()
     st.start()

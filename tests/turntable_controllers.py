@@ -51,9 +51,15 @@ class Controller:
         grbl-sim that runs at a fraction of real time (``options`` override them).  The stall
         timeout is long: on a loaded host grbl-sim's step simulation freezes for seconds while it
         still reports Run (3 s seen in CI), and these tests are about the protocol, not stalls."""
-        kwargs = dict(time_scale=self.time_scale, boot_wait=0.5, ack_timeout=3.0,
-                      status_timeout=3.0, stall_timeout=20.0, connect_timeout=30.0,
-                      reconnect=False)
+        kwargs = dict(
+            time_scale=self.time_scale,
+            boot_wait=0.5,
+            ack_timeout=3.0,
+            status_timeout=3.0,
+            stall_timeout=20.0,
+            connect_timeout=30.0,
+            reconnect=False,
+        )
         kwargs.update(options)
         table = Turntable(self.port, **kwargs)
         table.connect()

@@ -34,12 +34,12 @@ def _glb_json(path):
         length, kind = struct.unpack_from("<II", data, 12)
         if kind != 0x4E4F534A:
             raise ValueError("first GLB chunk is not JSON")
-        return json.loads(data[20:20 + length].decode("utf-8"))
+        return json.loads(data[20 : 20 + length].decode("utf-8"))
     return json.loads(data.decode("utf-8"))
 
 
 def _args(argv):
-    argv = argv[argv.index("--") + 1:] if "--" in argv else []
+    argv = argv[argv.index("--") + 1 :] if "--" in argv else []
     out = {"file": None, "time": None, "dump": None}
     i = 0
     while i < len(argv):
@@ -53,7 +53,9 @@ def _args(argv):
             out["file"] = argv[i]
             i += 1
     if out["file"] is None:
-        raise SystemExit("usage: blender -b --factory-startup --python blender_check.py -- FILE [--time T --dump OUT.npy]")
+        raise SystemExit(
+            "usage: blender -b --factory-startup --python blender_check.py -- FILE [--time T --dump OUT.npy]"
+        )
     return out
 
 
@@ -65,7 +67,9 @@ def _numpy_compat():
     try:
         import numpy as np
     except ImportError:
-        raise RuntimeError("Blender's Python has no numpy, which its glTF importer needs: apt-get install python3-numpy") from None
+        raise RuntimeError(
+            "Blender's Python has no numpy, which its glTF importer needs: apt-get install python3-numpy"
+        ) from None
     if "bool" not in np.__dict__:
         np.bool = bool
 
@@ -113,17 +117,19 @@ def main():
         groups_ok &= groups == joint_names
         missing |= joint_names - groups
 
-    report.update({
-        "armatures": len(arms),
-        "bones": sum(len(a.data.bones) for a in arms),
-        "bone_names": [b.name for a in arms for b in a.data.bones],
-        "meshes": len(meshes),
-        "vertices": sum(len(m.data.vertices) for m in meshes),
-        "armature_modifier": mods_ok,
-        "vertex_groups_are_joints": groups_ok,
-        "missing_vertex_groups": sorted(missing),
-        "actions": [a.name for a in bpy.data.actions],
-    })
+    report.update(
+        {
+            "armatures": len(arms),
+            "bones": sum(len(a.data.bones) for a in arms),
+            "bone_names": [b.name for a in arms for b in a.data.bones],
+            "meshes": len(meshes),
+            "vertices": sum(len(m.data.vertices) for m in meshes),
+            "armature_modifier": mods_ok,
+            "vertex_groups_are_joints": groups_ok,
+            "missing_vertex_groups": sorted(missing),
+            "actions": [a.name for a in bpy.data.actions],
+        }
+    )
 
     if args["dump"]:
         import numpy as np

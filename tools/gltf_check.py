@@ -46,7 +46,9 @@ def _ensure_validator() -> str:
         return node
     npm = shutil.which("npm")
     if npm is None:
-        raise ToolMissingError("npm is not installed (needed once to install the glTF validator): apt-get install -y npm")
+        raise ToolMissingError(
+            "npm is not installed (needed once to install the glTF validator): apt-get install -y npm"
+        )
     # Several test processes may get here at once: one installs, the others wait for it.
     key = hashlib.sha256(str(VALIDATOR_DIR).encode()).hexdigest()[:12]
     with open(Path(tempfile.gettempdir()) / f"layerscan-gltf-validator-{key}.lock", "w") as lock:
@@ -54,7 +56,10 @@ def _ensure_validator() -> str:
         if not (VALIDATOR_DIR / "node_modules" / "gltf-validator" / "package.json").exists():
             proc = subprocess.run(
                 [npm, "ci", "--no-audit", "--no-fund", "--loglevel=error"],
-                cwd=VALIDATOR_DIR, capture_output=True, text=True, timeout=600,
+                cwd=VALIDATOR_DIR,
+                capture_output=True,
+                text=True,
+                timeout=600,
             )
             if proc.returncode != 0:
                 raise RuntimeError(f"`npm ci` in {VALIDATOR_DIR} failed ({proc.returncode}):\n{proc.stderr.strip()}")
@@ -110,7 +115,17 @@ def blender_import(path: str | Path, *, time: float | None = None, dump: str | P
     path = Path(path).resolve()
     if not path.is_file():
         raise FileNotFoundError(path)
-    cmd = [blender, "-b", "--factory-startup", "--python-exit-code", "1", "--python", str(BLENDER_SCRIPT), "--", str(path)]
+    cmd = [
+        blender,
+        "-b",
+        "--factory-startup",
+        "--python-exit-code",
+        "1",
+        "--python",
+        str(BLENDER_SCRIPT),
+        "--",
+        str(path),
+    ]
     if time is not None:
         cmd += ["--time", repr(float(time))]
     if dump is not None:

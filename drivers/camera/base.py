@@ -60,7 +60,9 @@ class Intrinsics:
     @classmethod
     def from_dict(cls, d: dict) -> Intrinsics:
         try:
-            return cls(int(d["width"]), int(d["height"]), float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]))
+            return cls(
+                int(d["width"]), int(d["height"]), float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"])
+            )
         except KeyError as e:
             raise ValueError(f"intrinsics lack {e.args[0]!r}; need width, height, fx, fy, cx, cy") from None
 

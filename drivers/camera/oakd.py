@@ -53,7 +53,7 @@ INTRINSICS_TOLERANCE_PX = 1.0
 NO_DEVICE_HELP = (
     "no OAK-D camera found. Check that it is plugged into a USB 3 port (blue), that `station devices` "
     "lists it, and that this user may open it: install the udev rule "
-    "(echo 'SUBSYSTEM==\"usb\", ATTRS{idVendor}==\"03e7\", MODE=\"0666\"' | sudo tee /etc/udev/rules.d/80-movidius.rules; "
+    '(echo \'SUBSYSTEM=="usb", ATTRS{idVendor}=="03e7", MODE="0666"\' | sudo tee /etc/udev/rules.d/80-movidius.rules; '
     "sudo udevadm control --reload-rules && sudo udevadm trigger), then unplug and plug it back."
 )
 
@@ -86,7 +86,9 @@ class OakDSettings:
         if not self.fps > 0:
             raise ValueError(f"fps must be positive, got {self.fps}")
         if self.preset not in dai.node.StereoDepth.PresetMode.__members__:
-            raise ValueError(f"unknown stereo preset {self.preset!r}; depthai has {', '.join(dai.node.StereoDepth.PresetMode.__members__)}")
+            raise ValueError(
+                f"unknown stereo preset {self.preset!r}; depthai has {', '.join(dai.node.StereoDepth.PresetMode.__members__)}"
+            )
         if self.queue_size < 1:
             raise ValueError(f"queue_size must be at least 1, got {self.queue_size}")
 
@@ -110,7 +112,12 @@ def list_devices() -> list[dai.DeviceInfo]:
 
 def describe_device(info: dai.DeviceInfo) -> dict:
     """name (USB port path or IP), device_id, state and protocol of a ``dai.DeviceInfo``, as text."""
-    return {"name": info.name, "device_id": info.getDeviceId(), "state": info.state.name, "protocol": info.protocol.name}
+    return {
+        "name": info.name,
+        "device_id": info.getDeviceId(),
+        "state": info.state.name,
+        "protocol": info.protocol.name,
+    }
 
 
 def available_devices() -> list[dict]:
@@ -122,11 +129,15 @@ def choose_device(device_id: str | None, infos: list[dai.DeviceInfo]) -> dai.Dev
     """The device to open among ``infos``: the one whose id or name is ``device_id``, or the first
     free one.  Raises :class:`CameraNotFound` (none / not that one) or :class:`CameraError` (in use)."""
     if not infos:
-        raise CameraNotFound(NO_DEVICE_HELP if device_id is None else f"looked for OAK device {device_id!r}: {NO_DEVICE_HELP}")
+        raise CameraNotFound(
+            NO_DEVICE_HELP if device_id is None else f"looked for OAK device {device_id!r}: {NO_DEVICE_HELP}"
+        )
     wanted = [i for i in infos if device_id in (None, i.getDeviceId(), i.name)]
     if not wanted:
         listed = "; ".join(f"{d['device_id']} at {d['name']} ({d['state']})" for d in map(describe_device, infos))
-        raise CameraNotFound(f"no OAK device {device_id!r}; attached: {listed}. Use one of these ids (`station devices` lists them)")
+        raise CameraNotFound(
+            f"no OAK device {device_id!r}; attached: {listed}. Use one of these ids (`station devices` lists them)"
+        )
     free = [i for i in wanted if i.state not in BUSY_STATES]
     if not free:
         raise CameraError(
@@ -147,7 +158,9 @@ def connect(info: dai.DeviceInfo, search_timeout: float) -> dai.Device:
         device = dai.Device(info)
     except RuntimeError as e:
         waited = dai.Device.getDefaultSearchTime().total_seconds()
-        raise CameraNotFound(f"could not open OAK device {info.getDeviceId() or info.name} within {waited:g} s ({e}). {NO_DEVICE_HELP}") from e
+        raise CameraNotFound(
+            f"could not open OAK device {info.getDeviceId() or info.name} within {waited:g} s ({e}). {NO_DEVICE_HELP}"
+        ) from e
     device.setMaxReconnectionAttempts(0)
     return device
 
@@ -178,7 +191,9 @@ def intrinsics_from_calibration(calib: dai.CalibrationHandler, width: int, heigh
     try:
         K = calib.getCameraIntrinsics(COLOR_SOCKET, width, height, keepAspectRatio=True)
     except RuntimeError as e:
-        raise CameraError(f"the camera's calibration has no colour intrinsics ({e}); recalibrate it with Luxonis' tools") from e
+        raise CameraError(
+            f"the camera's calibration has no colour intrinsics ({e}); recalibrate it with Luxonis' tools"
+        ) from e
     return _intrinsics(K, width, height)
 
 
@@ -228,14 +243,18 @@ def build_device_nodes(p: dai.Pipeline, s: OakDSettings) -> tuple[dai.Node.Outpu
     color = p.create(dai.node.Camera).build(COLOR_SOCKET)
     left = p.create(dai.node.Camera).build(LEFT_SOCKET)
     right = p.create(dai.node.Camera).build(RIGHT_SOCKET)
-    stereo = p.create(dai.node.StereoDepth).build(left.requestOutput(s.size, fps=s.fps), right.requestOutput(s.size, fps=s.fps), s.preset_mode)
+    stereo = p.create(dai.node.StereoDepth).build(
+        left.requestOutput(s.size, fps=s.fps), right.requestOutput(s.size, fps=s.fps), s.preset_mode
+    )
     configure_stereo(stereo.initialConfig, s)
     stereo.setDepthAlign(COLOR_SOCKET)
     stereo.setOutputSize(*s.size)
     return color.requestOutput(s.size, COLOR_TYPE, dai.ImgResizeMode.CROP, fps=s.fps), stereo.depth
 
 
-def build_host_side(p: dai.Pipeline, color: dai.Node.Output, depth: dai.Node.Output, s: OakDSettings) -> tuple[dai.node.Sync, dai.MessageQueue]:
+def build_host_side(
+    p: dai.Pipeline, color: dai.Node.Output, depth: dai.Node.Output, s: OakDSettings
+) -> tuple[dai.node.Sync, dai.MessageQueue]:
     """The host ``Sync`` pairing ``color`` and ``depth`` (inputs named so) within
     ``s.sync_threshold``, its output queue (non-blocking, ``s.queue_size``), and stop-on-device-loss."""
     sync = p.create(dai.node.Sync)
@@ -259,7 +278,9 @@ def build_pipeline(p: dai.Pipeline, s: OakDSettings) -> dai.MessageQueue:
 
 def _check_size(img: dai.ImgFrame, size: tuple[int, int], what: str, expected: str) -> None:
     if (img.getWidth(), img.getHeight()) != tuple(size):
-        raise CameraError(f"the OAK-D sent {what} of {img.getWidth()}x{img.getHeight()} ({img.getType().name}); expected {expected} of {size[0]}x{size[1]}")
+        raise CameraError(
+            f"the OAK-D sent {what} of {img.getWidth()}x{img.getHeight()} ({img.getType().name}); expected {expected} of {size[0]}x{size[1]}"
+        )
 
 
 def color_image(img: dai.ImgFrame, size: tuple[int, int]) -> np.ndarray:
@@ -283,7 +304,9 @@ def depth_image(img: dai.ImgFrame, size: tuple[int, int]) -> np.ndarray:
     """(H, W) uint16 millimetres (0 = none) from a RAW16 depth ``ImgFrame`` of ``size`` = (W, H)."""
     expected = "RAW16 depth (uint16 mm, aligned to colour)"
     if img.getType() != DEPTH_TYPE:
-        raise CameraError(f"the OAK-D sent depth as {img.getType().name}; expected {expected}: disparity linked instead of depth?")
+        raise CameraError(
+            f"the OAK-D sent depth as {img.getType().name}; expected {expected}: disparity linked instead of depth?"
+        )
     _check_size(img, size, "depth", expected + ": not scaled to the colour size (decimation, output size)?")
     return np.array(img.getFrame(), dtype=np.uint16, order="C").reshape(size[1], size[0])
 
@@ -325,7 +348,15 @@ class OakD(Camera):
         settings: all pipeline settings (overrides ``size`` and ``fps``).
     """
 
-    def __init__(self, device_id: str | None = None, size: tuple[int, int] = (640, 400), fps: float = 30.0, search_timeout: float = 5.0, *, settings: OakDSettings | None = None):
+    def __init__(
+        self,
+        device_id: str | None = None,
+        size: tuple[int, int] = (640, 400),
+        fps: float = 30.0,
+        search_timeout: float = 5.0,
+        *,
+        settings: OakDSettings | None = None,
+    ):
         self.settings = settings or OakDSettings(size=tuple(size), fps=float(fps))
         self.device_id = device_id
         self.size = self.settings.size
@@ -362,7 +393,9 @@ class OakD(Camera):
             raise CameraError(f"the OAK-D refused the pipeline: {e}") from e
         self.attach(pipeline, queue, K, device)
 
-    def attach(self, pipeline: dai.Pipeline, queue: dai.MessageQueue, intrinsics: Intrinsics, device: dai.Device | None = None) -> None:
+    def attach(
+        self, pipeline: dai.Pipeline, queue: dai.MessageQueue, intrinsics: Intrinsics, device: dai.Device | None = None
+    ) -> None:
         """Stream from a started ``pipeline`` whose ``queue`` gives colour + depth groups (what
         :meth:`open` does after building; tests give it a host-only pipeline)."""
         self._pipeline, self._queue, self._K, self._device = pipeline, queue, intrinsics, device

@@ -246,7 +246,9 @@ class VirtualScene:
         if supersample > 1:
             s = int(supersample)
             K = intrinsics
-            fine = Intrinsics(K.width * s, K.height * s, K.fx * s, K.fy * s, (K.cx + 0.5) * s - 0.5, (K.cy + 0.5) * s - 0.5)
+            fine = Intrinsics(
+                K.width * s, K.height * s, K.fx * s, K.fy * s, (K.cx + 0.5) * s - 0.5, (K.cy + 0.5) * s - 0.5
+            )
             _, color_fine = self.render(fine, camera_to_world, platter_angle_deg, None, rng)
             depth, color = self.render(K, camera_to_world, platter_angle_deg, noise, rng)
             color = color_fine.reshape(K.height, s, K.width, s, 3).mean(axis=(1, 3))
@@ -301,7 +303,9 @@ class VirtualScene:
         if self._view_cache is not None and self._view_cache[0] == key:
             return self._view_cache[1]
         u, v = np.meshgrid(np.arange(K.width, dtype=np.float32), np.arange(K.height, dtype=np.float32))
-        d_cam = np.stack([(u - float(K.cx)) / float(K.fx), (v - float(K.cy)) / float(K.fy), np.ones_like(u)], axis=-1)  # z = 1
+        d_cam = np.stack(
+            [(u - float(K.cx)) / float(K.fx), (v - float(K.cy)) / float(K.fy), np.ones_like(u)], axis=-1
+        )  # z = 1
         R, eye = camera_to_world[:3, :3].astype(np.float32), camera_to_world[:3, 3].astype(np.float32)
         d_world = d_cam @ R.T
         d_unit = d_world / np.linalg.norm(d_world, axis=-1, keepdims=True)
@@ -313,12 +317,20 @@ class VirtualScene:
         cos = np.abs(np.einsum("hwc,hwc->hw", hit["primitive_normals"].numpy(), d_unit))
         color = self._room_colors[np.minimum(gid, len(self._room_colors) - 1)] * (0.35 + 0.65 * cos)[..., None] * 255.0
         color[~seen] = 0.0
-        view = _View(d_world=d_world, d_unit=d_unit, z_room=z, cos_room=cos.astype(np.float32), color_room=color.astype(np.float32))
+        view = _View(
+            d_world=d_world,
+            d_unit=d_unit,
+            z_room=z,
+            cos_room=cos.astype(np.float32),
+            color_room=color.astype(np.float32),
+        )
         self._view_cache = (key, view)
         return view
 
     @staticmethod
-    def _stereo(z: np.ndarray, cos: np.ndarray, K: Intrinsics, noise: StereoNoise, rng: np.random.Generator) -> np.ndarray:
+    def _stereo(
+        z: np.ndarray, cos: np.ndarray, K: Intrinsics, noise: StereoNoise, rng: np.random.Generator
+    ) -> np.ndarray:
         """Apply the stereo error model to exact depth ``z`` (H, W) float32 metres (0 = none)."""
         f32 = np.float32
         valid = z > 0
@@ -373,7 +385,15 @@ RENDER_AHEAD = 3
 class _InlineRenderer:
     """Renders in the reading thread (for short unit tests; holds the interpreter lock while it casts rays)."""
 
-    def __init__(self, scene: VirtualScene, K: Intrinsics, pose: np.ndarray, noise: StereoNoise | None, seed: int, supersample: int):
+    def __init__(
+        self,
+        scene: VirtualScene,
+        K: Intrinsics,
+        pose: np.ndarray,
+        noise: StereoNoise | None,
+        seed: int,
+        supersample: int,
+    ):
         self._args = (scene, K, pose, noise, np.random.default_rng(seed), supersample)
         self._queue: collections.deque[float] = collections.deque()
 
@@ -412,7 +432,15 @@ class _ProcessRenderer:
     ray casting holds the interpreter lock for 70-150 ms at a time, which in the capture's process
     starves the turntable driver's reader on a busy host."""
 
-    def __init__(self, scene: VirtualScene, K: Intrinsics, pose: np.ndarray, noise: StereoNoise | None, seed: int, supersample: int):
+    def __init__(
+        self,
+        scene: VirtualScene,
+        K: Intrinsics,
+        pose: np.ndarray,
+        noise: StereoNoise | None,
+        seed: int,
+        supersample: int,
+    ):
         self._proc, self._conn = start_child("drivers.camera.virtual:_render_main")
         try:
             self._conn.send((scene, K, pose, noise, seed, supersample))
@@ -593,7 +621,9 @@ class VirtualCamera(Camera):
             must = not self._inflight
             with self._cond:
                 if not self._exposed and must:
-                    self._cond.wait_for(lambda: self._exposed or self._stop.is_set(), max(0.0, deadline - time.monotonic()))
+                    self._cond.wait_for(
+                        lambda: self._exposed or self._stop.is_set(), max(0.0, deadline - time.monotonic())
+                    )
                 if not self._exposed:
                     return
                 k, t_k, angle = self._exposed[0]

@@ -121,8 +121,15 @@ class RotationRecord:
 class RotationJob:
     """A rotation in progress (from :meth:`Turntable.start_rotation`); :meth:`wait` for its end."""
 
-    def __init__(self, turntable: "Turntable", degrees: float, seconds: float, feed: float,
-                 start: AngleSample, progress: ProgressCallback | None):
+    def __init__(
+        self,
+        turntable: "Turntable",
+        degrees: float,
+        seconds: float,
+        feed: float,
+        start: AngleSample,
+        progress: ProgressCallback | None,
+    ):
         self.degrees = degrees
         self.seconds = seconds
         self.feed_deg_per_min = feed
@@ -148,8 +155,7 @@ class RotationJob:
         host_seconds = seconds / turntable.time_scale
         # Generous: only a hang should reach it. Holds extend it by their length, and it never
         # ends a turn that is still advancing (see _overdue).
-        self._deadline = (self._t_start + 1.5 * host_seconds + 2.0 + turntable.ack_timeout
-                          + turntable.status_timeout)
+        self._deadline = self._t_start + 1.5 * host_seconds + 2.0 + turntable.ack_timeout + turntable.status_timeout
 
     # -- public
 
@@ -184,8 +190,7 @@ class RotationJob:
                 raise TurntableTimeout(f"rotation still running after {timeout:.1f} s")
             if self._overdue(now - 5.0):
                 # The reader thread enforces the deadline; this is the backstop if it died.
-                raise TurntableTimeout("rotation did not finish and the driver stopped "
-                                       "watching it")
+                raise TurntableTimeout("rotation did not finish and the driver stopped watching it")
         return self._future.result()
 
     # -- called by the turntable's reader thread, under its lock
@@ -194,10 +199,15 @@ class RotationJob:
         samples = tuple(self._samples)  # one copy: the reader thread may append meanwhile
         last = samples[-1] if samples else None
         return RotationRecord(
-            commanded_deg=self.degrees, seconds=self.seconds,
-            feed_deg_per_min=self.feed_deg_per_min, start_angle_deg=self.start_angle_deg,
-            end_angle_deg=last.angle_deg if last else None, t_start=self._t_start,
-            t_end=last.t if last else None, samples=samples, complete=complete,
+            commanded_deg=self.degrees,
+            seconds=self.seconds,
+            feed_deg_per_min=self.feed_deg_per_min,
+            start_angle_deg=self.start_angle_deg,
+            end_angle_deg=last.angle_deg if last else None,
+            t_start=self._t_start,
+            t_end=last.t if last else None,
+            samples=samples,
+            complete=complete,
             failure=failure,
         )
 
@@ -241,7 +251,8 @@ class RotationJob:
                     f"turntable stalled at {s.angle_deg:.3f} deg ({self._best:.3f} of "
                     f"{abs(self.degrees):.3f} deg turned): no progress for {stalled_for:.1f} s "
                     f"while the controller reported Run; motor stopped by soft reset, position lost",
-                    s.angle_deg)
+                    s.angle_deg,
+                )
                 self._fail(error)
                 return actions + self._tt._stop_after_stall()
         elif state.startswith("Hold"):
@@ -250,9 +261,12 @@ class RotationJob:
             if abs(s.angle_deg - self.target_deg) <= self._tolerance:
                 self._finish()
             elif self._seen_run or self._idle_after_ack >= 3:
-                self._fail(TurntableError(
-                    f"the controller went Idle at {s.angle_deg:.3f} deg after {advanced:.3f} of "
-                    f"{abs(self.degrees):.3f} deg: rotation not complete"))
+                self._fail(
+                    TurntableError(
+                        f"the controller went Idle at {s.angle_deg:.3f} deg after {advanced:.3f} of "
+                        f"{abs(self.degrees):.3f} deg: rotation not complete"
+                    )
+                )
             elif self._acked:
                 self._idle_after_ack += 1
         elif state == "Alarm":
@@ -265,16 +279,18 @@ class RotationJob:
         """Past the deadline (holds not counted) and no progress for ``stall_timeout`` s: a
         controller whose clock runs slow (grbl-sim on a busy host, a feed override) still
         advancing is left to finish."""
-        return (now > self._deadline + self._hold_time
-                and now - self._best_t > max(self._tt.stall_timeout, 1.0))
+        return now > self._deadline + self._hold_time and now - self._best_t > max(self._tt.stall_timeout, 1.0)
 
     def _check(self, now: float) -> list[Callable[[], None]]:
         if self._future.done():
             return []
         if self._overdue(now):
-            self._fail(TurntableTimeout(
-                f"rotation of {self.degrees:.3f} deg in {self.seconds:.1f} s not finished by its "
-                f"deadline ({self._best:.3f} deg turned, none for {now - self._best_t:.1f} s)"))
+            self._fail(
+                TurntableTimeout(
+                    f"rotation of {self.degrees:.3f} deg in {self.seconds:.1f} s not finished by its "
+                    f"deadline ({self._best:.3f} deg turned, none for {now - self._best_t:.1f} s)"
+                )
+            )
         return []
 
 
@@ -464,8 +480,7 @@ class Turntable:
     def wait_connected(self, timeout: float) -> bool:
         """Block until connected (e.g. after a reconnect) or ``timeout`` s pass; True if connected."""
         with self._cond:
-            return self._cond.wait_for(lambda: self._connected or self._closed.is_set(), timeout) \
-                and self._connected
+            return self._cond.wait_for(lambda: self._connected or self._closed.is_set(), timeout) and self._connected
 
     # ------------------------------------------------------------------ public: commands
 
@@ -535,8 +550,7 @@ class Turntable:
         self.settings = settings
         return dict(settings)
 
-    def write_settings(self, changes: Mapping[int, float],
-                       timeout: float | None = None) -> dict[int, float]:
+    def write_settings(self, changes: Mapping[int, float], timeout: float | None = None) -> dict[int, float]:
         """Write GRBL settings (``{110: 1440.0}`` sends ``$110=1440``), in order of number, then
         read them all back with ``$$`` and check each holds its new value (GRBL prints 3 decimals).
         Returns the settings read back.
@@ -550,8 +564,11 @@ class Turntable:
         for number in sorted(checked):
             self.command(grbl.format_setting(number, checked[number]), timeout=timeout)
         back = self.read_settings(timeout)
-        wrong = {n: back.get(n) for n, v in checked.items()
-                 if back.get(n) is None or abs(back[n] - v) > 0.0005 + 1e-9 * abs(v)}
+        wrong = {
+            n: back.get(n)
+            for n, v in checked.items()
+            if back.get(n) is None or abs(back[n] - v) > 0.0005 + 1e-9 * abs(v)
+        }
         if wrong:
             detail = ", ".join(f"${n} wrote {checked[n]:g}, reads {v}" for n, v in wrong.items())
             raise TurntableError(f"the controller on {self.port} did not keep its settings: {detail}")
@@ -580,9 +597,13 @@ class Turntable:
         except GrblError as e:
             if e.code != 5:
                 raise
-            raise GrblError(5, "$H", hint=f"homing is off ($22=0); turn it on with `station "
-                            f"turntable configure {self.port} --homing on` (it needs an index "
-                            "switch), or unlock() to work without homing") from None
+            raise GrblError(
+                5,
+                "$H",
+                hint=f"homing is off ($22=0); turn it on with `station "
+                f"turntable configure {self.port} --homing on` (it needs an index "
+                "switch), or unlock() to work without homing",
+            ) from None
         except TurntableError:
             if self._alarms == alarms:
                 raise
@@ -600,9 +621,14 @@ class Turntable:
             self._lost_state = None
         self._fresh_sample(_BACKSTOP)
 
-    def rotate(self, degrees: float = 360.0, seconds: float = 30.0, *,
-               progress: ProgressCallback | None = None,
-               timeout: float | None = None) -> RotationRecord:
+    def rotate(
+        self,
+        degrees: float = 360.0,
+        seconds: float = 30.0,
+        *,
+        progress: ProgressCallback | None = None,
+        timeout: float | None = None,
+    ) -> RotationRecord:
         """Turn the platter by ``degrees`` (sign = direction) in ``seconds`` (controller seconds,
         ramps included) and block until it has; returns the record (``complete`` True).
 
@@ -615,8 +641,9 @@ class Turntable:
         job = self.start_rotation(degrees, seconds, progress=progress)
         return job.wait(timeout)
 
-    def start_rotation(self, degrees: float = 360.0, seconds: float = 30.0, *,
-                       progress: ProgressCallback | None = None) -> RotationJob:
+    def start_rotation(
+        self, degrees: float = 360.0, seconds: float = 30.0, *, progress: ProgressCallback | None = None
+    ) -> RotationJob:
         """Start a rotation like :meth:`rotate` and return at once with its :class:`RotationJob`
         (e.g. to stream camera frames while it turns)."""
         if degrees == 0:
@@ -658,12 +685,18 @@ class Turntable:
     def _faster_hint(self, degrees: float, seconds: float, accel: float, max_rate: float) -> str:
         """How to let the controller make a turn of ``degrees`` in ``seconds``: the command with
         the ``$110`` (deg/min) it needs at this ``$120`` (deg/s^2), or a ``$120`` too."""
-        limits = PlatterLimits(self.settings.get(grbl.SETTING_STEPS_PER_DEG, 100.0), max_rate,
-                               accel, bool(self.settings.get(grbl.SETTING_HOMING_ENABLE, 0)))
+        limits = PlatterLimits(
+            self.settings.get(grbl.SETTING_STEPS_PER_DEG, 100.0),
+            max_rate,
+            accel,
+            bool(self.settings.get(grbl.SETTING_HOMING_ENABLE, 0)),
+        )
         need_accel, need_rate = limits.needs(degrees, seconds) or (accel, max_rate)
-        return (f"let it turn faster with `station turntable configure {self.port} "
-                f"{limits.configure_options(degrees, seconds)}` (this turn needs $110 >= "
-                f"{need_rate:g} deg/min at $120={need_accel:g} deg/s^2)")
+        return (
+            f"let it turn faster with `station turntable configure {self.port} "
+            f"{limits.configure_options(degrees, seconds)}` (this turn needs $110 >= "
+            f"{need_rate:g} deg/min at $120={need_accel:g} deg/s^2)"
+        )
 
     def hold(self, timeout: float = 5.0) -> float:
         """Feed hold ``!``: decelerate and stop (controller state Hold:0). Returns the angle (deg)."""
@@ -671,24 +704,28 @@ class Turntable:
         with self._cond:
             seq = self._status_seq
         self._write(link, grbl.FEED_HOLD)
-        if not self._wait(lambda: self._status_seq > seq and self._status is not None
-                          and self._status.full_state in ("Hold:0", "Alarm"), timeout):
+        if not self._wait(
+            lambda: (
+                self._status_seq > seq and self._status is not None and self._status.full_state in ("Hold:0", "Alarm")
+            ),
+            timeout,
+        ):
             raise TurntableTimeout(f"no Hold:0 within {timeout:.1f} s of a feed hold")
         return self.angle_deg  # type: ignore[return-value]
 
     def resume(self, timeout: float = 5.0) -> None:
         """Cycle start ``~`` after a hold (waits for the hold to come to rest first)."""
         link = self._require_connected()
-        if not self._wait(lambda: self._status is not None and self._status.full_state != "Hold:1",
-                          timeout):
+        if not self._wait(lambda: self._status is not None and self._status.full_state != "Hold:1", timeout):
             raise TurntableTimeout(f"hold still decelerating after {timeout:.1f} s")
         with self._cond:
             if self._status is None or self._status.state != "Hold":
                 return
             seq = self._status_seq
         self._write(link, grbl.CYCLE_START)
-        if not self._wait(lambda: self._status_seq > seq and self._status is not None
-                          and self._status.state != "Hold", timeout):
+        if not self._wait(
+            lambda: self._status_seq > seq and self._status is not None and self._status.state != "Hold", timeout
+        ):
             raise TurntableTimeout(f"still in Hold {timeout:.1f} s after a resume")
 
     def stop(self, timeout: float = 5.0) -> None:
@@ -713,8 +750,11 @@ class Turntable:
     def _open_and_handshake(self, timeout: float) -> None:
         deadline = time.monotonic() + timeout
         port = serial.serial_for_url(
-            self.port, baudrate=self.baudrate, bytesize=serial.EIGHTBITS,
-            parity=serial.PARITY_NONE, stopbits=serial.STOPBITS_ONE,
+            self.port,
+            baudrate=self.baudrate,
+            bytesize=serial.EIGHTBITS,
+            parity=serial.PARITY_NONE,
+            stopbits=serial.STOPBITS_ONE,
             timeout=0.05,  # the reader's wake-up period when the line is quiet
             write_timeout=2.0,
             # An advisory lock: a second driver (another station process, `station devices`)
@@ -731,8 +771,9 @@ class Turntable:
             self._samples.clear()
             self._status = None
             self._pending.clear()  # a lost link failed them already
-        link.thread = threading.Thread(target=self._reader, args=(link,),
-                                       name=f"turntable reader {self.port}", daemon=True)
+        link.thread = threading.Thread(
+            target=self._reader, args=(link,), name=f"turntable reader {self.port}", daemon=True
+        )
         link.thread.start()
         try:
             self._handshake(link, deadline)
@@ -744,8 +785,7 @@ class Turntable:
         def remaining() -> float:
             return max(0.0, deadline - time.monotonic())
 
-        if not self._wait(lambda: link.banners > 0 or link.stop.is_set(),
-                          min(self.boot_wait, remaining())):
+        if not self._wait(lambda: link.banners > 0 or link.stop.is_set(), min(self.boot_wait, remaining())):
             # No boot banner (no DTR reset, or it was flushed on open): ask for one.
             with self._cond:
                 self._reset_expected = True
@@ -821,7 +861,8 @@ class Turntable:
         self._flush_events()
         if self.reconnect and not self._closed.is_set():
             self._reconnect_thread = threading.Thread(
-                target=self._reconnect_loop, name=f"turntable reconnect {self.port}", daemon=True)
+                target=self._reconnect_loop, name=f"turntable reconnect {self.port}", daemon=True
+            )
             self._reconnect_thread.start()
 
     def _reconnect_loop(self) -> None:
@@ -835,8 +876,9 @@ class Turntable:
                 continue
             self.reconnects += 1
             with self._cond:
-                self._events.append(("reconnected", f"position unknown ({self._lost_state}); "
-                                                    "home() before relying on absolute angles"))
+                self._events.append(
+                    ("reconnected", f"position unknown ({self._lost_state}); home() before relying on absolute angles")
+                )
             self._flush_events()
             return
 
@@ -858,7 +900,7 @@ class Turntable:
                 buf += data
                 while (end := buf.find(b"\n")) >= 0:
                     line = bytes(buf[:end])
-                    del buf[:end + 1]
+                    del buf[: end + 1]
                     self._on_line(link, line, now)
                 if len(buf) > _MAX_LINE:
                     self._on_garbage(link, ProtocolError("line too long", bytes(buf[:64])))
@@ -938,9 +980,13 @@ class Turntable:
         with self._cond:
             self._events.append(("protocol_error", str(error)))
             if link.garbage_run >= _GARBAGE_RUN:
-                self._fail_waiters(ProtocolError(
-                    f"{link.garbage_run} garbled lines in a row from {self.port}: wrong baud rate "
-                    f"or not a GRBL controller?", error.line))
+                self._fail_waiters(
+                    ProtocolError(
+                        f"{link.garbage_run} garbled lines in a row from {self.port}: wrong baud rate "
+                        f"or not a GRBL controller?",
+                        error.line,
+                    )
+                )
 
     def _on_status(self, link: _Link, report: grbl.StatusReport, now: float) -> None:
         if report.wco is not None:
@@ -987,8 +1033,11 @@ class Turntable:
         behind it, and since GRBL answers in order, the command's own answer was lost."""
         while self._pending:
             head = self._pending[0]
-            if not (isinstance(msg, grbl.Feedback) and msg.kind == "GC") or head.owns_gc() \
-                    or not any(p.probe for p in self._pending):
+            if (
+                not (isinstance(msg, grbl.Feedback) and msg.kind == "GC")
+                or head.owns_gc()
+                or not any(p.probe for p in self._pending)
+            ):
                 head.lines.append(msg)
                 return
             self._pending.popleft()
@@ -1009,8 +1058,7 @@ class Turntable:
             self._lose_position(f"position jumped from {prev.angle_deg:.3f} to {x:.3f} deg")
             return False
         self.protocol_errors += 1
-        log.warning("dropped an impossible angle %.3f deg (%.3f deg %.3f s before)",
-                    x, prev.angle_deg, window)
+        log.warning("dropped an impossible angle %.3f deg (%.3f deg %.3f s before)", x, prev.angle_deg, window)
         self._events.append(("protocol_error", f"impossible angle {x:.3f} deg"))
         return True
 
@@ -1054,9 +1102,12 @@ class Turntable:
             while self._pending:
                 pending = self._pending.popleft()
                 if not pending.future.done():
-                    pending.future.set_exception(TurntableError(
-                        f"the controller reset before answering {pending.line!r} (a line sent "
-                        "while GRBL resets is lost)"))
+                    pending.future.set_exception(
+                        TurntableError(
+                            f"the controller reset before answering {pending.line!r} (a line sent "
+                            "while GRBL resets is lost)"
+                        )
+                    )
             if link.handshaken and not expected:
                 self._lose_position("the controller reset unexpectedly")
                 if self._job is not None:
@@ -1065,8 +1116,9 @@ class Turntable:
 
     # ------------------------------------------------------------------ helpers
 
-    def _command(self, line: str, *, timeout: float | None = None, link: _Link | None = None,
-                 resync: bool = True) -> list:
+    def _command(
+        self, line: str, *, timeout: float | None = None, link: _Link | None = None, resync: bool = True
+    ) -> list:
         """Send a line command, return the messages before its ``ok``; see the module docstring
         for the lost-ok re-sync. ``link`` is given only by the handshake (before `connected`)."""
         wait = self.ack_timeout if timeout is None else timeout
@@ -1116,23 +1168,28 @@ class Turntable:
             # Given up once the controller sent a watchdog's worth of reports (it is alive and
             # read) over status_timeout without answering: a reader starved of the lock reads
             # few reports, and keeps waiting.
-            alive = (self._status_seq - seq >= self.watchdog_queries
-                     and time.monotonic() - t0 > self.status_timeout)
+            alive = self._status_seq - seq >= self.watchdog_queries and time.monotonic() - t0 > self.status_timeout
             return pending.future.done() or self._link is not link or alive
 
         self._wait(settled, _BACKSTOP if polled else self.status_timeout)
         if not pending.future.done():
             with self._cond:
                 self._pending.clear()  # neither answered: nothing queued can be matched any more
-            raise TurntableTimeout(f"no answer to {pending.line!r} within {waited:.1f} s nor to a "
-                                   f"$G probe within {time.monotonic() - t0:.1f} s more")
+            raise TurntableTimeout(
+                f"no answer to {pending.line!r} within {waited:.1f} s nor to a "
+                f"$G probe within {time.monotonic() - t0:.1f} s more"
+            )
         lines, lost = pending.future.result()  # raises GrblError for a late error:N
         if lost:
             with self._cond:
                 self.lost_acks += 1
                 self._events.append(("lost_ack", pending.line))
-            log.warning("no answer to %r within %.1f s and a $G probe sent after it was answered: "
-                        "taking the acknowledgement as lost", pending.line, waited)
+            log.warning(
+                "no answer to %r within %.1f s and a $G probe sent after it was answered: "
+                "taking the acknowledgement as lost",
+                pending.line,
+                waited,
+            )
             self._flush_events()
         return lines
 
@@ -1164,8 +1221,7 @@ class Turntable:
         link is lost meanwhile)."""
         with self._cond:
             seq = self._status_seq
-            arrived = self._cond.wait_for(lambda: self._status_seq > seq or not self._connected,
-                                          timeout)
+            arrived = self._cond.wait_for(lambda: self._status_seq > seq or not self._connected, timeout)
             if not self._connected:
                 raise TurntableDisconnected(f"turntable on {self.port} is not connected")
             if not arrived or not self._samples:

@@ -78,18 +78,78 @@ LINE_LIMIT = 80  # characters per line (GRBL's LINE_BUFFER_SIZE)
 #: GRBL 1.1 settings (numbers and defaults) as a turntable would be configured: X in degrees,
 #: 100 steps/deg, 3600 deg/min max rate, 30 deg/s^2 acceleration, homing enabled.
 DEFAULT_SETTINGS: dict[int, float] = {
-    0: 10, 1: 25, 2: 0, 3: 0, 4: 0, 5: 0, 6: 0, 10: 1, 11: 0.010, 12: 0.002, 13: 0,
-    20: 0, 21: 0, 22: 1, 23: 0, 24: 100.0, 25: 1800.0, 26: 250, 27: 1.0, 30: 1000, 31: 0, 32: 0,
-    100: 100.0, 101: 250.0, 102: 250.0, 110: 3600.0, 111: 500.0, 112: 500.0,
-    120: 30.0, 121: 10.0, 122: 10.0, 130: 360.0, 131: 200.0, 132: 200.0,
+    0: 10,
+    1: 25,
+    2: 0,
+    3: 0,
+    4: 0,
+    5: 0,
+    6: 0,
+    10: 1,
+    11: 0.010,
+    12: 0.002,
+    13: 0,
+    20: 0,
+    21: 0,
+    22: 1,
+    23: 0,
+    24: 100.0,
+    25: 1800.0,
+    26: 250,
+    27: 1.0,
+    30: 1000,
+    31: 0,
+    32: 0,
+    100: 100.0,
+    101: 250.0,
+    102: 250.0,
+    110: 3600.0,
+    111: 500.0,
+    112: 500.0,
+    120: 30.0,
+    121: 10.0,
+    122: 10.0,
+    130: 360.0,
+    131: 200.0,
+    132: 200.0,
 }
 #: GRBL 1.1h's own defaults (defaults.h, DEFAULTS_GENERIC), what a fresh EEPROM holds: X reads as
 #: 250 steps/deg, 500 deg/min, 10 deg/s^2, homing off; a 360-degree turn takes at least 44 s.
 FACTORY_SETTINGS: dict[int, float] = {
-    0: 10, 1: 25, 2: 0, 3: 0, 4: 0, 5: 0, 6: 0, 10: 1, 11: 0.010, 12: 0.002, 13: 0,
-    20: 0, 21: 0, 22: 0, 23: 0, 24: 25.0, 25: 500.0, 26: 250, 27: 1.0, 30: 1000, 31: 0, 32: 0,
-    100: 250.0, 101: 250.0, 102: 250.0, 110: 500.0, 111: 500.0, 112: 500.0,
-    120: 10.0, 121: 10.0, 122: 10.0, 130: 200.0, 131: 200.0, 132: 200.0,
+    0: 10,
+    1: 25,
+    2: 0,
+    3: 0,
+    4: 0,
+    5: 0,
+    6: 0,
+    10: 1,
+    11: 0.010,
+    12: 0.002,
+    13: 0,
+    20: 0,
+    21: 0,
+    22: 0,
+    23: 0,
+    24: 25.0,
+    25: 500.0,
+    26: 250,
+    27: 1.0,
+    30: 1000,
+    31: 0,
+    32: 0,
+    100: 250.0,
+    101: 250.0,
+    102: 250.0,
+    110: 500.0,
+    111: 500.0,
+    112: 500.0,
+    120: 10.0,
+    121: 10.0,
+    122: 10.0,
+    130: 200.0,
+    131: 200.0,
+    132: 200.0,
 }
 _INTEGER_SETTINGS = {0, 1, 2, 3, 4, 5, 6, 10, 13, 20, 21, 22, 23, 26, 30, 31, 32}
 PLANNER_BLOCKS = 15  # blocks free in an empty planner ([OPT:V,15,128])
@@ -99,13 +159,35 @@ RX_BYTES = 128  # serial input bytes free when empty
 _G_GROUPS: dict[float, str] = {
     **{g: "motion" for g in (0, 1, 2, 3, 38.2, 38.3, 38.4, 38.5, 80)},
     **{g: "nonmodal" for g in (4, 10, 28, 28.1, 30, 30.1, 53, 92, 92.1)},
-    17: "plane", 18: "plane", 19: "plane", 90: "distance", 91: "distance", 91.1: "arc_distance",
-    93: "feed_mode", 94: "feed_mode", 20: "units", 21: "units", 40: "cutter", 43.1: "tool_length",
-    49: "tool_length", **{g: "wcs" for g in (54, 55, 56, 57, 58, 59)}, 61: "control",
+    17: "plane",
+    18: "plane",
+    19: "plane",
+    90: "distance",
+    91: "distance",
+    91.1: "arc_distance",
+    93: "feed_mode",
+    94: "feed_mode",
+    20: "units",
+    21: "units",
+    40: "cutter",
+    43.1: "tool_length",
+    49: "tool_length",
+    **{g: "wcs" for g in (54, 55, 56, 57, 58, 59)},
+    61: "control",
 }
 _G_MODELLED = {0, 1, 17, 21, 54, 90, 91, 92, 92.1, 94}
-_M_GROUPS: dict[int, str] = {0: "stop", 1: "stop", 2: "stop", 30: "stop", 3: "spindle", 4: "spindle",
-                             5: "spindle", 7: "coolant", 8: "coolant", 9: "coolant"}
+_M_GROUPS: dict[int, str] = {
+    0: "stop",
+    1: "stop",
+    2: "stop",
+    30: "stop",
+    3: "spindle",
+    4: "spindle",
+    5: "spindle",
+    7: "coolant",
+    8: "coolant",
+    9: "coolant",
+}
 _M_MODELLED = {3, 4, 5, 7, 8, 9}
 _WORD = re.compile(r"([A-Z])([+-]?(?:\d+\.?\d*|\.\d+))?")
 _FLOAT_PREFIX = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)")
@@ -123,12 +205,12 @@ def corrupt_report(report: bytes, kind: str) -> bytes:
     away (an angle no platter can reach between two polls)."""
     body = report.rstrip(b"\r\n")
     if kind == "byte":
-        return body[:len(body) // 2] + b"\x9c" + body[len(body) // 2:] + b"\r\n"
+        return body[: len(body) // 2] + b"\x9c" + body[len(body) // 2 :] + b"\r\n"
     if kind == "cut":
-        return body[:len(body) // 2] + b"\r\n"
+        return body[: len(body) // 2] + b"\r\n"
     if kind == "digit":
         m = _REPORT_X.match(body)
-        return body[:m.end()] + b"7" + body[m.end():] + b"\r\n" if m else report
+        return body[: m.end()] + b"7" + body[m.end() :] + b"\r\n" if m else report
     raise ValueError(f"unknown corruption {kind!r} (one of {', '.join(CORRUPTIONS)})")
 
 
@@ -185,8 +267,7 @@ class Firmware:
     before. Not thread-safe: the owner serialises calls.
     """
 
-    def __init__(self, settings: dict[int, float] | None = None, *, seed: int = 0,
-                 factory: bool = False):
+    def __init__(self, settings: dict[int, float] | None = None, *, seed: int = 0, factory: bool = False):
         self.settings: dict[int, float] = dict(FACTORY_SETTINGS if factory else DEFAULT_SETTINGS)
         if settings:
             self.settings.update(settings)
@@ -462,8 +543,7 @@ class Firmware:
         self._hold = None
         self.planned_x = self.x
         self.alarm = True
-        return f"ALARM:{code}\r\n".encode("ascii") + (
-            b"[MSG:Reset to continue]\r\n" if code in (1, 2) else b"")
+        return f"ALARM:{code}\r\n".encode("ascii") + (b"[MSG:Reset to continue]\r\n" if code in (1, 2) else b"")
 
     def _feed_hold(self, now: float) -> None:
         if self.alarm or self._homing_until is not None or self._hold is not None:
@@ -480,8 +560,7 @@ class Firmware:
         if v <= 0 or distance <= 0:
             self.x, self._segment, self._hold = x, None, "done"
             return
-        self._segment = _Segment("hold", now, x, seg.sign,
-                                 Trapezoid(distance, v, self.settings[120], v0=v))
+        self._segment = _Segment("hold", now, x, seg.sign, Trapezoid(distance, v, self.settings[120], v0=v))
         self._hold = "decel"
 
     def _resume(self, now: float) -> None:
@@ -588,8 +667,10 @@ class Firmware:
                     raise _Fail(8)
                 return self._settings_dump()
             if cmd == "G":
-                return (f"[GC:G{self.motion_mode} G54 G17 G21 G{90 if self.absolute else 91} G94 "
-                        f"M5 M9 T0 F{self.feed:g} S0]\r\n").encode("ascii")
+                return (
+                    f"[GC:G{self.motion_mode} G54 G17 G21 G{90 if self.absolute else 91} G94 "
+                    f"M5 M9 T0 F{self.feed:g} S0]\r\n"
+                ).encode("ascii")
             if cmd == "C":
                 raise _Fail(3)  # check mode not modelled
             if self.alarm:  # $X
@@ -612,8 +693,7 @@ class Firmware:
             return None
         if cmd[0] == "I":
             if len(cmd) == 1:
-                return (f"[VER:{VERSION}.{BUILD_DATE}:{self.build_text}]\r\n[OPT:V,15,128]\r\n"
-                        ).encode("ascii")
+                return (f"[VER:{VERSION}.{BUILD_DATE}:{self.build_text}]\r\n[OPT:V,15,128]\r\n").encode("ascii")
             if cmd[1] != "=":
                 raise _Fail(3)
             self.build_text = cmd[2:]  # upper-cased, as GRBL stores it
@@ -628,7 +708,7 @@ class Firmware:
         m = _FLOAT_PREFIX.match(cmd)
         if not m:
             raise _Fail(2)
-        rest = cmd[m.end():]
+        rest = cmd[m.end() :]
         if not rest.startswith("="):
             raise _Fail(3)
         v = _FLOAT_PREFIX.fullmatch(rest[1:])

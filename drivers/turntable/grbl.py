@@ -46,21 +46,39 @@ SETTING_ACCELERATION = 120  # degrees per second squared
 
 #: Every GRBL 1.1 setting: number -> (what it sets, unit), units as the platter on X reads them.
 SETTINGS: dict[int, tuple[str, str]] = {
-    0: ("step pulse time", "us"), 1: ("step idle delay", "ms"), 2: ("step pulse invert", "mask"),
-    3: ("step direction invert", "mask"), 4: ("invert step enable pin", "bool"),
-    5: ("invert limit pins", "bool"), 6: ("invert probe pin", "bool"),
-    10: ("status report options", "mask"), 11: ("junction deviation", "deg"),
-    12: ("arc tolerance", "deg"), 13: ("report in inches", "bool"), 20: ("soft limits", "bool"),
-    21: ("hard limits", "bool"), 22: ("homing cycle", "bool"), 23: ("homing direction invert", "mask"),
-    24: ("homing locate rate", "deg/min"), 25: ("homing search rate", "deg/min"),
-    26: ("homing switch debounce", "ms"), 27: ("homing pull-off", "deg"),
-    30: ("maximum spindle speed", "RPM"), 31: ("minimum spindle speed", "RPM"),
+    0: ("step pulse time", "us"),
+    1: ("step idle delay", "ms"),
+    2: ("step pulse invert", "mask"),
+    3: ("step direction invert", "mask"),
+    4: ("invert step enable pin", "bool"),
+    5: ("invert limit pins", "bool"),
+    6: ("invert probe pin", "bool"),
+    10: ("status report options", "mask"),
+    11: ("junction deviation", "deg"),
+    12: ("arc tolerance", "deg"),
+    13: ("report in inches", "bool"),
+    20: ("soft limits", "bool"),
+    21: ("hard limits", "bool"),
+    22: ("homing cycle", "bool"),
+    23: ("homing direction invert", "mask"),
+    24: ("homing locate rate", "deg/min"),
+    25: ("homing search rate", "deg/min"),
+    26: ("homing switch debounce", "ms"),
+    27: ("homing pull-off", "deg"),
+    30: ("maximum spindle speed", "RPM"),
+    31: ("minimum spindle speed", "RPM"),
     32: ("laser mode", "bool"),
-    100: ("X steps per degree", "steps/deg"), 101: ("Y steps per mm", "steps/mm"),
-    102: ("Z steps per mm", "steps/mm"), 110: ("X max rate", "deg/min"),
-    111: ("Y max rate", "mm/min"), 112: ("Z max rate", "mm/min"),
-    120: ("X acceleration", "deg/s^2"), 121: ("Y acceleration", "mm/s^2"),
-    122: ("Z acceleration", "mm/s^2"), 130: ("X max travel", "deg"), 131: ("Y max travel", "mm"),
+    100: ("X steps per degree", "steps/deg"),
+    101: ("Y steps per mm", "steps/mm"),
+    102: ("Z steps per mm", "steps/mm"),
+    110: ("X max rate", "deg/min"),
+    111: ("Y max rate", "mm/min"),
+    112: ("Z max rate", "mm/min"),
+    120: ("X acceleration", "deg/s^2"),
+    121: ("Y acceleration", "mm/s^2"),
+    122: ("Z acceleration", "mm/s^2"),
+    130: ("X max travel", "deg"),
+    131: ("Y max travel", "mm"),
     132: ("Z max travel", "mm"),
 }
 _WHOLE = {"us", "ms", "mask", "bool"}  # GRBL truncates these to integers: refuse fractions
@@ -115,8 +133,25 @@ _ACCESSORIES = re.compile(r"[SCFM]*")
 
 #: Feedback kinds GRBL 1.1 sends in brackets.
 FEEDBACK_KINDS = frozenset(
-    {"MSG", "GC", "HLP", "VER", "OPT", "echo", "G54", "G55", "G56", "G57", "G58", "G59", "G28",
-     "G30", "G92", "TLO", "PRB"}
+    {
+        "MSG",
+        "GC",
+        "HLP",
+        "VER",
+        "OPT",
+        "echo",
+        "G54",
+        "G55",
+        "G56",
+        "G57",
+        "G58",
+        "G59",
+        "G28",
+        "G30",
+        "G92",
+        "TLO",
+        "PRB",
+    }
 )
 
 

@@ -63,9 +63,15 @@ class Trapezoid:
             t_acc = (peak - v0) / a
             t_cr = t_acc + d_cr / peak
             total = t_cr + peak / decel
-        for name, value in (("peak", peak), ("decel", decel), ("t_accel", t_acc),
-                            ("t_cruise", t_cr), ("duration", total), ("d_accel", d_acc),
-                            ("d_cruise", d_cr)):
+        for name, value in (
+            ("peak", peak),
+            ("decel", decel),
+            ("t_accel", t_acc),
+            ("t_cruise", t_cr),
+            ("duration", total),
+            ("d_accel", d_acc),
+            ("d_cruise", d_cr),
+        ):
             object.__setattr__(self, name, value)
 
     def position(self, t: float) -> float:

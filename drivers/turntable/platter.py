@@ -32,12 +32,15 @@ class PlatterLimits:
     @classmethod
     def from_settings(cls, settings: dict[int, float]) -> "PlatterLimits":
         """From a ``$$`` dump ($N -> value); ``KeyError`` names a missing setting."""
-        for number in (SETTING_STEPS_PER_DEG, SETTING_MAX_RATE, SETTING_ACCELERATION,
-                       SETTING_HOMING_ENABLE):
+        for number in (SETTING_STEPS_PER_DEG, SETTING_MAX_RATE, SETTING_ACCELERATION, SETTING_HOMING_ENABLE):
             if number not in settings:
                 raise KeyError(f"the controller's settings lack ${number}")
-        return cls(settings[SETTING_STEPS_PER_DEG], settings[SETTING_MAX_RATE],
-                   settings[SETTING_ACCELERATION], bool(settings[SETTING_HOMING_ENABLE]))
+        return cls(
+            settings[SETTING_STEPS_PER_DEG],
+            settings[SETTING_MAX_RATE],
+            settings[SETTING_ACCELERATION],
+            bool(settings[SETTING_HOMING_ENABLE]),
+        )
 
     @property
     def top_speed(self) -> float:
@@ -78,7 +81,7 @@ class PlatterLimits:
         accel = self.accel
         rate = self.rate_needed(degrees, seconds)
         if rate is None:
-            accel = float(math.ceil(8 * abs(degrees) / seconds ** 2))
+            accel = float(math.ceil(8 * abs(degrees) / seconds**2))
             rate = cruise_needed(degrees, seconds, accel) * 60.0
         return accel, float(math.ceil(rate))
 
@@ -104,6 +107,8 @@ class PlatterLimits:
     def warnings(self) -> list[str]:
         """What an operator should know before using these settings."""
         if self.step_rate > MAX_STEP_RATE_HZ:
-            return [f"top speed needs {self.step_rate / 1000:.1f} kHz of steps; GRBL on an 8-bit "
-                    f"Arduino steps at most {MAX_STEP_RATE_HZ / 1000:.0f} kHz and will lose steps"]
+            return [
+                f"top speed needs {self.step_rate / 1000:.1f} kHz of steps; GRBL on an 8-bit "
+                f"Arduino steps at most {MAX_STEP_RATE_HZ / 1000:.0f} kHz and will lose steps"
+            ]
         return []

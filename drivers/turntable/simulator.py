@@ -398,8 +398,7 @@ class SimulatedTurntable:
             self._write(self.firmware.receive(data, self.sim_time()))
 
 
-def main(link: str, time_scale: float = 1.0, faults: Faults | None = None,
-         factory: bool = False) -> int:
+def main(link: str, time_scale: float = 1.0, faults: Faults | None = None, factory: bool = False) -> int:
     """Serve a simulated turntable at ``link`` until SIGINT or SIGTERM (``factory``: with GRBL's
     own default settings); returns the exit status."""
     stop = threading.Event()
@@ -410,8 +409,7 @@ def main(link: str, time_scale: float = 1.0, faults: Faults | None = None,
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         with SimulatedTurntable(link, time_scale, faults=faults, factory=factory) as sim:
-            print(f"simulated GRBL 1.1 turntable at {sim.port} "
-                  f"(time scale {time_scale:g}); Ctrl-C to stop", flush=True)
+            print(f"simulated GRBL 1.1 turntable at {sim.port} (time scale {time_scale:g}); Ctrl-C to stop", flush=True)
             while not stop.wait(0.5):
                 pass
     finally:
@@ -426,25 +424,26 @@ def _cli(argv: list[str] | None = None) -> int:
         description="Serve a simulated GRBL 1.1 turntable on a pseudo-terminal until stopped.",
     )
     parser.add_argument("--link", required=True, help="path of the symlink to the pty (the port to open)")
-    parser.add_argument("--time-scale", type=float, default=1.0,
-                        help="simulated seconds per host second (default 1.0)")
+    parser.add_argument("--time-scale", type=float, default=1.0, help="simulated seconds per host second (default 1.0)")
     parser.add_argument("--stall-at", type=float, metavar="DEG", help="stall when the platter passes DEG")
-    parser.add_argument("--disconnect-at", type=float, metavar="DEG",
-                        help="pull the cable when the platter passes DEG")
-    parser.add_argument("--outage", type=float, default=1.0, metavar="S",
-                        help="seconds the cable stays pulled (default 1.0)")
+    parser.add_argument("--disconnect-at", type=float, metavar="DEG", help="pull the cable when the platter passes DEG")
+    parser.add_argument(
+        "--outage", type=float, default=1.0, metavar="S", help="seconds the cable stays pulled (default 1.0)"
+    )
     parser.add_argument("--noise", type=int, default=0, metavar="N", help="garble the first N status reports")
     parser.add_argument("--drop-ok", type=int, default=0, metavar="N", help="never send the first N ok")
-    parser.add_argument("--factory", action="store_true",
-                        help="GRBL 1.1h's own default settings ($110=500, $120=10, homing off), as a "
-                             "new controller comes")
-    parser.add_argument("--homing-alarm", type=int, metavar="N",
-                        help="fail every homing cycle with ALARM:N (0: homing works)")
+    parser.add_argument(
+        "--factory",
+        action="store_true",
+        help="GRBL 1.1h's own default settings ($110=500, $120=10, homing off), as a new controller comes",
+    )
+    parser.add_argument(
+        "--homing-alarm", type=int, metavar="N", help="fail every homing cycle with ALARM:N (0: homing works)"
+    )
     parser.add_argument("-v", "--verbose", action="store_true", help="log connections and faults")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING)
-    faults = Faults(args.stall_at, args.disconnect_at, args.outage, args.noise, args.drop_ok,
-                    args.homing_alarm)
+    faults = Faults(args.stall_at, args.disconnect_at, args.outage, args.noise, args.drop_ok, args.homing_alarm)
     return main(args.link, args.time_scale, faults, args.factory)
 
 

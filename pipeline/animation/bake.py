@@ -167,7 +167,14 @@ def _world_rotate(model: BodyModel, poses: np.ndarray, G: np.ndarray, j: int, Q:
     return Rotation.from_matrix(O.T @ Rn @ O).as_rotvec()
 
 
-def clear_arms(model: BodyModel, betas: np.ndarray, poses: np.ndarray, clearance: float, iterations: int = 3, max_angle: float = 0.8):
+def clear_arms(
+    model: BodyModel,
+    betas: np.ndarray,
+    poses: np.ndarray,
+    clearance: float,
+    iterations: int = 3,
+    max_angle: float = 0.8,
+):
     """Raise each arm just enough that it clears the torso, hips and thighs by ``clearance``.
 
     Motion capture is retargeted by joint angles: on a body broader than the performer's (or one
@@ -203,7 +210,9 @@ def clear_arms(model: BodyModel, betas: np.ndarray, poses: np.ndarray, clearance
         elbow = model.joint_index(f"lowerarm_{side}")
         reach = np.linalg.norm(J[elbow] - J[j])
         # The arm from half way down the upper arm, against the body away from the armpit.
-        arm_sel = np.isin(parts, [f"upperarm_{side}", f"forearm_{side}", f"hand_{side}"]) & (np.linalg.norm(rest - J[j], axis=1) > 0.5 * reach)
+        arm_sel = np.isin(parts, [f"upperarm_{side}", f"forearm_{side}", f"hand_{side}"]) & (
+            np.linalg.norm(rest - J[j], axis=1) > 0.5 * reach
+        )
         sel = np.flatnonzero(arm_sel | (body_sel & (np.linalg.norm(rest - J[j], axis=1) > 0.6 * reach)))
         is_arm = arm_sel[sel]
         total = np.zeros(F)
@@ -264,7 +273,13 @@ def layer_clearance(character: Character, model: BodyModel, layer_weights: list)
 
 # ---- skinning (Warp) ----------------------------------------------------------------------------
 @wp.kernel
-def _skin(rest: wp.array(dtype=wp.vec3), idx: wp.array2d(dtype=int), w: wp.array2d(dtype=float), A: wp.array(dtype=wp.mat44), out: wp.array(dtype=wp.vec3)):
+def _skin(
+    rest: wp.array(dtype=wp.vec3),
+    idx: wp.array2d(dtype=int),
+    w: wp.array2d(dtype=float),
+    A: wp.array(dtype=wp.mat44),
+    out: wp.array(dtype=wp.vec3),
+):
     i = wp.tid()
     p = rest[i]
     acc = wp.vec3()
@@ -330,6 +345,7 @@ def between_legs_edges(faces: np.ndarray, free: np.ndarray, raw_weights: np.ndar
 def limb_groups(joint_names, skin_indices: np.ndarray, skin_weights: np.ndarray) -> np.ndarray:
     """(V,) int limb of each body vertex by its strongest joint: 0 torso and head, 1 left arm,
     2 right arm, 3 left leg, 4 right leg."""
+
     def group(name: str) -> int:
         side = name.endswith("_l")
         if name.startswith(("upperarm", "lowerarm", "hand", "index", "middle", "ring", "pinky", "thumb")):
@@ -373,7 +389,10 @@ class QualityMeter:
         self.sizes = [len(v) for v, _ in layers]
         self.starts = np.r_[0, np.cumsum(self.sizes)].astype(int)
         self.edges = [edges_of(f) for _, f in layers]
-        self.rest = [np.linalg.norm(np.asarray(v)[e[:, 0]] - np.asarray(v)[e[:, 1]], axis=1) for (v, _), e in zip(layers, self.edges)]
+        self.rest = [
+            np.linalg.norm(np.asarray(v)[e[:, 0]] - np.asarray(v)[e[:, 1]], axis=1)
+            for (v, _), e in zip(layers, self.edges)
+        ]
 
     def measure(self, body: np.ndarray, layers: list[np.ndarray]) -> dict:
         """Figures for one frame: body (V, 3), layers [(N_i, 3)].
@@ -386,7 +405,12 @@ class QualityMeter:
         from pipeline.layering import Surface
 
         n = int(self.starts[-1])
-        out = {"in_body": np.zeros(n, bool), "inside_raw": np.zeros(n, bool), "behind_layer": np.zeros(n, bool), "strain": []}
+        out = {
+            "in_body": np.zeros(n, bool),
+            "inside_raw": np.zeros(n, bool),
+            "behind_layer": np.zeros(n, bool),
+            "strain": [],
+        }
         if n == 0:
             return out
         X = np.concatenate(layers)
@@ -425,7 +449,10 @@ class QualityMeter:
                         continue
                     other = np.asarray(tree.query_ball_point(body[b], r), dtype=np.int64)
                     if len(other):
-                        other = other[(self.limbs[other] != self.limbs[b]) & (np.linalg.norm(self.body_rest[other] - self.body_rest[b], axis=1) > PINCH_SEAM)]
+                        other = other[
+                            (self.limbs[other] != self.limbs[b])
+                            & (np.linalg.norm(self.body_rest[other] - self.body_rest[b], axis=1) > PINCH_SEAM)
+                        ]
                         pinched[idx[m]] = len(other) > 0
         out["in_body"] = inside & ~pinched
         for k in range(len(layers) - 1):
@@ -442,7 +469,9 @@ class QualityMeter:
         return out
 
 
-def shoulder_region(character: Character, model: BodyModel, layer: int, weights_indices: np.ndarray, weights: np.ndarray) -> np.ndarray:
+def shoulder_region(
+    character: Character, model: BodyModel, layer: int, weights_indices: np.ndarray, weights: np.ndarray
+) -> np.ndarray:
     """(N,) bool: the top of the shoulders of a layer: vertices whose strongest skin weight is a
     clavicle or upper arm and that lie above the upper-arm joints (rest placement)."""
     names = character.body.joint_names
@@ -545,17 +574,38 @@ def load_animation(path: str | Path) -> Animation:
     root = Path(path)
     meta_path = root / "animation.json"
     if not meta_path.exists():
-        raise FileNotFoundError(f"{root} is not an animation folder (no animation.json); make one with `station animate`")
+        raise FileNotFoundError(
+            f"{root} is not an animation folder (no animation.json); make one with `station animate`"
+        )
     meta = json.loads(meta_path.read_text())
     if meta.get("kind") != FORMAT_KIND or meta.get("version") != FORMAT_VERSION:
-        raise ValueError(f"{meta_path}: not a version {FORMAT_VERSION} {FORMAT_KIND} (kind {meta.get('kind')!r}, version {meta.get('version')!r})")
+        raise ValueError(
+            f"{meta_path}: not a version {FORMAT_VERSION} {FORMAT_KIND} (kind {meta.get('kind')!r}, version {meta.get('version')!r})"
+        )
     with np.load(root / meta["files"]["arrays"]) as z:
         layers = [
             AnimatedLayer(type=str(e["type"]), faces=z[f"layer_{e['index']}_faces"], positions=z[f"layer_{e['index']}_positions"],
                           color=np.asarray(e["color"]), physics_weight=z[f"layer_{e['index']}_physics_weight"])
             for e in meta["layers"]
         ]  # fmt: skip
-        info = {k: v for k, v in meta.items() if k not in ("kind", "version", "fps", "frames", "mode", "weighting", "joint_names", "layers", "files", "units", "axes")}
+        info = {
+            k: v
+            for k, v in meta.items()
+            if k
+            not in (
+                "kind",
+                "version",
+                "fps",
+                "frames",
+                "mode",
+                "weighting",
+                "joint_names",
+                "layers",
+                "files",
+                "units",
+                "axes",
+            )
+        }
         return Animation(
             fps=float(meta["fps"]), mode=meta["mode"], weighting=meta["weighting"], joint_names=tuple(meta["joint_names"]),
             parents=z["parents"], bind_transforms=z["bind_transforms"], joint_transforms=z["joint_transforms"],
@@ -583,7 +633,16 @@ def prepare(character: Character, model: BodyModel, weighting: str = "smooth", s
     b = character.body
     lw, pw, specs = [], [], []
     for layer in character.layers:
-        gw = garment_weights(layer.vertices, layer.faces, b.vertices, b.faces, b.skin_indices, b.skin_weights, model.n_joints, smooth=smooth_skin)
+        gw = garment_weights(
+            layer.vertices,
+            layer.faces,
+            b.vertices,
+            b.faces,
+            b.skin_indices,
+            b.skin_weights,
+            model.n_joints,
+            smooth=smooth_skin,
+        )
         lw.append(gw)
         pw.append(physics_weights(weighting, layer.type, layer.free, gw.distance, layer.faces, layer.vertices))
         params = cloth_params(layer.type, layer.cloth)
@@ -643,7 +702,9 @@ def animate(
     arm_turn = np.zeros(len(poses))
     arm_gap = 0.0
     if clear_arms_by is not None:
-        gap = layer_clearance(character, model, rig.layer_weights) if clear_arms_by == "layers" else float(clear_arms_by)
+        gap = (
+            layer_clearance(character, model, rig.layer_weights) if clear_arms_by == "layers" else float(clear_arms_by)
+        )
         poses, arm_turn = clear_arms(model, character.body.betas, poses, gap)
         arm_gap = gap
     prep_s = time.perf_counter() - t_prep
@@ -659,7 +720,10 @@ def animate(
         all_poses, all_root = poses, root_translation
     W = len(all_poses) - F
     A = skinning_matrices(model, character, all_poses, all_root)  # (W + F, J, 3, 4)
-    w_p = [np.ones(len(L.vertices)) if mode == "physics" else (np.zeros(len(L.vertices)) if mode == "lbs" else pw) for L, pw in zip(layers, rig.physics_weight)]
+    w_p = [
+        np.ones(len(L.vertices)) if mode == "physics" else (np.zeros(len(L.vertices)) if mode == "lbs" else pw)
+        for L, pw in zip(layers, rig.physics_weight)
+    ]
     w_all = np.concatenate(w_p) if layers else np.zeros(0)
     starts = np.r_[0, np.cumsum([len(L.vertices) for L in layers])].astype(int)
 
@@ -668,8 +732,19 @@ def animate(
     layer_skin = None
     if layers:
         I = max(gw.indices.shape[1] for gw in rig.layer_weights)
-        pad = [(np.pad(gw.indices, ((0, 0), (0, I - gw.indices.shape[1]))), np.pad(gw.weights, ((0, 0), (0, I - gw.weights.shape[1])))) for gw in rig.layer_weights]
-        layer_skin = Skinner(np.concatenate([L.vertices for L in layers]), np.concatenate([p[0] for p in pad]), np.concatenate([p[1] for p in pad]), device)
+        pad = [
+            (
+                np.pad(gw.indices, ((0, 0), (0, I - gw.indices.shape[1]))),
+                np.pad(gw.weights, ((0, 0), (0, I - gw.weights.shape[1]))),
+            )
+            for gw in rig.layer_weights
+        ]
+        layer_skin = Skinner(
+            np.concatenate([L.vertices for L in layers]),
+            np.concatenate([p[0] for p in pad]),
+            np.concatenate([p[1] for p in pad]),
+            device,
+        )
 
     def lbs_layers(f: int) -> np.ndarray:
         return layer_skin(A[f]) if layers else np.zeros((0, 3))
@@ -698,9 +773,20 @@ def animate(
     out = np.zeros((F, starts[-1], 3), np.float32)
     frame_ms, lbs_ms, cpu_ms = [], [], []
     x_lbs_prev = to_world(np.concatenate([L.vertices for L in layers])) if simulate else None
-    per_frame = {"penetrating_fraction": [], "in_body_fraction": [], "inside_raw_fraction": [], "behind_layer_fraction": [], "strain_mean": [], "strain_max": [], "layers": [[] for _ in layers]}
+    per_frame = {
+        "penetrating_fraction": [],
+        "in_body_fraction": [],
+        "inside_raw_fraction": [],
+        "behind_layer_fraction": [],
+        "strain_mean": [],
+        "strain_max": [],
+        "layers": [[] for _ in layers],
+    }
     coat = [k for k, L in enumerate(layers) if L.type == "coat"]
-    shoulder = {k: shoulder_region(character, model, k, rig.layer_weights[k].indices, rig.layer_weights[k].weights) for k in coat}
+    shoulder = {
+        k: shoulder_region(character, model, k, rig.layer_weights[k].indices, rig.layer_weights[k].weights)
+        for k in coat
+    }
     drops = {k: [] for k in coat}
     two_part = [k for k, L in enumerate(layers) if L.free.any() and (~L.free).any()]
     seam_edges = {}
@@ -708,7 +794,10 @@ def animate(
         e = edges_of(layers[k].faces)
         seam_edges[k] = np.flatnonzero(layers[k].free[e[:, 0]] != layers[k].free[e[:, 1]])
     seam = {k: [] for k in two_part}
-    legs_edges = {k: between_legs_edges(layers[k].faces, layers[k].free, rig.layer_weights[k].raw, b.joint_names) for k in two_part}
+    legs_edges = {
+        k: between_legs_edges(layers[k].faces, layers[k].free, rig.layer_weights[k].raw, b.joint_names)
+        for k in two_part
+    }
     legs = {k: [] for k in two_part}
 
     for f in range(W + F):
@@ -741,7 +830,7 @@ def animate(
         cpu_ms.append(dc * 1000)
         lbs_ms.append(t_lbs * 1000)
         if meter is not None:
-            q = meter.measure(body_f, [x[starts[k]:starts[k + 1]] for k in range(len(layers))])
+            q = meter.measure(body_f, [x[starts[k] : starts[k + 1]] for k in range(len(layers))])
             pen = q["in_body"] | q["behind_layer"]
             per_frame["penetrating_fraction"].append(float(pen.mean()))
             per_frame["in_body_fraction"].append(float(q["in_body"].mean()))
@@ -752,10 +841,14 @@ def animate(
             per_frame["strain_max"].append(float(allstrain.max()))
             for k in range(len(layers)):
                 s = q["strain"][k]
-                per_frame["layers"][k].append((float(s.mean()), float(s.max()), float(pen[starts[k]:starts[k + 1]].mean())))
+                per_frame["layers"][k].append(
+                    (float(s.mean()), float(s.max()), float(pen[starts[k] : starts[k + 1]].mean()))
+                )
             for k in coat:
                 sl = slice(starts[k], starts[k + 1])
-                drops[k].append(float(np.mean(x_lbs[sl][shoulder[k], 1] - x[sl][shoulder[k], 1])) if shoulder[k].any() else 0.0)
+                drops[k].append(
+                    float(np.mean(x_lbs[sl][shoulder[k], 1] - x[sl][shoulder[k], 1])) if shoulder[k].any() else 0.0
+                )
             for k in two_part:
                 se = q["strain"][k][seam_edges[k]]
                 seam[k].append(float(se.max()) if len(se) else 0.0)
@@ -831,5 +924,12 @@ def animate_clip(character: Character, clip_path, mode: str = "blend", weighting
     clip = read_bvh(clip_path)
     motion = retarget(clip, model, betas=character.body.betas, mapping=mapping)
     poses, root = resample_motion(motion.poses, motion.root_translation, motion.fps, settings.fps, seconds)
-    info = {"clip": str(clip_path), "clip_fps": motion.fps, "clip_frames": motion.n_frames, "retarget_warnings": list(motion.report.warnings)}
-    return animate(character, poses, root, mode=mode, weighting=weighting, settings=settings, model=model, info=info, **kwargs)
+    info = {
+        "clip": str(clip_path),
+        "clip_fps": motion.fps,
+        "clip_frames": motion.n_frames,
+        "retarget_warnings": list(motion.report.warnings),
+    }
+    return animate(
+        character, poses, root, mode=mode, weighting=weighting, settings=settings, model=model, info=info, **kwargs
+    )

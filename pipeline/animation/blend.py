@@ -56,7 +56,9 @@ def blend(x_phys: np.ndarray, x_lbs: np.ndarray, w_p: np.ndarray) -> np.ndarray:
     """
     w = np.asarray(w_p, dtype=np.float64)
     if w.ndim != 1 or w.shape[0] != np.shape(x_phys)[-2] or np.shape(x_phys) != np.shape(x_lbs):
-        raise ValueError(f"blend needs x_phys and x_lbs of one shape (..., N, 3) and w_p (N,), got {np.shape(x_phys)}, {np.shape(x_lbs)}, {w.shape}")
+        raise ValueError(
+            f"blend needs x_phys and x_lbs of one shape (..., N, 3) and w_p (N,), got {np.shape(x_phys)}, {np.shape(x_lbs)}, {w.shape}"
+        )
     if w.size and (w.min() < 0 or w.max() > 1):
         raise ValueError("physics weights must lie in [0, 1]")
     return w[:, None] * np.asarray(x_phys, dtype=np.float64) + (1.0 - w[:, None]) * np.asarray(x_lbs, dtype=np.float64)
@@ -97,7 +99,9 @@ def smooth_weights(distance: np.ndarray, faces: np.ndarray, vertices: np.ndarray
     f = np.asarray(faces, dtype=np.int64)
     e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
     n = len(d)
-    A = scipy.sparse.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)).tocsr()
+    A = scipy.sparse.coo_matrix(
+        (np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)
+    ).tocsr()
     A.data[:] = 1.0
     deg = np.maximum(np.asarray(A.sum(1)).ravel(), 1.0)
     for _ in range(sweeps):
@@ -118,7 +122,14 @@ def smooth_weights(distance: np.ndarray, faces: np.ndarray, vertices: np.ndarray
     return w
 
 
-def physics_weights(kind: str, garment_type: str, free: np.ndarray, distance: np.ndarray, faces: np.ndarray, vertices: np.ndarray | None = None) -> np.ndarray:
+def physics_weights(
+    kind: str,
+    garment_type: str,
+    free: np.ndarray,
+    distance: np.ndarray,
+    faces: np.ndarray,
+    vertices: np.ndarray | None = None,
+) -> np.ndarray:
     """The physics weights of a layer for blend weighting ``kind``: ``paper`` (Eq. 9) or ``smooth``."""
     if kind == "paper":
         return paper_weights(garment_type, free, distance)

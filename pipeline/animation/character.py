@@ -127,7 +127,9 @@ class Character:
         return np.linalg.inv(np.asarray(self.body.global_transform, dtype=np.float64))
 
 
-def skinning_matrices(model: BodyModel, character: Character, poses: np.ndarray, root_translation: np.ndarray) -> np.ndarray:
+def skinning_matrices(
+    model: BodyModel, character: Character, poses: np.ndarray, root_translation: np.ndarray
+) -> np.ndarray:
     """A_j(f) = Tr(r_f) G_j(theta_f) G_j(theta_0)^-1 T_0^-1 for every frame.
 
     Args:
@@ -144,7 +146,9 @@ def skinning_matrices(model: BodyModel, character: Character, poses: np.ndarray,
     return A[..., :3, :]
 
 
-def world_joint_transforms(model: BodyModel, character: Character, poses: np.ndarray, root_translation: np.ndarray) -> np.ndarray:
+def world_joint_transforms(
+    model: BodyModel, character: Character, poses: np.ndarray, root_translation: np.ndarray
+) -> np.ndarray:
     """(F, J, 4, 4) world transform of each joint's bone frame: Tr(r_f) G_j(theta_f) [O_j | 0].
 
     Columns of the rotation are the bone's local axes in the world (as ``RiggedBody.joint_rotations``
@@ -159,7 +163,9 @@ def world_joint_transforms(model: BodyModel, character: Character, poses: np.nda
 
 
 # ---- from a virtual subject -------------------------------------------------------------------
-def rig_model_body(model: BodyModel, vertices: np.ndarray, betas: np.ndarray, pose: np.ndarray, color=None) -> RiggedBody:
+def rig_model_body(
+    model: BodyModel, vertices: np.ndarray, betas: np.ndarray, pose: np.ndarray, color=None
+) -> RiggedBody:
     """A RiggedBody for a body in model topology posed by ``pose`` in the model frame (T_0 = I),
     with the model's own skin weights (no transfer needed: the topology is the model's)."""
     v = np.asarray(vertices, dtype=np.float64)
@@ -167,7 +173,11 @@ def rig_model_body(model: BodyModel, vertices: np.ndarray, betas: np.ndarray, po
         raise ValueError(f"body vertices must be the model topology ({model.n_vertices}, 3), got {v.shape}")
     J = model.joints(betas)
     G = model.joint_transforms(pose, J)
-    rgb = np.full((len(v), 3), 180, np.uint8) if color is None else np.tile(np.round(np.asarray(color) * 255).astype(np.uint8), (len(v), 1))
+    rgb = (
+        np.full((len(v), 3), 180, np.uint8)
+        if color is None
+        else np.tile(np.round(np.asarray(color) * 255).astype(np.uint8), (len(v), 1))
+    )
     return RiggedBody(
         vertices=v, faces=model.faces.astype(np.int32), colors=rgb, joint_names=model.joint_names,
         parents=model.parents.copy(), joint_positions=G[:, :3, 3].copy(), joint_rotations=G[:, :3, :3] @ model.rest_rotations,
@@ -177,7 +187,9 @@ def rig_model_body(model: BodyModel, vertices: np.ndarray, betas: np.ndarray, po
     )  # fmt: skip
 
 
-def character_from_subject(subject, model: BodyModel | None = None, scan: int = -1, name: str | None = None) -> Character:
+def character_from_subject(
+    subject, model: BodyModel | None = None, scan: int = -1, name: str | None = None
+) -> Character:
     """The character of a virtual subject (``pipeline.synth.subject.make_subject``) as dressed in
     scan ``scan`` (default the last: every garment), with the subject's exact garments.
 
@@ -189,7 +201,9 @@ def character_from_subject(subject, model: BodyModel | None = None, scan: int = 
     betas = subject.betas if subject.betas is not None else model.project(subject.rest_vertices)
     body = rig_model_body(model, s.body, betas, s.pose, color=subject.skin_color)
     layers = [
-        Layer(type=g.type.name, vertices=g.vertices, faces=g.faces, thickness=g.type.thickness, free=g.free, color=g.color)
+        Layer(
+            type=g.type.name, vertices=g.vertices, faces=g.faces, thickness=g.type.thickness, free=g.free, color=g.color
+        )
         for g in s.garments
     ]
     return Character(body=body, layers=layers, name=name or f"subject_{subject.seed}")
@@ -214,7 +228,9 @@ def save_character(character: Character, out_dir: str | Path) -> Path:
         entries = []
         for i, layer in enumerate(character.layers, start=1):
             mesh = f"layer_{i}_{layer.type}.ply"
-            rgba = np.tile(np.r_[np.round(np.clip(layer.color, 0, 1) * 255), 255].astype(np.uint8), (len(layer.vertices), 1))
+            rgba = np.tile(
+                np.r_[np.round(np.clip(layer.color, 0, 1) * 255), 255].astype(np.uint8), (len(layer.vertices), 1)
+            )
             trimesh.Trimesh(layer.vertices, layer.faces, vertex_colors=rgba, process=False).export(tmp / mesh)
             np.save(tmp / f"layer_{i}_free.npy", layer.free)
             entries.append({"index": i, "type": layer.type, "thickness_m": float(layer.thickness), "mesh": mesh,
@@ -246,7 +262,9 @@ def load_character(path: str | Path) -> Character:
     if meta.get("kind") != FORMAT_KIND:
         raise ValueError(f"{meta_path}: kind is {meta.get('kind')!r}, expected {FORMAT_KIND!r}")
     if meta.get("version") != FORMAT_VERSION:
-        raise ValueError(f"{meta_path}: version {meta.get('version')!r} is not supported (this reader knows {FORMAT_VERSION})")
+        raise ValueError(
+            f"{meta_path}: version {meta.get('version')!r} is not supported (this reader knows {FORMAT_VERSION})"
+        )
     body = RiggedBody.load(_inside(root, meta.get("body", "body.npz")))
     body.joint_names = tuple(str(n) for n in body.joint_names)
     import trimesh
@@ -285,7 +303,13 @@ def _load_dressed_npz(path: Path) -> Character:
         for i in range(1, int(z["n_layers"]) + 1):
             key = f"layer_{i}_layered_vertices" if f"layer_{i}_layered_vertices" in z.files else f"layer_{i}_vertices"
             colors = z[f"layer_{i}_colors"] if f"layer_{i}_colors" in z.files else None
-            color = np.asarray(colors, dtype=np.float64).mean(0) / 255.0 if colors is not None and len(colors) else np.array([0.6, 0.6, 0.6])
+            color = (
+                np.asarray(colors, dtype=np.float64).mean(0) / 255.0
+                if colors is not None and len(colors)
+                else np.array([0.6, 0.6, 0.6])
+            )
             layers.append(Layer(type=str(z[f"layer_{i}_type"]), vertices=z[key], faces=z[f"layer_{i}_faces"], thickness=float(z[f"layer_{i}_thickness"]),
                                 free=z[f"layer_{i}_free"] if f"layer_{i}_free" in z.files else None, color=color))  # fmt: skip
-    return Character(body=body, layers=layers, name=path.parent.name if path.name == "dressed_character.npz" else path.stem)
+    return Character(
+        body=body, layers=layers, name=path.parent.name if path.name == "dressed_character.npz" else path.stem
+    )

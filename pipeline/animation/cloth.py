@@ -84,8 +84,12 @@ from pipeline.layering import boundary_loops
 
 GRAVITY = (0.0, -9.81, 0.0)
 MIN_SPLIT = 512  # particles: a range smaller than this is not worth handing to another thread
-SIDE_SLACK = 0.01  # metres: how far past a lower layer's plane a particle found in front of it may get before the next search
-PUSH_REACH = 0.03  # metres beyond its thickness within which the clean-up looks for a surface a particle is inside or behind
+SIDE_SLACK = (
+    0.01  # metres: how far past a lower layer's plane a particle found in front of it may get before the next search
+)
+PUSH_REACH = (
+    0.03  # metres beyond its thickness within which the clean-up looks for a surface a particle is inside or behind
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,7 +124,15 @@ class ClothParams:
     extra_iterations: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("density", "stretch_compliance", "bend_compliance", "damping", "friction", "waistband", "extra_iterations"):
+        for name in (
+            "density",
+            "stretch_compliance",
+            "bend_compliance",
+            "damping",
+            "friction",
+            "waistband",
+            "extra_iterations",
+        ):
             val = getattr(self, name)
             if not (np.isfinite(val) and val >= 0):
                 raise ValueError(f"cloth parameter {name} must be finite and >= 0, got {val}")
@@ -129,7 +141,9 @@ class ClothParams:
         if self.waistband > 0.2:
             raise ValueError(f"waistband is a width in metres (at most 0.2), got {self.waistband}")
         if self.extra_iterations != int(self.extra_iterations) or self.extra_iterations > 32:
-            raise ValueError(f"extra_iterations must be a whole number of sweeps, at most 32, got {self.extra_iterations}")
+            raise ValueError(
+                f"extra_iterations must be a whole number of sweeps, at most 32, got {self.extra_iterations}"
+            )
         if self.thickness is not None and not (0 <= self.thickness < 0.05):
             raise ValueError(f"cloth thickness must be in [0, 0.05) m, got {self.thickness}")
 
@@ -140,7 +154,9 @@ PRESETS: dict[str, ClothParams] = {
     "longsleeve": ClothParams(density=0.18, bend_compliance=2.0, damping=1.0, friction=0.5),
     "shorts": ClothParams(density=0.30, bend_compliance=0.5, damping=1.0, friction=0.6, waistband=0.03),
     "trousers": ClothParams(density=0.30, bend_compliance=0.5, damping=1.0, friction=0.6, waistband=0.03),
-    "skirt": ClothParams(density=0.20, bend_compliance=1.0, damping=0.8, friction=0.5, waistband=0.03, extra_iterations=EXTRA_FREE),
+    "skirt": ClothParams(
+        density=0.20, bend_compliance=1.0, damping=0.8, friction=0.5, waistband=0.03, extra_iterations=EXTRA_FREE
+    ),
     "dress": ClothParams(density=0.18, bend_compliance=1.5, damping=0.8, friction=0.4, extra_iterations=EXTRA_FREE),
     "coat": ClothParams(density=0.45, bend_compliance=0.1, damping=1.5, friction=0.5),
     "other": ClothParams(),
@@ -195,10 +211,18 @@ class SimSettings:
     threads: int = 0
 
     def __post_init__(self) -> None:
-        if not (self.fps > 0 and self.substeps >= 1 and self.iterations >= 1 and self.detect_every >= 1 and self.threads >= 0):
+        if not (
+            self.fps > 0
+            and self.substeps >= 1
+            and self.iterations >= 1
+            and self.detect_every >= 1
+            and self.threads >= 0
+        ):
             raise ValueError(f"bad simulation settings: {self}")
         if self.tether_slack is not None and not (np.isfinite(self.tether_slack) and self.tether_slack >= 0):
-            raise ValueError(f"tether_slack must be None (no tethers) or a finite fraction >= 0, got {self.tether_slack}")
+            raise ValueError(
+                f"tether_slack must be None (no tethers) or a finite fraction >= 0, got {self.tether_slack}"
+            )
 
 
 # ---- kernels ------------------------------------------------------------------------------------
@@ -215,7 +239,16 @@ def _predict(x: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), x_prev: wp.
 
 
 @wp.func
-def _correct_pair(x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=float), a: int, b: int, rest: float, at: float, lam: float, omega: float):
+def _correct_pair(
+    x: wp.array(dtype=wp.vec3),
+    inv_mass: wp.array(dtype=float),
+    a: int,
+    b: int,
+    rest: float,
+    at: float,
+    lam: float,
+    omega: float,
+):
     """Move particles a and b towards ``rest`` apart, split by inverse mass w:
     dl = omega (rest - l - at lam) / (w_a + w_b + at), XPBD's update with at = compliance / h^2
     and lam its multiplier (at = lam = 0: a plain projection, under-relaxed by omega).
@@ -247,7 +280,13 @@ def _lerp_points(a: wp.array(dtype=wp.vec3), b: wp.array(dtype=wp.vec3), t: floa
 
 
 @wp.kernel
-def _drive_pinned(x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=float), a: wp.array(dtype=wp.vec3), b: wp.array(dtype=wp.vec3), t: float):
+def _drive_pinned(
+    x: wp.array(dtype=wp.vec3),
+    inv_mass: wp.array(dtype=float),
+    a: wp.array(dtype=wp.vec3),
+    b: wp.array(dtype=wp.vec3),
+    t: float,
+):
     i = wp.tid()
     if inv_mass[i] == 0.0:
         x[i] = a[i] * (1.0 - t) + b[i] * t
@@ -260,7 +299,13 @@ def _copy_range(src: wp.array(dtype=wp.vec3), start: int, dst: wp.array(dtype=wp
 
 
 @wp.kernel
-def _lookahead(x: wp.array(dtype=wp.vec3), a: wp.array(dtype=wp.vec3), b: wp.array(dtype=wp.vec3), s: float, out: wp.array(dtype=wp.vec3)):
+def _lookahead(
+    x: wp.array(dtype=wp.vec3),
+    a: wp.array(dtype=wp.vec3),
+    b: wp.array(dtype=wp.vec3),
+    s: float,
+    out: wp.array(dtype=wp.vec3),
+):
     i = wp.tid()
     out[i] = x[i] + (b[i] - a[i]) * s
 
@@ -386,7 +431,20 @@ def _collide_layers(x: wp.array(dtype=wp.vec3), x_prev: wp.array(dtype=wp.vec3),
             c = faces[3 * f + 2]
             bc = bary[i * slots + s]
             if not driven:
-                xi = _contact(xi, x_prev[i], x[a], x[b], x[c], x_prev[a], x_prev[b], x_prev[c], bc, radius[i], friction[i], depth[i * slots + s])
+                xi = _contact(
+                    xi,
+                    x_prev[i],
+                    x[a],
+                    x[b],
+                    x[c],
+                    x_prev[a],
+                    x_prev[b],
+                    x_prev[c],
+                    bc,
+                    radius[i],
+                    friction[i],
+                    depth[i * slots + s],
+                )
                 continue
             p0 = x[a]
             p1 = x[b]
@@ -424,7 +482,9 @@ def _on_hem(mask: int, w0: float, w1: float, w2: float) -> bool:
 
 
 @wp.func
-def _push_from(mesh: wp.uint64, xi: wp.vec3, r: float, reach: float, max_depth: float, hems: wp.array(dtype=int), hem_offset: int):
+def _push_from(
+    mesh: wp.uint64, xi: wp.vec3, r: float, reach: float, max_depth: float, hems: wp.array(dtype=int), hem_offset: int
+):
     """One push of xi out of a surface to clearance r (see the module docstring).  Returns (new
     position, signed distance d before the push, face or -1, barycentric weights, distance to the
     surface): no face when nothing is within r + reach, the closest point is on the hem
@@ -515,7 +575,12 @@ def _relax_stretch(x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=float), 
 
 
 @wp.kernel
-def _tether(x: wp.array(dtype=wp.vec3), anchor: wp.array(dtype=int), length: wp.array(dtype=float), particle: wp.array(dtype=int)):
+def _tether(
+    x: wp.array(dtype=wp.vec3),
+    anchor: wp.array(dtype=int),
+    length: wp.array(dtype=float),
+    particle: wp.array(dtype=int),
+):
     """Long-range attachment of particle[tid] to its driven anchor: if |x_i - x_a| > g, x_i moves
     onto the sphere of radius g about x_a (the anchor does not move: inverse mass 0)."""
     t = wp.tid()
@@ -529,7 +594,13 @@ def _tether(x: wp.array(dtype=wp.vec3), anchor: wp.array(dtype=int), length: wp.
 
 
 @wp.kernel
-def _update_velocity(x: wp.array(dtype=wp.vec3), x_prev: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), inv_h: float, max_speed: float):
+def _update_velocity(
+    x: wp.array(dtype=wp.vec3),
+    x_prev: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    inv_h: float,
+    max_speed: float,
+):
     i = wp.tid()
     vi = (x[i] - x_prev[i]) * inv_h
     s = wp.length(vi)
@@ -609,8 +680,12 @@ def tethers(vertices: np.ndarray, edges: np.ndarray, driven: np.ndarray) -> tupl
     if not driven.any() or len(e) == 0:
         return empty, empty, np.zeros(0)
     w = np.maximum(np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1), 1e-9)
-    G = scipy.sparse.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(len(v), len(v))).tocsr()
-    dist, _, source = scipy.sparse.csgraph.dijkstra(G, directed=False, indices=np.flatnonzero(driven), min_only=True, return_predecessors=True)
+    G = scipy.sparse.coo_matrix(
+        (np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(len(v), len(v))
+    ).tocsr()
+    dist, _, source = scipy.sparse.csgraph.dijkstra(
+        G, directed=False, indices=np.flatnonzero(driven), min_only=True, return_predecessors=True
+    )
     sel = np.flatnonzero(~driven & np.isfinite(dist) & (source >= 0))
     return sel, source[sel].astype(np.int64), dist[sel]
 
@@ -709,12 +784,21 @@ class ClothSim:
         # for the clean-up's relaxation of one layer at a time), by colour within a layer.
         owner = np.searchsorted(self.starts, pairs[:, 0], side="right") - 1
         order = np.lexsort((colours, owner))
-        pairs, rest, comp, kind, colours, owner = pairs[order], rest[order], comp[order], kind[order], colours[order], owner[order]
+        pairs, rest, comp, kind, colours, owner = (
+            pairs[order],
+            rest[order],
+            comp[order],
+            kind[order],
+            colours[order],
+            owner[order],
+        )
         chunk = owner * (int(colours.max()) + 1) + colours
         cuts = np.r_[0, np.flatnonzero(np.diff(chunk)) + 1, len(chunk)]
         self.colour_ranges = [(int(a), int(b - a)) for a, b in zip(cuts[:-1], cuts[1:])]
         layer_cuts = np.searchsorted(owner, np.arange(self.n_layers + 1))
-        self.layer_constraints = [(int(layer_cuts[k]), int(layer_cuts[k + 1] - layer_cuts[k])) for k in range(self.n_layers)]
+        self.layer_constraints = [
+            (int(layer_cuts[k]), int(layer_cuts[k + 1] - layer_cuts[k])) for k in range(self.n_layers)
+        ]
         self.n_constraints = len(pairs)
         self.extra_iterations = [int(L.params.extra_iterations) for L in layers]
         self.rest_lengths = rest
@@ -762,7 +846,7 @@ class ClothSim:
         self.slots = max(1, self.n_layers - 1)
         self.layer_meshes, self.layer_points, self.layer_hems, self.layer_local_faces = [], [], [], []
         for k in range(self.n_layers - 1):
-            pts = wp.array(X[self.starts[k]:self.starts[k + 1]].astype(np.float32), dtype=vec3, device=dev)
+            pts = wp.array(X[self.starts[k] : self.starts[k + 1]].astype(np.float32), dtype=vec3, device=dev)
             idx = wp.array(self.layer_faces[k].astype(np.int32).ravel(), dtype=int, device=dev)
             self.layer_points.append(pts)
             self.layer_local_faces.append(idx)
@@ -771,7 +855,9 @@ class ClothSim:
         self.face_offsets = face_offsets
         # the clean-up's push-out: every lower layer's mesh, hem masks (by global face index), and
         # per particle where it was last checked and how far it then was from every surface
-        self.layer_mesh_ids = wp.array(np.array([m.id for m in self.layer_meshes] + [0], dtype=np.uint64), dtype=wp.uint64, device=dev)
+        self.layer_mesh_ids = wp.array(
+            np.array([m.id for m in self.layer_meshes] + [0], dtype=np.uint64), dtype=wp.uint64, device=dev
+        )
         self.hems_wp = wp.array(np.concatenate(hems).astype(np.int32), dtype=int, device=dev)
         self.face_offsets_wp = wp.array(np.asarray(face_offsets, dtype=np.int32), dtype=int, device=dev)
         self.checked_at = wp.zeros(self.n, dtype=vec3, device=dev)
@@ -791,7 +877,10 @@ class ClothSim:
         # where the layers split into two groups of about equal sweeping work (constraints x sweeps)
         self.split_layer = None
         if self._pool is not None and self.n_layers > 1 and not settings.colour_launches:
-            work = np.array([n * (settings.iterations + e) for (_, n), e in zip(self.layer_constraints, self.extra_iterations)], dtype=float)
+            work = np.array(
+                [n * (settings.iterations + e) for (_, n), e in zip(self.layer_constraints, self.extra_iterations)],
+                dtype=float,
+            )
             below = np.cumsum(work)[:-1]
             self.split_layer = int(np.argmin(np.maximum(below, work.sum() - below))) + 1
 
@@ -807,11 +896,16 @@ class ClothSim:
         replayed after: a frame makes some 300 launches of the same few kernels on the same
         arrays, and a launch's Python side (about 60 us here, 7 us replayed) outweighs many of the
         kernels."""
-        key = (kernel.key, dim) + tuple(id(a) if isinstance(a, wp.array) else (tuple(a) if hasattr(a, "__len__") else a) for a in inputs)
+        key = (kernel.key, dim) + tuple(
+            id(a) if isinstance(a, wp.array) else (tuple(a) if hasattr(a, "__len__") else a) for a in inputs
+        )
         entry = self._commands.get(key)
         if entry is None:
             # the inputs stay referenced with the record, so no array's id is reused while it lives
-            entry = self._commands[key] = (wp.launch(kernel, dim, inputs=inputs, device=self.device, record_cmd=True), list(inputs))
+            entry = self._commands[key] = (
+                wp.launch(kernel, dim, inputs=inputs, device=self.device, record_cmd=True),
+                list(inputs),
+            )
         entry[0].launch()
 
     def _per_particle(self, kernel, first: int, count: int, inputs) -> None:
@@ -823,7 +917,9 @@ class ClothSim:
         if n <= 1:
             self._launch(kernel, count, inputs(first, 1))
             return
-        jobs = [self._pool.submit(self._launch, kernel, len(range(t, count, n)), inputs(first + t, n)) for t in range(1, n)]
+        jobs = [
+            self._pool.submit(self._launch, kernel, len(range(t, count, n)), inputs(first + t, n)) for t in range(1, n)
+        ]
         self._launch(kernel, len(range(0, count, n)), inputs(first, n))
         for job in jobs:
             job.result()
@@ -868,12 +964,32 @@ class ClothSim:
         collision push leaves in it.)"""
         s = self.settings
         margin = s.contact_margin if margin is None else margin
-        wp.launch(_lookahead, self.n, inputs=[self.x, self.target_a, self.target_b, lookahead, self.x_query], device=self.device)
-        wp.launch(_lerp_points, len(self.body_points), inputs=[self.body_a, self.body_b, t, self.body_points], device=self.device)
+        wp.launch(
+            _lookahead,
+            self.n,
+            inputs=[self.x, self.target_a, self.target_b, lookahead, self.x_query],
+            device=self.device,
+        )
+        wp.launch(
+            _lerp_points,
+            len(self.body_points),
+            inputs=[self.body_a, self.body_b, t, self.body_points],
+            device=self.device,
+        )
         self.body_mesh.refit()
-        wp.launch(_detect_body, self.n, inputs=[self.body_mesh.id, self.x_query, self.radius, margin, self.body_face, self.body_bary], device=self.device)
+        wp.launch(
+            _detect_body,
+            self.n,
+            inputs=[self.body_mesh.id, self.x_query, self.radius, margin, self.body_face, self.body_bary],
+            device=self.device,
+        )
         for k, mesh in enumerate(self.layer_meshes):
-            wp.launch(_copy_range, len(self.layer_points[k]), inputs=[self.x_query, int(self.starts[k]), self.layer_points[k]], device=self.device)
+            wp.launch(
+                _copy_range,
+                len(self.layer_points[k]),
+                inputs=[self.x_query, int(self.starts[k]), self.layer_points[k]],
+                device=self.device,
+            )
             mesh.refit()
         # slot l of particle i: its contact on layer l (particles of layers above l only)
         self.layer_face.fill_(-1)
@@ -926,12 +1042,18 @@ class ClothSim:
         """The long-range attachments (:func:`tethers`): particles past their tether's length
         pulled back onto it."""
         if len(self.tether_particles):
-            self._launch(_tether, len(self.tether_particles), [self.x, self.tether_a_wp, self.tether_l_wp, self.tether_i_wp])
+            self._launch(
+                _tether, len(self.tether_particles), [self.x, self.tether_a_wp, self.tether_l_wp, self.tether_i_wp]
+            )
 
     def _collide(self, t0: float, t1: float, friction=None, layer: int | None = None) -> None:
         """Collisions with the current contacts of every particle (or of layer ``layer``'s)."""
         mu = self.friction if friction is None else friction
-        first, count = (0, self.n) if layer is None else (int(self.starts[layer]), int(self.starts[layer + 1] - self.starts[layer]))
+        first, count = (
+            (0, self.n)
+            if layer is None
+            else (int(self.starts[layer]), int(self.starts[layer + 1] - self.starts[layer]))
+        )
         self._launch(_collide_body, count, [self.x, self.x_prev, self.inv_mass, self.body_a, self.body_b, t0, t1, self.body_faces_wp,
                                             self.body_face, self.body_bary, self.radius, mu, self.max_depth, first])  # fmt: skip
         if self.layer_meshes and layer != 0:
@@ -983,7 +1105,15 @@ class ClothSim:
                                                                   self.body_face, self.body_bary, self.layer_face, self.layer_bary,
                                                                   self.layer_depth, stride])  # fmt: skip
 
-    def project(self, x: np.ndarray, relax: int = 8, omega: float = 0.5, reach: float = PUSH_REACH, rounds: int = 3, skip: float = 0.0) -> np.ndarray:
+    def project(
+        self,
+        x: np.ndarray,
+        relax: int = 8,
+        omega: float = 0.5,
+        reach: float = PUSH_REACH,
+        rounds: int = 3,
+        skip: float = 0.0,
+    ) -> np.ndarray:
         """Clean-up of given positions (N, 3) against the body at its current pose (the end of the
         last :meth:`step`, or :meth:`set_body`) and against each other, without friction, one layer
         at a time from the innermost out, each against the finished layers below it:
@@ -1006,9 +1136,16 @@ class ClothSim:
         Returns (N, 3) float64.
         """
         if relax < 0 or not 0 <= omega <= 1 or reach <= 0 or rounds < 1 or skip < 0:
-            raise ValueError(f"bad clean-up settings: relax {relax}, omega {omega}, reach {reach}, rounds {rounds}, skip {skip}")
+            raise ValueError(
+                f"bad clean-up settings: relax {relax}, omega {omega}, reach {reach}, rounds {rounds}, skip {skip}"
+            )
         self.x.assign(np.asarray(x, dtype=np.float32))
-        wp.launch(_lerp_points, len(self.body_points), inputs=[self.body_a, self.body_b, 1.0, self.body_points], device=self.device)
+        wp.launch(
+            _lerp_points,
+            len(self.body_points),
+            inputs=[self.body_a, self.body_b, 1.0, self.body_points],
+            device=self.device,
+        )
         self.body_mesh.refit()
         for k in range(self.n_layers):
             self._push_out(k, reach, rounds, np.inf)
@@ -1017,7 +1154,11 @@ class ClothSim:
                 # a layer given extra sweeps in the step gets as many times more in the clean-up
                 for _ in range(relax + (relax * self.extra_iterations[k]) // self.settings.iterations):
                     wp.copy(self.x_prev, self.x)
-                    self._launch(_relax_stretch, count, [self.x, self.inv_mass, self.pairs_wp, self.rest_wp, self.stretch_wp, omega, offset])
+                    self._launch(
+                        _relax_stretch,
+                        count,
+                        [self.x, self.inv_mass, self.pairs_wp, self.rest_wp, self.stretch_wp, omega, offset],
+                    )
                     self._collide(1.0, 1.0, self.no_friction, layer=k)
                 self._push_out(k, reach, rounds, skip)
             if k < self.n_layers - 1:

@@ -114,8 +114,14 @@ def animation_glb(anim, name: str = "character", normals: bool = True, frame_ste
     return _glb(gltf, binary)
 
 
-def preview_glb(anim, name: str = "character", mb_per_second: float = 5.0, tolerance: float = 1e-3, min_fps: float = 5.0,
-                min_fraction: float = 0.2) -> tuple[bytes, dict]:
+def preview_glb(
+    anim,
+    name: str = "character",
+    mb_per_second: float = 5.0,
+    tolerance: float = 1e-3,
+    min_fps: float = 5.0,
+    min_fraction: float = 0.2,
+) -> tuple[bytes, dict]:
     """The browser preview of a baked animation (see the module docstring): quantised garment
     increments and a lighter body, the garments decimated to fit the budget, and only below
     ``min_fraction`` of their vertices every k-th frame instead.
@@ -212,7 +218,9 @@ def _quantised_increments(pos: np.ndarray, tolerance: float) -> tuple[list[tuple
     return out, r
 
 
-def _garment_quantised(buf: _Buffer, pos: np.ndarray, tolerance: float) -> tuple[dict, list[dict], np.ndarray, np.ndarray]:
+def _garment_quantised(
+    buf: _Buffer, pos: np.ndarray, tolerance: float
+) -> tuple[dict, list[dict], np.ndarray, np.ndarray]:
     """(base attributes, targets, (T, T-1) weight keys, (T, V, 3) reconstruction) of a preview garment."""
     increments, recon = _quantised_increments(pos, tolerance)
     attributes = {"POSITION": buf.accessor(recon[0].astype(np.float32), _FLOAT, "VEC3", _ARRAY_BUFFER, minmax=True)}
@@ -232,7 +240,9 @@ def _garment_quantised(buf: _Buffer, pos: np.ndarray, tolerance: float) -> tuple
     return attributes, targets, keys, recon
 
 
-def _garment_float(buf: _Buffer, pos: np.ndarray, faces: np.ndarray, normals: bool) -> tuple[dict, list[dict], np.ndarray]:
+def _garment_float(
+    buf: _Buffer, pos: np.ndarray, faces: np.ndarray, normals: bool
+) -> tuple[dict, list[dict], np.ndarray]:
     """(base attributes, targets, (T, T-1) one-hot weight keys) of a full-resolution garment."""
     T = len(pos)
     base = pos[0]
@@ -280,7 +290,10 @@ def _decimated(vertices: np.ndarray, faces: np.ndarray, fraction: float) -> _Emb
     ``fraction`` of its triangles, open edges (hems, waistbands) weighted to stay, embedded in it."""
     import open3d as o3d
 
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, dtype=np.float64)), o3d.utility.Vector3iVector(np.asarray(faces, dtype=np.int32)))
+    mesh = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(np.asarray(vertices, dtype=np.float64)),
+        o3d.utility.Vector3iVector(np.asarray(faces, dtype=np.int32)),
+    )
     low = mesh.simplify_quadric_decimation(max(4, int(round(len(faces) * fraction))), boundary_weight=100.0)
     low.remove_degenerate_triangles()
     low.remove_unreferenced_vertices()
@@ -295,7 +308,9 @@ def _surface_error(pos_all: np.ndarray, shown: np.ndarray, low_faces: np.ndarray
     return np.concatenate([closest_points(pos_all[keys[i]], shown[i], low_faces)[2] for i in pick])
 
 
-def _quantised_body(buf: _Buffer, normals: np.ndarray, weights: np.ndarray, joints: np.ndarray) -> tuple[int, list[int], np.ndarray]:
+def _quantised_body(
+    buf: _Buffer, normals: np.ndarray, weights: np.ndarray, joints: np.ndarray
+) -> tuple[int, list[int], np.ndarray]:
     """(NORMAL accessor as normalized BYTE VEC3, WEIGHTS_s accessors as normalized UNSIGNED_SHORT
     VEC4, the joints) of the body: (V, 3) unit normals, (V, 4S) weights summing to 1 per vertex and
     their joints.  Weights are rounded down to 1/65535 and the missing units go to the largest
@@ -311,11 +326,16 @@ def _quantised_body(buf: _Buffer, normals: np.ndarray, weights: np.ndarray, join
     order = np.argsort(-(scaled - q), axis=1, kind="stable")
     bump = np.arange(q.shape[1])[None, :] < missing[:, None]
     np.add.at(q, (np.repeat(np.arange(len(q)), q.shape[1])[bump.ravel()], order[bump]), 1)
-    accs = [buf.accessor(q[:, 4 * s:4 * s + 4].astype(np.uint16), _UNSIGNED_SHORT, "VEC4", _ARRAY_BUFFER, normalized=True) for s in range(q.shape[1] // 4)]
+    accs = [
+        buf.accessor(q[:, 4 * s : 4 * s + 4].astype(np.uint16), _UNSIGNED_SHORT, "VEC4", _ARRAY_BUFFER, normalized=True)
+        for s in range(q.shape[1] // 4)
+    ]
     return nrm, accs, np.where(q > 0, joints, 0)
 
 
-def _scene(anim, name: str, frames: np.ndarray, normals: bool, tolerance: float | None, embeds: list | None = None) -> tuple[dict, bytes, dict]:
+def _scene(
+    anim, name: str, frames: np.ndarray, normals: bool, tolerance: float | None, embeds: list | None = None
+) -> tuple[dict, bytes, dict]:
     """(glTF JSON, binary chunk, preview figures) of the animation at the key ``frames``; garments
     as float morph targets (``tolerance`` None) or as quantised increments within ``tolerance``
     (and then a quantised body, and the garments decimated where ``embeds[k]`` is an embedding)."""
@@ -333,15 +353,22 @@ def _scene(anim, name: str, frames: np.ndarray, normals: bool, tolerance: float 
     V = np.asarray(anim.body_vertices, dtype=np.float64)
     F = np.asarray(anim.body_faces, dtype=np.int64)
     attributes = {"POSITION": buf.accessor(V.astype(np.float32), _FLOAT, "VEC3", _ARRAY_BUFFER, minmax=True)}
-    joints, weights = _pack_influences(np.asarray(anim.body_skin_indices, dtype=np.int64), np.asarray(anim.body_skin_weights, dtype=np.float64))
+    joints, weights = _pack_influences(
+        np.asarray(anim.body_skin_indices, dtype=np.int64), np.asarray(anim.body_skin_weights, dtype=np.float64)
+    )
     jtype, jdtype = (_UNSIGNED_BYTE, np.uint8) if J <= 256 else (_UNSIGNED_SHORT, np.uint16)
     if tolerance is None:
         attributes["NORMAL"] = buf.accessor(vertex_normals(V, F).astype(np.float32), _FLOAT, "VEC3", _ARRAY_BUFFER)
-        weight_accs = [buf.accessor(weights[:, 4 * s:4 * s + 4], _FLOAT, "VEC4", _ARRAY_BUFFER) for s in range(joints.shape[1] // 4)]
+        weight_accs = [
+            buf.accessor(weights[:, 4 * s : 4 * s + 4], _FLOAT, "VEC4", _ARRAY_BUFFER)
+            for s in range(joints.shape[1] // 4)
+        ]
     else:
         attributes["NORMAL"], weight_accs, joints = _quantised_body(buf, vertex_normals(V, F), weights, joints)
     for s in range(joints.shape[1] // 4):
-        attributes[f"JOINTS_{s}"] = buf.accessor(joints[:, 4 * s:4 * s + 4].astype(jdtype), jtype, "VEC4", _ARRAY_BUFFER)
+        attributes[f"JOINTS_{s}"] = buf.accessor(
+            joints[:, 4 * s : 4 * s + 4].astype(jdtype), jtype, "VEC4", _ARRAY_BUFFER
+        )
         attributes[f"WEIGHTS_{s}"] = weight_accs[s]
 
     def indices(faces: np.ndarray, nv: int) -> int:
@@ -355,11 +382,34 @@ def _scene(anim, name: str, frames: np.ndarray, normals: bool, tolerance: float 
     ibm = np.linalg.inv(world)
     ibm_acc = buf.accessor(np.swapaxes(ibm, -1, -2).astype(np.float32).reshape(J, 16), _FLOAT, "MAT4")
 
-    nodes = [{"name": names[j], "translation": [float(x) for x in rest_local[j, :3, 3]], "rotation": [float(x) for x in q_rest[j]]} for j in range(J)]
+    nodes = [
+        {
+            "name": names[j],
+            "translation": [float(x) for x in rest_local[j, :3, 3]],
+            "rotation": [float(x) for x in q_rest[j]],
+        }
+        for j in range(J)
+    ]
     for j in range(1, J):
         nodes[P[j]].setdefault("children", []).append(j)
-    meshes = [{"name": "body_mesh", "primitives": [{"attributes": attributes, "indices": indices(F, len(V)), "mode": _TRIANGLES, "material": 0}]}]
-    materials = [{"name": "body_material", "pbrMetallicRoughness": {"baseColorFactor": _linear(anim.body_color), "metallicFactor": 0.0, "roughnessFactor": 0.8}}]
+    meshes = [
+        {
+            "name": "body_mesh",
+            "primitives": [
+                {"attributes": attributes, "indices": indices(F, len(V)), "mode": _TRIANGLES, "material": 0}
+            ],
+        }
+    ]
+    materials = [
+        {
+            "name": "body_material",
+            "pbrMetallicRoughness": {
+                "baseColorFactor": _linear(anim.body_color),
+                "metallicFactor": 0.0,
+                "roughnessFactor": 0.8,
+            },
+        }
+    ]
     nodes.append({"name": "body", "mesh": 0, "skin": 0})
     scene_nodes = [0, J]
 
@@ -377,8 +427,12 @@ def _scene(anim, name: str, frames: np.ndarray, normals: bool, tolerance: float 
             attrs, targets, keys = _garment_float(buf, pos, faces, normals)
         else:
             attrs, targets, keys, recon = _garment_quantised(buf, pos, tolerance)
-            info["position_error_max_m"] = max(info["position_error_max_m"], float(np.linalg.norm(recon - pos, axis=2).max()))
-            info["between_keys_error_max_m"] = max(info["between_keys_error_max_m"], _between_keys_error(pos_all, frames, recon))
+            info["position_error_max_m"] = max(
+                info["position_error_max_m"], float(np.linalg.norm(recon - pos, axis=2).max())
+            )
+            info["between_keys_error_max_m"] = max(
+                info["between_keys_error_max_m"], _between_keys_error(pos_all, frames, recon)
+            )
             info["short_targets"] += sum(buf.accessors[t["POSITION"]]["componentType"] == _SHORT for t in targets)
             info["targets"] += len(targets)
             if embed is not None:
@@ -386,7 +440,12 @@ def _scene(anim, name: str, frames: np.ndarray, normals: bool, tolerance: float 
                 info["surface_error_p99_m"] = max(info["surface_error_p99_m"], float(np.percentile(d, 99)))
                 info["surface_error_max_m"] = max(info["surface_error_max_m"], float(d.max()))
         info["garment_vertices"] += int(pos.shape[1])
-        prim = {"attributes": attrs, "indices": indices(faces, len(pos[0])), "mode": _TRIANGLES, "material": len(materials)}
+        prim = {
+            "attributes": attrs,
+            "indices": indices(faces, len(pos[0])),
+            "mode": _TRIANGLES,
+            "material": len(materials),
+        }
         mesh = {"name": f"layer_{k}_{L.type}_mesh", "primitives": [prim]}
         if targets:
             prim["targets"] = targets

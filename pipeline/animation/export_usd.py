@@ -94,7 +94,9 @@ def write_usd(anim, path: str | Path, frame_step: int = 1) -> Path:
         q = quat_from_matrix(local[..., :3, :3])
         for i, f in enumerate(frames):
             tr_attr.Set(Vt.Vec3fArray.FromNumpy(local[i, :, :3, 3].astype(np.float32)), float(f))
-            rot_attr.Set(Vt.QuatfArray([Gf.Quatf(float(w), float(x), float(y), float(z)) for x, y, z, w in q[i]]), float(f))
+            rot_attr.Set(
+                Vt.QuatfArray([Gf.Quatf(float(w), float(x), float(y), float(z)) for x, y, z, w in q[i]]), float(f)
+            )
         UsdSkel.BindingAPI.Apply(skel.GetPrim()).CreateAnimationSourceRel().SetTargets([sk_anim.GetPath()])
 
         # ---- skinned body mesh ----
@@ -106,7 +108,9 @@ def write_usd(anim, path: str | Path, frame_step: int = 1) -> Path:
         mesh.CreateFaceVertexIndicesAttr(Vt.IntArray(F.reshape(-1).tolist()))
         mesh.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(*V.min(0).tolist()), Gf.Vec3f(*V.max(0).tolist())]))
         mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
-        mesh.CreateDisplayColorPrimvar(UsdGeom.Tokens.constant).Set(Vt.Vec3fArray([Gf.Vec3f(*_linear(anim.body_color)[:3])]))
+        mesh.CreateDisplayColorPrimvar(UsdGeom.Tokens.constant).Set(
+            Vt.Vec3fArray([Gf.Vec3f(*_linear(anim.body_color)[:3])])
+        )
         binding = UsdSkel.BindingAPI.Apply(mesh.GetPrim())
         binding.CreateSkeletonRel().SetTargets([skel.GetPath()])
         idx = np.asarray(anim.body_skin_indices, dtype=np.int32)

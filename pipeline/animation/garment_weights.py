@@ -99,7 +99,9 @@ def laplacian(edges: np.ndarray, n: int) -> scipy.sparse.csr_matrix:
     return (scipy.sparse.diags(np.asarray(A.sum(1)).ravel()) - A).tocsr()
 
 
-def closest_point_weights(garment_vertices: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray, body_weights: np.ndarray):
+def closest_point_weights(
+    garment_vertices: np.ndarray, body_vertices: np.ndarray, body_faces: np.ndarray, body_weights: np.ndarray
+):
     """W0 (N, J) and d (N,): the body's weights at each garment vertex's closest body point."""
     tri, bary, d = closest_points(garment_vertices, body_vertices, body_faces)
     corners = np.asarray(body_faces, dtype=np.int64)[tri]

@@ -217,12 +217,16 @@ def build(n_samples: int = 500, seed: int = 7, out_dir: Path = DATA_DIR) -> dict
     parts = _part_labels(model, dominant)
 
     # Held-out bodies: not in the PCA sample.
-    wide_pheno, wide_lc = _sample_population(model, 6, np.random.default_rng(seed + 1000), change_prob=0.5, change_scale=1.0)
+    wide_pheno, wide_lc = _sample_population(
+        model, 6, np.random.default_rng(seed + 1000), change_prob=0.5, change_scale=1.0
+    )
     ext_pheno, ext_lc = _extreme_builds(model, np.random.default_rng(seed + 2000))
     ho_pheno = {k: np.concatenate([wide_pheno[k], ext_pheno[k]]) for k in model.phenotype_labels}
     ho_verts, ho_heads, _ = _to_yup(*_forward(model, ho_pheno, np.concatenate([wide_lc, ext_lc])))
     # Plus a larger in-distribution held-out set, only for the figures in the provenance note.
-    ind_pheno, ind_lc = _sample_population(model, 50, np.random.default_rng(seed + 3000), change_prob=0.3, change_scale=0.6)
+    ind_pheno, ind_lc = _sample_population(
+        model, 50, np.random.default_rng(seed + 3000), change_prob=0.3, change_scale=0.6
+    )
     ind_verts, ind_heads, _ = _to_yup(*_forward(model, ind_pheno, ind_lc))
 
     def pca_error_mm(v):

@@ -91,7 +91,9 @@ def displace_to_scan(
     W = scipy.sparse.diags(matched.astype(np.float64))
     L = _laplacian(model.faces, len(v))
     # A tiny diagonal keeps the system definite on components with no data at all.
-    disp = scipy.sparse.linalg.spsolve((W + smoothness * L + 1e-9 * scipy.sparse.identity(len(v))).tocsc(), matched * r_mean)
+    disp = scipy.sparse.linalg.spsolve(
+        (W + smoothness * L + 1e-9 * scipy.sparse.identity(len(v))).tocsc(), matched * r_mean
+    )
     posed = v + disp[:, None] * nv
     # Back to the rest pose: the inverse of each vertex's blended rotation (global placement, then skinning).
     rest = model.shape(fit.betas)

@@ -198,9 +198,13 @@ def prepare_scan(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[str]]
     """
     p = np.asarray(points, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3 or len(p) == 0:
-        raise FitError(f"the scan has no points (got an array of shape {p.shape}); give a mesh or point cloud of a person")
+        raise FitError(
+            f"the scan has no points (got an array of shape {p.shape}); give a mesh or point cloud of a person"
+        )
     if not np.all(np.isfinite(p)):
-        raise FitError(f"the scan has {int((~np.isfinite(p)).any(1).sum())} points with NaN or inf coordinates; clean the file first")
+        raise FitError(
+            f"the scan has {int((~np.isfinite(p)).any(1).sum())} points with NaN or inf coordinates; clean the file first"
+        )
     if len(p) < 500:
         raise FitError(f"the scan has only {len(p)} points; a body scan needs thousands")
     warnings: list[str] = []
@@ -209,7 +213,9 @@ def prepare_scan(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[str]]
     size = extent.max()
     for unit, factor in (("millimetres", 1e-3), ("centimetres", 1e-2)):
         if 0.9 < size * factor < 2.6 and size > 5.0:
-            warnings.append(f"the scan is {size:.0f} units tall: read as {unit} and converted to metres (give metres to silence this)")
+            warnings.append(
+                f"the scan is {size:.0f} units tall: read as {unit} and converted to metres (give metres to silence this)"
+            )
             T = np.diag([factor, factor, factor, 1.0]) @ T
             p = p * factor
             extent = extent * factor
@@ -230,7 +236,9 @@ def prepare_scan(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[str]]
                 R = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
             else:  # X-up: (x, y, z) -> (-y, x, z)
                 R = np.array([[0.0, -1.0, 0], [1.0, 0, 0], [0, 0, 1.0]])
-            warnings.append(f"the scan is tallest along {name}: read as {name}-up and turned to +Y up (give +Y up to silence this)")
+            warnings.append(
+                f"the scan is tallest along {name}: read as {name}-up and turned to +Y up (give +Y up to silence this)"
+            )
             p = p @ R.T
             T4 = np.eye(4)
             T4[:3, :3] = R
@@ -316,7 +324,9 @@ class _Problem:
         n = self.incidence @ fn
         return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
-    def jacobian_rows(self, ev: dict, Rg: np.ndarray, joints, centre: np.ndarray, vid: np.ndarray, n: np.ndarray) -> np.ndarray:
+    def jacobian_rows(
+        self, ev: dict, Rg: np.ndarray, joints, centre: np.ndarray, vid: np.ndarray, n: np.ndarray
+    ) -> np.ndarray:
         """d r / d params for point-to-plane residuals r = n . (v_w[vid] - y).
 
         Args:
@@ -423,7 +433,9 @@ class _Problem:
             return ok[rows, first], idx[rows, first]
 
         sj = self.scan_order[:n_scan]
-        d, vi = scipy.spatial.cKDTree(vw).query(self.points[sj], k=_K_NEAREST, distance_upper_bound=s.max_match, workers=2)
+        d, vi = scipy.spatial.cKDTree(vw).query(
+            self.points[sj], k=_K_NEAREST, distance_upper_bound=s.max_match, workers=2
+        )
         ok1, vi = compatible(d, vi, self.normals[sj], nv)
         mi = self.model_order[:n_model]
         d, si = self.tree.query(vw[mi], k=_K_NEAREST, distance_upper_bound=s.max_match, workers=2)
@@ -524,7 +536,9 @@ def estimate_normals(points: np.ndarray, k: int = 16) -> np.ndarray:
     return n
 
 
-def _scored_starts(prob: _Problem, model: BodyModel, pts: np.ndarray, betas0: np.ndarray, floor: float, s: FitSettings) -> list:
+def _scored_starts(
+    prob: _Problem, model: BodyModel, pts: np.ndarray, betas0: np.ndarray, floor: float, s: FitSettings
+) -> list:
     """Starting states for stage 1a, from the scan alone.
 
     Placement: the model's middle over the scan's horizontal median, its soles on the scan's lowest
@@ -545,7 +559,9 @@ def _scored_starts(prob: _Problem, model: BodyModel, pts: np.ndarray, betas0: np
     model_centre = np.median(model.shape(betas0), axis=0)  # the Root (origin) is not under the body's middle
     sj = prob.scan_order[: s.points_start[0]]
     mi = prob.model_order[: s.points_start[1]]
-    posed = {e: prob.evaluate(betas0, _arm_raise_pose(model, e), np.eye(3), np.zeros(3))["vw"] for e in s.arm_elevations}
+    posed = {
+        e: prob.evaluate(betas0, _arm_raise_pose(model, e), np.eye(3), np.zeros(3))["vw"] for e in s.arm_elevations
+    }
 
     def score(yaw: float, elev: float) -> tuple:
         Rg = Rotation.from_rotvec([0.0, yaw, 0.0]).as_matrix()
@@ -698,8 +714,22 @@ def _fit_body(points, normals, model, settings, progress, init) -> FitResult:
     if init is not None:
         # A known starting point (the previous scan's fit): straight to the fine stage.
         betas_i, pose_i, T_i = init
-        state = (np.asarray(betas_i, float).copy(), np.asarray(pose_i, float).copy(), np.asarray(T_i)[:3, :3].copy(), np.asarray(T_i)[:3, 3].copy())
-        return _finish(run(state, every, s.stage2_iterations, [s.sigma_fine], "2", s.points_fine)[0], model, pts, nrm, s, stages, warnings, t0)
+        state = (
+            np.asarray(betas_i, float).copy(),
+            np.asarray(pose_i, float).copy(),
+            np.asarray(T_i)[:3, :3].copy(),
+            np.asarray(T_i)[:3, 3].copy(),
+        )
+        return _finish(
+            run(state, every, s.stage2_iterations, [s.sigma_fine], "2", s.points_fine)[0],
+            model,
+            pts,
+            nrm,
+            s,
+            stages,
+            warnings,
+            t0,
+        )
     # Stage 0: starts from the scan itself: the floor (lowest points), the centre, the stature;
     # every heading of a compass rose and the two of the principal axes, every arm elevation,
     # scored by how much of the scan each explains, and a few kept that differ.
@@ -721,7 +751,10 @@ def _fit_body(points, normals, model, settings, progress, init) -> FitResult:
     # Likewise arms hanging at the sides against an A-pose (the arms are a small part of the
     # distance): the best start with arms 30 degrees or more away goes through stage 1 as well.
     turned = lambda t: abs((t[1] - trials[0][1] + np.pi) % (2 * np.pi) - np.pi) > np.pi / 2  # noqa: E731
-    other = [next((t for t in trials[1:] if turned(t)), None), next((t for t in trials[1:] if not turned(t) and abs(t[2] - trials[0][2]) >= 30), None)]
+    other = [
+        next((t for t in trials[1:] if turned(t)), None),
+        next((t for t in trials[1:] if not turned(t) and abs(t[2] - trials[0][2]) >= 30), None),
+    ]
     other = [t for t in other if t is not None]
     if other:
         finals = []
@@ -758,7 +791,14 @@ def _fit_body(points, normals, model, settings, progress, init) -> FitResult:
     sig = list(np.geomspace(0.012, s.sigma_fine, max(2, n2 // 2)))
     state, c = run(state, no_hands, n2, sig, "2", s.points_fine)
     state, c = run(state, every, s.hand_iterations, [s.sigma_fine], "2", s.points_fine)
-    stages.append({"stage": "2 all joints", "iterations": n2 + s.hand_iterations, "cost": c, "seconds": round(time.perf_counter() - t1, 2)})
+    stages.append(
+        {
+            "stage": "2 all joints",
+            "iterations": n2 + s.hand_iterations,
+            "cost": c,
+            "seconds": round(time.perf_counter() - t1, 2),
+        }
+    )
     return _finish(state, model, pts, nrm, s, stages, warnings, t0)
 
 
@@ -770,7 +810,9 @@ def _finish(state, model, pts, nrm, s, stages, warnings, t0) -> FitResult:
     residuals = fit_residuals(verts, model.faces, pts, nrm, s)
     per_vertex, _ = scipy.spatial.cKDTree(pts).query(verts, workers=2)
     if np.any(np.abs(betas) > 3.5):
-        warnings.append(f"shape coefficients up to {np.abs(betas).max():.1f} sigma: an unusual body, or a scan that is not a naked person")
+        warnings.append(
+            f"shape coefficients up to {np.abs(betas).max():.1f} sigma: an unusual body, or a scan that is not a naked person"
+        )
     result = FitResult(
         betas=betas, pose=pose, global_transform=T, vertices=verts, joints=joints, residuals=residuals, stages=stages,
         warnings=warnings, seconds=time.perf_counter() - t0[0], cpu_seconds=time.process_time() - t0[1],
@@ -787,7 +829,13 @@ def _finish(state, model, pts, nrm, s, stages, warnings, t0) -> FitResult:
     return result
 
 
-def fit_residuals(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, normals: np.ndarray, settings: FitSettings = FitSettings()) -> dict:
+def fit_residuals(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    points: np.ndarray,
+    normals: np.ndarray,
+    settings: FitSettings = FitSettings(),
+) -> dict:
     """Distances between a fitted surface and the scan, both ways (mm figures and shares).
 
     scan -> model uses the true closest point on the fitted triangles; model -> scan the closest

@@ -110,9 +110,15 @@ def matrix_from_quat(q: np.ndarray) -> np.ndarray:
     x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     return np.stack(
         [
-            1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-            2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-            2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - z * w),
+            2 * (x * z + y * w),
+            2 * (x * y + z * w),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - x * w),
+            2 * (x * z - y * w),
+            2 * (y * z + x * w),
+            1 - 2 * (x * x + y * y),
         ],
         axis=-1,
     ).reshape(q.shape[:-1] + (3, 3))
@@ -192,7 +198,9 @@ def _check_rig(vertices, faces, joint_names, parents, joint_positions, joint_rot
         raise ValueError(f"joint 0 ({names[0]!r}) must be the root (parent -1), got parent {P[0]}")
     roots = np.flatnonzero(P < 0)
     if roots.size != 1 or np.any(P < -1):
-        raise ValueError(f"the rig must have exactly one root (parent -1) so the skin has a common root; roots: {[names[r] for r in roots]}")
+        raise ValueError(
+            f"the rig must have exactly one root (parent -1) so the skin has a common root; roots: {[names[r] for r in roots]}"
+        )
     bad = np.flatnonzero(P[1:] >= np.arange(1, nj)) + 1
     if bad.size:
         j = int(bad[0])
@@ -214,7 +222,9 @@ def _check_rig(vertices, faces, joint_names, parents, joint_positions, joint_rot
     bad = np.flatnonzero((orth > _ROTATION_TOL) | (np.abs(det - 1) > _ROTATION_TOL))
     if bad.size:
         j = int(bad[0])
-        raise ValueError(f"joint_rotations[{j}] ({names[j]!r}) is not a rotation (|O O^T - I| = {orth[j]:.2g}, det {det[j]:.4g})")
+        raise ValueError(
+            f"joint_rotations[{j}] ({names[j]!r}) is not a rotation (|O O^T - I| = {orth[j]:.2g}, det {det[j]:.4g})"
+        )
 
     idx = np.asarray(skin_indices)
     w = np.asarray(skin_weights)
@@ -290,10 +300,14 @@ def _linear_colors(colors, nv: int) -> np.ndarray:
 
 def _check_animation(animation: dict, nj: int) -> dict:
     if not isinstance(animation, dict):
-        raise ValueError(f"animation must be a dict with times, rotations and root_translation; got {type(animation).__name__}")
+        raise ValueError(
+            f"animation must be a dict with times, rotations and root_translation; got {type(animation).__name__}"
+        )
     unknown = set(animation) - {"times", "rotations", "root_translation", "translations", "name"}
     if unknown:
-        raise ValueError(f"unknown animation keys {sorted(unknown)}; expected times, rotations, root_translation or translations, name")
+        raise ValueError(
+            f"unknown animation keys {sorted(unknown)}; expected times, rotations, root_translation or translations, name"
+        )
     if "times" not in animation or "rotations" not in animation:
         raise ValueError("animation needs 'times' (T,) and 'rotations' (T, J, 4)")
     t = np.asarray(animation["times"], dtype=np.float64)
@@ -330,7 +344,13 @@ def _check_animation(animation: dict, nj: int) -> dict:
         tr_nodes = list(range(nj))
     if tr is not None:
         _finite("animation translations", tr)
-    return {"times": t, "rotations": q, "translations": tr, "translation_nodes": tr_nodes, "name": str(animation.get("name", "animation"))}
+    return {
+        "times": t,
+        "rotations": q,
+        "translations": tr,
+        "translation_nodes": tr_nodes,
+        "name": str(animation.get("name", "animation")),
+    }
 
 
 # ---- the binary buffer and the container ------------------------------------------------------------
@@ -354,9 +374,19 @@ class _Buffer:
         self.views.append(view)
         return len(self.views) - 1
 
-    def accessor(self, data: np.ndarray, component: int, type_: str, target: int | None = None, *,
-                 minmax: bool = False, normalized: bool = False, view: int | None = None, offset: int = 0,
-                 count: int | None = None) -> int:
+    def accessor(
+        self,
+        data: np.ndarray,
+        component: int,
+        type_: str,
+        target: int | None = None,
+        *,
+        minmax: bool = False,
+        normalized: bool = False,
+        view: int | None = None,
+        offset: int = 0,
+        count: int | None = None,
+    ) -> int:
         acc = {
             "bufferView": self.view(data, target) if view is None else view,
             "componentType": component,
@@ -383,11 +413,15 @@ def _glb(gltf: dict, binary: bytes) -> bytes:
     js += b" " * ((-len(js)) % 4)  # JSON chunk padded with spaces
     binary += b"\0" * ((-len(binary)) % 4)  # BIN chunk padded with zeros
     total = 12 + 8 + len(js) + 8 + len(binary)
-    return b"".join([
-        struct.pack("<III", _GLB_MAGIC, 2, total),
-        struct.pack("<II", len(js), _CHUNK_JSON), js,
-        struct.pack("<II", len(binary), _CHUNK_BIN), binary,
-    ])
+    return b"".join(
+        [
+            struct.pack("<III", _GLB_MAGIC, 2, total),
+            struct.pack("<II", len(js), _CHUNK_JSON),
+            js,
+            struct.pack("<II", len(binary), _CHUNK_BIN),
+            binary,
+        ]
+    )
 
 
 def skinned_glb(
@@ -460,8 +494,10 @@ def skinned_glb(
     joints, weights = _pack_influences(idx, w)
     jtype, jdtype = (_UNSIGNED_BYTE, np.uint8) if nj <= 256 else (_UNSIGNED_SHORT, np.uint16)
     for s in range(joints.shape[1] // 4):
-        attributes[f"JOINTS_{s}"] = buf.accessor(joints[:, 4 * s:4 * s + 4].astype(jdtype), jtype, "VEC4", _ARRAY_BUFFER)
-        attributes[f"WEIGHTS_{s}"] = buf.accessor(weights[:, 4 * s:4 * s + 4], _FLOAT, "VEC4", _ARRAY_BUFFER)
+        attributes[f"JOINTS_{s}"] = buf.accessor(
+            joints[:, 4 * s : 4 * s + 4].astype(jdtype), jtype, "VEC4", _ARRAY_BUFFER
+        )
+        attributes[f"WEIGHTS_{s}"] = buf.accessor(weights[:, 4 * s : 4 * s + 4], _FLOAT, "VEC4", _ARRAY_BUFFER)
     if colors is not None:
         attributes["COLOR_0"] = buf.accessor(colors, _FLOAT, "VEC3" if colors.shape[1] == 3 else "VEC4", _ARRAY_BUFFER)
     # 65535 is the primitive-restart value and may not be used as an index.
@@ -471,11 +507,13 @@ def skinned_glb(
 
     nodes = []
     for j in range(nj):
-        nodes.append({
-            "name": names[j],
-            "translation": [float(x) for x in t_local[j]],
-            "rotation": [float(x) for x in q_local[j]],
-        })
+        nodes.append(
+            {
+                "name": names[j],
+                "translation": [float(x) for x in t_local[j]],
+                "rotation": [float(x) for x in q_local[j]],
+            }
+        )
     for j in range(1, nj):
         nodes[P[j]].setdefault("children", []).append(j)
     mesh_node = nj
@@ -486,15 +524,22 @@ def skinned_glb(
         "scene": 0,
         "scenes": [{"name": name, "nodes": [0, mesh_node]}],
         "nodes": nodes,
-        "meshes": [{"name": f"{name}_mesh", "primitives": [{"attributes": attributes, "indices": indices, "mode": _TRIANGLES, "material": 0}]}],
-        "materials": [{
-            "name": f"{name}_material",
-            "pbrMetallicRoughness": {
-                "baseColorFactor": [1.0, 1.0, 1.0, 1.0] if colors is not None else [0.8, 0.8, 0.8, 1.0],
-                "metallicFactor": 0.0,
-                "roughnessFactor": 0.8,
-            },
-        }],
+        "meshes": [
+            {
+                "name": f"{name}_mesh",
+                "primitives": [{"attributes": attributes, "indices": indices, "mode": _TRIANGLES, "material": 0}],
+            }
+        ],
+        "materials": [
+            {
+                "name": f"{name}_material",
+                "pbrMetallicRoughness": {
+                    "baseColorFactor": [1.0, 1.0, 1.0, 1.0] if colors is not None else [0.8, 0.8, 0.8, 1.0],
+                    "metallicFactor": 0.0,
+                    "roughnessFactor": 0.8,
+                },
+            }
+        ],
         "skins": [{"name": f"{name}_skin", "joints": list(range(nj)), "skeleton": 0, "inverseBindMatrices": ibm_acc}],
     }
 

@@ -429,7 +429,9 @@ def _cut(vertices: np.ndarray, faces: np.ndarray, d: np.ndarray, loops: bool) ->
     return Section(points, edges, t, component)
 
 
-def section(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray, normal: np.ndarray, loops: bool = True) -> Section:
+def section(
+    vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray, normal: np.ndarray, loops: bool = True
+) -> Section:
     """Plane section of a triangle set, segments grouped into connected loops.
 
     Args:
@@ -529,7 +531,9 @@ def _extremum(f, lo: float, hi: float, step: float, tol: float, maximum: bool) -
         v = f(x)
         return sign * v if np.isfinite(v) else np.inf
 
-    res = minimize_scalar(g, bounds=(xs[max(i - 1, 0)], xs[min(i + 1, n - 1)]), method="bounded", options={"xatol": tol})
+    res = minimize_scalar(
+        g, bounds=(xs[max(i - 1, 0)], xs[min(i + 1, n - 1)]), method="bounded", options={"xatol": tol}
+    )
     if np.isfinite(res.fun) and res.fun < score[i]:
         return float(res.x), float(sign * res.fun)
     return float(xs[i]), float(vals[i])
@@ -538,14 +542,18 @@ def _extremum(f, lo: float, hi: float, step: float, tol: float, maximum: bool) -
 # ---- landmarks -----------------------------------------------------------------------------------
 
 
-def _acromion(V: np.ndarray, V_in: np.ndarray, g: _Group, S: np.ndarray, lateral, up, front, H) -> tuple[np.ndarray, np.ndarray]:
+def _acromion(
+    V: np.ndarray, V_in: np.ndarray, g: _Group, S: np.ndarray, lateral, up, front, H
+) -> tuple[np.ndarray, np.ndarray]:
     """Acromion on the standard-posture mesh ``V``, and the same surface point on the input mesh."""
     Vg = V[g.verts]
     sec = section(Vg, g.faces, S, front, loops=False)
     rel = sec.points - S  # (N, 2, 3)
     near = (np.linalg.norm(rel, axis=2) < ACROMION_RADIUS * H).all(axis=1) & ((rel @ up) > 0).all(axis=1)
     if not near.any():
-        raise ValueError("no shoulder contour near the shoulder joint; is this a body in the model's topology near the A-pose?")
+        raise ValueError(
+            "no shoulder contour near the shoulder joint; is this a body in the model's topology near the A-pose?"
+        )
     # resample the contour every ~1 mm so that the soft maximum is smooth along it
     seg = sec.points[near]
     n = np.maximum(1, np.ceil(np.linalg.norm(seg[:, 1] - seg[:, 0], axis=1) / (ACROMION_RESAMPLE * H))).astype(int)
@@ -579,11 +587,15 @@ def _check(vertices, joints, model: BodyModel) -> tuple[np.ndarray, np.ndarray]:
     V = np.asarray(vertices, dtype=np.float64)
     J = np.asarray(joints, dtype=np.float64)
     if V.shape != (model.n_vertices, 3):
-        raise ValueError(f"vertices must be ({model.n_vertices}, 3), a body in the model's topology; got shape {V.shape}")
+        raise ValueError(
+            f"vertices must be ({model.n_vertices}, 3), a body in the model's topology; got shape {V.shape}"
+        )
     if J.shape != (model.n_joints, 3):
         raise ValueError(f"joints must be ({model.n_joints}, 3), one per rig joint; got shape {J.shape}")
     if not np.all(np.isfinite(V)):
-        raise ValueError(f"vertices contain NaN or inf ({int((~np.isfinite(V)).any(axis=1).sum())} of {len(V)} vertices)")
+        raise ValueError(
+            f"vertices contain NaN or inf ({int((~np.isfinite(V)).any(axis=1).sum())} of {len(V)} vertices)"
+        )
     if not np.all(np.isfinite(J)):
         raise ValueError(f"joints contain NaN or inf ({int((~np.isfinite(J)).any(axis=1).sum())} of {len(J)} joints)")
     top = float(V[:, 1].max())
@@ -635,11 +647,15 @@ def measure(vertices: np.ndarray, joints: np.ndarray, model: BodyModel) -> Measu
         Vg = V[g.verts]
         return lambda y: _level_girth(Vg, g.faces, y)
 
-    y_waist, waist = _extremum(level_girth("waist"), J[idx["spine_01"], 1], J[idx["spine_03"], 1], step, tol, maximum=False)
+    y_waist, waist = _extremum(
+        level_girth("waist"), J[idx["spine_01"], 1], J[idx["spine_03"], 1], step, tol, maximum=False
+    )
     y_hip, hip = _extremum(level_girth("hip"), y_crotch, y_waist, step, tol, maximum=True)
     y_armpit = float(min(V[rig.seam[s], 1].min() for s in "lr"))  # below it the torso outline is whole
     if y_armpit <= y_waist + step:
-        raise ValueError(f"armpits (y = {y_armpit:.3f}) at or below the waist (y = {y_waist:.3f}); is the body upright in an A-pose?")
+        raise ValueError(
+            f"armpits (y = {y_armpit:.3f}) at or below the waist (y = {y_waist:.3f}); is the body upright in an A-pose?"
+        )
     y_chest, chest = _extremum(level_girth("chest"), y_waist, y_armpit, step, tol, maximum=True)
     for name, y in (("waist", y_waist), ("hip", y_hip), ("chest", y_chest)):
         planes[name] = (level(y), up_w.copy())
@@ -652,7 +668,11 @@ def measure(vertices: np.ndarray, joints: np.ndarray, model: BodyModel) -> Measu
     Vn, gn = V[G["neck"].verts], G["neck"].faces
     s_neck, neck = _extremum(
         lambda s: tape_girth(Vn, gn, n0 + s * neck_axis, neck_axis, around=n0 + s * neck_axis),
-        NECK_BAND[0] * neck_len, NECK_BAND[1] * neck_len, step, tol, maximum=False,
+        NECK_BAND[0] * neck_len,
+        NECK_BAND[1] * neck_len,
+        step,
+        tol,
+        maximum=False,
     )
     planes["neck"] = (n0 + s_neck * neck_axis, neck_axis)
 
@@ -661,7 +681,9 @@ def measure(vertices: np.ndarray, joints: np.ndarray, model: BodyModel) -> Measu
     acromion = {}
     for s, sign in (("l", 1.0), ("r", -1.0)):
         S = J[idx[f"upperarm_{s}"]]
-        acromion[s], landmarks[f"acromion_{s}"] = _acromion(V, V_in, G[f"shoulder_{s}"], S, sign * T[:, 0], T[:, 1], T[:, 2], H)
+        acromion[s], landmarks[f"acromion_{s}"] = _acromion(
+            V, V_in, G[f"shoulder_{s}"], S, sign * T[:, 0], T[:, 1], T[:, 2], H
+        )
     shoulder_width = float(np.linalg.norm(acromion["l"] - acromion["r"]))
 
     # Left arm: length and upper-arm girth midway between acromion and elbow.
@@ -707,5 +729,7 @@ def measure(vertices: np.ndarray, joints: np.ndarray, model: BodyModel) -> Measu
     )
     bad = [k for k, v in values.items() if not np.isfinite(v)]
     if bad:
-        raise ValueError(f"could not measure {', '.join(bad)}: no loop round the limb axis; is this a body in the model's topology near the A-pose?")
+        raise ValueError(
+            f"could not measure {', '.join(bad)}: no loop round the limb axis; is this a body in the model's topology near the A-pose?"
+        )
     return Measurements(**values, landmarks=landmarks, planes=planes, posture=turned)

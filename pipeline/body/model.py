@@ -268,7 +268,11 @@ def skin_vertices(
         (..., V, 3) float64.
     """
     # Blend the matrices first (V x I x 12 flops) then apply once: cheaper than skinning I times.
-    A = np.einsum("...vi,...vicd->...vcd", np.broadcast_to(weights, skinning.shape[:-3] + weights.shape), skinning[..., indices, :, :])
+    A = np.einsum(
+        "...vi,...vicd->...vcd",
+        np.broadcast_to(weights, skinning.shape[:-3] + weights.shape),
+        skinning[..., indices, :, :],
+    )
     v = np.einsum("...vcd,...vd->...vc", A[..., :3], rest_vertices) + A[..., 3]
     if global_transform is not None:
         T = np.asarray(global_transform, dtype=np.float64)

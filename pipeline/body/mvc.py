@@ -91,9 +91,7 @@ def _mvc_one(vertices: np.ndarray, faces: np.ndarray, x: np.ndarray) -> np.ndarr
         sign = np.sign(np.linalg.det(U))
         s = sign[:, None] * np.sqrt(np.clip(1.0 - c**2, 0.0, None))
         valid = np.all(np.abs(s) > _EPS, axis=1) & np.all(sin_theta > _EPS, axis=1)
-        wi = (theta - c[:, nxt] * theta[:, prv] - c[:, prv] * theta[:, nxt]) / (
-            D * sin_theta[:, nxt] * s[:, prv]
-        )
+        wi = (theta - c[:, nxt] * theta[:, prv] - c[:, prv] * theta[:, nxt]) / (D * sin_theta[:, nxt] * s[:, prv])
     wi[~valid] = 0.0
     w = np.zeros(len(vertices))
     np.add.at(w, p.ravel(), wi.ravel())

@@ -127,7 +127,9 @@ def pose_for(model: BodyModel, arm_raise: float, elbow: float, knee: float, head
     return pose
 
 
-def retopologise(vertices: np.ndarray, faces: np.ndarray, seed: int, depth: int = 7, samples: int = 60000) -> tuple[np.ndarray, np.ndarray]:
+def retopologise(
+    vertices: np.ndarray, faces: np.ndarray, seed: int, depth: int = 7, samples: int = 60000
+) -> tuple[np.ndarray, np.ndarray]:
     """The surface through a screened Poisson reconstruction of points sampled on it (open3d).
 
     Args:
@@ -192,12 +194,17 @@ def make_outside_body(model: BodyModel, shape: str, pose: str, seed: int, depth:
     return OutsideBody(vertices=sv, faces=sf, true_vertices=v, true_joints=joints, description=desc)
 
 
-def two_way_mean_mm(vertices: np.ndarray, faces: np.ndarray, other_vertices: np.ndarray, other_faces: np.ndarray, samples: int = 20000) -> tuple[float, float]:
+def two_way_mean_mm(
+    vertices: np.ndarray, faces: np.ndarray, other_vertices: np.ndarray, other_faces: np.ndarray, samples: int = 20000
+) -> tuple[float, float]:
     """Mean closest-point distance from surface A to surface B and from B to A (mm), each over ``samples`` uniform surface points."""
     import open3d as o3d
 
     out = []
-    for (va, fa), (vb, fb) in (((vertices, faces), (other_vertices, other_faces)), ((other_vertices, other_faces), (vertices, faces))):
+    for (va, fa), (vb, fb) in (
+        ((vertices, faces), (other_vertices, other_faces)),
+        ((other_vertices, other_faces), (vertices, faces)),
+    ):
         pts, _ = trimesh.sample.sample_surface(trimesh.Trimesh(va, fa, process=False), samples, seed=0)
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(o3d.core.Tensor(np.asarray(vb, np.float32)), o3d.core.Tensor(np.asarray(fb, np.uint32)))

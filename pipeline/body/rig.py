@@ -223,14 +223,18 @@ def rig_scan(
     v = np.asarray(scan_vertices, dtype=np.float64)
     f = np.asarray(scan_faces, dtype=np.int64)
     if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
-        raise ValueError(f"rigging needs a triangle mesh: vertices (N, 3) and faces (F, 3), got {v.shape} and {f.shape}")
+        raise ValueError(
+            f"rigging needs a triangle mesh: vertices (N, 3) and faces (F, 3), got {v.shape} and {f.shape}"
+        )
     W, amb = transfer_weights(v, f, fit.vertices, model.faces, _dense_weights(model))
     idx, w = sparse_influences(W)
     J = model.joints(fit.betas)
     G = model.joint_transforms(fit.pose, J)
     Rg = fit.global_transform[:3, :3]
     B = Rg @ G[:, :3, :3] @ model.rest_rotations
-    colors = np.full((len(v), 3), 180, np.uint8) if scan_colors is None else np.asarray(scan_colors, dtype=np.uint8)[:, :3]
+    colors = (
+        np.full((len(v), 3), 180, np.uint8) if scan_colors is None else np.asarray(scan_colors, dtype=np.uint8)[:, :3]
+    )
     return RiggedBody(
         vertices=v, faces=f.astype(np.int32), colors=colors, joint_names=model.joint_names, parents=model.parents.copy(),
         joint_positions=fit.joints.copy(), joint_rotations=B, skin_indices=idx, skin_weights=w,

@@ -136,7 +136,9 @@ def _dense(indices: np.ndarray, weights: np.ndarray, n_joints: int) -> np.ndarra
 class _Articulated:
     """Re-posing of a vertex subset and its derivatives (see the module docstring)."""
 
-    def __init__(self, model: BodyModel, betas: np.ndarray, surface: SkinnedSurface, vid: np.ndarray, joints: list[int]):
+    def __init__(
+        self, model: BodyModel, betas: np.ndarray, surface: SkinnedSurface, vid: np.ndarray, joints: list[int]
+    ):
         self.m = model
         self.betas = betas
         self.x = surface.vertices[vid]
@@ -201,7 +203,12 @@ class _Articulated:
         """sqrt(lambda) log(R(theta_j) R(theta0_j)^T) and its derivative in omega_j, ~ sqrt(lambda) O_j^T Rp^T."""
         Jo = len(self.joints)
         s = np.sqrt(lam)
-        r = s * Rotation.from_matrix(rodrigues(pose[self.joints]) @ np.swapaxes(rodrigues(pose0[self.joints]), -1, -2)).as_rotvec()
+        r = (
+            s
+            * Rotation.from_matrix(
+                rodrigues(pose[self.joints]) @ np.swapaxes(rodrigues(pose0[self.joints]), -1, -2)
+            ).as_rotvec()
+        )
         D = np.swapaxes(self._parent_rotations(H, T) @ self.m.rest_rotations[self.joints], -1, -2)  # (Rp O_j)^T
         rows = np.zeros((3 * Jo, 6 + 3 * Jo))
         for n in range(Jo):
@@ -386,7 +393,9 @@ def align_to_scan(
     }
     occupancy = scan_occupancy(scan)
     surface_inside, fig_s = project_inside(surface, scan, s.inside_margin, s.max_projection, occupancy)
-    if body.vertices is previous.vertices or (body.vertices.shape == previous.vertices.shape and np.array_equal(body.vertices, previous.vertices)):
+    if body.vertices is previous.vertices or (
+        body.vertices.shape == previous.vertices.shape and np.array_equal(body.vertices, previous.vertices)
+    ):
         fig_b = fig_s  # the first garment: the character dressed up to layer 0 is the body
     else:
         _, fig_b = project_inside(body.posed(model, betas, pose, T), scan, s.inside_margin, s.max_projection, occupancy)
@@ -409,7 +418,14 @@ def align_to_scan(
             f"(the same person: <= {s.person_p90_mm:.0f} mm). Scan the same person, or fit a new body for this one"
         )
     body_vertices, _ = model.posed(betas, pose, T)
-    return Alignment(pose=pose, transform=T, surface=surface, surface_inside=surface_inside, body_vertices=body_vertices, figures=figures)
+    return Alignment(
+        pose=pose,
+        transform=T,
+        surface=surface,
+        surface_inside=surface_inside,
+        body_vertices=body_vertices,
+        figures=figures,
+    )
 
 
 def outside_mask(points: np.ndarray, scan: Surface, occupancy) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -439,7 +455,9 @@ def scan_occupancy(scan: Surface):
     return scene
 
 
-def project_inside(vertices: np.ndarray, scan: Surface, margin: float, max_move: float, occupancy=None) -> tuple[np.ndarray, dict]:
+def project_inside(
+    vertices: np.ndarray, scan: Surface, margin: float, max_move: float, occupancy=None
+) -> tuple[np.ndarray, dict]:
     """Enforce Eq. 6 on a vertex set: each vertex outside the scan moves to ``margin`` inside along n.
 
     Args:

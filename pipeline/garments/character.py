@@ -63,7 +63,10 @@ class SkinnedSurface:
 
     def posed(self, model: BodyModel, betas: np.ndarray, pose: np.ndarray, transform: np.ndarray) -> np.ndarray:
         """(N, 3) vertices re-posed to placement (pose, transform) (see the module docstring)."""
-        S = relative_skinning(joint_world_transforms(model, betas, pose, transform), joint_world_transforms(model, betas, self.pose, self.transform))
+        S = relative_skinning(
+            joint_world_transforms(model, betas, pose, transform),
+            joint_world_transforms(model, betas, self.pose, self.transform),
+        )
         return skin_vertices(self.vertices, self.skin_indices, self.skin_weights, S)
 
     def arrays(self, prefix: str = "") -> dict[str, np.ndarray]:
@@ -159,7 +162,11 @@ class DressedCharacter:
 
     def save(self, path: str | Path) -> None:
         """One npz: the body arrays, then ``layer_I_<attribute>`` for each layer I (1-based)."""
-        arrays = {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self) if f.name not in ("layers", "layered_vertices")}
+        arrays = {
+            f.name: np.asarray(getattr(self, f.name))
+            for f in dataclasses.fields(self)
+            if f.name not in ("layers", "layered_vertices")
+        }
         arrays["n_layers"] = np.asarray(len(self.layers))
         for i, (layer, lv) in enumerate(zip(self.layers, self.layered_vertices), start=1):
             for f in dataclasses.fields(layer):

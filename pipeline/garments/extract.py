@@ -122,7 +122,9 @@ def check_scan_vertices(vertices: np.ndarray, max_share: float = 0.001) -> None:
 
 def body_surface(body: RiggedBody) -> SkinnedSurface:
     """The rigged naked scan as a :class:`SkinnedSurface` (captured at its fitted placement)."""
-    return SkinnedSurface(body.vertices, body.faces, body.colors, body.skin_indices, body.skin_weights, body.pose, body.global_transform)
+    return SkinnedSurface(
+        body.vertices, body.faces, body.colors, body.skin_indices, body.skin_weights, body.pose, body.global_transform
+    )
 
 
 def extract_garment(
@@ -156,7 +158,9 @@ def extract_garment(
     V = np.asarray(scan.vertices, dtype=np.float64)
     F = np.asarray(scan.faces, dtype=np.int64)
     if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
-        raise ValueError(f"the scan must be a triangle mesh: vertices (N, 3) and faces (F, 3), got {V.shape} and {F.shape}")
+        raise ValueError(
+            f"the scan must be a triangle mesh: vertices (N, 3) and faces (F, 3), got {V.shape} and {F.shape}"
+        )
     check_scan_vertices(V)
     betas = body.betas
     warnings: list[str] = []
@@ -178,7 +182,9 @@ def extract_garment(
     data_mask = tpl[near_prev] == OUT
     check_mask = np.isin(np.asarray(model.part_names)[model.part_labels[near_prev]], UNCOVERED_PARTS)
     scan_surface = Surface(V, F)
-    alignment = align_to_scan(model, betas, previous, body_surface(body), scan_surface, data_mask, s.align, check_mask=check_mask)
+    alignment = align_to_scan(
+        model, betas, previous, body_surface(body), scan_surface, data_mask, s.align, check_mask=check_mask
+    )
     t_align = time.perf_counter() - t
     # 2-3. Template transfer and the automatic refinement.
     report(0.5, f"cutting the {gs.name} out: template, offset from the layer below, colour edges, graph cut")
@@ -187,27 +193,37 @@ def extract_garment(
     templates = {name: template(model, name)[nearest] for name in GARMENT_TYPES}
     prev_posed = Surface(alignment.surface, previous.faces)
     _, near_c = scipy.spatial.cKDTree(alignment.surface).query(V, workers=2)
-    seg = segment_garment(V, F, scan.colors, templates[gs.name], prev_posed, previous.colors[near_c], gs.name, templates, s.segment)
+    seg = segment_garment(
+        V, F, scan.colors, templates[gs.name], prev_posed, previous.colors[near_c], gs.name, templates, s.segment
+    )
     t_segment = time.perf_counter() - t
     # 4. Skin weights for scan k, the garment at rest, its free part.
     report(0.8, f"skin weights and the {gs.name} at rest")
     t = time.perf_counter()
     W, _ = transfer_weights(V, F, alignment.body_vertices, model.faces, _dense_weights(model))
     sidx, sw = sparse_influences(W)
-    scan_skinned = SkinnedSurface(V, F.astype(np.int32), np.asarray(scan.colors, dtype=np.uint8), sidx, sw, alignment.pose, alignment.transform)
+    scan_skinned = SkinnedSurface(
+        V, F.astype(np.int32), np.asarray(scan.colors, dtype=np.uint8), sidx, sw, alignment.pose, alignment.transform
+    )
     layer = layer_from_cut(model, body, scan_skinned, seg.garment, gs.name, index, seg.confidence)
     t_rest = time.perf_counter() - t
     # Flags.
     conf = seg.confidence
     best = max(seg.type_scores, key=seg.type_scores.get)
     if conf < s.min_confidence:
-        hint = f"; it looks more like a {best} ({seg.type_scores[best]:.2f})" if best != gs.name and seg.type_scores[best] > conf else ""
+        hint = (
+            f"; it looks more like a {best} ({seg.type_scores[best]:.2f})"
+            if best != gs.name and seg.type_scores[best] > conf
+            else ""
+        )
         warnings.append(
             f"low confidence {conf:.2f} that this is a {gs.name}: where the scan shows a new garment does not match the {gs.name} "
             f"template{hint}. Check the garment type, or review the segmentation"
         )
     if gs.openings is not None and len(seg.hems) != gs.openings:
-        warnings.append(f"the {gs.name} has {len(seg.hems)} hem curve(s) on this scan where {gs.openings} were expected: review the segmentation")
+        warnings.append(
+            f"the {gs.name} has {len(seg.hems)} hem curve(s) on this scan where {gs.openings} were expected: review the segmentation"
+        )
     if not seg.figures["hems_simple"]:
         warnings.append("a hem curve touches itself or another: review the segmentation")
     figures = {
@@ -215,16 +231,36 @@ def extract_garment(
         "seconds": round(time.perf_counter() - t0, 3), "cpu_seconds": round(time.process_time() - c0, 3), "garment_vertices": int(len(layer.vertices)), "garment_faces": int(len(layer.faces)),
         "free_vertices": int(layer.free.sum()), "best_type": best,
     }  # fmt: skip
-    return Extraction(layer, seg, alignment, scan_skinned, np.flatnonzero(seg.face_labels), np.flatnonzero(seg.labels), warnings, figures)
+    return Extraction(
+        layer,
+        seg,
+        alignment,
+        scan_skinned,
+        np.flatnonzero(seg.face_labels),
+        np.flatnonzero(seg.labels),
+        warnings,
+        figures,
+    )
 
 
-def layer_from_cut(model: BodyModel, body: RiggedBody, scan: SkinnedSurface, cut: GarmentCut, garment: str, index: int, confidence: float, version: int = 1) -> GarmentLayer:
+def layer_from_cut(
+    model: BodyModel,
+    body: RiggedBody,
+    scan: SkinnedSurface,
+    cut: GarmentCut,
+    garment: str,
+    index: int,
+    confidence: float,
+    version: int = 1,
+) -> GarmentLayer:
     """The GarmentLayer of a cut on a skinned scan: colours interpolated along the cut edges, skin
     weights of the nearer scan vertex, re-posed to the rest placement, free part split off."""
     gs = spec(garment)
     near = cut.nearest_source()
     colors = np.clip(np.round(cut.interpolate(scan.colors)), 0, 255).astype(np.uint8)
-    garment_scan = SkinnedSurface(cut.vertices, cut.faces, colors, scan.skin_indices[near], scan.skin_weights[near], scan.pose, scan.transform)
+    garment_scan = SkinnedSurface(
+        cut.vertices, cut.faces, colors, scan.skin_indices[near], scan.skin_weights[near], scan.pose, scan.transform
+    )
     rest = garment_scan.posed(model, body.betas, body.pose, body.global_transform)
     if gs.free_part:
         rest_model, rest_joints = model.posed(body.betas, body.pose, body.global_transform)

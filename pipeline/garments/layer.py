@@ -112,7 +112,12 @@ class GuardedSurface(Surface):
         a, b, c = t[..., 0, :], t[..., 1, :], t[..., 2, :]
         la, lb, lc = (np.linalg.norm(x, axis=-1) for x in (a, b, c))
         num = np.einsum("nki,nki->nk", a, np.cross(b, c))
-        den = la * lb * lc + np.einsum("nki,nki->nk", a, b) * lc + np.einsum("nki,nki->nk", a, c) * lb + np.einsum("nki,nki->nk", b, c) * la
+        den = (
+            la * lb * lc
+            + np.einsum("nki,nki->nk", a, b) * lc
+            + np.einsum("nki,nki->nk", a, c) * lb
+            + np.einsum("nki,nki->nk", b, c) * la
+        )
         return (2.0 * np.arctan2(num, den)).sum(1) / (4.0 * np.pi)  # solid angles (Van Oosterom and Strackee)
 
     def hits(self, origins: np.ndarray, directions: np.ndarray, reach: float) -> list[np.ndarray]:
@@ -129,7 +134,13 @@ class GuardedSurface(Surface):
         return out
 
 
-def split_free(model: BodyModel, rest_vertices: np.ndarray, body_model_vertices: np.ndarray, body_joints: np.ndarray, margin: float = 0.02) -> np.ndarray:
+def split_free(
+    model: BodyModel,
+    rest_vertices: np.ndarray,
+    body_model_vertices: np.ndarray,
+    body_joints: np.ndarray,
+    margin: float = 0.02,
+) -> np.ndarray:
     """(N,) bool, the free lower part of a skirt, dress or coat in the rest placement.
 
     Args:
@@ -163,7 +174,11 @@ def _penetration_figures(clearances: list, thickness: float) -> dict:
         short |= ok & (np.nan_to_num(c.distance, nan=1.0) < thickness - 1e-4)
         if ok.any():
             worst = min(worst, float(np.nanmin(c.distance)))
-    return {"inside": int(inside.sum()), "short_of_thickness": int(short.sum()), "min_clearance_mm": None if not np.isfinite(worst) else round(worst * 1000, 3)}
+    return {
+        "inside": int(inside.sum()),
+        "short_of_thickness": int(short.sum()),
+        "min_clearance_mm": None if not np.isfinite(worst) else round(worst * 1000, 3),
+    }
 
 
 def _inside(vertices: np.ndarray, inner: list[Surface]) -> np.ndarray:
@@ -175,7 +190,13 @@ def _inside(vertices: np.ndarray, inner: list[Surface]) -> np.ndarray:
     return inside
 
 
-def _escape(vertices: np.ndarray, outward: np.ndarray, inner: list[GuardedSurface], thickness: float, candidates: np.ndarray | None = None) -> np.ndarray:
+def _escape(
+    vertices: np.ndarray,
+    outward: np.ndarray,
+    inner: list[GuardedSurface],
+    thickness: float,
+    candidates: np.ndarray | None = None,
+) -> np.ndarray:
     """Vertices still inside after Eq. 7 and the relaxation, moved out through everything in front of them.
 
     Where a lower layer is crumpled (an armpit, where Eq. 7 pushed it out through a bridge the
@@ -240,7 +261,9 @@ def _relax(vertices: np.ndarray, faces: np.ndarray, inner: list[Surface], thickn
         return v
     F = np.asarray(faces, dtype=np.int64)
     e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
-    A = scipy.sparse.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(len(v), len(v))).tocsr()
+    A = scipy.sparse.coo_matrix(
+        (np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(len(v), len(v))
+    ).tocsr()
     A.data[:] = 1.0  # one per neighbour, however many faces share the edge
     deg = np.asarray(A.sum(1)).ravel()
 

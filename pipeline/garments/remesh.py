@@ -96,7 +96,13 @@ def quads_from_pairs(faces: np.ndarray) -> np.ndarray:
     return np.array(out, dtype=np.int32).reshape(-1, 4)
 
 
-def paint_mesh(scan_vertices: np.ndarray, scan_faces: np.ndarray, labels: np.ndarray, target_vertices: int = 8000, seed_deterministic: bool = True) -> PaintMesh:
+def paint_mesh(
+    scan_vertices: np.ndarray,
+    scan_faces: np.ndarray,
+    labels: np.ndarray,
+    target_vertices: int = 8000,
+    seed_deterministic: bool = True,
+) -> PaintMesh:
     """Quad remesh of the scan with the segmentation's labels.
 
     Args:
@@ -110,7 +116,9 @@ def paint_mesh(scan_vertices: np.ndarray, scan_faces: np.ndarray, labels: np.nda
     V = np.ascontiguousarray(scan_vertices, dtype=np.float32)
     F = np.ascontiguousarray(scan_faces, dtype=np.int32)
     with _quiet_stdout():
-        pv, pf = pyinstantmeshes.remesh(V, F, target_vertex_count=int(target_vertices), deterministic=seed_deterministic)
+        pv, pf = pyinstantmeshes.remesh(
+            V, F, target_vertex_count=int(target_vertices), deterministic=seed_deterministic
+        )
     pv, pf = np.asarray(pv, dtype=np.float64), np.asarray(pf, dtype=np.int32)
     if len(pv) == 0 or len(pf) == 0:
         raise ValueError("the quad remesher returned an empty mesh")
@@ -128,7 +136,9 @@ def labels_from_paint(paint: PaintMesh, painted: np.ndarray, scan_vertices: np.n
     """
     painted = np.asarray(painted)
     if painted.shape != (len(paint.vertices),):
-        raise ValueError(f"painted labels must be one per paint-mesh vertex, ({len(paint.vertices)},); got {painted.shape}")
+        raise ValueError(
+            f"painted labels must be one per paint-mesh vertex, ({len(paint.vertices)},); got {painted.shape}"
+        )
     scene = o3d.t.geometry.RaycastingScene()
     mesh = o3d.t.geometry.TriangleMesh()
     mesh.vertex.positions = o3d.core.Tensor(paint.vertices.astype(np.float32))
@@ -156,7 +166,9 @@ def _vertex_components(n: int, faces: np.ndarray, mask: np.ndarray) -> tuple[int
     return len(used), np.where(mask, relabel[np.maximum(comp, 0)], -1)
 
 
-def correction_outcome(faces: np.ndarray, base: np.ndarray, painted: np.ndarray, result: np.ndarray, min_piece_m2: float) -> dict:
+def correction_outcome(
+    faces: np.ndarray, base: np.ndarray, painted: np.ndarray, result: np.ndarray, min_piece_m2: float
+) -> dict:
     """What a re-extraction kept of a reviewer's painting, and why it changed the rest, on the paint mesh.
 
     The re-extraction (:func:`pipeline.garments.segment.cut_garment`) keeps the painting but drops
@@ -173,10 +185,19 @@ def correction_outcome(faces: np.ndarray, base: np.ndarray, painted: np.ndarray,
     """
     base, painted, result = (np.asarray(x).astype(bool) for x in (base, painted, result))
     if not (base.shape == painted.shape == result.shape):
-        raise ValueError(f"base, painted and result must be one label per paint vertex; got {base.shape}, {painted.shape}, {result.shape}")
+        raise ValueError(
+            f"base, painted and result must be one label per paint vertex; got {base.shape}, {painted.shape}, {result.shape}"
+        )
     n = len(base)
     cm2 = f"{min_piece_m2 * 1e4:.0f} cm²"
-    out: dict = {"added": 0, "added_kept": 0, "removed": 0, "removed_kept": 0, "reverted": [], "min_piece_cm2": round(min_piece_m2 * 1e4, 1)}
+    out: dict = {
+        "added": 0,
+        "added_kept": 0,
+        "removed": 0,
+        "removed_kept": 0,
+        "reverted": [],
+        "min_piece_cm2": round(min_piece_m2 * 1e4, 1),
+    }
     for kind, change, want in (("addition", painted & ~base, True), ("removal", ~painted & base, False)):
         kept = change & (result == want)
         out["added" if want else "removed"] = int(change.sum())
@@ -192,11 +213,19 @@ def correction_outcome(faces: np.ndarray, base: np.ndarray, painted: np.ndarray,
                 continue
             apart = bool(np.any(piece[m] != main))
             if want:
-                reason = (f"a piece painted apart from the garment and smaller than {cm2} is taken for a slip of the brush: paint it larger or join it to the garment"
-                          if apart and not kept[m].any() else "the hem is smoothed: the cut follows the painted edge to within about one quad")
+                reason = (
+                    f"a piece painted apart from the garment and smaller than {cm2} is taken for a slip of the brush: paint it larger or join it to the garment"
+                    if apart and not kept[m].any()
+                    else "the hem is smoothed: the cut follows the painted edge to within about one quad"
+                )
             else:
-                reason = (f"a hole painted inside the garment and smaller than {cm2} is filled: paint a larger area, or out to the garment's edge"
-                          if apart and not kept[m].any() else "the hem is smoothed: the cut follows the painted edge to within about one quad")
-            out["reverted"].append({"kind": kind, "vertices": int(m.sum()), "kept": int(kept[m].sum()), "reason": reason})
+                reason = (
+                    f"a hole painted inside the garment and smaller than {cm2} is filled: paint a larger area, or out to the garment's edge"
+                    if apart and not kept[m].any()
+                    else "the hem is smoothed: the cut follows the painted edge to within about one quad"
+                )
+            out["reverted"].append(
+                {"kind": kind, "vertices": int(m.sum()), "kept": int(kept[m].sum()), "reason": reason}
+            )
     out["changed_unpainted"] = int(((painted == base) & (result != painted)).sum())
     return out

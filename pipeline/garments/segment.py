@@ -402,7 +402,9 @@ def _softplus(x: np.ndarray) -> np.ndarray:
     return np.logaddexp(0.0, x)
 
 
-def graph_cut(cost_fg: np.ndarray, cost_bg: np.ndarray, edges: np.ndarray, weights: np.ndarray, scale: float = 100.0) -> np.ndarray:
+def graph_cut(
+    cost_fg: np.ndarray, cost_bg: np.ndarray, edges: np.ndarray, weights: np.ndarray, scale: float = 100.0
+) -> np.ndarray:
     """Minimum of sum_i U_i(l_i) + sum_{edges cut} w_ij over binary labels, by an s-t minimum cut.
 
     Args:
@@ -436,7 +438,11 @@ def graph_cut(cost_fg: np.ndarray, cost_bg: np.ndarray, edges: np.ndarray, weigh
 
 
 def offset_drift(
-    offset: np.ndarray, measured: np.ndarray, vertices: np.ndarray, edges: np.ndarray, settings: SegmentSettings = SegmentSettings()
+    offset: np.ndarray,
+    measured: np.ndarray,
+    vertices: np.ndarray,
+    edges: np.ndarray,
+    settings: SegmentSettings = SegmentSettings(),
 ) -> np.ndarray:
     """(N,) b, how far the re-scanned previous layer stands off its aligned copy, metres.
 
@@ -460,7 +466,9 @@ def offset_drift(
     use = np.asarray(measured, dtype=bool) & np.isfinite(o) & (np.abs(np.nan_to_num(o)) <= s.drift_outlier)
     if not use.any():
         return np.zeros(n)
-    A = scipy.sparse.coo_matrix((np.ones(2 * len(edges)), (np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])), shape=(n, n)).tocsr()
+    A = scipy.sparse.coo_matrix(
+        (np.ones(2 * len(edges)), (np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])), shape=(n, n)
+    ).tocsr()
     L = scipy.sparse.diags(np.asarray(A.sum(1)).ravel()) - A
     mean_edge = float(np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1).mean())
     mu = s.drift_smoothness * (mean_edge / s.drift_reach) ** 2
@@ -580,7 +588,10 @@ def segment_garment(
         "colour_evidence": bool(c_g is not None),
         "colour_noise": round(noise, 2),
         "cut_changed_vertices_vs_template": int((inside != (tv[:n0] == CORE)).sum()),
-        "offset_drift_mm": {"median": round(float(np.median(drift) * 1000), 2), "max_abs": round(float(np.abs(drift).max() * 1000), 2)},
+        "offset_drift_mm": {
+            "median": round(float(np.median(drift) * 1000), 2),
+            "max_abs": round(float(np.abs(drift).max() * 1000), 2),
+        },
     }
     return Segmentation(
         labels=inside, face_labels=face_labels, garment=cut, hems=hems, offset=o[:n0], drift=drift[:n0], logodds=L[:n0],
@@ -588,7 +599,9 @@ def segment_garment(
     )  # fmt: skip
 
 
-def cut_garment(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, settings: SegmentSettings = SegmentSettings()) -> Segmentation:
+def cut_garment(
+    vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, settings: SegmentSettings = SegmentSettings()
+) -> Segmentation:
     """The garment from given per-vertex labels (a reviewer's painting): the same clean-up, level-set
     cut and hems as the automatic path, without the opening and closing (the painting is kept as painted).
 
@@ -599,7 +612,11 @@ def cut_garment(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, set
     """
     # A piece painted apart from the rest is kept when it is at least a hole's size: the reviewer
     # meant it (smaller ones are slips of the brush, as holes that small are filled).
-    s = dataclasses.replace(settings, morphology=0, min_island_area=settings.min_hole_area if settings.min_island_area is None else settings.min_island_area)
+    s = dataclasses.replace(
+        settings,
+        morphology=0,
+        min_island_area=settings.min_hole_area if settings.min_island_area is None else settings.min_island_area,
+    )
     V0, F0 = np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
     n0, f0 = len(V0), len(F0)
     V, F = cap_holes(V0, F0, s.max_hole_perimeter)
@@ -646,7 +663,9 @@ def _cut(V, F, E, n0, f0, src, fg, area, s):
         c = outside_of[i]
         hole[i] = comp_area[list(c)].sum() < s.max_hole_area if c else lengths[i] < s.max_hole_perimeter
     openings = np.flatnonzero(~hole)
-    lobe, gaps = lobe_loops([cut.vertices[loops[i]] for i in openings], [outside_of[i] for i in openings], s.lobe_gap, s.max_lobe_length)
+    lobe, gaps = lobe_loops(
+        [cut.vertices[loops[i]] for i in openings], [outside_of[i] for i in openings], s.lobe_gap, s.max_lobe_length
+    )
     hole[openings[lobe]] = True
     lobes = [(round(lengths[i], 3), round(float(gaps[n]) * 1000, 1)) for n, i in enumerate(openings) if lobe[n]]
     holes = [cap_loop(cut.vertices, loops[i]) for i in np.flatnonzero(hole)]
@@ -660,7 +679,9 @@ def _cut(V, F, E, n0, f0, src, fg, area, s):
     fig |= {
         "garment_area_m2": round(float(face_areas(cut.vertices, cut.faces).sum()), 4),
         "hems": len(hems),
-        "hem_lengths_m": [round(float(np.linalg.norm(cut.vertices[h] - cut.vertices[np.roll(h, -1)], axis=1).sum()), 3) for h in hems],
+        "hem_lengths_m": [
+            round(float(np.linalg.norm(cut.vertices[h] - cut.vertices[np.roll(h, -1)], axis=1).sum()), 3) for h in hems
+        ],
         "hems_simple": simple_loops(hems),
         "scan_holes_capped": int(len(hem_loops(F[:f0])) - len(hem_loops(F))),
     }
@@ -668,7 +689,9 @@ def _cut(V, F, E, n0, f0, src, fg, area, s):
     return inside[:n0], f[F[:f0]].mean(1) > 0.5, cut, hems, fig
 
 
-def lobe_loops(loops: list[np.ndarray], outside: list[set], gap: float, max_length: float) -> tuple[np.ndarray, np.ndarray]:
+def lobe_loops(
+    loops: list[np.ndarray], outside: list[set], gap: float, max_length: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Which boundary loops are lobes of a longer opening, not openings of their own.
 
     Loop i is a lobe when it is shorter than ``max_length`` and than some loop j that borders one
@@ -710,7 +733,9 @@ def _unpinch(faces: np.ndarray, n: int, rounds: int = 30) -> tuple[np.ndarray, i
         if len(b) == 0:
             break
         out, inn = np.bincount(b[:, 0], minlength=n), np.bincount(b[:, 1], minlength=n)
-        pinch = np.flatnonzero((out > 1) | (inn > 1) | (out != inn))  # several loops through it, or faces turned against each other
+        pinch = np.flatnonzero(
+            (out > 1) | (inn > 1) | (out != inn)
+        )  # several loops through it, or faces turned against each other
         if len(pinch) == 0:
             break
         removed += len(pinch)
@@ -724,10 +749,14 @@ def _unpinch(faces: np.ndarray, n: int, rounds: int = 30) -> tuple[np.ndarray, i
     return faces, removed
 
 
-def _clean(V: np.ndarray, E: np.ndarray, fg: np.ndarray, area: np.ndarray, s: SegmentSettings) -> tuple[np.ndarray, dict]:
+def _clean(
+    V: np.ndarray, E: np.ndarray, fg: np.ndarray, area: np.ndarray, s: SegmentSettings
+) -> tuple[np.ndarray, dict]:
     """0/1 labels -> the smoothed indicator f whose level set 1/2 cuts the garment out (see the module docstring)."""
     n = len(V)
-    A = scipy.sparse.coo_matrix((np.ones(2 * len(E)), (np.r_[E[:, 0], E[:, 1]], np.r_[E[:, 1], E[:, 0]])), shape=(n, n)).tocsr()
+    A = scipy.sparse.coo_matrix(
+        (np.ones(2 * len(E)), (np.r_[E[:, 0], E[:, 1]], np.r_[E[:, 1], E[:, 0]])), shape=(n, n)
+    ).tocsr()
     deg = np.maximum(np.asarray(A.sum(1)).ravel(), 1)
 
     def erode(x):
@@ -763,4 +792,9 @@ def _clean(V: np.ndarray, E: np.ndarray, fg: np.ndarray, area: np.ndarray, s: Se
     for _ in range(s.hem_smoothing):
         f = 0.5 * f + 0.5 * (A @ f) / deg
     f = np.where(np.abs(f - 0.5) < 1e-6, 0.5 + 1e-6, f)  # the level set passes through no vertex
-    return f, {"dropped_island_area_m2": round(dropped, 5), "filled_hole_area_m2": round(filled, 5), "islands_kept": islands, "kept_island_area_m2": round(island_area, 5)}
+    return f, {
+        "dropped_island_area_m2": round(dropped, 5),
+        "filled_hole_area_m2": round(filled, 5),
+        "islands_kept": islands,
+        "kept_island_area_m2": round(island_area, 5),
+    }

@@ -9,7 +9,17 @@ Public surface::
     motion = retarget(clip, BodyModel.load())   # Motion: (F, J, 3) body-model poses + root path
 """
 
-from pipeline.mocap.bvh import BVHError, Clip, ClipFrame, ClipKinematics, detect_frame, forward_kinematics, format_bvh, parse_bvh, read_bvh
+from pipeline.mocap.bvh import (
+    BVHError,
+    Clip,
+    ClipFrame,
+    ClipKinematics,
+    detect_frame,
+    forward_kinematics,
+    format_bvh,
+    parse_bvh,
+    read_bvh,
+)
 from pipeline.mocap.retarget import JointMapping, Motion, RetargetError, load_mapping_file, map_joints, retarget
 from pipeline.mocap.structure import NotHumanoid, StructureMatch, match_structure
 

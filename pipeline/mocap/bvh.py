@@ -295,7 +295,11 @@ def parse_bvh(text: str, source: str = "<string>") -> Clip:
 
     def parse_joint(parent: int, keyword_line: int, depth: int = 1) -> None:
         if depth > MAX_DEPTH:
-            raise BVHError(f"joints nested more than {MAX_DEPTH} deep (a skeleton's chains are a few dozen at most)", keyword_line, source)
+            raise BVHError(
+                f"joints nested more than {MAX_DEPTH} deep (a skeleton's chains are a few dozen at most)",
+                keyword_line,
+                source,
+            )
         name = hier.rest_of_line(keyword_line)
         if not name:
             raise BVHError("joint without a name", keyword_line, source)
@@ -334,10 +338,22 @@ def parse_bvh(text: str, source: str = "<string>") -> Clip:
                 for _ in range(n):
                     nxt = hier.peek()
                     if nxt is None or nxt[0].lower() not in _CHANNELS:
-                        if nxt is not None and nxt[0].upper() in ("JOINT", "END", "}", "{", "OFFSET", "CHANNELS", "ROOT"):
-                            raise BVHError(f"CHANNELS {context} says {n} but lists {len(chans)} channel names", nline, source)
+                        if nxt is not None and nxt[0].upper() in (
+                            "JOINT",
+                            "END",
+                            "}",
+                            "{",
+                            "OFFSET",
+                            "CHANNELS",
+                            "ROOT",
+                        ):
+                            raise BVHError(
+                                f"CHANNELS {context} says {n} but lists {len(chans)} channel names", nline, source
+                            )
                         if nxt is None:
-                            raise BVHError(f"file truncated: CHANNELS {context} says {n} but lists {len(chans)}", nline, source)
+                            raise BVHError(
+                                f"file truncated: CHANNELS {context} says {n} but lists {len(chans)}", nline, source
+                            )
                         known = ", ".join(_CHANNELS.values())
                         raise BVHError(f"unknown channel {nxt[0]!r} {context} (known: {known})", nxt[1], source)
                     chans.append(_CHANNELS[hier.next("", "")[0].lower()])
@@ -368,7 +384,11 @@ def parse_bvh(text: str, source: str = "<string>") -> Clip:
             elif key == "ROOT":
                 raise BVHError(f"ROOT inside joint {name!r} (missing '}}' before it?)", line, source)
             else:
-                raise BVHError(f"unexpected {tok[:40]!r} {context} (expected OFFSET, CHANNELS, JOINT, End Site or '}}')", line, source)
+                raise BVHError(
+                    f"unexpected {tok[:40]!r} {context} (expected OFFSET, CHANNELS, JOINT, End Site or '}}')",
+                    line,
+                    source,
+                )
         if not has_offset:
             raise BVHError(f"joint {name!r} has no OFFSET", keyword_line, source)
 
@@ -382,7 +402,9 @@ def parse_bvh(text: str, source: str = "<string>") -> Clip:
             raise BVHError("a second ROOT: only one skeleton per file is supported", extra[1], source)
         raise BVHError(f"unexpected {extra[0][:40]!r} after the skeleton (expected MOTION)", extra[1], source)
     if motion_at is None:
-        raise BVHError(f"file truncated: no MOTION section after the hierarchy (file ends at line {len(lines)})", source=source)
+        raise BVHError(
+            f"file truncated: no MOTION section after the hierarchy (file ends at line {len(lines)})", source=source
+        )
 
     # ---- MOTION header ----
     k = motion_at + 1
@@ -405,12 +427,20 @@ def parse_bvh(text: str, source: str = "<string>") -> Clip:
         if m:
             frame_time = _number(m.group(1), k + 1, "Frame Time", source)
             if not MIN_FRAME_TIME <= frame_time <= MAX_FRAME_TIME:
-                raise BVHError(f"Frame Time must be between {MIN_FRAME_TIME:g} and {MAX_FRAME_TIME:g} seconds, got {frame_time:g}", k + 1, source)
+                raise BVHError(
+                    f"Frame Time must be between {MIN_FRAME_TIME:g} and {MAX_FRAME_TIME:g} seconds, got {frame_time:g}",
+                    k + 1,
+                    source,
+                )
             k += 1
             continue
         break
     if frame_time is None:
-        raise BVHError("no 'Frame Time:' line after MOTION" + (" (file truncated)" if k >= len(lines) else ""), k + 1 if k < len(lines) else len(lines), source)
+        raise BVHError(
+            "no 'Frame Time:' line after MOTION" + (" (file truncated)" if k >= len(lines) else ""),
+            k + 1 if k < len(lines) else len(lines),
+            source,
+        )
     if declared is None:
         warnings.append("no 'Frames:' line after MOTION; using the rows present")
 
@@ -429,9 +459,15 @@ def parse_bvh(text: str, source: str = "<string>") -> Clip:
     junk = rows[last_numeric + 1 :]
     rows = rows[: last_numeric + 1]
     if junk:
-        warnings.append(f"ignored {len(junk)} trailing non-numeric line(s) from line {junk[0][0]} ({junk[0][1].strip()[:30]!r})")
+        warnings.append(
+            f"ignored {len(junk)} trailing non-numeric line(s) from line {junk[0][0]} ({junk[0][1].strip()[:30]!r})"
+        )
     if not rows:
-        raise BVHError("no frames of motion data after the MOTION header (file truncated?)", k + 1 if k < len(lines) else len(lines), source)
+        raise BVHError(
+            "no frames of motion data after the MOTION header (file truncated?)",
+            k + 1 if k < len(lines) else len(lines),
+            source,
+        )
     split = [s.split() for _, s in rows]
     counts = np.array([len(t) for t in split])
     names_t = tuple(names)
@@ -444,7 +480,9 @@ def parse_bvh(text: str, source: str = "<string>") -> Clip:
         total = int(counts.sum())
         if declared and total == declared * C and declared < len(rows):
             n_frames = declared
-            warnings.append(f"frame rows are wrapped: {len(rows)} lines hold the {declared} frames of {C} values the header declares")
+            warnings.append(
+                f"frame rows are wrapped: {len(rows)} lines hold the {declared} frames of {C} values the header declares"
+            )
         elif np.all(counts == counts[0]):
             raise BVHError(
                 f"every frame has {counts[0]} values but the hierarchy declares {C} channels over {len(names)} joints "
@@ -455,8 +493,12 @@ def parse_bvh(text: str, source: str = "<string>") -> Clip:
         else:
             b = int(bad[0])
             if b == len(rows) - 1 and counts[b] < C:
-                raise BVHError(f"file truncated: the last frame ({b + 1}) has {counts[b]} of {C} values", rows[b][0], source)
-            raise BVHError(f"frame {b + 1} has {counts[b]} values; the hierarchy declares {C} channels", rows[b][0], source)
+                raise BVHError(
+                    f"file truncated: the last frame ({b + 1}) has {counts[b]} of {C} values", rows[b][0], source
+                )
+            raise BVHError(
+                f"frame {b + 1} has {counts[b]} values; the hierarchy declares {C} channels", rows[b][0], source
+            )
     flat = [t for ts in split for t in ts]
     try:
         frames = np.array(flat, dtype=np.float64).reshape(n_frames, C)
@@ -466,7 +508,9 @@ def parse_bvh(text: str, source: str = "<string>") -> Clip:
                 float(t)
             except ValueError:
                 where = _channel_name(channels, names_t, i % C)
-                raise BVHError(f"frame {i // C + 1}: {t[:30]!r} is not a number (channel {where})", int(token_line[i]), source) from None
+                raise BVHError(
+                    f"frame {i // C + 1}: {t[:30]!r} is not a number (channel {where})", int(token_line[i]), source
+                ) from None
         raise
     finite = np.isfinite(frames)
     if not finite.all():
@@ -519,7 +563,9 @@ def format_bvh(clip: Clip, precision: int = 9) -> str:
         order.append(j)
         stack.extend(reversed(clip.children[j]))
     if order != list(range(clip.n_joints)):
-        raise ValueError("format_bvh needs the joints in depth-first order (children listed right after their parent's subtree starts)")
+        raise ValueError(
+            "format_bvh needs the joints in depth-first order (children listed right after their parent's subtree starts)"
+        )
     ends: dict[int, list[np.ndarray]] = {}
     for p, o in zip(clip.end_parents, clip.end_offsets):
         ends.setdefault(int(p), []).append(o)
@@ -703,7 +749,9 @@ def detect_frame(clip: Clip, units: str | float = "auto", up: str = "auto", fron
         up_pts = np.vstack([clip.rest_positions[upper], clip.rest_end_positions[np.isin(clip.end_parents, upper)]])
         v = up_pts.mean(0) - leg_pts.mean(0)
         up_v, ang = _snap(v, list(_AXES.values()))
-        basis.append(f"up {_axis_name(up_v)}: the rest skeleton's upper body ({clip.names[upper[0]]}...) lies that way from its legs")
+        basis.append(
+            f"up {_axis_name(up_v)}: the rest skeleton's upper body ({clip.names[upper[0]]}...) lies that way from its legs"
+        )
         if ang > 30:
             warns.append(f"up axis unclear: the upper body lies {ang:.0f} degrees from {_axis_name(up_v)}")
     else:
@@ -776,7 +824,9 @@ def detect_frame(clip: Clip, units: str | float = "auto", up: str = "auto", fron
             front_v, _ = _snap(toes, perp)
             basis.append(f"front {_axis_name(front_v)}: the toes point that way in the rest pose")
             if lateral is not None and np.dot(np.cross(up_v, front_v), lateral) < 0:
-                warns.append("the joints named left lie on the subject's right as seen from the toes: the skeleton may be mirrored")
+                warns.append(
+                    "the joints named left lie on the subject's right as seen from the toes: the skeleton may be mirrored"
+                )
         elif lateral is not None:
             left_v, _ = _snap(lateral, perp)
             front_v = np.cross(left_v, up_v)

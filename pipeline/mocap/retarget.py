@@ -94,7 +94,13 @@ REQUIRED = (
     ("right calf", ("calf_r",)),
 )
 # Main-chain child of target joints with several children (others: their only child).
-_PRIMARY_CHILD = {"Root": "pelvis", "pelvis": "spine_01", "spine_03": "neck_01", "hand_l": "middle_01_l", "hand_r": "middle_01_r"}
+_PRIMARY_CHILD = {
+    "Root": "pelvis",
+    "pelvis": "spine_01",
+    "spine_03": "neck_01",
+    "hand_l": "middle_01_l",
+    "hand_r": "middle_01_r",
+}
 
 
 class RetargetError(ValueError):
@@ -133,48 +139,148 @@ def _fingers(pattern: str, first: int, last_unused: int | None) -> dict[str, str
 
 # None = a known name of the convention that drives nothing (helper joints, end bones).
 TABLES: dict[str, dict[str, str | None]] = {
-    "Mixamo": _sided({
-        "Hips": "pelvis", "Spine": "spine_01", "Spine1": "spine_02", "Spine2": "spine_03",
-        "Neck": "neck_01", "Head": "head", "HeadTop_End": None,
-        "{S}Shoulder": SHOULDER, "{S}Arm": "upperarm_{s}", "{S}ForeArm": "lowerarm_{s}", "{S}Hand": "hand_{s}",
-        "{S}UpLeg": "thigh_{s}", "{S}Leg": "calf_{s}", "{S}Foot": "foot_{s}", "{S}ToeBase": "ball_{s}", "{S}Toe_End": None,
-        **_fingers("{S}Hand{F}{n}", 1, 4),
-    }),  # fmt: skip
-    "CMU": _sided({
-        "Hips": "pelvis", "LowerBack": "spine_01", "Spine": "spine_02", "Spine1": "spine_03",
-        "Neck": None, "Neck1": "neck_01", "Head": "head",
-        "{S}Shoulder": SHOULDER, "{S}Arm": "upperarm_{s}", "{S}ForeArm": "lowerarm_{s}", "{S}Hand": "hand_{s}",
-        "{S}FingerBase": None, "{s}Fingers": None, "{s}Thumb": None, "{S}HandIndex1": None,
-        "{s}HipJoint": None, "{S}UpLeg": "thigh_{s}", "{S}Leg": "calf_{s}", "{S}Foot": "foot_{s}", "{S}ToeBase": "ball_{s}",
-    }),  # fmt: skip
-    "GAMES-105": _sided({
-        "RootJoint": "pelvis", "pelvis_lowerback": "spine_01", "lowerback_torso": "spine_03", "torso_head": "neck_01",
-        "{s}Torso_Clavicle": "clavicle_{s}", "{s}Shoulder": SHOULDER, "{s}Elbow": "lowerarm_{s}", "{s}Wrist": "hand_{s}",
-        "{s}Hip": "thigh_{s}", "{s}Knee": "calf_{s}", "{s}Ankle": "foot_{s}", "{s}ToeJoint": "ball_{s}",
-    }),  # fmt: skip
-    "game engine (Unreal)": _sided({
-        "root": None, "pelvis": "pelvis", "spine_01": "spine_01", "spine_02": "spine_02", "spine_03": "spine_03",
-        "spine_04": None, "spine_05": None, "neck_01": "neck_01", "neck_02": None, "head": "head",
-        "clavicle_{s}": "clavicle_{s}", "upperarm_{s}": "upperarm_{s}", "lowerarm_{s}": "lowerarm_{s}", "hand_{s}": "hand_{s}",
-        "thigh_{s}": "thigh_{s}", "calf_{s}": "calf_{s}", "foot_{s}": "foot_{s}", "ball_{s}": "ball_{s}",
-        "upperarm_twist_01_{s}": None, "lowerarm_twist_01_{s}": None, "thigh_twist_01_{s}": None, "calf_twist_01_{s}": None,
-        "ik_foot_root": None, "ik_hand_root": None, "ik_foot_{s}": None, "ik_hand_{s}": None,
-        **{f"{f}_0{n}_{{s}}": f"{f}_0{n}_{{s}}" for f in FINGERS for n in (1, 2, 3)},
-        **{f"{f}_metacarpal_{{s}}": None for f in FINGERS},
-    }),  # fmt: skip
-    "Biovision": _sided({
-        "Hips": "pelvis", "Hip": "pelvis", "Pelvis": "pelvis", "Abdomen": "spine_01", "Waist": "spine_01",
-        "Spine": "spine_01", "Chest": "spine_02", "Chest2": "spine_03", "Chest3": None, "Chest4": None,
-        "Neck": "neck_01", "Head": "head", "HeadEnd": None,
-        "{S}Collar": "clavicle_{s}", "{s}Collar": "clavicle_{s}", "{S}Clavicle": "clavicle_{s}",
-        "{S}Shoulder": SHOULDER, "{S}UpArm": "upperarm_{s}", "{S}UpperArm": "upperarm_{s}", "{s}Shldr": "upperarm_{s}",
-        "{S}LowArm": "lowerarm_{s}", "{S}LowerArm": "lowerarm_{s}", "{S}ForeArm": "lowerarm_{s}", "{s}ForeArm": "lowerarm_{s}",
-        "{S}Elbow": "lowerarm_{s}", "{S}Hand": "hand_{s}", "{s}Hand": "hand_{s}", "{S}Wrist": "hand_{s}",
-        "{S}UpLeg": "thigh_{s}", "{S}UpperLeg": "thigh_{s}", "{S}Thigh": "thigh_{s}", "{s}Thigh": "thigh_{s}", "{S}Hip": "thigh_{s}",
-        "{S}LowLeg": "calf_{s}", "{S}LowerLeg": "calf_{s}", "{S}Shin": "calf_{s}", "{s}Shin": "calf_{s}", "{S}Knee": "calf_{s}",
-        "{S}Leg": "calf_{s}", "{S}Foot": "foot_{s}", "{s}Foot": "foot_{s}", "{S}Ankle": "foot_{s}",
-        "{S}Toe": "ball_{s}", "{S}Toes": "ball_{s}", "{S}ToeBase": "ball_{s}",
-    }),  # fmt: skip
+    "Mixamo": _sided(
+        {
+            "Hips": "pelvis",
+            "Spine": "spine_01",
+            "Spine1": "spine_02",
+            "Spine2": "spine_03",
+            "Neck": "neck_01",
+            "Head": "head",
+            "HeadTop_End": None,
+            "{S}Shoulder": SHOULDER,
+            "{S}Arm": "upperarm_{s}",
+            "{S}ForeArm": "lowerarm_{s}",
+            "{S}Hand": "hand_{s}",
+            "{S}UpLeg": "thigh_{s}",
+            "{S}Leg": "calf_{s}",
+            "{S}Foot": "foot_{s}",
+            "{S}ToeBase": "ball_{s}",
+            "{S}Toe_End": None,
+            **_fingers("{S}Hand{F}{n}", 1, 4),
+        }
+    ),  # fmt: skip
+    "CMU": _sided(
+        {
+            "Hips": "pelvis",
+            "LowerBack": "spine_01",
+            "Spine": "spine_02",
+            "Spine1": "spine_03",
+            "Neck": None,
+            "Neck1": "neck_01",
+            "Head": "head",
+            "{S}Shoulder": SHOULDER,
+            "{S}Arm": "upperarm_{s}",
+            "{S}ForeArm": "lowerarm_{s}",
+            "{S}Hand": "hand_{s}",
+            "{S}FingerBase": None,
+            "{s}Fingers": None,
+            "{s}Thumb": None,
+            "{S}HandIndex1": None,
+            "{s}HipJoint": None,
+            "{S}UpLeg": "thigh_{s}",
+            "{S}Leg": "calf_{s}",
+            "{S}Foot": "foot_{s}",
+            "{S}ToeBase": "ball_{s}",
+        }
+    ),  # fmt: skip
+    "GAMES-105": _sided(
+        {
+            "RootJoint": "pelvis",
+            "pelvis_lowerback": "spine_01",
+            "lowerback_torso": "spine_03",
+            "torso_head": "neck_01",
+            "{s}Torso_Clavicle": "clavicle_{s}",
+            "{s}Shoulder": SHOULDER,
+            "{s}Elbow": "lowerarm_{s}",
+            "{s}Wrist": "hand_{s}",
+            "{s}Hip": "thigh_{s}",
+            "{s}Knee": "calf_{s}",
+            "{s}Ankle": "foot_{s}",
+            "{s}ToeJoint": "ball_{s}",
+        }
+    ),  # fmt: skip
+    "game engine (Unreal)": _sided(
+        {
+            "root": None,
+            "pelvis": "pelvis",
+            "spine_01": "spine_01",
+            "spine_02": "spine_02",
+            "spine_03": "spine_03",
+            "spine_04": None,
+            "spine_05": None,
+            "neck_01": "neck_01",
+            "neck_02": None,
+            "head": "head",
+            "clavicle_{s}": "clavicle_{s}",
+            "upperarm_{s}": "upperarm_{s}",
+            "lowerarm_{s}": "lowerarm_{s}",
+            "hand_{s}": "hand_{s}",
+            "thigh_{s}": "thigh_{s}",
+            "calf_{s}": "calf_{s}",
+            "foot_{s}": "foot_{s}",
+            "ball_{s}": "ball_{s}",
+            "upperarm_twist_01_{s}": None,
+            "lowerarm_twist_01_{s}": None,
+            "thigh_twist_01_{s}": None,
+            "calf_twist_01_{s}": None,
+            "ik_foot_root": None,
+            "ik_hand_root": None,
+            "ik_foot_{s}": None,
+            "ik_hand_{s}": None,
+            **{f"{f}_0{n}_{{s}}": f"{f}_0{n}_{{s}}" for f in FINGERS for n in (1, 2, 3)},
+            **{f"{f}_metacarpal_{{s}}": None for f in FINGERS},
+        }
+    ),  # fmt: skip
+    "Biovision": _sided(
+        {
+            "Hips": "pelvis",
+            "Hip": "pelvis",
+            "Pelvis": "pelvis",
+            "Abdomen": "spine_01",
+            "Waist": "spine_01",
+            "Spine": "spine_01",
+            "Chest": "spine_02",
+            "Chest2": "spine_03",
+            "Chest3": None,
+            "Chest4": None,
+            "Neck": "neck_01",
+            "Head": "head",
+            "HeadEnd": None,
+            "{S}Collar": "clavicle_{s}",
+            "{s}Collar": "clavicle_{s}",
+            "{S}Clavicle": "clavicle_{s}",
+            "{S}Shoulder": SHOULDER,
+            "{S}UpArm": "upperarm_{s}",
+            "{S}UpperArm": "upperarm_{s}",
+            "{s}Shldr": "upperarm_{s}",
+            "{S}LowArm": "lowerarm_{s}",
+            "{S}LowerArm": "lowerarm_{s}",
+            "{S}ForeArm": "lowerarm_{s}",
+            "{s}ForeArm": "lowerarm_{s}",
+            "{S}Elbow": "lowerarm_{s}",
+            "{S}Hand": "hand_{s}",
+            "{s}Hand": "hand_{s}",
+            "{S}Wrist": "hand_{s}",
+            "{S}UpLeg": "thigh_{s}",
+            "{S}UpperLeg": "thigh_{s}",
+            "{S}Thigh": "thigh_{s}",
+            "{s}Thigh": "thigh_{s}",
+            "{S}Hip": "thigh_{s}",
+            "{S}LowLeg": "calf_{s}",
+            "{S}LowerLeg": "calf_{s}",
+            "{S}Shin": "calf_{s}",
+            "{s}Shin": "calf_{s}",
+            "{S}Knee": "calf_{s}",
+            "{S}Leg": "calf_{s}",
+            "{S}Foot": "foot_{s}",
+            "{s}Foot": "foot_{s}",
+            "{S}Ankle": "foot_{s}",
+            "{S}Toe": "ball_{s}",
+            "{S}Toes": "ball_{s}",
+            "{S}ToeBase": "ball_{s}",
+        }
+    ),  # fmt: skip
 }
 
 
@@ -211,7 +317,9 @@ def load_mapping_file(path: str | Path) -> dict[str, str | None]:
         raise RetargetError(f"mapping file {path}: cannot read: {e.strerror or e}") from None
     except json.JSONDecodeError as e:
         raise RetargetError(f"mapping file {path}: not JSON: {e}") from None
-    if not isinstance(doc, dict) or not all(isinstance(k, str) and (v is None or isinstance(v, str)) for k, v in doc.items()):
+    if not isinstance(doc, dict) or not all(
+        isinstance(k, str) and (v is None or isinstance(v, str)) for k, v in doc.items()
+    ):
         raise RetargetError(f'mapping file {path}: must be a JSON object {{"source_name": "target_name" or null}}')
     return doc
 
@@ -276,7 +384,10 @@ def _resolve_shoulder(clip: Clip, j: int, side: str, table: dict[str, str | None
         path = _path(clip, j, hand) or []
         bones = sum(1 for k in path[1:] if not _coincident(clip, k, tol))
         if bones >= 3:
-            return f"clavicle_{side}", f"hierarchy: {bones} bones down to {clip.names[hand]} (clavicle, upper arm, forearm)"
+            return (
+                f"clavicle_{side}",
+                f"hierarchy: {bones} bones down to {clip.names[hand]} (clavicle, upper arm, forearm)",
+            )
         if bones == 2:
             return f"upperarm_{side}", f"hierarchy: 2 bones down to {clip.names[hand]} (upper arm, forearm)"
     # bone lengths: a clavicle is much shorter than the upper arm after it
@@ -312,7 +423,9 @@ def _named(clip: Clip, convention: str, known: int) -> list[set[str] | None]:
     return out
 
 
-def _map_by_names(clip: Clip, convention: str, table: dict[str, str | None], tol: float) -> dict[int, tuple[str | None, str]]:
+def _map_by_names(
+    clip: Clip, convention: str, table: dict[str, str | None], tol: float
+) -> dict[int, tuple[str | None, str]]:
     """The naming table's mapping ("shoulder" decided by the hierarchy): source index -> (target, how)."""
     assigned: dict[int, tuple[str | None, str]] = {}
     for j, name in enumerate(clip.names):
@@ -338,7 +451,9 @@ def _by_target(clip: Clip, assigned: dict[int, tuple[str | None, str]], warnings
             continue
         if t in target_to_source:
             other = target_to_source[t]
-            warnings.append(f"{clip.names[j]} and {clip.names[other]} both name {t}: {clip.names[other]} (nearer the root) drives it")
+            warnings.append(
+                f"{clip.names[j]} and {clip.names[other]} both name {t}: {clip.names[other]} (nearer the root) drives it"
+            )
             assigned[j] = (None, how + f"; {t} already driven by {clip.names[other]}")
             continue
         target_to_source[t] = j
@@ -375,7 +490,11 @@ def map_joints(
             humanoid's, names what is missing and lists the clip's joints), or the mapping names
             joints that do not exist.
     """
-    target_names = set(model.joint_names) if model is not None else {t for tab in TABLES.values() for t in tab.values() if t and not t.startswith("?")}
+    target_names = (
+        set(model.joint_names)
+        if model is not None
+        else {t for tab in TABLES.values() for t in tab.values() if t and not t.startswith("?")}
+    )
     tol = 1e-6 * _span(clip)
     keys = [normalise(n) for n in clip.names]
     scores = {name: sum(1 for k in keys if k in tab) for name, tab in TABLES.items()}
@@ -394,7 +513,9 @@ def map_joints(
         warnings += sm.warnings
     except NotHumanoid as e:
         structure_reason, definite = str(e), e.definite
-        assigned = {} if e.definite else _map_by_names(clip, convention, table, tol)  # a dog named like Mixamo is still a dog
+        assigned = (
+            {} if e.definite else _map_by_names(clip, convention, table, tol)
+        )  # a dog named like Mixamo is still a dog
         matched_by = "mapping file" if e.definite else "names"
 
     if mapping is not None:
@@ -406,10 +527,17 @@ def map_joints(
         if bad_targets or bad_sources:
             parts = []
             if bad_sources:
-                parts.append(f"source joints not in the clip: {', '.join(bad_sources)} (the clip has {', '.join(clip.names)})")
+                parts.append(
+                    f"source joints not in the clip: {', '.join(bad_sources)} (the clip has {', '.join(clip.names)})"
+                )
             if bad_targets:
-                parts.append(f"target joints not in the body model: {', '.join(bad_targets)} (it has {', '.join(sorted(target_names))})")
-            raise RetargetError(f"{'mapping file ' + str(mapping) if isinstance(mapping, (str, Path)) else 'mapping'}: " + "; ".join(parts))
+                parts.append(
+                    f"target joints not in the body model: {', '.join(bad_targets)} (it has {', '.join(sorted(target_names))})"
+                )
+            raise RetargetError(
+                f"{'mapping file ' + str(mapping) if isinstance(mapping, (str, Path)) else 'mapping'}: "
+                + "; ".join(parts)
+            )
         overridden = {by_name.get(s, by_stripped.get(s)) for s in user}
         for j, (t, _) in list(assigned.items()):  # a target the file gives to another joint is that joint's
             if j not in overridden and t is not None and t in user.values():
@@ -428,17 +556,26 @@ def map_joints(
             why = f"{structure_reason}; and by names there is no joint for {'; '.join(missing)}"
         else:
             by_names = _missing(_by_target(clip, _map_by_names(clip, convention, table, tol), []))
-            why = structure_reason + (f"; by names there is no joint for {'; '.join(by_names)} either" if by_names else ", whatever its joints are named")
+            why = structure_reason + (
+                f"; by names there is no joint for {'; '.join(by_names)} either"
+                if by_names
+                else ", whatever its joints are named"
+            )
             why += f"; with the mapping file there is no joint for {'; '.join(missing)}" if mapping is not None else ""
-        found = ", ".join(f"{clip.names[j]}->{t}" for t, j in sorted(target_to_source.items(), key=lambda kv: kv[1])) or "none"
+        found = (
+            ", ".join(f"{clip.names[j]}->{t}" for t, j in sorted(target_to_source.items(), key=lambda kv: kv[1]))
+            or "none"
+        )
         raise RetargetError(
             f"{clip.source}: cannot drive a humanoid: {why}. "
             f"Convention guessed: {convention_label} ({known} of {clip.n_joints} names known); mapped: {found}; "
             f"the clip's joints: {', '.join(clip.names)}. "
-            "Give a mapping file (JSON {\"source_name\": \"target_name\"}) to name them."
+            'Give a mapping file (JSON {"source_name": "target_name"}) to name them.'
         )
     if structure_reason is not None:
-        warnings.append(f"mapped by names alone: the skeleton's structure does not read as a humanoid ({structure_reason})")
+        warnings.append(
+            f"mapped by names alone: the skeleton's structure does not read as a humanoid ({structure_reason})"
+        )
     rows = tuple((n, *assigned.get(j, (None, "unknown name"))) for j, n in enumerate(clip.names))
     return JointMapping(convention=convention_label, names_known=known, source=rows, target_to_source=target_to_source,
                         warnings=tuple(warnings), matched_by=matched_by)  # fmt: skip
@@ -539,14 +676,22 @@ class Motion:
     def n_frames(self) -> int:
         return self.poses.shape[0]
 
-    def world_joints(self, model: BodyModel, betas: np.ndarray | None = None, frames: slice | np.ndarray | None = None) -> np.ndarray:
+    def world_joints(
+        self, model: BodyModel, betas: np.ndarray | None = None, frames: slice | np.ndarray | None = None
+    ) -> np.ndarray:
         """(F', J, 3) world joint positions of the posed body (metres) for the chosen frames."""
         sel = slice(None) if frames is None else frames
         J = model.joints(betas)
         G = model.joint_transforms(self.poses[sel], J)
         return G[..., :3, 3] + self.root_translation[sel][..., None, :]
 
-    def world_vertices(self, model: BodyModel, frames: int | np.ndarray, betas: np.ndarray | None = None, vertices: np.ndarray | None = None) -> np.ndarray:
+    def world_vertices(
+        self,
+        model: BodyModel,
+        frames: int | np.ndarray,
+        betas: np.ndarray | None = None,
+        vertices: np.ndarray | None = None,
+    ) -> np.ndarray:
         """Skinned body vertices in the world (metres).
 
         Args:
@@ -612,7 +757,9 @@ def retarget(
     def aim(j: int) -> int | None:
         """The next mapped target joint down j's main chain whose source joint is not where j's is."""
         k = primary(j)
-        while k is not None and (names[k] not in src or np.linalg.norm(P0[src[names[k]]] - P0[src[names[j]]]) <= 1e-6 * span_m):
+        while k is not None and (
+            names[k] not in src or np.linalg.norm(P0[src[names[k]]] - P0[src[names[j]]]) <= 1e-6 * span_m
+        ):
             k = primary(k)
         return k
 
@@ -643,7 +790,9 @@ def retarget(
         if k is not None:
             t = src[names[k]]
             if _path(clip, s, t) is None:
-                warnings.append(f"{clip.names[t]} (-> {names[k]}) is not below {clip.names[s]} (-> {name}) in the clip: {name} aims at its own bone end instead")
+                warnings.append(
+                    f"{clip.names[t]} (-> {names[k]}) is not below {clip.names[s]} (-> {name}) in the clip: {name} aims at its own bone end instead"
+                )
                 k = None
             else:
                 a = _carrier(clip, s, int(clip.parents[t]), tol)
@@ -687,7 +836,15 @@ def retarget(
 
     # root motion: the pelvis follows the hips, scaled by the leg-length ratio
     leg_s = _leg_length_source(clip, kin, src, tol)
-    leg_t = float(np.mean([np.linalg.norm(Jt[idx[f"thigh_{s}"]] - Jt[idx[f"calf_{s}"]]) + np.linalg.norm(Jt[idx[f"calf_{s}"]] - Jt[idx[f"foot_{s}"]]) for s in "lr"]))
+    leg_t = float(
+        np.mean(
+            [
+                np.linalg.norm(Jt[idx[f"thigh_{s}"]] - Jt[idx[f"calf_{s}"]])
+                + np.linalg.norm(Jt[idx[f"calf_{s}"]] - Jt[idx[f"foot_{s}"]])
+                for s in "lr"
+            ]
+        )
+    )
     scale = leg_t / leg_s
     root = scale * P[:, src["pelvis"]] - Jt[idx["pelvis"]]
     feet = model.part_mask("foot_l", "foot_r")

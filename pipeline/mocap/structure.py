@@ -210,10 +210,15 @@ class _Tree:
 # ---- non-humanoids -----------------------------------------------------------------------------
 def _refuse_non_humanoids(clip: Clip, tree: _Tree) -> None:
     """A single chain, a star (hand rig), or legs that do not run opposite the upper body (quadruped)."""
-    real = [[k for k in tree.kids[j] if len(clip.subtree(k)) > 1 or not tree.coincident(k) or k in clip.end_parents] for j in range(clip.n_joints)]
+    real = [
+        [k for k in tree.kids[j] if len(clip.subtree(k)) > 1 or not tree.coincident(k) or k in clip.end_parents]
+        for j in range(clip.n_joints)
+    ]
     branches = [j for j in range(clip.n_joints) if len(real[j]) >= 2]
     if not branches:
-        raise NotHumanoid(f"the skeleton is a single chain of {clip.n_joints} joints (no branches), not a humanoid", definite=True)
+        raise NotHumanoid(
+            f"the skeleton is a single chain of {clip.n_joints} joints (no branches), not a humanoid", definite=True
+        )
     if len(branches) == 1:
         b = branches[0]
         raise NotHumanoid(
@@ -238,7 +243,9 @@ def _refuse_non_humanoids(clip: Clip, tree: _Tree) -> None:
         return float(np.sum(np.linalg.norm(np.diff(c, axis=0), axis=1)))
 
     reach = float(np.linalg.norm(P[upper] - P[b], axis=1).max())
-    legs = [c for c in sorted(chains, key=lambda c: -length(c))[:2] if length(c) > 0.25 * reach]  # not IK or prop helpers
+    legs = [
+        c for c in sorted(chains, key=lambda c: -length(c))[:2] if length(c) > 0.25 * reach
+    ]  # not IK or prop helpers
     for c in legs:
         d = c[-1] - P[b]
         if np.linalg.norm(up) > 0 and np.linalg.norm(d) > 0:
@@ -330,19 +337,32 @@ class _Matcher:
         k = col.index(chest)
         spine, neck = col[: k + 1], col[k + 1 :]
         lead = [j for j in neck if tree.coincident(j) and self.m(j, chest) <= tree.tol]
-        self.skip(lead, f"structure: at the chest joint ({names[chest]})'s position, a zero-length bone; drives nothing")
+        self.skip(
+            lead, f"structure: at the chest joint ({names[chest]})'s position, a zero-length bone; drives nothing"
+        )
         neck = neck[len(lead) :]
         ev = self.evidence(chest)
         if len(spine) >= 2 and "neck" in ev and "spine" not in ev:  # the arms hang from the neck (Kinect-like)
             spine, neck = spine[:-1], [chest] + neck
         m = len(spine)
         labels = {1: ["spine_01"], 2: ["spine_01", "spine_03"], 3: ["spine_01", "spine_02", "spine_03"]}.get(m)
-        picks = list(zip(spine, labels)) if labels else [(spine[0], "spine_01"), (spine[m // 2], "spine_02"), (spine[-1], "spine_03")]
+        picks = (
+            list(zip(spine, labels))
+            if labels
+            else [(spine[0], "spine_01"), (spine[m // 2], "spine_02"), (spine[-1], "spine_03")]
+        )
         for n, (j, t) in enumerate(picks):
-            self.put(j, t, f"spine {n + 1} of {len(picks)} between the pelvis and the arms" + (" (the arms hang from it)" if j == chest else ""))
+            self.put(
+                j,
+                t,
+                f"spine {n + 1} of {len(picks)} between the pelvis and the arms"
+                + (" (the arms hang from it)" if j == chest else ""),
+            )
         self.skip(spine, "structure: a further spine joint; drives nothing")
         if not neck:
-            raise NotHumanoid(f"nothing between the arms' joint ({names[chest]}) and the top of the head: no neck or head")
+            raise NotHumanoid(
+                f"nothing between the arms' joint ({names[chest]}) and the top of the head: no neck or head"
+            )
         if len(neck) == 1:
             ev = self.evidence(neck[0])
             t = "head" if "head" in ev and "neck" not in ev else "neck_01"
@@ -356,7 +376,9 @@ class _Matcher:
     def leg(self, s: str, pelvis: int, foot_leaf: int) -> None:
         tree, names = self.tree, self.clip.names
         side = "left" if s == "l" else "right"
-        chain = [j for j in tree.path(pelvis, foot_leaf) if j not in self.targets]  # a spine joint the legs hang from is no leg joint
+        chain = [
+            j for j in tree.path(pelvis, foot_leaf) if j not in self.targets
+        ]  # a spine joint the legs hang from is no leg joint
         best = None
         cands = []
         for t in range(len(chain)):
@@ -371,18 +393,27 @@ class _Matcher:
                         continue
                     cands.append((L1 + L2, t, k, a, L1, L2))
         if not cands:
-            raise NotHumanoid(f"the {side} leg ({', '.join(names[j] for j in chain)}) has no thigh and shin (two straight bones of similar length going down)")
+            raise NotHumanoid(
+                f"the {side} leg ({', '.join(names[j] for j in chain)}) has no thigh and shin (two straight bones of similar length going down)"
+            )
         top = max(c[0] for c in cands)
 
         def score(c):
             _, t, k, a, L1, L2 = c
-            return abs(np.log(L1 / L2)) + self.cost(chain[t], "thigh") + self.cost(chain[k], "calf") + self.cost(chain[a], "foot")
+            return (
+                abs(np.log(L1 / L2))
+                + self.cost(chain[t], "thigh")
+                + self.cost(chain[k], "calf")
+                + self.cost(chain[a], "foot")
+            )
 
         best = min((c for c in cands if c[0] >= 0.97 * top), key=score)
         _, t, k, a, L1, L2 = best
         self.skip(chain[:t], f"structure: between the pelvis and the {side} thigh; drives nothing")
         self.put(chain[t], f"thigh_{s}", f"{side} thigh: hip to knee {L1:.3f} m")
-        self.skip(chain[t + 1 : k], f"structure: inside the {side} thigh bone (a twist or helper joint); drives nothing")
+        self.skip(
+            chain[t + 1 : k], f"structure: inside the {side} thigh bone (a twist or helper joint); drives nothing"
+        )
         self.put(chain[k], f"calf_{s}", f"{side} calf: knee to ankle {L2:.3f} m")
         self.skip(chain[k + 1 : a], f"structure: inside the {side} shin bone (a twist or helper joint); drives nothing")
         self.put(chain[a], f"foot_{s}", f"{side} foot: where the leg turns forward")
@@ -442,21 +473,40 @@ class _Matcher:
                     if 0.2 <= r <= 0.85:
                         clav = c
                         break
-                sc = abs(np.log(up / fore / 1.2)) + self.cost(chain[u], "upperarm") + self.cost(chain[e], "lowerarm") + self.cost(hand, "hand")
+                sc = (
+                    abs(np.log(up / fore / 1.2))
+                    + self.cost(chain[u], "upperarm")
+                    + self.cost(chain[e], "lowerarm")
+                    + self.cost(hand, "hand")
+                )
                 sc += self.cost(chain[clav], "clavicle") - 0.1 if clav is not None else 0.0
                 cands.append((sc, u, e, clav, up, fore))
         if not cands:
-            raise NotHumanoid(f"the {side} arm ({', '.join(names[j] for j in chain[: h + 1])}) has no upper arm and forearm (two straight bones, the first 0.8-1.8 times the second)")
+            raise NotHumanoid(
+                f"the {side} arm ({', '.join(names[j] for j in chain[: h + 1])}) has no upper arm and forearm (two straight bones, the first 0.8-1.8 times the second)"
+            )
         _, u, e, c, up, fore = min(cands, key=lambda t: t[0])
         if c is not None:
             self.skip(chain[:c], f"structure: between the chest and the {side} clavicle; drives nothing")
-            self.put(chain[c], f"clavicle_{s}", f"{side} clavicle: {self.m(chain[c], chain[u]) / up:.2f} of the upper arm, before it")
+            self.put(
+                chain[c],
+                f"clavicle_{s}",
+                f"{side} clavicle: {self.m(chain[c], chain[u]) / up:.2f} of the upper arm, before it",
+            )
         self.skip(chain[:u], f"structure: between the chest and the {side} upper arm; drives nothing")
         self.put(chain[u], f"upperarm_{s}", f"{side} upper arm: shoulder to elbow {up:.3f} m")
-        self.skip(chain[u + 1 : e], f"structure: inside the {side} upper arm bone (a twist or helper joint); drives nothing")
+        self.skip(
+            chain[u + 1 : e], f"structure: inside the {side} upper arm bone (a twist or helper joint); drives nothing"
+        )
         self.put(chain[e], f"lowerarm_{s}", f"{side} forearm: elbow to wrist {fore:.3f} m")
-        self.skip(chain[e + 1 : h], f"structure: inside the {side} forearm bone (a twist or helper joint); drives nothing")
-        self.put(hand, f"hand_{s}", f"{side} hand: " + ("where the fingers split" if hand != chain[-1] else "the end of the arm"))
+        self.skip(
+            chain[e + 1 : h], f"structure: inside the {side} forearm bone (a twist or helper joint); drives nothing"
+        )
+        self.put(
+            hand,
+            f"hand_{s}",
+            f"{side} hand: " + ("where the fingers split" if hand != chain[-1] else "the end of the arm"),
+        )
         return hand
 
     def fingers(self, s: str, hand: int) -> None:
@@ -471,11 +521,16 @@ class _Matcher:
         long = [ch for ch in chains if len(ch) >= 3 and not any(tree.coincident(j) for j in ch)]
         if len(long) != 5:
             for ch in chains:
-                self.skip(self.clip.subtree(ch[0]), f"structure: a {side} hand joint; the hand has {len(long)} fingers of three joints, not five to tell apart; drives nothing")
+                self.skip(
+                    self.clip.subtree(ch[0]),
+                    f"structure: a {side} hand joint; the hand has {len(long)} fingers of three joints, not five to tell apart; drives nothing",
+                )
             return
         for ch in chains:
             if ch not in long:
-                self.skip(self.clip.subtree(ch[0]), f"structure: a {side} hand joint off the five fingers; drives nothing")
+                self.skip(
+                    self.clip.subtree(ch[0]), f"structure: a {side} hand joint off the five fingers; drives nothing"
+                )
         picked = []
         for ch in long:
             bones = [self.m(j, int(self.clip.parents[j])) for j in ch]
@@ -503,7 +558,10 @@ class _Matcher:
             j = int(self.clip.parents[pelvis])
             while j >= 0 and self.m(j, pelvis) <= 0.15 * tree.height:
                 if "pelvis" in self.evidence(j):
-                    return j, f"just below {self.clip.names[pelvis]}, where the legs and the spine meet; named the pelvis"
+                    return (
+                        j,
+                        f"just below {self.clip.names[pelvis]}, where the legs and the spine meet; named the pelvis",
+                    )
                 j = int(self.clip.parents[j])
         return pelvis, "where the legs and the spine meet"
 
@@ -515,22 +573,33 @@ class _Matcher:
         chest = tree.lca(hands["l"], hands["r"])
         col = tree.path(pelvis, head)
         if chest not in col:
-            raise NotHumanoid(f"the arms do not branch from the spine above the pelvis ({names[pelvis]}): their common joint is {names[chest]}")
+            raise NotHumanoid(
+                f"the arms do not branch from the spine above the pelvis ({names[pelvis]}): their common joint is {names[chest]}"
+            )
         for s in "lr":
             if tree.lca(feet[s], head) != pelvis and tree.lca(feet[s], chest) != pelvis:
-                raise NotHumanoid(f"the {'left' if s == 'l' else 'right'} leg does not hang from the pelvis ({names[pelvis]})")
+                raise NotHumanoid(
+                    f"the {'left' if s == 'l' else 'right'} leg does not hang from the pelvis ({names[pelvis]})"
+                )
         leg = tree.P[pelvis, 1] - tree.floor
         if not 0.3 * tree.height <= leg <= 0.75 * tree.height:
-            raise NotHumanoid(f"the pelvis ({names[pelvis]}) is {leg / tree.height:.2f} of the skeleton's height above its lowest point (a standing humanoid's: 0.45-0.6)")
+            raise NotHumanoid(
+                f"the pelvis ({names[pelvis]}) is {leg / tree.height:.2f} of the skeleton's height above its lowest point (a standing humanoid's: 0.45-0.6)"
+            )
         pelvis, how = self.named_pelvis(pelvis)
         self.put(pelvis, "pelvis", how)
-        self.skip(tree.path(0, pelvis)[:-1] + ([0] if pelvis != 0 else []), "structure: above the pelvis (an extra root); drives nothing, its motion reaches the pelvis")
+        self.skip(
+            tree.path(0, pelvis)[:-1] + ([0] if pelvis != 0 else []),
+            "structure: above the pelvis (an extra root); drives nothing, its motion reaches the pelvis",
+        )
         self.column(pelvis, chest, head)
         for s in "lr":
             self.leg(s, pelvis, feet[s])
         for s in "lr":
             self.fingers(s, self.arm(s, chest, hands[s]))
-        self.skip(range(clip.n_joints), "structure: off the humanoid's chains (helper, twist or prop joint); drives nothing")
+        self.skip(
+            range(clip.n_joints), "structure: off the humanoid's chains (helper, twist or prop joint); drives nothing"
+        )
         for j, t in self.targets.items():
             self.weigh_name(j, t)
         return StructureMatch(targets=dict(self.targets), how=dict(self.how), warnings=tuple(self.warnings))
@@ -541,7 +610,9 @@ class _Matcher:
         ev = self.evidence(j) - {"none"}
         ns = name_side(name)
         if t[-2:] in ("_l", "_r") and ns is not None and ns != t[-1]:
-            self.warnings.append(f"{name} is named for the other side than where it lies in the rest pose; it drives {t} (the rest pose decides)")
+            self.warnings.append(
+                f"{name} is named for the other side than where it lies in the rest pose; it drives {t} (the rest pose decides)"
+            )
             self.how[j] = f"structure (the name says the other side): {self.how[j]}"
         elif ev and part_of(t) not in ev:
             self.how[j] = f"structure (the name says {'/'.join(sorted(ev))}): {self.how[j]}"

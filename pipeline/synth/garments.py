@@ -100,9 +100,13 @@ def check_order(names: list[str]) -> list[GarmentType]:
         g = CATALOGUE[key]
         for below in types:
             if below.outer:
-                raise ValueError(f"a {g.name} cannot go over a {below.name}: the {below.name} is an outer layer, put it last")
+                raise ValueError(
+                    f"a {g.name} cannot go over a {below.name}: the {below.name} is an outer layer, put it last"
+                )
             if g.name in _FITTED_LEGS and below.name in _FLARED:
-                raise ValueError(f"{g.name} cannot go over a {below.name}: its legs would have to pass inside the flared {below.name}")
+                raise ValueError(
+                    f"{g.name} cannot go over a {below.name}: its legs would have to pass inside the flared {below.name}"
+                )
             if g.name in _FITTED_LEGS and below.name in _FITTED_LEGS:
                 # Two fitted leg layers meet in the crotch within millimetres; the generator cannot
                 # keep them apart there, so it does not offer it.
@@ -152,7 +156,9 @@ def _adjacency(mesh: trimesh.Trimesh) -> scipy.sparse.csr_matrix:
     """(V, V) symmetric 0/1 vertex adjacency of a mesh's edges."""
     e = mesh.edges_unique
     n = len(mesh.vertices)
-    return scipy.sparse.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)).tocsr()
+    return scipy.sparse.coo_matrix(
+        (np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)
+    ).tocsr()
 
 
 def smooth_normals(vertices: np.ndarray, faces: np.ndarray, iterations: int = 8) -> np.ndarray:
@@ -172,6 +178,7 @@ def body_frame(model: BodyModel, vertices: np.ndarray, joints: np.ndarray) -> Bo
     parts = np.array(model.part_names)[model.part_labels]
     arm_t = np.full(len(vertices), np.nan)
     leg_t = np.full(len(vertices), np.nan)
+
     def limb(out, root, mid, end, upper, lower):
         """Position along a two-bone limb, 0 at ``root`` to 1 at ``end``, by arc length."""
         a, b, c = J[root], J[mid], J[end]
@@ -182,12 +189,30 @@ def body_frame(model: BodyModel, vertices: np.ndarray, joints: np.ndarray) -> Bo
         out[lo] = (l1 + _segment_param(vertices[lo], b, c) * l2) / (l1 + l2)
 
     for side in "lr":
-        limb(arm_t, f"upperarm_{side}", f"lowerarm_{side}", f"hand_{side}", f"upperarm_{side}", [f"forearm_{side}", f"hand_{side}"])
+        limb(
+            arm_t,
+            f"upperarm_{side}",
+            f"lowerarm_{side}",
+            f"hand_{side}",
+            f"upperarm_{side}",
+            [f"forearm_{side}", f"hand_{side}"],
+        )
         limb(leg_t, f"thigh_{side}", f"calf_{side}", f"foot_{side}", f"thigh_{side}", [f"shin_{side}", f"foot_{side}"])
     y_hip = float((J["thigh_l"][1] + J["thigh_r"][1]) / 2)
-    leg_length = float(np.mean([np.linalg.norm(J[f"thigh_{s}"] - J[f"calf_{s}"]) + np.linalg.norm(J[f"calf_{s}"] - J[f"foot_{s}"]) for s in "lr"]))
+    leg_length = float(
+        np.mean(
+            [
+                np.linalg.norm(J[f"thigh_{s}"] - J[f"calf_{s}"]) + np.linalg.norm(J[f"calf_{s}"] - J[f"foot_{s}"])
+                for s in "lr"
+            ]
+        )
+    )
     # Crotch: the highest point between the legs (|x| small) below the hip joints.
-    between = (np.abs(vertices[:, 0] - J["pelvis"][0]) < 0.03) & (vertices[:, 1] < y_hip) & np.isin(parts, ["pelvis", "thigh_l", "thigh_r"])
+    between = (
+        (np.abs(vertices[:, 0] - J["pelvis"][0]) < 0.03)
+        & (vertices[:, 1] < y_hip)
+        & np.isin(parts, ["pelvis", "thigh_l", "thigh_r"])
+    )
     y_crotch = float(vertices[between, 1].min()) if between.any() else y_hip - 0.08
     return BodyFrame(
         vertices=vertices,
@@ -273,7 +298,9 @@ def _submesh(faces: np.ndarray, sel: np.ndarray):
     """Faces with all three vertices selected, largest connected piece; returns (vertex ids, faces)."""
     fmask = sel[faces].all(1)
     f = faces[fmask]
-    comps = trimesh.graph.connected_components(trimesh.Trimesh(np.zeros((sel.size, 3)), f, process=False).face_adjacency, min_len=1)
+    comps = trimesh.graph.connected_components(
+        trimesh.Trimesh(np.zeros((sel.size, 3)), f, process=False).face_adjacency, min_len=1
+    )
     if len(comps) > 1:
         biggest = max(comps, key=len)
         f = f[np.sort(biggest)]
@@ -434,6 +461,7 @@ def make_garment(
 
     if g.has_free_part:
         loops = boundary_loops(faces)
+
         # The bottom hem: the loop around the body axis (not a cuff or the neckline) lowest down.
         def score(loop):
             c = verts[loop].mean(0)

@@ -49,7 +49,14 @@ def world_axis_pose(model: BodyModel, pose: np.ndarray, joint: str, axis, angle:
     pose[j] = model.rest_rotations[j].T @ (np.asarray(axis, dtype=np.float64) * angle)
 
 
-def posture(model: BodyModel, arm_raise: float = 0.0, lean: float = 0.0, twist: float = 0.0, stance: float = 0.06, elbow: float = 0.0) -> np.ndarray:
+def posture(
+    model: BodyModel,
+    arm_raise: float = 0.0,
+    lean: float = 0.0,
+    twist: float = 0.0,
+    stance: float = 0.06,
+    elbow: float = 0.0,
+) -> np.ndarray:
     """(J, 3) pose: upper arms raised ``arm_raise`` rad above the rest A-pose (about 0.8 is a T-pose),
     spine lean forward and twist, legs apart by ``stance`` rad each, elbows bent by ``elbow`` rad."""
     pose = np.zeros((model.n_joints, 3))
@@ -128,4 +135,6 @@ def make_raw_scan(
     points, face = trimesh.sample.sample_surface(scan, samples, seed=seed)
     normals = scan.face_normals[face]
     points = points + rng.normal(0.0, noise, len(points))[:, None] * normals
-    return RawScan(points=points, normals=normals, body=body_v, joints=joints_w, rest=rest, betas=betas, pose=pose, yaw=float(yaw))
+    return RawScan(
+        points=points, normals=normals, body=body_v, joints=joints_w, rest=rest, betas=betas, pose=pose, yaw=float(yaw)
+    )

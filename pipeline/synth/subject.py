@@ -33,7 +33,9 @@ from pipeline.folders import staged_folder
 
 SUBJECT_KIND = "layerscan.virtual_subject"
 
-SKIN_TONES = np.array([[0.96, 0.80, 0.69], [0.89, 0.68, 0.55], [0.78, 0.57, 0.44], [0.55, 0.38, 0.26], [0.36, 0.24, 0.17]])
+SKIN_TONES = np.array(
+    [[0.96, 0.80, 0.69], [0.89, 0.68, 0.55], [0.78, 0.57, 0.44], [0.55, 0.38, 0.26], [0.36, 0.24, 0.17]]
+)
 PALETTE = np.array(
     [[0.80, 0.15, 0.15], [0.15, 0.35, 0.75], [0.95, 0.75, 0.15], [0.20, 0.55, 0.30], [0.55, 0.25, 0.60],
      [0.90, 0.90, 0.88], [0.15, 0.15, 0.18], [0.85, 0.45, 0.15], [0.40, 0.60, 0.85], [0.55, 0.45, 0.35]]
@@ -93,7 +95,9 @@ def _world_axis_pose(model: BodyModel, joint: str, axis: np.ndarray, angle: floa
     return model.rest_rotations[j].T @ (np.asarray(axis, dtype=np.float64) * angle)
 
 
-def _natural_pose(model: BodyModel, rng: np.random.Generator, spread: float, lean: float, twist: float, stance: float) -> np.ndarray:
+def _natural_pose(
+    model: BodyModel, rng: np.random.Generator, spread: float, lean: float, twist: float, stance: float
+) -> np.ndarray:
     """A-pose with the arms spread by ``spread`` (rad, + = away from the body), the legs apart by
     ``stance`` (rad per leg, as a booth asks: feet apart, thighs not touching) and a slight lean."""
     pose = np.zeros((model.n_joints, 3))
@@ -133,7 +137,9 @@ def resolve_body(model: BodyModel, body: str, rng: np.random.Generator):
         except ValueError:
             raise ValueError(f"body {body!r}: expected heldout:N with N in 0..{len(ho['vertices']) - 1}") from None
         if not 0 <= i < len(ho["vertices"]):
-            raise ValueError(f"body {body!r}: there are {len(ho['vertices'])} held-out bodies (0..{len(ho['vertices']) - 1})")
+            raise ValueError(
+                f"body {body!r}: there are {len(ho['vertices'])} held-out bodies (0..{len(ho['vertices']) - 1})"
+            )
         return ho["vertices"][i].astype(np.float64), None
     raise ValueError(f"body {body!r}: use 'random', 'mean' or 'heldout:N'")
 
@@ -244,8 +250,14 @@ def write_subject(subject: VirtualSubject, out_dir: str | Path, preview: bool = 
             "axes": "+Y up (turntable axis), +Z front, origin at the platter centre on its top",
             "skin_color": subject.skin_color.tolist(),
             "garments": [
-                {"index": i, "type": g.name, "thickness_m": g.thickness, "looseness_m": g.looseness,
-                 "has_free_part": g.has_free_part, "color": subject.garment_colors[i - 1].tolist()}
+                {
+                    "index": i,
+                    "type": g.name,
+                    "thickness_m": g.thickness,
+                    "looseness_m": g.looseness,
+                    "has_free_part": g.has_free_part,
+                    "color": subject.garment_colors[i - 1].tolist(),
+                }
                 for i, g in enumerate(subject.garment_types, start=1)
             ],  # fmt: skip
             "scans": scans,
@@ -274,7 +286,9 @@ def read_scan(subject_dir: str | Path, layer: int) -> SubjectScan:
     subject_dir = Path(subject_dir)
     mpath = subject_dir / "manifest.json"
     if not mpath.exists():
-        raise FileNotFoundError(f"{subject_dir} is not a virtual subject (no manifest.json); create one with `station synth`")
+        raise FileNotFoundError(
+            f"{subject_dir} is not a virtual subject (no manifest.json); create one with `station synth`"
+        )
     manifest = json.loads(mpath.read_text())
     if manifest.get("kind") != SUBJECT_KIND:
         raise ValueError(f"{mpath} is not a virtual subject manifest")

@@ -79,7 +79,17 @@ class AuditLog:
 
     # --- the request path ---------------------------------------------------------------------
 
-    def record(self, *, token_id: int | None, actor: str, action: str, target: str, status: int, client: tuple | None, query: str = "") -> None:
+    def record(
+        self,
+        *,
+        token_id: int | None,
+        actor: str,
+        action: str,
+        target: str,
+        status: int,
+        client: tuple | None,
+        query: str = "",
+    ) -> None:
         host = client[0] if client else ""
         row = {"at": utcnow(), "token_id": token_id, "actor": actor[:120], "action": action[:16], "target": target[:500], "status": int(status),
                "client": (f"{client[0]}:{client[1]}" if client else "")[:100], "detail": {"query": mask_query(query)} if query else {}}  # fmt: skip
@@ -97,7 +107,11 @@ class AuditLog:
                     if w is not None:
                         w[1] += 1
                         return
-                    self._windows[key] = [time.monotonic(), 1, {**row, "token_id": None, "action": "*", "target": "*", "detail": {"sample": target[:200]}}]
+                    self._windows[key] = [
+                        time.monotonic(),
+                        1,
+                        {**row, "token_id": None, "action": "*", "target": "*", "detail": {"sample": target[:200]}},
+                    ]
                     return
                 self._windows[key] = [time.monotonic(), 0, row]
                 self._keys_per_host[host] = self._keys_per_host.get(host, 0) + 1
@@ -132,7 +146,13 @@ class AuditLog:
                     if self._keys_per_host[host] <= 0:
                         del self._keys_per_host[host]
                 if repeats:
-                    self._append({**row, "at": utcnow(), "detail": {**row["detail"], "repeats": repeats, "window_s": round(now - t0, 1)}})
+                    self._append(
+                        {
+                            **row,
+                            "at": utcnow(),
+                            "detail": {**row["detail"], "repeats": repeats, "window_s": round(now - t0, 1)},
+                        }
+                    )
 
     def _write_batch(self, everything: bool = False) -> bool:
         with self._lock:

@@ -77,7 +77,14 @@ def _random(n: int) -> str:
     return "".join(secrets.choice(_ALPHABET) for _ in range(n))
 
 
-def create_token(db: Session, name: str, role: str, expires_in: dt.timedelta | None = None, created_by: str = "", token: str | None = None) -> tuple[ApiToken, str]:
+def create_token(
+    db: Session,
+    name: str,
+    role: str,
+    expires_in: dt.timedelta | None = None,
+    created_by: str = "",
+    token: str | None = None,
+) -> tuple[ApiToken, str]:
     """Store a new token; returns (row, the full token string, shown only now).
 
     ``token`` fixes the secret (a container's bootstrap token); by default it is random.

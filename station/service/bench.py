@@ -66,7 +66,9 @@ async def _http_get(reader, writer, request: bytes) -> int:
     return int(head[9:12])
 
 
-async def _concurrent(base: str, token: str, path: str, clients: int, rate: float | None, seconds: float, each: int = 20) -> dict:
+async def _concurrent(
+    base: str, token: str, path: str, clients: int, rate: float | None, seconds: float, each: int = 20
+) -> dict:
     """``clients`` kept-alive connections at once, requesting ``path``.
 
     ``rate`` (requests per second over all clients): open loop, each client sending on its own
@@ -110,7 +112,9 @@ async def _concurrent(base: str, token: str, path: str, clients: int, rate: floa
     if rate:
         per_client = rate / clients
         interval, n = 1.0 / per_client, max(1, int(per_client * seconds))
-        await asyncio.gather(*(client(r, w, n, interval, start + k * interval / clients) for k, (r, w) in enumerate(conns)))
+        await asyncio.gather(
+            *(client(r, w, n, interval, start + k * interval / clients) for k, (r, w) in enumerate(conns))
+        )
     else:
         await asyncio.sleep(0.05)
         await asyncio.gather(*(client(r, w, each, None, 0.0) for r, w in conns))
@@ -140,8 +144,12 @@ def api(requests: int = 300) -> dict:
                 out = {
                     "health_peer": _lat(lambda: anon.get("/health").raise_for_status(), requests),
                     "get_session": _lat(lambda: c.get(f"/sessions/{sid}").raise_for_status(), requests),
-                    "list_sessions_50": _lat(lambda: c.get("/sessions", params={"limit": 50}).raise_for_status(), requests // 2),
-                    "create_session": _lat(lambda: c.post("/sessions", json={"name": "w"}).raise_for_status(), requests // 2),
+                    "list_sessions_50": _lat(
+                        lambda: c.get("/sessions", params={"limit": 50}).raise_for_status(), requests // 2
+                    ),
+                    "create_session": _lat(
+                        lambda: c.post("/sessions", json={"name": "w"}).raise_for_status(), requests // 2
+                    ),
                 }
                 for k, v in out.items():
                     print(f"  {k:18s} p50 {v['p50_ms']:7.2f} ms   p95 {v['p95_ms']:7.2f} ms")
@@ -152,11 +160,19 @@ def api(requests: int = 300) -> dict:
                 concurrent, saturation = {}, {}
                 errors = 0
                 for label, path in (("status", "/devices"), ("list", "/sessions?limit=20")):
-                    c_ = concurrent[label] = asyncio.run(_concurrent(st.base, token, path, clients=100, rate=OFFERED, seconds=5.0))
-                    s_ = saturation[label] = asyncio.run(_concurrent(st.base, token, path, clients=100, rate=None, seconds=0, each=20))
+                    c_ = concurrent[label] = asyncio.run(
+                        _concurrent(st.base, token, path, clients=100, rate=OFFERED, seconds=5.0)
+                    )
+                    s_ = saturation[label] = asyncio.run(
+                        _concurrent(st.base, token, path, clients=100, rate=None, seconds=0, each=20)
+                    )
                     errors += c_["errors"] + s_["errors"]
-                    print(f"  100 clients at {OFFERED:.0f}/s, {c_['endpoint']:24s} p50 {c_['p50_ms']} ms  p99 {c_['p99_ms']} ms  {c_['requests_per_s']:.0f} req/s  {c_['errors']} errors")
-                    print(f"  100 clients flat out,  {s_['endpoint']:24s} p50 {s_['p50_ms']} ms  p99 {s_['p99_ms']} ms  {s_['requests_per_s']:.0f} req/s  {s_['errors']} errors")
+                    print(
+                        f"  100 clients at {OFFERED:.0f}/s, {c_['endpoint']:24s} p50 {c_['p50_ms']} ms  p99 {c_['p99_ms']} ms  {c_['requests_per_s']:.0f} req/s  {c_['errors']} errors"
+                    )
+                    print(
+                        f"  100 clients flat out,  {s_['endpoint']:24s} p50 {s_['p50_ms']} ms  p99 {s_['p99_ms']} ms  {s_['requests_per_s']:.0f} req/s  {s_['errors']} errors"
+                    )
                 rps = min(concurrent["status"]["requests_per_s"], concurrent["list"]["requests_per_s"])
                 p99 = max(concurrent["status"]["p99_ms"] or 1e9, concurrent["list"]["p99_ms"] or 1e9)
                 p50 = max(concurrent["status"]["p50_ms"] or 1e9, concurrent["list"]["p50_ms"] or 1e9)
@@ -166,17 +182,32 @@ def api(requests: int = 300) -> dict:
                 big = rng.integers(0, 255, 16 * 1024 * 1024, dtype=np.uint8).tobytes()
                 buf = io.BytesIO()
                 with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as z:
-                    intr = {"width": 8, "height": 8, "fx": 5, "fy": 5, "cx": 4, "cy": 4, "camera_to_turntable": np.eye(4).tolist()}
+                    intr = {
+                        "width": 8,
+                        "height": 8,
+                        "fx": 5,
+                        "fy": 5,
+                        "cx": 4,
+                        "cy": 4,
+                        "camera_to_turntable": np.eye(4).tolist(),
+                    }
                     z.writestr("intrinsics.json", json.dumps(intr))
                     z.writestr("angles.csv", "".join(f"depth/{i:03d}.png,{i * 30}\n" for i in range(12)))
                     import cv2
 
-                    depth_png = cv2.imencode(".png", np.zeros((8, 8), np.uint16))[1].tobytes()  # checked at upload: a real 16-bit PNG header
+                    depth_png = cv2.imencode(".png", np.zeros((8, 8), np.uint16))[
+                        1
+                    ].tobytes()  # checked at upload: a real 16-bit PNG header
                     for i in range(12):
                         z.writestr(f"depth/{i:03d}.png", depth_png)
                     z.writestr("blob.bin", big)
                 t = time.perf_counter()
-                r = c.post(f"/sessions/{sid}/rotations", params={"layer": 0}, content=buf.getvalue(), headers={"content-type": "application/zip"})
+                r = c.post(
+                    f"/sessions/{sid}/rotations",
+                    params={"layer": 0},
+                    content=buf.getvalue(),
+                    headers={"content-type": "application/zip"},
+                )
                 r.raise_for_status()
                 upload_mb_s = len(buf.getvalue()) / 1e6 / (time.perf_counter() - t)
                 aid = r.json()["artifact"]["id"]
@@ -186,10 +217,14 @@ def api(requests: int = 300) -> dict:
                 whole = 10 * len(big) / 1e6 / (time.perf_counter() - t)
                 t = time.perf_counter()
                 for k in range(16):
-                    part = c.get(f"/artifacts/{aid}/files/blob.bin", headers={"Range": f"bytes={k << 20}-{((k + 1) << 20) - 1}"})
+                    part = c.get(
+                        f"/artifacts/{aid}/files/blob.bin", headers={"Range": f"bytes={k << 20}-{((k + 1) << 20) - 1}"}
+                    )
                     assert part.status_code == 206 and part.content == big[k << 20 : (k + 1) << 20]
                 ranged = len(big) / 1e6 / (time.perf_counter() - t)
-                print(f"  upload {upload_mb_s:.0f} MB/s; download {whole:.0f} MB/s whole, {ranged:.0f} MB/s in 1 MB ranges")
+                print(
+                    f"  upload {upload_mb_s:.0f} MB/s; download {whole:.0f} MB/s whole, {ranged:.0f} MB/s in 1 MB ranges"
+                )
 
                 # Event latency over SSE.
                 lat = []
@@ -198,7 +233,12 @@ def api(requests: int = 300) -> dict:
 
                 def follow():
                     with contextlib.suppress(httpx.HTTPError), httpx.Client(base_url=st.base, timeout=None) as sc:
-                        with sc.stream("GET", "/events", params={"types": "session.created", "max_seconds": 60}, headers={"Authorization": f"Bearer {token}"}) as resp:
+                        with sc.stream(
+                            "GET",
+                            "/events",
+                            params={"types": "session.created", "max_seconds": 60},
+                            headers={"Authorization": f"Bearer {token}"},
+                        ) as resp:
                             for line in resp.iter_lines():
                                 if line.startswith("data: "):
                                     arrived[json.loads(line[6:])["data"]["name"]] = time.perf_counter()
@@ -216,8 +256,14 @@ def api(requests: int = 300) -> dict:
                     got.wait(5)
                     if f"ev{i}" in arrived:
                         lat.append((arrived[f"ev{i}"] - t) * 1000)
-                ev = {"n": len(lat), "p50_ms": round(statistics.median(lat), 1) if lat else None, "max_ms": round(max(lat), 1) if lat else None}
-                print(f"  event latency over SSE: p50 {ev['p50_ms']} ms, max {ev['max_ms']} ms ({len(lat)} of 20 arrived)")
+                ev = {
+                    "n": len(lat),
+                    "p50_ms": round(statistics.median(lat), 1) if lat else None,
+                    "max_ms": round(max(lat), 1) if lat else None,
+                }
+                print(
+                    f"  event latency over SSE: p50 {ev['p50_ms']} ms, max {ev['max_ms']} ms ({len(lat)} of 20 arrived)"
+                )
         finally:
             st.stop()
     targets = {

@@ -39,7 +39,15 @@ import sqlalchemy as sa
 
 from station.service import events
 from station.service.db import Database, utcnow
-from station.service.jobs import artifact_dict, artifact_ref, fail_scan, job_dict, plan_session, record_artifact, scan_dict
+from station.service.jobs import (
+    artifact_dict,
+    artifact_ref,
+    fail_scan,
+    job_dict,
+    plan_session,
+    record_artifact,
+    scan_dict,
+)
 from station.service.models import Calibration, Job, Scan, SubjectSession
 from station.service.settings import ServiceSettings
 from station.service.storage import ArtifactStore
@@ -71,11 +79,19 @@ def recover(db: Database, store: ArtifactStore, daemon_id: str) -> list[int]:
     """
     failed = []
     with db.write() as s:
-        for job in s.scalars(sa.select(Job).where(Job.kind.in_(("capture", "calibrate")), Job.state.in_(("queued", "running")))):
+        for job in s.scalars(
+            sa.select(Job).where(Job.kind.in_(("capture", "calibrate")), Job.state.in_(("queued", "running")))
+        ):
             owner = job.lease_owner or "an earlier daemon"
             when = job.updated_at.isoformat(timespec="seconds") if job.updated_at else "?"
             reason = f"interrupted: the station daemon ({owner}) stopped during the {job.kind} (last update {when}); nothing was stored, {'capture the layer again' if job.kind == 'capture' else 'run the calibration again'}"
-            job.state, job.error, job.finished_at, job.lease_owner, job.lease_expires_at = "failed", reason, utcnow(), None, None
+            job.state, job.error, job.finished_at, job.lease_owner, job.lease_expires_at = (
+                "failed",
+                reason,
+                utcnow(),
+                None,
+                None,
+            )
             job.message = "failed (interrupted)"
             events.publish(s, "job.failed", job_dict(job), job.session_id if job.kind == "capture" else None)
             if job.scan_id is not None:
@@ -157,7 +173,9 @@ class Booth:
         def build() -> None:
             try:
                 names = [x.strip() for x in self.s.virtual_subject_layers.split(",") if x.strip()]
-                log.info("building the virtual subject (seed %s, %s) in %s", self.s.virtual_subject_seed, names or "naked", d)
+                log.info(
+                    "building the virtual subject (seed %s, %s) in %s", self.s.virtual_subject_seed, names or "naked", d
+                )
                 write_subject(make_subject(self.s.virtual_subject_seed, names), d, preview=False)
             except Exception as e:
                 self._subject_error = f"could not build the virtual subject: {e}"
@@ -249,7 +267,9 @@ class Booth:
 
     # --- captures -----------------------------------------------------------------------------
 
-    def start_capture(self, session_id: int, layer: int, garment: str | None, seconds: float | None, actor: str) -> tuple[dict, dict]:
+    def start_capture(
+        self, session_id: int, layer: int, garment: str | None, seconds: float | None, actor: str
+    ) -> tuple[dict, dict]:
         """Create the scan and its capture job and start turning; returns (scan, job) as dicts.
 
         Raises:
@@ -266,10 +286,14 @@ class Booth:
             raise BoothUnavailable(self._subject_error)
         avail = self._layers_available()
         if avail is not None and layer > avail:
-            raise CaptureRefused(f"the virtual subject wears {avail} garment(s): layers 0..{avail} can be captured", 422)
+            raise CaptureRefused(
+                f"the virtual subject wears {avail} garment(s): layers 0..{avail} can be captured", 422
+            )
         if not self._busy.acquire(blocking=False):
             cur = self._current or {}
-            raise BoothBusy(f"a {cur.get('kind', 'capture')} is running (job {cur.get('job_id')}, {100 * cur.get('fraction', 0):.0f}%); wait for it or abort it")
+            raise BoothBusy(
+                f"a {cur.get('kind', 'capture')} is running (job {cur.get('job_id')}, {100 * cur.get('fraction', 0):.0f}%); wait for it or abort it"
+            )
         try:
             with self.db.write() as db:
                 sess = db.get(SubjectSession, session_id)
@@ -277,13 +301,22 @@ class Booth:
                     raise LookupError(f"no session {session_id}")
                 if sess.state != "open":
                     raise CaptureRefused(f"session {session_id} is {sess.state}: reopen it to capture")
-                top = db.scalar(sa.select(sa.func.max(Scan.layer)).where(Scan.session_id == session_id, Scan.state != "failed"))
+                top = db.scalar(
+                    sa.select(sa.func.max(Scan.layer)).where(Scan.session_id == session_id, Scan.state != "failed")
+                )
                 highest = -1 if top is None else top
                 if layer > highest + 1:
-                    raise CaptureRefused(f"capture layer {highest + 1} first: layers are scanned in order (0 = naked, then one more garment each time)")
+                    raise CaptureRefused(
+                        f"capture layer {highest + 1} first: layers are scanned in order (0 = naked, then one more garment each time)"
+                    )
                 if garment is None and 1 <= layer <= len(sess.garments):
                     garment = sess.garments[layer - 1]
-                version = (db.scalar(sa.select(sa.func.max(Scan.version)).where(Scan.session_id == session_id, Scan.layer == layer)) or 0) + 1
+                version = (
+                    db.scalar(
+                        sa.select(sa.func.max(Scan.version)).where(Scan.session_id == session_id, Scan.layer == layer)
+                    )
+                    or 0
+                ) + 1
                 scan = Scan(session_id=session_id, layer=layer, version=version, garment=garment, source="capture", state="capturing",
                             capture={"camera": self.s.camera, "turntable": self.s.turntable, "seconds": seconds, "time_scale": self.s.time_scale, "fps": self.s.fps, "by": actor})  # fmt: skip
                 db.add(scan)
@@ -303,7 +336,9 @@ class Booth:
             self._busy.release()
             raise
         self._abort = None
-        t = threading.Thread(target=self._capture, args=(out[0], out[1], seconds), name=f"capture-{out[0]['id']}", daemon=True)
+        t = threading.Thread(
+            target=self._capture, args=(out[0], out[1], seconds), name=f"capture-{out[0]['id']}", daemon=True
+        )
         t.start()
         self._threads = [x for x in self._threads if x.is_alive()] + [t]
         return out
@@ -315,7 +350,9 @@ class Booth:
 
     def _active_calibration(self) -> dict | None:
         with self.db.read() as db:
-            cal = db.scalar(sa.select(Calibration).where(Calibration.active.is_(True)).order_by(Calibration.id.desc()).limit(1))
+            cal = db.scalar(
+                sa.select(Calibration).where(Calibration.active.is_(True)).order_by(Calibration.id.desc()).limit(1)
+            )
             return None if cal is None else dict(cal.doc)
 
     def _progress_writer(self, job_id: int, session_id: int | None, scan_id: int | None, event_type: str):
@@ -335,7 +372,9 @@ class Booth:
             last["t"] = now
             try:
                 with self.db.write() as db:
-                    db.execute(sa.update(Job).where(Job.id == job_id).values(progress=rec["fraction"], message=rec["message"]))
+                    db.execute(
+                        sa.update(Job).where(Job.id == job_id).values(progress=rec["fraction"], message=rec["message"])
+                    )
                     events.publish(db, event_type, {"job_id": job_id, "scan_id": scan_id, **rec}, session_id)
             except Exception:
                 log.exception("recording capture progress")
@@ -366,7 +405,12 @@ class Booth:
             axis = self._active_calibration()
             pose = _camera_pose(cam, axis)
             live = self._start_live_fusion(staging, cam, pose)
-            self._preview = {"staging": staging, "intrinsics": cam.intrinsics, "camera_to_turntable": pose, "live": live}
+            self._preview = {
+                "staging": staging,
+                "intrinsics": cam.intrinsics,
+                "camera_to_turntable": pose,
+                "live": live,
+            }
             if live is not None and self._current is not None:
                 self._current["live_fusion_pid"] = live.pid
             meta = {"camera": self._camera_spec(layer) if not self.virtual else f"virtual (layer {layer})", "turntable_port": self.s.turntable,
@@ -381,7 +425,13 @@ class Booth:
                 sc = db.get(Scan, scan_id)
                 art, _ = record_artifact(db, session_id=session_id, scan_id=scan_id, layer=layer, kind="rotation", stored=stored, inputs_key=j.inputs_key,
                                          meta={"stats": manifest["stats"], "warnings": manifest["warnings"], "source": "capture"}, job_id=job_id)  # fmt: skip
-                j.state, j.progress, j.finished_at, j.artifact_id, j.lease_owner = "succeeded", 1.0, utcnow(), art.id, None
+                j.state, j.progress, j.finished_at, j.artifact_id, j.lease_owner = (
+                    "succeeded",
+                    1.0,
+                    utcnow(),
+                    art.id,
+                    None,
+                )
                 kept, read = manifest["stats"]["frames"], int((self._current or {}).get("frames", 0))
                 # The console counted every frame received; say which of them the rotation keeps.
                 outside = f" (of {read} received: the rest fell outside the turn)" if read > kept else ""
@@ -459,7 +509,14 @@ class Booth:
 
         try:
             K = cam.intrinsics
-            return LiveFusion(staging / "live-spool", K.matrix, K.width, K.height, pose, dataclasses.replace(FusionSettings(), **fuse_params(self.s)))
+            return LiveFusion(
+                staging / "live-spool",
+                K.matrix,
+                K.width,
+                K.height,
+                pose,
+                dataclasses.replace(FusionSettings(), **fuse_params(self.s)),
+            )
         except Exception:
             log.exception("live fusion could not start; the fuse job will run after the capture")
             return None
@@ -476,7 +533,9 @@ class Booth:
                 return jid if claim(db, jid, self.owner, self.s.job_lease_seconds) is not None else None
         return None
 
-    def _finish_live_fusion(self, live, manifest: dict, staging: Path, job_id: int, rotation: dict, session_id: int, scan_id: int) -> None:
+    def _finish_live_fusion(
+        self, live, manifest: dict, staging: Path, job_id: int, rotation: dict, session_id: int, scan_id: int
+    ) -> None:
         """Write the Scan from the live fusion and record it as the fuse job's artifact; on any
         failure hand the job to a worker instead (it fuses the stored Rotation from disk)."""
         from station.live_fusion import LiveFusionError
@@ -490,18 +549,28 @@ class Booth:
         try:
             with self.db.write() as db:
                 renew(db, job_id, self.owner, self.s.job_lease_seconds, 0.9, msg)
-                events.publish(db, "job.progress", {"job_id": job_id, "kind": "fuse", "scan_id": scan_id, "progress": 0.9, "message": msg}, session_id)
+                events.publish(
+                    db,
+                    "job.progress",
+                    {"job_id": job_id, "kind": "fuse", "scan_id": scan_id, "progress": 0.9, "message": msg},
+                    session_id,
+                )
             lease.start()
             out = staging / "scan"
             try:
-                meta, faces = live.finish(manifest, out / "scan.ply", {"rotation": rotation}, timeout=self.s.fusion_live_deadline)
+                meta, faces = live.finish(
+                    manifest, out / "scan.ply", {"rotation": rotation}, timeout=self.s.fusion_live_deadline
+                )
             finally:
                 lease.stop()
             stored = self.store.ingest(out, FUSE.produces)
             with self.db.write() as db:
                 job = db.get(Job, job_id)
                 if job is None or job.state != "running" or job.lease_owner != self.owner:
-                    log.info("the fuse job %s was cancelled or taken over while the live fusion finished; its Scan is not kept", job_id)
+                    log.info(
+                        "the fuse job %s was cancelled or taken over while the live fusion finished; its Scan is not kept",
+                        job_id,
+                    )
                     discard_stored(db, self.store, stored)
                     return
                 art, created = record_artifact(db, session_id=session_id, scan_id=scan_id, layer=job.layer, kind=FUSE.produces, stored=stored,
@@ -586,7 +655,9 @@ class Booth:
         img = np.zeros(depth.shape, np.uint8)
         if valid.any():
             lo, hi = np.percentile(depth[valid], [1, 99])
-            img[valid] = np.clip(255 - (depth[valid].astype(np.float64) - lo) / max(hi - lo, 1.0) * 205, 50, 255).astype(np.uint8)
+            img[valid] = np.clip(
+                255 - (depth[valid].astype(np.float64) - lo) / max(hi - lo, 1.0) * 205, 50, 255
+            ).astype(np.uint8)
         ok, buf = cv2.imencode(".png", img)
         return bytes(buf) if ok else None
 
@@ -646,7 +717,9 @@ class Booth:
             raise BoothUnavailable("this station process does not own the booth devices")
         if not self._busy.acquire(blocking=False):
             cur = self._current or {}
-            raise BoothBusy(f"a {cur.get('kind', 'capture')} is running (job {cur.get('job_id')}); wait for it or abort it")
+            raise BoothBusy(
+                f"a {cur.get('kind', 'capture')} is running (job {cur.get('job_id')}); wait for it or abort it"
+            )
         try:
             with self.db.write() as db:
                 job = Job(kind="calibrate", session_id=None, layer=0, state="running", inputs={}, inputs_key=hashlib.sha256(f"calibrate:{time.time()}".encode()).hexdigest(),
@@ -654,7 +727,12 @@ class Booth:
                 db.add(job)
                 db.flush()
                 out = job_dict(job)
-            self._current = {"kind": "calibrate", "job_id": out["id"], "started_at": utcnow().isoformat(), "fraction": 0.0}
+            self._current = {
+                "kind": "calibrate",
+                "job_id": out["id"],
+                "started_at": utcnow().isoformat(),
+                "fraction": 0.0,
+            }
         except BaseException:
             self._current = None
             self._busy.release()
@@ -681,10 +759,16 @@ class Booth:
                 def say(line: str) -> None:
                     steps["n"] += 1
                     with self.db.write() as db:
-                        db.execute(sa.update(Job).where(Job.id == job_id).values(progress=min(steps["n"] / 13.0, 0.99), message=line))
+                        db.execute(
+                            sa.update(Job)
+                            .where(Job.id == job_id)
+                            .values(progress=min(steps["n"] / 13.0, 0.99), message=line)
+                        )
 
                 cal = calibrate_axis(cam, tt, progress=say)
-            doc = calibration_document(cal, utcnow().isoformat(timespec="seconds"), {"camera": spec, "turntable_port": self.s.turntable})
+            doc = calibration_document(
+                cal, utcnow().isoformat(timespec="seconds"), {"camera": spec, "turntable_port": self.s.turntable}
+            )
             with self.db.write() as db:
                 row = activate_calibration(db, doc, "run", actor)
                 j = db.get(Job, job_id)
@@ -739,8 +823,15 @@ def capture_progress(p: dict) -> dict[str, Any]:
         message = f"turning: {covered:.0f} of {degrees:.0f} deg covered, {frames} frames"
     else:  # the platter stopped; the camera still delivers the frames it took during the turn
         message = f"platter stopped at {platter:.0f} deg; reading its frames: {covered:.0f} of {degrees:.0f} deg covered, {frames} frames"
-    return {"phase": phase, "angle_deg": round(covered, 2), "platter_deg": round(platter, 2), "degrees": degrees,
-            "fraction": round(min(1.0, max(0.0, float(p.get("fraction", 0.0)))), 4), "frames": frames, "message": message}
+    return {
+        "phase": phase,
+        "angle_deg": round(covered, 2),
+        "platter_deg": round(platter, 2),
+        "degrees": degrees,
+        "fraction": round(min(1.0, max(0.0, float(p.get("fraction", 0.0)))), 4),
+        "frames": frames,
+        "message": message,
+    }
 
 
 def _frame_surface(depth, K, camera_to_turntable, angle_deg: float, step: int):
@@ -762,7 +853,9 @@ def _frame_surface(depth, K, camera_to_turntable, angle_deg: float, step: int):
     idx[keep] = np.arange(int(keep.sum()))
     a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
     zs = np.stack([z[:-1, :-1], z[:-1, 1:], z[1:, :-1], z[1:, 1:]])
-    cell = (a >= 0) & (b >= 0) & (c >= 0) & (d >= 0) & (zs.max(axis=0) - zs.min(axis=0) < 0.03)  # no faces across depth edges
+    cell = (
+        (a >= 0) & (b >= 0) & (c >= 0) & (d >= 0) & (zs.max(axis=0) - zs.min(axis=0) < 0.03)
+    )  # no faces across depth edges
     faces = np.concatenate([np.stack([a[cell], c[cell], b[cell]], 1), np.stack([b[cell], c[cell], d[cell]], 1)])
     if not len(faces):
         return None
@@ -788,7 +881,16 @@ def _camera_pose(cam, axis: dict | None):
 
 
 def calibration_dict(c: Calibration) -> dict[str, Any]:
-    return {"id": c.id, "created_at": c.created_at.isoformat(), "source": c.source, "residual_mm": c.residual_mm, "views": c.views, "active": c.active, "created_by": c.created_by, "doc": c.doc}
+    return {
+        "id": c.id,
+        "created_at": c.created_at.isoformat(),
+        "source": c.source,
+        "residual_mm": c.residual_mm,
+        "views": c.views,
+        "active": c.active,
+        "created_by": c.created_by,
+        "doc": c.doc,
+    }
 
 
 def activate_calibration(db, doc: dict, source: str, actor: str) -> Calibration:
@@ -797,7 +899,9 @@ def activate_calibration(db, doc: dict, source: str, actor: str) -> Calibration:
 
     cal = calibration_from_document(doc)  # ValueError says what is wrong
     db.execute(sa.update(Calibration).where(Calibration.active.is_(True)).values(active=False))
-    row = Calibration(source=source, residual_mm=float(cal.residual_mm), views=int(cal.views), doc=doc, active=True, created_by=actor)
+    row = Calibration(
+        source=source, residual_mm=float(cal.residual_mm), views=int(cal.views), doc=doc, active=True, created_by=actor
+    )
     db.add(row)
     db.flush()
     events.publish(db, "calibration.created", calibration_dict(row), None)

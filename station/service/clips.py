@@ -171,7 +171,17 @@ def store_clip(db, store, session_id: int, data: bytes | Path, meta: dict[str, A
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     key = hashlib.sha256(f"clip:{meta['source']}:{stored.content_hash}".encode()).hexdigest()
-    art, _ = record_artifact(db, session_id=session_id, scan_id=None, layer=0, kind="clip", stored=stored, inputs_key=key, meta=meta, job_id=None)
+    art, _ = record_artifact(
+        db,
+        session_id=session_id,
+        scan_id=None,
+        layer=0,
+        kind="clip",
+        stored=stored,
+        inputs_key=key,
+        meta=meta,
+        job_id=None,
+    )
     return art
 
 
@@ -179,5 +189,9 @@ def session_uploads(db, session_id: int) -> list:
     """The session's uploaded clip artifacts, newest first."""
     from station.service.models import Artifact
 
-    rows = db.scalars(sa.select(Artifact).where(Artifact.session_id == session_id, Artifact.kind == "clip").order_by(Artifact.id.desc()))
+    rows = db.scalars(
+        sa.select(Artifact)
+        .where(Artifact.session_id == session_id, Artifact.kind == "clip")
+        .order_by(Artifact.id.desc())
+    )
     return [a for a in rows if (a.meta or {}).get("source") == "upload"]

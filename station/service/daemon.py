@@ -65,7 +65,9 @@ class DataDirLock:
             fh.seek(0)
             holder = fh.read().strip() or "?"
             fh.close()
-            raise AlreadyRunning(f"another station daemon (pid {holder}) is running on {self.path.parent}; stop it first or use another data_dir") from None
+            raise AlreadyRunning(
+                f"another station daemon (pid {holder}) is running on {self.path.parent}; stop it first or use another data_dir"
+            ) from None
         fh.seek(0)
         fh.truncate()
         fh.write(str(os.getpid()))
@@ -120,7 +122,9 @@ class WorkerSupervisor:
     def _spawn(self) -> None:
         env = {k: v for k, v in os.environ.items() if not k.startswith("LAYERSCAN_")}
         env.update(settings_env(self.s))
-        self.proc = subprocess.Popen([sys.executable, "-m", "station.service.worker"], env=env, preexec_fn=_die_with_parent)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "station.service.worker"], env=env, preexec_fn=_die_with_parent
+        )
         self._spawned_at = time.monotonic()
         log.info("embedded worker started (pid %s)", self.proc.pid)
 
@@ -135,7 +139,13 @@ class WorkerSupervisor:
                 self._buried(p.pid)
                 if lived > 60:
                     backoff = 1.0  # it ran a good while: restart at once; repeated quick deaths back off
-                log.warning("embedded worker (pid %s) exited with %s after %.0f s; restarting in %.0f s", p.pid, p.returncode, lived, backoff)
+                log.warning(
+                    "embedded worker (pid %s) exited with %s after %.0f s; restarting in %.0f s",
+                    p.pid,
+                    p.returncode,
+                    lived,
+                    backoff,
+                )
                 if self._stop.wait(backoff):
                     return
                 self._spawn()
@@ -244,7 +254,11 @@ class Station:
         self.audit.stop()
         try:
             with self.db.write() as s:
-                s.execute(sa.update(WorkerRecord).where(WorkerRecord.id == self.id).values(state="stopped", last_seen_at=utcnow()))
+                s.execute(
+                    sa.update(WorkerRecord)
+                    .where(WorkerRecord.id == self.id)
+                    .values(state="stopped", last_seen_at=utcnow())
+                )
         except Exception:
             log.exception("recording the daemon's stop")
         self.db.dispose()

@@ -76,7 +76,9 @@ def create_engine(url: str, echo: bool = False) -> sa.Engine:
     if u.get_backend_name() == "sqlite":
         if u.database and u.database != ":memory:":
             _private_file(Path(u.database))
-        engine = sa.create_engine(url, echo=echo, connect_args={"timeout": 30, "check_same_thread": False}, pool_size=20, max_overflow=20)
+        engine = sa.create_engine(
+            url, echo=echo, connect_args={"timeout": 30, "check_same_thread": False}, pool_size=20, max_overflow=20
+        )
 
         @event.listens_for(engine, "connect")
         def _on_connect(dbapi_conn, _record):

@@ -38,7 +38,9 @@ def publish(db: Session, type: str, data: dict[str, Any], session_id: int | None
     return ev
 
 
-def after(db: Session, after_id: int, limit: int = 200, session_id: int | None = None, types: list[str] | None = None) -> list[Event]:
+def after(
+    db: Session, after_id: int, limit: int = 200, session_id: int | None = None, types: list[str] | None = None
+) -> list[Event]:
     """Events with id > ``after_id``, oldest first; ``types`` are prefixes (``job.`` matches all job events)."""
     q = sa.select(Event).where(Event.id > after_id)
     if session_id is not None:

@@ -170,7 +170,9 @@ def serve_for_tests(settings: dict[str, Any], folder: Path):
     assert "Traceback" not in log, log[-5000:]
 
 
-def virtual_character(settings: dict[str, Any], name: str = "animation subject", layers: tuple[str, ...] = ("tshirt",), seed: int = 3) -> dict[str, int]:
+def virtual_character(
+    settings: dict[str, Any], name: str = "animation subject", layers: tuple[str, ...] = ("tshirt",), seed: int = 3
+) -> dict[str, int]:
     """A session whose DressedCharacter is a virtual subject's exact garments (what ``station
     character`` writes), put straight into the station's database and artifact store (migrating
     first) the way the dress job records its result: for tests of what follows the character (the
@@ -203,10 +205,17 @@ def virtual_character(settings: dict[str, Any], name: str = "animation subject",
     try:
         migrate(db)
         with db.write() as session:
-            sess = SubjectSession(name=name, subject_ref=None, notes=f"virtual subject {seed}: the character is its exact garments", garments=list(layers))
+            sess = SubjectSession(
+                name=name,
+                subject_ref=None,
+                notes=f"virtual subject {seed}: the character is its exact garments",
+                garments=list(layers),
+            )
             session.add(sess)
             session.flush()
-            files = {"doc": "character.json", "body": "body.npz"} | {f"layer_{i}": f"layer_{i}_{t}.ply" for i, t in enumerate(layers, start=1)}
+            files = {"doc": "character.json", "body": "body.npz"} | {
+                f"layer_{i}": f"layer_{i}_{t}.ply" for i, t in enumerate(layers, start=1)
+            }
             art, _ = record_artifact(session, session_id=sess.id, scan_id=None, layer=len(layers), kind="character", stored=stored,
                                      inputs_key=hashlib.sha256(f"virtual-character:{stored.content_hash}".encode()).hexdigest(),
                                      meta={"source": f"virtual subject {seed}", "layers": [{"index": i, "type": t} for i, t in enumerate(layers, start=1)], "files": files},

@@ -48,7 +48,16 @@ from station.service import events
 from station.service.db import Database, utcnow
 from station.service.models import JOB_FINAL, SCAN_LIVE, SCAN_STEPS, Artifact, Job, Scan, SubjectSession
 from station.service.settings import ServiceSettings
-from station.service.stages import DRESS, STAGES, PlanContext, StageAborted, StageInputError, StageRun, inputs_key, stage
+from station.service.stages import (
+    DRESS,
+    STAGES,
+    PlanContext,
+    StageAborted,
+    StageInputError,
+    StageRun,
+    inputs_key,
+    stage,
+)
 from station.service.storage import ArtifactStore, Stored
 
 log = logging.getLogger("layerscan.jobs")
@@ -103,12 +112,24 @@ def record_artifact(db: Session, *, session_id: int, scan_id: int | None, layer:
                     inputs_key: str, meta: dict, job_id: int | None) -> tuple[Artifact, bool]:  # fmt: skip
     """The artifact row for a stored folder: (row, created).  An existing row with the same inputs
     key is returned as it is (created False): same inputs, same version."""
-    q = sa.select(Artifact).where(Artifact.session_id == session_id, Artifact.layer == layer, Artifact.kind == kind, Artifact.inputs_key == inputs_key)
+    q = sa.select(Artifact).where(
+        Artifact.session_id == session_id,
+        Artifact.layer == layer,
+        Artifact.kind == kind,
+        Artifact.inputs_key == inputs_key,
+    )
     existing = db.scalar(q)
     if existing is not None:
         return existing, False
     for _ in range(5):
-        version = (db.scalar(sa.select(sa.func.max(Artifact.version)).where(Artifact.session_id == session_id, Artifact.layer == layer, Artifact.kind == kind)) or 0) + 1
+        version = (
+            db.scalar(
+                sa.select(sa.func.max(Artifact.version)).where(
+                    Artifact.session_id == session_id, Artifact.layer == layer, Artifact.kind == kind
+                )
+            )
+            or 0
+        ) + 1
         try:
             with db.begin_nested():
                 a = Artifact(session_id=session_id, scan_id=scan_id, layer=layer, kind=kind, version=version, content_hash=stored.content_hash,
@@ -133,7 +154,9 @@ def record_artifact(db: Session, *, session_id: int, scan_id: int | None, layer:
 # --- planning -------------------------------------------------------------------------------------
 
 
-def plan_session(db: Session, settings: ServiceSettings, session_id: int, force_scan_id: int | None = None) -> list[int]:
+def plan_session(
+    db: Session, settings: ServiceSettings, session_id: int, force_scan_id: int | None = None
+) -> list[int]:
     """Create the jobs that can run now for a session; returns their ids (enqueue after commit).
 
     ``force_scan_id``: also create jobs for that scan's stages whose artifact already exists (a
@@ -142,7 +165,11 @@ def plan_session(db: Session, settings: ServiceSettings, session_id: int, force_
     ``in_review`` (a garment layer; see :func:`_settle`); then the ``dress`` job, when due.
     """
     new: list[int] = []
-    scans = db.scalars(sa.select(Scan).where(Scan.session_id == session_id, Scan.state.in_(SCAN_LIVE)).order_by(Scan.layer, Scan.version)).all()
+    scans = db.scalars(
+        sa.select(Scan)
+        .where(Scan.session_id == session_id, Scan.state.in_(SCAN_LIVE))
+        .order_by(Scan.layer, Scan.version)
+    ).all()
     for scan in scans:
         ctx = PlanContext(db, scan, settings)
         complete = True
@@ -156,12 +183,23 @@ def plan_session(db: Session, settings: ServiceSettings, session_id: int, force_
                 continue
             params = st.params_for(settings, scan)
             key = inputs_key(st, inputs, params)
-            done = db.scalar(sa.select(Artifact.id).where(Artifact.session_id == session_id, Artifact.layer == scan.layer, Artifact.kind == st.produces, Artifact.inputs_key == key))
+            done = db.scalar(
+                sa.select(Artifact.id).where(
+                    Artifact.session_id == session_id,
+                    Artifact.layer == scan.layer,
+                    Artifact.kind == st.produces,
+                    Artifact.inputs_key == key,
+                )
+            )
             if done is not None and force_scan_id != scan.id:
                 continue
             complete = complete and done is not None
             missing = missing or done is None
-            active = db.scalar(sa.select(Job.id).where(Job.kind == st.name, Job.scan_id == scan.id, Job.inputs_key == key, Job.state.in_(ACTIVE)))
+            active = db.scalar(
+                sa.select(Job.id).where(
+                    Job.kind == st.name, Job.scan_id == scan.id, Job.inputs_key == key, Job.state.in_(ACTIVE)
+                )
+            )
             if active is not None:
                 complete = False
                 continue
@@ -204,7 +242,12 @@ def reopen_reason(db: Session, scan: Scan) -> str:
     since = scan.approved_at or scan.updated_at
     changes = []
     for k in range(scan.layer):
-        below = db.scalar(sa.select(Scan).where(Scan.session_id == scan.session_id, Scan.layer == k, Scan.state.in_(SCAN_LIVE)).order_by(Scan.version.desc()).limit(1))
+        below = db.scalar(
+            sa.select(Scan)
+            .where(Scan.session_id == scan.session_id, Scan.layer == k, Scan.state.in_(SCAN_LIVE))
+            .order_by(Scan.version.desc())
+            .limit(1)
+        )
         if below is None:
             continue
         name = "layer 0 (naked)" if k == 0 else f"layer {k}"
@@ -226,11 +269,30 @@ def character_status(db: Session, settings: ServiceSettings, session_id: int) ->
     job of the current layers if there is one.  A character not made by a ``dress`` job (``station
     character``, an import) has no recorded inputs and counts as current.
     """
-    art = db.scalar(sa.select(Artifact).where(Artifact.session_id == session_id, Artifact.kind == DRESS.produces).order_by(Artifact.id.desc()).limit(1))
+    art = db.scalar(
+        sa.select(Artifact)
+        .where(Artifact.session_id == session_id, Artifact.kind == DRESS.produces)
+        .order_by(Artifact.id.desc())
+        .limit(1)
+    )
     inputs, n = dress_inputs(db, settings, session_id)
     key = None if inputs is None else inputs_key(DRESS, inputs, DRESS.params(settings))
-    job = None if key is None else db.scalar(sa.select(Job).where(Job.kind == DRESS.name, Job.session_id == session_id, Job.inputs_key == key).order_by(Job.id.desc()).limit(1))
-    out = {"state": "none", "artifact": None if art is None else artifact_dict(art), "reason": None, "job": None if job is None else job_dict(job)}
+    job = (
+        None
+        if key is None
+        else db.scalar(
+            sa.select(Job)
+            .where(Job.kind == DRESS.name, Job.session_id == session_id, Job.inputs_key == key)
+            .order_by(Job.id.desc())
+            .limit(1)
+        )
+    )
+    out = {
+        "state": "none",
+        "artifact": None if art is None else artifact_dict(art),
+        "reason": None,
+        "job": None if job is None else job_dict(job),
+    }
     if art is None:
         return out
     made_by = db.get(Job, art.job_id) if art.job_id is not None else None
@@ -238,7 +300,12 @@ def character_status(db: Session, settings: ServiceSettings, session_id: int) ->
         return {**out, "state": "current"}
     used = made_by.inputs or {}
     changed, todo = [], []
-    scan0 = db.scalar(sa.select(Scan).where(Scan.session_id == session_id, Scan.layer == 0, Scan.state.in_(SCAN_LIVE)).order_by(Scan.version.desc()).limit(1))
+    scan0 = db.scalar(
+        sa.select(Scan)
+        .where(Scan.session_id == session_id, Scan.layer == 0, Scan.state.in_(SCAN_LIVE))
+        .order_by(Scan.version.desc())
+        .limit(1)
+    )
     if scan0 is not None:
         body = PlanContext(db, scan0, settings).artifact("body")
         if body is None or body.id != used.get("body"):
@@ -250,7 +317,9 @@ def character_status(db: Session, settings: ServiceSettings, session_id: int) ->
                 cur = ctx.current_scan(k)
                 todo.append(k)
                 if used.get(f"garment_{k}") is not None:
-                    changed.append(f"layer {k} is {cur.state.replace('_', ' ') if cur else 'not scanned'}, no longer approved")
+                    changed.append(
+                        f"layer {k} is {cur.state.replace('_', ' ') if cur else 'not scanned'}, no longer approved"
+                    )
             elif g.id != used.get(f"garment_{k}"):
                 changed.append(f"layer {k} was approved again (garment v{g.version})")
     what = "; ".join(changed) or "the station's character parameters changed"
@@ -275,7 +344,12 @@ def planned_layers(db: Session, session_id: int) -> int:
 def dress_inputs(db: Session, settings: ServiceSettings, session_id: int) -> tuple[dict[str, Artifact] | None, int]:
     """(the dress stage's inputs, or None while a layer is not approved; the top layer)."""
     n = planned_layers(db, session_id)
-    scan0 = db.scalar(sa.select(Scan).where(Scan.session_id == session_id, Scan.layer == 0, Scan.state.in_(SCAN_LIVE)).order_by(Scan.version.desc()).limit(1))
+    scan0 = db.scalar(
+        sa.select(Scan)
+        .where(Scan.session_id == session_id, Scan.layer == 0, Scan.state.in_(SCAN_LIVE))
+        .order_by(Scan.version.desc())
+        .limit(1)
+    )
     if n < 1 or scan0 is None:
         return None, n
     ctx = PlanContext(db, scan0, settings)
@@ -290,9 +364,29 @@ def _plan_dress(db: Session, settings: ServiceSettings, session_id: int) -> list
         return []
     params = DRESS.params(settings)
     key = inputs_key(DRESS, inputs, params)
-    if db.scalar(sa.select(Artifact.id).where(Artifact.session_id == session_id, Artifact.layer == n, Artifact.kind == DRESS.produces, Artifact.inputs_key == key)) is not None:
+    if (
+        db.scalar(
+            sa.select(Artifact.id).where(
+                Artifact.session_id == session_id,
+                Artifact.layer == n,
+                Artifact.kind == DRESS.produces,
+                Artifact.inputs_key == key,
+            )
+        )
+        is not None
+    ):
         return []
-    if db.scalar(sa.select(Job.id).where(Job.kind == DRESS.name, Job.session_id == session_id, Job.inputs_key == key, Job.state.in_((*ACTIVE, "failed")))) is not None:
+    if (
+        db.scalar(
+            sa.select(Job.id).where(
+                Job.kind == DRESS.name,
+                Job.session_id == session_id,
+                Job.inputs_key == key,
+                Job.state.in_((*ACTIVE, "failed")),
+            )
+        )
+        is not None
+    ):
         return []
     job = Job(kind=DRESS.name, session_id=session_id, scan_id=None, layer=n, state="queued", inputs={k: a.id for k, a in inputs.items()},
               inputs_key=key, params=params, max_attempts=settings.job_max_attempts, message="waiting for a worker", enqueued_at=utcnow())  # fmt: skip
@@ -325,14 +419,26 @@ def claim(db: Session, job_id: int, owner: str, lease_seconds: float) -> Job | N
     return job
 
 
-def renew(db: Session, job_id: int, owner: str, lease_seconds: float, progress: float | None = None, message: str | None = None) -> bool:
+def renew(
+    db: Session,
+    job_id: int,
+    owner: str,
+    lease_seconds: float,
+    progress: float | None = None,
+    message: str | None = None,
+) -> bool:
     """Extend the lease (and record progress); False if the job is no longer ours (cancelled, taken over)."""
     values: dict[str, Any] = {"lease_expires_at": utcnow() + dt.timedelta(seconds=lease_seconds)}
     if progress is not None:
         values["progress"] = progress
     if message is not None:
         values["message"] = message
-    res = db.execute(sa.update(Job).where(Job.id == job_id, Job.lease_owner == owner, Job.state == "running").values(**values).execution_options(synchronize_session=False))
+    res = db.execute(
+        sa.update(Job)
+        .where(Job.id == job_id, Job.lease_owner == owner, Job.state == "running")
+        .values(**values)
+        .execution_options(synchronize_session=False)
+    )
     return res.rowcount == 1
 
 
@@ -438,7 +544,9 @@ class Lease:
     its length with the latest progress and message; ``lost`` is set once the job is no longer
     the owner's (cancelled, or taken over after a lapse)."""
 
-    def __init__(self, db: Database, job_id: int, owner: str, seconds: float, progress: float = 0.0, message: str = "running"):
+    def __init__(
+        self, db: Database, job_id: int, owner: str, seconds: float, progress: float = 0.0, message: str = "running"
+    ):
         self.db, self.job_id, self.owner, self.seconds = db, job_id, owner, seconds
         self.lost = threading.Event()
         self._halt = threading.Event()
@@ -509,8 +617,21 @@ def execute(ctx: JobContext, job_id: int) -> str:
         if job is None:
             return "not claimed"
         inputs = {name: db.get(Artifact, aid) for name, aid in job.inputs.items()}
-        session_id, scan_id, layer, key, params = job.session_id, job.scan_id, job.layer, job.inputs_key, dict(job.params)
-        existing = db.scalar(sa.select(Artifact).where(Artifact.session_id == session_id, Artifact.layer == layer, Artifact.kind == st.produces, Artifact.inputs_key == key))
+        session_id, scan_id, layer, key, params = (
+            job.session_id,
+            job.scan_id,
+            job.layer,
+            job.inputs_key,
+            dict(job.params),
+        )
+        existing = db.scalar(
+            sa.select(Artifact).where(
+                Artifact.session_id == session_id,
+                Artifact.layer == layer,
+                Artifact.kind == st.produces,
+                Artifact.inputs_key == key,
+            )
+        )
         if existing is not None:
             succeed(db, job, existing, reused=True)
             follow = plan_session(db, s, session_id)
@@ -544,7 +665,18 @@ def execute(ctx: JobContext, job_id: int) -> str:
                 if not renew(db, job_id, ctx.owner, s.job_lease_seconds, fraction, message):
                     lease.lost.set()
                     raise StageAborted("the job was cancelled or taken over by another worker")
-                events.publish(db, "job.progress", {"job_id": job_id, "kind": st.name, "scan_id": scan_id, "progress": round(fraction, 4), "message": message}, session_id)
+                events.publish(
+                    db,
+                    "job.progress",
+                    {
+                        "job_id": job_id,
+                        "kind": st.name,
+                        "scan_id": scan_id,
+                        "progress": round(fraction, 4),
+                        "message": message,
+                    },
+                    session_id,
+                )
 
     lease.start()
     try:
@@ -565,7 +697,9 @@ def execute(ctx: JobContext, job_id: int) -> str:
         shutil.rmtree(out, ignore_errors=True)
         permanent = isinstance(e, StageInputError)
         err = str(e) if permanent else f"{type(e).__name__}: {e}"
-        log.warning("job %s (%s) attempt failed: %s%s", job_id, st.name, err, "" if permanent else "\n" + traceback.format_exc())
+        log.warning(
+            "job %s (%s) attempt failed: %s%s", job_id, st.name, err, "" if permanent else "\n" + traceback.format_exc()
+        )
         with ctx.db.write() as db:
             job = db.get(Job, job_id)
             if job is None or job.state != "running" or job.lease_owner != ctx.owner:

@@ -48,7 +48,7 @@ class JobQueue:
         url = settings.resolved_queue_url
         self.url = url
         if url.startswith("sqlite:///"):
-            path = Path(url[len("sqlite:///"):])
+            path = Path(url[len("sqlite:///") :])
             path.parent.mkdir(parents=True, exist_ok=True)
             self.huey: Huey = SqliteHuey(settings.queue_name, filename=str(path), results=False, timeout=30)
         else:
@@ -73,7 +73,15 @@ class JobQueue:
         self.huey.pending_count()
 
     def consumer(self, threads: int):
-        return self.huey.create_consumer(workers=threads, worker_type="thread", periodic=False, initial_delay=0.1, backoff=1.15, max_delay=1.0, check_worker_health=True)
+        return self.huey.create_consumer(
+            workers=threads,
+            worker_type="thread",
+            periodic=False,
+            initial_delay=0.1,
+            backoff=1.15,
+            max_delay=1.0,
+            check_worker_health=True,
+        )
 
     def flush(self) -> None:
         """Drop every message (tests, and a reset of a station)."""

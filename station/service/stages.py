@@ -149,13 +149,25 @@ class PlanContext:
             return None
         producer = next((st for st in STAGES if st.produces == kind and st.applies(scan.layer)), None)
         if producer is None:
-            return self.db.scalar(sa.select(Artifact).where(Artifact.scan_id == scan.id, Artifact.kind == kind).order_by(Artifact.version.desc()).limit(1))
+            return self.db.scalar(
+                sa.select(Artifact)
+                .where(Artifact.scan_id == scan.id, Artifact.kind == kind)
+                .order_by(Artifact.version.desc())
+                .limit(1)
+            )
         ctx = self if scan is self.scan else PlanContext(self.db, scan, self.settings)
         inputs = producer.inputs(ctx)
         if inputs is None:
             return None
         key = inputs_key(producer, inputs, producer.params_for(self.settings, scan))
-        return self.db.scalar(sa.select(Artifact).where(Artifact.session_id == scan.session_id, Artifact.layer == scan.layer, Artifact.kind == kind, Artifact.inputs_key == key))
+        return self.db.scalar(
+            sa.select(Artifact).where(
+                Artifact.session_id == scan.session_id,
+                Artifact.layer == scan.layer,
+                Artifact.kind == kind,
+                Artifact.inputs_key == key,
+            )
+        )
 
     def approved_garment(self, layer: int) -> Artifact | None:
         """The garment version a reviewer approved for the current scan of ``layer``, or None."""
@@ -200,7 +212,12 @@ class PlanContext:
 
 
 def inputs_key(stage: Stage, inputs: dict[str, Artifact], params: dict[str, Any]) -> str:
-    doc = {"stage": stage.name, "version": stage.version, "inputs": {k: a.content_hash for k, a in sorted(inputs.items())}, "params": params}
+    doc = {
+        "stage": stage.name,
+        "version": stage.version,
+        "inputs": {k: a.content_hash for k, a in sorted(inputs.items())},
+        "params": params,
+    }
     return hashlib.sha256(json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
@@ -209,7 +226,12 @@ def inputs_key(stage: Stage, inputs: dict[str, Artifact], params: dict[str, Any]
 
 def fuse_params(s: ServiceSettings) -> dict[str, Any]:
     """The fusion settings the fuse stage runs with (part of its inputs key; the booth's live fusion uses the same)."""
-    return {"voxel_size": s.fusion_voxel_size, "frame_step": s.fusion_frame_step, "icp_every": s.fusion_icp_every, "target_vertices": s.fusion_target_vertices}
+    return {
+        "voxel_size": s.fusion_voxel_size,
+        "frame_step": s.fusion_frame_step,
+        "icp_every": s.fusion_icp_every,
+        "target_vertices": s.fusion_target_vertices,
+    }
 
 
 def _run_fuse(run: StageRun) -> dict[str, Any]:
@@ -251,7 +273,9 @@ def _run_fuse(run: StageRun) -> dict[str, Any]:
     except RotationError as e:
         raise StageInputError(str(e).replace(str(folder), "rotation")) from None
     run.progress(0.95, "writing the mesh")
-    meta = write_scan(scan, run.out / "scan.ply", {"rotation": run.artifacts["rotation"], "camera_pose": rotation.pose_source})
+    meta = write_scan(
+        scan, run.out / "scan.ply", {"rotation": run.artifacts["rotation"], "camera_pose": rotation.pose_source}
+    )
     return fuse_summary(meta, int(len(scan.faces)))
 
 
@@ -286,7 +310,10 @@ def _run_fit(run: StageRun) -> dict[str, Any]:
 
     def on_step(p: dict) -> None:
         base = names.get(p["stage"], 0.0)
-        run.progress(base + 0.3 * p["iteration"] / max(p["of"], 1), f"fit stage {p['stage']}: iteration {p['iteration']} of {p['of']}")
+        run.progress(
+            base + 0.3 * p["iteration"] / max(p["of"], 1),
+            f"fit stage {p['stage']}: iteration {p['iteration']} of {p['of']}",
+        )
 
     body = run.out / "body"
     try:
@@ -311,7 +338,13 @@ def _run_fit(run: StageRun) -> dict[str, Any]:
         "fit_seconds": doc["fit_seconds"],
         "rig_seconds": doc["rig_seconds"],
         "warnings": doc["warnings"],
-        "files": {"rigged_glb": "rigged.glb", "rigged": "rigged.npz", "fitted": "fitted.ply", "detailed": "detailed.ply", "fit": "fit.json"},
+        "files": {
+            "rigged_glb": "rigged.glb",
+            "rigged": "rigged.npz",
+            "fitted": "fitted.ply",
+            "detailed": "detailed.ply",
+            "fit": "fit.json",
+        },
     }
 
 
@@ -341,7 +374,9 @@ def _paint(run: StageRun, layer_dir: Path) -> dict[str, Any]:
     from station.garments import paint_mesh_files
 
     run.progress(0.85, "quad remesh for the review")
-    doc = paint_mesh_files(layer_dir, run.out / "paint.npz", target_vertices=int(run.params.get("paint_vertices", 8000)))
+    doc = paint_mesh_files(
+        layer_dir, run.out / "paint.npz", target_vertices=int(run.params.get("paint_vertices", 8000))
+    )
     return {k: doc[k] for k in ("vertices", "quads", "garment_vertices")}
 
 
@@ -364,7 +399,11 @@ def _repaint(base_paint: Path, layer_dir: Path, out: Path) -> dict[str, Any]:
     paint.save(out / "paint.npz")
     colors = np.where(paint.labels[:, None] > 0, [242, 89, 26], [199, 199, 199]).astype(np.uint8)
     trimesh.Trimesh(paint.vertices, paint.faces, vertex_colors=colors, process=False).export(out / "paint.ply")
-    return {"vertices": int(len(paint.vertices)), "quads": int(len(paint.quads)), "garment_vertices": int(paint.labels.sum())}
+    return {
+        "vertices": int(len(paint.vertices)),
+        "quads": int(len(paint.quads)),
+        "garment_vertices": int(paint.labels.sum()),
+    }
 
 
 _LAYER_FILES = {"mesh": "garment.ply", "layer_doc": "layer.json", "labels": "labels.npy", "layer": "layer.npz", "scan": "scan.npz",
@@ -384,7 +423,9 @@ def _extraction_errors():
         from pipeline.garments.align import AlignError
         from pipeline.garments.segment import NoNewGarment
     except ImportError as e:
-        raise StageInputError(f"garment extraction is not available in this installation ({e}): update the station") from None
+        raise StageInputError(
+            f"garment extraction is not available in this installation ({e}): update the station"
+        ) from None
     return (AlignError, NoNewGarment, FileNotFoundError, ValueError)
 
 
@@ -397,7 +438,9 @@ def _run_extract(run: StageRun) -> dict[str, Any]:
 
     garment = _garment_type(run)
     if not garment:
-        raise StageInputError(f"layer {run.layer} has no garment type: set it in the session's plan (PATCH the session's garments) and reprocess the scan")
+        raise StageInputError(
+            f"layer {run.layer} has no garment type: set it in the session's plan (PATCH the session's garments) and reprocess the scan"
+        )
     under = [run.inputs[f"garment_{k}"] for k in range(1, run.layer)]
     run.progress(0.0, f"aligning the body and cutting the {garment} from layer {run.layer}")
     layer_dir = run.out / "layer"
@@ -426,7 +469,9 @@ def _run_correct(run: StageRun) -> dict[str, Any]:
     try:
         doc = apply_correction_files(run.inputs["body"], base, base / "paint.npz", painted, layer_dir)
         paint = _repaint(base / "paint.npz", layer_dir, run.out)
-        outcome = _outcome(base / "paint.npz", painted, run.out / "paint.npz") | {"base_version": run.artifacts["garment"].get("version")}
+        outcome = _outcome(base / "paint.npz", painted, run.out / "paint.npz") | {
+            "base_version": run.artifacts["garment"].get("version")
+        }
     except errors as e:
         raise StageInputError(f"{type(e).__name__}: {e}".replace(str(run.out), "the layer")) from None
     _flatten(layer_dir, run.out)
@@ -507,7 +552,9 @@ def _run_animate(run: StageRun) -> dict[str, Any]:
     try:
         character = load_stage_character(run.inputs["character"])
     except (FileNotFoundError, ValueError) as e:
-        raise StageInputError(f"the dressed character cannot be read: {e}".replace(str(run.inputs["character"]), "character")) from None
+        raise StageInputError(
+            f"the dressed character cannot be read: {e}".replace(str(run.inputs["character"]), "character")
+        ) from None
     character.name = f"session_{run.session_id}"
     model = BodyModel.load()
     clip_path = run.inputs["clip"] / "clip.bvh"
@@ -517,10 +564,17 @@ def _run_animate(run: StageRun) -> dict[str, Any]:
     except ValueError as e:  # BVHError, RetargetError and the unit and axis checks
         raise StageInputError(str(e).replace(str(clip_path), name)) from None
     settings = SimSettings(fps=float(run.params["fps"]))
-    poses, root = resample_motion(motion.poses, motion.root_translation, motion.fps, settings.fps, run.params["seconds"])
+    poses, root = resample_motion(
+        motion.poses, motion.root_translation, motion.fps, settings.fps, run.params["seconds"]
+    )
     run.progress(0.03, f"skin and physics weights for {len(character.layers)} layer(s)")
     rig = prepare(character, model, run.params["weights"])
-    info = {"clip": name, "clip_fps": motion.fps, "clip_frames": motion.n_frames, "retarget_warnings": list(motion.report.warnings)}
+    info = {
+        "clip": name,
+        "clip_fps": motion.fps,
+        "clip_frames": motion.n_frames,
+        "retarget_warnings": list(motion.report.warnings),
+    }
     per_mode: dict[str, Any] = {}
     n = len(poses)
     for k, mode in enumerate(modes):
@@ -528,8 +582,22 @@ def _run_animate(run: StageRun) -> dict[str, Any]:
         def on_frame(i: int, total: int, k: int = k, mode: str = mode) -> None:
             run.progress(0.05 + 0.93 * (k + i / total) / len(modes), f"{mode}: frame {i} of {total}")
 
-        run.progress(0.05 + 0.93 * k / len(modes), f"{mode}: {'warming the cloth up' if mode != 'lbs' and character.layers else 'skinning'} ({n} frames to bake)")
-        anim = animate(character, poses, root, mode=mode, weighting=run.params["weights"], settings=settings, model=model, rig=rig, info=info, progress=on_frame)
+        run.progress(
+            0.05 + 0.93 * k / len(modes),
+            f"{mode}: {'warming the cloth up' if mode != 'lbs' and character.layers else 'skinning'} ({n} frames to bake)",
+        )
+        anim = animate(
+            character,
+            poses,
+            root,
+            mode=mode,
+            weighting=run.params["weights"],
+            settings=settings,
+            model=model,
+            rig=rig,
+            info=info,
+            progress=on_frame,
+        )
         # The glb is the browser's preview (quantised, within 1 mm, <= 5 MB per second); the
         # full-resolution export comes from animation.npz with `station export`.
         save_animation(anim, run.out / mode, gltf=False)

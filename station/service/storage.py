@@ -217,7 +217,9 @@ class ArtifactStore:
         out = []
         for p in sorted(base.rglob("*")):
             if p.is_file():
-                out.append({"path": p.relative_to(base).as_posix(), "size": p.stat().st_size, "media_type": media_type(p.name)})
+                out.append(
+                    {"path": p.relative_to(base).as_posix(), "size": p.stat().st_size, "media_type": media_type(p.name)}
+                )
         return out
 
     def clean_staging(self, prefix: str = "", older_than: float = 0.0) -> list[str]:

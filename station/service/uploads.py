@@ -76,7 +76,9 @@ def _unzip(archive: Path, dest: Path, max_bytes: int, max_files: int) -> int:
             for i in infos:
                 mode = (i.external_attr >> 16) & 0o170000
                 if mode and mode != 0o100000:
-                    raise ArchiveError(f"unsafe archive member {i.filename!r}: only regular files are accepted (no links)")
+                    raise ArchiveError(
+                        f"unsafe archive member {i.filename!r}: only regular files are accepted (no links)"
+                    )
             names = _checked_names([i.filename for i in infos])
             strip = _strip_common(names)
             for i, n in zip(infos, names):
@@ -99,7 +101,9 @@ def _untar(archive: Path, dest: Path, max_bytes: int, max_files: int) -> int:
                 if m.isdir():
                     continue
                 if not m.isfile():
-                    raise ArchiveError(f"unsafe archive member {m.name!r}: only regular files are accepted (no links or devices)")
+                    raise ArchiveError(
+                        f"unsafe archive member {m.name!r}: only regular files are accepted (no links or devices)"
+                    )
                 members.append(m)
                 if len(members) > max_files:
                     raise ArchiveError(f"the archive has more than {max_files} members")
@@ -189,9 +193,13 @@ def check_rotation_files(rot) -> None:
         except ValueError:
             raise ValueError(f"frame {index}: depth image {name(d)} is not a PNG") from None
         if bits != 16 or ctype != 0:
-            raise ValueError(f"frame {index}: depth image {name(d)} must be a single-channel 16-bit PNG in millimetres (it is {bits}-bit, colour type {ctype})")
+            raise ValueError(
+                f"frame {index}: depth image {name(d)} must be a single-channel 16-bit PNG in millimetres (it is {bits}-bit, colour type {ctype})"
+            )
         if (w, h) != (rot.width, rot.height):
-            raise ValueError(f"frame {index}: depth image {name(d)} is {w}x{h}, the intrinsics say {rot.width}x{rot.height}")
+            raise ValueError(
+                f"frame {index}: depth image {name(d)} is {w}x{h}, the intrinsics say {rot.width}x{rot.height}"
+            )
         if color is not None:
             c = Path(color)
             if not c.is_file():
@@ -201,7 +209,9 @@ def check_rotation_files(rot) -> None:
             except ValueError as e:
                 raise ValueError(f"frame {index}: colour image {name(c)}: {e}") from None
             if (cw, ch) != (rot.width, rot.height):
-                raise ValueError(f"frame {index}: colour image {name(c)} is {cw}x{ch}, the depth is {rot.width}x{rot.height}")
+                raise ValueError(
+                    f"frame {index}: colour image {name(c)} is {cw}x{ch}, the depth is {rot.width}x{rot.height}"
+                )
 
 
 def free_bytes(path: Path) -> int:

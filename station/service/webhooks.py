@@ -93,7 +93,10 @@ class SecretBox:
                 os.fsync(f.fileno())
             try:
                 os.link(tmp, path)
-                log.info("made the station key %s (it opens the webhook secrets: keep it with the database's backups, apart from them)", path)
+                log.info(
+                    "made the station key %s (it opens the webhook secrets: keep it with the database's backups, apart from them)",
+                    path,
+                )
             except FileExistsError:
                 pass  # another process made it first: that one counts
             finally:
@@ -105,11 +108,15 @@ class SecretBox:
         except ValueError:
             key = b""
         if len(key) != 32:
-            raise ValueError(f"{path}: not a station key (64 hex digits); move it away and a new one is made (webhooks registered with the old one must then be registered again)")
+            raise ValueError(
+                f"{path}: not a station key (64 hex digits); move it away and a new one is made (webhooks registered with the old one must then be registered again)"
+            )
         return key
 
     def _stream(self, nonce: bytes, n: int) -> bytes:
-        blocks = (hmac.new(self._enc, nonce + i.to_bytes(4, "big"), hashlib.sha256).digest() for i in range((n + 31) // 32))
+        blocks = (
+            hmac.new(self._enc, nonce + i.to_bytes(4, "big"), hashlib.sha256).digest() for i in range((n + 31) // 32)
+        )
         return b"".join(blocks)[:n]
 
     def _tag(self, nonce: bytes, c: bytes) -> bytes:
@@ -131,7 +138,7 @@ class SecretBox:
         if not self.is_sealed(sealed):
             raise SecretUnreadable("not a sealed secret")
         try:
-            raw = base64.urlsafe_b64decode(sealed[len(self.PREFIX):].encode())
+            raw = base64.urlsafe_b64decode(sealed[len(self.PREFIX) :].encode())
         except ValueError:
             raise SecretUnreadable("not a sealed secret") from None
         nonce, c, tag = raw[:16], raw[16:-16], raw[-16:]
@@ -282,7 +289,9 @@ class TargetPolicy:
         ip = _literal_ip(host)
         if ip is not None:
             if _internal(ip) and not self._allowed_ip(ip, port):
-                raise TargetRefused(f"the webhook target {host} is an internal address (loopback, private, link-local or reserved){hint}")
+                raise TargetRefused(
+                    f"the webhook target {host} is an internal address (loopback, private, link-local or reserved){hint}"
+                )
             return str(u)
         if host in METADATA_NAMES or host.endswith(_INTERNAL_SUFFIXES) or "." not in host:
             raise TargetRefused(f"the webhook target {host} is a local or metadata name{hint}")
@@ -325,9 +334,13 @@ class Dispatcher:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         t = settings.webhook_timeout
-        self._client = httpx.Client(timeout=httpx.Timeout(t, connect=min(2.0, t)), follow_redirects=False, trust_env=False)
+        self._client = httpx.Client(
+            timeout=httpx.Timeout(t, connect=min(2.0, t)), follow_redirects=False, trust_env=False
+        )
         self._senders: dict[int, threading.Thread] = {}
-        self._hold: dict[int, tuple[float, int]] = {}  # webhook id -> (monotonic time before which it waits, failures in a row)
+        self._hold: dict[
+            int, tuple[float, int]
+        ] = {}  # webhook id -> (monotonic time before which it waits, failures in a row)
         self._lock = threading.Lock()
 
     def start(self) -> None:
@@ -342,7 +355,9 @@ class Dispatcher:
             self._thread.join(timeout=2)
         deadline = time.monotonic() + 1.0
         for t in list(self._senders.values()):
-            t.join(timeout=max(0.0, deadline - time.monotonic()))  # a sender stuck on a dead receiver is a daemon thread: not waited for
+            t.join(
+                timeout=max(0.0, deadline - time.monotonic())
+            )  # a sender stuck on a dead receiver is a daemon thread: not waited for
         self._client.close()
 
     def _loop(self) -> None:
@@ -375,7 +390,13 @@ class Dispatcher:
 
     def _start_senders(self) -> None:
         with self.db.read() as db:
-            due = list(db.scalars(sa.select(WebhookDelivery.webhook_id).where(WebhookDelivery.state == "pending", WebhookDelivery.next_attempt_at <= utcnow()).distinct()))
+            due = list(
+                db.scalars(
+                    sa.select(WebhookDelivery.webhook_id)
+                    .where(WebhookDelivery.state == "pending", WebhookDelivery.next_attempt_at <= utcnow())
+                    .distinct()
+                )
+            )
         now = time.monotonic()
         with self._lock:
             self._senders = {k: t for k, t in self._senders.items() if t.is_alive()}
@@ -414,12 +435,25 @@ class Dispatcher:
         """POST the deliveries that are due (of one webhook, or all); returns how many were tried.
         After a failure the rest of that webhook's deliveries wait (it is held back)."""
         with self.db.read() as db:
-            q = sa.select(WebhookDelivery).where(WebhookDelivery.state == "pending", WebhookDelivery.next_attempt_at <= utcnow())
+            q = sa.select(WebhookDelivery).where(
+                WebhookDelivery.state == "pending", WebhookDelivery.next_attempt_at <= utcnow()
+            )
             if webhook_id is not None:
                 q = q.where(WebhookDelivery.webhook_id == webhook_id)
             due = [(d.id, d.webhook_id, d.event_id) for d in db.scalars(q.order_by(WebhookDelivery.id).limit(limit))]
-            hooks = {w.id: (w.url, w.secret, w.active) for w in db.scalars(sa.select(Webhook).where(Webhook.id.in_({x[1] for x in due})))} if due else {}
-            evs = {e.id: as_dict(e) for e in db.scalars(sa.select(Event).where(Event.id.in_({x[2] for x in due})))} if due else {}
+            hooks = (
+                {
+                    w.id: (w.url, w.secret, w.active)
+                    for w in db.scalars(sa.select(Webhook).where(Webhook.id.in_({x[1] for x in due})))
+                }
+                if due
+                else {}
+            )
+            evs = (
+                {e.id: as_dict(e) for e in db.scalars(sa.select(Event).where(Event.id.in_({x[2] for x in due})))}
+                if due
+                else {}
+            )
         tried = 0
         failed_hooks: set[int] = set()
         for did, wid, eid in due:
@@ -436,7 +470,9 @@ class Dispatcher:
             else:
                 body = json.dumps(ev, separators=(",", ":")).encode()
                 try:
-                    key = self.box.unseal(secret) if SecretBox.is_sealed(secret) else secret  # in the clear: not sealed yet by start()
+                    key = (
+                        self.box.unseal(secret) if SecretBox.is_sealed(secret) else secret
+                    )  # in the clear: not sealed yet by start()
                 except SecretUnreadable as e:
                     status, error = None, f"its secret cannot be read: {e}"
                 else:

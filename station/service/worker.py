@@ -31,7 +31,12 @@ log = logging.getLogger("layerscan.worker")
 
 
 def configure_logging(level: str, name: str) -> None:
-    logging.basicConfig(level=getattr(logging, level.upper()), format=f"%(asctime)s {name}[%(process)d] %(levelname)s %(name)s: %(message)s", stream=sys.stderr, force=True)
+    logging.basicConfig(
+        level=getattr(logging, level.upper()),
+        format=f"%(asctime)s {name}[%(process)d] %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+        force=True,
+    )
     logging.getLogger("huey").setLevel(logging.WARNING if level != "debug" else logging.DEBUG)
     logging.getLogger("alembic").setLevel(logging.WARNING)
     logging.getLogger("httpx").setLevel(logging.WARNING)
@@ -44,7 +49,11 @@ def _maintenance(ctx: JobContext, queue: JobQueue, stop: threading.Event) -> Non
     while True:
         try:
             with ctx.db.write() as db:
-                db.execute(sa.update(WorkerRecord).where(WorkerRecord.id == ctx.owner).values(last_seen_at=utcnow(), current_job_id=min(ctx.current) if ctx.current else None))
+                db.execute(
+                    sa.update(WorkerRecord)
+                    .where(WorkerRecord.id == ctx.owner)
+                    .values(last_seen_at=utcnow(), current_job_id=min(ctx.current) if ctx.current else None)
+                )
                 ids = reap(db, stale)
             for j in ids:
                 queue.enqueue(j)
@@ -62,7 +71,13 @@ def release_jobs(db: Database, owner: str, state: str = "stopped", why: str | No
     with db.write() as s:
         jobs = list(s.scalars(sa.select(Job).where(Job.lease_owner == owner, Job.state == "running")))
         for j in jobs:
-            j.state, j.lease_owner, j.lease_expires_at, j.run_after, j.enqueued_at = "queued", None, None, None, utcnow()
+            j.state, j.lease_owner, j.lease_expires_at, j.run_after, j.enqueued_at = (
+                "queued",
+                None,
+                None,
+                None,
+                utcnow(),
+            )
             j.message = f"requeued: {why or f'worker {owner} stopped'} while running attempt {j.attempts}"
             events.publish(s, "job.requeued", job_dict(j), j.session_id)
         values = {"state": state, "current_job_id": None} | ({"last_seen_at": utcnow()} if state == "stopped" else {})
@@ -87,7 +102,13 @@ def run_worker(settings: ServiceSettings, threads: int | None = None) -> None:
     maint = threading.Thread(target=_maintenance, args=(ctx, queue, stop), name="maintenance", daemon=True)
     maint.start()
     n = threads or settings.worker_threads
-    log.info("worker %s: %d thread(s), queue %s, database %s", owner, n, queue.url.split("@")[-1], db.engine.url.render_as_string(hide_password=True))
+    log.info(
+        "worker %s: %d thread(s), queue %s, database %s",
+        owner,
+        n,
+        queue.url.split("@")[-1],
+        db.engine.url.render_as_string(hide_password=True),
+    )
     consumer = queue.consumer(n)
     # Huey treats SIGINT as graceful (wait for running tasks) and SIGTERM as immediate; both end here.
     try:

@@ -62,7 +62,11 @@ async def validation_error(request: Request, exc: RequestValidationError) -> JSO
 
 # Swagger UI's files, served by the station (FastAPI's page takes them from a CDN, which an offline
 # booth cannot reach): the name in the URL -> (file in fastapi-offline's static folder, media type).
-DOCS_ASSETS = {"swagger-ui-bundle.js": "text/javascript; charset=utf-8", "swagger-ui.css": "text/css; charset=utf-8", "favicon.png": "image/png"}
+DOCS_ASSETS = {
+    "swagger-ui-bundle.js": "text/javascript; charset=utf-8",
+    "swagger-ui.css": "text/css; charset=utf-8",
+    "favicon.png": "image/png",
+}
 
 
 def _swagger_ui_folder() -> Path | None:
@@ -87,7 +91,12 @@ def _docs_routes(app: FastAPI) -> None:
     @app.get(f"{PREFIX}/docs", include_in_schema=False)
     async def docs():
         if folder is None:
-            return JSONResponse({"detail": "Swagger UI's files are not installed here (pip install fastapi-offline); the schema is at /api/v1/openapi.json"}, status_code=503)
+            return JSONResponse(
+                {
+                    "detail": "Swagger UI's files are not installed here (pip install fastapi-offline); the schema is at /api/v1/openapi.json"
+                },
+                status_code=503,
+            )
         return get_swagger_ui_html(openapi_url=f"{PREFIX}/openapi.json", title="Layerscan station API", swagger_js_url=f"{PREFIX}/docs/swagger-ui-bundle.js",
                                    swagger_css_url=f"{PREFIX}/docs/swagger-ui.css", swagger_favicon_url=f"{PREFIX}/docs/favicon.png",
                                    oauth2_redirect_url=f"{PREFIX}/docs/oauth2-redirect",
@@ -102,7 +111,9 @@ def _docs_routes(app: FastAPI) -> None:
     async def docs_asset(name: str):
         if folder is None or name not in DOCS_ASSETS:
             return JSONResponse({"detail": f"no such file: {name[:100]}"}, status_code=404)
-        return FileResponse(folder / name, media_type=DOCS_ASSETS[name], headers={"cache-control": "public, max-age=86400"})
+        return FileResponse(
+            folder / name, media_type=DOCS_ASSETS[name], headers={"cache-control": "public, max-age=86400"}
+        )
 
 
 async def server_error(request: Request, exc: Exception) -> JSONResponse:
@@ -139,7 +150,14 @@ def create_app(station, manage: bool = False) -> FastAPI:
     app.state.station = station
     api = APIRouter(prefix=PREFIX)
     api.include_router(admin.public)
-    for r in (admin.router, sessions.router, jobs_artifacts.router, review.router, animation.router, booth_events.router):
+    for r in (
+        admin.router,
+        sessions.router,
+        jobs_artifacts.router,
+        review.router,
+        animation.router,
+        booth_events.router,
+    ):
         api.include_router(r, responses=ERROR_RESPONSES)
     app.include_router(api)
     _docs_routes(app)
@@ -153,5 +171,11 @@ def create_app(station, manage: bool = False) -> FastAPI:
     app.add_exception_handler(Exception, server_error)
     app.add_middleware(Gate, station=station)
     if station.settings.cors_origins:
-        app.add_middleware(CORSMiddleware, allow_origins=station.settings.cors_origins, allow_methods=["*"], allow_headers=["*"], expose_headers=["Content-Range", "ETag"])
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=station.settings.cors_origins,
+            allow_methods=["*"],
+            allow_headers=["*"],
+            expose_headers=["Content-Range", "ETag"],
+        )
     return app

@@ -55,20 +55,39 @@ def health(st: StationDep):
     if ok:
         with st.db.read() as db:
             now = utcnow()
-            live = [w for w in db.scalars(sa.select(WorkerRecord).where(WorkerRecord.kind == "worker", WorkerRecord.state == "running")) if _alive(w, now, 10.0)]
+            live = [
+                w
+                for w in db.scalars(
+                    sa.select(WorkerRecord).where(WorkerRecord.kind == "worker", WorkerRecord.state == "running")
+                )
+                if _alive(w, now, 10.0)
+            ]
         checks["workers"] = len(live)
     body = {"status": "ok" if ok else "degraded", "checks": checks, "devices": st.settings.devices}
     return JSONResponse(body, status_code=200 if ok else 503)
 
 
-@router.get("/me", response_model=MeOut, summary="Whose token this is: its name, role and what the role may do", tags=["system"])
+@router.get(
+    "/me", response_model=MeOut, summary="Whose token this is: its name, role and what the role may do", tags=["system"]
+)
 async def me(caller: Viewer) -> dict:
     from station.service.auth import PERMISSIONS
 
-    return {"token_id": caller.token_id, "name": caller.name, "role": caller.role, "permissions": [p for p, roles in PERMISSIONS.items() if caller.role in roles]}
+    return {
+        "token_id": caller.token_id,
+        "name": caller.name,
+        "role": caller.role,
+        "permissions": [p for p, roles in PERMISSIONS.items() if caller.role in roles],
+    }
 
 
-@router.get("/system", response_model=SystemOut, response_model_exclude_unset=True, summary="Settings (secrets masked), workers, queue depth, job counts", tags=["system"])
+@router.get(
+    "/system",
+    response_model=SystemOut,
+    response_model_exclude_unset=True,
+    summary="Settings (secrets masked), workers, queue depth, job counts",
+    tags=["system"],
+)
 def system(st: StationDep, caller: Viewer) -> dict:
     now = utcnow()
     with st.db.read() as db:
@@ -98,23 +117,48 @@ def token_dict(t: ApiToken) -> dict:
             "revoked_at": t.revoked_at.isoformat() if t.revoked_at else None}  # fmt: skip
 
 
-@router.post("/tokens", status_code=201, response_model=TokenCreated, response_model_exclude_unset=True, summary="Create a token (the secret is shown only in this answer)", tags=["tokens"])
+@router.post(
+    "/tokens",
+    status_code=201,
+    response_model=TokenCreated,
+    response_model_exclude_unset=True,
+    summary="Create a token (the secret is shown only in this answer)",
+    tags=["tokens"],
+)
 def new_token(body: TokenCreate, st: StationDep, caller: Admin) -> dict:
     with st.db.write() as db:
         try:
-            row, token = create_token(db, body.name, body.role, dt.timedelta(days=body.expires_in_days) if body.expires_in_days else None, created_by=caller.actor)
+            row, token = create_token(
+                db,
+                body.name,
+                body.role,
+                dt.timedelta(days=body.expires_in_days) if body.expires_in_days else None,
+                created_by=caller.actor,
+            )
         except ValueError as e:
             raise HTTPException(422, str(e)) from None
         return {**token_dict(row), "token": token}
 
 
-@router.get("/tokens", response_model=Page[TokenOut], response_model_exclude_unset=True, summary="Tokens (without secrets)", tags=["tokens"])
+@router.get(
+    "/tokens",
+    response_model=Page[TokenOut],
+    response_model_exclude_unset=True,
+    summary="Tokens (without secrets)",
+    tags=["tokens"],
+)
 def list_tokens(st: StationDep, caller: Admin, p: PageDep) -> dict:
     with st.db.read() as db:
         return paginate(db, sa.select(ApiToken), ApiToken.id, p, token_dict)
 
 
-@router.delete("/tokens/{token_id}", response_model=TokenOut, response_model_exclude_unset=True, summary="Revoke a token", tags=["tokens"])
+@router.delete(
+    "/tokens/{token_id}",
+    response_model=TokenOut,
+    response_model_exclude_unset=True,
+    summary="Revoke a token",
+    tags=["tokens"],
+)
 def revoke_token(token_id: IdPath, st: StationDep, caller: Admin) -> dict:
     with st.db.write() as db:
         try:
@@ -131,7 +175,14 @@ def revoke_token(token_id: IdPath, st: StationDep, caller: Admin) -> dict:
 # --- webhooks -------------------------------------------------------------------------------------
 
 
-@router.post("/webhooks", status_code=201, response_model=WebhookCreated, response_model_exclude_unset=True, summary="Subscribe a URL to events (the secret is shown only in this answer)", tags=["webhooks"])
+@router.post(
+    "/webhooks",
+    status_code=201,
+    response_model=WebhookCreated,
+    response_model_exclude_unset=True,
+    summary="Subscribe a URL to events (the secret is shown only in this answer)",
+    tags=["webhooks"],
+)
 def new_webhook(body: WebhookCreate, st: StationDep, caller: WebhookManager) -> dict:
     try:
         url = validate_url(body.url, st.settings.webhook_allow)
@@ -141,19 +192,37 @@ def new_webhook(body: WebhookCreate, st: StationDep, caller: WebhookManager) -> 
     from station.service import events
 
     with st.db.write() as db:
-        w = Webhook(url=url, secret=st.dispatcher.box.seal(secret), event_types=body.event_types, created_by=caller.actor, last_event_id=events.last_id(db))
+        w = Webhook(
+            url=url,
+            secret=st.dispatcher.box.seal(secret),
+            event_types=body.event_types,
+            created_by=caller.actor,
+            last_event_id=events.last_id(db),
+        )
         db.add(w)
         db.flush()
         return {**webhook_dict(w), "secret": secret}
 
 
-@router.get("/webhooks", response_model=Page[WebhookOut], response_model_exclude_unset=True, summary="Webhooks", tags=["webhooks"])
+@router.get(
+    "/webhooks",
+    response_model=Page[WebhookOut],
+    response_model_exclude_unset=True,
+    summary="Webhooks",
+    tags=["webhooks"],
+)
 def list_webhooks(st: StationDep, caller: WebhookManager, p: PageDep) -> dict:
     with st.db.read() as db:
         return paginate(db, sa.select(Webhook), Webhook.id, p, webhook_dict)
 
 
-@router.delete("/webhooks/{webhook_id}", response_model=WebhookOut, response_model_exclude_unset=True, summary="Disable a webhook (its deliveries stay on record)", tags=["webhooks"])
+@router.delete(
+    "/webhooks/{webhook_id}",
+    response_model=WebhookOut,
+    response_model_exclude_unset=True,
+    summary="Disable a webhook (its deliveries stay on record)",
+    tags=["webhooks"],
+)
 def delete_webhook(webhook_id: IdPath, st: StationDep, caller: WebhookManager) -> dict:
     with st.db.write() as db:
         w = db.get(Webhook, webhook_id)
@@ -163,8 +232,20 @@ def delete_webhook(webhook_id: IdPath, st: StationDep, caller: WebhookManager) -
         return webhook_dict(w)
 
 
-@router.get("/webhooks/{webhook_id}/deliveries", response_model=Page[DeliveryOut], response_model_exclude_unset=True, summary="Deliveries of a webhook, newest first", tags=["webhooks"])
-def deliveries(webhook_id: IdPath, st: StationDep, caller: WebhookManager, p: PageDep, state: Annotated[str | None, Query(pattern="^(pending|delivered|failed)$")] = None) -> dict:
+@router.get(
+    "/webhooks/{webhook_id}/deliveries",
+    response_model=Page[DeliveryOut],
+    response_model_exclude_unset=True,
+    summary="Deliveries of a webhook, newest first",
+    tags=["webhooks"],
+)
+def deliveries(
+    webhook_id: IdPath,
+    st: StationDep,
+    caller: WebhookManager,
+    p: PageDep,
+    state: Annotated[str | None, Query(pattern="^(pending|delivered|failed)$")] = None,
+) -> dict:
     with st.db.read() as db:
         if db.get(Webhook, webhook_id) is None:
             raise not_found(f"webhook {webhook_id}")
@@ -178,11 +259,29 @@ def deliveries(webhook_id: IdPath, st: StationDep, caller: WebhookManager, p: Pa
 
 
 def audit_dict(a: AuditEntry) -> dict:
-    return {"id": a.id, "at": a.at.isoformat(), "token_id": a.token_id, "actor": a.actor, "action": a.action, "target": a.target, "status": a.status, "client": a.client, "detail": a.detail}
+    return {
+        "id": a.id,
+        "at": a.at.isoformat(),
+        "token_id": a.token_id,
+        "actor": a.actor,
+        "action": a.action,
+        "target": a.target,
+        "status": a.status,
+        "client": a.client,
+        "detail": a.detail,
+    }
 
 
-@router.get("/audit", response_model=Page[AuditOut], response_model_exclude_unset=True, summary="The audit log, newest first", tags=["audit"])
-def audit(st: StationDep, caller: Admin, p: PageDep, actor: Annotated[str | None, Query(max_length=120), SafeText] = None) -> dict:
+@router.get(
+    "/audit",
+    response_model=Page[AuditOut],
+    response_model_exclude_unset=True,
+    summary="The audit log, newest first",
+    tags=["audit"],
+)
+def audit(
+    st: StationDep, caller: Admin, p: PageDep, actor: Annotated[str | None, Query(max_length=120), SafeText] = None
+) -> dict:
     log = getattr(st, "audit", None)
     if log is not None:
         log.flush()  # what is listed includes every request answered so far

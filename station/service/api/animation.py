@@ -23,11 +23,30 @@ from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.concurrency import run_in_threadpool
 
 from station.service import events
-from station.service.api.deps import IdPath, Operator, PageDep, StationDep, Viewer, not_found, paginate, refuse_declared_size
+from station.service.api.deps import (
+    IdPath,
+    Operator,
+    PageDep,
+    StationDep,
+    Viewer,
+    not_found,
+    paginate,
+    refuse_declared_size,
+)
 from station.service.api.jobs_artifacts import artifact_out
 from station.service.api.review import newest_character, no_character_reason
 from station.service.api.schemas import AnimationCreate, AnimationStarted, ArtifactOut, ClipOut, Page
-from station.service.clips import NAME_PATTERN, UPLOAD_PREFIX, ClipError, clip_out, describe_bytes, library, library_file, session_uploads, store_clip
+from station.service.clips import (
+    NAME_PATTERN,
+    UPLOAD_PREFIX,
+    ClipError,
+    clip_out,
+    describe_bytes,
+    library,
+    library_file,
+    session_uploads,
+    store_clip,
+)
 from station.service.db import utcnow
 from station.service.jobs import ACTIVE, artifact_dict, character_status, job_dict
 from station.service.models import Artifact, Job, SubjectSession
@@ -44,7 +63,11 @@ def _session(db, session_id: int) -> SubjectSession:
     return s
 
 
-@router.get("/sessions/{session_id}/clips", response_model=Page[ClipOut], summary="Motion clips to animate the session's character with: the station's library and the session's uploads")
+@router.get(
+    "/sessions/{session_id}/clips",
+    response_model=Page[ClipOut],
+    summary="Motion clips to animate the session's character with: the station's library and the session's uploads",
+)
 def list_clips(session_id: IdPath, st: StationDep, caller: Viewer) -> dict:
     with st.db.read() as db:
         _session(db, session_id)
@@ -86,7 +109,9 @@ def _check_session(st, session_id: int) -> None:
 
 def _store_upload(st, session_id: int, name: str, data: bytes, actor: str) -> dict:
     try:
-        doc = describe_bytes(data, name, check_humanoid=True)  # parse and retarget: a clip that cannot drive the body is refused now, not in a job
+        doc = describe_bytes(
+            data, name, check_humanoid=True
+        )  # parse and retarget: a clip that cannot drive the body is refused now, not in a job
     except ClipError as e:
         raise HTTPException(422, f"not a usable motion clip: {e}") from None
     with st.db.write() as db:
@@ -99,14 +124,20 @@ def _resolve_clip(db, st, session_id: int, clip_id: str) -> tuple[dict[str, Any]
     """(ClipOut of the clip, its artifact or the library file's path).  404 for a clip not on offer,
     422 for a library file the parser refuses."""
     if clip_id.startswith(UPLOAD_PREFIX):
-        a = db.get(Artifact, int(clip_id[len(UPLOAD_PREFIX):]))
+        a = db.get(Artifact, int(clip_id[len(UPLOAD_PREFIX) :]))
         if a is None or a.kind != "clip" or a.session_id != session_id or (a.meta or {}).get("source") != "upload":
-            raise not_found(f"clip {clip_id} in session {session_id}: upload it first (POST /api/v1/sessions/{session_id}/clips)")
+            raise not_found(
+                f"clip {clip_id} in session {session_id}: upload it first (POST /api/v1/sessions/{session_id}/clips)"
+            )
         return clip_out(a), a
     path = library_file(st.settings.mocap_dir, clip_id)
     if path is None:
         names = [c["id"] for c in library(st.settings.mocap_dir)]
-        offer = f"the library has {', '.join(names)}" if names else "the station's clip library (mocap_dir) is empty or missing"
+        offer = (
+            f"the library has {', '.join(names)}"
+            if names
+            else "the station's clip library (mocap_dir) is empty or missing"
+        )
         raise not_found(f"clip {clip_id!r}: {offer}; or upload one (POST /api/v1/sessions/{session_id}/clips)")
     doc = next(c for c in library(st.settings.mocap_dir) if c["id"] == path.name)
     if doc["error"]:
@@ -119,17 +150,27 @@ def _resolve_clip(db, st, session_id: int, clip_id: str) -> tuple[dict[str, Any]
 def start_animation(session_id: IdPath, body: AnimationCreate, st: StationDep, caller: Operator) -> dict:
     s = st.settings
     if body.seconds is not None and body.seconds > s.animation_max_seconds:
-        raise HTTPException(422, f"seconds: {body.seconds:g} s is more than this station bakes at once (animation_max_seconds = {s.animation_max_seconds:g} s)")
+        raise HTTPException(
+            422,
+            f"seconds: {body.seconds:g} s is more than this station bakes at once (animation_max_seconds = {s.animation_max_seconds:g} s)",
+        )
     with st.db.write() as db:
         _session(db, session_id)
         character = newest_character(db, session_id)
         if character is None:
-            raise HTTPException(409, f"session {session_id} has no dressed character to animate yet: {no_character_reason(db, session_id)}")
+            raise HTTPException(
+                409,
+                f"session {session_id} has no dressed character to animate yet: {no_character_reason(db, session_id)}",
+            )
         status = character_status(db, s, session_id)
         if status["state"] != "current":
-            raise HTTPException(409, f"session {session_id}'s dressed character v{character.version} is out of date: {status['reason']}")
+            raise HTTPException(
+                409, f"session {session_id}'s dressed character v{character.version} is out of date: {status['reason']}"
+            )
         clip, source = _resolve_clip(db, st, session_id, body.clip)
-        if not isinstance(source, Artifact):  # a library clip: stored with the session, so the job's inputs are artifacts
+        if not isinstance(
+            source, Artifact
+        ):  # a library clip: stored with the session, so the job's inputs are artifacts
             source = store_clip(db, st.store, session_id, source, {"name": clip["name"], "source": "library",
                                                                       **{k: clip[k] for k in ("frames", "fps", "duration_s", "joints", "warnings")}})  # fmt: skip
             clip = {**clip, "artifact_id": source.id}
@@ -138,10 +179,21 @@ def start_animation(session_id: IdPath, body: AnimationCreate, st: StationDep, c
         seconds = min(body.seconds if body.seconds is not None else s.animation_max_seconds, s.animation_max_seconds)
         if clip.get("duration_s") is not None:
             seconds = min(seconds, float(clip["duration_s"]))
-        params = {"modes": [m for m in ANIMATION_MODES if m in body.modes], "seconds": round(seconds, 4), "weights": body.weights, "fps": ANIMATION_FPS, "clip_name": clip["name"]}
+        params = {
+            "modes": [m for m in ANIMATION_MODES if m in body.modes],
+            "seconds": round(seconds, 4),
+            "weights": body.weights,
+            "fps": ANIMATION_FPS,
+            "clip_name": clip["name"],
+        }
         inputs = {"character": character, "clip": source}
         key = inputs_key(ANIMATE, inputs, params)
-        job = db.scalar(sa.select(Job).where(Job.kind == ANIMATE.name, Job.session_id == session_id, Job.inputs_key == key, Job.state.in_(ACTIVE)).order_by(Job.id.desc()).limit(1))
+        job = db.scalar(
+            sa.select(Job)
+            .where(Job.kind == ANIMATE.name, Job.session_id == session_id, Job.inputs_key == key, Job.state.in_(ACTIVE))
+            .order_by(Job.id.desc())
+            .limit(1)
+        )
         new = job is None
         if new:
             job = Job(kind=ANIMATE.name, session_id=session_id, scan_id=None, layer=character.layer, state="queued", inputs={k: a.id for k, a in inputs.items()},
@@ -162,4 +214,10 @@ def start_animation(session_id: IdPath, body: AnimationCreate, st: StationDep, c
 def list_animations(session_id: IdPath, st: StationDep, caller: Viewer, p: PageDep) -> dict:
     with st.db.read() as db:
         _session(db, session_id)
-        return paginate(db, sa.select(Artifact).where(Artifact.session_id == session_id, Artifact.kind == "animation"), Artifact.id, p, lambda a: artifact_out(st, a))
+        return paginate(
+            db,
+            sa.select(Artifact).where(Artifact.session_id == session_id, Artifact.kind == "animation"),
+            Artifact.id,
+            p,
+            lambda a: artifact_out(st, a),
+        )

@@ -13,14 +13,31 @@ from fastapi.responses import Response, StreamingResponse
 
 from station.service import events
 from station.service.api.deps import MAX_ID, Operator, PageDep, StationDep, Viewer, ViewerOrQuery, not_found, paginate
-from station.service.api.schemas import SafeText, Aborted, CalibrationOut, CalibrationStarted, CalibrationUpload, DevicesOut, EventOut, EVENT_STREAM, Page, binary_content
+from station.service.api.schemas import (
+    SafeText,
+    Aborted,
+    CalibrationOut,
+    CalibrationStarted,
+    CalibrationUpload,
+    DevicesOut,
+    EventOut,
+    EVENT_STREAM,
+    Page,
+    binary_content,
+)
 from station.service.booth import BoothBusy, BoothUnavailable, CaptureRefused, activate_calibration, calibration_dict
 from station.service.models import Calibration, Event
 
 router = APIRouter()
 
 
-@router.get("/devices", response_model=DevicesOut, response_model_exclude_unset=True, summary="The booth's camera and turntable, and what runs on them", tags=["devices"])
+@router.get(
+    "/devices",
+    response_model=DevicesOut,
+    response_model_exclude_unset=True,
+    summary="The booth's camera and turntable, and what runs on them",
+    tags=["devices"],
+)
 async def devices(st: StationDep, caller: Viewer) -> dict:  # in memory: no thread hand-off
     from station.calibrate import ANGLES_DEG
 
@@ -48,10 +65,18 @@ def preview_mesh(st: StationDep, caller: Viewer) -> Response:
     if got is None:
         return Response(status_code=204, headers={"Cache-Control": "no-store"})
     tag, data = got
-    return Response(data, media_type="application/octet-stream", headers={"ETag": f'"{tag}"', "Cache-Control": "no-store"})
+    return Response(
+        data, media_type="application/octet-stream", headers={"ETag": f'"{tag}"', "Cache-Control": "no-store"}
+    )
 
 
-@router.post("/devices/abort", response_model=Aborted, response_model_exclude_unset=True, summary="Stop the platter now; the running capture or calibration fails", tags=["devices"])
+@router.post(
+    "/devices/abort",
+    response_model=Aborted,
+    response_model_exclude_unset=True,
+    summary="Stop the platter now; the running capture or calibration fails",
+    tags=["devices"],
+)
 def abort(st: StationDep, caller: Operator) -> dict:
     try:
         return {"aborted": st.booth.abort(caller.actor)}
@@ -59,22 +84,43 @@ def abort(st: StationDep, caller: Operator) -> dict:
         raise HTTPException(409, str(e)) from None
 
 
-@router.get("/calibrations", response_model=Page[CalibrationOut], response_model_exclude_unset=True, summary="Axis calibrations, newest first", tags=["calibration"])
+@router.get(
+    "/calibrations",
+    response_model=Page[CalibrationOut],
+    response_model_exclude_unset=True,
+    summary="Axis calibrations, newest first",
+    tags=["calibration"],
+)
 def list_calibrations(st: StationDep, caller: Viewer, p: PageDep) -> dict:
     with st.db.read() as db:
         return paginate(db, sa.select(Calibration), Calibration.id, p, calibration_dict)
 
 
-@router.get("/calibrations/current", response_model=CalibrationOut, response_model_exclude_unset=True, summary="The active axis calibration", tags=["calibration"])
+@router.get(
+    "/calibrations/current",
+    response_model=CalibrationOut,
+    response_model_exclude_unset=True,
+    summary="The active axis calibration",
+    tags=["calibration"],
+)
 def current_calibration(st: StationDep, caller: Viewer) -> dict:
     with st.db.read() as db:
-        c = db.scalar(sa.select(Calibration).where(Calibration.active.is_(True)).order_by(Calibration.id.desc()).limit(1))
+        c = db.scalar(
+            sa.select(Calibration).where(Calibration.active.is_(True)).order_by(Calibration.id.desc()).limit(1)
+        )
         if c is None:
             raise not_found("active calibration: run one (POST /api/v1/calibrations/run) or upload one")
         return calibration_dict(c)
 
 
-@router.post("/calibrations", status_code=201, response_model=CalibrationOut, response_model_exclude_unset=True, summary="Upload a calibration (station calibrate's JSON) and make it active", tags=["calibration"])
+@router.post(
+    "/calibrations",
+    status_code=201,
+    response_model=CalibrationOut,
+    response_model_exclude_unset=True,
+    summary="Upload a calibration (station calibrate's JSON) and make it active",
+    tags=["calibration"],
+)
 def upload_calibration(body: CalibrationUpload, st: StationDep, caller: Operator) -> dict:
     with st.db.write() as db:
         try:
@@ -83,7 +129,14 @@ def upload_calibration(body: CalibrationUpload, st: StationDep, caller: Operator
             raise HTTPException(422, str(e)) from None
 
 
-@router.post("/calibrations/run", status_code=202, response_model=CalibrationStarted, response_model_exclude_unset=True, summary="Calibrate the turntable axis with the ChArUco board on the platter", tags=["calibration"])
+@router.post(
+    "/calibrations/run",
+    status_code=202,
+    response_model=CalibrationStarted,
+    response_model_exclude_unset=True,
+    summary="Calibrate the turntable axis with the ChArUco board on the platter",
+    tags=["calibration"],
+)
 def run_calibration(st: StationDep, caller: Operator) -> dict:
     try:
         return {"job": st.booth.start_calibration(caller.actor)}
@@ -93,7 +146,13 @@ def run_calibration(st: StationDep, caller: Operator) -> dict:
         raise HTTPException(503, str(e)) from None
 
 
-@router.get("/events/log", response_model=Page[EventOut], response_model_exclude_unset=True, summary="Events as JSON, newest first", tags=["events"])
+@router.get(
+    "/events/log",
+    response_model=Page[EventOut],
+    response_model_exclude_unset=True,
+    summary="Events as JSON, newest first",
+    tags=["events"],
+)
 def event_log(st: StationDep, caller: Viewer, p: PageDep, session_id: Annotated[int | None, Query(ge=0, le=MAX_ID)] = None,
               type: Annotated[str | None, Query(max_length=64, description="A type prefix: job., scan.ready, ..."), SafeText] = None) -> dict:  # fmt: skip
     with st.db.read() as db:
@@ -147,7 +206,9 @@ async def event_stream(request: Request, st: StationDep, caller: ViewerOrQuery,
                     last_send = now
                 await asyncio.sleep(0.1)
 
-    return StreamingResponse(stream(), media_type="text/event-stream", headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
+    return StreamingResponse(
+        stream(), media_type="text/event-stream", headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"}
+    )
 
 
 def _fetch(st, cursor: int, session_id: int | None, prefixes: list[str] | None) -> list[dict]:

@@ -79,12 +79,16 @@ def require(permission: str, allow_query_token: bool = False):
 
         async def dep(request: Request, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
                       access_token: Annotated[str | None, Query(description="The token, for clients that cannot send headers (EventSource).")] = None) -> Caller:  # fmt: skip
-            caller = getattr(request.state, "caller", None) or await run_in_threadpool(_caller, request, creds, access_token)
+            caller = getattr(request.state, "caller", None) or await run_in_threadpool(
+                _caller, request, creds, access_token
+            )
             return _check(caller, permission)
 
     else:
 
-        async def dep(request: Request, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> Caller:
+        async def dep(
+            request: Request, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
+        ) -> Caller:
             # Async, like the other dependencies here: no thread hand-off per request (the gate
             # has authenticated the caller already).
             caller = getattr(request.state, "caller", None) or await run_in_threadpool(_caller, request, creds)
@@ -96,7 +100,9 @@ def require(permission: str, allow_query_token: bool = False):
 def _check(caller: Caller, permission: str) -> Caller:
     if not allowed(caller.role, permission):
         roles = " or ".join(PERMISSIONS[permission])
-        raise HTTPException(status_code=403, detail=f"this needs the {roles} role; token {caller.name!r} has {caller.role}")
+        raise HTTPException(
+            status_code=403, detail=f"this needs the {roles} role; token {caller.name!r} has {caller.role}"
+        )
     return caller
 
 

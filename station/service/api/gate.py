@@ -54,7 +54,9 @@ _WITH_BODY = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 # consoles poll them.  Everything else is: every change, every refusal, and every read of a
 # subject's data -- sessions and their lists, scans, artifacts and files, previews of the
 # camera, events.
-_STATUS_READS = re.compile(r"^/api/v1/(devices|system|me|jobs(/\d+)?|calibrations(/current)?|audit|tokens|webhooks(/\d+/deliveries)?|openapi\.json|docs(/[\w.-]+)?)/?$")
+_STATUS_READS = re.compile(
+    r"^/api/v1/(devices|system|me|jobs(/\d+)?|calibrations(/current)?|audit|tokens|webhooks(/\d+/deliveries)?|openapi\.json|docs(/[\w.-]+)?)/?$"
+)
 
 # Reads served from the cache, and their longest life (seconds; the setting caps them).
 CACHED_READS = {f"{PREFIX}/devices": 0.25, f"{PREFIX}/sessions": 1.0}
@@ -154,7 +156,11 @@ class HostCheck:
             name = host_name(header.decode("latin-1"))
             ok = is_loopback(name) or name in self.allowed or (bool(self.suffixes) and name.endswith(self.suffixes))
             # The name is not echoed back, as a 422 echoes no input.
-            got = None if ok else "this station does not answer to the name in the Host header: only to loopback names and addresses and to the allowed_hosts setting"
+            got = (
+                None
+                if ok
+                else "this station does not answer to the name in the Host header: only to loopback names and addresses and to the allowed_hosts setting"
+            )
             if len(self._seen) >= 1024:
                 self._seen.clear()  # many made-up names: forget them rather than grow
             self._seen[header] = got
@@ -239,7 +245,12 @@ class Gate:
             if auth is not None:
                 scheme, _, value = auth.decode("latin-1").partition(" ")
                 if scheme.lower() != "bearer":
-                    return await _answer(send_recorded, 401, "use Authorization: Bearer <token>", [(b"www-authenticate", b'Bearer realm="layerscan"')])
+                    return await _answer(
+                        send_recorded,
+                        401,
+                        "use Authorization: Bearer <token>",
+                        [(b"www-authenticate", b'Bearer realm="layerscan"')],
+                    )
                 token = value.strip()
             elif path in QUERY_TOKEN:
                 token = _query_token(raw_query)
@@ -278,7 +289,9 @@ class Gate:
                     return await _answer(send_recorded, 400, "invalid Content-Length")
                 if n > limit:
                     what = "upload" if setting != "max_body_bytes" else "request body"
-                    return await _answer(send_recorded, 413, f"the {what} is {n} bytes; this station accepts at most {limit} ({setting})")
+                    return await _answer(
+                        send_recorded, 413, f"the {what} is {n} bytes; this station accepts at most {limit} ({setting})"
+                    )
             receive = _counted(receive, limit, setting)
 
         try:
@@ -287,7 +300,6 @@ class Gate:
             record(500)
             raise
         record(499)  # ended without an answer: the client went away
-
 
     async def _cached(self, scope, receive, send, key: tuple, record) -> None:
         import asyncio

@@ -9,7 +9,17 @@ from fastapi import APIRouter, HTTPException, Path, Query
 from fastapi.responses import FileResponse
 
 from station.service import events
-from station.service.api.deps import MAX_ID, IdPath, LayerPath, Operator, PageDep, StationDep, Viewer, not_found, paginate
+from station.service.api.deps import (
+    MAX_ID,
+    IdPath,
+    LayerPath,
+    Operator,
+    PageDep,
+    StationDep,
+    Viewer,
+    not_found,
+    paginate,
+)
 from station.service.api.schemas import SafeText, ArtifactDetail, ArtifactOut, JobOut, Page, binary_content
 from station.service.jobs import artifact_dict, cancel, job_dict
 from station.service.models import JOB_STATES, Artifact, Job
@@ -18,7 +28,9 @@ from station.service.storage import MEDIA_TYPES, UnsafePath, media_type
 router = APIRouter()
 
 
-@router.get("/jobs", response_model=Page[JobOut], response_model_exclude_unset=True, summary="Jobs, newest first", tags=["jobs"])
+@router.get(
+    "/jobs", response_model=Page[JobOut], response_model_exclude_unset=True, summary="Jobs, newest first", tags=["jobs"]
+)
 def list_jobs(st: StationDep, caller: Viewer, p: PageDep,
               state: Annotated[str | None, Query(pattern="^(" + "|".join(JOB_STATES) + ")$")] = None,
               kind: Annotated[str | None, Query(max_length=32), SafeText] = None,
@@ -31,7 +43,9 @@ def list_jobs(st: StationDep, caller: Viewer, p: PageDep,
         return paginate(db, q, Job.id, p, job_dict)
 
 
-@router.get("/jobs/{job_id}", response_model=JobOut, response_model_exclude_unset=True, summary="One job", tags=["jobs"])
+@router.get(
+    "/jobs/{job_id}", response_model=JobOut, response_model_exclude_unset=True, summary="One job", tags=["jobs"]
+)
 def get_job(job_id: IdPath, st: StationDep, caller: Viewer) -> dict:
     with st.db.read() as db:
         j = db.get(Job, job_id)
@@ -40,7 +54,13 @@ def get_job(job_id: IdPath, st: StationDep, caller: Viewer) -> dict:
         return job_dict(j)
 
 
-@router.post("/jobs/{job_id}/cancel", response_model=JobOut, response_model_exclude_unset=True, summary="Cancel a queued or running job", tags=["jobs"])
+@router.post(
+    "/jobs/{job_id}/cancel",
+    response_model=JobOut,
+    response_model_exclude_unset=True,
+    summary="Cancel a queued or running job",
+    tags=["jobs"],
+)
 def cancel_job(job_id: IdPath, st: StationDep, caller: Operator) -> dict:
     with st.db.write() as db:
         j = db.get(Job, job_id)
@@ -53,7 +73,14 @@ def cancel_job(job_id: IdPath, st: StationDep, caller: Operator) -> dict:
         return job_dict(j)
 
 
-@router.post("/jobs/{job_id}/retry", status_code=202, response_model=JobOut, response_model_exclude_unset=True, summary="Run a failed or cancelled job again, with fresh attempts", tags=["jobs"])
+@router.post(
+    "/jobs/{job_id}/retry",
+    status_code=202,
+    response_model=JobOut,
+    response_model_exclude_unset=True,
+    summary="Run a failed or cancelled job again, with fresh attempts",
+    tags=["jobs"],
+)
 def retry_job(job_id: IdPath, st: StationDep, caller: Operator) -> dict:
     from station.service.db import utcnow
     from station.service.models import Scan
@@ -91,19 +118,36 @@ def artifact_out(st, a: Artifact) -> dict:
     return d
 
 
-@router.get("/artifacts", response_model=Page[ArtifactOut], response_model_exclude_unset=True, summary="Artifacts, newest first", tags=["artifacts"])
+@router.get(
+    "/artifacts",
+    response_model=Page[ArtifactOut],
+    response_model_exclude_unset=True,
+    summary="Artifacts, newest first",
+    tags=["artifacts"],
+)
 def list_artifacts(st: StationDep, caller: Viewer, p: PageDep, session_id: Annotated[int | None, Query(ge=0, le=MAX_ID)] = None,
                    layer: Annotated[int | None, Query(ge=0, le=MAX_ID)] = None, kind: Annotated[str | None, Query(max_length=32), SafeText] = None,
                    scan_id: Annotated[int | None, Query(ge=0, le=MAX_ID)] = None) -> dict:  # fmt: skip
     with st.db.read() as db:
         q = sa.select(Artifact)
-        for col, v in ((Artifact.session_id, session_id), (Artifact.layer, layer), (Artifact.kind, kind), (Artifact.scan_id, scan_id)):
+        for col, v in (
+            (Artifact.session_id, session_id),
+            (Artifact.layer, layer),
+            (Artifact.kind, kind),
+            (Artifact.scan_id, scan_id),
+        ):
             if v is not None:
                 q = q.where(col == v)
         return paginate(db, q, Artifact.id, p, artifact_dict)
 
 
-@router.get("/artifacts/{artifact_id}", response_model=ArtifactDetail, response_model_exclude_unset=True, summary="An artifact and its files", tags=["artifacts"])
+@router.get(
+    "/artifacts/{artifact_id}",
+    response_model=ArtifactDetail,
+    response_model_exclude_unset=True,
+    summary="An artifact and its files",
+    tags=["artifacts"],
+)
 def get_artifact(artifact_id: IdPath, st: StationDep, caller: Viewer) -> dict:
     with st.db.read() as db:
         a = db.get(Artifact, artifact_id)
@@ -112,7 +156,13 @@ def get_artifact(artifact_id: IdPath, st: StationDep, caller: Viewer) -> dict:
         return artifact_out(st, a)
 
 
-@router.get("/artifacts/by-hash/{content_hash}", response_model=Page[ArtifactOut], response_model_exclude_unset=True, summary="Artifacts with this content hash", tags=["artifacts"])
+@router.get(
+    "/artifacts/by-hash/{content_hash}",
+    response_model=Page[ArtifactOut],
+    response_model_exclude_unset=True,
+    summary="Artifacts with this content hash",
+    tags=["artifacts"],
+)
 def by_hash(content_hash: Annotated[str, Path(pattern="^[0-9a-f]{64}$")], st: StationDep, caller: Viewer) -> dict:
     with st.db.read() as db:
         rows = list(db.scalars(sa.select(Artifact).where(Artifact.content_hash == content_hash).order_by(Artifact.id)))
@@ -121,13 +171,22 @@ def by_hash(content_hash: Annotated[str, Path(pattern="^[0-9a-f]{64}$")], st: St
         return {"items": [artifact_dict(a) for a in rows], "next_cursor": None}
 
 
-@router.get("/sessions/{session_id}/layers/{layer}/artifacts/{kind}/{version}", response_model=ArtifactDetail, response_model_exclude_unset=True,
-            summary="An artifact by its address (version: a number or 'latest')", tags=["artifacts"])
+@router.get(
+    "/sessions/{session_id}/layers/{layer}/artifacts/{kind}/{version}",
+    response_model=ArtifactDetail,
+    response_model_exclude_unset=True,
+    summary="An artifact by its address (version: a number or 'latest')",
+    tags=["artifacts"],
+)
 def by_address(session_id: IdPath, layer: LayerPath, kind: Annotated[str, Path(pattern="^[a-z_]{1,32}$")], version: Annotated[str, Path(pattern="^([0-9]{1,9}|latest)$")],
                st: StationDep, caller: Viewer) -> dict:  # fmt: skip
     with st.db.read() as db:
         q = sa.select(Artifact).where(Artifact.session_id == session_id, Artifact.layer == layer, Artifact.kind == kind)
-        q = q.order_by(Artifact.version.desc()).limit(1) if version == "latest" else q.where(Artifact.version == int(version))
+        q = (
+            q.order_by(Artifact.version.desc()).limit(1)
+            if version == "latest"
+            else q.where(Artifact.version == int(version))
+        )
         a = db.scalar(q)
         if a is None:
             raise not_found(f"{kind} version {version} of layer {layer} in session {session_id}")

@@ -27,7 +27,16 @@ from station.service.api.jobs_artifacts import artifact_out
 from station.service.api.schemas import (ArtifactOut, ScalarMeshOut, SegmentationApprove, SegmentationApproved, SegmentationOut, SegmentationReopen,
                                          SegmentationReopened, SegmentationSubmit, SegmentationSubmitted)  # fmt: skip
 from station.service.db import utcnow
-from station.service.jobs import ACTIVE, artifact_dict, character_status, job_dict, plan_session, planned_layers, record_artifact, scan_dict
+from station.service.jobs import (
+    ACTIVE,
+    artifact_dict,
+    character_status,
+    job_dict,
+    plan_session,
+    planned_layers,
+    record_artifact,
+    scan_dict,
+)
 from station.service.models import SCAN_LIVE, Artifact, Job, Scan, SubjectSession
 from station.service.stages import CORRECT, PlanContext, inputs_key
 from station.service.storage import UnsafePath
@@ -81,8 +90,14 @@ def _paint_mesh(st, a: Artifact) -> dict[str, Any]:
             a_, b, c, d = (int(x) for x in q)
             for tri in ((a_, b, c), (a_, c, d), (a_, b, d), (b, c, d)):
                 covered.add(tuple(sorted(tri)))
-        single = [[int(f[0]), int(f[1]), int(f[2]), int(f[2])] for f in F if tuple(sorted(int(x) for x in f)) not in covered]
-        return {"vertices": np.round(V, 5).tolist(), "quads": Q.astype(int).tolist() + single, "labels": (L > 0).astype(int).tolist()}
+        single = [
+            [int(f[0]), int(f[1]), int(f[2]), int(f[2])] for f in F if tuple(sorted(int(x) for x in f)) not in covered
+        ]
+        return {
+            "vertices": np.round(V, 5).tolist(),
+            "quads": Q.astype(int).tolist() + single,
+            "labels": (L > 0).astype(int).tolist(),
+        }
 
     return _PAINT.get(a.id, make)
 
@@ -96,23 +111,38 @@ def _target(db, settings, session_id: int, layer: int) -> tuple[Scan, PlanContex
         raise not_found(f"session {session_id}")
     if layer < 1:
         raise not_found("garment in layer 0: it is the naked scan (its body is reviewed in the fit residual)")
-    scans = list(db.scalars(sa.select(Scan).where(Scan.session_id == session_id, Scan.layer == layer).order_by(Scan.version.desc())))
+    scans = list(
+        db.scalars(
+            sa.select(Scan).where(Scan.session_id == session_id, Scan.layer == layer).order_by(Scan.version.desc())
+        )
+    )
     if not scans:
         raise not_found(f"scan of layer {layer} in session {session_id}")
     live = [s for s in scans if s.state in SCAN_LIVE]
     if not live:
         s = scans[0]
-        raise HTTPException(409, f"layer {layer} is {s.state}{': ' + s.failure_reason if s.failure_reason else ''}; scan or reprocess it")
+        raise HTTPException(
+            409,
+            f"layer {layer} is {s.state}{': ' + s.failure_reason if s.failure_reason else ''}; scan or reprocess it",
+        )
     scan = live[0]
     ctx = PlanContext(db, scan, settings)
     garment = ctx.current_garment()
     if garment is None:
-        raise HTTPException(409, f"layer {layer} is {scan.state}: its garment is not extracted yet (it waits for the layer below to be approved, or its job runs)")
+        raise HTTPException(
+            409,
+            f"layer {layer} is {scan.state}: its garment is not extracted yet (it waits for the layer below to be approved, or its job runs)",
+        )
     return scan, ctx, garment
 
 
 def _active_correction(db, scan: Scan) -> Job | None:
-    return db.scalar(sa.select(Job).where(Job.kind == CORRECT.name, Job.scan_id == scan.id, Job.state.in_(ACTIVE)).order_by(Job.id.desc()).limit(1))
+    return db.scalar(
+        sa.select(Job)
+        .where(Job.kind == CORRECT.name, Job.scan_id == scan.id, Job.state.in_(ACTIVE))
+        .order_by(Job.id.desc())
+        .limit(1)
+    )
 
 
 def _outcome(garment: Artifact) -> dict | None:
@@ -125,7 +155,11 @@ def _versions(db, ctx: PlanContext, layer: int) -> list[int]:
     root = ctx.artifact("garment")
     if root is None:
         return []
-    rows = db.scalars(sa.select(Artifact).where(Artifact.session_id == ctx.session_id, Artifact.layer == layer, Artifact.kind == "garment").order_by(Artifact.version))
+    rows = db.scalars(
+        sa.select(Artifact)
+        .where(Artifact.session_id == ctx.session_id, Artifact.layer == layer, Artifact.kind == "garment")
+        .order_by(Artifact.version)
+    )
     return [a.version for a in rows if a.id == root.id or (a.meta or {}).get("root_artifact_id") == root.id]
 
 
@@ -154,18 +188,28 @@ def get_segmentation(session_id: IdPath, layer: LayerPath, st: StationDep, calle
 
 @router.post("/sessions/{session_id}/layers/{layer}/segmentation", status_code=202, response_model=SegmentationSubmitted,
              summary="Submit painted labels: the garment is re-extracted into a new version (follow the job)")  # fmt: skip
-def submit_segmentation(session_id: IdPath, layer: LayerPath, body: SegmentationSubmit, st: StationDep, caller: Reviewer) -> dict:
+def submit_segmentation(
+    session_id: IdPath, layer: LayerPath, body: SegmentationSubmit, st: StationDep, caller: Reviewer
+) -> dict:
     def check(db) -> tuple[Scan, PlanContext, Artifact]:
         scan, ctx, garment = _target(db, st.settings, session_id, layer)
         if scan.state == "approved":
-            raise HTTPException(409, f"layer {layer} is approved (version {garment.version}); scan the layer again to change it")
+            raise HTTPException(
+                409, f"layer {layer} is approved (version {garment.version}); scan the layer again to change it"
+            )
         if scan.state != "in_review":
             raise HTTPException(409, f"layer {layer} is {scan.state}: wait for its extraction")
         running = _active_correction(db, scan)
         if running is not None:
-            raise HTTPException(409, f"a correction of layer {layer} is being re-extracted (job {running.id}): wait for it, then paint on the new version")
+            raise HTTPException(
+                409,
+                f"a correction of layer {layer} is being re-extracted (job {running.id}): wait for it, then paint on the new version",
+            )
         if body.base_version != garment.version:
-            raise HTTPException(409, f"the labels were painted on version {body.base_version}, but version {garment.version} is current: reload and paint again")
+            raise HTTPException(
+                409,
+                f"the labels were painted on version {body.base_version}, but version {garment.version} is current: reload and paint again",
+            )
         return scan, ctx, garment
 
     with st.db.read() as db:
@@ -173,7 +217,9 @@ def submit_segmentation(session_id: IdPath, layer: LayerPath, body: Segmentation
         g = garment
     n = len(_paint_mesh(st, g)["labels"])
     if len(body.labels) != n:
-        raise HTTPException(422, f"labels has {len(body.labels)} values; the paint mesh of version {g.version} has {n} vertices")
+        raise HTTPException(
+            422, f"labels has {len(body.labels)} values; the paint mesh of version {g.version} has {n} vertices"
+        )
     painted = np.asarray(body.labels, dtype=np.int8)
     staging = st.store.staging(f"correction-s{session_id}")
     try:
@@ -188,7 +234,9 @@ def submit_segmentation(session_id: IdPath, layer: LayerPath, body: Segmentation
         body_art = ctx.artifact("body", layer=0)
         root = ctx.artifact("garment")
         if body_art is None or root is None:
-            raise HTTPException(409, "the body of layer 0 or this layer's extracted garment is gone: reprocess the scans")
+            raise HTTPException(
+                409, "the body of layer 0 or this layer's extracted garment is gone: reprocess the scans"
+            )
         key = hashlib.sha256(f"correction:{garment.content_hash}:{stored.content_hash}".encode()).hexdigest()
         corr, _ = record_artifact(db, session_id=session_id, scan_id=scan.id, layer=layer, kind="correction", stored=stored, inputs_key=key,
                                   meta={"base_artifact_id": garment.id, "base_version": garment.version, "by": caller.actor, "paint_vertices": n,
@@ -211,28 +259,53 @@ def submit_segmentation(session_id: IdPath, layer: LayerPath, body: Segmentation
 
 @router.post("/sessions/{session_id}/layers/{layer}/segmentation/approve", response_model=SegmentationApproved,
              summary="Approve a garment version: the session moves on (next layer's extraction, then the dressed character)")  # fmt: skip
-def approve_segmentation(session_id: IdPath, layer: LayerPath, body: SegmentationApprove, st: StationDep, caller: Reviewer) -> dict:
+def approve_segmentation(
+    session_id: IdPath, layer: LayerPath, body: SegmentationApprove, st: StationDep, caller: Reviewer
+) -> dict:
     with st.db.write() as db:
         scan, ctx, garment = _target(db, st.settings, session_id, layer)
         new: list[int] = []
         if scan.state == "approved":
             if body.version != garment.version:
-                raise HTTPException(409, f"layer {layer} is approved with version {garment.version} already; scan the layer again to change it")
+                raise HTTPException(
+                    409,
+                    f"layer {layer} is approved with version {garment.version} already; scan the layer again to change it",
+                )
         else:
             if scan.state != "in_review":
                 raise HTTPException(409, f"layer {layer} is {scan.state}: wait for its extraction")
             running = _active_correction(db, scan)
             if running is not None:
-                raise HTTPException(409, f"a correction of layer {layer} is being re-extracted (job {running.id}): wait for it and review the new version")
+                raise HTTPException(
+                    409,
+                    f"a correction of layer {layer} is being re-extracted (job {running.id}): wait for it and review the new version",
+                )
             if body.version != garment.version:
-                raise HTTPException(409, f"version {garment.version} is current, not {body.version}: reload and review it")
-            scan.state, scan.approved_artifact_id, scan.approved_by, scan.approved_at = "approved", garment.id, caller.actor, utcnow()
+                raise HTTPException(
+                    409, f"version {garment.version} is current, not {body.version}: reload and review it"
+                )
+            scan.state, scan.approved_artifact_id, scan.approved_by, scan.approved_at = (
+                "approved",
+                garment.id,
+                caller.actor,
+                utcnow(),
+            )
             db.flush()
-            events.publish(db, "scan.approved", {**scan_dict(scan), "garment_artifact_id": garment.id, "garment_version": garment.version}, session_id)
+            events.publish(
+                db,
+                "scan.approved",
+                {**scan_dict(scan), "garment_artifact_id": garment.id, "garment_version": garment.version},
+                session_id,
+            )
             new = plan_session(db, st.settings, session_id)
         n = planned_layers(db, session_id)
         todo = [k for k in range(1, n + 1) if PlanContext(db, scan, st.settings).approved_garment(k) is None]
-        out = {"scan": scan_dict(scan), "garment": artifact_dict(garment), "jobs": [job_dict(db.get(Job, j)) for j in new], "layers_to_approve": todo}
+        out = {
+            "scan": scan_dict(scan),
+            "garment": artifact_dict(garment),
+            "jobs": [job_dict(db.get(Job, j)) for j in new],
+            "layers_to_approve": todo,
+        }
     for j in new:
         st.queue.enqueue(j)
     return out
@@ -240,7 +313,9 @@ def approve_segmentation(session_id: IdPath, layer: LayerPath, body: Segmentatio
 
 @router.post("/sessions/{session_id}/layers/{layer}/segmentation/reopen", response_model=SegmentationReopened,
              summary="Reopen an approved garment layer for review (painting and a new approval), without a re-scan")  # fmt: skip
-def reopen_segmentation(session_id: IdPath, layer: LayerPath, body: SegmentationReopen, st: StationDep, caller: Reviewer) -> dict:
+def reopen_segmentation(
+    session_id: IdPath, layer: LayerPath, body: SegmentationReopen, st: StationDep, caller: Reviewer
+) -> dict:
     """The approval is withdrawn and the approved version is in review again; nothing is deleted.
     The layers above keep their approval until this layer is approved again: with the same
     version they stand, with another they go back to review (their inputs changed).  Audited as
@@ -248,10 +323,18 @@ def reopen_segmentation(session_id: IdPath, layer: LayerPath, body: Segmentation
     with st.db.write() as db:
         scan, ctx, garment = _target(db, st.settings, session_id, layer)
         if scan.state != "approved":
-            raise HTTPException(409, f"layer {layer} is {scan.state}, not approved: there is nothing to reopen (review it as it is)")
+            raise HTTPException(
+                409, f"layer {layer} is {scan.state}, not approved: there is nothing to reopen (review it as it is)"
+            )
         if body.version != garment.version:
-            raise HTTPException(409, f"version {garment.version} of layer {layer} is the approved one, not {body.version}: reload and reopen it")
-        was = {"approved_by": scan.approved_by, "approved_at": scan.approved_at.isoformat() if scan.approved_at else None}
+            raise HTTPException(
+                409,
+                f"version {garment.version} of layer {layer} is the approved one, not {body.version}: reload and reopen it",
+            )
+        was = {
+            "approved_by": scan.approved_by,
+            "approved_at": scan.approved_at.isoformat() if scan.approved_at else None,
+        }
         scan.state, scan.approved_artifact_id, scan.approved_by, scan.approved_at = "in_review", None, None, None
         db.flush()
         above = [k for k in range(layer + 1, planned_layers(db, session_id) + 1) if ctx.approved_garment(k) is not None]
@@ -314,7 +397,12 @@ def fit_residual(session_id: IdPath, layer: LayerPath, st: StationDep, caller: V
             raise not_found(f"session {session_id}")
         if layer != 0:
             raise not_found(f"fit in layer {layer}: the body is fitted to the naked scan (layer 0)")
-        scan = db.scalar(sa.select(Scan).where(Scan.session_id == session_id, Scan.layer == 0, Scan.state.in_(SCAN_LIVE)).order_by(Scan.version.desc()).limit(1))
+        scan = db.scalar(
+            sa.select(Scan)
+            .where(Scan.session_id == session_id, Scan.layer == 0, Scan.state.in_(SCAN_LIVE))
+            .order_by(Scan.version.desc())
+            .limit(1)
+        )
         if scan is None:
             raise not_found(f"scan of layer 0 in session {session_id}")
         ctx = PlanContext(db, scan, st.settings)
@@ -338,7 +426,12 @@ def _residual(st, body: Artifact, mesh: Artifact) -> dict:
 
 def newest_character(db, session_id: int) -> Artifact | None:
     """The session's newest DressedCharacter artifact, or None."""
-    return db.scalar(sa.select(Artifact).where(Artifact.session_id == session_id, Artifact.kind == "character").order_by(Artifact.id.desc()).limit(1))
+    return db.scalar(
+        sa.select(Artifact)
+        .where(Artifact.session_id == session_id, Artifact.kind == "character")
+        .order_by(Artifact.id.desc())
+        .limit(1)
+    )
 
 
 def no_character_reason(db, session_id: int) -> str:
@@ -346,10 +439,19 @@ def no_character_reason(db, session_id: int) -> str:
     todo = []
     n = planned_layers(db, session_id)
     for k in range(1, n + 1):
-        s = db.scalar(sa.select(Scan).where(Scan.session_id == session_id, Scan.layer == k, Scan.state.in_(SCAN_LIVE)).order_by(Scan.version.desc()).limit(1))
+        s = db.scalar(
+            sa.select(Scan)
+            .where(Scan.session_id == session_id, Scan.layer == k, Scan.state.in_(SCAN_LIVE))
+            .order_by(Scan.version.desc())
+            .limit(1)
+        )
         if s is None or s.state != "approved":
             todo.append(k)
-    return f"approve layer(s) {', '.join(map(str, todo))} first" if todo else ("plan and scan a garment layer first" if n < 1 else "it is being made")
+    return (
+        f"approve layer(s) {', '.join(map(str, todo))} first"
+        if todo
+        else ("plan and scan a garment layer first" if n < 1 else "it is being made")
+    )
 
 
 @router.get("/sessions/{session_id}/character", response_model=ArtifactOut, tags=["artifacts"],
@@ -363,5 +465,8 @@ def character(session_id: IdPath, st: StationDep, caller: Viewer) -> dict:
             raise not_found(f"dressed character for session {session_id} yet: {no_character_reason(db, session_id)}")
         status = character_status(db, st.settings, session_id)
         if status["state"] != "current":  # the newest one stays readable as an artifact, not as the session's character
-            raise HTTPException(409, f"session {session_id}'s dressed character v{a.version} is out of date: {status['reason']} (it stays readable as artifact {a.id})")
+            raise HTTPException(
+                409,
+                f"session {session_id}'s dressed character v{a.version} is out of date: {status['reason']} (it stays readable as artifact {a.id})",
+            )
         return artifact_out(st, a)

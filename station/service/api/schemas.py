@@ -121,7 +121,11 @@ class SessionCreate(_In):
     name: str = Field(min_length=1, max_length=200, description="Who is scanned (a label; no personal data needed).")
     subject_ref: str | None = Field(None, max_length=200, description="The studio's own id for the subject.")
     notes: str = Field("", max_length=10000)
-    garments: list[str] = Field(default_factory=list, max_length=20, description="Planned garments, innermost first: layer K is captured wearing the first K.")
+    garments: list[str] = Field(
+        default_factory=list,
+        max_length=20,
+        description="Planned garments, innermost first: layer K is captured wearing the first K.",
+    )
 
     @field_validator("garments")
     @classmethod
@@ -155,8 +159,12 @@ class SessionOut(BaseModel):
 
 class CaptureCreate(_In):
     layer: int = Field(ge=0, le=20, description="0 = naked; K = wearing K garments.")
-    garment: str | None = Field(None, max_length=64, description="The garment added for this layer (default: from the session's plan).")
-    seconds: float | None = Field(None, ge=1.0, le=600.0, description="Duration of the revolution (default: the station's capture_seconds).")
+    garment: str | None = Field(
+        None, max_length=64, description="The garment added for this layer (default: from the session's plan)."
+    )
+    seconds: float | None = Field(
+        None, ge=1.0, le=600.0, description="Duration of the revolution (default: the station's capture_seconds)."
+    )
 
 
 class TokenCreate(_In):
@@ -175,8 +183,12 @@ class TokenCreate(_In):
 
 class WebhookCreate(_In):
     url: str = Field(min_length=8, max_length=1000)
-    secret: str | None = Field(None, min_length=16, max_length=128, description="HMAC key (default: generated and returned once).")
-    event_types: list[str] = Field(default_factory=list, max_length=50, description="Event type prefixes (scan., job.succeeded, ...); empty = all.")
+    secret: str | None = Field(
+        None, min_length=16, max_length=128, description="HMAC key (default: generated and returned once)."
+    )
+    event_types: list[str] = Field(
+        default_factory=list, max_length=50, description="Event type prefixes (scan., job.succeeded, ...); empty = all."
+    )
 
 
 class CalibrationUpload(_Checked):
@@ -185,7 +197,9 @@ class CalibrationUpload(_Checked):
     model_config = ConfigDict(extra="allow", allow_inf_nan=False)
     kind: Literal[CALIBRATION_KIND]  # type: ignore[valid-type]  # one definition of the kind string
     direction: list[Annotated[float, Field(ge=-1e6, le=1e6)]] = Field(min_length=3, max_length=3)
-    centre_m: list[Annotated[float, Field(ge=-100.0, le=100.0)]] = Field(min_length=3, max_length=3, description="Metres from the camera: within 100 m.")
+    centre_m: list[Annotated[float, Field(ge=-100.0, le=100.0)]] = Field(
+        min_length=3, max_length=3, description="Metres from the camera: within 100 m."
+    )
     residual_mm: float = Field(ge=0, le=1e6)
     views: int = Field(ge=3, le=100_000)
     angles_deg: list[Annotated[float, Field(ge=-1e6, le=1e6)]] = Field(max_length=100_000)
@@ -196,7 +210,9 @@ class CalibrationUpload(_Checked):
 
         extra = self.model_extra or {}
         if len(json.dumps(extra)) > 64 * 1024:
-            raise ValueError("the calibration's other keys take more than 64 KiB: send the document station calibrate wrote")
+            raise ValueError(
+                "the calibration's other keys take more than 64 KiB: send the document station calibrate wrote"
+            )
         return self
 
 
@@ -262,8 +278,13 @@ class ScanOut(BaseModel):
     version: int
     garment: str | None
     source: str
-    state: str = Field(description="capturing, processing, ready (layer 0), in_review, approved (garment layers) or failed (failure_reason says why).")
-    step: str | None = Field(None, description="The last processing step done: captured, fused, then fitted (layer 0) or extracted (garment layers).")
+    state: str = Field(
+        description="capturing, processing, ready (layer 0), in_review, approved (garment layers) or failed (failure_reason says why)."
+    )
+    step: str | None = Field(
+        None,
+        description="The last processing step done: captured, fused, then fitted (layer 0) or extracted (garment layers).",
+    )
     failure_reason: str | None
     capture: dict[str, Any]
     approved_artifact_id: int | None
@@ -287,7 +308,9 @@ class SegmentationOut(BaseModel):
     layer: int
     garment: str | None = Field(description="The garment type.")
     version: int = Field(description="The garment artifact version shown (submit and approve name it).")
-    state: Literal["in_review", "approved", "extracting"] = Field(description="extracting: a submitted correction is being re-extracted.")
+    state: Literal["in_review", "approved", "extracting"] = Field(
+        description="extracting: a submitted correction is being re-extracted."
+    )
     scan_id: int
     scan_version: int
     vertices: list[list[float]] = Field(description="(V, 3) paint-mesh vertices, metres, the scan's frame.")
@@ -297,9 +320,14 @@ class SegmentationOut(BaseModel):
     garment_artifact_id: int
     scan_artifact_id: int | None
     approved_version: int | None
-    versions: list[int] = Field(description="Every garment version of this scan: the extracted one, then each correction.")
+    versions: list[int] = Field(
+        description="Every garment version of this scan: the extracted one, then each correction."
+    )
     confidence: float | None = None
-    correction: CorrectionOutcome | None = Field(None, description="When this version is a reviewer's correction: what it kept of the painting, and why not the rest.")
+    correction: CorrectionOutcome | None = Field(
+        None,
+        description="When this version is a reviewer's correction: what it kept of the painting, and why not the rest.",
+    )
 
 
 class CorrectionReverted(BaseModel):
@@ -317,14 +345,20 @@ class CorrectionOutcome(BaseModel):
     added_kept: int
     removed: int = Field(description="Paint vertices painted not garment that were.")
     removed_kept: int
-    changed_unpainted: int = Field(description="Vertices not painted whose label changed (the hem smoothed beside a stroke).")
+    changed_unpainted: int = Field(
+        description="Vertices not painted whose label changed (the hem smoothed beside a stroke)."
+    )
     reverted: list[CorrectionReverted] = Field(description="Each painted region not kept in full, with the reason.")
-    min_piece_cm2: float = Field(description="A piece painted apart, or a hole painted inside, smaller than this is not kept, cm².")
+    min_piece_cm2: float = Field(
+        description="A piece painted apart, or a hole painted inside, smaller than this is not kept, cm²."
+    )
 
 
 class SegmentationSubmit(_In):
     base_version: int = Field(ge=1, le=2**31 - 1, description="The version the labels were painted on (GET's version).")
-    labels: list[Literal[0, 1]] = Field(min_length=1, max_length=1_000_000, description="(V,) painted labels, one per paint-mesh vertex: 1 = garment.")
+    labels: list[Literal[0, 1]] = Field(
+        min_length=1, max_length=1_000_000, description="(V,) painted labels, one per paint-mesh vertex: 1 = garment."
+    )
 
 
 class SegmentationSubmitted(BaseModel):
@@ -345,15 +379,23 @@ class SegmentationReopen(_In):
 class SegmentationReopened(BaseModel):
     scan: ScanOut
     version: int = Field(description="The version now in review again (the one that was approved).")
-    layers_above: list[int] = Field(description="Approved layers above, extracted on this one: approving another version sends them back to review.")
-    character_kept: bool = Field(description="True when a dressed character exists: it stays until every layer is approved again.")
+    layers_above: list[int] = Field(
+        description="Approved layers above, extracted on this one: approving another version sends them back to review."
+    )
+    character_kept: bool = Field(
+        description="True when a dressed character exists: it stays until every layer is approved again."
+    )
 
 
 class SegmentationApproved(BaseModel):
     scan: ScanOut
     garment: ArtifactOut
-    jobs: list[JobOut] = Field(description="What the approval started: the next layer's extraction, the dressed character.")
-    layers_to_approve: list[int] = Field(description="Garment layers still to be approved before the dressed character is made.")
+    jobs: list[JobOut] = Field(
+        description="What the approval started: the next layer's extraction, the dressed character."
+    )
+    layers_to_approve: list[int] = Field(
+        description="Garment layers still to be approved before the dressed character is made."
+    )
 
 
 class ScalarMeshOut(BaseModel):
@@ -404,13 +446,22 @@ class LayerSummary(BaseModel):
     state: str
     scan: ScanOut = Field(description="The current scan of the layer: the newest not failed, else the newest.")
     versions: list[int] = Field(description="Every scan version of the layer.")
-    artifacts: dict[str, ArtifactOut] = Field(description="kind -> artifact of the current scan; garment and segmentation name the version under review.")
-    waiting_for_approval: list[int] = Field(description="Garment layers below whose approval this layer's extraction waits for.")
-    reopened: str | None = Field(None, description="Why this approved layer went back to processing and review (a layer below it was scanned or approved again), while it is not approved.")
+    artifacts: dict[str, ArtifactOut] = Field(
+        description="kind -> artifact of the current scan; garment and segmentation name the version under review."
+    )
+    waiting_for_approval: list[int] = Field(
+        description="Garment layers below whose approval this layer's extraction waits for."
+    )
+    reopened: str | None = Field(
+        None,
+        description="Why this approved layer went back to processing and review (a layer below it was scanned or approved again), while it is not approved.",
+    )
 
 
 class CharacterStatus(BaseModel):
-    state: Literal["none", "current", "stale", "building"] = Field(description="current: made from the layers as they are; stale: a layer changed since (reason); building: its successor is being made.")
+    state: Literal["none", "current", "stale", "building"] = Field(
+        description="current: made from the layers as they are; stale: a layer changed since (reason); building: its successor is being made."
+    )
     artifact: ArtifactOut | None = Field(description="The newest DressedCharacter, stale or not.")
     reason: str | None = Field(description="Why it is stale, and what makes it current again.")
     job: JobOut | None = Field(description="The dress job of the current layers, if there is one.")
@@ -418,8 +469,12 @@ class CharacterStatus(BaseModel):
 
 class SessionDetail(SessionOut):
     layers: list[LayerSummary]
-    character: ArtifactOut | None = Field(description="The DressedCharacter of the layers as they are (None while the newest is stale: see character_status).")
-    character_status: CharacterStatus | None = Field(None, description="The newest DressedCharacter and whether it is current.")
+    character: ArtifactOut | None = Field(
+        description="The DressedCharacter of the layers as they are (None while the newest is stale: see character_status)."
+    )
+    character_status: CharacterStatus | None = Field(
+        None, description="The newest DressedCharacter and whether it is current."
+    )
 
 
 class CaptureStarted(BaseModel):
@@ -435,7 +490,9 @@ class RotationUploaded(BaseModel):
 
 class ScanDetail(ScanOut):
     jobs: list[JobOut]
-    artifacts: dict[str, ArtifactOut] = Field(description="kind -> artifact: the rotation and what each stage made from it.")
+    artifacts: dict[str, ArtifactOut] = Field(
+        description="kind -> artifact: the rotation and what each stage made from it."
+    )
 
 
 class ScanReprocessed(BaseModel):
@@ -462,7 +519,9 @@ ERROR_RESPONSES: dict[int | str, dict] = {
 
 class HealthOut(BaseModel):
     status: Literal["ok", "degraded"]
-    checks: dict[str, str | int] = Field(description="database, queue: ok or what is wrong; workers: how many are alive (when the rest is ok).")
+    checks: dict[str, str | int] = Field(
+        description="database, queue: ok or what is wrong; workers: how many are alive (when the rest is ok)."
+    )
     devices: bool
 
 
@@ -503,7 +562,9 @@ class SystemOut(BaseModel):
     workers: list[WorkerOut]
     queue: QueueOut
     jobs: dict[str, int] = Field(description="Job state -> count.")
-    settings: dict[str, Any] | None = Field(description="The effective settings, secrets masked (admin only; None for other roles).")
+    settings: dict[str, Any] | None = Field(
+        description="The effective settings, secrets masked (admin only; None for other roles)."
+    )
 
 
 class TokenOut(BaseModel):
@@ -566,17 +627,27 @@ class BoothRun(BaseModel):
     kind: str = Field(description="capture or calibrate.")
     job_id: int
     started_at: str
-    fraction: float = Field(description="A capture's progress: angle_deg over degrees (the turn the frames read cover), what its job row and events say too.")
+    fraction: float = Field(
+        description="A capture's progress: angle_deg over degrees (the turn the frames read cover), what its job row and events say too."
+    )
     scan_id: int | None = None
     session_id: int | None = None
     layer: int | None = None
-    angle_deg: float | None = Field(None, description="Degrees of the turn covered by the frames read so far (0 to degrees; the platter may be ahead).")
-    platter_deg: float | None = Field(None, description="Degrees the platter has turned in this rotation (its status reports).")
+    angle_deg: float | None = Field(
+        None,
+        description="Degrees of the turn covered by the frames read so far (0 to degrees; the platter may be ahead).",
+    )
+    platter_deg: float | None = Field(
+        None, description="Degrees the platter has turned in this rotation (its status reports)."
+    )
     degrees: float | None = Field(None, description="The turn commanded, degrees.")
     frames: int | None = Field(None, description="Frames received so far.")
     phase: str | None = None
     message: str | None = Field(None, description="The capture job's message (the same text as its row).")
-    live_fusion_pid: int | None = Field(None, description="The process fusing this capture's frames as they come (station.live_fusion), when live fusion is on.")
+    live_fusion_pid: int | None = Field(
+        None,
+        description="The process fusing this capture's frames as they come (station.live_fusion), when live fusion is on.",
+    )
 
 
 class CameraStatus(BaseModel):
@@ -586,7 +657,10 @@ class CameraStatus(BaseModel):
     subject_ready: bool
     subject_error: str | None
     layers_available: int | None
-    subject_garments: list[str] | None = Field(None, description="The garments the virtual subject wears, innermost first: a plan must be these or a prefix of them.")
+    subject_garments: list[str] | None = Field(
+        None,
+        description="The garments the virtual subject wears, innermost first: a plan must be these or a prefix of them.",
+    )
 
 
 class TurntableStatus(BaseModel):
@@ -607,7 +681,9 @@ class DevicesOut(BaseModel):
     fps: float
     capture_seconds: float
     last_error: str | None
-    calibration_angles_deg: list[float] = Field(default_factory=list, description="The board angles a calibration run takes, degrees from where it stands.")
+    calibration_angles_deg: list[float] = Field(
+        default_factory=list, description="The board angles a calibration run takes, degrees from where it stands."
+    )
 
 
 class Aborted(BaseModel):
@@ -622,7 +698,9 @@ class CalibrationOut(BaseModel):
     views: int
     active: bool
     created_by: str
-    doc: dict[str, Any] = Field(description=f"The calibration document (kind {CALIBRATION_KIND}: direction, centre_m, residual_mm, views, angles_deg, ...).")
+    doc: dict[str, Any] = Field(
+        description=f"The calibration document (kind {CALIBRATION_KIND}: direction, centre_m, residual_mm, views, angles_deg, ...)."
+    )
 
 
 class CalibrationStarted(BaseModel):
@@ -644,21 +722,39 @@ class ClipOut(BaseModel):
     id: str = Field(description="What POST .../animations names: the library file name, or upload:<artifact id>.")
     name: str
     source: Literal["library", "upload"]
-    artifact_id: int | None = Field(description="The clip artifact (uploads; a library clip gets one once it is animated).")
+    artifact_id: int | None = Field(
+        description="The clip artifact (uploads; a library clip gets one once it is animated)."
+    )
     frames: int | None
     fps: float | None
     duration_s: float | None = Field(description="Time of the last frame, seconds.")
     joints: int | None
-    warnings: list[str] = Field(description="What the parser recovered from (a frame count that does not match the rows, ...).")
-    error: str | None = Field(description="Why the clip cannot be used (a library file the parser refuses); None when it can.")
+    warnings: list[str] = Field(
+        description="What the parser recovered from (a frame count that does not match the rows, ...)."
+    )
+    error: str | None = Field(
+        description="Why the clip cannot be used (a library file the parser refuses); None when it can."
+    )
 
 
 class AnimationCreate(_In):
-    clip: str = Field(min_length=1, max_length=140, pattern=CLIP_ID_PATTERN, description="A clip id from GET .../clips: a library file name or upload:<artifact id>.")
+    clip: str = Field(
+        min_length=1,
+        max_length=140,
+        pattern=CLIP_ID_PATTERN,
+        description="A clip id from GET .../clips: a library file name or upload:<artifact id>.",
+    )
     modes: list[Literal["lbs", "physics", "blend"]] = Field(default_factory=lambda: ["lbs", "physics", "blend"], min_length=1, max_length=3,
                                                             description="lbs (skinning only), physics (cloth simulation only), blend (Eq. 8); one bake and glTF each.")  # fmt: skip
-    seconds: float | None = Field(None, gt=0, le=600, description="Only the first SECONDS of the clip (default, and at most: the station's animation_max_seconds).")
-    weights: Literal["smooth", "paper"] = Field("smooth", description="Physics weights of the blend: smooth (per vertex) or paper (Eq. 9, per garment part).")
+    seconds: float | None = Field(
+        None,
+        gt=0,
+        le=600,
+        description="Only the first SECONDS of the clip (default, and at most: the station's animation_max_seconds).",
+    )
+    weights: Literal["smooth", "paper"] = Field(
+        "smooth", description="Physics weights of the blend: smooth (per vertex) or paper (Eq. 9, per garment part)."
+    )
 
     @field_validator("modes")
     @classmethod
@@ -669,7 +765,9 @@ class AnimationCreate(_In):
 
 
 class AnimationStarted(BaseModel):
-    job: JobOut = Field(description="The animate job (follow it; its artifact is the animation, kind animation, one MODE/animation.glb per mode).")
+    job: JobOut = Field(
+        description="The animate job (follow it; its artifact is the animation, kind animation, one MODE/animation.glb per mode)."
+    )
     clip: ClipOut
     character: ArtifactOut = Field(description="The DressedCharacter animated (the session's newest).")
     params: dict[str, Any] = Field(description="What the bake runs with: modes, seconds, weights, fps.")
@@ -683,4 +781,11 @@ def binary_content(*media_types: str) -> dict[str, Any]:
     return {m: {"schema": {"type": "string", "format": "binary"}} for m in media_types}
 
 
-EVENT_STREAM = {"text/event-stream": {"schema": {"type": "string", "description": "Server-sent events: `id:` the event id, `event:` its type, `data:` the event as JSON (EventOut)."}}}
+EVENT_STREAM = {
+    "text/event-stream": {
+        "schema": {
+            "type": "string",
+            "description": "Server-sent events: `id:` the event id, `event:` its type, `data:` the event as JSON (EventOut).",
+        }
+    }
+}

@@ -11,7 +11,17 @@ from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.concurrency import run_in_threadpool
 
 from station.service import events
-from station.service.api.deps import MAX_ID, IdPath, Operator, PageDep, StationDep, Viewer, not_found, paginate, refuse_declared_size
+from station.service.api.deps import (
+    MAX_ID,
+    IdPath,
+    Operator,
+    PageDep,
+    StationDep,
+    Viewer,
+    not_found,
+    paginate,
+    refuse_declared_size,
+)
 from station.service.api.schemas import (SafeText, CaptureCreate, CaptureStarted, Page, RotationUploaded, ScanDetail, ScanOut, ScanReprocessed, SessionCreate,
                                          SessionDeleted, SessionDetail, SessionOut, SessionUpdate)  # fmt: skip
 from station.service.booth import BoothBusy, BoothUnavailable, CaptureRefused
@@ -52,7 +62,9 @@ def layers_summary(db, settings, session_id: int) -> list[dict[str, Any]]:
         live = [s for s in mine if s.state != "failed"]
         cur = (live or mine)[-1]
         waiting: list[int] = []
-        if layer >= 1 and cur.state == "processing":  # a garment layer is extracted once the layers below it are approved
+        if (
+            layer >= 1 and cur.state == "processing"
+        ):  # a garment layer is extracted once the layers below it are approved
             ctx = PlanContext(db, cur, settings)
             waiting = [k for k in range(1, layer) if ctx.approved_garment(k) is None]
         out.append({
@@ -68,7 +80,12 @@ def _reopened(db, scan: Scan) -> str | None:
     (:func:`station.service.jobs.reopen_reason`, kept in its ``scan.processing`` event), or None."""
     from station.service.models import Event
 
-    rows = db.scalars(sa.select(Event).where(Event.session_id == scan.session_id, Event.type == "scan.processing").order_by(Event.id.desc()).limit(50))
+    rows = db.scalars(
+        sa.select(Event)
+        .where(Event.session_id == scan.session_id, Event.type == "scan.processing")
+        .order_by(Event.id.desc())
+        .limit(50)
+    )
     for ev in rows:
         d = ev.data or {}
         if d.get("id") == scan.id and d.get("reason"):
@@ -90,7 +107,13 @@ def _check_plan(st, garments: list[str] | None) -> None:
         raise HTTPException(422, f"garments: {why}")
 
 
-@router.post("/sessions", status_code=201, response_model=SessionOut, response_model_exclude_unset=True, summary="Create a subject session")
+@router.post(
+    "/sessions",
+    status_code=201,
+    response_model=SessionOut,
+    response_model_exclude_unset=True,
+    summary="Create a subject session",
+)
 def create_session(body: SessionCreate, st: StationDep, caller: Operator) -> dict:
     _check_plan(st, body.garments)
     with st.db.write() as db:
@@ -102,8 +125,15 @@ def create_session(body: SessionCreate, st: StationDep, caller: Operator) -> dic
     return out
 
 
-@router.get("/sessions", response_model=Page[SessionOut], response_model_exclude_unset=True, summary="List sessions, newest first")
-def list_sessions(st: StationDep, caller: Viewer, p: PageDep, state: Annotated[str | None, Query(pattern="^(open|closed)$")] = None) -> dict:
+@router.get(
+    "/sessions",
+    response_model=Page[SessionOut],
+    response_model_exclude_unset=True,
+    summary="List sessions, newest first",
+)
+def list_sessions(
+    st: StationDep, caller: Viewer, p: PageDep, state: Annotated[str | None, Query(pattern="^(open|closed)$")] = None
+) -> dict:
     with st.db.read() as db:
         q = sa.select(SubjectSession)
         if state:
@@ -111,17 +141,32 @@ def list_sessions(st: StationDep, caller: Viewer, p: PageDep, state: Annotated[s
         return paginate(db, q, SubjectSession.id, p, session_dict)
 
 
-@router.get("/sessions/{session_id}", response_model=SessionDetail, response_model_exclude_unset=True, summary="A session with its layers, scans and artifacts")
+@router.get(
+    "/sessions/{session_id}",
+    response_model=SessionDetail,
+    response_model_exclude_unset=True,
+    summary="A session with its layers, scans and artifacts",
+)
 def get_session(session_id: IdPath, st: StationDep, caller: Viewer) -> dict:
     with st.db.read() as db:
         s = _session(db, session_id)
         status = character_status(db, st.settings, session_id)
         # A stale character is not offered as the session's character (the animation page, asset systems).
         current = status["artifact"] if status["state"] == "current" else None
-        return {**session_dict(s), "layers": layers_summary(db, st.settings, session_id), "character": current, "character_status": status}
+        return {
+            **session_dict(s),
+            "layers": layers_summary(db, st.settings, session_id),
+            "character": current,
+            "character_status": status,
+        }
 
 
-@router.patch("/sessions/{session_id}", response_model=SessionOut, response_model_exclude_unset=True, summary="Rename, annotate, plan garments, close or reopen a session")
+@router.patch(
+    "/sessions/{session_id}",
+    response_model=SessionOut,
+    response_model_exclude_unset=True,
+    summary="Rename, annotate, plan garments, close or reopen a session",
+)
 def update_session(session_id: IdPath, body: SessionUpdate, st: StationDep, caller: Operator) -> dict:
     _check_plan(st, body.garments)
     with st.db.write() as db:
@@ -136,7 +181,12 @@ def update_session(session_id: IdPath, body: SessionUpdate, st: StationDep, call
     return out
 
 
-@router.delete("/sessions/{session_id}", response_model=SessionDeleted, response_model_exclude_unset=True, summary="Delete a subject: the session, its scans, jobs, events, and every artifact file only it used")
+@router.delete(
+    "/sessions/{session_id}",
+    response_model=SessionDeleted,
+    response_model_exclude_unset=True,
+    summary="Delete a subject: the session, its scans, jobs, events, and every artifact file only it used",
+)
 def delete_session(session_id: IdPath, st: StationDep, caller: Operator) -> dict:
     """Scans of people are personal data.  Running jobs are cancelled first (their workers discard
     what they were making); a capture running for the session must be aborted first (409).  The
@@ -155,7 +205,9 @@ def delete_session(session_id: IdPath, st: StationDep, caller: Operator) -> dict
             if j.kind != "capture":
                 cancel(db, j, caller.actor)
         paths = set(db.scalars(sa.select(Artifact.path).where(Artifact.session_id == session_id)))
-        n_artifacts = db.scalar(sa.select(sa.func.count()).select_from(Artifact).where(Artifact.session_id == session_id))
+        n_artifacts = db.scalar(
+            sa.select(sa.func.count()).select_from(Artifact).where(Artifact.session_id == session_id)
+        )
         db.execute(sa.delete(Event).where(Event.session_id == session_id))
         db.execute(sa.delete(Job).where(Job.session_id == session_id))
         db.execute(sa.delete(Artifact).where(Artifact.session_id == session_id))
@@ -169,10 +221,21 @@ def delete_session(session_id: IdPath, st: StationDep, caller: Operator) -> dict
     for rel in sorted(paths - still_used):  # identical content of another session stays
         shutil.rmtree(st.store.folder(rel), ignore_errors=True)
         removed += 1
-    return {"deleted": session_id, "artifacts": n_artifacts, "folders_removed": removed, "folders_kept_shared": len(paths & still_used)}
+    return {
+        "deleted": session_id,
+        "artifacts": n_artifacts,
+        "folders_removed": removed,
+        "folders_kept_shared": len(paths & still_used),
+    }
 
 
-@router.post("/sessions/{session_id}/captures", status_code=202, response_model=CaptureStarted, response_model_exclude_unset=True, summary="Capture a layer on the booth (one rotation); processing follows")
+@router.post(
+    "/sessions/{session_id}/captures",
+    status_code=202,
+    response_model=CaptureStarted,
+    response_model_exclude_unset=True,
+    summary="Capture a layer on the booth (one rotation); processing follows",
+)
 def start_capture(session_id: IdPath, body: CaptureCreate, st: StationDep, caller: Operator) -> dict:
     try:
         scan, job = st.booth.start_capture(session_id, body.layer, body.garment, body.seconds, caller.actor)
@@ -221,7 +284,9 @@ async def upload_rotation(session_id: IdPath, request: Request, st: StationDep, 
                     fh.write(chunk)
             if size == 0:
                 raise HTTPException(422, "empty upload: send the archive as the request body")
-            return await run_in_threadpool(_ingest_upload, st, session_id, layer, garment, staging, archive, caller.actor)
+            return await run_in_threadpool(
+                _ingest_upload, st, session_id, layer, garment, staging, archive, caller.actor
+            )
         finally:
             await run_in_threadpool(_remove, staging)
 
@@ -235,7 +300,11 @@ class upload_slot:
 
     def __enter__(self):
         if self.slots is not None and not self.slots.acquire(blocking=False):
-            raise HTTPException(429, f"{self.n} uploads are being received already (max_concurrent_uploads): try again shortly", headers={"Retry-After": "5"})
+            raise HTTPException(
+                429,
+                f"{self.n} uploads are being received already (max_concurrent_uploads): try again shortly",
+                headers={"Retry-After": "5"},
+            )
         return self
 
     def __exit__(self, *exc):
@@ -250,7 +319,10 @@ def _check_free(st, need: int) -> None:
 
     free = free_bytes(st.store.staging_root)
     if free - need < st.settings.min_free_bytes:
-        raise HTTPException(507, f"not enough free space for this upload: {free // 2**20} MiB free, {need // 2**20} MiB needed and {st.settings.min_free_bytes // 2**20} MiB kept free (min_free_bytes)")
+        raise HTTPException(
+            507,
+            f"not enough free space for this upload: {free // 2**20} MiB free, {need // 2**20} MiB needed and {st.settings.min_free_bytes // 2**20} MiB kept free (min_free_bytes)",
+        )
 
 
 def _remove(path) -> None:
@@ -271,7 +343,9 @@ def _check_layer_order(db, session_id: IdPath, layer: int) -> None:
     top = db.scalar(sa.select(sa.func.max(Scan.layer)).where(Scan.session_id == session_id, Scan.state != "failed"))
     highest = -1 if top is None else top
     if layer > highest + 1:
-        raise HTTPException(409, f"add layer {highest + 1} first: layers come in order (0 = naked, then one more garment each time)")
+        raise HTTPException(
+            409, f"add layer {highest + 1} first: layers come in order (0 = naked, then one more garment each time)"
+        )
 
 
 def _room(st) -> int:
@@ -284,7 +358,9 @@ def _room(st) -> int:
 def _active_calibration_doc(st) -> dict | None:
     """The active axis calibration document, or None."""
     with st.db.read() as db:
-        row = db.scalar(sa.select(Calibration).where(Calibration.active.is_(True)).order_by(Calibration.id.desc()).limit(1))
+        row = db.scalar(
+            sa.select(Calibration).where(Calibration.active.is_(True)).order_by(Calibration.id.desc()).limit(1)
+        )
         return None if row is None else dict(row.doc)
 
 
@@ -299,7 +375,10 @@ def _ingest_upload(st, session_id: IdPath, layer: int, garment: str | None, stag
     unpacked = declared_size(archive)
     if unpacked is not None:
         if unpacked > st.settings.max_unpacked_bytes:
-            raise HTTPException(422, f"the archive unpacks to {unpacked} bytes; this station accepts at most {st.settings.max_unpacked_bytes} (max_unpacked_bytes)")
+            raise HTTPException(
+                422,
+                f"the archive unpacks to {unpacked} bytes; this station accepts at most {st.settings.max_unpacked_bytes} (max_unpacked_bytes)",
+            )
         _check_free(st, unpacked)
     try:
         unpack(archive, folder, min(st.settings.max_unpacked_bytes, _room(st)))
@@ -317,7 +396,11 @@ def _ingest_upload(st, session_id: IdPath, layer: int, garment: str | None, stag
             rot = read_rotation(folder, axis=calibration_from_document(axis))
         frames = len(rot)
     except RotationError as e:
-        hint = "" if axis is not None else "; this station has no active axis calibration to take the camera pose from (run one at the booth or POST it to /api/v1/calibrations)"
+        hint = (
+            ""
+            if axis is not None
+            else "; this station has no active axis calibration to take the camera pose from (run one at the booth or POST it to /api/v1/calibrations)"
+        )
         raise HTTPException(422, f"not a readable rotation: {str(e).replace(str(folder), 'upload')}{hint}") from None
     try:
         check_rotation_files(rot)
@@ -329,9 +412,20 @@ def _ingest_upload(st, session_id: IdPath, layer: int, garment: str | None, stag
         _check_layer_order(db, session_id, layer)
         if garment is None and 1 <= layer <= len(s.garments):
             garment = s.garments[layer - 1]
-        version = (db.scalar(sa.select(sa.func.max(Scan.version)).where(Scan.session_id == session_id, Scan.layer == layer)) or 0) + 1
+        version = (
+            db.scalar(sa.select(sa.func.max(Scan.version)).where(Scan.session_id == session_id, Scan.layer == layer))
+            or 0
+        ) + 1
         capture = {"frames": frames, "by": actor} | ({"axis": axis} if axis is not None else {})
-        scan = Scan(session_id=session_id, layer=layer, version=version, garment=garment, source="upload", state="processing", capture=capture)
+        scan = Scan(
+            session_id=session_id,
+            layer=layer,
+            version=version,
+            garment=garment,
+            source="upload",
+            state="processing",
+            capture=capture,
+        )
         db.add(scan)
         db.flush()
         key = hashlib.sha256(f"upload:{scan.id}".encode()).hexdigest()
@@ -346,8 +440,19 @@ def _ingest_upload(st, session_id: IdPath, layer: int, garment: str | None, stag
     return out
 
 
-@router.get("/sessions/{session_id}/scans", response_model=Page[ScanOut], response_model_exclude_unset=True, summary="Scans of a session, newest first")
-def list_scans(session_id: IdPath, st: StationDep, caller: Viewer, p: PageDep, layer: Annotated[int | None, Query(ge=0, le=MAX_ID)] = None) -> dict:
+@router.get(
+    "/sessions/{session_id}/scans",
+    response_model=Page[ScanOut],
+    response_model_exclude_unset=True,
+    summary="Scans of a session, newest first",
+)
+def list_scans(
+    session_id: IdPath,
+    st: StationDep,
+    caller: Viewer,
+    p: PageDep,
+    layer: Annotated[int | None, Query(ge=0, le=MAX_ID)] = None,
+) -> dict:
     with st.db.read() as db:
         _session(db, session_id)
         q = sa.select(Scan).where(Scan.session_id == session_id)
@@ -356,7 +461,13 @@ def list_scans(session_id: IdPath, st: StationDep, caller: Viewer, p: PageDep, l
         return paginate(db, q, Scan.id, p, scan_dict)
 
 
-@router.get("/scans/{scan_id}", response_model=ScanDetail, response_model_exclude_unset=True, summary="A scan with its jobs and artifacts", tags=["scans"])
+@router.get(
+    "/scans/{scan_id}",
+    response_model=ScanDetail,
+    response_model_exclude_unset=True,
+    summary="A scan with its jobs and artifacts",
+    tags=["scans"],
+)
 def get_scan(scan_id: IdPath, st: StationDep, caller: Viewer) -> dict:
     with st.db.read() as db:
         s = db.get(Scan, scan_id)
@@ -366,7 +477,14 @@ def get_scan(scan_id: IdPath, st: StationDep, caller: Viewer) -> dict:
         return {**scan_dict(s), "jobs": [job_dict(j) for j in jobs], "artifacts": scan_artifacts(db, st.settings, s)}
 
 
-@router.post("/scans/{scan_id}/reprocess", status_code=202, response_model=ScanReprocessed, response_model_exclude_unset=True, summary="Run the scan's stages again (same inputs give the same artifact versions)", tags=["scans"])
+@router.post(
+    "/scans/{scan_id}/reprocess",
+    status_code=202,
+    response_model=ScanReprocessed,
+    response_model_exclude_unset=True,
+    summary="Run the scan's stages again (same inputs give the same artifact versions)",
+    tags=["scans"],
+)
 def reprocess_scan(scan_id: IdPath, st: StationDep, caller: Operator) -> dict:
     with st.db.write() as db:
         s = db.get(Scan, scan_id)

@@ -39,7 +39,9 @@ def run() -> None:
         raise SystemExit("give the database: alembic -x url=sqlite:///data/station.db ...")
     from station.service.db import create_engine
 
-    engine = create_engine(url if not url.startswith("postgresql://") else "postgresql+psycopg://" + url.split("://", 1)[1])
+    engine = create_engine(
+        url if not url.startswith("postgresql://") else "postgresql+psycopg://" + url.split("://", 1)[1]
+    )
     with engine.connect() as conn:
         _configure(conn)
         with context.begin_transaction():

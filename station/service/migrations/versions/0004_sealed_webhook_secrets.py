@@ -10,8 +10,8 @@ from alembic import op
 import sqlalchemy as sa
 
 
-revision = '0004'
-down_revision = '0003'
+revision = "0004"
+down_revision = "0003"
 branch_labels = None
 depends_on = None
 
@@ -20,9 +20,21 @@ def upgrade() -> None:
     # SQLite does not enforce a VARCHAR's length, and altering it there rewrites the table,
     # which with foreign keys on deletes every delivery (ON DELETE CASCADE): left as it is.
     if op.get_bind().dialect.name != "sqlite":
-        op.alter_column('webhooks', 'secret', existing_type=sa.String(length=128), type_=sa.String(length=1000), existing_nullable=False)
+        op.alter_column(
+            "webhooks",
+            "secret",
+            existing_type=sa.String(length=128),
+            type_=sa.String(length=1000),
+            existing_nullable=False,
+        )
 
 
 def downgrade() -> None:
     if op.get_bind().dialect.name != "sqlite":
-        op.alter_column('webhooks', 'secret', existing_type=sa.String(length=1000), type_=sa.String(length=128), existing_nullable=False)
+        op.alter_column(
+            "webhooks",
+            "secret",
+            existing_type=sa.String(length=1000),
+            type_=sa.String(length=128),
+            existing_nullable=False,
+        )
