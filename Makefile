@@ -12,7 +12,7 @@ demo: setup
 test: setup
 	@tools/bootstrap.sh --test
 	@$(MAKE) --no-print-directory deps lint
-	@. tools/node.sh && use_node && .venv/bin/python -m pytest -q --durations=25
+	@. tools/node.sh && use_node && .venv/bin/python -m pytest -q --durations=40
 
 # The edit-test loop: the unit layer without its slow tests (tests/conftest.py says the layers).
 test-fast:
