@@ -5,8 +5,8 @@ Huey queue under ``OUT_DIR/station``, the embedded worker, the virtual camera wi
 subject and the simulated turntable firmware on a pseudo-terminal), then drives it only over the
 REST API, as the operator's browser would: a session with two garments planned; the naked layer
 captured, fused, fitted and rigged; each garment captured, fused and extracted, its automatic
-segmentation approved; the dressed character built; the top garment layer reopened for review,
-so that a reviewer can try painting it.  It then leaves the station running with the
+segmentation approved; the dressed character built (with ``--leave-in-review``, the top garment
+layer then reopened for review, to try painting it).  It then leaves the station running with the
 web UI on the loopback port until Ctrl-C (``--no-serve`` stops instead, for scripts).
 """
 
@@ -126,7 +126,7 @@ def run_demo(
                 f"reopening layer {top} for review failed: {r2.status_code} {r2.json().get('detail', r2.text)}"
             )
         say(
-            f"layer {top} ({garments[-1]}) reopened for review: paint it in the web UI's Review page (the character above stays until it is approved again)"
+            f"layer {top} ({garments[-1]}) reopened for review: paint it in the web UI's Review page (the character is out of date until it is approved again)"
         )
         out["in_review"] = top
     return out
@@ -147,6 +147,13 @@ def demo(
     serve: Annotated[
         bool, typer.Option(help="Keep the station running with the web UI after the scans (until Ctrl-C).")
     ] = True,
+    leave_in_review: Annotated[
+        bool,
+        typer.Option(
+            help="Reopen the top garment layer for review once the character is made, to try painting it "
+            "(the character is then out of date, and cannot be animated, until the layer is approved again)."
+        ),
+    ] = False,
 ) -> None:
     """The main job on virtual devices: start the station, scan a virtual subject naked and after each garment through its API (capture, fusion, fit, extraction, approval, dressed character), and leave the web UI on a loopback port."""
     from station.cli import ExitCode, _fail
@@ -172,7 +179,7 @@ def demo(
     try:
         with st.client(token, timeout=60) as api:
             t0 = time.monotonic()
-            got = run_demo(api, names, say, leave_in_review=True)
+            got = run_demo(api, names, say, leave_in_review=leave_in_review)
             ch = got["character"]
             say(
                 f"\ndressed character: artifact {ch['id']} ({', '.join(f['path'] for f in ch.get('files', []))}) in {time.monotonic() - t0:.0f} s"
@@ -183,6 +190,11 @@ def demo(
             if got["in_review"]:
                 say(
                     f"review:  {origin}/#/review/{got['session_id']}/{got['in_review']}   (layer {got['in_review']} is in review)"
+                )
+            elif names:
+                top = len(names)
+                say(
+                    f"review:  {origin}/#/review/{got['session_id']}/{top}   (approved: 'Reopen for review' there to try painting)"
                 )
             say(f"REST API: {st.base} (OpenAPI at {st.base}/docs), token: {token}")
         if serve:
