@@ -209,7 +209,12 @@ def test_a_session_through_the_api(station, api, receiver, tmp_path):
         assert fuse["state"] == "succeeded" and "fused live" in fuse["message"], fuse
         scan_art = api.get(f"/artifacts/{fuse['artifact_id']}").json()
         live = scan_art["meta"]["live"]
-        assert live["frames_fused_during_turn"] > 0 and live["provisional_angle_error_max_deg"] < 0.02, live
+        # Provisional angles (from the reports as they came) within 0.5 degree of the final fit, and
+        # the frames re-integrated exactly when they moved over 0.02 degree. (At FAST's 20x the
+        # platter turns 600 degrees a second: 0.02 degree is 33 us of report timing; CI once saw
+        # 0.029, re-integrated as it should be.)
+        assert live["frames_fused_during_turn"] > 0 and live["provisional_angle_error_max_deg"] < 0.5, live
+        assert live["reintegrated_for_angles"] == (live["provisional_angle_error_max_deg"] > 0.02), live
     assert [e["id"] for e in seen] == sorted(e["id"] for e in seen)
 
     # The session shows both layers with their rotation and scan.
