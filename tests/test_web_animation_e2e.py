@@ -22,7 +22,7 @@ from pathlib import Path
 import pytest
 
 from station.service.harness import FAST, serve_for_tests, virtual_character, wait_for
-from test_web_e2e import SHOTS, assert_accessible, browser_page, dist, page, pytestmark, shot, wait_js  # noqa: F401  (fixtures and the skips)
+from test_web_e2e import SHOTS, VIEWPORT, assert_accessible, browser_page, dist, page, pytestmark, shot, wait_js  # noqa: F401  (fixtures and the skips)
 
 WALK = (
     Path(__file__).resolve().parents[2] / "shared" / "data" / "mocap" / "games105_walk60.bvh"
@@ -113,6 +113,14 @@ def test_animation_preview(page, station):
     assert all(p["within_budget"] and p["position_error_max_m"] <= 1e-3 for p in served.values()), served
     status = page.get_by_test_id("anim-status").inner_text()
     assert "Preview: every frame, garments within 1.0 mm of the bake" in status, status
+    # The cloth's stretch as most of it has it (the median edge and the worst frame's 99th
+    # percentile, as the station measured them), not a mean of ratios that a few short edges rule.
+    for mode in ("lbs", "physics", "blend"):
+        pm = art["meta"]["per_mode"][mode]
+        assert 0 <= pm["edge_strain_median"] <= pm["edge_strain_p99_max"] <= pm["edge_strain_max"], pm
+        text = page.get_by_test_id(f"figures-{mode}").inner_text()
+        want = f"{_percent(pm['edge_strain_median'])} for the median edge, at most {_percent(pm['edge_strain_p99_max'])} for 99 % of them"
+        assert want in text and "mean" not in text, text
     assert root.get_attribute("data-frames") == "31" and root.get_attribute("data-frame") == "0"
     assert page.locator(".anim-view canvas").count() == 3
     views = page.evaluate("window.layerscan.hooks.animationViews()")
@@ -155,6 +163,20 @@ def test_animation_preview(page, station):
     wait_js(page, "document.querySelector('main').dataset.frame !== '25'", 30, "the playback to move on")
     page.get_by_test_id("play").click()
     assert root.get_attribute("data-playing") == "false"
+
+    # A tablet: the three views and the transport in view without scrolling.
+    page.set_viewport_size({"width": 1024, "height": 768})
+    page.evaluate("window.scrollTo(0, 0)")
+    for testid in ("view-lbs", "view-blend", "play", "scrub", "frame-counter"):
+        box = page.get_by_test_id(testid).bounding_box()
+        assert box and box["x"] >= 0 and box["x"] + box["width"] <= 1024 and box["y"] + box["height"] <= 768, (
+            testid,
+            box,
+        )
+    assert page.evaluate("document.documentElement.scrollWidth") <= 1024
+    shot(page, "34-animation-1024")
+    page.set_viewport_size(VIEWPORT)
+
     SHOTS.mkdir(parents=True, exist_ok=True)
     long_tasks = page.evaluate("window.__longTasks")
     results = {
@@ -184,3 +206,9 @@ def test_no_character_says_what_to_do(page, station):
     assert page.get_by_test_id("animate").is_disabled()
     wait_for(lambda: page.locator("[data-testid=anim-clip] option").count() >= 3, 30, "the clip list")
     assert_accessible(page)
+
+
+def _percent(x: float) -> str:
+    """web/src/clock.ts percent(): the page's way of writing a fraction."""
+    p = 100 * x
+    return f"{p:.2f}%" if p < 1 else f"{p:.1f}%" if p < 10 else f"{p:.0f}%"

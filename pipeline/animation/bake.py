@@ -780,6 +780,8 @@ def animate(
         "behind_layer_fraction": [],
         "strain_mean": [],
         "strain_max": [],
+        "strain_p50": [],
+        "strain_p99": [],
         "layers": [[] for _ in layers],
     }
     coat = [k for k, L in enumerate(layers) if L.type == "coat"]
@@ -839,6 +841,12 @@ def animate(
             allstrain = np.concatenate(q["strain"])
             per_frame["strain_mean"].append(float(allstrain.mean()))
             per_frame["strain_max"].append(float(allstrain.max()))
+            # The mean of |l - l_0| / l_0 is ruled by a few edges of near-zero rest length (a
+            # scanned garment's extraction leaves some): the median and the 99th percentile say
+            # what most of the cloth does.
+            p50, p99 = np.percentile(allstrain, (50, 99))
+            per_frame["strain_p50"].append(float(p50))
+            per_frame["strain_p99"].append(float(p99))
             for k in range(len(layers)):
                 s = q["strain"][k]
                 per_frame["layers"][k].append(
@@ -878,6 +886,8 @@ def animate(
             "behind_layer_fraction_max": max(per_frame["behind_layer_fraction"]),
             "edge_strain_mean": float(np.mean(per_frame["strain_mean"])),
             "edge_strain_max": max(per_frame["strain_max"]),
+            "edge_strain_median": float(np.median(per_frame["strain_p50"])),  # over edges, then frames
+            "edge_strain_p99_max": max(per_frame["strain_p99"]),  # the worst frame's 99th percentile
             "layers": [
                 {"index": k + 1, "type": L.type, "edge_strain_mean": float(np.mean([r[0] for r in per_frame["layers"][k]])),
                  "edge_strain_max": float(max(r[1] for r in per_frame["layers"][k])),

@@ -608,7 +608,7 @@ def _run_animate(run: StageRun) -> dict[str, Any]:
             "preview": {k: preview[k] for k in ("bytes", "mb_per_second", "within_budget", "frame_step", "frames", "garment_vertices", "of_garment_vertices",
                                                 "position_error_max_m", "surface_error_p99_m", "surface_error_max_m", "between_keys_error_max_m")},  # fmt: skip
             "ms_per_frame": round(t["ms_per_frame_median"], 2),
-            **{key: m[key] for key in ("penetrating_fraction_max", "in_body_fraction_max", "behind_layer_fraction_max", "edge_strain_mean", "edge_strain_max") if key in m},
+            **{key: m[key] for key in ("penetrating_fraction_max", "in_body_fraction_max", "behind_layer_fraction_max", "edge_strain_mean", "edge_strain_max", "edge_strain_median", "edge_strain_p99_max") if key in m},
         }  # fmt: skip
     return {
         "clip": name, "clip_artifact_id": run.artifacts["clip"]["id"], "character_artifact_id": run.artifacts["character"]["id"],

@@ -338,7 +338,7 @@ export async function animationPage(app: App, root: HTMLElement, params: string[
       const stage = h("div", { class: "viewer anim-stage", "data-testid": `view-${mode}` });
       const pm = m.per_mode?.[mode] ?? {};
       const figures = pm.penetrating_fraction_max !== undefined
-        ? `cloth inside the body or a lower layer: at most ${percent(pm.penetrating_fraction_max)} · edge strain: mean ${percent(pm.edge_strain_mean)} · ${pm.ms_per_frame} ms per frame`
+        ? `cloth inside the body or a lower layer: at most ${percent(pm.penetrating_fraction_max)} · ${strainText(pm)} · ${pm.ms_per_frame} ms per frame`
         : `${pm.ms_per_frame ?? "?"} ms per frame`;
       const heading = mode === "blend" ? `${title} (${m.weights} weights)` : title;
       viewsBox.append(h("figure", { class: "anim-view", "data-mode": mode },
@@ -559,4 +559,13 @@ function noCharacterText(session: Session): (string | HTMLElement)[] {
     return [h("strong", {}, `Dressed character of session #${session.id} is being made again. `), "It can be animated here once its job is done."];
   return [h("strong", {}, `Session #${session.id} has no dressed character yet. `),
     "It is made once every planned garment layer is approved in the review; then it can be animated here."];
+}
+
+/** Edge stretch as most of the cloth has it: the median edge, and the worst frame's 99th percentile.
+ * (The mean of |l - l0| / l0 is ruled by a few edges of near-zero rest length in a scanned garment,
+ * and older animations have only it: then it says so.) */
+function strainText(pm: { edge_strain_mean?: number; edge_strain_median?: number; edge_strain_p99_max?: number }): string {
+  if (pm.edge_strain_median !== undefined && pm.edge_strain_p99_max !== undefined)
+    return `edges stretched: ${percent(pm.edge_strain_median)} for the median edge, at most ${percent(pm.edge_strain_p99_max)} for 99 % of them`;
+  return `edge strain: mean ${percent(pm.edge_strain_mean ?? 0)} (a mean of ratios, ruled by the shortest edges)`;
 }
