@@ -13,6 +13,7 @@ import threading
 import time
 import zipfile
 import zlib
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -788,7 +789,7 @@ def test_api_docs_are_served_by_the_station(station):
 
 
 @pytest.mark.skipif(
-    not __import__("pathlib").Path("/usr/bin/chromium").exists(),
+    not Path("/usr/bin/chromium").exists(),
     reason="Debian's chromium is not installed (apt-get install -y chromium)",
 )
 @pytest.mark.parametrize("station", ["sqlite"], indirect=True)  # the page does not depend on the database
