@@ -191,8 +191,9 @@ def test_a_piece_painted_apart_from_the_garment_is_kept_and_the_result_says_what
     them, and the success box says how many were kept and why the rest went."""
     open_review(page, ui, subject)
     before = api.get(f"/sessions/{subject}/layers/1/segmentation").json()
-    target = page.evaluate("window.layerscan.hooks.reviewTargetApart(0, 0.12)")
-    assert target, "no visible spot 12 cm from the garment"
+    # 20 cm: the 6 cm brush dragged 24 px across (3-4 cm at this zoom) must stay 5 cm clear of the garment
+    target = page.evaluate("window.layerscan.hooks.reviewTargetApart(0, 0.2)")
+    assert target, "no visible spot 20 cm from the garment"
     page.keyboard.press("]")
     page.keyboard.press("]")  # a 6 cm brush: the stroke is larger than a slip of the brush (40 cm²)
     paint(page, target)
