@@ -89,8 +89,16 @@ def subject(api) -> int:
 
 
 @pytest.fixture
-def page(browser_page):  # noqa: F811
-    """The shared page; a test leaves it without console errors but those it expects (``page._allow``)."""
+def page(browser_page, ui, tokens):  # noqa: F811
+    """The shared page, signed in as the reviewer whichever test ran before (a test may sign in as
+    someone else); a test leaves it without console errors but those it expects (``page._allow``)."""
+    origin = ui.rstrip("/")
+    if not browser_page.url.startswith(origin):
+        browser_page.goto(ui + "#/login")
+    key = f"layerscan.token@{origin}"
+    if browser_page.evaluate("k => localStorage.getItem(k)", key) != tokens["reviewer"]:
+        browser_page.evaluate("([k, t]) => localStorage.setItem(k, t)", [key, tokens["reviewer"]])
+        browser_page.reload()
     errors = browser_page._layerscan_errors
     errors.clear()
     browser_page._allow = []
