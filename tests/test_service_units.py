@@ -248,6 +248,50 @@ def test_tokens_authenticate_until_revoked_or_expired(db):
         "operator",
         "admin",
     ]
+
+
+def test_an_expired_token_row_is_read_again_by_one_request_while_the_others_go_on(db):
+    """Tried: 40 requests of one token arrive just after its cached row expired, while the first
+    read of it is held in the database. One reads (the gate sends it to the thread pool), the 39
+    others are answered from the row they had without waiting; a revocation through this process
+    still takes effect at once, and a row older than twice the cache's life is read again."""
+    import threading
+    import time
+
+    with db.write() as s:
+        row, token = auth.create_token(s, "console", "operator")
+    reads, release = [], threading.Event()
+
+    def read_session():
+        reads.append(time.monotonic())
+        if len(reads) == 2:  # the second read (after the expiry) is slow
+            release.wait(5)
+        return db.read()
+
+    cache = auth.TokenCache(read_session, ttl=0.2)
+    assert not cache.fresh(token) and cache.authenticate(token, read=True)[2] == "operator"
+    time.sleep(0.25)  # expired
+    assert not cache.fresh(token)  # this one reads
+    reader = threading.Thread(target=cache.authenticate, args=(token, True))
+    reader.start()
+    time.sleep(0.05)
+    others = [cache.fresh(token) for _ in range(39)]
+    answers = [cache.authenticate(token)[0] for _ in range(39)]
+    assert all(others) and answers == [row.id] * 39 and len(reads) == 2, (others, len(reads))
+    release.set()
+    reader.join(5)
+    assert len(reads) == 2 and cache.fresh(token)
+    with db.write() as s:
+        auth.revoke(s, row.id)
+    cache.invalidate(auth.parse_token(token)[0])
+    assert not cache.fresh(token)
+    with pytest.raises(auth.AuthError, match="revoked"):
+        cache.authenticate(token, read=True)
+    # a reader that never comes back does not keep an old row alive past twice the cache's life
+    time.sleep(0.25)
+    assert not cache.fresh(token)  # claimed, and the claimer is never run
+    time.sleep(0.2)
+    assert not cache.fresh(token), "a row 0.45 s old (ttl 0.2) was still answered from the cache"
     assert all(auth.allowed(r, "read") for r in ("asset", "reviewer", "operator", "admin")) and not auth.allowed(
         "operator", "admin"
     )

@@ -176,6 +176,11 @@ class TokenCache:
     (:meth:`invalidate`); one made elsewhere (``station token revoke``, another replica) within
     ``ttl`` seconds.  Unknown prefixes are remembered as unknown for ``ttl`` too (at most
     ``max_unknown`` of them), so a flood of made-up tokens does not turn into database reads.
+
+    When a row expires under load, one request reads it again (:meth:`fresh` returns False to
+    that one only) while the others go on with the row they had (at most ``2 * ttl`` old): a
+    hundred consoles polling would otherwise all read the same row at once, each through the
+    thread pool, and stall every answer behind them.
     """
 
     def __init__(self, read_session, ttl: float = 2.0, max_unknown: int = 10_000):
@@ -184,6 +189,7 @@ class TokenCache:
         self.max_unknown = max_unknown
         self._rows: dict[str, tuple[float, tuple | None]] = {}
         self._touched: dict[int, float] = {}
+        self._reading: set[str] = set()  # prefixes whose row one request is reading again
         self._lock = threading.Lock()
 
     def invalidate(self, prefix: str | None = None) -> None:
@@ -194,34 +200,50 @@ class TokenCache:
                 self._rows.pop(prefix, None)
 
     def fresh(self, token: str | None) -> bool:
-        """True when checking ``token`` needs no database read (malformed, or its row is cached)."""
+        """True when checking ``token`` needs no database read now (malformed, its row cached, or
+        its row a little stale while another request reads it again); False makes the caller the
+        one that reads it (``authenticate(token, read=True)``)."""
         try:
             prefix, _ = parse_token(token or "")
         except ValueError:
             return True
         with self._lock:
-            got = self._rows.get(prefix)
-        return got is not None and time.monotonic() - got[0] < self.ttl
+            age = self._age(prefix, time.monotonic())
+            if age < self.ttl or (prefix in self._reading and age < 2 * self.ttl):
+                return True
+            self._reading.add(prefix)
+            return False
 
-    def _row(self, prefix: str) -> tuple | None:
+    def _age(self, prefix: str, now: float) -> float:  # under the lock
+        got = self._rows.get(prefix)
+        return float("inf") if got is None else now - got[0]
+
+    def _row(self, prefix: str, read: bool) -> tuple | None:
         now = time.monotonic()
         with self._lock:
-            got = self._rows.get(prefix)
-        if got is not None and now - got[0] < self.ttl:
-            return got[1]
-        with self._read() as db:
-            r = db.scalar(sa.select(ApiToken).where(ApiToken.prefix == prefix))
-            snap = None if r is None else (r.id, r.name, r.role, r.secret_hash, r.expires_at, r.revoked_at)
+            age = self._age(prefix, now)
+            if not read and (age < self.ttl or (prefix in self._reading and age < 2 * self.ttl)):
+                return self._rows[prefix][1]
+        try:
+            with self._read() as db:
+                r = db.scalar(sa.select(ApiToken).where(ApiToken.prefix == prefix))
+                snap = None if r is None else (r.id, r.name, r.role, r.secret_hash, r.expires_at, r.revoked_at)
+        finally:
+            with self._lock:
+                self._reading.discard(prefix)
         with self._lock:
             if snap is None and len(self._rows) >= self.max_unknown:
                 self._rows = {k: v for k, v in self._rows.items() if v[1] is not None}
             self._rows[prefix] = (now, snap)
         return snap
 
-    def authenticate(self, token: str | None) -> tuple[int, str, str]:
-        """(token id, name, role) of a valid token, else :class:`AuthError` (as :func:`authenticate`)."""
+    def authenticate(self, token: str | None, read: bool = False) -> tuple[int, str, str]:
+        """(token id, name, role) of a valid token, else :class:`AuthError` (as :func:`authenticate`).
+
+        ``read``: read the token's row from the database whatever the cache holds (the caller
+        was told so by :meth:`fresh`)."""
         prefix, secret = _bearer(token)
-        snap = self._row(prefix)
+        snap = self._row(prefix, read)
         if snap is None or not hmac.compare_digest(snap[3], _hash(secret)):
             raise AuthError("unknown token")
         tid, name, role, _, expires_at, revoked_at = snap

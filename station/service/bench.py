@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import io
 import json
 import statistics
@@ -159,6 +160,12 @@ def api(requests: int = 300) -> dict:
                 # as they are answered).
                 concurrent, saturation = {}, {}
                 errors = 0
+                # The client's own garbage collection is kept out of the figures: a full pass over
+                # this process's heap (the libraries the bench imports) would be counted as the
+                # station's latency for every request due meanwhile.
+                gc.collect()
+                gc.freeze()
+                gc.disable()
                 for label, path in (("status", "/devices"), ("list", "/sessions?limit=20")):
                     c_ = concurrent[label] = asyncio.run(
                         _concurrent(st.base, token, path, clients=100, rate=OFFERED, seconds=5.0)
@@ -173,6 +180,7 @@ def api(requests: int = 300) -> dict:
                     print(
                         f"  100 clients flat out,  {s_['endpoint']:24s} p50 {s_['p50_ms']} ms  p99 {s_['p99_ms']} ms  {s_['requests_per_s']:.0f} req/s  {s_['errors']} errors"
                     )
+                gc.enable()
                 rps = min(concurrent["status"]["requests_per_s"], concurrent["list"]["requests_per_s"])
                 p99 = max(concurrent["status"]["p99_ms"] or 1e9, concurrent["list"]["p99_ms"] or 1e9)
                 p50 = max(concurrent["status"]["p50_ms"] or 1e9, concurrent["list"]["p50_ms"] or 1e9)

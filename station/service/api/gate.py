@@ -257,7 +257,7 @@ class Gate:
             tokens = self.station.tokens
             try:
                 if token and not tokens.fresh(token):
-                    tid, name, role = await run_in_threadpool(tokens.authenticate, token)
+                    tid, name, role = await run_in_threadpool(tokens.authenticate, token, True)
                 else:
                     tid, name, role = tokens.authenticate(token)
             except AuthError as e:
