@@ -70,7 +70,7 @@ def animate(
             metavar="CHARACTER_DIR",
             exists=True,
             file_okay=False,
-            help="A character folder (character.json + body.npz + layers; see pipeline/animation/character.py).",
+            help="A character folder (`station dress` or `station character`; see pipeline/formats/character.py).",
         ),
     ],
     motion: Annotated[
@@ -127,9 +127,10 @@ def animate(
     """Animate a dressed character with a motion capture clip: skin weights for every layer, cloth simulation, blending; write the Animation to ANIM_DIR."""
     import dataclasses
 
-    from pipeline.animation import SimSettings, load_character, save_animation
+    from pipeline.animation import SimSettings, save_animation
     from pipeline.animation.bake import animate_clip
     from pipeline.body.model import BodyModel
+    from pipeline.formats.character import load_character
     from pipeline.mocap import BVHError, RetargetError
     from station.cli import ExitCode, _check_out_folder, _fail, _warn
 
@@ -276,7 +277,8 @@ def character(
     body: Annotated[str, typer.Option(help="random, mean or heldout:N.")] = "random",
 ) -> None:
     """Write a CHARACTER_DIR from a virtual subject's exact garments (for `station animate`)."""
-    from pipeline.animation import character_from_subject, save_character
+    from pipeline.formats.character import save_character
+    from pipeline.synth.character import character_from_subject
     from pipeline.synth.subject import make_subject
     from station.cli import ExitCode, _check_out_folder, _fail
 

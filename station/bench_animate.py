@@ -215,11 +215,12 @@ def _clip_figures(runs: dict) -> dict:
 
 def animate(clips: list[str] | None = None, seconds: float = 10.0, peer_frames: int = 16, seed: int = 1) -> dict:
     """Run the benchmark (see the module docstring) and return its figures."""
-    from pipeline.animation import SimSettings, character_from_subject
+    from pipeline.animation import SimSettings
     from pipeline.animation.bake import animate as run
     from pipeline.animation.bake import prepare, resample_motion
     from pipeline.body.model import BodyModel
     from pipeline.mocap import read_bvh, retarget
+    from pipeline.synth.character import character_from_subject
     from pipeline.synth.subject import make_subject
 
     clips = clips_to_run() if clips is None else clips

@@ -11,13 +11,9 @@
     LAYER_DIR/scan.npz       scan k skinned at its placement: the surface the next layer aligns
     LAYER_DIR/preview.png    front, side, back of the scan with the garment highlighted
 
-``CHARACTER_DIR``::
-
-    CHARACTER_DIR/character.json   kind, the layers, Eq. 7 figures per layer (moved, penetrations)
-    CHARACTER_DIR/character.npz    the DressedCharacter
-    CHARACTER_DIR/body.ply         the rigged body, rest placement
-    CHARACTER_DIR/layer_I_TYPE.ply each layer after layering, rest placement
-    CHARACTER_DIR/preview.png      front, side, back of the dressed character
+``CHARACTER_DIR``: the dressed character (``pipeline.formats.character``, where its files are
+listed), its character.json with the Eq. 7 figures per layer (moved, penetrations) and the inputs,
+and ``preview.png`` (front, side, back of the dressed character).
 
 A painted correction (``apply_correction_files``) writes a new LAYER_DIR with ``version`` one
 higher and the painted labels beside it; the layer it corrects is left as it was.
@@ -35,7 +31,8 @@ import trimesh
 
 from pipeline.folders import file_sha256, staged_folder
 from pipeline.body.model import BodyModel
-from pipeline.garments.character import GarmentLayer, SkinnedSurface
+from pipeline.formats.character import save_character
+from pipeline.garments.skinned import GarmentLayer, SkinnedSurface
 from pipeline.garments.extract import Extraction, ExtractSettings, ScanMesh, body_surface, extract_garment, reextract
 from pipeline.garments.layer import stack_layers
 from pipeline.garments.remesh import PaintMesh, labels_from_paint, paint_mesh
@@ -43,7 +40,6 @@ from pipeline.garments.segment import Segmentation
 from station.body import load_body_dir, read_scan_file
 
 LAYER_KIND = "layerscan.garment_layer"
-CHARACTER_KIND = "layerscan.dressed_character"
 _HIGHLIGHT = np.array([0.95, 0.35, 0.1])
 _REST = np.array([0.78, 0.78, 0.78])
 
@@ -288,35 +284,28 @@ def dress_files(body_dir: str | Path, layer_dirs: list[str | Path], out_dir: str
     rigged, _ = load_body_dir(body_dir)
     loaded = _under_layers([Path(d) for d in layer_dirs])
     character, report = stack_layers(rigged, [t[0] for t in loaded])
-    doc = {
-        "kind": CHARACTER_KIND,
-        "version": 1,
-        "units": "metres, the naked scan's frame and pose (+Y up)",
-        **character.summary(),
+    notes = {
+        "body_vertices": int(len(rigged.vertices)),
         "layering": report,
         "penetrating_vertices": int(sum(r["after"]["inside"] for r in report)),
         "inputs": {
             "body": str(body_dir),
             "layers": [
-                {"path": str(p), "index": d["index"], "type": d["type"], "version": d["version"]}
-                for p, (_, _, d) in zip(layer_dirs, loaded)
+                {
+                    "path": str(p),
+                    "index": d["index"],
+                    "type": d["type"],
+                    "version": d["version"],
+                    "confidence": round(g.confidence, 4),
+                }
+                for p, (g, _, d) in zip(layer_dirs, loaded)
             ],
         },  # fmt: skip
     }
 
-    def write(tmp: Path) -> None:
-        character.save(tmp / "character.npz")
-        trimesh.Trimesh(rigged.vertices, rigged.faces, vertex_colors=rigged.colors, process=False).export(
-            tmp / "body.ply"
-        )
+    def preview(tmp: Path) -> None:
         meshes = [(rigged.vertices, rigged.faces, _REST)]
-        for g, v in zip(character.layers, character.layered_vertices):
-            trimesh.Trimesh(v, g.faces, vertex_colors=g.colors, process=False).export(
-                tmp / f"layer_{g.index}_{g.type}.ply"
-            )
-            meshes.append((v, g.faces, np.median(g.colors, axis=0) / 255.0))
+        meshes += [(g.vertices, g.faces, np.median(g.vertex_colors, axis=0) / 255.0) for g in character.layers]
         render_views(meshes, tmp / "preview.png", "dressed: " + " + ".join(g.type for g in character.layers))
-        (tmp / "character.json").write_text(json.dumps(doc, indent=1) + "\n")
 
-    write_dir_atomically(out_dir, "character.json", CHARACTER_KIND, write)
-    return doc
+    return save_character(character, out_dir, notes=notes, extra_files=preview)

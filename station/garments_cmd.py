@@ -89,16 +89,14 @@ def dress(
     ],
     out: Annotated[
         Path,
-        typer.Option(
-            help="Character folder to write: character.npz, character.json, body.ply, layer_I_TYPE.ply, preview.png."
-        ),
+        typer.Option(help="Character folder to write (see pipeline/formats/character.py), with preview.png."),
     ],
 ) -> None:
     """Stack garment layers on the rigged body, innermost first, pushing out whatever lies inside the body or a lower layer (Eq. 7)."""
     from station.cli import ExitCode, _check_out_folder, _fail
-    from station.garments import CHARACTER_KIND, dress_files
+    from station.garments import dress_files
 
-    _check_out_folder(out, "character.json", CHARACTER_KIND, kind=CHARACTER_KIND)
+    _check_out_folder(out, "character.json", "character")
     try:
         doc = dress_files(body_dir, list(layer_dirs), out)
     except (ValueError, FileNotFoundError) as e:

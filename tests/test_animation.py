@@ -24,24 +24,18 @@ import pytest
 import warp as wp
 from typer.testing import CliRunner
 
-from pipeline.animation import (
-    SimSettings,
-    character_from_subject,
-    cloth_params,
-    load_animation,
-    load_character,
-    save_animation,
-    save_character,
-)
+from pipeline.animation import SimSettings, cloth_params, load_animation, save_animation
 from pipeline.animation.bake import QualityMeter, animate, prepare, resample_motion
 from pipeline.animation.blend import blend, paper_weights, smooth_weights
-from pipeline.animation.character import skinning_matrices
+from pipeline.animation.skinning import skinning_matrices
 from pipeline.animation.cloth import ClothParams, ClothSim, LayerSpec, waistband
 from pipeline.animation.export_gltf import animation_glb, write_gltf
 from pipeline.animation.garment_weights import edges_of
 from pipeline.body.model import BodyModel, skin_vertices
+from pipeline.formats.character import Character, Layer, load_character, save_character
 from pipeline.layering import Surface
 from pipeline.mocap import read_bvh, retarget
+from pipeline.synth.character import character_from_subject
 from pipeline.synth.subject import make_subject
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -109,45 +103,63 @@ def test_character_folder_round_trips(character, tmp_path):
     back = load_character(tmp_path / "c")
     assert [L.type for L in back.layers] == ["tshirt", "trousers", "skirt", "coat"]
     for a, b in zip(character.layers, back.layers):
-        np.testing.assert_allclose(a.vertices, b.vertices, atol=1e-6)
+        np.testing.assert_array_equal(a.vertices, b.vertices)
         np.testing.assert_array_equal(a.faces, b.faces)
         np.testing.assert_array_equal(a.free, b.free)
-        assert a.thickness == b.thickness
+        np.testing.assert_array_equal(a.color, b.color)
+        assert a.thickness == b.thickness and not b.skinned  # the subject's exact garments come unskinned
     np.testing.assert_array_equal(back.body.skin_indices, character.body.skin_indices)
+    np.testing.assert_array_equal(back.body.model_vertices, character.body.model_vertices)
     np.testing.assert_allclose(back.body.pose, character.body.pose)
-    assert back.body.joint_names == character.body.joint_names
+    assert back.body.joint_names == character.body.joint_names and back.name == character.name
+
+
+def test_a_layer_keeps_the_skin_weights_and_colours_it_was_built_with(character, tmp_path):
+    """What the dress stage stores per layer (the extraction's skin weights, the scan's colours)
+    comes back as it went in, beside a producer's notes."""
+    L = character.layers[2]
+    rng = np.random.default_rng(0)
+    n = len(L.vertices)
+    idx = rng.integers(0, len(character.body.joint_names), (n, 4)).astype(np.int32)
+    w = rng.random((n, 4))
+    w /= w.sum(1, keepdims=True)
+    rgb = rng.integers(0, 256, (n, 3)).astype(np.uint8)
+    layer = Layer(type=L.type, vertices=L.vertices, faces=L.faces, thickness=L.thickness, free=L.free,
+                  vertex_colors=rgb, skin_indices=idx, skin_weights=w)  # fmt: skip
+    doc = save_character(Character(body=character.body, layers=[layer]), tmp_path / "s", notes={"source": "test"})
+    assert doc["layers"][0]["skinned"] and doc["layers"][0]["free_vertices"] == int(L.free.sum())
+    assert json.loads((tmp_path / "s" / "character.json").read_text())["source"] == "test"
+    back = load_character(tmp_path / "s").layers[0]
+    np.testing.assert_array_equal(back.skin_indices, idx)
+    np.testing.assert_array_equal(back.skin_weights, w)
+    np.testing.assert_array_equal(back.vertex_colors, rgb)
+    with pytest.raises(ValueError, match="format's own keys"):
+        save_character(character, tmp_path / "t", notes={"layers": []})
+    with pytest.raises(ValueError, match="together"):
+        Layer(type="tshirt", vertices=L.vertices, faces=L.faces, thickness=L.thickness, free=None, skin_indices=idx)
 
 
 def test_character_folder_refuses_bad_manifests(character, tmp_path):
     save_character(character, tmp_path / "c")
-    meta = json.loads((tmp_path / "c" / "character.json").read_text())
-    meta["layers"][0]["mesh"] = "../../etc/passwd"
-    (tmp_path / "c" / "character.json").write_text(json.dumps(meta))
-    with pytest.raises(ValueError, match="leaves the character folder"):
-        load_character(tmp_path / "c")
-    meta["kind"] = "something.else"
-    (tmp_path / "c" / "character.json").write_text(json.dumps(meta))
-    with pytest.raises(ValueError, match="kind"):
-        load_character(tmp_path / "c")
+    good = json.loads((tmp_path / "c" / "character.json").read_text())
+
+    def refused(meta, error, match):
+        (tmp_path / "c" / "character.json").write_text(json.dumps(meta))
+        with pytest.raises(error, match=match):
+            load_character(tmp_path / "c")
+
+    refused(
+        {**good, "layers": [{**good["layers"][0], "arrays": "../../etc/passwd"}]},
+        ValueError,
+        "leaves the character folder",
+    )
+    refused({**good, "kind": "something.else"}, ValueError, "kind")
+    refused({**good, "version": 1}, ValueError, "older Layerscan")
+    refused(
+        {**good, "layers": [{k: v for k, v in good["layers"][0].items() if k != "arrays"}]}, ValueError, "no 'arrays'"
+    )
     with pytest.raises(FileNotFoundError):
         load_character(tmp_path / "nothing")
-
-
-def test_dressed_character_npz_is_read_by_its_keys(character, tmp_path):
-    """The garment extraction's DressedCharacter.save layout (layer_I_layered_vertices etc.)."""
-    b = character.body
-    arrays = {"body_vertices": b.vertices, "body_faces": b.faces, "body_colors": b.colors, "body_skin_indices": b.skin_indices,
-              "body_skin_weights": b.skin_weights, "joint_names": np.array(b.joint_names), "parents": b.parents,
-              "joint_positions": b.joint_positions, "joint_rotations": b.joint_rotations, "betas": b.betas, "pose": b.pose,
-              "global_transform": b.global_transform, "n_layers": np.asarray(len(character.layers))}  # fmt: skip
-    for i, L in enumerate(character.layers, start=1):
-        arrays.update({f"layer_{i}_type": np.asarray(L.type), f"layer_{i}_vertices": L.vertices + 0.1, f"layer_{i}_layered_vertices": L.vertices,
-                       f"layer_{i}_faces": L.faces, f"layer_{i}_thickness": np.asarray(L.thickness), f"layer_{i}_free": L.free})  # fmt: skip
-    (tmp_path / "d").mkdir()
-    np.savez(tmp_path / "d" / "dressed_character.npz", **arrays)
-    back = load_character(tmp_path / "d")
-    assert [L.type for L in back.layers] == [L.type for L in character.layers]
-    np.testing.assert_allclose(back.layers[3].vertices, character.layers[3].vertices)  # the layered ones
 
 
 # ---- garment skin weights -----------------------------------------------------------------------
@@ -489,7 +501,6 @@ def test_waistband_is_the_top_hem(character):
 def test_arm_clearance_is_the_dressed_offsets(character, model, rig):
     """The arm keeps the outermost layer's rest offsets over the chest and over the arm from the
     torso: the coat's here (more than the t-shirt's alone), 5 mm naked."""
-    from pipeline.animation import Character
     from pipeline.animation.bake import MIN_ARM_CLEARANCE, layer_clearance
 
     full = layer_clearance(character, model, rig.layer_weights)
@@ -970,8 +981,6 @@ def test_station_animate_fails_clearly_on_a_malformed_clip(cli, character, tmp_p
 
 
 def test_a_character_without_layers_animates_the_body_only(cli, character, tmp_path, model):
-    from pipeline.animation import Character
-
     save_character(Character(body=character.body, layers=[], name="naked"), tmp_path / "n")
     r = CliRunner().invoke(
         cli,

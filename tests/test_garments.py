@@ -18,8 +18,9 @@ import trimesh
 from pipeline.body.fit import ALL_JOINTS, FitSettings, fit_body
 from pipeline.body.model import BodyModel
 from pipeline.garments.align import AlignError, _Articulated
-from pipeline.garments.character import DressedCharacter, GarmentLayer, SkinnedSurface
+from pipeline.formats.character import load_character
 from pipeline.garments.segment import NoNewGarment, cut_along_level, graph_cut, hem_loops, simple_loops
+from pipeline.garments.skinned import GarmentLayer, SkinnedSurface
 from pipeline.garments.templates import BAND, CORE, GARMENT_TYPES, OUT, spec, template
 from pipeline.synth.subject import make_subject, read_scan, write_subject
 from station.bench_garments import evaluate_extraction
@@ -501,24 +502,30 @@ def test_dress_leaves_no_layer_inside_the_body_or_a_lower_layer(model, dressed):
     out = dressed["tmp"] / "character"
     doc = dress_files(dressed["tmp"] / "body", dressed["layer_dirs"], out)
     assert doc["penetrating_vertices"] == 0, doc["layering"]
-    ch = DressedCharacter.load(out / "character.npz")
+    ch = load_character(out)  # what `station animate` and the animate job read
     assert [g.type for g in ch.layers] == LAYERS
-    body = (ch.body_vertices, ch.body_faces)
-    lv = ch.layered_vertices
+    body = (ch.body.vertices, ch.body.faces)
+    lv = [g.vertices for g in ch.layers]
     assert _inside_count(lv[0], *body, rays=True) == 0
     assert _inside_count(lv[1], *body, rays=True) == 0
     assert _inside_count(lv[1], lv[0], ch.layers[0].faces) == 0
     # The figures after layering re-query only the vertices that moved: they are those of all vertices.
     from pipeline.garments.layer import GuardedSurface, penetrations
 
-    inner = [GuardedSurface(ch.body_vertices, ch.body_faces, rays=True)]
+    inner = [GuardedSurface(ch.body.vertices, ch.body.faces, rays=True)]
     for g, v, r in zip(ch.layers, lv, doc["layering"]):
         assert penetrations(v, inner, g.thickness) == r["after"], r
         inner.append(GuardedSurface(v, g.faces))
-    # Eq. 7 keeps the shape where nothing was inside: most vertices do not move.
-    for g, v in zip(ch.layers, lv):
-        moved = np.linalg.norm(v - g.vertices, axis=1)
+    # Eq. 7 keeps the shape where nothing was inside: most vertices do not move.  Each layer keeps
+    # the skin weights and scan colours it was extracted with.
+    for g, d in zip(ch.layers, dressed["layer_dirs"]):
+        extracted = GarmentLayer.load(d / "layer.npz")
+        moved = np.linalg.norm(g.vertices - extracted.vertices, axis=1)
         assert np.mean(moved > 1e-4) < 0.5 and moved.max() < 0.05
+        np.testing.assert_array_equal(g.skin_indices, extracted.skin_indices)
+        np.testing.assert_array_equal(g.skin_weights, extracted.skin_weights)
+        np.testing.assert_array_equal(g.vertex_colors, extracted.colors)
+        np.testing.assert_array_equal(g.free, extracted.free)
     for f in ("body.ply", "layer_1_tshirt.ply", "layer_2_skirt.ply", "preview.png"):
         assert (out / f).exists(), f
 

@@ -1,11 +1,11 @@
 """Animation through a real `station serve` (uvicorn on a loopback port, a real SQLite file, the
 Huey SQLite queue and its embedded worker process), driven only through HTTP: the clips on offer
 (the real clips in ``../shared/data/mocap/``), BVH uploads and their refusals, the ``animate`` job
-in the three modes on a DressedCharacter (progress, artifact, glTF download), idempotency, and the
+in the three modes on a dressed character (progress, artifact, glTF download), idempotency, and the
 errors (no character yet, unknown clip, roles).
 
 The character is a virtual subject's exact t-shirt (:func:`station.service.harness.virtual_character`,
-what ``station character`` writes) recorded as the session's DressedCharacter: the scan-to-character
+what ``station character`` writes) recorded as the session's dressed character: the scan-to-character
 path is tested in test_service_review.py, and the web end-to-end test animates the character it
 scanned.  The clip is cut to 1 s so a bake of the three modes takes seconds.
 """
@@ -16,7 +16,6 @@ import json
 import struct
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from station.service.harness import FAST, serve_for_tests, virtual_character, wait_for
@@ -248,29 +247,13 @@ def test_same_inputs_same_artifact(api):
     assert [x["id"] for x in api.get(f"/sessions/{sid}/animations").json()["items"]] == [b["id"], a["id"]]
 
 
-def test_the_stage_reads_both_character_folders(station, tmp_path):
-    """The dress job's folder (``character.npz``, a DressedCharacter read by its keys, beside a
-    ``character.json`` of kind layerscan.dressed_character) and ``station character``'s
-    (``character.json`` of kind layerscan.character, ``body.npz``, the layer meshes)."""
-    from station.service.stages import load_stage_character
+def test_the_stage_reads_the_stored_character_folder(station, tmp_path):
+    """The artifact folder as the store holds it (flat, content-addressed) is the CHARACTER_DIR the
+    animate job reads (``pipeline.formats.character``); a folder that is not one is refused by name."""
+    from pipeline.formats.character import load_character
 
     folder = next((STATE["data_dir"] / "artifacts" / "character").glob("*/*"))
-    ch = load_stage_character(folder)
-    b = ch.body
-    arrays = {"body_vertices": b.vertices, "body_faces": b.faces, "body_colors": b.colors, "body_skin_indices": b.skin_indices,
-              "body_skin_weights": b.skin_weights, "joint_names": np.array(b.joint_names), "parents": b.parents,
-              "joint_positions": b.joint_positions, "joint_rotations": b.joint_rotations, "betas": b.betas, "pose": b.pose,
-              "global_transform": b.global_transform, "n_layers": np.asarray(len(ch.layers))}  # fmt: skip
-    for i, L in enumerate(ch.layers, start=1):
-        arrays.update({f"layer_{i}_type": np.asarray(L.type), f"layer_{i}_vertices": L.vertices - 0.01, f"layer_{i}_layered_vertices": L.vertices,
-                       f"layer_{i}_faces": L.faces, f"layer_{i}_thickness": np.asarray(L.thickness), f"layer_{i}_free": L.free})  # fmt: skip
-    dressed = tmp_path / "dressed"
-    dressed.mkdir()
-    np.savez(dressed / "character.npz", **arrays)
-    (dressed / "character.json").write_text(json.dumps({"kind": "layerscan.dressed_character", "version": 1}))
-    back = load_stage_character(dressed)
-    assert [L.type for L in back.layers] == ["tshirt"]
-    np.testing.assert_allclose(back.layers[0].vertices, ch.layers[0].vertices)  # the layered vertices
-    np.testing.assert_allclose(back.body.vertices, b.vertices)
-    with pytest.raises(FileNotFoundError):
-        load_stage_character(tmp_path)
+    ch = load_character(folder)
+    assert [L.type for L in ch.layers] == ["tshirt"] and len(ch.body.vertices) == len(ch.body.model_vertices)
+    with pytest.raises(FileNotFoundError, match="not a character folder"):
+        load_character(tmp_path)

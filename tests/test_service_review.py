@@ -295,11 +295,14 @@ def test_approve_moves_the_session_on_and_dresses_the_character(station, api, to
     assert (
         ch["kind"] == "character"
         and ch["id"] == job["artifact_id"]
-        and {"character.json", "character.npz", "body.ply", "layer_1_tshirt.ply"} <= {f["path"] for f in ch["files"]}
+        and {"character.json", "body.npz", "body.ply", "layer_1.npz", "layer_1_tshirt.ply"}
+        <= {f["path"] for f in ch["files"]}
     )
     assert ch["meta"]["layers"] == [{"index": 1, "type": "tshirt", "artifact_id": STATE["v2"]["id"]}]
-    doc = api.get(f"/artifacts/{ch['id']}/files/character.json").json()
-    assert doc["kind"] == "layerscan.dressed_character"
+    from pipeline.formats.character import FORMAT_KIND
+
+    doc = api.get(f"/artifacts/{ch['id']}/files/character.json").json()  # the layer keeps its skin weights
+    assert doc["kind"] == FORMAT_KIND and [(L["type"], L["skinned"]) for L in doc["layers"]] == [("tshirt", True)]
     r = api.get(f"/artifacts/{ch['id']}/archive")
     assert r.status_code == 200 and r.headers["content-type"] == "application/zip"
     ready = api.get("/events/log", params={"session_id": sid, "type": "character.ready"}).json()["items"]

@@ -7,7 +7,7 @@ then the three three.js views side by side: each draws the character, all are po
 frame keys step, hiding the garment layer changes every view, play and pause; no console error.
 
 The character is a virtual subject's exact t-shirt and skirt (:func:`station.service.harness.virtual_character`,
-what ``station character`` writes) recorded as the session's DressedCharacter, so this file does
+what ``station character`` writes) recorded as the session's dressed character, so this file does
 not depend on scanning and approving layers (tests/test_web_e2e.py does that).  The browser set-up
 (the build, Chromium's flags, the console-error check, the accessibility check) is test_web_e2e's.
 Screenshots go to ``out/web-e2e/`` beside that file's.

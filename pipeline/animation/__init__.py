@@ -2,13 +2,16 @@
 
 Public surface::
 
-    from pipeline.animation import Character, load_character, character_from_subject, animate_clip
+    from pipeline.animation import animate_clip, save_animation
+    from pipeline.formats.character import load_character      # CHARACTER_DIR of `station dress`
+    from pipeline.synth.character import character_from_subject
 
     character = character_from_subject(make_subject(1, ["tshirt", "trousers", "skirt", "coat"]))
     anim = animate_clip(character, "walk.bvh", mode="blend")      # Animation: point caches + skeleton
     save_animation(anim, "out/anim")                              # ANIM_DIR with animation.glb
 
-Modules, in the order of the flow: ``character`` (input and CHARACTER_DIR), ``garment_weights``
+The input is the dressed character (``pipeline.formats.character``: the type and CHARACTER_DIR).
+Modules, in the order of the flow: ``skinning`` (the character's skinning matrices), ``garment_weights``
 (skin weights for the layers), ``cloth`` (Warp cloth simulation), ``blend`` (Eq. 8, Eq. 9),
 ``bake`` (the per-frame driver and the Animation artifact), ``export_gltf``, ``export_usd``.
 """
@@ -24,13 +27,6 @@ from pipeline.animation.bake import (
     resample_motion,
     save_animation,
 )
-from pipeline.animation.character import (
-    Character,
-    Layer,
-    character_from_subject,
-    load_character,
-    save_character,
-)
 from pipeline.animation.cloth import PRESETS, ClothParams, SimSettings, cloth_params
 
 __all__ = [
@@ -39,17 +35,12 @@ __all__ = [
     "WEIGHTINGS",
     "AnimatedLayer",
     "Animation",
-    "Character",
     "ClothParams",
-    "Layer",
     "SimSettings",
     "animate",
     "animate_clip",
-    "character_from_subject",
     "cloth_params",
     "load_animation",
-    "load_character",
     "resample_motion",
     "save_animation",
-    "save_character",
 ]

@@ -2,7 +2,7 @@
 
 Per frame f (at the simulation rate, ``SimSettings.fps``; the motion is resampled to it):
 
-1. skinning matrices A_j(f) (``pipeline.animation.character.skinning_matrices``) move the body and
+1. skinning matrices A_j(f) (``pipeline.animation.skinning.skinning_matrices``) move the body and
    every layer by linear blend skinning with their own weights (Eq. 3; the layers' weights from
    ``pipeline.animation.garment_weights``): Mesh_LBS;
 2. ``lbs`` mode stops there.  ``physics`` and ``blend`` step the cloth simulation
@@ -62,15 +62,12 @@ import numpy as np
 import warp as wp
 
 from pipeline.animation.blend import blend, physics_weights
-from pipeline.animation.character import (
-    Character,
-    skinning_matrices,
-    world_joint_transforms,
-)
 from pipeline.animation.cloth import ClothSim, LayerSpec, SimSettings, cloth_params
 from pipeline.animation.garment_weights import edges_of, garment_weights
+from pipeline.animation.skinning import skinning_matrices, world_joint_transforms
 from pipeline.body.model import BodyModel, skin_vertices
 from pipeline.folders import staged_folder
+from pipeline.formats.character import Character
 
 MODES = ("blend", "lbs", "physics")
 WEIGHTINGS = ("smooth", "paper")

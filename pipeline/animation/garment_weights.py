@@ -1,5 +1,10 @@
 """Skin weights for garment layers from the body (paper Sec. 7: every layer is skinned to the skeleton).
 
+A layer extracted from a scan arrives with the weights it was cut with (``Layer.skin_weights`` of
+``pipeline.formats.character``: the aligned body model's, at the nearer scan vertex, in the scan's
+own pose).  The animation solves them again here, on the layered surface at the rest placement,
+because it needs them smoothed across the garment and needs each vertex's rest distance to the body.
+
 Closest point.  Each garment vertex g_i (at the rest placement) is projected onto the closest
 triangle (a, b, c) of the rigged body, at barycentric coordinates (u, v, 1 - u - v); its raw weights
 are the body's interpolated there,

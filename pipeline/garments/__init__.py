@@ -9,5 +9,6 @@ One module per stage, in the order of the flow (``extract.py`` runs the first fo
 - ``extract.py``: skin weights, the garment re-posed to the character's rest, its free part;
 - ``remesh.py``: the quad paint mesh for corrections and painted labels back on the scan;
 - ``layer.py``: Eq. 7 layering of the extracted garments, the free-part split;
-- ``character.py``: SkinnedSurface, GarmentLayer, DressedCharacter (save/load).
+- ``skinned.py``: SkinnedSurface, GarmentLayer (save/load); the dressed character they make is
+  ``pipeline.formats.character.Character``.
 """

@@ -1,7 +1,7 @@
 """Articulated ICP with the body kept inside the new scan (Hu et al. 2017, Sec. 6.1, Eq. 5-6).
 
 After garment k is put on, the character dressed up to layer k-1 -- the previous scan, skinned to
-the fitted skeleton (:class:`pipeline.garments.character.SkinnedSurface`) -- is posed to fit scan
+the fitted skeleton (:class:`pipeline.garments.skinned.SkinnedSurface`) -- is posed to fit scan
 k.  Shape is fixed; the unknowns are the joint angles theta and a small rigid correction of the
 placement T (between scans the person breathes, shifts and turns a little):
 
@@ -53,7 +53,7 @@ from scipy.spatial.transform import Rotation
 from pipeline.body.fit import ALL_JOINTS
 from pipeline.geometry import rodrigues, vertex_normals
 from pipeline.body.model import BodyModel, skin_vertices
-from pipeline.garments.character import SkinnedSurface, joint_world_transforms, relative_skinning
+from pipeline.garments.skinned import SkinnedSurface, joint_world_transforms, relative_skinning
 from pipeline.layering import Surface
 
 _MAX_JOINT_STEP = 0.15  # radians per LM step and joint

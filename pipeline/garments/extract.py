@@ -27,7 +27,7 @@ import scipy.spatial
 from pipeline.body.model import BodyModel
 from pipeline.body.rig import RiggedBody, _dense_weights, sparse_influences, transfer_weights
 from pipeline.garments.align import AlignError, Alignment, AlignSettings, align_to_scan
-from pipeline.garments.character import GarmentLayer, SkinnedSurface
+from pipeline.garments.skinned import GarmentLayer, SkinnedSurface
 from pipeline.garments.layer import split_free
 from pipeline.garments.segment import GarmentCut, Segmentation, SegmentSettings, cut_garment, segment_garment
 from pipeline.garments.templates import GARMENT_TYPES, OUT, spec, template

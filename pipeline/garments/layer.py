@@ -3,7 +3,7 @@
 Each garment is cut from its own scan, in the pose the person stood in for that scan.  It is
 skinned with weights from the body model aligned to that scan (closest triangle, harmonic fill
 where that is ambiguous: ``pipeline.body.rig.transfer_weights``) and re-posed to the character's
-rest placement, the naked scan's (``character.py``).  There, small differences between the scans
+rest placement, the naked scan's (``skinned.py``).  There, small differences between the scans
 (breathing, a slightly different posture that skinning does not undo exactly) leave parts of a
 garment inside the body or inside a lower layer.  Eq. 7 pushes each such vertex out,
 
@@ -30,7 +30,8 @@ import numpy as np
 
 from pipeline.body.model import BodyModel
 from pipeline.body.rig import RiggedBody
-from pipeline.garments.character import DressedCharacter, GarmentLayer
+from pipeline.formats.character import Character, Layer
+from pipeline.garments.skinned import GarmentLayer
 from pipeline.layering import Surface, push_out
 
 _GAP_CLEARANCE = 0.0003  # metres: what a vertex caught in a gap narrower than its thickness keeps from each side
@@ -299,7 +300,14 @@ def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.asarray(trimesh.Trimesh(vertices, faces, process=False).vertex_normals, dtype=np.float64)
 
 
-def stack_layers(body: RiggedBody, layers: list[GarmentLayer], k: float = 1.2) -> tuple[DressedCharacter, list[dict]]:
+def _mean_color(colors: np.ndarray) -> np.ndarray:
+    """(3,) sRGB in [0, 1]: the mean of (N, 3) uint8 scan colours (grey for none)."""
+    if not len(colors):
+        return np.array([0.6, 0.6, 0.6])
+    return np.asarray(colors, dtype=np.float64).mean(0) / 255.0
+
+
+def stack_layers(body: RiggedBody, layers: list[GarmentLayer], k: float = 1.2) -> tuple[Character, list[dict]]:
     """Stack garment layers on the rigged body with Eq. 7, innermost first.
 
     Args:
@@ -307,8 +315,9 @@ def stack_layers(body: RiggedBody, layers: list[GarmentLayer], k: float = 1.2) -
         layers: garment layers in the rest placement, innermost first (``index`` 1, 2, ...).
         k: Eq. 7's safety factor.
     Returns:
-        The :class:`DressedCharacter` and per layer: vertices moved, and the penetration figures
-        before and after (against the body and every lower layer).
+        The dressed :class:`pipeline.formats.character.Character` (each layer's vertices layered, its
+        scan colours and the skin weights it was extracted with kept) and per layer: vertices moved,
+        and the penetration figures before and after (against the body and every lower layer).
     Raises:
         ValueError: layers out of order.
     """
@@ -353,10 +362,10 @@ def stack_layers(body: RiggedBody, layers: list[GarmentLayer], k: float = 1.2) -
                        "max_push_mm": round(float(np.linalg.norm(v - g.vertices, axis=1).max() * 1000), 2)})  # fmt: skip
         layered.append(v)
         inner.append(GuardedSurface(v, g.faces))
-    character = DressedCharacter(
-        body_vertices=body.vertices, body_faces=body.faces, body_colors=body.colors, body_skin_indices=body.skin_indices,
-        body_skin_weights=body.skin_weights, joint_names=tuple(body.joint_names), parents=body.parents,
-        joint_positions=body.joint_positions, joint_rotations=body.joint_rotations, betas=body.betas, pose=body.pose,
-        global_transform=body.global_transform, layers=list(layers), layered_vertices=layered,
-    )  # fmt: skip
+    dressed = [
+        Layer(type=g.type, vertices=v, faces=g.faces, thickness=g.thickness, free=g.free, color=_mean_color(g.colors),
+              vertex_colors=g.colors, skin_indices=g.skin_indices, skin_weights=g.skin_weights)
+        for g, v in zip(layers, layered)
+    ]  # fmt: skip
+    character = Character(body=body, layers=dressed)
     return character, report

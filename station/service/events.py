@@ -11,8 +11,8 @@ Types (``data`` fields in brackets):
 - ``scan.capturing`` / ``scan.processing`` / ``scan.ready`` / ``scan.in_review`` / ``scan.approved`` /
   ``scan.failed`` [scan]
 - ``segmentation.submitted`` [layer, scan_id, base_version, job_id, correction_artifact_id, by]
-- ``character.ready`` [artifact]: the DressedCharacter of a session was made (every planned layer approved)
-- ``animation.ready`` [artifact]: an animation of a session's DressedCharacter was made (``animate`` job)
+- ``character.ready`` [artifact]: the dressed character of a session was made (every planned layer approved)
+- ``animation.ready`` [artifact]: an animation of a session's dressed character was made (``animate`` job)
 - ``capture.progress`` [scan_id, job_id, angle_deg, fraction, frames]
 - ``job.queued`` / ``job.running`` / ``job.progress`` / ``job.retrying`` / ``job.requeued`` /
   ``job.succeeded`` / ``job.failed`` / ``job.cancelled`` [job]

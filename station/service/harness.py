@@ -173,7 +173,7 @@ def serve_for_tests(settings: dict[str, Any], folder: Path):
 def virtual_character(
     settings: dict[str, Any], name: str = "animation subject", layers: tuple[str, ...] = ("tshirt",), seed: int = 3
 ) -> dict[str, int]:
-    """A session whose DressedCharacter is a virtual subject's exact garments (what ``station
+    """A session whose dressed character is a virtual subject's exact garments (what ``station
     character`` writes), put straight into the station's database and artifact store (migrating
     first) the way the dress job records its result: for tests of what follows the character (the
     animation) without scanning, fitting, extracting and approving every layer first.
@@ -184,7 +184,8 @@ def virtual_character(
     import hashlib
     import shutil
 
-    from pipeline.animation import character_from_subject, save_character
+    from pipeline.formats.character import save_character
+    from pipeline.synth.character import character_from_subject
     from pipeline.synth.subject import make_subject
     from station.service.db import Database, migrate
     from station.service.jobs import record_artifact
@@ -213,7 +214,7 @@ def virtual_character(
             )
             session.add(sess)
             session.flush()
-            files = {"doc": "character.json", "body": "body.npz"} | {
+            files = {"doc": "character.json", "body": "body.npz", "mesh": "body.ply"} | {
                 f"layer_{i}": f"layer_{i}_{t}.ply" for i, t in enumerate(layers, start=1)
             }
             art, _ = record_artifact(session, session_id=sess.id, scan_id=None, layer=len(layers), kind="character", stored=stored,

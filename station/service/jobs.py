@@ -26,7 +26,7 @@ runs, and what it made are rows here:
 - **review** (garment layers): a scan whose stages are done is ``in_review`` until a reviewer
   approves one garment version; an approved scan whose inputs change (the layer below was
   scanned or approved again) goes back to ``processing``.  Once every planned layer is approved,
-  :func:`plan_session` plans the ``dress`` job (the DressedCharacter; ``character.ready`` fires
+  :func:`plan_session` plans the ``dress`` job (the dressed character; ``character.ready`` fires
   when it is made).
 """
 
@@ -260,7 +260,7 @@ def reopen_reason(db: Session, scan: Scan) -> str:
 
 
 def character_status(db: Session, settings: ServiceSettings, session_id: int) -> dict[str, Any]:
-    """Whether the session's newest DressedCharacter is made of its current layers.
+    """Whether the session's newest dressed character is made of its current layers.
 
     Returns {"state", "artifact", "reason", "job"}: ``state`` is ``none`` (never made), ``current``
     (made from the approved layers as they are), ``stale`` (a layer was scanned or approved again

@@ -22,9 +22,9 @@ job runs, is retried or is re-run.
 
 Beside :data:`STAGES` (planned for every scan), :data:`ON_DEMAND` holds the stages that are
 planned elsewhere: ``correct`` (a reviewer's painted labels re-extract a garment: a new
-``garment`` version, planned by ``POST .../segmentation``), ``dress`` (the DressedCharacter,
+``garment`` version, planned by ``POST .../segmentation``), ``dress`` (the dressed character,
 planned by :func:`station.service.jobs.plan_session` once every planned layer is approved) and
-``animate`` (the DressedCharacter driven by a motion clip in one or more modes, planned by
+``animate`` (the dressed character driven by a motion clip in one or more modes, planned by
 ``POST /sessions/{id}/animations``).
 
 The garment of a layer *below* the one being extracted is the version a reviewer approved
@@ -492,7 +492,7 @@ def _outcome(base_paint: Path, painted, new_paint: Path) -> dict[str, Any]:
 
 def _run_dress(run: StageRun) -> dict[str, Any]:
     """station.garments.dress_files: the rigged body and the approved layers stacked (Eq. 7);
-    writes ``character.json``, ``character.npz``, ``body.ply``, ``layer_I_TYPE.ply``, ``preview.png``."""
+    writes a CHARACTER_DIR (``pipeline.formats.character``) with ``preview.png``."""
     from station.garments import dress_files
 
     layers = sorted((k for k in run.inputs if k.startswith("garment_")), key=lambda k: int(k.split("_")[1]))
@@ -503,7 +503,7 @@ def _run_dress(run: StageRun) -> dict[str, Any]:
     except (FileNotFoundError, ValueError) as e:
         raise StageInputError(f"{type(e).__name__}: {e}".replace(str(run.out), "the character")) from None
     _flatten(out, run.out)
-    files = {"character": "character.npz", "doc": "character.json", "mesh": "body.ply", "preview": "preview.png"}
+    files = {"doc": "character.json", "body": "body.npz", "mesh": "body.ply", "preview": "preview.png"}
     files |= {f"layer_{d['index']}": f"layer_{d['index']}_{d['type']}.ply" for d in doc["inputs"]["layers"]}
     return {"layers": [{"index": d["index"], "type": d["type"], "artifact_id": run.artifacts[f"garment_{d['index']}"]["id"]} for d in doc["inputs"]["layers"]],
             "penetrating_vertices": doc.get("penetrating_vertices"), "files": files}  # fmt: skip
@@ -512,25 +512,8 @@ def _run_dress(run: StageRun) -> dict[str, Any]:
 ANIMATION_MODES = ("lbs", "physics", "blend")  # the order the bakes run and the preview shows them
 
 
-def load_stage_character(folder: Path):
-    """The :class:`pipeline.animation.Character` in a ``character`` artifact's folder.
-
-    The dress stage writes ``character.npz`` (a DressedCharacter, read by its keys) beside a
-    ``character.json`` of kind layerscan.dressed_character; a folder written by ``station
-    character`` (pipeline.animation.save_character) holds ``character.json`` of kind
-    layerscan.character with ``body.npz`` and the layer meshes.  Either is read.
-
-    Raises:
-        FileNotFoundError, ValueError: neither, or a malformed one.
-    """
-    from pipeline.animation import load_character
-
-    npz = folder / "character.npz"
-    return load_character(npz if npz.is_file() else folder)
-
-
 def _run_animate(run: StageRun) -> dict[str, Any]:
-    """pipeline.animation on the session's DressedCharacter and a motion clip: the clip is read
+    """pipeline.animation on the session's dressed character and a motion clip: the clip is read
     and retargeted once, the garment and physics weights computed once, then one bake per mode
     (``lbs``, ``physics``, ``blend``: Eq. 8 with the ``weights`` physics weights), each written as
     an Animation folder ``MODE/`` (``animation.json``, ``animation.npz``, ``animation.glb``, what
@@ -544,13 +527,14 @@ def _run_animate(run: StageRun) -> dict[str, Any]:
     from pipeline.animation.bake import animate, prepare, resample_motion
     from pipeline.animation.export_gltf import write_preview
     from pipeline.body.model import BodyModel
+    from pipeline.formats.character import load_character
     from pipeline.mocap import read_bvh, retarget
 
     modes = [m for m in ANIMATION_MODES if m in run.params["modes"]]
     name = str(run.params.get("clip_name") or "the clip")
     run.progress(0.0, "reading the dressed character and the clip")
     try:
-        character = load_stage_character(run.inputs["character"])
+        character = load_character(run.inputs["character"])
     except (FileNotFoundError, ValueError) as e:
         raise StageInputError(
             f"the dressed character cannot be read: {e}".replace(str(run.inputs["character"]), "character")
@@ -677,7 +661,7 @@ DRESS = Stage(
     params=lambda s: {},
     run=_run_dress,
     fails_scan=False,
-    description="Stack the approved garment layers on the rigged body (Eq. 7): the DressedCharacter (station.garments.dress_files).",
+    description="Stack the approved garment layers on the rigged body (Eq. 7): the dressed character (station.garments.dress_files).",
     announce="character.ready",
 )
 
@@ -689,7 +673,7 @@ ANIMATE = Stage(
     params=lambda s: {},
     run=_run_animate,
     fails_scan=False,
-    description="Drive the DressedCharacter with a motion clip: skinning, cloth simulation and their blend (Eq. 8-9), one Animation and glTF per mode (pipeline.animation).",
+    description="Drive the dressed character with a motion clip: skinning, cloth simulation and their blend (Eq. 8-9), one Animation and glTF per mode (pipeline.animation).",
     announce="animation.ready",
 )
 

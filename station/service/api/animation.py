@@ -6,7 +6,7 @@
 - ``POST /sessions/{id}/clips?name=walk.bvh`` (operator): upload a BVH (the request body); it
   must parse and drive the body model's skeleton, else 422 with the parser's message.
 - ``POST /sessions/{id}/animations`` (operator) ``{clip, modes, seconds, weights}``: queue the
-  ``animate`` job on the session's newest DressedCharacter (409 while there is none; 404 for a
+  ``animate`` job on the session's newest dressed character (409 while there is none; 404 for a
   clip that is not on offer).  Same character, clip and parameters: the same job while it runs,
   and the same artifact once made (the job completes as ``reused``).
 - ``GET /sessions/{id}/animations``: the animation artifacts (kind ``animation``), newest first;

@@ -7,7 +7,7 @@ corrections and submits them (``POST .../segmentation``: the labels are stored a
 version; nothing is overwritten), and approves one version (``POST .../segmentation/approve``).
 Approving moves the session on: the next layer's extraction starts (it needs the approved layer
 below it), and once every planned layer is approved the ``dress`` job makes the
-DressedCharacter (``GET /sessions/{id}/character``; event and webhook ``character.ready``).
+dressed character (``GET /sessions/{id}/character``; event and webhook ``character.ready``).
 """
 
 from __future__ import annotations
@@ -366,7 +366,7 @@ def _clearance(st, garment: Artifact, below: Artifact, what: str) -> dict:
     import trimesh
     from scipy.spatial import cKDTree
 
-    from pipeline.garments.character import GarmentLayer
+    from pipeline.garments.skinned import GarmentLayer
 
     g = GarmentLayer.load(_file(st, garment, "layer.npz"))
     if below.kind == "body":
@@ -425,7 +425,7 @@ def _residual(st, body: Artifact, mesh: Artifact) -> dict:
 
 
 def newest_character(db, session_id: int) -> Artifact | None:
-    """The session's newest DressedCharacter artifact, or None."""
+    """The session's newest dressed character artifact, or None."""
     return db.scalar(
         sa.select(Artifact)
         .where(Artifact.session_id == session_id, Artifact.kind == "character")
@@ -435,7 +435,7 @@ def newest_character(db, session_id: int) -> Artifact | None:
 
 
 def no_character_reason(db, session_id: int) -> str:
-    """Why a session has no DressedCharacter yet, as what to do: the layers still to approve."""
+    """Why a session has no dressed character yet, as what to do: the layers still to approve."""
     todo = []
     n = planned_layers(db, session_id)
     for k in range(1, n + 1):
@@ -455,7 +455,7 @@ def no_character_reason(db, session_id: int) -> str:
 
 
 @router.get("/sessions/{session_id}/character", response_model=ArtifactOut, tags=["artifacts"],
-            summary="The session's DressedCharacter (the rigged body with every approved layer), with its files")  # fmt: skip
+            summary="The session's dressed character (the rigged body with every approved layer), with its files")  # fmt: skip
 def character(session_id: IdPath, st: StationDep, caller: Viewer) -> dict:
     with st.db.read() as db:
         if db.get(SubjectSession, session_id) is None:

@@ -462,7 +462,7 @@ class CharacterStatus(BaseModel):
     state: Literal["none", "current", "stale", "building"] = Field(
         description="current: made from the layers as they are; stale: a layer changed since (reason); building: its successor is being made."
     )
-    artifact: ArtifactOut | None = Field(description="The newest DressedCharacter, stale or not.")
+    artifact: ArtifactOut | None = Field(description="The newest dressed character, stale or not.")
     reason: str | None = Field(description="Why it is stale, and what makes it current again.")
     job: JobOut | None = Field(description="The dress job of the current layers, if there is one.")
 
@@ -470,10 +470,10 @@ class CharacterStatus(BaseModel):
 class SessionDetail(SessionOut):
     layers: list[LayerSummary]
     character: ArtifactOut | None = Field(
-        description="The DressedCharacter of the layers as they are (None while the newest is stale: see character_status)."
+        description="The dressed character of the layers as they are (None while the newest is stale: see character_status)."
     )
     character_status: CharacterStatus | None = Field(
-        None, description="The newest DressedCharacter and whether it is current."
+        None, description="The newest dressed character and whether it is current."
     )
 
 
@@ -769,7 +769,7 @@ class AnimationStarted(BaseModel):
         description="The animate job (follow it; its artifact is the animation, kind animation, one MODE/animation.glb per mode)."
     )
     clip: ClipOut
-    character: ArtifactOut = Field(description="The DressedCharacter animated (the session's newest).")
+    character: ArtifactOut = Field(description="The dressed character animated (the session's newest).")
     params: dict[str, Any] = Field(description="What the bake runs with: modes, seconds, weights, fps.")
 
 

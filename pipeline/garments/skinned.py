@@ -1,4 +1,4 @@
-"""Skinned surfaces, garment layers and the dressed character (data types with save/load).
+"""Skinned surfaces and garment layers (data types with save/load).
 
 Every surface here is skinned to the body model's skeleton with the shape of the fitted body,
 ``betas`` (K,), fixed.  A *placement* of the body in a scan is a pose theta (J, 3) (axis-angle per
@@ -14,8 +14,8 @@ relative to the pose it was captured in (Eq. 3 applied to relative transforms):
 
 with w_ik its skin weights (``skin_indices``, ``skin_weights``).  The naked scan (the
 :class:`pipeline.body.rig.RiggedBody`) is captured at (theta_0, T_0) = (``pose``,
-``global_transform``); that placement is the dressed character's rest: every garment layer is stored
-re-posed to it.
+``global_transform``); that placement is the dressed character's rest
+(:class:`pipeline.formats.character.Character`): every garment layer is stored re-posed to it.
 
 Units: metres; axes +Y up, +Z front (the turntable frame of the naked scan).
 """
@@ -86,7 +86,8 @@ class GarmentLayer:
         type: garment type (``tshirt``, ``skirt``, ..., ``other``).
         thickness: tau, metres: the layer clears the body and every lower layer by this (Eq. 7).
         vertices: (N, 3) the garment's outer surface re-posed to the rest placement (theta_0, T_0),
-            before layering; :class:`DressedCharacter` holds the layered (pushed-out) vertices.
+            before layering; the dressed character (``pipeline.garments.layer.stack_layers``) holds
+            the layered (pushed-out) vertices.
         faces: (M, 3) int32.  colors: (N, 3) uint8 (the scan's).
         skin_indices: (N, I) int32.  skin_weights: (N, I) float64.
         free: (N,) bool, the free lower part of a skirt, dress or coat (simulated, not skinned
@@ -127,74 +128,3 @@ class GarmentLayer:
         kw["type"] = str(kw["type"])
         kw["thickness"], kw["confidence"] = float(kw["thickness"]), float(kw["confidence"])
         return cls(**kw)
-
-
-@dataclasses.dataclass
-class DressedCharacter:
-    """The rigged body and its garment layers, stacked without interpenetration (Eq. 7).
-
-    All in the rest placement of the body (the naked scan's pose and frame).
-
-    Attributes:
-        body_vertices: (V, 3) the rigged naked scan.  body_faces: (F, 3).  body_colors: (V, 3) uint8.
-        body_skin_indices, body_skin_weights: (V, I) its skin weights.
-        joint_names: J names.  parents: (J,).  joint_positions: (J, 3).  joint_rotations: (J, 3, 3)
-            (the skeleton of :class:`pipeline.body.rig.RiggedBody`).
-        betas: (K,).  pose: (J, 3) theta_0.  global_transform: (4, 4) T_0.
-        layers: the garments innermost first, each with its layered ``vertices``.
-        layered_vertices: per layer, (N_i, 3) the vertices after Eq. 7 push-out.
-    """
-
-    body_vertices: np.ndarray
-    body_faces: np.ndarray
-    body_colors: np.ndarray
-    body_skin_indices: np.ndarray
-    body_skin_weights: np.ndarray
-    joint_names: tuple[str, ...]
-    parents: np.ndarray
-    joint_positions: np.ndarray
-    joint_rotations: np.ndarray
-    betas: np.ndarray
-    pose: np.ndarray
-    global_transform: np.ndarray
-    layers: list[GarmentLayer]
-    layered_vertices: list[np.ndarray]
-
-    def save(self, path: str | Path) -> None:
-        """One npz: the body arrays, then ``layer_I_<attribute>`` for each layer I (1-based)."""
-        arrays = {
-            f.name: np.asarray(getattr(self, f.name))
-            for f in dataclasses.fields(self)
-            if f.name not in ("layers", "layered_vertices")
-        }
-        arrays["n_layers"] = np.asarray(len(self.layers))
-        for i, (layer, lv) in enumerate(zip(self.layers, self.layered_vertices), start=1):
-            for f in dataclasses.fields(layer):
-                arrays[f"layer_{i}_{f.name}"] = np.asarray(getattr(layer, f.name))
-            arrays[f"layer_{i}_layered_vertices"] = np.asarray(lv)
-        np.savez_compressed(path, **arrays)
-
-    @classmethod
-    def load(cls, path: str | Path) -> DressedCharacter:
-        with np.load(path) as z:
-            if "n_layers" not in z.files or "body_vertices" not in z.files:
-                raise ValueError(f"{path} is not a DressedCharacter")
-            kw = {f.name: z[f.name] for f in dataclasses.fields(cls) if f.name not in ("layers", "layered_vertices")}
-            layers, layered = [], []
-            for i in range(1, int(z["n_layers"]) + 1):
-                lk = {f.name: z[f"layer_{i}_{f.name}"] for f in dataclasses.fields(GarmentLayer)}
-                lk["index"], lk["version"] = int(lk["index"]), int(lk["version"])
-                lk["type"] = str(lk["type"])
-                lk["thickness"], lk["confidence"] = float(lk["thickness"]), float(lk["confidence"])
-                layers.append(GarmentLayer(**lk))
-                layered.append(z[f"layer_{i}_layered_vertices"])
-        kw["joint_names"] = tuple(str(s) for s in kw["joint_names"])
-        return cls(**kw, layers=layers, layered_vertices=layered)
-
-    def summary(self) -> dict:
-        """JSON-ready: vertex counts and types per layer."""
-        return {
-            "body_vertices": int(len(self.body_vertices)),
-            "layers": [{"index": g.index, "type": g.type, "vertices": int(len(g.vertices)), "free_vertices": int(g.free.sum()),
-                        "thickness_m": g.thickness, "confidence": round(g.confidence, 4), "version": g.version} for g in self.layers],
-        }  # fmt: skip
