@@ -1,5 +1,5 @@
 """The command line's conventions (issue 22, item 4): one exit code per kind of failure, the same
-table in station/exit_codes.py, `station --help` and the README; fixed choices as enums that match
+table in station/cli/errors.py, `station --help` and the README; fixed choices as enums that match
 what the code accepts; a refused command writes nothing (its output folder's parent stays empty);
 `--camera oakd` without the oakd extra names the fix."""
 
@@ -13,7 +13,7 @@ import pytest
 from typer.testing import CliRunner
 
 from station.cli import app
-from station.exit_codes import MEANING, ExitCode, device_code
+from station.cli.errors import MEANING, ExitCode, device_code
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {"COLUMNS": "240", "TERMINAL_WIDTH": "240", "NO_COLOR": "1"}
@@ -38,12 +38,12 @@ def test_the_exit_codes_are_documented_in_help_and_readme():
 def test_the_choices_are_those_the_code_accepts():
     from pipeline.animation.bake import MODES, WEIGHTINGS
     from pipeline.garments.templates import GARMENT_TYPES
-    from station.animate_cmd import Mode, Weights
+    from station.cli.animate import Mode, Weights
     from station.bench import BENCHMARKS
-    from station.cli import Benchmark
-    from station.garments_cmd import GarmentType
+    from station.cli.bench import Benchmark
+    from station.cli.garments import GarmentType
     from station.service.models import ROLES
-    from station.service_cmd import Role
+    from station.cli.service import Role
 
     assert tuple(m.value for m in Mode) == tuple(MODES)
     assert tuple(w.value for w in Weights) == tuple(WEIGHTINGS)

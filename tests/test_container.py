@@ -122,7 +122,7 @@ def _token() -> str:
 
 
 def test_booth_compose_runs_the_demo_scans_through_the_container_api(image):
-    from station.demo_cmd import run_demo
+    from station.cli.demo import run_demo
 
     port, token = _free_port(), _token()
     project = f"layerscan-test-{os.getpid()}"
@@ -189,7 +189,7 @@ def test_booth_compose_runs_the_demo_scans_through_the_container_api(image):
 def test_scaled_compose_runs_a_scan_on_postgres_redis_and_two_workers(image):
     """compose.scaled.yml: PostgreSQL and Redis built from Debian's packages, the daemon without a
     worker of its own, and two workers (`deploy.replicas`) on the Redis queue; one scan through it."""
-    from station.demo_cmd import _wait
+    from station.cli.demo import _wait
 
     r = subprocess.run([str(IMAGE_SH), "services"], cwd=ROOT, capture_output=True, text=True, timeout=1800)
     assert r.returncode == 0, (r.stdout + r.stderr)[-4000:]

@@ -536,7 +536,7 @@ def test_layer_folder_and_cli(model, dressed, tmp_path):
     import typer
     from typer.testing import CliRunner
 
-    from station.garments_cmd import dress, extract
+    from station.cli.garments import dress, extract
 
     d = dressed["layer_dirs"][0]
     doc = json.loads((d / "layer.json").read_text())

@@ -25,7 +25,7 @@ from pipeline.mocap import (
     retarget,
 )
 from pipeline.mocap.retarget import reference_jump, swing
-from station.mocap_cmd import mocap
+from station.cli.mocap import mocap
 
 MOCAP = Path(__file__).resolve().parents[2] / "shared" / "data" / "mocap"  # the three real clips, beside the checkout
 CMU, WALK, MIXAMO = (MOCAP / n for n in ("cmu_01_01.bvh", "games105_walk60.bvh", "games105_mixamo_motion.bvh"))

@@ -17,7 +17,7 @@ from pipeline.mocap import Clip, RetargetError, format_bvh, map_joints, parse_bv
 from pipeline.mocap.bvh import local_rotations, local_translations
 from pipeline.mocap.retarget import TABLES, _map_by_names, normalise
 from pipeline.mocap.structure import name_parts, name_side
-from station.mocap_cmd import mocap
+from station.cli.mocap import mocap
 
 MOCAP = Path(__file__).resolve().parents[2] / "shared" / "data" / "mocap"
 CMU, WALK, MIXAMO = (MOCAP / n for n in ("cmu_01_01.bvh", "games105_walk60.bvh", "games105_mixamo_motion.bvh"))

@@ -30,5 +30,5 @@ Around them: :mod:`~station.service.auth` (tokens and roles), :mod:`~station.ser
 events table behind SSE and webhooks), :mod:`~station.service.webhooks`,
 :mod:`~station.service.uploads` (unpacking uploaded archives safely), :mod:`~station.service.harness`
 (real station processes for tests and benchmarks), :mod:`~station.service.bench` (``station bench
-api``).  The commands are in :mod:`station.service_cmd`; images and compose files in ``docker/``.
+api``).  The commands are in :mod:`station.cli.service`; images and compose files in ``docker/``.
 """

@@ -1,6 +1,6 @@
 """Run a real station in child processes, for the tests and ``station bench api``.
 
-:class:`StationProcess` starts ``python -m station.service_cmd serve`` (uvicorn on a free loopback
+:class:`StationProcess` starts ``python -m station.cli.service serve`` (uvicorn on a free loopback
 port, the settings given as ``LAYERSCAN_*`` variables), waits for ``/api/v1/health``, and can stop
 it gracefully (SIGTERM) or kill it (SIGKILL) to test recovery; :class:`WorkerProcess` does the
 same for ``station worker``.  :func:`admin_token` creates a token directly in the database.
@@ -68,7 +68,7 @@ class _Child:
     def start(self):
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         log = open(self.log_path, "ab")
-        self.proc = subprocess.Popen([sys.executable, "-m", "station.service_cmd", *self.args], env=_env(self.settings), stdout=log, stderr=subprocess.STDOUT,
+        self.proc = subprocess.Popen([sys.executable, "-m", "station.cli.service", *self.args], env=_env(self.settings), stdout=log, stderr=subprocess.STDOUT,
                                      cwd=Path(__file__).resolve().parents[2])  # fmt: skip
         log.close()
         return self

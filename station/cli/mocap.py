@@ -1,7 +1,5 @@
-"""``station mocap CLIP.bvh``: what a motion capture clip holds and how it drives the body model.
-
-Registered in ``station/cli.py`` as ``app.command(name="mocap")(mocap)``.
-"""
+"""``station mocap CLIP.bvh``: what a motion capture clip holds and how it drives the body model
+(registered in ``root.py``)."""
 
 from __future__ import annotations
 
@@ -12,6 +10,7 @@ from typing import Annotated, Optional
 
 import numpy as np
 import typer
+from station.cli.errors import ExitCode, fail, warn
 
 
 def _fmt_rate(fps: float) -> str:
@@ -85,7 +84,6 @@ def mocap(
     """Read a BVH clip, say what it holds (joints and how each was matched: by the skeleton's structure, its name, or both; frames, rate, units, up axis) and retarget it onto the body model; exit 1 when it cannot drive a humanoid (the reason said)."""
     from pipeline.body.model import BodyModel
     from pipeline.mocap import BVHError, RetargetError, read_bvh, retarget
-    from station.cli import ExitCode, _fail, _warn
 
     try:
         clip = read_bvh(clip_path)
@@ -94,7 +92,7 @@ def mocap(
     except (BVHError, RetargetError) as e:
         if json_output:
             typer.echo(json.dumps({"ok": False, "clip": str(clip_path), "error": str(e)}))
-        _fail(str(e), ExitCode.FAILED)
+        fail(str(e), ExitCode.FAILED)
     rep = motion.report
     summary = clip_summary(clip, motion, model)
     if json_output:
@@ -127,4 +125,4 @@ def mocap(
         f"  retargeted: leg {rep.leg_target_m:.3f} m on the body, {rep.leg_source_m:.3f} m in the clip (root motion scaled by {rep.scale:.3f}); "
         f"root path {summary['root_path_m']:.2f} m; hip height {hh['min']:.2f}-{hh['max']:.2f} m (rest {hh['rest']:.2f} m)"
     )
-    _warn(list(rep.warnings))
+    warn(list(rep.warnings))

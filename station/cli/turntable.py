@@ -15,8 +15,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from station.exit_codes import ExitCode, device_code
-from station.exit_codes import fail as _fail
+from station.cli.errors import ExitCode, device_code, fail
 
 app = typer.Typer(name="turntable", help="Set up the turntable's GRBL controller.", no_args_is_help=True)
 
@@ -46,7 +45,7 @@ def _wanted(steps: float | None, rate: float | None, accel: float | None, homing
     try:
         return {n: check_setting(n, v) for n, v in given.items() if v is not None}
     except ValueError as e:
-        _fail(str(e), ExitCode.USAGE)
+        fail(str(e), ExitCode.USAGE)
 
 
 @app.command()
@@ -99,16 +98,16 @@ def configure(
         _show(PlatterLimits.from_settings({**settings, **changes}), "after:")
         if not yes:
             if not sys.stdin.isatty():
-                _fail(
+                fail(
                     "not asking without a terminal: run it in one, or pass --yes to write the settings", ExitCode.USAGE
                 )
             if not typer.confirm(f"write {len(changes)} setting(s) to the controller on {port}?", default=False):
-                _fail("nothing written", ExitCode.FAILED)
+                fail("nothing written", ExitCode.FAILED)
         back = table.write_settings(changes)
         typer.echo(f"written and read back: {', '.join(format_setting(n, back[n]) for n in changes)}")
     except TurntableError as e:
-        _fail(str(e), device_code(e))
+        fail(str(e), device_code(e))
     except KeyError as e:
-        _fail(str(e), ExitCode.FAILED)
+        fail(str(e), ExitCode.FAILED)
     finally:
         table.close()

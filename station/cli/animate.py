@@ -1,13 +1,6 @@
 """``station animate``, ``station export`` and ``station character``: a dressed character driven by a
-motion capture clip, its export to glTF / USD, and a character folder from a virtual subject.
-
-Registered in ``station/cli.py`` as::
-
-    from station.animate_cmd import animate, character, export  # noqa: E402
-    app.command(name="animate")(animate)
-    app.command(name="export")(export)
-    app.command(name="character")(character)
-"""
+motion capture clip, its export to glTF / USD, and a character folder from a virtual subject
+(registered in ``root.py``)."""
 
 from __future__ import annotations
 
@@ -17,6 +10,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from station.cli.errors import ExitCode, check_out_file, check_out_folder, fail, warn
 
 
 # The choices of pipeline.animation.bake (MODES, WEIGHTINGS), here so that --help needs no Warp.
@@ -132,11 +126,10 @@ def animate(
     from pipeline.body.model import BodyModel
     from pipeline.formats.character import load_character
     from pipeline.mocap import BVHError, RetargetError
-    from station.cli import ExitCode, _check_out_folder, _fail, _warn
 
     mode, weights = mode.value, weights.value
     if fps <= 0 or substeps < 1 or iterations < 1 or (seconds is not None and seconds <= 0):
-        _fail("--fps and --seconds must be > 0, --substeps and --iterations >= 1", ExitCode.USAGE)
+        fail("--fps and --seconds must be > 0, --substeps and --iterations >= 1", ExitCode.USAGE)
     if arm_clearance in (None, "none"):
         clear = None
     elif arm_clearance == "layers":
@@ -145,18 +138,18 @@ def animate(
         try:
             clear = float(arm_clearance)
         except ValueError:
-            _fail(f"--arm-clearance {arm_clearance!r}: use 'layers', 'none' or metres", ExitCode.USAGE)
-    _check_out_folder(out, "animation.json", "animation")
+            fail(f"--arm-clearance {arm_clearance!r}: use 'layers', 'none' or metres", ExitCode.USAGE)
+    check_out_folder(out, "animation.json", "animation")
     try:
         character = load_character(character_dir)
     except (FileNotFoundError, ValueError) as e:
-        _fail(str(e), ExitCode.FAILED)
+        fail(str(e), ExitCode.FAILED)
     try:
         for k, over in _cloth_overrides(list(cloth or []), [L.type for L in character.layers]).items():
             character.layers[k].cloth = {**character.layers[k].cloth, **over}
         settings = SimSettings(fps=fps, substeps=substeps, iterations=iterations)
     except ValueError as e:
-        _fail(str(e), ExitCode.USAGE)
+        fail(str(e), ExitCode.USAGE)
     model = BodyModel.load()
 
     def progress(i: int, n: int) -> None:
@@ -169,15 +162,15 @@ def animate(
     except (BVHError, RetargetError) as e:
         if json_output:
             typer.echo(json.dumps({"ok": False, "clip": str(motion), "error": str(e)}))
-        _fail(str(e), ExitCode.FAILED)
+        fail(str(e), ExitCode.FAILED)
     except ValueError as e:
-        _fail(str(e), ExitCode.FAILED)
+        fail(str(e), ExitCode.FAILED)
     try:
         save_animation(anim, out, gltf=gltf)
     except (FileExistsError, OSError) as e:
-        _fail(str(e), ExitCode.OUTPUT)
+        fail(str(e), ExitCode.OUTPUT)
     except ValueError as e:
-        _fail(str(e), ExitCode.FAILED)
+        fail(str(e), ExitCode.FAILED)
     m, t = anim.info.get("metrics", {}), anim.info["timings"]
     summary = {
         "ok": True, "out": str(out), "mode": mode, "weights": anim.weighting, "frames": anim.n_frames, "fps": anim.fps,
@@ -210,7 +203,7 @@ def animate(
             typer.echo(f"  arms raised clear of the torso by up to {t['arm_raise_max_deg']:.1f} degrees")
     if gltf:
         typer.echo(f"  glTF: {out / 'animation.glb'}")
-    _warn(list(anim.info.get("retarget_warnings", [])))
+    warn(list(anim.info.get("retarget_warnings", [])))
 
 
 def export(
@@ -234,22 +227,21 @@ def export(
 ) -> None:
     """Export an Animation to glTF 2.0 or USD."""
     from pipeline.animation import load_animation
-    from station.cli import ExitCode, _check_out_file, _fail
 
     format = format.value
     if frame_step < 1:
-        _fail("--frame-step must be >= 1", ExitCode.USAGE)
+        fail("--frame-step must be >= 1", ExitCode.USAGE)
     target = out or anim_dir.with_name(anim_dir.name + (".glb" if format == "gltf" else ".usdc"))
-    _check_out_file(target)
+    check_out_file(target)
     if format == "usd":
         import importlib.util
 
         if importlib.util.find_spec("pxr") is None:
-            _fail("USD export needs the usd extra (usd-core): .venv/bin/pip install '.[usd]'", ExitCode.NOT_INSTALLED)
+            fail("USD export needs the usd extra (usd-core): .venv/bin/pip install '.[usd]'", ExitCode.NOT_INSTALLED)
     try:
         anim = load_animation(anim_dir)
     except (FileNotFoundError, ValueError) as e:
-        _fail(str(e), ExitCode.FAILED)
+        fail(str(e), ExitCode.FAILED)
     try:
         if format == "gltf":
             from pipeline.animation.export_gltf import write_gltf
@@ -260,9 +252,9 @@ def export(
 
             write_usd(anim, target, frame_step=frame_step)
     except ValueError as e:
-        _fail(str(e), ExitCode.FAILED)
+        fail(str(e), ExitCode.FAILED)
     except OSError as e:
-        _fail(f"cannot write {target}: {e}", ExitCode.OUTPUT)
+        fail(f"cannot write {target}: {e}", ExitCode.OUTPUT)
     typer.echo(
         f"{target}: {anim.n_frames} frames, body + {len(anim.layers)} layer(s), {target.stat().st_size / 1e6:.1f} MB"
     )
@@ -280,18 +272,17 @@ def character(
     from pipeline.formats.character import save_character
     from pipeline.synth.character import character_from_subject
     from pipeline.synth.subject import make_subject
-    from station.cli import ExitCode, _check_out_folder, _fail
 
     names = [s for s in (x.strip() for x in layers.split(",")) if s]
-    _check_out_folder(out_dir, "character.json", "character")
+    check_out_folder(out_dir, "character.json", "character")
     try:
         ch = character_from_subject(make_subject(seed, names, body=body))
     except ValueError as e:
-        _fail(str(e), ExitCode.USAGE)
+        fail(str(e), ExitCode.USAGE)
     try:
         save_character(ch, out_dir)
     except (FileExistsError, OSError) as e:
-        _fail(str(e), ExitCode.OUTPUT)
+        fail(str(e), ExitCode.OUTPUT)
     typer.echo(
         f"{out_dir}: body ({len(ch.body.vertices)} vertices) + {', '.join(f'{L.type} ({len(L.vertices)})' for L in ch.layers) or 'no layers'}"
     )

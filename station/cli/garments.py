@@ -1,8 +1,5 @@
-"""``station extract`` and ``station dress``: garment layers and the dressed character from files.
-
-Registered in ``station/cli.py`` as ``app.command(name="extract")(extract)`` and
-``app.command(name="dress")(dress)``.
-"""
+"""``station extract`` and ``station dress``: garment layers and the dressed character from files
+(registered in ``root.py``)."""
 
 from __future__ import annotations
 
@@ -13,6 +10,7 @@ from typing import Annotated, Optional
 import typer
 
 from pipeline.garments.templates import GARMENT_TYPES
+from station.cli.errors import ExitCode, check_out_folder, fail, warn
 
 #: The garment types of the templates, as ``--garment`` choices.
 GarmentType = Enum("GarmentType", {g: g for g in GARMENT_TYPES}, type=str)
@@ -47,10 +45,9 @@ def extract(
     """Cut the new garment out of a scan: align the body (dressed up to the layers under it) inside the scan (Eq. 5-6), segment the garment (template, offset, colour, graph cut), skin it and bring it to the rest pose."""
     from pipeline.garments.align import AlignError
     from pipeline.garments.segment import NoNewGarment
-    from station.cli import ExitCode, _check_out_folder, _fail, _warn
     from station.garments import LAYER_KIND, extract_garment_files
 
-    _check_out_folder(out, "layer.json", LAYER_KIND, kind=LAYER_KIND)
+    check_out_folder(out, "layer.json", LAYER_KIND, kind=LAYER_KIND)
     try:
         doc = extract_garment_files(
             body,
@@ -61,9 +58,9 @@ def extract(
             progress=lambda fraction, message: typer.echo(f"  {message}", err=True),
         )
     except (AlignError, NoNewGarment, ValueError, FileNotFoundError) as e:
-        _fail(str(e), ExitCode.FAILED)
+        fail(str(e), ExitCode.FAILED)
     except (FileExistsError, OSError) as e:
-        _fail(str(e), ExitCode.OUTPUT)
+        fail(str(e), ExitCode.OUTPUT)
     a, s, x = doc["alignment"], doc["segmentation"], doc["extraction"]
     typer.echo(
         f"layer {doc['index']} ({doc['type']}): {doc['garment_vertices']} vertices, {s['garment_area_m2']:.2f} m^2, "
@@ -76,7 +73,7 @@ def extract(
     if doc["free_vertices"]:
         typer.echo(f"  free lower part: {doc['free_vertices']} vertices")
     typer.echo(f"layer written to {out}: garment.ply, labels.npy, layer.json, layer.npz, scan.npz, preview.png")
-    _warn(doc["warnings"])
+    warn(doc["warnings"])
 
 
 def dress(
@@ -93,16 +90,15 @@ def dress(
     ],
 ) -> None:
     """Stack garment layers on the rigged body, innermost first, pushing out whatever lies inside the body or a lower layer (Eq. 7)."""
-    from station.cli import ExitCode, _check_out_folder, _fail
     from station.garments import dress_files
 
-    _check_out_folder(out, "character.json", "character")
+    check_out_folder(out, "character.json", "character")
     try:
         doc = dress_files(body_dir, list(layer_dirs), out)
     except (ValueError, FileNotFoundError) as e:
-        _fail(str(e), ExitCode.FAILED)
+        fail(str(e), ExitCode.FAILED)
     except (FileExistsError, OSError) as e:
-        _fail(str(e), ExitCode.OUTPUT)
+        fail(str(e), ExitCode.OUTPUT)
     for r in doc["layering"]:
         typer.echo(
             f"layer {r['index']} ({r['type']}): {r['moved']} vertices pushed out (at most {r['max_push_mm']:.1f} mm); "

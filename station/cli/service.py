@@ -1,7 +1,8 @@
 """The station service's commands: ``station serve``, ``station worker``, ``station token ...``,
 ``station config``, ``station db upgrade``.
 
-Registered in :mod:`station.cli`; also runnable alone as ``python -m station.service_cmd ...``.
+Registered in :mod:`station.cli.root`; also runnable alone as ``python -m station.cli.service ...``
+(what the test harness starts: it loads the service's commands only).
 Every option falls back to the ``LAYERSCAN_*`` environment variables and the TOML file named by
 ``--config`` or ``LAYERSCAN_CONFIG`` (see :mod:`station.service.settings`).
 """
@@ -15,8 +16,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from station.exit_codes import ExitCode, epilog
-from station.exit_codes import fail as _fail
+from station.cli.errors import ExitCode, epilog, fail
 
 ConfigOpt = Annotated[Optional[Path], typer.Option("--config", help="TOML settings file (default: $LAYERSCAN_CONFIG).")]
 DataDirOpt = Annotated[
@@ -49,7 +49,7 @@ def _settings(config: Optional[Path], **overrides):
     try:
         return load_settings(config_file=config, **overrides)
     except ValueError as e:
-        _fail(str(e), ExitCode.USAGE)
+        fail(str(e), ExitCode.USAGE)
 
 
 def serve(
@@ -84,12 +84,12 @@ def serve(
     try:
         run(s)
     except AlreadyRunning as e:
-        _fail(str(e), ExitCode.FAILED)
+        fail(str(e), ExitCode.FAILED)
     except Exception as e:  # the database or queue cannot be reached: say which
         from sqlalchemy.exc import OperationalError
 
         if isinstance(e, OperationalError):
-            _fail(f"cannot use the database {s.public_dict()['database_url']}: {e.orig}", ExitCode.FAILED)
+            fail(f"cannot use the database {s.public_dict()['database_url']}: {e.orig}", ExitCode.FAILED)
         raise
     _ = Station  # the daemon's class, for readers following serve -> Station
 
@@ -110,7 +110,7 @@ def worker(
     try:
         run_worker(s)
     except OperationalError as e:
-        _fail(f"cannot use the database {s.public_dict()['database_url']}: {e.orig}", ExitCode.FAILED)
+        fail(f"cannot use the database {s.public_dict()['database_url']}: {e.orig}", ExitCode.FAILED)
 
 
 def config(
@@ -174,9 +174,9 @@ def token_create(
     # Everything checked before the database is opened (and, the first time, created).
     role = role.value
     if not name.strip():
-        _fail("--name is empty: say who or what uses the token (e.g. 'booth console')", ExitCode.USAGE)
+        fail("--name is empty: say who or what uses the token (e.g. 'booth console')", ExitCode.USAGE)
     if expires_in_days is not None and expires_in_days <= 0:
-        _fail("--expires-in-days must be > 0", ExitCode.USAGE)
+        fail("--expires-in-days must be > 0", ExitCode.USAGE)
     db = _db(config, data_dir, database_url)
     try:
         with db.write() as s:
@@ -189,7 +189,7 @@ def token_create(
             )
             tid = row.id
     except ValueError as e:
-        _fail(str(e), ExitCode.USAGE)
+        fail(str(e), ExitCode.USAGE)
     typer.echo(token)
     typer.secho(
         f"token {tid} ({role}, {name!r}) created; it is shown only now: send it as 'Authorization: Bearer <token>'",
@@ -226,7 +226,7 @@ def token_revoke(token_id: Annotated[int, typer.Argument(help="The token's id (s
         with db.write() as s:
             revoke(s, token_id)
     except LookupError as e:
-        _fail(str(e), ExitCode.USAGE)
+        fail(str(e), ExitCode.USAGE)
     typer.echo(f"token {token_id} revoked")
 
 

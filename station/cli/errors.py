@@ -1,4 +1,5 @@
-"""The ``station`` command's exit codes: one per kind of failure, the same in every command.
+"""How every ``station`` command fails or warns: the exit codes, one per kind of failure and the same
+in every command; :func:`fail`, :func:`warn`; and the checks that refuse an output before any work.
 
 Every command fails through :func:`fail` with one of :class:`ExitCode`; the table below is printed
 as the epilog of ``station --help`` and is the README's "Exit codes" table.  Click's own usage
@@ -11,9 +12,12 @@ folder is made.
 from __future__ import annotations
 
 from enum import IntEnum
+from pathlib import Path
 from typing import NoReturn
 
 import typer
+
+from pipeline.folders import check_replaceable
 
 
 class ExitCode(IntEnum):
@@ -48,6 +52,30 @@ def fail(message: str, code: ExitCode) -> NoReturn:
     """Print ``error: message`` on stderr and exit with ``code``."""
     typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
     raise typer.Exit(int(code))
+
+
+def warn(warnings: list[str]) -> None:
+    """Print each of ``warnings`` as ``warning: ...`` on stderr."""
+    for w in warnings:
+        typer.secho(f"warning: {w}", fg=typer.colors.YELLOW, err=True)
+
+
+def check_out_folder(out_dir: Path, marker: str, what: str, kind: str | None = None) -> None:
+    """Refuse (OUTPUT) before any work an output folder that the final write would refuse: one that
+    exists, is not empty and is not a ``what`` folder (holding ``marker``, of ``kind``); see
+    :func:`pipeline.folders.staged_folder`."""
+    if out_dir.exists() and not out_dir.is_dir():
+        fail(f"{out_dir} exists and is not a folder; refusing to overwrite it", ExitCode.OUTPUT)
+    try:
+        check_replaceable(out_dir, marker, what, kind)
+    except FileExistsError as e:
+        fail(str(e), ExitCode.OUTPUT)
+
+
+def check_out_file(path: Path) -> None:
+    """Refuse (OUTPUT) an output file path that is a folder."""
+    if path.is_dir():
+        fail(f"{path} is a folder; give a file name", ExitCode.OUTPUT)
 
 
 def device_code(e: BaseException) -> ExitCode:

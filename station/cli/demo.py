@@ -20,6 +20,7 @@ from typing import Annotated
 
 import httpx
 import typer
+from station.cli.errors import ExitCode, fail
 
 
 class DemoError(RuntimeError):
@@ -156,7 +157,6 @@ def demo(
     ] = False,
 ) -> None:
     """The main job on virtual devices: start the station, scan a virtual subject naked and after each garment through its API (capture, fusion, fit, extraction, approval, dressed character), and leave the web UI on a loopback port."""
-    from station.cli import ExitCode, _fail
     from station.service.harness import StationProcess, admin_token
 
     names = [g.strip() for g in garments.split(",") if g.strip()]
@@ -173,7 +173,7 @@ def demo(
     try:
         st = StationProcess(settings, out_dir / "station.log").start(timeout=120)
     except RuntimeError as e:
-        _fail(f"the station did not start: {e}", ExitCode.FAILED)
+        fail(f"the station did not start: {e}", ExitCode.FAILED)
     origin = st.base.rsplit("/api/v1", 1)[0]
     code = 0
     try:

@@ -1,0 +1,5 @@
+"""``python -m station.cli ...``: the ``station`` command."""
+
+from station.cli.root import main
+
+main()
