@@ -924,7 +924,7 @@ def test_animation_folder_round_trips(short, tmp_path):
 
 # ---- the commands -------------------------------------------------------------------------------
 def test_bench_animate_picks_its_clips(monkeypatch):
-    from station.bench_animate import CLIPS, clips_to_run
+    from station.bench.animate import CLIPS, clips_to_run
 
     monkeypatch.delenv("LAYERSCAN_BENCH_ANIMATE_CLIPS", raising=False)
     assert clips_to_run() == ["cmu", "walk", "mixamo"] and all((MOCAP / f).exists() for f in CLIPS.values())

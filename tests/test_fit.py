@@ -21,7 +21,7 @@ from pipeline.body.model import BodyModel
 from pipeline.body.rig import RiggedBody, compose_pose, rig_scan
 from pipeline.synth.raw_scan import make_raw_scan
 from pipeline.synth.subject import make_subject, write_subject
-from station.bench import _posed_distance_mm, evaluate_fit
+from station.bench.body import _posed_distance_mm, evaluate_fit
 from station.body import load_body_dir
 
 

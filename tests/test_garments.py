@@ -23,7 +23,7 @@ from pipeline.garments.segment import NoNewGarment, cut_along_level, graph_cut, 
 from pipeline.garments.skinned import GarmentLayer, SkinnedSurface
 from pipeline.garments.templates import BAND, CORE, GARMENT_TYPES, OUT, spec, template
 from pipeline.synth.subject import make_subject, read_scan, write_subject
-from station.bench_garments import evaluate_extraction
+from station.bench.garments import evaluate_extraction
 
 LAYERS = ["tshirt", "skirt"]
 

@@ -238,7 +238,7 @@ def test_the_service_fuses_an_upload_without_its_pose_through_the_active_calibra
     """A pose-less rotation uploaded to a station without a calibration: 422 naming the fix; after
     the calibration is uploaded and active: accepted, and its scan within 0.2 mm (mean) of the
     true-pose fusion."""
-    from station.service.harness import FAST, serve_for_tests, wait_for
+    from station.bench.harness import FAST, serve_for_tests, wait_for
 
     d, axis, rot, nopose = calibrated_capture
     buf = io.BytesIO()

@@ -4,7 +4,7 @@ Huey SQLite queue and its embedded worker process), driven only through HTTP: th
 in the three modes on a dressed character (progress, artifact, glTF download), idempotency, and the
 errors (no character yet, unknown clip, roles).
 
-The character is a virtual subject's exact t-shirt (:func:`station.service.harness.virtual_character`,
+The character is a virtual subject's exact t-shirt (:func:`station.bench.harness.virtual_character`,
 what ``station character`` writes) recorded as the session's dressed character: the scan-to-character
 path is tested in test_service_review.py, and the web end-to-end test animates the character it
 scanned.  The clip is cut to 1 s so a bake of the three modes takes seconds.
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from station.service.harness import FAST, serve_for_tests, virtual_character, wait_for
+from station.bench.harness import FAST, serve_for_tests, virtual_character, wait_for
 
 MOCAP = Path(__file__).resolve().parents[2] / "shared" / "data" / "mocap"
 WALK = MOCAP / "games105_walk60.bvh"

@@ -9,7 +9,7 @@ import uuid
 
 import pytest
 
-from station.service.harness import (
+from station.bench.harness import (
     FAST,
     StationProcess,
     WorkerProcess,

@@ -8,7 +8,7 @@ import concurrent.futures
 import httpx
 import pytest
 
-from station.service.harness import FAST, serve_for_tests
+from station.bench.harness import FAST, serve_for_tests
 
 
 @pytest.fixture(scope="module")

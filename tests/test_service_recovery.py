@@ -7,7 +7,7 @@ import signal
 
 import pytest
 
-from station.service.harness import FAST, StationProcess, admin_token, wait_for
+from station.bench.harness import FAST, StationProcess, admin_token, wait_for
 
 
 def _alive(pid: int) -> bool:

@@ -20,7 +20,7 @@ import httpx
 import numpy as np
 import pytest
 
-from station.service.harness import FAST, serve_for_tests, wait_for
+from station.bench.harness import FAST, serve_for_tests, wait_for
 
 STATE: dict = {}
 

@@ -14,7 +14,7 @@ import schemathesis  # noqa: E402  (declared in the test extra: missing means a 
 
 from hypothesis import HealthCheck, settings  # noqa: E402
 
-from station.service.harness import FAST, StationProcess, admin_token  # noqa: E402
+from station.bench.harness import FAST, StationProcess, admin_token  # noqa: E402
 
 
 @schemathesis.serializer("application/zip", "application/x-tar")

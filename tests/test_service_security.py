@@ -19,7 +19,7 @@ import httpx
 import numpy as np
 import pytest
 
-from station.service.harness import FAST, StationProcess, admin_token, drop_postgres, free_port, postgres_url, wait_for
+from station.bench.harness import FAST, StationProcess, admin_token, drop_postgres, free_port, postgres_url, wait_for
 
 MAX_UPLOAD = 40 * 1024 * 1024
 MAX_UNPACKED = 20 * 1024 * 1024

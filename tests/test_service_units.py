@@ -88,7 +88,7 @@ def test_migrations_build_exactly_the_models_on_sqlite(db, tmp_path):
 
 
 def test_migrations_build_exactly_the_models_on_postgres():
-    from station.service.harness import drop_postgres, postgres_url
+    from station.bench.harness import drop_postgres, postgres_url
 
     url = postgres_url()
     if url is None:

@@ -6,7 +6,7 @@ the three previews with progress (bytes received of the total, which is what the
 then the three three.js views side by side: each draws the character, all are posed from one clock, scrubbing shows another frame in all of them, the
 frame keys step, hiding the garment layer changes every view, play and pause; no console error.
 
-The character is a virtual subject's exact t-shirt and skirt (:func:`station.service.harness.virtual_character`,
+The character is a virtual subject's exact t-shirt and skirt (:func:`station.bench.harness.virtual_character`,
 what ``station character`` writes) recorded as the session's dressed character, so this file does
 not depend on scanning and approving layers (tests/test_web_e2e.py does that).  The browser set-up
 (the build, Chromium's flags, the console-error check, the accessibility check) is test_web_e2e's.
@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 
-from station.service.harness import FAST, serve_for_tests, virtual_character, wait_for
+from station.bench.harness import FAST, serve_for_tests, virtual_character, wait_for
 from test_web_e2e import SHOTS, VIEWPORT, assert_accessible, browser_page, dist, page, pytestmark, shot, wait_js  # noqa: F401  (fixtures and the skips)
 
 WALK = (

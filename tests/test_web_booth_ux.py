@@ -25,7 +25,7 @@ import time
 
 import pytest
 
-from station.service.harness import FAST, serve_for_tests, wait_for
+from station.bench.harness import FAST, serve_for_tests, wait_for
 from test_web_e2e import SHOTS, assert_accessible, browser_page, dist, page, pytestmark, shot, static_server, ui_url, wait_js  # fmt: skip  # noqa: F401 (fixtures and the skips)
 
 STATE: dict = {}

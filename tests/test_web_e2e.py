@@ -27,7 +27,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from station.service.harness import FAST, free_port, serve_for_tests, wait_for
+from station.bench.harness import FAST, free_port, serve_for_tests, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 WEB = ROOT / "web"

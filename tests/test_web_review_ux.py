@@ -23,7 +23,7 @@ import httpx
 import numpy as np
 import pytest
 
-from station.service.harness import FAST, StationProcess, admin_token, wait_for
+from station.bench.harness import FAST, StationProcess, admin_token, wait_for
 from tests.test_web_e2e import ROOT, assert_accessible, browser_page, dist, pytestmark, static_server, wait_js  # noqa: F401  (fixtures and marks)
 
 SHOTS = Path(os.environ.get("LAYERSCAN_WEB_SCREENSHOTS_UX", ROOT / "out" / "web-review-ux"))

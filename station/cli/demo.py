@@ -157,7 +157,7 @@ def demo(
     ] = False,
 ) -> None:
     """The main job on virtual devices: start the station, scan a virtual subject naked and after each garment through its API (capture, fusion, fit, extraction, approval, dressed character), and leave the web UI on a loopback port."""
-    from station.service.harness import StationProcess, admin_token
+    from station.service.processes import StationProcess, admin_token
 
     names = [g.strip() for g in garments.split(",") if g.strip()]
     out_dir = out_dir.resolve()

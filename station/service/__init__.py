@@ -28,7 +28,8 @@ One scan from the operator's click to a downloadable mesh, in the order of the m
 
 Around them: :mod:`~station.service.auth` (tokens and roles), :mod:`~station.service.events` (the
 events table behind SSE and webhooks), :mod:`~station.service.webhooks`,
-:mod:`~station.service.uploads` (unpacking uploaded archives safely), :mod:`~station.service.harness`
-(real station processes for tests and benchmarks), :mod:`~station.service.bench` (``station bench
-api``).  The commands are in :mod:`station.cli.service`; images and compose files in ``docker/``.
+:mod:`~station.service.uploads` (unpacking uploaded archives safely),
+:mod:`~station.service.processes` (a real station in child processes: ``station demo``, the tests
+and benchmarks).  The commands are in :mod:`station.cli.service`, ``station bench api`` in
+:mod:`station.bench.api`; images and compose files in ``docker/``.
 """

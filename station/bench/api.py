@@ -128,7 +128,7 @@ async def _concurrent(
 
 
 def api(requests: int = 300) -> dict:
-    from station.service.harness import StationProcess, admin_token
+    from station.service.processes import StationProcess, admin_token
 
     with tempfile.TemporaryDirectory(prefix="layerscan-bench-api-") as d:
         d = Path(d)

@@ -1,8 +1,8 @@
 """``station bench animate``: the five-layer character through each of the three shared clips, and
 Blender's cloth on one garment with the same motion as the peer.
 
-Registered in ``station/bench.py`` as ``BENCHMARKS["animate"] = animate`` (this module's
-:func:`animate` returns the figures; ``bench.run`` prints them as the last line).
+Listed in ``station.bench.BENCHMARKS`` (this module's :func:`animate` returns the figures;
+``station.bench.run`` prints them as the last line).
 
 Clips: the first ``seconds`` (10) of each of ``cmu_01_01.bvh`` (10 s of its 23), ``games105_walk60.bvh``
 (all of its 3 s) and ``games105_mixamo_motion.bvh`` (all of its 4.2 s) in ``../shared/data/mocap/``;
