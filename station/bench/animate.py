@@ -1,8 +1,8 @@
 """``station bench animate``: the five-layer character through each of the three shared clips, and
 Blender's cloth on one garment with the same motion as the peer.
 
-Registered in ``station/bench.py`` as ``BENCHMARKS["animate"] = animate`` (this module's
-:func:`animate` returns the figures; ``bench.run`` prints them as the last line).
+Listed in ``station.bench.BENCHMARKS`` (this module's :func:`animate` returns the figures;
+``station.bench.run`` prints them as the last line).
 
 Clips: the first ``seconds`` (10) of each of ``cmu_01_01.bvh`` (10 s of its 23), ``games105_walk60.bvh``
 (all of its 3 s) and ``games105_mixamo_motion.bvh`` (all of its 4.2 s) in ``../shared/data/mocap/``;
@@ -215,11 +215,12 @@ def _clip_figures(runs: dict) -> dict:
 
 def animate(clips: list[str] | None = None, seconds: float = 10.0, peer_frames: int = 16, seed: int = 1) -> dict:
     """Run the benchmark (see the module docstring) and return its figures."""
-    from pipeline.animation import SimSettings, character_from_subject
+    from pipeline.animation import SimSettings
     from pipeline.animation.bake import animate as run
     from pipeline.animation.bake import prepare, resample_motion
     from pipeline.body.model import BodyModel
     from pipeline.mocap import read_bvh, retarget
+    from pipeline.synth.character import character_from_subject
     from pipeline.synth.subject import make_subject
 
     clips = clips_to_run() if clips is None else clips
