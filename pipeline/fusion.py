@@ -45,6 +45,7 @@ import scipy.spatial
 import open3d as o3d
 import open3d.core as o3c
 
+from pipeline.progress import Progress, part, silent
 from pipeline.rotation import platter_rotation
 
 log = logging.getLogger(__name__)
@@ -353,7 +354,7 @@ class Fusion:
         self._t_integrate += time.perf_counter() - t0
         return {"integrated": True, "angle_deg": theta, "icp_rms_m": rms, "icp_pairs": pairs}
 
-    def reangle(self, motor_deg: np.ndarray, tolerance_deg: float = 0.02) -> float:
+    def reangle(self, motor_deg: np.ndarray, tolerance_deg: float = 0.02, progress: Progress | None = None) -> float:
         """Replace the motor angles of the frames added so far (all of them, in the order given to
         :meth:`add`) with final ones, e.g. a live capture's provisional angles with the angles the
         finished turn gives; the volume is integrated again when any integrated frame moves by
@@ -362,6 +363,7 @@ class Fusion:
 
         Args:
             motor_deg: (frames seen,) degrees.
+            progress: ``progress(fraction, message)`` per frame integrated again (none when no frame moved).
         Returns:
             The largest change of an integrated frame's angle, degrees.
         """
@@ -376,20 +378,22 @@ class Fusion:
             f["angle"] += change
         if moved > tolerance_deg:
             t0 = time.perf_counter()
-            self._reintegrate(anchor=True)
+            self._reintegrate(anchor=True, progress=progress or silent)
             self._t_integrate += time.perf_counter() - t0
         return moved
 
-    def _reintegrate(self, anchor: bool) -> None:
+    def _reintegrate(self, anchor: bool, progress: Progress = silent) -> None:
         """Integrate the kept frames again at their (corrected) angles into a new volume (and a
-        new loop-closure model, with ``anchor``)."""
+        new loop-closure model, with ``anchor``); ``progress`` per frame."""
         self._vbg = self._grid(self.s.voxel_size)
         if anchor:
             self._anchor = self._grid(self.s.voxel_size * 2)
-        for f in self._frames:
+        n = len(self._frames)
+        for i, f in enumerate(self._frames):
             self._integrate(self._vbg, f["depth"], f["color"], f["angle"])
             if anchor and f["motor"] <= self.s.anchor_deg:
                 self._integrate(self._anchor, f["depth"], None, f["angle"])
+            progress((i + 1) / n, f"integrating the frames again at their corrected angles: {i + 1} of {n}")
 
     @property
     def frames_seen(self) -> int:
@@ -428,19 +432,27 @@ class Fusion:
                 deltas.append(delta)
         return float(np.median(deltas)) if deltas else None
 
-    def finish(self) -> Scan:
-        """Close the loop, extract and clean the mesh."""
+    def finish(self, progress: Progress | None = None) -> Scan:
+        """Close the loop, extract and clean the mesh.
+
+        ``progress(fraction, message)`` as each step starts.  The steps' shares of 0..1 are their
+        shares of the time here: cleaning (decimation above all) 0.6-0.8, the loop closure and
+        marching cubes about 0.1-0.2 each, from 64 frames at 6 mm voxels to the booth's 4 mm
+        decimated to 60,000 vertices; a loop closed again takes the loop's share with its frames.
+        """
         if self._n_integrated < 3:
             raise ValueError(f"only {self._n_integrated} frames integrated; nothing to fuse")
+        report = progress or silent
         t0 = time.perf_counter()
         warnings = []
+        report(0.0, "closing the loop: the last frames against the first")
         drift = self.loop_drift()
         redone = False
         if drift is not None and abs(drift) > self.s.redo_drift_deg:
             # Spread the correction linearly over the turn and integrate again.
             for f in self._frames:
                 f["angle"] += drift * f["motor"] / 360.0
-            self._reintegrate(anchor=False)
+            self._reintegrate(anchor=False, progress=part(report, 0.05, 0.15))
             redone = True
         if drift is None:
             warnings.append("the rotation does not close (less than 340 degrees): no loop-closure check")
@@ -448,11 +460,13 @@ class Fusion:
             warnings.append(
                 f"the subject reaches the edge of the {self.s.crop_radius:.2f} m capture cylinder ({self._outside:.1%} of a view's points at its wall): parts may be cut off; centre them on the platter"
             )
+        report(0.15, "extracting the surface (marching cubes)")
         mesh = _extract(self._vbg, self.s.weight_threshold)
         if len(mesh.triangles) == 0:
             raise ValueError(
                 "the fused volume holds no surface: is the subject inside the capture cylinder and in range?"
             )
+        report(0.25, f"cleaning the mesh: decimating {len(mesh.vertices):,} vertices, filling holes, smoothing")
         V, F, N, C = clean_mesh(mesh, self.s)
         if not len(F) or not np.isfinite(V).all() or np.ptp(V, axis=0).max() < 0.05:
             # Open3D has handed back freed memory before (every vertex at the origin): never
@@ -479,6 +493,7 @@ class Fusion:
             "faces": int(len(F)),
             "warnings": warnings,
         }
+        report(1.0, f"mesh of {len(V):,} vertices")
         return Scan(V, F, N, C, meta)
 
 
@@ -650,18 +665,25 @@ def clean_mesh(mesh: o3d.geometry.TriangleMesh, s: FusionSettings):
     return V, F, N, C
 
 
-def fuse_rotation(rotation, settings: FusionSettings = FusionSettings(), progress=None) -> Scan:
+# The frames' share of a fusion's time, the rest being Fusion.finish's: 0.7-0.8 here, from 64
+# frames at 6 mm voxels (finish 1.4 of 6.7 s) to 150 frames at the booth's 4 mm decimated to
+# 60,000 vertices (finish about 7 of 22 s).
+FRAMES_SHARE = 0.72
+
+
+def fuse_rotation(rotation, settings: FusionSettings = FusionSettings(), progress: Progress | None = None) -> Scan:
     """Fuse a :class:`pipeline.rotation.Rotation` (frames read one at a time).
 
-    ``progress(done, total)`` is called as frames go in.
+    ``progress(fraction, message)`` per frame, then as each step of :meth:`Fusion.finish` starts.
     """
+    report = progress or silent
     fusion = Fusion(rotation.K, rotation.width, rotation.height, rotation.camera_to_turntable, settings)
     n = len(rotation)
+    report(0.0, f"fusing {n} frames")
     for i, f in enumerate(rotation.frames()):
         fusion.add(f.depth, f.color, f.angle_deg)
-        if progress:
-            progress(i + 1, n)
-    return fusion.finish()
+        report(FRAMES_SHARE * (i + 1) / n, f"fused {i + 1} of {n} frames")
+    return fusion.finish(part(report, FRAMES_SHARE, 1.0))
 
 
 def write_scan(scan: Scan, path, extra: dict | None = None) -> dict:

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +42,7 @@ from pipeline.body.gltf import write_skinned_glb
 from pipeline.body.model import BodyModel
 from pipeline.body.rig import RiggedBody, rig_scan
 from pipeline.folders import file_sha256, staged_folder
+from pipeline.progress import Progress, part, silent
 
 BODY_KIND = "layerscan.body"
 ATTEMPT_KIND = "layerscan.fit-attempt"
@@ -94,14 +94,25 @@ def read_scan_file(path: str | Path) -> tuple[np.ndarray, np.ndarray | None, np.
     raise FitError(f"{path}: unsupported geometry {type(geom).__name__}")
 
 
+# fit_scan_file's progress: the fit's share of its time, and where each step after it starts in
+# the rest (0..1), as measured here on a fused FAST scan (8,000 vertices): the fit 8.5 s, then
+# displacement 0.28, rig 0.27, measurements 0.36 and files 0.19 s.  (The rig and the
+# displacement grow with the scan's vertices: a booth scan of 60,000 gives them more.)
+FIT_SHARE = 0.88
+AFTER_FIT_SHARES = {"rig": 0.25, "measure": 0.5, "write": 0.83}
+
+
 def fit_scan_file(
     scan_path: str | Path,
     out_dir: str | Path,
     settings: FitSettings = FitSettings(),
     model: BodyModel | None = None,
-    progress: Callable[[dict], None] | None = None,
+    progress: Progress | None = None,
 ) -> dict:
     """Fit, rig, measure and export one naked scan; returns the ``fit.json`` document.
+
+    ``progress(fraction, message)`` (pipeline.progress): the fit's iterations take 0..FIT_SHARE,
+    the displacement, the rig, the measurements and the files the rest.
 
     Raises:
         FitError: unreadable input, or wrong units/axes that cannot be converted (nothing written).
@@ -128,8 +139,9 @@ def fit_scan_file(
         "points": int(len(points)),
         "faces": 0 if faces is None else int(len(faces)),
     }
+    report = progress or silent
     try:
-        fit = fit_body(points, normals, model, settings, progress=progress)
+        fit = fit_body(points, normals, model, settings, progress=part(report, 0.0, FIT_SHARE))
     except FitRefused as e:
         write_attempt_dir(
             out_dir, e.attempt, model, {"input": inputs, "frames": frames, "warnings": warnings}, e.reason
@@ -141,7 +153,10 @@ def fit_scan_file(
             e.reason,
         ) from None
     t0 = time.perf_counter()
+    after = part(report, FIT_SHARE, 1.0)
+    after(0.0, "displacing the fitted body toward the scan")
     detail = displace_to_scan(model, fit, points, normals)
+    after(AFTER_FIT_SHARES["rig"], f"rigging the scan ({len(points):,} vertices): skin weights from the fitted body")
     if faces is not None:
         rigged = rig_scan(points, faces, fit, model, colors)
         rig_source = "scan"
@@ -152,6 +167,7 @@ def fit_scan_file(
             "the scan has no faces: the rigged mesh is the fitted model surface displaced toward the scan (detailed.ply)"
         )
     rig_seconds = time.perf_counter() - t0
+    after(AFTER_FIT_SHARES["measure"], "measuring the body")
     from pipeline.body.measure import measure
 
     rest_joints = model.joints(fit.betas)
@@ -183,6 +199,7 @@ def fit_scan_file(
         "rig_seconds": round(rig_seconds, 3),
         "warnings": warnings + fit.warnings,
     }
+    after(AFTER_FIT_SHARES["write"], "writing the rigged body (glTF, npz, fitted and detailed PLY)")
     write_body_dir(
         out_dir,
         rigged,
@@ -192,6 +209,7 @@ def fit_scan_file(
         fit.vertex_residuals,
         _to_input(detail.vertices, to_metres),
     )
+    after(1.0, "body written")
     return doc
 
 

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import datetime
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +26,7 @@ from pipeline.calibration import (
     refine_with_depth,
     write_calibration,
 )
+from pipeline.progress import Progress, silent
 
 
 class CalibrationError(RuntimeError):
@@ -51,20 +51,25 @@ def calibrate_axis(
     spec: BoardSpec = BoardSpec(),
     angles_deg: tuple[float, ...] = ANGLES_DEG,
     seconds_per_step: float = 1.5,
-    progress: Callable[[str], None] | None = None,
+    progress: Progress | None = None,
 ) -> AxisCalibration:
     """Turn the board through ``angles_deg`` (relative to where it stands now), detect it at each,
     recover the axis, and turn the platter back.
 
+    ``progress(fraction, message)`` (pipeline.progress) after each view: each angle is a step
+    (a turn and a frame), and turning back and solving for the axis one more.
+
     Raises:
         CalibrationError: the board was found in fewer than 3 views, or the views disagree.
     """
-    say = progress or (lambda _: None)
+    say = progress or silent
+    steps = len(angles_deg) + 1
     poses, seen = [], []
     current = 0.0
     K = camera.intrinsics.matrix
     try:
-        for target in angles_deg:
+        for i, target in enumerate(angles_deg):
+            done = (i + 1) / steps
             if target != current:
                 _turn(turntable, target - current, seconds_per_step)
                 current = target
@@ -74,12 +79,12 @@ def calibrate_axis(
                 raise CalibrationError(f"the camera gave no fresh frame: {e}") from e
             pose = detect_board(frame.color, K, spec)
             if pose is None:
-                say(f"{target:+6.1f} deg: board not found")
+                say(done, f"{target:+6.1f} deg: board not found")
                 continue
             pose = refine_with_depth(pose, frame.depth, K, spec)
             poses.append(pose)
             seen.append(target)
-            say(f"{target:+6.1f} deg: {pose.corners} corners, reprojection {pose.rms_px:.2f} px")
+            say(done, f"{target:+6.1f} deg: {pose.corners} corners, reprojection {pose.rms_px:.2f} px")
     finally:
         if current != 0.0:
             _turn(turntable, -current, seconds_per_step)
@@ -100,7 +105,9 @@ def calibrate_axis(
             f"the board's turns ({np.round(pairwise.angles_deg, 1).tolist()}) disagree with the turntable's ({told.tolist()}); is the board loose?"
         )
     # The turntable stands at each target when the frame is taken (rotate() returns at Idle).
-    return refine_axis(poses, seen, K, spec, pairwise)
+    cal = refine_axis(poses, seen, K, spec, pairwise)
+    say(1.0, f"axis found from {len(poses)} views")
+    return cal
 
 
 def save_calibration(cal: AxisCalibration, path: str | Path, extra: dict | None = None) -> dict:

@@ -52,6 +52,19 @@ def _warn(warnings: list[str]) -> None:
         typer.secho(f"warning: {w}", fg=typer.colors.YELLOW, err=True)
 
 
+def _bar_progress(bar):
+    """A ``progress(fraction, message)`` callback (pipeline.progress) driving a typer bar of 1000 steps."""
+    state = {"done": 0}
+
+    def report(fraction: float, message: str) -> None:
+        step = int(min(max(fraction, 0.0), 1.0) * 1000) - state["done"]
+        if step > 0:
+            bar.update(step)
+            state["done"] += step
+
+    return report
+
+
 def _load_axis(path: Optional[Path]):
     """(AxisCalibration, its document) from ``--axis``, (None, None) without one; exits naming the problem."""
     if path is None:
@@ -270,7 +283,7 @@ def calibrate(
     try:
         with open_turntable(turntable, time_scale) as (tt, sim):
             with open_camera(camera, tt, sim, time_scale=time_scale) as cam:
-                cal = calibrate_axis(cam, tt, progress=typer.echo)
+                cal = calibrate_axis(cam, tt, progress=lambda fraction, message: typer.echo(message))
                 doc = save_calibration(cal, out, {"camera": camera, "turntable_port": turntable})
     except (CameraError, TurntableError) as e:
         _fail(str(e), device_code(e))
@@ -332,8 +345,8 @@ def fuse(
     )
     try:
         rotation = read_rotation(rotation_dir, axis=cal)
-        with typer.progressbar(length=len(rotation), label="fusing", show_eta=False) as bar:
-            scan = fuse_rotation(rotation, settings, progress=lambda i, n: bar.update(1))
+        with typer.progressbar(length=1000, label="fusing", show_eta=False) as bar:
+            scan = fuse_rotation(rotation, settings, progress=_bar_progress(bar))
     except (RotationError, ValueError) as e:
         _fail(str(e), ExitCode.FAILED)
     try:
@@ -369,13 +382,13 @@ def fit(
     from station.body import fit_scan_file
 
     _check_out_folder(out, "fit.json", "body")
-    names = {"1a": "choosing the start", "1": "shape + major joints", "2": "all joints"}
-    last = {"stage": None}
+    last = {"step": None}
 
-    def progress(p: dict) -> None:
-        if p["stage"] != last["stage"]:
-            last["stage"] = p["stage"]
-            typer.echo(f"  stage {p['stage']}: {names.get(p['stage'], p['stage'])}", err=True)
+    def progress(fraction: float, message: str) -> None:
+        step = message.split(":")[0]  # "stage 1a (choosing the start)", "rigging the scan (...)"
+        if step != last["step"]:
+            last["step"] = step
+            typer.echo(f"  {step}", err=True)
 
     try:
         doc = fit_scan_file(scan, out, progress=progress)

@@ -40,6 +40,7 @@ from pipeline.garments.extract import Extraction, ExtractSettings, ScanMesh, bod
 from pipeline.garments.layer import stack_layers
 from pipeline.garments.remesh import PaintMesh, labels_from_paint, paint_mesh
 from pipeline.garments.segment import Segmentation
+from pipeline.progress import Progress, part, silent
 from station.body import load_body_dir, read_scan_file
 
 LAYER_KIND = "layerscan.garment_layer"
@@ -131,7 +132,8 @@ def extract_garment_files(
         body_dir: BODY_DIR of the naked scan (``station fit``).
         scan_path: scan k, the fused mesh (PLY).
         garment: its type.  under: LAYER_DIR of every layer below (1..k-1, any order).
-        progress: ``progress(fraction 0..1, message)`` as each step of the extraction starts.
+        progress: ``progress(fraction 0..1, message)`` (pipeline.progress): the extraction's, then
+            writing the folder (its last 4 %, as measured on a FAST t-shirt scan).
     Raises:
         pipeline.garments.align.AlignError: a scan of a different person.
         pipeline.garments.segment.NoNewGarment: nothing new was put on.
@@ -144,7 +146,8 @@ def extract_garment_files(
     previous = lower[-1][1] if lower else body_surface(rigged)
     index = len(lower) + 1
     scan = read_scan_mesh(scan_path)
-    ex = extract_garment(model, rigged, previous, scan, garment, index, settings, progress=progress)
+    report = progress or silent
+    ex = extract_garment(model, rigged, previous, scan, garment, index, settings, progress=part(report, 0.0, 0.96))
     layer = ex.layer
     seg = ex.segmentation
     doc = {
@@ -179,7 +182,9 @@ def extract_garment_files(
             "preview": "preview.png",
         },
     }
+    report(0.96, f"writing layer {layer.index} ({layer.type}): meshes, labels, preview")
     write_layer_dir(out_dir, ex.layer, ex.segmentation, ex.scan_surface, doc)
+    report(1.0, f"layer {layer.index} written")
     return (doc, ex) if return_extraction else doc
 
 
@@ -232,25 +237,35 @@ def paint_mesh_files(layer_dir: str | Path, out_path: str | Path, target_vertice
             "garment_vertices": int(paint.labels.sum()), "layer": str(layer_dir), "layer_version": doc["version"]}  # fmt: skip
 
 
+# Where each step of a correction starts in its 0..1 (its shares of the time here, on a FAST
+# t-shirt layer: reading 0.12 s, labels 0.04, cut 0.41, writing 0.41).
+CORRECTION_STEPS = {"labels": 0.12, "cut": 0.16, "write": 0.58}
+
+
 def apply_correction_files(body_dir: str | Path, layer_dir: str | Path, paint_path: str | Path, painted: np.ndarray, out_dir: str | Path,
-                           model: BodyModel | None = None) -> dict:  # fmt: skip
+                           model: BodyModel | None = None, progress: Progress | None = None) -> dict:  # fmt: skip
     """Apply labels painted on the paint mesh and re-extract: a new LAYER_DIR, version + 1.
 
     Args:
         body_dir: the body folder.  layer_dir: the layer being corrected (left as it is).
         paint_path: the paint mesh (``paint_mesh_files``).  painted: (Q,) 0/1 per paint vertex.
         out_dir: the corrected layer's folder (must not be ``layer_dir``).
+        progress: ``progress(fraction, message)`` as each step starts (:data:`CORRECTION_STEPS`).
     Returns:
         The new layer.json.
     """
     layer_dir, out_dir = Path(layer_dir), Path(out_dir)
     if out_dir.resolve() == layer_dir.resolve():
         raise FileExistsError(f"a correction is a new version: write it to a new folder, not over {layer_dir}")
+    report = progress or silent
+    report(0.0, "reading the body, the layer and its paint mesh")
     model = model or BodyModel.load()
     rigged, _ = load_body_dir(body_dir)
     old, scan, doc = load_layer_dir(layer_dir)
     paint = PaintMesh.load(paint_path)
+    report(CORRECTION_STEPS["labels"], f"the painting onto the scan's {len(scan.vertices):,} vertices")
     labels = labels_from_paint(paint, painted, scan.vertices)
+    report(CORRECTION_STEPS["cut"], f"cutting the {old.type} along the painted labels, skin weights and rest pose")
     layer, seg = reextract(model, rigged, scan, labels, old.type, old.index, old.version + 1)
     before = np.load(layer_dir / "labels.npy").astype(bool)
     new_doc = dict(doc)
@@ -274,20 +289,35 @@ def apply_correction_files(body_dir: str | Path, layer_dir: str | Path, paint_pa
         "free_vertices": int(layer.free.sum()),
     }
     new_doc["files"] = dict(doc["files"]) | {"painted": "painted.npy"}
+    report(CORRECTION_STEPS["write"], f"writing version {layer.version} of layer {layer.index}")
     write_layer_dir(out_dir, layer, seg, scan, new_doc, extra={"painted": np.asarray(painted, dtype=np.int8)})
+    report(1.0, f"version {layer.version} written")
     return new_doc
 
 
-def dress_files(body_dir: str | Path, layer_dirs: list[str | Path], out_dir: str | Path) -> dict:
+DRESS_STACK_SHARE = (
+    0.4  # stacking's share of a dress job's time here (one t-shirt layer, 0.21 of 0.53 s; more layers, more of it)
+)
+
+
+def dress_files(
+    body_dir: str | Path, layer_dirs: list[str | Path], out_dir: str | Path, progress: Progress | None = None
+) -> dict:
     """Stack the layers on the rigged body (Eq. 7) into CHARACTER_DIR; returns character.json.
+
+    ``progress(fraction, message)``: stacking the layers (:func:`stack_layers`' units) takes
+    0..DRESS_STACK_SHARE, writing the meshes and the preview the rest.
 
     Raises:
         ValueError, FileNotFoundError: a folder that is not a body or layer, layers missing or repeated.
     """
     body_dir, out_dir = Path(body_dir), Path(out_dir)
+    say = progress or silent
+    say(0.0, f"reading the body and {len(layer_dirs)} layer(s)")
     rigged, _ = load_body_dir(body_dir)
     loaded = _under_layers([Path(d) for d in layer_dirs])
-    character, report = stack_layers(rigged, [t[0] for t in loaded])
+    character, report = stack_layers(rigged, [t[0] for t in loaded], progress=part(say, 0.0, DRESS_STACK_SHARE))
+    say(DRESS_STACK_SHARE, "writing the dressed character: meshes and preview")
     doc = {
         "kind": CHARACTER_KIND,
         "version": 1,
@@ -319,4 +349,5 @@ def dress_files(body_dir: str | Path, layer_dirs: list[str | Path], out_dir: str
         (tmp / "character.json").write_text(json.dumps(doc, indent=1) + "\n")
 
     write_dir_atomically(out_dir, "character.json", CHARACTER_KIND, write)
+    say(1.0, "dressed character written")
     return doc

@@ -60,6 +60,7 @@ def _fusion_process(K, width, height, T, settings: dict, inbox, outbox, preview_
     ("finish", final angles, scan path, extra metadata) or ("close",); answers go to ``outbox``
     (the write end of a pipe)."""
     from pipeline.fusion import Fusion, write_scan
+    from pipeline.progress import part
     from pipeline.rotation import Rotation
 
     threading.Thread(target=_orphan_watch, args=(parent,), name="orphan-watch", daemon=True).start()
@@ -103,10 +104,12 @@ def _fusion_process(K, width, height, T, settings: dict, inbox, outbox, preview_
                 _, angles, pending, scan_path, extra = msg
                 t0 = time.perf_counter()
                 n_live = fusion.frames_seen
-                moved = fusion.reangle(np.asarray(angles[:n_live])) if n_live else 0.0
-                for (depth_path, color_path), a in zip(pending, angles[n_live:]):
+                work = _FinishWork(lambda f, m: outbox.send(("progress", f, m)), n_live, len(pending))
+                moved = fusion.reangle(np.asarray(angles[:n_live]), progress=work.reintegrating) if n_live else 0.0
+                for i, ((depth_path, color_path), a) in enumerate(zip(pending, angles[n_live:])):
                     add(depth_path, color_path, float(a))
-                scan = fusion.finish()
+                    work.frame(f"fusing the frames that came after the turn: {i + 1} of {len(pending)}")
+                scan = fusion.finish(part(work.report, work.fraction, 1.0))
                 scan.meta["live"] = {"frames_fused_during_turn": n_live, "frames_fused_after": len(angles) - n_live,
                                      "provisional_angle_error_max_deg": round(moved, 5), "reintegrated_for_angles": bool(moved > 0.02),
                                      "finish_after_turn_seconds": round(time.perf_counter() - t0, 3), "frame_seconds": round(busy[0], 3), "frame_cpu_seconds": round(busy[1], 3)}  # fmt: skip
@@ -120,6 +123,37 @@ def _fusion_process(K, width, height, T, settings: dict, inbox, outbox, preview_
             outbox.send(("error", f"{type(e).__name__}: {e}"))
         except OSError:
             pass
+
+
+class _FinishWork:
+    """The progress of the live fusion's finish (pipeline.progress, in frame integrations): the
+    frames still waiting, the live ones again if their angles moved, then ``Fusion.finish``,
+    whose share of a whole fusion is ``1 - FRAMES_SHARE``."""
+
+    def __init__(self, report, n_live: int, n_pending: int):
+        from pipeline.fusion import FRAMES_SHARE
+        from pipeline.progress import Work
+
+        self.report = report
+        self._n_live = n_live
+        self._finish = (n_live + n_pending) * (1.0 - FRAMES_SHARE) / FRAMES_SHARE
+        self._work = Work(report, max(n_pending + self._finish, 1.0))
+        self._again = 0.0
+
+    @property
+    def fraction(self) -> float:
+        return self._work.fraction
+
+    def reintegrating(self, fraction: float, message: str) -> None:
+        """``Fusion.reangle``'s progress: the live frames integrated again (their units added once)."""
+        if self._again == 0.0:
+            self._work.revise(self._work.total + self._n_live)
+        units = fraction * self._n_live
+        self._work.advance(units - self._again, message)
+        self._again = units
+
+    def frame(self, message: str) -> None:
+        self._work.advance(1.0, message)
 
 
 class LiveFusion:
@@ -174,6 +208,7 @@ class LiveFusion:
         self._preview: tuple[int, np.ndarray, np.ndarray] | None = None
         self._error: str | None = None
         self._result: tuple[dict, int] | None = None
+        self._on_progress = None  # finish()'s progress callback, called by the reader thread
         self._ended = False  # the pipe reached end-of-file: the process is gone
         self._abandoned: str | None = None
         self._changed = threading.Condition()
@@ -225,7 +260,14 @@ class LiveFusion:
             while True:
                 msg = self._outbox.recv()
                 with self._changed:
-                    if msg[0] == "preview":
+                    if msg[0] == "progress":
+                        on_progress = self._on_progress
+                        if on_progress is not None:
+                            try:
+                                on_progress(float(msg[1]), str(msg[2]))
+                            except Exception:  # the caller's; the fusion goes on
+                                log.exception("live fusion progress callback")
+                    elif msg[0] == "preview":
                         self._preview = (msg[1], msg[2], msg[3])
                     elif msg[0] == "error":
                         self._error = msg[1]
@@ -279,18 +321,21 @@ class LiveFusion:
     # --- the end ----------------------------------------------------------------------------
 
     def finish(
-        self, manifest: dict, scan_path: Path, extra: dict | None = None, timeout: float = 300.0
+        self, manifest: dict, scan_path: Path, extra: dict | None = None, timeout: float = 300.0, progress=None
     ) -> tuple[dict, int]:
         """Write the Scan of the written rotation from the frames fused live and the manifest's
         final angles; returns (the Scan's metadata as :func:`pipeline.fusion.write_scan` wrote
         it, faces).  ``timeout``: host seconds from now; the deadline holds whatever the fusion
-        process does (it is killed when it passes).
+        process does (it is killed when it passes).  ``progress(fraction, message)``
+        (pipeline.progress) is called from the reader thread as the process works off the frames
+        still waiting and finishes the mesh; it must not raise and must return quickly.
 
         Raises:
             LiveFusionError: the live fusion failed, died, missed the deadline, was abandoned
                 (:meth:`abandon`), or its frames are not the manifest's.
         """
         deadline = time.monotonic() + timeout
+        self._on_progress = progress
         self._stop.set()
         self._feeder.join(timeout=5)
         try:

@@ -298,6 +298,79 @@ def test_a_job_is_claimed_once_and_its_lease_can_be_lost(db, job):
         assert not renew(s, jid, "w1", 30.0)  # w1 woke up: the job is not its any more
 
 
+def test_progress_only_grows_when_the_work_is_revised():
+    """pipeline.progress.Work: a total revised up or down mid-way never moves the fraction back,
+    the units left share what is left of 0..1, and the last unit reaches 1."""
+    from pipeline.progress import Work, part
+
+    seen: list[float] = []
+    w = Work(lambda f, m: seen.append(f), 10)
+    for _ in range(4):
+        w.advance(1, "a")
+    assert seen[-1] == pytest.approx(0.4)
+    w.revise(24)  # more to do than planned: 20 units left share the remaining 0.6
+    w.advance(10, "b")
+    assert seen[-1] == pytest.approx(0.4 + 0.6 * 10 / 20)
+    w.revise(15)  # less: 1 unit left
+    w.advance(1, "c")
+    assert seen == sorted(seen) and seen[-1] == pytest.approx(1.0)
+    sub: list[float] = []
+    half = part(lambda f, m: sub.append(f), 0.5, 0.9)
+    half(0.5, "x")
+    half(2.0, "beyond")  # clamped to the part's end
+    assert sub == pytest.approx([0.7, 0.9])
+    with pytest.raises(ValueError):
+        part(print, 0.6, 0.5)
+
+
+def test_the_estimate_comes_from_the_jobs_own_pace():
+    """station.service.estimate.Pace: nothing until the fraction moved 2 % over a second past the
+    first report that moved it (what came before, a start-up, is not counted); then the time left
+    at that pace: exact for an even job."""
+    from station.service.estimate import Pace, seconds_until
+
+    t = [0.0]
+    pace = Pace(clock=lambda: t[0])
+    assert pace.update(0.0) is None  # the start
+    t[0] = 30.0  # a 30 s start-up before the first step: spent, not a pace
+    assert pace.update(0.1) is None
+    t[0] = 30.5
+    assert pace.update(0.15) is None  # half a second: too soon
+    t[0] = 32.0
+    assert pace.update(0.3) == pytest.approx(2.0 * 0.7 / 0.2)  # 0.1 per second since 0.1
+    t[0] = 38.0
+    assert pace.update(0.9) == pytest.approx(1.0)
+    assert pace.update(1.0) is None
+    now = utcnow()
+    assert seconds_until(now + dt.timedelta(seconds=5), now) == pytest.approx(5.0)
+    assert seconds_until(now - dt.timedelta(seconds=5), now) == 0.0 and seconds_until(None, now) is None
+
+
+def test_a_running_jobs_estimate_is_in_its_row_and_counts_down(db, job):
+    """renew() records the estimate with the progress; the job's API form says the seconds left at
+    the moment it is read, and nothing once the job is no longer running."""
+    from station.service.jobs import job_dict, succeed
+
+    jid, _, _ = job
+    with db.write() as s:
+        claim(s, jid, "w1", 30.0)
+        assert renew(s, jid, "w1", 30.0, 0.4, "working", utcnow() + dt.timedelta(seconds=20))
+    with db.read() as s:
+        d = job_dict(s.get(Job, jid))
+        assert d["progress"] == 0.4 and 19.0 < d["seconds_left"] <= 20.0 and d["expected_end_at"], d
+    with db.write() as s:
+        assert renew(s, jid, "w1", 30.0, 0.5, "working", None)  # a report without an estimate clears it
+        assert job_dict(s.get(Job, jid))["seconds_left"] is None
+        renew(s, jid, "w1", 30.0, 0.6, "working", utcnow() + dt.timedelta(seconds=5))
+        art = Artifact(session_id=s.get(Job, jid).session_id, layer=0, kind="scan", version=1, content_hash="h" * 64, inputs_key="k" * 64,
+                       path="scan/x", size_bytes=1, file_count=1, meta={})  # fmt: skip
+        s.add(art)
+        s.flush()
+        succeed(s, s.get(Job, jid), art, reused=False)
+        d = job_dict(s.get(Job, jid))
+        assert d["state"] == "succeeded" and d["progress"] == 1.0 and d["seconds_left"] is None
+
+
 def test_failures_retry_with_backoff_then_fail_the_scan(db, job):
     jid, scan_id, _ = job
     settings = load_settings(data_dir="/tmp", job_retry_delay=30.0)

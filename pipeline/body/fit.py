@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable
 
 import numpy as np
 import scipy.sparse
@@ -54,6 +53,7 @@ from threadpoolctl import threadpool_limits
 
 from pipeline.body.model import BodyModel
 from pipeline.geometry import rodrigues
+from pipeline.progress import Progress, Work
 
 
 class FitError(ValueError):
@@ -594,7 +594,7 @@ def fit_body(
     normals: np.ndarray | None = None,
     model: BodyModel | None = None,
     settings: FitSettings = FitSettings(),
-    progress: Callable[[dict], None] | None = None,
+    progress: Progress | None = None,
     init: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> FitResult:
     """Fit M(beta, theta) to a scan (Eq. 4).
@@ -605,7 +605,8 @@ def fit_body(
         normals: (N, 3) outward unit normals (estimated from the points when None).
         model: the body model (the committed one when None).
         settings: see :class:`FitSettings`.
-        progress: called with {"stage", "iteration", "of", "cost"} as the fit runs.
+        progress: ``progress(fraction, message)`` after each iteration (pipeline.progress; the
+            fraction counts iterations, see :data:`ITERATION_COST`), messages "stage 1a (...): ...".
         init: (betas (K,), pose (J, 3), global_transform (4, 4)) to start from instead of the
             coarse stages (a fit of the same person moments ago).
     Returns:
@@ -618,6 +619,23 @@ def fit_body(
     # take a core from the rest of the station.
     with threadpool_limits(limits=1, user_api="blas"):
         return _fit_body(points, normals, model, settings, progress, init)
+
+
+# The time of one Levenberg-Marquardt iteration per stage, in units of a stage-1a iteration
+# (1,500 points), as measured here (0.055-0.1 s each, the machine idle to busy): stage 1 (3,000
+# points) 1.05-1.4 times that, stage 2 (5,000 / 6,000 points) 1.45-2.1 times; scoring the starts
+# (stage 0) and the residuals at the end ("end") about ten iterations' worth each.  The fit's
+# progress counts these units, so that its fraction grows evenly with time.
+ITERATION_COST = {"0": 10.0, "1a": 1.0, "1": 1.2, "2": 1.7, "end": 10.0}
+STAGE_NAMES = {"1a": "choosing the start", "1": "shape and major joints", "2": "all joints"}
+
+
+def _planned_units(s: FitSettings, starts: int, stage1_runs: int) -> float:
+    """The fit's work in iteration units (:data:`ITERATION_COST`): scoring the starts, 3
+    iterations of stage 1a per start, ``stage1_runs`` runs of stage 1, stage 2 and the hands."""
+    c = ITERATION_COST
+    return (c["0"] + starts * 3 * c["1a"] + stage1_runs * s.stage1_iterations * c["1"]
+            + (s.stage2_iterations + s.hand_iterations) * c["2"] + c["end"])  # fmt: skip
 
 
 def _fit_body(points, normals, model, settings, progress, init) -> FitResult:
@@ -654,8 +672,10 @@ def _fit_body(points, normals, model, settings, progress, init) -> FitResult:
     major = [model.joint_index(n) for n in MAJOR_JOINTS]
     every = [model.joint_index(n) for n in ALL_JOINTS]
     no_hands = [j for j in every if model.joint_names[j] not in ("hand_l", "hand_r")]
+    # At most 2 x starts // 2 starts, and stage 1 run from up to 3 of them: revised once known.
+    work = Work(progress, _planned_units(s, 2 * max(1, s.starts // 2), 3))
 
-    def run(state, joints, iterations, sigmas, stage, points):
+    def run(state, joints, iterations, sigmas, stage, points, what=""):
         lam = 1e-3
         cost = np.inf
         for it in range(iterations):
@@ -707,13 +727,15 @@ def _fit_body(points, normals, model, settings, progress, init) -> FitResult:
                     lam = max(lam / 3, 1e-6)
                     break
                 lam *= 5
-            if progress is not None:
-                progress({"stage": stage, "iteration": it + 1, "of": iterations, "cost": cost})
+            work.advance(
+                ITERATION_COST[stage], f"stage {stage} ({STAGE_NAMES[stage]}): {what}iteration {it + 1} of {iterations}"
+            )
         return state, cost
 
     if init is not None:
         # A known starting point (the previous scan's fit): straight to the fine stage.
         betas_i, pose_i, T_i = init
+        work.revise(work.done + s.stage2_iterations * ITERATION_COST["2"] + ITERATION_COST["end"])
         state = (
             np.asarray(betas_i, float).copy(),
             np.asarray(pose_i, float).copy(),
@@ -729,17 +751,20 @@ def _fit_body(points, normals, model, settings, progress, init) -> FitResult:
             stages,
             warnings,
             t0,
+            work,
         )
     # Stage 0: starts from the scan itself: the floor (lowest points), the centre, the stature;
     # every heading of a compass rose and the two of the principal axes, every arm elevation,
     # scored by how much of the scan each explains, and a few kept that differ.
     t1 = time.perf_counter()
     starts = _scored_starts(prob, model, pts, betas0, floor, s)
+    work.revise(_planned_units(s, len(starts), 3))
+    work.advance(ITERATION_COST["0"], f"stage 1a ({STAGE_NAMES['1a']}): {len(starts)} starts scored")
     # Stage 1a: from each kept start, a short placement + shape fit (the arms stay as started: freed
     # here, a T-pose-ish arm of a leaning body folded its forearm, 0.81 -> 13.8 mm).
     trials = []
-    for explained, yaw, elev, st in starts:
-        st1, _ = run(st, [], 3, [s.sigma_coarse], "1a", s.points_start)
+    for k, (explained, yaw, elev, st) in enumerate(starts):
+        st1, _ = run(st, [], 3, [s.sigma_coarse], "1a", s.points_start, f"start {k + 1} of {len(starts)}, ")
         # Judge the starts by truncated point-to-point distances: point-to-plane pairs are blind to
         # an arm lying along the torso's side, which is exactly what a wrong start does.
         trials.append((prob.chamfer(prob.evaluate(*st1)["vw"], s.points_start), yaw, elev, explained, st1))
@@ -756,10 +781,12 @@ def _fit_body(points, normals, model, settings, progress, init) -> FitResult:
         next((t for t in trials[1:] if not turned(t) and abs(t[2] - trials[0][2]) >= 30), None),
     ]
     other = [t for t in other if t is not None]
+    work.revise(_planned_units(s, len(starts), 1 + len(other)))
     if other:
         finals = []
-        for t in [trials[0], *other]:
-            st2, c2 = run(t[4], major, s.stage1_iterations, [s.sigma_coarse, 0.02, 0.015], "1", s.points_coarse)
+        for k, t in enumerate([trials[0], *other]):
+            st2, c2 = run(t[4], major, s.stage1_iterations, [s.sigma_coarse, 0.02, 0.015], "1", s.points_coarse,
+                          f"start {k + 1} of {1 + len(other)}, ")  # fmt: skip
             vw = prob.evaluate(*st2)["vw"]
             d, _ = scipy.spatial.cKDTree(vw).query(prob.points[prob.scan_order[: s.points_coarse[0]]], workers=2)
             # Kept by the share of the scan explained within 2 cm (what refuses a fit), then the distance.
@@ -790,7 +817,7 @@ def _fit_body(points, normals, model, settings, progress, init) -> FitResult:
     n2 = s.stage2_iterations
     sig = list(np.geomspace(0.012, s.sigma_fine, max(2, n2 // 2)))
     state, c = run(state, no_hands, n2, sig, "2", s.points_fine)
-    state, c = run(state, every, s.hand_iterations, [s.sigma_fine], "2", s.points_fine)
+    state, c = run(state, every, s.hand_iterations, [s.sigma_fine], "2", s.points_fine, "the hands, ")
     stages.append(
         {
             "stage": "2 all joints",
@@ -799,16 +826,17 @@ def _fit_body(points, normals, model, settings, progress, init) -> FitResult:
             "seconds": round(time.perf_counter() - t1, 2),
         }
     )
-    return _finish(state, model, pts, nrm, s, stages, warnings, t0)
+    return _finish(state, model, pts, nrm, s, stages, warnings, t0, work)
 
 
-def _finish(state, model, pts, nrm, s, stages, warnings, t0) -> FitResult:
+def _finish(state, model, pts, nrm, s, stages, warnings, t0, work: Work) -> FitResult:
     betas, pose, Rg, t = state
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = Rg, t
     verts, joints = model.posed(betas, pose, T)
     residuals = fit_residuals(verts, model.faces, pts, nrm, s)
     per_vertex, _ = scipy.spatial.cKDTree(pts).query(verts, workers=2)
+    work.advance(ITERATION_COST["end"], "the fit's residuals")
     if np.any(np.abs(betas) > 3.5):
         warnings.append(
             f"shape coefficients up to {np.abs(betas).max():.1f} sigma: an unusual body, or a scan that is not a naked person"

@@ -55,6 +55,7 @@ from pipeline.geometry import rodrigues, vertex_normals
 from pipeline.body.model import BodyModel, skin_vertices
 from pipeline.garments.character import SkinnedSurface, joint_world_transforms, relative_skinning
 from pipeline.layering import Surface
+from pipeline.progress import Progress, silent
 
 _MAX_JOINT_STEP = 0.15  # radians per LM step and joint
 
@@ -224,6 +225,11 @@ def _gm(r, sigma):
     return r**2 * sigma**2 / (r**2 + sigma**2)
 
 
+# An iteration with every joint free takes about 3 times one with the placement only (0.7
+# against 0.23 s on a FAST scan here): the progress counts them so.
+JOINT_ITERATION_COST = 3.0
+
+
 def align_to_scan(
     model: BodyModel,
     betas: np.ndarray,
@@ -234,6 +240,7 @@ def align_to_scan(
     settings: AlignSettings = AlignSettings(),
     init: tuple[np.ndarray, np.ndarray] | None = None,
     check_mask: np.ndarray | None = None,
+    progress: Progress | None = None,
 ) -> Alignment:
     """Pose the character dressed up to layer k-1 inside scan k (Eq. 5-6).
 
@@ -247,6 +254,8 @@ def align_to_scan(
         check_mask: (N_prev,) bool, the vertices the same-person check looks at: parts no garment
             covers (head, hands, feet), so that a wrong garment type does not look like a
             different person; default ``data_mask``.
+        progress: ``progress(fraction, message)`` after each iteration (pipeline.progress;
+            :data:`JOINT_ITERATION_COST`); the figures and the projection after them are 2 %.
     Returns:
         :class:`Alignment`.
     Raises:
@@ -302,7 +311,9 @@ def align_to_scan(
         return float(_gm(rd[gate], sigma).sum()) / max(gate.sum(), 1) + lam_in * float(ri @ ri)
 
     history = []
+    report = progress or silent
     n_it = s.rigid_iterations + s.iterations
+    units, done = s.rigid_iterations + JOINT_ITERATION_COST * s.iterations, 0.0
     lam = 1e-3
     for it in range(n_it):
         rigid = it < s.rigid_iterations
@@ -357,6 +368,11 @@ def align_to_scan(
                 break
             lam *= 5
         history.append({"iteration": it + 1, "rigid": rigid, "cost": current, "accepted": accepted})
+        done += 1.0 if rigid else JOINT_ITERATION_COST
+        report(
+            0.98 * done / units,
+            f"aligning the body inside the scan: {'placement' if rigid else 'every joint'}, iteration {it + 1} of {n_it}",
+        )
 
     # Figures, and the projection that enforces Eq. 6 exactly.
     surface = previous.posed(model, betas, pose, T)

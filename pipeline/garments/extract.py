@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Callable
 
 import numpy as np
 import scipy.spatial
@@ -32,6 +31,7 @@ from pipeline.garments.layer import split_free
 from pipeline.garments.segment import GarmentCut, Segmentation, SegmentSettings, cut_garment, segment_garment
 from pipeline.garments.templates import GARMENT_TYPES, OUT, spec, template
 from pipeline.layering import Surface
+from pipeline.progress import Progress, part, silent
 
 # Body parts no garment type covers: where the same-person check compares the scans.
 UNCOVERED_PARTS = ("head", "hand_l", "hand_r", "foot_l", "foot_r")
@@ -127,6 +127,12 @@ def body_surface(body: RiggedBody) -> SkinnedSurface:
     )
 
 
+# Where each step of an extraction starts in its 0..1: the steps' shares of the time here (a
+# FAST t-shirt scan: alignment 9.1 s on a busy machine, 3.5 s idle; the cut 0.43 s; skinning
+# and rest pose 0.21 s).
+STEP_SHARES = {"cut": 0.93, "rest": 0.97}
+
+
 def extract_garment(
     model: BodyModel,
     body: RiggedBody,
@@ -135,7 +141,7 @@ def extract_garment(
     garment: str,
     index: int,
     settings: ExtractSettings = ExtractSettings(),
-    progress: Callable[[float, str], None] | None = None,
+    progress: Progress | None = None,
 ) -> Extraction:
     """Extract garment layer ``index`` from scan k (see the module docstring).
 
@@ -144,7 +150,8 @@ def extract_garment(
         previous: the surface dressed up to layer k-1 (``body_surface(body)`` for the first garment,
             else the previous layer's ``scan_surface``).
         scan: scan k.  garment: its type (``templates.GARMENT_TYPES``).  index: k.
-        progress: ``progress(fraction 0..1, message)`` as each step starts.
+        progress: ``progress(fraction 0..1, message)`` through the alignment's iterations and as
+            each later step starts (:data:`STEP_SHARES`).
     Returns:
         :class:`Extraction`.
     Raises:
@@ -172,7 +179,7 @@ def extract_garment(
             f"platter (scans of one person differ by less than {100 * s.max_stature_change:.0f} cm). Scan the same person, "
             "or fit a new body for this one"
         )
-    report = progress or (lambda fraction, message: None)
+    report = progress or silent
     # 1. Align (Eq. 5-6), the data term on what the new garment does not cover.
     report(0.0, f"aligning the body inside scan {index} (articulated ICP, the body kept inside)")
     t = time.perf_counter()
@@ -182,12 +189,13 @@ def extract_garment(
     data_mask = tpl[near_prev] == OUT
     check_mask = np.isin(np.asarray(model.part_names)[model.part_labels[near_prev]], UNCOVERED_PARTS)
     scan_surface = Surface(V, F)
-    alignment = align_to_scan(
-        model, betas, previous, body_surface(body), scan_surface, data_mask, s.align, check_mask=check_mask
-    )
+    alignment = align_to_scan(model, betas, previous, body_surface(body), scan_surface, data_mask, s.align, check_mask=check_mask,
+                              progress=part(report, 0.0, STEP_SHARES["cut"]))  # fmt: skip
     t_align = time.perf_counter() - t
     # 2-3. Template transfer and the automatic refinement.
-    report(0.5, f"cutting the {gs.name} out: template, offset from the layer below, colour edges, graph cut")
+    report(
+        STEP_SHARES["cut"], f"cutting the {gs.name} out: template, offset from the layer below, colour edges, graph cut"
+    )
     t = time.perf_counter()
     _, nearest = scipy.spatial.cKDTree(alignment.body_vertices).query(V, workers=2)
     templates = {name: template(model, name)[nearest] for name in GARMENT_TYPES}
@@ -198,7 +206,7 @@ def extract_garment(
     )
     t_segment = time.perf_counter() - t
     # 4. Skin weights for scan k, the garment at rest, its free part.
-    report(0.8, f"skin weights and the {gs.name} at rest")
+    report(STEP_SHARES["rest"], f"skin weights and the {gs.name} at rest")
     t = time.perf_counter()
     W, _ = transfer_weights(V, F, alignment.body_vertices, model.faces, _dense_weights(model))
     sidx, sw = sparse_influences(W)

@@ -32,6 +32,7 @@ from pipeline.body.model import BodyModel
 from pipeline.body.rig import RiggedBody
 from pipeline.garments.character import DressedCharacter, GarmentLayer
 from pipeline.layering import Surface, push_out
+from pipeline.progress import Progress, Work
 
 _GAP_CLEARANCE = 0.0003  # metres: what a vertex caught in a gap narrower than its thickness keeps from each side
 FREE_PARTS = ("pelvis", "thigh_l", "thigh_r", "shin_l", "shin_r", "foot_l", "foot_r", "torso_lower")
@@ -299,13 +300,16 @@ def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.asarray(trimesh.Trimesh(vertices, faces, process=False).vertex_normals, dtype=np.float64)
 
 
-def stack_layers(body: RiggedBody, layers: list[GarmentLayer], k: float = 1.2) -> tuple[DressedCharacter, list[dict]]:
+def stack_layers(body: RiggedBody, layers: list[GarmentLayer], k: float = 1.2,
+                 progress: Progress | None = None) -> tuple[DressedCharacter, list[dict]]:  # fmt: skip
     """Stack garment layers on the rigged body with Eq. 7, innermost first.
 
     Args:
         body: the rigged naked scan (the rest placement).
         layers: garment layers in the rest placement, innermost first (``index`` 1, 2, ...).
         k: Eq. 7's safety factor.
+        progress: ``progress(fraction, message)`` after each layer (pipeline.progress); layer i
+            is checked against i inner surfaces, and counts i units of the n (n + 1) / 2 in all.
     Returns:
         The :class:`DressedCharacter` and per layer: vertices moved, and the penetration figures
         before and after (against the body and every lower layer).
@@ -317,6 +321,7 @@ def stack_layers(body: RiggedBody, layers: list[GarmentLayer], k: float = 1.2) -
         raise ValueError(f"layers must be given innermost first with distinct indices, got {idx}")
     inner: list[GuardedSurface] = [GuardedSurface(body.vertices, body.faces, rays=True)]
     layered, report = [], []
+    work = Work(progress, max(len(layers) * (len(layers) + 1) / 2, 1))
     for g in layers:
         # One closest-point query per inner surface for all the layer's vertices: the figures
         # before, and which vertices are near enough to be short.  Only those can move (Eq. 7, the
@@ -352,6 +357,10 @@ def stack_layers(body: RiggedBody, layers: list[GarmentLayer], k: float = 1.2) -
         report.append({"index": g.index, "type": g.type, "moved": int(moved), "before": before, "after": after, **stages, "left_inside": left,
                        "max_push_mm": round(float(np.linalg.norm(v - g.vertices, axis=1).max() * 1000), 2)})  # fmt: skip
         layered.append(v)
+        work.advance(
+            len(inner),
+            f"layer {g.index} ({g.type}) stacked over {len(inner)} surface(s): {int(moved):,} vertices pushed out",
+        )
         inner.append(GuardedSurface(v, g.faces))
     character = DressedCharacter(
         body_vertices=body.vertices, body_faces=body.faces, body_colors=body.colors, body_skin_indices=body.skin_indices,

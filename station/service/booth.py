@@ -358,14 +358,19 @@ class Booth:
     def _progress_writer(self, job_id: int, session_id: int | None, scan_id: int | None, event_type: str):
         """The capture's progress callback: one record (:func:`capture_progress`) goes to the
         booth's status (``current``), the job row (progress, message) and the event, so the
-        console's dial, bar, busy line and job row all show the same figures."""
+        console's dial, bar, busy line and job row all show the same figures; the job row also
+        gets the estimate of the time left from the pace of that fraction (station.service.estimate)."""
+        from station.service.estimate import Pace, end_at
+
         last = {"t": 0.0}
+        pace = Pace()
 
         def write(p: dict) -> None:
             rec = capture_progress(p)
             cur = self._current
             if cur is not None:
                 cur.update(rec)
+            end = end_at(pace.update(rec["fraction"]), utcnow())
             now = time.monotonic()
             if now - last["t"] < 0.5 and p.get("phase") != "written":
                 return
@@ -373,7 +378,9 @@ class Booth:
             try:
                 with self.db.write() as db:
                     db.execute(
-                        sa.update(Job).where(Job.id == job_id).values(progress=rec["fraction"], message=rec["message"])
+                        sa.update(Job)
+                        .where(Job.id == job_id)
+                        .values(progress=rec["fraction"], message=rec["message"], expected_end_at=end)
                     )
                     events.publish(db, event_type, {"job_id": job_id, "scan_id": scan_id, **rec}, session_id)
             except Exception:
@@ -432,6 +439,7 @@ class Booth:
                     art.id,
                     None,
                 )
+                j.expected_end_at = None
                 kept, read = manifest["stats"]["frames"], int((self._current or {}).get("frames", 0))
                 # The console counted every frame received; say which of them the rotation keeps.
                 outside = f" (of {read} received: the rest fell outside the turn)" if read > kept else ""
@@ -538,9 +546,10 @@ class Booth:
     ) -> None:
         """Write the Scan from the live fusion and record it as the fuse job's artifact; on any
         failure hand the job to a worker instead (it fuses the stored Rotation from disk)."""
+        from pipeline.progress import part
         from station.live_fusion import LiveFusionError
-        from station.service.jobs import Lease, discard_stored, renew, succeed
-        from station.service.stages import FUSE, fuse_summary
+        from station.service.jobs import JobProgress, Lease, discard_stored, renew, succeed
+        from station.service.stages import FUSE, StageAborted, fuse_summary
 
         t0 = time.monotonic()
         msg = f"fused {live.frames_sent} frames during the turn; finishing the mesh"
@@ -556,11 +565,19 @@ class Booth:
                     session_id,
                 )
             lease.start()
+            # The turn fused 90 % of the job: the frames still waiting and the mesh are the rest.
+            report = part(JobProgress(self.db, lease, "fuse", scan_id, session_id), 0.9, 1.0)
+
+            def on_progress(fraction: float, message: str) -> None:
+                try:
+                    report(fraction, message)
+                except StageAborted:  # cancelled meanwhile: the Scan is not kept (checked below)
+                    pass
+
             out = staging / "scan"
             try:
-                meta, faces = live.finish(
-                    manifest, out / "scan.ply", {"rotation": rotation}, timeout=self.s.fusion_live_deadline
-                )
+                meta, faces = live.finish(manifest, out / "scan.ply", {"rotation": rotation},
+                                          timeout=self.s.fusion_live_deadline, progress=on_progress)  # fmt: skip
             finally:
                 lease.stop()
             stored = self.store.ingest(out, FUSE.produces)
@@ -603,6 +620,7 @@ class Booth:
             with self.db.write() as db:
                 j = db.get(Job, job_id)
                 j.state, j.error, j.finished_at, j.lease_owner, j.message = "failed", reason, utcnow(), None, "failed"
+                j.expected_end_at = None
                 events.publish(db, "job.failed", job_dict(j), session_id)
                 fail_scan(db, scan_id, reason)
                 events.publish(db, "device.error", {"device": "booth", "message": reason}, session_id)
@@ -750,19 +768,24 @@ class Booth:
         from station.calibrate import CalibrationError, calibrate_axis
         from station.rig import open_camera
 
-        steps = {"n": 0}
+        from station.service.estimate import Pace, end_at
+
+        pace = Pace()
         try:
             tt, sim = self._turntable()
             spec = self.s.calibration_camera or ("virtual:board" if self.virtual else self.s.camera)
             with open_camera(spec, tt, sim, time_scale=self.s.time_scale, fps=self.s.fps) as cam:
 
-                def say(line: str) -> None:
-                    steps["n"] += 1
+                def say(fraction: float, line: str) -> None:
+                    end = end_at(pace.update(fraction), utcnow())
+                    cur = self._current
+                    if cur is not None:
+                        cur["fraction"] = fraction
                     with self.db.write() as db:
                         db.execute(
                             sa.update(Job)
                             .where(Job.id == job_id)
-                            .values(progress=min(steps["n"] / 13.0, 0.99), message=line)
+                            .values(progress=fraction, message=line, expected_end_at=end)
                         )
 
                 cal = calibrate_axis(cam, tt, progress=say)
@@ -773,6 +796,7 @@ class Booth:
                 row = activate_calibration(db, doc, "run", actor)
                 j = db.get(Job, job_id)
                 j.state, j.progress, j.finished_at, j.lease_owner = "succeeded", 1.0, utcnow(), None
+                j.expected_end_at = None
                 j.message = f"calibration {row.id}: {cal.views} views, residual {cal.residual_mm:.2f} mm"
                 j.params = {"calibration_id": row.id}
                 events.publish(db, "job.succeeded", job_dict(j), None)

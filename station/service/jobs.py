@@ -46,6 +46,7 @@ from sqlalchemy.orm import Session
 
 from station.service import events
 from station.service.db import Database, utcnow
+from station.service.estimate import Pace, end_at, seconds_until
 from station.service.models import JOB_FINAL, SCAN_LIVE, SCAN_STEPS, Artifact, Job, Scan, SubjectSession
 from station.service.settings import ServiceSettings
 from station.service.stages import (
@@ -68,9 +69,14 @@ ACTIVE = ("queued", "running")
 
 
 def job_dict(j: Job) -> dict[str, Any]:
+    """A job as the API and the events give it; ``seconds_left`` (while it runs, once its pace is
+    known: :mod:`station.service.estimate`) counts from the moment it is read."""
+    end = j.expected_end_at if j.state == "running" else None
+    left = seconds_until(end, utcnow())
     return {
         "id": j.id, "kind": j.kind, "session_id": j.session_id, "scan_id": j.scan_id, "layer": j.layer, "state": j.state,
-        "progress": round(j.progress, 4), "message": j.message, "error": j.error, "attempts": j.attempts,
+        "progress": round(j.progress, 4), "seconds_left": None if left is None else round(left, 1), "expected_end_at": _iso(end),
+        "message": j.message, "error": j.error, "attempts": j.attempts,
         "max_attempts": j.max_attempts, "inputs": j.inputs, "inputs_key": j.inputs_key, "params": j.params,
         "artifact_id": j.artifact_id, "reused": j.reused, "worker": j.lease_owner,
         "created_at": _iso(j.created_at), "started_at": _iso(j.started_at), "finished_at": _iso(j.finished_at),
@@ -409,7 +415,7 @@ def claim(db: Session, job_id: int, owner: str, lease_seconds: float) -> Job | N
                sa.or_(sa.and_(Job.state == "queued", sa.or_(Job.run_after.is_(None), Job.run_after <= now)),
                       sa.and_(Job.state == "running", Job.lease_expires_at < now)))
         .values(state="running", attempts=Job.attempts + 1, lease_owner=owner, lease_expires_at=now + dt.timedelta(seconds=lease_seconds),
-                started_at=sa.func.coalesce(Job.started_at, now), message="running", error=None)
+                started_at=sa.func.coalesce(Job.started_at, now), message="running", error=None, progress=0.0, expected_end_at=None)
         .execution_options(synchronize_session=False)
     )  # fmt: skip
     if res.rowcount != 1:
@@ -426,11 +432,14 @@ def renew(
     lease_seconds: float,
     progress: float | None = None,
     message: str | None = None,
+    expected_end_at: dt.datetime | None = None,
 ) -> bool:
-    """Extend the lease (and record progress); False if the job is no longer ours (cancelled, taken over)."""
+    """Extend the lease (and record progress with its estimate, ``expected_end_at`` None when not
+    known yet); False if the job is no longer ours (cancelled, taken over)."""
     values: dict[str, Any] = {"lease_expires_at": utcnow() + dt.timedelta(seconds=lease_seconds)}
     if progress is not None:
         values["progress"] = progress
+        values["expected_end_at"] = expected_end_at
     if message is not None:
         values["message"] = message
     res = db.execute(
@@ -443,7 +452,7 @@ def renew(
 
 
 def succeed(db: Session, job: Job, artifact: Artifact, reused: bool) -> None:
-    job.state, job.progress, job.finished_at = "succeeded", 1.0, utcnow()
+    job.state, job.progress, job.finished_at, job.expected_end_at = "succeeded", 1.0, utcnow(), None
     job.artifact_id, job.reused, job.lease_owner, job.lease_expires_at = artifact.id, reused, None, None
     job.message = f"{'reused' if reused else 'made'} {artifact.kind} v{artifact.version}"
     events.publish(db, "job.succeeded", job_dict(job), job.session_id)
@@ -469,7 +478,7 @@ def fail_scan(db: Session, scan_id: int | None, reason: str) -> None:
 
 def fail_or_retry(db: Session, job: Job, error: str, permanent: bool, settings: ServiceSettings) -> float | None:
     """Record a failed attempt; returns the delay before the retry, or None if the job failed for good."""
-    job.lease_owner, job.lease_expires_at = None, None
+    job.lease_owner, job.lease_expires_at, job.expected_end_at = None, None, None
     if permanent or job.attempts >= job.max_attempts:
         job.state, job.error, job.finished_at = "failed", error, utcnow()
         why = "cannot work on these inputs" if permanent else f"gave up after {job.attempts} attempts"
@@ -492,6 +501,7 @@ def cancel(db: Session, job: Job, who: str) -> None:
     if job.kind == "capture":
         raise ValueError("a capture is stopped with POST /api/v1/devices/abort")
     job.state, job.finished_at, job.lease_owner, job.lease_expires_at = "cancelled", utcnow(), None, None
+    job.expected_end_at = None
     job.message = f"cancelled by {who}"
     events.publish(db, "job.cancelled", job_dict(job), job.session_id)
     _fail_scan_of(db, job, f"{job.kind} cancelled by {who}; reprocess the scan to run it again")
@@ -516,7 +526,7 @@ def reap(db: Session, stale_enqueue_seconds: float, heartbeat_lost: float = HEAR
                           .with_for_update(skip_locked=True)):  # fmt: skip
         previous = job.lease_owner
         expired = job.lease_expires_at is not None and job.lease_expires_at < now
-        job.lease_owner, job.lease_expires_at = None, None
+        job.lease_owner, job.lease_expires_at, job.expected_end_at = None, None, None
         reason = (f"worker {previous} stopped renewing its lease while running attempt {job.attempts}" if expired
                   else f"worker {previous} is gone (no heartbeat) while running attempt {job.attempts}")  # fmt: skip
         if job.attempts >= job.max_attempts:
@@ -552,12 +562,14 @@ class Lease:
         self._halt = threading.Event()
         self._lock = threading.Lock()
         self._progress, self._message = progress, message
+        self._end: dt.datetime | None = None
         self._thread = threading.Thread(target=self._beat, name=f"lease-{job_id}", daemon=True)
 
-    def update(self, progress: float, message: str) -> float:
-        """Record the progress (clamped to [0, 1], returned) and message the next renewal writes."""
+    def update(self, progress: float, message: str, expected_end_at: dt.datetime | None = None) -> float:
+        """Record the progress (clamped to [0, 1], returned), message and estimate the next renewal writes."""
         with self._lock:
             self._progress, self._message = float(min(max(progress, 0.0), 1.0)), message
+            self._end = expected_end_at
             return self._progress
 
     def start(self) -> "Lease":
@@ -574,12 +586,47 @@ class Lease:
             try:
                 with self.db.write() as db:
                     with self._lock:
-                        p, m = self._progress, self._message
-                    if not renew(db, self.job_id, self.owner, self.seconds, p, m):
+                        p, m, end = self._progress, self._message, self._end
+                    if not renew(db, self.job_id, self.owner, self.seconds, p, m, end):
                         self.lost.set()
                         return
             except Exception:  # the database is briefly away: try again next beat
                 log.exception("lease renewal of job %s failed", self.job_id)
+
+
+class JobProgress:
+    """A running job's ``progress(fraction, message)`` callback (what a stage's ``run`` gets):
+    each report goes to the job's :class:`Lease` with the estimate of the time left
+    (:class:`station.service.estimate.Pace`), and at most every ``every`` seconds to the job row
+    and a ``job.progress`` event ({job_id, kind, scan_id, progress, seconds_left, message}).
+    Raises :class:`StageAborted` once the job is no longer the lease's owner's."""
+
+    def __init__(
+        self, db: Database, lease: Lease, kind: str, scan_id: int | None, session_id: int | None, every: float = 0.5
+    ):
+        self.db, self.lease, self.every = db, lease, every
+        self.kind, self.scan_id, self.session_id = kind, scan_id, session_id
+        self.pace = Pace()
+        self._last = 0.0
+
+    def __call__(self, fraction: float, message: str) -> None:
+        lease = self.lease
+        if lease.lost.is_set():
+            raise StageAborted("the job was cancelled or taken over by another worker")
+        left = self.pace.update(fraction)
+        end = end_at(left, utcnow())
+        fraction = lease.update(fraction, message, end)
+        now = time.monotonic()
+        if now - self._last < self.every and fraction < 1.0:
+            return
+        self._last = now
+        with self.db.write() as db:
+            if not renew(db, lease.job_id, lease.owner, lease.seconds, fraction, message, end):
+                lease.lost.set()
+                raise StageAborted("the job was cancelled or taken over by another worker")
+            data = {"job_id": lease.job_id, "kind": self.kind, "scan_id": self.scan_id, "progress": round(fraction, 4),
+                    "seconds_left": None if left is None else round(left, 1), "message": message}  # fmt: skip
+            events.publish(db, "job.progress", data, self.session_id)
 
 
 def discard_stored(db: Session, store: ArtifactStore, stored: Stored) -> None:
@@ -652,32 +699,7 @@ def execute(ctx: JobContext, job_id: int) -> str:
     ctx.store.clean_staging(prefix=f"job{job_id}-")
     out = ctx.store.staging(f"job{job_id}-a")
     lease = Lease(ctx.db, job_id, ctx.owner, s.job_lease_seconds)
-    last = {"t": 0.0}
-
-    def progress(fraction: float, message: str) -> None:
-        if lease.lost.is_set():
-            raise StageAborted("the job was cancelled or taken over by another worker")
-        fraction = lease.update(fraction, message)
-        now = time.monotonic()
-        if now - last["t"] >= 0.5:
-            last["t"] = now
-            with ctx.db.write() as db:
-                if not renew(db, job_id, ctx.owner, s.job_lease_seconds, fraction, message):
-                    lease.lost.set()
-                    raise StageAborted("the job was cancelled or taken over by another worker")
-                events.publish(
-                    db,
-                    "job.progress",
-                    {
-                        "job_id": job_id,
-                        "kind": st.name,
-                        "scan_id": scan_id,
-                        "progress": round(fraction, 4),
-                        "message": message,
-                    },
-                    session_id,
-                )
-
+    progress = JobProgress(ctx.db, lease, st.name, scan_id, session_id)
     lease.start()
     try:
         run = StageRun(

@@ -145,6 +145,7 @@ class Job(Base):
     attempts: Mapped[int] = mapped_column(default=0)
     max_attempts: Mapped[int] = mapped_column(default=3)
     progress: Mapped[float] = mapped_column(default=0.0)
+    expected_end_at: Mapped[dt.datetime | None]  # while running: when it should be done (station.service.estimate)
     message: Mapped[str] = mapped_column(sa.Text, default="")
     error: Mapped[str | None] = mapped_column(sa.Text)
     artifact_id: Mapped[int | None] = mapped_column(sa.ForeignKey("artifacts.id", ondelete="SET NULL"))

@@ -61,6 +61,7 @@ from typing import Any
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
+from pipeline.progress import part
 from station.service.models import SCAN_LIVE, Artifact, Scan
 from station.service.settings import ServiceSettings
 
@@ -259,20 +260,12 @@ def _run_fuse(run: StageRun) -> dict[str, Any]:
         except (RotationError, ValueError) as e2:
             raise StageInputError(str(e2).replace(str(folder), "rotation")) from None
     settings = dataclasses.replace(FusionSettings(), **params)
-    n = len(rotation)
-    run.progress(0.0, f"fusing {n} frames")
-    done = {"i": 0}
-
-    def on_frame(i: int, total: int) -> None:
-        done["i"] = i
-        if i % 5 == 0 or i == total:
-            run.progress(0.9 * i / total, f"fused {i} of {total} frames")
-
     try:
-        scan = fuse_rotation(rotation, settings, progress=on_frame)
+        # Writing the mesh takes milliseconds: the fusion is the job's whole 0..1.
+        scan = fuse_rotation(rotation, settings, progress=part(run.progress, 0.0, 0.995))
     except RotationError as e:
         raise StageInputError(str(e).replace(str(folder), "rotation")) from None
-    run.progress(0.95, "writing the mesh")
+    run.progress(0.995, "writing the mesh")
     meta = write_scan(
         scan, run.out / "scan.ply", {"rotation": run.artifacts["rotation"], "camera_pose": rotation.pose_source}
     )
@@ -306,18 +299,9 @@ def _run_fit(run: StageRun) -> dict[str, Any]:
     from station.body import FitAttemptError, fit_scan_file
 
     run.progress(0.0, "fitting the body model to the naked scan")
-    names = {"1a": 0.1, "1": 0.3, "2": 0.6}
-
-    def on_step(p: dict) -> None:
-        base = names.get(p["stage"], 0.0)
-        run.progress(
-            base + 0.3 * p["iteration"] / max(p["of"], 1),
-            f"fit stage {p['stage']}: iteration {p['iteration']} of {p['of']}",
-        )
-
     body = run.out / "body"
     try:
-        doc = fit_scan_file(run.inputs["scan"] / "scan.ply", body, progress=on_step)
+        doc = fit_scan_file(run.inputs["scan"] / "scan.ply", body, progress=run.progress)
     except FitAttemptError as e:
         # The job's folder is removed on failure: the attempt moves to the artifacts folder
         # (run.out is artifacts/.staging/<job>), one per session, the newest kept.
@@ -369,11 +353,18 @@ def _flatten(folder: Path, out: Path) -> None:
     folder.rmdir()
 
 
+# The extraction's share of an extract job's time, the quad remesh for the review the rest (a
+# FAST t-shirt scan here: 10.2 and 9.4 s on a busy machine, 4.0 and 3.6 s idle); the
+# re-extraction's share of a correct job's (1.0 of 1.15 s).
+EXTRACT_SHARE = 0.52
+CORRECT_SHARE = 0.85
+
+
 def _paint(run: StageRun, layer_dir: Path) -> dict[str, Any]:
     """The quad paint mesh the review shows, beside the layer's files (``paint.npz``, ``paint.ply``)."""
     from station.garments import paint_mesh_files
 
-    run.progress(0.85, "quad remesh for the review")
+    run.progress(EXTRACT_SHARE, "quad remesh of the scan for the review's painting (Instant Meshes)")
     doc = paint_mesh_files(
         layer_dir, run.out / "paint.npz", target_vertices=int(run.params.get("paint_vertices", 8000))
     )
@@ -446,7 +437,7 @@ def _run_extract(run: StageRun) -> dict[str, Any]:
     layer_dir = run.out / "layer"
     try:
         doc = extract_garment_files(run.inputs["body"], run.inputs["scan"] / "scan.ply", garment, under, layer_dir,
-                                    progress=lambda fraction, message: run.progress(0.8 * fraction, message))  # fmt: skip
+                                    progress=part(run.progress, 0.0, EXTRACT_SHARE))  # fmt: skip
         paint = _paint(run, layer_dir)
     except errors as e:
         raise StageInputError(f"{type(e).__name__}: {e}".replace(str(run.out), "the layer")) from None
@@ -467,7 +458,9 @@ def _run_correct(run: StageRun) -> dict[str, Any]:
     run.progress(0.0, f"re-extracting with {int(painted.sum())} of {len(painted)} paint vertices marked garment")
     layer_dir = run.out / "layer"
     try:
-        doc = apply_correction_files(run.inputs["body"], base, base / "paint.npz", painted, layer_dir)
+        doc = apply_correction_files(run.inputs["body"], base, base / "paint.npz", painted, layer_dir,
+                                     progress=part(run.progress, 0.0, CORRECT_SHARE))  # fmt: skip
+        run.progress(CORRECT_SHARE, "the new labels on the review's paint mesh; what was kept of the painting")
         paint = _repaint(base / "paint.npz", layer_dir, run.out)
         outcome = _outcome(base / "paint.npz", painted, run.out / "paint.npz") | {
             "base_version": run.artifacts["garment"].get("version")
@@ -499,7 +492,7 @@ def _run_dress(run: StageRun) -> dict[str, Any]:
     run.progress(0.0, f"stacking {len(layers)} layer(s) on the body")
     out = run.out / "character"
     try:
-        doc = dress_files(run.inputs["body"], [run.inputs[k] for k in layers], out)
+        doc = dress_files(run.inputs["body"], [run.inputs[k] for k in layers], out, progress=run.progress)
     except (FileNotFoundError, ValueError) as e:
         raise StageInputError(f"{type(e).__name__}: {e}".replace(str(run.out), "the character")) from None
     _flatten(out, run.out)

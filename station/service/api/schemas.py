@@ -236,7 +236,14 @@ class JobOut(BaseModel):
     scan_id: int | None
     layer: int
     state: str
-    progress: float
+    progress: float = Field(description="Fraction done, 0..1; only grows while an attempt runs.")
+    seconds_left: float | None = Field(
+        None,
+        description="While it runs: the seconds it should still take, from the pace of its own progress (null until that pace is known), counted at the moment of this answer.",
+    )
+    expected_end_at: str | None = Field(
+        None, description="While it runs: when it should be done (UTC), the same estimate."
+    )
     message: str
     error: str | None
     attempts: int
