@@ -361,6 +361,80 @@ def test_a_session_through_the_api(station, api, receiver, tmp_path):
         assert json.loads(body)["type"].startswith("scan.")
 
 
+def _job_events(api, session_id: int) -> list[dict]:
+    """Every job.* event of a session, oldest first."""
+    out, cursor = [], None
+    while True:
+        page = api.get(
+            "/events/log",
+            params={"session_id": session_id, "type": "job.", "limit": 500, **({"cursor": cursor} if cursor else {})},
+        ).json()
+        out += page["items"]
+        cursor = page["next_cursor"]
+        if cursor is None:
+            return sorted(out, key=lambda e: e["id"])
+
+
+def test_fuse_and_fit_jobs_report_progress_with_an_estimate(station, api):
+    """A layer-0 rotation uploaded (so a worker fuses it, then fits the body): each job's progress,
+    as its events and its row in the API say while it runs, only moves forward and ends at 1.0,
+    and the time left is there while it runs, counting down in the API between two reports."""
+    rotations = [
+        a for a in api.get("/artifacts", params={"kind": "rotation", "limit": 100}).json()["items"] if a["layer"] == 0
+    ]
+    if not rotations:  # this test alone: capture one first
+        sid0 = api.post("/sessions", json={"name": "progress source"}).json()["id"]
+        scan = api.post(f"/sessions/{sid0}/captures", json={"layer": 0}).json()["scan"]["id"]
+        _wait_scan(api, scan)
+        rotations = api.get("/artifacts", params={"kind": "rotation", "session_id": sid0}).json()["items"]
+    archive = api.get(f"/artifacts/{rotations[0]['id']}/archive").content
+    sid = api.post("/sessions", json={"name": "progress"}).json()["id"]
+    r = api.post(
+        f"/sessions/{sid}/rotations", params={"layer": 0}, content=archive, headers={"content-type": "application/zip"}
+    )
+    assert r.status_code == 201, r.text
+    scan_id = r.json()["scan"]["id"]
+    polled: dict[int, list[dict]] = {}
+
+    def poll():
+        for j in api.get("/jobs", params={"session_id": sid}).json()["items"]:
+            polled.setdefault(j["id"], []).append(j)
+        s = api.get(f"/scans/{scan_id}").json()
+        return s if s["state"] in ("ready", "failed") else None
+
+    assert wait_for(poll, 300, "the fuse and the fit", interval=0.2)["state"] == "ready"
+    jobs = {j["kind"]: j for j in api.get("/jobs", params={"session_id": sid}).json()["items"]}
+    assert set(jobs) == {"fuse", "fit"} and all(
+        j["state"] == "succeeded" and j["progress"] == 1.0 for j in jobs.values()
+    ), jobs
+    ev = _job_events(api, sid)
+    figures = {}
+    for kind, job in jobs.items():
+        mine = [e["data"] for e in ev if e["data"].get("job_id", e["data"].get("id")) == job["id"]]
+        reports = [d for d in mine if "job_id" in d]  # job.progress: {job_id, progress, seconds_left, message}
+        fractions = [
+            d["progress"] for d in mine if "progress" in d and (d.get("state") in (None, "running", "succeeded"))
+        ]
+        assert len(reports) >= 3, (kind, mine)
+        assert fractions == sorted(fractions) and fractions[-1] == 1.0, (kind, fractions)
+        assert any(d["seconds_left"] is not None and d["seconds_left"] > 0 for d in reports), (kind, reports)
+        assert all(d["seconds_left"] is None for d in reports[:1]), (
+            kind,
+            reports[:2],
+        )  # no pace yet at the first report
+        # The job's row while it ran: forward only, with the estimate once known; none once done.
+        rows = [j for j in polled.get(job["id"], []) if j["state"] == "running"]
+        assert [j["progress"] for j in rows] == sorted(j["progress"] for j in rows), (
+            kind,
+            [j["progress"] for j in rows],
+        )
+        assert any(j["seconds_left"] is not None for j in rows), (kind, rows[-3:])
+        assert jobs[kind]["seconds_left"] is None
+        figures[kind] = {"reports": len(reports), "with_estimate": sum(d["seconds_left"] is not None for d in reports),
+                         "polled_running": len(rows)}  # fmt: skip
+    print("job progress:", json.dumps(figures))
+
+
 def test_uploads_are_limited_and_checked(station, api, tmp_path):
     """Over the size limit: 413, by Content-Length or while streaming; archives that would write
     outside, hold links, or are not rotations: 422 naming the problem; a rotation whose depth is

@@ -164,17 +164,25 @@ def test_animation_preview(page, station):
     page.get_by_test_id("play").click()
     assert root.get_attribute("data-playing") == "false"
 
-    # A tablet: the three views and the transport in view without scrolling.
-    page.set_viewport_size({"width": 1024, "height": 768})
-    page.evaluate("window.scrollTo(0, 0)")
-    for testid in ("view-lbs", "view-blend", "play", "scrub", "frame-counter"):
-        box = page.get_by_test_id(testid).bounding_box()
-        assert box and box["x"] >= 0 and box["x"] + box["width"] <= 1024 and box["y"] + box["height"] <= 768, (
-            testid,
-            box,
-        )
-    assert page.evaluate("document.documentElement.scrollWidth") <= 1024
-    shot(page, "34-animation-1024")
+    # A tablet, and a booth's touch screen as it stands and turned: the three views and the
+    # transport in view without scrolling, nothing wider than the window.
+    for w, h, name in (
+        (1024, 768, "34-animation-1024"),
+        (1280, 800, "35-animation-1280x800"),
+        (800, 1280, "36-animation-800x1280"),
+    ):
+        page.set_viewport_size({"width": w, "height": h})
+        page.evaluate("window.scrollTo(0, 0)")
+        page.wait_for_timeout(200)
+        for testid in ("view-lbs", "view-physics", "view-blend", "play", "scrub", "frame-counter"):
+            box = page.get_by_test_id(testid).bounding_box()
+            assert box and box["x"] >= 0 and box["x"] + box["width"] <= w and box["y"] + box["height"] <= h, (
+                name,
+                testid,
+                box,
+            )
+        assert page.evaluate("document.documentElement.scrollWidth") <= w, name
+        shot(page, name)
     page.set_viewport_size(VIEWPORT)
 
     SHOTS.mkdir(parents=True, exist_ok=True)

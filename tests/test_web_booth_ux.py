@@ -1,4 +1,5 @@
-"""The booth as its operator lives it (issue 21, items 1, 4, 9 and 11), in Debian's Chromium against a
+"""The booth as its operator lives it (issue 21, items 1, 4, 9 and 11, and the closing "progress
+with an estimate" and "a booth touch screen"), in Debian's Chromium against a
 real station (the browser set-up, the build and the console-error check are test_web_e2e's):
 
 - a plan the virtual subject cannot wear is refused when it is made, with the reason;
@@ -6,6 +7,10 @@ real station (the browser set-up, the build and the console-error check are test
   the bar only move forward, agree at every sample, and reach 360 degrees and 100 % together, when
   the last frame is in; the busy line never says 100 % and the job row never says "starting the
   turntable" while frames still arrive, and the job row's bar is the capture bar;
+- the fit that follows (a worker's job) shows its percentage and the time left in its job row;
+- on a touch screen (1280x800 and turned, 800x1280), tapped, not clicked: the capture's progress,
+  Abort and the job queue in view with nothing overflowing, on the review page a finger paints at
+  the brush's size and a second finger pinches instead of painting;
 - at 1024x768 (a tablet) and 1440x900, after pressing Scan the capture progress and the job queue
   are on screen without scrolling, the nav holds on one line, "Sign out" too, and the events table
   does not overflow sideways;
@@ -26,11 +31,13 @@ import time
 import pytest
 
 from station.service.harness import FAST, serve_for_tests, wait_for
-from test_web_e2e import SHOTS, assert_accessible, browser_page, dist, page, pytestmark, shot, static_server, ui_url, wait_js  # fmt: skip  # noqa: F401 (fixtures and the skips)
+from test_web_e2e import CHROMIUM, FLAGS, SHOTS, assert_accessible, browser_page, dist, page, pytestmark, shot, static_server, ui_url, wait_js  # fmt: skip  # noqa: F401 (fixtures and the skips)
 
 STATE: dict = {}
 TABLET = {"width": 1024, "height": 768}
 DESKTOP = {"width": 1440, "height": 900}
+TOUCH_LANDSCAPE = {"width": 1280, "height": 800}  # a booth's touch screen, as it stands
+TOUCH_PORTRAIT = {"width": 800, "height": 1280}  # and turned
 
 SAMPLER = """() => {
   window.__samples = [];
@@ -172,13 +179,20 @@ def _above_fold(page, testid: str) -> bool:
 
 
 def _one_line(page) -> dict:
-    """The top bar: its nav links in one row and "Sign out" on one line, nothing wider than the window."""
+    """The top bar: its nav links in one row and "Sign out" on one line, nothing wider than the
+    window, and the links not running under what follows them (px of overlap: 0)."""
     return page.evaluate("""() => {
-      const tops = [...document.querySelectorAll('#nav a')].map((a) => Math.round(a.getBoundingClientRect().top));
+      const links = [...document.querySelectorAll('#nav a')];
+      const tops = links.map((a) => Math.round(a.getBoundingClientRect().top));
       const out = document.getElementById('signout-button');
       const lh = parseFloat(getComputedStyle(out).lineHeight) || 20;
+      const nav = document.getElementById('nav');
+      const next = [...document.querySelectorAll('.topbar > *')].filter((e) => e.offsetParent !== null && e.getBoundingClientRect().left > nav.getBoundingClientRect().left && e !== nav && e.getBoundingClientRect().width > 0);
+      // The last link's right edge past the next item's left: drawn under it, or scrolled out of the bar.
+      const last = links.length ? links[links.length - 1].getBoundingClientRect().right : 0;
       return {navRows: new Set(tops).size, signOutLines: Math.round((out.getBoundingClientRect().height - 10) / lh),
-              overflow: document.documentElement.scrollWidth - window.innerWidth};
+              overflow: document.documentElement.scrollWidth - window.innerWidth,
+              overlap: Math.max(0, Math.round(last - Math.min(...next.map((e) => e.getBoundingClientRect().left), 1e9)))};
     }""")
 
 
@@ -211,6 +225,14 @@ def test_capture_progress_is_one_figure(page):
     print("capture progress:", json.dumps(STATE["capture"]))
     assert "Rotation captured" in page.get_by_test_id("capture-phase").inner_text()
     shot(page, "42-captured-1024")
+    # The fit that follows (a worker's job): its row says how far it is and how long is left, from
+    # the station's estimate of its pace.
+    etas = "[...document.querySelectorAll('[data-testid=jobs] li[data-kind=fit][data-state=running] .job-eta')].map((e) => e.textContent)"
+    left = r"/^\d{1,2} %, (about \d+ (s|min) left|a few seconds left)$/"
+    wait_js(page, f"{etas}.some((t) => {left}.test(t))", 180, "the fit's percentage and time left in its row")
+    STATE["fit_row"] = page.evaluate(etas)[0]
+    print("fit job row:", STATE["fit_row"])
+    shot(page, "42b-fit-progress-1024")
     page.get_by_test_id("layer-plan").locator("tr[data-layer='0'][data-state='ready']").wait_for(timeout=180_000)
 
 
@@ -218,7 +240,7 @@ def test_desktop_layout_and_the_garment_layer(page):
     """Scan layer 1 at 1440x900: the capture and the job queue in view, the top bar on one line;
     the same top bar at 1024x768."""
     page.set_viewport_size(TABLET)
-    assert _one_line(page) == {"navRows": 1, "signOutLines": 1, "overflow": 0}, _one_line(page)
+    assert _one_line(page) == {"navRows": 1, "signOutLines": 1, "overflow": 0, "overlap": 0}, _one_line(page)
     page.set_viewport_size(DESKTOP)
     wait_js(page, "!document.querySelector('[data-testid=scan-next]').disabled", 120, "the booth to be free")
     assert "Scan layer 1 (T-shirt)" in page.get_by_test_id("scan-next").inner_text()
@@ -230,9 +252,188 @@ def test_desktop_layout_and_the_garment_layer(page):
         "layer 1's frames",
     )
     assert page.evaluate("window.scrollY") == 0 and _above_fold(page, "capture") and _above_fold(page, "jobs")
-    assert _one_line(page) == {"navRows": 1, "signOutLines": 1, "overflow": 0}, _one_line(page)
+    assert _one_line(page) == {"navRows": 1, "signOutLines": 1, "overflow": 0, "overlap": 0}, _one_line(page)
     shot(page, "43-capturing-1440")
     page.get_by_test_id("layer-plan").locator("tr[data-layer='1'][data-state='in_review']").wait_for(timeout=240_000)
+
+
+# --- a touch screen ------------------------------------------------------------------------------
+
+IN_VIEW = """(sel) => [...document.querySelectorAll(sel)].filter((e) => e.offsetParent !== null).map((e) => {
+  const r = e.getBoundingClientRect();
+  return {sel, top: Math.round(r.top), bottom: Math.round(r.bottom), left: Math.round(r.left), right: Math.round(r.right),
+          ok: r.top >= 0 && r.bottom <= window.innerHeight && r.left >= 0 && r.right <= window.innerWidth && r.height > 0};
+})"""
+
+
+def _out_of_view(page, selectors: list[str]) -> list[dict]:
+    """The elements (of each selector, the first shown) not wholly in the window; a selector with none shown counts too."""
+    out = []
+    for sel in selectors:
+        boxes = page.evaluate(IN_VIEW, sel)
+        if not boxes or not boxes[0]["ok"]:
+            out.append(boxes[0] if boxes else {"sel": sel, "shown": False})
+    return out
+
+
+def _sideways(page) -> int:
+    """How far the page is wider than the window (px): 0 when nothing overflows sideways."""
+    return page.evaluate("document.documentElement.scrollWidth - window.innerWidth")
+
+
+def _touch(cdp, kind: str, points: list[tuple[float, float]], force: float = 0.5) -> None:
+    """One touch event through the browser's input pipeline (Chromium makes pointerType 'touch' of it)."""
+    cdp.send("Input.dispatchTouchEvent", {"type": kind, "touchPoints": [
+        {"x": x, "y": y, "radiusX": 6, "radiusY": 6, "force": force, "id": i} for i, (x, y) in enumerate(points)]})  # fmt: skip
+
+
+def _touch_stroke(page, cdp, x0, y0, x1, y1, steps=10, force=0.5) -> None:
+    _touch(cdp, "touchStart", [(x0, y0)], force)
+    for k in range(1, steps + 1):
+        _touch(cdp, "touchMove", [(x0 + (x1 - x0) * k / steps, y0 + (y1 - y0) * k / steps)], force)
+        page.wait_for_timeout(16)
+    _touch(cdp, "touchEnd", [])
+    page.wait_for_timeout(100)
+
+
+def _changed(page) -> int:
+    return int(page.locator("main").get_attribute("data-changed"))
+
+
+def test_a_touch_screen_in_landscape_and_portrait(browser_page, ui_url, station, api):
+    """A booth touch screen (Chromium with touch, 1280x800 and 800x1280): sign in, make a session
+    and start a scan by tapping; the capture's progress, its Abort button and the job queue are
+    in view in both orientations, nothing overflows sideways; abort by a tap.  On the review page
+    a finger paints at the brush's set size whatever pressure the screen reports (a pen's scales
+    it), a drag paints a stroke, and a second finger turns the stroke into a pinch: the view
+    zooms, the half-painted stroke is taken back.  The animation page's transport and views are
+    in view too.  No console errors throughout."""
+    _, token = station
+    pw = browser_page._layerscan_playwright
+    browser = pw.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=FLAGS)
+    ctx = browser.new_context(viewport=TOUCH_LANDSCAPE, has_touch=True, device_scale_factor=1)
+    tp = ctx.new_page()
+    tp.set_default_timeout(30_000)
+    errors: list[str] = []
+    tp.on("console", lambda m: errors.append(f"console.{m.type}: {m.text[:300]}") if m.type == "error" else None)
+    tp.on("pageerror", lambda e: errors.append(f"page error: {str(e)[:300]}"))
+    figures: dict = {}
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    try:
+        tp.goto(ui_url)
+        tp.get_by_label("API token").fill(token)
+        tp.get_by_test_id("sign-in").tap()
+        tp.get_by_role("heading", name="Devices").wait_for()
+        tp.get_by_test_id("new-session-name").fill("touch subject")
+        tp.get_by_test_id("create-session").tap()
+        tp.get_by_role("heading", name=re.compile(r"Session #\d+: touch subject")).wait_for()
+        touch_sid = _session_id(tp)
+        wait_js(tp, "!document.querySelector('[data-testid=scan-next]').disabled", 120, "the booth to be free")
+        tp.get_by_test_id("scan-next").tap()
+        wait_js(
+            tp, "Number(document.querySelector('[data-testid=capture-frames]').textContent) > 0", 60, "the first frames"
+        )
+        essential = [
+            "[data-testid=capture-progress]",
+            "[data-testid=capture-phase]",
+            "[data-testid=abort]",
+            "[data-testid=jobs] li",
+        ]
+        assert tp.evaluate("window.scrollY") == 0
+        assert _out_of_view(tp, essential) == [] and _sideways(tp) == 0, (_out_of_view(tp, essential), _sideways(tp))
+        assert _one_line(tp) == {"navRows": 1, "signOutLines": 1, "overflow": 0, "overlap": 0}, _one_line(tp)
+        tp.screenshot(path=str(SHOTS / "49-touch-capturing-1280x800.png"))
+        tp.set_viewport_size(TOUCH_PORTRAIT)
+        tp.wait_for_timeout(300)
+        assert _out_of_view(tp, essential) == [] and _sideways(tp) == 0, (_out_of_view(tp, essential), _sideways(tp))
+        assert _one_line(tp) == {"navRows": 1, "signOutLines": 1, "overflow": 0, "overlap": 0}, _one_line(tp)
+        tp.screenshot(path=str(SHOTS / "50-touch-capturing-800x1280.png"))
+        tp.get_by_test_id("abort").tap()
+        wait_for(lambda: api.get("/devices").json()["busy"] is False, 60, "the aborted capture to end", interval=0.3)
+        (cap,) = api.get("/jobs", params={"session_id": touch_sid, "kind": "capture"}).json()["items"]
+        assert cap["state"] == "failed" and "aborted" in cap["error"], cap
+
+        # The review page, painted with a finger (layer 1 of the booth's session waits for review).
+        sid = STATE["sid"]
+        tp.set_viewport_size(TOUCH_LANDSCAPE)
+        tp.goto(f"{ui_url.split('#')[0]}#/review/{sid}/1")
+        tp.get_by_test_id("review-viewer").locator("canvas").wait_for()
+        wait_js(tp, "document.querySelector('main').dataset.version !== undefined", 60)
+        tp.evaluate("new Promise((r) => requestAnimationFrame(() => requestAnimationFrame(r)))")
+        tp.evaluate("""() => { window.__pointers = [];
+          document.querySelector('[data-testid=review-viewer] canvas').addEventListener('pointerdown', (e) => window.__pointers.push([e.pointerType, e.pressure]), true); }""")
+        tp.get_by_test_id("tool-not").tap()
+        target = tp.evaluate("window.layerscan.hooks.reviewTarget(1)")
+        assert target, "no visible garment vertex to paint on"
+        cdp = ctx.new_cdp_session(tp)
+        counts = {}
+        for name, force in (("light touch", 0.05), ("firm touch", 1.0)):
+            _touch(cdp, "touchStart", [(target["x"], target["y"])], force)
+            _touch(cdp, "touchEnd", [])
+            tp.wait_for_timeout(150)
+            counts[name] = _changed(tp)
+            tp.get_by_test_id("undo").tap()
+            wait_js(tp, "document.querySelector('main').dataset.changed === '0'", 10)
+        tp.mouse.click(target["x"], target["y"])
+        tp.wait_for_timeout(150)
+        counts["mouse"] = _changed(tp)
+        tp.get_by_test_id("undo").tap()
+        wait_js(tp, "document.querySelector('main').dataset.changed === '0'", 10)
+        kinds = tp.evaluate("window.__pointers")
+        assert [k[0] for k in kinds[:2]] == ["touch", "touch"], kinds
+        assert counts["light touch"] == counts["firm touch"] == counts["mouse"] > 0, counts
+        _touch_stroke(tp, cdp, target["x"] - 20, target["y"], target["x"] + 20, target["y"] + 10)
+        stroke = _changed(tp)
+        assert stroke > counts["mouse"], (stroke, counts)
+        # A second finger: a pinch, not paint.
+        before_zoom = tp.evaluate("window.layerscan.hooks.reviewCameraDistance()")
+        x, y = target["x"], target["y"]
+        _touch(cdp, "touchStart", [(x - 10, y)])
+        _touch(cdp, "touchMove", [(x - 14, y)])
+        _touch(cdp, "touchStart", [(x - 14, y), (x + 10, y)])
+        for k in range(1, 11):
+            _touch(cdp, "touchMove", [(x - 14 - 8 * k, y), (x + 10 + 8 * k, y)])
+            tp.wait_for_timeout(16)
+        _touch(cdp, "touchEnd", [])
+        tp.wait_for_timeout(200)
+        after_zoom = tp.evaluate("window.layerscan.hooks.reviewCameraDistance()")
+        assert after_zoom < 0.95 * before_zoom, (before_zoom, after_zoom)  # fingers apart: closer
+        assert _changed(tp) == stroke, (_changed(tp), stroke)  # the pinch painted nothing
+        tp.get_by_test_id("undo").tap()  # the stroke: nothing is left to submit
+        wait_js(tp, "document.querySelector('main').dataset.changed === '0'", 10)
+        essential_review = [
+            "[data-testid=submit]",
+            "[data-testid=tool-garment]",
+            "[data-testid=undo]",
+            "[data-testid=review-viewer] canvas",
+        ]
+        assert _out_of_view(tp, essential_review) == [] and _sideways(tp) == 0, _out_of_view(tp, essential_review)
+        tp.screenshot(path=str(SHOTS / "51-touch-review-1280x800.png"))
+        tp.set_viewport_size(TOUCH_PORTRAIT)
+        tp.wait_for_timeout(300)
+        assert _out_of_view(tp, essential_review) == [] and _sideways(tp) == 0, _out_of_view(tp, essential_review)
+        tp.screenshot(path=str(SHOTS / "52-touch-review-800x1280.png"))
+        figures["review"] = {"touch_tap": counts["light touch"], "mouse_click": counts["mouse"], "stroke": stroke,
+                             "pinch_zoom": round(before_zoom / after_zoom, 2)}  # fmt: skip
+
+        # The animation page (no animation of this session yet: its views come with one; the
+        # animation tests look at them): the transport and the Animate button in view.
+        tp.goto(f"{ui_url.split('#')[0]}#/animation/{sid}")
+        tp.locator(".transport").wait_for()
+        for size, name in ((TOUCH_PORTRAIT, "800x1280"), (TOUCH_LANDSCAPE, "1280x800")):
+            tp.set_viewport_size(size)
+            tp.wait_for_timeout(300)
+            essential_anim = [".transport", "[data-testid=animate]"]
+            assert _out_of_view(tp, essential_anim) == [] and _sideways(tp) == 0, (
+                name,
+                _out_of_view(tp, essential_anim),
+            )
+            tp.screenshot(path=str(SHOTS / f"53-touch-animation-{name}.png"))
+        assert not errors, "console errors:\n" + "\n".join(errors)
+        print("touch:", json.dumps(figures))
+    finally:
+        ctx.close()
+        browser.close()
 
 
 def test_layer_list_in_layer_order(page):

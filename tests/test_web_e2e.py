@@ -154,6 +154,7 @@ def browser_page(tmp_path_factory, station):
         )
         page.on("pageerror", lambda e: errors.append(f"page error: {str(e)[:500]}"))
         page._layerscan_errors = errors  # type: ignore[attr-defined]
+        page._layerscan_playwright = p  # type: ignore[attr-defined]  (a test may open a browser of its own: a touch screen)
         yield page
         ctx.close()
 

@@ -42,6 +42,8 @@ export interface CharacterStatus {
   artifact: Artifact | null;
   /** Why it is stale, and what makes it current again. */
   reason: string | null;
+  /** The dress job of the current layers, if there is one (queued or running while it is made). */
+  job?: Job | null;
 }
 
 export interface SessionCreate {
@@ -104,6 +106,9 @@ export interface Job {
   layer: number;
   state: "queued" | "running" | "succeeded" | "failed" | "cancelled" | string;
   progress: number;
+  /** While it runs: seconds it should still take, from the pace of its own progress (null until known), as of the answer. */
+  seconds_left?: number | null;
+  expected_end_at?: string | null;
   message: string | null;
   error: string | null;
   attempts: number;

@@ -82,6 +82,22 @@ export class LabelEditor {
     return true;
   }
 
+  /** Take the open stroke back (a touch that turned out to be a pinch): its vertices get their
+   * labels from before it, nothing goes on the undo stack.  Returns the vertices that changed. */
+  cancel(): number[] {
+    const s = this.open;
+    this.open = null;
+    if (!s) return [];
+    const changed: number[] = [];
+    for (const [i, b] of s.touched) {
+      if (this.labels[i] !== b) {
+        this.labels[i] = b;
+        changed.push(i);
+      }
+    }
+    return changed;
+  }
+
   get painting(): boolean {
     return this.open !== null;
   }

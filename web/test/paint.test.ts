@@ -74,6 +74,20 @@ describe("LabelEditor", () => {
     expect(() => new LabelEditor([0, 1]).paint([0])).toThrow(/begin/);
   });
 
+  it("takes a cancelled stroke back without a trace in the history", () => {
+    const e = new LabelEditor([0, 1, 0, 1]);
+    e.begin(1);
+    e.paint([0]);
+    e.end();
+    e.begin(0); // a finger that turns out to be the first of a pinch
+    e.paint([0, 1, 2]);
+    expect(e.cancel().sort()).toEqual([0, 1]);
+    expect(Array.from(e.labels)).toEqual([1, 1, 0, 1]);
+    expect(e.painting).toBe(false);
+    expect(e.undo()).toEqual([0]); // the stroke before it is still the last one
+    expect(e.cancel()).toEqual([]);
+  });
+
   it("reset takes a new version and clears the history", () => {
     const e = new LabelEditor([0, 0]);
     e.begin(1);

@@ -1,8 +1,23 @@
 import { describe, expect, it } from "vitest";
-import { completeProgress, fmtLeft, mergeProgress, phaseText, secondsLeft } from "../src/progress";
+import { completeProgress, fmtLeft, jobProgressText, jobSecondsLeft, mergeProgress, percentText, phaseText, secondsLeft } from "../src/progress";
 import { adviceFor } from "../src/advice";
 import { entryOrder } from "../src/layerview";
 import { planRefusal, rescanWarning } from "../src/boothplan";
+
+describe("every other job's progress", () => {
+  it("counts the station's estimate down from when it arrived, and says so in words", () => {
+    const j = { state: "running", progress: 0.42, seconds_left: 30 };
+    expect(jobSecondsLeft(j, 1000, 1000)).toBe(30);
+    expect(jobSecondsLeft(j, 1000, 11_000)).toBe(20);
+    expect(jobSecondsLeft(j, 1000, 99_000)).toBe(0); // overdue: never negative
+    expect(jobSecondsLeft({ ...j, seconds_left: null }, 0, 0)).toBeNull(); // the pace not known yet
+    expect(jobSecondsLeft({ ...j, state: "succeeded" }, 0, 0)).toBeNull();
+    expect(jobProgressText(0.42, 20)).toBe("42 %, about 20 s left");
+    expect(jobProgressText(0.42, null)).toBe("42 %, estimating the time left…");
+    expect(percentText(0.999)).toBe("99 %"); // 100 % only when it is done
+    expect(percentText(1)).toBe("100 %");
+  });
+});
 
 describe("capture progress", () => {
   it("only moves forward for a job, and starts afresh for the next", () => {
@@ -18,10 +33,15 @@ describe("capture progress", () => {
     expect([next.job_id, next.fraction, next.since]).toEqual([2, 0, 4000]);
   });
 
-  it("estimates the time left from the pace so far", () => {
-    const p = mergeProgress(null, { job_id: 1, fraction: 0 }, 0);
-    expect(secondsLeft({ ...p, fraction: 0.02 }, 10_000)).toBeNull();
-    expect(secondsLeft({ ...p, fraction: 0.25 }, 10_000)).toBeCloseTo(30);
+  it("estimates the time left from the pace since the turn began to show", () => {
+    let p = mergeProgress(null, { job_id: 1, fraction: 0, phase: "starting" }, 0);
+    p = mergeProgress(p, { job_id: 1, fraction: 0, phase: "turning" }, 4000);
+    expect(secondsLeft(p, 5000)).toBeNull(); // nothing moved yet
+    p = mergeProgress(p, { job_id: 1, fraction: 0.05, frames: 2, phase: "turning" }, 5000); // 5 s of start-up: not a pace
+    expect(secondsLeft(p, 5500)).toBeNull();
+    p = mergeProgress(p, { job_id: 1, fraction: 0.55, frames: 22, phase: "turning" }, 15_000);
+    expect(secondsLeft(p, 15_000)).toBeCloseTo((10 * 0.45) / 0.5); // 9 s, not 15 * 0.45 / 0.55 from the start
+    expect(secondsLeft(completeProgress(p, 16_000), 16_000)).toBeNull();
     expect(fmtLeft(30)).toBe("about 30 s left");
     expect(fmtLeft(200)).toBe("about 3 min left");
   });

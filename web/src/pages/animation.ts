@@ -27,8 +27,9 @@
 
 import { ApiError, ROUTES, type AnimationMode, type Artifact, type Clip, type Job, type Session } from "../api";
 import { SharedClock, clockText, percent } from "../clock";
-import type { App, Cleanup } from "../main";
+import { type App, type Cleanup, navigate } from "../main";
 import { AnimatedView, type PreviewInfo, nextFrame, readWithProgress } from "../player";
+import { jobProgressText, jobSecondsLeft, percentText } from "../progress";
 import { button, clear, errorBox, field, fmtBytes, h, missingNotice, toast } from "../ui";
 import { sessionPicker } from "./sessionpicker";
 
@@ -116,7 +117,33 @@ export async function animationPage(app: App, root: HTMLElement, params: string[
   const updateAnimate = () => (animateBtn.disabled = busy || !character || !clipSel.value);
   animateBtn.disabled = true;
   if (!character) {
-    makePanel.insertBefore(h("div", { class: "notice", "data-testid": "no-character" }, ...noCharacterText(session)), clipSel.parentElement);
+    const notice = h("div", { class: "notice", "data-testid": "no-character" }, ...noCharacterText(session));
+    makePanel.insertBefore(notice, clipSel.parentElement);
+    const dress = session.character_status?.job;
+    if (dress && (dress.state === "queued" || dress.state === "running")) void followCharacter(dress.id, notice);
+  }
+
+  /** The dressed character being made: its dress job's progress and time left in the notice; the page
+   * opens again with the character once it is made. */
+  async function followCharacter(id: number, notice: HTMLElement) {
+    const bar = h("progress", { max: 1, value: 0, "aria-label": "Dressed character progress" });
+    const line = h("p", { class: "small", "data-testid": "character-build" }, "Waiting for a worker…");
+    notice.append(bar, line);
+    const gone = new Error("the page was left");
+    try {
+      const j = await api.waitJob(id, {
+        intervalMs: 700,
+        onProgress: (x) => {
+          if (disposed) throw gone;
+          bar.value = x.progress;
+          line.textContent = x.state === "queued" ? "Waiting for a worker…" : x.state === "running" ? `Job ${x.id}: ${jobProgressText(x.progress, jobSecondsLeft(x, Date.now(), Date.now()))}${x.message ? `: ${x.message}` : ""}` : "";
+        },
+      });
+      if (j.state === "succeeded") navigate(`/animation/${sessionId}`, true);
+      else errors.prepend(errorBox(new Error(`making the dressed character (job ${j.id}) ${j.state}: ${j.error ?? "no reason given"}`), { context: "job", onDismiss: () => undefined }));
+    } catch (e) {
+      if (e !== gone && !disposed) errors.prepend(errorBox(e, { onDismiss: () => undefined }));
+    }
   }
 
   // --- clips --------------------------------------------------------------------------------------------
@@ -175,23 +202,12 @@ export async function animationPage(app: App, root: HTMLElement, params: string[
   }
 
   // --- the job ------------------------------------------------------------------------------------------
-  /** The first progress this page saw of the running job (local clock, so server clock skew does
-   * not matter): the rate since then gives the estimate. */
-  let firstSeen: { id: number; t: number; p: number } | null = null;
-
+  /** The bake overall, and the station's estimate of the time left (from the pace of the job's own progress). */
   function estimate(j: Job): { text: string; seconds: number | null } {
-    const p = j.progress ?? 0;
-    if (j.state !== "running") {
-      firstSeen = null;
-      return { text: "", seconds: null };
-    }
-    const now = performance.now();
-    if (!firstSeen || firstSeen.id !== j.id) firstSeen = { id: j.id, t: now, p };
-    const dt = (now - firstSeen.t) / 1000;
-    const dp = p - firstSeen.p;
-    const overall = `overall ${Math.round(100 * p)} %`;
-    if (dt < 2 || dp < 0.01) return { text: `${overall}, estimating the time left…`, seconds: null };
-    const left = (dt * (1 - p)) / dp;
+    if (j.state !== "running") return { text: "", seconds: null };
+    const overall = `overall ${percentText(j.progress ?? 0)}`;
+    const left = jobSecondsLeft(j, Date.now(), Date.now());
+    if (left === null) return { text: `${overall}, estimating the time left…`, seconds: null };
     return { text: `${overall}, about ${duration(left)} left`, seconds: left };
   }
 
@@ -557,6 +573,8 @@ function noCharacterText(session: Session): (string | HTMLElement)[] {
     return [h("strong", {}, `Dressed character${v} of session #${session.id} is out of date. `), `${st.reason ?? "A layer changed since it was made."}`];
   if (st?.state === "building")
     return [h("strong", {}, `Dressed character of session #${session.id} is being made again. `), "It can be animated here once its job is done."];
+  if (st?.job && (st.job.state === "queued" || st.job.state === "running"))
+    return [h("strong", {}, `The dressed character of session #${session.id} is being made. `), "It can be animated here once its job is done."];
   return [h("strong", {}, `Session #${session.id} has no dressed character yet. `),
     "It is made once every planned garment layer is approved in the review; then it can be animated here."];
 }

@@ -6,6 +6,7 @@
 import * as THREE from "three";
 import { type Calibration, type Job } from "../api";
 import { type App, type Cleanup } from "../main";
+import { jobProgressText, jobSecondsLeft } from "../progress";
 import { button, clear, errorBox, fmtAge, fmtTime, h } from "../ui";
 import { lines, Viewer, WebGLUnavailable } from "../viewer";
 
@@ -140,6 +141,7 @@ export async function calibrationPage(app: App, root: HTMLElement): Promise<Clea
         intervalMs: 400,
         onProgress: (x) => {
           bar.value = x.progress;
+          if (x.state === "running") step2.textContent = `Turning the board (job ${x.id}): ${jobProgressText(x.progress, jobSecondsLeft(x, Date.now(), Date.now()))}`;
           if (x.message && x.message !== last) {
             last = x.message;
             log.append(h("li", {}, x.message));

@@ -12,7 +12,7 @@ import { type App, type Cleanup, navigate } from "../main";
 import { button, clear, confirmDialog, errorBox, field, fmtAge, h, missingNotice, svg, toast } from "../ui";
 import { plyMesh } from "../viewer";
 import { type Layer, planRefusal, rescanWarning } from "../boothplan";
-import { type CaptureProgress, type ProgressReport, completeProgress, fmtLeft, mergeProgress, phaseText, secondsLeft } from "../progress";
+import { type CaptureProgress, type ProgressReport, completeProgress, fmtLeft, jobProgressText, jobSecondsLeft, mergeProgress, phaseText, secondsLeft } from "../progress";
 
 /** Whether the session's newest DressedCharacter is made of its layers as they are. */
 interface CharacterStatus {
@@ -29,6 +29,10 @@ export async function consolePage(app: App, root: HTMLElement, params: string[])
   let session: Session | null = null;
   let devices: Devices | null = null;
   let jobs: Job[] = [];
+  /** Browser clock (ms) when each job's figures last arrived: its `seconds_left` counts down from there. */
+  const jobSeen = new Map<number, number>();
+  /** The time-left lines of the running jobs on screen, recounted every second between the station's reports. */
+  let etaLines: { el: HTMLElement; text: () => string }[] = [];
   /** The running (or last) capture's progress: the one record the dial, the bar, the busy line and the job row show. */
   let progress: CaptureProgress | null = null;
   let captureJobId: number | null = null;
@@ -473,6 +477,7 @@ export async function consolePage(app: App, root: HTMLElement, params: string[])
   // --- jobs ---------------------------------------------------------------------------------------
   function renderJobs() {
     clear(jobsBody);
+    etaLines = [];
     if (!jobs.length) {
       jobsBody.append(h("p", { class: "muted" }, "No jobs yet."));
       return;
@@ -482,10 +487,16 @@ export async function consolePage(app: App, root: HTMLElement, params: string[])
       // The running capture's row shows the capture's own progress record (the dial's and the bar's).
       const live = j.kind === "capture" && j.state === "running" && progress?.job_id === j.id ? progress : null;
       const value = live ? live.fraction : j.progress;
-      const message = live ? [live.message, fmtLeft(secondsLeft(live, Date.now()))].filter(Boolean).join("; ") : j.message;
+      const message = live ? live.message : j.message;
+      // Percent done and the time left: the capture's from its own record (the dial's), every
+      // other job's from the station's estimate of its pace.
+      const left = () => (live ? secondsLeft(live, Date.now()) : jobSecondsLeft(j, jobSeen.get(j.id) ?? Date.now(), Date.now()));
+      const eta = j.state === "running" ? h("div", { class: "small job-eta", "data-testid": `job-eta-${j.id}` }, jobProgressText(value, left())) : null;
+      if (eta) etaLines.push({ el: eta, text: () => jobProgressText(value, left()) });
       const li = h("li", { "data-state": j.state, "data-kind": j.kind, "data-testid": `job-${j.id}` },
         h("div", { class: "job-head" }, h("strong", {}, `#${j.id} ${j.kind}`), j.layer != null && j.session_id ? h("span", { class: "muted" }, ` layer ${j.layer}`) : null, " ", stateBadge(j.state)),
         j.state === "running" || j.state === "queued" ? h("progress", { max: 1, value, "aria-label": `Job ${j.id} progress` }) : null,
+        eta,
         message ? h("div", { class: "small muted job-message" }, message) : null);
       if (j.error) {
         const a = adviceFor(j.error, undefined, j.kind === "capture" ? "capture" : "job");
@@ -514,7 +525,11 @@ export async function consolePage(app: App, root: HTMLElement, params: string[])
         api.jobs({ state: "queued", limit: 10 }),
       ]);
       const seen = new Map<number, Job>();
-      for (const j of [...running.items, ...queued.items, ...mine.items]) seen.set(j.id, j);
+      const now = Date.now();
+      for (const j of [...running.items, ...queued.items, ...mine.items]) {
+        seen.set(j.id, j);
+        jobSeen.set(j.id, now);
+      }
       jobs = [...seen.values()].sort((a, b) => b.id - a.id);
       renderJobs();
     } catch (e) {
@@ -543,12 +558,15 @@ export async function consolePage(app: App, root: HTMLElement, params: string[])
         if (j) {
           j.progress = Number(d.progress) || j.progress;
           j.message = d.message ?? j.message;
+          j.seconds_left = d.seconds_left ?? null;
+          jobSeen.set(j.id, Date.now());
           renderJobs();
         }
         return;
       }
       case e.type.startsWith("job."): {
         const j = d as Job;
+        jobSeen.set(j.id, Date.now());
         const i = jobs.findIndex((x) => x.id === j.id);
         if (i >= 0) jobs[i] = j;
         else if (!sessionId || j.session_id === sessionId || j.session_id === null) jobs.unshift(j);
@@ -597,6 +615,7 @@ export async function consolePage(app: App, root: HTMLElement, params: string[])
   await Promise.all([refreshDevices(), refreshSessions(), refreshJobs(), refreshSession()]);
   timers.push(window.setInterval(() => void refreshDevices(), 2000));
   timers.push(window.setInterval(() => void pollPreview(), 700));
+  timers.push(window.setInterval(() => etaLines.forEach((l) => (l.el.textContent = l.text())), 1000));
 
   return () => {
     disposed = true;

@@ -1,6 +1,6 @@
 /**
  * Segmentation review: the quad remesh of a garment layer's scan with the automatic labels in
- * colour, a brush (mouse or pen, pressure-sensitive) that paints garment / not garment, undo and
+ * colour, a brush (mouse, finger or pen, a pen's pressure-sensitive) that paints garment / not garment, undo and
  * redo, the hem curves, submit (the station re-extracts the garment) and approve.
  */
 
@@ -11,6 +11,7 @@ import { meshFile } from "../layerview";
 import { type App, type Cleanup, navigate } from "../main";
 import { adjacency, brushSelect, hem, quadEdges, quadMesh, triangulate, vertexCount, type Adjacency, type QuadMesh } from "../mesh";
 import { brushRadius, type Label, LabelEditor } from "../paint";
+import { jobProgressText, jobSecondsLeft } from "../progress";
 import { button, clear, confirmDialog, errorBox, field, h, missingNotice, toast } from "../ui";
 import { indexedMesh, lines, plyMesh, Viewer, WebGLUnavailable } from "../viewer";
 
@@ -95,7 +96,7 @@ export async function reviewPage(app: App, root: HTMLElement, params: string[]):
         h("h3", {}, "Hem"), hemList, hemNote,
         h("div", { class: "row" }, submitBtn, approveBtn),
         messages,
-        h("p", { class: "hint" }, "Left button or pen: paint. Right-drag (or the pen's barrel button): orbit; wheel: zoom; Orbit tool (O): the left button orbits."),
+        h("p", { class: "hint" }, "Left button, pen or one finger: paint. Right-drag (or the pen's barrel button): orbit; wheel or two fingers: zoom and pan; Orbit tool (O): the left button or a finger orbits."),
       ),
       stage,
     ),
@@ -276,7 +277,27 @@ export async function reviewPage(app: App, root: HTMLElement, params: string[]):
   }
 
   const canvas = viewer.canvas;
+  // Fingers on the view: one paints, a second makes the gesture a pinch or a two-finger pan (the
+  // orbit controls' zoom and pan), and the stroke the first finger began is taken back.
+  const fingers = new Set<number>();
+  const liftFinger = (e: PointerEvent) => {
+    if (e.pointerType === "touch") fingers.delete(e.pointerId);
+  };
+  function cancelStroke() {
+    if (frameReq) cancelAnimationFrame(frameReq);
+    frameReq = 0;
+    queued = [];
+    strokeValue = null;
+    const c = editor.cancel();
+    if (c.length) updateColours(c);
+    updateHem();
+  }
   canvas.addEventListener("pointerdown", (e) => {
+    if (e.pointerType === "touch") fingers.add(e.pointerId);
+    if (fingers.size > 1) {
+      if (strokeValue !== null) cancelStroke();
+      return;
+    }
     if (busy || tool === "orbit" || e.button !== 0 || seg.state === "approved") return;
     e.preventDefault();
     canvas.setPointerCapture(e.pointerId);
@@ -304,8 +325,14 @@ export async function reviewPage(app: App, root: HTMLElement, params: string[]):
     if (canvas.hasPointerCapture(e.pointerId)) canvas.releasePointerCapture(e.pointerId);
     updateHem();
   };
-  canvas.addEventListener("pointerup", endStroke);
-  canvas.addEventListener("pointercancel", endStroke);
+  canvas.addEventListener("pointerup", (e) => {
+    liftFinger(e);
+    endStroke(e);
+  });
+  canvas.addEventListener("pointercancel", (e) => {
+    liftFinger(e);
+    endStroke(e);
+  });
   canvas.addEventListener("pointerleave", () => {
     if (strokeValue === null && cursor.visible) {
       cursor.visible = false;
@@ -369,12 +396,18 @@ export async function reviewPage(app: App, root: HTMLElement, params: string[]):
     clear(messages);
     const status = h("p", { role: "status", class: "busy", "data-testid": "submit-status" }, "Sending the corrections…");
     const bar = h("progress", { max: 1, value: 0, "aria-label": "Re-extraction progress" });
-    messages.append(status, bar);
+    const eta = h("p", { class: "small", "data-testid": "submit-eta" });
+    messages.append(status, bar, eta);
     const before = { version: seg.version, garment: seg.garment_artifact_id ?? null, count: seg.labels.reduce((a, x) => a + (x ? 1 : 0), 0), painted: editor.countGarment() };
     try {
       const r = await api.submitSegmentation(sessionId!, layer!, { base_version: seg.version, labels: Array.from(editor.labels) });
       status.textContent = `Re-extracting the garment (job ${r.job.id})…`;
-      const j = await api.waitJob(r.job.id, { onProgress: (x) => (bar.value = x.progress) });
+      const j = await api.waitJob(r.job.id, {
+        onProgress: (x) => {
+          bar.value = x.progress;
+          eta.textContent = x.state === "running" ? `${jobProgressText(x.progress, jobSecondsLeft(x, Date.now(), Date.now()))}${x.message ? `: ${x.message}` : ""}` : x.state === "queued" ? "Waiting for a worker…" : "";
+        },
+      });
       if (j.state !== "succeeded") throw new Error(`the re-extraction job ${j.id} ${j.state}: ${j.error ?? "no reason given"}`);
       await reload();
       clear(messages);
@@ -505,6 +538,8 @@ export async function reviewPage(app: App, root: HTMLElement, params: string[]):
     return null;
   };
   app.hooks.reviewLabels = () => Array.from(editor.labels);
+  /** For tests: how far the camera stands from what it orbits (metres): a pinch changes it. */
+  app.hooks.reviewCameraDistance = () => viewer.camera.position.distanceTo(viewer.controls.target);
   app.hooks.benchOrbit = (s?: number) => viewer.benchOrbit(s);
 
   // Leaving by a link, the nav, a shortcut or closing the tab: the shell asks first while there is unsubmitted paint.
@@ -519,6 +554,7 @@ export async function reviewPage(app: App, root: HTMLElement, params: string[]):
     window.clearTimeout(hemTimer);
     delete app.hooks.reviewTarget;
     delete app.hooks.reviewLabels;
+    delete app.hooks.reviewCameraDistance;
     delete app.hooks.reviewTargetApart;
     delete app.hooks.benchOrbit;
     viewer.dispose();
