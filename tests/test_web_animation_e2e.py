@@ -174,7 +174,7 @@ def test_animation_preview(page, station):
         page.set_viewport_size({"width": w, "height": h})
         page.evaluate("window.scrollTo(0, 0)")
         page.wait_for_timeout(200)
-        for testid in ("view-lbs", "view-physics", "view-blend", "play", "scrub", "frame-counter"):
+        for testid in ("view-lbs", "view-physics", "view-blend", "play", "scrub", "frame-counter", "anim-layers"):
             box = page.get_by_test_id(testid).bounding_box()
             assert box and box["x"] >= 0 and box["x"] + box["width"] <= w and box["y"] + box["height"] <= h, (
                 name,
