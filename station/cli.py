@@ -65,6 +65,21 @@ def _bar_progress(bar):
     return report
 
 
+def _step_progress():
+    """A ``progress(fraction, message)`` callback (pipeline.progress) that prints each step once
+    to stderr: the message up to its first colon ("stage 2 (all joints)", "cutting the skirt out"),
+    whenever it changes."""
+    last = {"step": None}
+
+    def report(fraction: float, message: str) -> None:
+        step = message.split(":")[0]
+        if step != last["step"]:
+            last["step"] = step
+            typer.echo(f"  {step}", err=True)
+
+    return report
+
+
 def _load_axis(path: Optional[Path]):
     """(AxisCalibration, its document) from ``--axis``, (None, None) without one; exits naming the problem."""
     if path is None:
@@ -382,16 +397,8 @@ def fit(
     from station.body import fit_scan_file
 
     _check_out_folder(out, "fit.json", "body")
-    last = {"step": None}
-
-    def progress(fraction: float, message: str) -> None:
-        step = message.split(":")[0]  # "stage 1a (choosing the start)", "rigging the scan (...)"
-        if step != last["step"]:
-            last["step"] = step
-            typer.echo(f"  {step}", err=True)
-
     try:
-        doc = fit_scan_file(scan, out, progress=progress)
+        doc = fit_scan_file(scan, out, progress=_step_progress())
     except FitError as e:
         _fail(str(e), ExitCode.FAILED)
     except (FileExistsError, OSError) as e:

@@ -47,7 +47,7 @@ def extract(
     """Cut the new garment out of a scan: align the body (dressed up to the layers under it) inside the scan (Eq. 5-6), segment the garment (template, offset, colour, graph cut), skin it and bring it to the rest pose."""
     from pipeline.garments.align import AlignError
     from pipeline.garments.segment import NoNewGarment
-    from station.cli import ExitCode, _check_out_folder, _fail, _warn
+    from station.cli import ExitCode, _check_out_folder, _fail, _step_progress, _warn
     from station.garments import LAYER_KIND, extract_garment_files
 
     _check_out_folder(out, "layer.json", LAYER_KIND, kind=LAYER_KIND)
@@ -58,7 +58,7 @@ def extract(
             garment.value,
             list(under or []),
             out,
-            progress=lambda fraction, message: typer.echo(f"  {message}", err=True),
+            progress=_step_progress(),
         )
     except (AlignError, NoNewGarment, ValueError, FileNotFoundError) as e:
         _fail(str(e), ExitCode.FAILED)
