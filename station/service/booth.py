@@ -566,7 +566,7 @@ class Booth:
                 )
             lease.start()
             # The turn fused 90 % of the job: the frames still waiting and the mesh are the rest.
-            report = part(JobProgress(self.db, lease, "fuse", scan_id, session_id), 0.9, 1.0)
+            report = part(JobProgress(self.db, lease, "fuse", scan_id, session_id), 0.9, 0.99)
 
             def on_progress(fraction: float, message: str) -> None:
                 try:
