@@ -31,18 +31,11 @@ def fit(
     """Fit the body model to a naked scan (shape and joint angles, Eq. 4), rig the scan with it, measure the body."""
     from pipeline.body.fit import FitError
     from station.body import fit_scan_file
+    from station.cli.progress import step_progress
 
     check_out_folder(out, "fit.json", "body")
-    names = {"1a": "choosing the start", "1": "shape + major joints", "2": "all joints"}
-    last = {"stage": None}
-
-    def progress(p: dict) -> None:
-        if p["stage"] != last["stage"]:
-            last["stage"] = p["stage"]
-            typer.echo(f"  stage {p['stage']}: {names.get(p['stage'], p['stage'])}", err=True)
-
     try:
-        doc = fit_scan_file(scan, out, progress=progress)
+        doc = fit_scan_file(scan, out, progress=step_progress())
     except FitError as e:
         fail(str(e), ExitCode.FAILED)
     except (FileExistsError, OSError) as e:

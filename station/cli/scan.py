@@ -11,6 +11,7 @@ import numpy as np
 import typer
 
 from station.cli.errors import ExitCode, check_out_file, device_code, fail, warn
+from station.cli.progress import bar_progress
 
 
 def _load_axis(path: Optional[Path]):
@@ -187,7 +188,7 @@ def calibrate(
     try:
         with open_turntable(turntable, time_scale) as (tt, sim):
             with open_camera(camera, tt, sim, time_scale=time_scale) as cam:
-                cal = calibrate_axis(cam, tt, progress=typer.echo)
+                cal = calibrate_axis(cam, tt, progress=lambda fraction, message: typer.echo(message))
                 doc = save_calibration(cal, out, {"camera": camera, "turntable_port": turntable})
     except (CameraError, TurntableError) as e:
         fail(str(e), device_code(e))
@@ -248,8 +249,8 @@ def fuse(
     )
     try:
         rotation = read_rotation(rotation_dir, axis=cal)
-        with typer.progressbar(length=len(rotation), label="fusing", show_eta=False) as bar:
-            scan = fuse_rotation(rotation, settings, progress=lambda i, n: bar.update(1))
+        with typer.progressbar(length=1000, label="fusing", show_eta=False) as bar:
+            scan = fuse_rotation(rotation, settings, progress=bar_progress(bar))
     except (RotationError, ValueError) as e:
         fail(str(e), ExitCode.FAILED)
     try:
