@@ -178,6 +178,86 @@ def clips_to_run(names: str | None = None) -> list[str]:
     return picked or list(CLIPS)
 
 
+# ---- the scanned characters ------------------------------------------------------------------
+# Virtual subjects scanned through the booth for the bench (seed, garments innermost first): the
+# three-layer one of the issue and the garment bench's five-layer subject (its layers extract).
+SCANNED = {
+    "three": (1, ("tshirt", "trousers", "coat")),
+    "five": (4, ("tshirt", "trousers", "skirt", "longsleeve", "coat")),
+}
+# The code a scanned character depends on: a change to any of these files makes a new cache entry.
+SCAN_PATH_SOURCES = ("pipeline/synth", "pipeline/fusion.py", "pipeline/rotation.py", "pipeline/calibration.py", "pipeline/body",
+                     "pipeline/garments", "pipeline/layering.py", "pipeline/geometry.py", "drivers", "station/virtual_scan.py",
+                     "station/capture.py", "station/rig.py", "station/body.py", "station/garments.py")  # fmt: skip
+
+
+def scan_path_version() -> str:
+    """A hash of the scanning path's code and data (:data:`SCAN_PATH_SOURCES`, every file under
+    them): the cache key of a scanned character, so a changed fusion or extraction scans anew."""
+    import hashlib
+
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for src in SCAN_PATH_SOURCES:
+        p = root / src
+        files = sorted(q for q in p.rglob("*") if q.is_file() and "__pycache__" not in q.parts) if p.is_dir() else [p]
+        for q in files:
+            h.update(str(q.relative_to(root)).encode() + b"\0" + q.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def scan_cache_root() -> Path:
+    """Where scanned characters are kept between runs: ``LAYERSCAN_BENCH_ANIMATE_CACHE``, else
+    ``layerscan-bench-animate`` in the system's temporary folder."""
+    env = os.environ.get("LAYERSCAN_BENCH_ANIMATE_CACHE", "").strip()
+    return Path(env) if env else Path(tempfile.gettempdir()) / "layerscan-bench-animate"
+
+
+def scanned_character(seed: int, garments: tuple[str, ...], model, cache: Path | None = None):
+    """A virtual subject scanned through the booth as the service does it: each layer captured
+    (simulated turntable, virtual camera) and fused, the naked scan fitted and rigged
+    (``station.body.fit_scan_file``), each garment extracted from its scan over the ones below
+    (``station.garments.extract_garment_files``), the layers stacked (``dress_files``), read back
+    as the animate job reads it (``station.service.stages.load_stage_character``).
+
+    Kept in ``cache / <scan_path_version>-s<seed>-<garments>/``; a folder whose ``character`` is
+    complete is read back, not scanned again.  Returns (Character, {"cached": bool, "seconds": s}).
+    """
+    import shutil
+
+    from pipeline.fusion import write_scan
+    from pipeline.synth.subject import make_subject, write_subject
+    from station.body import fit_scan_file
+    from station.garments import dress_files, extract_garment_files
+    from station.service.stages import load_stage_character
+    from station.virtual_scan import capture_and_fuse
+
+    root = (cache or scan_cache_root()) / f"{scan_path_version()}-s{seed}-{'-'.join(garments)}"
+    t = time.perf_counter()
+    cached = (root / "character" / "character.json").exists()
+    if not cached:
+        shutil.rmtree(root, ignore_errors=True)  # a build cut short
+        root.mkdir(parents=True)
+        write_subject(make_subject(seed, list(garments), model=model), root / "subject", preview=False)
+        for k in range(len(garments) + 1):
+            scan = capture_and_fuse(root / "subject", k, root / f"rotation_{k}")
+            write_scan(scan, root / f"scan_{k}.ply")
+            shutil.rmtree(root / f"rotation_{k}")
+            print(
+                f"  scanned subject {seed}, layer {k}: {len(scan.vertices)} vertices ({time.perf_counter() - t:.0f} s)",
+                flush=True,
+            )
+        fit_scan_file(root / "scan_0.ply", root / "body", model=model)
+        under = []
+        for k, name in enumerate(garments, start=1):
+            extract_garment_files(root / "body", root / f"scan_{k}.ply", name, under, root / f"layer_{k}", model=model)
+            under.append(root / f"layer_{k}")
+        dress_files(root / "body", under, root / "character")
+    character = load_stage_character(root / "character")
+    character.name = f"scanned_subject_{seed}"
+    return character, {"cached": cached, "seconds": round(time.perf_counter() - t, 1), "folder": str(root)}
+
+
 def _clip_figures(runs: dict) -> dict:
     blend, lbs, phys = runs["blend"], runs["lbs"], runs["physics"]
 
