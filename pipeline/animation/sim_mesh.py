@@ -67,6 +67,8 @@ TARGET_EDGE = {
 MIN_EDGE_FRACTION = 0.05  # an edge shorter than this share of the target is degenerate (a scan's)
 DENSE_FRACTION = 0.5  # a median edge under this share of the target: far denser than the simulation needs
 HOLE_PERIMETER = 8.0  # a boundary loop shorter than this many target edges is a hole (closed), not a hem
+TAUBIN_ROUNDS = 10  # smoothing of the surface the remesher projects onto (the scan's crumples)
+WELD_FRACTION = 0.05  # sim vertices nearer than this share of the target are one
 REPAIR_ANGLE = 20.0  # degrees: a triangle with a smaller angle left after the passes is repaired
 MIN_PIECE_FRACTION = 0.02  # a separate piece with less than this share of the garment's area is a speck
 
@@ -294,6 +296,28 @@ def _closest_on_segments(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndar
     return a + np.clip(t, 0.0, 1.0)[:, None] * d
 
 
+def taubin_smooth(vertices: np.ndarray, faces: np.ndarray, fixed: np.ndarray, rounds: int, lam: float = 0.5, mu: float = -0.53) -> np.ndarray:
+    """Taubin's lambda/mu smoothing ("A signal processing approach to fair surface design", 1995):
+    ``rounds`` pairs of x <- x + lam (c - x), x <- x + mu (c - x), c the mean of each vertex's
+    neighbours, the ``fixed`` (N,) bool vertices left in place.  It irons out the scan's
+    millimetre crumples (folds over themselves that no collapse can undo) and keeps the shape:
+    the two steps shrink and inflate back.  Returns (N, 3)."""
+    import scipy.sparse
+
+    x = np.asarray(vertices, dtype=np.float64).copy()
+    f = np.asarray(faces, dtype=np.int64)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    A = scipy.sparse.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(len(x), len(x))).tocsr()
+    A.data[:] = 1.0
+    deg = np.asarray(A.sum(1)).ravel()
+    move = (~np.asarray(fixed, dtype=bool) & (deg > 0))[:, None]
+    for _ in range(rounds):
+        for k in (lam, mu):
+            c = (A @ x) / np.maximum(deg, 1.0)[:, None]
+            x = np.where(move, x + k * (c - x), x)
+    return x
+
+
 def _sub(a, b):
     return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
 
@@ -347,7 +371,8 @@ class _Remesher:
             pts = np.asarray(vertices, dtype=np.float64)[lp]
             self.polylines.append((pts, np.roll(pts, -1, axis=0)))
         mesh = o3d.t.geometry.TriangleMesh()
-        mesh.vertex.positions = o3d.core.Tensor(np.asarray(vertices, dtype=np.float32))
+        reference = taubin_smooth(vertices, faces, np.array([x >= 0 for x in self.loop]), TAUBIN_ROUNDS)
+        mesh.vertex.positions = o3d.core.Tensor(reference.astype(np.float32))
         mesh.triangle.indices = o3d.core.Tensor(np.asarray(faces, dtype=np.int32))
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(mesh)
@@ -445,8 +470,8 @@ class _Remesher:
             x0, x1, x2 = (p if x in (a, b) else self.X[x] for x in t)
             new = _tri_normal(x0, x1, x2)
             nl, ol = math.sqrt(_dot(new, new)), math.sqrt(_dot(old, old))
-            if nl < tiny:
-                return False
+            if nl < tiny and not (relaxed and ol < tiny):
+                return False  # a new degenerate triangle (relaxed: unless it was one already)
             if not relaxed and ol > tiny and _dot(new, old) < 0.2 * nl * ol:
                 return False
             if rl > 0 and _dot(new, region) < (0.0 if relaxed else 0.3) * nl * rl:
@@ -539,7 +564,7 @@ class _Remesher:
             n += 1
         return n
 
-    def collapse_short(self, below: float, limit: float | None = None) -> int:
+    def collapse_short(self, below: float, limit: float | None = None, relaxed: bool = False) -> int:
         e = self._edges()
         X = np.array(self.X)
         length = np.linalg.norm(X[e[:, 0]] - X[e[:, 1]], axis=1)
@@ -553,7 +578,7 @@ class _Remesher:
             d = _sub(self.X[a], self.X[b])
             if _dot(d, d) >= below * below:
                 continue
-            n += self.collapse(a, b, limit=limit)
+            n += self.collapse(a, b, limit=limit, relaxed=relaxed)
         return n
 
     def flip_all(self, mode: str) -> int:
@@ -631,6 +656,40 @@ class _Remesher:
             n += 1
         return n
 
+    def repair(self, min_angle: float) -> int:
+        """Collapse an edge of each triangle whose smallest angle is under ``min_angle`` degrees
+        (its shortest edge that may go, with :meth:`collapse`'s relaxed test and new edges up to
+        1.8 L), or else a corner with three neighbours only (such a vertex blocks the collapse of
+        its triangle's edges by the link condition).  Returns how many collapses."""
+
+        def sq(a: int, b: int) -> float:
+            d = _sub(self.X[a], self.X[b])
+            return _dot(d, d)
+
+        ids, X, f = self._compact()
+        bad = np.flatnonzero(triangle_angles(X, f).min(1) < min_angle)
+        n = 0
+        for tri in ids[f[bad]].tolist():
+            if not all(self.alive[x] for x in tri):
+                continue
+            done = False
+            for a, b in sorted(((tri[k], tri[(k + 1) % 3]) for k in range(3)), key=lambda e: sq(*e)):
+                if self.vf[a] & self.vf[b] and self.collapse(a, b, limit=1.8 * self.L, relaxed=True):
+                    done = True
+                    break
+            for x in [] if done else tri:
+                nb = self._neighbours(x)
+                if self.loop[x] >= 0 or len(nb) != 3:
+                    continue
+                for y in sorted(nb, key=lambda y: sq(x, y)):
+                    if self.loop[y] < 0 and self.collapse(y, x, limit=1.8 * self.L, relaxed=True):
+                        done = True
+                        break
+                if done:
+                    break
+            n += done
+        return n
+
     def _compact(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(alive vertex ids (V',), their positions (V', 3), faces (F', 3) in the compact numbering)."""
         ids = np.flatnonzero(np.array(self.alive))
@@ -639,9 +698,11 @@ class _Remesher:
         f = remap[np.array([t for t in self.F if t is not None], dtype=np.int64)]
         return ids, np.array(self.X)[ids], f
 
-    def smooth_and_project(self, step: float = 0.5) -> None:
+    def smooth_and_project(self, step: float = 0.5, project: bool = True) -> None:
         """Tangential relaxation towards the neighbours' centroid; inner vertices projected onto
-        the garment, boundary vertices moved along their loop and projected onto its polyline."""
+        the garment, boundary vertices moved along their loop and projected onto its polyline
+        (without ``project``: inner vertices relaxed in their tangent planes only, boundary
+        vertices left where they are)."""
         ids, X, f = self._compact()
         e = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1), axis=0)
         loop = np.array(self.loop)[ids]
@@ -666,8 +727,12 @@ class _Remesher:
         d = target - X
         d_inner = d - np.einsum("ij,ij->i", d, nrm)[:, None] * nrm
         Y = X + step * np.where(bnd[:, None], d, d_inner)
-        moved = cnt > 0
+        moved = (cnt > 0) & (project | ~bnd)
         Y[~moved] = X[~moved]
+        if not project:
+            for i, y in zip(ids.tolist(), Y.tolist()):
+                self.X[i] = tuple(y)
+            return
         # project
         inner = np.flatnonzero(~bnd)
         if len(inner):
@@ -717,43 +782,56 @@ def remesh(
     if len(f) == 0:
         raise ValueError("the garment has no faces to remesh")
     r = _Remesher(v, f, target)
-    import os, time
-
-    T = {}
-
-    def tm(name, fn, *a, **k):
-        t = time.perf_counter()
-        out = fn(*a, **k)
-        T[name] = T.get(name, 0) + time.perf_counter() - t
-        return out
-
     for _ in range(iterations):
-        tm("split", r.split_long)
-        tm("collapse", r.collapse_short, r.low)
-        tm("flip", r.flip_all, "valence")
-        tm("smooth", r.smooth_and_project)
-        if os.environ.get("S9DBG"):
-            print(sum(r.alive), {k: round(v, 2) for k, v in T.items()})
-    # what is still short or thin: collapse (allowing a slightly longer edge), flip for angles, smooth
-    for _ in range(2):
-        r.collapse_short(0.5 * r.L, limit=1.6 * r.L)
-        r.flip_all("angle")
+        r.split_long()
+        r.collapse_short(r.low)
+        r.flip_all("valence")
         r.smooth_and_project()
-    # the crumpled spots of a scan the passes above leave: cut out and fanned, evened out again
+    # the crumpled spots of a scan the passes above leave: what is still short collapsed (a
+    # slightly longer edge allowed), flips for angles, then each spot still bad cut out and
+    # fanned (:meth:`_Remesher.excise`) and evened out again
     for _ in range(3):
-        if not tm("excise", r.excise, REPAIR_ANGLE):
-            break
-        for _ in range(2):
-            r.split_long()
-            r.collapse_short(r.low)
-            r.flip_all("valence")
-            r.smooth_and_project()
         r.collapse_short(0.5 * r.L, limit=1.6 * r.L)
         r.flip_all("angle")
+        if not r.excise(REPAIR_ANGLE):
+            break
+        r.split_long()
+        r.collapse_short(r.low)
+        r.flip_all("valence")
         r.smooth_and_project()
-    if os.environ.get("S9DBG"):
-        print(sum(r.alive), {k: round(v, 2) for k, v in T.items()})
-    return r.result()
+    # last, without projecting (two vertices projected onto one spot of a fold make a sliver)
+    r.smooth_and_project(project=False)
+    for _ in range(3):
+        if not (r.collapse_short(0.3 * r.L, limit=1.8 * r.L, relaxed=True) + r.repair(REPAIR_ANGLE / 2)):
+            break
+    r.flip_all("angle")
+    return _weld(*r.result(), WELD_FRACTION * target)
+
+
+def _weld(v: np.ndarray, f: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices nearer each other than ``radius`` merged into one (at their mean), the faces that
+    become degenerate or repeated dropped: the last remnants of a scan's crumpled spots (a pocket
+    folded shut, whose link condition no collapse can pass) carry no zero-length edge into the
+    simulation.  The faces dropped have next to no area."""
+    import scipy.sparse
+    import scipy.sparse.csgraph
+
+    pairs = scipy.spatial.cKDTree(v).query_pairs(radius, output_type="ndarray")
+    if len(pairs) == 0:
+        return v, f
+    g = scipy.sparse.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(v), len(v)))
+    k, comp = scipy.sparse.csgraph.connected_components(g, directed=False)
+    merged = np.zeros((k, 3))
+    np.add.at(merged, comp, v)
+    merged /= np.bincount(comp, minlength=k)[:, None]
+    f = comp[f]
+    f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])]
+    _, first = np.unique(np.sort(f, axis=1), axis=0, return_index=True)
+    f = f[np.sort(first)]
+    used = np.unique(f)
+    remap = np.full(k, -1)
+    remap[used] = np.arange(len(used))
+    return merged[used], remap[f].astype(np.int32)
 
 
 # ---- the embedding ------------------------------------------------------------------------------
@@ -988,3 +1066,42 @@ class Embedder:
         for j, k in enumerate(self.embedded):
             layers[k] = out[self.out_starts[j] : self.out_starts[j + 1]]
         return layers
+
+
+# ---- a character's layer ------------------------------------------------------------------------
+SIM_MESH_POLICIES = ("auto", "remesh", "off")
+
+
+def simulation_layer(layer, policy: str = "auto", target: float | None = None):
+    """The layer to simulate for a character's garment layer, and how its render mesh follows it.
+
+    Args:
+        layer: a :class:`pipeline.animation.character.Layer` (the render mesh).
+        policy: ``auto`` (remesh when :func:`needs_remesh`), ``remesh`` (always) or ``off`` (never).
+        target: edge length, metres (default :func:`target_edge` of the layer's type).
+    Returns:
+        (sim layer, :class:`Embedding` or None when the layer is simulated as it is, a JSON-ready
+        summary: render and sim vertex counts, target, quality of both meshes).  The sim layer has
+        the render layer's type, thickness, colour and cloth overrides; its free part is that of
+        the nearest render vertex.
+    Raises:
+        ValueError: an unknown policy.
+    """
+    from pipeline.animation.character import Layer
+
+    if policy not in SIM_MESH_POLICIES:
+        raise ValueError(f"unknown sim mesh policy {policy!r}: use {', '.join(SIM_MESH_POLICIES)}")
+    L = target_edge(layer.type) if target is None else float(target)
+    info = {"type": layer.type, "render_vertices": int(len(layer.vertices)), "target_edge_m": L,
+            "render_quality": mesh_quality(layer.vertices, layer.faces)}  # fmt: skip
+    if policy == "off" or (policy == "auto" and not needs_remesh(layer.vertices, layer.faces, L)):
+        return layer, None, info | {"remeshed": False, "sim_vertices": int(len(layer.vertices))}
+    V, F = remesh(layer.vertices, layer.faces, L)
+    emb = embed(layer.vertices, layer.faces, V, F)
+    _, near = scipy.spatial.cKDTree(layer.vertices).query(V)
+    sim = Layer(type=layer.type, vertices=V, faces=F, thickness=layer.thickness, free=layer.free[near],
+                color=layer.color, cloth=dict(layer.cloth))  # fmt: skip
+    info |= {"remeshed": True, "sim_vertices": int(len(V)), "sim_quality": mesh_quality(V, F),
+             "embedding_offset_max_m": float(np.abs(emb.offset[:, 2]).max()),
+             "embedding_offset_p99_m": float(np.percentile(np.abs(emb.offset[:, 2]), 99))}  # fmt: skip
+    return sim, emb, info
