@@ -69,6 +69,7 @@ from pipeline.animation.character import (
 )
 from pipeline.animation.cloth import ClothSim, LayerSpec, SimSettings, cloth_params
 from pipeline.animation.garment_weights import edges_of, garment_weights
+from pipeline.animation.sim_mesh import Embedder
 from pipeline.body.model import BodyModel, skin_vertices
 from pipeline.folders import staged_folder
 
@@ -617,22 +618,34 @@ def load_animation(path: str | Path) -> Animation:
 # ---- the driver ---------------------------------------------------------------------------------
 @dataclasses.dataclass
 class Rig:
-    """Everything about a character that does not change per frame: weights, sim, meters."""
+    """Everything about a character that does not change per frame: the sim meshes and how the
+    render meshes follow them, weights, cloth parameters.  Weights, physics weights and specs are
+    per sim layer (``sim_layers``: a layer's own mesh where it is simulated as it is)."""
 
     character: Character
     model: BodyModel
-    layer_weights: list  # GarmentWeights per layer
-    physics_weight: list  # (N_i,) per layer
+    layer_weights: list  # GarmentWeights per sim layer
+    physics_weight: list  # (S_i,) per sim layer
     specs: list
+    sim_layers: list  # pipeline.animation.character.Layer per layer: what is simulated
+    embeddings: list  # pipeline.animation.sim_mesh.Embedding per layer, None: simulated as it is
+    sim_mesh: list  # JSON-ready summary per layer (pipeline.animation.sim_mesh.simulation_layer)
 
 
-def prepare(character: Character, model: BodyModel, weighting: str = "smooth", smooth_skin: bool = True) -> Rig:
-    """Skin weights and physics weights of every layer, and the cloth parameters."""
+def prepare(character: Character, model: BodyModel, weighting: str = "smooth", smooth_skin: bool = True,
+            sim_mesh: str = "auto") -> Rig:  # fmt: skip
+    """The sim mesh of every layer (``pipeline.animation.sim_mesh.simulation_layer`` with policy
+    ``sim_mesh``: auto, remesh or off), and on it the skin weights, the physics weights and the
+    cloth parameters."""
+    from pipeline.animation.sim_mesh import simulation_layer
+
     if weighting not in WEIGHTINGS:
         raise ValueError(f"unknown weighting {weighting!r}: use {' or '.join(WEIGHTINGS)}")
     b = character.body
     lw, pw, specs = [], [], []
-    for layer in character.layers:
+    made = [simulation_layer(layer, sim_mesh) for layer in character.layers]
+    sim_layers = [m[0] for m in made]
+    for layer in sim_layers:
         gw = garment_weights(
             layer.vertices,
             layer.faces,
@@ -647,7 +660,8 @@ def prepare(character: Character, model: BodyModel, weighting: str = "smooth", s
         pw.append(physics_weights(weighting, layer.type, layer.free, gw.distance, layer.faces, layer.vertices))
         params = cloth_params(layer.type, layer.cloth)
         specs.append(LayerSpec(vertices=layer.vertices, faces=layer.faces, thickness=layer.thickness, params=params))
-    return Rig(character=character, model=model, layer_weights=lw, physics_weight=pw, specs=specs)
+    return Rig(character=character, model=model, layer_weights=lw, physics_weight=pw, specs=specs, sim_layers=sim_layers,
+               embeddings=[m[1] for m in made], sim_mesh=[m[2] for m in made])  # fmt: skip
 
 
 def animate(
@@ -667,6 +681,7 @@ def animate(
     progress=None,
     cleanup: dict | None = None,
     clear_arms_by: str | float | None = "layers",
+    sim_mesh: str = "auto",
 ) -> Animation:
     """Animate a character (see the module docstring).
 
@@ -684,6 +699,8 @@ def animate(
             (:meth:`pipeline.animation.cloth.ClothSim.project`: relax, omega, reach, rounds, skip).
         clear_arms_by: raise the arms clear of the torso (:func:`clear_arms`) by the layers' own
             offsets (``"layers"``, :func:`layer_clearance`), by a distance in metres, or not (None).
+        sim_mesh: which layers get a sim mesh of their own when ``rig`` is not given
+            (``pipeline.animation.sim_mesh``: ``auto``, ``remesh``, ``off``).
     Returns:
         the :class:`Animation`, with ``info["metrics"]`` and ``info["timings"]``.
     """
@@ -698,19 +715,21 @@ def animate(
     if root_translation.shape != (len(poses), 3):
         raise ValueError(f"root_translation must be ({len(poses)}, 3), got {root_translation.shape}")
     t_prep = time.perf_counter()
-    rig = rig or prepare(character, model, weighting)
+    rig = rig or prepare(character, model, weighting, sim_mesh=sim_mesh)
+    # everything below simulates and measures the sim layers; the render layers follow (Eq. E)
+    sim_character = dataclasses.replace(character, layers=rig.sim_layers)
     arm_turn = np.zeros(len(poses))
     arm_gap = 0.0
     if clear_arms_by is not None:
         gap = (
-            layer_clearance(character, model, rig.layer_weights) if clear_arms_by == "layers" else float(clear_arms_by)
+            layer_clearance(sim_character, model, rig.layer_weights) if clear_arms_by == "layers" else float(clear_arms_by)
         )
         poses, arm_turn = clear_arms(model, character.body.betas, poses, gap)
         arm_gap = gap
     prep_s = time.perf_counter() - t_prep
     b = character.body
     F = len(poses)
-    layers = character.layers
+    layers = rig.sim_layers
     simulate = mode != "lbs" and len(layers) > 0
     if simulate:
         v0 = (root_translation[1] - root_translation[0]) * settings.fps if F > 1 else np.zeros(3)
@@ -770,7 +789,15 @@ def animate(
         meter = QualityMeter(b.faces, [(L.vertices, L.faces) for L in layers], body_rest=to_world(b.vertices),
                              limbs=limb_groups(b.joint_names, b.skin_indices, b.skin_weights), thickness=[L.thickness for L in layers])  # fmt: skip
 
-    out = np.zeros((F, starts[-1], 3), np.float32)
+    render = character.layers
+    embedded = any(e is not None for e in rig.embeddings)
+    embedder = Embedder([len(L.vertices) for L in layers], [L.faces for L in layers], rig.embeddings, device) if layers else None
+    render_starts = np.r_[0, np.cumsum([len(L.vertices) for L in render])].astype(int)
+    render_meter = None
+    if measure and embedded:
+        render_meter = QualityMeter(b.faces, [(L.vertices, L.faces) for L in render], body_rest=to_world(b.vertices),
+                                    limbs=meter.limbs, thickness=[L.thickness for L in render])  # fmt: skip
+    out = np.zeros((F, render_starts[-1], 3), np.float32)
     frame_ms, lbs_ms, cpu_ms = [], [], []
     x_lbs_prev = to_world(np.concatenate([L.vertices for L in layers])) if simulate else None
     per_frame = {
@@ -783,10 +810,14 @@ def animate(
         "strain_p50": [],
         "strain_p99": [],
         "layers": [[] for _ in layers],
+        "render_penetrating_fraction": [],
+        "render_strain_mean": [],
+        "render_strain_max": [],
+        "render_strain_p99": [],
     }
     coat = [k for k, L in enumerate(layers) if L.type == "coat"]
     shoulder = {
-        k: shoulder_region(character, model, k, rig.layer_weights[k].indices, rig.layer_weights[k].weights)
+        k: shoulder_region(sim_character, model, k, rig.layer_weights[k].indices, rig.layer_weights[k].weights)
         for k in coat
     }
     drops = {k: [] for k in coat}
@@ -822,12 +853,14 @@ def animate(
                 x = sim.project(blend(x_phys, x_lbs, w_all), **(cleanup or {}))
                 sim.set_state(x, v)
         x_lbs_prev = x_lbs
+        x_render = embedder(x) if layers else []
         dt = time.perf_counter() - t0
         dc = time.process_time() - c0
         if f < W:
             continue
         i = f - W
-        out[i] = x
+        if layers:
+            out[i] = np.concatenate(x_render)
         frame_ms.append(dt * 1000)
         cpu_ms.append(dc * 1000)
         lbs_ms.append(t_lbs * 1000)
@@ -847,6 +880,13 @@ def animate(
             p50, p99 = np.percentile(allstrain, (50, 99))
             per_frame["strain_p50"].append(float(p50))
             per_frame["strain_p99"].append(float(p99))
+            if render_meter is not None:
+                qr = render_meter.measure(body_f, x_render)
+                rs = np.concatenate(qr["strain"])
+                per_frame["render_penetrating_fraction"].append(float((qr["in_body"] | qr["behind_layer"]).mean()))
+                per_frame["render_strain_mean"].append(float(rs.mean()))
+                per_frame["render_strain_max"].append(float(rs.max()))
+                per_frame["render_strain_p99"].append(float(np.percentile(rs, 99)))
             for k in range(len(layers)):
                 s = q["strain"][k]
                 per_frame["layers"][k].append(
@@ -868,8 +908,9 @@ def animate(
     if sim is not None:
         sim.close()
     anim_layers = [
-        AnimatedLayer(type=L.type, faces=L.faces.astype(np.int32), positions=out[:, starts[k]:starts[k + 1]], color=L.color, physics_weight=w_p[k])
-        for k, L in enumerate(layers)
+        AnimatedLayer(type=L.type, faces=L.faces.astype(np.int32), positions=out[:, render_starts[k]:render_starts[k + 1]], color=L.color,
+                      physics_weight=w_p[k] if e is None else e.interpolate(w_p[k], layers[k].faces))
+        for k, (L, e) in enumerate(zip(render, rig.embeddings))
     ]  # fmt: skip
     body_bind = to_world(b.vertices)
     J = model.joints(b.betas)
@@ -896,6 +937,12 @@ def animate(
             ],
             "per_frame": {k: per_frame[k] for k in ("penetrating_fraction", "strain_mean", "strain_max")},
         }  # fmt: skip
+        if render_meter is not None:
+            # the render meshes carried on the sim meshes (Eq. E): what a viewer sees
+            metrics.update({"render_penetrating_fraction_max": max(per_frame["render_penetrating_fraction"]),
+                            "render_edge_strain_mean": float(np.mean(per_frame["render_strain_mean"])),
+                            "render_edge_strain_max": max(per_frame["render_strain_max"]),
+                            "render_edge_strain_p99_max": max(per_frame["render_strain_p99"])})  # fmt: skip
         for k in coat:
             metrics["layers"][k].update({"shoulder_drop_max_m": float(max(drops[k])), "shoulder_drop_mean_m": float(np.mean(drops[k])),
                                          "shoulder_drop_last_m": float(drops[k][-1]), "shoulder_vertices": int(shoulder[k].sum())})  # fmt: skip
@@ -906,12 +953,12 @@ def animate(
     timings = {
         "ms_per_frame_median": statistics.median(frame_ms), "lbs_ms_per_frame_median": statistics.median(lbs_ms),
         "cpu_ms_per_frame_median": statistics.median(cpu_ms),
-        "prepare_s": prep_s, "warmup_frames": W, "cloth_vertices": int(starts[-1]),
+        "prepare_s": prep_s, "warmup_frames": W, "cloth_vertices": int(starts[-1]), "render_vertices": int(render_starts[-1]),
         "arm_raise_max_deg": float(np.degrees(arm_turn.max())) if len(arm_turn) else 0.0,
         "arm_raise_mean_deg": float(np.degrees(arm_turn.mean())) if len(arm_turn) else 0.0, "arm_clearance_m": arm_gap,
     }  # fmt: skip
     anim_info = dict(info or {})
-    anim_info.update({"character": character.name, "metrics": metrics, "timings": timings,
+    anim_info.update({"character": character.name, "metrics": metrics, "timings": timings, "sim_mesh": rig.sim_mesh,
                       "settings": {**dataclasses.asdict(settings), "warmup_s": warmup, "settle_s": settle}})  # fmt: skip
     return Animation(
         fps=settings.fps, mode=mode, weighting=weighting if mode == "blend" else "-", joint_names=tuple(b.joint_names),
