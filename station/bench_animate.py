@@ -293,6 +293,80 @@ def _clip_figures(runs: dict) -> dict:
     }
 
 
+def _scanned_figures(clips: list[str], seconds: float, settings, model, arm_raise_exact: float) -> dict:
+    """The scanned characters (:data:`SCANNED`, :func:`scanned_character`) through the same clips,
+    blend mode: per character and clip, and over them all the slowest median frame, the worst
+    penetration (of the render meshes, carried on the sim meshes: what a viewer sees; the sim
+    meshes' beside it), the largest mean and 99th-percentile edge strain (on the sim meshes against
+    their rest lengths; the render meshes' beside it), and the size of the preview glTF the
+    service writes (``write_preview``) per second of animation, on the shortest clip."""
+    from pipeline.animation.bake import animate as run
+    from pipeline.animation.bake import prepare, resample_motion
+    from pipeline.animation.export_gltf import write_preview
+    from pipeline.mocap import read_bvh, retarget
+
+    per: dict = {}
+    for key, (seed, garments) in SCANNED.items():
+        print(f"scanned character {key}: subject {seed}, {', '.join(garments)} ...", flush=True)
+        character, built = scanned_character(seed, garments, model)
+        t = time.perf_counter()
+        rig = prepare(character, model, "smooth")
+        row = {"garments": list(garments), "scan": built, "prepare_s": round(time.perf_counter() - t, 1),
+               "render_vertices": int(sum(len(L.vertices) for L in character.layers)),
+               "cloth_vertices": int(sum(len(L.vertices) for L in rig.sim_layers)),
+               "sim_mesh": [{k: m[k] for k in ("type", "render_vertices", "sim_vertices", "remeshed")} | {"sim_quality": m.get("sim_quality")} for m in rig.sim_mesh],
+               "clips": {}}  # fmt: skip
+        print(
+            f"  {row['render_vertices']} render vertices, {row['cloth_vertices']} simulated ({row['prepare_s']} s to prepare)",
+            flush=True,
+        )
+        shortest = None
+        for name in clips:
+            motion = retarget(read_bvh(MOCAP / CLIPS[name]), model, betas=character.body.betas)
+            poses, root = resample_motion(motion.poses, motion.root_translation, motion.fps, settings.fps, seconds)
+            a = run(character, poses, root, mode="blend", settings=settings, model=model, rig=rig)
+            m, tm = a.info["metrics"], a.info["timings"]
+            row["clips"][CLIPS[name]] = c = {
+                "frames": a.n_frames, "ms_per_frame": tm["ms_per_frame_median"], "cpu_ms_per_frame": tm["cpu_ms_per_frame_median"],
+                "penetrating_fraction_max": m.get("render_penetrating_fraction_max", m["penetrating_fraction_max"]),
+                "sim_penetrating_fraction_max": m["penetrating_fraction_max"],
+                "edge_strain_mean": m["edge_strain_mean"], "edge_strain_p99": m["edge_strain_p99_max"], "edge_strain_max": m["edge_strain_max"],
+                "render_edge_strain_mean": m.get("render_edge_strain_mean", m["edge_strain_mean"]),
+                "render_edge_strain_p99": m.get("render_edge_strain_p99_max", m["edge_strain_p99_max"]),
+                "arm_raise_max_deg": tm["arm_raise_max_deg"],
+            }  # fmt: skip
+            print(f"  {CLIPS[name]}: {c['ms_per_frame']:.1f} ms/frame (cpu {c['cpu_ms_per_frame']:.1f}), penetrating <= {100 * c['penetrating_fraction_max']:.2f}% "
+                  f"(sim {100 * c['sim_penetrating_fraction_max']:.2f}%), strain mean {100 * c['edge_strain_mean']:.2f}% p99 {100 * c['edge_strain_p99']:.1f}% "
+                  f"(render {100 * c['render_edge_strain_mean']:.2f}%, {100 * c['render_edge_strain_p99']:.1f}%)", flush=True)  # fmt: skip
+            if shortest is None or a.n_frames < shortest.n_frames:
+                shortest = a
+        with tempfile.TemporaryDirectory(prefix="layerscan-bench-glb-") as tmp:
+            write_preview(shortest, Path(tmp) / "animation.glb", name=character.name)
+            size = (Path(tmp) / "animation.glb").stat().st_size
+        row["glb_mb_per_second"] = size / 1e6 / ((shortest.n_frames - 1) / shortest.fps)
+        print(
+            f"  preview glTF {size / 1e6:.1f} MB for {(shortest.n_frames - 1) / shortest.fps:g} s: {row['glb_mb_per_second']:.1f} MB/s",
+            flush=True,
+        )
+        per[key] = row
+    rows = [c for r in per.values() for c in r["clips"].values()]
+    return {
+        "scanned": per,
+        "scanned_cloth_vertices": max(r["cloth_vertices"] for r in per.values()),
+        "scanned_render_vertices": max(r["render_vertices"] for r in per.values()),
+        "scanned_ms_per_frame": max(c["ms_per_frame"] for c in rows),
+        "scanned_cpu_ms_per_frame": max(c["cpu_ms_per_frame"] for c in rows),
+        "scanned_penetrating_fraction_max": max(c["penetrating_fraction_max"] for c in rows),
+        "scanned_sim_penetrating_fraction_max": max(c["sim_penetrating_fraction_max"] for c in rows),
+        "scanned_edge_strain_mean": max(c["edge_strain_mean"] for c in rows),
+        "scanned_edge_strain_p99": max(c["edge_strain_p99"] for c in rows),
+        "scanned_render_edge_strain_mean": max(c["render_edge_strain_mean"] for c in rows),
+        "scanned_render_edge_strain_p99": max(c["render_edge_strain_p99"] for c in rows),
+        "scanned_glb_mb_per_second": max(r["glb_mb_per_second"] for r in per.values()),
+        "arm_raise_max_deg": max([arm_raise_exact] + [c["arm_raise_max_deg"] for c in rows]),
+    }
+
+
 def animate(clips: list[str] | None = None, seconds: float = 10.0, peer_frames: int = 16, seed: int = 1) -> dict:
     """Run the benchmark (see the module docstring) and return its figures."""
     from pipeline.animation import SimSettings, character_from_subject
@@ -362,7 +436,14 @@ def animate(clips: list[str] | None = None, seconds: float = 10.0, peer_frames: 
             f"Blender {out['blender_ms_per_frame']:.0f} ms/frame, ours {out['same_garment_ms_per_frame']:.1f} ms/frame on the same garment: {out['blender_ratio']:.1f}x",
             flush=True,
         )
+    out.update(_scanned_figures(clips, seconds, settings, model, out["arm_raise_max_deg"]))
     out["targets"] = {
+        "scanned_ms_per_frame<=100": out["scanned_ms_per_frame"] <= 100.0,
+        "scanned_penetrating_fraction_max<=0.005": out["scanned_penetrating_fraction_max"] <= 0.005,
+        "scanned_edge_strain_mean<=0.05": out["scanned_edge_strain_mean"] <= 0.05,
+        "scanned_edge_strain_p99<=0.5": out["scanned_edge_strain_p99"] <= 0.5,
+        "arm_raise_max_deg<=5": out["arm_raise_max_deg"] <= 5.0,
+        "scanned_glb_mb_per_second<=5": out["scanned_glb_mb_per_second"] <= 5.0,
         "ms_per_frame<=100": out["ms_per_frame"] <= 100.0,
         "blender_ratio>=20": out.get("blender_ratio", 0.0) >= 20.0,
         "penetrating_fraction_max<=0.005": out["penetrating_fraction_max"] <= 0.005,

@@ -722,7 +722,9 @@ def animate(
     arm_gap = 0.0
     if clear_arms_by is not None:
         gap = (
-            layer_clearance(sim_character, model, rig.layer_weights) if clear_arms_by == "layers" else float(clear_arms_by)
+            layer_clearance(sim_character, model, rig.layer_weights)
+            if clear_arms_by == "layers"
+            else float(clear_arms_by)
         )
         poses, arm_turn = clear_arms(model, character.body.betas, poses, gap)
         arm_gap = gap
@@ -791,7 +793,11 @@ def animate(
 
     render = character.layers
     embedded = any(e is not None for e in rig.embeddings)
-    embedder = Embedder([len(L.vertices) for L in layers], [L.faces for L in layers], rig.embeddings, device) if layers else None
+    embedder = (
+        Embedder([len(L.vertices) for L in layers], [L.faces for L in layers], rig.embeddings, device)
+        if layers
+        else None
+    )
     render_starts = np.r_[0, np.cumsum([len(L.vertices) for L in render])].astype(int)
     render_meter = None
     if measure and embedded:

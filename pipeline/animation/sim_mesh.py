@@ -296,7 +296,9 @@ def _closest_on_segments(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndar
     return a + np.clip(t, 0.0, 1.0)[:, None] * d
 
 
-def taubin_smooth(vertices: np.ndarray, faces: np.ndarray, fixed: np.ndarray, rounds: int, lam: float = 0.5, mu: float = -0.53) -> np.ndarray:
+def taubin_smooth(
+    vertices: np.ndarray, faces: np.ndarray, fixed: np.ndarray, rounds: int, lam: float = 0.5, mu: float = -0.53
+) -> np.ndarray:
     """Taubin's lambda/mu smoothing ("A signal processing approach to fair surface design", 1995):
     ``rounds`` pairs of x <- x + lam (c - x), x <- x + mu (c - x), c the mean of each vertex's
     neighbours, the ``fixed`` (N,) bool vertices left in place.  It irons out the scan's
@@ -307,7 +309,9 @@ def taubin_smooth(vertices: np.ndarray, faces: np.ndarray, fixed: np.ndarray, ro
     x = np.asarray(vertices, dtype=np.float64).copy()
     f = np.asarray(faces, dtype=np.int64)
     e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    A = scipy.sparse.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(len(x), len(x))).tocsr()
+    A = scipy.sparse.coo_matrix(
+        (np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(len(x), len(x))
+    ).tocsr()
     A.data[:] = 1.0
     deg = np.asarray(A.sum(1)).ravel()
     move = (~np.asarray(fixed, dtype=bool) & (deg > 0))[:, None]
