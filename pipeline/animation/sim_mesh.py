@@ -69,6 +69,7 @@ DENSE_FRACTION = 0.5  # a median edge under this share of the target: far denser
 HOLE_PERIMETER = 8.0  # a boundary loop shorter than this many target edges is a hole (closed), not a hem
 TAUBIN_ROUNDS = 10  # smoothing of the surface the remesher projects onto (the scan's crumples)
 WELD_FRACTION = 0.05  # sim vertices nearer than this share of the target are one
+CORNER_DEG = 40.0  # a hem turning by more than this at a vertex has a corner there
 REPAIR_ANGLE = 20.0  # degrees: a triangle with a smaller angle left after the passes is repaired
 MIN_PIECE_FRACTION = 0.02  # a separate piece with less than this share of the garment's area is a speck
 
@@ -369,10 +370,18 @@ class _Remesher:
         self.alive = [True] * len(self.X)
         self.loop = [-1] * len(self.X)
         self.polylines = []
+        self.corner = [False] * len(self.X)
         for k, lp in enumerate(boundary_loops(np.asarray(faces))):
             for a in lp:
                 self.loop[int(a)] = k
             pts = np.asarray(vertices, dtype=np.float64)[lp]
+            # corners of a hem (turning by more than CORNER_DEG) stay where they are
+            d0, d1 = pts - np.roll(pts, 1, axis=0), np.roll(pts, -1, axis=0) - pts
+            cos = np.einsum("ij,ij->i", d0, d1) / np.maximum(
+                np.linalg.norm(d0, axis=1) * np.linalg.norm(d1, axis=1), 1e-30
+            )
+            for a in lp[cos < np.cos(np.radians(CORNER_DEG))]:
+                self.corner[int(a)] = True
             self.polylines.append((pts, np.roll(pts, -1, axis=0)))
         mesh = o3d.t.geometry.TriangleMesh()
         reference = taubin_smooth(vertices, faces, np.array([x >= 0 for x in self.loop]), TAUBIN_ROUNDS)
@@ -413,6 +422,7 @@ class _Remesher:
         self.vf.append(set())
         self.alive.append(True)
         self.loop.append(self.loop[a] if len(shared) == 1 else -1)
+        self.corner.append(False)
         for i in shared:
             t = self.F[i]
             k = t.index(a)
@@ -439,7 +449,9 @@ class _Remesher:
         ba, bb = self.loop[a] >= 0, self.loop[b] >= 0
         if ba and bb and len(shared) == 2:
             return False  # an inner edge between two boundary vertices: the collapse would pinch the garment
-        if bb and not ba:
+        if self.corner[a] and self.corner[b]:
+            return False
+        if (bb and not ba) or self.corner[b]:
             a, b = b, a
             ba, bb = bb, ba
         if len(shared) == 1:
@@ -452,7 +464,11 @@ class _Remesher:
         if (na & nb) != opp:
             return False  # the link condition
         xa, xb = self.X[a], self.X[b]
-        p = xa if (ba and not bb) else (0.5 * (xa[0] + xb[0]), 0.5 * (xa[1] + xb[1]), 0.5 * (xa[2] + xb[2]))
+        p = (
+            xa
+            if ((ba and not bb) or self.corner[a])
+            else (0.5 * (xa[0] + xb[0]), 0.5 * (xa[1] + xb[1]), 0.5 * (xa[2] + xb[2]))
+        )
         if check_length:
             lim2 = (self.high if limit is None else limit) ** 2
             for n in (na | nb) - {a, b}:
@@ -652,6 +668,7 @@ class _Remesher:
             self.vf.append(set())
             self.alive.append(True)
             self.loop.append(-1)
+            self.corner.append(False)
             for a, b in rim:
                 j = len(self.F)
                 self.F.append([a, b, m])
@@ -731,7 +748,7 @@ class _Remesher:
         d = target - X
         d_inner = d - np.einsum("ij,ij->i", d, nrm)[:, None] * nrm
         Y = X + step * np.where(bnd[:, None], d, d_inner)
-        moved = (cnt > 0) & (project | ~bnd)
+        moved = (cnt > 0) & (project | ~bnd) & ~np.array(self.corner)[ids]
         Y[~moved] = X[~moved]
         if not project:
             for i, y in zip(ids.tolist(), Y.tolist()):
