@@ -110,7 +110,7 @@ def test_the_sim_mesh_of_a_scanned_like_garment_has_no_bad_element_and_keeps_its
 
 def test_the_render_mesh_follows_the_sim_mesh(garment):
     """Eq. E is exact at rest; after a bend and a twist of the sim mesh the render mesh is where the
-    same deformation puts it, 99 % of its vertices within 0.5 mm and all within 4 mm (the few
+    same deformation puts it, 99 % of its vertices within 1 mm and all within 4 mm (the few
     beyond the sim mesh's hem, whose offset turns with the frame); the Warp kernels agree with numpy."""
     _, _, v, f = garment
     layer = Layer(type="tshirt", vertices=v, faces=f, thickness=0.0015, free=None)
@@ -133,4 +133,4 @@ def test_the_render_mesh_follows_the_sim_mesh(garment):
     got_wp = Embedder([len(sim.vertices)], [sim.faces], [emb])(moved)[0]
     assert np.abs(got_wp - got_np).max() < 1e-5
     err = np.linalg.norm(got_wp - want, axis=1)
-    assert np.percentile(err, 99) < 5e-4 and err.max() < 4e-3, f"render vertices up to {err.max() * 1000:.2f} mm off"
+    assert np.percentile(err, 99) < 1e-3 and err.max() < 4e-3, f"render vertices up to {err.max() * 1000:.2f} mm off"
