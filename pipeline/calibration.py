@@ -18,13 +18,10 @@ Units: metres, degrees in reports.  Frames: OpenCV camera frame (x right, y down
 from __future__ import annotations
 
 import dataclasses
-import json
-from pathlib import Path
 
 import numpy as np
 
 from pipeline.geometry import rodrigues
-from pipeline.folders import write_json_atomic
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,50 +119,6 @@ class AxisCalibration:
         if np.linalg.norm(direction) < 1e-6:
             raise ValueError("axis calibration: direction must not be zero")
         return cls(direction, centre, residual, views, angles)
-
-
-# --- the calibration document on disk -------------------------------------------------------------
-#
-# One JSON object: ``kind`` (CALIBRATION_KIND), ``created`` (ISO 8601, UTC), the AxisCalibration's
-# fields (``direction`` unit axis and ``centre_m`` platter centre in the OpenCV camera frame,
-# metres; ``residual_mm``; ``views``; ``angles_deg``), the derived ``camera_to_turntable``
-# (T_turntable_camera, see AxisCalibration.camera_to_turntable) and free-form provenance
-# (``camera``, ``turntable_port``).  A Rotation records the whole document as its ``axis``.
-
-CALIBRATION_KIND = "layerscan.axis_calibration"
-
-
-def calibration_document(cal: AxisCalibration, created: str, extra: dict | None = None) -> dict:
-    """The JSON document for ``cal``, made at ``created`` (ISO 8601), with provenance ``extra``."""
-    return {"kind": CALIBRATION_KIND, "created": created, **cal.to_dict(), **(extra or {})}
-
-
-def calibration_from_document(doc: object) -> AxisCalibration:
-    """The calibration in a document; ``ValueError`` saying what is wrong with it."""
-    if not isinstance(doc, dict) or doc.get("kind") != CALIBRATION_KIND:
-        raise ValueError(f"not an axis calibration: expected kind = {CALIBRATION_KIND} (as `station calibrate` writes)")
-    return AxisCalibration.from_dict(doc)
-
-
-def write_calibration(doc: dict, path: str | Path) -> None:
-    """Write a calibration document to ``path`` atomically (a reader sees the old file or the new)."""
-    calibration_from_document(doc)  # never store one that cannot be read back
-    write_json_atomic(path, doc)
-
-
-def read_calibration(path: str | Path) -> tuple[AxisCalibration, dict]:
-    """(calibration, document) from a file; ``ValueError`` naming the file and the problem."""
-    path = Path(path)
-    try:
-        doc = json.loads(path.read_text())
-    except OSError as e:
-        raise ValueError(f"{path}: cannot read the calibration ({e.strerror})") from None
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not valid JSON ({e})") from None
-    try:
-        return calibration_from_document(doc), doc
-    except ValueError as e:
-        raise ValueError(f"{path}: {e}") from None
 
 
 def detect_board(

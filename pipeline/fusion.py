@@ -45,7 +45,7 @@ import scipy.spatial
 import open3d as o3d
 import open3d.core as o3c
 
-from pipeline.rotation import platter_rotation
+from pipeline.formats.rotation import platter_rotation
 
 log = logging.getLogger(__name__)
 
@@ -651,7 +651,7 @@ def clean_mesh(mesh: o3d.geometry.TriangleMesh, s: FusionSettings):
 
 
 def fuse_rotation(rotation, settings: FusionSettings = FusionSettings(), progress=None) -> Scan:
-    """Fuse a :class:`pipeline.rotation.Rotation` (frames read one at a time).
+    """Fuse a :class:`pipeline.formats.rotation.Rotation` (frames read one at a time).
 
     ``progress(done, total)`` is called as frames go in.
     """

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
-from pipeline.rotation import platter_rotation
+from pipeline.formats.rotation import platter_rotation
 
 
 def _scene(meshes: list[tuple[np.ndarray, np.ndarray]]) -> o3d.t.geometry.RaycastingScene:

@@ -20,13 +20,11 @@ from pipeline.calibration import (
     AxisCalibration,
     BoardSpec,
     axis_from_poses,
-    calibration_document,
     detect_board,
-    read_calibration,
     refine_axis,
     refine_with_depth,
-    write_calibration,
 )
+from pipeline.formats.calibration import calibration_document, read_calibration, write_calibration
 
 
 class CalibrationError(RuntimeError):
@@ -104,7 +102,7 @@ def calibrate_axis(
 
 
 def save_calibration(cal: AxisCalibration, path: str | Path, extra: dict | None = None) -> dict:
-    """Write the calibration document (:func:`pipeline.calibration.calibration_document`) atomically, dated now."""
+    """Write the calibration document (:func:`pipeline.formats.calibration.calibration_document`) atomically, dated now."""
     doc = calibration_document(cal, datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"), extra)
     write_calibration(doc, path)
     return doc

@@ -4,7 +4,7 @@ A Rotation on disk (written to a temporary folder beside its destination and ren
 only when complete, so a crash or a failed rotation never leaves a half-written one)::
 
     ROTATION_DIR/manifest.json      intrinsics, camera pose, axis, per-frame time and angle, stats
-                                    (the format: :mod:`pipeline.rotation`)
+                                    (the format: :mod:`pipeline.formats.rotation`)
     ROTATION_DIR/depth/000123.png   uint16 PNG, millimetres along the optical axis, 0 = no depth
     ROTATION_DIR/color/000123.jpg   RGB colour, aligned to the depth pixel for pixel
 
@@ -40,7 +40,7 @@ from drivers.turntable import Turntable, TurntableError
 from drivers.turntable.driver import RotationJob, RotationRecord
 from drivers.turntable.grbl import SETTING_ACCELERATION
 from drivers.turntable.motion import Trapezoid
-from pipeline.rotation import rotation_manifest, write_rotation_manifest
+from pipeline.formats.rotation import rotation_manifest, write_rotation_manifest
 
 
 class CaptureError(RuntimeError):
@@ -364,7 +364,7 @@ def _manifest(
     axis: dict | None,
     metadata: dict | None,
 ) -> tuple[dict, list[tuple[RGBDFrame, str, str]]]:
-    """The Rotation's manifest (:func:`pipeline.rotation.rotation_manifest`) and the frames it
+    """The Rotation's manifest (:func:`pipeline.formats.rotation.rotation_manifest`) and the frames it
     keeps: those within the span of the status reports (outside it a frame's angle is unknown)."""
     samples = _record_samples(record)
     if len(samples) < 2:

@@ -60,7 +60,7 @@ def _fusion_process(K, width, height, T, settings: dict, inbox, outbox, preview_
     ("finish", final angles, scan path, extra metadata) or ("close",); answers go to ``outbox``
     (the write end of a pipe)."""
     from pipeline.fusion import Fusion, write_scan
-    from pipeline.rotation import Rotation
+    from pipeline.formats.rotation import Rotation
 
     threading.Thread(target=_orphan_watch, args=(parent,), name="orphan-watch", daemon=True).start()
     try:

@@ -7,7 +7,7 @@ import dataclasses
 from pathlib import Path
 
 from pipeline.fusion import FusionSettings, Scan, fuse_rotation
-from pipeline.rotation import read_rotation
+from pipeline.formats.rotation import read_rotation
 from station.capture import CaptureSettings, capture_rotation
 from station.rig import open_camera, open_turntable
 

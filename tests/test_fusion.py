@@ -17,7 +17,7 @@ import pytest
 
 from drivers.camera.virtual import StereoNoise, default_rig
 from pipeline.fusion import FusionSettings, fuse_rotation
-from pipeline.rotation import RotationError, read_rotation
+from pipeline.formats.rotation import RotationError, read_rotation
 from pipeline.scan_accuracy import scan_accuracy, visible_samples
 from pipeline.synth.subject import make_subject, read_scan, write_subject
 from station.rig import subject_scene

@@ -1,4 +1,4 @@
-"""The Rotation format (pipeline.rotation): where a rotation's camera pose comes from, the direction
+"""The Rotation format (pipeline.formats.rotation): where a rotation's camera pose comes from, the direction
 of that transform, and frame files that must stay inside their folder.
 
 The calibrated path of a real booth, end to end: the axis is calibrated with the virtual ChArUco
@@ -26,8 +26,9 @@ import pytest
 import trimesh
 
 from drivers.camera.virtual import default_rig
-from pipeline.calibration import AxisCalibration, calibration_document, calibration_from_document
-from pipeline.rotation import RotationError, read_rotation, rotation_manifest, write_rotation_manifest
+from pipeline.calibration import AxisCalibration
+from pipeline.formats.calibration import calibration_document, calibration_from_document
+from pipeline.formats.rotation import RotationError, read_rotation, rotation_manifest, write_rotation_manifest
 from pipeline.scan_accuracy import scan_accuracy, visible_samples
 from pipeline.synth.subject import make_subject, read_scan, write_subject
 

@@ -579,7 +579,7 @@ def test_secrets_stored_in_the_clear_are_sealed_and_a_wrong_key_opens_nothing(tm
 
 
 def _manifest(frames: list[dict]) -> dict:
-    from pipeline.rotation import ROTATION_KIND
+    from pipeline.formats.rotation import ROTATION_KIND
 
     return {"kind": ROTATION_KIND, "version": 1, "intrinsics": {"width": 8, "height": 8, "fx": 5, "fy": 5, "cx": 4, "cy": 4},
             "camera_to_turntable": np.eye(4).tolist(), "axis": None, "frames": frames}  # fmt: skip

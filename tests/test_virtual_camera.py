@@ -84,7 +84,7 @@ def test_the_drivers_depend_on_no_pipeline_code():
     from pathlib import Path
 
     from drivers.camera import virtual
-    from pipeline.rotation import platter_rotation
+    from pipeline.formats.rotation import platter_rotation
 
     root = Path(virtual.__file__).resolve().parents[1]
     offenders = []

@@ -2,5 +2,7 @@
 units, axes and the direction of each transform.  Producers and consumers (the command line, the
 service's stages, benches, tests) read and write an artifact only through its module.
 
+- ``rotation.py``: a Rotation (one turn of frames, its camera model and pose), and plain folders.
+- ``calibration.py``: the turntable axis calibration document.
 - ``character.py``: the dressed character (rigged body + garment layers), CHARACTER_DIR.
 """

@@ -27,7 +27,7 @@ def fusion(seconds: float = 30.0, fps: float = 30.0, time_scale: float = 10.0) -
     import trimesh
 
     from pipeline.fusion import FusionSettings
-    from pipeline.rotation import read_rotation
+    from pipeline.formats.rotation import read_rotation
     from pipeline.scan_accuracy import scan_accuracy, visible_samples
     from pipeline.synth.subject import make_subject, read_scan, write_subject
     from station.capture import CaptureSettings, capture_rotation

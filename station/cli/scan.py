@@ -233,7 +233,7 @@ def fuse(
     import dataclasses as _dc
 
     from pipeline.fusion import FusionSettings, fuse_rotation, write_scan
-    from pipeline.rotation import RotationError, read_rotation
+    from pipeline.formats.rotation import RotationError, read_rotation
 
     if voxel_size <= 0 or frame_step < 1 or icp_every < 0 or target_vertices < 1:
         fail("--voxel-size must be > 0, --frame-step >= 1, --icp-every >= 0, --target-vertices >= 1", ExitCode.USAGE)

@@ -746,7 +746,7 @@ class Booth:
     def _calibrate(self, job_id: int, actor: str) -> None:
         from drivers.camera.base import CameraError
         from drivers.turntable import TurntableError
-        from pipeline.calibration import calibration_document
+        from pipeline.formats.calibration import calibration_document
         from station.calibrate import CalibrationError, calibrate_axis
         from station.rig import open_camera
 
@@ -839,7 +839,7 @@ def _frame_surface(depth, K, camera_to_turntable, angle_deg: float, step: int):
     platter turned back by ``angle_deg``), inside the capture cylinder; None if nothing is in it."""
     import numpy as np
 
-    from pipeline.rotation import platter_rotation
+    from pipeline.formats.rotation import platter_rotation
 
     T = np.asarray(camera_to_turntable, dtype=np.float64)
     z = depth[::step, ::step].astype(np.float64) / 1000.0
@@ -865,8 +865,8 @@ def _frame_surface(depth, K, camera_to_turntable, angle_deg: float, step: int):
 def _camera_pose(cam, axis: dict | None):
     """(4, 4) T_turntable_camera for the live preview, as the fuse stage will read the Rotation:
     the camera's own pose where it knows it (the virtual camera), else the axis calibration's
-    (:mod:`pipeline.rotation` states the direction); None when neither is there."""
-    from pipeline.calibration import calibration_from_document
+    (:mod:`pipeline.formats.rotation` states the direction); None when neither is there."""
+    from pipeline.formats.calibration import calibration_from_document
 
     ext = getattr(cam, "extrinsics", None)
     if ext is not None:
@@ -895,7 +895,7 @@ def calibration_dict(c: Calibration) -> dict[str, Any]:
 
 def activate_calibration(db, doc: dict, source: str, actor: str) -> Calibration:
     """Validate a calibration document, store it and make it the active one."""
-    from pipeline.calibration import calibration_from_document
+    from pipeline.formats.calibration import calibration_from_document
 
     cal = calibration_from_document(doc)  # ValueError says what is wrong
     db.execute(sa.update(Calibration).where(Calibration.active.is_(True)).values(active=False))

@@ -237,14 +237,14 @@ def fuse_params(s: ServiceSettings) -> dict[str, Any]:
 def _run_fuse(run: StageRun) -> dict[str, Any]:
     """pipeline.fusion on the rotation; writes ``scan.ply`` and ``scan.json``.
 
-    The camera pose comes from the rotation (:func:`pipeline.rotation.read_rotation` decides: its
+    The camera pose comes from the rotation (:func:`pipeline.formats.rotation.read_rotation` decides: its
     own pose, else the axis calibration recorded in it at capture); a rotation with neither (an
     upload from a real camera) uses the calibration that was active when it was planned
     (``params["axis"]``, part of the job's inputs key).
     """
-    from pipeline.calibration import calibration_from_document
+    from pipeline.formats.calibration import calibration_from_document
     from pipeline.fusion import FusionSettings, fuse_rotation, write_scan
-    from pipeline.rotation import RotationError, read_rotation
+    from pipeline.formats.rotation import RotationError, read_rotation
 
     folder = run.inputs["rotation"]
     params = dict(run.params)

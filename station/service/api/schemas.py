@@ -9,7 +9,7 @@ import re
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from pipeline.calibration import CALIBRATION_KIND
+from pipeline.formats.calibration import CALIBRATION_KIND
 from station.service.clips import CLIP_ID_PATTERN
 
 # --- the one validation of every number and string that comes from outside --------------------
@@ -192,7 +192,7 @@ class WebhookCreate(_In):
 
 
 class CalibrationUpload(_Checked):
-    """A ``station calibrate`` document (:data:`pipeline.calibration.CALIBRATION_KIND`)."""
+    """A ``station calibrate`` document (:data:`pipeline.formats.calibration.CALIBRATION_KIND`)."""
 
     model_config = ConfigDict(extra="allow", allow_inf_nan=False)
     kind: Literal[CALIBRATION_KIND]  # type: ignore[valid-type]  # one definition of the kind string

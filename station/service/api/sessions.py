@@ -365,8 +365,8 @@ def _active_calibration_doc(st) -> dict | None:
 
 
 def _ingest_upload(st, session_id: IdPath, layer: int, garment: str | None, staging, archive, actor: str) -> dict:
-    from pipeline.calibration import calibration_from_document
-    from pipeline.rotation import RotationError, read_rotation
+    from pipeline.formats.calibration import calibration_from_document
+    from pipeline.formats.rotation import RotationError, read_rotation
     from station.service.uploads import ArchiveError, unpack
 
     from station.service.uploads import check_rotation_files, declared_size

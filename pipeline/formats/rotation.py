@@ -43,7 +43,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.calibration import AxisCalibration, calibration_from_document
+from pipeline.calibration import AxisCalibration
+from pipeline.formats.calibration import calibration_from_document
 from pipeline.folders import write_json_atomic
 
 ROTATION_KIND = "layerscan.rotation"
