@@ -125,7 +125,7 @@ class CharucoTarget:
 
 def platter_rotation(angle_deg: float) -> np.ndarray:
     """(3, 3) R_y(theta): the platter turned by ``angle_deg`` about +Y, right-handed; the same
-    convention as ``pipeline.rotation.platter_rotation`` (a test checks they agree), kept here so
+    convention as ``pipeline.formats.rotation.platter_rotation`` (a test checks they agree), kept here so
     the driver depends on no pipeline code."""
     a = np.radians(angle_deg)
     c, s = np.cos(a), np.sin(a)
