@@ -24,8 +24,9 @@ import pytest
 import warp as wp
 from typer.testing import CliRunner
 
-from pipeline.animation import SimSettings, cloth_params, load_animation, save_animation
+from pipeline.animation import SimSettings, cloth_params
 from pipeline.animation.bake import QualityMeter, animate, prepare, resample_motion
+from pipeline.formats.animation import load_animation, save_animation
 from pipeline.animation.blend import blend, paper_weights, smooth_weights
 from pipeline.animation.skinning import skinning_matrices
 from pipeline.animation.cloth import ClothParams, ClothSim, LayerSpec, waistband

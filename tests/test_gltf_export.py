@@ -545,7 +545,7 @@ def _baked(model: BodyModel, nu: int, nv: int, frames: int = 31, flap: float = 0
     by up to 60 degrees, a tube garment moving with it and waving (3 cm), and with ``flap`` 20 of
     its vertices jumping ``flap`` metres on odd frames (an increment an 8-bit target cannot hold
     within 1 mm)."""
-    from pipeline.animation.bake import AnimatedLayer, Animation
+    from pipeline.formats.animation import AnimatedLayer, Animation
 
     B = np.tile(np.eye(4), (model.n_joints, 1, 1))
     B[:, :3, :3], B[:, :3, 3] = model.rest_rotations, model.joints()

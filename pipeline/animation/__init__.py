@@ -2,7 +2,8 @@
 
 Public surface::
 
-    from pipeline.animation import animate_clip, save_animation
+    from pipeline.animation import animate_clip
+    from pipeline.formats.animation import save_animation   # ANIM_DIR: the Animation's format
     from pipeline.formats.character import load_character      # CHARACTER_DIR of `station dress`
     from pipeline.synth.character import character_from_subject
 
@@ -13,19 +14,16 @@ Public surface::
 The input is the dressed character (``pipeline.formats.character``: the type and CHARACTER_DIR).
 Modules, in the order of the flow: ``skinning`` (the character's skinning matrices), ``garment_weights``
 (skin weights for the layers), ``cloth`` (Warp cloth simulation), ``blend`` (Eq. 8, Eq. 9),
-``bake`` (the per-frame driver and the Animation artifact), ``export_gltf``, ``export_usd``.
+``bake`` (the per-frame driver), ``export_gltf``, ``export_usd``.  The Animation artifact (type,
+ANIM_DIR writer and reader) is ``pipeline.formats.animation``.
 """
 
 from pipeline.animation.bake import (
     MODES,
     WEIGHTINGS,
-    AnimatedLayer,
-    Animation,
     animate,
     animate_clip,
-    load_animation,
     resample_motion,
-    save_animation,
 )
 from pipeline.animation.cloth import PRESETS, ClothParams, SimSettings, cloth_params
 
@@ -33,14 +31,10 @@ __all__ = [
     "MODES",
     "PRESETS",
     "WEIGHTINGS",
-    "AnimatedLayer",
-    "Animation",
     "ClothParams",
     "SimSettings",
     "animate",
     "animate_clip",
     "cloth_params",
-    "load_animation",
     "resample_motion",
-    "save_animation",
 ]

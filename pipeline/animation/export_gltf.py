@@ -1,7 +1,7 @@
 """glTF 2.0 (GLB) export of a baked Animation: skinned body with its skeletal animation, garments as
 morph-target point caches.  A browser (three.js ``GLTFLoader``) or a DCC plays it as it is.
 
-Pure: an :class:`pipeline.animation.bake.Animation` in, GLB bytes (or a file) out.  The container,
+Pure: an :class:`pipeline.formats.animation.Animation` in, GLB bytes (or a file) out.  The container,
 accessors and skin follow ``pipeline.body.gltf`` (and use its buffer and packing helpers).
 
 Conventions at the format boundary (glTF 2.0 spec sections 3.7, 3.11, 5):
@@ -101,7 +101,7 @@ def animation_glb(anim, name: str = "character", normals: bool = True, frame_ste
     """The GLB bytes of a baked animation, full resolution (see the module docstring).
 
     Args:
-        anim: :class:`pipeline.animation.bake.Animation`.
+        anim: :class:`pipeline.formats.animation.Animation`.
         normals: also write NORMAL morph deltas (correct shading of moving cloth, twice the size).
         frame_step: keep every k-th frame (the time stamps stay true; fewer morph targets).
     Raises:
@@ -127,7 +127,7 @@ def preview_glb(
     ``min_fraction`` of their vertices every k-th frame instead.
 
     Args:
-        anim: :class:`pipeline.animation.bake.Animation`.
+        anim: :class:`pipeline.formats.animation.Animation`.
         mb_per_second: the budget, MB (10^6 bytes) of file per second of animation.
         tolerance: metres; at every kept frame each preview garment vertex is within this
             distance of the bake's surface point it stands for (the quantisation's bound; the

@@ -46,7 +46,7 @@ def write_usd(anim, path: str | Path, frame_step: int = 1) -> Path:
     atomically (temporary file + rename).
 
     Args:
-        anim: :class:`pipeline.animation.bake.Animation`.
+        anim: :class:`pipeline.formats.animation.Animation`.
         frame_step: keep every k-th frame (time codes stay the frame numbers).
     Raises:
         ImportError: usd-core is not installed.

@@ -121,7 +121,8 @@ def animate(
     """Animate a dressed character with a motion capture clip: skin weights for every layer, cloth simulation, blending; write the Animation to ANIM_DIR."""
     import dataclasses
 
-    from pipeline.animation import SimSettings, save_animation
+    from pipeline.animation import SimSettings
+    from pipeline.formats.animation import save_animation
     from pipeline.animation.bake import animate_clip
     from pipeline.body.model import BodyModel
     from pipeline.formats.character import load_character
@@ -226,7 +227,7 @@ def export(
     frame_step: Annotated[int, typer.Option(help="Keep every k-th frame.")] = 1,
 ) -> None:
     """Export an Animation to glTF 2.0 or USD."""
-    from pipeline.animation import load_animation
+    from pipeline.formats.animation import load_animation
 
     format = format.value
     if frame_step < 1:

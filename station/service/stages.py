@@ -523,7 +523,8 @@ def _run_animate(run: StageRun) -> dict[str, Any]:
     stretch of the clip from its start, seconds), ``weights`` (smooth or paper), ``fps``
     (animation and simulation rate), ``clip_name`` (for messages).
     """
-    from pipeline.animation import SimSettings, save_animation
+    from pipeline.animation import SimSettings
+    from pipeline.formats.animation import save_animation
     from pipeline.animation.bake import animate, prepare, resample_motion
     from pipeline.animation.export_gltf import write_preview
     from pipeline.body.model import BodyModel
