@@ -37,7 +37,8 @@ from pipeline.garments.extract import Extraction, ExtractSettings, ScanMesh, bod
 from pipeline.garments.layer import stack_layers
 from pipeline.garments.remesh import PaintMesh, labels_from_paint, paint_mesh
 from pipeline.garments.segment import Segmentation
-from station.body import load_body_dir, read_scan_file
+from pipeline.formats.body import load_body_dir
+from station.body import read_scan_file
 
 LAYER_KIND = "layerscan.garment_layer"
 _HIGHLIGHT = np.array([0.95, 0.35, 0.1])

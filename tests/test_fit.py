@@ -22,7 +22,7 @@ from pipeline.body.rig import RiggedBody, compose_pose, rig_scan
 from pipeline.synth.raw_scan import make_raw_scan
 from pipeline.synth.subject import make_subject, write_subject
 from station.bench.body import _posed_distance_mm, evaluate_fit
-from station.body import load_body_dir
+from pipeline.formats.body import load_body_dir
 
 
 @pytest.fixture(scope="module")

@@ -38,7 +38,7 @@ def dressed(model, tmp_path_factory):
     """Subject seed 2 (t-shirt, skirt) fused naked and per layer; the body fitted; both layers extracted from files."""
     from pipeline.body.rig import rig_scan
     from pipeline.fusion import write_scan
-    from station.body import write_body_dir
+    from pipeline.formats.body import write_body_dir
     from station.garments import extract_garment_files
     from station.virtual_scan import capture_and_fuse
 

@@ -81,7 +81,7 @@ def pose(
 
     from pipeline.body.model import BodyModel
     from pipeline.body.rig import compose_pose
-    from station.body import load_body_dir
+    from pipeline.formats.body import load_body_dir
 
     if len(joint) != len(angles):
         fail(f"give one --angles per --joint ({len(joint)} joints, {len(angles)} angle triples)", ExitCode.USAGE)

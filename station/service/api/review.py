@@ -370,7 +370,7 @@ def _clearance(st, garment: Artifact, below: Artifact, what: str) -> dict:
 
     g = GarmentLayer.load(_file(st, garment, "layer.npz"))
     if below.kind == "body":
-        from station.body import load_body_dir
+        from pipeline.formats.body import load_body_dir
 
         rigged, _ = load_body_dir(st.store.folder(below.path))
         BV, BF = np.asarray(rigged.vertices, dtype=np.float64), np.asarray(rigged.faces)
