@@ -8,6 +8,7 @@ import contextlib
 import hashlib
 import json
 import os
+import secrets
 import shutil
 import tempfile
 from collections.abc import Iterator
@@ -53,21 +54,27 @@ def staged_folder(out_dir: str | Path, marker: str, what: str, kind: str | None 
         raise
 
 
-def write_json_atomic(path: str | Path, doc: object) -> None:
-    """Write ``doc`` as indented JSON to ``path`` through a temporary file beside it and a rename,
-    so a reader sees the old file or the new one, never half of one."""
+@contextlib.contextmanager
+def atomic_write(path: str | Path) -> Iterator[Path]:
+    """Yield a temporary file name beside ``path`` (not yet created, with ``path``'s suffix, since
+    some writers choose the format by it); on a normal exit the file written there replaces
+    ``path`` by a rename, so a reader sees the old file or the new one, never half of one.  On an
+    exception, or when nothing was written, the temporary file is removed and ``path`` is left as it
+    was.  The parent folder is created."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.{secrets.token_hex(4)}.tmp{path.suffix}")
     try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(doc, f, indent=1)
-            f.write("\n")
+        yield tmp
         os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def write_json_atomic(path: str | Path, doc: object) -> None:
+    """Write ``doc`` as indented JSON to ``path`` atomically (:func:`atomic_write`)."""
+    with atomic_write(path) as tmp:
+        tmp.write_text(json.dumps(doc, indent=1) + "\n")
 
 
 def file_sha256(path: str | Path) -> str:

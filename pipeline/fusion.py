@@ -45,6 +45,7 @@ import scipy.spatial
 import open3d as o3d
 import open3d.core as o3c
 
+from pipeline.folders import atomic_write, write_json_atomic
 from pipeline.formats.rotation import platter_rotation
 
 log = logging.getLogger(__name__)
@@ -667,21 +668,15 @@ def fuse_rotation(rotation, settings: FusionSettings = FusionSettings(), progres
 def write_scan(scan: Scan, path, extra: dict | None = None) -> dict:
     """Write the Scan as PLY (vertices, faces, normals, colours) plus ``<name>.json`` metadata,
     each to a temporary file renamed into place.  Returns the metadata written."""
-    import json
-    import os
     from pathlib import Path
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(scan.vertices), o3d.utility.Vector3iVector(scan.faces))
     mesh.vertex_normals = o3d.utility.Vector3dVector(scan.normals)
     mesh.vertex_colors = o3d.utility.Vector3dVector(scan.colors.astype(np.float64) / 255.0)
-    tmp = path.with_name(f".{path.name}.partial.ply")
-    if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False):
-        raise OSError(f"could not write {path}")
     meta = {"kind": "layerscan.scan", "units": "metres, turntable frame (+Y up the axis)", **scan.meta, **(extra or {})}
-    tmp_json = path.with_suffix(".json.partial")
-    tmp_json.write_text(json.dumps(meta, indent=1) + "\n")
-    os.replace(tmp, path)
-    os.replace(tmp_json, path.with_suffix(".json"))
+    with atomic_write(path) as tmp:
+        if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False):
+            raise OSError(f"could not write {path}")
+    write_json_atomic(path.with_suffix(".json"), meta)  # after the PLY: its JSON says the scan is whole
     return meta

@@ -52,11 +52,11 @@ position and normal morph targets cost 83 MB for 2 s.  In the preview:
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 
+from pipeline.folders import atomic_write
 from pipeline.body.gltf import (
     _ARRAY_BUFFER,
     _ELEMENT_ARRAY_BUFFER,
@@ -522,10 +522,6 @@ def write_preview(anim, path: str | Path, **kwargs) -> dict:
 
 
 def _write(data: bytes, path: Path) -> Path:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
+    with atomic_write(path) as tmp:
         tmp.write_bytes(data)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
     return path

@@ -24,11 +24,11 @@ last row): a numpy (4, 4) M acting on column vectors is written as M^T.  Quatern
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 
+from pipeline.folders import atomic_write
 from pipeline.animation.export_gltf import _linear, _local_transforms
 from pipeline.body.gltf import quat_from_matrix
 
@@ -60,8 +60,7 @@ def write_usd(anim, path: str | Path, frame_step: int = 1) -> Path:
     if anim.n_frames < 1 or frame_step < 1:
         raise ValueError(f"need frames and frame_step >= 1 (frames {anim.n_frames}, step {frame_step})")
     frames = np.arange(0, anim.n_frames, frame_step)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
-    try:
+    with atomic_write(path) as tmp:
         stage = Usd.Stage.CreateNew(str(tmp))
         UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
         UsdGeom.SetStageMetersPerUnit(stage, 1.0)
@@ -138,7 +137,4 @@ def write_usd(anim, path: str | Path, frame_step: int = 1) -> Path:
                 ext.Set(Vt.Vec3fArray([Gf.Vec3f(*p.min(0).tolist()), Gf.Vec3f(*p.max(0).tolist())]), float(f))
         stage.GetRootLayer().Save()
         del stage
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
     return path

@@ -46,12 +46,12 @@ channel per joint and one translation channel for the root (or for every joint).
 from __future__ import annotations
 
 import json
-import os
 import struct
 from pathlib import Path
 
 import numpy as np
 
+from pipeline.folders import atomic_write
 from pipeline.geometry import rodrigues, vertex_normals
 
 # glTF enums
@@ -573,10 +573,5 @@ def skinned_glb(
 def write_skinned_glb(path: str | Path, *args, **kwargs) -> None:
     """Write :func:`skinned_glb` (same arguments) to ``path`` atomically (temp file + rename)."""
     data = skinned_glb(*args, **kwargs)
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
+    with atomic_write(path) as tmp:
         tmp.write_bytes(data)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)

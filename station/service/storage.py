@@ -30,7 +30,8 @@ import tempfile
 import time
 from pathlib import Path, PurePosixPath
 
-_CHUNK = 1 << 20
+from pipeline.folders import file_sha256
+
 MEDIA_TYPES = {
     ".ply": "application/octet-stream",
     ".json": "application/json",
@@ -84,14 +85,6 @@ class Stored:
     content_hash: str
     size_bytes: int
     file_count: int
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(_CHUNK):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def folder_hash(root: Path) -> tuple[str, int, int]:
