@@ -1,15 +1,7 @@
 """Garment layers and the dressed character from files: ``station extract`` and ``station dress``.
 
-``LAYER_DIR`` (written to a hidden temporary folder beside it and renamed into place when complete)::
-
-    LAYER_DIR/layer.json     kind, version, index, type, confidence and the other types' scores,
-                             warnings, the aligned body pose (axis-angle per joint, placement),
-                             figures of each stage, inputs (scan SHA-256, body, layers under it)
-    LAYER_DIR/garment.ply    the garment as cut from the scan, in the scan's frame, scan colours
-    LAYER_DIR/labels.npy     (N,) int8 per scan vertex: 1 = this garment, 0 = not
-    LAYER_DIR/layer.npz      the GarmentLayer (rest placement, skin weights, free part)
-    LAYER_DIR/scan.npz       scan k skinned at its placement: the surface the next layer aligns
-    LAYER_DIR/preview.png    front, side, back of the scan with the garment highlighted
+``LAYER_DIR``: a garment layer (:mod:`pipeline.formats.garment_layer`, where its files are listed),
+with ``preview.png`` (front, side, back of the scan with the garment highlighted).
 
 ``CHARACTER_DIR``: the dressed character (``pipeline.formats.character``, where its files are
 listed), its character.json with the Eq. 7 figures per layer (moved, penetrations) and the inputs,
@@ -21,17 +13,15 @@ higher and the painted labels beside it; the layer it corrects is left as it was
 
 from __future__ import annotations
 
-import json
-import os
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import trimesh
 
-from pipeline.folders import file_sha256, staged_folder
+from pipeline.folders import atomic_write, file_sha256
 from pipeline.body.model import BodyModel
 from pipeline.formats.character import save_character
+from pipeline.formats.garment_layer import LAYER_KIND, load_layer_dir, save_layer_dir
 from pipeline.garments.skinned import GarmentLayer, SkinnedSurface
 from pipeline.garments.extract import Extraction, ExtractSettings, ScanMesh, body_surface, extract_garment, reextract
 from pipeline.garments.layer import stack_layers
@@ -40,16 +30,8 @@ from pipeline.garments.segment import Segmentation
 from pipeline.formats.body import load_body_dir
 from station.body import read_scan_file
 
-LAYER_KIND = "layerscan.garment_layer"
 _HIGHLIGHT = np.array([0.95, 0.35, 0.1])
 _REST = np.array([0.78, 0.78, 0.78])
-
-
-def write_dir_atomically(out_dir: Path, marker: str, kind: str, write: Callable[[Path], None]) -> None:
-    """Write a folder through ``write(tmp)`` (:func:`pipeline.folders.staged_folder`); an existing
-    ``out_dir`` is replaced only when it is empty or holds ``marker`` of the same ``kind``."""
-    with staged_folder(out_dir, marker, kind, kind=kind) as tmp:
-        write(tmp)
 
 
 def read_scan_mesh(path: str | Path) -> ScanMesh:
@@ -66,22 +48,6 @@ def read_scan_mesh(path: str | Path) -> ScanMesh:
     return ScanMesh(
         np.asarray(points, dtype=np.float64), np.asarray(faces, dtype=np.int64), np.asarray(mesh.vertex_normals), colors
     )
-
-
-def load_layer_dir(layer_dir: str | Path) -> tuple[GarmentLayer, SkinnedSurface, dict]:
-    """The GarmentLayer, its skinned scan and layer.json of a layer folder."""
-    layer_dir = Path(layer_dir)
-    doc_path = layer_dir / "layer.json"
-    if not doc_path.exists():
-        raise FileNotFoundError(
-            f"{layer_dir} is not a garment layer folder (no layer.json); make one with `station extract`"
-        )
-    doc = json.loads(doc_path.read_text())
-    if doc.get("kind") != LAYER_KIND:
-        raise ValueError(f"{doc_path} is not a Layerscan garment layer (kind {doc.get('kind')!r})")
-    with np.load(layer_dir / "scan.npz") as z:
-        scan = SkinnedSurface.from_arrays(z)
-    return GarmentLayer.load(layer_dir / "layer.npz"), scan, doc
 
 
 def render_views(meshes: list[tuple[np.ndarray, np.ndarray, np.ndarray]], path: Path, title: str = "") -> None:
@@ -190,24 +156,15 @@ def write_layer_dir(
 ) -> None:
     """Write LAYER_DIR (see the module docstring); ``extra`` arrays are saved as NAME.npy beside the rest."""
 
-    def write(tmp: Path) -> None:
-        layer.save(tmp / "layer.npz")
-        np.savez_compressed(tmp / "scan.npz", **scan.arrays())
-        trimesh.Trimesh(layer.scanned_vertices, layer.faces, vertex_colors=layer.colors, process=False).export(
-            tmp / "garment.ply"
-        )
-        np.save(tmp / "labels.npy", seg.labels.astype(np.int8))
-        for name, arr in (extra or {}).items():
-            np.save(tmp / f"{name}.npy", arr)
+    def preview(tmp: Path) -> None:
         F = np.asarray(scan.faces)
         render_views(
             [(scan.vertices, F[~seg.face_labels], _REST), (layer.scanned_vertices, layer.faces, _HIGHLIGHT)],
             tmp / "preview.png",
             f"layer {layer.index}: {layer.type} (confidence {layer.confidence:.2f}, version {layer.version})",
         )
-        (tmp / "layer.json").write_text(json.dumps(doc, indent=1) + "\n")
 
-    write_dir_atomically(out_dir, "layer.json", LAYER_KIND, write)
+    save_layer_dir(out_dir, layer, scan, seg.labels, doc, extra=extra, extra_files=preview)
 
 
 def paint_mesh_files(layer_dir: str | Path, out_path: str | Path, target_vertices: int = 8000) -> dict:
@@ -217,10 +174,8 @@ def paint_mesh_files(layer_dir: str | Path, out_path: str | Path, target_vertice
     labels = np.load(Path(layer_dir) / "labels.npy").astype(bool)
     paint = paint_mesh(scan.vertices, scan.faces, labels, target_vertices)
     out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_path.with_name(f".{out_path.name}.partial.npz")
-    paint.save(tmp)
-    os.replace(tmp, out_path)
+    with atomic_write(out_path) as tmp:
+        paint.save(tmp)
     colors = np.where(paint.labels[:, None] > 0, np.round(_HIGHLIGHT * 255), np.round(_REST * 255)).astype(np.uint8)
     trimesh.Trimesh(paint.vertices, paint.faces, vertex_colors=colors, process=False).export(
         out_path.with_suffix(".ply")

@@ -20,7 +20,8 @@ from pipeline.body.model import BodyModel
 from pipeline.garments.align import AlignError, _Articulated
 from pipeline.formats.character import load_character
 from pipeline.garments.segment import NoNewGarment, cut_along_level, graph_cut, hem_loops, simple_loops
-from pipeline.garments.skinned import GarmentLayer, SkinnedSurface
+from pipeline.formats.garment_layer import load_garment_layer
+from pipeline.garments.skinned import SkinnedSurface
 from pipeline.garments.templates import BAND, CORE, GARMENT_TYPES, OUT, spec, template
 from pipeline.synth.subject import make_subject, read_scan, write_subject
 from station.bench.garments import evaluate_extraction
@@ -519,7 +520,7 @@ def test_dress_leaves_no_layer_inside_the_body_or_a_lower_layer(model, dressed):
     # Eq. 7 keeps the shape where nothing was inside: most vertices do not move.  Each layer keeps
     # the skin weights and scan colours it was extracted with.
     for g, d in zip(ch.layers, dressed["layer_dirs"]):
-        extracted = GarmentLayer.load(d / "layer.npz")
+        extracted = load_garment_layer(d / "layer.npz")
         moved = np.linalg.norm(g.vertices - extracted.vertices, axis=1)
         assert np.mean(moved > 1e-4) < 0.5 and moved.max() < 0.05
         np.testing.assert_array_equal(g.skin_indices, extracted.skin_indices)
@@ -546,7 +547,7 @@ def test_layer_folder_and_cli(model, dressed, tmp_path):
     assert labels.shape == (len(dressed["scans"][1].vertices),) and set(np.unique(labels)) <= {0, 1}
     g = trimesh.load(d / "garment.ply", process=False)
     assert len(g.vertices) > 1000 and np.asarray(g.visual.vertex_colors).std() > 1.0  # the scan's colours
-    assert GarmentLayer.load(d / "layer.npz").index == 1
+    assert load_garment_layer(d / "layer.npz").index == 1
     assert (d / "preview.png").stat().st_size > 10000
 
     app = typer.Typer()
@@ -592,7 +593,8 @@ def test_quads_from_pairs_skips_collapsed_quads():
 def test_painted_correction_is_a_new_version(model, dressed, tmp_path):
     """Quad remesh for painting; paint the whole left sleeve off the t-shirt; re-extract: a new
     version without it, the automatic layer untouched."""
-    from station.garments import apply_correction_files, load_layer_dir, paint_mesh_files
+    from pipeline.formats.garment_layer import load_layer_dir
+    from station.garments import apply_correction_files, paint_mesh_files
 
     d = dressed["layer_dirs"][0]
     before = (d / "layer.npz").read_bytes()

@@ -1,4 +1,4 @@
-"""Skinned surfaces and garment layers (data types with save/load).
+"""Skinned surfaces and garment layers (data types; a layer's files are :mod:`pipeline.formats.garment_layer`).
 
 Every surface here is skinned to the body model's skeleton with the shape of the fitted body,
 ``betas`` (K,), fixed.  A *placement* of the body in a scan is a pose theta (J, 3) (axis-angle per
@@ -23,7 +23,6 @@ Units: metres; axes +Y up, +Z front (the turntable frame of the naked scan).
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 
@@ -112,19 +111,3 @@ class GarmentLayer:
     transform: np.ndarray
     confidence: float
     version: int = 1
-
-    def save(self, path: str | Path) -> None:
-        """One npz with every attribute (strings and scalars as 0-d arrays)."""
-        np.savez_compressed(path, **{f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)})
-
-    @classmethod
-    def load(cls, path: str | Path) -> GarmentLayer:
-        with np.load(path) as z:
-            missing = [f.name for f in dataclasses.fields(cls) if f.name not in z.files]
-            if missing:
-                raise ValueError(f"{path} is not a GarmentLayer (missing {', '.join(missing)})")
-            kw = {f.name: z[f.name] for f in dataclasses.fields(cls)}
-        kw["index"], kw["version"] = int(kw["index"]), int(kw["version"])
-        kw["type"] = str(kw["type"])
-        kw["thickness"], kw["confidence"] = float(kw["thickness"]), float(kw["confidence"])
-        return cls(**kw)

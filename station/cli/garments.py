@@ -45,7 +45,8 @@ def extract(
     """Cut the new garment out of a scan: align the body (dressed up to the layers under it) inside the scan (Eq. 5-6), segment the garment (template, offset, colour, graph cut), skin it and bring it to the rest pose."""
     from pipeline.garments.align import AlignError
     from pipeline.garments.segment import NoNewGarment
-    from station.garments import LAYER_KIND, extract_garment_files
+    from pipeline.formats.garment_layer import LAYER_KIND
+    from station.garments import extract_garment_files
 
     check_out_folder(out, "layer.json", LAYER_KIND, kind=LAYER_KIND)
     try:

@@ -389,7 +389,7 @@ def _repaint(base_paint: Path, layer_dir: Path, out: Path) -> dict[str, Any]:
     from scipy.spatial import cKDTree
 
     from pipeline.garments.remesh import PaintMesh
-    from station.garments import load_layer_dir
+    from pipeline.formats.garment_layer import load_layer_dir
 
     base = PaintMesh.load(base_paint)
     _, scan, _ = load_layer_dir(layer_dir)

@@ -366,16 +366,16 @@ def _clearance(st, garment: Artifact, below: Artifact, what: str) -> dict:
     import trimesh
     from scipy.spatial import cKDTree
 
-    from pipeline.garments.skinned import GarmentLayer
+    from pipeline.formats.garment_layer import load_garment_layer
 
-    g = GarmentLayer.load(_file(st, garment, "layer.npz"))
+    g = load_garment_layer(_file(st, garment, "layer.npz"))
     if below.kind == "body":
         from pipeline.formats.body import load_body_dir
 
         rigged, _ = load_body_dir(st.store.folder(below.path))
         BV, BF = np.asarray(rigged.vertices, dtype=np.float64), np.asarray(rigged.faces)
     else:
-        lower = GarmentLayer.load(_file(st, below, "layer.npz"))
+        lower = load_garment_layer(_file(st, below, "layer.npz"))
         BV, BF = np.asarray(lower.vertices, dtype=np.float64), np.asarray(lower.faces)
     normals = np.asarray(trimesh.Trimesh(BV, BF, process=False).vertex_normals)
     V = np.asarray(g.vertices, dtype=np.float64)
