@@ -238,14 +238,14 @@ def fuse_params(s: ServiceSettings) -> dict[str, Any]:
 def _run_fuse(run: StageRun) -> dict[str, Any]:
     """pipeline.fusion on the rotation; writes ``scan.ply`` and ``scan.json``.
 
-    The camera pose comes from the rotation (:func:`pipeline.rotation.read_rotation` decides: its
+    The camera pose comes from the rotation (:func:`pipeline.formats.rotation.read_rotation` decides: its
     own pose, else the axis calibration recorded in it at capture); a rotation with neither (an
     upload from a real camera) uses the calibration that was active when it was planned
     (``params["axis"]``, part of the job's inputs key).
     """
-    from pipeline.calibration import calibration_from_document
+    from pipeline.formats.calibration import calibration_from_document
     from pipeline.fusion import FusionSettings, fuse_rotation, write_scan
-    from pipeline.rotation import RotationError, read_rotation
+    from pipeline.formats.rotation import RotationError, read_rotation
 
     folder = run.inputs["rotation"]
     params = dict(run.params)
@@ -380,7 +380,7 @@ def _repaint(base_paint: Path, layer_dir: Path, out: Path) -> dict[str, Any]:
     from scipy.spatial import cKDTree
 
     from pipeline.garments.remesh import PaintMesh
-    from station.garments import load_layer_dir
+    from pipeline.formats.garment_layer import load_layer_dir
 
     base = PaintMesh.load(base_paint)
     _, scan, _ = load_layer_dir(layer_dir)
@@ -516,7 +516,8 @@ def _run_animate(run: StageRun) -> dict[str, Any]:
     stretch of the clip from its start, seconds), ``weights`` (smooth or paper), ``fps``
     (animation and simulation rate), ``clip_name`` (for messages).
     """
-    from pipeline.animation import SimSettings, save_animation
+    from pipeline.animation import SimSettings
+    from pipeline.formats.animation import save_animation
     from pipeline.animation.bake import animate, prepare, resample_motion
     from pipeline.animation.export_gltf import write_preview
     from pipeline.body.model import BodyModel
