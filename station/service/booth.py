@@ -570,7 +570,7 @@ class Booth:
 
             def on_progress(fraction: float, message: str) -> None:
                 try:
-                    report(fraction, message)
+                    report(fraction, f"finishing the mesh: {message}")  # the step, under what the job is doing
                 except StageAborted:  # cancelled meanwhile: the Scan is not kept (checked below)
                     pass
 
