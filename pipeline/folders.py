@@ -32,6 +32,16 @@ def check_replaceable(out_dir: Path, marker: str, what: str, kind: str | None = 
             )
 
 
+def read_document(path: Path) -> tuple[dict | None, object]:
+    """(the JSON object in ``path``, its "kind"); (None, None) when the file holds JSON that is not
+    an object.  ValueError naming the file when it is not JSON: the first step of every format's reader."""
+    try:
+        doc = json.loads(Path(path).read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not JSON ({e})") from None
+    return (doc, doc.get("kind")) if isinstance(doc, dict) else (None, None)
+
+
 @contextlib.contextmanager
 def staged_folder(out_dir: str | Path, marker: str, what: str, kind: str | None = None) -> Iterator[Path]:
     """Yield an empty temporary folder; on a normal exit it replaces ``out_dir``.

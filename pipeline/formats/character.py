@@ -56,7 +56,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.body.rig import RiggedBody
-from pipeline.folders import staged_folder
+from pipeline.folders import read_document, staged_folder
 
 FORMAT_KIND = "layerscan.character"
 FORMAT_VERSION = 2
@@ -234,12 +234,8 @@ def read_manifest(path: str | Path) -> dict:
     meta_path = path if path.name == MANIFEST else path / MANIFEST
     if not meta_path.is_file():
         raise FileNotFoundError(f"{path} is not a character folder (no {MANIFEST})")
-    try:
-        meta = json.loads(meta_path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{meta_path}: not JSON ({e})") from None
-    if not isinstance(meta, dict) or meta.get("kind") != FORMAT_KIND:
-        kind = meta.get("kind") if isinstance(meta, dict) else None
+    meta, kind = read_document(meta_path)
+    if kind != FORMAT_KIND:
         raise ValueError(f"{meta_path}: kind is {kind!r}, expected {FORMAT_KIND!r}")
     if meta.get("version") != FORMAT_VERSION:
         hint = " (an older Layerscan wrote it: make it again with `station dress` or `station character`)"

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.folders import staged_folder
+from pipeline.folders import read_document, staged_folder
 from pipeline.garments.skinned import GarmentLayer, SkinnedSurface
 
 LAYER_KIND = "layerscan.garment_layer"
@@ -108,12 +108,8 @@ def load_layer_dir(layer_dir: str | Path) -> tuple[GarmentLayer, SkinnedSurface,
         raise FileNotFoundError(
             f"{layer_dir} is not a garment layer folder (no {MANIFEST}); make one with `station extract`"
         )
-    try:
-        doc = json.loads(doc_path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{doc_path}: not JSON ({e})") from None
-    if not isinstance(doc, dict) or doc.get("kind") != LAYER_KIND:
-        kind = doc.get("kind") if isinstance(doc, dict) else None
+    doc, kind = read_document(doc_path)
+    if kind != LAYER_KIND:
         raise ValueError(f"{doc_path} is not a Layerscan garment layer (kind {kind!r})")
     with np.load(layer_dir / "scan.npz") as z:
         scan = SkinnedSurface.from_arrays(z)
